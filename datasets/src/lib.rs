@@ -1,0 +1,32 @@
+//! depthgen's on-disk dataset format: `manifest.json` plus one MCAP file per flight.
+//! The writer and reader here are the only code that touches the bytes; every later stage
+//! (labels, augmentation, features, training) reads sequences through [`SequenceReader`].
+
+/// Errors with the file they concern.
+pub mod error;
+/// Atomic file writes (temp file, fsync, rename).
+pub mod fsio;
+/// PNG encoding and decoding of RGB frames.
+pub mod image;
+/// `manifest.json`: config, seed, versions, per-sequence entries, splits by world.
+pub mod manifest;
+/// The custom (JSON) message types and the topic names.
+pub mod messages;
+/// Random-access reader of one sequence through the MCAP summary and message indexes.
+pub mod reader;
+/// Writer of one sequence: Foxglove schemas, chunked and compressed, renamed when complete.
+pub mod writer;
+
+pub use error::DatasetError;
+pub use manifest::{Manifest, SequenceEntry, Split};
+pub use messages::{DroneState, Imu, Motors};
+pub use reader::{Frame, SequenceReader};
+pub use writer::{ChunkCompression, SequenceWriter, WriterOptions};
+
+/// Version of the dataset layout; bumped on any incompatible change.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// File name of sequence `index` inside a dataset folder.
+pub fn sequence_file_name(index: u32) -> String {
+    format!("seq-{index:05}.mcap")
+}

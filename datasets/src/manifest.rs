@@ -1,0 +1,323 @@
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use depthgen_deploy::PinholeCamera;
+use serde::{Deserialize, Serialize};
+
+use crate::fsio::{sha256_file, write_atomic};
+use crate::{DatasetError, SequenceReader};
+
+/// Name of the MCAP metadata record that holds a sequence's own entry.
+pub const SEQUENCE_METADATA: &str = "depthgen.sequence";
+
+/// Which part of the data a sequence (and so its world) belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
+impl Split {
+    /// Split of sequence `index` out of `total`: the last ~10% test, the ~10% before them val
+    /// (at least one each from three sequences on). Each sequence flies its own world, so this
+    /// splits by world, and it depends only on (index, total), never on sharding.
+    pub fn of(index: u32, total: u32) -> Self {
+        if total < 3 {
+            return Self::Train;
+        }
+        let tenth = (total as f64 * 0.1).round().max(1.0) as u32;
+        if index >= total - tenth {
+            Self::Test
+        } else if index >= total - 2 * tenth {
+            Self::Val
+        } else {
+            Self::Train
+        }
+    }
+}
+
+/// A histogram over fixed lower bin edges: bin i counts [edges[i], edges[i+1]), the last bin
+/// counts everything from the last edge up (so no infinity appears in JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Histogram {
+    pub edges: Vec<f64>,
+    pub counts: Vec<u64>,
+}
+
+impl Histogram {
+    /// An empty histogram with one bin per lower edge.
+    pub fn new(edges: &[f64]) -> Self {
+        Self {
+            edges: edges.to_vec(),
+            counts: vec![0; edges.len()],
+        }
+    }
+
+    /// Counts `value` (NaN is ignored; below the first edge goes to the first bin).
+    pub fn add(&mut self, value: f64) {
+        if value.is_nan() || self.counts.is_empty() {
+            return;
+        }
+        let bin = self.edges[1..]
+            .iter()
+            .position(|&e| value < e)
+            .unwrap_or(self.counts.len() - 1);
+        self.counts[bin] += 1;
+    }
+
+    /// Adds another histogram with the same edges.
+    pub fn merge(&mut self, other: &Self) {
+        if self.edges == other.edges {
+            for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+                *a += b;
+            }
+        }
+    }
+
+    /// Total count.
+    pub fn total(&self) -> u64 {
+        self.counts.iter().sum()
+    }
+}
+
+/// Per-sequence statistics used to judge the distance distribution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SequenceStats {
+    /// Exact camera-to-nearest-surface distance per camera frame, m.
+    pub clearance_m: Histogram,
+    /// Smallest depth in each frame, m.
+    pub min_depth_m: Histogram,
+    /// Speed per camera frame, m/s.
+    pub speed_mps: Histogram,
+    /// Smallest clearance of the flight, m (f64::MAX before any frame).
+    pub clearance_min_m: f64,
+    pub speed_max_mps: f64,
+}
+
+/// Bin edges of the distance histograms, m.
+pub const DISTANCE_EDGES: [f64; 9] = [0.0, 0.3, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0];
+/// Bin edges of the speed histograms, m/s.
+pub const SPEED_EDGES: [f64; 7] = [0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0];
+
+impl SequenceStats {
+    /// Empty statistics with the standard edges.
+    pub fn new() -> Self {
+        Self {
+            clearance_m: Histogram::new(&DISTANCE_EDGES),
+            min_depth_m: Histogram::new(&DISTANCE_EDGES),
+            speed_mps: Histogram::new(&SPEED_EDGES),
+            clearance_min_m: f64::MAX,
+            speed_max_mps: 0.0,
+        }
+    }
+
+    /// Adds statistics of another sequence.
+    pub fn merge(&mut self, other: &Self) {
+        self.clearance_m.merge(&other.clearance_m);
+        self.min_depth_m.merge(&other.min_depth_m);
+        self.speed_mps.merge(&other.speed_mps);
+        self.clearance_min_m = self.clearance_min_m.min(other.clearance_min_m);
+        self.speed_max_mps = self.speed_max_mps.max(other.speed_max_mps);
+    }
+}
+
+impl Default for SequenceStats {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// What the generator knows about one flight; stored in the MCAP itself (metadata record
+/// [`SEQUENCE_METADATA`]) so resume and merge can rebuild the manifest from the files alone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SequenceRecord {
+    pub index: u32,
+    pub world_seed: u64,
+    pub family: String,
+    pub frames: u32,
+    pub duration_s: f64,
+    /// The flight ended when the drone touched something.
+    pub ended_by_contact: bool,
+    pub contact_time_s: Option<f64>,
+    /// Name of the geom the drone touched.
+    pub contact_geom: Option<String>,
+    pub stats: SequenceStats,
+    /// Hash of the generator config the sequence was made with (resume refuses stale files).
+    pub config_hash: String,
+}
+
+/// One sequence in the manifest: its record plus file name, size and checksum.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SequenceEntry {
+    pub file: String,
+    pub sha256: String,
+    pub bytes: u64,
+    pub split: Split,
+    #[serde(flatten)]
+    pub record: SequenceRecord,
+}
+
+impl SequenceEntry {
+    /// Builds the entry of a finished sequence file: reads its record, hashes its bytes.
+    pub fn from_file(path: &Path, total_sequences: u32) -> Result<Self, DatasetError> {
+        let reader = SequenceReader::open(path)?;
+        let metadata = reader
+            .metadata(SEQUENCE_METADATA)?
+            .ok_or_else(|| DatasetError::corrupt(path, format!("no {SEQUENCE_METADATA} metadata")))?;
+        let json = metadata
+            .get("record")
+            .ok_or_else(|| DatasetError::corrupt(path, "metadata has no record"))?;
+        let record: SequenceRecord = serde_json::from_str(json).map_err(|source| DatasetError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        if record.frames as usize != reader.len() {
+            return Err(DatasetError::corrupt(
+                path,
+                format!("record says {} frames, file holds {}", record.frames, reader.len()),
+            ));
+        }
+        drop(reader);
+        let bytes = std::fs::metadata(path).map_err(|e| DatasetError::io(path, e))?.len();
+        Ok(Self {
+            file: path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            sha256: sha256_file(path)?,
+            bytes,
+            split: Split::of(record.index, total_sequences),
+            record,
+        })
+    }
+}
+
+/// Which part of a sharded run a manifest covers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shard {
+    pub index: u32,
+    pub count: u32,
+}
+
+impl Shard {
+    /// True when sequence `index` belongs to this shard (round robin).
+    pub fn contains(&self, sequence: u32) -> bool {
+        sequence % self.count == self.index
+    }
+
+    /// Manifest file name of this shard.
+    pub fn manifest_name(&self) -> String {
+        format!("manifest.shard-{}-of-{}.json", self.index, self.count)
+    }
+}
+
+/// Indices of the sequences in each split.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Splits {
+    pub train: Vec<u32>,
+    pub val: Vec<u32>,
+    pub test: Vec<u32>,
+}
+
+/// `manifest.json` of a dataset (or of one shard of it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format_version: u32,
+    /// depthgen, MuJoCo and format library versions that made the data.
+    pub versions: BTreeMap<String, String>,
+    pub seed: u64,
+    /// The full, resolved generator config.
+    pub config: serde_json::Value,
+    pub config_hash: String,
+    pub camera: PinholeCamera,
+    /// Present only on a shard's manifest.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
+    pub total_sequences: u32,
+    pub sequences: Vec<SequenceEntry>,
+    pub splits: Splits,
+    pub stats: SequenceStats,
+}
+
+impl Manifest {
+    /// Sorts entries and derives splits and totals from them.
+    pub fn finalize(&mut self) {
+        self.sequences.sort_by_key(|s| s.record.index);
+        let mut splits = Splits::default();
+        let mut stats = SequenceStats::new();
+        for s in &self.sequences {
+            match s.split {
+                Split::Train => splits.train.push(s.record.index),
+                Split::Val => splits.val.push(s.record.index),
+                Split::Test => splits.test.push(s.record.index),
+            }
+            stats.merge(&s.record.stats);
+        }
+        self.splits = splits;
+        self.stats = stats;
+    }
+
+    /// Reads a manifest.
+    pub fn read(path: &Path) -> Result<Self, DatasetError> {
+        let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
+        let manifest: Self = serde_json::from_slice(&bytes).map_err(|source| DatasetError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        if manifest.format_version != crate::FORMAT_VERSION {
+            return Err(DatasetError::invalid(
+                path,
+                format!(
+                    "format_version {} is not supported (expected {})",
+                    manifest.format_version,
+                    crate::FORMAT_VERSION
+                ),
+            ));
+        }
+        Ok(manifest)
+    }
+
+    /// Writes the manifest atomically as pretty JSON.
+    pub fn write(&self, path: &Path) -> Result<(), DatasetError> {
+        let mut bytes = serde_json::to_vec_pretty(self).map_err(|source| DatasetError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        bytes.push(b'\n');
+        write_atomic(path, &bytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_hold_out_the_last_worlds() {
+        let splits: Vec<Split> = (0..10).map(|i| Split::of(i, 10)).collect();
+        assert_eq!(splits[..8], [Split::Train; 8]);
+        assert_eq!(splits[8], Split::Val);
+        assert_eq!(splits[9], Split::Test);
+        assert_eq!(Split::of(0, 2), Split::Train);
+        assert_eq!(Split::of(2, 3), Split::Test);
+        assert_eq!(Split::of(1, 3), Split::Val);
+    }
+
+    #[test]
+    fn histogram_bins_by_edges() {
+        let mut h = Histogram::new(&[0.0, 1.0, 2.0]);
+        for v in [0.5, 1.0, 1.5, 7.0, f64::INFINITY, f64::NAN, -1.0] {
+            h.add(v);
+        }
+        assert_eq!(h.counts, vec![2, 2, 2]);
+    }
+}

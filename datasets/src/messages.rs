@@ -1,0 +1,72 @@
+use serde::{Deserialize, Serialize};
+
+/// Topic names of a sequence (documented field by field in datasets/README.md).
+pub mod topics {
+    pub const IMAGE: &str = "/camera/image";
+    pub const DEPTH: &str = "/camera/depth";
+    pub const CALIBRATION: &str = "/camera/calibration";
+    pub const TF: &str = "/tf";
+    pub const STATE: &str = "/drone/state";
+    pub const IMU: &str = "/drone/imu";
+    pub const MOTORS: &str = "/drone/motors";
+}
+
+/// Frame ids used in the Foxglove messages.
+pub mod frames {
+    pub const WORLD: &str = "world";
+    pub const BODY: &str = "base_link";
+    pub const CAMERA: &str = "camera_optical";
+}
+
+/// The drone's state at a camera frame (JSON on `/drone/state`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DroneState {
+    /// Position of the body origin in the world, m.
+    pub p: [f64; 3],
+    /// Velocity in the world frame, m/s.
+    pub v: [f64; 3],
+    /// Orientation world_from_body, (w, x, y, z).
+    pub q: [f64; 4],
+    /// Angular velocity in the body frame, rad/s.
+    pub w: [f64; 3],
+    /// Reference position the controller tracks, m.
+    pub p_ref: [f64; 3],
+    /// Reference velocity, m/s.
+    pub v_ref: [f64; 3],
+    /// Reference yaw, rad.
+    pub yaw_ref: f64,
+    /// Exact distance from the camera centre to the nearest obstacle surface, m.
+    pub camera_clearance_m: f64,
+    /// Index of the flight segment being flown.
+    pub segment: u32,
+}
+
+/// One IMU sample (JSON on `/drone/imu`): MuJoCo accelerometer and gyro at the IMU site.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Imu {
+    /// Specific force in the body frame, m/s^2 (reads +9.81 on z at hover).
+    pub accel: [f64; 3],
+    /// Angular velocity in the body frame, rad/s.
+    pub gyro: [f64; 3],
+}
+
+/// Rotor commands and rotor speeds (JSON on `/drone/motors`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Motors {
+    /// Commanded rotor speeds, krpm.
+    pub command_krpm: [f64; 4],
+    /// Rotor speeds after the first-order motor lag, krpm.
+    pub rotor_krpm: [f64; 4],
+    /// Thrust of each rotor, N.
+    pub thrust_n: [f64; 4],
+}
+
+/// JSON Schemas (draft 2020-12) of the custom topics, stored in the MCAP so Foxglove shows fields.
+pub mod schemas {
+    pub const DRONE_STATE: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.DroneState","type":"object","properties":{"p":{"type":"array","items":{"type":"number"},"description":"position in world, m"},"v":{"type":"array","items":{"type":"number"},"description":"velocity in world, m/s"},"q":{"type":"array","items":{"type":"number"},"description":"world_from_body quaternion (w,x,y,z)"},"w":{"type":"array","items":{"type":"number"},"description":"body angular velocity, rad/s"},"p_ref":{"type":"array","items":{"type":"number"}},"v_ref":{"type":"array","items":{"type":"number"}},"yaw_ref":{"type":"number"},"camera_clearance_m":{"type":"number","description":"distance camera to nearest obstacle surface, m"},"segment":{"type":"integer"}}}"#;
+    pub const IMU: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.Imu","type":"object","properties":{"accel":{"type":"array","items":{"type":"number"},"description":"specific force in body frame, m/s^2"},"gyro":{"type":"array","items":{"type":"number"},"description":"body angular velocity, rad/s"}}}"#;
+    pub const MOTORS: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.Motors","type":"object","properties":{"command_krpm":{"type":"array","items":{"type":"number"}},"rotor_krpm":{"type":"array","items":{"type":"number"}},"thrust_n":{"type":"array","items":{"type":"number"}}}}"#;
+}

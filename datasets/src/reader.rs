@@ -1,0 +1,359 @@
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use depthgen_deploy::PinholeCamera;
+use foxglove::messages::{CameraCalibration, CompressedImage, RawImage};
+use mcap::Summary;
+use prost::Message as _;
+use serde::de::DeserializeOwned;
+
+use crate::image::decode_png_rgb;
+use crate::messages::topics;
+use crate::{DatasetError, DroneState, Imu, Motors};
+
+/// One decoded camera frame.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub index: usize,
+    pub time_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    /// Row-major RGB, 3 bytes a pixel.
+    pub rgb: Vec<u8>,
+    /// Metric depth along the optical axis, +inf where nothing was hit.
+    pub depth: Vec<f32>,
+    pub state: DroneState,
+}
+
+/// Where a message lives: chunk number and log time (unique per topic).
+#[derive(Debug, Clone, Copy)]
+struct Location {
+    chunk: usize,
+    log_time: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct FrameLocation {
+    time_ns: u64,
+    image: Location,
+    depth: Location,
+    state: Location,
+}
+
+/// Decompressed messages of one chunk: (channel id, log time) -> payload.
+type ChunkMessages = HashMap<(u16, u64), Vec<u8>>;
+
+/// Random-access reader of one sequence. Opening validates the summary and builds the frame
+/// index from the MCAP message indexes; reading a frame decompresses only its chunk.
+pub struct SequenceReader {
+    path: PathBuf,
+    mmap: memmap2::Mmap,
+    summary: Summary,
+    channel_ids: BTreeMap<String, u16>,
+    frames: Vec<FrameLocation>,
+    cached_chunk: Option<(usize, ChunkMessages)>,
+}
+
+impl std::fmt::Debug for SequenceReader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SequenceReader")
+            .field("path", &self.path)
+            .field("frames", &self.frames.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl SequenceReader {
+    /// Opens `path`; a truncated or corrupt file is an error naming it.
+    pub fn open(path: &Path) -> Result<Self, DatasetError> {
+        let file = File::open(path).map_err(|e| DatasetError::io(path, e))?;
+        // SAFETY: dataset files are immutable once renamed into place; nothing truncates them
+        // while a reader holds the map.
+        #[allow(unsafe_code)]
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DatasetError::io(path, e))?;
+        let summary = Summary::read(&mmap)
+            .map_err(|e| DatasetError::corrupt(path, e))?
+            .ok_or_else(|| DatasetError::corrupt(path, "no summary section"))?;
+        let channel_ids: BTreeMap<String, u16> = summary
+            .channels
+            .values()
+            .map(|c| (c.topic.clone(), c.id))
+            .collect();
+        let mut reader = Self {
+            path: path.to_path_buf(),
+            mmap,
+            summary,
+            channel_ids,
+            frames: Vec::new(),
+            cached_chunk: None,
+        };
+        reader.frames = reader.index_frames()?;
+        Ok(reader)
+    }
+
+    fn index_frames(&self) -> Result<Vec<FrameLocation>, DatasetError> {
+        let mut by_topic: BTreeMap<u16, BTreeMap<u64, Location>> = BTreeMap::new();
+        for (chunk, chunk_index) in self.summary.chunk_indexes.iter().enumerate() {
+            let indexes = self
+                .summary
+                .read_message_indexes(&self.mmap, chunk_index)
+                .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+            for (channel, entries) in indexes {
+                let slot = by_topic.entry(channel.id).or_default();
+                for entry in entries {
+                    slot.insert(
+                        entry.log_time,
+                        Location {
+                            chunk,
+                            log_time: entry.log_time,
+                        },
+                    );
+                }
+            }
+        }
+        let lookup = |topic: &str| -> Result<&BTreeMap<u64, Location>, DatasetError> {
+            let id = self.channel_id(topic)?;
+            static EMPTY: BTreeMap<u64, Location> = BTreeMap::new();
+            Ok(by_topic.get(&id).unwrap_or(&EMPTY))
+        };
+        let (images, depths, states) = (
+            lookup(topics::IMAGE)?,
+            lookup(topics::DEPTH)?,
+            lookup(topics::STATE)?,
+        );
+        images
+            .values()
+            .map(|&image| {
+                let t = image.log_time;
+                let missing =
+                    |topic: &str| DatasetError::corrupt(&self.path, format!("no {topic} at t={t} ns"));
+                Ok(FrameLocation {
+                    time_ns: t,
+                    image,
+                    depth: *depths.get(&t).ok_or_else(|| missing(topics::DEPTH))?,
+                    state: *states.get(&t).ok_or_else(|| missing(topics::STATE))?,
+                })
+            })
+            .collect()
+    }
+
+    fn channel_id(&self, topic: &str) -> Result<u16, DatasetError> {
+        self.channel_ids
+            .get(topic)
+            .copied()
+            .ok_or_else(|| DatasetError::corrupt(&self.path, format!("no channel {topic}")))
+    }
+
+    /// The file this reader reads.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Number of camera frames.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// True when the sequence holds no camera frame.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// Timestamps of all camera frames, ns of sim time.
+    pub fn frame_times_ns(&self) -> Vec<u64> {
+        self.frames.iter().map(|f| f.time_ns).collect()
+    }
+
+    /// The metadata record `name` (e.g. "depthgen"), if present.
+    pub fn metadata(&self, name: &str) -> Result<Option<BTreeMap<String, String>>, DatasetError> {
+        for index in &self.summary.metadata_indexes {
+            if index.name == name {
+                let record = mcap::read::metadata(&self.mmap, index)
+                    .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+                return Ok(Some(record.metadata));
+            }
+        }
+        Ok(None)
+    }
+
+    fn message(&mut self, channel: u16, at: Location) -> Result<&[u8], DatasetError> {
+        if self.cached_chunk.as_ref().map(|(c, _)| *c) != Some(at.chunk) {
+            let chunk_index = &self.summary.chunk_indexes[at.chunk];
+            let mut messages = HashMap::new();
+            let stream = self
+                .summary
+                .stream_chunk(&self.mmap, chunk_index)
+                .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+            for message in stream {
+                let message = message.map_err(|e| DatasetError::corrupt(&self.path, e))?;
+                messages.insert(
+                    (message.channel.id, message.log_time),
+                    message.data.into_owned(),
+                );
+            }
+            self.cached_chunk = Some((at.chunk, messages));
+        }
+        let (_, messages) = self.cached_chunk.as_ref().expect("filled above");
+        messages
+            .get(&(channel, at.log_time))
+            .map(Vec::as_slice)
+            .ok_or_else(|| {
+                DatasetError::corrupt(&self.path, format!("message index points at nothing (t={})", at.log_time))
+            })
+    }
+
+    /// Decodes frame `index`: RGB, depth and state.
+    pub fn frame(&mut self, index: usize) -> Result<Frame, DatasetError> {
+        let at = *self.frames.get(index).ok_or(DatasetError::FrameOutOfRange {
+            path: self.path.clone(),
+            index,
+            frames: self.frames.len(),
+        })?;
+        let (image_id, depth_id, state_id) = (
+            self.channel_id(topics::IMAGE)?,
+            self.channel_id(topics::DEPTH)?,
+            self.channel_id(topics::STATE)?,
+        );
+        let path = self.path.clone();
+        let image = CompressedImage::decode(self.message(image_id, at.image)?)
+            .map_err(|e| DatasetError::corrupt(&path, e))?;
+        let (width, height, rgb) =
+            decode_png_rgb(&image.data).map_err(|e| DatasetError::corrupt(&path, e))?;
+        let depth_msg = RawImage::decode(self.message(depth_id, at.depth)?)
+            .map_err(|e| DatasetError::corrupt(&path, e))?;
+        let depth = decode_depth(&path, &depth_msg, width, height)?;
+        let state: DroneState = parse_json(&path, self.message(state_id, at.state)?)?;
+        Ok(Frame {
+            index,
+            time_ns: at.time_ns,
+            width,
+            height,
+            rgb,
+            depth,
+            state,
+        })
+    }
+
+    /// Iterates over all frames in order.
+    pub fn frames(&mut self) -> impl Iterator<Item = Result<Frame, DatasetError>> + '_ {
+        (0..self.len()).map(move |i| self.frame(i))
+    }
+
+    /// All payloads of `topic` in log-time order, with their log times.
+    pub fn raw_messages(&self, topic: &str) -> Result<Vec<(u64, Vec<u8>)>, DatasetError> {
+        let id = self.channel_id(topic)?;
+        let mut out = Vec::new();
+        for chunk_index in &self.summary.chunk_indexes {
+            let stream = self
+                .summary
+                .stream_chunk(&self.mmap, chunk_index)
+                .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+            for message in stream {
+                let message = message.map_err(|e| DatasetError::corrupt(&self.path, e))?;
+                if message.channel.id == id {
+                    out.push((message.log_time, message.data.into_owned()));
+                }
+            }
+        }
+        out.sort_by_key(|(t, _)| *t);
+        Ok(out)
+    }
+
+    fn json_messages<T: DeserializeOwned>(&self, topic: &str) -> Result<Vec<(u64, T)>, DatasetError> {
+        self.raw_messages(topic)?
+            .into_iter()
+            .map(|(t, data)| Ok((t, parse_json(&self.path, &data)?)))
+            .collect()
+    }
+
+    /// All IMU samples.
+    pub fn imu(&self) -> Result<Vec<(u64, Imu)>, DatasetError> {
+        self.json_messages(topics::IMU)
+    }
+
+    /// All motor samples.
+    pub fn motors(&self) -> Result<Vec<(u64, Motors)>, DatasetError> {
+        self.json_messages(topics::MOTORS)
+    }
+
+    /// All drone states (one per camera frame).
+    pub fn states(&self) -> Result<Vec<(u64, DroneState)>, DatasetError> {
+        self.json_messages(topics::STATE)
+    }
+
+    /// The camera intrinsics from the first `/camera/calibration` message.
+    pub fn camera(&self) -> Result<PinholeCamera, DatasetError> {
+        let messages = self.raw_messages(topics::CALIBRATION)?;
+        let (_, data) = messages
+            .first()
+            .ok_or_else(|| DatasetError::corrupt(&self.path, "no calibration message"))?;
+        let c = CameraCalibration::decode(data.as_slice())
+            .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+        if c.k.len() != 9 {
+            return Err(DatasetError::corrupt(&self.path, "calibration K is not 3x3"));
+        }
+        Ok(PinholeCamera {
+            width: c.width,
+            height: c.height,
+            fx: c.k[0],
+            fy: c.k[4],
+            cx: c.k[2],
+            cy: c.k[5],
+        })
+    }
+
+    /// Reads every record of the file, checking chunk CRCs; returns the message count.
+    pub fn verify(path: &Path) -> Result<u64, DatasetError> {
+        let reader = Self::open(path)?;
+        let mut count = 0;
+        for message in mcap::MessageStream::new(&reader.mmap).map_err(|e| DatasetError::corrupt(path, e))? {
+            message.map_err(|e| DatasetError::corrupt(path, e))?;
+            count += 1;
+        }
+        let expected: u64 = reader
+            .summary
+            .stats
+            .as_ref()
+            .map(|s| s.message_count)
+            .ok_or_else(|| DatasetError::corrupt(path, "no statistics record"))?;
+        if count != expected {
+            return Err(DatasetError::corrupt(
+                path,
+                format!("{count} messages, statistics say {expected}"),
+            ));
+        }
+        Ok(count)
+    }
+}
+
+fn parse_json<T: DeserializeOwned>(path: &Path, data: &[u8]) -> Result<T, DatasetError> {
+    serde_json::from_slice(data).map_err(|source| DatasetError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+fn decode_depth(path: &Path, msg: &RawImage, width: u32, height: u32) -> Result<Vec<f32>, DatasetError> {
+    if msg.encoding != "32FC1" || msg.width != width || msg.height != height || msg.step != width * 4 {
+        return Err(DatasetError::corrupt(
+            path,
+            format!(
+                "depth is {} {}x{} step {}, expected 32FC1 {width}x{height} step {}",
+                msg.encoding,
+                msg.width,
+                msg.height,
+                msg.step,
+                width * 4
+            ),
+        ));
+    }
+    if msg.data.len() != (width * height * 4) as usize {
+        return Err(DatasetError::corrupt(path, "depth data has the wrong length"));
+    }
+    Ok(msg
+        .data
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
+}

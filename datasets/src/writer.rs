@@ -1,0 +1,368 @@
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use depthgen_deploy::PinholeCamera;
+use foxglove::Encode;
+use foxglove::messages::{
+    CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, Quaternion, RawImage,
+    Timestamp, Vector3,
+};
+use mcap::records::{MessageHeader, Metadata};
+use serde::{Deserialize, Serialize};
+
+use crate::fsio::temp_path;
+use crate::messages::{frames, schemas, topics};
+use crate::{DatasetError, DroneState, Imu, Motors};
+
+/// Compression of MCAP chunks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChunkCompression {
+    Zstd,
+    Lz4,
+    None,
+}
+
+/// How sequences are laid out in MCAP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WriterOptions {
+    pub compression: ChunkCompression,
+    /// Compressor level; 0 = the compressor's default.
+    pub compression_level: u32,
+    /// Target uncompressed chunk size in bytes; small chunks make random access cheap.
+    pub chunk_size: u64,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self {
+            compression: ChunkCompression::Zstd,
+            compression_level: 1,
+            chunk_size: 4 << 20,
+        }
+    }
+}
+
+/// A rigid transform `parent_from_child` as translation and (w, x, y, z) quaternion.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transform {
+    pub translation: [f64; 3],
+    pub rotation: [f64; 4],
+}
+
+/// Everything written at one camera frame.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraFrame<'a> {
+    pub time_ns: u64,
+    /// PNG bytes of the RGB image.
+    pub png: &'a [u8],
+    /// Metric depth along the optical axis, row-major, +inf where nothing was hit.
+    pub depth: &'a [f32],
+    pub camera: &'a PinholeCamera,
+    pub state: &'a DroneState,
+    pub world_from_body: Transform,
+    pub body_from_camera: Transform,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Channels {
+    image: u16,
+    depth: u16,
+    calibration: u16,
+    tf: u16,
+    state: u16,
+    imu: u16,
+    motors: u16,
+}
+
+/// Writes one flight as MCAP under a temporary name; [`SequenceWriter::finish`] renames it into
+/// place, and dropping an unfinished writer deletes the temporary file.
+pub struct SequenceWriter {
+    mcap: Option<mcap::Writer<BufWriter<File>>>,
+    path: PathBuf,
+    tmp_path: PathBuf,
+    channels: Channels,
+    sequence: u32,
+    buf: Vec<u8>,
+    frames: u32,
+}
+
+impl std::fmt::Debug for SequenceWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SequenceWriter")
+            .field("path", &self.path)
+            .field("frames", &self.frames)
+            .finish_non_exhaustive()
+    }
+}
+
+fn mcap_err(path: &Path, e: mcap::McapError) -> DatasetError {
+    DatasetError::invalid(path, format!("writing MCAP: {e}"))
+}
+
+impl SequenceWriter {
+    /// Starts `path` (written as `path.tmp` until finished).
+    pub fn create(path: &Path, options: &WriterOptions) -> Result<Self, DatasetError> {
+        let tmp_path = temp_path(path);
+        let file = File::create(&tmp_path).map_err(|e| DatasetError::io(&tmp_path, e))?;
+        let compression = match options.compression {
+            ChunkCompression::Zstd => Some(mcap::Compression::Zstd),
+            ChunkCompression::Lz4 => Some(mcap::Compression::Lz4),
+            ChunkCompression::None => None,
+        };
+        let mut mcap = mcap::WriteOptions::new()
+            .compression(compression)
+            .compression_level(options.compression_level)
+            // Single-threaded compression: zstd's multi-threaded output depends on the worker
+            // count, which would make the bytes depend on the machine.
+            .compression_threads(0)
+            .chunk_size(Some(options.chunk_size))
+            .profile("")
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(|e| mcap_err(&tmp_path, e))?;
+        let channels = add_channels(&mut mcap).map_err(|e| mcap_err(&tmp_path, e))?;
+        Ok(Self {
+            mcap: Some(mcap),
+            path: path.to_path_buf(),
+            tmp_path,
+            channels,
+            sequence: 0,
+            buf: Vec::with_capacity(4 << 20),
+            frames: 0,
+        })
+    }
+
+    /// Number of camera frames written so far.
+    pub fn frames(&self) -> u32 {
+        self.frames
+    }
+
+    /// Writes image, depth, calibration, transforms and state at one camera frame.
+    pub fn write_camera_frame(&mut self, frame: &CameraFrame<'_>) -> Result<(), DatasetError> {
+        let stamp = Some(timestamp(frame.time_ns));
+        let cam = frame.camera;
+        let image = CompressedImage {
+            timestamp: stamp,
+            frame_id: frames::CAMERA.into(),
+            data: foxglove::bytes::Bytes::copy_from_slice(frame.png),
+            format: "png".into(),
+        };
+        self.write_proto(self.channels.image, frame.time_ns, &image)?;
+
+        let expected = cam.width as usize * cam.height as usize;
+        if frame.depth.len() != expected {
+            return Err(DatasetError::invalid(
+                &self.tmp_path,
+                format!("depth has {} pixels, expected {expected}", frame.depth.len()),
+            ));
+        }
+        let mut depth_bytes = Vec::with_capacity(expected * 4);
+        for d in frame.depth {
+            depth_bytes.extend_from_slice(&d.to_le_bytes());
+        }
+        let depth = RawImage {
+            timestamp: stamp,
+            frame_id: frames::CAMERA.into(),
+            width: cam.width,
+            height: cam.height,
+            encoding: "32FC1".into(),
+            step: cam.width * 4,
+            data: depth_bytes.into(),
+        };
+        self.write_proto(self.channels.depth, frame.time_ns, &depth)?;
+
+        let calibration = CameraCalibration {
+            timestamp: stamp,
+            frame_id: frames::CAMERA.into(),
+            width: cam.width,
+            height: cam.height,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: cam.k().to_vec(),
+            r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: vec![
+                cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+        };
+        self.write_proto(self.channels.calibration, frame.time_ns, &calibration)?;
+
+        let tf = FrameTransforms {
+            transforms: vec![
+                frame_transform(stamp, frames::WORLD, frames::BODY, frame.world_from_body),
+                frame_transform(stamp, frames::BODY, frames::CAMERA, frame.body_from_camera),
+            ],
+        };
+        self.write_proto(self.channels.tf, frame.time_ns, &tf)?;
+        self.write_json(self.channels.state, frame.time_ns, frame.state)?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Writes one IMU sample.
+    pub fn write_imu(&mut self, time_ns: u64, imu: &Imu) -> Result<(), DatasetError> {
+        self.write_json(self.channels.imu, time_ns, imu)
+    }
+
+    /// Writes one motor sample.
+    pub fn write_motors(&mut self, time_ns: u64, motors: &Motors) -> Result<(), DatasetError> {
+        self.write_json(self.channels.motors, time_ns, motors)
+    }
+
+    /// Adds a channel with a JSON schema (for topics defined by later stages, e.g. labels).
+    pub fn add_json_channel(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        json_schema: &str,
+    ) -> Result<u16, DatasetError> {
+        let mcap = self.mcap.as_mut().expect("writer is open until finish");
+        add_json(mcap, topic, schema_name, json_schema).map_err(|e| mcap_err(&self.tmp_path, e))
+    }
+
+    /// Adds a channel for a Foxglove well-known (protobuf) schema.
+    pub fn add_proto_channel<T: Encode>(&mut self, topic: &str) -> Result<u16, DatasetError> {
+        let mcap = self.mcap.as_mut().expect("writer is open until finish");
+        add_proto::<T>(mcap, topic).map_err(|e| mcap_err(&self.tmp_path, e))
+    }
+
+    /// Serialises `message` as JSON onto `channel`.
+    pub fn write_json<T: Serialize>(
+        &mut self,
+        channel: u16,
+        time_ns: u64,
+        message: &T,
+    ) -> Result<(), DatasetError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, message).map_err(|source| DatasetError::Json {
+            path: self.tmp_path.clone(),
+            source,
+        })?;
+        self.write_buf(channel, time_ns)
+    }
+
+    /// Serialises `message` as protobuf onto `channel`.
+    pub fn write_proto<T: Encode>(
+        &mut self,
+        channel: u16,
+        time_ns: u64,
+        message: &T,
+    ) -> Result<(), DatasetError> {
+        self.buf.clear();
+        message
+            .encode(&mut self.buf)
+            .map_err(|e| DatasetError::invalid(&self.tmp_path, format!("protobuf: {e}")))?;
+        self.write_buf(channel, time_ns)
+    }
+
+    fn write_buf(&mut self, channel_id: u16, time_ns: u64) -> Result<(), DatasetError> {
+        let header = MessageHeader {
+            channel_id,
+            sequence: self.sequence,
+            log_time: time_ns,
+            publish_time: time_ns,
+        };
+        self.sequence += 1;
+        let mcap = self.mcap.as_mut().expect("writer is open until finish");
+        mcap.write_to_known_channel(&header, &self.buf)
+            .map_err(|e| mcap_err(&self.tmp_path, e))
+    }
+
+    /// Writes the metadata record `name`, completes the file, syncs it and renames it into place.
+    pub fn finish(
+        mut self,
+        name: &str,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<PathBuf, DatasetError> {
+        let mut mcap = self.mcap.take().expect("finish is called once");
+        let tmp = self.tmp_path.clone();
+        mcap.write_metadata(&Metadata {
+            name: name.into(),
+            metadata,
+        })
+        .map_err(|e| mcap_err(&tmp, e))?;
+        mcap.finish().map_err(|e| mcap_err(&tmp, e))?;
+        let file = mcap
+            .into_inner()
+            .into_inner()
+            .map_err(|e| DatasetError::io(&tmp, e.into_error()))?;
+        file.sync_all().map_err(|e| DatasetError::io(&tmp, e))?;
+        drop(file);
+        std::fs::rename(&tmp, &self.path).map_err(|e| DatasetError::io(&self.path, e))?;
+        Ok(self.path.clone())
+    }
+}
+
+impl Drop for SequenceWriter {
+    fn drop(&mut self) {
+        if let Some(mcap) = self.mcap.take() {
+            drop(mcap);
+            let _ = std::fs::remove_file(&self.tmp_path);
+        }
+    }
+}
+
+fn timestamp(time_ns: u64) -> Timestamp {
+    let sec = u32::try_from(time_ns / 1_000_000_000).unwrap_or(u32::MAX);
+    Timestamp::new(sec, (time_ns % 1_000_000_000) as u32)
+}
+
+fn frame_transform(
+    stamp: Option<Timestamp>,
+    parent: &str,
+    child: &str,
+    t: Transform,
+) -> FrameTransform {
+    let [x, y, z] = t.translation;
+    let [qw, qx, qy, qz] = t.rotation;
+    FrameTransform {
+        timestamp: stamp,
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: Some(Vector3 { x, y, z }),
+        rotation: Some(Quaternion {
+            x: qx,
+            y: qy,
+            z: qz,
+            w: qw,
+        }),
+    }
+}
+
+fn add_proto<T: Encode>(
+    mcap: &mut mcap::Writer<BufWriter<File>>,
+    topic: &str,
+) -> Result<u16, mcap::McapError> {
+    let schema = T::get_schema().expect("Foxglove well-known types carry a schema");
+    let schema_id = mcap.add_schema(&schema.name, &schema.encoding, &schema.data)?;
+    mcap.add_channel(schema_id, topic, "protobuf", &BTreeMap::new())
+}
+
+fn add_json(
+    mcap: &mut mcap::Writer<BufWriter<File>>,
+    topic: &str,
+    schema_name: &str,
+    json_schema: &str,
+) -> Result<u16, mcap::McapError> {
+    let schema_id = mcap.add_schema(schema_name, "jsonschema", json_schema.as_bytes())?;
+    mcap.add_channel(schema_id, topic, "json", &BTreeMap::new())
+}
+
+fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<Channels, mcap::McapError> {
+    Ok(Channels {
+        image: add_proto::<CompressedImage>(mcap, topics::IMAGE)?,
+        depth: add_proto::<RawImage>(mcap, topics::DEPTH)?,
+        calibration: add_proto::<CameraCalibration>(mcap, topics::CALIBRATION)?,
+        tf: add_proto::<FrameTransforms>(mcap, topics::TF)?,
+        state: add_json(
+            mcap,
+            topics::STATE,
+            "depthgen.DroneState",
+            schemas::DRONE_STATE,
+        )?,
+        imu: add_json(mcap, topics::IMU, "depthgen.Imu", schemas::IMU)?,
+        motors: add_json(mcap, topics::MOTORS, "depthgen.Motors", schemas::MOTORS)?,
+    })
+}

@@ -1,0 +1,295 @@
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use depthgen_datasets::image::encode_png_rgb;
+use depthgen_datasets::manifest::{SEQUENCE_METADATA, SequenceRecord, Shard};
+use depthgen_datasets::writer::CameraFrame;
+use depthgen_datasets::{Manifest, SequenceEntry, SequenceReader, SequenceWriter, sequence_file_name};
+use depthgen_deploy::PinholeCamera;
+
+use crate::config::GenConfig;
+use crate::drone;
+use crate::sequence::{Packet, SequencePlan, SimTimers, simulate};
+use crate::GenError;
+
+/// MuJoCo version the generator is built against.
+pub const MUJOCO_VERSION: &str = "3.17.0";
+
+/// Options of a run that never change the output.
+#[derive(Clone)]
+pub struct RunOptions {
+    /// Sequences generated in parallel (each with a simulator/render thread and a writer thread).
+    pub threads: usize,
+    pub shard: Option<Shard>,
+    /// Called with the number of newly finished camera frames.
+    pub progress: Arc<dyn Fn(u64) + Send + Sync>,
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions").field("threads", &self.threads).field("shard", &self.shard).finish_non_exhaustive()
+    }
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self { threads: 1, shard: None, progress: Arc::new(|_| {}) }
+    }
+}
+
+/// Seconds spent per stage over a run, summed over threads.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StageTimes {
+    pub physics_s: f64,
+    pub render_s: f64,
+    pub encode_s: f64,
+    pub write_s: f64,
+    pub frames: u64,
+    pub bytes: u64,
+}
+
+impl StageTimes {
+    fn add(&mut self, o: &StageTimes) {
+        self.physics_s += o.physics_s;
+        self.render_s += o.render_s;
+        self.encode_s += o.encode_s;
+        self.write_s += o.write_s;
+        self.frames += o.frames;
+        self.bytes += o.bytes;
+    }
+}
+
+/// The result of a run: the manifest written and where the time went.
+#[derive(Debug, Clone)]
+pub struct GenReport {
+    pub manifest: Manifest,
+    pub manifest_path: PathBuf,
+    /// Sequences kept from an earlier run.
+    pub reused: usize,
+    pub generated: usize,
+    pub times: StageTimes,
+    pub wall_s: f64,
+}
+
+/// The camera the config describes.
+pub fn camera_of(cfg: &GenConfig) -> PinholeCamera {
+    PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg)
+}
+
+fn versions() -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("depthgen".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        ("mujoco".to_string(), MUJOCO_VERSION.to_string()),
+        ("format".to_string(), depthgen_datasets::FORMAT_VERSION.to_string()),
+    ])
+}
+
+/// A manifest skeleton for `cfg` (no sequences yet).
+pub fn empty_manifest(cfg: &GenConfig, shard: Option<Shard>) -> Manifest {
+    Manifest {
+        format_version: depthgen_datasets::FORMAT_VERSION,
+        versions: versions(),
+        seed: cfg.seed,
+        config: serde_json::to_value(cfg).expect("the config serialises"),
+        config_hash: cfg.hash(),
+        camera: camera_of(cfg),
+        shard,
+        total_sequences: cfg.sequences,
+        sequences: Vec::new(),
+        splits: Default::default(),
+        stats: Default::default(),
+    }
+}
+
+/// Keeps an existing sequence file when it is complete, verified and made with this config.
+fn reusable(path: &Path, cfg: &GenConfig, index: u32) -> Option<SequenceEntry> {
+    if !path.exists() {
+        return None;
+    }
+    let entry = SequenceReader::verify(path)
+        .and_then(|_| SequenceEntry::from_file(path, cfg.sequences))
+        .ok()?;
+    (entry.record.config_hash == cfg.hash() && entry.record.index == index).then_some(entry)
+}
+
+/// Generates the dataset (or one shard of it) into `out`, resuming from complete sequences.
+pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenReport, GenError> {
+    cfg.validate()?;
+    if let Some(s) = run.shard {
+        if s.count == 0 || s.index >= s.count {
+            return Err(GenError::Plan(format!("--shard {}/{}: expected I/N with I < N", s.index, s.count)));
+        }
+    }
+    let started = Instant::now();
+    std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
+    remove_temp_files(out)?;
+    let indices: Vec<u32> = (0..cfg.sequences).filter(|&i| run.shard.is_none_or(|s| s.contains(i))).collect();
+
+    let mut entries = Vec::new();
+    let mut pending = Vec::new();
+    for &i in &indices {
+        let path = out.join(sequence_file_name(i));
+        match reusable(&path, cfg, i) {
+            Some(entry) => {
+                (run.progress)(u64::from(entry.record.frames));
+                entries.push(entry);
+            }
+            None => pending.push(i),
+        }
+    }
+    let reused = entries.len();
+
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let results: Mutex<Vec<Result<(SequenceEntry, StageTimes), GenError>>> = Mutex::new(Vec::new());
+    let threads = run.threads.clamp(1, pending.len().max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                while !failed.load(Ordering::Relaxed) {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&index) = pending.get(k) else { break };
+                    let result = generate_sequence(cfg, out, index, run);
+                    if result.is_err() {
+                        failed.store(true, Ordering::Relaxed);
+                    }
+                    results.lock().expect("no panics while holding the lock").push(result);
+                }
+            });
+        }
+    });
+    let mut times = StageTimes::default();
+    for result in results.into_inner().expect("threads joined") {
+        let (entry, t) = result?;
+        times.add(&t);
+        entries.push(entry);
+    }
+
+    let mut manifest = empty_manifest(cfg, run.shard);
+    manifest.sequences = entries;
+    manifest.finalize();
+    let manifest_path = out.join(run.shard.map_or_else(|| "manifest.json".to_string(), |s| s.manifest_name()));
+    manifest.write(&manifest_path)?;
+    Ok(GenReport {
+        manifest,
+        manifest_path,
+        reused,
+        generated: pending.len(),
+        times,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn remove_temp_files(out: &Path) -> Result<(), GenError> {
+    let entries = std::fs::read_dir(out).map_err(|e| GenError::io(out, e))?;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with("seq-") && name.ends_with(".tmp") {
+            std::fs::remove_file(entry.path()).map_err(|e| GenError::io(entry.path(), e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Simulates, renders and writes sequence `index`; the writer runs on its own thread so PNG
+/// encoding and chunk compression overlap rendering.
+pub fn generate_sequence(
+    cfg: &GenConfig,
+    out: &Path,
+    index: u32,
+    run: &RunOptions,
+) -> Result<(SequenceEntry, StageTimes), GenError> {
+    let plan = SequencePlan::new(cfg, index)?;
+    let path = out.join(sequence_file_name(index));
+    let camera = camera_of(cfg);
+    let (tx, rx) = crossbeam_channel::bounded::<Packet>(32);
+    let mut sim_timers = SimTimers::default();
+    let (summary, writer_times) = std::thread::scope(|scope| {
+        let writer = scope.spawn(|| write_packets(cfg, &path, &camera, rx, run));
+        let summary = simulate(cfg, &plan, &mut |p| tx.send(p).map_err(|_| GenError::WriterGone), &mut sim_timers);
+        drop(tx);
+        let writer_result = writer.join().expect("the writer thread does not panic");
+        (summary, writer_result)
+    });
+    // A failed writer is the root cause of the simulator's "writer gone", so report it first.
+    let (summary, (sequence_writer, mut times)) = match (summary, writer_times) {
+        (_, Err(e)) | (Err(e), Ok(_)) => return Err(e),
+        (Ok(summary), Ok(writer)) => (summary, writer),
+    };
+    times.physics_s = sim_timers.physics_s;
+    times.render_s = sim_timers.render_s;
+    let record = SequenceRecord {
+        index,
+        world_seed: plan.world_seed,
+        family: plan.world.family.name().to_string(),
+        frames: summary.frames,
+        duration_s: f64::from(summary.frames) / cfg.camera.rate_hz,
+        ended_by_contact: summary.ended_by_contact,
+        contact_time_s: summary.contact_time_s,
+        contact_geom: summary.contact_geom,
+        stats: summary.stats,
+        config_hash: cfg.hash(),
+    };
+    let metadata = BTreeMap::from([
+        ("record".to_string(), serde_json::to_string(&record).expect("the record serialises")),
+        ("config".to_string(), serde_json::to_string(cfg).expect("the config serialises")),
+        ("seed".to_string(), cfg.seed.to_string()),
+        ("versions".to_string(), serde_json::to_string(&versions()).expect("versions serialise")),
+        ("world_mjcf".to_string(), plan.scene_mjcf(cfg)),
+    ]);
+    let t = Instant::now();
+    sequence_writer.finish(SEQUENCE_METADATA, metadata)?;
+    times.write_s += t.elapsed().as_secs_f64();
+    let entry = SequenceEntry::from_file(&path, cfg.sequences)?;
+    times.bytes = entry.bytes;
+    Ok((entry, times))
+}
+
+/// The writer thread: PNG-encodes frames and writes every packet in arrival (= time) order.
+fn write_packets(
+    cfg: &GenConfig,
+    path: &Path,
+    camera: &PinholeCamera,
+    rx: crossbeam_channel::Receiver<Packet>,
+    run: &RunOptions,
+) -> Result<(SequenceWriter, StageTimes), GenError> {
+    let mut writer = SequenceWriter::create(path, &cfg.output.writer_options())?;
+    let mut times = StageTimes::default();
+    let mut png = Vec::with_capacity(4 << 20);
+    let bfc = drone::body_from_camera_rotation();
+    let bfc = bfc.quaternion();
+    let body_from_camera = depthgen_datasets::writer::Transform {
+        translation: cfg.camera.position_m,
+        rotation: [bfc.w, bfc.i, bfc.j, bfc.k],
+    };
+    for packet in rx {
+        match packet {
+            Packet::Frame(f) => {
+                let t = Instant::now();
+                encode_png_rgb(&f.rgb, camera.width, camera.height, cfg.output.png, &mut png)
+                    .map_err(|e| GenError::Encode(e.to_string()))?;
+                let t1 = Instant::now();
+                times.encode_s += (t1 - t).as_secs_f64();
+                writer.write_camera_frame(&CameraFrame {
+                    time_ns: f.time_ns,
+                    png: &png,
+                    depth: &f.depth,
+                    camera,
+                    state: &f.state,
+                    world_from_body: f.world_from_body,
+                    body_from_camera,
+                })?;
+                times.write_s += t1.elapsed().as_secs_f64();
+                times.frames += 1;
+                (run.progress)(1);
+            }
+            Packet::Imu(t, imu) => writer.write_imu(t, &imu)?,
+            Packet::Motors(t, m) => writer.write_motors(t, &m)?,
+        }
+    }
+    Ok((writer, times))
+}

@@ -1,0 +1,79 @@
+use std::path::{Path, PathBuf};
+
+use depthgen_datasets::fsio::sha256_file;
+use depthgen_datasets::Manifest;
+
+use crate::GenError;
+
+/// Shard manifests (`manifest.shard-I-of-N.json`) found in `dir`, sorted by name.
+pub fn shard_manifests(dir: &Path) -> Result<Vec<PathBuf>, GenError> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| GenError::io(dir, e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("manifest.shard-") && n.ends_with(".json"))
+        })
+        .collect();
+    found.sort();
+    Ok(found)
+}
+
+/// Joins the shard manifests in `inputs` (folders) into `out/manifest.json`, copying sequence
+/// files into `out` when they live elsewhere. The result equals a single unsharded run.
+pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
+    let mut shards: Vec<(PathBuf, Manifest)> = Vec::new();
+    for dir in inputs {
+        let manifests = shard_manifests(dir)?;
+        if manifests.is_empty() {
+            return Err(GenError::Merge(format!("{}: no manifest.shard-*.json", dir.display())));
+        }
+        for m in manifests {
+            let manifest = Manifest::read(&m)?;
+            shards.push((dir.clone(), manifest));
+        }
+    }
+    let (_, first) = shards.first().ok_or_else(|| GenError::Merge("no inputs".into()))?;
+    let mut merged = first.clone();
+    let count = first.shard.map_or(0, |s| s.count);
+    let mut seen = vec![false; count as usize];
+    merged.sequences.clear();
+    std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
+    for (dir, m) in &shards {
+        let shard = m.shard.ok_or_else(|| GenError::Merge(format!("{}: a manifest without a shard", dir.display())))?;
+        if m.config_hash != first.config_hash || shard.count != count {
+            return Err(GenError::Merge(format!(
+                "{}: shard {}/{} was made with another config or shard count",
+                dir.display(),
+                shard.index,
+                shard.count
+            )));
+        }
+        if std::mem::replace(&mut seen[shard.index as usize], true) {
+            return Err(GenError::Merge(format!("shard {}/{count} given twice", shard.index)));
+        }
+        for entry in &m.sequences {
+            let src = dir.join(&entry.file);
+            let dst = out.join(&entry.file);
+            if sha256_file(&src)? != entry.sha256 {
+                return Err(GenError::Merge(format!("{}: checksum differs from its manifest", src.display())));
+            }
+            let same = src.canonicalize().ok() == dst.canonicalize().ok();
+            if !same {
+                let tmp = depthgen_datasets::fsio::temp_path(&dst);
+                std::fs::copy(&src, &tmp).map_err(|e| GenError::io(&tmp, e))?;
+                std::fs::rename(&tmp, &dst).map_err(|e| GenError::io(&dst, e))?;
+            }
+            merged.sequences.push(entry.clone());
+        }
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        return Err(GenError::Merge(format!("shard {missing}/{count} is missing")));
+    }
+    merged.shard = None;
+    merged.finalize();
+    merged.write(&out.join("manifest.json"))?;
+    Ok(merged)
+}

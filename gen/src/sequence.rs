@@ -1,0 +1,275 @@
+use std::time::Instant;
+
+use depthgen_datasets::manifest::SequenceStats;
+use depthgen_datasets::writer::Transform;
+use depthgen_datasets::{DroneState, Imu, Motors};
+use mujoco_rs::prelude::*;
+use mujoco_rs::wrappers::mj_model::traits::ModelType;
+use nalgebra::{UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::GenConfig;
+use crate::controller::{BodyState, Se3Controller};
+use crate::drone::{self, names};
+use crate::render::CameraRenderer;
+use crate::trajectory::{FlightPlan, plan_flight};
+use crate::world::{Family, SceneOptions, World};
+use crate::GenError;
+
+/// SplitMix64: decorrelates seeds derived from (seed, index).
+pub fn mix_seed(seed: u64, salt: u64) -> u64 {
+    let mut z = seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The world and flight of sequence `index`, derived from the config seed alone.
+#[derive(Debug, Clone)]
+pub struct SequencePlan {
+    pub index: u32,
+    pub world_seed: u64,
+    pub world: World,
+    pub flight: FlightPlan,
+}
+
+impl SequencePlan {
+    /// Draws the family, the world and the flight of sequence `index`.
+    pub fn new(cfg: &GenConfig, index: u32) -> Result<Self, GenError> {
+        let duration = f64::from(cfg.frames_per_sequence()) / cfg.camera.rate_hz;
+        for attempt in 0..16u64 {
+            let world_seed = mix_seed(cfg.seed, u64::from(index) << 8 | attempt);
+            let mut rng = ChaCha8Rng::seed_from_u64(world_seed);
+            let families = &cfg.world.families;
+            let family: Family = families[rng.random_range(0..families.len())];
+            let world = World::generate(world_seed, family, &cfg.world);
+            let mut flight_rng = ChaCha8Rng::seed_from_u64(mix_seed(world_seed, 1));
+            let ahead = cfg.camera.position_m[0];
+            if let Some(flight) = plan_flight(&world, &cfg.flight, &mut flight_rng, duration, ahead) {
+                return Ok(Self { index, world_seed, world, flight });
+            }
+        }
+        Err(GenError::Plan(format!(
+            "sequence {index}: no free start point in 16 worlds; lower world.clutter"
+        )))
+    }
+
+    /// The full scene (world + drone) as MJCF.
+    pub fn scene_mjcf(&self, cfg: &GenConfig) -> String {
+        let (body, top) = drone::drone_mjcf(&cfg.quadrotor, &cfg.camera);
+        self.world.scene_mjcf(&SceneOptions {
+            timestep_s: cfg.sim.physics_dt_s,
+            offwidth: cfg.camera.width,
+            offheight: cfg.camera.height,
+            worldbody_extra: body,
+            top_level_extra: top,
+        })
+    }
+}
+
+/// One camera frame on its way to the writer.
+#[derive(Debug, Clone)]
+pub struct FramePacket {
+    pub time_ns: u64,
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
+    pub state: DroneState,
+    pub world_from_body: Transform,
+}
+
+/// What the simulator hands to the writer, in time order.
+#[derive(Debug, Clone)]
+pub enum Packet {
+    Frame(Box<FramePacket>),
+    Imu(u64, Imu),
+    Motors(u64, Motors),
+}
+
+/// How a flight ended and what it saw.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightSummary {
+    pub frames: u32,
+    pub ended_by_contact: bool,
+    pub contact_time_s: Option<f64>,
+    pub contact_geom: Option<String>,
+    pub stats: SequenceStats,
+}
+
+/// Seconds spent per stage on the simulator thread.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SimTimers {
+    pub physics_s: f64,
+    pub render_s: f64,
+}
+
+/// Physics step in integer nanoseconds (sim time stamps are exact integers).
+fn dt_ns(cfg: &GenConfig) -> u64 {
+    (cfg.sim.physics_dt_s * 1e9).round() as u64
+}
+
+/// Physics step at which camera frame `k` is taken: the first step at or after k / rate.
+fn frame_step(k: u64, rate_hz: f64, dt_s: f64) -> u64 {
+    ((k as f64 / rate_hz) / dt_s - 1e-9).ceil() as u64
+}
+
+fn steps_per(rate_hz: f64, dt_s: f64) -> u64 {
+    ((1.0 / rate_hz) / dt_s).round().max(1.0) as u64
+}
+
+/// Reads the free-joint state (qvel's angular part is in the body frame).
+fn body_state<M: ModelType>(data: &MjData<M>) -> BodyState {
+    let q = data.qpos();
+    let v = data.qvel();
+    BodyState {
+        p: Vector3::new(q[0], q[1], q[2]),
+        v: Vector3::new(v[0], v[1], v[2]),
+        world_from_body: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[4], q[5], q[6])),
+        w: Vector3::new(v[3], v[4], v[5]),
+    }
+}
+
+/// Flies `plan` in MuJoCo, renders the camera at its rate and hands every sample to `send`.
+/// Ends after the configured number of frames or at the first contact.
+pub fn simulate(
+    cfg: &GenConfig,
+    plan: &SequencePlan,
+    send: &mut dyn FnMut(Packet) -> Result<(), GenError>,
+    timers: &mut SimTimers,
+) -> Result<FlightSummary, GenError> {
+    let xml = plan.scene_mjcf(cfg);
+    let model = MjModel::from_xml_string(&xml).map_err(|e| GenError::Mujoco(format!("loading the scene MJCF: {e}")))?;
+    let mut data = MjData::new(&model);
+    let camera_id = model
+        .name_to_id(MjtObjBase::mjOBJ_CAMERA, names::CAMERA)
+        .ok_or_else(|| GenError::Mujoco("no fpv camera in the scene".into()))?;
+    let mut renderer = CameraRenderer::new(&model, camera_id, cfg.camera.width, cfg.camera.height)?;
+
+    let params = &cfg.quadrotor;
+    let controller = Se3Controller::new(params);
+    let (start, _) = plan.flight.sample(0.0);
+    let start_q = UnitQuaternion::from_euler_angles(0.0, 0.0, start.yaw);
+    {
+        let qpos = data.qpos_mut();
+        qpos[..3].copy_from_slice(&start.p);
+        let q = start_q.quaternion();
+        qpos[3..7].copy_from_slice(&[q.w, q.i, q.j, q.k]);
+    }
+    data.forward();
+
+    let dt_s = cfg.sim.physics_dt_s;
+    let dt = dt_ns(cfg);
+    let control_every = steps_per(cfg.sim.control_hz, dt_s);
+    let imu_every = steps_per(cfg.sim.imu_hz, dt_s);
+    let frames_wanted = u64::from(cfg.frames_per_sequence());
+    let lag = if params.motor_tau_s > 0.0 { 1.0 - (-dt_s / params.motor_tau_s).exp() } else { 1.0 };
+    let camera_offset = Vector3::from(cfg.camera.position_m);
+
+    let hover = params.hover_krpm();
+    let mut rotor_krpm = [hover; 4];
+    let mut command_krpm = [hover; 4];
+    let mut stats = SequenceStats::new();
+    let mut summary = FlightSummary { frames: 0, ended_by_contact: false, contact_time_s: None, contact_geom: None, stats: SequenceStats::new() };
+    let mut next_frame = 0u64;
+    let mut step = 0u64;
+    let mut segment = 0usize;
+    let mut reference = start;
+
+    while next_frame < frames_wanted {
+        let t0 = Instant::now();
+        let time_ns = step * dt;
+        let t = time_ns as f64 * 1e-9;
+        data.step1();
+        if data.ffi().ncon > 0 {
+            let contact = &data.contact()[0];
+            let other = if model.id_to_name(MjtObjBase::mjOBJ_GEOM, contact.geom1 as usize).is_some_and(|n| n.starts_with("drone_")) {
+                contact.geom2
+            } else {
+                contact.geom1
+            };
+            summary.ended_by_contact = true;
+            summary.contact_time_s = Some(t);
+            summary.contact_geom = model.id_to_name(MjtObjBase::mjOBJ_GEOM, other as usize).map(str::to_string);
+            break;
+        }
+        let state = body_state(&data);
+        if step % control_every == 0 {
+            (reference, segment) = plan.flight.sample(t);
+            command_krpm = controller.command(&state, &reference);
+            let motors = Motors {
+                command_krpm,
+                rotor_krpm,
+                thrust_n: rotor_krpm.map(|u| params.kf * u * u),
+            };
+            send(Packet::Motors(time_ns, motors))?;
+        }
+        timers.physics_s += t0.elapsed().as_secs_f64();
+
+        if step == frame_step(next_frame, cfg.camera.rate_hz, dt_s) {
+            let t1 = Instant::now();
+            let mut rgb = Vec::new();
+            let mut depth = Vec::new();
+            renderer.render(&mut data, &mut rgb, &mut depth)?;
+            timers.render_s += t1.elapsed().as_secs_f64();
+            let camera_in_world = state.p + state.world_from_body * camera_offset;
+            let clearance = plan.world.sdf(camera_in_world.into());
+            let min_depth = depth.iter().copied().fold(f32::INFINITY, f32::min);
+            let speed = state.v.norm();
+            stats.clearance_m.add(clearance);
+            stats.min_depth_m.add(f64::from(min_depth));
+            stats.speed_mps.add(speed);
+            stats.clearance_min_m = stats.clearance_min_m.min(clearance);
+            stats.speed_max_mps = stats.speed_max_mps.max(speed);
+            let q = state.world_from_body.quaternion();
+            let drone_state = DroneState {
+                p: state.p.into(),
+                v: state.v.into(),
+                q: [q.w, q.i, q.j, q.k],
+                w: state.w.into(),
+                p_ref: reference.p,
+                v_ref: reference.v,
+                yaw_ref: reference.yaw,
+                camera_clearance_m: clearance,
+                segment: segment as u32,
+            };
+            let world_from_body = Transform { translation: state.p.into(), rotation: [q.w, q.i, q.j, q.k] };
+            send(Packet::Frame(Box::new(FramePacket { time_ns, rgb, depth, state: drone_state, world_from_body })))?;
+            next_frame += 1;
+        }
+
+        let t2 = Instant::now();
+        for (i, u) in rotor_krpm.iter_mut().enumerate() {
+            *u += lag * (command_krpm[i] - *u);
+        }
+        {
+            let ctrl = data.ctrl_mut();
+            for i in 0..4 {
+                ctrl[i] = params.kf * rotor_krpm[i] * rotor_krpm[i];
+            }
+        }
+        data.step2();
+        if step % imu_every == 0 {
+            let s = data.sensordata();
+            send(Packet::Imu(time_ns, Imu { accel: [s[0], s[1], s[2]], gyro: [s[3], s[4], s[5]] }))?;
+        }
+        step += 1;
+        timers.physics_s += t2.elapsed().as_secs_f64();
+    }
+    summary.frames = next_frame as u32;
+    summary.stats = stats;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_steps_at_60_hz_on_2_ms() {
+        // 1/60 s = 8.33 steps: frames land on steps 0, 9, 17, 25, 34.
+        let steps: Vec<u64> = (0..5).map(|k| frame_step(k, 60.0, 0.002)).collect();
+        assert_eq!(steps, vec![0, 9, 17, 25, 34]);
+        assert_eq!(frame_step(3, 100.0, 0.002), 15);
+    }
+}

@@ -1,0 +1,176 @@
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context as _;
+use clap::Args;
+use depthgen_datasets::manifest::Shard;
+use depthgen_gen::config::GenConfig;
+use depthgen_gen::world::Family;
+use depthgen_gen::{GenReport, RunOptions};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Generate simulated flight datasets.
+#[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  depthgen gen --out data/demo\n  depthgen gen --out data/big --sequences 200 --duration 20 --threads 2 --family room,warehouse\n  depthgen gen --out data/big --sequences 200 --shard 3/16   # one job of a Slurm array\n  depthgen gen --bench            # one JSON line per resolution: frames/s and where the time goes")]
+pub struct GenArgs {
+    /// Output dataset folder (manifest.json + seq-NNNNN.mcap). Re-running resumes.
+    #[arg(long, required_unless_present = "bench")]
+    out: Option<PathBuf>,
+    /// TOML config; flags below override its values.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    sequences: Option<u32>,
+    /// Camera frames per sequence (overrides --duration).
+    #[arg(long, conflicts_with = "duration")]
+    frames: Option<u32>,
+    /// Seconds of flight per sequence.
+    #[arg(long)]
+    duration: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// World families, comma separated (corridor, room, warehouse).
+    #[arg(long, value_delimiter = ',')]
+    family: Option<Vec<Family>>,
+    #[arg(long)]
+    height: Option<u32>,
+    #[arg(long)]
+    width: Option<u32>,
+    /// Sequences generated in parallel.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Generate only shard I of N (round robin over sequence indices), e.g. 0/4.
+    #[arg(long, value_parser = parse_shard)]
+    shard: Option<Shard>,
+    /// No progress bar or summary.
+    #[arg(long)]
+    quiet: bool,
+    /// Measure frames/s at 544x960 and 272x480 and print one JSON line each.
+    #[arg(long)]
+    bench: bool,
+}
+
+fn parse_shard(s: &str) -> Result<Shard, String> {
+    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 0/4")?;
+    let index: u32 = i.parse().map_err(|_| format!("shard index '{i}' is not a number"))?;
+    let count: u32 = n.parse().map_err(|_| format!("shard count '{n}' is not a number"))?;
+    if count == 0 || index >= count {
+        return Err(format!("expected I < N and N > 0, got {index}/{count}"));
+    }
+    Ok(Shard { index, count })
+}
+
+fn config_from(args: &GenArgs) -> anyhow::Result<GenConfig> {
+    let mut cfg = match &args.config {
+        Some(path) => GenConfig::from_toml_file(path)?,
+        None => GenConfig::default(),
+    };
+    if let Some(v) = args.sequences {
+        cfg.sequences = v;
+    }
+    if let Some(v) = args.frames {
+        cfg.frames = v;
+    }
+    if let Some(v) = args.duration {
+        cfg.frames = 0;
+        cfg.duration_s = v;
+    }
+    if let Some(v) = args.seed {
+        cfg.seed = v;
+    }
+    if let Some(v) = &args.family {
+        cfg.world.families.clone_from(v);
+    }
+    if let Some(v) = args.height {
+        cfg.camera.height = v;
+    }
+    if let Some(v) = args.width {
+        cfg.camera.width = v;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames  {per_sec}  ETA {eta}")
+            .expect("the template is valid"),
+    );
+    bar
+}
+
+pub fn run(args: GenArgs) -> anyhow::Result<()> {
+    let cfg = config_from(&args)?;
+    if args.bench {
+        return bench(&cfg, args.threads);
+    }
+    let out = args.out.as_deref().context("--out is required")?;
+    let total = u64::from(cfg.frames_per_sequence())
+        * (0..cfg.sequences).filter(|&i| args.shard.is_none_or(|s| s.contains(i))).count() as u64;
+    let bar = progress_bar(total, args.quiet);
+    let tick = bar.clone();
+    let run = RunOptions {
+        threads: args.threads,
+        shard: args.shard,
+        progress: Arc::new(move |n| tick.inc(n)),
+    };
+    let report = depthgen_gen::generate(&cfg, out, &run).with_context(|| format!("generating into {}", out.display()))?;
+    bar.finish_and_clear();
+    if !args.quiet {
+        print_summary(&report, out);
+    }
+    Ok(())
+}
+
+fn print_summary(report: &GenReport, out: &Path) {
+    let m = &report.manifest;
+    let frames: u64 = m.sequences.iter().map(|s| u64::from(s.record.frames)).sum();
+    let bytes: u64 = m.sequences.iter().map(|s| s.bytes).sum();
+    let contacts = m.sequences.iter().filter(|s| s.record.ended_by_contact).count();
+    println!(
+        "{} sequences ({} generated, {} kept), {frames} frames, {:.1} MB ({:.0} kB/frame), {contacts} ended by contact, {:.1} s",
+        m.sequences.len(),
+        report.generated,
+        report.reused,
+        bytes as f64 / 1e6,
+        bytes as f64 / frames.max(1) as f64 / 1e3,
+        report.wall_s
+    );
+    println!("manifest: {}", report.manifest_path.display());
+    println!("open any {}/seq-*.mcap in Foxglove (https://app.foxglove.dev, Open local file): image panel on /camera/image, 3D panel on /tf", out.display());
+}
+
+fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
+    for (height, width) in [(544, 960), (272, 480)] {
+        let mut cfg = base.clone();
+        cfg.camera.height = height;
+        cfg.camera.width = width;
+        cfg.sequences = threads.max(1) as u32;
+        cfg.frames = 240;
+        let dir = tempfile::tempdir().context("creating a temporary folder")?;
+        let run = RunOptions { threads, ..RunOptions::default() };
+        let r = depthgen_gen::generate(&cfg, dir.path(), &run)?;
+        let t = &r.times;
+        let frames = t.frames.max(1) as f64;
+        let ms = |s: f64| (s / frames * 1e3 * 1000.0).round() / 1000.0;
+        let line = serde_json::json!({
+            "bench": "gen",
+            "resolution": format!("{height}x{width}"),
+            "threads": threads,
+            "frames": t.frames,
+            "wall_s": (r.wall_s * 1000.0).round() / 1000.0,
+            "frames_per_s": (frames / r.wall_s * 10.0).round() / 10.0,
+            "render_ms_per_frame": ms(t.render_s),
+            "physics_ms_per_frame": ms(t.physics_s),
+            "png_ms_per_frame": ms(t.encode_s),
+            "write_ms_per_frame": ms(t.write_s),
+            "bytes_per_frame": (t.bytes as f64 / frames).round(),
+        });
+        println!("{line}");
+    }
+    Ok(())
+}

@@ -1,0 +1,32 @@
+use clap::{Parser, Subcommand};
+
+mod generate;
+mod merge;
+mod world;
+
+/// depthgen: datasets, training and deployment for vision-based quadrotor collision avoidance.
+#[derive(Debug, Parser)]
+#[command(name = "depthgen", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Generate simulated flight datasets (MuJoCo, RGB + exact depth, MCAP).
+    Gen(generate::GenArgs),
+    /// Write one procedural world as MJCF, to open in MuJoCo's viewer.
+    World(world::WorldArgs),
+    /// Join shard manifests (from `gen --shard I/N`) into one dataset.
+    Merge(merge::MergeArgs),
+}
+
+/// Runs the parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Gen(args) => generate::run(args),
+        Command::World(args) => world::run(&args),
+        Command::Merge(args) => merge::run(&args),
+    }
+}
