@@ -428,19 +428,22 @@ impl Builder<'_> {
     }
 }
 
-fn random_material(rng: &mut ChaCha8Rng) -> Material {
-    let builtin = ["checker", "gradient", "flat"][rng.random_range(0..3)];
+/// A random textured material; `builtins` are MuJoCo's texture generators to choose from
+/// (gradient only looks right on 2D textures, so obstacles use checker and flat).
+fn random_material(rng: &mut ChaCha8Rng, builtins: &[&'static str]) -> Material {
+    let builtin = builtins[rng.random_range(0..builtins.len())];
     let base: [f64; 3] = std::array::from_fn(|_| rng.random_range(0.05..0.95));
     let scale = rng.random_range(0.3..0.9);
     let rgb2 = base.map(|c| (c * scale).clamp(0.0, 1.0));
     let mark_rgb: [f64; 3] = std::array::from_fn(|_| rng.random_range(0.0..1.0));
+    // flat + random marks is speckle: dense enough to give every surface visual texture.
     let repeat = rng.random_range(0.5..4.0);
     Material {
         builtin,
         rgb1: base,
         rgb2,
         mark_rgb,
-        random: rng.random_range(0.0..0.1),
+        random: rng.random_range(0.01..0.15),
         texrepeat: [repeat, repeat * rng.random_range(0.5..2.0)],
         specular: rng.random_range(0.0..0.4),
     }
@@ -465,8 +468,10 @@ impl World {
             }
         };
         let n_materials = rng.random_range(6..12);
-        let materials = (0..n_materials).map(|_| random_material(&mut rng)).collect();
-        let floor_material = random_material(&mut rng);
+        let materials = (0..n_materials)
+            .map(|_| random_material(&mut rng, &["checker", "flat", "flat"]))
+            .collect();
+        let floor_material = random_material(&mut rng, &["checker", "gradient", "flat"]);
         let n_lights = rng.random_range(2..6);
         let lights = (0..n_lights)
             .map(|_| Light {
@@ -475,11 +480,11 @@ impl World {
                     rng.random_range(0.1..0.9) * size[1],
                     size[2] - 0.05,
                 ],
-                diffuse: rng.random_range(0.2..0.6),
+                diffuse: rng.random_range(0.3..0.8),
             })
             .collect();
-        let headlight_ambient = rng.random_range(0.15..0.4);
-        let headlight_diffuse = rng.random_range(0.2..0.5);
+        let headlight_ambient = rng.random_range(0.25..0.5);
+        let headlight_diffuse = rng.random_range(0.3..0.6);
         let world = World {
             seed,
             family,
@@ -571,7 +576,7 @@ impl World {
         let _ = writeln!(s, "  </visual>");
         let _ = writeln!(s, "  <asset>");
         for (i, m) in self.materials.iter().enumerate() {
-            write_material(&mut s, &format!("m{i}"), "cube", m);
+            write_material(&mut s, &format!("m{i}"), "2d", m);
         }
         write_material(&mut s, "floor", "2d", &self.floor_material);
         let _ = writeln!(s, "  </asset>");
@@ -616,7 +621,7 @@ impl World {
 }
 
 /// Near and far clip planes of the renderer, m (statistic extent is 1).
-pub const ZNEAR_M: f64 = 0.02;
+pub const ZNEAR_M: f64 = 0.05;
 pub const ZFAR_M: f64 = 100.0;
 
 /// What goes into the scene besides the world.
