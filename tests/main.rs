@@ -1,1 +1,3 @@
+//! End-to-end tests of the `depthgen` CLI on tiny settings.
 
+mod cli;

@@ -12,7 +12,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut reader = SequenceReader::open(std::path::Path::new(path))?;
     let frame = reader.frame(index.parse()?)?;
     let mut png = Vec::new();
-    encode_png_rgb(&frame.rgb, frame.width, frame.height, PngLevel::Balanced, &mut png)?;
+    encode_png_rgb(
+        &frame.rgb,
+        frame.width,
+        frame.height,
+        PngLevel::Balanced,
+        &mut png,
+    )?;
     std::fs::write(format!("{out}-rgb.png"), &png)?;
     let grey: Vec<u8> = frame
         .depth
@@ -22,7 +28,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             [v, v, v]
         })
         .collect();
-    encode_png_rgb(&grey, frame.width, frame.height, PngLevel::Balanced, &mut png)?;
+    encode_png_rgb(
+        &grey,
+        frame.width,
+        frame.height,
+        PngLevel::Balanced,
+        &mut png,
+    )?;
     std::fs::write(format!("{out}-depth.png"), &png)?;
     println!("t = {} ns, state = {:?}", frame.time_ns, frame.state);
     Ok(())

@@ -27,7 +27,7 @@ impl Split {
         if total < 3 {
             return Self::Train;
         }
-        let tenth = (total as f64 * 0.1).round().max(1.0) as u32;
+        let tenth = (f64::from(total) * 0.1).round().max(1.0) as u32;
         if index >= total - tenth {
             Self::Test
         } else if index >= total - 2 * tenth {
@@ -167,24 +167,31 @@ impl SequenceEntry {
     /// Builds the entry of a finished sequence file: reads its record, hashes its bytes.
     pub fn from_file(path: &Path, total_sequences: u32) -> Result<Self, DatasetError> {
         let reader = SequenceReader::open(path)?;
-        let metadata = reader
-            .metadata(SEQUENCE_METADATA)?
-            .ok_or_else(|| DatasetError::corrupt(path, format!("no {SEQUENCE_METADATA} metadata")))?;
+        let metadata = reader.metadata(SEQUENCE_METADATA)?.ok_or_else(|| {
+            DatasetError::corrupt(path, format!("no {SEQUENCE_METADATA} metadata"))
+        })?;
         let json = metadata
             .get("record")
             .ok_or_else(|| DatasetError::corrupt(path, "metadata has no record"))?;
-        let record: SequenceRecord = serde_json::from_str(json).map_err(|source| DatasetError::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let record: SequenceRecord =
+            serde_json::from_str(json).map_err(|source| DatasetError::Json {
+                path: path.to_path_buf(),
+                source,
+            })?;
         if record.frames as usize != reader.len() {
             return Err(DatasetError::corrupt(
                 path,
-                format!("record says {} frames, file holds {}", record.frames, reader.len()),
+                format!(
+                    "record says {} frames, file holds {}",
+                    record.frames,
+                    reader.len()
+                ),
             ));
         }
         drop(reader);
-        let bytes = std::fs::metadata(path).map_err(|e| DatasetError::io(path, e))?.len();
+        let bytes = std::fs::metadata(path)
+            .map_err(|e| DatasetError::io(path, e))?
+            .len();
         Ok(Self {
             file: path
                 .file_name()
@@ -269,10 +276,11 @@ impl Manifest {
     /// Reads a manifest.
     pub fn read(path: &Path) -> Result<Self, DatasetError> {
         let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
-        let manifest: Self = serde_json::from_slice(&bytes).map_err(|source| DatasetError::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let manifest: Self =
+            serde_json::from_slice(&bytes).map_err(|source| DatasetError::Json {
+                path: path.to_path_buf(),
+                source,
+            })?;
         if manifest.format_version != crate::FORMAT_VERSION {
             return Err(DatasetError::invalid(
                 path,

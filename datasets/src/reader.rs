@@ -126,8 +126,9 @@ impl SequenceReader {
             .values()
             .map(|&image| {
                 let t = image.log_time;
-                let missing =
-                    |topic: &str| DatasetError::corrupt(&self.path, format!("no {topic} at t={t} ns"));
+                let missing = |topic: &str| {
+                    DatasetError::corrupt(&self.path, format!("no {topic} at t={t} ns"))
+                };
                 Ok(FrameLocation {
                     time_ns: t,
                     image,
@@ -199,17 +200,23 @@ impl SequenceReader {
             .get(&(channel, at.log_time))
             .map(Vec::as_slice)
             .ok_or_else(|| {
-                DatasetError::corrupt(&self.path, format!("message index points at nothing (t={})", at.log_time))
+                DatasetError::corrupt(
+                    &self.path,
+                    format!("message index points at nothing (t={})", at.log_time),
+                )
             })
     }
 
     /// Decodes frame `index`: RGB, depth and state.
     pub fn frame(&mut self, index: usize) -> Result<Frame, DatasetError> {
-        let at = *self.frames.get(index).ok_or(DatasetError::FrameOutOfRange {
-            path: self.path.clone(),
-            index,
-            frames: self.frames.len(),
-        })?;
+        let at = *self
+            .frames
+            .get(index)
+            .ok_or(DatasetError::FrameOutOfRange {
+                path: self.path.clone(),
+                index,
+                frames: self.frames.len(),
+            })?;
         let (image_id, depth_id, state_id) = (
             self.channel_id(topics::IMAGE)?,
             self.channel_id(topics::DEPTH)?,
@@ -260,7 +267,10 @@ impl SequenceReader {
         Ok(out)
     }
 
-    fn json_messages<T: DeserializeOwned>(&self, topic: &str) -> Result<Vec<(u64, T)>, DatasetError> {
+    fn json_messages<T: DeserializeOwned>(
+        &self,
+        topic: &str,
+    ) -> Result<Vec<(u64, T)>, DatasetError> {
         self.raw_messages(topic)?
             .into_iter()
             .map(|(t, data)| Ok((t, parse_json(&self.path, &data)?)))
@@ -291,7 +301,10 @@ impl SequenceReader {
         let c = CameraCalibration::decode(data.as_slice())
             .map_err(|e| DatasetError::corrupt(&self.path, e))?;
         if c.k.len() != 9 {
-            return Err(DatasetError::corrupt(&self.path, "calibration K is not 3x3"));
+            return Err(DatasetError::corrupt(
+                &self.path,
+                "calibration K is not 3x3",
+            ));
         }
         Ok(PinholeCamera {
             width: c.width,
@@ -303,11 +316,15 @@ impl SequenceReader {
         })
     }
 
-    /// Reads every record of the file, checking chunk CRCs; returns the message count.
+    /// Checks the whole file: the data-section CRC in its DataEnd record over every byte before
+    /// it, then every message; returns the message count.
     pub fn verify(path: &Path) -> Result<u64, DatasetError> {
         let reader = Self::open(path)?;
+        reader.check_data_section_crc()?;
         let mut count = 0;
-        for message in mcap::MessageStream::new(&reader.mmap).map_err(|e| DatasetError::corrupt(path, e))? {
+        for message in
+            mcap::MessageStream::new(&reader.mmap).map_err(|e| DatasetError::corrupt(path, e))?
+        {
             message.map_err(|e| DatasetError::corrupt(path, e))?;
             count += 1;
         }
@@ -327,6 +344,35 @@ impl SequenceReader {
     }
 }
 
+impl SequenceReader {
+    fn check_data_section_crc(&self) -> Result<(), DatasetError> {
+        const DATA_END_LEN: usize = 1 + 8 + 4;
+        let footer =
+            mcap::read::footer(&self.mmap).map_err(|e| DatasetError::corrupt(&self.path, e))?;
+        let data_end = usize::try_from(footer.summary_start)
+            .ok()
+            .and_then(|s| s.checked_sub(DATA_END_LEN))
+            .filter(|&d| d + DATA_END_LEN <= self.mmap.len())
+            .ok_or_else(|| DatasetError::corrupt(&self.path, "summary offset out of range"))?;
+        let record = &self.mmap[data_end..data_end + DATA_END_LEN];
+        if record[0] != 0x0F || record[1..9] != 4u64.to_le_bytes() {
+            return Err(DatasetError::corrupt(
+                &self.path,
+                "no DataEnd record before the summary",
+            ));
+        }
+        let stored = u32::from_le_bytes([record[9], record[10], record[11], record[12]]);
+        let actual = crc32fast::hash(&self.mmap[..data_end]);
+        if stored != 0 && stored != actual {
+            return Err(DatasetError::corrupt(
+                &self.path,
+                format!("data section CRC {actual:08x}, expected {stored:08x}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn parse_json<T: DeserializeOwned>(path: &Path, data: &[u8]) -> Result<T, DatasetError> {
     serde_json::from_slice(data).map_err(|source| DatasetError::Json {
         path: path.to_path_buf(),
@@ -334,8 +380,17 @@ fn parse_json<T: DeserializeOwned>(path: &Path, data: &[u8]) -> Result<T, Datase
     })
 }
 
-fn decode_depth(path: &Path, msg: &RawImage, width: u32, height: u32) -> Result<Vec<f32>, DatasetError> {
-    if msg.encoding != "32FC1" || msg.width != width || msg.height != height || msg.step != width * 4 {
+fn decode_depth(
+    path: &Path,
+    msg: &RawImage,
+    width: u32,
+    height: u32,
+) -> Result<Vec<f32>, DatasetError> {
+    if msg.encoding != "32FC1"
+        || msg.width != width
+        || msg.height != height
+        || msg.step != width * 4
+    {
         return Err(DatasetError::corrupt(
             path,
             format!(
@@ -349,7 +404,10 @@ fn decode_depth(path: &Path, msg: &RawImage, width: u32, height: u32) -> Result<
         ));
     }
     if msg.data.len() != (width * height * 4) as usize {
-        return Err(DatasetError::corrupt(path, "depth data has the wrong length"));
+        return Err(DatasetError::corrupt(
+            path,
+            "depth data has the wrong length",
+        ));
     }
     Ok(msg
         .data

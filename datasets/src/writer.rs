@@ -156,7 +156,10 @@ impl SequenceWriter {
         if frame.depth.len() != expected {
             return Err(DatasetError::invalid(
                 &self.tmp_path,
-                format!("depth has {} pixels, expected {expected}", frame.depth.len()),
+                format!(
+                    "depth has {} pixels, expected {expected}",
+                    frame.depth.len()
+                ),
             ));
         }
         let mut depth_bytes = Vec::with_capacity(expected * 4);

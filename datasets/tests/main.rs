@@ -1,1 +1,197 @@
+//! Round trips through the writer and reader, and the errors a damaged file gives.
 
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use depthgen_datasets::image::{PngLevel, encode_png_rgb};
+use depthgen_datasets::writer::{CameraFrame, Transform};
+use depthgen_datasets::{
+    ChunkCompression, DatasetError, DroneState, Imu, Motors, SequenceReader, SequenceWriter,
+    WriterOptions,
+};
+use depthgen_deploy::PinholeCamera;
+
+const W: u32 = 33;
+const H: u32 = 17;
+
+fn state(k: usize) -> DroneState {
+    DroneState {
+        p: [k as f64, 0.5, 1.0],
+        v: [1.0, 0.0, -0.25],
+        q: [1.0, 0.0, 0.0, 0.0],
+        w: [0.0, 0.1, 0.0],
+        p_ref: [k as f64, 0.5, 1.0],
+        v_ref: [1.0, 0.0, 0.0],
+        yaw_ref: 0.3,
+        camera_clearance_m: 2.0 - k as f64 * 0.1,
+        segment: k as u32 / 3,
+    }
+}
+
+fn image(k: usize) -> (Vec<u8>, Vec<f32>) {
+    let rgb = (0..W * H * 3)
+        .map(|i| (i as usize * 7 + k * 13) as u8)
+        .collect();
+    let depth = (0..W * H)
+        .map(|i| {
+            if i % 11 == 0 {
+                f32::INFINITY
+            } else {
+                0.5 + i as f32 * 0.01 + k as f32
+            }
+        })
+        .collect();
+    (rgb, depth)
+}
+
+fn write_sequence(path: &Path, frames: usize, compression: ChunkCompression) {
+    let options = WriterOptions {
+        compression,
+        compression_level: 0,
+        chunk_size: 1 << 16,
+    };
+    let camera = PinholeCamera::from_fovy(W, H, 60.0);
+    let mut writer = SequenceWriter::create(path, &options).unwrap();
+    let tf = Transform {
+        translation: [0.1, 0.0, 0.0],
+        rotation: [0.5, -0.5, 0.5, -0.5],
+    };
+    let mut png = Vec::new();
+    for k in 0..frames {
+        let t = k as u64 * 16_666_667;
+        writer
+            .write_imu(
+                t,
+                &Imu {
+                    accel: [0.0, 0.0, 9.81],
+                    gyro: [k as f64, 0.0, 0.0],
+                },
+            )
+            .unwrap();
+        writer
+            .write_motors(
+                t,
+                &Motors {
+                    command_krpm: [7.0; 4],
+                    rotor_krpm: [7.1; 4],
+                    thrust_n: [3.2; 4],
+                },
+            )
+            .unwrap();
+        let (rgb, depth) = image(k);
+        encode_png_rgb(&rgb, W, H, PngLevel::Fast, &mut png).unwrap();
+        let s = state(k);
+        writer
+            .write_camera_frame(&CameraFrame {
+                time_ns: t,
+                png: &png,
+                depth: &depth,
+                camera: &camera,
+                state: &s,
+                world_from_body: tf,
+                body_from_camera: tf,
+            })
+            .unwrap();
+    }
+    writer
+        .finish("test", BTreeMap::from([("seed".into(), "7".into())]))
+        .unwrap();
+}
+
+#[test]
+fn frames_round_trip_in_order_and_by_random_access() {
+    for compression in [
+        ChunkCompression::Zstd,
+        ChunkCompression::Lz4,
+        ChunkCompression::None,
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("seq-00000.mcap");
+        write_sequence(&path, 40, compression);
+        assert!(!dir.path().join("seq-00000.mcap.tmp").exists());
+        let mut reader = SequenceReader::open(&path).unwrap();
+        assert_eq!(reader.len(), 40);
+        for k in [39, 0, 17, 18, 3] {
+            let frame = reader.frame(k).unwrap();
+            let (rgb, depth) = image(k);
+            assert_eq!(frame.rgb, rgb);
+            assert_eq!(frame.depth.len(), depth.len());
+            assert!(
+                frame
+                    .depth
+                    .iter()
+                    .zip(&depth)
+                    .all(|(a, b)| a == b || (a.is_infinite() && b.is_infinite()))
+            );
+            assert_eq!(frame.state, state(k));
+            assert_eq!(frame.time_ns, k as u64 * 16_666_667);
+        }
+        let sequential: Vec<_> = reader.frames().map(|f| f.unwrap().index).collect();
+        assert_eq!(sequential, (0..40).collect::<Vec<_>>());
+        assert_eq!(reader.imu().unwrap().len(), 40);
+        assert_eq!(reader.imu().unwrap()[5].1.gyro[0], 5.0);
+        assert_eq!(reader.motors().unwrap()[0].1.rotor_krpm, [7.1; 4]);
+        assert_eq!(
+            reader.camera().unwrap(),
+            PinholeCamera::from_fovy(W, H, 60.0)
+        );
+        assert_eq!(reader.metadata("test").unwrap().unwrap()["seed"], "7");
+        assert_eq!(SequenceReader::verify(&path).unwrap(), 40 * 7);
+        assert!(matches!(
+            reader.frame(40),
+            Err(DatasetError::FrameOutOfRange { .. })
+        ));
+    }
+}
+
+#[test]
+fn truncated_file_is_reported_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seq-00003.mcap");
+    write_sequence(&path, 10, ChunkCompression::Zstd);
+    let bytes = std::fs::read(&path).unwrap();
+    for cut in [bytes.len() - 1, bytes.len() / 2, 10] {
+        std::fs::write(&path, &bytes[..cut]).unwrap();
+        let e = SequenceReader::open(&path).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("seq-00003.mcap") && msg.contains("corrupt"),
+            "{msg}"
+        );
+    }
+}
+
+#[test]
+fn flipped_byte_inside_a_chunk_fails_verification() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seq-00004.mcap");
+    write_sequence(&path, 10, ChunkCompression::None);
+    let mut bytes = std::fs::read(&path).unwrap();
+    // Inside the first chunk's records (after magic and header), where the summary does not look.
+    let at = 400;
+    bytes[at] ^= 0x55;
+    std::fs::write(&path, &bytes).unwrap();
+    let verified = SequenceReader::verify(&path);
+    assert!(verified.is_err(), "a flipped byte went unnoticed");
+    assert!(verified.unwrap_err().to_string().contains("seq-00004.mcap"));
+}
+
+#[test]
+fn dropped_writer_leaves_nothing_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seq-00000.mcap");
+    {
+        let mut writer = SequenceWriter::create(&path, &WriterOptions::default()).unwrap();
+        writer
+            .write_imu(
+                0,
+                &Imu {
+                    accel: [0.0; 3],
+                    gyro: [0.0; 3],
+                },
+            )
+            .unwrap();
+        assert!(dir.path().join("seq-00000.mcap.tmp").exists());
+    }
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}

@@ -226,49 +226,203 @@ impl GenConfig {
     /// Checks every value against its range before any work starts.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let c = &self.camera;
-        check("sequences", self.sequences, (1..=1_000_000).contains(&self.sequences), "1..=1000000")?;
-        check("frames", self.frames, self.frames <= 1_000_000, "0..=1000000 (0: use duration_s)")?;
+        check(
+            "sequences",
+            self.sequences,
+            (1..=1_000_000).contains(&self.sequences),
+            "1..=1000000",
+        )?;
+        check(
+            "frames",
+            self.frames,
+            self.frames <= 1_000_000,
+            "0..=1000000 (0: use duration_s)",
+        )?;
         if self.frames == 0 {
-            check("duration_s", self.duration_s, self.duration_s > 0.0 && self.duration_s <= 3600.0, "in (0, 3600] s")?;
+            check(
+                "duration_s",
+                self.duration_s,
+                self.duration_s > 0.0 && self.duration_s <= 3600.0,
+                "in (0, 3600] s",
+            )?;
         }
-        check("camera.width", c.width, (16..=4096).contains(&c.width), "16..=4096")?;
-        check("camera.height", c.height, (16..=4096).contains(&c.height), "16..=4096")?;
-        check("camera.fovy_deg", c.fovy_deg, c.fovy_deg > 10.0 && c.fovy_deg < 150.0, "in (10, 150) deg")?;
-        check("camera.rate_hz", c.rate_hz, c.rate_hz > 0.0 && c.rate_hz <= 1000.0, "in (0, 1000] Hz")?;
-        check("camera.position_m", format!("{:?}", c.position_m), c.position_m.iter().all(|v| v.abs() <= 0.5), "each within 0.5 m of the body origin")?;
+        check(
+            "camera.width",
+            c.width,
+            (16..=4096).contains(&c.width),
+            "16..=4096",
+        )?;
+        check(
+            "camera.height",
+            c.height,
+            (16..=4096).contains(&c.height),
+            "16..=4096",
+        )?;
+        check(
+            "camera.fovy_deg",
+            c.fovy_deg,
+            c.fovy_deg > 10.0 && c.fovy_deg < 150.0,
+            "in (10, 150) deg",
+        )?;
+        check(
+            "camera.rate_hz",
+            c.rate_hz,
+            c.rate_hz > 0.0 && c.rate_hz <= 1000.0,
+            "in (0, 1000] Hz",
+        )?;
+        check(
+            "camera.position_m",
+            format!("{:?}", c.position_m),
+            c.position_m.iter().all(|v| v.abs() <= 0.5),
+            "each within 0.5 m of the body origin",
+        )?;
         let w = &self.world;
-        check("world.families", format!("{:?}", w.families), !w.families.is_empty(), "at least one family")?;
-        check("world.size_min_m", w.size_min_m, w.size_min_m >= 5.0 && w.size_min_m <= 30.0, "in [5, 30] m")?;
-        check("world.size_max_m", w.size_max_m, w.size_max_m >= w.size_min_m && w.size_max_m <= 30.0, "in [size_min_m, 30] m")?;
-        check("world.clutter", w.clutter, (0.0..=4.0).contains(&w.clutter), "in [0, 4]")?;
+        check(
+            "world.families",
+            format!("{:?}", w.families),
+            !w.families.is_empty(),
+            "at least one family",
+        )?;
+        check(
+            "world.size_min_m",
+            w.size_min_m,
+            w.size_min_m >= 5.0 && w.size_min_m <= 30.0,
+            "in [5, 30] m",
+        )?;
+        check(
+            "world.size_max_m",
+            w.size_max_m,
+            w.size_max_m >= w.size_min_m && w.size_max_m <= 30.0,
+            "in [size_min_m, 30] m",
+        )?;
+        check(
+            "world.clutter",
+            w.clutter,
+            (0.0..=4.0).contains(&w.clutter),
+            "in [0, 4]",
+        )?;
         let f = &self.flight;
-        check("flight.min_speed_mps", f.min_speed_mps, f.min_speed_mps > 0.0 && f.min_speed_mps <= 10.0, "in (0, 10] m/s")?;
-        check("flight.max_speed_mps", f.max_speed_mps, f.max_speed_mps >= f.min_speed_mps && f.max_speed_mps <= 10.0, "in [min_speed_mps, 10] m/s")?;
-        check("flight.approach_probability", f.approach_probability, (0.0..=1.0).contains(&f.approach_probability), "in [0, 1]")?;
-        check("flight.approach_min_m", f.approach_min_m, f.approach_min_m >= 0.15 && f.approach_min_m <= 5.0, "in [0.15, 5] m")?;
-        check("flight.approach_max_m", f.approach_max_m, f.approach_max_m >= f.approach_min_m && f.approach_max_m <= 10.0, "in [approach_min_m, 10] m")?;
-        check("flight.path_margin_m", f.path_margin_m, (0.3..=2.0).contains(&f.path_margin_m), "in [0.3, 2] m (the drone reaches 0.29 m from its centre)")?;
-        check("flight.max_yaw_rate", f.max_yaw_rate, f.max_yaw_rate > 0.0 && f.max_yaw_rate <= 6.0, "in (0, 6] rad/s")?;
+        check(
+            "flight.min_speed_mps",
+            f.min_speed_mps,
+            f.min_speed_mps > 0.0 && f.min_speed_mps <= 10.0,
+            "in (0, 10] m/s",
+        )?;
+        check(
+            "flight.max_speed_mps",
+            f.max_speed_mps,
+            f.max_speed_mps >= f.min_speed_mps && f.max_speed_mps <= 10.0,
+            "in [min_speed_mps, 10] m/s",
+        )?;
+        check(
+            "flight.approach_probability",
+            f.approach_probability,
+            (0.0..=1.0).contains(&f.approach_probability),
+            "in [0, 1]",
+        )?;
+        check(
+            "flight.approach_min_m",
+            f.approach_min_m,
+            f.approach_min_m >= 0.15 && f.approach_min_m <= 5.0,
+            "in [0.15, 5] m",
+        )?;
+        check(
+            "flight.approach_max_m",
+            f.approach_max_m,
+            f.approach_max_m >= f.approach_min_m && f.approach_max_m <= 10.0,
+            "in [approach_min_m, 10] m",
+        )?;
+        check(
+            "flight.path_margin_m",
+            f.path_margin_m,
+            (0.3..=2.0).contains(&f.path_margin_m),
+            "in [0.3, 2] m (the drone reaches 0.29 m from its centre)",
+        )?;
+        check(
+            "flight.max_yaw_rate",
+            f.max_yaw_rate,
+            f.max_yaw_rate > 0.0 && f.max_yaw_rate <= 6.0,
+            "in (0, 6] rad/s",
+        )?;
         let s = &self.sim;
-        check("sim.physics_dt_s", s.physics_dt_s, s.physics_dt_s >= 1e-4 && s.physics_dt_s <= 0.01 && (s.physics_dt_s * 1e9 - (s.physics_dt_s * 1e9).round()).abs() < 1e-3, "in [0.0001, 0.01] s, a whole number of ns")?;
-        check("sim.control_hz", s.control_hz, s.control_hz > 0.0 && is_multiple(1.0 / s.control_hz, s.physics_dt_s), "a rate whose period is a whole number of physics steps")?;
-        check("sim.imu_hz", s.imu_hz, s.imu_hz > 0.0 && is_multiple(1.0 / s.imu_hz, s.physics_dt_s), "a rate whose period is a whole number of physics steps")?;
+        check(
+            "sim.physics_dt_s",
+            s.physics_dt_s,
+            s.physics_dt_s >= 1e-4
+                && s.physics_dt_s <= 0.01
+                && (s.physics_dt_s * 1e9 - (s.physics_dt_s * 1e9).round()).abs() < 1e-3,
+            "in [0.0001, 0.01] s, a whole number of ns",
+        )?;
+        check(
+            "sim.control_hz",
+            s.control_hz,
+            s.control_hz > 0.0 && is_multiple(1.0 / s.control_hz, s.physics_dt_s),
+            "a rate whose period is a whole number of physics steps",
+        )?;
+        check(
+            "sim.imu_hz",
+            s.imu_hz,
+            s.imu_hz > 0.0 && is_multiple(1.0 / s.imu_hz, s.physics_dt_s),
+            "a rate whose period is a whole number of physics steps",
+        )?;
         let q = &self.quadrotor;
-        check("quadrotor.mass_kg", q.mass_kg, q.mass_kg > 0.1 && q.mass_kg < 20.0, "in (0.1, 20) kg")?;
-        check("quadrotor.inertia", format!("{:?}", q.inertia), q.inertia.iter().all(|&i| i > 0.0 && i < 1.0), "each in (0, 1) kg m^2")?;
-        check("quadrotor.arm_m", q.arm_m, q.arm_m > 0.05 && q.arm_m < 0.5, "in (0.05, 0.5) m")?;
-        check("quadrotor.kf", q.kf, q.kf > 0.0 && 4.0 * q.rotor_thrust_max() > 1.2 * q.mass_kg * depthgen_deploy::quadrotor::GRAVITY, "> 0 and with full thrust at least 1.2 x weight")?;
+        check(
+            "quadrotor.mass_kg",
+            q.mass_kg,
+            q.mass_kg > 0.1 && q.mass_kg < 20.0,
+            "in (0.1, 20) kg",
+        )?;
+        check(
+            "quadrotor.inertia",
+            format!("{:?}", q.inertia),
+            q.inertia.iter().all(|&i| i > 0.0 && i < 1.0),
+            "each in (0, 1) kg m^2",
+        )?;
+        check(
+            "quadrotor.arm_m",
+            q.arm_m,
+            q.arm_m > 0.05 && q.arm_m < 0.5,
+            "in (0.05, 0.5) m",
+        )?;
+        check(
+            "quadrotor.kf",
+            q.kf,
+            q.kf > 0.0
+                && 4.0 * q.rotor_thrust_max()
+                    > 1.2 * q.mass_kg * depthgen_deploy::quadrotor::GRAVITY,
+            "> 0 and with full thrust at least 1.2 x weight",
+        )?;
         check("quadrotor.ktau", q.ktau, q.ktau > 0.0, "> 0")?;
-        check("quadrotor.rotor_krpm_max", q.rotor_krpm_max, q.rotor_krpm_max > 0.0, "> 0")?;
-        check("quadrotor.motor_tau_s", q.motor_tau_s, (0.0..=0.2).contains(&q.motor_tau_s), "in [0, 0.2] s")?;
+        check(
+            "quadrotor.rotor_krpm_max",
+            q.rotor_krpm_max,
+            q.rotor_krpm_max > 0.0,
+            "> 0",
+        )?;
+        check(
+            "quadrotor.motor_tau_s",
+            q.motor_tau_s,
+            (0.0..=0.2).contains(&q.motor_tau_s),
+            "in [0, 0.2] s",
+        )?;
         let o = &self.output;
-        check("output.chunk_size_bytes", o.chunk_size_bytes, (1 << 16..=1 << 30).contains(&o.chunk_size_bytes), "in [65536, 1073741824]")?;
+        check(
+            "output.chunk_size_bytes",
+            o.chunk_size_bytes,
+            (1 << 16..=1 << 30).contains(&o.chunk_size_bytes),
+            "in [65536, 1073741824]",
+        )?;
         let max_level = match o.compression {
             ChunkCompression::Zstd => 19,
             ChunkCompression::Lz4 => 12,
             ChunkCompression::None => 0,
         };
-        check("output.compression_level", o.compression_level, o.compression_level <= max_level, format!("0..={max_level} for {:?}", o.compression))?;
+        check(
+            "output.compression_level",
+            o.compression_level,
+            o.compression_level <= max_level,
+            format!("0..={max_level} for {:?}", o.compression),
+        )?;
         Ok(())
     }
 
@@ -307,7 +461,12 @@ mod tests {
         assert!(e.contains("camera.height"), "{e}");
         let mut c = GenConfig::default();
         c.sim.control_hz = 33.0;
-        assert!(c.validate().unwrap_err().to_string().contains("sim.control_hz"));
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("sim.control_hz")
+        );
     }
 
     #[test]

@@ -78,7 +78,8 @@ impl Se3Controller {
         let w_desired = rotation.transpose() * desired * Vector3::new(0.0, 0.0, reference.yaw_rate);
         let ew = state.w - w_desired;
         let j = Matrix3::from_diagonal(&Vector3::from(self.params.inertia));
-        let torque = -self.kr.component_mul(&er) - self.kw.component_mul(&ew) + state.w.cross(&(j * state.w));
+        let torque = -self.kr.component_mul(&er) - self.kw.component_mul(&ew)
+            + state.w.cross(&(j * state.w));
         self.params.allocate(thrust, [torque.x, torque.y, torque.z])
     }
 }

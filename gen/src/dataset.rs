@@ -7,13 +7,15 @@ use std::time::Instant;
 use depthgen_datasets::image::encode_png_rgb;
 use depthgen_datasets::manifest::{SEQUENCE_METADATA, SequenceRecord, Shard};
 use depthgen_datasets::writer::CameraFrame;
-use depthgen_datasets::{Manifest, SequenceEntry, SequenceReader, SequenceWriter, sequence_file_name};
+use depthgen_datasets::{
+    Manifest, SequenceEntry, SequenceReader, SequenceWriter, sequence_file_name,
+};
 use depthgen_deploy::PinholeCamera;
 
+use crate::GenError;
 use crate::config::GenConfig;
 use crate::drone;
 use crate::sequence::{Packet, SequencePlan, SimTimers, simulate};
-use crate::GenError;
 
 /// MuJoCo version the generator is built against.
 pub const MUJOCO_VERSION: &str = "3.17.0";
@@ -30,13 +32,20 @@ pub struct RunOptions {
 
 impl std::fmt::Debug for RunOptions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RunOptions").field("threads", &self.threads).field("shard", &self.shard).finish_non_exhaustive()
+        f.debug_struct("RunOptions")
+            .field("threads", &self.threads)
+            .field("shard", &self.shard)
+            .finish_non_exhaustive()
     }
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { threads: 1, shard: None, progress: Arc::new(|_| {}) }
+        Self {
+            threads: 1,
+            shard: None,
+            progress: Arc::new(|_| {}),
+        }
     }
 }
 
@@ -81,9 +90,15 @@ pub fn camera_of(cfg: &GenConfig) -> PinholeCamera {
 
 fn versions() -> BTreeMap<String, String> {
     BTreeMap::from([
-        ("depthgen".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        (
+            "depthgen".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        ),
         ("mujoco".to_string(), MUJOCO_VERSION.to_string()),
-        ("format".to_string(), depthgen_datasets::FORMAT_VERSION.to_string()),
+        (
+            "format".to_string(),
+            depthgen_datasets::FORMAT_VERSION.to_string(),
+        ),
     ])
 }
 
@@ -118,15 +133,20 @@ fn reusable(path: &Path, cfg: &GenConfig, index: u32) -> Option<SequenceEntry> {
 /// Generates the dataset (or one shard of it) into `out`, resuming from complete sequences.
 pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenReport, GenError> {
     cfg.validate()?;
-    if let Some(s) = run.shard {
-        if s.count == 0 || s.index >= s.count {
-            return Err(GenError::Plan(format!("--shard {}/{}: expected I/N with I < N", s.index, s.count)));
-        }
+    if let Some(s) = run.shard
+        && (s.count == 0 || s.index >= s.count)
+    {
+        return Err(GenError::Plan(format!(
+            "--shard {}/{}: expected I/N with I < N",
+            s.index, s.count
+        )));
     }
     let started = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
     remove_temp_files(out)?;
-    let indices: Vec<u32> = (0..cfg.sequences).filter(|&i| run.shard.is_none_or(|s| s.contains(i))).collect();
+    let indices: Vec<u32> = (0..cfg.sequences)
+        .filter(|&i| run.shard.is_none_or(|s| s.contains(i)))
+        .collect();
 
     let mut entries = Vec::new();
     let mut pending = Vec::new();
@@ -156,7 +176,10 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
                     if result.is_err() {
                         failed.store(true, Ordering::Relaxed);
                     }
-                    results.lock().expect("no panics while holding the lock").push(result);
+                    results
+                        .lock()
+                        .expect("no panics while holding the lock")
+                        .push(result);
                 }
             });
         }
@@ -171,7 +194,10 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
     let mut manifest = empty_manifest(cfg, run.shard);
     manifest.sequences = entries;
     manifest.finalize();
-    let manifest_path = out.join(run.shard.map_or_else(|| "manifest.json".to_string(), |s| s.manifest_name()));
+    let manifest_path = out.join(
+        run.shard
+            .map_or_else(|| "manifest.json".to_string(), |s| s.manifest_name()),
+    );
     manifest.write(&manifest_path)?;
     Ok(GenReport {
         manifest,
@@ -210,7 +236,12 @@ pub fn generate_sequence(
     let mut sim_timers = SimTimers::default();
     let (summary, writer_times) = std::thread::scope(|scope| {
         let writer = scope.spawn(|| write_packets(cfg, &path, &camera, rx, run));
-        let summary = simulate(cfg, &plan, &mut |p| tx.send(p).map_err(|_| GenError::WriterGone), &mut sim_timers);
+        let summary = simulate(
+            cfg,
+            &plan,
+            &mut |p| tx.send(p).map_err(|_| GenError::WriterGone),
+            &mut sim_timers,
+        );
         drop(tx);
         let writer_result = writer.join().expect("the writer thread does not panic");
         (summary, writer_result)
@@ -235,10 +266,19 @@ pub fn generate_sequence(
         config_hash: cfg.hash(),
     };
     let metadata = BTreeMap::from([
-        ("record".to_string(), serde_json::to_string(&record).expect("the record serialises")),
-        ("config".to_string(), serde_json::to_string(cfg).expect("the config serialises")),
+        (
+            "record".to_string(),
+            serde_json::to_string(&record).expect("the record serialises"),
+        ),
+        (
+            "config".to_string(),
+            serde_json::to_string(cfg).expect("the config serialises"),
+        ),
         ("seed".to_string(), cfg.seed.to_string()),
-        ("versions".to_string(), serde_json::to_string(&versions()).expect("versions serialise")),
+        (
+            "versions".to_string(),
+            serde_json::to_string(&versions()).expect("versions serialise"),
+        ),
         ("world_mjcf".to_string(), plan.scene_mjcf(cfg)),
     ]);
     let t = Instant::now();
@@ -270,8 +310,14 @@ fn write_packets(
         match packet {
             Packet::Frame(f) => {
                 let t = Instant::now();
-                encode_png_rgb(&f.rgb, camera.width, camera.height, cfg.output.png, &mut png)
-                    .map_err(|e| GenError::Encode(e.to_string()))?;
+                encode_png_rgb(
+                    &f.rgb,
+                    camera.width,
+                    camera.height,
+                    cfg.output.png,
+                    &mut png,
+                )
+                .map_err(|e| GenError::Encode(e.to_string()))?;
                 let t1 = Instant::now();
                 times.encode_s += (t1 - t).as_secs_f64();
                 writer.write_camera_frame(&CameraFrame {

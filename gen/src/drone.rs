@@ -48,28 +48,65 @@ pub fn drone_mjcf(params: &QuadrotorParams, camera: &CameraConfig) -> (String, S
     let g = names::GEOM_GROUP;
     let _ = writeln!(body, r#"    <body name="{}" pos="0 0 1">"#, names::BODY);
     let _ = writeln!(body, r#"      <freejoint name="drone_root"/>"#);
-    let _ = writeln!(body, r#"      <inertial pos="0 0 0" mass="{}" diaginertia="{ix} {iy} {iz}"/>"#, params.mass_kg);
-    let _ = writeln!(body, r#"      <geom name="drone_frame" type="box" size="0.08 0.05 0.03" group="{g}" rgba="0.2 0.2 0.2 1"/>"#);
+    let _ = writeln!(
+        body,
+        r#"      <inertial pos="0 0 0" mass="{}" diaginertia="{ix} {iy} {iz}"/>"#,
+        params.mass_kg
+    );
+    let _ = writeln!(
+        body,
+        r#"      <geom name="drone_frame" type="box" size="0.08 0.05 0.03" group="{g}" rgba="0.2 0.2 0.2 1"/>"#
+    );
     for (i, p) in rotor_positions(params).iter().enumerate() {
-        let _ = writeln!(body, r#"      <geom name="drone_arm{i}" type="capsule" fromto="0 0 0 {} {} 0" size="0.012" group="{g}" rgba="0.3 0.3 0.3 1"/>"#, p[0], p[1]);
-        let _ = writeln!(body, r#"      <geom name="drone_prop{i}" type="cylinder" pos="{} {} {}" size="{PROP_RADIUS_M} 0.005" group="{g}" rgba="0.8 0.8 0.8 0.5"/>"#, p[0], p[1], p[2]);
-        let _ = writeln!(body, r#"      <site name="rotor{i}" pos="{} {} {}"/>"#, p[0], p[1], p[2]);
+        let _ = writeln!(
+            body,
+            r#"      <geom name="drone_arm{i}" type="capsule" fromto="0 0 0 {} {} 0" size="0.012" group="{g}" rgba="0.3 0.3 0.3 1"/>"#,
+            p[0], p[1]
+        );
+        let _ = writeln!(
+            body,
+            r#"      <geom name="drone_prop{i}" type="cylinder" pos="{} {} {}" size="{PROP_RADIUS_M} 0.005" group="{g}" rgba="0.8 0.8 0.8 0.5"/>"#,
+            p[0], p[1], p[2]
+        );
+        let _ = writeln!(
+            body,
+            r#"      <site name="rotor{i}" pos="{} {} {}"/>"#,
+            p[0], p[1], p[2]
+        );
     }
-    let _ = writeln!(body, r#"      <site name="{}" pos="0 0 0"/>"#, names::IMU_SITE);
+    let _ = writeln!(
+        body,
+        r#"      <site name="{}" pos="0 0 0"/>"#,
+        names::IMU_SITE
+    );
     let [cx, cy, cz] = camera.position_m;
     // MuJoCo cameras look down their -z with +y up: x = -body y, y = body z.
-    let _ = writeln!(body, r#"      <camera name="{}" pos="{cx} {cy} {cz}" xyaxes="0 -1 0 0 0 1" fovy="{}"/>"#, names::CAMERA, camera.fovy_deg);
+    let _ = writeln!(
+        body,
+        r#"      <camera name="{}" pos="{cx} {cy} {cz}" xyaxes="0 -1 0 0 0 1" fovy="{}"/>"#,
+        names::CAMERA,
+        camera.fovy_deg
+    );
     let _ = writeln!(body, "    </body>");
 
     let mut top = String::new();
     let ratio = params.ktau / params.kf;
     let _ = writeln!(top, "  <actuator>");
     for (i, spin) in ROTOR_SPIN.iter().enumerate() {
-        let _ = writeln!(top, r#"    <motor name="thrust{i}" site="rotor{i}" gear="0 0 1 0 0 {}" ctrlrange="0 {}"/>"#, spin * ratio, params.rotor_thrust_max());
+        let _ = writeln!(
+            top,
+            r#"    <motor name="thrust{i}" site="rotor{i}" gear="0 0 1 0 0 {}" ctrlrange="0 {}"/>"#,
+            spin * ratio,
+            params.rotor_thrust_max()
+        );
     }
     let _ = writeln!(top, "  </actuator>");
     let _ = writeln!(top, "  <sensor>");
-    let _ = writeln!(top, r#"    <accelerometer name="accel" site="{}"/>"#, names::IMU_SITE);
+    let _ = writeln!(
+        top,
+        r#"    <accelerometer name="accel" site="{}"/>"#,
+        names::IMU_SITE
+    );
     let _ = writeln!(top, r#"    <gyro name="gyro" site="{}"/>"#, names::IMU_SITE);
     let _ = writeln!(top, "  </sensor>");
     (body, top)
@@ -86,7 +123,10 @@ mod tests {
         let z = r * Vector3::z();
         let x = r * Vector3::x();
         let y = r * Vector3::y();
-        assert!((z - Vector3::x()).norm() < 1e-12, "optical z = body forward");
+        assert!(
+            (z - Vector3::x()).norm() < 1e-12,
+            "optical z = body forward"
+        );
         assert!((x + Vector3::y()).norm() < 1e-12, "optical x = body right");
         assert!((y + Vector3::z()).norm() < 1e-12, "optical y = body down");
     }

@@ -1,7 +1,7 @@
 use std::path::{Path, PathBuf};
 
-use depthgen_datasets::fsio::sha256_file;
 use depthgen_datasets::Manifest;
+use depthgen_datasets::fsio::sha256_file;
 
 use crate::GenError;
 
@@ -28,21 +28,28 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
     for dir in inputs {
         let manifests = shard_manifests(dir)?;
         if manifests.is_empty() {
-            return Err(GenError::Merge(format!("{}: no manifest.shard-*.json", dir.display())));
+            return Err(GenError::Merge(format!(
+                "{}: no manifest.shard-*.json",
+                dir.display()
+            )));
         }
         for m in manifests {
             let manifest = Manifest::read(&m)?;
             shards.push((dir.clone(), manifest));
         }
     }
-    let (_, first) = shards.first().ok_or_else(|| GenError::Merge("no inputs".into()))?;
+    let (_, first) = shards
+        .first()
+        .ok_or_else(|| GenError::Merge("no inputs".into()))?;
     let mut merged = first.clone();
     let count = first.shard.map_or(0, |s| s.count);
     let mut seen = vec![false; count as usize];
     merged.sequences.clear();
     std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
     for (dir, m) in &shards {
-        let shard = m.shard.ok_or_else(|| GenError::Merge(format!("{}: a manifest without a shard", dir.display())))?;
+        let shard = m.shard.ok_or_else(|| {
+            GenError::Merge(format!("{}: a manifest without a shard", dir.display()))
+        })?;
         if m.config_hash != first.config_hash || shard.count != count {
             return Err(GenError::Merge(format!(
                 "{}: shard {}/{} was made with another config or shard count",
@@ -52,13 +59,19 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
             )));
         }
         if std::mem::replace(&mut seen[shard.index as usize], true) {
-            return Err(GenError::Merge(format!("shard {}/{count} given twice", shard.index)));
+            return Err(GenError::Merge(format!(
+                "shard {}/{count} given twice",
+                shard.index
+            )));
         }
         for entry in &m.sequences {
             let src = dir.join(&entry.file);
             let dst = out.join(&entry.file);
             if sha256_file(&src)? != entry.sha256 {
-                return Err(GenError::Merge(format!("{}: checksum differs from its manifest", src.display())));
+                return Err(GenError::Merge(format!(
+                    "{}: checksum differs from its manifest",
+                    src.display()
+                )));
             }
             let same = src.canonicalize().ok() == dst.canonicalize().ok();
             if !same {
@@ -70,7 +83,9 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
         }
     }
     if let Some(missing) = seen.iter().position(|s| !s) {
-        return Err(GenError::Merge(format!("shard {missing}/{count} is missing")));
+        return Err(GenError::Merge(format!(
+            "shard {missing}/{count} is missing"
+        )));
     }
     merged.shard = None;
     merged.finalize();

@@ -1,6 +1,6 @@
 use mujoco_rs::prelude::*;
-use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use mujoco_rs::renderer::MjRenderer;
+use mujoco_rs::wrappers::mj_model::traits::ModelType;
 
 use crate::GenError;
 use crate::world::ZFAR_M;
@@ -25,7 +25,12 @@ libegl-mesa0 libgl1-mesa-dri (scripts/bootstrap.sh does), or NVIDIA's EGL on a G
 
 impl CameraRenderer {
     /// A renderer of `width` x `height` looking through the model camera `camera_id`.
-    pub fn new(model: &MjModel, camera_id: usize, width: u32, height: u32) -> Result<Self, GenError> {
+    pub fn new(
+        model: &MjModel,
+        camera_id: usize,
+        width: u32,
+        height: u32,
+    ) -> Result<Self, GenError> {
         let renderer = MjRenderer::builder()
             .width(width)
             .height(height)

@@ -9,13 +9,13 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::GenError;
 use crate::config::GenConfig;
 use crate::controller::{BodyState, Se3Controller};
 use crate::drone::{self, names};
 use crate::render::CameraRenderer;
 use crate::trajectory::{FlightPlan, plan_flight};
 use crate::world::{Family, SceneOptions, World};
-use crate::GenError;
 
 /// SplitMix64: decorrelates seeds derived from (seed, index).
 pub fn mix_seed(seed: u64, salt: u64) -> u64 {
@@ -47,8 +47,14 @@ impl SequencePlan {
             let world = World::generate(world_seed, family, &cfg.world);
             let mut flight_rng = ChaCha8Rng::seed_from_u64(mix_seed(world_seed, 1));
             let ahead = cfg.camera.position_m[0];
-            if let Some(flight) = plan_flight(&world, &cfg.flight, &mut flight_rng, duration, ahead) {
-                return Ok(Self { index, world_seed, world, flight });
+            if let Some(flight) = plan_flight(&world, &cfg.flight, &mut flight_rng, duration, ahead)
+            {
+                return Ok(Self {
+                    index,
+                    world_seed,
+                    world,
+                    flight,
+                });
             }
         }
         Err(GenError::Plan(format!(
@@ -125,7 +131,9 @@ fn body_state<M: ModelType>(data: &MjData<M>) -> BodyState {
     BodyState {
         p: Vector3::new(q[0], q[1], q[2]),
         v: Vector3::new(v[0], v[1], v[2]),
-        world_from_body: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[3], q[4], q[5], q[6])),
+        world_from_body: UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            q[3], q[4], q[5], q[6],
+        )),
         w: Vector3::new(v[3], v[4], v[5]),
     }
 }
@@ -139,7 +147,8 @@ pub fn simulate(
     timers: &mut SimTimers,
 ) -> Result<FlightSummary, GenError> {
     let xml = plan.scene_mjcf(cfg);
-    let model = MjModel::from_xml_string(&xml).map_err(|e| GenError::Mujoco(format!("loading the scene MJCF: {e}")))?;
+    let model = MjModel::from_xml_string(&xml)
+        .map_err(|e| GenError::Mujoco(format!("loading the scene MJCF: {e}")))?;
     let mut data = MjData::new(&model);
     let camera_id = model
         .name_to_id(MjtObjBase::mjOBJ_CAMERA, names::CAMERA)
@@ -163,14 +172,24 @@ pub fn simulate(
     let control_every = steps_per(cfg.sim.control_hz, dt_s);
     let imu_every = steps_per(cfg.sim.imu_hz, dt_s);
     let frames_wanted = u64::from(cfg.frames_per_sequence());
-    let lag = if params.motor_tau_s > 0.0 { 1.0 - (-dt_s / params.motor_tau_s).exp() } else { 1.0 };
+    let lag = if params.motor_tau_s > 0.0 {
+        1.0 - (-dt_s / params.motor_tau_s).exp()
+    } else {
+        1.0
+    };
     let camera_offset = Vector3::from(cfg.camera.position_m);
 
     let hover = params.hover_krpm();
     let mut rotor_krpm = [hover; 4];
     let mut command_krpm = [hover; 4];
     let mut stats = SequenceStats::new();
-    let mut summary = FlightSummary { frames: 0, ended_by_contact: false, contact_time_s: None, contact_geom: None, stats: SequenceStats::new() };
+    let mut summary = FlightSummary {
+        frames: 0,
+        ended_by_contact: false,
+        contact_time_s: None,
+        contact_geom: None,
+        stats: SequenceStats::new(),
+    };
     let mut next_frame = 0u64;
     let mut step = 0u64;
     let mut segment = 0usize;
@@ -183,18 +202,23 @@ pub fn simulate(
         data.step1();
         if data.ffi().ncon > 0 {
             let contact = &data.contact()[0];
-            let other = if model.id_to_name(MjtObjBase::mjOBJ_GEOM, contact.geom1 as usize).is_some_and(|n| n.starts_with("drone_")) {
+            let other = if model
+                .id_to_name(MjtObjBase::mjOBJ_GEOM, contact.geom1 as usize)
+                .is_some_and(|n| n.starts_with("drone_"))
+            {
                 contact.geom2
             } else {
                 contact.geom1
             };
             summary.ended_by_contact = true;
             summary.contact_time_s = Some(t);
-            summary.contact_geom = model.id_to_name(MjtObjBase::mjOBJ_GEOM, other as usize).map(str::to_string);
+            summary.contact_geom = model
+                .id_to_name(MjtObjBase::mjOBJ_GEOM, other as usize)
+                .map(str::to_string);
             break;
         }
         let state = body_state(&data);
-        if step % control_every == 0 {
+        if step.is_multiple_of(control_every) {
             (reference, segment) = plan.flight.sample(t);
             command_krpm = controller.command(&state, &reference);
             let motors = Motors {
@@ -233,8 +257,17 @@ pub fn simulate(
                 camera_clearance_m: clearance,
                 segment: segment as u32,
             };
-            let world_from_body = Transform { translation: state.p.into(), rotation: [q.w, q.i, q.j, q.k] };
-            send(Packet::Frame(Box::new(FramePacket { time_ns, rgb, depth, state: drone_state, world_from_body })))?;
+            let world_from_body = Transform {
+                translation: state.p.into(),
+                rotation: [q.w, q.i, q.j, q.k],
+            };
+            send(Packet::Frame(Box::new(FramePacket {
+                time_ns,
+                rgb,
+                depth,
+                state: drone_state,
+                world_from_body,
+            })))?;
             next_frame += 1;
         }
 
@@ -249,9 +282,15 @@ pub fn simulate(
             }
         }
         data.step2();
-        if step % imu_every == 0 {
+        if step.is_multiple_of(imu_every) {
             let s = data.sensordata();
-            send(Packet::Imu(time_ns, Imu { accel: [s[0], s[1], s[2]], gyro: [s[3], s[4], s[5]] }))?;
+            send(Packet::Imu(
+                time_ns,
+                Imu {
+                    accel: [s[0], s[1], s[2]],
+                    gyro: [s[3], s[4], s[5]],
+                },
+            ))?;
         }
         step += 1;
         timers.physics_s += t2.elapsed().as_secs_f64();

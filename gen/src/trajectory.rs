@@ -19,17 +19,34 @@ pub struct Reference {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Segment {
     /// Turn in place from `yaw0` to `yaw1`.
-    Turn { p: [f64; 3], yaw0: f64, yaw1: f64, duration: f64 },
+    Turn {
+        p: [f64; 3],
+        yaw0: f64,
+        yaw1: f64,
+        duration: f64,
+    },
     /// Fly straight from `p0` to `p1` facing `yaw`; `approach` marks a flight toward a surface.
-    Move { p0: [f64; 3], p1: [f64; 3], yaw: f64, duration: f64, approach: bool },
+    Move {
+        p0: [f64; 3],
+        p1: [f64; 3],
+        yaw: f64,
+        duration: f64,
+        approach: bool,
+    },
     /// Hold position.
-    Hover { p: [f64; 3], yaw: f64, duration: f64 },
+    Hover {
+        p: [f64; 3],
+        yaw: f64,
+        duration: f64,
+    },
 }
 
 impl Segment {
     fn duration(&self) -> f64 {
         match *self {
-            Segment::Turn { duration, .. } | Segment::Move { duration, .. } | Segment::Hover { duration, .. } => duration,
+            Segment::Turn { duration, .. }
+            | Segment::Move { duration, .. }
+            | Segment::Hover { duration, .. } => duration,
         }
     }
 
@@ -66,7 +83,12 @@ pub struct FlightPlan {
 
 impl FlightPlan {
     fn new(start: [f64; 3], start_yaw: f64) -> Self {
-        Self { start, start_yaw, segments: Vec::new(), starts: Vec::new() }
+        Self {
+            start,
+            start_yaw,
+            segments: Vec::new(),
+            starts: Vec::new(),
+        }
     }
 
     fn push(&mut self, s: Segment) {
@@ -75,12 +97,17 @@ impl FlightPlan {
     }
 
     fn end(&self) -> ([f64; 3], f64) {
-        self.segments.last().map_or((self.start, self.start_yaw), Segment::end)
+        self.segments
+            .last()
+            .map_or((self.start, self.start_yaw), Segment::end)
     }
 
     /// Total duration, s.
     pub fn duration(&self) -> f64 {
-        self.starts.last().zip(self.segments.last()).map_or(0.0, |(t, s)| t + s.duration())
+        self.starts
+            .last()
+            .zip(self.segments.last())
+            .map_or(0.0, |(t, s)| t + s.duration())
     }
 
     /// The reference at time `t` and the index of its segment (holds the end after the last).
@@ -91,11 +118,28 @@ impl FlightPlan {
         };
         let local = t - self.starts[i];
         let r = match *segment {
-            Segment::Turn { p, yaw0, yaw1, duration } => {
+            Segment::Turn {
+                p,
+                yaw0,
+                yaw1,
+                duration,
+            } => {
                 let (s, ds, _) = min_jerk(local, duration);
-                Reference { p, v: [0.0; 3], a: [0.0; 3], yaw: yaw0 + s * (yaw1 - yaw0), yaw_rate: ds * (yaw1 - yaw0) }
+                Reference {
+                    p,
+                    v: [0.0; 3],
+                    a: [0.0; 3],
+                    yaw: yaw0 + s * (yaw1 - yaw0),
+                    yaw_rate: ds * (yaw1 - yaw0),
+                }
             }
-            Segment::Move { p0, p1, yaw, duration, .. } => {
+            Segment::Move {
+                p0,
+                p1,
+                yaw,
+                duration,
+                ..
+            } => {
                 let (s, ds, dds) = min_jerk(local, duration);
                 let d: [f64; 3] = std::array::from_fn(|k| p1[k] - p0[k]);
                 Reference {
@@ -113,7 +157,13 @@ impl FlightPlan {
 }
 
 fn hold(p: [f64; 3], yaw: f64) -> Reference {
-    Reference { p, v: [0.0; 3], a: [0.0; 3], yaw, yaw_rate: 0.0 }
+    Reference {
+        p,
+        v: [0.0; 3],
+        a: [0.0; 3],
+        yaw,
+        yaw_rate: 0.0,
+    }
 }
 
 fn wrap_to(yaw_from: f64, yaw_to: f64) -> f64 {
@@ -159,7 +209,10 @@ pub fn plan_flight(
     camera_ahead_m: f64,
 ) -> Option<FlightPlan> {
     let start = random_free_point(world, rng, cfg.path_margin_m + 0.4)?;
-    let mut plan = FlightPlan::new(start, rng.random_range(-std::f64::consts::PI..std::f64::consts::PI));
+    let mut plan = FlightPlan::new(
+        start,
+        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+    );
     let approach_margin = DRONE_RADIUS_M + 0.03;
     let mut failures = 0;
     while plan.duration() < duration_s + 0.5 && failures < 50 {
@@ -181,19 +234,38 @@ pub fn plan_flight(
         let turn = (heading - yaw).abs();
         if turn > 1e-3 {
             let duration = (MIN_JERK_PEAK * turn / cfg.max_yaw_rate).max(0.4);
-            plan.push(Segment::Turn { p, yaw0: yaw, yaw1: heading, duration });
+            plan.push(Segment::Turn {
+                p,
+                yaw0: yaw,
+                yaw1: heading,
+                duration,
+            });
         }
         let peak = log_uniform(rng, cfg.min_speed_mps, cfg.max_speed_mps);
         let duration = (MIN_JERK_PEAK * dist(p, p1) / peak).max(0.6);
-        plan.push(Segment::Move { p0: p, p1, yaw: heading, duration, approach });
+        plan.push(Segment::Move {
+            p0: p,
+            p1,
+            yaw: heading,
+            duration,
+            approach,
+        });
         if rng.random_bool(0.3) {
-            plan.push(Segment::Hover { p: p1, yaw: heading, duration: rng.random_range(0.1..0.6) });
+            plan.push(Segment::Hover {
+                p: p1,
+                yaw: heading,
+                duration: rng.random_range(0.1..0.6),
+            });
         }
     }
     if plan.duration() < duration_s {
         // A cramped world: finish the flight hovering rather than failing.
         let (p, yaw) = plan.end();
-        plan.push(Segment::Hover { p, yaw, duration: duration_s - plan.duration() + 0.5 });
+        plan.push(Segment::Hover {
+            p,
+            yaw,
+            duration: duration_s - plan.duration() + 0.5,
+        });
     }
     Some(plan)
 }
@@ -205,7 +277,12 @@ fn log_uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
     (rng.random_range(lo.ln()..hi.ln())).exp()
 }
 
-fn plan_waypoint(world: &World, cfg: &FlightConfig, rng: &mut ChaCha8Rng, p: [f64; 3]) -> Option<[f64; 3]> {
+fn plan_waypoint(
+    world: &World,
+    cfg: &FlightConfig,
+    rng: &mut ChaCha8Rng,
+    p: [f64; 3],
+) -> Option<[f64; 3]> {
     let q = random_free_point(world, rng, cfg.path_margin_m + 0.1)?;
     let d = dist(p, q);
     (d > 0.8 && d < 15.0).then_some(q)
@@ -267,13 +344,16 @@ mod tests {
                 assert!(plan.duration() >= 10.0);
                 for s in &plan.segments {
                     if let Segment::Move { p0, p1, .. } = *s {
-                        assert!(world.segment_is_free(p0, p1, DRONE_RADIUS_M), "{family:?} {seed}");
+                        assert!(
+                            world.segment_is_free(p0, p1, DRONE_RADIUS_M),
+                            "{family:?} {seed}"
+                        );
                     }
                 }
                 // Sampled positions are continuous.
                 let mut last = plan.sample(0.0).0.p;
                 for k in 1..1000 {
-                    let r = plan.sample(k as f64 * 0.01).0;
+                    let r = plan.sample(f64::from(k) * 0.01).0;
                     assert!(dist(last, r.p) < 0.1);
                     last = r.p;
                 }

@@ -1,8 +1,8 @@
 use std::fmt::Write as _;
 
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::WorldConfig;
@@ -38,15 +38,25 @@ impl std::str::FromStr for Family {
         Family::ALL
             .into_iter()
             .find(|f| f.name() == s)
-            .ok_or_else(|| format!("unknown world family '{s}' (expected corridor, room or warehouse)"))
+            .ok_or_else(|| {
+                format!("unknown world family '{s}' (expected corridor, room or warehouse)")
+            })
     }
 }
 
 /// Geometry of one static obstacle (axis-aligned box or vertical cylinder).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Shape {
-    Box { center: [f64; 3], half: [f64; 3] },
-    Cylinder { center: [f64; 2], radius: f64, z_min: f64, z_max: f64 },
+    Box {
+        center: [f64; 3],
+        half: [f64; 3],
+    },
+    Cylinder {
+        center: [f64; 2],
+        radius: f64,
+        z_min: f64,
+        z_max: f64,
+    },
 }
 
 impl Shape {
@@ -59,7 +69,12 @@ impl Shape {
                 let inside = q[0].max(q[1]).max(q[2]).min(0.0);
                 outside + inside
             }
-            Shape::Cylinder { center, radius, z_min, z_max } => {
+            Shape::Cylinder {
+                center,
+                radius,
+                z_min,
+                z_max,
+            } => {
                 let d_xy = (p[0] - center[0]).hypot(p[1] - center[1]) - radius;
                 let z_mid = 0.5 * (z_min + z_max);
                 let d_z = (p[2] - z_mid).abs() - 0.5 * (z_max - z_min);
@@ -143,7 +158,11 @@ struct Builder<'a> {
 
 impl Builder<'_> {
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        if hi <= lo { lo } else { self.rng.random_range(lo..hi) }
+        if hi <= lo {
+            lo
+        } else {
+            self.rng.random_range(lo..hi)
+        }
     }
 
     fn material(&mut self) -> usize {
@@ -152,7 +171,11 @@ impl Builder<'_> {
 
     fn push(&mut self, kind: &str, shape: Shape, material: usize) {
         let name = format!("{kind}{}", self.world.obstacles.len());
-        self.world.obstacles.push(Obstacle { name, shape, material });
+        self.world.obstacles.push(Obstacle {
+            name,
+            shape,
+            material,
+        });
     }
 
     fn push_box(&mut self, kind: &str, center: [f64; 3], half: [f64; 3], material: usize) {
@@ -197,10 +220,22 @@ impl Builder<'_> {
         let wall = self.material();
         let ceiling = self.material();
         let walls = [
-            ([lx / 2.0, -WALL, h / 2.0], [lx / 2.0 + 2.0 * WALL, WALL, h / 2.0]),
-            ([lx / 2.0, ly + WALL, h / 2.0], [lx / 2.0 + 2.0 * WALL, WALL, h / 2.0]),
-            ([-WALL, ly / 2.0, h / 2.0], [WALL, ly / 2.0 + 2.0 * WALL, h / 2.0]),
-            ([lx + WALL, ly / 2.0, h / 2.0], [WALL, ly / 2.0 + 2.0 * WALL, h / 2.0]),
+            (
+                [lx / 2.0, -WALL, h / 2.0],
+                [lx / 2.0 + 2.0 * WALL, WALL, h / 2.0],
+            ),
+            (
+                [lx / 2.0, ly + WALL, h / 2.0],
+                [lx / 2.0 + 2.0 * WALL, WALL, h / 2.0],
+            ),
+            (
+                [-WALL, ly / 2.0, h / 2.0],
+                [WALL, ly / 2.0 + 2.0 * WALL, h / 2.0],
+            ),
+            (
+                [lx + WALL, ly / 2.0, h / 2.0],
+                [WALL, ly / 2.0 + 2.0 * WALL, h / 2.0],
+            ),
         ];
         for (center, half) in walls {
             self.push_box("wall", center, half, wall);
@@ -222,12 +257,27 @@ impl Builder<'_> {
         let y0 = self.uniform(0.2, ly - door_w - 0.2);
         let y1 = y0 + door_w;
         if y0 > 0.0 {
-            self.push_box("doorwall", [x, y0 / 2.0, h / 2.0], [WALL, y0 / 2.0, h / 2.0], material);
+            self.push_box(
+                "doorwall",
+                [x, y0 / 2.0, h / 2.0],
+                [WALL, y0 / 2.0, h / 2.0],
+                material,
+            );
         }
         if y1 < ly {
-            self.push_box("doorwall", [x, (y1 + ly) / 2.0, h / 2.0], [WALL, (ly - y1) / 2.0, h / 2.0], material);
+            self.push_box(
+                "doorwall",
+                [x, (y1 + ly) / 2.0, h / 2.0],
+                [WALL, (ly - y1) / 2.0, h / 2.0],
+                material,
+            );
         }
-        self.push_box("lintel", [x, (y0 + y1) / 2.0, (door_h + h) / 2.0], [WALL, door_w / 2.0, (h - door_h) / 2.0], material);
+        self.push_box(
+            "lintel",
+            [x, (y0 + y1) / 2.0, (door_h + h) / 2.0],
+            [WALL, door_w / 2.0, (h - door_h) / 2.0],
+            material,
+        );
         // The wall itself and a flight lane through the door stay clear of clutter.
         self.keep_clear.push([x - WALL, 0.0, x + WALL, y0]);
         self.keep_clear.push([x - WALL, y1, x + WALL, ly]);
@@ -239,7 +289,16 @@ impl Builder<'_> {
         let r = self.uniform(0.015, 0.05);
         if let Some([x, y]) = self.place(r, r, 0.4, 0.8) {
             let m = self.material();
-            self.push("pole", Shape::Cylinder { center: [x, y], radius: r, z_min: 0.0, z_max: h }, m);
+            self.push(
+                "pole",
+                Shape::Cylinder {
+                    center: [x, y],
+                    radius: r,
+                    z_min: 0.0,
+                    z_max: h,
+                },
+                m,
+            );
         }
     }
 
@@ -251,7 +310,16 @@ impl Builder<'_> {
             if square {
                 self.push_box("pillar", [x, y, h / 2.0], [r, r, h / 2.0], m);
             } else {
-                self.push("pillar", Shape::Cylinder { center: [x, y], radius: r, z_min: 0.0, z_max: h }, m);
+                self.push(
+                    "pillar",
+                    Shape::Cylinder {
+                        center: [x, y],
+                        radius: r,
+                        z_min: 0.0,
+                        z_max: h,
+                    },
+                    m,
+                );
             }
         }
     }
@@ -298,7 +366,11 @@ impl Builder<'_> {
         let depth = self.uniform(0.15, 0.25);
         let height = self.uniform(1.2, 2.2).min(h - 0.2);
         let x = self.uniform(hx + 0.1, lx - hx - 0.1);
-        let y = if self.rng.random_bool(0.5) { depth } else { ly - depth };
+        let y = if self.rng.random_bool(0.5) {
+            depth
+        } else {
+            ly - depth
+        };
         let fp = [x - hx, y - depth, x + hx, y + depth];
         if !self.fits(fp, 0.3) {
             return;
@@ -315,28 +387,53 @@ impl Builder<'_> {
         let (long_x, n_levels) = (hx >= hy, self.rng.random_range(3..=5));
         // Back panel along the long side, side panels at the short ends.
         if long_x {
-            self.push_box("shelf", [c[0], c[1], height / 2.0], [hx, t, height / 2.0], m);
+            self.push_box(
+                "shelf",
+                [c[0], c[1], height / 2.0],
+                [hx, t, height / 2.0],
+                m,
+            );
             for s in [-1.0, 1.0] {
-                self.push_box("shelf", [c[0] + s * (hx - t), c[1], height / 2.0], [t, hy, height / 2.0], m);
+                self.push_box(
+                    "shelf",
+                    [c[0] + s * (hx - t), c[1], height / 2.0],
+                    [t, hy, height / 2.0],
+                    m,
+                );
             }
         } else {
-            self.push_box("shelf", [c[0], c[1], height / 2.0], [t, hy, height / 2.0], m);
+            self.push_box(
+                "shelf",
+                [c[0], c[1], height / 2.0],
+                [t, hy, height / 2.0],
+                m,
+            );
             for s in [-1.0, 1.0] {
-                self.push_box("shelf", [c[0], c[1] + s * (hy - t), height / 2.0], [hx, t, height / 2.0], m);
+                self.push_box(
+                    "shelf",
+                    [c[0], c[1] + s * (hy - t), height / 2.0],
+                    [hx, t, height / 2.0],
+                    m,
+                );
             }
         }
         for level in 0..=n_levels {
-            let z = (height - t) * level as f64 / n_levels as f64 + t;
+            let z = (height - t) * f64::from(level) / f64::from(n_levels) + t;
             self.push_box("shelf", [c[0], c[1], z], [hx, hy, t], m);
             // Goods on the plank below the top.
             if level < n_levels && self.rng.random_bool(0.7) {
-                let gh = self.uniform(0.05, 0.8 * (height / n_levels as f64) / 2.0);
-                let gx = self.uniform(0.1, hx) ;
+                let gh = self.uniform(0.05, 0.8 * (height / f64::from(n_levels)) / 2.0);
+                let gx = self.uniform(0.1, hx);
                 let gy = self.uniform(0.05, hy);
                 let mg = self.material();
                 let gcx = c[0] + self.uniform(-hx + gx, hx - gx);
                 let gcy = c[1] + self.uniform(-hy + gy, hy - gy);
-                self.push_box("goods", [gcx, gcy, z + t + gh], [gx * 0.8, gy * 0.8, gh], mg);
+                self.push_box(
+                    "goods",
+                    [gcx, gcy, z + t + gh],
+                    [gx * 0.8, gy * 0.8, gh],
+                    mg,
+                );
             }
         }
     }
@@ -456,7 +553,11 @@ impl World {
         let (lo, hi) = (cfg.size_min_m, cfg.size_max_m);
         let mut draw = |a: f64, b: f64| if b <= a { a } else { rng.random_range(a..b) };
         let size = match family {
-            Family::Corridor => [draw(lo.max(8.0).min(hi), hi), draw(2.2, 4.0), draw(2.5, 3.5)],
+            Family::Corridor => [
+                draw(lo.max(8.0).min(hi), hi),
+                draw(2.2, 4.0),
+                draw(2.5, 3.5),
+            ],
             Family::Room => {
                 let hi_room = hi.min(15.0).max(lo);
                 let long = draw(lo, hi_room);
@@ -562,17 +663,39 @@ impl World {
     pub fn scene_mjcf(&self, opts: &SceneOptions) -> String {
         let mut s = String::new();
         let [lx, ly, h] = self.size;
-        let _ = writeln!(s, r#"<mujoco model="depthgen-{}-{}">"#, self.family.name(), self.seed);
+        let _ = writeln!(
+            s,
+            r#"<mujoco model="depthgen-{}-{}">"#,
+            self.family.name(),
+            self.seed
+        );
         let _ = writeln!(s, r#"  <compiler angle="radian" autolimits="true"/>"#);
-        let _ = writeln!(s, r#"  <option timestep="{}" gravity="0 0 -9.81"/>"#, opts.timestep_s);
+        let _ = writeln!(
+            s,
+            r#"  <option timestep="{}" gravity="0 0 -9.81"/>"#,
+            opts.timestep_s
+        );
         // extent = 1 makes znear/zfar metres; the scene is never viewed with a free camera's default.
-        let _ = writeln!(s, r#"  <statistic extent="1" center="{} {} {}"/>"#, lx / 2.0, ly / 2.0, h / 2.0);
+        let _ = writeln!(
+            s,
+            r#"  <statistic extent="1" center="{} {} {}"/>"#,
+            lx / 2.0,
+            ly / 2.0,
+            h / 2.0
+        );
         let _ = writeln!(s, "  <visual>");
-        let _ = writeln!(s, r#"    <global offwidth="{}" offheight="{}"/>"#, opts.offwidth, opts.offheight);
+        let _ = writeln!(
+            s,
+            r#"    <global offwidth="{}" offheight="{}"/>"#,
+            opts.offwidth, opts.offheight
+        );
         let _ = writeln!(s, r#"    <quality shadowsize="0" offsamples="0"/>"#);
-        let _ = writeln!(s, r#"    <map znear="{}" zfar="{}"/>"#, ZNEAR_M, ZFAR_M);
+        let _ = writeln!(s, r#"    <map znear="{ZNEAR_M}" zfar="{ZFAR_M}"/>"#);
         let (a, d) = (self.headlight_ambient, self.headlight_diffuse);
-        let _ = writeln!(s, r#"    <headlight ambient="{a} {a} {a}" diffuse="{d} {d} {d}" specular="0 0 0"/>"#);
+        let _ = writeln!(
+            s,
+            r#"    <headlight ambient="{a} {a} {a}" diffuse="{d} {d} {d}" specular="0 0 0"/>"#
+        );
         let _ = writeln!(s, "  </visual>");
         let _ = writeln!(s, "  <asset>");
         for (i, m) in self.materials.iter().enumerate() {
@@ -584,7 +707,10 @@ impl World {
         let _ = writeln!(
             s,
             r#"    <geom name="floor" type="plane" pos="{} {} 0" size="{} {} 0.1" material="floor"/>"#,
-            lx / 2.0, ly / 2.0, lx / 2.0 + 0.3, ly / 2.0 + 0.3
+            lx / 2.0,
+            ly / 2.0,
+            lx / 2.0 + 0.3,
+            ly / 2.0 + 0.3
         );
         for o in &self.obstacles {
             match o.shape {
@@ -595,11 +721,22 @@ impl World {
                         o.name, c[0], c[1], c[2], e[0], e[1], e[2], o.material
                     );
                 }
-                Shape::Cylinder { center: c, radius, z_min, z_max } => {
+                Shape::Cylinder {
+                    center: c,
+                    radius,
+                    z_min,
+                    z_max,
+                } => {
                     let _ = writeln!(
                         s,
                         r#"    <geom name="{}" type="cylinder" pos="{} {} {}" size="{} {}" material="m{}"/>"#,
-                        o.name, c[0], c[1], 0.5 * (z_min + z_max), radius, 0.5 * (z_max - z_min), o.material
+                        o.name,
+                        c[0],
+                        c[1],
+                        0.5 * (z_min + z_max),
+                        radius,
+                        0.5 * (z_max - z_min),
+                        o.material
                     );
                 }
             }
@@ -668,11 +805,19 @@ mod tests {
 
     #[test]
     fn box_sdf_by_hand() {
-        let b = Shape::Box { center: [0.0, 0.0, 0.0], half: [1.0, 2.0, 3.0] };
+        let b = Shape::Box {
+            center: [0.0, 0.0, 0.0],
+            half: [1.0, 2.0, 3.0],
+        };
         assert!((b.sdf([3.0, 0.0, 0.0]) - 2.0).abs() < 1e-12);
         assert!((b.sdf([0.0, 0.0, 0.0]) + 1.0).abs() < 1e-12);
         assert!((b.sdf([4.0, 6.0, 0.0]) - 5.0).abs() < 1e-12);
-        let c = Shape::Cylinder { center: [0.0, 0.0], radius: 0.5, z_min: 0.0, z_max: 2.0 };
+        let c = Shape::Cylinder {
+            center: [0.0, 0.0],
+            radius: 0.5,
+            z_min: 0.0,
+            z_max: 2.0,
+        };
         assert!((c.sdf([2.0, 0.0, 1.0]) - 1.5).abs() < 1e-12);
         assert!((c.sdf([0.0, 0.0, 3.0]) - 1.0).abs() < 1e-12);
     }
@@ -689,6 +834,9 @@ mod tests {
                 assert!(a.obstacles.len() > 5);
             }
         }
-        assert_ne!(World::generate(1, Family::Room, &cfg), World::generate(2, Family::Room, &cfg));
+        assert_ne!(
+            World::generate(1, Family::Room, &cfg),
+            World::generate(2, Family::Room, &cfg)
+        );
     }
 }

@@ -26,9 +26,14 @@ fn rendered_depth_matches_mj_ray_within_1mm() {
         let plan = SequencePlan::new(&cfg, index as u32).expect("a plan");
         let model = MjModel::from_xml_string(&plan.scene_mjcf(&cfg)).expect("the scene loads");
         let mut data = MjData::new(&model);
-        let cam = model.name_to_id(MjtObjBase::mjOBJ_CAMERA, names::CAMERA).expect("fpv camera");
-        let drone = model.name_to_id(MjtObjBase::mjOBJ_BODY, names::BODY).expect("drone body");
-        let mut renderer = CameraRenderer::new(&model, cam, cfg.camera.width, cfg.camera.height).expect("EGL renderer");
+        let cam = model
+            .name_to_id(MjtObjBase::mjOBJ_CAMERA, names::CAMERA)
+            .expect("fpv camera");
+        let drone = model
+            .name_to_id(MjtObjBase::mjOBJ_BODY, names::BODY)
+            .expect("drone body");
+        let mut renderer = CameraRenderer::new(&model, cam, cfg.camera.width, cfg.camera.height)
+            .expect("EGL renderer");
         for pose in 0..3 {
             let t = plan.flight.duration() * f64::from(pose) / 3.0;
             let (r, _) = plan.flight.sample(t);
@@ -41,16 +46,23 @@ fn rendered_depth_matches_mj_ray_within_1mm() {
             }
             data.forward();
             let (mut rgb, mut depth) = (Vec::new(), Vec::new());
-            renderer.render(&mut data, &mut rgb, &mut depth).expect("render");
+            renderer
+                .render(&mut data, &mut rgb, &mut depth)
+                .expect("render");
             let origin = data.cam_xpos()[cam];
             let m = data.cam_xmat()[cam];
             for row in (3..camera.height).step_by(17) {
                 for col in (5..camera.width).step_by(23) {
                     let [u, v] = PinholeCamera::pixel_centre(col, row);
-                    let ray_cam = [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0];
+                    let ray_cam = [
+                        (u - camera.cx) / camera.fx,
+                        (v - camera.cy) / camera.fy,
+                        1.0,
+                    ];
                     // MuJoCo camera axes: x right, y up, looking down -z.
                     let local = [ray_cam[0], -ray_cam[1], -ray_cam[2]];
-                    let dir: [f64; 3] = std::array::from_fn(|i| (0..3).map(|j| m[3 * i + j] * local[j]).sum());
+                    let dir: [f64; 3] =
+                        std::array::from_fn(|i| (0..3).map(|j| m[3 * i + j] * local[j]).sum());
                     let (geom, dist) = data.ray(&origin, &dir, None, true, Some(drone), None);
                     let rendered = f64::from(depth[(row * camera.width + col) as usize]);
                     let Some(geom) = geom else {
@@ -66,7 +78,10 @@ fn rendered_depth_matches_mj_ray_within_1mm() {
                     if dist <= 20.0 {
                         worst = worst.max(err);
                     }
-                    assert!(err < tolerance, "{family:?} pixel ({col},{row}): rendered {rendered} vs mj_ray {dist}");
+                    assert!(
+                        err < tolerance,
+                        "{family:?} pixel ({col},{row}): rendered {rendered} vs mj_ray {dist}"
+                    );
                     checked += 1;
                 }
             }

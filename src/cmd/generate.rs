@@ -11,7 +11,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 /// Generate simulated flight datasets.
 #[derive(Debug, Args)]
-#[command(after_help = "Examples:\n  depthgen gen --out data/demo\n  depthgen gen --out data/big --sequences 200 --duration 20 --threads 2 --family room,warehouse\n  depthgen gen --out data/big --sequences 200 --shard 3/16   # one job of a Slurm array\n  depthgen gen --bench            # one JSON line per resolution: frames/s and where the time goes")]
+#[command(
+    after_help = "Examples:\n  depthgen gen --out data/demo\n  depthgen gen --out data/big --sequences 200 --duration 20 --threads 2 --family room,warehouse\n  depthgen gen --out data/big --sequences 200 --shard 3/16   # one job of a Slurm array\n  depthgen gen --bench            # one JSON line per resolution: frames/s and where the time goes"
+)]
 pub struct GenArgs {
     /// Output dataset folder (manifest.json + seq-NNNNN.mcap). Re-running resumes.
     #[arg(long, required_unless_present = "bench")]
@@ -52,8 +54,12 @@ pub struct GenArgs {
 
 fn parse_shard(s: &str) -> Result<Shard, String> {
     let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 0/4")?;
-    let index: u32 = i.parse().map_err(|_| format!("shard index '{i}' is not a number"))?;
-    let count: u32 = n.parse().map_err(|_| format!("shard count '{n}' is not a number"))?;
+    let index: u32 = i
+        .parse()
+        .map_err(|_| format!("shard index '{i}' is not a number"))?;
+    let count: u32 = n
+        .parse()
+        .map_err(|_| format!("shard count '{n}' is not a number"))?;
     if count == 0 || index >= count {
         return Err(format!("expected I < N and N > 0, got {index}/{count}"));
     }
@@ -97,8 +103,10 @@ fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
     }
     let bar = ProgressBar::new(total);
     bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames  {per_sec}  ETA {eta}")
-            .expect("the template is valid"),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames  {per_sec}  ETA {eta}",
+        )
+        .expect("the template is valid"),
     );
     bar
 }
@@ -110,7 +118,9 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
     }
     let out = args.out.as_deref().context("--out is required")?;
     let total = u64::from(cfg.frames_per_sequence())
-        * (0..cfg.sequences).filter(|&i| args.shard.is_none_or(|s| s.contains(i))).count() as u64;
+        * (0..cfg.sequences)
+            .filter(|&i| args.shard.is_none_or(|s| s.contains(i)))
+            .count() as u64;
     let bar = progress_bar(total, args.quiet);
     let tick = bar.clone();
     let run = RunOptions {
@@ -118,7 +128,8 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         shard: args.shard,
         progress: Arc::new(move |n| tick.inc(n)),
     };
-    let report = depthgen_gen::generate(&cfg, out, &run).with_context(|| format!("generating into {}", out.display()))?;
+    let report = depthgen_gen::generate(&cfg, out, &run)
+        .with_context(|| format!("generating into {}", out.display()))?;
     bar.finish_and_clear();
     if !args.quiet {
         print_summary(&report, out);
@@ -130,7 +141,11 @@ fn print_summary(report: &GenReport, out: &Path) {
     let m = &report.manifest;
     let frames: u64 = m.sequences.iter().map(|s| u64::from(s.record.frames)).sum();
     let bytes: u64 = m.sequences.iter().map(|s| s.bytes).sum();
-    let contacts = m.sequences.iter().filter(|s| s.record.ended_by_contact).count();
+    let contacts = m
+        .sequences
+        .iter()
+        .filter(|s| s.record.ended_by_contact)
+        .count();
     println!(
         "{} sequences ({} generated, {} kept), {frames} frames, {:.1} MB ({:.0} kB/frame), {contacts} ended by contact, {:.1} s",
         m.sequences.len(),
@@ -141,7 +156,10 @@ fn print_summary(report: &GenReport, out: &Path) {
         report.wall_s
     );
     println!("manifest: {}", report.manifest_path.display());
-    println!("open any {}/seq-*.mcap in Foxglove (https://app.foxglove.dev, Open local file): image panel on /camera/image, 3D panel on /tf", out.display());
+    println!(
+        "open any {}/seq-*.mcap in Foxglove (https://app.foxglove.dev, Open local file): image panel on /camera/image, 3D panel on /tf",
+        out.display()
+    );
 }
 
 fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
@@ -152,7 +170,10 @@ fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
         cfg.sequences = threads.max(1) as u32;
         cfg.frames = 240;
         let dir = tempfile::tempdir().context("creating a temporary folder")?;
-        let run = RunOptions { threads, ..RunOptions::default() };
+        let run = RunOptions {
+            threads,
+            ..RunOptions::default()
+        };
         let r = depthgen_gen::generate(&cfg, dir.path(), &run)?;
         let t = &r.times;
         let frames = t.frames.max(1) as f64;

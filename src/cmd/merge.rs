@@ -4,7 +4,9 @@ use clap::Args;
 
 /// Join shard manifests into one dataset.
 #[derive(Debug, Args)]
-#[command(after_help = "Example:\n  depthgen gen --out data/s0 --shard 0/2 && depthgen gen --out data/s1 --shard 1/2\n  depthgen merge data/s0 data/s1 --out data/all")]
+#[command(
+    after_help = "Example:\n  depthgen gen --out data/s0 --shard 0/2 && depthgen gen --out data/s1 --shard 1/2\n  depthgen merge data/s0 data/s1 --out data/all"
+)]
 pub struct MergeArgs {
     /// Folders holding `manifest.shard-I-of-N.json` and their sequences.
     #[arg(required = true)]

@@ -8,7 +8,9 @@ use depthgen_gen::world::{Family, World};
 
 /// Write a procedural world as MJCF.
 #[derive(Debug, Args)]
-#[command(after_help = "Example:\n  depthgen world --seed 7 --family warehouse --out world.xml\n  python3 -m mujoco.viewer --mjcf world.xml")]
+#[command(
+    after_help = "Example:\n  depthgen world --seed 7 --family warehouse --out world.xml\n  python3 -m mujoco.viewer --mjcf world.xml"
+)]
 pub struct WorldArgs {
     /// World seed: the same seed gives the same world.
     #[arg(long, default_value_t = 0)]

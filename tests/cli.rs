@@ -1,0 +1,158 @@
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use depthgen_datasets::{Manifest, SequenceReader};
+
+fn depthgen() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_depthgen"))
+}
+
+fn run(args: &[&str]) -> Output {
+    depthgen().args(args).output().expect("depthgen runs")
+}
+
+fn tiny<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
+        "gen", "--out", out, "--height", "64", "--width", "96", "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
+#[test]
+fn help_lists_subcommands_and_each_has_an_example() {
+    let out = run(&["--help"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    for sub in ["gen", "world", "merge"] {
+        assert!(text.contains(sub), "{text}");
+        let sub_help = run(&[sub, "--help"]);
+        assert!(
+            String::from_utf8_lossy(&sub_help.stdout).contains("Example"),
+            "{sub} --help has no example"
+        );
+    }
+}
+
+#[test]
+fn gen_writes_a_dataset_whose_every_topic_reads_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d");
+    let o = run(&tiny(
+        out.to_str().unwrap(),
+        &["--sequences", "2", "--frames", "20", "--seed", "5"],
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest = Manifest::read(&out.join("manifest.json")).unwrap();
+    assert_eq!(manifest.sequences.len(), 2);
+    for entry in &manifest.sequences {
+        let path = out.join(&entry.file);
+        SequenceReader::verify(&path).unwrap();
+        let mut r = SequenceReader::open(&path).unwrap();
+        for topic in [
+            "/camera/image",
+            "/camera/depth",
+            "/camera/calibration",
+            "/tf",
+            "/drone/state",
+            "/drone/imu",
+            "/drone/motors",
+        ] {
+            assert!(
+                !r.raw_messages(topic).unwrap().is_empty(),
+                "{topic} is empty"
+            );
+        }
+        assert_eq!(r.len(), 20);
+        let f = r.frame(10).unwrap();
+        assert_eq!((f.width, f.height), (96, 64));
+    }
+}
+
+#[test]
+fn unknown_config_key_fails_naming_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("gen.toml");
+    std::fs::write(&cfg, "sequences = 2\n[flight]\nmax_sped_mps = 2.0\n").unwrap();
+    let out = dir.path().join("d");
+    let o = run(&[
+        "gen",
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("max_sped_mps") && err.contains("gen.toml"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let o = run(&["gen", "--out", out.to_str().unwrap(), "--height", "3"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("camera.height"));
+    let o = run(&["gen", "--out", out.to_str().unwrap(), "--shard", "2/2"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--shard"));
+}
+
+fn sequence_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| {
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                std::fs::read(e.path()).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn killed_run_resumes_to_the_same_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let (reference, resumed) = (dir.path().join("ref"), dir.path().join("resumed"));
+    let extra = ["--sequences", "4", "--frames", "90", "--seed", "9"];
+    assert!(
+        run(&tiny(reference.to_str().unwrap(), &extra))
+            .status
+            .success()
+    );
+    let mut child = depthgen()
+        .args(tiny(resumed.to_str().unwrap(), &extra))
+        .spawn()
+        .unwrap();
+    // Kill it once the first sequence is complete and the second is under way.
+    let started = Instant::now();
+    while !resumed.join("seq-00000.mcap").exists() && started.elapsed() < Duration::from_secs(60) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !resumed.join("manifest.json").exists(),
+        "the run finished before it was killed"
+    );
+    let o = run(&tiny(resumed.to_str().unwrap(), &extra));
+    assert!(o.status.success());
+    assert!(
+        sequence_files(&reference) == sequence_files(&resumed),
+        "resumed dataset differs"
+    );
+}
+
+#[test]
+fn world_writes_mjcf_that_mujoco_loads() {
+    let dir = tempfile::tempdir().unwrap();
+    let xml = dir.path().join("w.xml");
+    for args in [vec!["--family", "warehouse"], vec!["--with-drone"]] {
+        let mut full = vec!["world", "--seed", "3", "--out", xml.to_str().unwrap()];
+        full.extend(args);
+        assert!(run(&full).status.success());
+        let text = std::fs::read_to_string(&xml).unwrap();
+        assert!(text.starts_with("<mujoco"));
+        mujoco_rs::prelude::MjModel::from_xml(&xml).expect("MuJoCo loads the world");
+    }
+}
