@@ -336,7 +336,7 @@ impl GenConfig {
             "flight.path_margin_m",
             f.path_margin_m,
             (0.3..=2.0).contains(&f.path_margin_m),
-            "in [0.3, 2] m (the drone reaches 0.29 m from its centre)",
+            "in [0.3, 2] m (the drone reaches 0.30 m from its centre)",
         )?;
         check(
             "flight.max_yaw_rate",

@@ -6,7 +6,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 use crate::config::CameraConfig;
 
 /// Radius of the sphere around the body origin that holds every drone geom, m.
-pub const DRONE_RADIUS_M: f64 = 0.29;
+pub const DRONE_RADIUS_M: f64 = 0.30;
 /// Propeller disc radius, m.
 const PROP_RADIUS_M: f64 = 0.08;
 
