@@ -95,7 +95,7 @@ impl Default for FlightConfig {
             approach_min_m: 0.3,
             approach_max_m: 1.5,
             path_margin_m: 0.4,
-            max_yaw_rate: 1.5,
+            max_yaw_rate: 2.5,
         }
     }
 }

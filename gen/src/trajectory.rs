@@ -25,11 +25,14 @@ pub enum Segment {
         yaw1: f64,
         duration: f64,
     },
-    /// Fly straight from `p0` to `p1` facing `yaw`; `approach` marks a flight toward a surface.
+    /// Fly straight from `p0` to `p1`, turning from `yaw0` to `yaw` during the first `turn`
+    /// seconds (while still slow); `approach` marks a flight toward a surface.
     Move {
         p0: [f64; 3],
         p1: [f64; 3],
+        yaw0: f64,
         yaw: f64,
+        turn: f64,
         duration: f64,
         approach: bool,
     },
@@ -136,18 +139,21 @@ impl FlightPlan {
             Segment::Move {
                 p0,
                 p1,
+                yaw0,
                 yaw,
+                turn,
                 duration,
                 ..
             } => {
                 let (s, ds, dds) = min_jerk(local, duration);
+                let (sy, dsy, _) = min_jerk(local, turn);
                 let d: [f64; 3] = std::array::from_fn(|k| p1[k] - p0[k]);
                 Reference {
                     p: std::array::from_fn(|k| p0[k] + s * d[k]),
                     v: d.map(|x| ds * x),
                     a: d.map(|x| dds * x),
-                    yaw,
-                    yaw_rate: 0.0,
+                    yaw: yaw0 + sy * (yaw - yaw0),
+                    yaw_rate: dsy * (yaw - yaw0),
                 }
             }
             Segment::Hover { p, yaw, .. } => hold(p, yaw),
@@ -231,30 +237,36 @@ pub fn plan_flight(
             continue;
         }
         let heading = wrap_to(yaw, (p1[1] - p[1]).atan2(p1[0] - p[0]));
-        let turn = (heading - yaw).abs();
-        if turn > 1e-3 {
-            let duration = (MIN_JERK_PEAK * turn / cfg.max_yaw_rate).max(0.4);
+        let peak = log_uniform(rng, cfg.min_speed_mps, cfg.max_speed_mps);
+        let duration = (MIN_JERK_PEAK * dist(p, p1) / peak).max(0.6);
+        // The camera should face the flight direction before the drone is fast: turn during the
+        // first 30% of the move (speed below 0.6 x peak), in place first when that is too short.
+        let turn_time = (MIN_JERK_PEAK * (heading - yaw).abs() / cfg.max_yaw_rate).max(0.2);
+        let in_move = 0.3 * duration;
+        let mut yaw0 = yaw;
+        if turn_time > in_move {
+            yaw0 = yaw + (heading - yaw) * (1.0 - in_move / turn_time);
             plan.push(Segment::Turn {
                 p,
                 yaw0: yaw,
-                yaw1: heading,
-                duration,
+                yaw1: yaw0,
+                duration: (turn_time - in_move).max(0.2),
             });
         }
-        let peak = log_uniform(rng, cfg.min_speed_mps, cfg.max_speed_mps);
-        let duration = (MIN_JERK_PEAK * dist(p, p1) / peak).max(0.6);
         plan.push(Segment::Move {
             p0: p,
             p1,
+            yaw0,
             yaw: heading,
+            turn: in_move,
             duration,
             approach,
         });
-        if rng.random_bool(0.3) {
+        if rng.random_bool(0.15) {
             plan.push(Segment::Hover {
                 p: p1,
                 yaw: heading,
-                duration: rng.random_range(0.1..0.6),
+                duration: rng.random_range(0.1..0.4),
             });
         }
     }
