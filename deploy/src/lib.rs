@@ -3,8 +3,11 @@
 
 /// Pinhole camera intrinsics from image size and vertical field of view.
 pub mod camera;
+/// Corridor, minimum distance, TTC, collision probability and the coarse grid (thesis ch. 2.4, 3.2).
+pub mod collision;
 /// Physical constants of the 1.3 kg quadrotor and its rotor mixer (thesis eq. 4.2-4.3).
 pub mod quadrotor;
 
 pub use camera::PinholeCamera;
+pub use collision::CollisionModel;
 pub use quadrotor::QuadrotorParams;
