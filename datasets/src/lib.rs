@@ -19,7 +19,7 @@ pub mod writer;
 
 pub use error::DatasetError;
 pub use manifest::{Manifest, SequenceEntry, Split};
-pub use messages::{DroneState, Imu, Motors};
+pub use messages::{DroneState, Imu, Labels, Motors};
 pub use reader::{Frame, SequenceReader};
 pub use writer::{ChunkCompression, SequenceWriter, WriterOptions};
 

@@ -93,13 +93,20 @@ pub struct SequenceStats {
     pub min_depth_m: Histogram,
     /// Speed per camera frame, m/s.
     pub speed_mps: Histogram,
+    /// The label d (minimum depth in the corridor) per frame, m.
+    pub distance_m: Histogram,
+    /// The label c (collision probability) per frame.
+    pub collision_probability: Histogram,
     /// Smallest clearance of the flight, m (f64::MAX before any frame).
     pub clearance_min_m: f64,
     pub speed_max_mps: f64,
 }
 
 /// Bin edges of the distance histograms, m.
-pub const DISTANCE_EDGES: [f64; 9] = [0.0, 0.3, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0];
+pub const DISTANCE_EDGES: [f64; 12] =
+    [0.0, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 9.99];
+/// Bin edges of the collision probability histograms.
+pub const PROBABILITY_EDGES: [f64; 10] = [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45];
 /// Bin edges of the speed histograms, m/s.
 pub const SPEED_EDGES: [f64; 7] = [0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0];
 
@@ -110,6 +117,8 @@ impl SequenceStats {
             clearance_m: Histogram::new(&DISTANCE_EDGES),
             min_depth_m: Histogram::new(&DISTANCE_EDGES),
             speed_mps: Histogram::new(&SPEED_EDGES),
+            distance_m: Histogram::new(&DISTANCE_EDGES),
+            collision_probability: Histogram::new(&PROBABILITY_EDGES),
             clearance_min_m: f64::MAX,
             speed_max_mps: 0.0,
         }
@@ -120,6 +129,9 @@ impl SequenceStats {
         self.clearance_m.merge(&other.clearance_m);
         self.min_depth_m.merge(&other.min_depth_m);
         self.speed_mps.merge(&other.speed_mps);
+        self.distance_m.merge(&other.distance_m);
+        self.collision_probability
+            .merge(&other.collision_probability);
         self.clearance_min_m = self.clearance_min_m.min(other.clearance_min_m);
         self.speed_max_mps = self.speed_max_mps.max(other.speed_max_mps);
     }

@@ -9,6 +9,8 @@ pub mod topics {
     pub const STATE: &str = "/drone/state";
     pub const IMU: &str = "/drone/imu";
     pub const MOTORS: &str = "/drone/motors";
+    pub const LABELS: &str = "/labels";
+    pub const COLLISION_BOX: &str = "/camera/collision_box";
 }
 
 /// Frame ids used in the Foxglove messages.
@@ -64,9 +66,32 @@ pub struct Motors {
     pub thrust_n: [f64; 4],
 }
 
+/// The per-frame collision labels (JSON on `/labels`; thesis ch. 2.4, 3.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Labels {
+    /// Coarse grid of minimum depths, row-major `grid_rows x grid_cols`, clipped to the model's range, m.
+    pub grid_m: Vec<f32>,
+    pub grid_rows: u32,
+    pub grid_cols: u32,
+    /// Minimum depth inside the pitch-compensated corridor, m (the range maximum when empty).
+    pub d_m: f64,
+    /// Time to collision d / v_fwd, s; null when not approaching.
+    pub ttc_s: Option<f64>,
+    /// Collision probability from the TTC (thesis eq. 4.4 by default).
+    pub c: f64,
+    /// Camera pitch, rad, positive nose up.
+    pub pitch_rad: f64,
+    /// Velocity along the camera's forward axis, m/s.
+    pub forward_speed_mps: f64,
+    /// The corridor's rectangle in the image at depth d: [u_min, v_min, u_max, v_max], px.
+    pub box_px: [f64; 4],
+}
+
 /// JSON Schemas (draft 2020-12) of the custom topics, stored in the MCAP so Foxglove shows fields.
 pub mod schemas {
     pub const DRONE_STATE: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.DroneState","type":"object","properties":{"p":{"type":"array","items":{"type":"number"},"description":"position in world, m"},"v":{"type":"array","items":{"type":"number"},"description":"velocity in world, m/s"},"q":{"type":"array","items":{"type":"number"},"description":"world_from_body quaternion (w,x,y,z)"},"w":{"type":"array","items":{"type":"number"},"description":"body angular velocity, rad/s"},"p_ref":{"type":"array","items":{"type":"number"}},"v_ref":{"type":"array","items":{"type":"number"}},"yaw_ref":{"type":"number"},"camera_clearance_m":{"type":"number","description":"distance camera to nearest obstacle surface, m"},"segment":{"type":"integer"}}}"#;
     pub const IMU: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.Imu","type":"object","properties":{"accel":{"type":"array","items":{"type":"number"},"description":"specific force in body frame, m/s^2"},"gyro":{"type":"array","items":{"type":"number"},"description":"body angular velocity, rad/s"}}}"#;
+    pub const LABELS: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.Labels","type":"object","properties":{"grid_m":{"type":"array","items":{"type":"number"},"description":"row-major coarse grid of minimum depth, m"},"grid_rows":{"type":"integer"},"grid_cols":{"type":"integer"},"d_m":{"type":"number","description":"minimum depth in the corridor, m"},"ttc_s":{"type":["number","null"],"description":"time to collision, s"},"c":{"type":"number","description":"collision probability"},"pitch_rad":{"type":"number"},"forward_speed_mps":{"type":"number"},"box_px":{"type":"array","items":{"type":"number"},"description":"corridor box at depth d: u_min v_min u_max v_max"}}}"#;
     pub const MOTORS: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"depthgen.Motors","type":"object","properties":{"command_krpm":{"type":"array","items":{"type":"number"}},"rotor_krpm":{"type":"array","items":{"type":"number"}},"thrust_n":{"type":"array","items":{"type":"number"}}}}"#;
 }

@@ -10,7 +10,7 @@ use serde::de::DeserializeOwned;
 
 use crate::image::decode_png_rgb;
 use crate::messages::topics;
-use crate::{DatasetError, DroneState, Imu, Motors};
+use crate::{DatasetError, DroneState, Imu, Labels, Motors};
 
 /// One decoded camera frame.
 #[derive(Debug, Clone)]
@@ -24,6 +24,7 @@ pub struct Frame {
     /// Metric depth along the optical axis, +inf where nothing was hit.
     pub depth: Vec<f32>,
     pub state: DroneState,
+    pub labels: Labels,
 }
 
 /// Where a message lives: chunk number and log time (unique per topic).
@@ -39,6 +40,7 @@ struct FrameLocation {
     image: Location,
     depth: Location,
     state: Location,
+    labels: Location,
 }
 
 /// Decompressed messages of one chunk: (channel id, log time) -> payload.
@@ -117,10 +119,11 @@ impl SequenceReader {
             static EMPTY: BTreeMap<u64, Location> = BTreeMap::new();
             Ok(by_topic.get(&id).unwrap_or(&EMPTY))
         };
-        let (images, depths, states) = (
+        let (images, depths, states, labels) = (
             lookup(topics::IMAGE)?,
             lookup(topics::DEPTH)?,
             lookup(topics::STATE)?,
+            lookup(topics::LABELS)?,
         );
         images
             .values()
@@ -134,6 +137,7 @@ impl SequenceReader {
                     image,
                     depth: *depths.get(&t).ok_or_else(|| missing(topics::DEPTH))?,
                     state: *states.get(&t).ok_or_else(|| missing(topics::STATE))?,
+                    labels: *labels.get(&t).ok_or_else(|| missing(topics::LABELS))?,
                 })
             })
             .collect()
@@ -217,10 +221,11 @@ impl SequenceReader {
                 index,
                 frames: self.frames.len(),
             })?;
-        let (image_id, depth_id, state_id) = (
+        let (image_id, depth_id, state_id, labels_id) = (
             self.channel_id(topics::IMAGE)?,
             self.channel_id(topics::DEPTH)?,
             self.channel_id(topics::STATE)?,
+            self.channel_id(topics::LABELS)?,
         );
         let path = self.path.clone();
         let image = CompressedImage::decode(self.message(image_id, at.image)?)
@@ -231,6 +236,7 @@ impl SequenceReader {
             .map_err(|e| DatasetError::corrupt(&path, e))?;
         let depth = decode_depth(&path, &depth_msg, width, height)?;
         let state: DroneState = parse_json(&path, self.message(state_id, at.state)?)?;
+        let labels: Labels = parse_json(&path, self.message(labels_id, at.labels)?)?;
         Ok(Frame {
             index,
             time_ns: at.time_ns,
@@ -239,6 +245,7 @@ impl SequenceReader {
             rgb,
             depth,
             state,
+            labels,
         })
     }
 
@@ -285,6 +292,11 @@ impl SequenceReader {
     /// All motor samples.
     pub fn motors(&self) -> Result<Vec<(u64, Motors)>, DatasetError> {
         self.json_messages(topics::MOTORS)
+    }
+
+    /// All labels (one per camera frame).
+    pub fn labels(&self) -> Result<Vec<(u64, Labels)>, DatasetError> {
+        self.json_messages(topics::LABELS)
     }
 
     /// All drone states (one per camera frame).

@@ -5,16 +5,17 @@ use std::path::{Path, PathBuf};
 
 use depthgen_deploy::PinholeCamera;
 use foxglove::Encode;
+use foxglove::messages::points_annotation::Type as PointsType;
 use foxglove::messages::{
-    CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, Quaternion, RawImage,
-    Timestamp, Vector3,
+    CameraCalibration, Color, CompressedImage, FrameTransform, FrameTransforms, ImageAnnotations,
+    Point2, PointsAnnotation, Quaternion, RawImage, TextAnnotation, Timestamp, Vector3,
 };
 use mcap::records::{MessageHeader, Metadata};
 use serde::{Deserialize, Serialize};
 
 use crate::fsio::temp_path;
 use crate::messages::{frames, schemas, topics};
-use crate::{DatasetError, DroneState, Imu, Motors};
+use crate::{DatasetError, DroneState, Imu, Labels, Motors};
 
 /// Compression of MCAP chunks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -63,6 +64,7 @@ pub struct CameraFrame<'a> {
     pub depth: &'a [f32],
     pub camera: &'a PinholeCamera,
     pub state: &'a DroneState,
+    pub labels: &'a Labels,
     pub world_from_body: Transform,
     pub body_from_camera: Transform,
 }
@@ -76,6 +78,8 @@ struct Channels {
     state: u16,
     imu: u16,
     motors: u16,
+    labels: u16,
+    collision_box: u16,
 }
 
 /// Writes one flight as MCAP under a temporary name; [`SequenceWriter::finish`] renames it into
@@ -200,6 +204,9 @@ impl SequenceWriter {
         };
         self.write_proto(self.channels.tf, frame.time_ns, &tf)?;
         self.write_json(self.channels.state, frame.time_ns, frame.state)?;
+        self.write_json(self.channels.labels, frame.time_ns, frame.labels)?;
+        let annotations = collision_annotations(stamp, cam, frame.labels);
+        self.write_proto(self.channels.collision_box, frame.time_ns, &annotations)?;
         self.frames += 1;
         Ok(())
     }
@@ -367,5 +374,99 @@ fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<Channels, mc
         )?,
         imu: add_json(mcap, topics::IMU, "depthgen.Imu", schemas::IMU)?,
         motors: add_json(mcap, topics::MOTORS, "depthgen.Motors", schemas::MOTORS)?,
+        labels: add_json(mcap, topics::LABELS, "depthgen.Labels", schemas::LABELS)?,
+        collision_box: add_proto::<ImageAnnotations>(mcap, topics::COLLISION_BOX)?,
     })
+}
+
+fn color(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
+    Some(Color { r, g, b, a })
+}
+
+fn point(x: f64, y: f64) -> Point2 {
+    Point2 { x, y }
+}
+
+/// What Foxglove's image panel draws over `/camera/image`: the corridor box at depth d (red when
+/// c > 0.5, yellow when > 0.1, green otherwise), the 4 x 7 grid lines with each cell's depth, and
+/// d / TTC / c in the corner.
+fn collision_annotations(
+    stamp: Option<Timestamp>,
+    cam: &PinholeCamera,
+    labels: &Labels,
+) -> ImageAnnotations {
+    let (w, h) = (f64::from(cam.width), f64::from(cam.height));
+    let [u0, v0, u1, v1] = labels.box_px;
+    let box_color = if labels.c > 0.5 {
+        color(1.0, 0.1, 0.1, 1.0)
+    } else if labels.c > 0.1 {
+        color(1.0, 0.85, 0.1, 1.0)
+    } else {
+        color(0.1, 1.0, 0.3, 1.0)
+    };
+    let corridor = PointsAnnotation {
+        timestamp: stamp,
+        r#type: PointsType::LineLoop as i32,
+        points: vec![point(u0, v0), point(u1, v0), point(u1, v1), point(u0, v1)],
+        outline_color: box_color,
+        thickness: 2.0,
+        ..Default::default()
+    };
+    let (rows, cols) = (labels.grid_rows as usize, labels.grid_cols as usize);
+    let mut lines = Vec::new();
+    for r in 1..rows {
+        let y = (r * cam.height as usize / rows) as f64;
+        lines.extend([point(0.0, y), point(w, y)]);
+    }
+    for c in 1..cols {
+        let x = (c * cam.width as usize / cols) as f64;
+        lines.extend([point(x, 0.0), point(x, h)]);
+    }
+    let grid = PointsAnnotation {
+        timestamp: stamp,
+        r#type: PointsType::LineList as i32,
+        points: lines,
+        outline_color: color(1.0, 1.0, 1.0, 0.5),
+        thickness: 1.0,
+        ..Default::default()
+    };
+    let font = (h / 30.0).max(8.0);
+    let mut texts: Vec<TextAnnotation> = labels
+        .grid_m
+        .iter()
+        .enumerate()
+        .map(|(i, g)| {
+            let (r, c) = (i / cols.max(1), i % cols.max(1));
+            TextAnnotation {
+                timestamp: stamp,
+                position: Some(point(
+                    (c * cam.width as usize / cols) as f64 + 4.0,
+                    ((r + 1) * cam.height as usize / rows) as f64 - 4.0,
+                )),
+                text: format!("{g:.2}"),
+                font_size: font,
+                text_color: color(1.0, 1.0, 1.0, 1.0),
+                background_color: color(0.0, 0.0, 0.0, 0.5),
+                ..Default::default()
+            }
+        })
+        .collect();
+    let ttc = labels
+        .ttc_s
+        .map_or_else(|| "inf".to_string(), |t| format!("{t:.2} s"));
+    texts.push(TextAnnotation {
+        timestamp: stamp,
+        position: Some(point(4.0, font + 4.0)),
+        text: format!("d {:.2} m  TTC {ttc}  c {:.2}", labels.d_m, labels.c),
+        font_size: font,
+        text_color: box_color,
+        background_color: color(0.0, 0.0, 0.0, 0.6),
+        ..Default::default()
+    });
+    ImageAnnotations {
+        timestamp: stamp,
+        points: vec![corridor, grid],
+        texts,
+        ..Default::default()
+    }
 }

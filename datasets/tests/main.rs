@@ -6,7 +6,7 @@ use std::path::Path;
 use depthgen_datasets::image::{PngLevel, encode_png_rgb};
 use depthgen_datasets::writer::{CameraFrame, Transform};
 use depthgen_datasets::{
-    ChunkCompression, DatasetError, DroneState, Imu, Motors, SequenceReader, SequenceWriter,
+    ChunkCompression, DatasetError, DroneState, Imu, Labels, Motors, SequenceReader, SequenceWriter,
     WriterOptions,
 };
 use depthgen_deploy::PinholeCamera;
@@ -25,6 +25,20 @@ fn state(k: usize) -> DroneState {
         yaw_ref: 0.3,
         camera_clearance_m: 2.0 - k as f64 * 0.1,
         segment: k as u32 / 3,
+    }
+}
+
+fn labels(k: usize) -> Labels {
+    Labels {
+        grid_m: (0..28).map(|i| 0.5 + i as f32 * 0.25 + k as f32).collect(),
+        grid_rows: 4,
+        grid_cols: 7,
+        d_m: 1.5,
+        ttc_s: (k % 2 == 0).then_some(0.75),
+        c: 0.2,
+        pitch_rad: -0.1,
+        forward_speed_mps: 2.0,
+        box_px: [10.0, 5.0, 20.0, 9.0],
     }
 }
 
@@ -81,6 +95,7 @@ fn write_sequence(path: &Path, frames: usize, compression: ChunkCompression) {
         let (rgb, depth) = image(k);
         encode_png_rgb(&rgb, W, H, PngLevel::Fast, &mut png).unwrap();
         let s = state(k);
+        let l = labels(k);
         writer
             .write_camera_frame(&CameraFrame {
                 time_ns: t,
@@ -88,6 +103,7 @@ fn write_sequence(path: &Path, frames: usize, compression: ChunkCompression) {
                 depth: &depth,
                 camera: &camera,
                 state: &s,
+                labels: &l,
                 world_from_body: tf,
                 body_from_camera: tf,
             })
@@ -124,6 +140,7 @@ fn frames_round_trip_in_order_and_by_random_access() {
                     .all(|(a, b)| a == b || (a.is_infinite() && b.is_infinite()))
             );
             assert_eq!(frame.state, state(k));
+            assert_eq!(frame.labels, labels(k));
             assert_eq!(frame.time_ns, k as u64 * 16_666_667);
         }
         let sequential: Vec<_> = reader.frames().map(|f| f.unwrap().index).collect();
@@ -136,7 +153,7 @@ fn frames_round_trip_in_order_and_by_random_access() {
             PinholeCamera::from_fovy(W, H, 60.0)
         );
         assert_eq!(reader.metadata("test").unwrap().unwrap()["seed"], "7");
-        assert_eq!(SequenceReader::verify(&path).unwrap(), 40 * 7);
+        assert_eq!(SequenceReader::verify(&path).unwrap(), 40 * 9);
         assert!(matches!(
             reader.frame(40),
             Err(DatasetError::FrameOutOfRange { .. })

@@ -57,7 +57,9 @@ impl CollisionModel {
     /// |Y - Z tan(pitch)| <= h/2 (pitch compensation, DESIGN.md "Labels").
     pub fn in_corridor(&self, p_in_camera: [f64; 3], pitch: f64) -> bool {
         let [x, y, z] = p_in_camera;
-        z > 0.0 && x.abs() <= self.width_m / 2.0 && (y - z * pitch.tan()).abs() <= self.height_m / 2.0
+        z > 0.0
+            && x.abs() <= self.width_m / 2.0
+            && (y - z * pitch.tan()).abs() <= self.height_m / 2.0
     }
 
     /// Clips a depth to [min, max]; NaN and +inf become max (nothing seen).
@@ -80,7 +82,11 @@ impl CollisionModel {
         let mut best = f64::INFINITY;
         for (row, line) in depth.chunks_exact(width).enumerate() {
             let b = (row as f64 + 0.5 - camera.cy) / camera.fy - tan_p;
-            let row_limit = if b == 0.0 { f64::INFINITY } else { half_h / b.abs() };
+            let row_limit = if b == 0.0 {
+                f64::INFINITY
+            } else {
+                half_h / b.abs()
+            };
             for (col, &z) in line.iter().enumerate() {
                 let z = f64::from(z);
                 // NaN fails every comparison and is skipped like +inf.
@@ -93,12 +99,20 @@ impl CollisionModel {
                 }
             }
         }
-        if best.is_finite() { self.clip(best) } else { self.max_depth_m }
+        if best.is_finite() {
+            self.clip(best)
+        } else {
+            self.max_depth_m
+        }
     }
 
     /// Time to collision, s: d / v_fwd when approaching, +inf otherwise.
     pub fn ttc(&self, distance_m: f64, forward_speed_mps: f64) -> f64 {
-        if forward_speed_mps > 0.0 { distance_m / forward_speed_mps } else { f64::INFINITY }
+        if forward_speed_mps > 0.0 {
+            distance_m / forward_speed_mps
+        } else {
+            f64::INFINITY
+        }
     }
 
     /// Collision probability c = 1 - 1 / (1 + k exp(-(ttc - ttc0) / s)) (thesis eq. 4.4 with the
@@ -118,12 +132,22 @@ impl CollisionModel {
         let half_u = camera.fx * self.width_m / (2.0 * distance_m);
         let half_v = camera.fy * self.height_m / (2.0 * distance_m);
         let cy = camera.cy + camera.fy * pitch.tan();
-        [camera.cx - half_u, cy - half_v, camera.cx + half_u, cy + half_v]
+        [
+            camera.cx - half_u,
+            cy - half_v,
+            camera.cx + half_u,
+            cy + half_v,
+        ]
     }
 
     /// The coarse grid: each of `GRID_ROWS x GRID_COLS` cells is the minimum depth of its pixels,
     /// clipped. Cell (r, c) covers rows [r H / 4, (r+1) H / 4) and columns [c W / 7, (c+1) W / 7).
-    pub fn coarse_grid(&self, depth: &[f32], width: usize, grid: &mut [f32; GRID_ROWS * GRID_COLS]) {
+    pub fn coarse_grid(
+        &self,
+        depth: &[f32],
+        width: usize,
+        grid: &mut [f32; GRID_ROWS * GRID_COLS],
+    ) {
         let height = if width == 0 { 0 } else { depth.len() / width };
         for r in 0..GRID_ROWS {
             for c in 0..GRID_COLS {
@@ -193,7 +217,10 @@ mod tests {
         let pitch = -10f64.to_radians();
         let pitched = m.corridor_box(&cam, 2.0, pitch);
         let shift = level[1] - pitched[1];
-        assert!((shift - cam.fy * 10f64.to_radians().tan()).abs() < 1e-9, "{shift}");
+        assert!(
+            (shift - cam.fy * 10f64.to_radians().tan()).abs() < 1e-9,
+            "{shift}"
+        );
         assert_eq!(level[0], pitched[0]);
         // Box size from the formula: w fx / d wide.
         assert!((level[2] - level[0] - 0.6 * cam.fx / 2.0).abs() < 1e-9);
@@ -239,10 +266,16 @@ mod tests {
         }
 
         fn scene() -> impl Strategy<Value = (PinholeCamera, Vec<f32>, f64)> {
-            (7u32..40, 4u32..30, 20.0f64..120.0, -0.6f64..0.6).prop_flat_map(|(w, h, fovy, pitch)| {
-                let cam = PinholeCamera::from_fovy(w, h, fovy);
-                (Just(cam), proptest::collection::vec(depth_value(), (w * h) as usize), Just(pitch))
-            })
+            (7u32..40, 4u32..30, 20.0f64..120.0, -0.6f64..0.6).prop_flat_map(
+                |(w, h, fovy, pitch)| {
+                    let cam = PinholeCamera::from_fovy(w, h, fovy);
+                    (
+                        Just(cam),
+                        proptest::collection::vec(depth_value(), (w * h) as usize),
+                        Just(pitch),
+                    )
+                },
+            )
         }
 
         proptest! {

@@ -2,7 +2,7 @@ use std::path::Path;
 
 use depthgen_datasets::image::PngLevel;
 use depthgen_datasets::{ChunkCompression, WriterOptions};
-use depthgen_deploy::QuadrotorParams;
+use depthgen_deploy::{CollisionModel, QuadrotorParams};
 use serde::{Deserialize, Serialize};
 
 use crate::world::Family;
@@ -167,6 +167,8 @@ pub struct GenConfig {
     pub flight: FlightConfig,
     pub sim: SimConfig,
     pub quadrotor: QuadrotorParams,
+    /// Corridor and collision probability of the labels (shared with the NMPC).
+    pub labels: CollisionModel,
     pub output: OutputConfig,
 }
 
@@ -182,6 +184,7 @@ impl Default for GenConfig {
             flight: FlightConfig::default(),
             sim: SimConfig::default(),
             quadrotor: QuadrotorParams::default(),
+            labels: CollisionModel::default(),
             output: OutputConfig::default(),
         }
     }
@@ -405,6 +408,33 @@ impl GenConfig {
             (0.0..=0.2).contains(&q.motor_tau_s),
             "in [0, 0.2] s",
         )?;
+        let l = &self.labels;
+        check(
+            "labels.width_m",
+            l.width_m,
+            l.width_m > 0.0 && l.width_m <= 5.0,
+            "in (0, 5] m",
+        )?;
+        check(
+            "labels.height_m",
+            l.height_m,
+            l.height_m > 0.0 && l.height_m <= 5.0,
+            "in (0, 5] m",
+        )?;
+        check(
+            "labels.min_depth_m",
+            l.min_depth_m,
+            l.min_depth_m > 0.0 && l.min_depth_m < l.max_depth_m,
+            "in (0, max_depth_m)",
+        )?;
+        check(
+            "labels.max_depth_m",
+            l.max_depth_m,
+            l.max_depth_m <= 100.0,
+            "<= 100 m",
+        )?;
+        check("labels.k", l.k, l.k > 0.0, "> 0")?;
+        check("labels.s", l.s, l.s > 0.0, "> 0")?;
         let o = &self.output;
         check(
             "output.chunk_size_bytes",

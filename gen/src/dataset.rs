@@ -326,6 +326,7 @@ fn write_packets(
                     depth: &f.depth,
                     camera,
                     state: &f.state,
+                    labels: &f.labels,
                     world_from_body: f.world_from_body,
                     body_from_camera,
                 })?;

@@ -2,7 +2,9 @@ use std::time::Instant;
 
 use depthgen_datasets::manifest::SequenceStats;
 use depthgen_datasets::writer::Transform;
-use depthgen_datasets::{DroneState, Imu, Motors};
+use depthgen_datasets::{DroneState, Imu, Labels, Motors};
+use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::{GRID_COLS, GRID_ROWS, camera_pitch};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -82,6 +84,7 @@ pub struct FramePacket {
     pub rgb: Vec<u8>,
     pub depth: Vec<f32>,
     pub state: DroneState,
+    pub labels: Labels,
     pub world_from_body: Transform,
 }
 
@@ -122,6 +125,34 @@ fn frame_step(k: u64, rate_hz: f64, dt_s: f64) -> u64 {
 
 fn steps_per(rate_hz: f64, dt_s: f64) -> u64 {
     ((1.0 / rate_hz) / dt_s).round().max(1.0) as u64
+}
+
+/// The labels of one frame from its depth and the drone's state (the camera looks along body x).
+pub fn frame_labels(
+    cfg: &GenConfig,
+    camera: &PinholeCamera,
+    depth: &[f32],
+    state: &BodyState,
+) -> Labels {
+    let model = &cfg.labels;
+    let forward = state.world_from_body * Vector3::x();
+    let pitch = camera_pitch(forward.into());
+    let forward_speed = state.v.dot(&forward);
+    let d = model.min_distance(depth, camera, pitch);
+    let ttc = model.ttc(d, forward_speed);
+    let mut grid = [0.0f32; GRID_ROWS * GRID_COLS];
+    model.coarse_grid(depth, camera.width as usize, &mut grid);
+    Labels {
+        grid_m: grid.to_vec(),
+        grid_rows: GRID_ROWS as u32,
+        grid_cols: GRID_COLS as u32,
+        d_m: d,
+        ttc_s: ttc.is_finite().then_some(ttc),
+        c: model.collision_probability(ttc),
+        pitch_rad: pitch,
+        forward_speed_mps: forward_speed,
+        box_px: model.corridor_box(camera, d, pitch),
+    }
 }
 
 /// Reads the free-joint state (qvel's angular part is in the body frame).
@@ -178,6 +209,7 @@ pub fn simulate(
         1.0
     };
     let camera_offset = Vector3::from(cfg.camera.position_m);
+    let camera = crate::dataset::camera_of(cfg);
 
     let hover = params.hover_krpm();
     let mut rotor_krpm = [hover; 4];
@@ -244,6 +276,9 @@ pub fn simulate(
             stats.min_depth_m.add(f64::from(min_depth));
             stats.speed_mps.add(speed);
             stats.clearance_min_m = stats.clearance_min_m.min(clearance);
+            let labels = frame_labels(cfg, &camera, &depth, &state);
+            stats.distance_m.add(labels.d_m);
+            stats.collision_probability.add(labels.c);
             stats.speed_max_mps = stats.speed_max_mps.max(speed);
             let q = state.world_from_body.quaternion();
             let drone_state = DroneState {
@@ -266,6 +301,7 @@ pub fn simulate(
                 rgb,
                 depth,
                 state: drone_state,
+                labels,
                 world_from_body,
             })))?;
             next_frame += 1;
