@@ -100,6 +100,11 @@ pub struct SequenceStats {
     /// Smallest clearance of the flight, m (f64::MAX before any frame).
     pub clearance_min_m: f64,
     pub speed_max_mps: f64,
+    /// Range of the label d, m (f64::MAX / 0 before any frame).
+    pub distance_min_m: f64,
+    pub distance_max_m: f64,
+    /// Largest label c.
+    pub collision_probability_max: f64,
 }
 
 /// Bin edges of the distance histograms, m.
@@ -121,6 +126,9 @@ impl SequenceStats {
             collision_probability: Histogram::new(&PROBABILITY_EDGES),
             clearance_min_m: f64::MAX,
             speed_max_mps: 0.0,
+            distance_min_m: f64::MAX,
+            distance_max_m: 0.0,
+            collision_probability_max: 0.0,
         }
     }
 
@@ -134,6 +142,20 @@ impl SequenceStats {
             .merge(&other.collision_probability);
         self.clearance_min_m = self.clearance_min_m.min(other.clearance_min_m);
         self.speed_max_mps = self.speed_max_mps.max(other.speed_max_mps);
+        self.distance_min_m = self.distance_min_m.min(other.distance_min_m);
+        self.distance_max_m = self.distance_max_m.max(other.distance_max_m);
+        self.collision_probability_max = self
+            .collision_probability_max
+            .max(other.collision_probability_max);
+    }
+
+    /// Counts one frame's label d and c.
+    pub fn add_labels(&mut self, d_m: f64, c: f64) {
+        self.distance_m.add(d_m);
+        self.collision_probability.add(c);
+        self.distance_min_m = self.distance_min_m.min(d_m);
+        self.distance_max_m = self.distance_max_m.max(d_m);
+        self.collision_probability_max = self.collision_probability_max.max(c);
     }
 }
 

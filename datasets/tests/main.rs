@@ -6,8 +6,8 @@ use std::path::Path;
 use depthgen_datasets::image::{PngLevel, encode_png_rgb};
 use depthgen_datasets::writer::{CameraFrame, Transform};
 use depthgen_datasets::{
-    ChunkCompression, DatasetError, DroneState, Imu, Labels, Motors, SequenceReader, SequenceWriter,
-    WriterOptions,
+    ChunkCompression, DatasetError, DroneState, Imu, Labels, Motors, SequenceReader,
+    SequenceWriter, WriterOptions,
 };
 use depthgen_deploy::PinholeCamera;
 

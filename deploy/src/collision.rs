@@ -148,7 +148,7 @@ impl CollisionModel {
         width: usize,
         grid: &mut [f32; GRID_ROWS * GRID_COLS],
     ) {
-        let height = if width == 0 { 0 } else { depth.len() / width };
+        let height = depth.len().checked_div(width).unwrap_or(0);
         for r in 0..GRID_ROWS {
             for c in 0..GRID_COLS {
                 let (c0, c1) = (c * width / GRID_COLS, (c + 1) * width / GRID_COLS);

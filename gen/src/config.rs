@@ -84,6 +84,9 @@ pub struct FlightConfig {
     pub path_margin_m: f64,
     /// Yaw rate limit of turns, rad/s.
     pub max_yaw_rate: f64,
+    /// Plan approaches so the label d spreads log-uniformly over [0.3, 10] m (the thesis' model
+    /// failed on data piled at the 10 m maximum, ch. 2.4).
+    pub balance_distance: bool,
 }
 
 impl Default for FlightConfig {
@@ -96,6 +99,7 @@ impl Default for FlightConfig {
             approach_max_m: 1.5,
             path_margin_m: 0.4,
             max_yaw_rate: 2.5,
+            balance_distance: false,
         }
     }
 }

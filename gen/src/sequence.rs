@@ -277,8 +277,7 @@ pub fn simulate(
             stats.speed_mps.add(speed);
             stats.clearance_min_m = stats.clearance_min_m.min(clearance);
             let labels = frame_labels(cfg, &camera, &depth, &state);
-            stats.distance_m.add(labels.d_m);
-            stats.collision_probability.add(labels.c);
+            stats.add_labels(labels.d_m, labels.c);
             stats.speed_max_mps = stats.speed_max_mps.max(speed);
             let q = state.world_from_body.quaternion();
             let drone_state = DroneState {

@@ -220,11 +220,27 @@ pub fn plan_flight(
         rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
     );
     let approach_margin = DRONE_RADIUS_M + 0.03;
+    let mut balancer = cfg.balance_distance.then(DistanceBalancer::new);
+    let approach_probability = if balancer.is_some() {
+        0.9
+    } else {
+        cfg.approach_probability
+    };
     let mut failures = 0;
+    let mut observed_until = 0.0;
     while plan.duration() < duration_s + 0.5 && failures < 50 {
         let (p, yaw) = plan.end();
-        let target = if rng.random_bool(cfg.approach_probability) {
-            plan_approach(world, cfg, rng, p, camera_ahead_m).map(|t| (t, true, approach_margin))
+        if let Some(b) = balancer.as_mut() {
+            b.observe(&plan, observed_until, world, camera_ahead_m);
+            observed_until = plan.duration();
+        }
+        let target = if rng.random_bool(approach_probability) {
+            let end_distance = match balancer.as_ref() {
+                Some(b) => b.pick(rng),
+                None => log_uniform(rng, cfg.approach_min_m, cfg.approach_max_m),
+            };
+            plan_approach(world, rng, p, camera_ahead_m, end_distance)
+                .map(|t| (t, true, approach_margin))
         } else {
             plan_waypoint(world, cfg, rng, p).map(|t| (t, false, cfg.path_margin_m))
         };
@@ -262,7 +278,14 @@ pub fn plan_flight(
             duration,
             approach,
         });
-        if rng.random_bool(0.15) {
+        if balancer.is_some() && approach && rng.random_bool(0.6) {
+            // Dwell where the balancer wanted frames.
+            plan.push(Segment::Hover {
+                p: p1,
+                yaw: heading,
+                duration: rng.random_range(0.3..1.2),
+            });
+        } else if rng.random_bool(0.15) {
             plan.push(Segment::Hover {
                 p: p1,
                 yaw: heading,
@@ -300,13 +323,54 @@ fn plan_waypoint(
     (d > 0.8 && d < 15.0).then_some(q)
 }
 
+/// Steers approach end distances toward a log-uniform distribution of the forward distance over
+/// [0.3, 10] m: it tracks how much planned time falls in each of 8 log-spaced bins (distance
+/// straight ahead of the camera, a proxy for the label d) and asks for the emptiest bin next.
+#[derive(Debug, Clone)]
+struct DistanceBalancer {
+    edges: [f64; 9],
+    seconds: [f64; 8],
+}
+
+impl DistanceBalancer {
+    fn new() -> Self {
+        let (lo, hi) = (0.3f64, 10.0f64);
+        Self {
+            edges: std::array::from_fn(|i| lo * (hi / lo).powf(i as f64 / 8.0)),
+            seconds: [0.0; 8],
+        }
+    }
+
+    fn observe(&mut self, plan: &FlightPlan, from_s: f64, world: &World, camera_ahead_m: f64) {
+        let mut t = from_s;
+        while t < plan.duration() {
+            let (r, _) = plan.sample(t);
+            let dir = [r.yaw.cos(), r.yaw.sin(), 0.0];
+            let camera: [f64; 3] = std::array::from_fn(|k| r.p[k] + camera_ahead_m * dir[k]);
+            let d = world.ray_distance(camera, dir, 10.0);
+            let bin = self.edges[1..].iter().position(|&e| d < e).unwrap_or(7);
+            self.seconds[bin] += 0.1;
+            t += 0.1;
+        }
+    }
+
+    fn pick(&self, rng: &mut ChaCha8Rng) -> f64 {
+        let least = self.seconds.iter().copied().fold(f64::INFINITY, f64::min);
+        let candidates: Vec<usize> = (0..8)
+            .filter(|&i| self.seconds[i] <= least + 0.05)
+            .collect();
+        let bin = candidates[rng.random_range(0..candidates.len())];
+        log_uniform(rng, self.edges[bin], self.edges[bin + 1])
+    }
+}
+
 /// A point from which the camera, facing the flight direction, is `d` in front of a surface.
 fn plan_approach(
     world: &World,
-    cfg: &FlightConfig,
     rng: &mut ChaCha8Rng,
     p: [f64; 3],
     camera_ahead_m: f64,
+    end_distance: f64,
 ) -> Option<[f64; 3]> {
     // Half the time toward a random obstacle (not the shell), else a random horizontal direction.
     let inner: Vec<_> = world
@@ -323,8 +387,7 @@ fn plan_approach(
     };
     let dir = [angle.cos(), angle.sin(), 0.0];
     let hit = world.ray_distance(p, dir, 40.0);
-    let d = log_uniform(rng, cfg.approach_min_m, cfg.approach_max_m);
-    let travel = hit - camera_ahead_m - d;
+    let travel = hit - camera_ahead_m - end_distance;
     (travel > 0.5).then(|| std::array::from_fn(|k| p[k] + travel * dir[k]))
 }
 

@@ -2,4 +2,5 @@
 //! shards + merge, and the errors users see. Small image sizes keep them quick.
 
 mod depth;
+mod labels;
 mod runs;

@@ -2,6 +2,7 @@ use clap::{Parser, Subcommand};
 
 mod generate;
 mod merge;
+mod stats;
 mod world;
 
 /// depthgen: datasets, training and deployment for vision-based quadrotor collision avoidance.
@@ -20,6 +21,8 @@ enum Command {
     World(world::WorldArgs),
     /// Join shard manifests (from `gen --shard I/N`) into one dataset.
     Merge(merge::MergeArgs),
+    /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
+    Stats(stats::StatsArgs),
 }
 
 /// Runs the parsed command line.
@@ -28,5 +31,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Gen(args) => generate::run(args),
         Command::World(args) => world::run(&args),
         Command::Merge(args) => merge::run(&args),
+        Command::Stats(args) => stats::run(&args),
     }
 }
