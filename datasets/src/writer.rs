@@ -379,8 +379,8 @@ fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<Channels, mc
     })
 }
 
-fn color(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
-    Some(Color { r, g, b, a })
+fn color(r: f64, g: f64, b: f64, a: f64) -> Color {
+    Color { r, g, b, a }
 }
 
 fn point(x: f64, y: f64) -> Point2 {
@@ -408,7 +408,7 @@ fn collision_annotations(
         timestamp: stamp,
         r#type: PointsType::LineLoop as i32,
         points: vec![point(u0, v0), point(u1, v0), point(u1, v1), point(u0, v1)],
-        outline_color: box_color,
+        outline_color: Some(box_color),
         thickness: 2.0,
         ..Default::default()
     };
@@ -426,7 +426,7 @@ fn collision_annotations(
         timestamp: stamp,
         r#type: PointsType::LineList as i32,
         points: lines,
-        outline_color: color(1.0, 1.0, 1.0, 0.5),
+        outline_color: Some(color(1.0, 1.0, 1.0, 0.5)),
         thickness: 1.0,
         ..Default::default()
     };
@@ -445,8 +445,8 @@ fn collision_annotations(
                 )),
                 text: format!("{g:.2}"),
                 font_size: font,
-                text_color: color(1.0, 1.0, 1.0, 1.0),
-                background_color: color(0.0, 0.0, 0.0, 0.5),
+                text_color: Some(color(1.0, 1.0, 1.0, 1.0)),
+                background_color: Some(color(0.0, 0.0, 0.0, 0.5)),
                 ..Default::default()
             }
         })
@@ -459,8 +459,8 @@ fn collision_annotations(
         position: Some(point(4.0, font + 4.0)),
         text: format!("d {:.2} m  TTC {ttc}  c {:.2}", labels.d_m, labels.c),
         font_size: font,
-        text_color: box_color,
-        background_color: color(0.0, 0.0, 0.0, 0.6),
+        text_color: Some(box_color),
+        background_color: Some(color(0.0, 0.0, 0.0, 0.6)),
         ..Default::default()
     });
     ImageAnnotations {
