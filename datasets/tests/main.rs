@@ -34,7 +34,7 @@ fn labels(k: usize) -> Labels {
         grid_rows: 4,
         grid_cols: 7,
         d_m: 1.5,
-        ttc_s: (k % 2 == 0).then_some(0.75),
+        ttc_s: k.is_multiple_of(2).then_some(0.75),
         c: 0.2,
         pitch_rad: -0.1,
         forward_speed_mps: 2.0,

@@ -40,7 +40,7 @@ fn labels(c: &mut Criterion) {
         });
     });
     group.bench_function("min_distance", |b| {
-        b.iter(|| model.min_distance(std::hint::black_box(&depth), &camera, -0.08))
+        b.iter(|| model.min_distance(std::hint::black_box(&depth), &camera, -0.08));
     });
     group.bench_function("coarse_grid", |b| {
         let mut grid = [0.0f32; GRID_ROWS * GRID_COLS];
@@ -49,7 +49,7 @@ fn labels(c: &mut Criterion) {
                 std::hint::black_box(&depth),
                 camera.width as usize,
                 &mut grid,
-            )
+            );
         });
     });
     group.finish();
