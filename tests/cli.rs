@@ -156,3 +156,60 @@ fn world_writes_mjcf_that_mujoco_loads() {
         mujoco_rs::prelude::MjModel::from_xml(&xml).expect("MuJoCo loads the world");
     }
 }
+
+#[test]
+fn stats_and_inspect_describe_a_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d");
+    assert!(
+        run(&tiny(
+            out.to_str().unwrap(),
+            &["--sequences", "2", "--frames", "30"]
+        ))
+        .status
+        .success()
+    );
+    let o = run(&["stats", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success());
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let counts: u64 = json["distance_m"]["counts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_u64().unwrap())
+        .sum();
+    assert_eq!(counts, 60);
+    assert_eq!(json["sequences"].as_array().unwrap().len(), 2);
+    let table = String::from_utf8(run(&["stats", out.to_str().unwrap()]).stdout).unwrap();
+    assert!(table.contains("collision probability") && table.contains("per sequence"));
+
+    let pics = dir.path().join("pics");
+    let o = run(&[
+        "inspect",
+        out.to_str().unwrap(),
+        "--seq",
+        "1",
+        "--frames",
+        "3..5",
+        "--out",
+        pics.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in [
+        "histograms.png",
+        "map-seq-00001.png",
+        "seq-00001-frame-00003.png",
+        "seq-00001-frame-00004.png",
+    ] {
+        let bytes = std::fs::read(pics.join(name)).unwrap_or_else(|_| panic!("{name} missing"));
+        assert_eq!(&bytes[1..4], b"PNG");
+    }
+    assert!(!pics.join("map-seq-00000.png").exists());
+    let o = run(&[
+        "inspect",
+        dir.path().join("nothing").to_str().unwrap(),
+        "--out",
+        pics.to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("manifest.json"));
+}

@@ -14,6 +14,8 @@ pub mod manifest;
 pub mod messages;
 /// Random-access reader of one sequence through the MCAP summary and message indexes.
 pub mod reader;
+/// A small RGB canvas with a bitmap font and colour maps, for inspection pictures.
+pub mod viz;
 /// Writer of one sequence: Foxglove schemas, chunked and compressed, renamed when complete.
 pub mod writer;
 

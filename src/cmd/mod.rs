@@ -1,6 +1,7 @@
 use clap::{Parser, Subcommand};
 
 mod generate;
+mod inspect;
 mod merge;
 mod stats;
 mod world;
@@ -21,6 +22,8 @@ enum Command {
     World(world::WorldArgs),
     /// Join shard manifests (from `gen --shard I/N`) into one dataset.
     Merge(merge::MergeArgs),
+    /// Draw a dataset: frames with collision box and grid, depth, histograms, world maps.
+    Inspect(inspect::InspectArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
 }
@@ -32,5 +35,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::World(args) => world::run(&args),
         Command::Merge(args) => merge::run(&args),
         Command::Stats(args) => stats::run(&args),
+        Command::Inspect(args) => inspect::run(&args),
     }
 }
