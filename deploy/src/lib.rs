@@ -5,6 +5,8 @@
 pub mod camera;
 /// Corridor, minimum distance, TTC, collision probability and the coarse grid (thesis ch. 2.4, 3.2).
 pub mod collision;
+/// Tracking NMPC equivalent to acados SQP-RTI (thesis ch. 4).
+pub mod nmpc;
 /// Physical constants of the 1.3 kg quadrotor and its rotor mixer (thesis eq. 4.2-4.3).
 pub mod quadrotor;
 

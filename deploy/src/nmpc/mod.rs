@@ -1,0 +1,317 @@
+//! The tracking NMPC of the deployment binary (thesis ch. 4), built to be equivalent to acados:
+//! multiple shooting over N RK4 intervals, Gauss-Newton SQP with one QP per control step
+//! (SQP-RTI), stage costs scaled by dt, Levenberg-Marquardt regularisation, full condensing and an
+//! exact dense QP solve. Every buffer is allocated in [`Nmpc::new`]; [`Nmpc::step`] allocates
+//! nothing.
+
+/// Quadrotor ODE, RK4 and exact sensitivities.
+pub mod model;
+/// Dense Goldfarb-Idnani QP solver.
+pub mod qp;
+/// Closed-loop scenarios in the format of the acados reference (shared/anchors/nmpc).
+pub mod scenario;
+
+use serde::{Deserialize, Serialize};
+
+use crate::QuadrotorParams;
+use model::{Input, InputJacobian, NU, NX, State, StateJacobian, rk4_with_jacobians};
+use qp::{DenseQp, QpError};
+
+/// The OCP: horizon, weights and bounds (DESIGN.md "Deployment"; anchors/nmpc/model.py).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NmpcConfig {
+    /// Shooting intervals.
+    pub horizon: usize,
+    /// Interval length, s.
+    pub dt_s: f64,
+    pub q_position: [f64; 3],
+    pub q_velocity: [f64; 3],
+    /// Weights on (qw, qx, qy, qz).
+    pub q_attitude: [f64; 4],
+    pub q_rate: [f64; 3],
+    pub q_input: [f64; 4],
+    /// Levenberg-Marquardt term added to the Hessian diagonal (times dt on stages).
+    pub levenberg_marquardt: f64,
+    pub v_max_mps: f64,
+    pub w_max_radps: f64,
+    pub qp_max_iterations: usize,
+    pub quadrotor: QuadrotorParams,
+}
+
+impl Default for NmpcConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 20,
+            dt_s: 0.05,
+            q_position: [200.0, 200.0, 300.0],
+            q_velocity: [10.0; 3],
+            q_attitude: [1.0, 150.0, 150.0, 200.0],
+            q_rate: [10.0; 3],
+            q_input: [5.0; 4],
+            levenberg_marquardt: 1e-2,
+            v_max_mps: 20.0,
+            w_max_radps: 3.14,
+            qp_max_iterations: 1000,
+            quadrotor: QuadrotorParams::default(),
+        }
+    }
+}
+
+impl NmpcConfig {
+    /// Diagonal of the state weight Q (13).
+    pub fn q_state(&self) -> [f64; NX] {
+        let mut q = [0.0; NX];
+        q[0..3].copy_from_slice(&self.q_position);
+        q[3..6].copy_from_slice(&self.q_velocity);
+        q[6..10].copy_from_slice(&self.q_attitude);
+        q[10..13].copy_from_slice(&self.q_rate);
+        q
+    }
+}
+
+/// Why a control step produced no new command.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum NmpcError {
+    #[error("non-finite {what}; use the hover command")]
+    NonFinite { what: &'static str },
+    #[error("reference has {got} nodes, the horizon needs {expected}")]
+    ReferenceLength { got: usize, expected: usize },
+    #[error("QP: {0}")]
+    Qp(#[from] QpError),
+}
+
+/// What one control step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInfo {
+    /// The first input of the new solution, krpm.
+    pub u0: Input,
+    pub qp_iterations: usize,
+    pub active_constraints: usize,
+}
+
+/// Indices of the bounded state components (velocity, body rates).
+const BOUNDED: [usize; 6] = [3, 4, 5, 10, 11, 12];
+
+/// The NMPC and its preallocated workspace.
+#[derive(Debug, Clone)]
+pub struct Nmpc {
+    cfg: NmpcConfig,
+    /// Current iterate: states at nodes 0..=N, inputs at stages 0..N.
+    xs: Vec<State>,
+    us: Vec<Input>,
+    a: Vec<StateJacobian>,
+    b: Vec<InputJacobian>,
+    /// Free response of the linearised dynamics (dx with du = 0).
+    free: Vec<State>,
+    /// gamma[k * N + j] = d x_k / d u_j for j < k.
+    gamma: Vec<InputJacobian>,
+    /// Diagonal stage Hessian times gamma, same layout.
+    weighted: Vec<InputJacobian>,
+    qp: DenseQp,
+    q_state: [f64; NX],
+}
+
+impl Nmpc {
+    /// A solver whose first guess is `x0` at every node and hover at every stage.
+    pub fn new(cfg: NmpcConfig, x0: &State) -> Self {
+        let n = cfg.horizon;
+        let hover = Input::repeat(cfg.quadrotor.hover_krpm());
+        let q_state = cfg.q_state();
+        Self {
+            xs: vec![*x0; n + 1],
+            us: vec![hover; n],
+            a: vec![StateJacobian::zeros(); n],
+            b: vec![InputJacobian::zeros(); n],
+            free: vec![State::zeros(); n + 1],
+            gamma: vec![InputJacobian::zeros(); (n + 1) * n],
+            weighted: vec![InputJacobian::zeros(); (n + 1) * n],
+            qp: {
+                let mut qp = DenseQp::new(n * NU, n * BOUNDED.len());
+                qp.max_iterations = cfg.qp_max_iterations;
+                qp
+            },
+            q_state,
+            cfg,
+        }
+    }
+
+    pub fn config(&self) -> &NmpcConfig {
+        &self.cfg
+    }
+
+    /// The hover command: the safe fallback when a step fails.
+    pub fn hover_command(&self) -> Input {
+        Input::repeat(self.cfg.quadrotor.hover_krpm())
+    }
+
+    /// Predicted states of the current solution.
+    pub fn predicted_states(&self) -> &[State] {
+        &self.xs
+    }
+
+    /// Inputs of the current solution.
+    pub fn predicted_inputs(&self) -> &[Input] {
+        &self.us
+    }
+
+    /// One SQP-RTI iteration from the measured state `x0` toward `x_ref` (N + 1 node references)
+    /// and `u_ref`; returns the first input of the new iterate.
+    pub fn step(
+        &mut self,
+        x0: &State,
+        x_ref: &[State],
+        u_ref: &Input,
+    ) -> Result<StepInfo, NmpcError> {
+        let n = self.cfg.horizon;
+        if x_ref.len() != n + 1 {
+            return Err(NmpcError::ReferenceLength {
+                got: x_ref.len(),
+                expected: n + 1,
+            });
+        }
+        if !x0.iter().all(|v| v.is_finite()) {
+            return Err(NmpcError::NonFinite { what: "state" });
+        }
+        if !x_ref.iter().all(|x| x.iter().all(|v| v.is_finite()))
+            || !u_ref.iter().all(|v| v.is_finite())
+        {
+            return Err(NmpcError::NonFinite { what: "reference" });
+        }
+        self.linearise(x0);
+        self.condense(x_ref, u_ref);
+        let info = self.qp.solve()?;
+        self.update();
+        Ok(StepInfo {
+            u0: self.us[0],
+            qp_iterations: info.iterations,
+            active_constraints: info.active,
+        })
+    }
+
+    /// Dynamics, Jacobians and the free response at the current iterate.
+    fn linearise(&mut self, x0: &State) {
+        let n = self.cfg.horizon;
+        let h = self.cfg.dt_s;
+        self.free[0] = x0 - self.xs[0];
+        for k in 0..n {
+            let (next, a, b) = rk4_with_jacobians(&self.cfg.quadrotor, &self.xs[k], &self.us[k], h);
+            let defect = next - self.xs[k + 1];
+            self.a[k] = a;
+            self.b[k] = b;
+            self.free[k + 1] = a * self.free[k] + defect;
+        }
+        for k in 1..=n {
+            self.gamma[k * n + k - 1] = self.b[k - 1];
+            for j in 0..k - 1 {
+                self.gamma[k * n + j] = self.a[k - 1] * self.gamma[(k - 1) * n + j];
+            }
+        }
+    }
+
+    /// Stage Hessian diagonal (acados: W = 2Q times dt, plus LM times dt; terminal unscaled).
+    fn stage_weight(&self, k: usize) -> (f64, f64) {
+        let scale = if k == self.cfg.horizon {
+            1.0
+        } else {
+            self.cfg.dt_s
+        };
+        (scale, self.cfg.levenberg_marquardt * scale)
+    }
+
+    /// Builds the condensed QP in the input increments.
+    fn condense(&mut self, x_ref: &[State], u_ref: &Input) {
+        let n = self.cfg.horizon;
+        let nv = n * NU;
+        let (dt, lm) = (self.cfg.dt_s, self.cfg.levenberg_marquardt);
+        // Weighted sensitivities and the state part of the gradient.
+        self.qp.g.fill(0.0);
+        for k in 1..=n {
+            let (scale, reg) = self.stage_weight(k);
+            let hess: [f64; NX] = std::array::from_fn(|i| 2.0 * self.q_state[i] * scale + reg);
+            // Gradient of the QP in dx at dx = free: H free + 2 Q scale (x - x_ref).
+            let grad = State::from_fn(|i, _| {
+                hess[i] * self.free[k][i]
+                    + 2.0 * self.q_state[i] * scale * (self.xs[k][i] - x_ref[k][i])
+            });
+            for j in 0..k {
+                let mut w = self.gamma[k * n + j];
+                for (i, hi) in hess.iter().enumerate() {
+                    w.row_mut(i).scale_mut(*hi);
+                }
+                self.weighted[k * n + j] = w;
+            }
+            for j in 0..k {
+                let gj = self.gamma[k * n + j].transpose() * grad;
+                for c in 0..NU {
+                    self.qp.g[j * NU + c] += gj[c];
+                }
+            }
+        }
+        // Hessian blocks (i, j), i >= j: sum_k gamma_ki' W_kj, plus the input weight.
+        self.qp.h.fill(0.0);
+        for i in 0..n {
+            for j in 0..=i {
+                let mut block = nalgebra::SMatrix::<f64, NU, NU>::zeros();
+                for k in i + 1..=n {
+                    block += self.gamma[k * n + i].transpose() * self.weighted[k * n + j];
+                }
+                for r in 0..NU {
+                    for c in 0..NU {
+                        self.qp.h[(i * NU + r) * nv + j * NU + c] = block[(r, c)];
+                        self.qp.h[(j * NU + c) * nv + i * NU + r] = block[(r, c)];
+                    }
+                }
+            }
+        }
+        for j in 0..n {
+            for c in 0..NU {
+                let qu = 2.0 * self.cfg.q_input[c] * dt;
+                self.qp.h[(j * NU + c) * nv + j * NU + c] += qu + lm * dt;
+                self.qp.g[j * NU + c] += qu * (self.us[j][c] - u_ref[c]);
+                let u = self.us[j][c];
+                self.qp.lb[j * NU + c] = -u;
+                self.qp.ub[j * NU + c] = self.cfg.quadrotor.rotor_krpm_max - u;
+            }
+        }
+        // Rate limits on nodes 1..=N: row (k, idx) of x_k = x + free + sum_j gamma du_j.
+        self.qp.c.fill(0.0);
+        for k in 1..=n {
+            for (r, &idx) in BOUNDED.iter().enumerate() {
+                let row = (k - 1) * BOUNDED.len() + r;
+                for j in 0..k {
+                    for c in 0..NU {
+                        self.qp.c[row * nv + j * NU + c] = self.gamma[k * n + j][(idx, c)];
+                    }
+                }
+                let limit = if idx < 6 {
+                    self.cfg.v_max_mps
+                } else {
+                    self.cfg.w_max_radps
+                };
+                let offset = self.xs[k][idx] + self.free[k][idx];
+                self.qp.cl[row] = -limit - offset;
+                self.qp.cu[row] = limit - offset;
+            }
+        }
+    }
+
+    /// Full step: x += free + gamma du, u += du.
+    fn update(&mut self) {
+        let n = self.cfg.horizon;
+        for j in 0..n {
+            for c in 0..NU {
+                self.us[j][c] += self.qp.x[j * NU + c];
+            }
+        }
+        self.xs[0] += self.free[0];
+        for k in 1..=n {
+            let mut dx = self.free[k];
+            for j in 0..k {
+                let du = Input::from_column_slice(&self.qp.x[j * NU..(j + 1) * NU]);
+                dx += self.gamma[k * n + j] * du;
+            }
+            self.xs[k] += dx;
+        }
+    }
+}

@@ -1,0 +1,364 @@
+//! Dense strictly convex QP solver: Goldfarb-Idnani dual active-set method.
+//!
+//!   min 0.5 x'Hx + g'x   s.t.   lb <= x <= ub,   cl <= C x <= cu
+//!
+//! Chosen for the condensed NMPC QP (80 variables, box-constrained rotor speeds, rarely active
+//! rate limits): it starts from the unconstrained minimum and adds only violated constraints, so
+//! it costs one Cholesky plus a few rank-one updates, and it solves the QP exactly (to rounding),
+//! which is what matching acados' RTI iterates to 1e-5 m needs. All storage is allocated once.
+
+/// Why a QP could not be solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum QpError {
+    #[error("the QP Hessian is not positive definite")]
+    NotPositiveDefinite,
+    #[error("the QP is infeasible")]
+    Infeasible,
+    #[error("the QP hit its iteration cap ({0})")]
+    IterationLimit(usize),
+}
+
+/// Outcome of a solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QpInfo {
+    /// Active-set changes (additions and removals).
+    pub iterations: usize,
+    /// Constraints active at the solution.
+    pub active: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Constraint {
+    BoxLower(usize),
+    BoxUpper(usize),
+    GeneralLower(usize),
+    GeneralUpper(usize),
+}
+
+/// Problem data (filled by the caller) and solver workspace.
+#[derive(Debug, Clone)]
+pub struct DenseQp {
+    pub n: usize,
+    pub m: usize,
+    /// Hessian, row-major n x n (symmetric; only the lower triangle is read).
+    pub h: Vec<f64>,
+    pub g: Vec<f64>,
+    pub lb: Vec<f64>,
+    pub ub: Vec<f64>,
+    /// General constraint rows, row-major m x n.
+    pub c: Vec<f64>,
+    pub cl: Vec<f64>,
+    pub cu: Vec<f64>,
+    /// The solution.
+    pub x: Vec<f64>,
+    pub max_iterations: usize,
+    /// Column-major J with J' H J = I and J' N_active = [R; 0].
+    j: Vec<f64>,
+    /// Column-major upper-triangular R (n x n, top-left q x q used).
+    r: Vec<f64>,
+    active: Vec<Constraint>,
+    duals: Vec<f64>,
+    d: Vec<f64>,
+    z: Vec<f64>,
+    step: Vec<f64>,
+    l: Vec<f64>,
+}
+
+const VIOLATION_TOL: f64 = 1e-11;
+
+impl DenseQp {
+    /// Workspace for `n` variables and `m` general constraints (bounds start at +-inf).
+    pub fn new(n: usize, m: usize) -> Self {
+        Self {
+            n,
+            m,
+            h: vec![0.0; n * n],
+            g: vec![0.0; n],
+            lb: vec![f64::NEG_INFINITY; n],
+            ub: vec![f64::INFINITY; n],
+            c: vec![0.0; m * n],
+            cl: vec![f64::NEG_INFINITY; m],
+            cu: vec![f64::INFINITY; m],
+            x: vec![0.0; n],
+            max_iterations: 10 * (n + m) + 100,
+            j: vec![0.0; n * n],
+            r: vec![0.0; n * n],
+            active: Vec::with_capacity(n),
+            duals: Vec::with_capacity(n),
+            d: vec![0.0; n],
+            z: vec![0.0; n],
+            step: vec![0.0; n],
+            l: vec![0.0; n * n],
+        }
+    }
+
+    /// Lagrange multipliers of the active constraints with their normals' signs: returns
+    /// (constraint kind index, multiplier) pairs; used by tests to check the KKT conditions.
+    pub fn active_set(&self) -> impl Iterator<Item = (bool, usize, f64, f64)> + '_ {
+        // (is_box, index, sign of the normal, multiplier)
+        self.active.iter().zip(&self.duals).map(|(c, &u)| match *c {
+            Constraint::BoxLower(i) => (true, i, 1.0, u),
+            Constraint::BoxUpper(i) => (true, i, -1.0, u),
+            Constraint::GeneralLower(i) => (false, i, 1.0, u),
+            Constraint::GeneralUpper(i) => (false, i, -1.0, u),
+        })
+    }
+
+    fn normal_dot(&self, c: Constraint, v: &[f64]) -> f64 {
+        let n = self.n;
+        match c {
+            Constraint::BoxLower(i) => v[i],
+            Constraint::BoxUpper(i) => -v[i],
+            Constraint::GeneralLower(i) => dot(&self.c[i * n..(i + 1) * n], v),
+            Constraint::GeneralUpper(i) => -dot(&self.c[i * n..(i + 1) * n], v),
+        }
+    }
+
+    fn bound(&self, c: Constraint) -> f64 {
+        match c {
+            Constraint::BoxLower(i) => self.lb[i],
+            Constraint::BoxUpper(i) => -self.ub[i],
+            Constraint::GeneralLower(i) => self.cl[i],
+            Constraint::GeneralUpper(i) => -self.cu[i],
+        }
+    }
+
+    /// d = J' n_c
+    fn project(&mut self, c: Constraint) {
+        let n = self.n;
+        for k in 0..n {
+            let col = &self.j[k * n..(k + 1) * n];
+            self.d[k] = match c {
+                Constraint::BoxLower(i) => col[i],
+                Constraint::BoxUpper(i) => -col[i],
+                Constraint::GeneralLower(i) => dot(&self.c[i * n..(i + 1) * n], col),
+                Constraint::GeneralUpper(i) => -dot(&self.c[i * n..(i + 1) * n], col),
+            };
+        }
+    }
+
+    fn most_violated(&self) -> Option<(Constraint, f64)> {
+        let mut worst: Option<(Constraint, f64)> = None;
+        let consider = |c: Constraint, s: f64, worst: &mut Option<(Constraint, f64)>| {
+            if s < -VIOLATION_TOL && worst.is_none_or(|(_, w)| s < w) && !self.active.contains(&c) {
+                *worst = Some((c, s));
+            }
+        };
+        for i in 0..self.n {
+            let xi = self.x[i];
+            if self.lb[i].is_finite() {
+                consider(Constraint::BoxLower(i), xi - self.lb[i], &mut worst);
+            }
+            if self.ub[i].is_finite() {
+                consider(Constraint::BoxUpper(i), self.ub[i] - xi, &mut worst);
+            }
+        }
+        for i in 0..self.m {
+            if !(self.cl[i].is_finite() || self.cu[i].is_finite()) {
+                continue;
+            }
+            let v = dot(&self.c[i * self.n..(i + 1) * self.n], &self.x);
+            if self.cl[i].is_finite() {
+                consider(Constraint::GeneralLower(i), v - self.cl[i], &mut worst);
+            }
+            if self.cu[i].is_finite() {
+                consider(Constraint::GeneralUpper(i), self.cu[i] - v, &mut worst);
+            }
+        }
+        worst
+    }
+
+    /// Solves the QP in place; the solution is in `self.x`.
+    pub fn solve(&mut self) -> Result<QpInfo, QpError> {
+        let n = self.n;
+        self.factor()?;
+        // x = -J J' g
+        for k in 0..n {
+            self.d[k] = dot(&self.j[k * n..(k + 1) * n], &self.g);
+        }
+        self.x.fill(0.0);
+        for k in 0..n {
+            axpy(-self.d[k], &self.j[k * n..(k + 1) * n], &mut self.x);
+        }
+        self.active.clear();
+        self.duals.clear();
+        let mut iterations = 0;
+        while let Some((p, mut slack)) = self.most_violated() {
+            let mut dual_p = 0.0;
+            loop {
+                iterations += 1;
+                if iterations > self.max_iterations {
+                    return Err(QpError::IterationLimit(self.max_iterations));
+                }
+                let q = self.active.len();
+                self.project(p);
+                // Primal direction z = J2 d2, dual direction r = R^-1 d1.
+                self.z.fill(0.0);
+                for k in q..n {
+                    let dk = self.d[k];
+                    axpy(dk, &self.j[k * n..(k + 1) * n], &mut self.z);
+                }
+                for i in (0..q).rev() {
+                    let mut v = self.d[i];
+                    for k in i + 1..q {
+                        v -= self.r[k * n + i] * self.step[k];
+                    }
+                    self.step[i] = v / self.r[i * n + i];
+                }
+                let mut partial = f64::INFINITY;
+                let mut drop_at = 0;
+                for i in 0..q {
+                    if self.step[i] > 0.0 {
+                        let ratio = self.duals[i] / self.step[i];
+                        if ratio < partial {
+                            partial = ratio;
+                            drop_at = i;
+                        }
+                    }
+                }
+                let nz = self.normal_dot(p, &self.z);
+                let z_norm2 = dot(&self.z, &self.z);
+                let full = if z_norm2 > 1e-30 && nz > 0.0 {
+                    -slack / nz
+                } else {
+                    f64::INFINITY
+                };
+                let t = partial.min(full);
+                if t.is_infinite() {
+                    return Err(QpError::Infeasible);
+                }
+                for i in 0..q {
+                    self.duals[i] -= t * self.step[i];
+                }
+                dual_p += t;
+                if full.is_finite() {
+                    axpy(t, &self.z, &mut self.x);
+                }
+                if full <= partial {
+                    self.add(p, dual_p);
+                    break;
+                }
+                self.remove(drop_at);
+                slack = self.normal_dot(p, &self.x) - self.bound(p);
+                if slack >= -VIOLATION_TOL {
+                    // A removal can leave p satisfied (degenerate); move on.
+                    break;
+                }
+            }
+        }
+        Ok(QpInfo {
+            iterations,
+            active: self.active.len(),
+        })
+    }
+
+    /// Cholesky H = L L', then J = L^-T (column-major, upper triangular).
+    fn factor(&mut self) -> Result<(), QpError> {
+        let n = self.n;
+        let l = &mut self.l;
+        for i in 0..n {
+            for k in 0..=i {
+                let mut sum = self.h[i * n + k];
+                for p in 0..k {
+                    sum -= l[i * n + p] * l[k * n + p];
+                }
+                if i == k {
+                    if !(sum > 0.0) {
+                        return Err(QpError::NotPositiveDefinite);
+                    }
+                    l[i * n + i] = sum.sqrt();
+                } else {
+                    l[i * n + k] = sum / l[k * n + k];
+                }
+            }
+        }
+        // Column k of J is row k of L^-1 transposed: solve L' J[:,k]... compute Y = L^-1 by
+        // forward substitution, then J(i, k) = Y(k, i).
+        self.j.fill(0.0);
+        for col in 0..n {
+            // Y[:, col] = L^-1 e_col; J(col, i) stored at j[i * n + col] for column i.
+            for i in col..n {
+                let mut v = if i == col { 1.0 } else { 0.0 };
+                for p in col..i {
+                    v -= l[i * n + p] * self.j[p * n + col];
+                }
+                self.j[i * n + col] = v / l[i * n + i];
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds constraint `p` with multiplier `dual`: rotate d[q+1..] to zero, R gains column d[..=q].
+    fn add(&mut self, p: Constraint, dual: f64) {
+        let n = self.n;
+        let q = self.active.len();
+        for k in (q + 1..n).rev() {
+            let (a, b) = (self.d[k - 1], self.d[k]);
+            if b == 0.0 {
+                continue;
+            }
+            let h = a.hypot(b);
+            let (cs, sn) = (a / h, b / h);
+            self.d[k - 1] = h;
+            self.d[k] = 0.0;
+            rotate_columns(&mut self.j, n, k - 1, k, cs, sn);
+        }
+        for i in 0..=q {
+            self.r[q * n + i] = self.d[i];
+        }
+        self.active.push(p);
+        self.duals.push(dual);
+    }
+
+    /// Removes the active constraint at position `at`, restoring R's triangular form.
+    fn remove(&mut self, at: usize) {
+        let n = self.n;
+        let q = self.active.len();
+        self.active.remove(at);
+        self.duals.remove(at);
+        for col in at..q - 1 {
+            for i in 0..n {
+                self.r[col * n + i] = self.r[(col + 1) * n + i];
+            }
+        }
+        for i in 0..n {
+            self.r[(q - 1) * n + i] = 0.0;
+        }
+        for k in at..q - 1 {
+            let (a, b) = (self.r[k * n + k], self.r[k * n + k + 1]);
+            if b == 0.0 {
+                continue;
+            }
+            let h = a.hypot(b);
+            let (cs, sn) = (a / h, b / h);
+            for col in k..q - 1 {
+                let (x, y) = (self.r[col * n + k], self.r[col * n + k + 1]);
+                self.r[col * n + k] = cs * x + sn * y;
+                self.r[col * n + k + 1] = -sn * x + cs * y;
+            }
+            rotate_columns(&mut self.j, n, k, k + 1, cs, sn);
+        }
+    }
+}
+
+/// J[:, a], J[:, b] <- cs J[:, a] + sn J[:, b], -sn J[:, a] + cs J[:, b]
+fn rotate_columns(j: &mut [f64], n: usize, a: usize, b: usize, cs: f64, sn: f64) {
+    let (left, right) = j.split_at_mut(b * n);
+    let ca = &mut left[a * n..(a + 1) * n];
+    let cb = &mut right[..n];
+    for (x, y) in ca.iter_mut().zip(cb.iter_mut()) {
+        let (u, v) = (*x, *y);
+        *x = cs * u + sn * v;
+        *y = -sn * u + cs * v;
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
