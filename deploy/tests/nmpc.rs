@@ -43,3 +43,154 @@ fn step_matches_acados() {
 fn ramp_matches_acados() {
     matches_acados("ramp");
 }
+
+mod allocations {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    /// Counts heap allocations made by the current thread while `COUNTING` is set.
+    pub struct CountingAllocator;
+
+    thread_local! {
+        static COUNTING: Cell<bool> = const { Cell::new(false) };
+        static COUNT: Cell<usize> = const { Cell::new(0) };
+    }
+
+    // SAFETY: forwards to the system allocator; only adds a thread-local counter.
+    #[allow(unsafe_code)]
+    unsafe impl GlobalAlloc for CountingAllocator {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            if COUNTING.with(Cell::get) {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+            // SAFETY: same contract as the caller's.
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            // SAFETY: same contract as the caller's.
+            unsafe { System.dealloc(ptr, layout) }
+        }
+        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            if COUNTING.with(Cell::get) {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+            // SAFETY: same contract as the caller's.
+            unsafe { System.realloc(ptr, layout, new_size) }
+        }
+    }
+
+    #[global_allocator]
+    static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+    /// Heap allocations made by `f` on this thread.
+    pub fn count<R>(f: impl FnOnce() -> R) -> (R, usize) {
+        COUNT.with(|c| c.set(0));
+        COUNTING.with(|c| c.set(true));
+        let r = f();
+        COUNTING.with(|c| c.set(false));
+        (r, COUNT.with(Cell::get))
+    }
+}
+
+use depthgen_deploy::nmpc::model::State;
+use depthgen_deploy::nmpc::qp::QpError;
+use depthgen_deploy::nmpc::scenario::reference_nodes;
+use depthgen_deploy::nmpc::{Nmpc, NmpcError};
+
+fn step_scenario() -> (NmpcConfig, Scenario) {
+    (
+        NmpcConfig::default(),
+        Scenario::from_json(&fixture("step.json"), "step").unwrap(),
+    )
+}
+
+#[test]
+fn control_step_allocates_nothing() {
+    let (cfg, scenario) = step_scenario();
+    let x = scenario.initial_state();
+    let mut nmpc = Nmpc::new(cfg.clone(), &x);
+    let mut x_ref = vec![State::zeros(); cfg.horizon + 1];
+    let u_ref = nmpc.hover_command();
+    reference_nodes(&scenario.reference, 0.0, cfg.dt_s, &mut x_ref);
+    // The first steps saturate rotors (active constraints): the worst case for the QP.
+    for _ in 0..5 {
+        let (result, allocations) = allocations::count(|| nmpc.step(&x, &x_ref, &u_ref));
+        let info = result.unwrap();
+        assert_eq!(
+            allocations, 0,
+            "a control step allocated ({} active constraints)",
+            info.active_constraints
+        );
+    }
+}
+
+#[test]
+fn non_finite_state_or_reference_is_an_error_with_hover_fallback() {
+    let (cfg, scenario) = step_scenario();
+    let x = scenario.initial_state();
+    let mut nmpc = Nmpc::new(cfg.clone(), &x);
+    let mut x_ref = vec![State::zeros(); cfg.horizon + 1];
+    reference_nodes(&scenario.reference, 0.0, cfg.dt_s, &mut x_ref);
+    let u_ref = nmpc.hover_command();
+    let mut bad = x;
+    bad[4] = f64::NAN;
+    assert_eq!(
+        nmpc.step(&bad, &x_ref, &u_ref),
+        Err(NmpcError::NonFinite { what: "state" })
+    );
+    let mut bad_ref = x_ref.clone();
+    bad_ref[7][0] = f64::INFINITY;
+    assert_eq!(
+        nmpc.step(&x, &bad_ref, &u_ref),
+        Err(NmpcError::NonFinite { what: "reference" })
+    );
+    let hover = nmpc.hover_command();
+    assert!(hover.iter().all(|u| (u - 50f64.sqrt()).abs() < 1e-12));
+    // The failed calls left the solver usable.
+    assert!(nmpc.step(&x, &x_ref, &u_ref).is_ok());
+}
+
+#[test]
+fn qp_iteration_cap_is_reported() {
+    let (mut cfg, scenario) = step_scenario();
+    cfg.qp_max_iterations = 1;
+    let x = scenario.initial_state();
+    let mut nmpc = Nmpc::new(cfg.clone(), &x);
+    let mut x_ref = vec![State::zeros(); cfg.horizon + 1];
+    reference_nodes(&scenario.reference, 0.0, cfg.dt_s, &mut x_ref);
+    let u_ref = nmpc.hover_command();
+    // The step to (2, 1, 1) saturates several rotors: more than one active-set change.
+    assert_eq!(
+        nmpc.step(&x, &x_ref, &u_ref),
+        Err(NmpcError::Qp(QpError::IterationLimit(1)))
+    );
+}
+
+#[test]
+fn scenario_errors_name_the_key() {
+    let text = fixture("step.json");
+    let unknown = text.replacen("\"steps\"", "\"stpes\"", 1);
+    let e = Scenario::from_json(&unknown, "s.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("stpes") && e.contains("s.json"), "{e}");
+    let missing = r#"{"name":"a","steps":3,"x0":{"p":[0,0,0],"v":[0,0,0],"q":[1,0,0,0],"w":[0,0,0]},"reference":{"kind":"ramp","p0":[0,0,0]}}"#;
+    let e = Scenario::from_json(missing, "m.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("missing field `v`"), "{e}");
+    let bad_q = missing
+        .replace("\"q\":[1,0,0,0]", "\"q\":[1,0.1,0,0]")
+        .replace("\"p0\":[0,0,0]", "\"p0\":[0,0,0],\"v\":[1,0,0]");
+    let e = Scenario::from_json(&bad_q, "q.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unit quaternion"), "{e}");
+    let kind = missing.replace("ramp", "spiral");
+    assert!(
+        Scenario::from_json(&kind, "k.json")
+            .unwrap_err()
+            .to_string()
+            .contains("spiral")
+    );
+}

@@ -362,3 +362,98 @@ fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
         *yi += alpha * xi;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A random strictly convex QP with a known feasible point.
+    fn problem() -> impl Strategy<Value = DenseQp> {
+        (1usize..12, 0usize..10).prop_flat_map(|(n, m)| {
+            (
+                proptest::collection::vec(-1.0f64..1.0, n * n),
+                proptest::collection::vec(-5.0f64..5.0, n),
+                proptest::collection::vec(-1.0f64..1.0, n),
+                proptest::collection::vec(0.0f64..1.5, 2 * n),
+                proptest::collection::vec(-1.0f64..1.0, m * n),
+                proptest::collection::vec(0.0f64..1.0, 2 * m),
+                proptest::collection::vec(proptest::bool::ANY, 2 * (n + m)),
+            )
+                .prop_map(move |(mh, g, feasible, box_gap, c, gen_gap, finite)| {
+                    let mut qp = DenseQp::new(n, m);
+                    for i in 0..n {
+                        for j in 0..n {
+                            let v: f64 = (0..n).map(|k| mh[k * n + i] * mh[k * n + j]).sum();
+                            qp.h[i * n + j] = v + if i == j { 0.1 } else { 0.0 };
+                        }
+                    }
+                    qp.g = g;
+                    for i in 0..n {
+                        if finite[2 * i] {
+                            qp.lb[i] = feasible[i] - box_gap[2 * i];
+                        }
+                        if finite[2 * i + 1] {
+                            qp.ub[i] = feasible[i] + box_gap[2 * i + 1];
+                        }
+                    }
+                    qp.c = c;
+                    for r in 0..m {
+                        let v: f64 = (0..n).map(|k| qp.c[r * n + k] * feasible[k]).sum();
+                        if finite[2 * n + 2 * r] {
+                            qp.cl[r] = v - gen_gap[2 * r];
+                        }
+                        if finite[2 * n + 2 * r + 1] {
+                            qp.cu[r] = v + gen_gap[2 * r + 1];
+                        }
+                    }
+                    qp
+                })
+        })
+    }
+
+    proptest! {
+        /// The solution satisfies the KKT conditions (so it is the optimum of the convex QP).
+        #[test]
+        fn solution_satisfies_kkt(mut qp in problem()) {
+            qp.solve().unwrap();
+            let (n, m) = (qp.n, qp.m);
+            let tol = 1e-7;
+            // Primal feasibility.
+            for i in 0..n {
+                prop_assert!(qp.x[i] >= qp.lb[i] - tol && qp.x[i] <= qp.ub[i] + tol);
+            }
+            for r in 0..m {
+                let v: f64 = (0..n).map(|k| qp.c[r * n + k] * qp.x[k]).sum();
+                prop_assert!(v >= qp.cl[r] - tol && v <= qp.cu[r] + tol);
+            }
+            // Stationarity: H x + g = sum of lambda_i n_i, lambda_i >= 0, active ones tight.
+            let mut residual: Vec<f64> = (0..n).map(|i| (0..n).map(|k| qp.h[i * n + k] * qp.x[k]).sum::<f64>() + qp.g[i]).collect();
+            let active: Vec<_> = qp.active_set().collect();
+            for (is_box, idx, sign, lambda) in active {
+                prop_assert!(lambda >= -tol, "negative multiplier {lambda}");
+                if is_box {
+                    residual[idx] -= sign * lambda;
+                    let bound = if sign > 0.0 { qp.lb[idx] } else { qp.ub[idx] };
+                    prop_assert!((qp.x[idx] - bound).abs() < tol);
+                } else {
+                    for k in 0..n {
+                        residual[k] -= sign * lambda * qp.c[idx * n + k];
+                    }
+                }
+            }
+            let worst = residual.iter().fold(0.0f64, |a, r| a.max(r.abs()));
+            prop_assert!(worst < 1e-6, "stationarity residual {worst}");
+        }
+    }
+
+    #[test]
+    fn infeasible_bounds_are_reported() {
+        let mut qp = DenseQp::new(1, 1);
+        qp.h[0] = 1.0;
+        qp.lb[0] = 1.0;
+        qp.c[0] = 1.0;
+        qp.cu[0] = 0.0;
+        assert_eq!(qp.solve(), Err(QpError::Infeasible));
+    }
+}
