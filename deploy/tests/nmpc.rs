@@ -194,3 +194,11 @@ fn scenario_errors_name_the_key() {
             .contains("spiral")
     );
 }
+
+/// Scenarios made with shared/anchors/nmpc/reference.py (acados) beyond the shared two.
+#[test]
+fn circle_waypoints_and_tilted_start_match_acados() {
+    for name in ["circle", "waypoints", "tilted"] {
+        matches_acados(name);
+    }
+}

@@ -3,6 +3,7 @@ use clap::{Parser, Subcommand};
 mod generate;
 mod inspect;
 mod merge;
+mod nmpc;
 mod stats;
 mod world;
 
@@ -24,6 +25,8 @@ enum Command {
     Merge(merge::MergeArgs),
     /// Draw a dataset: frames with collision box and grid, depth, histograms, world maps.
     Inspect(inspect::InspectArgs),
+    /// The collision-aware NMPC: closed-loop scenario simulations.
+    Nmpc(nmpc::NmpcArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
 }
@@ -35,6 +38,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::World(args) => world::run(&args),
         Command::Merge(args) => merge::run(&args),
         Command::Stats(args) => stats::run(&args),
+        Command::Nmpc(args) => nmpc::run_cmd(&args),
         Command::Inspect(args) => inspect::run(&args),
     }
 }

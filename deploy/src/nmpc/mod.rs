@@ -90,6 +90,11 @@ pub struct StepInfo {
     pub active_constraints: usize,
 }
 
+/// diag(d) * m
+fn scale_rows(d: &State, m: &InputJacobian) -> InputJacobian {
+    InputJacobian::from_fn(|i, j| d[i] * m[(i, j)])
+}
+
 /// Indices of the bounded state components (velocity, body rates).
 const BOUNDED: [usize; 6] = [3, 4, 5, 10, 11, 12];
 
@@ -106,8 +111,9 @@ pub struct Nmpc {
     free: Vec<State>,
     /// gamma[k * N + j] = d x_k / d u_j for j < k.
     gamma: Vec<InputJacobian>,
-    /// Diagonal stage Hessian times gamma, same layout.
-    weighted: Vec<InputJacobian>,
+    /// Diagonal of the stage Hessians and the state gradients of the QP, per node.
+    hess: Vec<State>,
+    grad: Vec<State>,
     qp: DenseQp,
     q_state: [f64; NX],
 }
@@ -125,7 +131,8 @@ impl Nmpc {
             b: vec![InputJacobian::zeros(); n],
             free: vec![State::zeros(); n + 1],
             gamma: vec![InputJacobian::zeros(); (n + 1) * n],
-            weighted: vec![InputJacobian::zeros(); (n + 1) * n],
+            hess: vec![State::zeros(); n + 1],
+            grad: vec![State::zeros(); n + 1],
             qp: {
                 let mut qp = DenseQp::new(n * NU, n * BOUNDED.len());
                 qp.max_iterations = cfg.qp_max_iterations;
@@ -224,43 +231,41 @@ impl Nmpc {
         let n = self.cfg.horizon;
         let nv = n * NU;
         let (dt, lm) = (self.cfg.dt_s, self.cfg.levenberg_marquardt);
-        // Weighted sensitivities and the state part of the gradient.
-        self.qp.g.fill(0.0);
+        // Reverse (adjoint) condensing: with the stage Hessians H_k (diagonal) and
+        // Lambda_{m,j} = H_m gamma_{m,j} + A_m' Lambda_{m+1,j}, block (i, j) of the condensed
+        // Hessian is B_i' Lambda_{i+1,j} and the gradient is B_i' lambda_{i+1}, lambda_k =
+        // H_k free_k + q_k + A_k' lambda_{k+1}. O(N^2 nx^2 nu) instead of O(N^3 nx nu^2).
         for k in 1..=n {
             let (scale, reg) = self.stage_weight(k);
-            let hess: [f64; NX] = std::array::from_fn(|i| 2.0 * self.q_state[i] * scale + reg);
-            // Gradient of the QP in dx at dx = free: H free + 2 Q scale (x - x_ref).
-            let grad = State::from_fn(|i, _| {
-                hess[i] * self.free[k][i]
-                    + 2.0 * self.q_state[i] * scale * (self.xs[k][i] - x_ref[k][i])
-            });
-            for j in 0..k {
-                let mut w = self.gamma[k * n + j];
-                for (i, hi) in hess.iter().enumerate() {
-                    w.row_mut(i).scale_mut(*hi);
-                }
-                self.weighted[k * n + j] = w;
-            }
-            for j in 0..k {
-                let gj = self.gamma[k * n + j].transpose() * grad;
-                for c in 0..NU {
-                    self.qp.g[j * NU + c] += gj[c];
-                }
+            for i in 0..NX {
+                self.hess[k][i] = 2.0 * self.q_state[i] * scale + reg;
+                self.grad[k][i] = self.hess[k][i] * self.free[k][i]
+                    + 2.0 * self.q_state[i] * scale * (self.xs[k][i] - x_ref[k][i]);
             }
         }
-        // Hessian blocks (i, j), i >= j: sum_k gamma_ki' W_kj, plus the input weight.
-        self.qp.h.fill(0.0);
-        for i in 0..n {
-            for j in 0..=i {
-                let mut block = nalgebra::SMatrix::<f64, NU, NU>::zeros();
-                for k in i + 1..=n {
-                    block += self.gamma[k * n + i].transpose() * self.weighted[k * n + j];
-                }
+        self.qp.g.fill(0.0);
+        let mut lambda = self.grad[n];
+        for i in (0..n).rev() {
+            let gi = self.b[i].transpose() * lambda;
+            for c in 0..NU {
+                self.qp.g[i * NU + c] = gi[c];
+            }
+            if i > 0 {
+                lambda = self.grad[i] + self.a[i].transpose() * lambda;
+            }
+        }
+        for j in 0..n {
+            let mut lam = scale_rows(&self.hess[n], &self.gamma[n * n + j]);
+            for i in (j..n).rev() {
+                let block = self.b[i].transpose() * lam;
                 for r in 0..NU {
                     for c in 0..NU {
                         self.qp.h[(i * NU + r) * nv + j * NU + c] = block[(r, c)];
                         self.qp.h[(j * NU + c) * nv + i * NU + r] = block[(r, c)];
                     }
+                }
+                if i > j {
+                    lam = scale_rows(&self.hess[i], &self.gamma[i * n + j]) + self.a[i].transpose() * lam;
                 }
             }
         }

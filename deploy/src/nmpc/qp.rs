@@ -172,18 +172,27 @@ impl DenseQp {
     pub fn solve(&mut self) -> Result<QpInfo, QpError> {
         let n = self.n;
         self.factor()?;
-        // x = -J J' g
-        for k in 0..n {
-            self.d[k] = dot(&self.j[k * n..(k + 1) * n], &self.g);
+        // x = -H^-1 g = -L'^-1 L^-1 g by two triangular solves.
+        for i in 0..n {
+            let v = -self.g[i] - dot(&self.l[i * n..i * n + i], &self.x[..i]);
+            self.x[i] = v / self.l[i * n + i];
         }
-        self.x.fill(0.0);
-        for k in 0..n {
-            axpy(-self.d[k], &self.j[k * n..(k + 1) * n], &mut self.x);
+        for i in (0..n).rev() {
+            let mut v = self.x[i];
+            for k in i + 1..n {
+                v -= self.l[k * n + i] * self.x[k];
+            }
+            self.x[i] = v / self.l[i * n + i];
         }
         self.active.clear();
         self.duals.clear();
         let mut iterations = 0;
+        let mut have_j = false;
         while let Some((p, mut slack)) = self.most_violated() {
+            if !have_j {
+                self.compute_j();
+                have_j = true;
+            }
             let mut dual_p = 0.0;
             loop {
                 iterations += 1;
@@ -252,18 +261,15 @@ impl DenseQp {
         })
     }
 
-    /// Cholesky H = L L', then J = L^-T (column-major, upper triangular).
+    /// Cholesky H = L L' (row-major L), then J = L^-T column by column from L' J = I.
     fn factor(&mut self) -> Result<(), QpError> {
         let n = self.n;
         let l = &mut self.l;
         for i in 0..n {
             for k in 0..=i {
-                let mut sum = self.h[i * n + k];
-                for p in 0..k {
-                    sum -= l[i * n + p] * l[k * n + p];
-                }
+                let sum = self.h[i * n + k] - dot(&l[i * n..i * n + k], &l[k * n..k * n + k]);
                 if i == k {
-                    if !(sum > 0.0) {
+                    if sum.is_nan() || sum <= 0.0 {
                         return Err(QpError::NotPositiveDefinite);
                     }
                     l[i * n + i] = sum.sqrt();
@@ -272,20 +278,30 @@ impl DenseQp {
                 }
             }
         }
-        // Column k of J is row k of L^-1 transposed: solve L' J[:,k]... compute Y = L^-1 by
-        // forward substitution, then J(i, k) = Y(k, i).
-        self.j.fill(0.0);
-        for col in 0..n {
-            // Y[:, col] = L^-1 e_col; J(col, i) stored at j[i * n + col] for column i.
-            for i in col..n {
-                let mut v = if i == col { 1.0 } else { 0.0 };
-                for p in col..i {
-                    v -= l[i * n + p] * self.j[p * n + col];
-                }
-                self.j[i * n + col] = v / l[i * n + i];
+        Ok(())
+    }
+
+    /// J = L^-T column by column from L' J = I; needed only once a constraint becomes active.
+    fn compute_j(&mut self) {
+        let n = self.n;
+        let l = &self.l;
+        // Transpose L into the R buffer (row i of L' = column i of L), then back substitution.
+        let lt = &mut self.r;
+        for i in 0..n {
+            for k in 0..n {
+                lt[i * n + k] = if k >= i { l[k * n + i] } else { 0.0 };
             }
         }
-        Ok(())
+        self.j.fill(0.0);
+        for c in 0..n {
+            let col = &mut self.j[c * n..(c + 1) * n];
+            for i in (0..=c).rev() {
+                let rhs = if i == c { 1.0 } else { 0.0 };
+                let v = rhs - dot(&lt[i * n + i + 1..i * n + c + 1], &col[i + 1..c + 1]);
+                col[i] = v / lt[i * n + i];
+            }
+        }
+        self.r.fill(0.0);
     }
 
     /// Adds constraint `p` with multiplier `dual`: rotate d[q+1..] to zero, R gains column d[..=q].
@@ -353,8 +369,20 @@ fn rotate_columns(j: &mut [f64], n: usize, a: usize, b: usize, cs: f64, sn: f64)
     }
 }
 
+/// Dot product with four independent accumulators (lets the compiler pipeline and vectorise).
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let tail: f64 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
