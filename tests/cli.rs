@@ -213,3 +213,51 @@ fn stats_and_inspect_describe_a_dataset() {
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("manifest.json"));
 }
+
+#[test]
+fn nmpc_sim_writes_the_reference_csv_and_timings() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("ramp.csv");
+    let scenario = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/deploy/tests/fixtures/nmpc/ramp.json"
+    );
+    let o = run(&[
+        "nmpc",
+        "sim",
+        "--scenario",
+        scenario,
+        "--out",
+        csv.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(
+        summary["median_solve_us"].as_f64().unwrap() > 0.0 && summary["p99_solve_us"].is_number()
+    );
+    let ours = depthgen_deploy::nmpc::scenario::parse_csv(&std::fs::read_to_string(&csv).unwrap())
+        .unwrap();
+    let acados = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/deploy/tests/fixtures/nmpc/ramp.acados.csv"
+    );
+    let reference =
+        depthgen_deploy::nmpc::scenario::parse_csv(&std::fs::read_to_string(acados).unwrap())
+            .unwrap();
+    assert_eq!(ours.len(), reference.len());
+    for (a, b) in ours.iter().zip(&reference) {
+        assert!((1..4).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt() < 1e-5);
+    }
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"{"name":"x","steps":1,"x0":{"p":[0,0,0],"v":[0,0,0],"q":[1,0,0,0],"w":[0,0,0]},"reference":{"kind":"step","p":[0,0,0]},"plant_hz":5}"#).unwrap();
+    let o = run(&[
+        "nmpc",
+        "sim",
+        "--scenario",
+        bad.to_str().unwrap(),
+        "--out",
+        csv.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("plant_hz"));
+}

@@ -15,7 +15,9 @@ pub struct NmpcArgs {
 #[derive(Debug, Subcommand)]
 enum NmpcCommand {
     /// Run a closed-loop scenario (the schema of shared/anchors/nmpc) and write its CSV.
-    #[command(after_help = "Example:\n  depthgen nmpc sim --scenario deploy/tests/fixtures/nmpc/step.json --out step.csv\n  python3 ../shared/anchors/nmpc/compare.py step.csv deploy/tests/fixtures/nmpc/step.acados.csv")]
+    #[command(
+        after_help = "Example:\n  depthgen nmpc sim --scenario deploy/tests/fixtures/nmpc/step.json --out step.csv\n  python3 ../shared/anchors/nmpc/compare.py step.csv deploy/tests/fixtures/nmpc/step.acados.csv"
+    )]
     Sim(SimArgs),
 }
 
@@ -40,11 +42,13 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 pub fn run_cmd(args: &NmpcArgs) -> anyhow::Result<()> {
     let NmpcCommand::Sim(sim) = &args.command;
-    let text = std::fs::read_to_string(&sim.scenario).with_context(|| format!("reading {}", sim.scenario.display()))?;
+    let text = std::fs::read_to_string(&sim.scenario)
+        .with_context(|| format!("reading {}", sim.scenario.display()))?;
     let scenario = Scenario::from_json(&text, &sim.scenario.display().to_string())?;
     let cfg: NmpcConfig = match &sim.config {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
             serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?
         }
         None => NmpcConfig::default(),
@@ -57,7 +61,10 @@ pub fn run_cmd(args: &NmpcArgs) -> anyhow::Result<()> {
     iters.sort_unstable();
     let last = rows.last().context("no steps")?;
     let (p_ref, _) = scenario.reference.at(last.t);
-    let final_err = (0..3).map(|i| (last.x[i] - p_ref[i]).powi(2)).sum::<f64>().sqrt();
+    let final_err = (0..3)
+        .map(|i| (last.x[i] - p_ref[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let line = serde_json::json!({
         "scenario": scenario.name,
         "solver": "depthgen",

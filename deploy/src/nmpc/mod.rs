@@ -51,6 +51,8 @@ impl Default for NmpcConfig {
             q_input: [5.0; 4],
             levenberg_marquardt: 1e-2,
             v_max_mps: 20.0,
+            // The thesis' bound, 3.14 rad/s, not pi.
+            #[allow(clippy::approx_constant)]
             w_max_radps: 3.14,
             qp_max_iterations: 1000,
             quadrotor: QuadrotorParams::default(),
@@ -265,7 +267,8 @@ impl Nmpc {
                     }
                 }
                 if i > j {
-                    lam = scale_rows(&self.hess[i], &self.gamma[i * n + j]) + self.a[i].transpose() * lam;
+                    lam = scale_rows(&self.hess[i], &self.gamma[i * n + j])
+                        + self.a[i].transpose() * lam;
                 }
             }
         }
