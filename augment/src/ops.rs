@@ -1,0 +1,356 @@
+//! The ops, written to reproduce torchvision's float32 arithmetic step by step (same operation
+//! order, fused multiply-adds where ATen's vectorised `add(alpha=)` fuses, truncating casts to
+//! uint8) so results match within one level per channel.
+
+use crate::AugmentError;
+
+/// An 8-bit RGB image, row-major, 3 bytes a pixel (HWC).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    /// Wraps `data`, checking its length.
+    pub fn new(width: u32, height: u32, data: Vec<u8>) -> Result<Self, AugmentError> {
+        let expected = width as usize * height as usize * 3;
+        if data.len() != expected {
+            return Err(AugmentError::BadImage { got: data.len(), expected, width, height });
+        }
+        Ok(Self { width, height, data })
+    }
+
+    fn pixels(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    fn map_pixels(&self, mut f: impl FnMut([u8; 3]) -> [u8; 3]) -> Self {
+        let mut data = vec![0; self.data.len()];
+        for (out, px) in data.chunks_exact_mut(3).zip(self.data.chunks_exact(3)) {
+            out.copy_from_slice(&f([px[0], px[1], px[2]]));
+        }
+        Self { width: self.width, height: self.height, data }
+    }
+}
+
+/// float32 -> uint8 as `Tensor.to(torch.uint8)` after clamping to [0, 255]: truncation.
+#[inline]
+fn to_u8(v: f32) -> u8 {
+    v.clamp(0.0, 255.0) as u8
+}
+
+/// torchvision's float luminance `r 0.2989 + g 0.587 + b 0.114` (r.mul, then add_ with alpha:
+/// ATen evaluates `self + alpha * other` as a fused multiply-add).
+#[inline]
+fn luminance(px: [u8; 3]) -> f32 {
+    let [r, g, b] = px.map(f32::from);
+    let l = r * 0.2989f32;
+    let l = g.mul_add(0.587f32, l);
+    b.mul_add(0.114f32, l)
+}
+
+/// `_blend(image1, image2, ratio)`: `image1.mul(ratio).add_(image2, alpha=1 - ratio)` (a fused
+/// multiply-add in ATen), clamped, truncated.
+#[inline]
+fn blend(x: u8, other: f32, ratio: f32, one_minus_ratio: f32) -> u8 {
+    to_u8(other.mul_add(one_minus_ratio, f32::from(x) * ratio))
+}
+
+fn one_minus(ratio: f64) -> f32 {
+    (1.0 - ratio) as f32
+}
+
+fn check_factor(param: &'static str, factor: f64) -> Result<(), AugmentError> {
+    if factor.is_finite() && factor >= 0.0 {
+        Ok(())
+    } else {
+        Err(AugmentError::InvalidParameter { param, value: factor.to_string(), expected: "a finite number >= 0" })
+    }
+}
+
+/// `adjust_brightness`: x * factor.
+pub fn adjust_brightness(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError> {
+    check_factor("brightness factor", factor)?;
+    let f = factor as f32;
+    let mut lut = [0u8; 256];
+    for (v, out) in lut.iter_mut().enumerate() {
+        *out = to_u8(v as f32 * f);
+    }
+    Ok(RgbImage {
+        width: img.width,
+        height: img.height,
+        data: img.data.iter().map(|&v| lut[v as usize]).collect(),
+    })
+}
+
+/// `adjust_contrast`: blend with the mean of the floored luminance.
+pub fn adjust_contrast(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError> {
+    check_factor("contrast factor", factor)?;
+    // torch.mean over float32: accumulate in f64 (the difference is below one level after the
+    // blend's truncation for any practical image size).
+    let sum: f64 = img.data.chunks_exact(3).map(|p| f64::from(luminance([p[0], p[1], p[2]]).floor())).sum();
+    let mean = (sum / img.pixels().max(1) as f64) as f32;
+    let (r, one_r) = (factor as f32, one_minus(factor));
+    let mut lut = [0u8; 256];
+    for (v, out) in lut.iter_mut().enumerate() {
+        *out = blend(v as u8, mean, r, one_r);
+    }
+    Ok(RgbImage {
+        width: img.width,
+        height: img.height,
+        data: img.data.iter().map(|&v| lut[v as usize]).collect(),
+    })
+}
+
+/// `adjust_saturation`: blend each pixel with its floored luminance.
+pub fn adjust_saturation(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError> {
+    check_factor("saturation factor", factor)?;
+    let (r, one_r) = (factor as f32, one_minus(factor));
+    Ok(img.map_pixels(|px| {
+        let gray = luminance(px).floor();
+        px.map(|x| blend(x, gray, r, one_r))
+    }))
+}
+
+/// `rgb_to_grayscale(num_output_channels=3)`: truncated luminance in all three channels.
+pub fn rgb_to_grayscale(img: &RgbImage) -> RgbImage {
+    img.map_pixels(|px| [to_u8(luminance(px)); 3])
+}
+
+/// `erase`: fill rows [top, top+height) x columns [left, left+width) with `value` (per channel,
+/// cast to uint8 by truncation as torch assigns a float tensor into uint8).
+pub fn erase(
+    img: &RgbImage,
+    top: u32,
+    left: u32,
+    height: u32,
+    width: u32,
+    value: [f64; 3],
+) -> Result<RgbImage, AugmentError> {
+    if top.saturating_add(height) > img.height || left.saturating_add(width) > img.width {
+        return Err(AugmentError::InvalidParameter {
+            param: "erase region",
+            value: format!("top {top} left {left} {height}x{width} in {}x{}", img.height, img.width),
+            expected: "a region inside the image",
+        });
+    }
+    if value.iter().any(|v| !(0.0..256.0).contains(v)) {
+        return Err(AugmentError::InvalidParameter {
+            param: "erase value",
+            value: format!("{value:?}"),
+            expected: "each in [0, 255]",
+        });
+    }
+    let fill = value.map(|v| v as u8);
+    let mut out = img.clone();
+    let w = img.width as usize;
+    for row in top as usize..(top + height) as usize {
+        for col in left as usize..(left + width) as usize {
+            let i = (row * w + col) * 3;
+            out.data[i..i + 3].copy_from_slice(&fill);
+        }
+    }
+    Ok(out)
+}
+
+/// torchvision's 1-D kernel: softmax(-(linspace(-lim, lim, k) / sigma)^2), lim = (k-1)/(2 sqrt 2).
+pub fn gaussian_kernel1d(kernel_size: usize, sigma: f64) -> Vec<f32> {
+    let lim = (kernel_size as f64 - 1.0) / (2.0 * std::f64::consts::SQRT_2);
+    let (start, end) = (-lim as f32, lim as f32);
+    let steps = kernel_size;
+    // torch.linspace (float32): start + i * step for the first half, end - (steps-1-i) * step after.
+    let step = if steps > 1 { (end - start) / (steps - 1) as f32 } else { 0.0 };
+    let half = steps / 2;
+    let sigma = sigma as f32;
+    let x: Vec<f32> = (0..steps)
+        .map(|i| {
+            let v = if i < half { start + step * i as f32 } else { end - step * (steps - 1 - i) as f32 };
+            v / sigma
+        })
+        .collect();
+    let neg: Vec<f32> = x.iter().map(|v| -(v * v)).collect();
+    let max = neg.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let exps: Vec<f32> = neg.iter().map(|v| (v - max).exp()).collect();
+    let sum: f32 = exps.iter().sum();
+    exps.iter().map(|e| e / sum).collect()
+}
+
+/// Reflect padding index (torch 'reflect': the edge pixel is not repeated).
+#[inline]
+fn reflect(i: isize, n: isize) -> usize {
+    if n == 1 {
+        return 0;
+    }
+    let period = 2 * (n - 1);
+    let mut m = i.rem_euclid(period);
+    if m >= n {
+        m = period - m;
+    }
+    m as usize
+}
+
+/// `gaussian_blur(kernel_size=[k, k], sigma=[s, s])`: float32 convolution with the outer-product
+/// kernel, reflect padding, rounded half to even.
+pub fn gaussian_blur(img: &RgbImage, kernel_size: usize, sigma: f64) -> Result<RgbImage, AugmentError> {
+    if kernel_size == 0 || kernel_size % 2 == 0 {
+        return Err(AugmentError::InvalidParameter {
+            param: "kernel size",
+            value: kernel_size.to_string(),
+            expected: "an odd number >= 1",
+        });
+    }
+    if !(sigma.is_finite() && sigma > 0.0) {
+        return Err(AugmentError::InvalidParameter { param: "sigma", value: sigma.to_string(), expected: "> 0" });
+    }
+    let (w, h) = (img.width as usize, img.height as usize);
+    let radius = kernel_size / 2;
+    if radius >= w || radius >= h {
+        return Err(AugmentError::InvalidParameter {
+            param: "kernel size",
+            value: kernel_size.to_string(),
+            expected: "smaller than twice the image's width and height (reflect padding)",
+        });
+    }
+    let k1 = gaussian_kernel1d(kernel_size, sigma);
+    // The 2-D kernel torchvision convolves with: ky[:, None] * kx.
+    let k2: Vec<f32> = (0..kernel_size * kernel_size).map(|i| k1[i / kernel_size] * k1[i % kernel_size]).collect();
+    let r = radius as isize;
+    // Column indices with reflection, per output column, computed once.
+    let cols: Vec<usize> = (0..w as isize)
+        .flat_map(|x| (-r..=r).map(move |d| reflect(x + d, w as isize)))
+        .collect();
+    let mut data = vec![0u8; img.data.len()];
+    for y in 0..h {
+        let rows: Vec<usize> = (-r..=r).map(|d| reflect(y as isize + d, h as isize)).collect();
+        for x in 0..w {
+            let mut acc = [0f32; 3];
+            for (ky, &row) in rows.iter().enumerate() {
+                let line = &img.data[row * w * 3..(row + 1) * w * 3];
+                for kx in 0..kernel_size {
+                    let col = cols[x * kernel_size + kx];
+                    let wgt = k2[ky * kernel_size + kx];
+                    for c in 0..3 {
+                        acc[c] = f32::from(line[col * 3 + c]).mul_add(wgt, acc[c]);
+                    }
+                }
+            }
+            let o = (y * w + x) * 3;
+            for c in 0..3 {
+                data[o + c] = acc[c].round_ties_even().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    Ok(RgbImage { width: img.width, height: img.height, data })
+}
+
+/// `_rgb_to_hsv` on [0, 1] floats (torchvision v2, after Pillow).
+#[inline]
+fn rgb_to_hsv(r: f32, g: f32, b: f32) -> (f32, f32, f32) {
+    let maxc = r.max(g).max(b);
+    let minc = r.min(g).min(b);
+    let eqc = maxc == minc;
+    let range = maxc - minc;
+    let s = range / if eqc { 1.0 } else { maxc };
+    let div = if eqc { 1.0 } else { range };
+    let (rc, gc, bc) = ((maxc - r) / div, (maxc - g) / div, (maxc - b) / div);
+    let h = if maxc == r {
+        bc - gc
+    } else if maxc == g {
+        rc + 2.0 - bc
+    } else {
+        gc + 4.0 - rc
+    };
+    let h = (h * (1.0f32 / 6.0) + 1.0) % 1.0;
+    (h, s, maxc)
+}
+
+/// `_hsv_to_rgb` (torchvision v2).
+#[inline]
+fn hsv_to_rgb(h: f32, s: f32, v: f32) -> [f32; 3] {
+    let h6 = h * 6.0;
+    let i = h6.floor();
+    let f = h6 - i;
+    let i = (i as i32).rem_euclid(6);
+    let sxf = s * f;
+    let one_minus_s = 1.0 - s;
+    let q = ((1.0 - sxf) * v).clamp(0.0, 1.0);
+    let t = ((sxf + one_minus_s) * v).clamp(0.0, 1.0);
+    let p = (one_minus_s * v).clamp(0.0, 1.0);
+    match i {
+        0 => [v, t, p],
+        1 => [q, v, p],
+        2 => [p, v, t],
+        3 => [p, q, v],
+        4 => [t, p, v],
+        _ => [v, p, q],
+    }
+}
+
+/// `adjust_hue`: shift hue by `factor` turns in HSV (float32, /255 in, x 255.999 truncated out).
+pub fn adjust_hue(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError> {
+    if !(-0.5..=0.5).contains(&factor) {
+        return Err(AugmentError::InvalidParameter {
+            param: "hue factor",
+            value: factor.to_string(),
+            expected: "in [-0.5, 0.5]",
+        });
+    }
+    let shift = factor as f32;
+    let to_float = 1.0f32 / 255.0;
+    let scale = 255.999f32;
+    Ok(img.map_pixels(|px| {
+        let [r, g, b] = px.map(|v| f32::from(v) * to_float);
+        let (h, s, v) = rgb_to_hsv(r, g, b);
+        let h = (h + shift).rem_euclid(1.0);
+        hsv_to_rgb(h, s, v).map(|c| (c * scale) as u8)
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(w: u32, h: u32) -> RgbImage {
+        RgbImage::new(w, h, (0..w * h * 3).map(|i| (i * 37 % 256) as u8).collect()).unwrap()
+    }
+
+    #[test]
+    fn identities() {
+        let img = image(9, 7);
+        assert_eq!(adjust_brightness(&img, 1.0).unwrap(), img);
+        assert_eq!(adjust_saturation(&img, 1.0).unwrap(), img);
+        assert_eq!(adjust_contrast(&img, 1.0).unwrap(), img);
+        assert_eq!(adjust_hue(&img, 0.0).unwrap(), img);
+        assert!(adjust_brightness(&img, 0.0).unwrap().data.iter().all(|&v| v == 0));
+    }
+
+    #[test]
+    fn kernel_matches_the_gaussian() {
+        let k = gaussian_kernel1d(3, 1.0);
+        let e = (-0.5f64).exp();
+        let expected = [e / (1.0 + 2.0 * e), 1.0 / (1.0 + 2.0 * e), e / (1.0 + 2.0 * e)];
+        for (a, b) in k.iter().zip(expected) {
+            assert!((f64::from(*a) - b).abs() < 1e-7);
+        }
+    }
+
+    #[test]
+    fn reflect_padding_skips_the_edge() {
+        assert_eq!(reflect(-1, 5), 1);
+        assert_eq!(reflect(5, 5), 3);
+        assert_eq!(reflect(-2, 5), 2);
+        assert_eq!(reflect(2, 5), 2);
+    }
+
+    #[test]
+    fn bad_parameters_are_errors() {
+        let img = image(5, 5);
+        assert!(adjust_hue(&img, 0.6).is_err());
+        assert!(gaussian_blur(&img, 4, 1.0).is_err());
+        assert!(gaussian_blur(&img, 3, 0.0).is_err());
+        assert!(erase(&img, 3, 3, 3, 1, [0.0; 3]).is_err());
+        assert!(adjust_brightness(&img, -1.0).is_err());
+    }
+}
