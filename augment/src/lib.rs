@@ -20,5 +20,10 @@ pub enum AugmentError {
         expected: &'static str,
     },
     #[error("image has {got} bytes, expected {expected} for {width}x{height} RGB")]
-    BadImage { got: usize, expected: usize, width: u32, height: u32 },
+    BadImage {
+        got: usize,
+        expected: usize,
+        width: u32,
+        height: u32,
+    },
 }

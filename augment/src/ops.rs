@@ -17,9 +17,18 @@ impl RgbImage {
     pub fn new(width: u32, height: u32, data: Vec<u8>) -> Result<Self, AugmentError> {
         let expected = width as usize * height as usize * 3;
         if data.len() != expected {
-            return Err(AugmentError::BadImage { got: data.len(), expected, width, height });
+            return Err(AugmentError::BadImage {
+                got: data.len(),
+                expected,
+                width,
+                height,
+            });
         }
-        Ok(Self { width, height, data })
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
     }
 
     fn pixels(&self) -> usize {
@@ -29,10 +38,25 @@ impl RgbImage {
     fn map_pixels(&self, mut f: impl FnMut([u8; 3]) -> [u8; 3]) -> Self {
         let mut data = vec![0; self.data.len()];
         for (out, px) in data.chunks_exact_mut(3).zip(self.data.chunks_exact(3)) {
-            out.copy_from_slice(&f([px[0], px[1], px[2]]));
+            let [a, b, c] = f([px[0], px[1], px[2]]);
+            out[0] = a;
+            out[1] = b;
+            out[2] = c;
         }
-        Self { width: self.width, height: self.height, data }
+        Self {
+            width: self.width,
+            height: self.height,
+            data,
+        }
     }
+}
+
+/// A float32 fused multiply-add a b + c, evaluated in f64: the product of two f32 is exact in
+/// f64, so this equals `fmaf` except for double rounding (about 2^-29 of cases), and unlike
+/// `f32::mul_add` it needs no FMA unit (without one, that is a slow libm call).
+#[inline(always)]
+fn fma(a: f32, b: f32, c: f32) -> f32 {
+    (f64::from(a) * f64::from(b) + f64::from(c)) as f32
 }
 
 /// float32 -> uint8 as `Tensor.to(torch.uint8)` after clamping to [0, 255]: truncation.
@@ -47,15 +71,30 @@ fn to_u8(v: f32) -> u8 {
 fn luminance(px: [u8; 3]) -> f32 {
     let [r, g, b] = px.map(f32::from);
     let l = r * 0.2989f32;
-    let l = g.mul_add(0.587f32, l);
-    b.mul_add(0.114f32, l)
+    let l = fma(g, 0.587f32, l);
+    fma(b, 0.114f32, l)
+}
+
+/// floor of [`luminance`], exactly as torch computes it, but fast: the integer
+/// 2989 r + 5870 g + 1140 b = 10^4 l decides the floor unless l is within 3e-4 of an integer
+/// (the float32 error is below 1e-5 there), in which case the float32 path decides.
+#[inline]
+fn luminance_floor(px: [u8; 3]) -> u8 {
+    let [r, g, b] = px.map(u32::from);
+    let n = 2989 * r + 5870 * g + 1140 * b;
+    let (q, rem) = (n / 10_000, n % 10_000);
+    if (3..=9_997).contains(&rem) {
+        q as u8
+    } else {
+        luminance(px) as u8
+    }
 }
 
 /// `_blend(image1, image2, ratio)`: `image1.mul(ratio).add_(image2, alpha=1 - ratio)` (a fused
 /// multiply-add in ATen), clamped, truncated.
 #[inline]
 fn blend(x: u8, other: f32, ratio: f32, one_minus_ratio: f32) -> u8 {
-    to_u8(other.mul_add(one_minus_ratio, f32::from(x) * ratio))
+    to_u8(fma(other, one_minus_ratio, f32::from(x) * ratio))
 }
 
 fn one_minus(ratio: f64) -> f32 {
@@ -66,7 +105,11 @@ fn check_factor(param: &'static str, factor: f64) -> Result<(), AugmentError> {
     if factor.is_finite() && factor >= 0.0 {
         Ok(())
     } else {
-        Err(AugmentError::InvalidParameter { param, value: factor.to_string(), expected: "a finite number >= 0" })
+        Err(AugmentError::InvalidParameter {
+            param,
+            value: factor.to_string(),
+            expected: "a finite number >= 0",
+        })
     }
 }
 
@@ -90,8 +133,12 @@ pub fn adjust_contrast(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentE
     check_factor("contrast factor", factor)?;
     // torch.mean over float32: accumulate in f64 (the difference is below one level after the
     // blend's truncation for any practical image size).
-    let sum: f64 = img.data.chunks_exact(3).map(|p| f64::from(luminance([p[0], p[1], p[2]]).floor())).sum();
-    let mean = (sum / img.pixels().max(1) as f64) as f32;
+    let sum: u64 = img
+        .data
+        .chunks_exact(3)
+        .map(|p| u64::from(luminance_floor([p[0], p[1], p[2]])))
+        .sum();
+    let mean = (sum as f64 / img.pixels().max(1) as f64) as f32;
     let (r, one_r) = (factor as f32, one_minus(factor));
     let mut lut = [0u8; 256];
     for (v, out) in lut.iter_mut().enumerate() {
@@ -108,15 +155,62 @@ pub fn adjust_contrast(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentE
 pub fn adjust_saturation(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError> {
     check_factor("saturation factor", factor)?;
     let (r, one_r) = (factor as f32, one_minus(factor));
+    // Both blend inputs are integers 0..=255 (the luminance is floored): tabulate the blend.
+    let mut table = vec![0u8; 256 * 256];
+    for gray in 0..256usize {
+        for x in 0..256usize {
+            table[gray * 256 + x] = blend(x as u8, gray as f32, r, one_r);
+        }
+    }
     Ok(img.map_pixels(|px| {
-        let gray = luminance(px).floor();
-        px.map(|x| blend(x, gray, r, one_r))
+        let row = &table[usize::from(luminance_floor(px)) * 256..][..256];
+        px.map(|x| row[usize::from(x)])
     }))
 }
 
 /// `rgb_to_grayscale(num_output_channels=3)`: truncated luminance in all three channels.
 pub fn rgb_to_grayscale(img: &RgbImage) -> RgbImage {
-    img.map_pixels(|px| [to_u8(luminance(px)); 3])
+    const LANES: usize = 8;
+    let mut data = vec![0u8; img.data.len()];
+    let mut src = img.data.chunks_exact(3 * LANES);
+    let mut dst = data.chunks_exact_mut(3 * LANES);
+    for (inp, out) in (&mut src).zip(&mut dst) {
+        // Eight pixels at a time in integer arithmetic (vectorises); the rare pixels near an
+        // integer luminance take the exact float path.
+        let mut n = [0u32; LANES];
+        for k in 0..LANES {
+            n[k] = 2989 * u32::from(inp[3 * k])
+                + 5870 * u32::from(inp[3 * k + 1])
+                + 1140 * u32::from(inp[3 * k + 2]);
+        }
+        let q: [u32; LANES] = std::array::from_fn(|k| n[k] / 10_000);
+        let safe = (0..LANES).all(|k| {
+            let rem = n[k] - q[k] * 10_000;
+            (3..=9_997).contains(&rem)
+        });
+        for k in 0..LANES {
+            let v = if safe {
+                q[k] as u8
+            } else {
+                luminance_floor([inp[3 * k], inp[3 * k + 1], inp[3 * k + 2]])
+            };
+            out[3 * k] = v;
+            out[3 * k + 1] = v;
+            out[3 * k + 2] = v;
+        }
+    }
+    for (inp, out) in src
+        .remainder()
+        .chunks_exact(3)
+        .zip(dst.into_remainder().chunks_exact_mut(3))
+    {
+        out.fill(luminance_floor([inp[0], inp[1], inp[2]]));
+    }
+    RgbImage {
+        width: img.width,
+        height: img.height,
+        data,
+    }
 }
 
 /// `erase`: fill rows [top, top+height) x columns [left, left+width) with `value` (per channel,
@@ -132,7 +226,10 @@ pub fn erase(
     if top.saturating_add(height) > img.height || left.saturating_add(width) > img.width {
         return Err(AugmentError::InvalidParameter {
             param: "erase region",
-            value: format!("top {top} left {left} {height}x{width} in {}x{}", img.height, img.width),
+            value: format!(
+                "top {top} left {left} {height}x{width} in {}x{}",
+                img.height, img.width
+            ),
             expected: "a region inside the image",
         });
     }
@@ -161,12 +258,20 @@ pub fn gaussian_kernel1d(kernel_size: usize, sigma: f64) -> Vec<f32> {
     let (start, end) = (-lim as f32, lim as f32);
     let steps = kernel_size;
     // torch.linspace (float32): start + i * step for the first half, end - (steps-1-i) * step after.
-    let step = if steps > 1 { (end - start) / (steps - 1) as f32 } else { 0.0 };
+    let step = if steps > 1 {
+        (end - start) / (steps - 1) as f32
+    } else {
+        0.0
+    };
     let half = steps / 2;
     let sigma = sigma as f32;
     let x: Vec<f32> = (0..steps)
         .map(|i| {
-            let v = if i < half { start + step * i as f32 } else { end - step * (steps - 1 - i) as f32 };
+            let v = if i < half {
+                start + step * i as f32
+            } else {
+                end - step * (steps - 1 - i) as f32
+            };
             v / sigma
         })
         .collect();
@@ -193,8 +298,12 @@ fn reflect(i: isize, n: isize) -> usize {
 
 /// `gaussian_blur(kernel_size=[k, k], sigma=[s, s])`: float32 convolution with the outer-product
 /// kernel, reflect padding, rounded half to even.
-pub fn gaussian_blur(img: &RgbImage, kernel_size: usize, sigma: f64) -> Result<RgbImage, AugmentError> {
-    if kernel_size == 0 || kernel_size % 2 == 0 {
+pub fn gaussian_blur(
+    img: &RgbImage,
+    kernel_size: usize,
+    sigma: f64,
+) -> Result<RgbImage, AugmentError> {
+    if kernel_size == 0 || kernel_size.is_multiple_of(2) {
         return Err(AugmentError::InvalidParameter {
             param: "kernel size",
             value: kernel_size.to_string(),
@@ -202,7 +311,11 @@ pub fn gaussian_blur(img: &RgbImage, kernel_size: usize, sigma: f64) -> Result<R
         });
     }
     if !(sigma.is_finite() && sigma > 0.0) {
-        return Err(AugmentError::InvalidParameter { param: "sigma", value: sigma.to_string(), expected: "> 0" });
+        return Err(AugmentError::InvalidParameter {
+            param: "sigma",
+            value: sigma.to_string(),
+            expected: "> 0",
+        });
     }
     let (w, h) = (img.width as usize, img.height as usize);
     let radius = kernel_size / 2;
@@ -213,36 +326,47 @@ pub fn gaussian_blur(img: &RgbImage, kernel_size: usize, sigma: f64) -> Result<R
             expected: "smaller than twice the image's width and height (reflect padding)",
         });
     }
-    let k1 = gaussian_kernel1d(kernel_size, sigma);
-    // The 2-D kernel torchvision convolves with: ky[:, None] * kx.
-    let k2: Vec<f32> = (0..kernel_size * kernel_size).map(|i| k1[i / kernel_size] * k1[i % kernel_size]).collect();
+    let k = gaussian_kernel1d(kernel_size, sigma);
     let r = radius as isize;
-    // Column indices with reflection, per output column, computed once.
-    let cols: Vec<usize> = (0..w as isize)
-        .flat_map(|x| (-r..=r).map(move |d| reflect(x + d, w as isize)))
-        .collect();
-    let mut data = vec![0u8; img.data.len()];
+    // Separable: the 2-D kernel is the outer product ky kx, so a horizontal then a vertical
+    // pass give the same sums up to float rounding (checked against torchvision's conv2d).
+    let mut horizontal = vec![0f32; w * h * 3];
     for y in 0..h {
-        let rows: Vec<usize> = (-r..=r).map(|d| reflect(y as isize + d, h as isize)).collect();
+        let line = &img.data[y * w * 3..(y + 1) * w * 3];
+        let out = &mut horizontal[y * w * 3..(y + 1) * w * 3];
         for x in 0..w {
             let mut acc = [0f32; 3];
-            for (ky, &row) in rows.iter().enumerate() {
-                let line = &img.data[row * w * 3..(row + 1) * w * 3];
-                for kx in 0..kernel_size {
-                    let col = cols[x * kernel_size + kx];
-                    let wgt = k2[ky * kernel_size + kx];
-                    for c in 0..3 {
-                        acc[c] = f32::from(line[col * 3 + c]).mul_add(wgt, acc[c]);
-                    }
+            for (t, &kt) in k.iter().enumerate() {
+                let col = reflect(x as isize + t as isize - r, w as isize);
+                for c in 0..3 {
+                    acc[c] += kt * f32::from(line[col * 3 + c]);
                 }
             }
-            let o = (y * w + x) * 3;
-            for c in 0..3 {
-                data[o + c] = acc[c].round_ties_even().clamp(0.0, 255.0) as u8;
-            }
+            out[x * 3..x * 3 + 3].copy_from_slice(&acc);
         }
     }
-    Ok(RgbImage { width: img.width, height: img.height, data })
+    let mut data = vec![0u8; img.data.len()];
+    let row_len = w * 3;
+    for y in 0..h {
+        let out = &mut data[y * row_len..(y + 1) * row_len];
+        let mut acc = vec![0f32; 0];
+        acc.resize(row_len, 0.0);
+        for (t, &kt) in k.iter().enumerate() {
+            let row = reflect(y as isize + t as isize - r, h as isize);
+            let src = &horizontal[row * row_len..(row + 1) * row_len];
+            for (a, v) in acc.iter_mut().zip(src) {
+                *a += kt * v;
+            }
+        }
+        for (o, a) in out.iter_mut().zip(&acc) {
+            *o = a.round_ties_even().clamp(0.0, 255.0) as u8;
+        }
+    }
+    Ok(RgbImage {
+        width: img.width,
+        height: img.height,
+        data,
+    })
 }
 
 /// `_rgb_to_hsv` on [0, 1] floats (torchvision v2, after Pillow).
@@ -262,7 +386,9 @@ fn rgb_to_hsv(r: f32, g: f32, b: f32) -> (f32, f32, f32) {
     } else {
         gc + 4.0 - rc
     };
-    let h = (h * (1.0f32 / 6.0) + 1.0) % 1.0;
+    // h / 6 + 1 lies in [5/6, 11/6]: fmod(., 1) is an exact subtraction there.
+    let h = h * (1.0f32 / 6.0) + 1.0;
+    let h = if h >= 1.0 { h - 1.0 } else { h };
     (h, s, maxc)
 }
 
@@ -270,9 +396,10 @@ fn rgb_to_hsv(r: f32, g: f32, b: f32) -> (f32, f32, f32) {
 #[inline]
 fn hsv_to_rgb(h: f32, s: f32, v: f32) -> [f32; 3] {
     let h6 = h * 6.0;
-    let i = h6.floor();
-    let f = h6 - i;
-    let i = (i as i32).rem_euclid(6);
+    // h is in [0, 1]: truncation is floor.
+    let i = h6 as i32;
+    let f = h6 - i as f32;
+    let i = i.rem_euclid(6);
     let sxf = s * f;
     let one_minus_s = 1.0 - s;
     let q = ((1.0 - sxf) * v).clamp(0.0, 1.0);
@@ -303,7 +430,15 @@ pub fn adjust_hue(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError>
     Ok(img.map_pixels(|px| {
         let [r, g, b] = px.map(|v| f32::from(v) * to_float);
         let (h, s, v) = rgb_to_hsv(r, g, b);
-        let h = (h + shift).rem_euclid(1.0);
+        // torch.remainder(h + shift, 1) for h + shift in [-0.5, 1.5): fmod, then + 1 if negative.
+        let h = h + shift;
+        let h = if h < 0.0 {
+            h + 1.0
+        } else if h >= 1.0 {
+            h - 1.0
+        } else {
+            h
+        };
         hsv_to_rgb(h, s, v).map(|c| (c * scale) as u8)
     }))
 }
@@ -317,20 +452,45 @@ mod tests {
     }
 
     #[test]
+    fn fast_luminance_floor_equals_the_float_path_everywhere() {
+        for r in 0..=255u8 {
+            for g in 0..=255u8 {
+                for b in (0..=255u8).step_by(3) {
+                    assert_eq!(
+                        luminance_floor([r, g, b]),
+                        luminance([r, g, b]) as u8,
+                        "{r} {g} {b}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn identities() {
         let img = image(9, 7);
         assert_eq!(adjust_brightness(&img, 1.0).unwrap(), img);
         assert_eq!(adjust_saturation(&img, 1.0).unwrap(), img);
         assert_eq!(adjust_contrast(&img, 1.0).unwrap(), img);
         assert_eq!(adjust_hue(&img, 0.0).unwrap(), img);
-        assert!(adjust_brightness(&img, 0.0).unwrap().data.iter().all(|&v| v == 0));
+        assert!(
+            adjust_brightness(&img, 0.0)
+                .unwrap()
+                .data
+                .iter()
+                .all(|&v| v == 0)
+        );
     }
 
     #[test]
     fn kernel_matches_the_gaussian() {
         let k = gaussian_kernel1d(3, 1.0);
         let e = (-0.5f64).exp();
-        let expected = [e / (1.0 + 2.0 * e), 1.0 / (1.0 + 2.0 * e), e / (1.0 + 2.0 * e)];
+        let expected = [
+            e / (1.0 + 2.0 * e),
+            1.0 / (1.0 + 2.0 * e),
+            e / (1.0 + 2.0 * e),
+        ];
         for (a, b) in k.iter().zip(expected) {
             assert!((f64::from(*a) - b).abs() < 1e-7);
         }

@@ -12,12 +12,27 @@ use crate::{AugmentError, RgbImage, ops};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
 pub enum AugmentParams {
-    GaussianBlur { kernel_size: usize, sigma: f64 },
+    GaussianBlur {
+        kernel_size: usize,
+        sigma: f64,
+    },
     /// `value` per channel; a failed search (no region fits) erases nothing, unlike torchvision's
     /// whole-image fallback with value None, which needs normal noise and applies to p = 1 only.
-    Erase { top: u32, left: u32, height: u32, width: u32, value: [f64; 3] },
+    Erase {
+        top: u32,
+        left: u32,
+        height: u32,
+        width: u32,
+        value: [f64; 3],
+    },
     /// Factors, applied in `order` (0 brightness, 1 contrast, 2 saturation, 3 hue).
-    ColorJitter { order: [u8; 4], brightness: f64, contrast: f64, saturation: f64, hue: f64 },
+    ColorJitter {
+        order: [u8; 4],
+        brightness: f64,
+        contrast: f64,
+        saturation: f64,
+        hue: f64,
+    },
     Grayscale,
     Identity,
 }
@@ -26,9 +41,23 @@ impl AugmentParams {
     /// Applies the recorded op.
     pub fn apply(&self, img: &RgbImage) -> Result<RgbImage, AugmentError> {
         match *self {
-            AugmentParams::GaussianBlur { kernel_size, sigma } => ops::gaussian_blur(img, kernel_size, sigma),
-            AugmentParams::Erase { top, left, height, width, value } => ops::erase(img, top, left, height, width, value),
-            AugmentParams::ColorJitter { order, brightness, contrast, saturation, hue } => {
+            AugmentParams::GaussianBlur { kernel_size, sigma } => {
+                ops::gaussian_blur(img, kernel_size, sigma)
+            }
+            AugmentParams::Erase {
+                top,
+                left,
+                height,
+                width,
+                value,
+            } => ops::erase(img, top, left, height, width, value),
+            AugmentParams::ColorJitter {
+                order,
+                brightness,
+                contrast,
+                saturation,
+                hue,
+            } => {
                 let mut out = img.clone();
                 for fn_id in order {
                     out = match fn_id {
@@ -51,13 +80,26 @@ impl AugmentParams {
 #[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Policy {
     /// GaussianBlur(kernel_size, sigma ~ U(sigma_min, sigma_max)).
-    Blur { kernel_size: usize, sigma: (f64, f64) },
+    Blur {
+        kernel_size: usize,
+        sigma: (f64, f64),
+    },
     /// RandomErasing(p, scale, ratio, value): up to ten tries of an area fraction ~ U(scale) and
     /// a log-uniform aspect ratio, as torchvision.
-    Erase { p: f64, scale: (f64, f64), ratio: (f64, f64), value: f64 },
+    Erase {
+        p: f64,
+        scale: (f64, f64),
+        ratio: (f64, f64),
+        value: f64,
+    },
     /// ColorJitter(brightness, contrast, saturation, hue): factors ~ U(1 -+ x) (hue ~ U(-h, h)),
     /// applied in a random permutation.
-    Jitter { brightness: f64, contrast: f64, saturation: f64, hue: f64 },
+    Jitter {
+        brightness: f64,
+        contrast: f64,
+        saturation: f64,
+        hue: f64,
+    },
     /// Grayscale(num_output_channels=3).
     Gray,
 }
@@ -65,17 +107,30 @@ pub enum Policy {
 impl Policy {
     /// GaussianBlur(kernel_size=3, sigma=(0.1, 2.0)).
     pub fn thesis_blur() -> Self {
-        Policy::Blur { kernel_size: 3, sigma: (0.1, 2.0) }
+        Policy::Blur {
+            kernel_size: 3,
+            sigma: (0.1, 2.0),
+        }
     }
 
     /// RandomErasing(p=1.0, scale=(0.001, 0.01), ratio=(0.3, 3.3), value=0).
     pub fn thesis_erase() -> Self {
-        Policy::Erase { p: 1.0, scale: (0.001, 0.01), ratio: (0.3, 3.3), value: 0.0 }
+        Policy::Erase {
+            p: 1.0,
+            scale: (0.001, 0.01),
+            ratio: (0.3, 3.3),
+            value: 0.0,
+        }
     }
 
     /// ColorJitter(brightness=0.2, contrast=0.2, saturation=0.2, hue=0.1).
     pub fn thesis_jitter() -> Self {
-        Policy::Jitter { brightness: 0.2, contrast: 0.2, saturation: 0.2, hue: 0.1 }
+        Policy::Jitter {
+            brightness: 0.2,
+            contrast: 0.2,
+            saturation: 0.2,
+            hue: 0.1,
+        }
     }
 
     /// Short name used on the command line and in dataset records.
@@ -106,7 +161,12 @@ impl Policy {
                 kernel_size,
                 sigma: uniform(rng, sigma.0, sigma.1),
             },
-            Policy::Erase { p, scale, ratio, value } => {
+            Policy::Erase {
+                p,
+                scale,
+                ratio,
+                value,
+            } => {
                 if rng.random::<f64>() >= p {
                     return AugmentParams::Identity;
                 }
@@ -122,11 +182,22 @@ impl Policy {
                     }
                     let top = rng.random_range(0..=height - h);
                     let left = rng.random_range(0..=width - w);
-                    return AugmentParams::Erase { top, left, height: h, width: w, value: [value; 3] };
+                    return AugmentParams::Erase {
+                        top,
+                        left,
+                        height: h,
+                        width: w,
+                        value: [value; 3],
+                    };
                 }
                 AugmentParams::Identity
             }
-            Policy::Jitter { brightness, contrast, saturation, hue } => {
+            Policy::Jitter {
+                brightness,
+                contrast,
+                saturation,
+                hue,
+            } => {
                 let mut order = [0u8, 1, 2, 3];
                 order.shuffle(rng);
                 AugmentParams::ColorJitter {
@@ -143,7 +214,11 @@ impl Policy {
 }
 
 fn uniform(rng: &mut impl Rng, lo: f64, hi: f64) -> f64 {
-    if hi > lo { rng.random_range(lo..hi) } else { lo }
+    if hi > lo {
+        rng.random_range(lo..hi)
+    } else {
+        lo
+    }
 }
 
 #[cfg(test)]
@@ -158,7 +233,14 @@ mod tests {
         let policy = Policy::thesis_erase();
         let (w, h) = (960u32, 544u32);
         for _ in 0..2000 {
-            let AugmentParams::Erase { top, left, height, width, value } = policy.sample(&mut rng, w, h) else {
+            let AugmentParams::Erase {
+                top,
+                left,
+                height,
+                width,
+                value,
+            } = policy.sample(&mut rng, w, h)
+            else {
                 panic!("p = 1 and small areas always fit");
             };
             let frac = f64::from(height * width) / f64::from(w * h);
@@ -175,8 +257,13 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut seen_orders = std::collections::BTreeSet::new();
         for _ in 0..500 {
-            let AugmentParams::ColorJitter { order, brightness, contrast, saturation, hue } =
-                Policy::thesis_jitter().sample(&mut rng, 10, 10)
+            let AugmentParams::ColorJitter {
+                order,
+                brightness,
+                contrast,
+                saturation,
+                hue,
+            } = Policy::thesis_jitter().sample(&mut rng, 10, 10)
             else {
                 panic!()
             };
@@ -195,9 +282,15 @@ mod tests {
     #[test]
     fn params_round_trip_through_json() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        for policy in [Policy::thesis_blur(), Policy::thesis_erase(), Policy::thesis_jitter(), Policy::Gray] {
+        for policy in [
+            Policy::thesis_blur(),
+            Policy::thesis_erase(),
+            Policy::thesis_jitter(),
+            Policy::Gray,
+        ] {
             let p = policy.sample(&mut rng, 64, 48);
-            let back: AugmentParams = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+            let back: AugmentParams =
+                serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
             assert_eq!(back, p);
         }
     }
