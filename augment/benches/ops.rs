@@ -12,7 +12,7 @@ fn frame() -> RgbImage {
             let (x, y) = (i % w, i / w);
             [
                 (x * 7 + y * 3) as u8,
-                (x * 5 ^ y * 11) as u8,
+                ((x * 5) ^ (y * 11)) as u8,
                 ((x + 2 * y) / 3) as u8,
             ]
         })
@@ -25,20 +25,20 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("augment_544x960");
     g.throughput(Throughput::Elements(1));
     g.bench_function("brightness", |b| {
-        b.iter(|| ops::adjust_brightness(&img, 1.2).unwrap())
+        b.iter(|| ops::adjust_brightness(&img, 1.2).unwrap());
     });
     g.bench_function("contrast", |b| {
-        b.iter(|| ops::adjust_contrast(&img, 1.2).unwrap())
+        b.iter(|| ops::adjust_contrast(&img, 1.2).unwrap());
     });
     g.bench_function("saturation", |b| {
-        b.iter(|| ops::adjust_saturation(&img, 1.2).unwrap())
+        b.iter(|| ops::adjust_saturation(&img, 1.2).unwrap());
     });
     g.bench_function("hue", |b| b.iter(|| ops::adjust_hue(&img, 0.1).unwrap()));
     g.bench_function("gaussian_blur_k3", |b| {
-        b.iter(|| ops::gaussian_blur(&img, 3, 1.0).unwrap())
+        b.iter(|| ops::gaussian_blur(&img, 3, 1.0).unwrap());
     });
     g.bench_function("erase", |b| {
-        b.iter(|| ops::erase(&img, 100, 200, 40, 30, [0.0; 3]).unwrap())
+        b.iter(|| ops::erase(&img, 100, 200, 40, 30, [0.0; 3]).unwrap());
     });
     g.bench_function("grayscale", |b| b.iter(|| ops::rgb_to_grayscale(&img)));
     g.finish();
