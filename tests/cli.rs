@@ -261,3 +261,171 @@ fn nmpc_sim_writes_the_reference_csv_and_timings() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("plant_hz"));
 }
+
+fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) {
+    let mut png = Vec::new();
+    depthgen_datasets::image::encode_png_rgb(
+        rgb,
+        w,
+        h,
+        depthgen_datasets::image::PngLevel::Fast,
+        &mut png,
+    )
+    .unwrap();
+    std::fs::write(path, png).unwrap();
+}
+
+#[test]
+fn augment_apply_matches_the_torchvision_fixtures() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/augment/tests/fixtures");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(format!("{fixtures}/cases.json")).unwrap())
+            .unwrap();
+    let blob = std::fs::read(format!("{fixtures}/cases.bin")).unwrap();
+    let (input, output) = (dir.path().join("in.png"), dir.path().join("out.png"));
+    let mut checked = 0;
+    for case in meta["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["input"] == "extremes17x23")
+    {
+        let (w, h) = (
+            case["width"].as_u64().unwrap() as u32,
+            case["height"].as_u64().unwrap() as u32,
+        );
+        let n = (w * h * 3) as usize;
+        let at = |k: &str| case[k].as_u64().unwrap() as usize;
+        write_png(
+            &input,
+            w,
+            h,
+            &blob[at("input_offset")..at("input_offset") + n],
+        );
+        let op = case["op"].as_str().unwrap();
+        let mut args: Vec<String> = vec![
+            "augment".into(),
+            "apply".into(),
+            input.display().to_string(),
+            output.display().to_string(),
+            "--op".into(),
+            op.into(),
+        ];
+        for (k, v) in case["params"].as_object().unwrap() {
+            args.push(format!("--{k}"));
+            args.push(v.to_string());
+        }
+        let o = depthgen().args(&args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let (_, _, ours) =
+            depthgen_datasets::image::decode_png_rgb(&std::fs::read(&output).unwrap()).unwrap();
+        let expected = &blob[at("output_offset")..at("output_offset") + n];
+        let max = ours
+            .iter()
+            .zip(expected)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        assert!(max <= 1, "{op} {}: differs by {max}", case["params"]);
+        checked += 1;
+    }
+    assert!(checked >= 30);
+    let o = run(&[
+        "augment",
+        "apply",
+        input.to_str().unwrap(),
+        output.to_str().unwrap(),
+        "--op",
+        "hue",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--factor"));
+}
+
+#[test]
+fn augment_expands_a_dataset_keeping_depth_and_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let (src, aug, again) = (
+        dir.path().join("src"),
+        dir.path().join("aug"),
+        dir.path().join("again"),
+    );
+    assert!(
+        run(&tiny(
+            src.to_str().unwrap(),
+            &["--sequences", "3", "--frames", "12"]
+        ))
+        .status
+        .success()
+    );
+    for out in [&aug, &again] {
+        let o = run(&[
+            "augment",
+            src.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--seed",
+            "4",
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert!(
+        sequence_files(&aug) == sequence_files(&again),
+        "augmentation is not deterministic"
+    );
+    let m = Manifest::read(&aug.join("manifest.json")).unwrap();
+    assert_eq!(m.sequences.len(), 15, "originals + 4 ops");
+    assert_eq!(
+        m.splits.test.len(),
+        5,
+        "augmented copies stay in their world's split"
+    );
+    for e in m
+        .sequences
+        .iter()
+        .filter(|e| e.record.augmentation.is_some())
+    {
+        let a = e.record.augmentation.as_ref().unwrap();
+        let mut copy = SequenceReader::open(&aug.join(&e.file)).unwrap();
+        let mut source = SequenceReader::open(&src.join(&a.source_file)).unwrap();
+        let params = copy.raw_messages("/augment").unwrap();
+        assert_eq!(params.len(), 12);
+        for k in [0, 11] {
+            let (fc, fs) = (copy.frame(k).unwrap(), source.frame(k).unwrap());
+            assert_eq!(
+                fc.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+                fs.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>()
+            );
+            assert_eq!(fc.labels, fs.labels);
+            assert_eq!(fc.state, fs.state);
+        }
+        let op = a.policy["op"].as_str().unwrap();
+        let f = copy.frame(3).unwrap();
+        if op == "gray" {
+            assert!(f.rgb.chunks(3).all(|p| p[0] == p[1] && p[1] == p[2]));
+        } else {
+            assert_ne!(f.rgb, source.frame(3).unwrap().rgb, "{op} changed nothing");
+        }
+    }
+    // Resume: a removed copy is redone, the rest kept, and the result is the same.
+    std::fs::remove_file(aug.join("seq-00005.mcap")).unwrap();
+    assert!(
+        run(&[
+            "augment",
+            src.to_str().unwrap(),
+            "--out",
+            aug.to_str().unwrap(),
+            "--seed",
+            "4",
+            "--quiet"
+        ])
+        .status
+        .success()
+    );
+    assert!(sequence_files(&aug) == sequence_files(&again));
+}

@@ -4,6 +4,8 @@
 
 /// Errors with the file they concern.
 pub mod error;
+/// Offline dataset expansion with augmentations (the thesis scheme: originals + one copy per op).
+pub mod expand;
 /// Atomic file writes (temp file, fsync, rename).
 pub mod fsio;
 /// PNG encoding and decoding of RGB frames.

@@ -183,6 +183,27 @@ pub struct SequenceRecord {
     pub stats: SequenceStats,
     /// Hash of the generator config the sequence was made with (resume refuses stale files).
     pub config_hash: String,
+    /// Present on sequences made by `depthgen augment` from another sequence.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augmentation: Option<AugmentationRecord>,
+}
+
+/// How an augmented sequence was made, and from what.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentationRecord {
+    /// The op (blur, erase, jitter, gray) and its policy parameters.
+    pub policy: serde_json::Value,
+    /// Which copy of this op (0-based).
+    pub copy: u32,
+    pub seed: u64,
+    /// "frame": parameters drawn per frame (thesis); "sequence": once per sequence.
+    pub draw: String,
+    pub source_index: u32,
+    pub source_file: String,
+    pub source_sha256: String,
+    /// The source's split: augmented copies stay with their world.
+    pub source_split: Split,
 }
 
 /// One sequence in the manifest: its record plus file name, size and checksum.
@@ -233,7 +254,10 @@ impl SequenceEntry {
                 .unwrap_or_default(),
             sha256: sha256_file(path)?,
             bytes,
-            split: Split::of(record.index, total_sequences),
+            split: record.augmentation.as_ref().map_or_else(
+                || Split::of(record.index, total_sequences),
+                |a| a.source_split,
+            ),
             record,
         })
     }
@@ -287,6 +311,9 @@ pub struct Manifest {
     pub sequences: Vec<SequenceEntry>,
     pub splits: Splits,
     pub stats: SequenceStats,
+    /// Present on datasets made by `depthgen augment`: ops, copies, seed, source dataset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augmentation: Option<serde_json::Value>,
 }
 
 impl Manifest {

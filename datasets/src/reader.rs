@@ -254,6 +254,21 @@ impl SequenceReader {
         (0..self.len()).map(move |i| self.frame(i))
     }
 
+    /// Calls `f(topic, log_time, payload)` for every message in file order (= time order for
+    /// files written by [`crate::SequenceWriter`]).
+    pub fn for_each_message(
+        &self,
+        mut f: impl FnMut(&str, u64, &[u8]) -> Result<(), DatasetError>,
+    ) -> Result<(), DatasetError> {
+        let stream = mcap::MessageStream::new(&self.mmap)
+            .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+        for message in stream {
+            let m = message.map_err(|e| DatasetError::corrupt(&self.path, e))?;
+            f(&m.channel.topic, m.log_time, &m.data)?;
+        }
+        Ok(())
+    }
+
     /// All payloads of `topic` in log-time order, with their log times.
     pub fn raw_messages(&self, topic: &str) -> Result<Vec<(u64, Vec<u8>)>, DatasetError> {
         let id = self.channel_id(topic)?;

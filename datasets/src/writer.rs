@@ -221,6 +221,46 @@ impl SequenceWriter {
         self.write_json(self.channels.motors, time_ns, motors)
     }
 
+    /// The channel of one of the standard topics (for copying messages through unchanged).
+    pub fn channel_for_topic(&self, topic: &str) -> Option<u16> {
+        let c = &self.channels;
+        Some(match topic {
+            topics::IMAGE => c.image,
+            topics::DEPTH => c.depth,
+            topics::CALIBRATION => c.calibration,
+            topics::TF => c.tf,
+            topics::STATE => c.state,
+            topics::IMU => c.imu,
+            topics::MOTORS => c.motors,
+            topics::LABELS => c.labels,
+            topics::COLLISION_BOX => c.collision_box,
+            _ => return None,
+        })
+    }
+
+    /// Writes an already-encoded message onto `channel`.
+    pub fn write_raw(
+        &mut self,
+        channel: u16,
+        time_ns: u64,
+        data: &[u8],
+    ) -> Result<(), DatasetError> {
+        self.buf.clear();
+        self.buf.extend_from_slice(data);
+        self.write_buf(channel, time_ns)
+    }
+
+    /// Writes a PNG-encoded RGB image onto `/camera/image` (used when re-encoding a frame).
+    pub fn write_image(&mut self, time_ns: u64, png: &[u8]) -> Result<(), DatasetError> {
+        let image = CompressedImage {
+            timestamp: Some(timestamp(time_ns)),
+            frame_id: frames::CAMERA.into(),
+            data: foxglove::bytes::Bytes::copy_from_slice(png),
+            format: "png".into(),
+        };
+        self.write_proto(self.channels.image, time_ns, &image)
+    }
+
     /// Adds a channel with a JSON schema (for topics defined by later stages, e.g. labels).
     pub fn add_json_channel(
         &mut self,

@@ -116,6 +116,7 @@ pub fn empty_manifest(cfg: &GenConfig, shard: Option<Shard>) -> Manifest {
         sequences: Vec::new(),
         splits: Default::default(),
         stats: Default::default(),
+        augmentation: None,
     }
 }
 
@@ -264,6 +265,7 @@ pub fn generate_sequence(
         contact_geom: summary.contact_geom,
         stats: summary.stats,
         config_hash: cfg.hash(),
+        augmentation: None,
     };
     let metadata = BTreeMap::from([
         (

@@ -1,5 +1,6 @@
 use clap::{Parser, Subcommand};
 
+mod augment;
 mod generate;
 mod inspect;
 mod merge;
@@ -27,6 +28,8 @@ enum Command {
     Inspect(inspect::InspectArgs),
     /// The collision-aware NMPC: closed-loop scenario simulations.
     Nmpc(nmpc::NmpcArgs),
+    /// Augmentations with torchvision semantics: expand a dataset, or apply one op to a PNG.
+    Augment(augment::AugmentArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
 }
@@ -38,6 +41,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::World(args) => world::run(&args),
         Command::Merge(args) => merge::run(&args),
         Command::Stats(args) => stats::run(&args),
+        Command::Augment(args) => augment::run(&args),
         Command::Nmpc(args) => nmpc::run_cmd(&args),
         Command::Inspect(args) => inspect::run(&args),
     }
