@@ -304,6 +304,10 @@ pub struct Manifest {
     pub config: serde_json::Value,
     pub config_hash: String,
     pub camera: PinholeCamera,
+    /// The corridor and collision-probability parameters the labels were made with.
+    pub collision_model: depthgen_deploy::CollisionModel,
+    /// The decoder's depth bins over the label range (K = 8), m.
+    pub bins_m: Vec<f64>,
     /// Present only on a shard's manifest.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<Shard>,

@@ -11,6 +11,18 @@ use crate::PinholeCamera;
 pub const GRID_ROWS: usize = 4;
 pub const GRID_COLS: usize = 7;
 
+/// The decoder's fixed exponential depth bins b_k = d_min (d_max / d_min)^(k / (K - 1)),
+/// k = 0..K-1 (DESIGN.md "Model"; K = 8 in the thesis' best model).
+pub fn depth_bins(count: usize, min_depth_m: f64, max_depth_m: f64) -> Vec<f64> {
+    match count {
+        0 => Vec::new(),
+        1 => vec![min_depth_m],
+        _ => (0..count)
+            .map(|k| min_depth_m * (max_depth_m / min_depth_m).powf(k as f64 / (count - 1) as f64))
+            .collect(),
+    }
+}
+
 /// Parameters of the corridor and of the collision probability.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -178,6 +190,16 @@ mod tests {
     /// Depth of a fronto-parallel wall at `z` seen by `cam`.
     fn wall(cam: &PinholeCamera, z: f32) -> Vec<f32> {
         vec![z; (cam.width * cam.height) as usize]
+    }
+
+    #[test]
+    fn bins_are_exponential_from_1cm_to_10m() {
+        let b = depth_bins(8, 0.01, 10.0);
+        assert_eq!(b.len(), 8);
+        assert!((b[0] - 0.01).abs() < 1e-15 && (b[7] - 10.0).abs() < 1e-12);
+        for k in 1..8 {
+            assert!((b[k] / b[k - 1] - 1000f64.powf(1.0 / 7.0)).abs() < 1e-12);
+        }
     }
 
     #[test]

@@ -111,6 +111,12 @@ pub fn empty_manifest(cfg: &GenConfig, shard: Option<Shard>) -> Manifest {
         config: serde_json::to_value(cfg).expect("the config serialises"),
         config_hash: cfg.hash(),
         camera: camera_of(cfg),
+        collision_model: cfg.labels,
+        bins_m: depthgen_deploy::collision::depth_bins(
+            8,
+            cfg.labels.min_depth_m,
+            cfg.labels.max_depth_m,
+        ),
         shard,
         total_sequences: cfg.sequences,
         sequences: Vec::new(),

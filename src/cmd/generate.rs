@@ -167,8 +167,23 @@ fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
         let mut cfg = base.clone();
         cfg.camera.height = height;
         cfg.camera.width = width;
-        cfg.sequences = threads.max(1) as u32;
-        cfg.frames = 240;
+        // One world of each family, 120 frames each: the first seed whose three sequences draw
+        // corridor, room and warehouse.
+        cfg.sequences = 3;
+        cfg.frames = 120;
+        cfg.seed = (base.seed..base.seed + 1000)
+            .find(|&seed| {
+                let mut c = cfg.clone();
+                c.seed = seed;
+                let mut families: Vec<_> = (0..3)
+                    .filter_map(|i| depthgen_gen::sequence::SequencePlan::new(&c, i).ok())
+                    .map(|p| p.world.family)
+                    .collect();
+                families.sort_by_key(|f| f.name());
+                families.dedup();
+                families.len() == 3
+            })
+            .unwrap_or(base.seed);
         let dir = tempfile::tempdir().context("creating a temporary folder")?;
         let run = RunOptions {
             threads,
@@ -182,6 +197,7 @@ fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
             "bench": "gen",
             "resolution": format!("{height}x{width}"),
             "threads": threads,
+            "sequences": r.manifest.sequences.iter().map(|s| s.record.family.clone()).collect::<Vec<_>>(),
             "frames": t.frames,
             "wall_s": (r.wall_s * 1000.0).round() / 1000.0,
             "frames_per_s": (frames / r.wall_s * 10.0).round() / 10.0,
