@@ -1,0 +1,472 @@
+//! ViT-S/14 (DINOv2) as Depth-Anything uses it, written on candle-core/candle-nn: patch embedding,
+//! cls token, bicubically interpolated position embeddings (cached per input size), pre-norm
+//! blocks with LayerScale and exact GELU (LayerNorm eps 1e-6), and the four intermediate layers,
+//! final-normed, as (B, C, h/14, w/14).
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::Path;
+use std::sync::Mutex;
+
+use candle_core::{D, DType, Device, IndexOp, Module, Tensor};
+use candle_nn::{LayerNorm, Linear};
+use serde::{Deserialize, Serialize};
+
+use crate::bicubic::resample_hwc;
+
+/// Errors of the encoder, naming the file or the tensors at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum EncoderError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {message}")]
+    Weights { path: String, message: String },
+    #[error("{0}")]
+    Input(String),
+}
+
+/// Which Depth-Anything release: decides the intermediate blocks taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Version {
+    /// Blocks 8, 9, 10, 11.
+    V1,
+    /// Blocks 2, 5, 8, 11.
+    V2,
+}
+
+impl Version {
+    pub fn blocks(self) -> [usize; 4] {
+        match self {
+            Version::V1 => [8, 9, 10, 11],
+            Version::V2 => [2, 5, 8, 11],
+        }
+    }
+}
+
+/// How the 37 x 37 position grid is resized to the input's patch grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PosInterp {
+    /// Depth-Anything's vendored DINOv2: scale_factor = (n + 0.1) / 37 per axis (what the
+    /// weights were trained with).
+    Official,
+    /// transformers: resize to the target size.
+    Transformers,
+}
+
+/// Settings the weights do not carry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EncoderConfig {
+    pub version: Version,
+    pub pos_interp: PosInterp,
+    /// Attention heads; `None` = embedding width / 64 (6 for ViT-S).
+    pub heads: Option<usize>,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            version: Version::V2,
+            pos_interp: PosInterp::Official,
+            heads: None,
+        }
+    }
+}
+
+const PATCH: usize = 14;
+const LN_EPS: f64 = 1e-6;
+
+#[derive(Debug)]
+struct Block {
+    norm1: LayerNorm,
+    qkv: Linear,
+    proj: Linear,
+    ls1: Tensor,
+    norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    ls2: Tensor,
+}
+
+/// The frozen encoder.
+#[derive(Debug)]
+pub struct Encoder {
+    cfg: EncoderConfig,
+    dim: usize,
+    heads: usize,
+    grid: usize,
+    patch_weight: Tensor,
+    patch_bias: Tensor,
+    cls: Tensor,
+    cls_pos: Tensor,
+    /// The position grid on the CPU, (grid, grid, dim) row-major, for interpolation.
+    pos_grid: Vec<f32>,
+    blocks: Vec<Block>,
+    norm: LayerNorm,
+    pos_cache: Mutex<HashMap<(usize, usize), Tensor>>,
+    device: Device,
+}
+
+/// Names of one layout, so a wrong file can be told apart by what is missing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// `pretrained.*` (Depth-Anything v1/v2 `.pth`), fused qkv.
+    Official,
+    /// `backbone.*` (transformers' DepthAnythingForDepthEstimation), separate q, k, v.
+    Transformers,
+}
+
+struct Weights {
+    tensors: HashMap<String, Tensor>,
+    used: BTreeSet<String>,
+    missing: Vec<String>,
+}
+
+impl Weights {
+    fn take(&mut self, name: &str) -> Option<Tensor> {
+        match self.tensors.get(name) {
+            Some(t) => {
+                self.used.insert(name.to_string());
+                Some(t.clone())
+            }
+            None => {
+                self.missing.push(name.to_string());
+                None
+            }
+        }
+    }
+}
+
+fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>, EncoderError> {
+    let err = |message: String| EncoderError::Weights {
+        path: path.display().to_string(),
+        message,
+    };
+    let is_safetensors = path.extension().is_some_and(|e| e == "safetensors");
+    let tensors: HashMap<String, Tensor> = if is_safetensors {
+        candle_core::safetensors::load(path, device).map_err(|e| err(e.to_string()))?
+    } else {
+        candle_core::pickle::read_all(path)
+            .map_err(|e| err(format!("not a PyTorch checkpoint or safetensors file: {e}")))?
+            .into_iter()
+            .map(|(k, t)| Ok((k, t.to_device(device)?)))
+            .collect::<Result<_, candle_core::Error>>()?
+    };
+    // Keep float32 throughout (checkpoints may be f16).
+    tensors
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.to_dtype(DType::F32)?)))
+        .collect()
+}
+
+/// Decides the layout from the tensor names.
+pub fn detect_layout(names: impl Iterator<Item = String>) -> Option<Layout> {
+    let mut layout = None;
+    for n in names {
+        if n.starts_with("pretrained.") {
+            layout = Some(Layout::Official);
+        } else if n.starts_with("backbone.embeddings") {
+            return Some(Layout::Transformers);
+        }
+    }
+    layout
+}
+
+impl Encoder {
+    /// Loads weights from `.pth` (PyTorch zip pickle) or `.safetensors`, detecting the layout.
+    /// A file that does not hold the encoder is an error listing missing and unexpected tensors.
+    pub fn load(path: &Path, cfg: EncoderConfig, device: &Device) -> Result<Self, EncoderError> {
+        let tensors = read_tensors(path, device)?;
+        let err = |message: String| EncoderError::Weights {
+            path: path.display().to_string(),
+            message,
+        };
+        let layout = detect_layout(tensors.keys().cloned()).ok_or_else(|| {
+            let mut names: Vec<_> = tensors.keys().take(8).cloned().collect();
+            names.sort();
+            err(format!(
+                "no Depth-Anything encoder tensors (expected `pretrained.*` or `backbone.embeddings.*`); found e.g. {names:?}"
+            ))
+        })?;
+        let mut w = Weights {
+            tensors,
+            used: BTreeSet::new(),
+            missing: Vec::new(),
+        };
+        let encoder = Self::from_weights(&mut w, layout, cfg, device);
+        // Heads of the full model are expected extras; anything else inside the encoder prefix is not.
+        let prefix = match layout {
+            Layout::Official => "pretrained.",
+            Layout::Transformers => "backbone.",
+        };
+        let unexpected: Vec<String> = w
+            .tensors
+            .keys()
+            .filter(|k| k.starts_with(prefix) && !w.used.contains(*k) && !k.ends_with("mask_token"))
+            .cloned()
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        if !w.missing.is_empty() || !unexpected.is_empty() {
+            return Err(err(format!(
+                "{layout:?} layout: missing tensors {:?}; unexpected tensors {unexpected:?}",
+                w.missing
+            )));
+        }
+        encoder?.ok_or_else(|| err("incomplete weights".into()))
+    }
+
+    fn from_weights(
+        w: &mut Weights,
+        layout: Layout,
+        cfg: EncoderConfig,
+        device: &Device,
+    ) -> Result<Option<Self>, EncoderError> {
+        let (emb, block_prefix, norm_prefix) = match layout {
+            Layout::Official => ("pretrained.", "pretrained.blocks.", "pretrained.norm"),
+            Layout::Transformers => (
+                "backbone.embeddings.",
+                "backbone.encoder.layer.",
+                "backbone.layernorm",
+            ),
+        };
+        let names = match layout {
+            Layout::Official => [
+                "cls_token",
+                "pos_embed",
+                "patch_embed.proj.weight",
+                "patch_embed.proj.bias",
+            ],
+            Layout::Transformers => [
+                "cls_token",
+                "position_embeddings",
+                "patch_embeddings.projection.weight",
+                "patch_embeddings.projection.bias",
+            ],
+        };
+        let [cls, pos, pw, pb] = names.map(|n| w.take(&format!("{emb}{n}")));
+        let norm_w = w.take(&format!("{norm_prefix}.weight"));
+        let norm_b = w.take(&format!("{norm_prefix}.bias"));
+        let mut blocks = Vec::new();
+        for i in 0.. {
+            let p = format!("{block_prefix}{i}.");
+            if !w.tensors.contains_key(&format!("{p}norm1.weight")) {
+                break;
+            }
+            let mut t = |n: &str| w.take(&format!("{p}{n}"));
+            let lin = |wt: Option<Tensor>, b: Option<Tensor>| {
+                wt.zip(b).map(|(a, b)| Linear::new(a, Some(b)))
+            };
+            let ln = |wt: Option<Tensor>, b: Option<Tensor>| {
+                wt.zip(b).map(|(a, b)| LayerNorm::new(a, b, LN_EPS))
+            };
+            let norm1 = ln(t("norm1.weight"), t("norm1.bias"));
+            let norm2 = ln(t("norm2.weight"), t("norm2.bias"));
+            let fc1 = lin(t("mlp.fc1.weight"), t("mlp.fc1.bias"));
+            let fc2 = lin(t("mlp.fc2.weight"), t("mlp.fc2.bias"));
+            let (qkv, proj, ls1, ls2) = match layout {
+                Layout::Official => (
+                    lin(t("attn.qkv.weight"), t("attn.qkv.bias")),
+                    lin(t("attn.proj.weight"), t("attn.proj.bias")),
+                    t("ls1.gamma"),
+                    t("ls2.gamma"),
+                ),
+                Layout::Transformers => {
+                    let q = (
+                        t("attention.attention.query.weight"),
+                        t("attention.attention.query.bias"),
+                    );
+                    let k = (
+                        t("attention.attention.key.weight"),
+                        t("attention.attention.key.bias"),
+                    );
+                    let v = (
+                        t("attention.attention.value.weight"),
+                        t("attention.attention.value.bias"),
+                    );
+                    let fused = match (q, k, v) {
+                        ((Some(qw), Some(qb)), (Some(kw), Some(kb)), (Some(vw), Some(vb))) => {
+                            Some(Linear::new(
+                                Tensor::cat(&[qw, kw, vw], 0)?,
+                                Some(Tensor::cat(&[qb, kb, vb], 0)?),
+                            ))
+                        }
+                        _ => None,
+                    };
+                    (
+                        fused,
+                        lin(
+                            t("attention.output.dense.weight"),
+                            t("attention.output.dense.bias"),
+                        ),
+                        t("layer_scale1.lambda1"),
+                        t("layer_scale2.lambda1"),
+                    )
+                }
+            };
+            if let (
+                Some(norm1),
+                Some(qkv),
+                Some(proj),
+                Some(ls1),
+                Some(norm2),
+                Some(fc1),
+                Some(fc2),
+                Some(ls2),
+            ) = (norm1, qkv, proj, ls1, norm2, fc1, fc2, ls2)
+            {
+                blocks.push(Block {
+                    norm1,
+                    qkv,
+                    proj,
+                    ls1,
+                    norm2,
+                    fc1,
+                    fc2,
+                    ls2,
+                });
+            }
+        }
+        let needed = cfg.version.blocks().iter().copied().max().unwrap_or(0) + 1;
+        if blocks.len() < needed {
+            w.missing.push(format!(
+                "{block_prefix}{} (only {} blocks found, {needed} needed)",
+                blocks.len(),
+                blocks.len()
+            ));
+        }
+        let (Some(cls), Some(pos), Some(pw), Some(pb), Some(nw), Some(nb)) =
+            (cls, pos, pw, pb, norm_w, norm_b)
+        else {
+            return Ok(None);
+        };
+        let dim = cls.dim(D::Minus1)?;
+        let positions = pos.dim(1)? - 1;
+        let grid = (positions as f64).sqrt().round() as usize;
+        if grid * grid != positions {
+            return Err(EncoderError::Input(format!(
+                "position embedding has {positions} patches, not a square grid"
+            )));
+        }
+        let heads = cfg.heads.unwrap_or((dim / 64).max(1));
+        let cls = cls.reshape((1, 1, dim))?;
+        let pos = pos.reshape((1 + positions, dim))?;
+        let cls_pos = pos.i(0..1)?.reshape((1, 1, dim))?;
+        let pos_grid: Vec<f32> = pos.i(1..)?.flatten_all()?.to_vec1()?;
+        Ok(Some(Self {
+            cfg,
+            dim,
+            heads,
+            grid,
+            patch_weight: pw,
+            patch_bias: pb.reshape((1, dim, 1, 1))?,
+            cls,
+            cls_pos,
+            pos_grid,
+            blocks,
+            norm: LayerNorm::new(nw, nb, LN_EPS),
+            pos_cache: Mutex::new(HashMap::new()),
+            device: device.clone(),
+        }))
+    }
+
+    /// Embedding width (384 for ViT-S).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub fn config(&self) -> &EncoderConfig {
+        &self.cfg
+    }
+
+    /// Patch position embeddings for an h x w patch grid, (1, h w, dim); cached per size.
+    fn position_embedding(&self, h: usize, w: usize) -> Result<Tensor, EncoderError> {
+        let mut cache = self
+            .pos_cache
+            .lock()
+            .expect("no panics while holding the cache");
+        if let Some(t) = cache.get(&(h, w)) {
+            return Ok(t.clone());
+        }
+        let g = self.grid;
+        let data = if h == g && w == g {
+            self.pos_grid.clone()
+        } else {
+            let scale = match self.cfg.pos_interp {
+                // scale_factor = (n + 0.1) / sqrt(N); PyTorch maps with 1 / scale_factor.
+                PosInterp::Official => (
+                    (1.0 / ((h as f64 + 0.1) / g as f64)) as f32,
+                    (1.0 / ((w as f64 + 0.1) / g as f64)) as f32,
+                ),
+                PosInterp::Transformers => (g as f32 / h as f32, g as f32 / w as f32),
+            };
+            resample_hwc(&self.pos_grid, (g, g, self.dim), (h, w), scale)
+        };
+        let t = Tensor::from_vec(data, (1, h * w, self.dim), &self.device)?;
+        cache.insert((h, w), t.clone());
+        Ok(t)
+    }
+
+    fn attention(&self, block: &Block, x: &Tensor) -> Result<Tensor, EncoderError> {
+        let (b, n, c) = x.dims3()?;
+        let hd = c / self.heads;
+        let qkv = block
+            .qkv
+            .forward(x)?
+            .reshape((b, n, 3, self.heads, hd))?
+            .permute((2, 0, 3, 1, 4))?;
+        let (q, k, v) = (
+            qkv.i(0)?.contiguous()?,
+            qkv.i(1)?.contiguous()?,
+            qkv.i(2)?.contiguous()?,
+        );
+        let scale = 1.0 / (hd as f64).sqrt();
+        let att = (q.matmul(&k.t()?)? * scale)?;
+        let att = candle_nn::ops::softmax_last_dim(&att)?;
+        let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
+        Ok(block.proj.forward(&out)?)
+    }
+
+    /// The four intermediate layers of the configured version for a normalised (B, 3, H, W)
+    /// batch, H and W multiples of 14: each (B, dim, H/14, W/14).
+    pub fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>, EncoderError> {
+        let (b, c, height, width) = x.dims4()?;
+        if c != 3 || height % PATCH != 0 || width % PATCH != 0 {
+            return Err(EncoderError::Input(format!(
+                "encoder input {c}x{height}x{width}: expected 3 channels and sides that are multiples of 14"
+            )));
+        }
+        let (h, w) = (height / PATCH, width / PATCH);
+        let patches = x
+            .conv2d(&self.patch_weight, 0, PATCH, 1, 1)?
+            .broadcast_add(&self.patch_bias)?;
+        let tokens = patches.flatten_from(2)?.transpose(1, 2)?;
+        let tokens = tokens.broadcast_add(&self.position_embedding(h, w)?)?;
+        let cls = self
+            .cls
+            .broadcast_add(&self.cls_pos)?
+            .broadcast_as((b, 1, self.dim))?;
+        let mut x = Tensor::cat(&[&cls, &tokens], 1)?;
+        let wanted = self.cfg.version.blocks();
+        let last = wanted.iter().copied().max().unwrap_or(0);
+        let mut outputs = Vec::with_capacity(4);
+        for (i, block) in self.blocks.iter().enumerate().take(last + 1) {
+            let a = self.attention(block, &block.norm1.forward(&x)?)?;
+            x = (&x + a.broadcast_mul(&block.ls1)?)?;
+            let m = block
+                .fc2
+                .forward(&block.fc1.forward(&block.norm2.forward(&x)?)?.gelu_erf()?)?;
+            x = (&x + m.broadcast_mul(&block.ls2)?)?;
+            if wanted.contains(&i) {
+                let normed = self.norm.forward(&x)?.i((.., 1..))?;
+                outputs.push(
+                    normed
+                        .transpose(1, 2)?
+                        .reshape((b, self.dim, h, w))?
+                        .contiguous()?,
+                );
+            }
+        }
+        Ok(outputs)
+    }
+}

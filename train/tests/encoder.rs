@@ -1,0 +1,130 @@
+//! Conformance of the candle ViT with transformers' Dinov2Model on a reduced random model
+//! (tests/fixtures/make_encoder_fixtures.py): both weight layouts, both position-interpolation
+//! modes, both versions' layer choices, square and non-square inputs, batch 1 and 2.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use depthgen_train::{Encoder, EncoderConfig, PosInterp, Version};
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+/// The input both sides compute exactly: a hash of the flat index mapped to [-2, 2).
+fn test_input(b: usize, h: usize, w: usize) -> Tensor {
+    let data: Vec<f32> = (0..(b * 3 * h * w) as u64)
+        .map(|i| {
+            ((i.wrapping_mul(2_654_435_761) % (1 << 32)) as f64 / 4_294_967_296.0 * 4.0 - 2.0)
+                as f32
+        })
+        .collect();
+    Tensor::from_vec(data, (b, 3, h, w), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn features_match_transformers_in_every_mode_and_layout() {
+    let expected =
+        candle_core::safetensors::load(fixture("encoder_features.safetensors"), &Device::Cpu)
+            .unwrap();
+    let mut worst: f32 = 0.0;
+    let mut compared = 0;
+    for weights in ["encoder_official.safetensors", "encoder_hf.safetensors"] {
+        for (mode, interp) in [
+            ("official", PosInterp::Official),
+            ("transformers", PosInterp::Transformers),
+        ] {
+            for version in [Version::V1, Version::V2] {
+                let cfg = EncoderConfig {
+                    version,
+                    pos_interp: interp,
+                    heads: Some(2),
+                };
+                let encoder = Encoder::load(&fixture(weights), cfg, &Device::Cpu).unwrap();
+                for (b, h, w) in [(1, 266, 476), (2, 126, 126), (2, 70, 154)] {
+                    let layers = encoder.forward(&test_input(b, h, w)).unwrap();
+                    assert_eq!(layers.len(), 4);
+                    for (layer, block) in layers.iter().zip(version.blocks()) {
+                        let reference = &expected[&format!("{mode}_{b}x{h}x{w}_block{block}")];
+                        assert_eq!(layer.dims(), reference.dims());
+                        let diff: f32 = (layer - reference)
+                            .unwrap()
+                            .abs()
+                            .unwrap()
+                            .max_all()
+                            .unwrap()
+                            .to_scalar()
+                            .unwrap();
+                        assert!(
+                            diff < 1e-4,
+                            "{weights} {mode} {version:?} {b}x{h}x{w} block {block}: max error {diff}"
+                        );
+                        worst = worst.max(diff);
+                        compared += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(compared, 2 * 2 * 2 * 3 * 4);
+    eprintln!("encoder conformance: {compared} feature maps, max abs error {worst:.2e}");
+}
+
+#[test]
+fn modes_differ_off_the_training_grid() {
+    // Official and transformers interpolation disagree on non-518 inputs: the switch matters.
+    let expected =
+        candle_core::safetensors::load(fixture("encoder_features.safetensors"), &Device::Cpu)
+            .unwrap();
+    let a = &expected["official_1x266x476_block11"];
+    let b = &expected["transformers_1x266x476_block11"];
+    let diff: f32 = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(diff > 1e-3, "{diff}");
+}
+
+#[test]
+fn wrong_file_lists_missing_and_unexpected_tensors() {
+    let dir = std::env::temp_dir().join(format!("depthgen-enc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut tensors =
+        candle_core::safetensors::load(fixture("encoder_official.safetensors"), &Device::Cpu)
+            .unwrap();
+    tensors.remove("pretrained.blocks.3.attn.qkv.weight");
+    tensors.insert(
+        "pretrained.blocks.3.attn.qkv_typo.weight".into(),
+        Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let path = dir.join("broken.safetensors");
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    let e = Encoder::load(&path, EncoderConfig::default(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("broken.safetensors"), "{e}");
+    assert!(
+        e.contains("pretrained.blocks.3.attn.qkv.weight") && e.contains("qkv_typo"),
+        "{e}"
+    );
+    let other = dir.join("other.safetensors");
+    candle_core::safetensors::save(
+        &std::collections::HashMap::from([(
+            "decoder.w".to_string(),
+            Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap(),
+        )]),
+        &other,
+    )
+    .unwrap();
+    let e = Encoder::load(&other, EncoderConfig::default(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no Depth-Anything encoder tensors"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,3 @@
+//! Integration tests of depthgen-train.
+
+mod encoder;
