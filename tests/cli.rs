@@ -429,3 +429,149 @@ fn augment_expands_a_dataset_keeping_depth_and_labels() {
     );
     assert!(sequence_files(&aug) == sequence_files(&again));
 }
+
+const REDUCED_ENCODER: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/train/tests/fixtures/encoder_official.safetensors"
+);
+
+#[test]
+fn features_cache_holds_the_encoder_output_of_every_frame() {
+    use candle_core::{Device, Tensor};
+    use depthgen_train::{Encoder, EncoderConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let generate = [
+        "gen",
+        "--out",
+        data.to_str().unwrap(),
+        "--sequences",
+        "2",
+        "--frames",
+        "5",
+        "--height",
+        "64",
+        "--width",
+        "96",
+        "--quiet",
+    ];
+    assert!(run(&generate).status.success());
+    let features = |extra: &[&str]| {
+        let mut a = vec![
+            "features",
+            data.to_str().unwrap(),
+            "--encoder-weights",
+            REDUCED_ENCODER,
+            "--heads",
+            "2",
+            "--input",
+            "56x84",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = run(&a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    features(&["--dtype", "f32", "--batch", "2"]);
+    let ids: Vec<_> = std::fs::read_dir(data.join("features"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert_eq!(ids.len(), 1);
+    let file = ids[0].join("seq-00001.safetensors");
+    let cached = candle_core::safetensors::load(&file, &Device::Cpu).unwrap();
+    let feats = &cached["features"];
+    assert_eq!(feats.dims(), &[5, 32, 4, 6]);
+    let mut reader = SequenceReader::open(&data.join("seq-00001.mcap")).unwrap();
+    let times: Vec<i64> = cached["timestamps_ns"].to_vec1().unwrap();
+    assert_eq!(
+        times,
+        reader
+            .frame_times_ns()
+            .iter()
+            .map(|&t| t as i64)
+            .collect::<Vec<_>>()
+    );
+    let encoder = Encoder::load(
+        Path::new(REDUCED_ENCODER),
+        EncoderConfig {
+            heads: Some(2),
+            ..EncoderConfig::default()
+        },
+        &Device::Cpu,
+    )
+    .unwrap();
+    let frame = reader.frame(3).unwrap();
+    let x = depthgen_train::preprocess::preprocess(&frame.rgb, (64, 96), (56, 84), &Device::Cpu)
+        .unwrap();
+    let expected = encoder.forward(&x).unwrap().pop().unwrap();
+    let got: Tensor = feats.get(3).unwrap().unsqueeze(0).unwrap();
+    let diff: f32 = (got - expected)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(diff < 1e-5, "cached frame 3 differs by {diff}");
+    // Rerun keeps; a damaged file is redone; another input size is another cache.
+    let before = std::fs::read(&file).unwrap();
+    std::fs::write(&file, &before[..before.len() / 2]).unwrap();
+    features(&["--dtype", "f32", "--batch", "3"]);
+    assert_eq!(
+        std::fs::read(&file).unwrap(),
+        before,
+        "batch size must not change the cache"
+    );
+    features(&["--dtype", "f16", "--layers", "all"]);
+    assert_eq!(std::fs::read_dir(data.join("features")).unwrap().count(), 2);
+}
+
+#[test]
+fn encode_writes_four_layers_and_names_a_wrong_weights_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let img = dir.path().join("in.png");
+    let rgb: Vec<u8> = (0..70 * 98 * 3).map(|i| (i * 7 % 256) as u8).collect();
+    write_png(&img, 98, 70, &rgb);
+    let out = dir.path().join("f.safetensors");
+    let o = run(&[
+        "encode",
+        img.to_str().unwrap(),
+        "--encoder-weights",
+        REDUCED_ENCODER,
+        "--heads",
+        "2",
+        "--input",
+        "70x98",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = candle_core::safetensors::load(&out, &candle_core::Device::Cpu).unwrap();
+    for i in 0..4 {
+        assert_eq!(t[&format!("layer{i}")].dims(), &[1, 32, 5, 7]);
+    }
+    let o = run(&[
+        "encode",
+        img.to_str().unwrap(),
+        "--encoder-weights",
+        img.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("in.png"));
+    let o = run(&[
+        "encode",
+        img.to_str().unwrap(),
+        "--encoder-weights",
+        REDUCED_ENCODER,
+        "--input",
+        "70x100",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("multiples of 14"));
+}

@@ -1,6 +1,7 @@
 use clap::{Parser, Subcommand};
 
 mod augment;
+mod encode;
 mod generate;
 mod inspect;
 mod merge;
@@ -30,6 +31,10 @@ enum Command {
     Nmpc(nmpc::NmpcArgs),
     /// Augmentations with torchvision semantics: expand a dataset, or apply one op to a PNG.
     Augment(augment::AugmentArgs),
+    /// Encode one image with the frozen Depth-Anything-S encoder (four intermediate layers).
+    Encode(encode::EncodeArgs),
+    /// Cache encoder features of a dataset, one safetensors file per sequence.
+    Features(encode::FeaturesArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
 }
@@ -42,6 +47,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Merge(args) => merge::run(&args),
         Command::Stats(args) => stats::run(&args),
         Command::Augment(args) => augment::run(&args),
+        Command::Encode(args) => encode::encode(&args),
+        Command::Features(args) => encode::features(&args),
         Command::Nmpc(args) => nmpc::run_cmd(&args),
         Command::Inspect(args) => inspect::run(&args),
     }

@@ -5,6 +5,8 @@
 pub mod bicubic;
 /// The ViT-S/14 encoder: weights, position-embedding interpolation, intermediate features.
 pub mod encoder;
+/// The per-sequence feature cache (safetensors), keyed by an encoder id.
+pub mod features;
 /// Image preprocessing for the encoder (resize, ImageNet normalisation).
 pub mod preprocess;
 

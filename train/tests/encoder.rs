@@ -128,3 +128,49 @@ fn wrong_file_lists_missing_and_unexpected_tensors() {
     assert!(e.contains("no Depth-Anything encoder tensors"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Full ViT-S dimensions (384 wide, 6 heads) at 266x476 and 518x518. The fixtures are too big to
+/// commit: `python3 train/tests/fixtures/make_encoder_fixtures.py --full DIR`, then
+/// `DEPTHGEN_FULL_ENCODER_FIXTURES=DIR cargo test -p depthgen-train --release -- --ignored`.
+#[test]
+#[ignore = "needs DEPTHGEN_FULL_ENCODER_FIXTURES (made by the fixture script with --full)"]
+fn full_size_features_match_transformers() {
+    let dir = PathBuf::from(
+        std::env::var("DEPTHGEN_FULL_ENCODER_FIXTURES")
+            .expect("set DEPTHGEN_FULL_ENCODER_FIXTURES"),
+    );
+    let expected =
+        candle_core::safetensors::load(dir.join("encoder_features.safetensors"), &Device::Cpu)
+            .unwrap();
+    for weights in ["encoder_official.safetensors", "encoder_hf.safetensors"] {
+        for (mode, interp) in [
+            ("official", PosInterp::Official),
+            ("transformers", PosInterp::Transformers),
+        ] {
+            let cfg = EncoderConfig {
+                version: Version::V2,
+                pos_interp: interp,
+                heads: None,
+            };
+            let encoder = Encoder::load(&dir.join(weights), cfg, &Device::Cpu).unwrap();
+            for (h, w) in [(266, 476), (518, 518)] {
+                let layers = encoder.forward(&test_input(1, h, w)).unwrap();
+                for (layer, block) in layers.iter().zip(Version::V2.blocks()) {
+                    let reference = &expected[&format!("{mode}_1x{h}x{w}_block{block}")];
+                    let diff: f32 = (layer - reference)
+                        .unwrap()
+                        .abs()
+                        .unwrap()
+                        .max_all()
+                        .unwrap()
+                        .to_scalar()
+                        .unwrap();
+                    eprintln!(
+                        "full {weights} {mode} {h}x{w} block {block}: max abs error {diff:.3e}"
+                    );
+                    assert!(diff < 1e-3, "{diff}");
+                }
+            }
+        }
+    }
+}

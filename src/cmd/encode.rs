@@ -1,0 +1,227 @@
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use candle_core::Device;
+use clap::{Args, ValueEnum};
+use depthgen_datasets::image::decode_png_rgb;
+use depthgen_train::features::{FeatureOptions, Layers, Precision, build_cache};
+use depthgen_train::preprocess::preprocess;
+use depthgen_train::{Encoder, EncoderConfig, PosInterp, Version};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum VersionArg {
+    V1,
+    V2,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum InterpArg {
+    Official,
+    Transformers,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum DeviceArg {
+    Cpu,
+    Cuda,
+}
+
+/// Encoder settings shared by `encode` and `features`.
+#[derive(Debug, Args)]
+pub struct EncoderArgs {
+    /// Depth-Anything checkpoint (.pth or .safetensors; official `pretrained.*` or transformers
+    /// `backbone.*` names). Weights cannot be downloaded here: get `depth_anything_v2_vits.pth`
+    /// from https://huggingface.co/depth-anything/Depth-Anything-V2-Small on a machine with a network.
+    #[arg(long)]
+    encoder_weights: PathBuf,
+    /// Encoder input HxW, multiples of 14.
+    #[arg(long, default_value = "266x476", value_parser = parse_size)]
+    input: (usize, usize),
+    #[arg(long, value_enum, default_value_t = VersionArg::V2)]
+    version: VersionArg,
+    #[arg(long, value_enum, default_value_t = InterpArg::Official)]
+    pos_interp: InterpArg,
+    /// Attention heads (default: width / 64, 6 for ViT-S).
+    #[arg(long)]
+    heads: Option<usize>,
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    device: DeviceArg,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s.split_once('x').ok_or("expected HxW, e.g. 266x476")?;
+    let h: usize = h
+        .parse()
+        .map_err(|_| format!("height '{h}' is not a number"))?;
+    let w: usize = w
+        .parse()
+        .map_err(|_| format!("width '{w}' is not a number"))?;
+    if h == 0 || w == 0 || !h.is_multiple_of(14) || !w.is_multiple_of(14) {
+        return Err(format!(
+            "{h}x{w}: both sides must be positive multiples of 14"
+        ));
+    }
+    Ok((h, w))
+}
+
+impl EncoderArgs {
+    fn config(&self) -> EncoderConfig {
+        EncoderConfig {
+            version: match self.version {
+                VersionArg::V1 => Version::V1,
+                VersionArg::V2 => Version::V2,
+            },
+            pos_interp: match self.pos_interp {
+                InterpArg::Official => PosInterp::Official,
+                InterpArg::Transformers => PosInterp::Transformers,
+            },
+            heads: self.heads,
+        }
+    }
+
+    fn device(&self) -> anyhow::Result<Device> {
+        match self.device {
+            DeviceArg::Cpu => Ok(Device::Cpu),
+            DeviceArg::Cuda => Device::new_cuda(0)
+                .context("--device cuda: build with `--features cuda` on a machine with CUDA"),
+        }
+    }
+}
+
+/// Encode one image: the four intermediate layers as safetensors (`layer0`..`layer3`).
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Example:\n  depthgen encode frame.png --encoder-weights depth_anything_v2_vits.pth --out frame.safetensors"
+)]
+pub struct EncodeArgs {
+    image: PathBuf,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
+    let device = args.encoder.device()?;
+    let encoder = Encoder::load(
+        &args.encoder.encoder_weights,
+        args.encoder.config(),
+        &device,
+    )?;
+    let bytes =
+        std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
+    let (w, h, rgb) = decode_png_rgb(&bytes)
+        .with_context(|| format!("{}: expected an 8-bit RGB PNG", args.image.display()))?;
+    let x = preprocess(&rgb, (h as usize, w as usize), args.encoder.input, &device)?;
+    let layers = encoder.forward(&x)?;
+    let named: std::collections::HashMap<String, candle_core::Tensor> = layers
+        .into_iter()
+        .enumerate()
+        .map(|(i, t)| (format!("layer{i}"), t))
+        .collect();
+    let tmp = depthgen_datasets::fsio::temp_path(&args.out);
+    candle_core::safetensors::save(&named, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "wrote {} (4 layers of {}x{}x{})",
+        args.out.display(),
+        encoder.dim(),
+        args.encoder.input.0 / 14,
+        args.encoder.input.1 / 14
+    );
+    Ok(())
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum LayersArg {
+    Last,
+    All,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum DtypeArg {
+    F16,
+    F32,
+}
+
+/// Cache encoder features of a dataset: DIR/features/<encoder-id>/seq-NNNNN.safetensors.
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Example:\n  depthgen features data/d1 --encoder-weights depth_anything_v2_vits.pth --batch 4"
+)]
+pub struct FeaturesArgs {
+    dir: PathBuf,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+    #[arg(long, value_enum, default_value_t = LayersArg::Last)]
+    layers: LayersArg,
+    #[arg(long, value_enum, default_value_t = DtypeArg::F16)]
+    dtype: DtypeArg,
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Only shard I of N (round robin over sequence indices).
+    #[arg(long, value_parser = parse_shard)]
+    shard: Option<(u32, u32)>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn parse_shard(s: &str) -> Result<(u32, u32), String> {
+    let (i, n) = s.split_once('/').ok_or("expected I/N")?;
+    let (i, n): (u32, u32) = (
+        i.parse().map_err(|_| "bad shard index")?,
+        n.parse().map_err(|_| "bad shard count")?,
+    );
+    if n == 0 || i >= n {
+        return Err(format!("expected I < N, got {i}/{n}"));
+    }
+    Ok((i, n))
+}
+
+pub fn features(args: &FeaturesArgs) -> anyhow::Result<()> {
+    let device = args.encoder.device()?;
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(0)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {pos} images  {per_sec}")
+            .expect("valid template"),
+    );
+    let tick = bar.clone();
+    let opts = FeatureOptions {
+        input: args.encoder.input,
+        layers: match args.layers {
+            LayersArg::Last => Layers::Last,
+            LayersArg::All => Layers::All,
+        },
+        precision: match args.dtype {
+            DtypeArg::F16 => Precision::F16,
+            DtypeArg::F32 => Precision::F32,
+        },
+        batch: args.batch,
+        shard: args.shard,
+        progress: Box::new(move |n| tick.inc(n)),
+    };
+    let report = build_cache(
+        &args.dir,
+        &args.encoder.encoder_weights,
+        args.encoder.config(),
+        &opts,
+        &device,
+    )
+    .with_context(|| format!("caching features of {}", args.dir.display()))?;
+    bar.finish_and_clear();
+    if !args.quiet {
+        println!(
+            "{} written, {} kept, in {}",
+            report.written,
+            report.kept,
+            report.dir.display()
+        );
+    }
+    Ok(())
+}

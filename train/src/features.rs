@@ -1,0 +1,330 @@
+//! The feature cache: every frame encoded once by the frozen encoder, one safetensors file per
+//! sequence under `DIR/features/<encoder-id>/`. The id hashes the weights, the input size, the
+//! layers, the version, the position interpolation and the preprocessing version, so a changed
+//! setting never reuses stale features. Files are streamed (memory bounded by the batch), written
+//! under a temporary name and renamed; a rerun keeps files whose recorded source checksum and
+//! shape match.
+
+use std::fs::File;
+use std::io::{BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use depthgen_datasets::{Manifest, SequenceReader};
+use sha2::{Digest, Sha256};
+
+use crate::encoder::{Encoder, EncoderConfig, EncoderError};
+use crate::preprocess::{PREPROCESS_VERSION, preprocess};
+
+/// Which intermediate layers are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layers {
+    /// The one nearest the output (the thesis' choice): tensor `features`.
+    Last,
+    /// All four: tensors `layer0`..`layer3`.
+    All,
+}
+
+/// Storage precision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    F16,
+    F32,
+}
+
+/// How to build the cache.
+pub struct FeatureOptions {
+    pub input: (usize, usize),
+    pub layers: Layers,
+    pub precision: Precision,
+    pub batch: usize,
+    /// Only sequences with index % count == shard.
+    pub shard: Option<(u32, u32)>,
+    pub progress: Box<dyn Fn(u64) + Send + Sync>,
+}
+
+impl std::fmt::Debug for FeatureOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FeatureOptions")
+            .field("input", &self.input)
+            .field("batch", &self.batch)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Errors of the cache.
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    #[error(transparent)]
+    Encoder(#[from] EncoderError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Dataset(#[from] depthgen_datasets::DatasetError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> FeatureError + '_ {
+    move |source| FeatureError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// The cache key: SHA-256 over the weight bytes and every setting that changes the features.
+pub fn encoder_id(
+    weights: &Path,
+    cfg: &EncoderConfig,
+    opts: &FeatureOptions,
+) -> Result<String, FeatureError> {
+    let mut hasher = Sha256::new();
+    let mut file = File::open(weights).map_err(io(weights))?;
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buf).map_err(io(weights))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    let settings = format!(
+        "input={}x{} layers={:?} dtype={:?} version={:?} pos={:?} preprocess={PREPROCESS_VERSION}",
+        opts.input.0, opts.input.1, opts.layers, opts.precision, cfg.version, cfg.pos_interp
+    );
+    hasher.update(settings.as_bytes());
+    let digest = hasher.finalize();
+    Ok(depthgen_datasets::fsio::hex(&digest[..8]))
+}
+
+/// What was written or kept.
+#[derive(Debug, Clone, Default)]
+pub struct FeatureReport {
+    pub dir: PathBuf,
+    pub encoder_id: String,
+    pub written: usize,
+    pub kept: usize,
+    pub frames: u64,
+}
+
+/// Encodes every (shard's) sequence of the dataset in `dir`.
+pub fn build_cache(
+    dir: &Path,
+    weights: &Path,
+    cfg: EncoderConfig,
+    opts: &FeatureOptions,
+    device: &Device,
+) -> Result<FeatureReport, FeatureError> {
+    let manifest = Manifest::read(&dir.join("manifest.json"))?;
+    let encoder = Encoder::load(weights, cfg, device)?;
+    let id = encoder_id(weights, &cfg, opts)?;
+    let out_dir = dir.join("features").join(&id);
+    std::fs::create_dir_all(&out_dir).map_err(io(&out_dir))?;
+    let mut report = FeatureReport {
+        dir: out_dir.clone(),
+        encoder_id: id.clone(),
+        ..Default::default()
+    };
+    for entry in &manifest.sequences {
+        let index = entry.record.index;
+        if opts.shard.is_some_and(|(i, n)| index % n != i) {
+            continue;
+        }
+        let path = out_dir.join(format!("seq-{index:05}.safetensors"));
+        if cached_matches(&path, &entry.sha256, entry.record.frames) {
+            report.kept += 1;
+            (opts.progress)(u64::from(entry.record.frames));
+            continue;
+        }
+        let mut reader = SequenceReader::open(&dir.join(&entry.file))?;
+        let augmentation = entry
+            .record
+            .augmentation
+            .as_ref()
+            .map(|a| {
+                format!(
+                    "{}:{}:{}",
+                    a.policy["op"].as_str().unwrap_or("?"),
+                    a.copy,
+                    a.source_index
+                )
+            })
+            .unwrap_or_else(|| "none".into());
+        encode_sequence(
+            &encoder,
+            &mut reader,
+            &path,
+            &entry.sha256,
+            &id,
+            &augmentation,
+            opts,
+            device,
+        )?;
+        report.written += 1;
+        report.frames += u64::from(entry.record.frames);
+    }
+    Ok(report)
+}
+
+/// True when `path` is a complete cache file for the source with this checksum and frame count.
+fn cached_matches(path: &Path, source_sha256: &str, frames: u32) -> bool {
+    let Ok(bytes) = std::fs::read(path) else {
+        return false;
+    };
+    let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(&bytes) else {
+        return false;
+    };
+    let ok_meta = meta
+        .metadata()
+        .as_ref()
+        .is_some_and(|m| m.get("source_sha256").map(String::as_str) == Some(source_sha256));
+    let ok_shape = meta
+        .tensors()
+        .get("timestamps_ns")
+        .is_some_and(|t| t.shape == vec![frames as usize]);
+    ok_meta && ok_shape && safetensors::SafeTensors::deserialize(&bytes).is_ok()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn encode_sequence(
+    encoder: &Encoder,
+    reader: &mut SequenceReader,
+    path: &Path,
+    source_sha256: &str,
+    id: &str,
+    augmentation: &str,
+    opts: &FeatureOptions,
+    device: &Device,
+) -> Result<(), FeatureError> {
+    let frames = reader.len();
+    let (ih, iw) = opts.input;
+    let (h, w, c) = (ih / 14, iw / 14, encoder.dim());
+    let names: Vec<String> = match opts.layers {
+        Layers::Last => vec!["features".into()],
+        Layers::All => (0..4).map(|i| format!("layer{i}")).collect(),
+    };
+    let (dtype, width) = match opts.precision {
+        Precision::F16 => ("F16", 2),
+        Precision::F32 => ("F32", 4),
+    };
+    // Header first (shapes known from the frame count), then the data streamed batch by batch.
+    let per_frame = c * h * w * width;
+    let mut header = serde_json::Map::new();
+    let mut offset = 0usize;
+    header.insert(
+        "timestamps_ns".into(),
+        serde_json::json!({"dtype": "I64", "shape": [frames], "data_offsets": [0, frames * 8]}),
+    );
+    offset += frames * 8;
+    for name in &names {
+        let len = frames * per_frame;
+        header.insert(
+            name.clone(),
+            serde_json::json!({"dtype": dtype, "shape": [frames, c, h, w], "data_offsets": [offset, offset + len]}),
+        );
+        offset += len;
+    }
+    header.insert(
+        "__metadata__".into(),
+        serde_json::json!({
+            "encoder_id": id,
+            "source_sha256": source_sha256,
+            "augmentation": augmentation,
+            "input": format!("{ih}x{iw}"),
+            "layers": names.join(","),
+        }),
+    );
+    let mut json =
+        serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serialises");
+    while !json.len().is_multiple_of(8) {
+        json.push(b' ');
+    }
+    let tmp = depthgen_datasets::fsio::temp_path(path);
+    let file = File::create(&tmp).map_err(io(&tmp))?;
+    let mut out = BufWriter::with_capacity(1 << 22, file);
+    out.write_all(&(json.len() as u64).to_le_bytes())
+        .map_err(io(&tmp))?;
+    out.write_all(&json).map_err(io(&tmp))?;
+    for t in reader.frame_times_ns() {
+        out.write_all(&(t as i64).to_le_bytes()).map_err(io(&tmp))?;
+    }
+    // One data region per layer: with several layers, encode once per layer region is wasteful,
+    // so features of all layers are buffered per batch and appended to per-layer temp files.
+    let mut layer_files: Vec<(PathBuf, BufWriter<File>)> = Vec::new();
+    for name in names.iter().skip(1) {
+        let p = tmp.with_extension(format!("{name}.part"));
+        let f = File::create(&p).map_err(io(&p))?;
+        layer_files.push((p, BufWriter::new(f)));
+    }
+    let layer_index: Vec<usize> = match opts.layers {
+        Layers::Last => vec![3],
+        Layers::All => vec![0, 1, 2, 3],
+    };
+    let mut start = 0;
+    while start < frames {
+        let end = (start + opts.batch.max(1)).min(frames);
+        let mut inputs = Vec::with_capacity(end - start);
+        for k in start..end {
+            let f = reader.frame(k)?;
+            inputs.push(preprocess(
+                &f.rgb,
+                (f.height as usize, f.width as usize),
+                opts.input,
+                device,
+            )?);
+        }
+        let batch = Tensor::cat(&inputs, 0)?;
+        let layers = encoder.forward(&batch)?;
+        for (slot, &li) in layer_index.iter().enumerate() {
+            let bytes = tensor_bytes(&layers[li], opts.precision)?;
+            if slot == 0 {
+                out.write_all(&bytes).map_err(io(&tmp))?;
+            } else {
+                layer_files[slot - 1]
+                    .1
+                    .write_all(&bytes)
+                    .map_err(io(&tmp))?;
+            }
+        }
+        (opts.progress)((end - start) as u64);
+        start = end;
+    }
+    for (p, mut f) in layer_files {
+        f.flush().map_err(io(&p))?;
+        drop(f);
+        let mut src = File::open(&p).map_err(io(&p))?;
+        std::io::copy(&mut src, &mut out).map_err(io(&tmp))?;
+        std::fs::remove_file(&p).map_err(io(&p))?;
+    }
+    out.flush().map_err(io(&tmp))?;
+    out.into_inner()
+        .map_err(|e| FeatureError::Io {
+            path: tmp.clone(),
+            source: e.into_error(),
+        })?
+        .sync_all()
+        .map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    Ok(())
+}
+
+fn tensor_bytes(t: &Tensor, precision: Precision) -> Result<Vec<u8>, FeatureError> {
+    let flat = t.flatten_all()?;
+    Ok(match precision {
+        Precision::F32 => flat
+            .to_vec1::<f32>()?
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+        Precision::F16 => flat
+            .to_dtype(DType::F16)?
+            .to_vec1::<half::f16>()?
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+    })
+}
