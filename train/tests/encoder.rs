@@ -177,13 +177,24 @@ fn full_size_features_match_transformers() {
 
 #[test]
 fn pytorch_checkpoint_loads_like_safetensors() {
-    let cfg = EncoderConfig { heads: Some(2), ..EncoderConfig::default() };
+    let cfg = EncoderConfig {
+        heads: Some(2),
+        ..EncoderConfig::default()
+    };
     let from_pth = Encoder::load(&fixture("encoder_official.pth"), cfg, &Device::Cpu).unwrap();
-    let from_st = Encoder::load(&fixture("encoder_official.safetensors"), cfg, &Device::Cpu).unwrap();
+    let from_st =
+        Encoder::load(&fixture("encoder_official.safetensors"), cfg, &Device::Cpu).unwrap();
     let x = test_input(1, 70, 154);
     let (a, b) = (from_pth.forward(&x).unwrap(), from_st.forward(&x).unwrap());
     for (u, v) in a.iter().zip(&b) {
-        let diff: f32 = (u - v).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        let diff: f32 = (u - v)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
         assert_eq!(diff, 0.0);
     }
 }
