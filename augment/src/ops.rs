@@ -35,6 +35,17 @@ impl RgbImage {
         self.width as usize * self.height as usize
     }
 
+    /// Applies a per-value function through a 256-entry table.
+    fn map_values(&self, f: impl Fn(u8) -> u8) -> Self {
+        let lut: [u8; 256] = std::array::from_fn(|v| f(v as u8));
+        let data = self.data.iter().map(|&v| lut[usize::from(v)]).collect();
+        Self {
+            width: self.width,
+            height: self.height,
+            data,
+        }
+    }
+
     fn map_pixels(&self, mut f: impl FnMut([u8; 3]) -> [u8; 3]) -> Self {
         let mut data = vec![0; self.data.len()];
         for (out, px) in data.chunks_exact_mut(3).zip(self.data.chunks_exact(3)) {
@@ -117,15 +128,7 @@ fn check_factor(param: &'static str, factor: f64) -> Result<(), AugmentError> {
 pub fn adjust_brightness(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentError> {
     check_factor("brightness factor", factor)?;
     let f = factor as f32;
-    let mut lut = [0u8; 256];
-    for (v, out) in lut.iter_mut().enumerate() {
-        *out = to_u8(v as f32 * f);
-    }
-    Ok(RgbImage {
-        width: img.width,
-        height: img.height,
-        data: img.data.iter().map(|&v| lut[v as usize]).collect(),
-    })
+    Ok(img.map_values(|v| to_u8(f32::from(v) * f)))
 }
 
 /// `adjust_contrast`: blend with the mean of the floored luminance.
@@ -140,15 +143,7 @@ pub fn adjust_contrast(img: &RgbImage, factor: f64) -> Result<RgbImage, AugmentE
         .sum();
     let mean = (sum as f64 / img.pixels().max(1) as f64) as f32;
     let (r, one_r) = (factor as f32, one_minus(factor));
-    let mut lut = [0u8; 256];
-    for (v, out) in lut.iter_mut().enumerate() {
-        *out = blend(v as u8, mean, r, one_r);
-    }
-    Ok(RgbImage {
-        width: img.width,
-        height: img.height,
-        data: img.data.iter().map(|&v| lut[v as usize]).collect(),
-    })
+    Ok(img.map_values(|v| blend(v, mean, r, one_r)))
 }
 
 /// `adjust_saturation`: blend each pixel with its floored luminance.

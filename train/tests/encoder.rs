@@ -24,6 +24,17 @@ fn test_input(b: usize, h: usize, w: usize) -> Tensor {
     Tensor::from_vec(data, (b, 3, h, w), &Device::Cpu).unwrap()
 }
 
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
 #[test]
 fn features_match_transformers_in_every_mode_and_layout() {
     let expected =
@@ -49,14 +60,7 @@ fn features_match_transformers_in_every_mode_and_layout() {
                     for (layer, block) in layers.iter().zip(version.blocks()) {
                         let reference = &expected[&format!("{mode}_{b}x{h}x{w}_block{block}")];
                         assert_eq!(layer.dims(), reference.dims());
-                        let diff: f32 = (layer - reference)
-                            .unwrap()
-                            .abs()
-                            .unwrap()
-                            .max_all()
-                            .unwrap()
-                            .to_scalar()
-                            .unwrap();
+                        let diff = max_abs_diff(layer, reference);
                         assert!(
                             diff < 1e-4,
                             "{weights} {mode} {version:?} {b}x{h}x{w} block {block}: max error {diff}"
@@ -80,14 +84,7 @@ fn modes_differ_off_the_training_grid() {
             .unwrap();
     let a = &expected["official_1x266x476_block11"];
     let b = &expected["transformers_1x266x476_block11"];
-    let diff: f32 = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = max_abs_diff(a, b);
     assert!(diff > 1e-3, "{diff}");
 }
 
@@ -157,14 +154,7 @@ fn full_size_features_match_transformers() {
                 let layers = encoder.forward(&test_input(1, h, w)).unwrap();
                 for (layer, block) in layers.iter().zip(Version::V2.blocks()) {
                     let reference = &expected[&format!("{mode}_1x{h}x{w}_block{block}")];
-                    let diff: f32 = (layer - reference)
-                        .unwrap()
-                        .abs()
-                        .unwrap()
-                        .max_all()
-                        .unwrap()
-                        .to_scalar()
-                        .unwrap();
+                    let diff = max_abs_diff(layer, reference);
                     eprintln!(
                         "full {weights} {mode} {h}x{w} block {block}: max abs error {diff:.3e}"
                     );
@@ -187,14 +177,7 @@ fn pytorch_checkpoint_loads_like_safetensors() {
     let x = test_input(1, 70, 154);
     let (a, b) = (from_pth.forward(&x).unwrap(), from_st.forward(&x).unwrap());
     for (u, v) in a.iter().zip(&b) {
-        let diff: f32 = (u - v)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let diff = max_abs_diff(u, v);
         assert_eq!(diff, 0.0);
     }
 }
