@@ -76,16 +76,90 @@ impl Default for EncoderConfig {
 const PATCH: usize = 14;
 const LN_EPS: f64 = 1e-6;
 
+/// y = x W' + b with W' stored transposed and contiguous (candle's Linear multiplies by a
+/// strided transpose, about 1.7x slower on the CPU here).
+#[derive(Debug)]
+struct Dense {
+    weight_t: Tensor,
+    bias: Tensor,
+}
+
+impl Dense {
+    fn new(linear: &Linear) -> Result<Self, EncoderError> {
+        let weight_t = linear.weight().t()?.contiguous()?;
+        let bias = match linear.bias() {
+            Some(b) => b.clone(),
+            None => Tensor::zeros(weight_t.dim(1)?, DType::F32, weight_t.device())?,
+        };
+        Ok(Self { weight_t, bias })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor, EncoderError> {
+        Ok(x.broadcast_matmul(&self.weight_t)?
+            .broadcast_add(&self.bias)?)
+    }
+}
+
 #[derive(Debug)]
 struct Block {
     norm1: LayerNorm,
-    qkv: Linear,
-    proj: Linear,
+    qkv: Dense,
+    proj: Dense,
     ls1: Tensor,
     norm2: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
+    fc1: Dense,
+    fc2: Dense,
     ls2: Tensor,
+}
+
+/// Exact (erf) GELU. candle evaluates it on one thread on the CPU; this runs on all cores with
+/// an erf accurate to 1.5e-7 (Abramowitz and Stegun 7.1.26).
+fn gelu(x: &Tensor) -> Result<Tensor, EncoderError> {
+    if !x.device().is_cpu() {
+        return Ok(x.gelu_erf()?);
+    }
+    use rayon::prelude::*;
+    let shape = x.shape().clone();
+    let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    v.par_chunks_mut(16 * 1024).for_each(|c| {
+        for a in c {
+            *a = 0.5 * *a * (1.0 + erf(*a * std::f32::consts::FRAC_1_SQRT_2));
+        }
+    });
+    Ok(Tensor::from_vec(v, shape, x.device())?)
+}
+
+fn erf(x: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t
+        + 0.254_829_6)
+        * t;
+    let y = 1.0 - poly * (-x * x).exp();
+    if x >= 0.0 { y } else { -y }
+}
+
+/// Softmax over the last dimension, rows on all cores (CPU); candle's elsewhere.
+fn softmax_last(x: &Tensor) -> Result<Tensor, EncoderError> {
+    if !x.device().is_cpu() {
+        return Ok(candle_nn::ops::softmax_last_dim(x)?);
+    }
+    use rayon::prelude::*;
+    let n = x.dim(D::Minus1)?;
+    let shape = x.shape().clone();
+    let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    v.par_chunks_mut(n).for_each(|row| {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for a in row.iter_mut() {
+            *a = (*a - max).exp();
+            sum += *a;
+        }
+        let inv = 1.0 / sum;
+        for a in row.iter_mut() {
+            *a *= inv;
+        }
+    });
+    Ok(Tensor::from_vec(v, shape, x.device())?)
 }
 
 /// The frozen encoder.
@@ -317,12 +391,12 @@ impl Encoder {
             {
                 blocks.push(Block {
                     norm1,
-                    qkv,
-                    proj,
+                    qkv: Dense::new(&qkv)?,
+                    proj: Dense::new(&proj)?,
                     ls1,
                     norm2,
-                    fc1,
-                    fc2,
+                    fc1: Dense::new(&fc1)?,
+                    fc2: Dense::new(&fc2)?,
                     ls2,
                 });
             }
@@ -415,14 +489,14 @@ impl Encoder {
             .forward(x)?
             .reshape((b, n, 3, self.heads, hd))?
             .permute((2, 0, 3, 1, 4))?;
+        // Scaling q (N x d) rather than the scores (N x N): the same product, fewer operations.
+        let scale = 1.0 / (hd as f64).sqrt();
         let (q, k, v) = (
-            qkv.i(0)?.contiguous()?,
+            (qkv.i(0)? * scale)?.contiguous()?,
             qkv.i(1)?.contiguous()?,
             qkv.i(2)?.contiguous()?,
         );
-        let scale = 1.0 / (hd as f64).sqrt();
-        let att = (q.matmul(&k.t()?)? * scale)?;
-        let att = candle_nn::ops::softmax_last_dim(&att)?;
+        let att = softmax_last(&q.matmul(&k.t()?)?)?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
         Ok(block.proj.forward(&out)?)
     }
@@ -455,7 +529,7 @@ impl Encoder {
             x = (&x + a.broadcast_mul(&block.ls1)?)?;
             let m = block
                 .fc2
-                .forward(&block.fc1.forward(&block.norm2.forward(&x)?)?.gelu_erf()?)?;
+                .forward(&gelu(&block.fc1.forward(&block.norm2.forward(&x)?)?)?)?;
             x = (&x + m.broadcast_mul(&block.ls2)?)?;
             if wanted.contains(&i) {
                 let normed = self.norm.forward(&x)?.i((.., 1..))?;
