@@ -498,7 +498,7 @@ impl Encoder {
         );
         let att = softmax_last(&q.matmul(&k.t()?)?)?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
-        Ok(block.proj.forward(&out)?)
+        block.proj.forward(&out)
     }
 
     /// The four intermediate layers of the configured version for a normalised (B, 3, H, W)
