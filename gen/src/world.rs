@@ -147,16 +147,15 @@ pub struct World {
 
 const WALL: f64 = 0.1; // half thickness of walls and ceiling
 
-struct Builder<'a> {
+struct Builder {
     rng: ChaCha8Rng,
     world: World,
     /// Footprints that clutter must keep clear of (inflated when tested).
     keep_clear: Vec<[f64; 4]>,
     clutter: f64,
-    _cfg: &'a WorldConfig,
 }
 
-impl Builder<'_> {
+impl Builder {
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
         if hi <= lo {
             lo
@@ -602,7 +601,6 @@ impl World {
             world,
             keep_clear: Vec::new(),
             clutter: cfg.clutter,
-            _cfg: cfg,
         };
         b.shell();
         match family {
