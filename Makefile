@@ -11,7 +11,7 @@ demo: bootstrap
 	@echo
 	@echo "Dataset: out/demo (manifest.json + seq-*.mcap)."
 	@echo "View:    open out/demo/seq-00000.mcap in Foxglove (app.foxglove.dev > Open local file);"
-	@echo "         Image panel on /camera/image, Plot on /drone/state.v, 3D panel on /tf."
+	@echo "         Image panel on /camera/image, Plot on /drone/state.v[0], /labels.d_m; 3D panel on /tf."
 	@echo "World:   ./target/release/depthgen world --seed 0 --with-drone --out out/world.xml"
 
 ## Run the whole test suite.
