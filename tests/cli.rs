@@ -404,13 +404,25 @@ fn augment_expands_a_dataset_keeping_depth_and_labels() {
             assert_eq!(fc.labels, fs.labels);
             assert_eq!(fc.state, fs.state);
         }
+        // Every frame is its source frame with the recorded parameters applied (exact: PNG is
+        // lossless), and the op changed at least one frame.
         let op = a.policy["op"].as_str().unwrap();
-        let f = copy.frame(3).unwrap();
-        if op == "gray" {
-            assert!(f.rgb.chunks(3).all(|p| p[0] == p[1] && p[1] == p[2]));
-        } else {
-            assert_ne!(f.rgb, source.frame(3).unwrap().rgb, "{op} changed nothing");
+        let mut changed = 0;
+        for (k, (_, json)) in params.iter().enumerate() {
+            let p: depthgen_augment::AugmentParams = serde_json::from_slice(json).unwrap();
+            let (fc, fs) = (copy.frame(k).unwrap(), source.frame(k).unwrap());
+            let src = depthgen_augment::RgbImage::new(fs.width, fs.height, fs.rgb.clone()).unwrap();
+            assert_eq!(
+                p.apply(&src).unwrap().data,
+                fc.rgb,
+                "{op} frame {k} does not replay"
+            );
+            changed += usize::from(fc.rgb != fs.rgb);
+            if op == "gray" {
+                assert!(fc.rgb.chunks(3).all(|px| px[0] == px[1] && px[1] == px[2]));
+            }
         }
+        assert!(changed > 0, "{op} changed no frame");
     }
     // Resume: a removed copy is redone, the rest kept, and the result is the same.
     std::fs::remove_file(aug.join("seq-00005.mcap")).unwrap();

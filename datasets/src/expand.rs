@@ -65,13 +65,6 @@ impl std::fmt::Debug for ExpandOptions {
     }
 }
 
-fn mix(seed: u64, salt: u64) -> u64 {
-    let mut z = seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// Expands `src` into `out` (a new dataset folder); resumes from complete, matching files.
 pub fn expand(src: &Path, out: &Path, opts: &ExpandOptions) -> Result<Manifest, DatasetError> {
     let source_manifest_path = src.join("manifest.json");
@@ -171,7 +164,7 @@ fn augment_sequence(
     let mut writer = SequenceWriter::create(path, &opts.writer)?;
     let augment_channel =
         writer.add_json_channel(AUGMENT_TOPIC, "depthgen.AugmentParams", AUGMENT_SCHEMA)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed, u64::from(index)));
+    let mut rng = ChaCha8Rng::seed_from_u64(crate::mix_seed(opts.seed, u64::from(index)));
     let once = policy.sample(&mut rng, camera.width, camera.height);
     let mut png = Vec::new();
     reader.for_each_message(|topic, time_ns, data| {

@@ -34,3 +34,13 @@ pub const FORMAT_VERSION: u32 = 1;
 pub fn sequence_file_name(index: u32) -> String {
     format!("seq-{index:05}.mcap")
 }
+
+/// SplitMix64 finaliser: decorrelates seeds derived from (seed, index) for the generator and the
+/// augmentation expansion alike.
+pub fn mix_seed(seed: u64, salt: u64) -> u64 {
+    let mut z = seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}

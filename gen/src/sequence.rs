@@ -19,14 +19,7 @@ use crate::render::CameraRenderer;
 use crate::trajectory::{FlightPlan, plan_flight};
 use crate::world::{Family, SceneOptions, World};
 
-/// SplitMix64: decorrelates seeds derived from (seed, index).
-pub fn mix_seed(seed: u64, salt: u64) -> u64 {
-    let mut z = seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+pub use depthgen_datasets::mix_seed;
 
 /// The world and flight of sequence `index`, derived from the config seed alone.
 #[derive(Debug, Clone)]

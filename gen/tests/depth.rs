@@ -38,13 +38,7 @@ fn rendered_depth_matches_mj_ray_within_1mm() {
             let t = plan.flight.duration() * f64::from(pose) / 3.0;
             let (r, _) = plan.flight.sample(t);
             let q = UnitQuaternion::from_euler_angles(0.05 * f64::from(pose), -0.1, r.yaw);
-            {
-                let qpos = data.qpos_mut();
-                qpos[..3].copy_from_slice(&r.p);
-                let q = q.quaternion();
-                qpos[3..7].copy_from_slice(&[q.w, q.i, q.j, q.k]);
-            }
-            data.forward();
+            crate::set_pose(&mut data, r.p, q);
             let (mut rgb, mut depth) = (Vec::new(), Vec::new());
             renderer
                 .render(&mut data, &mut rgb, &mut depth)
@@ -53,16 +47,7 @@ fn rendered_depth_matches_mj_ray_within_1mm() {
             let m = data.cam_xmat()[cam];
             for row in (3..camera.height).step_by(17) {
                 for col in (5..camera.width).step_by(23) {
-                    let [u, v] = PinholeCamera::pixel_centre(col, row);
-                    let ray_cam = [
-                        (u - camera.cx) / camera.fx,
-                        (v - camera.cy) / camera.fy,
-                        1.0,
-                    ];
-                    // MuJoCo camera axes: x right, y up, looking down -z.
-                    let local = [ray_cam[0], -ray_cam[1], -ray_cam[2]];
-                    let dir: [f64; 3] =
-                        std::array::from_fn(|i| (0..3).map(|j| m[3 * i + j] * local[j]).sum());
+                    let (_, dir) = crate::pixel_ray(&camera, &m, col, row);
                     let (geom, dist) = data.ray(&origin, &dir, None, true, Some(drone), None);
                     let rendered = f64::from(depth[(row * camera.width + col) as usize]);
                     let Some(geom) = geom else {

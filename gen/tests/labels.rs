@@ -49,13 +49,7 @@ fn corridor_distance_matches_mj_ray_within_1cm() {
         for (k, (p, yaw)) in poses.into_iter().enumerate() {
             let pitch_down = 0.05 * k as f64;
             let q = UnitQuaternion::from_euler_angles(0.0, pitch_down, yaw);
-            {
-                let qpos = data.qpos_mut();
-                qpos[..3].copy_from_slice(&p);
-                let qq = q.quaternion();
-                qpos[3..7].copy_from_slice(&[qq.w, qq.i, qq.j, qq.k]);
-            }
-            data.forward();
+            crate::set_pose(&mut data, p, q);
             let (mut rgb, mut depth) = (Vec::new(), Vec::new());
             renderer
                 .render(&mut data, &mut rgb, &mut depth)
@@ -76,11 +70,7 @@ fn corridor_distance_matches_mj_ray_within_1cm() {
             let mut d_ray = f64::INFINITY;
             for row in 0..camera.height {
                 for col in 0..camera.width {
-                    let [u, v] = PinholeCamera::pixel_centre(col, row);
-                    let (a, b) = ((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy);
-                    let local = [a, -b, -1.0];
-                    let dir: [f64; 3] =
-                        std::array::from_fn(|i| (0..3).map(|j| m[3 * i + j] * local[j]).sum());
+                    let ([a, b, _], dir) = crate::pixel_ray(&camera, &m, col, row);
                     let (hit, z) = data.ray(&origin, &dir, None, true, Some(drone), None);
                     if hit.is_some() && cfg.labels.in_corridor([a * z, b * z, z], pitch) {
                         d_ray = d_ray.min(z);

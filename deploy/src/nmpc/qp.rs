@@ -92,10 +92,9 @@ impl DenseQp {
         }
     }
 
-    /// Lagrange multipliers of the active constraints with their normals' signs: returns
-    /// (constraint kind index, multiplier) pairs; used by tests to check the KKT conditions.
+    /// The active constraints as (is a bound, row or variable index, sign of the normal,
+    /// Lagrange multiplier); used by tests to check the KKT conditions.
     pub fn active_set(&self) -> impl Iterator<Item = (bool, usize, f64, f64)> + '_ {
-        // (is_box, index, sign of the normal, multiplier)
         self.active.iter().zip(&self.duals).map(|(c, &u)| match *c {
             Constraint::BoxLower(i) => (true, i, 1.0, u),
             Constraint::BoxUpper(i) => (true, i, -1.0, u),
