@@ -42,7 +42,8 @@ impl DatasetError {
         }
     }
 
-    pub(crate) fn invalid(path: impl Into<PathBuf>, what: impl Into<String>) -> Self {
+    /// Bad content in `path`: what was wrong.
+    pub fn invalid(path: impl Into<PathBuf>, what: impl Into<String>) -> Self {
         Self::Invalid {
             path: path.into(),
             what: what.into(),

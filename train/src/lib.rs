@@ -1,6 +1,23 @@
 //! The learning half of depthgen: the frozen Depth-Anything-S encoder (ViT-S/14 DINOv2) in
-//! candle with its official and transformers weight layouts, and its image preprocessing.
+//! candle with its official and transformers weight layouts, its image preprocessing and feature
+//! cache, and the bin-softmax decoder trained on the cache in burn.
 
+/// Ablation grids as thesis table 2.3.
+pub mod ablate;
+/// Training data: cached features or RGB, grid targets, history windows, batches.
+pub mod data;
+/// Grid metrics: MAE, min/mean/max errors, AbsRel, RMSE, delta, corridor d, distance bands.
+pub mod metrics;
+/// The bin-softmax decoder (vanilla / pool / depthwise) and the scratch baseline encoder (burn).
+pub mod model;
+/// Named parameters, AdamW with PyTorch semantics, clipping, learning-rate schedules.
+pub mod optim;
+/// PNG line charts.
+pub mod plot;
+/// Evaluation pictures: fig. 2.20/2.21 panels and fig. 2.11 curves.
+pub mod report;
+/// The training loop, run folders, checkpoints and evaluation.
+pub mod trainer;
 /// Bicubic resampling with PyTorch's `upsample_bicubic2d` arithmetic.
 pub mod bicubic;
 /// The ViT-S/14 encoder: weights, position-embedding interpolation, intermediate features.

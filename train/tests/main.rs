@@ -1,3 +1,4 @@
 //! Integration tests of depthgen-train.
 
+mod decoder;
 mod encoder;

@@ -1,0 +1,407 @@
+//! Training data: per-sequence inputs (cached features, or downsampled RGB for the scratch
+//! baseline) and grid targets, history windows that never cross a sequence start, and batch
+//! assembly.
+
+use std::path::{Path, PathBuf};
+
+use depthgen_datasets::{Manifest, SequenceReader, Split};
+use depthgen_deploy::{CollisionModel, PinholeCamera};
+use half::f16;
+
+use crate::model::SCRATCH_STRIDE;
+
+/// Errors while loading training data.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error(transparent)]
+    Dataset(#[from] depthgen_datasets::DatasetError),
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn invalid(path: &Path, message: impl Into<String>) -> DataError {
+    DataError::Invalid {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Per-frame inputs of one sequence, frame-major.
+#[derive(Debug, Clone)]
+pub enum FrameInputs {
+    /// Encoder features (T, C, h, w), stored as in the cache.
+    F16(Vec<f16>),
+    F32(Vec<f32>),
+    /// RGB (T, 3, 8h, 8w), area-downsampled from the camera frame.
+    Rgb(Vec<u8>),
+}
+
+/// One sequence ready for training.
+#[derive(Debug, Clone)]
+pub struct SequenceData {
+    pub index: u32,
+    /// The MCAP file, relative to the dataset folder.
+    pub file: String,
+    pub split: Split,
+    pub times_ns: Vec<u64>,
+    /// Targets (T, rows * cols), m.
+    pub grids: Vec<f32>,
+    /// Corridor distance label per frame, m.
+    pub d_m: Vec<f32>,
+    /// Corridor box per frame, px.
+    pub boxes_px: Vec<[f64; 4]>,
+    pub inputs: FrameInputs,
+}
+
+impl SequenceData {
+    pub fn frames(&self) -> usize {
+        self.times_ns.len()
+    }
+}
+
+/// Where inputs come from.
+#[derive(Debug, Clone)]
+pub enum Source {
+    /// `DIR/features/<id>/seq-NNNNN.safetensors`, tensor `features`.
+    Features(PathBuf),
+    /// The camera frames, downsampled to (8h, 8w).
+    Rgb { feature_hw: (usize, usize) },
+}
+
+/// A loaded dataset: what the labels were made with, sequences, per-frame input shape (C, h, w).
+#[derive(Debug, Clone)]
+pub struct TrainData {
+    pub camera: PinholeCamera,
+    pub collision_model: CollisionModel,
+    /// The dataset's generator seed and config hash (recorded in runs).
+    pub data_seed: u64,
+    pub data_config_hash: String,
+    pub sequences: Vec<SequenceData>,
+    /// Channels, rows, cols of one frame's input.
+    pub frame_shape: (usize, usize, usize),
+    pub grid: (usize, usize),
+}
+
+/// Finds the feature cache to train on: `id` when given, else the only one under `DIR/features`.
+pub fn feature_dir(data: &Path, id: Option<&str>) -> Result<PathBuf, DataError> {
+    let root = data.join("features");
+    if let Some(id) = id {
+        let dir = root.join(id);
+        return if dir.is_dir() {
+            Ok(dir)
+        } else {
+            Err(invalid(&dir, "no such feature cache (run `depthgen features` first)"))
+        };
+    }
+    let entries = std::fs::read_dir(&root).map_err(|_| {
+        invalid(
+            &root,
+            "no feature cache: run `depthgen features DIR --encoder-weights W`, or train with --encoder scratch",
+        )
+    })?;
+    let mut ids: Vec<PathBuf> = entries
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    ids.sort();
+    match ids.len() {
+        1 => Ok(ids.remove(0)),
+        0 => Err(invalid(&root, "no feature cache in this folder")),
+        _ => Err(invalid(
+            &root,
+            format!(
+                "several feature caches ({}): pick one with --features ID",
+                ids.iter()
+                    .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        )),
+    }
+}
+
+/// Loads every sequence of the dataset in `dir` from `source`.
+pub fn load(
+    dir: &Path,
+    source: &Source,
+    mut progress: impl FnMut(u64),
+) -> Result<TrainData, DataError> {
+    let manifest = Manifest::read(&dir.join("manifest.json"))?;
+    let mut sequences = Vec::with_capacity(manifest.sequences.len());
+    let mut frame_shape = None;
+    let mut grid = None;
+    for entry in &manifest.sequences {
+        let path = dir.join(&entry.file);
+        let reader = SequenceReader::open(&path)?;
+        let labels = reader.labels()?;
+        let times_ns: Vec<u64> = reader.frame_times_ns();
+        if labels.len() != times_ns.len() {
+            return Err(invalid(
+                &path,
+                format!("{} frames but {} labels", times_ns.len(), labels.len()),
+            ));
+        }
+        let mut grids = Vec::with_capacity(labels.len() * 28);
+        for (_, l) in &labels {
+            let g = (l.grid_rows as usize, l.grid_cols as usize);
+            if *grid.get_or_insert(g) != g || l.grid_m.len() != g.0 * g.1 {
+                return Err(invalid(&path, "labels with different grid sizes"));
+            }
+            grids.extend_from_slice(&l.grid_m);
+        }
+        let (inputs, shape) = match source {
+            Source::Features(fdir) => {
+                let file = fdir.join(format!("seq-{:05}.safetensors", entry.record.index));
+                read_features(&file, &entry.sha256, &times_ns)?
+            }
+            Source::Rgb { feature_hw } => (read_rgb(reader, &path, *feature_hw)?, {
+                (3, feature_hw.0 * SCRATCH_STRIDE, feature_hw.1 * SCRATCH_STRIDE)
+            }),
+        };
+        if *frame_shape.get_or_insert(shape) != shape {
+            return Err(invalid(&path, "inputs of different shapes across sequences"));
+        }
+        progress(times_ns.len() as u64);
+        sequences.push(SequenceData {
+            index: entry.record.index,
+            file: entry.file.clone(),
+            split: entry.split,
+            d_m: labels.iter().map(|(_, l)| l.d_m as f32).collect(),
+            boxes_px: labels.iter().map(|(_, l)| l.box_px).collect(),
+            times_ns,
+            grids,
+            inputs,
+        });
+    }
+    let frame_shape =
+        frame_shape.ok_or_else(|| invalid(&dir.join("manifest.json"), "dataset has no sequences"))?;
+    Ok(TrainData {
+        camera: manifest.camera,
+        collision_model: manifest.collision_model,
+        data_seed: manifest.seed,
+        data_config_hash: manifest.config_hash,
+        sequences,
+        frame_shape,
+        grid: grid.unwrap_or((4, 7)),
+    })
+}
+
+fn read_features(
+    file: &Path,
+    source_sha256: &str,
+    times_ns: &[u64],
+) -> Result<(FrameInputs, (usize, usize, usize)), DataError> {
+    let bytes = std::fs::read(file).map_err(|source| DataError::Io {
+        path: file.to_path_buf(),
+        source,
+    })?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| invalid(file, format!("not a safetensors file: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| invalid(file, format!("bad header: {e}")))?;
+    let recorded = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("source_sha256").cloned());
+    if recorded.as_deref() != Some(source_sha256) {
+        return Err(invalid(
+            file,
+            "features were made from another version of this sequence: rerun `depthgen features`",
+        ));
+    }
+    let ts = st
+        .tensor("timestamps_ns")
+        .map_err(|_| invalid(file, "no tensor timestamps_ns"))?;
+    let stamps: Vec<u64> = ts
+        .data()
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")) as u64)
+        .collect();
+    if stamps != times_ns {
+        return Err(invalid(file, "frame timestamps differ from the sequence's"));
+    }
+    let t = st
+        .tensor("features")
+        .map_err(|_| invalid(file, "no tensor `features` (cache made with --layers last?)"))?;
+    let &[frames, c, h, w] = t.shape() else {
+        return Err(invalid(file, format!("features shape {:?}, expected (T, C, h, w)", t.shape())));
+    };
+    if frames != times_ns.len() {
+        return Err(invalid(file, "feature count differs from the frame count"));
+    }
+    let inputs = match t.dtype() {
+        safetensors::Dtype::F16 => FrameInputs::F16(
+            t.data()
+                .chunks_exact(2)
+                .map(|b| f16::from_le_bytes([b[0], b[1]]))
+                .collect(),
+        ),
+        safetensors::Dtype::F32 => FrameInputs::F32(
+            t.data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        ),
+        other => return Err(invalid(file, format!("features dtype {other:?}, expected F16 or F32"))),
+    };
+    Ok((inputs, (c, h, w)))
+}
+
+fn read_rgb(
+    mut reader: SequenceReader,
+    path: &Path,
+    feature_hw: (usize, usize),
+) -> Result<FrameInputs, DataError> {
+    let (oh, ow) = (feature_hw.0 * SCRATCH_STRIDE, feature_hw.1 * SCRATCH_STRIDE);
+    let mut out = Vec::with_capacity(reader.len() * 3 * oh * ow);
+    for k in 0..reader.len() {
+        let f = reader.frame(k)?;
+        if f.rgb.len() != (f.width * f.height * 3) as usize {
+            return Err(invalid(path, "frame size differs from its image"));
+        }
+        out.extend(resize_area_chw(
+            &f.rgb,
+            (f.height as usize, f.width as usize),
+            (oh, ow),
+        ));
+    }
+    Ok(FrameInputs::Rgb(out))
+}
+
+/// Area-average resize of interleaved RGB (h, w, 3) to planar (3, oh, ow), rounded.
+pub fn resize_area_chw(rgb: &[u8], (h, w): (usize, usize), (oh, ow): (usize, usize)) -> Vec<u8> {
+    let mut out = vec![0u8; 3 * oh * ow];
+    let sy = h as f64 / oh as f64;
+    let sx = w as f64 / ow as f64;
+    // Source pixels and weights per output column, shared by all rows.
+    let spans = |scale: f64, n: usize, len: usize| -> Vec<Vec<(usize, f64)>> {
+        (0..n)
+            .map(|o| {
+                let (a, b) = (o as f64 * scale, (o + 1) as f64 * scale);
+                let mut s = Vec::new();
+                let mut i = a.floor() as usize;
+                while (i as f64) < b && i < len {
+                    let lo = a.max(i as f64);
+                    let hi = b.min((i + 1) as f64);
+                    if hi > lo {
+                        s.push((i, (hi - lo) / scale));
+                    }
+                    i += 1;
+                }
+                s
+            })
+            .collect()
+    };
+    let rows = spans(sy, oh, h);
+    let cols = spans(sx, ow, w);
+    for (oy, rs) in rows.iter().enumerate() {
+        for (ox, cs) in cols.iter().enumerate() {
+            let mut acc = [0.0f64; 3];
+            for &(y, wy) in rs {
+                for &(x, wx) in cs {
+                    let p = (y * w + x) * 3;
+                    for ch in 0..3 {
+                        acc[ch] += wy * wx * f64::from(rgb[p + ch]);
+                    }
+                }
+            }
+            for ch in 0..3 {
+                out[ch * oh * ow + oy * ow + ox] = acc[ch].round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    out
+}
+
+/// A training sample: sequence slot and the index of its last frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sample {
+    pub sequence: usize,
+    pub frame: usize,
+}
+
+/// Frames of the window ending at `t`, oldest first: t - (H-1) s, ..., t.
+pub fn window_frames(t: usize, history: usize, stride: usize) -> impl Iterator<Item = usize> {
+    (0..history).map(move |j| t - (history - 1 - j) * stride)
+}
+
+/// Every window end of a sequence of `frames` frames: the first is (H-1) s, so no window reaches
+/// before the sequence start.
+pub fn window_ends(frames: usize, history: usize, stride: usize) -> std::ops::Range<usize> {
+    let first = (history.max(1) - 1) * stride;
+    first.min(frames)..frames
+}
+
+/// The samples of `split`.
+pub fn samples(data: &TrainData, split: Split, history: usize, stride: usize) -> Vec<Sample> {
+    data.sequences
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.split == split)
+        .flat_map(|(i, s)| {
+            window_ends(s.frames(), history, stride).map(move |t| Sample {
+                sequence: i,
+                frame: t,
+            })
+        })
+        .collect()
+}
+
+/// True when `split` holds at least one sequence.
+pub fn has_split(data: &TrainData, split: Split) -> bool {
+    data.sequences.iter().any(|s| s.split == split)
+}
+
+/// ImageNet mean and std (the scratch encoder normalises like the real one).
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Inputs (B, H*C, h, w) and targets (B, rows*cols) of `batch`, row-major f32.
+pub fn assemble(
+    data: &TrainData,
+    batch: &[Sample],
+    history: usize,
+    stride: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let (c, h, w) = data.frame_shape;
+    let per_frame = c * h * w;
+    let cells = data.grid.0 * data.grid.1;
+    let mut x = vec![0.0f32; batch.len() * history * per_frame];
+    let mut y = Vec::with_capacity(batch.len() * cells);
+    for (b, s) in batch.iter().enumerate() {
+        let seq = &data.sequences[s.sequence];
+        for (j, f) in window_frames(s.frame, history, stride).enumerate() {
+            let dst = &mut x[(b * history + j) * per_frame..][..per_frame];
+            let src = f * per_frame;
+            match &seq.inputs {
+                FrameInputs::F16(v) => {
+                    for (d, s) in dst.iter_mut().zip(&v[src..src + per_frame]) {
+                        *d = s.to_f32();
+                    }
+                }
+                FrameInputs::F32(v) => dst.copy_from_slice(&v[src..src + per_frame]),
+                FrameInputs::Rgb(v) => {
+                    let plane = h * w;
+                    for ch in 0..3 {
+                        let (m, sd) = (MEAN[ch], STD[ch]);
+                        for (d, &p) in dst[ch * plane..(ch + 1) * plane]
+                            .iter_mut()
+                            .zip(&v[src + ch * plane..src + (ch + 1) * plane])
+                        {
+                            *d = (f32::from(p) / 255.0 - m) / sd;
+                        }
+                    }
+                }
+            }
+        }
+        y.extend_from_slice(&seq.grids[s.frame * cells..(s.frame + 1) * cells]);
+    }
+    (x, y)
+}

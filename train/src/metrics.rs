@@ -1,0 +1,157 @@
+//! Metrics on predicted grids (thesis ch. 2.4, fig. 2.11): grid MAE, errors of the grid's min /
+//! mean / max, AbsRel, RMSE, delta < 1.25, the corridor distance d read off the grid, and errors
+//! per distance band.
+
+use serde::{Deserialize, Serialize};
+
+/// Distance bands of the per-band errors, m (target cell depth in [lo, hi)).
+pub const BANDS_M: [(f32, f32); 4] = [(0.0, 1.0), (1.0, 2.0), (2.0, 5.0), (5.0, 10.0001)];
+
+/// Error of one distance band.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BandError {
+    pub lo_m: f32,
+    pub hi_m: f32,
+    pub cells: u64,
+    pub mae_m: f64,
+}
+
+/// All metrics of a set of predictions.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GridMetrics {
+    pub samples: u64,
+    /// Mean |pred - target| over all cells, m.
+    pub mae_m: f64,
+    /// Mean |min(pred) - min(target)| per grid, m.
+    pub min_error_m: f64,
+    pub mean_error_m: f64,
+    pub max_error_m: f64,
+    pub abs_rel: f64,
+    pub rmse_m: f64,
+    /// Share of cells with max(pred/target, target/pred) < 1.25.
+    pub delta1: f64,
+    /// Mean |d(pred grid) - d label|, m: d read off the grid as the minimum over the cells the
+    /// corridor box overlaps.
+    pub d_error_m: f64,
+    pub bands: Vec<BandError>,
+}
+
+/// Accumulates [`GridMetrics`] batch by batch.
+#[derive(Debug, Clone)]
+pub struct MetricsAccumulator {
+    cells: usize,
+    n: u64,
+    abs: f64,
+    sq: f64,
+    rel: f64,
+    delta: u64,
+    min_e: f64,
+    mean_e: f64,
+    max_e: f64,
+    d_e: f64,
+    band_abs: [f64; 4],
+    band_n: [u64; 4],
+}
+
+/// Cells of a `rows x cols` grid over a `width x height` image that the box [u0, v0, u1, v1]
+/// overlaps (the grid's cell bounds as in `deploy::collision::coarse_grid`).
+pub fn cells_in_box(box_px: [f64; 4], (rows, cols): (usize, usize), (width, height): (u32, u32)) -> Vec<usize> {
+    let (w, h) = (f64::from(width), f64::from(height));
+    let mut out = Vec::new();
+    for r in 0..rows {
+        let (y0, y1) = ((r as f64 * h / rows as f64).floor(), ((r + 1) as f64 * h / rows as f64).floor());
+        for c in 0..cols {
+            let (x0, x1) = ((c as f64 * w / cols as f64).floor(), ((c + 1) as f64 * w / cols as f64).floor());
+            if box_px[0] < x1 && box_px[2] > x0 && box_px[1] < y1 && box_px[3] > y0 {
+                out.push(r * cols + c);
+            }
+        }
+    }
+    out
+}
+
+/// d read off a grid: the minimum over `cells`, `max_m` when there are none.
+pub fn d_from_grid(grid: &[f32], cells: &[usize], max_m: f32) -> f32 {
+    cells.iter().map(|&i| grid[i]).fold(max_m, f32::min)
+}
+
+impl MetricsAccumulator {
+    pub fn new(cells: usize) -> Self {
+        Self {
+            cells,
+            n: 0,
+            abs: 0.0,
+            sq: 0.0,
+            rel: 0.0,
+            delta: 0,
+            min_e: 0.0,
+            mean_e: 0.0,
+            max_e: 0.0,
+            d_e: 0.0,
+            band_abs: [0.0; 4],
+            band_n: [0; 4],
+        }
+    }
+
+    /// Adds one grid with its corridor label `d_m` and the cells its corridor box overlaps.
+    pub fn add(&mut self, pred: &[f32], target: &[f32], d_m: f32, box_cells: &[usize]) {
+        debug_assert_eq!(pred.len(), self.cells);
+        self.n += 1;
+        for (&p, &t) in pred.iter().zip(target) {
+            let e = f64::from((p - t).abs());
+            self.abs += e;
+            self.sq += e * e;
+            self.rel += e / f64::from(t.max(1e-6));
+            if (p / t).max(t / p) < 1.25 {
+                self.delta += 1;
+            }
+            if let Some(b) = BANDS_M.iter().position(|&(lo, hi)| t >= lo && t < hi) {
+                self.band_abs[b] += e;
+                self.band_n[b] += 1;
+            }
+        }
+        let stats = |g: &[f32]| {
+            let min = g.iter().copied().fold(f32::INFINITY, f32::min);
+            let max = g.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mean = g.iter().map(|&v| f64::from(v)).sum::<f64>() / g.len() as f64;
+            (f64::from(min), mean, f64::from(max))
+        };
+        let (pmin, pmean, pmax) = stats(pred);
+        let (tmin, tmean, tmax) = stats(target);
+        self.min_e += (pmin - tmin).abs();
+        self.mean_e += (pmean - tmean).abs();
+        self.max_e += (pmax - tmax).abs();
+        let d_pred = d_from_grid(pred, box_cells, 10.0);
+        self.d_e += f64::from((d_pred - d_m).abs());
+    }
+
+    pub fn finish(&self) -> GridMetrics {
+        let n = self.n.max(1) as f64;
+        let cells = n * self.cells as f64;
+        GridMetrics {
+            samples: self.n,
+            mae_m: self.abs / cells,
+            min_error_m: self.min_e / n,
+            mean_error_m: self.mean_e / n,
+            max_error_m: self.max_e / n,
+            abs_rel: self.rel / cells,
+            rmse_m: (self.sq / cells).sqrt(),
+            delta1: self.delta as f64 / cells,
+            d_error_m: self.d_e / n,
+            bands: BANDS_M
+                .iter()
+                .enumerate()
+                .map(|(i, &(lo, hi))| BandError {
+                    lo_m: lo,
+                    hi_m: hi.min(10.0),
+                    cells: self.band_n[i],
+                    mae_m: if self.band_n[i] == 0 {
+                        0.0
+                    } else {
+                        self.band_abs[i] / self.band_n[i] as f64
+                    },
+                })
+                .collect(),
+        }
+    }
+}

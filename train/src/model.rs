@@ -1,0 +1,376 @@
+//! The bin-softmax decoder (thesis ch. 2.2.5, fig. 2.6) in burn, its three variants (table 2.2),
+//! and the `scratch` baseline encoder.
+//!
+//! Tensor names of a saved model are the module paths joined by `.`, for example
+//! `decoder.stem.0.weight`, `decoder.blocks.2.depthwise.weight`, `decoder.blocks.2.project.bn.gamma`,
+//! `decoder.head.weight` (K x C), `decoder.head.bias` (K); batch-norm layers store `gamma`, `beta`,
+//! `running_mean`, `running_var`. Convolution weights are (out, in / groups, k, k); a 1x1
+//! convolution stores (out, in). Export reads these names.
+
+use burn::module::{Module, Param};
+use burn::nn::{BatchNorm, BatchNormConfig};
+use burn::tensor::activation::softmax;
+use burn::tensor::module::{adaptive_avg_pool2d, conv2d, max_pool2d};
+use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+/// The decoder variants of thesis table 2.2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DecoderKind {
+    /// Plain 3x3 convolutions, downsampling by stride.
+    Vanilla,
+    /// 3x3 convolutions followed by 2x2 max pooling.
+    Pool,
+    /// MobileNetV2 inverted residual blocks (the thesis' choice).
+    Depthwise,
+}
+
+impl std::str::FromStr for DecoderKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "vanilla" => Ok(Self::Vanilla),
+            "pool" => Ok(Self::Pool),
+            "depthwise" => Ok(Self::Depthwise),
+            other => Err(format!(
+                "unknown decoder {other:?}: expected vanilla, pool or depthwise"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for DecoderKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Vanilla => "vanilla",
+            Self::Pool => "pool",
+            Self::Depthwise => "depthwise",
+        })
+    }
+}
+
+/// Where the decoder's input comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderKind {
+    /// Cached features of the frozen Depth-Anything encoder.
+    Cached,
+    /// Baseline: a small CNN trained end to end on the RGB frames.
+    Scratch,
+}
+
+/// Everything that fixes the network's shapes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelShape {
+    pub decoder: DecoderKind,
+    pub encoder: EncoderKind,
+    /// Frames stacked on channels.
+    pub history: usize,
+    /// Channels of one frame's features (384 for ViT-S; the scratch encoder's output width).
+    pub feature_channels: usize,
+    /// Feature grid, h x w (input / 14).
+    pub feature_hw: (usize, usize),
+    /// Depth bins K.
+    pub bins: usize,
+    /// Output grid rows x cols (4 x 7).
+    pub grid: (usize, usize),
+}
+
+/// Channels the scratch encoder produces per frame.
+pub const SCRATCH_CHANNELS: usize = 64;
+/// The scratch encoder downsamples by 8: its RGB input is 8h x 8w for an h x w feature grid.
+pub const SCRATCH_STRIDE: usize = 8;
+
+/// Convolution (any kernel, stride, groups; 1x1 as a batched matmul), batch norm, optional ReLU6
+/// and 2x2 max pooling.
+#[derive(Module, Debug)]
+pub struct ConvBn {
+    pub weight: Param<Tensor<4>>,
+    pub bn: BatchNorm,
+    stride: usize,
+    groups: usize,
+    relu6: bool,
+    pool: bool,
+}
+
+impl ConvBn {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        device: &Device,
+        cin: usize,
+        cout: usize,
+        kernel: usize,
+        stride: usize,
+        groups: usize,
+        relu6: bool,
+        pool: bool,
+    ) -> Self {
+        // PyTorch's default conv init (kaiming uniform, a = sqrt 5): U(-1/sqrt(fan_in), ..).
+        let fan_in = (cin / groups) * kernel * kernel;
+        let bound = 1.0 / (fan_in as f64).sqrt();
+        let weight = Tensor::random(
+            [cout, cin / groups, kernel, kernel],
+            Distribution::Uniform(-bound, bound),
+            device,
+        );
+        Self {
+            weight: Param::from_tensor(weight),
+            bn: BatchNormConfig::new(cout).init(device),
+            stride,
+            groups,
+            relu6,
+            pool,
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [cout, cin_g, k, _] = self.weight.dims();
+        let y = if k == 1 && self.groups == 1 && self.stride == 1 {
+            pointwise(x, self.weight.val().reshape([cout, cin_g]))
+        } else {
+            let pad = k / 2;
+            conv2d(
+                x,
+                self.weight.val(),
+                None,
+                ConvOptions::new(
+                    [self.stride, self.stride],
+                    [pad, pad],
+                    [1, 1],
+                    self.groups,
+                ),
+            )
+        };
+        let mut y = self.bn.forward(y);
+        if self.relu6 {
+            y = y.clamp(0.0, 6.0);
+        }
+        if self.pool {
+            y = max_pool2d(y, MaxPoolOptions::new([2, 2]));
+        }
+        y
+    }
+}
+
+/// A 1x1 convolution as one batched matmul: (Cout, Cin) x (B, Cin, HW). Flex's stock 1x1
+/// convolution has a slow weight gradient.
+fn pointwise(x: Tensor<4>, weight: Tensor<2>) -> Tensor<4> {
+    let [b, c, h, w] = x.dims();
+    let [cout, _] = weight.dims();
+    let y = weight.unsqueeze::<3>().matmul(x.reshape([b, c, h * w]));
+    y.reshape([b, cout, h, w])
+}
+
+/// MobileNetV2 inverted residual (thesis fig. 2.5): 1x1 expand, 3x3 depthwise, 1x1 linear
+/// projection, each with batch norm; residual when the stride is 1 and the width is kept.
+#[derive(Module, Debug)]
+pub struct InvertedResidual {
+    pub expand: ConvBn,
+    pub depthwise: ConvBn,
+    pub project: ConvBn,
+    residual: bool,
+}
+
+impl InvertedResidual {
+    fn new(device: &Device, cin: usize, cout: usize, stride: usize, expansion: usize) -> Self {
+        let hidden = cin * expansion;
+        Self {
+            expand: ConvBn::new(device, cin, hidden, 1, 1, 1, true, false),
+            depthwise: ConvBn::new(device, hidden, hidden, 3, stride, hidden, true, false),
+            project: ConvBn::new(device, hidden, cout, 1, 1, 1, false, false),
+            residual: stride == 1 && cin == cout,
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = self
+            .project
+            .forward(self.depthwise.forward(self.expand.forward(x.clone())));
+        if self.residual { x + y } else { y }
+    }
+}
+
+/// The 1x1 head from the pooled grid to the K bin logits.
+#[derive(Module, Debug)]
+pub struct Head {
+    pub weight: Param<Tensor<2>>,
+    pub bias: Param<Tensor<1>>,
+}
+
+/// Decoder: stem convolutions, inverted residual blocks, adaptive average pool to the grid,
+/// 1x1 head to bin logits.
+#[derive(Module, Debug)]
+pub struct Decoder {
+    pub stem: Vec<ConvBn>,
+    pub blocks: Vec<InvertedResidual>,
+    pub head: Head,
+    grid_rows: usize,
+    grid_cols: usize,
+}
+
+impl Decoder {
+    /// Builds a decoder for `cin` input channels.
+    pub fn new(device: &Device, kind: DecoderKind, cin: usize, bins: usize, grid: (usize, usize)) -> Self {
+        let (stem, blocks, width) = match kind {
+            DecoderKind::Vanilla => (
+                vec![
+                    ConvBn::new(device, cin, 256, 3, 1, 1, true, false),
+                    ConvBn::new(device, 256, 256, 3, 2, 1, true, false),
+                    ConvBn::new(device, 256, 256, 3, 2, 1, true, false),
+                ],
+                Vec::new(),
+                256,
+            ),
+            DecoderKind::Pool => (
+                vec![
+                    ConvBn::new(device, cin, 256, 3, 1, 1, true, true),
+                    ConvBn::new(device, 256, 256, 3, 1, 1, true, true),
+                ],
+                Vec::new(),
+                256,
+            ),
+            DecoderKind::Depthwise => (
+                vec![ConvBn::new(device, cin, 96, 1, 1, 1, true, false)],
+                vec![
+                    InvertedResidual::new(device, 96, 96, 1, 4),
+                    InvertedResidual::new(device, 96, 128, 2, 4),
+                    InvertedResidual::new(device, 128, 128, 1, 4),
+                    InvertedResidual::new(device, 128, 160, 2, 4),
+                    InvertedResidual::new(device, 160, 160, 1, 4),
+                ],
+                160,
+            ),
+        };
+        let bound = 1.0 / (width as f64).sqrt();
+        let head = Head {
+            weight: Param::from_tensor(Tensor::random(
+                [bins, width],
+                Distribution::Uniform(-bound, bound),
+                device,
+            )),
+            bias: Param::from_tensor(Tensor::random(
+                [bins],
+                Distribution::Uniform(-bound, bound),
+                device,
+            )),
+        };
+        Self {
+            stem,
+            blocks,
+            head,
+            grid_rows: grid.0,
+            grid_cols: grid.1,
+        }
+    }
+
+    /// Bin logits (B, K, rows, cols) from stacked features (B, C, h, w).
+    pub fn logits(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut x = x;
+        for layer in &self.stem {
+            x = layer.forward(x);
+        }
+        for block in &self.blocks {
+            x = block.forward(x);
+        }
+        let x = adaptive_avg_pool2d(x, [self.grid_rows, self.grid_cols]);
+        let [k] = self.head.bias.dims();
+        pointwise(x, self.head.weight.val()) + self.head.bias.val().reshape([1, k, 1, 1])
+    }
+}
+
+/// Baseline encoder trained from scratch: three 3x3 stride-2 convolutions with batch norm and
+/// ReLU6, RGB (8h x 8w) to 64 channels at h x w.
+#[derive(Module, Debug)]
+pub struct ScratchEncoder {
+    pub layers: Vec<ConvBn>,
+}
+
+impl ScratchEncoder {
+    fn new(device: &Device) -> Self {
+        Self {
+            layers: vec![
+                ConvBn::new(device, 3, 16, 3, 2, 1, true, false),
+                ConvBn::new(device, 16, 32, 3, 2, 1, true, false),
+                ConvBn::new(device, 32, SCRATCH_CHANNELS, 3, 2, 1, true, false),
+            ],
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut x = x;
+        for layer in &self.layers {
+            x = layer.forward(x);
+        }
+        x
+    }
+}
+
+/// The whole trainable network: optional scratch encoder, decoder, and the fixed bins.
+#[derive(Module, Debug)]
+pub struct DepthModel {
+    pub scratch: Vec<ScratchEncoder>,
+    pub decoder: Decoder,
+    history: usize,
+}
+
+impl DepthModel {
+    /// A freshly initialised model (call `device.seed` first for reproducible weights).
+    pub fn new(device: &Device, shape: &ModelShape) -> Self {
+        let (scratch, per_frame) = match shape.encoder {
+            EncoderKind::Cached => (Vec::new(), shape.feature_channels),
+            EncoderKind::Scratch => (vec![ScratchEncoder::new(device)], SCRATCH_CHANNELS),
+        };
+        Self {
+            scratch,
+            decoder: Decoder::new(
+                device,
+                shape.decoder,
+                per_frame * shape.history,
+                shape.bins,
+                shape.grid,
+            ),
+            history: shape.history,
+        }
+    }
+
+    /// Bin logits (B, K, rows, cols). `input` is (B, H*C, h, w) of cached features, or
+    /// (B, H*3, 8h, 8w) of normalised RGB for the scratch encoder (frames oldest first).
+    pub fn logits(&self, input: Tensor<4>) -> Tensor<4> {
+        let features = match self.scratch.first() {
+            None => input,
+            Some(encoder) => {
+                let [b, hc, ih, iw] = input.dims();
+                let frames = input.reshape([b * self.history, hc / self.history, ih, iw]);
+                let f = encoder.forward(frames);
+                let [_, c, h, w] = f.dims();
+                f.reshape([b, self.history * c, h, w])
+            }
+        };
+        self.decoder.logits(features)
+    }
+
+    /// Grid depth (B, rows, cols) = sum_k softmax(logits)_k b_k (thesis fig. 2.6).
+    pub fn forward(&self, input: Tensor<4>, bins: &Tensor<1>) -> Tensor<3> {
+        expected_depth(self.logits(input), bins)
+    }
+}
+
+/// sum_k softmax(logits)_k b_k over the bin axis of (B, K, rows, cols).
+pub fn expected_depth(logits: Tensor<4>, bins: &Tensor<1>) -> Tensor<3> {
+    let [k] = bins.dims();
+    let p = softmax(logits, 1);
+    (p * bins.clone().reshape([1, k, 1, 1])).sum_dim(1).squeeze_dim(1)
+}
+
+/// The fixed depth bins as a tensor on `device` (thesis: b_k = 0.01 (10 / 0.01)^(k/(K-1))).
+pub fn bins_tensor(bins_m: &[f64], device: &Device) -> Tensor<1> {
+    let data: Vec<f32> = bins_m.iter().map(|&b| b as f32).collect();
+    Tensor::from_data(TensorData::new(data, [bins_m.len()]), device)
+}
+
+/// Number of trainable scalars (batch-norm running statistics excluded).
+pub fn parameter_count(model: &DepthModel) -> usize {
+    model.num_params()
+}

@@ -1,0 +1,757 @@
+//! The training loop and the run folder.
+//!
+//! `runs/NAME/` holds `config.json` (the run's config, dataset identity, versions),
+//! `weights.safetensors` (the model, names in [`crate::model`]; metadata: config, epoch),
+//! `checkpoint.safetensors` (weights plus AdamW moments `m.<name>` / `v.<name>` and step: what
+//! `--resume` reads), `metrics.jsonl` (one line per epoch) and `curves.png`. Every file is
+//! written under a temporary name and renamed. Shuffling is drawn from (seed, epoch) alone, so
+//! a resumed run repeats an uninterrupted one exactly.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use depthgen_datasets::{Split, fsio};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use crate::data::{self, Sample, TrainData};
+use crate::metrics::{BANDS_M, GridMetrics, MetricsAccumulator, cells_in_box};
+use crate::model::{DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth};
+use crate::optim::{self, AdamW, AdamWConfig, NamedTensor, Schedule};
+use crate::plot::{Chart, Series, save_charts};
+
+/// Training losses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossKind {
+    /// L1 on the grid (thesis).
+    L1,
+    /// L1 weighted by the inverse frequency of the target's distance band (thesis' imbalance remedy).
+    WeightedL1,
+    /// Cross-entropy on the target's nearest bin plus L1.
+    CeL1,
+}
+
+impl std::str::FromStr for LossKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "l1" => Ok(Self::L1),
+            "weighted-l1" => Ok(Self::WeightedL1),
+            "ce-l1" => Ok(Self::CeL1),
+            other => Err(format!("unknown loss {other:?}: expected l1, weighted-l1 or ce-l1")),
+        }
+    }
+}
+
+/// Everything a run is made with; stored in `config.json` and in the weights' metadata.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub encoder: EncoderKind,
+    /// Feature cache id under `DIR/features/` (cached encoder only; None: the only one).
+    pub features: Option<String>,
+    /// Feature grid h x w for the scratch encoder (266x476 input / 14 = 19 x 34).
+    pub scratch_feature_hw: (usize, usize),
+    pub decoder: DecoderKind,
+    pub history: usize,
+    pub stride: usize,
+    pub bins: usize,
+    pub loss: LossKind,
+    pub lr: f64,
+    pub adamw: AdamWConfig,
+    pub schedule: Schedule,
+    pub warmup_steps: u64,
+    /// Clip the global gradient norm to this value.
+    pub clip_norm: Option<f64>,
+    pub batch: usize,
+    pub epochs: usize,
+    pub seed: u64,
+    /// Use at most this many training samples per epoch (a fixed, seeded subset); None: all.
+    pub max_train_samples: Option<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            encoder: EncoderKind::Cached,
+            features: None,
+            scratch_feature_hw: (19, 34),
+            decoder: DecoderKind::Depthwise,
+            history: 4,
+            stride: 1,
+            bins: 8,
+            loss: LossKind::L1,
+            lr: 3e-4,
+            adamw: AdamWConfig::default(),
+            schedule: Schedule::Constant,
+            warmup_steps: 0,
+            clip_norm: None,
+            batch: 16,
+            epochs: 10,
+            seed: 0,
+            max_train_samples: None,
+        }
+    }
+}
+
+/// Errors of training and evaluation.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Data(#[from] data::DataError),
+    #[error(transparent)]
+    Dataset(#[from] depthgen_datasets::DatasetError),
+    #[error("{path}: {message}")]
+    Run { path: PathBuf, message: String },
+    #[error("invalid setting: {0}")]
+    Config(String),
+}
+
+fn run_error(path: &Path, message: impl Into<String>) -> TrainError {
+    TrainError::Run {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    pub epoch: usize,
+    pub step: u64,
+    pub lr: f64,
+    pub train_loss: f64,
+    pub val_loss: Option<f64>,
+    pub val_mae_m: Option<f64>,
+    /// MAE of the constant-mean baseline on the same validation samples.
+    pub val_baseline_mae_m: Option<f64>,
+    pub train_samples_per_s: f64,
+    pub seconds: f64,
+}
+
+/// Progress events of [`train`].
+#[derive(Debug, Clone, Copy)]
+pub enum Progress {
+    Epoch { epoch: usize, steps: u64 },
+    Step { loss: f64 },
+    EpochDone { epoch: usize, train_loss: f64, val_loss: Option<f64> },
+}
+
+/// Options of one [`train`] call that are not part of the run's identity.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    pub resume: bool,
+    /// Stop after this many epochs of this call (tests interrupt a run with it).
+    pub stop_after_epochs: Option<usize>,
+}
+
+/// The result of a training call.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    pub run_dir: PathBuf,
+    pub epochs_done: usize,
+    pub history: Vec<EpochMetrics>,
+    pub parameters: usize,
+}
+
+/// The model's shape for `cfg` on `data`.
+pub fn model_shape(cfg: &TrainConfig, data: &TrainData) -> ModelShape {
+    let (c, h, w) = data.frame_shape;
+    let feature_hw = match cfg.encoder {
+        EncoderKind::Cached => (h, w),
+        EncoderKind::Scratch => cfg.scratch_feature_hw,
+    };
+    ModelShape {
+        decoder: cfg.decoder,
+        encoder: cfg.encoder,
+        history: cfg.history,
+        feature_channels: c,
+        feature_hw,
+        bins: cfg.bins,
+        grid: data.grid,
+    }
+}
+
+/// Where `load_data` reads inputs for `cfg`.
+pub fn data_source(cfg: &TrainConfig, dir: &Path) -> Result<data::Source, TrainError> {
+    Ok(match cfg.encoder {
+        EncoderKind::Cached => data::Source::Features(data::feature_dir(dir, cfg.features.as_deref())?),
+        EncoderKind::Scratch => data::Source::Rgb {
+            feature_hw: cfg.scratch_feature_hw,
+        },
+    })
+}
+
+/// The bins b_k over the label range of the dataset (DESIGN.md: 0.01 .. 10 m).
+pub fn bins_m(cfg: &TrainConfig, data: &TrainData) -> Vec<f64> {
+    let m = &data.collision_model;
+    depthgen_deploy::collision::depth_bins(cfg.bins, m.min_depth_m, m.max_depth_m)
+}
+
+fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
+    let bad = |m: &str| Err(TrainError::Config(m.to_string()));
+    if cfg.history == 0 {
+        return bad("--history must be at least 1");
+    }
+    if cfg.stride == 0 {
+        return bad("--stride must be at least 1");
+    }
+    if cfg.bins < 2 {
+        return bad("--bins must be at least 2");
+    }
+    if cfg.batch == 0 {
+        return bad("--batch must be at least 1");
+    }
+    if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
+        return bad("--lr must be a positive number");
+    }
+    if cfg.clip_norm.is_some_and(|c| !(c > 0.0)) {
+        return bad("--clip-norm must be positive");
+    }
+    Ok(())
+}
+
+/// Per-cell mean of the training targets: the constant-mean baseline.
+pub fn constant_baseline(data: &TrainData, samples: &[Sample]) -> Vec<f32> {
+    let cells = data.grid.0 * data.grid.1;
+    let mut sum = vec![0.0f64; cells];
+    for s in samples {
+        let g = &data.sequences[s.sequence].grids[s.frame * cells..][..cells];
+        for (a, &v) in sum.iter_mut().zip(g) {
+            *a += f64::from(v);
+        }
+    }
+    let n = samples.len().max(1) as f64;
+    sum.iter().map(|&s| (s / n) as f32).collect()
+}
+
+/// Inverse-frequency weights of the distance bands over the training targets (mean weight 1).
+pub fn band_weights(data: &TrainData, samples: &[Sample]) -> [f32; 4] {
+    let cells = data.grid.0 * data.grid.1;
+    let mut counts = [0u64; 4];
+    for s in samples {
+        for &t in &data.sequences[s.sequence].grids[s.frame * cells..][..cells] {
+            counts[band_of(t)] += 1;
+        }
+    }
+    let total: u64 = counts.iter().sum();
+    let present = counts.iter().filter(|&&c| c > 0).count().max(1);
+    let mut w = [0.0f32; 4];
+    for b in 0..4 {
+        if counts[b] > 0 {
+            w[b] = (total as f64 / (present as f64 * counts[b] as f64)) as f32;
+        }
+    }
+    w
+}
+
+fn band_of(t: f32) -> usize {
+    BANDS_M
+        .iter()
+        .position(|&(lo, hi)| t >= lo && t < hi)
+        .unwrap_or(BANDS_M.len() - 1)
+}
+
+/// Index of the bin nearest to `t` in log space.
+pub fn nearest_bin(t: f32, bins_m: &[f64]) -> usize {
+    let lt = f64::from(t.max(1e-6)).ln();
+    let mut best = (0, f64::INFINITY);
+    for (k, &b) in bins_m.iter().enumerate() {
+        let d = (b.ln() - lt).abs();
+        if d < best.1 {
+            best = (k, d);
+        }
+    }
+    best.0
+}
+
+/// Builds the model's input tensor (B, H*C, h, w) on `device`.
+pub fn input_tensor(data: &TrainData, x: Vec<f32>, batch: usize, history: usize, device: &Device) -> Tensor<4> {
+    let (c, h, w) = data.frame_shape;
+    Tensor::from_data(TensorData::new(x, [batch, history * c, h, w]), device)
+}
+
+struct LossInputs<'a> {
+    kind: LossKind,
+    bins: &'a Tensor<1>,
+    bins_m: &'a [f64],
+    band_weights: [f32; 4],
+}
+
+/// The batch loss and the predicted grid.
+fn batch_loss(
+    model: &DepthModel,
+    input: Tensor<4>,
+    target: &[f32],
+    li: &LossInputs<'_>,
+    device: &Device,
+) -> (Tensor<1>, Tensor<3>) {
+    let logits = model.logits(input);
+    let [b, k, rows, cols] = logits.dims();
+    let pred = expected_depth(logits.clone(), li.bins);
+    let t = Tensor::<3>::from_data(TensorData::new(target.to_vec(), [b, rows, cols]), device);
+    let abs = (pred.clone() - t).abs();
+    let loss = match li.kind {
+        LossKind::L1 => abs.mean(),
+        LossKind::WeightedL1 => {
+            let w: Vec<f32> = target.iter().map(|&v| li.band_weights[band_of(v)]).collect();
+            let w = Tensor::<3>::from_data(TensorData::new(w, [b, rows, cols]), device);
+            (abs * w).mean()
+        }
+        LossKind::CeL1 => {
+            let idx: Vec<i64> = target.iter().map(|&v| nearest_bin(v, li.bins_m) as i64).collect();
+            let idx = Tensor::<4, Int>::from_data(TensorData::new(idx, [b, 1, rows, cols]), device);
+            let logp = log_softmax(logits, 1);
+            let ce = logp.gather(1, idx).neg().mean();
+            let _ = k;
+            abs.mean() + ce
+        }
+    };
+    (loss, pred)
+}
+
+fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32 after convert")
+}
+
+/// Loss, metrics and baseline metrics of `model` over `samples` (eval mode).
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    pub loss: f64,
+    pub metrics: GridMetrics,
+    pub baseline: GridMetrics,
+    /// Predicted grids, sample-major.
+    pub predictions: Vec<f32>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate_samples(
+    model: &DepthModel,
+    data: &TrainData,
+    samples: &[Sample],
+    cfg: &TrainConfig,
+    li: &LossInputs<'_>,
+    baseline: &[f32],
+    device: &Device,
+) -> Evaluation {
+    let cells = data.grid.0 * data.grid.1;
+    let camera = &data.camera;
+    let mut acc = MetricsAccumulator::new(cells);
+    let mut base = MetricsAccumulator::new(cells);
+    let mut loss_sum = 0.0;
+    let mut predictions = Vec::with_capacity(samples.len() * cells);
+    for chunk in samples.chunks(cfg.batch.max(1)) {
+        let (x, y) = data::assemble(data, chunk, cfg.history, cfg.stride);
+        let input = input_tensor(data, x, chunk.len(), cfg.history, device);
+        let (loss, pred) = batch_loss(model, input, &y, li, device);
+        loss_sum += f64::from(loss.into_scalar::<f32>()) * chunk.len() as f64;
+        let pred = tensor_values(pred);
+        for (i, s) in chunk.iter().enumerate() {
+            let seq = &data.sequences[s.sequence];
+            let box_cells = cells_in_box(seq.boxes_px[s.frame], data.grid, (camera.width, camera.height));
+            let p = &pred[i * cells..][..cells];
+            let t = &y[i * cells..][..cells];
+            acc.add(p, t, seq.d_m[s.frame], &box_cells);
+            base.add(baseline, t, seq.d_m[s.frame], &box_cells);
+        }
+        predictions.extend_from_slice(&pred);
+    }
+    Evaluation {
+        loss: loss_sum / samples.len().max(1) as f64,
+        metrics: acc.finish(),
+        baseline: base.finish(),
+        predictions,
+    }
+}
+
+/// Versions recorded in every artefact.
+pub fn versions() -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("depthgen".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        ("burn".to_string(), "0.22.1".to_string()),
+    ])
+}
+
+fn write_safetensors(
+    path: &Path,
+    tensors: &BTreeMap<String, NamedTensor>,
+    metadata: &BTreeMap<String, String>,
+) -> Result<(), TrainError> {
+    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(n, t)| {
+            (
+                n.clone(),
+                t.values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                t.shape.clone(),
+            )
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
+        .iter()
+        .map(|(n, b, s)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .expect("shape matches data"),
+            )
+        })
+        .collect();
+    let meta: std::collections::HashMap<String, String> =
+        metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let out = safetensors::serialize(views, Some(meta))
+        .map_err(|e| run_error(path, format!("serialising: {e}")))?;
+    fsio::write_atomic(path, &out)?;
+    Ok(())
+}
+
+/// Reads every F32 tensor and the metadata of a safetensors file.
+pub fn read_safetensors(
+    path: &Path,
+) -> Result<(BTreeMap<String, NamedTensor>, BTreeMap<String, String>), TrainError> {
+    let bytes = std::fs::read(path).map_err(|e| run_error(path, format!("reading: {e}")))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| run_error(path, format!("not a safetensors file: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| run_error(path, format!("bad header: {e}")))?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(run_error(path, format!("tensor {name} is {:?}, expected F32", view.dtype())));
+        }
+        out.insert(
+            name,
+            NamedTensor {
+                shape: view.shape().to_vec(),
+                values: view
+                    .data()
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect(),
+            },
+        );
+    }
+    let metadata = meta
+        .metadata()
+        .as_ref()
+        .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+        .unwrap_or_default();
+    Ok((out, metadata))
+}
+
+/// `config.json` of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunConfig {
+    pub config: TrainConfig,
+    pub shape: ModelShape,
+    pub bins_m: Vec<f64>,
+    pub data_dir: String,
+    /// The dataset's generator seed and config hash: a run is tied to the data it saw.
+    pub data_seed: u64,
+    pub data_config_hash: String,
+    pub parameters: usize,
+    pub versions: BTreeMap<String, String>,
+    /// The baseline is named in every output.
+    pub baseline: bool,
+}
+
+/// Loads a run's model (eval mode) from `weights.safetensors`.
+pub fn load_run(run_dir: &Path, device: &Device) -> Result<(RunConfig, DepthModel), TrainError> {
+    let cfg_path = run_dir.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path)
+        .map_err(|e| run_error(&cfg_path, format!("reading run config: {e}")))?;
+    let rc: RunConfig = serde_json::from_str(&text)
+        .map_err(|e| run_error(&cfg_path, format!("not a run config: {e}")))?;
+    let weights = run_dir.join("weights.safetensors");
+    let (tensors, _) = read_safetensors(&weights)?;
+    let model = DepthModel::new(device, &rc.shape);
+    let model = optim::load_named(model, &tensors).map_err(|e| run_error(&weights, e))?;
+    Ok((rc, model.valid()))
+}
+
+/// Trains (or resumes) the run in `run_dir` on the dataset in `data_dir`.
+pub fn train(
+    cfg: &TrainConfig,
+    data_dir: &Path,
+    data: &TrainData,
+    run_dir: &Path,
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<TrainReport, TrainError> {
+    validate(cfg)?;
+    let device = Device::flex();
+    let ad = device.clone().autodiff();
+    let shape = model_shape(cfg, data);
+    let bins_m = bins_m(cfg, data);
+    let bins = bins_tensor(&bins_m, &ad);
+    let bins_eval = bins_tensor(&bins_m, &device);
+
+    let mut train_samples = data::samples(data, Split::Train, cfg.history, cfg.stride);
+    if train_samples.is_empty() {
+        return Err(TrainError::Config(format!(
+            "no training windows: the train split has no sequence longer than (history - 1) x stride = {} frames",
+            (cfg.history - 1) * cfg.stride
+        )));
+    }
+    if let Some(max) = cfg.max_train_samples
+        && max < train_samples.len()
+    {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(cfg.seed, 0x5a3b));
+        train_samples.shuffle(&mut rng);
+        train_samples.truncate(max);
+        train_samples.sort_by_key(|s| (s.sequence, s.frame));
+    }
+    let val_samples = data::samples(data, Split::Val, cfg.history, cfg.stride);
+    let baseline = constant_baseline(data, &train_samples);
+    let li = LossInputs {
+        kind: cfg.loss,
+        bins: &bins,
+        bins_m: &bins_m,
+        band_weights: band_weights(data, &train_samples),
+    };
+    let li_eval = LossInputs { bins: &bins_eval, ..li };
+
+    std::fs::create_dir_all(run_dir).map_err(|e| run_error(run_dir, format!("creating run folder: {e}")))?;
+    let ckpt_path = run_dir.join("checkpoint.safetensors");
+    let config_path = run_dir.join("config.json");
+    let run_config = RunConfig {
+        config: cfg.clone(),
+        shape,
+        bins_m: bins_m.clone(),
+        data_dir: data_dir.display().to_string(),
+        data_seed: data.data_seed,
+        data_config_hash: data.data_config_hash.clone(),
+        parameters: 0,
+        versions: versions(),
+        baseline: cfg.encoder == EncoderKind::Scratch,
+    };
+
+    // Fresh or resumed state.
+    ad.seed(cfg.seed);
+    let mut model = DepthModel::new(&ad, &shape);
+    let parameters = optim::trainable_count(&model);
+    let run_config = RunConfig { parameters, ..run_config };
+    let mut adamw = AdamW::new(cfg.adamw);
+    let mut history: Vec<EpochMetrics> = Vec::new();
+    let mut start_epoch = 0;
+    if opts.resume && ckpt_path.exists() {
+        let text = std::fs::read_to_string(&config_path)
+            .map_err(|e| run_error(&config_path, format!("reading: {e}")))?;
+        let old: RunConfig = serde_json::from_str(&text)
+            .map_err(|e| run_error(&config_path, format!("not a run config: {e}")))?;
+        if old.config != run_config.config || old.shape != run_config.shape {
+            return Err(run_error(
+                &config_path,
+                "--resume with a different config than the run was started with",
+            ));
+        }
+        let (tensors, meta) = read_safetensors(&ckpt_path)?;
+        let epoch: usize = meta
+            .get("epoch")
+            .and_then(|e| e.parse().ok())
+            .ok_or_else(|| run_error(&ckpt_path, "checkpoint has no epoch"))?;
+        let step: u64 = meta
+            .get("step")
+            .and_then(|e| e.parse().ok())
+            .ok_or_else(|| run_error(&ckpt_path, "checkpoint has no step"))?;
+        let (weights, moments): (BTreeMap<_, _>, BTreeMap<_, _>) = tensors
+            .into_iter()
+            .partition(|(n, _)| n.starts_with("model."));
+        let weights: BTreeMap<String, NamedTensor> = weights
+            .into_iter()
+            .map(|(n, t)| (n["model.".len()..].to_string(), t))
+            .collect();
+        model = optim::load_named(model, &weights).map_err(|e| run_error(&ckpt_path, e))?;
+        adamw = AdamW::import(cfg.adamw, step, &moments, &device).map_err(|e| run_error(&ckpt_path, e))?;
+        history = read_metrics(&run_dir.join("metrics.jsonl"))?;
+        history.truncate(epoch);
+        start_epoch = epoch;
+    } else if ckpt_path.exists() {
+        return Err(run_error(
+            run_dir,
+            "holds a run already: pass --resume to continue it, or choose another --out",
+        ));
+    }
+    fsio::write_atomic(
+        &config_path,
+        &serde_json::to_vec_pretty(&run_config).expect("config serialises"),
+    )?;
+
+    let steps_per_epoch = train_samples.len().div_ceil(cfg.batch) as u64;
+    let total_steps = steps_per_epoch * cfg.epochs as u64;
+    let mut epochs_this_call = 0;
+    for epoch in start_epoch..cfg.epochs {
+        if opts.stop_after_epochs.is_some_and(|n| epochs_this_call >= n) {
+            break;
+        }
+        let started = Instant::now();
+        progress(Progress::Epoch { epoch, steps: steps_per_epoch });
+        let mut order = train_samples.clone();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(cfg.seed, epoch as u64 + 1));
+        order.shuffle(&mut rng);
+        let mut loss_sum = 0.0;
+        let mut lr = cfg.lr;
+        for chunk in order.chunks(cfg.batch) {
+            let (x, y) = data::assemble(data, chunk, cfg.history, cfg.stride);
+            let input = input_tensor(data, x, chunk.len(), cfg.history, &ad);
+            let (loss, _) = batch_loss(&model, input, &y, &li, &ad);
+            let loss_value = f64::from(loss.clone().into_scalar::<f32>());
+            if !loss_value.is_finite() {
+                return Err(TrainError::Config(format!(
+                    "loss became {loss_value} at epoch {epoch}, step {}: lower --lr or set --clip-norm",
+                    adamw.step
+                )));
+            }
+            let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+            let scale = match cfg.clip_norm {
+                Some(max) => {
+                    let norm = optim::grad_norm(&model, &grads);
+                    if norm > max { max / (norm + 1e-6) } else { 1.0 }
+                }
+                None => 1.0,
+            };
+            lr = optim::learning_rate(cfg.schedule, cfg.lr, adamw.step, total_steps, cfg.warmup_steps);
+            model = adamw.step(model, &mut grads, lr, scale);
+            loss_sum += loss_value * chunk.len() as f64;
+            progress(Progress::Step { loss: loss_value });
+        }
+        let train_loss = loss_sum / train_samples.len() as f64;
+        let train_seconds = started.elapsed().as_secs_f64();
+        let (val_loss, val_mae, val_base) = if val_samples.is_empty() {
+            (None, None, None)
+        } else {
+            let ev = evaluate_samples(&model.valid(), data, &val_samples, cfg, &li_eval, &baseline, &device);
+            (Some(ev.loss), Some(ev.metrics.mae_m), Some(ev.baseline.mae_m))
+        };
+        let line = EpochMetrics {
+            epoch: epoch + 1,
+            step: adamw.step,
+            lr,
+            train_loss,
+            val_loss,
+            val_mae_m: val_mae,
+            val_baseline_mae_m: val_base,
+            train_samples_per_s: train_samples.len() as f64 / train_seconds,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        history.push(line);
+        save_checkpoint(run_dir, &run_config, &model, &adamw, epoch + 1, &history)?;
+        progress(Progress::EpochDone { epoch, train_loss, val_loss });
+        epochs_this_call += 1;
+    }
+    Ok(TrainReport {
+        run_dir: run_dir.to_path_buf(),
+        epochs_done: history.len(),
+        history,
+        parameters,
+    })
+}
+
+fn read_metrics(path: &Path) -> Result<Vec<EpochMetrics>, TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(Vec::new());
+    };
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).map_err(|e| run_error(path, format!("bad metrics line: {e}"))))
+        .collect()
+}
+
+fn save_checkpoint(
+    run_dir: &Path,
+    rc: &RunConfig,
+    model: &DepthModel,
+    adamw: &AdamW,
+    epoch: usize,
+    history: &[EpochMetrics],
+) -> Result<(), TrainError> {
+    let weights = optim::named_tensors(model);
+    let mut meta = BTreeMap::new();
+    meta.insert("config".to_string(), serde_json::to_string(rc).expect("config serialises"));
+    meta.insert("epoch".to_string(), epoch.to_string());
+    meta.insert("step".to_string(), adamw.step.to_string());
+    write_safetensors(&run_dir.join("weights.safetensors"), &weights, &meta)?;
+    let mut all: BTreeMap<String, NamedTensor> = weights
+        .into_iter()
+        .map(|(n, t)| (format!("model.{n}"), t))
+        .collect();
+    all.extend(adamw.export());
+    // The checkpoint is renamed last: a crash before it resumes from the previous epoch.
+    let mut lines = String::new();
+    for h in history {
+        lines.push_str(&serde_json::to_string(h).expect("metrics serialise"));
+        lines.push('\n');
+    }
+    fsio::write_atomic(&run_dir.join("metrics.jsonl"), lines.as_bytes())?;
+    save_curves(&run_dir.join("curves.png"), history, rc.baseline)?;
+    write_safetensors(&run_dir.join("checkpoint.safetensors"), &all, &meta)?;
+    Ok(())
+}
+
+/// `curves.png`: train / val loss and val MAE against the constant baseline, per epoch.
+pub fn save_curves(path: &Path, history: &[EpochMetrics], baseline_run: bool) -> Result<(), TrainError> {
+    let pts = |f: &dyn Fn(&EpochMetrics) -> Option<f64>| -> Vec<(f64, f64)> {
+        history
+            .iter()
+            .filter_map(|h| f(h).map(|v| (h.epoch as f64, v)))
+            .collect()
+    };
+    let tag = if baseline_run { " (scratch baseline)" } else { "" };
+    let charts = [
+        Chart {
+            title: format!("loss{tag}"),
+            x_label: "epoch".into(),
+            y_label: "loss".into(),
+            series: vec![
+                Series { name: "train".into(), colour: depthgen_datasets::viz::BLUE, points: pts(&|h| Some(h.train_loss)) },
+                Series { name: "val".into(), colour: depthgen_datasets::viz::RED, points: pts(&|h| h.val_loss) },
+            ],
+        },
+        Chart {
+            title: format!("val grid MAE{tag}"),
+            x_label: "epoch".into(),
+            y_label: "MAE, m".into(),
+            series: vec![
+                Series { name: "model".into(), colour: depthgen_datasets::viz::BLUE, points: pts(&|h| h.val_mae_m) },
+                Series { name: "constant mean".into(), colour: depthgen_datasets::viz::GREY, points: pts(&|h| h.val_baseline_mae_m) },
+            ],
+        },
+    ];
+    save_charts(path, &charts)?;
+    Ok(())
+}
+
+/// Evaluates a trained run on `split` of `data`: loss, metrics, baseline metrics, predictions.
+pub fn evaluate(
+    rc: &RunConfig,
+    model: &DepthModel,
+    data: &TrainData,
+    split: Split,
+) -> Result<(Vec<Sample>, Evaluation), TrainError> {
+    let device = Device::flex();
+    let cfg = &rc.config;
+    let train_samples = data::samples(data, Split::Train, cfg.history, cfg.stride);
+    let baseline = constant_baseline(data, &train_samples);
+    let bins = bins_tensor(&rc.bins_m, &device);
+    let li = LossInputs {
+        kind: cfg.loss,
+        bins: &bins,
+        bins_m: &rc.bins_m,
+        band_weights: band_weights(data, &train_samples),
+    };
+    let samples = data::samples(data, split, cfg.history, cfg.stride);
+    if samples.is_empty() {
+        return Err(TrainError::Config(format!("the {split:?} split has no windows")));
+    }
+    let ev = evaluate_samples(model, data, &samples, cfg, &li, &baseline, &device);
+    Ok((samples, ev))
+}

@@ -1,0 +1,268 @@
+//! The decoder, its training loop and metrics, on small synthetic feature sets.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use depthgen_datasets::Split;
+use depthgen_deploy::{CollisionModel, PinholeCamera};
+use depthgen_train::data::{self, FrameInputs, Sample, SequenceData, TrainData};
+use depthgen_train::metrics::{MetricsAccumulator, cells_in_box, d_from_grid};
+use depthgen_train::model::{
+    DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth,
+};
+use depthgen_train::optim::{self, Schedule, learning_rate};
+use depthgen_train::trainer::{self, LossKind, TrainConfig, TrainOptions, nearest_bin};
+use rand::{Rng, SeedableRng};
+
+const ROWS: usize = 4;
+const COLS: usize = 7;
+
+/// `sequences` sequences of `frames` frames: random features (C x h x w) and random grids;
+/// the last sequence is the val split.
+fn synthetic(sequences: usize, frames: usize, c: usize, hw: (usize, usize), seed: u64) -> TrainData {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let per_frame = c * hw.0 * hw.1;
+    let seqs = (0..sequences)
+        .map(|i| SequenceData {
+            index: i as u32,
+            file: format!("seq-{i:05}.mcap"),
+            split: if i + 1 == sequences && sequences > 1 { Split::Val } else { Split::Train },
+            times_ns: (0..frames as u64).map(|t| t * 16_666_667).collect(),
+            grids: (0..frames * ROWS * COLS).map(|_| rng.random_range(0.3f32..9.0)).collect(),
+            d_m: (0..frames).map(|_| rng.random_range(0.3f32..9.0)).collect(),
+            boxes_px: vec![[300.0, 150.0, 660.0, 390.0]; frames],
+            inputs: FrameInputs::F32((0..frames * per_frame).map(|_| rng.random_range(-1.0f32..1.0)).collect()),
+        })
+        .collect();
+    TrainData {
+        camera: PinholeCamera {
+            width: 960,
+            height: 544,
+            fx: 480.0,
+            fy: 480.0,
+            cx: 480.0,
+            cy: 272.0,
+        },
+        collision_model: CollisionModel::default(),
+        data_seed: seed,
+        data_config_hash: "synthetic".into(),
+        sequences: seqs,
+        frame_shape: (c, hw.0, hw.1),
+        grid: (ROWS, COLS),
+    }
+}
+
+fn tiny_config() -> TrainConfig {
+    TrainConfig {
+        history: 2,
+        batch: 4,
+        epochs: 2,
+        lr: 3e-3,
+        seed: 7,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn bins_and_expectation_by_hand() {
+    let device = Device::flex();
+    let bins_m = depthgen_deploy::collision::depth_bins(8, 0.01, 10.0);
+    // b_k = 0.01 * 1000^(k/7): b_0 = 0.01, b_7 = 10, b_1 = 0.01 * 1000^(1/7) = 0.026827.
+    assert!((bins_m[0] - 0.01).abs() < 1e-12 && (bins_m[7] - 10.0).abs() < 1e-9);
+    assert!((bins_m[1] - 0.026_826_957_952_797_25).abs() < 1e-12);
+    let bins = bins_tensor(&bins_m, &device);
+    // Equal logits: the mean of the bins. One dominant logit: that bin.
+    let mut logits = vec![0.0f32; 8 * 2];
+    logits[3 * 2 + 1] = 50.0;
+    let t = Tensor::<4>::from_data(TensorData::new(logits, [1, 8, 1, 2]), &device);
+    let d = expected_depth(t, &bins).into_data().try_to_vec::<f32>().unwrap();
+    let mean = bins_m.iter().sum::<f64>() / 8.0;
+    assert!((f64::from(d[0]) - mean).abs() < 1e-5, "{} vs {mean}", d[0]);
+    assert!((f64::from(d[1]) - bins_m[3]).abs() < 1e-5, "{} vs {}", d[1], bins_m[3]);
+    // Two logits log 1 and log 3 on bins 0 and 7: 0.25 b_0 + 0.75 b_7.
+    let mut logits = vec![-100.0f32; 8];
+    logits[0] = 0.0;
+    logits[7] = 3.0f32.ln();
+    let t = Tensor::<4>::from_data(TensorData::new(logits, [1, 8, 1, 1]), &device);
+    let d = expected_depth(t, &bins).into_data().try_to_vec::<f32>().unwrap();
+    assert!((f64::from(d[0]) - (0.25 * 0.01 + 0.75 * 10.0)).abs() < 1e-4);
+    assert_eq!(nearest_bin(9.0, &bins_m), 7);
+    assert_eq!(nearest_bin(0.027, &bins_m), 1);
+}
+
+#[test]
+fn windows_never_cross_a_sequence_start() {
+    assert_eq!(data::window_ends(10, 4, 1), 3..10);
+    assert_eq!(data::window_ends(10, 4, 2), 6..10);
+    assert_eq!(data::window_ends(3, 4, 1), 3..3);
+    assert_eq!(data::window_frames(9, 4, 2).collect::<Vec<_>>(), vec![3, 5, 7, 9]);
+    let d = synthetic(3, 6, 2, (2, 3), 1);
+    let s = data::samples(&d, Split::Train, 3, 2);
+    // Two train sequences of 6 frames, windows end at 4 and 5 in each.
+    assert_eq!(
+        s,
+        vec![
+            Sample { sequence: 0, frame: 4 },
+            Sample { sequence: 0, frame: 5 },
+            Sample { sequence: 1, frame: 4 },
+            Sample { sequence: 1, frame: 5 }
+        ]
+    );
+    // Batch layout: frames oldest first, stacked on channels; target = grid at t.
+    let (x, y) = data::assemble(&d, &s[1..2], 3, 2);
+    let FrameInputs::F32(v) = &d.sequences[0].inputs else { unreachable!() };
+    let pf = 2 * 2 * 3;
+    assert_eq!(x.len(), 3 * pf);
+    for (j, f) in [1usize, 3, 5].into_iter().enumerate() {
+        assert_eq!(&x[j * pf..(j + 1) * pf], &v[f * pf..(f + 1) * pf]);
+    }
+    assert_eq!(&y[..], &d.sequences[0].grids[5 * 28..6 * 28]);
+}
+
+#[test]
+fn metrics_on_hand_computed_grids() {
+    let mut target = vec![1.0f32; 28];
+    target[0] = 0.5;
+    target[27] = 8.0;
+    let mut pred = target.clone();
+    pred[0] = 1.0; // error 0.5 on a 0.5 m cell (band 0-1)
+    pred[27] = 6.0; // error 2 on an 8 m cell (band 5-10)
+    let mut acc = MetricsAccumulator::new(28);
+    acc.add(&pred, &target, 1.0, &[0, 1]);
+    let m = acc.finish();
+    assert!((m.mae_m - 2.5 / 28.0).abs() < 1e-9);
+    assert!((m.rmse_m - ((0.25 + 4.0) / 28.0f64).sqrt()).abs() < 1e-9);
+    assert!((m.abs_rel - (1.0 + 0.25) / 28.0).abs() < 1e-9);
+    // delta: 0.5 -> 1.0 is ratio 2, 8 -> 6 is 1.333: both fail; 26 of 28 pass.
+    assert!((m.delta1 - 26.0 / 28.0).abs() < 1e-9);
+    assert!((m.min_error_m - 0.5).abs() < 1e-9); // min 1.0 vs 0.5
+    assert!((m.max_error_m - 2.0).abs() < 1e-9); // max 6 vs 8
+    assert!((m.mean_error_m - (0.5 - 2.0f64).abs() / 28.0).abs() < 1e-6);
+    // d from cells 0 and 1 of the prediction: min(1.0, 1.0) = 1.0 vs label 1.0.
+    assert!(m.d_error_m.abs() < 1e-9);
+    assert_eq!(m.bands[0].cells, 1);
+    assert!((m.bands[0].mae_m - 0.5).abs() < 1e-9);
+    assert_eq!(m.bands[1].cells, 26);
+    assert!((m.bands[3].mae_m - 2.0).abs() < 1e-9);
+    // A 960 x 544 image: columns are 137.1 px wide (u 300..660 touches columns 2, 3, 4: 274..685
+    // px), rows 136 px (v 150..390 touches rows 1, 2).
+    let cells = cells_in_box([300.0, 150.0, 660.0, 390.0], (4, 7), (960, 544));
+    assert_eq!(cells, vec![9, 10, 11, 16, 17, 18]);
+    assert_eq!(d_from_grid(&target, &[], 10.0), 10.0);
+}
+
+#[test]
+fn learning_rate_schedules() {
+    assert_eq!(learning_rate(Schedule::Constant, 1e-3, 50, 100, 0), 1e-3);
+    assert!((learning_rate(Schedule::Cosine, 1e-3, 0, 100, 10) - 1e-4).abs() < 1e-12);
+    assert!((learning_rate(Schedule::Cosine, 1e-3, 10, 110, 10) - 1e-3).abs() < 1e-12);
+    assert!((learning_rate(Schedule::Cosine, 1e-3, 60, 110, 10) - 0.5e-3).abs() < 1e-12);
+    assert!(learning_rate(Schedule::Cosine, 1e-3, 110, 110, 10).abs() < 1e-12);
+}
+
+#[test]
+fn every_variant_builds_and_outputs_the_grid() {
+    let device = Device::flex();
+    let bins = bins_tensor(&depthgen_deploy::collision::depth_bins(8, 0.01, 10.0), &device);
+    for decoder in [DecoderKind::Vanilla, DecoderKind::Pool, DecoderKind::Depthwise] {
+        let shape = ModelShape {
+            decoder,
+            encoder: EncoderKind::Cached,
+            history: 2,
+            feature_channels: 8,
+            feature_hw: (19, 34),
+            bins: 8,
+            grid: (4, 7),
+        };
+        let model = DepthModel::new(&device, &shape).valid();
+        let x = Tensor::<4>::zeros([3, 16, 19, 34], &device);
+        let d = model.forward(x, &bins);
+        assert_eq!(d.dims(), [3, 4, 7], "{decoder}");
+        let v = d.into_data().try_to_vec::<f32>().unwrap();
+        assert!(v.iter().all(|&x| (0.01..=10.0).contains(&x)), "{decoder}");
+    }
+}
+
+#[test]
+fn weights_round_trip_through_safetensors() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = synthetic(2, 6, 4, (19, 34), 3);
+    let cfg = TrainConfig { epochs: 1, ..tiny_config() };
+    trainer::train(&cfg, Path::new("synthetic"), &d, dir.path(), &TrainOptions::default(), &mut |_| {}).unwrap();
+    let device = Device::flex();
+    let (rc, model) = trainer::load_run(dir.path(), &device).unwrap();
+    let (tensors, meta) = trainer::read_safetensors(&dir.path().join("weights.safetensors")).unwrap();
+    assert_eq!(optim::named_tensors(&model), tensors);
+    assert!(meta["config"].contains("\"history\":2"));
+    assert!(tensors.contains_key("decoder.head.weight"));
+    assert!(tensors.contains_key("decoder.blocks.0.depthwise.weight"));
+    assert!(tensors.contains_key("decoder.stem.0.bn.running_var"));
+    assert_eq!(rc.parameters, optim::trainable_count(&model));
+    // A wrong file names what is missing.
+    let mut partial = tensors.clone();
+    partial.remove("decoder.head.bias");
+    let err = optim::load_named(DepthModel::new(&device, &rc.shape), &partial).unwrap_err();
+    assert!(err.contains("decoder.head.bias"), "{err}");
+}
+
+#[test]
+fn tiny_run_overfits() {
+    // 12 windows of random features and random targets: only memorisation lowers the loss.
+    let d = synthetic(1, 13, 4, (19, 34), 5);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        epochs: 60,
+        batch: 12,
+        lr: 1e-2,
+        adamw: optim::AdamWConfig { weight_decay: 0.0, ..Default::default() },
+        ..tiny_config()
+    };
+    let report =
+        trainer::train(&cfg, Path::new("synthetic"), &d, dir.path(), &TrainOptions::default(), &mut |_| {}).unwrap();
+    let first = report.history[0].train_loss;
+    let last = report.history.last().unwrap().train_loss;
+    // Random targets in 0.3..9 m: the best constant is about 2.2 m off on average.
+    assert!(first > 1.5, "first epoch loss {first}");
+    assert!(last < 0.5, "loss after 60 epochs {last} (first {first})");
+    assert!(dir.path().join("curves.png").exists());
+    assert_eq!(std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap().lines().count(), 60);
+}
+
+#[test]
+fn resume_after_interruption_gives_the_same_weights() {
+    let d = synthetic(3, 8, 4, (19, 34), 9);
+    let cfg = TrainConfig {
+        epochs: 3,
+        schedule: Schedule::Cosine,
+        warmup_steps: 2,
+        clip_norm: Some(1.0),
+        loss: LossKind::CeL1,
+        ..tiny_config()
+    };
+    let straight = tempfile::tempdir().unwrap();
+    trainer::train(&cfg, Path::new("synthetic"), &d, straight.path(), &TrainOptions::default(), &mut |_| {}).unwrap();
+    let resumed = tempfile::tempdir().unwrap();
+    let stop = TrainOptions { resume: false, stop_after_epochs: Some(1) };
+    trainer::train(&cfg, Path::new("synthetic"), &d, resumed.path(), &stop, &mut |_| {}).unwrap();
+    // Without --resume an existing run is refused.
+    let again = trainer::train(&cfg, Path::new("synthetic"), &d, resumed.path(), &TrainOptions::default(), &mut |_| {});
+    assert!(again.unwrap_err().to_string().contains("--resume"));
+    let resume = TrainOptions { resume: true, stop_after_epochs: None };
+    let report = trainer::train(&cfg, Path::new("synthetic"), &d, resumed.path(), &resume, &mut |_| {}).unwrap();
+    assert_eq!(report.epochs_done, 3);
+    let a = std::fs::read(straight.path().join("checkpoint.safetensors")).unwrap();
+    let b = std::fs::read(resumed.path().join("checkpoint.safetensors")).unwrap();
+    assert!(a == b, "resumed checkpoint differs from the uninterrupted one");
+    let la: Vec<String> = std::fs::read_to_string(straight.path().join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| l.split("\"train_samples_per_s\"").next().unwrap().to_string())
+        .collect();
+    let lb: Vec<String> = std::fs::read_to_string(resumed.path().join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| l.split("\"train_samples_per_s\"").next().unwrap().to_string())
+        .collect();
+    assert_eq!(la, lb);
+}
