@@ -31,8 +31,8 @@ enum DeviceArg {
 #[derive(Debug, Args)]
 pub struct EncoderArgs {
     /// Depth-Anything checkpoint (.pth or .safetensors; official `pretrained.*` or transformers
-    /// `backbone.*` names). Weights cannot be downloaded here: get `depth_anything_v2_vits.pth`
-    /// from https://huggingface.co/depth-anything/Depth-Anything-V2-Small on a machine with a network.
+    /// `backbone.*` names), or a Hugging Face model id ORG/NAME[:FILE] found in the local HF cache
+    /// (downloaded into it where a network exists), e.g. depth-anything/Depth-Anything-V2-Small.
     #[arg(long)]
     encoder_weights: PathBuf,
     /// Encoder input HxW, multiples of 14.
@@ -80,6 +80,11 @@ impl EncoderArgs {
         }
     }
 
+    /// The weights file: the path given, or the model id resolved through the HF cache.
+    fn weights(&self) -> anyhow::Result<PathBuf> {
+        Ok(depthgen_train::weights::resolve(&self.encoder_weights)?)
+    }
+
     fn device(&self) -> anyhow::Result<Device> {
         match self.device {
             DeviceArg::Cpu => Ok(Device::Cpu),
@@ -105,7 +110,7 @@ pub struct EncodeArgs {
 pub fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
     let device = args.encoder.device()?;
     let encoder = Encoder::load(
-        &args.encoder.encoder_weights,
+        &args.encoder.weights()?,
         args.encoder.config(),
         &device,
     )?;
@@ -208,7 +213,7 @@ pub fn features(args: &FeaturesArgs) -> anyhow::Result<()> {
     };
     let report = build_cache(
         &args.dir,
-        &args.encoder.encoder_weights,
+        &args.encoder.weights()?,
         args.encoder.config(),
         &opts,
         &device,

@@ -7,6 +7,7 @@ mod inspect;
 mod merge;
 mod nmpc;
 mod stats;
+mod train;
 mod world;
 
 /// depthgen: datasets, training and deployment for vision-based quadrotor collision avoidance.
@@ -35,6 +36,12 @@ enum Command {
     Encode(encode::EncodeArgs),
     /// Cache encoder features of a dataset, one safetensors file per sequence.
     Features(encode::FeaturesArgs),
+    /// Train the bin-softmax decoder on cached features (or the scratch baseline on RGB).
+    Train(train::TrainArgs),
+    /// Evaluate a trained run: metrics JSON beside the constant-mean baseline, panels, curves.
+    Eval(train::EvalArgs),
+    /// Train a grid of settings and tabulate train / test loss (thesis table 2.3).
+    Ablate(train::AblateArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
 }
@@ -51,5 +58,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Features(args) => encode::features(&args),
         Command::Nmpc(args) => nmpc::run_cmd(&args),
         Command::Inspect(args) => inspect::run(&args),
+        Command::Train(args) => train::train(&args),
+        Command::Eval(args) => train::eval(&args),
+        Command::Ablate(args) => train::ablate(&args),
     }
 }

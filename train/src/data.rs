@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use depthgen_datasets::{Manifest, SequenceReader, Split};
 use depthgen_deploy::{CollisionModel, PinholeCamera};
 use half::f16;
+use rand::{Rng, SeedableRng};
 
 use crate::model::SCRATCH_STRIDE;
 
@@ -405,3 +406,39 @@ pub fn assemble(
     }
     (x, y)
 }
+
+/// A random data set for benchmarks and tests: `sequences` sequences of `frames` frames with
+/// uniform random features (C x h x w) and grids (0.3..9 m); the last sequence is the val split.
+pub fn synthetic(sequences: usize, frames: usize, c: usize, hw: (usize, usize), seed: u64) -> TrainData {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let per_frame = c * hw.0 * hw.1;
+    let seqs = (0..sequences)
+        .map(|i| SequenceData {
+            index: i as u32,
+            file: format!("seq-{i:05}.mcap"),
+            split: if i + 1 == sequences && sequences > 1 { Split::Val } else { Split::Train },
+            times_ns: (0..frames as u64).map(|t| t * 16_666_667).collect(),
+            grids: (0..frames * 28).map(|_| rng.random_range(0.3f32..9.0)).collect(),
+            d_m: (0..frames).map(|_| rng.random_range(0.3f32..9.0)).collect(),
+            boxes_px: vec![[300.0, 150.0, 660.0, 390.0]; frames],
+            inputs: FrameInputs::F32((0..frames * per_frame).map(|_| rng.random_range(-1.0f32..1.0)).collect()),
+        })
+        .collect();
+    TrainData {
+        camera: PinholeCamera {
+            width: 960,
+            height: 544,
+            fx: 480.0,
+            fy: 480.0,
+            cx: 480.0,
+            cy: 272.0,
+        },
+        collision_model: CollisionModel::default(),
+        data_seed: seed,
+        data_config_hash: "synthetic".into(),
+        sequences: seqs,
+        frame_shape: (c, hw.0, hw.1),
+        grid: (4, 7),
+    }
+}
+

@@ -18,6 +18,8 @@ pub mod plot;
 pub mod report;
 /// The training loop, run folders, checkpoints and evaluation.
 pub mod trainer;
+/// Encoder weights from a path or a Hugging Face model id (local HF cache, hf-hub download).
+pub mod weights;
 /// Bicubic resampling with PyTorch's `upsample_bicubic2d` arithmetic.
 pub mod bicubic;
 /// The ViT-S/14 encoder: weights, position-embedding interpolation, intermediate features.

@@ -9,7 +9,7 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{BatchNorm, BatchNormConfig};
-use burn::tensor::activation::softmax;
+use burn::tensor::activation::{relu, softmax};
 use burn::tensor::module::{adaptive_avg_pool2d, conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
@@ -145,7 +145,8 @@ impl ConvBn {
         };
         let mut y = self.bn.forward(y);
         if self.relu6 {
-            y = y.clamp(0.0, 6.0);
+            // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.
+            y = relu(y).clamp_max(6.0);
         }
         if self.pool {
             y = max_pool2d(y, MaxPoolOptions::new([2, 2]));
@@ -232,13 +233,15 @@ impl Decoder {
                 256,
             ),
             DecoderKind::Depthwise => (
-                vec![ConvBn::new(device, cin, 96, 1, 1, 1, true, false)],
+                // The stem squeezes the stacked history to 64 channels at full resolution; the
+                // expanded blocks run after the first stride 2, where activations are 4x smaller.
+                vec![ConvBn::new(device, cin, 64, 1, 1, 1, true, false)],
                 vec![
+                    InvertedResidual::new(device, 64, 96, 2, 4),
                     InvertedResidual::new(device, 96, 96, 1, 4),
                     InvertedResidual::new(device, 96, 128, 2, 4),
                     InvertedResidual::new(device, 128, 128, 1, 4),
-                    InvertedResidual::new(device, 128, 160, 2, 4),
-                    InvertedResidual::new(device, 160, 160, 1, 4),
+                    InvertedResidual::new(device, 128, 160, 1, 4),
                 ],
                 160,
             ),

@@ -277,11 +277,48 @@ pub fn input_tensor(data: &TrainData, x: Vec<f32>, batch: usize, history: usize,
     Tensor::from_data(TensorData::new(x, [batch, history * c, h, w]), device)
 }
 
-struct LossInputs<'a> {
-    kind: LossKind,
-    bins: &'a Tensor<1>,
-    bins_m: &'a [f64],
-    band_weights: [f32; 4],
+/// What the loss needs besides predictions and targets.
+#[derive(Debug, Clone, Copy)]
+pub struct LossInputs<'a> {
+    pub kind: LossKind,
+    /// The bins on the device the loss runs on.
+    pub bins: &'a Tensor<1>,
+    pub bins_m: &'a [f64],
+    pub band_weights: [f32; 4],
+}
+
+/// One optimisation step on `batch`: forward, loss, backward, clipping, AdamW. Returns the
+/// updated model and the batch loss.
+#[allow(clippy::too_many_arguments)]
+pub fn train_step(
+    model: DepthModel,
+    adamw: &mut AdamW,
+    data: &TrainData,
+    batch: &[Sample],
+    cfg: &TrainConfig,
+    li: &LossInputs<'_>,
+    lr: f64,
+    device: &Device,
+) -> Result<(DepthModel, f64), TrainError> {
+    let (x, y) = data::assemble(data, batch, cfg.history, cfg.stride);
+    let input = input_tensor(data, x, batch.len(), cfg.history, device);
+    let (loss, _) = batch_loss(&model, input, &y, li, device);
+    let loss_value = f64::from(loss.clone().into_scalar::<f32>());
+    if !loss_value.is_finite() {
+        return Err(TrainError::Config(format!(
+            "loss became {loss_value} at step {}: lower --lr or set --clip-norm",
+            adamw.step
+        )));
+    }
+    let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+    let scale = match cfg.clip_norm {
+        Some(max) => {
+            let norm = optim::grad_norm(&model, &grads);
+            if norm > max { max / (norm + 1e-6) } else { 1.0 }
+        }
+        None => 1.0,
+    };
+    Ok((adamw.step(model, &mut grads, lr, scale), loss_value))
 }
 
 /// The batch loss and the predicted grid.
@@ -601,26 +638,9 @@ pub fn train(
         let mut loss_sum = 0.0;
         let mut lr = cfg.lr;
         for chunk in order.chunks(cfg.batch) {
-            let (x, y) = data::assemble(data, chunk, cfg.history, cfg.stride);
-            let input = input_tensor(data, x, chunk.len(), cfg.history, &ad);
-            let (loss, _) = batch_loss(&model, input, &y, &li, &ad);
-            let loss_value = f64::from(loss.clone().into_scalar::<f32>());
-            if !loss_value.is_finite() {
-                return Err(TrainError::Config(format!(
-                    "loss became {loss_value} at epoch {epoch}, step {}: lower --lr or set --clip-norm",
-                    adamw.step
-                )));
-            }
-            let mut grads = GradientsParams::from_grads(loss.backward(), &model);
-            let scale = match cfg.clip_norm {
-                Some(max) => {
-                    let norm = optim::grad_norm(&model, &grads);
-                    if norm > max { max / (norm + 1e-6) } else { 1.0 }
-                }
-                None => 1.0,
-            };
             lr = optim::learning_rate(cfg.schedule, cfg.lr, adamw.step, total_steps, cfg.warmup_steps);
-            model = adamw.step(model, &mut grads, lr, scale);
+            let loss_value;
+            (model, loss_value) = train_step(model, &mut adamw, data, chunk, cfg, &li, lr, &ad)?;
             loss_sum += loss_value * chunk.len() as f64;
             progress(Progress::Step { loss: loss_value });
         }

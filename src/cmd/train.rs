@@ -1,0 +1,355 @@
+//! `depthgen train`, `depthgen eval`, `depthgen ablate`: the bin-softmax decoder on cached
+//! features (or the scratch baseline on RGB), trained in burn on the CPU.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use depthgen_datasets::Split;
+use depthgen_train::ablate::{self, Vary};
+use depthgen_train::data::{self, TrainData};
+use depthgen_train::model::{DecoderKind, EncoderKind};
+use depthgen_train::optim::{AdamWConfig, Schedule};
+use depthgen_train::trainer::{self, LossKind, Progress, TrainConfig, TrainOptions};
+use depthgen_train::report;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Settings shared by `train` and `ablate`.
+#[derive(Debug, Args)]
+pub struct TrainFlags {
+    /// Dataset folder (manifest.json, seq-*.mcap, features/).
+    #[arg(long)]
+    data: PathBuf,
+    /// `cached`: Depth-Anything features from `depthgen features`; `scratch`: the baseline CNN
+    /// trained end to end on RGB.
+    #[arg(long, default_value = "cached", value_parser = parse_encoder)]
+    encoder: EncoderKind,
+    /// Feature cache id under DATA/features/ (default: the only one).
+    #[arg(long)]
+    features: Option<String>,
+    /// Feature grid HxW of the scratch encoder; its RGB input is 8x that (default: the
+    /// 266x476 encoder input's 19x34).
+    #[arg(long, default_value = "19x34", value_parser = parse_hw)]
+    scratch_features: (usize, usize),
+    #[arg(long, default_value = "depthwise")]
+    decoder: DecoderKind,
+    #[arg(long, default_value_t = 4)]
+    history: usize,
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    #[arg(long, default_value_t = 8)]
+    bins: usize,
+    #[arg(long, default_value = "l1")]
+    loss: LossKind,
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    /// AdamW decoupled weight decay (PyTorch's default).
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    #[arg(long, default_value_t = 1e-8)]
+    eps: f64,
+    #[arg(long, default_value = "constant")]
+    schedule: Schedule,
+    #[arg(long, default_value_t = 0)]
+    warmup_steps: u64,
+    /// Clip the global gradient norm.
+    #[arg(long)]
+    clip_norm: Option<f64>,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Train on a fixed, seeded subset of this many windows per epoch.
+    #[arg(long)]
+    max_train_samples: Option<usize>,
+    /// `cpu` (burn Flex). GPU training is not built into this binary.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn parse_hw(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s.split_once('x').ok_or_else(|| format!("{s:?}: expected HxW, e.g. 19x34"))?;
+    match (h.parse::<usize>(), w.parse::<usize>()) {
+        (Ok(h), Ok(w)) if h > 0 && w > 0 => Ok((h, w)),
+        _ => Err(format!("{s:?}: expected HxW with positive integers")),
+    }
+}
+
+fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
+    match s {
+        "cached" => Ok(EncoderKind::Cached),
+        "scratch" => Ok(EncoderKind::Scratch),
+        other => Err(format!("unknown encoder {other:?}: expected cached or scratch")),
+    }
+}
+
+impl TrainFlags {
+    fn config(&self) -> anyhow::Result<TrainConfig> {
+        if self.device != "cpu" {
+            bail!(
+                "--device {}: this build trains on the CPU only (burn Flex); expected --device cpu",
+                self.device
+            );
+        }
+        Ok(TrainConfig {
+            encoder: self.encoder,
+            features: self.features.clone(),
+            scratch_feature_hw: self.scratch_features,
+            decoder: self.decoder,
+            history: self.history,
+            stride: self.stride,
+            bins: self.bins,
+            loss: self.loss,
+            lr: self.lr,
+            adamw: AdamWConfig {
+                weight_decay: self.weight_decay,
+                eps: self.eps,
+                ..AdamWConfig::default()
+            },
+            schedule: self.schedule,
+            warmup_steps: self.warmup_steps,
+            clip_norm: self.clip_norm,
+            batch: self.batch,
+            epochs: self.epochs,
+            seed: self.seed,
+            max_train_samples: self.max_train_samples,
+            ..TrainConfig::default()
+        })
+    }
+}
+
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Examples:\n  depthgen train --data data/d1 --out runs/dw4 --epochs 20\n  depthgen train --data data/d1 --out runs/scratch --encoder scratch --epochs 5\n  depthgen train --data data/d1 --out runs/dw4 --epochs 30 --resume"
+)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    flags: TrainFlags,
+    /// Run folder (config.json, weights.safetensors, checkpoint.safetensors, metrics.jsonl, curves.png).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last finished epoch.
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(Debug, Args)]
+#[command(after_help = "Example:\n  depthgen eval --run runs/dw4 --data data/d1 --split test")]
+pub struct EvalArgs {
+    #[arg(long)]
+    run: PathBuf,
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value = "test", value_parser = parse_split)]
+    split: Split,
+    /// Panels (RGB, target, prediction, error) in panels-<split>.png.
+    #[arg(long, default_value_t = 6)]
+    panels: usize,
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn parse_split(s: &str) -> Result<Split, String> {
+    match s {
+        "train" => Ok(Split::Train),
+        "val" => Ok(Split::Val),
+        "test" => Ok(Split::Test),
+        other => Err(format!("unknown split {other:?}: expected train, val or test")),
+    }
+}
+
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Example:\n  depthgen ablate --data data/d1 --out runs/ablate --vary history=1,2,4,8 --epochs 5"
+)]
+pub struct AblateArgs {
+    #[command(flatten)]
+    flags: TrainFlags,
+    /// Folder of the runs and of ablation.md / ablation.csv.
+    #[arg(long)]
+    out: PathBuf,
+    /// KEY=V1,V2,...: history, stride, bins, lr, decoder, loss, batch, epochs. Repeat for a grid.
+    #[arg(long, required = true)]
+    vary: Vec<Vary>,
+}
+
+fn load_data(cfg: &TrainConfig, dir: &Path, quiet: bool) -> anyhow::Result<TrainData> {
+    let source = trainer::data_source(cfg, dir)?;
+    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new_spinner() };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} loading {pos} frames  {per_sec}").expect("valid template"),
+    );
+    let data = data::load(dir, &source, |n| bar.inc(n))
+        .with_context(|| format!("loading training data from {}", dir.display()))?;
+    bar.finish_and_clear();
+    Ok(data)
+}
+
+fn epoch_bar(quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} steps  {per_sec}  loss {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar
+}
+
+fn on_progress(bar: &ProgressBar, label: &str, p: Progress) {
+    match p {
+        Progress::Epoch { epoch, steps } => {
+            bar.reset();
+            bar.set_length(steps);
+            bar.set_prefix(format!("{label}epoch {}", epoch + 1));
+        }
+        Progress::Step { loss } => {
+            bar.set_message(format!("{loss:.4}"));
+            bar.inc(1);
+        }
+        Progress::EpochDone { epoch, train_loss, val_loss } => {
+            bar.println(format!(
+                "{label}epoch {}: train loss {train_loss:.4}{}",
+                epoch + 1,
+                val_loss.map(|v| format!(", val loss {v:.4}")).unwrap_or_default()
+            ));
+        }
+    }
+}
+
+pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    let cfg = args.flags.config()?;
+    let data = load_data(&cfg, &args.flags.data, args.flags.quiet)?;
+    let bar = epoch_bar(args.flags.quiet);
+    let started = Instant::now();
+    let tag = if cfg.encoder == EncoderKind::Scratch { "[scratch baseline] " } else { "" };
+    let report = trainer::train(
+        &cfg,
+        &args.flags.data,
+        &data,
+        &args.out,
+        &TrainOptions {
+            resume: args.resume,
+            stop_after_epochs: None,
+        },
+        &mut |p| on_progress(&bar, tag, p),
+    )
+    .with_context(|| format!("training into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    if !args.flags.quiet {
+        let last = report.history.last();
+        println!(
+            "{tag}{} epochs, {} parameters, {:.1} s; last: train loss {:.4}, val MAE {} m (constant mean {} m); {}",
+            report.epochs_done,
+            report.parameters,
+            started.elapsed().as_secs_f64(),
+            last.map_or(f64::NAN, |h| h.train_loss),
+            last.and_then(|h| h.val_mae_m).map_or("-".into(), |v| format!("{v:.3}")),
+            last.and_then(|h| h.val_baseline_mae_m).map_or("-".into(), |v| format!("{v:.3}")),
+            report.run_dir.display()
+        );
+    }
+    Ok(())
+}
+
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let device = burn::tensor::Device::flex();
+    let (rc, model) = trainer::load_run(&args.run, &device)
+        .with_context(|| format!("loading run {}", args.run.display()))?;
+    let data = load_data(&rc.config, &args.data, args.quiet)?;
+    let (samples, ev) = trainer::evaluate(&rc, &model, &data, args.split)
+        .with_context(|| format!("evaluating {}", args.run.display()))?;
+    let split = format!("{:?}", args.split).to_lowercase();
+    let name = if rc.baseline { "scratch baseline" } else { "model" };
+    let json = serde_json::json!({
+        "run": args.run.display().to_string(),
+        "data": args.data.display().to_string(),
+        "split": split,
+        "model": name,
+        "encoder": rc.config.encoder,
+        "decoder": rc.config.decoder,
+        "loss": ev.loss,
+        "metrics": ev.metrics,
+        "constant_mean_baseline": ev.baseline,
+        "versions": trainer::versions(),
+    });
+    let out = args.run.join(format!("eval-{split}.json"));
+    depthgen_datasets::fsio::write_atomic(&out, &serde_json::to_vec_pretty(&json)?)
+        .with_context(|| format!("writing {}", out.display()))?;
+    let title = format!("{name} on {split}: target | predicted | |error| (m)");
+    report::save_panels(
+        &args.run.join(format!("panels-{split}.png")),
+        &args.data,
+        &data,
+        &samples,
+        &ev.predictions,
+        args.panels,
+        &title,
+    )
+    .context("writing panels")?;
+    let mut seen = Vec::new();
+    for s in &samples {
+        if !seen.contains(&s.sequence) && seen.len() < 4 {
+            seen.push(s.sequence);
+            let index = data.sequences[s.sequence].index;
+            report::save_sequence_curves(
+                &args.run.join(format!("errors-{split}-seq{index:05}.png")),
+                &data,
+                &samples,
+                &ev.predictions,
+                s.sequence,
+                &format!("{name}: grid min / mean / max error, sequence {index}"),
+            )
+            .context("writing error curves")?;
+        }
+    }
+    if !args.quiet {
+        let (m, b) = (&ev.metrics, &ev.baseline);
+        println!("{name} on {split} ({} windows)        model   constant-mean", m.samples);
+        for (label, a, c) in [
+            ("grid MAE, m", m.mae_m, b.mae_m),
+            ("min error, m", m.min_error_m, b.min_error_m),
+            ("mean error, m", m.mean_error_m, b.mean_error_m),
+            ("max error, m", m.max_error_m, b.max_error_m),
+            ("AbsRel", m.abs_rel, b.abs_rel),
+            ("RMSE, m", m.rmse_m, b.rmse_m),
+            ("delta<1.25", m.delta1, b.delta1),
+            ("d error, m", m.d_error_m, b.d_error_m),
+        ] {
+            println!("  {label:<16} {a:>10.4} {c:>12.4}");
+        }
+        for (bm, bb) in m.bands.iter().zip(&b.bands) {
+            println!(
+                "  band {:>4.1}-{:<4.1} m  {:>10.4} {:>12.4}  ({} cells)",
+                bm.lo_m, bm.hi_m, bm.mae_m, bb.mae_m, bm.cells
+            );
+        }
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
+    let cfg = args.flags.config()?;
+    let data = load_data(&cfg, &args.flags.data, args.flags.quiet)?;
+    let bar = epoch_bar(args.flags.quiet);
+    let rows = ablate::ablate(&cfg, &args.vary, &args.flags.data, &data, &args.out, &mut |name, p| {
+        on_progress(&bar, &format!("[{name}] "), p);
+    })
+    .with_context(|| format!("ablation into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    if !args.flags.quiet {
+        let md = std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default();
+        print!("{md}");
+        println!("{} runs; {}", rows.len(), args.out.join("ablation.csv").display());
+    }
+    Ok(())
+}
