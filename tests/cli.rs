@@ -599,7 +599,16 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     let runs = dir.path().join("runs");
     let cached_run = runs.join("dw");
     let train = |extra: &[&str]| {
-        let mut a = vec!["train", "--data", d, "--history", "2", "--batch", "4", "--quiet"];
+        let mut a = vec![
+            "train",
+            "--data",
+            d,
+            "--history",
+            "2",
+            "--batch",
+            "4",
+            "--quiet",
+        ];
         a.extend_from_slice(extra);
         run(&a)
     };
@@ -607,25 +616,72 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("depthgen features"));
     let f = run(&[
-        "features", d, "--encoder-weights", REDUCED_ENCODER, "--heads", "2", "--input", "56x84",
+        "features",
+        d,
+        "--encoder-weights",
+        REDUCED_ENCODER,
+        "--heads",
+        "2",
+        "--input",
+        "56x84",
         "--quiet",
     ]);
     assert!(f.status.success(), "{}", String::from_utf8_lossy(&f.stderr));
 
     let o = train(&["--out", cached_run.to_str().unwrap(), "--epochs", "2"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for file in ["config.json", "weights.safetensors", "checkpoint.safetensors", "metrics.jsonl", "curves.png"] {
+    for file in [
+        "config.json",
+        "weights.safetensors",
+        "checkpoint.safetensors",
+        "metrics.jsonl",
+        "curves.png",
+    ] {
         assert!(cached_run.join(file).exists(), "{file}");
     }
-    assert_eq!(std::fs::read_to_string(cached_run.join("metrics.jsonl")).unwrap().lines().count(), 2);
+    assert_eq!(
+        std::fs::read_to_string(cached_run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        2
+    );
     // A finished run is not overwritten; --resume with more epochs continues it.
-    assert!(!train(&["--out", cached_run.to_str().unwrap(), "--epochs", "2"]).status.success());
-    let o = train(&["--out", cached_run.to_str().unwrap(), "--epochs", "3", "--resume"]);
-    assert!(!o.status.success(), "a changed --epochs is a different config");
-    let o = train(&["--out", cached_run.to_str().unwrap(), "--epochs", "2", "--resume"]);
+    assert!(
+        !train(&["--out", cached_run.to_str().unwrap(), "--epochs", "2"])
+            .status
+            .success()
+    );
+    let o = train(&[
+        "--out",
+        cached_run.to_str().unwrap(),
+        "--epochs",
+        "3",
+        "--resume",
+    ]);
+    assert!(
+        !o.status.success(),
+        "a changed --epochs is a different config"
+    );
+    let o = train(&[
+        "--out",
+        cached_run.to_str().unwrap(),
+        "--epochs",
+        "2",
+        "--resume",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
-    let e = run(&["eval", "--run", cached_run.to_str().unwrap(), "--data", d, "--split", "test", "--quiet"]);
+    let e = run(&[
+        "eval",
+        "--run",
+        cached_run.to_str().unwrap(),
+        "--data",
+        d,
+        "--split",
+        "test",
+        "--quiet",
+    ]);
     assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
     let metrics: serde_json::Value =
         serde_json::from_slice(&std::fs::read(cached_run.join("eval-test.json")).unwrap()).unwrap();
@@ -637,14 +693,29 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
 
     let scratch_run = runs.join("scratch");
     let o = train(&[
-        "--out", scratch_run.to_str().unwrap(), "--encoder", "scratch", "--scratch-features", "4x6",
-        "--epochs", "1",
+        "--out",
+        scratch_run.to_str().unwrap(),
+        "--encoder",
+        "scratch",
+        "--scratch-features",
+        "4x6",
+        "--epochs",
+        "1",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rc: serde_json::Value =
         serde_json::from_slice(&std::fs::read(scratch_run.join("config.json")).unwrap()).unwrap();
     assert_eq!(rc["baseline"], true);
-    let e = run(&["eval", "--run", scratch_run.to_str().unwrap(), "--data", d, "--split", "val", "--quiet"]);
+    let e = run(&[
+        "eval",
+        "--run",
+        scratch_run.to_str().unwrap(),
+        "--data",
+        d,
+        "--split",
+        "val",
+        "--quiet",
+    ]);
     assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
     let metrics: serde_json::Value =
         serde_json::from_slice(&std::fs::read(scratch_run.join("eval-val.json")).unwrap()).unwrap();
@@ -652,14 +723,38 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
 
     let ab = runs.join("ablate");
     let o = run(&[
-        "ablate", "--data", d, "--out", ab.to_str().unwrap(), "--vary", "history=1,2", "--vary",
-        "bins=4,8", "--epochs", "1", "--batch", "4", "--quiet",
+        "ablate",
+        "--data",
+        d,
+        "--out",
+        ab.to_str().unwrap(),
+        "--vary",
+        "history=1,2",
+        "--vary",
+        "bins=4,8",
+        "--epochs",
+        "1",
+        "--batch",
+        "4",
+        "--quiet",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let csv = std::fs::read_to_string(ab.join("ablation.csv")).unwrap();
     assert_eq!(csv.lines().count(), 5, "{csv}");
-    assert!(std::fs::read_to_string(ab.join("ablation.md")).unwrap().contains("| Model | History | Time stride | # bins |"));
-    let bad = run(&["ablate", "--data", d, "--out", ab.to_str().unwrap(), "--vary", "depth=1"]);
+    assert!(
+        std::fs::read_to_string(ab.join("ablation.md"))
+            .unwrap()
+            .contains("| Model | History | Time stride | # bins |")
+    );
+    let bad = run(&[
+        "ablate",
+        "--data",
+        d,
+        "--out",
+        ab.to_str().unwrap(),
+        "--vary",
+        "depth=1",
+    ]);
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown setting"));
 }
 
@@ -670,7 +765,11 @@ fn encoder_weights_resolve_a_model_id_through_the_hf_cache() {
     let rgb: Vec<u8> = (0..56 * 84 * 3).map(|i| (i * 7 % 251) as u8).collect();
     write_png(&img, 84, 56, &rgb);
     // The layout huggingface_hub writes: refs/main names the snapshot holding the file.
-    let repo = dir.path().join("hf").join("hub").join("models--depth-anything--Depth-Anything-V2-Small");
+    let repo = dir
+        .path()
+        .join("hf")
+        .join("hub")
+        .join("models--depth-anything--Depth-Anything-V2-Small");
     let snapshot = repo.join("snapshots").join("0123abcd");
     std::fs::create_dir_all(&snapshot).unwrap();
     std::fs::create_dir_all(repo.join("refs")).unwrap();
@@ -682,7 +781,14 @@ fn encoder_weights_resolve_a_model_id_through_the_hf_cache() {
     .unwrap();
     let encode = |weights: &str, out: &Path| {
         depthgen()
-            .args(["encode", img.to_str().unwrap(), "--encoder-weights", weights, "--heads", "2"])
+            .args([
+                "encode",
+                img.to_str().unwrap(),
+                "--encoder-weights",
+                weights,
+                "--heads",
+                "2",
+            ])
             .args(["--input", "56x84", "--out", out.to_str().unwrap()])
             .env("HF_HOME", dir.path().join("hf"))
             .env("HF_HUB_OFFLINE", "1")
@@ -700,10 +806,18 @@ fn encoder_weights_resolve_a_model_id_through_the_hf_cache() {
     };
     assert_eq!(load(&by_id), load(&by_path));
     // Not cached and offline: the error says how to get the file.
-    let o = encode("depth-anything/Depth-Anything-V2-Small-hf", &dir.path().join("x.safetensors"));
+    let o = encode(
+        "depth-anything/Depth-Anything-V2-Small-hf",
+        &dir.path().join("x.safetensors"),
+    );
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("huggingface-cli download depth-anything/Depth-Anything-V2-Small-hf model.safetensors"), "{err}");
+    assert!(
+        err.contains(
+            "huggingface-cli download depth-anything/Depth-Anything-V2-Small-hf model.safetensors"
+        ),
+        "{err}"
+    );
     let o = encode("no/such/thing", &dir.path().join("y.safetensors"));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no such file"));
 }

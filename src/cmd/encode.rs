@@ -109,11 +109,7 @@ pub struct EncodeArgs {
 
 pub fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
     let device = args.encoder.device()?;
-    let encoder = Encoder::load(
-        &args.encoder.weights()?,
-        args.encoder.config(),
-        &device,
-    )?;
+    let encoder = Encoder::load(&args.encoder.weights()?, args.encoder.config(), &device)?;
     let bytes =
         std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
     let (w, h, rgb) = decode_png_rgb(&bytes)

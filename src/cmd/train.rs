@@ -11,8 +11,8 @@ use depthgen_train::ablate::{self, Vary};
 use depthgen_train::data::{self, TrainData};
 use depthgen_train::model::{DecoderKind, EncoderKind};
 use depthgen_train::optim::{AdamWConfig, Schedule};
-use depthgen_train::trainer::{self, LossKind, Progress, TrainConfig, TrainOptions};
 use depthgen_train::report;
+use depthgen_train::trainer::{self, LossKind, Progress, TrainConfig, TrainOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Settings shared by `train` and `ablate`.
@@ -73,7 +73,9 @@ pub struct TrainFlags {
 }
 
 fn parse_hw(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s.split_once('x').ok_or_else(|| format!("{s:?}: expected HxW, e.g. 19x34"))?;
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("{s:?}: expected HxW, e.g. 19x34"))?;
     match (h.parse::<usize>(), w.parse::<usize>()) {
         (Ok(h), Ok(w)) if h > 0 && w > 0 => Ok((h, w)),
         _ => Err(format!("{s:?}: expected HxW with positive integers")),
@@ -84,7 +86,9 @@ fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
     match s {
         "cached" => Ok(EncoderKind::Cached),
         "scratch" => Ok(EncoderKind::Scratch),
-        other => Err(format!("unknown encoder {other:?}: expected cached or scratch")),
+        other => Err(format!(
+            "unknown encoder {other:?}: expected cached or scratch"
+        )),
     }
 }
 
@@ -118,7 +122,6 @@ impl TrainFlags {
             epochs: self.epochs,
             seed: self.seed,
             max_train_samples: self.max_train_samples,
-            ..TrainConfig::default()
         })
     }
 }
@@ -159,7 +162,9 @@ fn parse_split(s: &str) -> Result<Split, String> {
         "train" => Ok(Split::Train),
         "val" => Ok(Split::Val),
         "test" => Ok(Split::Test),
-        other => Err(format!("unknown split {other:?}: expected train, val or test")),
+        other => Err(format!(
+            "unknown split {other:?}: expected train, val or test"
+        )),
     }
 }
 
@@ -180,9 +185,14 @@ pub struct AblateArgs {
 
 fn load_data(cfg: &TrainConfig, dir: &Path, quiet: bool) -> anyhow::Result<TrainData> {
     let source = trainer::data_source(cfg, dir)?;
-    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new_spinner() };
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new_spinner()
+    };
     bar.set_style(
-        ProgressStyle::with_template("{spinner} loading {pos} frames  {per_sec}").expect("valid template"),
+        ProgressStyle::with_template("{spinner} loading {pos} frames  {per_sec}")
+            .expect("valid template"),
     );
     let data = data::load(dir, &source, |n| bar.inc(n))
         .with_context(|| format!("loading training data from {}", dir.display()))?;
@@ -215,11 +225,17 @@ fn on_progress(bar: &ProgressBar, label: &str, p: Progress) {
             bar.set_message(format!("{loss:.4}"));
             bar.inc(1);
         }
-        Progress::EpochDone { epoch, train_loss, val_loss } => {
+        Progress::EpochDone {
+            epoch,
+            train_loss,
+            val_loss,
+        } => {
             bar.println(format!(
                 "{label}epoch {}: train loss {train_loss:.4}{}",
                 epoch + 1,
-                val_loss.map(|v| format!(", val loss {v:.4}")).unwrap_or_default()
+                val_loss
+                    .map(|v| format!(", val loss {v:.4}"))
+                    .unwrap_or_default()
             ));
         }
     }
@@ -230,7 +246,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let data = load_data(&cfg, &args.flags.data, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let started = Instant::now();
-    let tag = if cfg.encoder == EncoderKind::Scratch { "[scratch baseline] " } else { "" };
+    let tag = if cfg.encoder == EncoderKind::Scratch {
+        "[scratch baseline] "
+    } else {
+        ""
+    };
     let report = trainer::train(
         &cfg,
         &args.flags.data,
@@ -252,8 +272,10 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             report.parameters,
             started.elapsed().as_secs_f64(),
             last.map_or(f64::NAN, |h| h.train_loss),
-            last.and_then(|h| h.val_mae_m).map_or("-".into(), |v| format!("{v:.3}")),
-            last.and_then(|h| h.val_baseline_mae_m).map_or("-".into(), |v| format!("{v:.3}")),
+            last.and_then(|h| h.val_mae_m)
+                .map_or("-".into(), |v| format!("{v:.3}")),
+            last.and_then(|h| h.val_baseline_mae_m)
+                .map_or("-".into(), |v| format!("{v:.3}")),
             report.run_dir.display()
         );
     }
@@ -268,7 +290,11 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let (samples, ev) = trainer::evaluate(&rc, &model, &data, args.split)
         .with_context(|| format!("evaluating {}", args.run.display()))?;
     let split = format!("{:?}", args.split).to_lowercase();
-    let name = if rc.baseline { "scratch baseline" } else { "model" };
+    let name = if rc.baseline {
+        "scratch baseline"
+    } else {
+        "model"
+    };
     let json = serde_json::json!({
         "run": args.run.display().to_string(),
         "data": args.data.display().to_string(),
@@ -313,7 +339,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     if !args.quiet {
         let (m, b) = (&ev.metrics, &ev.baseline);
-        println!("{name} on {split} ({} windows)        model   constant-mean", m.samples);
+        println!(
+            "{name} on {split} ({} windows)        model   constant-mean",
+            m.samples
+        );
         for (label, a, c) in [
             ("grid MAE, m", m.mae_m, b.mae_m),
             ("min error, m", m.min_error_m, b.min_error_m),
@@ -341,15 +370,26 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config()?;
     let data = load_data(&cfg, &args.flags.data, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
-    let rows = ablate::ablate(&cfg, &args.vary, &args.flags.data, &data, &args.out, &mut |name, p| {
-        on_progress(&bar, &format!("[{name}] "), p);
-    })
+    let rows = ablate::ablate(
+        &cfg,
+        &args.vary,
+        &args.flags.data,
+        &data,
+        &args.out,
+        &mut |name, p| {
+            on_progress(&bar, &format!("[{name}] "), p);
+        },
+    )
     .with_context(|| format!("ablation into {}", args.out.display()))?;
     bar.finish_and_clear();
     if !args.flags.quiet {
         let md = std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default();
         print!("{md}");
-        println!("{} runs; {}", rows.len(), args.out.join("ablation.csv").display());
+        println!(
+            "{} runs; {}",
+            rows.len(),
+            args.out.join("ablation.csv").display()
+        );
     }
     Ok(())
 }

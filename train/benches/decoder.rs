@@ -15,13 +15,26 @@ fn bench(c: &mut Criterion) {
     let data = synthetic(2, 40, 384, (19, 34), 1);
     let device = Device::flex();
     let ad = device.clone().autodiff();
-    for decoder in [DecoderKind::Depthwise, DecoderKind::Pool, DecoderKind::Vanilla] {
-        let cfg = TrainConfig { decoder, batch: 16, ..TrainConfig::default() };
+    for decoder in [
+        DecoderKind::Depthwise,
+        DecoderKind::Pool,
+        DecoderKind::Vanilla,
+    ] {
+        let cfg = TrainConfig {
+            decoder,
+            batch: 16,
+            ..TrainConfig::default()
+        };
         let samples = data::samples(&data, Split::Train, cfg.history, cfg.stride);
         let batch = &samples[..cfg.batch];
         let bins_m = trainer::bins_m(&cfg, &data);
         let bins = bins_tensor(&bins_m, &ad);
-        let li = LossInputs { kind: cfg.loss, bins: &bins, bins_m: &bins_m, band_weights: [1.0; 4] };
+        let li = LossInputs {
+            kind: cfg.loss,
+            bins: &bins,
+            bins_m: &bins_m,
+            band_weights: [1.0; 4],
+        };
         let shape = trainer::model_shape(&cfg, &data);
         let mut model = Some(DepthModel::new(&ad, &shape));
         let mut adamw = AdamW::new(cfg.adamw);
@@ -31,7 +44,8 @@ fn bench(c: &mut Criterion) {
         group.bench_function("batch16", |b| {
             b.iter(|| {
                 let m = model.take().expect("model");
-                let (m, _) = train_step(m, &mut adamw, &data, batch, &cfg, &li, 3e-4, &ad).expect("step");
+                let (m, _) =
+                    train_step(m, &mut adamw, &data, batch, &cfg, &li, 3e-4, &ad).expect("step");
                 model = Some(m);
             });
         });

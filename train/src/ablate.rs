@@ -106,7 +106,11 @@ pub fn ablate(
     progress: &mut dyn FnMut(&str, Progress),
 ) -> Result<Vec<AblationRow>, TrainError> {
     let mut rows = Vec::new();
-    let test_split = if data::has_split(data, Split::Test) { Split::Test } else { Split::Val };
+    let test_split = if data::has_split(data, Split::Test) {
+        Split::Test
+    } else {
+        Split::Val
+    };
     for (name, cfg) in combinations(base, vary) {
         let dir = out.join(name.replace([',', '='], "_"));
         let report = trainer::train(
@@ -143,7 +147,8 @@ fn write_tables(out: &Path, rows: &[AblationRow]) -> Result<(), TrainError> {
     let mut md = String::from(
         "| Model | History | Time stride | # bins | Learning rate | Train loss | Test loss | Test MAE (m) | Parameters |\n|---|---|---|---|---|---|---|---|---|\n",
     );
-    let mut csv = String::from("model,history,stride,bins,lr,train_loss,test_loss,test_mae_m,parameters\n");
+    let mut csv =
+        String::from("model,history,stride,bins,lr,train_loss,test_loss,test_mae_m,parameters\n");
     let best = rows
         .iter()
         .map(|r| r.test_loss)
@@ -161,14 +166,26 @@ fn write_tables(out: &Path, rows: &[AblationRow]) -> Result<(), TrainError> {
             r.parameters.to_string(),
         ];
         let line = if r.test_loss == best {
-            cells.iter().map(|c| format!("**{c}**")).collect::<Vec<_>>().join(" | ")
+            cells
+                .iter()
+                .map(|c| format!("**{c}**"))
+                .collect::<Vec<_>>()
+                .join(" | ")
         } else {
             cells.join(" | ")
         };
         md.push_str(&format!("| {line} |\n"));
         csv.push_str(&format!(
             "{},{},{},{},{},{},{},{},{}\n",
-            r.decoder, r.history, r.stride, r.bins, r.lr, r.train_loss, r.test_loss, r.test_mae_m, r.parameters
+            r.decoder,
+            r.history,
+            r.stride,
+            r.bins,
+            r.lr,
+            r.train_loss,
+            r.test_loss,
+            r.test_mae_m,
+            r.parameters
         ));
     }
     fsio::write_atomic(&out.join("ablation.md"), md.as_bytes())?;

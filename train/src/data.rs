@@ -97,7 +97,10 @@ pub fn feature_dir(data: &Path, id: Option<&str>) -> Result<PathBuf, DataError> 
         return if dir.is_dir() {
             Ok(dir)
         } else {
-            Err(invalid(&dir, "no such feature cache (run `depthgen features` first)"))
+            Err(invalid(
+                &dir,
+                "no such feature cache (run `depthgen features` first)",
+            ))
         };
     }
     let entries = std::fs::read_dir(&root).map_err(|_| {
@@ -163,11 +166,18 @@ pub fn load(
                 read_features(&file, &entry.sha256, &times_ns)?
             }
             Source::Rgb { feature_hw } => (read_rgb(reader, &path, *feature_hw)?, {
-                (3, feature_hw.0 * SCRATCH_STRIDE, feature_hw.1 * SCRATCH_STRIDE)
+                (
+                    3,
+                    feature_hw.0 * SCRATCH_STRIDE,
+                    feature_hw.1 * SCRATCH_STRIDE,
+                )
             }),
         };
         if *frame_shape.get_or_insert(shape) != shape {
-            return Err(invalid(&path, "inputs of different shapes across sequences"));
+            return Err(invalid(
+                &path,
+                "inputs of different shapes across sequences",
+            ));
         }
         progress(times_ns.len() as u64);
         sequences.push(SequenceData {
@@ -181,8 +191,8 @@ pub fn load(
             inputs,
         });
     }
-    let frame_shape =
-        frame_shape.ok_or_else(|| invalid(&dir.join("manifest.json"), "dataset has no sequences"))?;
+    let frame_shape = frame_shape
+        .ok_or_else(|| invalid(&dir.join("manifest.json"), "dataset has no sequences"))?;
     Ok(TrainData {
         camera: manifest.camera,
         collision_model: manifest.collision_model,
@@ -228,11 +238,17 @@ fn read_features(
     if stamps != times_ns {
         return Err(invalid(file, "frame timestamps differ from the sequence's"));
     }
-    let t = st
-        .tensor("features")
-        .map_err(|_| invalid(file, "no tensor `features` (cache made with --layers last?)"))?;
+    let t = st.tensor("features").map_err(|_| {
+        invalid(
+            file,
+            "no tensor `features` (cache made with --layers last?)",
+        )
+    })?;
     let &[frames, c, h, w] = t.shape() else {
-        return Err(invalid(file, format!("features shape {:?}, expected (T, C, h, w)", t.shape())));
+        return Err(invalid(
+            file,
+            format!("features shape {:?}, expected (T, C, h, w)", t.shape()),
+        ));
     };
     if frames != times_ns.len() {
         return Err(invalid(file, "feature count differs from the frame count"));
@@ -250,7 +266,12 @@ fn read_features(
                 .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                 .collect(),
         ),
-        other => return Err(invalid(file, format!("features dtype {other:?}, expected F16 or F32"))),
+        other => {
+            return Err(invalid(
+                file,
+                format!("features dtype {other:?}, expected F16 or F32"),
+            ));
+        }
     };
     Ok((inputs, (c, h, w)))
 }
@@ -409,19 +430,35 @@ pub fn assemble(
 
 /// A random data set for benchmarks and tests: `sequences` sequences of `frames` frames with
 /// uniform random features (C x h x w) and grids (0.3..9 m); the last sequence is the val split.
-pub fn synthetic(sequences: usize, frames: usize, c: usize, hw: (usize, usize), seed: u64) -> TrainData {
+pub fn synthetic(
+    sequences: usize,
+    frames: usize,
+    c: usize,
+    hw: (usize, usize),
+    seed: u64,
+) -> TrainData {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let per_frame = c * hw.0 * hw.1;
     let seqs = (0..sequences)
         .map(|i| SequenceData {
             index: i as u32,
             file: format!("seq-{i:05}.mcap"),
-            split: if i + 1 == sequences && sequences > 1 { Split::Val } else { Split::Train },
+            split: if i + 1 == sequences && sequences > 1 {
+                Split::Val
+            } else {
+                Split::Train
+            },
             times_ns: (0..frames as u64).map(|t| t * 16_666_667).collect(),
-            grids: (0..frames * 28).map(|_| rng.random_range(0.3f32..9.0)).collect(),
+            grids: (0..frames * 28)
+                .map(|_| rng.random_range(0.3f32..9.0))
+                .collect(),
             d_m: (0..frames).map(|_| rng.random_range(0.3f32..9.0)).collect(),
             boxes_px: vec![[300.0, 150.0, 660.0, 390.0]; frames],
-            inputs: FrameInputs::F32((0..frames * per_frame).map(|_| rng.random_range(-1.0f32..1.0)).collect()),
+            inputs: FrameInputs::F32(
+                (0..frames * per_frame)
+                    .map(|_| rng.random_range(-1.0f32..1.0))
+                    .collect(),
+            ),
         })
         .collect();
     TrainData {
@@ -441,4 +478,3 @@ pub fn synthetic(sequences: usize, frames: usize, c: usize, hw: (usize, usize), 
         grid: (4, 7),
     }
 }
-

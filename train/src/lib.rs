@@ -4,8 +4,14 @@
 
 /// Ablation grids as thesis table 2.3.
 pub mod ablate;
+/// Bicubic resampling with PyTorch's `upsample_bicubic2d` arithmetic.
+pub mod bicubic;
 /// Training data: cached features or RGB, grid targets, history windows, batches.
 pub mod data;
+/// The ViT-S/14 encoder: weights, position-embedding interpolation, intermediate features.
+pub mod encoder;
+/// The per-sequence feature cache (safetensors), keyed by an encoder id.
+pub mod features;
 /// Grid metrics: MAE, min/mean/max errors, AbsRel, RMSE, delta, corridor d, distance bands.
 pub mod metrics;
 /// The bin-softmax decoder (vanilla / pool / depthwise) and the scratch baseline encoder (burn).
@@ -14,19 +20,13 @@ pub mod model;
 pub mod optim;
 /// PNG line charts.
 pub mod plot;
+/// Image preprocessing for the encoder (resize, ImageNet normalisation).
+pub mod preprocess;
 /// Evaluation pictures: fig. 2.20/2.21 panels and fig. 2.11 curves.
 pub mod report;
 /// The training loop, run folders, checkpoints and evaluation.
 pub mod trainer;
 /// Encoder weights from a path or a Hugging Face model id (local HF cache, hf-hub download).
 pub mod weights;
-/// Bicubic resampling with PyTorch's `upsample_bicubic2d` arithmetic.
-pub mod bicubic;
-/// The ViT-S/14 encoder: weights, position-embedding interpolation, intermediate features.
-pub mod encoder;
-/// The per-sequence feature cache (safetensors), keyed by an encoder id.
-pub mod features;
-/// Image preprocessing for the encoder (resize, ImageNet normalisation).
-pub mod preprocess;
 
 pub use encoder::{Encoder, EncoderConfig, PosInterp, Version};

@@ -55,13 +55,23 @@ pub struct MetricsAccumulator {
 
 /// Cells of a `rows x cols` grid over a `width x height` image that the box [u0, v0, u1, v1]
 /// overlaps (the grid's cell bounds as in `deploy::collision::coarse_grid`).
-pub fn cells_in_box(box_px: [f64; 4], (rows, cols): (usize, usize), (width, height): (u32, u32)) -> Vec<usize> {
+pub fn cells_in_box(
+    box_px: [f64; 4],
+    (rows, cols): (usize, usize),
+    (width, height): (u32, u32),
+) -> Vec<usize> {
     let (w, h) = (f64::from(width), f64::from(height));
     let mut out = Vec::new();
     for r in 0..rows {
-        let (y0, y1) = ((r as f64 * h / rows as f64).floor(), ((r + 1) as f64 * h / rows as f64).floor());
+        let (y0, y1) = (
+            (r as f64 * h / rows as f64).floor(),
+            ((r + 1) as f64 * h / rows as f64).floor(),
+        );
         for c in 0..cols {
-            let (x0, x1) = ((c as f64 * w / cols as f64).floor(), ((c + 1) as f64 * w / cols as f64).floor());
+            let (x0, x1) = (
+                (c as f64 * w / cols as f64).floor(),
+                ((c + 1) as f64 * w / cols as f64).floor(),
+            );
             if box_px[0] < x1 && box_px[2] > x0 && box_px[1] < y1 && box_px[3] > y0 {
                 out.push(r * cols + c);
             }

@@ -135,12 +135,7 @@ impl ConvBn {
                 x,
                 self.weight.val(),
                 None,
-                ConvOptions::new(
-                    [self.stride, self.stride],
-                    [pad, pad],
-                    [1, 1],
-                    self.groups,
-                ),
+                ConvOptions::new([self.stride, self.stride], [pad, pad], [1, 1], self.groups),
             )
         };
         let mut y = self.bn.forward(y);
@@ -213,7 +208,13 @@ pub struct Decoder {
 
 impl Decoder {
     /// Builds a decoder for `cin` input channels.
-    pub fn new(device: &Device, kind: DecoderKind, cin: usize, bins: usize, grid: (usize, usize)) -> Self {
+    pub fn new(
+        device: &Device,
+        kind: DecoderKind,
+        cin: usize,
+        bins: usize,
+        grid: (usize, usize),
+    ) -> Self {
         let (stem, blocks, width) = match kind {
             DecoderKind::Vanilla => (
                 vec![
@@ -364,7 +365,9 @@ impl DepthModel {
 pub fn expected_depth(logits: Tensor<4>, bins: &Tensor<1>) -> Tensor<3> {
     let [k] = bins.dims();
     let p = softmax(logits, 1);
-    (p * bins.clone().reshape([1, k, 1, 1])).sum_dim(1).squeeze_dim(1)
+    (p * bins.clone().reshape([1, k, 1, 1]))
+        .sum_dim(1)
+        .squeeze_dim(1)
 }
 
 /// The fixed depth bins as a tensor on `device` (thesis: b_k = 0.01 (10 / 0.01)^(k/(K-1))).

@@ -124,7 +124,13 @@ pub fn load_named<M: Module>(
     let module = module.map(&mut load);
     let unexpected: Vec<&String> = tensors
         .keys()
-        .filter(|k| !load.seen.contains(k) && !load.wrong_shape.iter().any(|w| w.starts_with(&format!("{k}:"))))
+        .filter(|k| {
+            !load.seen.contains(k)
+                && !load
+                    .wrong_shape
+                    .iter()
+                    .any(|w| w.starts_with(&format!("{k}:")))
+        })
         .collect();
     if load.missing.is_empty() && load.wrong_shape.is_empty() && unexpected.is_empty() {
         Ok(module)
@@ -297,8 +303,14 @@ impl ModuleMapper for AdamWMapper<'_> {
         let t = self.opt.step as i32;
         let bias1 = 1.0 - cfg.beta1.powi(t);
         let bias2 = 1.0 - cfg.beta2.powi(t);
-        let denom = v.clone().sqrt().div_scalar(bias2.sqrt()).add_scalar(cfg.eps);
-        let update = (m.clone() / denom).mul_scalar(self.lr / bias1).reshape(dims);
+        let denom = v
+            .clone()
+            .sqrt()
+            .div_scalar(bias2.sqrt())
+            .add_scalar(cfg.eps);
+        let update = (m.clone() / denom)
+            .mul_scalar(self.lr / bias1)
+            .reshape(dims);
         let decayed = if cfg.weight_decay == 0.0 {
             p
         } else {
@@ -318,7 +330,7 @@ struct GradNorm<'a> {
 impl ModuleVisitor for GradNorm<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if let Some(g) = self.grads.get::<D>(param.id) {
-            self.sum_sq += g.square().sum().into_scalar::<f32>() as f64;
+            self.sum_sq += f64::from(g.square().sum().into_scalar::<f32>());
         }
     }
 }
@@ -345,7 +357,9 @@ impl std::str::FromStr for Schedule {
         match s {
             "constant" => Ok(Self::Constant),
             "cosine" => Ok(Self::Cosine),
-            other => Err(format!("unknown schedule {other:?}: expected constant or cosine")),
+            other => Err(format!(
+                "unknown schedule {other:?}: expected constant or cosine"
+            )),
         }
     }
 }

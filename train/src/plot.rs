@@ -43,7 +43,8 @@ fn fmt_tick(v: f64) -> String {
 fn draw(canvas: &mut Canvas, chart: &Chart, ox: i64, oy: i64) {
     let (w, h) = (PANEL_W as i64, PANEL_H as i64);
     let pts = chart.series.iter().flat_map(|s| s.points.iter());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
+    let (mut x0, mut x1, mut y0, mut y1) =
+        (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
     for &(x, y) in pts {
         if x.is_finite() && y.is_finite() {
             x0 = x0.min(x);

@@ -13,7 +13,14 @@ use crate::plot::{Chart, Series, save_charts};
 const THUMB_W: usize = 280;
 const CELL: usize = 40;
 
-fn draw_grid(canvas: &mut Canvas, grid: &[f32], (rows, cols): (usize, usize), x: i64, y: i64, error: bool) {
+fn draw_grid(
+    canvas: &mut Canvas,
+    grid: &[f32],
+    (rows, cols): (usize, usize),
+    x: i64,
+    y: i64,
+    error: bool,
+) {
     for r in 0..rows {
         for c in 0..cols {
             let v = f64::from(grid[r * cols + c]);
@@ -75,16 +82,35 @@ pub fn save_panels(
         }
         let (_, reader) = open.as_mut().expect("opened above");
         let frame = reader.frame(s.frame)?;
-        let (thumb, tw, th) = thumbnail(&frame.rgb, frame.width as usize, frame.height as usize, THUMB_W);
+        let (thumb, tw, th) = thumbnail(
+            &frame.rgb,
+            frame.width as usize,
+            frame.height as usize,
+            THUMB_W,
+        );
         let y = 30 + row * row_h;
         canvas.blit(&thumb, tw, th, 8, y + 20);
         let target = &seq.grids[s.frame * cells..][..cells];
         let pred = &predictions[i * cells..][..cells];
-        let err: Vec<f32> = pred.iter().zip(target).map(|(p, t)| (p - t).abs()).collect();
-        canvas.text(8, y as i64 + 4, 1, BLACK, &format!("seq {} frame {}", seq.index, s.frame));
-        for (k, (name, grid, is_err)) in [("target", target, false), ("predicted", pred, false), ("|error|", &err[..], true)]
-            .into_iter()
-            .enumerate()
+        let err: Vec<f32> = pred
+            .iter()
+            .zip(target)
+            .map(|(p, t)| (p - t).abs())
+            .collect();
+        canvas.text(
+            8,
+            y as i64 + 4,
+            1,
+            BLACK,
+            &format!("seq {} frame {}", seq.index, s.frame),
+        );
+        for (k, (name, grid, is_err)) in [
+            ("target", target, false),
+            ("predicted", pred, false),
+            ("|error|", &err[..], true),
+        ]
+        .into_iter()
+        .enumerate()
         {
             let x = (THUMB_W + 16 + k * (cols * CELL + 16)) as i64;
             canvas.text(x, y as i64 + 4, 1, BLACK, name);
@@ -110,7 +136,11 @@ pub fn save_sequence_curves(
         ("mean", viz::GREEN, Vec::new()),
         ("max", viz::RED, Vec::new()),
     ];
-    for (i, s) in samples.iter().enumerate().filter(|(_, s)| s.sequence == sequence) {
+    for (i, s) in samples
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.sequence == sequence)
+    {
         let target = &seq.grids[s.frame * cells..][..cells];
         let pred = &predictions[i * cells..][..cells];
         let stat = |g: &[f32], k: usize| -> f64 {

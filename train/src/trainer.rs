@@ -45,7 +45,9 @@ impl std::str::FromStr for LossKind {
             "l1" => Ok(Self::L1),
             "weighted-l1" => Ok(Self::WeightedL1),
             "ce-l1" => Ok(Self::CeL1),
-            other => Err(format!("unknown loss {other:?}: expected l1, weighted-l1 or ce-l1")),
+            other => Err(format!(
+                "unknown loss {other:?}: expected l1, weighted-l1 or ce-l1"
+            )),
         }
     }
 }
@@ -138,9 +140,18 @@ pub struct EpochMetrics {
 /// Progress events of [`train`].
 #[derive(Debug, Clone, Copy)]
 pub enum Progress {
-    Epoch { epoch: usize, steps: u64 },
-    Step { loss: f64 },
-    EpochDone { epoch: usize, train_loss: f64, val_loss: Option<f64> },
+    Epoch {
+        epoch: usize,
+        steps: u64,
+    },
+    Step {
+        loss: f64,
+    },
+    EpochDone {
+        epoch: usize,
+        train_loss: f64,
+        val_loss: Option<f64>,
+    },
 }
 
 /// Options of one [`train`] call that are not part of the run's identity.
@@ -181,7 +192,9 @@ pub fn model_shape(cfg: &TrainConfig, data: &TrainData) -> ModelShape {
 /// Where `load_data` reads inputs for `cfg`.
 pub fn data_source(cfg: &TrainConfig, dir: &Path) -> Result<data::Source, TrainError> {
     Ok(match cfg.encoder {
-        EncoderKind::Cached => data::Source::Features(data::feature_dir(dir, cfg.features.as_deref())?),
+        EncoderKind::Cached => {
+            data::Source::Features(data::feature_dir(dir, cfg.features.as_deref())?)
+        }
         EncoderKind::Scratch => data::Source::Rgb {
             feature_hw: cfg.scratch_feature_hw,
         },
@@ -211,7 +224,7 @@ fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
         return bad("--lr must be a positive number");
     }
-    if cfg.clip_norm.is_some_and(|c| !(c > 0.0)) {
+    if cfg.clip_norm.is_some_and(|c| c.is_nan() || c <= 0.0) {
         return bad("--clip-norm must be positive");
     }
     Ok(())
@@ -272,7 +285,13 @@ pub fn nearest_bin(t: f32, bins_m: &[f64]) -> usize {
 }
 
 /// Builds the model's input tensor (B, H*C, h, w) on `device`.
-pub fn input_tensor(data: &TrainData, x: Vec<f32>, batch: usize, history: usize, device: &Device) -> Tensor<4> {
+pub fn input_tensor(
+    data: &TrainData,
+    x: Vec<f32>,
+    batch: usize,
+    history: usize,
+    device: &Device,
+) -> Tensor<4> {
     let (c, h, w) = data.frame_shape;
     Tensor::from_data(TensorData::new(x, [batch, history * c, h, w]), device)
 }
@@ -337,12 +356,18 @@ fn batch_loss(
     let loss = match li.kind {
         LossKind::L1 => abs.mean(),
         LossKind::WeightedL1 => {
-            let w: Vec<f32> = target.iter().map(|&v| li.band_weights[band_of(v)]).collect();
+            let w: Vec<f32> = target
+                .iter()
+                .map(|&v| li.band_weights[band_of(v)])
+                .collect();
             let w = Tensor::<3>::from_data(TensorData::new(w, [b, rows, cols]), device);
             (abs * w).mean()
         }
         LossKind::CeL1 => {
-            let idx: Vec<i64> = target.iter().map(|&v| nearest_bin(v, li.bins_m) as i64).collect();
+            let idx: Vec<i64> = target
+                .iter()
+                .map(|&v| nearest_bin(v, li.bins_m) as i64)
+                .collect();
             let idx = Tensor::<4, Int>::from_data(TensorData::new(idx, [b, 1, rows, cols]), device);
             let logp = log_softmax(logits, 1);
             let ce = logp.gather(1, idx).neg().mean();
@@ -394,7 +419,11 @@ fn evaluate_samples(
         let pred = tensor_values(pred);
         for (i, s) in chunk.iter().enumerate() {
             let seq = &data.sequences[s.sequence];
-            let box_cells = cells_in_box(seq.boxes_px[s.frame], data.grid, (camera.width, camera.height));
+            let box_cells = cells_in_box(
+                seq.boxes_px[s.frame],
+                data.grid,
+                (camera.width, camera.height),
+            );
             let p = &pred[i * cells..][..cells];
             let t = &y[i * cells..][..cells];
             acc.add(p, t, seq.d_m[s.frame], &box_cells);
@@ -413,7 +442,10 @@ fn evaluate_samples(
 /// Versions recorded in every artefact.
 pub fn versions() -> BTreeMap<String, String> {
     BTreeMap::from([
-        ("depthgen".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+        (
+            "depthgen".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        ),
         ("burn".to_string(), "0.22.1".to_string()),
     ])
 }
@@ -443,18 +475,23 @@ fn write_safetensors(
             )
         })
         .collect();
-    let meta: std::collections::HashMap<String, String> =
-        metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let meta: std::collections::HashMap<String, String> = metadata
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     let out = safetensors::serialize(views, Some(meta))
         .map_err(|e| run_error(path, format!("serialising: {e}")))?;
     fsio::write_atomic(path, &out)?;
     Ok(())
 }
 
+/// Tensors by name.
+pub type NamedTensors = BTreeMap<String, NamedTensor>;
+
 /// Reads every F32 tensor and the metadata of a safetensors file.
 pub fn read_safetensors(
     path: &Path,
-) -> Result<(BTreeMap<String, NamedTensor>, BTreeMap<String, String>), TrainError> {
+) -> Result<(NamedTensors, BTreeMap<String, String>), TrainError> {
     let bytes = std::fs::read(path).map_err(|e| run_error(path, format!("reading: {e}")))?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| run_error(path, format!("not a safetensors file: {e}")))?;
@@ -463,7 +500,10 @@ pub fn read_safetensors(
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != safetensors::Dtype::F32 {
-            return Err(run_error(path, format!("tensor {name} is {:?}, expected F32", view.dtype())));
+            return Err(run_error(
+                path,
+                format!("tensor {name} is {:?}, expected F32", view.dtype()),
+            ));
         }
         out.insert(
             name,
@@ -542,7 +582,8 @@ pub fn train(
     if let Some(max) = cfg.max_train_samples
         && max < train_samples.len()
     {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(cfg.seed, 0x5a3b));
+        let mut rng =
+            rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(cfg.seed, 0x5a3b));
         train_samples.shuffle(&mut rng);
         train_samples.truncate(max);
         train_samples.sort_by_key(|s| (s.sequence, s.frame));
@@ -555,9 +596,13 @@ pub fn train(
         bins_m: &bins_m,
         band_weights: band_weights(data, &train_samples),
     };
-    let li_eval = LossInputs { bins: &bins_eval, ..li };
+    let li_eval = LossInputs {
+        bins: &bins_eval,
+        ..li
+    };
 
-    std::fs::create_dir_all(run_dir).map_err(|e| run_error(run_dir, format!("creating run folder: {e}")))?;
+    std::fs::create_dir_all(run_dir)
+        .map_err(|e| run_error(run_dir, format!("creating run folder: {e}")))?;
     let ckpt_path = run_dir.join("checkpoint.safetensors");
     let config_path = run_dir.join("config.json");
     let run_config = RunConfig {
@@ -576,7 +621,10 @@ pub fn train(
     ad.seed(cfg.seed);
     let mut model = DepthModel::new(&ad, &shape);
     let parameters = optim::trainable_count(&model);
-    let run_config = RunConfig { parameters, ..run_config };
+    let run_config = RunConfig {
+        parameters,
+        ..run_config
+    };
     let mut adamw = AdamW::new(cfg.adamw);
     let mut history: Vec<EpochMetrics> = Vec::new();
     let mut start_epoch = 0;
@@ -608,7 +656,8 @@ pub fn train(
             .map(|(n, t)| (n["model.".len()..].to_string(), t))
             .collect();
         model = optim::load_named(model, &weights).map_err(|e| run_error(&ckpt_path, e))?;
-        adamw = AdamW::import(cfg.adamw, step, &moments, &device).map_err(|e| run_error(&ckpt_path, e))?;
+        adamw = AdamW::import(cfg.adamw, step, &moments, &device)
+            .map_err(|e| run_error(&ckpt_path, e))?;
         history = read_metrics(&run_dir.join("metrics.jsonl"))?;
         history.truncate(epoch);
         start_epoch = epoch;
@@ -625,20 +674,34 @@ pub fn train(
 
     let steps_per_epoch = train_samples.len().div_ceil(cfg.batch) as u64;
     let total_steps = steps_per_epoch * cfg.epochs as u64;
-    let mut epochs_this_call = 0;
-    for epoch in start_epoch..cfg.epochs {
-        if opts.stop_after_epochs.is_some_and(|n| epochs_this_call >= n) {
+    for (epochs_this_call, epoch) in (start_epoch..cfg.epochs).enumerate() {
+        if opts
+            .stop_after_epochs
+            .is_some_and(|n| epochs_this_call >= n)
+        {
             break;
         }
         let started = Instant::now();
-        progress(Progress::Epoch { epoch, steps: steps_per_epoch });
+        progress(Progress::Epoch {
+            epoch,
+            steps: steps_per_epoch,
+        });
         let mut order = train_samples.clone();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(cfg.seed, epoch as u64 + 1));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(
+            cfg.seed,
+            epoch as u64 + 1,
+        ));
         order.shuffle(&mut rng);
         let mut loss_sum = 0.0;
         let mut lr = cfg.lr;
         for chunk in order.chunks(cfg.batch) {
-            lr = optim::learning_rate(cfg.schedule, cfg.lr, adamw.step, total_steps, cfg.warmup_steps);
+            lr = optim::learning_rate(
+                cfg.schedule,
+                cfg.lr,
+                adamw.step,
+                total_steps,
+                cfg.warmup_steps,
+            );
             let loss_value;
             (model, loss_value) = train_step(model, &mut adamw, data, chunk, cfg, &li, lr, &ad)?;
             loss_sum += loss_value * chunk.len() as f64;
@@ -649,8 +712,20 @@ pub fn train(
         let (val_loss, val_mae, val_base) = if val_samples.is_empty() {
             (None, None, None)
         } else {
-            let ev = evaluate_samples(&model.valid(), data, &val_samples, cfg, &li_eval, &baseline, &device);
-            (Some(ev.loss), Some(ev.metrics.mae_m), Some(ev.baseline.mae_m))
+            let ev = evaluate_samples(
+                &model.valid(),
+                data,
+                &val_samples,
+                cfg,
+                &li_eval,
+                &baseline,
+                &device,
+            );
+            (
+                Some(ev.loss),
+                Some(ev.metrics.mae_m),
+                Some(ev.baseline.mae_m),
+            )
         };
         let line = EpochMetrics {
             epoch: epoch + 1,
@@ -665,8 +740,11 @@ pub fn train(
         };
         history.push(line);
         save_checkpoint(run_dir, &run_config, &model, &adamw, epoch + 1, &history)?;
-        progress(Progress::EpochDone { epoch, train_loss, val_loss });
-        epochs_this_call += 1;
+        progress(Progress::EpochDone {
+            epoch,
+            train_loss,
+            val_loss,
+        });
     }
     Ok(TrainReport {
         run_dir: run_dir.to_path_buf(),
@@ -682,7 +760,9 @@ fn read_metrics(path: &Path) -> Result<Vec<EpochMetrics>, TrainError> {
     };
     text.lines()
         .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str(l).map_err(|e| run_error(path, format!("bad metrics line: {e}"))))
+        .map(|l| {
+            serde_json::from_str(l).map_err(|e| run_error(path, format!("bad metrics line: {e}")))
+        })
         .collect()
 }
 
@@ -696,7 +776,10 @@ fn save_checkpoint(
 ) -> Result<(), TrainError> {
     let weights = optim::named_tensors(model);
     let mut meta = BTreeMap::new();
-    meta.insert("config".to_string(), serde_json::to_string(rc).expect("config serialises"));
+    meta.insert(
+        "config".to_string(),
+        serde_json::to_string(rc).expect("config serialises"),
+    );
     meta.insert("epoch".to_string(), epoch.to_string());
     meta.insert("step".to_string(), adamw.step.to_string());
     write_safetensors(&run_dir.join("weights.safetensors"), &weights, &meta)?;
@@ -718,22 +801,38 @@ fn save_checkpoint(
 }
 
 /// `curves.png`: train / val loss and val MAE against the constant baseline, per epoch.
-pub fn save_curves(path: &Path, history: &[EpochMetrics], baseline_run: bool) -> Result<(), TrainError> {
+pub fn save_curves(
+    path: &Path,
+    history: &[EpochMetrics],
+    baseline_run: bool,
+) -> Result<(), TrainError> {
     let pts = |f: &dyn Fn(&EpochMetrics) -> Option<f64>| -> Vec<(f64, f64)> {
         history
             .iter()
             .filter_map(|h| f(h).map(|v| (h.epoch as f64, v)))
             .collect()
     };
-    let tag = if baseline_run { " (scratch baseline)" } else { "" };
+    let tag = if baseline_run {
+        " (scratch baseline)"
+    } else {
+        ""
+    };
     let charts = [
         Chart {
             title: format!("loss{tag}"),
             x_label: "epoch".into(),
             y_label: "loss".into(),
             series: vec![
-                Series { name: "train".into(), colour: depthgen_datasets::viz::BLUE, points: pts(&|h| Some(h.train_loss)) },
-                Series { name: "val".into(), colour: depthgen_datasets::viz::RED, points: pts(&|h| h.val_loss) },
+                Series {
+                    name: "train".into(),
+                    colour: depthgen_datasets::viz::BLUE,
+                    points: pts(&|h| Some(h.train_loss)),
+                },
+                Series {
+                    name: "val".into(),
+                    colour: depthgen_datasets::viz::RED,
+                    points: pts(&|h| h.val_loss),
+                },
             ],
         },
         Chart {
@@ -741,8 +840,16 @@ pub fn save_curves(path: &Path, history: &[EpochMetrics], baseline_run: bool) ->
             x_label: "epoch".into(),
             y_label: "MAE, m".into(),
             series: vec![
-                Series { name: "model".into(), colour: depthgen_datasets::viz::BLUE, points: pts(&|h| h.val_mae_m) },
-                Series { name: "constant mean".into(), colour: depthgen_datasets::viz::GREY, points: pts(&|h| h.val_baseline_mae_m) },
+                Series {
+                    name: "model".into(),
+                    colour: depthgen_datasets::viz::BLUE,
+                    points: pts(&|h| h.val_mae_m),
+                },
+                Series {
+                    name: "constant mean".into(),
+                    colour: depthgen_datasets::viz::GREY,
+                    points: pts(&|h| h.val_baseline_mae_m),
+                },
             ],
         },
     ];
@@ -770,7 +877,9 @@ pub fn evaluate(
     };
     let samples = data::samples(data, split, cfg.history, cfg.stride);
     if samples.is_empty() {
-        return Err(TrainError::Config(format!("the {split:?} split has no windows")));
+        return Err(TrainError::Config(format!(
+            "the {split:?} split has no windows"
+        )));
     }
     let ev = evaluate_samples(model, data, &samples, cfg, &li, &baseline, &device);
     Ok((samples, ev))

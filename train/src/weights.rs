@@ -6,8 +6,14 @@ use std::path::{Path, PathBuf};
 
 /// Known Depth-Anything-S repositories and the checkpoint file each holds.
 pub const KNOWN_MODELS: [(&str, &str); 4] = [
-    ("depth-anything/Depth-Anything-V2-Small", "depth_anything_v2_vits.pth"),
-    ("depth-anything/Depth-Anything-V2-Small-hf", "model.safetensors"),
+    (
+        "depth-anything/Depth-Anything-V2-Small",
+        "depth_anything_v2_vits.pth",
+    ),
+    (
+        "depth-anything/Depth-Anything-V2-Small-hf",
+        "model.safetensors",
+    ),
     ("LiheYoung/depth_anything_vits14", "pytorch_model.bin"),
     ("LiheYoung/depth-anything-small-hf", "model.safetensors"),
 ];
@@ -73,7 +79,11 @@ pub fn resolve(arg: &Path) -> Result<PathBuf, WeightsError> {
     let Some((id, file)) = parse_model_id(&text) else {
         return Err(WeightsError::NotFound {
             arg: text.into_owned(),
-            known: KNOWN_MODELS.iter().map(|(k, _)| *k).collect::<Vec<_>>().join(", "),
+            known: KNOWN_MODELS
+                .iter()
+                .map(|(k, _)| *k)
+                .collect::<Vec<_>>()
+                .join(", "),
         });
     };
     let cache_dir = hf_cache_dir();

@@ -5,20 +5,21 @@ use std::path::Path;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use depthgen_datasets::Split;
-use depthgen_deploy::{CollisionModel, PinholeCamera};
-use depthgen_train::data::{self, FrameInputs, Sample, SequenceData, TrainData};
+use depthgen_train::data::{self, FrameInputs, Sample, TrainData};
 use depthgen_train::metrics::{MetricsAccumulator, cells_in_box, d_from_grid};
 use depthgen_train::model::{
     DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth,
 };
 use depthgen_train::optim::{self, Schedule, learning_rate};
 use depthgen_train::trainer::{self, LossKind, TrainConfig, TrainOptions, nearest_bin};
-use rand::{Rng, SeedableRng};
 
-const ROWS: usize = 4;
-const COLS: usize = 7;
-
-fn synthetic(sequences: usize, frames: usize, c: usize, hw: (usize, usize), seed: u64) -> TrainData {
+fn synthetic(
+    sequences: usize,
+    frames: usize,
+    c: usize,
+    hw: (usize, usize),
+    seed: u64,
+) -> TrainData {
     data::synthetic(sequences, frames, c, hw, seed)
 }
 
@@ -45,16 +46,27 @@ fn bins_and_expectation_by_hand() {
     let mut logits = vec![0.0f32; 8 * 2];
     logits[3 * 2 + 1] = 50.0;
     let t = Tensor::<4>::from_data(TensorData::new(logits, [1, 8, 1, 2]), &device);
-    let d = expected_depth(t, &bins).into_data().try_to_vec::<f32>().unwrap();
+    let d = expected_depth(t, &bins)
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     let mean = bins_m.iter().sum::<f64>() / 8.0;
     assert!((f64::from(d[0]) - mean).abs() < 1e-5, "{} vs {mean}", d[0]);
-    assert!((f64::from(d[1]) - bins_m[3]).abs() < 1e-5, "{} vs {}", d[1], bins_m[3]);
+    assert!(
+        (f64::from(d[1]) - bins_m[3]).abs() < 1e-5,
+        "{} vs {}",
+        d[1],
+        bins_m[3]
+    );
     // Two logits log 1 and log 3 on bins 0 and 7: 0.25 b_0 + 0.75 b_7.
     let mut logits = vec![-100.0f32; 8];
     logits[0] = 0.0;
     logits[7] = 3.0f32.ln();
     let t = Tensor::<4>::from_data(TensorData::new(logits, [1, 8, 1, 1]), &device);
-    let d = expected_depth(t, &bins).into_data().try_to_vec::<f32>().unwrap();
+    let d = expected_depth(t, &bins)
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     assert!((f64::from(d[0]) - (0.25 * 0.01 + 0.75 * 10.0)).abs() < 1e-4);
     assert_eq!(nearest_bin(9.0, &bins_m), 7);
     assert_eq!(nearest_bin(0.027, &bins_m), 1);
@@ -65,22 +77,39 @@ fn windows_never_cross_a_sequence_start() {
     assert_eq!(data::window_ends(10, 4, 1), 3..10);
     assert_eq!(data::window_ends(10, 4, 2), 6..10);
     assert_eq!(data::window_ends(3, 4, 1), 3..3);
-    assert_eq!(data::window_frames(9, 4, 2).collect::<Vec<_>>(), vec![3, 5, 7, 9]);
+    assert_eq!(
+        data::window_frames(9, 4, 2).collect::<Vec<_>>(),
+        vec![3, 5, 7, 9]
+    );
     let d = synthetic(3, 6, 2, (2, 3), 1);
     let s = data::samples(&d, Split::Train, 3, 2);
     // Two train sequences of 6 frames, windows end at 4 and 5 in each.
     assert_eq!(
         s,
         vec![
-            Sample { sequence: 0, frame: 4 },
-            Sample { sequence: 0, frame: 5 },
-            Sample { sequence: 1, frame: 4 },
-            Sample { sequence: 1, frame: 5 }
+            Sample {
+                sequence: 0,
+                frame: 4
+            },
+            Sample {
+                sequence: 0,
+                frame: 5
+            },
+            Sample {
+                sequence: 1,
+                frame: 4
+            },
+            Sample {
+                sequence: 1,
+                frame: 5
+            }
         ]
     );
     // Batch layout: frames oldest first, stacked on channels; target = grid at t.
     let (x, y) = data::assemble(&d, &s[1..2], 3, 2);
-    let FrameInputs::F32(v) = &d.sequences[0].inputs else { unreachable!() };
+    let FrameInputs::F32(v) = &d.sequences[0].inputs else {
+        unreachable!()
+    };
     let pf = 2 * 2 * 3;
     assert_eq!(x.len(), 3 * pf);
     for (j, f) in [1usize, 3, 5].into_iter().enumerate() {
@@ -133,8 +162,15 @@ fn learning_rate_schedules() {
 #[test]
 fn every_variant_builds_and_outputs_the_grid() {
     let device = Device::flex();
-    let bins = bins_tensor(&depthgen_deploy::collision::depth_bins(8, 0.01, 10.0), &device);
-    for decoder in [DecoderKind::Vanilla, DecoderKind::Pool, DecoderKind::Depthwise] {
+    let bins = bins_tensor(
+        &depthgen_deploy::collision::depth_bins(8, 0.01, 10.0),
+        &device,
+    );
+    for decoder in [
+        DecoderKind::Vanilla,
+        DecoderKind::Pool,
+        DecoderKind::Depthwise,
+    ] {
         let shape = ModelShape {
             decoder,
             encoder: EncoderKind::Cached,
@@ -157,11 +193,23 @@ fn every_variant_builds_and_outputs_the_grid() {
 fn weights_round_trip_through_safetensors() {
     let dir = tempfile::tempdir().unwrap();
     let d = synthetic(2, 6, 4, (19, 34), 3);
-    let cfg = TrainConfig { epochs: 1, ..tiny_config() };
-    trainer::train(&cfg, Path::new("synthetic"), &d, dir.path(), &TrainOptions::default(), &mut |_| {}).unwrap();
+    let cfg = TrainConfig {
+        epochs: 1,
+        ..tiny_config()
+    };
+    trainer::train(
+        &cfg,
+        Path::new("synthetic"),
+        &d,
+        dir.path(),
+        &TrainOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap();
     let device = Device::flex();
     let (rc, model) = trainer::load_run(dir.path(), &device).unwrap();
-    let (tensors, meta) = trainer::read_safetensors(&dir.path().join("weights.safetensors")).unwrap();
+    let (tensors, meta) =
+        trainer::read_safetensors(&dir.path().join("weights.safetensors")).unwrap();
     assert_eq!(optim::named_tensors(&model), tensors);
     assert!(meta["config"].contains("\"history\":2"));
     assert!(tensors.contains_key("decoder.head.weight"));
@@ -184,18 +232,34 @@ fn tiny_run_overfits() {
         epochs: 60,
         batch: 12,
         lr: 1e-2,
-        adamw: optim::AdamWConfig { weight_decay: 0.0, ..Default::default() },
+        adamw: optim::AdamWConfig {
+            weight_decay: 0.0,
+            ..Default::default()
+        },
         ..tiny_config()
     };
-    let report =
-        trainer::train(&cfg, Path::new("synthetic"), &d, dir.path(), &TrainOptions::default(), &mut |_| {}).unwrap();
+    let report = trainer::train(
+        &cfg,
+        Path::new("synthetic"),
+        &d,
+        dir.path(),
+        &TrainOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap();
     let first = report.history[0].train_loss;
     let last = report.history.last().unwrap().train_loss;
     // Random targets in 0.3..9 m: the best constant is about 2.2 m off on average.
     assert!(first > 1.5, "first epoch loss {first}");
     assert!(last < 0.5, "loss after 60 epochs {last} (first {first})");
     assert!(dir.path().join("curves.png").exists());
-    assert_eq!(std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap().lines().count(), 60);
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        60
+    );
 }
 
 #[test]
@@ -210,28 +274,78 @@ fn resume_after_interruption_gives_the_same_weights() {
         ..tiny_config()
     };
     let straight = tempfile::tempdir().unwrap();
-    trainer::train(&cfg, Path::new("synthetic"), &d, straight.path(), &TrainOptions::default(), &mut |_| {}).unwrap();
+    trainer::train(
+        &cfg,
+        Path::new("synthetic"),
+        &d,
+        straight.path(),
+        &TrainOptions::default(),
+        &mut |_| {},
+    )
+    .unwrap();
     let resumed = tempfile::tempdir().unwrap();
-    let stop = TrainOptions { resume: false, stop_after_epochs: Some(1) };
-    trainer::train(&cfg, Path::new("synthetic"), &d, resumed.path(), &stop, &mut |_| {}).unwrap();
+    let stop = TrainOptions {
+        resume: false,
+        stop_after_epochs: Some(1),
+    };
+    trainer::train(
+        &cfg,
+        Path::new("synthetic"),
+        &d,
+        resumed.path(),
+        &stop,
+        &mut |_| {},
+    )
+    .unwrap();
     // Without --resume an existing run is refused.
-    let again = trainer::train(&cfg, Path::new("synthetic"), &d, resumed.path(), &TrainOptions::default(), &mut |_| {});
+    let again = trainer::train(
+        &cfg,
+        Path::new("synthetic"),
+        &d,
+        resumed.path(),
+        &TrainOptions::default(),
+        &mut |_| {},
+    );
     assert!(again.unwrap_err().to_string().contains("--resume"));
-    let resume = TrainOptions { resume: true, stop_after_epochs: None };
-    let report = trainer::train(&cfg, Path::new("synthetic"), &d, resumed.path(), &resume, &mut |_| {}).unwrap();
+    let resume = TrainOptions {
+        resume: true,
+        stop_after_epochs: None,
+    };
+    let report = trainer::train(
+        &cfg,
+        Path::new("synthetic"),
+        &d,
+        resumed.path(),
+        &resume,
+        &mut |_| {},
+    )
+    .unwrap();
     assert_eq!(report.epochs_done, 3);
     let a = std::fs::read(straight.path().join("checkpoint.safetensors")).unwrap();
     let b = std::fs::read(resumed.path().join("checkpoint.safetensors")).unwrap();
-    assert!(a == b, "resumed checkpoint differs from the uninterrupted one");
+    assert!(
+        a == b,
+        "resumed checkpoint differs from the uninterrupted one"
+    );
     let la: Vec<String> = std::fs::read_to_string(straight.path().join("metrics.jsonl"))
         .unwrap()
         .lines()
-        .map(|l| l.split("\"train_samples_per_s\"").next().unwrap().to_string())
+        .map(|l| {
+            l.split("\"train_samples_per_s\"")
+                .next()
+                .unwrap()
+                .to_string()
+        })
         .collect();
     let lb: Vec<String> = std::fs::read_to_string(resumed.path().join("metrics.jsonl"))
         .unwrap()
         .lines()
-        .map(|l| l.split("\"train_samples_per_s\"").next().unwrap().to_string())
+        .map(|l| {
+            l.split("\"train_samples_per_s\"")
+                .next()
+                .unwrap()
+                .to_string()
+        })
         .collect();
     assert_eq!(la, lb);
 }
