@@ -19,8 +19,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 #[derive(Debug, Args)]
 pub struct TrainFlags {
     /// Dataset folder (manifest.json, seq-*.mcap, features/).
+    #[arg(long, required_unless_present = "bench")]
+    data: Option<PathBuf>,
+    /// Measure training samples/s, decode time per grid and parameters of every decoder on
+    /// random 384 x 19 x 34 features (history 4, batch 16); one JSON line per decoder.
     #[arg(long)]
-    data: PathBuf,
+    bench: bool,
     /// `cached`: Depth-Anything features from `depthgen features`; `scratch`: the baseline CNN
     /// trained end to end on RGB.
     #[arg(long, default_value = "cached", value_parser = parse_encoder)]
@@ -134,8 +138,8 @@ pub struct TrainArgs {
     #[command(flatten)]
     flags: TrainFlags,
     /// Run folder (config.json, weights.safetensors, checkpoint.safetensors, metrics.jsonl, curves.png).
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "bench")]
+    out: Option<PathBuf>,
     /// Continue the run in --out from its last finished epoch.
     #[arg(long)]
     resume: bool,
@@ -241,9 +245,20 @@ fn on_progress(bar: &ProgressBar, label: &str, p: Progress) {
     }
 }
 
+impl TrainFlags {
+    fn data_dir(&self) -> anyhow::Result<&Path> {
+        self.data.as_deref().context("--data DIR is required")
+    }
+}
+
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config()?;
-    let data = load_data(&cfg, &args.flags.data, args.flags.quiet)?;
+    if args.flags.bench {
+        return bench(&cfg);
+    }
+    let data_dir = args.flags.data_dir()?;
+    let out = args.out.as_deref().context("--out DIR is required")?;
+    let data = load_data(&cfg, data_dir, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let started = Instant::now();
     let tag = if cfg.encoder == EncoderKind::Scratch {
@@ -253,16 +268,16 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     };
     let report = trainer::train(
         &cfg,
-        &args.flags.data,
+        data_dir,
         &data,
-        &args.out,
+        out,
         &TrainOptions {
             resume: args.resume,
             stop_after_epochs: None,
         },
         &mut |p| on_progress(&bar, tag, p),
     )
-    .with_context(|| format!("training into {}", args.out.display()))?;
+    .with_context(|| format!("training into {}", out.display()))?;
     bar.finish_and_clear();
     if !args.flags.quiet {
         let last = report.history.last();
@@ -368,12 +383,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
 
 pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config()?;
-    let data = load_data(&cfg, &args.flags.data, args.flags.quiet)?;
+    if args.flags.bench {
+        anyhow::bail!("--bench belongs to `depthgen train`");
+    }
+    let data_dir = args.flags.data_dir()?;
+    let data = load_data(&cfg, data_dir, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let rows = ablate::ablate(
         &cfg,
         &args.vary,
-        &args.flags.data,
+        data_dir,
         &data,
         &args.out,
         &mut |name, p| {
@@ -389,6 +408,71 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
             "{} runs; {}",
             rows.len(),
             args.out.join("ablation.csv").display()
+        );
+    }
+    Ok(())
+}
+
+/// Median of `f`'s wall time over `n` runs after one warm-up, s.
+fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..n)
+        .map(|_| {
+            let start = Instant::now();
+            f();
+            start.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[n / 2]
+}
+
+/// `depthgen train --bench`: one JSON line per decoder variant.
+fn bench(base: &TrainConfig) -> anyhow::Result<()> {
+    use burn::module::Module;
+    use depthgen_train::model::{DepthModel, bins_tensor};
+    use depthgen_train::optim::{AdamW, trainable_count};
+    use depthgen_train::trainer::{LossInputs, train_step};
+    let data = data::synthetic(2, 40, 384, (19, 34), 1);
+    let device = burn::tensor::Device::flex();
+    let ad = device.clone().autodiff();
+    let thesis = [
+        (DecoderKind::Vanilla, 96.1e6, 0.0984),
+        (DecoderKind::Pool, 70.6e6, 0.0318),
+        (DecoderKind::Depthwise, 9.34e6, 0.0148),
+    ];
+    for (decoder, thesis_params, thesis_ms) in thesis {
+        let cfg = TrainConfig { decoder, ..base.clone() };
+        let samples = data::samples(&data, Split::Train, cfg.history, cfg.stride);
+        let batch = &samples[..cfg.batch.min(samples.len())];
+        let bins_m = trainer::bins_m(&cfg, &data);
+        let bins = bins_tensor(&bins_m, &ad);
+        let li = LossInputs { kind: cfg.loss, bins: &bins, bins_m: &bins_m, band_weights: [1.0; 4] };
+        let shape = trainer::model_shape(&cfg, &data);
+        let mut model = Some(DepthModel::new(&ad, &shape));
+        let parameters = trainable_count(model.as_ref().expect("model"));
+        let mut adamw = AdamW::new(cfg.adamw);
+        let step_s = median_s(5, || {
+            let m = model.take().expect("model");
+            let (m, _) = train_step(m, &mut adamw, &data, batch, &cfg, &li, cfg.lr, &ad).expect("step");
+            model = Some(m);
+        });
+        let eval = DepthModel::new(&device, &shape).valid();
+        let bins = bins_tensor(&bins_m, &device);
+        let x = burn::tensor::Tensor::<4>::zeros([1, cfg.history * 384, 19, 34], &device);
+        let decode_s = median_s(21, || {
+            let _ = eval.forward(x.clone(), &bins).into_data();
+        });
+        println!(
+            "{}",
+            serde_json::json!({
+                "bench": "decoder", "decoder": decoder.to_string(), "device": "cpu (burn flex)",
+                "threads": std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+                "history": cfg.history, "features": [384, 19, 34], "batch": batch.len(),
+                "train_samples_per_s": batch.len() as f64 / step_s, "train_step_ms": step_s * 1e3,
+                "decode_ms_per_grid": decode_s * 1e3, "parameters": parameters,
+                "thesis_parameters": thesis_params, "thesis_decode_ms": thesis_ms,
+            })
         );
     }
     Ok(())
