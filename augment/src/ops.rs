@@ -165,46 +165,80 @@ pub fn adjust_saturation(img: &RgbImage, factor: f64) -> Result<RgbImage, Augmen
 
 /// `rgb_to_grayscale(num_output_channels=3)`: truncated luminance in all three channels.
 pub fn rgb_to_grayscale(img: &RgbImage) -> RgbImage {
-    const LANES: usize = 8;
     let mut data = vec![0u8; img.data.len()];
-    let mut src = img.data.chunks_exact(3 * LANES);
-    let mut dst = data.chunks_exact_mut(3 * LANES);
-    for (inp, out) in (&mut src).zip(&mut dst) {
-        // Eight pixels at a time in integer arithmetic (vectorises); the rare pixels near an
-        // integer luminance take the exact float path.
-        let mut n = [0u32; LANES];
-        for k in 0..LANES {
-            n[k] = 2989 * u32::from(inp[3 * k])
-                + 5870 * u32::from(inp[3 * k + 1])
-                + 1140 * u32::from(inp[3 * k + 2]);
-        }
-        let q: [u32; LANES] = std::array::from_fn(|k| n[k] / 10_000);
-        let safe = (0..LANES).all(|k| {
-            let rem = n[k] - q[k] * 10_000;
-            (3..=9_997).contains(&rem)
-        });
-        for k in 0..LANES {
-            let v = if safe {
-                q[k] as u8
-            } else {
-                luminance_floor([inp[3 * k], inp[3 * k + 1], inp[3 * k + 2]])
-            };
-            out[3 * k] = v;
-            out[3 * k + 1] = v;
-            out[3 * k + 2] = v;
-        }
-    }
-    for (inp, out) in src
-        .remainder()
-        .chunks_exact(3)
-        .zip(dst.into_remainder().chunks_exact_mut(3))
-    {
-        out.fill(luminance_floor([inp[0], inp[1], inp[2]]));
-    }
+    grayscale_into(&img.data, &mut data);
     RgbImage {
         width: img.width,
         height: img.height,
         data,
+    }
+}
+
+/// Runs the grayscale kernel compiled for AVX2 where the CPU has it (the default x86-64 target
+/// only allows SSE2, which cannot shuffle the interleaved pixels efficiently).
+fn grayscale_into(src: &[u8], dst: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx2") {
+            #[allow(unsafe_code)]
+            // SAFETY: the CPU supports AVX2 (checked above); the kernel is safe code otherwise.
+            unsafe {
+                grayscale_avx2(src, dst);
+            }
+            return;
+        }
+    }
+    grayscale_kernel(src, dst);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn grayscale_avx2(src: &[u8], dst: &mut [u8]) {
+    grayscale_kernel(src, dst);
+}
+
+#[inline(always)]
+fn grayscale_kernel(src: &[u8], dst: &mut [u8]) {
+    const LANES: usize = 16;
+    let mut inp_chunks = src.chunks_exact(3 * LANES);
+    let mut out_chunks = dst.chunks_exact_mut(3 * LANES);
+    for (inp, out) in (&mut inp_chunks).zip(&mut out_chunks) {
+        // Sixteen pixels at a time in integer arithmetic; the rare pixels near an integer
+        // luminance take the exact float path.
+        let n: [u32; LANES] = std::array::from_fn(|k| {
+            2989 * u32::from(inp[3 * k])
+                + 5870 * u32::from(inp[3 * k + 1])
+                + 1140 * u32::from(inp[3 * k + 2])
+        });
+        let q: [u32; LANES] = std::array::from_fn(|k| n[k] / 10_000);
+        let safe = (0..LANES).fold(true, |ok, k| {
+            let rem = n[k] - q[k] * 10_000;
+            ok & (3..=9_997).contains(&rem)
+        });
+        if safe {
+            for k in 0..LANES {
+                let v = q[k] as u8;
+                out[3 * k] = v;
+                out[3 * k + 1] = v;
+                out[3 * k + 2] = v;
+            }
+        } else {
+            for k in 0..LANES {
+                out[3 * k..3 * k + 3].fill(luminance_floor([
+                    inp[3 * k],
+                    inp[3 * k + 1],
+                    inp[3 * k + 2],
+                ]));
+            }
+        }
+    }
+    for (inp, out) in inp_chunks
+        .remainder()
+        .chunks_exact(3)
+        .zip(out_chunks.into_remainder().chunks_exact_mut(3))
+    {
+        out.fill(luminance_floor([inp[0], inp[1], inp[2]]));
     }
 }
 

@@ -325,7 +325,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let out = args.run.join(format!("eval-{split}.json"));
     depthgen_datasets::fsio::write_atomic(&out, &serde_json::to_vec_pretty(&json)?)
         .with_context(|| format!("writing {}", out.display()))?;
-    let title = format!("{name} on {split}: target | predicted | |error| (m)");
+    let title = format!("{name} on {split} - target, predicted, abs error (m)");
     report::save_panels(
         &args.run.join(format!("panels-{split}.png")),
         &args.data,
@@ -347,7 +347,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                 &samples,
                 &ev.predictions,
                 s.sequence,
-                &format!("{name}: grid min / mean / max error, sequence {index}"),
+                &format!("{name} - error of the grid min, mean, max - sequence {index}"),
             )
             .context("writing error curves")?;
         }
@@ -442,19 +442,28 @@ fn bench(base: &TrainConfig) -> anyhow::Result<()> {
         (DecoderKind::Depthwise, 9.34e6, 0.0148),
     ];
     for (decoder, thesis_params, thesis_ms) in thesis {
-        let cfg = TrainConfig { decoder, ..base.clone() };
+        let cfg = TrainConfig {
+            decoder,
+            ..base.clone()
+        };
         let samples = data::samples(&data, Split::Train, cfg.history, cfg.stride);
         let batch = &samples[..cfg.batch.min(samples.len())];
         let bins_m = trainer::bins_m(&cfg, &data);
         let bins = bins_tensor(&bins_m, &ad);
-        let li = LossInputs { kind: cfg.loss, bins: &bins, bins_m: &bins_m, band_weights: [1.0; 4] };
+        let li = LossInputs {
+            kind: cfg.loss,
+            bins: &bins,
+            bins_m: &bins_m,
+            band_weights: [1.0; 4],
+        };
         let shape = trainer::model_shape(&cfg, &data);
         let mut model = Some(DepthModel::new(&ad, &shape));
         let parameters = trainable_count(model.as_ref().expect("model"));
         let mut adamw = AdamW::new(cfg.adamw);
         let step_s = median_s(5, || {
             let m = model.take().expect("model");
-            let (m, _) = train_step(m, &mut adamw, &data, batch, &cfg, &li, cfg.lr, &ad).expect("step");
+            let (m, _) =
+                train_step(m, &mut adamw, &data, batch, &cfg, &li, cfg.lr, &ad).expect("step");
             model = Some(m);
         });
         let eval = DepthModel::new(&device, &shape).valid();

@@ -113,7 +113,7 @@ struct Block {
 }
 
 /// Exact (erf) GELU. candle evaluates it on one thread on the CPU; this runs on all cores with
-/// an erf accurate to 1.5e-7 (Abramowitz and Stegun 7.1.26).
+/// an erf accurate to 1.5e-7 (Abramowitz and Stegun 7.1.26), vectorised (see [`exp_f32`]).
 fn gelu(x: &Tensor) -> Result<Tensor, EncoderError> {
     if !x.device().is_cpu() {
         return Ok(x.gelu_erf()?);
@@ -121,21 +121,8 @@ fn gelu(x: &Tensor) -> Result<Tensor, EncoderError> {
     use rayon::prelude::*;
     let shape = x.shape().clone();
     let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
-    v.par_chunks_mut(16 * 1024).for_each(|c| {
-        for a in c {
-            *a = 0.5 * *a * (1.0 + erf(*a * std::f32::consts::FRAC_1_SQRT_2));
-        }
-    });
+    v.par_chunks_mut(16 * 1024).for_each(gelu_in_place);
     Ok(Tensor::from_vec(v, shape, x.device())?)
-}
-
-fn erf(x: f32) -> f32 {
-    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
-    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t
-        + 0.254_829_6)
-        * t;
-    let y = 1.0 - poly * (-x * x).exp();
-    if x >= 0.0 { y } else { -y }
 }
 
 /// Softmax over the last dimension, rows on all cores (CPU); candle's elsewhere.
@@ -147,19 +134,114 @@ fn softmax_last(x: &Tensor) -> Result<Tensor, EncoderError> {
     let n = x.dim(D::Minus1)?;
     let shape = x.shape().clone();
     let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
-    v.par_chunks_mut(n).for_each(|row| {
-        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
-        for a in row.iter_mut() {
-            *a = (*a - max).exp();
-            sum += *a;
-        }
-        let inv = 1.0 / sum;
-        for a in row.iter_mut() {
-            *a *= inv;
+    v.par_chunks_mut(n * 64).for_each(|rows| {
+        for row in rows.chunks_mut(n) {
+            softmax_in_place(row);
         }
     });
     Ok(Tensor::from_vec(v, shape, x.device())?)
+}
+
+/// Runs `kernel` compiled for AVX2 + FMA where the CPU has them: the default x86-64 target (SSE2)
+/// cannot vectorise `floor` and the float-to-int conversions of [`exp_f32`].
+macro_rules! dispatch_avx2 {
+    ($name:ident, $avx2:ident, $kernel:ident) => {
+        fn $name(v: &mut [f32]) {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                #[allow(unsafe_code)]
+                // SAFETY: the CPU supports AVX2 and FMA (checked above); the kernel is safe code.
+                unsafe {
+                    $avx2(v);
+                }
+                return;
+            }
+            $kernel(v);
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        fn $avx2(v: &mut [f32]) {
+            $kernel(v);
+        }
+    };
+}
+
+dispatch_avx2!(gelu_in_place, gelu_avx2, gelu_kernel);
+dispatch_avx2!(softmax_in_place, softmax_avx2, softmax_kernel);
+
+#[inline(always)]
+fn gelu_kernel(v: &mut [f32]) {
+    for a in v {
+        *a = 0.5 * *a * (1.0 + erf(*a * std::f32::consts::FRAC_1_SQRT_2));
+    }
+}
+
+#[inline(always)]
+fn softmax_kernel(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    // Eight partial sums so the reduction vectorises.
+    let mut lanes = [0.0f32; 8];
+    let mut chunks = row.chunks_exact_mut(8);
+    for c in &mut chunks {
+        for (l, a) in lanes.iter_mut().zip(c.iter_mut()) {
+            *a = exp_f32(*a - max);
+            *l += *a;
+        }
+    }
+    let mut sum: f32 = lanes.iter().sum();
+    for a in chunks.into_remainder() {
+        *a = exp_f32(*a - max);
+        sum += *a;
+    }
+    let inv = 1.0 / sum;
+    for a in row.iter_mut() {
+        *a *= inv;
+    }
+}
+
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t
+        + 0.254_829_6)
+        * t;
+    let y = 1.0 - poly * exp_f32(-x * x);
+    if x >= 0.0 { y } else { -y }
+}
+
+/// e^x in f32 as Cephes' `expf` (reduction by ln 2 in two parts, degree-6 polynomial; within
+/// 2 ulp of libm on [-87, 88]), branch-free so loops over it vectorise. Inputs are clamped to
+/// [-87, 88] (e^-87 = 1.6e-38 stands in for smaller results).
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_f32;
+
+    #[test]
+    fn exp_f32_matches_libm_within_two_ulp() {
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (a, b) = (exp_f32(x), x.exp());
+            let ulp = (b.to_bits() as i64 - a.to_bits() as i64).abs();
+            assert!(ulp <= 2, "x = {x}: {a} vs {b} ({ulp} ulp)");
+            x += 0.0137;
+        }
+    }
 }
 
 /// The frozen encoder.

@@ -107,7 +107,7 @@ pub fn save_panels(
         for (k, (name, grid, is_err)) in [
             ("target", target, false),
             ("predicted", pred, false),
-            ("|error|", &err[..], true),
+            ("abs error", &err[..], true),
         ]
         .into_iter()
         .enumerate()
@@ -157,7 +157,7 @@ pub fn save_sequence_curves(
     let chart = Chart {
         title: title.to_string(),
         x_label: "frame".into(),
-        y_label: "|error|, m".into(),
+        y_label: "abs error, m".into(),
         series: series
             .into_iter()
             .map(|(name, colour, points)| Series {
