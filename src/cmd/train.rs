@@ -254,7 +254,8 @@ impl TrainFlags {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config()?;
     if args.flags.bench {
-        return bench(&cfg);
+        bench(&cfg);
+        return Ok(());
     }
     let data_dir = args.flags.data_dir()?;
     let out = args.out.as_deref().context("--out DIR is required")?;
@@ -428,7 +429,7 @@ fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// `depthgen train --bench`: one JSON line per decoder variant.
-fn bench(base: &TrainConfig) -> anyhow::Result<()> {
+fn bench(base: &TrainConfig) {
     use burn::module::Module;
     use depthgen_train::model::{DepthModel, bins_tensor};
     use depthgen_train::optim::{AdamW, trainable_count};
@@ -484,5 +485,4 @@ fn bench(base: &TrainConfig) -> anyhow::Result<()> {
             })
         );
     }
-    Ok(())
 }
