@@ -174,70 +174,122 @@ pub fn rgb_to_grayscale(img: &RgbImage) -> RgbImage {
     }
 }
 
-/// Runs the grayscale kernel compiled for AVX2 where the CPU has it (the default x86-64 target
-/// only allows SSE2, which cannot shuffle the interleaved pixels efficiently).
+/// Runs the hand-written AVX2 + FMA kernel where the CPU has it, the portable one elsewhere.
 fn grayscale_into(src: &[u8], dst: &mut [u8]) {
+    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::is_x86_feature_detected as has;
-        if has!("avx2") {
+        if has!("avx2") && has!("fma") {
             #[allow(unsafe_code)]
-            // SAFETY: the CPU supports AVX2 (checked above); the kernel is safe code otherwise.
+            // SAFETY: the CPU supports AVX2 and FMA (checked above).
             unsafe {
-                grayscale_avx2(src, dst);
+                done = grayscale_avx2(src, dst);
             }
-            return;
         }
     }
-    grayscale_kernel(src, dst);
+    grayscale_portable(&src[done..], &mut dst[done..]);
 }
 
+/// pshufb masks gathering channel `ch` of 16 interleaved pixels from the `chunk`-th 16 bytes of
+/// their 48 (-1 zeroes a lane; the three chunks' results are OR-ed).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn grayscale_avx2(src: &[u8], dst: &mut [u8]) {
-    grayscale_kernel(src, dst);
+const fn deinterleave_mask(ch: usize, chunk: usize) -> [i8; 16] {
+    let mut m = [-1i8; 16];
+    let mut p = 0;
+    while p < 16 {
+        let byte = 3 * p + ch;
+        if byte / 16 == chunk {
+            m[p] = (byte % 16) as i8;
+        }
+        p += 1;
+    }
+    m
 }
 
-#[inline(always)]
-fn grayscale_kernel(src: &[u8], dst: &mut [u8]) {
-    const LANES: usize = 16;
-    let mut inp_chunks = src.chunks_exact(3 * LANES);
-    let mut out_chunks = dst.chunks_exact_mut(3 * LANES);
-    for (inp, out) in (&mut inp_chunks).zip(&mut out_chunks) {
-        // Sixteen pixels at a time in integer arithmetic; the rare pixels near an integer
-        // luminance take the exact float path.
-        let n: [u32; LANES] = std::array::from_fn(|k| {
-            2989 * u32::from(inp[3 * k])
-                + 5870 * u32::from(inp[3 * k + 1])
-                + 1140 * u32::from(inp[3 * k + 2])
-        });
-        let q: [u32; LANES] = std::array::from_fn(|k| n[k] / 10_000);
-        let safe = (0..LANES).fold(true, |ok, k| {
-            let rem = n[k] - q[k] * 10_000;
-            ok & (3..=9_997).contains(&rem)
-        });
-        if safe {
-            for k in 0..LANES {
-                let v = q[k] as u8;
-                out[3 * k] = v;
-                out[3 * k + 1] = v;
-                out[3 * k + 2] = v;
-            }
-        } else {
-            for k in 0..LANES {
-                out[3 * k..3 * k + 3].fill(luminance_floor([
-                    inp[3 * k],
-                    inp[3 * k + 1],
-                    inp[3 * k + 2],
-                ]));
-            }
+/// pshufb masks repeating each of 16 grey values three times, for output chunk `chunk` of 48.
+#[cfg(target_arch = "x86_64")]
+const fn interleave_mask(chunk: usize) -> [i8; 16] {
+    let mut m = [0i8; 16];
+    let mut i = 0;
+    while i < 16 {
+        m[i] = ((16 * chunk + i) / 3) as i8;
+        i += 1;
+    }
+    m
+}
+
+/// Sixteen pixels an iteration: deinterleave with pshufb, the float32 luminance of [`luminance`]
+/// with real fused multiply-adds (as ATen's vectorised `add_(alpha=)`), truncate, re-interleave.
+/// Returns how many bytes it wrote (whole 16-pixel groups); the caller does the rest.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn grayscale_avx2(src: &[u8], dst: &mut [u8]) -> usize {
+    use std::arch::x86_64::{
+        __m128i, _mm_loadu_si128, _mm_or_si128, _mm_packus_epi16, _mm_packus_epi32,
+        _mm_shuffle_epi8, _mm_srli_si128, _mm_storeu_si128, _mm256_castsi256_si128,
+        _mm256_cvtepi32_ps, _mm256_cvtepu8_epi32, _mm256_cvttps_epi32, _mm256_extracti128_si256,
+        _mm256_fmadd_ps, _mm256_mul_ps, _mm256_set1_ps,
+    };
+    const GROUP: usize = 48;
+    #[allow(unsafe_code)]
+    // SAFETY: `chunk` points at 16 readable bytes ([i8; 16] and slices of exactly 16 bytes).
+    let load = |chunk: &[i8; 16]| unsafe { _mm_loadu_si128(chunk.as_ptr().cast::<__m128i>()) };
+    let gather = [0, 1, 2].map(|ch| [0, 1, 2].map(|j| load(&deinterleave_mask(ch, j))));
+    let spread = [0, 1, 2].map(|j| load(&interleave_mask(j)));
+    let (wr, wg, wb) = (
+        _mm256_set1_ps(0.2989),
+        _mm256_set1_ps(0.587),
+        _mm256_set1_ps(0.114),
+    );
+    let groups = src.len().min(dst.len()) / GROUP;
+    for (inp, out) in src
+        .chunks_exact(GROUP)
+        .zip(dst.chunks_exact_mut(GROUP))
+        .take(groups)
+    {
+        #[allow(unsafe_code)]
+        // SAFETY: `inp` and `out` are 48 bytes: three unaligned 16-byte loads and stores.
+        unsafe {
+            let p = inp.as_ptr().cast::<__m128i>();
+            let v = [
+                _mm_loadu_si128(p),
+                _mm_loadu_si128(p.add(1)),
+                _mm_loadu_si128(p.add(2)),
+            ];
+            let channel = |ch: usize| {
+                let m = &gather[ch];
+                let c = _mm_or_si128(
+                    _mm_or_si128(_mm_shuffle_epi8(v[0], m[0]), _mm_shuffle_epi8(v[1], m[1])),
+                    _mm_shuffle_epi8(v[2], m[2]),
+                );
+                (
+                    _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(c)),
+                    _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_srli_si128(c, 8))),
+                )
+            };
+            let (r, g, b) = (channel(0), channel(1), channel(2));
+            let lum = |r, g, b| {
+                let l = _mm256_mul_ps(r, wr);
+                let l = _mm256_fmadd_ps(g, wg, l);
+                _mm256_cvttps_epi32(_mm256_fmadd_ps(b, wb, l))
+            };
+            let (lo, hi) = (lum(r.0, g.0, b.0), lum(r.1, g.1, b.1));
+            let lo = _mm_packus_epi32(_mm256_castsi256_si128(lo), _mm256_extracti128_si256(lo, 1));
+            let hi = _mm_packus_epi32(_mm256_castsi256_si128(hi), _mm256_extracti128_si256(hi, 1));
+            let grey = _mm_packus_epi16(lo, hi);
+            let q = out.as_mut_ptr().cast::<__m128i>();
+            _mm_storeu_si128(q, _mm_shuffle_epi8(grey, spread[0]));
+            _mm_storeu_si128(q.add(1), _mm_shuffle_epi8(grey, spread[1]));
+            _mm_storeu_si128(q.add(2), _mm_shuffle_epi8(grey, spread[2]));
         }
     }
-    for (inp, out) in inp_chunks
-        .remainder()
-        .chunks_exact(3)
-        .zip(out_chunks.into_remainder().chunks_exact_mut(3))
-    {
+    groups * GROUP
+}
+
+/// The portable kernel: integer luminance with the float path near integers ([`luminance_floor`]).
+fn grayscale_portable(src: &[u8], dst: &mut [u8]) {
+    for (inp, out) in src.chunks_exact(3).zip(dst.chunks_exact_mut(3)) {
         out.fill(luminance_floor([inp[0], inp[1], inp[2]]));
     }
 }
@@ -492,6 +544,22 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// Every one of the 2^24 colours: the dispatched kernel (AVX2 here) against torch's float32
+    /// arithmetic written out with true fused multiply-adds.
+    #[test]
+    fn grayscale_kernel_equals_float32_luminance_on_every_colour() {
+        let src: Vec<u8> = (0..1u32 << 24)
+            .flat_map(|c| [(c >> 16) as u8, (c >> 8) as u8, c as u8])
+            .collect();
+        let mut dst = vec![0u8; src.len()];
+        grayscale_into(&src, &mut dst);
+        for (px, out) in src.chunks_exact(3).zip(dst.chunks_exact(3)) {
+            let [r, g, b] = [px[0], px[1], px[2]].map(f32::from);
+            let l = b.mul_add(0.114, g.mul_add(0.587, r * 0.2989)) as u8;
+            assert_eq!(out, [l, l, l], "rgb {px:?}");
         }
     }
 

@@ -69,7 +69,8 @@ pub struct TrainFlags {
     /// Train on a fixed, seeded subset of this many windows per epoch.
     #[arg(long)]
     max_train_samples: Option<usize>,
-    /// `cpu` (burn Flex). GPU training is not built into this binary.
+    /// `cpu` (burn Flex), or `gpu` / `cuda` (the first GPU through burn's wgpu backend, Vulkan on
+    /// NVIDIA; a binary built with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     device: String,
     #[arg(long)]
@@ -98,11 +99,8 @@ fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
 
 impl TrainFlags {
     fn config(&self) -> anyhow::Result<TrainConfig> {
-        if self.device != "cpu" {
-            bail!(
-                "--device {}: this build trains on the CPU only (burn Flex); expected --device cpu",
-                self.device
-            );
+        if !matches!(self.device.as_str(), "cpu" | "gpu" | "cuda") {
+            bail!("--device {}: expected cpu, gpu or cuda", self.device);
         }
         Ok(TrainConfig {
             encoder: self.encoder,
@@ -275,6 +273,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         &TrainOptions {
             resume: args.resume,
             stop_after_epochs: None,
+            gpu: args.flags.device != "cpu",
         },
         &mut |p| on_progress(&bar, tag, p),
     )
@@ -386,6 +385,9 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config()?;
     if args.flags.bench {
         anyhow::bail!("--bench belongs to `depthgen train`");
+    }
+    if args.flags.device != "cpu" {
+        anyhow::bail!("--device {}: ablate trains on the CPU", args.flags.device);
     }
     let data_dir = args.flags.data_dir()?;
     let data = load_data(&cfg, data_dir, args.flags.quiet)?;

@@ -120,7 +120,7 @@ pub fn ablate(
             &dir,
             &TrainOptions {
                 resume: true,
-                stop_after_epochs: None,
+                ..TrainOptions::default()
             },
             &mut |p| progress(&name, p),
         )?;

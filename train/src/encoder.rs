@@ -237,7 +237,7 @@ mod tests {
         let mut x = -87.0f32;
         while x < 88.0 {
             let (a, b) = (exp_f32(x), x.exp());
-            let ulp = (b.to_bits() as i64 - a.to_bits() as i64).abs();
+            let ulp = (i64::from(b.to_bits()) - i64::from(a.to_bits())).abs();
             assert!(ulp <= 2, "x = {x}: {a} vs {b} ({ulp} ulp)");
             x += 0.0137;
         }

@@ -319,9 +319,30 @@ pub struct DepthModel {
     history: usize,
 }
 
+/// burn draws initial weights from one RNG per device, shared by the whole process: two models
+/// initialised at once (parallel tests, an ablation grid) would interleave their draws. Every
+/// initialisation holds this lock, so a seeded model's weights depend on its seed alone.
+static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 impl DepthModel {
-    /// A freshly initialised model (call `device.seed` first for reproducible weights).
+    /// A freshly initialised model with weights drawn from the device RNG as it stands.
     pub fn new(device: &Device, shape: &ModelShape) -> Self {
+        let _init = INIT_LOCK
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        Self::build(device, shape)
+    }
+
+    /// A freshly initialised model whose weights are a function of `seed` (and the shape).
+    pub fn seeded(device: &Device, shape: &ModelShape, seed: u64) -> Self {
+        let _init = INIT_LOCK
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        device.seed(seed);
+        Self::build(device, shape)
+    }
+
+    fn build(device: &Device, shape: &ModelShape) -> Self {
         let (scratch, per_frame) = match shape.encoder {
             EncoderKind::Cached => (Vec::new(), shape.feature_channels),
             EncoderKind::Scratch => (vec![ScratchEncoder::new(device)], SCRATCH_CHANNELS),

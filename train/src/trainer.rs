@@ -158,6 +158,8 @@ pub enum Progress {
 #[derive(Debug, Clone, Default)]
 pub struct TrainOptions {
     pub resume: bool,
+    /// Train (and validate) on the GPU: burn's wgpu backend, needs the `wgpu` feature.
+    pub gpu: bool,
     /// Stop after this many epochs of this call (tests interrupt a run with it).
     pub stop_after_epochs: Option<usize>,
 }
@@ -450,39 +452,44 @@ pub fn versions() -> BTreeMap<String, String> {
     ])
 }
 
+/// Writes F32 tensors as safetensors with a header in sorted order (tensors by name, metadata by
+/// key), so equal weights give equal bytes; `safetensors::serialize` writes its metadata
+/// `HashMap` in random order.
 fn write_safetensors(
     path: &Path,
     tensors: &BTreeMap<String, NamedTensor>,
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), TrainError> {
-    let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
-        .iter()
-        .map(|(n, t)| {
-            (
-                n.clone(),
-                t.values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                t.shape.clone(),
-            )
-        })
-        .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
-        .iter()
-        .map(|(n, b, s)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                    .expect("shape matches data"),
-            )
-        })
-        .collect();
-    let meta: std::collections::HashMap<String, String> = metadata
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let out = safetensors::serialize(views, Some(meta))
-        .map_err(|e| run_error(path, format!("serialising: {e}")))?;
-    fsio::write_atomic(path, &out)?;
+    fsio::write_atomic(path, &safetensors_bytes(tensors, metadata))?;
     Ok(())
+}
+
+/// The safetensors encoding of [`write_safetensors`].
+pub fn safetensors_bytes(
+    tensors: &BTreeMap<String, NamedTensor>,
+    metadata: &BTreeMap<String, String>,
+) -> Vec<u8> {
+    let mut header = serde_json::Map::new();
+    header.insert("__metadata__".into(), serde_json::json!(metadata));
+    let mut offset = 0usize;
+    for (name, t) in tensors {
+        let end = offset + 4 * t.values.len();
+        header.insert(
+            name.clone(),
+            serde_json::json!({ "dtype": "F32", "shape": t.shape, "data_offsets": [offset, end] }),
+        );
+        offset = end;
+    }
+    let mut json = serde_json::to_vec(&header).expect("header serialises");
+    // The data starts 8-byte aligned: pad the header with spaces, as the reference writer does.
+    json.resize(json.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + offset);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    for t in tensors.values() {
+        out.extend(t.values.iter().flat_map(|v| v.to_le_bytes()));
+    }
+    out
 }
 
 /// Tensors by name.
@@ -555,6 +562,25 @@ pub fn load_run(run_dir: &Path, device: &Device) -> Result<(RunConfig, DepthMode
     Ok((rc, model.valid()))
 }
 
+/// The device training runs on: burn Flex (CPU), or wgpu's default adapter (the high-power GPU;
+/// `CUBECL_WGPU_DEFAULT_DEVICE` overrides it, e.g. `Cpu` for Mesa's lavapipe).
+pub fn training_device(gpu: bool) -> Result<Device, TrainError> {
+    if !gpu {
+        return Ok(Device::flex());
+    }
+    #[cfg(feature = "wgpu")]
+    {
+        Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
+    }
+    #[cfg(not(feature = "wgpu"))]
+    {
+        Err(TrainError::Config(
+            "--device gpu: this binary was built without GPU training; rebuild with `--features wgpu`"
+                .into(),
+        ))
+    }
+}
+
 /// Trains (or resumes) the run in `run_dir` on the dataset in `data_dir`.
 pub fn train(
     cfg: &TrainConfig,
@@ -565,7 +591,7 @@ pub fn train(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<TrainReport, TrainError> {
     validate(cfg)?;
-    let device = Device::flex();
+    let device = training_device(opts.gpu)?;
     let ad = device.clone().autodiff();
     let shape = model_shape(cfg, data);
     let bins_m = bins_m(cfg, data);
@@ -618,8 +644,7 @@ pub fn train(
     };
 
     // Fresh or resumed state.
-    ad.seed(cfg.seed);
-    let mut model = DepthModel::new(&ad, &shape);
+    let mut model = DepthModel::seeded(&ad, &shape, cfg.seed);
     let parameters = optim::trainable_count(&model);
     let run_config = RunConfig {
         parameters,

@@ -231,7 +231,7 @@ fn tiny_run_overfits() {
     let cfg = TrainConfig {
         epochs: 60,
         batch: 12,
-        lr: 1e-2,
+        lr: 3e-3,
         adamw: optim::AdamWConfig {
             weight_decay: 0.0,
             ..Default::default()
@@ -286,6 +286,7 @@ fn resume_after_interruption_gives_the_same_weights() {
     let resumed = tempfile::tempdir().unwrap();
     let stop = TrainOptions {
         resume: false,
+        gpu: false,
         stop_after_epochs: Some(1),
     };
     trainer::train(
@@ -309,6 +310,7 @@ fn resume_after_interruption_gives_the_same_weights() {
     assert!(again.unwrap_err().to_string().contains("--resume"));
     let resume = TrainOptions {
         resume: true,
+        gpu: false,
         stop_after_epochs: None,
     };
     let report = trainer::train(
@@ -348,4 +350,61 @@ fn resume_after_interruption_gives_the_same_weights() {
         })
         .collect();
     assert_eq!(la, lb);
+}
+
+/// The GPU path (burn wgpu; on a server the GPU, here Mesa's lavapipe Vulkan device with
+/// `CUBECL_WGPU_DEFAULT_DEVICE=Cpu`): epoch 2 resumed on the GPU from a CPU checkpoint gives the
+/// loss and weights of epoch 2 on the CPU, up to float reassociation.
+/// `cargo test -p depthgen-train --features wgpu --test decoder gpu_`
+#[cfg(feature = "wgpu")]
+#[test]
+fn gpu_epoch_matches_the_cpu_epoch() {
+    let d = synthetic(3, 8, 4, (19, 34), 9);
+    let cfg = TrainConfig {
+        epochs: 2,
+        clip_norm: Some(1.0),
+        ..tiny_config()
+    };
+    let run = |dir: &Path, gpu: bool, stop: Option<usize>| {
+        let opts = TrainOptions {
+            resume: stop.is_none(),
+            gpu,
+            stop_after_epochs: stop,
+        };
+        trainer::train(&cfg, Path::new("synthetic"), &d, dir, &opts, &mut |_| {}).unwrap()
+    };
+    let cpu = tempfile::tempdir().unwrap();
+    run(cpu.path(), false, Some(1));
+    let gpu = tempfile::tempdir().unwrap();
+    for f in ["config.json", "checkpoint.safetensors", "metrics.jsonl"] {
+        std::fs::copy(cpu.path().join(f), gpu.path().join(f)).unwrap();
+    }
+    let on_cpu = run(cpu.path(), false, None);
+    let on_gpu = run(gpu.path(), true, None);
+    let (a, b) = (&on_cpu.history[1], &on_gpu.history[1]);
+    let rel = |x: f64, y: f64| (x - y).abs() / x.abs().max(1e-9);
+    assert!(
+        rel(a.train_loss, b.train_loss) < 1e-3,
+        "train loss {} vs {}",
+        a.train_loss,
+        b.train_loss
+    );
+    assert!(rel(a.val_mae_m.unwrap(), b.val_mae_m.unwrap()) < 1e-3);
+    let (wa, _) = trainer::read_safetensors(&cpu.path().join("weights.safetensors")).unwrap();
+    let (wb, _) = trainer::read_safetensors(&gpu.path().join("weights.safetensors")).unwrap();
+    assert_eq!(wa.keys().collect::<Vec<_>>(), wb.keys().collect::<Vec<_>>());
+    for (name, ta) in &wa {
+        let tb = &wb[name];
+        assert_eq!(ta.shape, tb.shape, "{name}");
+        let scale = ta.values.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        let diff = ta
+            .values
+            .iter()
+            .zip(&tb.values)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(
+            diff < 2e-3 * scale,
+            "{name}: max diff {diff} (scale {scale})"
+        );
+    }
 }
