@@ -252,8 +252,7 @@ impl TrainFlags {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config()?;
     if args.flags.bench {
-        bench(&cfg);
-        return Ok(());
+        return bench(&cfg, args.flags.device != "cpu");
     }
     let data_dir = args.flags.data_dir()?;
     let out = args.out.as_deref().context("--out DIR is required")?;
@@ -430,14 +429,19 @@ fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
     t[n / 2]
 }
 
-/// `depthgen train --bench`: one JSON line per decoder variant.
-fn bench(base: &TrainConfig) {
+/// `depthgen train --bench [--device gpu]`: one JSON line per decoder variant.
+fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
     use burn::module::Module;
     use depthgen_train::model::{DepthModel, bins_tensor};
     use depthgen_train::optim::{AdamW, trainable_count};
     use depthgen_train::trainer::{LossInputs, train_step};
     let data = data::synthetic(2, 40, 384, (19, 34), 1);
-    let device = burn::tensor::Device::flex();
+    let device = trainer::training_device(gpu)?;
+    let device_name = if gpu {
+        "gpu (burn wgpu)"
+    } else {
+        "cpu (burn flex)"
+    };
     let ad = device.clone().autodiff();
     let thesis = [
         (DecoderKind::Vanilla, 96.1e6, 0.0984),
@@ -478,7 +482,7 @@ fn bench(base: &TrainConfig) {
         println!(
             "{}",
             serde_json::json!({
-                "bench": "decoder", "decoder": decoder.to_string(), "device": "cpu (burn flex)",
+                "bench": "decoder", "decoder": decoder.to_string(), "device": device_name,
                 "threads": std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
                 "history": cfg.history, "features": [384, 19, 34], "batch": batch.len(),
                 "train_samples_per_s": batch.len() as f64 / step_s, "train_step_ms": step_s * 1e3,
@@ -487,4 +491,5 @@ fn bench(base: &TrainConfig) {
             })
         );
     }
+    Ok(())
 }

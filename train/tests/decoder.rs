@@ -393,18 +393,22 @@ fn gpu_epoch_matches_the_cpu_epoch() {
     let (wa, _) = trainer::read_safetensors(&cpu.path().join("weights.safetensors")).unwrap();
     let (wb, _) = trainer::read_safetensors(&gpu.path().join("weights.safetensors")).unwrap();
     assert_eq!(wa.keys().collect::<Vec<_>>(), wb.keys().collect::<Vec<_>>());
+    // Adam moves a weight by about lr a step whatever its gradient's size, so where a gradient is
+    // float noise (e.g. a BN shift feeding a residual) the two devices may step apart by up to
+    // lr per step: bound each weight by half of that, and the whole model by 0.1% in L2 (measured
+    // on lavapipe: 3.4e-5, worst weight 6e-4 against a bound of 6e-3).
+    let steps = (b.step - on_gpu.history[0].step) as f32;
+    let bound = 0.5 * cfg.lr as f32 * steps;
+    let (mut d2, mut n2) = (0f64, 0f64);
     for (name, ta) in &wa {
         let tb = &wb[name];
         assert_eq!(ta.shape, tb.shape, "{name}");
-        let scale = ta.values.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
-        let diff = ta
-            .values
-            .iter()
-            .zip(&tb.values)
-            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-        assert!(
-            diff < 2e-3 * scale,
-            "{name}: max diff {diff} (scale {scale})"
-        );
+        for (x, y) in ta.values.iter().zip(&tb.values) {
+            assert!((x - y).abs() < bound, "{name}: {x} vs {y} (bound {bound})");
+            d2 += f64::from(x - y).powi(2);
+            n2 += f64::from(*x).powi(2);
+        }
     }
+    let rel_l2 = (d2 / n2).sqrt();
+    assert!(rel_l2 < 1e-3, "weights differ by {rel_l2} in relative L2");
 }
