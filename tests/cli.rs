@@ -756,6 +756,20 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
         "depth=1",
     ]);
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown setting"));
+    // The default build trains on the CPU only and says how to get the GPU path.
+    let unused = runs.join("unused");
+    let unused = unused.to_str().unwrap();
+    if !cfg!(feature = "wgpu") {
+        let gpu = run(&["train", "--data", d, "--out", unused, "--device", "gpu"]);
+        let msg = String::from_utf8_lossy(&gpu.stderr);
+        assert!(
+            !gpu.status.success() && msg.contains("--features wgpu"),
+            "{msg}"
+        );
+        assert!(!Path::new(unused).exists());
+    }
+    let tpu = run(&["train", "--data", d, "--out", unused, "--device", "tpu"]);
+    assert!(String::from_utf8_lossy(&tpu.stderr).contains("expected cpu, gpu or cuda"));
 }
 
 #[test]
