@@ -243,11 +243,7 @@ fn grayscale_avx2(src: &[u8], dst: &mut [u8]) -> usize {
         _mm256_set1_ps(0.114),
     );
     let groups = src.len().min(dst.len()) / GROUP;
-    for (inp, out) in src
-        .chunks_exact(GROUP)
-        .zip(dst.chunks_exact_mut(GROUP))
-        .take(groups)
-    {
+    for (inp, out) in src.chunks_exact(GROUP).zip(dst.chunks_exact_mut(GROUP)) {
         #[allow(unsafe_code)]
         // SAFETY: `inp` and `out` are 48 bytes: three unaligned 16-byte loads and stores.
         unsafe {
