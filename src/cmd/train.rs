@@ -71,8 +71,8 @@ pub struct TrainFlags {
     max_train_samples: Option<usize>,
     /// `cpu` (burn Flex), or `gpu` / `cuda` (the first GPU through burn's wgpu backend, Vulkan on
     /// NVIDIA; a binary built with `--features wgpu`).
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[arg(long = "device", default_value = "cpu", value_name = "DEVICE", value_parser = parse_gpu, action = clap::ArgAction::Set)]
+    gpu: bool,
     #[arg(long)]
     quiet: bool,
 }
@@ -87,6 +87,15 @@ fn parse_hw(s: &str) -> Result<(usize, usize), String> {
     }
 }
 
+/// `--device`: true for a GPU (`gpu`, or `cuda` for users coming from PyTorch).
+fn parse_gpu(s: &str) -> Result<bool, String> {
+    match s {
+        "cpu" => Ok(false),
+        "gpu" | "cuda" => Ok(true),
+        other => Err(format!("{other:?}: expected cpu, gpu or cuda")),
+    }
+}
+
 fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
     match s {
         "cached" => Ok(EncoderKind::Cached),
@@ -98,11 +107,8 @@ fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
 }
 
 impl TrainFlags {
-    fn config(&self) -> anyhow::Result<TrainConfig> {
-        if !matches!(self.device.as_str(), "cpu" | "gpu" | "cuda") {
-            bail!("--device {}: expected cpu, gpu or cuda", self.device);
-        }
-        Ok(TrainConfig {
+    fn config(&self) -> TrainConfig {
+        TrainConfig {
             encoder: self.encoder,
             features: self.features.clone(),
             scratch_feature_hw: self.scratch_features,
@@ -124,7 +130,7 @@ impl TrainFlags {
             epochs: self.epochs,
             seed: self.seed,
             max_train_samples: self.max_train_samples,
-        })
+        }
     }
 }
 
@@ -250,9 +256,9 @@ impl TrainFlags {
 }
 
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
-    let cfg = args.flags.config()?;
+    let cfg = args.flags.config();
     if args.flags.bench {
-        return bench(&cfg, args.flags.device != "cpu");
+        return bench(&cfg, args.flags.gpu);
     }
     let data_dir = args.flags.data_dir()?;
     let out = args.out.as_deref().context("--out DIR is required")?;
@@ -272,7 +278,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         &TrainOptions {
             resume: args.resume,
             stop_after_epochs: None,
-            gpu: args.flags.device != "cpu",
+            gpu: args.flags.gpu,
         },
         &mut |p| on_progress(&bar, tag, p),
     )
@@ -381,12 +387,12 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
 }
 
 pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
-    let cfg = args.flags.config()?;
+    let cfg = args.flags.config();
     if args.flags.bench {
-        anyhow::bail!("--bench belongs to `depthgen train`");
+        bail!("--bench belongs to `depthgen train`");
     }
-    if args.flags.device != "cpu" {
-        anyhow::bail!("--device {}: ablate trains on the CPU", args.flags.device);
+    if args.flags.gpu {
+        bail!("--device: ablate trains on the CPU");
     }
     let data_dir = args.flags.data_dir()?;
     let data = load_data(&cfg, data_dir, args.flags.quiet)?;

@@ -15,6 +15,7 @@ use sha2::{Digest, Sha256};
 
 use crate::encoder::{Encoder, EncoderConfig, EncoderError};
 use crate::preprocess::{PREPROCESS_VERSION, preprocess};
+use crate::safetensors_header::{self, Entry};
 
 /// Which intermediate layers are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -213,23 +214,20 @@ fn encode_sequence(
     };
     // Header first (shapes known from the frame count), then the data streamed batch by batch.
     let per_frame = c * h * w * width;
-    let mut header = serde_json::Map::new();
-    let mut offset = 0usize;
-    header.insert(
-        "timestamps_ns".into(),
-        serde_json::json!({"dtype": "I64", "shape": [frames], "data_offsets": [0, frames * 8]}),
-    );
-    offset += frames * 8;
-    for name in &names {
-        let len = frames * per_frame;
-        header.insert(
-            name.clone(),
-            serde_json::json!({"dtype": dtype, "shape": [frames, c, h, w], "data_offsets": [offset, offset + len]}),
-        );
-        offset += len;
-    }
-    header.insert(
-        "__metadata__".into(),
+    let mut entries = vec![Entry {
+        name: "timestamps_ns",
+        dtype: "I64",
+        shape: vec![frames],
+        bytes: frames * 8,
+    }];
+    entries.extend(names.iter().map(|name| Entry {
+        name,
+        dtype,
+        shape: vec![frames, c, h, w],
+        bytes: frames * per_frame,
+    }));
+    let head = safetensors_header::encode(
+        &entries,
         serde_json::json!({
             "encoder_id": id,
             "source_sha256": source_sha256,
@@ -238,17 +236,10 @@ fn encode_sequence(
             "layers": names.join(","),
         }),
     );
-    let mut json =
-        serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serialises");
-    while !json.len().is_multiple_of(8) {
-        json.push(b' ');
-    }
     let tmp = depthgen_datasets::fsio::temp_path(path);
     let file = File::create(&tmp).map_err(io(&tmp))?;
     let mut out = BufWriter::with_capacity(1 << 22, file);
-    out.write_all(&(json.len() as u64).to_le_bytes())
-        .map_err(io(&tmp))?;
-    out.write_all(&json).map_err(io(&tmp))?;
+    out.write_all(&head).map_err(io(&tmp))?;
     for t in reader.frame_times_ns() {
         out.write_all(&(t as i64).to_le_bytes()).map_err(io(&tmp))?;
     }

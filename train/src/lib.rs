@@ -24,6 +24,8 @@ pub mod plot;
 pub mod preprocess;
 /// Evaluation pictures: fig. 2.20/2.21 panels and fig. 2.11 curves.
 pub mod report;
+/// The safetensors header, for files streamed or written with sorted metadata.
+pub mod safetensors_header;
 /// The training loop, run folders, checkpoints and evaluation.
 pub mod trainer;
 /// Encoder weights from a path or a Hugging Face model id (local HF cache, hf-hub download).

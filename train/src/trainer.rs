@@ -25,6 +25,7 @@ use crate::metrics::{BANDS_M, GridMetrics, MetricsAccumulator, cells_in_box};
 use crate::model::{DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth};
 use crate::optim::{self, AdamW, AdamWConfig, NamedTensor, Schedule};
 use crate::plot::{Chart, Series, save_charts};
+use crate::safetensors_header::{self, Entry};
 
 /// Training losses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -452,44 +453,28 @@ pub fn versions() -> BTreeMap<String, String> {
     ])
 }
 
-/// Writes F32 tensors as safetensors with a header in sorted order (tensors by name, metadata by
-/// key), so equal weights give equal bytes; `safetensors::serialize` writes its metadata
-/// `HashMap` in random order.
+/// Writes F32 tensors as safetensors with a sorted header (tensors by name, metadata by key), so
+/// equal weights give equal bytes.
 fn write_safetensors(
     path: &Path,
     tensors: &BTreeMap<String, NamedTensor>,
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), TrainError> {
-    fsio::write_atomic(path, &safetensors_bytes(tensors, metadata))?;
-    Ok(())
-}
-
-/// The safetensors encoding of [`write_safetensors`].
-pub fn safetensors_bytes(
-    tensors: &BTreeMap<String, NamedTensor>,
-    metadata: &BTreeMap<String, String>,
-) -> Vec<u8> {
-    let mut header = serde_json::Map::new();
-    header.insert("__metadata__".into(), serde_json::json!(metadata));
-    let mut offset = 0usize;
-    for (name, t) in tensors {
-        let end = offset + 4 * t.values.len();
-        header.insert(
-            name.clone(),
-            serde_json::json!({ "dtype": "F32", "shape": t.shape, "data_offsets": [offset, end] }),
-        );
-        offset = end;
-    }
-    let mut json = serde_json::to_vec(&header).expect("header serialises");
-    // The data starts 8-byte aligned: pad the header with spaces, as the reference writer does.
-    json.resize(json.len().next_multiple_of(8), b' ');
-    let mut out = Vec::with_capacity(8 + json.len() + offset);
-    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
-    out.extend_from_slice(&json);
+    let entries: Vec<Entry<'_>> = tensors
+        .iter()
+        .map(|(name, t)| Entry {
+            name,
+            dtype: "F32",
+            shape: t.shape.clone(),
+            bytes: 4 * t.values.len(),
+        })
+        .collect();
+    let mut out = safetensors_header::encode(&entries, serde_json::json!(metadata));
     for t in tensors.values() {
         out.extend(t.values.iter().flat_map(|v| v.to_le_bytes()));
     }
-    out
+    fsio::write_atomic(path, &out)?;
+    Ok(())
 }
 
 /// Tensors by name.
