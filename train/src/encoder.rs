@@ -12,6 +12,7 @@ use candle_nn::{LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
 use crate::bicubic::resample_hwc;
+use crate::encoder_cpu::{self, FusedBlock};
 
 /// Errors of the encoder, naming the file or the tensors at fault.
 #[derive(Debug, thiserror::Error)]
@@ -112,135 +113,64 @@ struct Block {
     ls2: Tensor,
 }
 
-/// Exact (erf) GELU. candle evaluates it on one thread on the CPU; this runs on all cores with
-/// an erf accurate to 1.5e-7 (Abramowitz and Stegun 7.1.26), vectorised (see [`exp_f32`]).
-fn gelu(x: &Tensor) -> Result<Tensor, EncoderError> {
-    if !x.device().is_cpu() {
-        return Ok(x.gelu_erf()?);
-    }
-    use rayon::prelude::*;
-    let shape = x.shape().clone();
-    let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
-    v.par_chunks_mut(16 * 1024).for_each(gelu_in_place);
-    Ok(Tensor::from_vec(v, shape, x.device())?)
+/// Which implementation runs the transformer blocks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ops {
+    /// candle's ops, op by op, on any device (the CUDA path).
+    Candle,
+    /// The fused CPU kernels of [`crate::encoder_cpu`] (CPU only; about twice as fast there).
+    FusedCpu,
 }
 
-/// Softmax over the last dimension, rows on all cores (CPU); candle's elsewhere.
-fn softmax_last(x: &Tensor) -> Result<Tensor, EncoderError> {
-    if !x.device().is_cpu() {
-        return Ok(candle_nn::ops::softmax_last_dim(x)?);
-    }
-    use rayon::prelude::*;
-    let n = x.dim(D::Minus1)?;
-    let shape = x.shape().clone();
-    let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
-    v.par_chunks_mut(n * 64).for_each(|rows| {
-        for row in rows.chunks_mut(n) {
-            softmax_in_place(row);
-        }
-    });
-    Ok(Tensor::from_vec(v, shape, x.device())?)
-}
-
-/// Runs `kernel` compiled for AVX2 + FMA where the CPU has them: the default x86-64 target (SSE2)
-/// cannot vectorise `floor` and the float-to-int conversions of [`exp_f32`].
-macro_rules! dispatch_avx2 {
-    ($name:ident, $avx2:ident, $kernel:ident) => {
-        fn $name(v: &mut [f32]) {
-            #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                #[allow(unsafe_code)]
-                // SAFETY: the CPU supports AVX2 and FMA (checked above); the kernel is safe code.
-                unsafe {
-                    $avx2(v);
-                }
-                return;
-            }
-            $kernel(v);
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        fn $avx2(v: &mut [f32]) {
-            $kernel(v);
-        }
-    };
-}
-
-dispatch_avx2!(gelu_in_place, gelu_avx2, gelu_kernel);
-dispatch_avx2!(softmax_in_place, softmax_avx2, softmax_kernel);
-
-#[inline(always)]
-fn gelu_kernel(v: &mut [f32]) {
-    for a in v {
-        *a = 0.5 * *a * (1.0 + erf(*a * std::f32::consts::FRAC_1_SQRT_2));
-    }
-}
-
-#[inline(always)]
-fn softmax_kernel(row: &mut [f32]) {
-    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    // Eight partial sums so the reduction vectorises.
-    let mut lanes = [0.0f32; 8];
-    let mut chunks = row.chunks_exact_mut(8);
-    for c in &mut chunks {
-        for (l, a) in lanes.iter_mut().zip(c.iter_mut()) {
-            *a = exp_f32(*a - max);
-            *l += *a;
+impl Ops {
+    /// The fastest implementation for `device`.
+    pub fn for_device(device: &Device) -> Self {
+        if device.is_cpu() {
+            Ops::FusedCpu
+        } else {
+            Ops::Candle
         }
     }
-    let mut sum: f32 = lanes.iter().sum();
-    for a in chunks.into_remainder() {
-        *a = exp_f32(*a - max);
-        sum += *a;
-    }
-    let inv = 1.0 / sum;
-    for a in row.iter_mut() {
-        *a *= inv;
-    }
 }
 
-#[inline(always)]
-fn erf(x: f32) -> f32 {
-    let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
-    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t
-        + 0.254_829_6)
-        * t;
-    let y = 1.0 - poly * exp_f32(-x * x);
-    if x >= 0.0 { y } else { -y }
+/// The blocks' weights in the form their implementation reads.
+#[derive(Debug)]
+enum Blocks {
+    Candle(Vec<Block>),
+    FusedCpu {
+        blocks: Vec<FusedBlock>,
+        /// The final LayerNorm's weight and bias.
+        norm: (Vec<f32>, Vec<f32>),
+    },
 }
 
-/// e^x in f32 as Cephes' `expf` (reduction by ln 2 in two parts, degree-6 polynomial; within
-/// 2 ulp of libm on [-87, 88]), branch-free so loops over it vectorise. Inputs are clamped to
-/// [-87, 88] (e^-87 = 1.6e-38 stands in for smaller results).
-#[inline(always)]
-fn exp_f32(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
-    let y = p * r * r + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+fn to_vec(t: &Tensor) -> Result<Vec<f32>, EncoderError> {
+    Ok(t.flatten_all()?.to_vec1()?)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::exp_f32;
+fn layer_norm_params(ln: &LayerNorm) -> Result<(Vec<f32>, Vec<f32>), EncoderError> {
+    let bias = ln
+        .bias()
+        .ok_or_else(|| EncoderError::Input("LayerNorm without a bias".into()))?;
+    Ok((to_vec(ln.weight())?, to_vec(bias)?))
+}
 
-    #[test]
-    fn exp_f32_matches_libm_within_two_ulp() {
-        let mut x = -87.0f32;
-        while x < 88.0 {
-            let (a, b) = (exp_f32(x), x.exp());
-            let ulp = (i64::from(b.to_bits()) - i64::from(a.to_bits())).abs();
-            assert!(ulp <= 2, "x = {x}: {a} vs {b} ({ulp} ulp)");
-            x += 0.0137;
-        }
+impl Block {
+    fn to_fused(&self) -> Result<FusedBlock, EncoderError> {
+        Ok(FusedBlock {
+            norm1: layer_norm_params(&self.norm1)?,
+            qkv_w: to_vec(&self.qkv.weight_t)?,
+            qkv_b: to_vec(&self.qkv.bias)?,
+            proj_w: to_vec(&self.proj.weight_t)?,
+            proj_b: to_vec(&self.proj.bias)?,
+            ls1: to_vec(&self.ls1)?,
+            norm2: layer_norm_params(&self.norm2)?,
+            fc1_w: to_vec(&self.fc1.weight_t)?,
+            fc1_b: to_vec(&self.fc1.bias)?,
+            fc2_w: to_vec(&self.fc2.weight_t)?,
+            fc2_b: to_vec(&self.fc2.bias)?,
+            ls2: to_vec(&self.ls2)?,
+        })
     }
 }
 
@@ -257,7 +187,7 @@ pub struct Encoder {
     cls_pos: Tensor,
     /// The position grid on the CPU, (grid, grid, dim) row-major, for interpolation.
     pos_grid: Vec<f32>,
-    blocks: Vec<Block>,
+    blocks: Blocks,
     norm: LayerNorm,
     pos_cache: Mutex<HashMap<(usize, usize), Tensor>>,
     device: Device,
@@ -329,9 +259,25 @@ pub fn detect_layout(names: impl Iterator<Item = String>) -> Option<Layout> {
 }
 
 impl Encoder {
-    /// Loads weights from `.pth` (PyTorch zip pickle) or `.safetensors`, detecting the layout.
+    /// Loads weights from `.pth` (PyTorch zip pickle) or `.safetensors`, detecting the layout,
+    /// for the fastest implementation on `device` ([`Ops::for_device`]).
     /// A file that does not hold the encoder is an error listing missing and unexpected tensors.
     pub fn load(path: &Path, cfg: EncoderConfig, device: &Device) -> Result<Self, EncoderError> {
+        Self::load_with_ops(path, cfg, device, Ops::for_device(device))
+    }
+
+    /// [`Encoder::load`] with the implementation chosen (tests run both on the CPU).
+    pub fn load_with_ops(
+        path: &Path,
+        cfg: EncoderConfig,
+        device: &Device,
+        ops: Ops,
+    ) -> Result<Self, EncoderError> {
+        if ops == Ops::FusedCpu && !device.is_cpu() {
+            return Err(EncoderError::Input(
+                "the fused encoder kernels run on the CPU only".into(),
+            ));
+        }
         let tensors = read_tensors(path, device)?;
         let err = |message: String| EncoderError::Weights {
             path: path.display().to_string(),
@@ -369,7 +315,26 @@ impl Encoder {
                 w.missing
             )));
         }
-        encoder?.ok_or_else(|| err("incomplete weights".into()))
+        let encoder = encoder?.ok_or_else(|| err("incomplete weights".into()))?;
+        match ops {
+            Ops::Candle => Ok(encoder),
+            Ops::FusedCpu => encoder.into_fused(),
+        }
+    }
+
+    /// Converts the blocks' weights for [`Ops::FusedCpu`].
+    fn into_fused(mut self) -> Result<Self, EncoderError> {
+        if let Blocks::Candle(blocks) = &self.blocks {
+            let fused = blocks
+                .iter()
+                .map(Block::to_fused)
+                .collect::<Result<_, _>>()?;
+            self.blocks = Blocks::FusedCpu {
+                blocks: fused,
+                norm: layer_norm_params(&self.norm)?,
+            };
+        }
+        Ok(self)
     }
 
     fn from_weights(
@@ -505,6 +470,11 @@ impl Encoder {
             )));
         }
         let heads = cfg.heads.unwrap_or((dim / 64).max(1));
+        if heads == 0 || dim % heads != 0 {
+            return Err(EncoderError::Input(format!(
+                "{heads} attention heads do not divide the embedding width {dim}"
+            )));
+        }
         let cls = cls.reshape((1, 1, dim))?;
         let pos = pos.reshape((1 + positions, dim))?;
         let cls_pos = pos.i(0..1)?.reshape((1, 1, dim))?;
@@ -519,7 +489,7 @@ impl Encoder {
             cls,
             cls_pos,
             pos_grid,
-            blocks,
+            blocks: Blocks::Candle(blocks),
             norm: LayerNorm::new(nw, nb, LN_EPS),
             pos_cache: Mutex::new(HashMap::new()),
             device: device.clone(),
@@ -578,7 +548,7 @@ impl Encoder {
             qkv.i(1)?.contiguous()?,
             qkv.i(2)?.contiguous()?,
         );
-        let att = softmax_last(&q.matmul(&k.t()?)?)?;
+        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
         block.proj.forward(&out)
     }
@@ -602,16 +572,32 @@ impl Encoder {
             .cls
             .broadcast_add(&self.cls_pos)?
             .broadcast_as((b, 1, self.dim))?;
-        let mut x = Tensor::cat(&[&cls, &tokens], 1)?;
+        let x = Tensor::cat(&[&cls, &tokens], 1)?;
         let wanted = self.cfg.version.blocks();
+        match &self.blocks {
+            Blocks::Candle(blocks) => self.forward_candle(blocks, x, wanted, (h, w)),
+            Blocks::FusedCpu { blocks, norm } => {
+                self.forward_fused(blocks, norm, &x, wanted, (h, w))
+            }
+        }
+    }
+
+    /// The blocks op by op in candle, from the tokens (B, 1 + h w, dim).
+    fn forward_candle(
+        &self,
+        blocks: &[Block],
+        mut x: Tensor,
+        wanted: [usize; 4],
+        (h, w): (usize, usize),
+    ) -> Result<Vec<Tensor>, EncoderError> {
+        let b = x.dim(0)?;
         let last = wanted.iter().copied().max().unwrap_or(0);
         let mut outputs = Vec::with_capacity(4);
-        for (i, block) in self.blocks.iter().enumerate().take(last + 1) {
+        for (i, block) in blocks.iter().enumerate().take(last + 1) {
             let a = self.attention(block, &block.norm1.forward(&x)?)?;
             x = (&x + a.broadcast_mul(&block.ls1)?)?;
-            let m = block
-                .fc2
-                .forward(&gelu(&block.fc1.forward(&block.norm2.forward(&x)?)?)?)?;
+            let hidden = block.fc1.forward(&block.norm2.forward(&x)?)?.gelu_erf()?;
+            let m = block.fc2.forward(&hidden)?;
             x = (&x + m.broadcast_mul(&block.ls2)?)?;
             if wanted.contains(&i) {
                 let normed = self.norm.forward(&x)?.i((.., 1..))?;
@@ -621,6 +607,38 @@ impl Encoder {
                         .reshape((b, self.dim, h, w))?
                         .contiguous()?,
                 );
+            }
+        }
+        Ok(outputs)
+    }
+
+    /// The blocks with the fused CPU kernels, in place on one token buffer.
+    fn forward_fused(
+        &self,
+        blocks: &[FusedBlock],
+        (norm_w, norm_b): &(Vec<f32>, Vec<f32>),
+        tokens: &Tensor,
+        wanted: [usize; 4],
+        (h, w): (usize, usize),
+    ) -> Result<Vec<Tensor>, EncoderError> {
+        let (batch, n, dim) = tokens.dims3()?;
+        let shape = encoder_cpu::Shape {
+            batch,
+            tokens: n,
+            dim,
+            heads: self.heads,
+        };
+        let mut x: Vec<f32> = tokens.flatten_all()?.to_vec1()?;
+        let mut scratch = encoder_cpu::Scratch::default();
+        let mut normed = vec![0.0f32; x.len()];
+        let last = wanted.iter().copied().max().unwrap_or(0);
+        let mut outputs = Vec::with_capacity(4);
+        for (i, block) in blocks.iter().enumerate().take(last + 1) {
+            block.forward(&mut x, shape, &mut scratch);
+            if wanted.contains(&i) {
+                encoder_cpu::layer_norm(&x, norm_w, norm_b, &mut normed);
+                let map = encoder_cpu::patch_tokens_to_chw(&normed, shape);
+                outputs.push(Tensor::from_vec(map, (batch, dim, h, w), &self.device)?);
             }
         }
         Ok(outputs)

@@ -10,6 +10,8 @@ pub mod bicubic;
 pub mod data;
 /// The ViT-S/14 encoder: weights, position-embedding interpolation, intermediate features.
 pub mod encoder;
+/// The encoder's transformer blocks as fused CPU kernels (gemm on strided views, AVX-512/AVX2).
+pub mod encoder_cpu;
 /// The per-sequence feature cache (safetensors), keyed by an encoder id.
 pub mod features;
 /// Grid metrics: MAE, min/mean/max errors, AbsRel, RMSE, delta, corridor d, distance bands.
@@ -31,4 +33,4 @@ pub mod trainer;
 /// Encoder weights from a path or a Hugging Face model id (local HF cache, hf-hub download).
 pub mod weights;
 
-pub use encoder::{Encoder, EncoderConfig, PosInterp, Version};
+pub use encoder::{Encoder, EncoderConfig, Ops, PosInterp, Version};

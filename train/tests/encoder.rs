@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use depthgen_train::{Encoder, EncoderConfig, PosInterp, Version};
+use depthgen_train::{Encoder, EncoderConfig, Ops, PosInterp, Version};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -42,7 +42,13 @@ fn features_match_transformers_in_every_mode_and_layout() {
             .unwrap();
     let mut worst: f32 = 0.0;
     let mut compared = 0;
-    for weights in ["encoder_official.safetensors", "encoder_hf.safetensors"] {
+    // Both implementations: the fused CPU kernels (the CPU default) and candle's ops (the CUDA path).
+    for (weights, ops) in [
+        ("encoder_official.safetensors", Ops::FusedCpu),
+        ("encoder_hf.safetensors", Ops::FusedCpu),
+        ("encoder_official.safetensors", Ops::Candle),
+        ("encoder_hf.safetensors", Ops::Candle),
+    ] {
         for (mode, interp) in [
             ("official", PosInterp::Official),
             ("transformers", PosInterp::Transformers),
@@ -53,7 +59,8 @@ fn features_match_transformers_in_every_mode_and_layout() {
                     pos_interp: interp,
                     heads: Some(2),
                 };
-                let encoder = Encoder::load(&fixture(weights), cfg, &Device::Cpu).unwrap();
+                let encoder =
+                    Encoder::load_with_ops(&fixture(weights), cfg, &Device::Cpu, ops).unwrap();
                 for (b, h, w) in [(1, 266, 476), (2, 126, 126), (2, 70, 154)] {
                     let layers = encoder.forward(&test_input(b, h, w)).unwrap();
                     assert_eq!(layers.len(), 4);
@@ -63,7 +70,7 @@ fn features_match_transformers_in_every_mode_and_layout() {
                         let diff = max_abs_diff(layer, reference);
                         assert!(
                             diff < 1e-4,
-                            "{weights} {mode} {version:?} {b}x{h}x{w} block {block}: max error {diff}"
+                            "{weights} {ops:?} {mode} {version:?} {b}x{h}x{w} block {block}: max error {diff}"
                         );
                         worst = worst.max(diff);
                         compared += 1;
@@ -72,7 +79,7 @@ fn features_match_transformers_in_every_mode_and_layout() {
             }
         }
     }
-    assert_eq!(compared, 2 * 2 * 2 * 3 * 4);
+    assert_eq!(compared, 4 * 2 * 2 * 3 * 4);
     eprintln!("encoder conformance: {compared} feature maps, max abs error {worst:.2e}");
 }
 
@@ -140,23 +147,25 @@ fn full_size_features_match_transformers() {
         candle_core::safetensors::load(dir.join("encoder_features.safetensors"), &Device::Cpu)
             .unwrap();
     for weights in ["encoder_official.safetensors", "encoder_hf.safetensors"] {
-        for (mode, interp) in [
-            ("official", PosInterp::Official),
-            ("transformers", PosInterp::Transformers),
+        for ((mode, interp), ops) in [
+            (("official", PosInterp::Official), Ops::FusedCpu),
+            (("transformers", PosInterp::Transformers), Ops::FusedCpu),
+            (("official", PosInterp::Official), Ops::Candle),
         ] {
             let cfg = EncoderConfig {
                 version: Version::V2,
                 pos_interp: interp,
                 heads: None,
             };
-            let encoder = Encoder::load(&dir.join(weights), cfg, &Device::Cpu).unwrap();
+            let encoder =
+                Encoder::load_with_ops(&dir.join(weights), cfg, &Device::Cpu, ops).unwrap();
             for (h, w) in [(266, 476), (518, 518)] {
                 let layers = encoder.forward(&test_input(1, h, w)).unwrap();
                 for (layer, block) in layers.iter().zip(Version::V2.blocks()) {
                     let reference = &expected[&format!("{mode}_1x{h}x{w}_block{block}")];
                     let diff = max_abs_diff(layer, reference);
                     eprintln!(
-                        "full {weights} {mode} {h}x{w} block {block}: max abs error {diff:.3e}"
+                        "full {weights} {ops:?} {mode} {h}x{w} block {block}: max abs error {diff:.3e}"
                     );
                     assert!(diff < 1e-3, "{diff}");
                 }
