@@ -457,7 +457,10 @@ fn exp_f32(x: f32) -> f32 {
         * r
         + 0.5;
     let y = p * r * r + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n from the bits of n + 127 + 2^23, whose mantissa holds n + 127 as an integer: a
+    // float-to-int cast would be scalarised (Rust's casts saturate and map NaN to 0).
+    let biased = (n + (127.0 + 8_388_608.0)).to_bits();
+    y * f32::from_bits(biased << 23)
 }
 
 #[cfg(test)]
