@@ -539,6 +539,35 @@ fn features_cache_holds_the_encoder_output_of_every_frame() {
     );
     features(&["--dtype", "f16", "--layers", "all"]);
     assert_eq!(std::fs::read_dir(data.join("features")).unwrap().count(), 2);
+    // f16 products (the GPU default) are another cache, recorded in the file, near the f32 one.
+    features(&["--dtype", "f32", "--compute", "f16"]);
+    let f16_dir = std::fs::read_dir(data.join("features"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            *p != ids[0] && p.join("seq-00001.safetensors").exists() && {
+                let head = std::fs::read(p.join("seq-00001.safetensors")).unwrap();
+                String::from_utf8_lossy(&head[..head.len().min(4096)])
+                    .contains("\"compute\":\"f16\"")
+            }
+        })
+        .expect("a cache recorded with compute f16");
+    let f16_feats =
+        &candle_core::safetensors::load(f16_dir.join("seq-00001.safetensors"), &Device::Cpu)
+            .unwrap()["features"];
+    let diff: f32 = (f16_feats - feats)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(
+        diff > 0.0 && diff < 5e-3,
+        "f16 products differ from f32 by {diff}"
+    );
 }
 
 #[test]

@@ -6,7 +6,7 @@ use clap::{Args, ValueEnum};
 use depthgen_datasets::image::decode_png_rgb;
 use depthgen_train::features::{FeatureOptions, Layers, Precision, build_cache};
 use depthgen_train::preprocess::preprocess;
-use depthgen_train::{Encoder, EncoderConfig, PosInterp, Version};
+use depthgen_train::{Compute, Encoder, EncoderConfig, Ops, PosInterp, Version};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -47,6 +47,17 @@ pub struct EncoderArgs {
     heads: Option<usize>,
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     device: DeviceArg,
+    /// Arithmetic of the matrix products [default: f16 on cuda, f32 on cpu]. f16 runs them as
+    /// PyTorch autocast (residual stream, LayerNorm and softmax stay f32); on the CPU it takes
+    /// candle's slower path.
+    #[arg(long, value_enum)]
+    compute: Option<ComputeArg>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ComputeArg {
+    F32,
+    F16,
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -85,6 +96,23 @@ impl EncoderArgs {
         Ok(depthgen_train::weights::resolve(&self.encoder_weights)?)
     }
 
+    fn compute(&self) -> Compute {
+        match (self.compute, self.device) {
+            (Some(ComputeArg::F32), _) | (None, DeviceArg::Cpu) => Compute::F32,
+            (Some(ComputeArg::F16), _) | (None, DeviceArg::Cuda) => Compute::F16,
+        }
+    }
+
+    fn load(&self, device: &Device) -> anyhow::Result<Encoder> {
+        let ops = Ops::for_device(device, self.compute());
+        Ok(Encoder::load_with_ops(
+            &self.weights()?,
+            self.config(),
+            device,
+            ops,
+        )?)
+    }
+
     fn device(&self) -> anyhow::Result<Device> {
         match self.device {
             DeviceArg::Cpu => Ok(Device::Cpu),
@@ -109,7 +137,7 @@ pub struct EncodeArgs {
 
 pub fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
     let device = args.encoder.device()?;
-    let encoder = Encoder::load(&args.encoder.weights()?, args.encoder.config(), &device)?;
+    let encoder = args.encoder.load(&device)?;
     let bytes =
         std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
     let (w, h, rgb) = decode_png_rgb(&bytes)
@@ -203,6 +231,7 @@ pub fn features(args: &FeaturesArgs) -> anyhow::Result<()> {
             DtypeArg::F16 => Precision::F16,
             DtypeArg::F32 => Precision::F32,
         },
+        compute: args.encoder.compute(),
         batch: args.batch,
         shard: args.shard,
         progress: Box::new(move |n| tick.inc(n)),

@@ -1,12 +1,13 @@
 //! Encoder images/s at 266x476 and 518x518, batch 1 and 4, with random weights of the real
 //! ViT-S/14 shapes (official names): `cargo bench -p depthgen-train --bench encoder`.
-//! With `--features cuda` the same runs on the GPU in f32 (device chosen by DEPTHGEN_BENCH_DEVICE=cuda).
+//! The CPU runs the fused f32 kernels. With `--features cuda` and DEPTHGEN_BENCH_DEVICE=cuda it
+//! runs on the GPU with f16 products (DEPTHGEN_BENCH_COMPUTE=f32 for f32) at batch 64 and 256.
 
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use depthgen_train::{Encoder, EncoderConfig};
+use depthgen_train::{Compute, Encoder, EncoderConfig, Ops};
 
 /// A ViT-S/14 checkpoint with random weights in the official layout.
 fn random_vits(path: &std::path::Path) {
@@ -60,14 +61,20 @@ fn bench(c: &mut Criterion) {
     };
     let path = std::env::temp_dir().join("depthgen-vits-random.safetensors");
     random_vits(&path);
-    let encoder = Encoder::load(&path, EncoderConfig::default(), &device).unwrap();
+    let compute = match (std::env::var("DEPTHGEN_BENCH_COMPUTE").as_deref(), &device) {
+        (Ok("f32"), _) | (Err(_), Device::Cpu) => Compute::F32,
+        _ => Compute::F16,
+    };
+    let ops = Ops::for_device(&device, compute);
+    let encoder = Encoder::load_with_ops(&path, EncoderConfig::default(), &device, ops).unwrap();
+    let batches: &[usize] = if device.is_cpu() { &[1, 4] } else { &[64, 256] };
     let mut group = c.benchmark_group("encoder_vits14");
     group.sample_size(10);
     for (h, w) in [(266usize, 476usize), (518, 518)] {
-        for batch in [1usize, 4] {
+        for &batch in batches {
             let x = Tensor::randn(0f32, 1.0, (batch, 3, h, w), &device).unwrap();
             group.throughput(Throughput::Elements(batch as u64));
-            group.bench_function(format!("{h}x{w}_batch{batch}"), |b| {
+            group.bench_function(format!("{h}x{w}_batch{batch}_{compute:?}"), |b| {
                 b.iter(|| {
                     let out = encoder.forward(&x).unwrap();
                     device.synchronize().unwrap();

@@ -95,9 +95,18 @@ impl Dense {
         Ok(Self { weight_t, bias })
     }
 
+    /// In the weights' dtype (the input is cast to it).
     fn forward(&self, x: &Tensor) -> Result<Tensor, EncoderError> {
-        Ok(x.broadcast_matmul(&self.weight_t)?
+        Ok(x.to_dtype(self.weight_t.dtype())?
+            .broadcast_matmul(&self.weight_t)?
             .broadcast_add(&self.bias)?)
+    }
+
+    fn to_dtype(&self, dtype: DType) -> Result<Self, EncoderError> {
+        Ok(Self {
+            weight_t: self.weight_t.to_dtype(dtype)?,
+            bias: self.bias.to_dtype(dtype)?,
+        })
     }
 }
 
@@ -113,22 +122,32 @@ struct Block {
     ls2: Tensor,
 }
 
+/// Arithmetic of the matrix products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compute {
+    F32,
+    /// Matrix products (linear layers, attention) in f16, as PyTorch autocast runs them: the
+    /// residual stream, LayerNorm, softmax and LayerScale stay f32. For GPUs (tensor cores).
+    F16,
+}
+
 /// Which implementation runs the transformer blocks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Ops {
     /// candle's ops, op by op, on any device (the CUDA path).
-    Candle,
-    /// The fused CPU kernels of [`crate::encoder_cpu`] (CPU only; about twice as fast there).
+    Candle(Compute),
+    /// The fused f32 CPU kernels of [`crate::encoder_cpu`] (CPU only; about twice as fast there).
     FusedCpu,
 }
 
 impl Ops {
-    /// The fastest implementation for `device`.
-    pub fn for_device(device: &Device) -> Self {
-        if device.is_cpu() {
+    /// The fastest implementation of `compute` on `device`.
+    pub fn for_device(device: &Device, compute: Compute) -> Self {
+        if device.is_cpu() && compute == Compute::F32 {
             Ops::FusedCpu
         } else {
-            Ops::Candle
+            Ops::Candle(compute)
         }
     }
 }
@@ -263,7 +282,7 @@ impl Encoder {
     /// for the fastest implementation on `device` ([`Ops::for_device`]).
     /// A file that does not hold the encoder is an error listing missing and unexpected tensors.
     pub fn load(path: &Path, cfg: EncoderConfig, device: &Device) -> Result<Self, EncoderError> {
-        Self::load_with_ops(path, cfg, device, Ops::for_device(device))
+        Self::load_with_ops(path, cfg, device, Ops::for_device(device, Compute::F32))
     }
 
     /// [`Encoder::load`] with the implementation chosen (tests run both on the CPU).
@@ -317,9 +336,23 @@ impl Encoder {
         }
         let encoder = encoder?.ok_or_else(|| err("incomplete weights".into()))?;
         match ops {
-            Ops::Candle => Ok(encoder),
+            Ops::Candle(Compute::F32) => Ok(encoder),
+            Ops::Candle(Compute::F16) => encoder.into_matmul_dtype(DType::F16),
             Ops::FusedCpu => encoder.into_fused(),
         }
+    }
+
+    /// Casts the linear layers' weights to `dtype` (LayerNorm and LayerScale stay f32).
+    fn into_matmul_dtype(mut self, dtype: DType) -> Result<Self, EncoderError> {
+        if let Blocks::Candle(blocks) = &mut self.blocks {
+            for b in blocks.iter_mut() {
+                b.qkv = b.qkv.to_dtype(dtype)?;
+                b.proj = b.proj.to_dtype(dtype)?;
+                b.fc1 = b.fc1.to_dtype(dtype)?;
+                b.fc2 = b.fc2.to_dtype(dtype)?;
+            }
+        }
+        Ok(self)
     }
 
     /// Converts the blocks' weights for [`Ops::FusedCpu`].
@@ -548,7 +581,10 @@ impl Encoder {
             qkv.i(1)?.contiguous()?,
             qkv.i(2)?.contiguous()?,
         );
-        let att = candle_nn::ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
+        // Softmax in f32 whatever the products' dtype (as autocast).
+        let scores = q.matmul(&k.t()?)?;
+        let att = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?
+            .to_dtype(scores.dtype())?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
         block.proj.forward(&out)
     }
@@ -594,10 +630,11 @@ impl Encoder {
         let last = wanted.iter().copied().max().unwrap_or(0);
         let mut outputs = Vec::with_capacity(4);
         for (i, block) in blocks.iter().enumerate().take(last + 1) {
+            // The residual stream stays f32; the products run in the weights' dtype.
             let a = self.attention(block, &block.norm1.forward(&x)?)?;
-            x = (&x + a.broadcast_mul(&block.ls1)?)?;
+            x = (&x + a.to_dtype(DType::F32)?.broadcast_mul(&block.ls1)?)?;
             let hidden = block.fc1.forward(&block.norm2.forward(&x)?)?.gelu_erf()?;
-            let m = block.fc2.forward(&hidden)?;
+            let m = block.fc2.forward(&hidden)?.to_dtype(DType::F32)?;
             x = (&x + m.broadcast_mul(&block.ls2)?)?;
             if wanted.contains(&i) {
                 let normed = self.norm.forward(&x)?.i((.., 1..))?;

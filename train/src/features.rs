@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Tensor};
 use depthgen_datasets::{Manifest, SequenceReader};
 use sha2::{Digest, Sha256};
 
-use crate::encoder::{Encoder, EncoderConfig, EncoderError};
+use crate::encoder::{Compute, Encoder, EncoderConfig, EncoderError, Ops};
 use crate::preprocess::{PREPROCESS_VERSION, preprocess};
 use crate::safetensors_header::{self, Entry};
 
@@ -38,6 +38,8 @@ pub struct FeatureOptions {
     pub input: (usize, usize),
     pub layers: Layers,
     pub precision: Precision,
+    /// Arithmetic of the encoder's matrix products (f16 for GPUs).
+    pub compute: Compute,
     pub batch: usize,
     /// Only sequences with index % count == shard.
     pub shard: Option<(u32, u32)>,
@@ -98,6 +100,10 @@ pub fn encoder_id(
         opts.input.0, opts.input.1, opts.layers, opts.precision, cfg.version, cfg.pos_interp
     );
     hasher.update(settings.as_bytes());
+    // f32 products add nothing, so caches made before the switch existed keep their ids.
+    if opts.compute == Compute::F16 {
+        hasher.update(b" compute=f16");
+    }
     let digest = hasher.finalize();
     Ok(depthgen_datasets::fsio::hex(&digest[..8]))
 }
@@ -121,7 +127,8 @@ pub fn build_cache(
     device: &Device,
 ) -> Result<FeatureReport, FeatureError> {
     let manifest = Manifest::read(&dir.join("manifest.json"))?;
-    let encoder = Encoder::load(weights, cfg, device)?;
+    let ops = Ops::for_device(device, opts.compute);
+    let encoder = Encoder::load_with_ops(weights, cfg, device, ops)?;
     let id = encoder_id(weights, &cfg, opts)?;
     let out_dir = dir.join("features").join(&id);
     std::fs::create_dir_all(&out_dir).map_err(io(&out_dir))?;
@@ -234,6 +241,7 @@ fn encode_sequence(
             "augmentation": augmentation,
             "input": format!("{ih}x{iw}"),
             "layers": names.join(","),
+            "compute": opts.compute,
         }),
     );
     let tmp = depthgen_datasets::fsio::temp_path(path);

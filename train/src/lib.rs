@@ -33,4 +33,4 @@ pub mod trainer;
 /// Encoder weights from a path or a Hugging Face model id (local HF cache, hf-hub download).
 pub mod weights;
 
-pub use encoder::{Encoder, EncoderConfig, Ops, PosInterp, Version};
+pub use encoder::{Compute, Encoder, EncoderConfig, Ops, PosInterp, Version};

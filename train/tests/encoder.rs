@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use depthgen_train::{Encoder, EncoderConfig, Ops, PosInterp, Version};
+use depthgen_train::{Compute, Encoder, EncoderConfig, Ops, PosInterp, Version};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -46,8 +46,8 @@ fn features_match_transformers_in_every_mode_and_layout() {
     for (weights, ops) in [
         ("encoder_official.safetensors", Ops::FusedCpu),
         ("encoder_hf.safetensors", Ops::FusedCpu),
-        ("encoder_official.safetensors", Ops::Candle),
-        ("encoder_hf.safetensors", Ops::Candle),
+        ("encoder_official.safetensors", Ops::Candle(Compute::F32)),
+        ("encoder_hf.safetensors", Ops::Candle(Compute::F32)),
     ] {
         for (mode, interp) in [
             ("official", PosInterp::Official),
@@ -81,6 +81,52 @@ fn features_match_transformers_in_every_mode_and_layout() {
     }
     assert_eq!(compared, 4 * 2 * 2 * 3 * 4);
     eprintln!("encoder conformance: {compared} feature maps, max abs error {worst:.2e}");
+}
+
+fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
+#[test]
+fn f16_products_stay_near_the_f32_reference() {
+    // The GPU path's arithmetic (candle, products in f16, residual stream f32), run on the CPU.
+    let expected =
+        candle_core::safetensors::load(fixture("encoder_features.safetensors"), &Device::Cpu)
+            .unwrap();
+    let cfg = EncoderConfig {
+        heads: Some(2),
+        ..EncoderConfig::default()
+    };
+    let ops = Ops::Candle(Compute::F16);
+    let encoder = Encoder::load_with_ops(
+        &fixture("encoder_official.safetensors"),
+        cfg,
+        &Device::Cpu,
+        ops,
+    )
+    .unwrap();
+    let (mut worst, mut worst_mean) = (0.0f32, 0.0f32);
+    for (b, h, w) in [(1, 266, 476), (2, 70, 154)] {
+        let layers = encoder.forward(&test_input(b, h, w)).unwrap();
+        for (layer, block) in layers.iter().zip(Version::V2.blocks()) {
+            assert_eq!(layer.dtype(), candle_core::DType::F32);
+            let reference = &expected[&format!("official_{b}x{h}x{w}_block{block}")];
+            worst = worst.max(max_abs_diff(layer, reference));
+            worst_mean = worst_mean.max(mean_abs_diff(layer, reference));
+        }
+    }
+    eprintln!("f16 products: max abs error {worst:.2e}, mean abs error {worst_mean:.2e}");
+    // Features are LayerNorm outputs of unit scale; f16 keeps 11 bits.
+    assert!(worst < 2e-3 && worst_mean < 2e-4, "{worst} {worst_mean}");
+    // And the products really ran in f16: not the f32 result.
+    assert!(worst > 3e-5, "{worst}");
 }
 
 #[test]
@@ -150,7 +196,8 @@ fn full_size_features_match_transformers() {
         for ((mode, interp), ops) in [
             (("official", PosInterp::Official), Ops::FusedCpu),
             (("transformers", PosInterp::Transformers), Ops::FusedCpu),
-            (("official", PosInterp::Official), Ops::Candle),
+            (("official", PosInterp::Official), Ops::Candle(Compute::F32)),
+            (("official", PosInterp::Official), Ops::Candle(Compute::F16)),
         ] {
             let cfg = EncoderConfig {
                 version: Version::V2,
@@ -167,7 +214,12 @@ fn full_size_features_match_transformers() {
                     eprintln!(
                         "full {weights} {ops:?} {mode} {h}x{w} block {block}: max abs error {diff:.3e}"
                     );
-                    assert!(diff < 1e-3, "{diff}");
+                    let bound = if ops == Ops::Candle(Compute::F16) {
+                        1e-2
+                    } else {
+                        1e-3
+                    };
+                    assert!(diff < bound, "{diff}");
                 }
             }
         }
