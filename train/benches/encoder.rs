@@ -1,6 +1,6 @@
 //! Encoder images/s at 266x476 and 518x518, batch 1 and 4, with random weights of the real
 //! ViT-S/14 shapes (official names): `cargo bench -p depthgen-train --bench encoder`.
-//! The CPU runs the fused f32 kernels. With `--features cuda` and DEPTHGEN_BENCH_DEVICE=cuda it
+//! The CPU runs the fused f32 kernels (and, for the ratio, candle's op-by-op path once). With `--features cuda` and DEPTHGEN_BENCH_DEVICE=cuda it
 //! runs on the GPU with f16 products (DEPTHGEN_BENCH_COMPUTE=f32 for f32) at batch 64 and 256.
 
 use std::collections::HashMap;
@@ -82,6 +82,21 @@ fn bench(c: &mut Criterion) {
                 });
             });
         }
+    }
+    if device.is_cpu() {
+        // candle's op-by-op path on the same CPU, for the ratio in one run.
+        let candle = Encoder::load_with_ops(
+            &path,
+            EncoderConfig::default(),
+            &device,
+            Ops::Candle(compute),
+        )
+        .unwrap();
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 266, 476), &device).unwrap();
+        group.throughput(Throughput::Elements(1));
+        group.bench_function("266x476_batch1_F32_candle_ops", |b| {
+            b.iter(|| candle.forward(&x).unwrap());
+        });
     }
     group.finish();
 }
