@@ -447,6 +447,18 @@ const REDUCED_ENCODER: &str = concat!(
     "/train/tests/fixtures/encoder_official.safetensors"
 );
 
+/// The largest absolute element difference of two tensors of one shape.
+fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}
+
 #[test]
 fn features_cache_holds_the_encoder_output_of_every_frame() {
     use candle_core::{Device, Tensor};
@@ -519,14 +531,7 @@ fn features_cache_holds_the_encoder_output_of_every_frame() {
         .unwrap();
     let expected = encoder.forward(&x).unwrap().pop().unwrap();
     let got: Tensor = feats.get(3).unwrap().unsqueeze(0).unwrap();
-    let diff: f32 = (got - expected)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = max_abs_diff(&got, &expected);
     assert!(diff < 1e-5, "cached frame 3 differs by {diff}");
     // Rerun keeps; a damaged file is redone; another input size is another cache.
     let before = std::fs::read(&file).unwrap();
@@ -556,14 +561,7 @@ fn features_cache_holds_the_encoder_output_of_every_frame() {
     let f16_feats =
         &candle_core::safetensors::load(f16_dir.join("seq-00001.safetensors"), &Device::Cpu)
             .unwrap()["features"];
-    let diff: f32 = (f16_feats - feats)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let diff = max_abs_diff(f16_feats, feats);
     assert!(
         diff > 0.0 && diff < 5e-3,
         "f16 products differ from f32 by {diff}"
