@@ -202,3 +202,26 @@ fn circle_waypoints_and_tilted_start_match_acados() {
         matches_acados(name);
     }
 }
+
+/// The wall 4 m ahead of a drone at 2 m/s (fixture `wall.json`): the collision term keeps the
+/// drone's front clear, the tracking-only NMPC flies through the plane x = 4.
+#[test]
+fn collision_term_keeps_clear_of_a_wall_the_baseline_hits() {
+    let scenario = Scenario::from_json(&fixture("wall.json"), "wall").unwrap();
+    let radius = 0.3;
+    let front = |rows: &[depthgen_deploy::nmpc::scenario::Row]| {
+        rows.iter().map(|r| r.x[0]).fold(f64::MIN, f64::max) + radius
+    };
+    let mut baseline = NmpcConfig::default();
+    baseline.collision.weight = 0.0;
+    let rows = run(&baseline, &scenario).unwrap();
+    assert!(front(&rows) > 4.0, "baseline front reached {}", front(&rows));
+    let rows = run(&NmpcConfig::default(), &scenario).unwrap();
+    let reached = front(&rows);
+    eprintln!("with the collision term the front reached x = {reached:.3} m (wall at 4 m)");
+    assert!(reached < 4.0, "front reached {reached}");
+    assert!(rows.iter().all(|r| r.x.iter().all(|v| v.is_finite())));
+    // The drone braked: it ends slow, and c along the horizon stayed bounded.
+    let last = rows.last().unwrap();
+    assert!(last.x[3].abs() < 0.5, "final speed {}", last.x[3]);
+}

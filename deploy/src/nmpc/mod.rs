@@ -13,7 +13,8 @@ pub mod scenario;
 
 use serde::{Deserialize, Serialize};
 
-use crate::QuadrotorParams;
+use crate::collision::smooth::{CameraMount, Pose, Smoothing, WorldPatch};
+use crate::{CollisionModel, QuadrotorParams};
 use model::{Input, InputJacobian, NU, NX, State, StateJacobian, rk4_with_jacobians};
 use qp::{DenseQp, QpError};
 
@@ -37,7 +38,60 @@ pub struct NmpcConfig {
     pub w_max_radps: f64,
     pub qp_max_iterations: usize,
     pub quadrotor: QuadrotorParams,
+    /// The collision residual (thesis eq. 4.1, 4.4); inactive while no obstacles are set.
+    pub collision: CollisionCost,
 }
+
+/// How c_i enters the OCP.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CollisionMode {
+    /// Residual sqrt(Q_c) c_i on every node (the thesis).
+    Cost,
+    /// The cost plus a soft constraint c_i <= bound with a slack penalised by
+    /// `l2` s^2 + `l1` s (as acados' soft constraints; with s eliminated, the penalty
+    /// l2 max(0, c - bound)^2 + l1 max(0, c - bound)).
+    SoftConstraint { bound: f64, l2: f64, l1: f64 },
+}
+
+/// Weight, smoothing and geometry of the collision term.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollisionCost {
+    /// Q_c (thesis: 1). Stage-scaled by dt like the other stage costs, on nodes 1..=N.
+    pub weight: f64,
+    pub mode: CollisionMode,
+    pub smoothing: Smoothing,
+    pub model: CollisionModel,
+    pub mount: CameraMount,
+    /// Capacity of the obstacle buffer (allocated once).
+    pub max_patches: usize,
+    /// Differentiate c through the attitude too. Off by default: c is evaluated at the predicted
+    /// attitude, but with its gradient the cheapest way to lower c is to turn the camera away
+    /// (yaw), which hides an obstacle without avoiding it; without it the NMPC can only brake or
+    /// move.
+    pub attitude_gradient: bool,
+}
+
+/// Q_c of the thesis (ch. 4.2.3).
+pub const THESIS_COLLISION_WEIGHT: f64 = 1.0;
+
+impl Default for CollisionCost {
+    fn default() -> Self {
+        Self {
+            weight: TUNED_COLLISION_WEIGHT,
+            mode: CollisionMode::Cost,
+            smoothing: Smoothing::default(),
+            model: CollisionModel::default(),
+            mount: CameraMount::default(),
+            max_patches: 4096,
+            attitude_gradient: false,
+        }
+    }
+}
+
+/// The default Q_c, chosen by `depthgen fly --sweep` on the tuning worlds (README "fly").
+pub const TUNED_COLLISION_WEIGHT: f64 = 1e5;
 
 impl Default for NmpcConfig {
     fn default() -> Self {
@@ -56,6 +110,7 @@ impl Default for NmpcConfig {
             w_max_radps: 3.14,
             qp_max_iterations: 1000,
             quadrotor: QuadrotorParams::default(),
+            collision: CollisionCost::default(),
         }
     }
 }
@@ -81,6 +136,10 @@ pub enum NmpcError {
     ReferenceLength { got: usize, expected: usize },
     #[error("QP: {0}")]
     Qp(#[from] QpError),
+    #[error("{got} obstacle patches, the buffer holds {capacity} (collision.max_patches)")]
+    TooManyPatches { got: usize, capacity: usize },
+    #[error("invalid NMPC config: {0}")]
+    Config(String),
 }
 
 /// What one control step did.
@@ -92,9 +151,18 @@ pub struct StepInfo {
     pub active_constraints: usize,
 }
 
-/// diag(d) * m
-fn scale_rows(d: &State, m: &InputJacobian) -> InputJacobian {
-    InputJacobian::from_fn(|i, j| d[i] * m[(i, j)])
+/// (diag(d) + w j j') * m: a stage Hessian (diagonal tracking part plus the Gauss-Newton
+/// rank-one collision part) times a sensitivity block.
+fn hess_times(d: &State, w: f64, j: &State, m: &InputJacobian) -> InputJacobian {
+    let jm = j.transpose() * m;
+    InputJacobian::from_fn(|r, c| d[r] * m[(r, c)] + w * j[r] * jm[c])
+}
+
+fn soft_weight(mode: &CollisionMode) -> f64 {
+    match *mode {
+        CollisionMode::Cost => 0.0,
+        CollisionMode::SoftConstraint { l2, l1, .. } => l2 + l1,
+    }
 }
 
 /// Indices of the bounded state components (velocity, body rates).
@@ -118,6 +186,14 @@ pub struct Nmpc {
     grad: Vec<State>,
     qp: DenseQp,
     q_state: [f64; NX],
+    /// Obstacles fixed in the world (capacity `collision.max_patches`).
+    patches: Vec<WorldPatch>,
+    /// Per node: c_i, its gradient J_i (w.r.t. the state), the Gauss-Newton Hessian weight and
+    /// the gradient coefficient of the collision terms.
+    collision_c: Vec<f64>,
+    collision_j: Vec<State>,
+    collision_w: Vec<f64>,
+    collision_g: Vec<f64>,
 }
 
 impl Nmpc {
@@ -141,8 +217,76 @@ impl Nmpc {
                 qp
             },
             q_state,
+            patches: Vec::with_capacity(cfg.collision.max_patches),
+            collision_c: vec![0.0; n + 1],
+            collision_j: vec![State::zeros(); n + 1],
+            collision_w: vec![0.0; n + 1],
+            collision_g: vec![0.0; n + 1],
             cfg,
         }
+    }
+
+    /// Checks ranges before any buffer is sized from the config.
+    pub fn validate(cfg: &NmpcConfig) -> Result<(), NmpcError> {
+        let bad = |what: String| Err(NmpcError::Config(what));
+        if !(1..=200).contains(&cfg.horizon) {
+            return bad(format!("horizon = {}: expected 1..=200", cfg.horizon));
+        }
+        if !(cfg.dt_s > 0.0 && cfg.dt_s <= 1.0) {
+            return bad(format!("dt_s = {}: expected (0, 1]", cfg.dt_s));
+        }
+        let c = &cfg.collision;
+        if !(c.weight >= 0.0 && c.weight.is_finite()) {
+            return bad(format!("collision.weight = {}: expected >= 0", c.weight));
+        }
+        let sm = &c.smoothing;
+        if !(sm.depth_m > 0.0 && sm.corridor_m > 0.0 && sm.speed_mps > 0.0) {
+            return bad(format!("collision.smoothing = {sm:?}: every scale must be > 0"));
+        }
+        if c.max_patches > 1 << 20 {
+            return bad(format!("collision.max_patches = {}: expected <= 2^20", c.max_patches));
+        }
+        if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode {
+            if !((0.0..=1.0).contains(&bound) && l2 >= 0.0 && l1 >= 0.0) {
+                return bad(format!(
+                    "collision.mode soft_constraint bound {bound}, l2 {l2}, l1 {l1}: expected bound in [0, 1], weights >= 0"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Replaces the obstacles (fixed in the world) the collision term sees; no allocation.
+    pub fn set_obstacles(&mut self, patches: &[WorldPatch]) -> Result<(), NmpcError> {
+        if patches.len() > self.patches.capacity() {
+            return Err(NmpcError::TooManyPatches {
+                got: patches.len(),
+                capacity: self.patches.capacity(),
+            });
+        }
+        let finite = patches.iter().all(|p| {
+            p.centre_in_world.iter().all(|v| v.is_finite())
+                && p.half_x_m.is_finite()
+                && p.half_y_m.is_finite()
+        });
+        if !finite {
+            return Err(NmpcError::NonFinite {
+                what: "obstacle patch",
+            });
+        }
+        self.patches.clear();
+        self.patches.extend_from_slice(patches);
+        Ok(())
+    }
+
+    /// The obstacles in use.
+    pub fn obstacles(&self) -> &[WorldPatch] {
+        &self.patches
+    }
+
+    /// Smooth c_i of the current iterate's nodes 0..=N (as linearised in the last step).
+    pub fn collision_probabilities(&self) -> &[f64] {
+        &self.collision_c
     }
 
     pub fn config(&self) -> &NmpcConfig {
@@ -188,6 +332,7 @@ impl Nmpc {
             return Err(NmpcError::NonFinite { what: "reference" });
         }
         self.linearise(x0);
+        self.linearise_collision();
         self.condense(x_ref, u_ref);
         let info = self.qp.solve()?;
         self.update();
@@ -218,6 +363,57 @@ impl Nmpc {
         }
     }
 
+    /// c_i and its gradient at every node of the iterate, and their Gauss-Newton weights.
+    fn linearise_collision(&mut self) {
+        let cc = &self.cfg.collision;
+        let active = !self.patches.is_empty() && cc.weight + soft_weight(&cc.mode) > 0.0;
+        for k in 0..=self.cfg.horizon {
+            self.collision_c[k] = 0.0;
+            self.collision_w[k] = 0.0;
+            self.collision_g[k] = 0.0;
+            if !active {
+                continue;
+            }
+            let x = &self.xs[k];
+            let pose = Pose {
+                p: [x[0], x[1], x[2]],
+                v: [x[3], x[4], x[5]],
+                q: [x[6], x[7], x[8], x[9]],
+            };
+            let g = cc
+                .model
+                .smooth_pose_probability(&cc.smoothing, &self.patches, &cc.mount, &pose);
+            let j = &mut self.collision_j[k];
+            j.fill(0.0);
+            for i in 0..3 {
+                j[i] = g.dc_dp[i];
+                j[3 + i] = g.dc_dv[i];
+            }
+            if cc.attitude_gradient {
+                for i in 0..4 {
+                    j[6 + i] = g.dc_dq[i];
+                }
+            }
+            self.collision_c[k] = g.c;
+            if k == 0 {
+                continue;
+            }
+            // Stage scaling by dt on every node (the terminal node too: c_N is a stage term).
+            let dt = self.cfg.dt_s;
+            let mut w = 2.0 * cc.weight * dt;
+            let mut gc = 2.0 * cc.weight * dt * g.c;
+            if let CollisionMode::SoftConstraint { bound, l2, l1 } = cc.mode {
+                let excess = g.c - bound;
+                if excess > 0.0 {
+                    w += 2.0 * l2 * dt;
+                    gc += (2.0 * l2 * excess + l1) * dt;
+                }
+            }
+            self.collision_w[k] = w;
+            self.collision_g[k] = gc;
+        }
+    }
+
     /// Stage Hessian diagonal (acados: W = 2Q times dt, plus LM times dt; terminal unscaled).
     fn stage_weight(&self, k: usize) -> (f64, f64) {
         let scale = if k == self.cfg.horizon {
@@ -244,6 +440,12 @@ impl Nmpc {
                 self.grad[k][i] = self.hess[k][i] * self.free[k][i]
                     + 2.0 * self.q_state[i] * scale * (self.xs[k][i] - x_ref[k][i]);
             }
+            let (w, gc) = (self.collision_w[k], self.collision_g[k]);
+            if w != 0.0 || gc != 0.0 {
+                let j = self.collision_j[k];
+                let jf = j.dot(&self.free[k]);
+                self.grad[k] += j * (w * jf + gc);
+            }
         }
         self.qp.g.fill(0.0);
         let mut lambda = self.grad[n];
@@ -257,7 +459,12 @@ impl Nmpc {
             }
         }
         for j in 0..n {
-            let mut lam = scale_rows(&self.hess[n], &self.gamma[n * n + j]);
+            let mut lam = hess_times(
+                &self.hess[n],
+                self.collision_w[n],
+                &self.collision_j[n],
+                &self.gamma[n * n + j],
+            );
             for i in (j..n).rev() {
                 let block = self.b[i].transpose() * lam;
                 for r in 0..NU {
@@ -267,8 +474,12 @@ impl Nmpc {
                     }
                 }
                 if i > j {
-                    lam = scale_rows(&self.hess[i], &self.gamma[i * n + j])
-                        + self.a[i].transpose() * lam;
+                    lam = hess_times(
+                        &self.hess[i],
+                        self.collision_w[i],
+                        &self.collision_j[i],
+                        &self.gamma[i * n + j],
+                    ) + self.a[i].transpose() * lam;
                 }
             }
         }

@@ -6,6 +6,7 @@ use std::fmt::Write as _;
 use serde::Deserialize;
 
 use super::model::{Input, NX, State, rk4};
+use crate::collision::smooth::WorldPatch;
 use super::{Nmpc, NmpcConfig, NmpcError};
 
 /// A scenario that does not follow the schema; names the key.
@@ -93,6 +94,75 @@ pub struct Scenario {
     pub plant_dt: f64,
     pub x0: InitialState,
     pub reference: Reference,
+    /// Obstacles for the collision term, fixed in the world (depthgen's extension; the acados
+    /// anchor has none).
+    #[serde(default)]
+    pub obstacles: Vec<Obstacle>,
+}
+
+/// An obstacle of a scenario.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum Obstacle {
+    /// A wall facing the camera: the plane x = `x` between `y` and `z` bounds, sampled every
+    /// `spacing` m as points.
+    Wall {
+        x: f64,
+        y: [f64; 2],
+        z: [f64; 2],
+        spacing: f64,
+    },
+    /// One patch (a point when both half extents are 0).
+    Patch {
+        p: [f64; 3],
+        #[serde(default)]
+        half_x_m: f64,
+        #[serde(default)]
+        half_y_m: f64,
+    },
+}
+
+impl Scenario {
+    /// The obstacles as world patches.
+    pub fn obstacle_patches(&self) -> Vec<WorldPatch> {
+        let mut out = Vec::new();
+        for o in &self.obstacles {
+            match *o {
+                Obstacle::Wall {
+                    x,
+                    y,
+                    z,
+                    spacing,
+                } => {
+                    let ny = ((y[1] - y[0]) / spacing).floor() as usize;
+                    let nz = ((z[1] - z[0]) / spacing).floor() as usize;
+                    for i in 0..=ny {
+                        for k in 0..=nz {
+                            out.push(WorldPatch {
+                                centre_in_world: [
+                                    x,
+                                    y[0] + i as f64 * spacing,
+                                    z[0] + k as f64 * spacing,
+                                ],
+                                half_x_m: 0.0,
+                                half_y_m: 0.0,
+                            });
+                        }
+                    }
+                }
+                Obstacle::Patch {
+                    p,
+                    half_x_m,
+                    half_y_m,
+                } => out.push(WorldPatch {
+                    centre_in_world: p,
+                    half_x_m,
+                    half_y_m,
+                }),
+            }
+        }
+        out
+    }
 }
 
 fn default_plant_dt() -> f64 {
@@ -143,6 +213,28 @@ impl Scenario {
             }
             _ => {}
         }
+        for (i, o) in s.obstacles.iter().enumerate() {
+            let ok = match o {
+                Obstacle::Wall { x, y, z, spacing } => {
+                    x.is_finite()
+                        && y[0] <= y[1]
+                        && z[0] <= z[1]
+                        && spacing.is_finite()
+                        && *spacing >= 0.01
+                        && ((y[1] - y[0]) / spacing) * ((z[1] - z[0]) / spacing) <= 1e5
+                }
+                Obstacle::Patch {
+                    p,
+                    half_x_m,
+                    half_y_m,
+                } => p.iter().all(|v| v.is_finite()) && *half_x_m >= 0.0 && *half_y_m >= 0.0,
+            };
+            if !ok {
+                return fail(format!(
+                    "obstacles[{i}]: expected finite coordinates, ordered bounds, spacing >= 0.01 m and at most 1e5 points"
+                ));
+            }
+        }
         Ok(s)
     }
 
@@ -192,13 +284,17 @@ pub struct Row {
     pub u: Input,
     pub solve_us: f64,
     pub qp_iterations: usize,
+    /// Largest smooth c_i over the horizon at this step.
+    pub c_max: f64,
 }
 
 /// Runs the closed loop of reference.py: at step k (t = k plant_dt) one NMPC step, its first
 /// input applied for one plant step.
 pub fn run(cfg: &NmpcConfig, scenario: &Scenario) -> Result<Vec<Row>, NmpcError> {
     let mut x = scenario.initial_state();
+    Nmpc::validate(cfg)?;
     let mut nmpc = Nmpc::new(cfg.clone(), &x);
+    nmpc.set_obstacles(&scenario.obstacle_patches())?;
     let mut x_ref = vec![State::zeros(); cfg.horizon + 1];
     let u_ref = nmpc.hover_command();
     let mut rows = Vec::with_capacity(scenario.steps);
@@ -216,6 +312,7 @@ pub fn run(cfg: &NmpcConfig, scenario: &Scenario) -> Result<Vec<Row>, NmpcError>
             u,
             solve_us,
             qp_iterations: info.qp_iterations,
+            c_max: nmpc.collision_probabilities().iter().copied().fold(0.0, f64::max),
         });
     }
     Ok(rows)
