@@ -9,6 +9,8 @@ pub mod controller;
 pub mod dataset;
 /// The quadrotor's MJCF and camera mounting.
 pub mod drone;
+/// Closed-loop flights: MuJoCo plant, camera, perception, collision-aware NMPC; outcomes.
+pub mod fly;
 /// Pictures of a dataset: frames with labels, depth, histograms, world maps.
 pub mod inspect;
 /// Joining shard manifests into one dataset.

@@ -112,11 +112,11 @@ fn dt_ns(cfg: &GenConfig) -> u64 {
 }
 
 /// Physics step at which camera frame `k` is taken: the first step at or after k / rate.
-fn frame_step(k: u64, rate_hz: f64, dt_s: f64) -> u64 {
+pub(crate) fn frame_step(k: u64, rate_hz: f64, dt_s: f64) -> u64 {
     ((k as f64 / rate_hz) / dt_s - 1e-9).ceil() as u64
 }
 
-fn steps_per(rate_hz: f64, dt_s: f64) -> u64 {
+pub(crate) fn steps_per(rate_hz: f64, dt_s: f64) -> u64 {
     ((1.0 / rate_hz) / dt_s).round().max(1.0) as u64
 }
 
@@ -149,7 +149,7 @@ pub fn frame_labels(
 }
 
 /// Reads the free-joint state (qvel's angular part is in the body frame).
-fn body_state<M: ModelType>(data: &MjData<M>) -> BodyState {
+pub(crate) fn body_state<M: ModelType>(data: &MjData<M>) -> BodyState {
     let q = data.qpos();
     let v = data.qvel();
     BodyState {

@@ -17,10 +17,44 @@ pub enum Family {
     Room,
     /// A tall hall with shelf rows, a pillar grid, box piles and poles.
     Warehouse,
+    /// A flight-test obstacle field: a long hall with poles and boxes of 0.2-0.5 m radius placed
+    /// by Poisson-disc sampling (after the NTNU rmf_gz benchmark), a clear start and goal.
+    Forest,
+}
+
+/// Settings of the forest family.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForestConfig {
+    /// Smallest distance between obstacle centres, m (1.5-3 in the benchmark).
+    pub spacing_m: f64,
+    /// Hall length and width, m.
+    pub length_m: f64,
+    pub width_m: f64,
+    /// Obstacle-free depth at the start (x < clear_start_m) and the end, m.
+    pub clear_start_m: f64,
+    pub clear_end_m: f64,
+}
+
+impl Default for ForestConfig {
+    fn default() -> Self {
+        Self {
+            spacing_m: 2.0,
+            length_m: 28.0,
+            width_m: 10.0,
+            clear_start_m: 4.0,
+            clear_end_m: 2.5,
+        }
+    }
 }
 
 impl Family {
-    pub const ALL: [Family; 3] = [Family::Corridor, Family::Room, Family::Warehouse];
+    pub const ALL: [Family; 4] = [
+        Family::Corridor,
+        Family::Room,
+        Family::Warehouse,
+        Family::Forest,
+    ];
 
     /// Lowercase name, as in configs and manifests.
     pub fn name(self) -> &'static str {
@@ -28,6 +62,7 @@ impl Family {
             Family::Corridor => "corridor",
             Family::Room => "room",
             Family::Warehouse => "warehouse",
+            Family::Forest => "forest",
         }
     }
 }
@@ -39,7 +74,7 @@ impl std::str::FromStr for Family {
             .into_iter()
             .find(|f| f.name() == s)
             .ok_or_else(|| {
-                format!("unknown world family '{s}' (expected corridor, room or warehouse)")
+                format!("unknown world family '{s}' (expected corridor, room, warehouse or forest)")
             })
     }
 }
@@ -546,8 +581,11 @@ fn random_material(rng: &mut ChaCha8Rng, builtins: &[&'static str]) -> Material 
 }
 
 impl World {
-    /// Generates the world of `family` for `seed`: same seed, same world.
+    /// Generates the world of `family` for `seed`: same seed, same world (forest: its defaults).
     pub fn generate(seed: u64, family: Family, cfg: &WorldConfig) -> Self {
+        if family == Family::Forest {
+            return Self::forest(seed, &ForestConfig::default(), cfg.clutter);
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (lo, hi) = (cfg.size_min_m, cfg.size_max_m);
         let mut draw = |a: f64, b: f64| if b <= a { a } else { rng.random_range(a..b) };
@@ -566,6 +604,7 @@ impl World {
                 let long = draw(lo.max(12.0).min(hi), hi);
                 [long, draw(lo.max(10.0).min(long), long), draw(5.0, 8.0)]
             }
+            Family::Forest => unreachable!("forest worlds are made by World::forest"),
         };
         let n_materials = rng.random_range(6..12);
         let materials = (0..n_materials)
@@ -607,6 +646,83 @@ impl World {
             Family::Corridor => b.corridor(),
             Family::Room => b.room(),
             Family::Warehouse => b.warehouse(),
+            Family::Forest => {}
+        }
+        b.world
+    }
+
+    /// A forest world for `seed`: walls, floor and ceiling around a hall of `cfg`'s size, poles
+    /// (vertical cylinders) and boxes of 0.2-0.5 m radius, floor to ceiling, at Poisson-disc
+    /// positions at least `spacing_m` apart (dart throwing, 40 tries per point of the target
+    /// density; `density` scales the tries).
+    pub fn forest(seed: u64, cfg: &ForestConfig, density: f64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let size = [cfg.length_m, cfg.width_m, rng.random_range(3.0..4.0)];
+        let n_materials = rng.random_range(6..12);
+        let materials = (0..n_materials)
+            .map(|_| random_material(&mut rng, &["checker", "flat", "flat"]))
+            .collect();
+        let floor_material = random_material(&mut rng, &["checker", "gradient", "flat"]);
+        let lights = (0..4)
+            .map(|i| Light {
+                pos: [
+                    (f64::from(i) + 0.5) / 4.0 * size[0],
+                    size[1] / 2.0,
+                    size[2] - 0.05,
+                ],
+                diffuse: rng.random_range(0.3..0.6),
+            })
+            .collect();
+        let world = World {
+            seed,
+            family: Family::Forest,
+            size,
+            obstacles: Vec::new(),
+            materials,
+            floor_material,
+            lights,
+            headlight_ambient: rng.random_range(0.3..0.5),
+            headlight_diffuse: rng.random_range(0.3..0.6),
+        };
+        let mut b = Builder {
+            rng,
+            world,
+            keep_clear: Vec::new(),
+            clutter: 1.0,
+        };
+        b.shell();
+        let (x0, x1) = (cfg.clear_start_m, cfg.length_m - cfg.clear_end_m);
+        let (y0, y1) = (0.3, cfg.width_m - 0.3);
+        let area = (x1 - x0).max(0.0) * (y1 - y0).max(0.0);
+        let spacing = cfg.spacing_m.max(0.5);
+        let tries = (40.0 * density.max(0.0) * area / (spacing * spacing)).ceil() as usize;
+        let mut centres: Vec<[f64; 2]> = Vec::new();
+        let h = b.world.size[2];
+        for _ in 0..tries {
+            let c = [b.uniform(x0, x1), b.uniform(y0, y1)];
+            let free = centres
+                .iter()
+                .all(|o| (o[0] - c[0]).hypot(o[1] - c[1]) >= spacing);
+            if !free {
+                continue;
+            }
+            centres.push(c);
+            let r = b.uniform(0.2, 0.5);
+            let m = b.material();
+            if b.rng.random_bool(0.6) {
+                b.push(
+                    "pole",
+                    Shape::Cylinder {
+                        center: c,
+                        radius: r,
+                        z_min: 0.0,
+                        z_max: h,
+                    },
+                    m,
+                );
+            } else {
+                b.push_box("box", [c[0], c[1], h / 2.0], [r, r, h / 2.0], m);
+            }
         }
         b.world
     }

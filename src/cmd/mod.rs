@@ -2,6 +2,7 @@ use clap::{Parser, Subcommand};
 
 mod augment;
 mod encode;
+mod fly;
 mod generate;
 mod inspect;
 mod merge;
@@ -28,6 +29,8 @@ enum Command {
     Merge(merge::MergeArgs),
     /// Draw a dataset: frames with collision box and grid, depth, histograms, world maps.
     Inspect(inspect::InspectArgs),
+    /// Closed-loop flights through cluttered worlds: success / collision / timeout per perception.
+    Fly(fly::FlyArgs),
     /// The collision-aware NMPC: closed-loop scenario simulations.
     Nmpc(nmpc::NmpcArgs),
     /// Augmentations with torchvision semantics: expand a dataset, or apply one op to a PNG.
@@ -57,6 +60,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Encode(args) => encode::encode(&args),
         Command::Features(args) => encode::features(&args),
         Command::Nmpc(args) => nmpc::run_cmd(&args),
+        Command::Fly(args) => fly::run(&args),
         Command::Inspect(args) => inspect::run(&args),
         Command::Train(args) => train::train(&args),
         Command::Eval(args) => train::eval(&args),

@@ -20,6 +20,8 @@ pub mod metrics;
 pub mod model;
 /// Named parameters, AdamW with PyTorch semantics, clipping, learning-rate schedules.
 pub mod optim;
+/// A trained run as the closed loop's perception: frames in, grid out, a ring of frames.
+pub mod perception;
 /// PNG line charts.
 pub mod plot;
 /// Image preprocessing for the encoder (resize, ImageNet normalisation).

@@ -1,0 +1,474 @@
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::{Context as _, bail};
+use clap::Args;
+use depthgen_datasets::fsio::write_atomic;
+use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
+use depthgen_gen::fly::{
+    FlightOutputs, FlightResult, FlightTiming, FlyConfig, Outcome, Perception, PerceptionMode,
+    fly_one, wilson_interval,
+};
+use depthgen_gen::world::Family;
+use depthgen_train::perception::RunPerception;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Closed-loop flights through cluttered worlds with the collision-aware NMPC.
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n\nOutputs: summary.md / summary.json (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove: /drone/state, /nmpc/plan, /nmpc/reference, /nmpc/collision,\n/perception/grid) and <mode>/flight-NNNNN.png (top-down: reference red, path coloured by c)."
+)]
+pub struct FlyArgs {
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of seeded worlds.
+    #[arg(long, default_value_t = 10)]
+    worlds: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// World family (forest, corridor, room, warehouse).
+    #[arg(long, default_value = "forest")]
+    family: Family,
+    /// Smallest distance between forest obstacles, m (1.5..3).
+    #[arg(long)]
+    spacing: Option<f64>,
+    /// Cruise speed of the reference, m/s (0.5..5).
+    #[arg(long)]
+    speed: Option<f64>,
+    /// Perception: oracle, depth, none, or run:DIR (a scratch-baseline run folder).
+    #[arg(long, default_value = "oracle")]
+    perception: PerceptionMode,
+    /// Several perception modes on the same worlds, in one table (replaces --perception).
+    #[arg(long, value_delimiter = ',')]
+    compare: Option<Vec<PerceptionMode>>,
+    /// Collision weight Q_c (default: the tuned one).
+    #[arg(long, conflicts_with = "thesis")]
+    qc: Option<f64>,
+    /// The thesis' setting, Q_c = 1.
+    #[arg(long)]
+    thesis: bool,
+    /// Perception latency, s (default one camera period).
+    #[arg(long)]
+    latency: Option<f64>,
+    /// Camera (perception) rate, Hz.
+    #[arg(long)]
+    camera_rate: Option<f64>,
+    /// Every setting as JSON (the FlyConfig of gen/src/fly.rs); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Flights in parallel.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Tune: fly the tuning worlds (seed + 1000000) for each value, e.g. qc=1,1e3,1e4.
+    #[arg(long)]
+    sweep: Option<String>,
+    /// No MCAP per flight (PNG and summaries only).
+    #[arg(long)]
+    no_mcap: bool,
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// Adapts a trained run to the closed loop's perception interface.
+struct RunAdapter(RunPerception);
+
+impl Perception for RunAdapter {
+    fn grid(&mut self, rgb: &[u8], width: u32, height: u32) -> Result<[f32; 28], String> {
+        let g = self.0.grid(rgb, width, height).map_err(|e| e.to_string())?;
+        g.try_into()
+            .map_err(|g: Vec<f32>| format!("the run predicts {} cells, expected 4 x 7", g.len()))
+    }
+}
+
+fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
+    let mut cfg = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading --config {}", path.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("--config {}: not a fly config", path.display()))?
+        }
+        None => FlyConfig::default(),
+    };
+    cfg.family = args.family;
+    if let Some(s) = args.spacing {
+        cfg.forest.spacing_m = s;
+    }
+    if let Some(v) = args.speed {
+        cfg.speed_mps = v;
+    }
+    if let Some(r) = args.camera_rate {
+        cfg.camera.rate_hz = r;
+        cfg.latency_s = 1.0 / r;
+    }
+    if let Some(l) = args.latency {
+        cfg.latency_s = l;
+    }
+    if let Some(q) = args.qc {
+        cfg.nmpc.collision.weight = q;
+    }
+    if args.thesis {
+        cfg.nmpc.collision.weight = THESIS_COLLISION_WEIGHT;
+    }
+    cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    if !(1..=100_000).contains(&args.worlds) {
+        bail!("--worlds {}: expected 1..=100000", args.worlds);
+    }
+    if !(1..=64).contains(&args.threads) {
+        bail!("--threads {}: expected 1..=64", args.threads);
+    }
+    Ok(cfg)
+}
+
+/// Per-mode counts and means for the summary.
+fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value {
+    let n = flights.len();
+    let count = |o: Outcome| flights.iter().filter(|f| f.outcome == o).count();
+    let rate = |k: usize| {
+        let (lo, hi) = wilson_interval(k, n);
+        serde_json::json!({ "count": k, "rate": k as f64 / n.max(1) as f64, "wilson95": [lo, hi] })
+    };
+    let mean = |f: &dyn Fn(&FlightResult) -> f64| {
+        flights.iter().map(|r| f(r)).sum::<f64>() / n.max(1) as f64
+    };
+    let short: u32 = flights.iter().map(|f| f.grid_short_frames).sum();
+    let frames: u32 = flights.iter().map(|f| f.grid_frames).sum();
+    let short_m = flights
+        .iter()
+        .map(|f| f.grid_short_mean_m * f64::from(f.grid_short_frames))
+        .sum::<f64>()
+        / f64::from(short.max(1));
+    serde_json::json!({
+        "perception": mode,
+        "flights": n,
+        "success": rate(count(Outcome::Success)),
+        "collision": rate(count(Outcome::Collision)),
+        "timeout": rate(count(Outcome::Timeout)),
+        "mean_time_s": mean(&|f| f.time_s),
+        "mean_path_length_m": mean(&|f| f.path_length_m),
+        "mean_speed_mps": mean(&|f| f.mean_speed_mps),
+        "max_speed_mps": flights.iter().map(|f| f.max_speed_mps).fold(0.0, f64::max),
+        "mean_min_clearance_m": mean(&|f| f.min_clearance_m),
+        "mean_c": mean(&|f| f.mean_c),
+        "max_c": flights.iter().map(|f| f.max_c).fold(0.0, f64::max),
+        "oracle_grid_short_of_exact": { "frames": short, "of": frames, "mean_shortfall_m": short_m },
+    })
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
+    sorted[rank.min(sorted.len() - 1)]
+}
+
+fn summary_md(cfg: &FlyConfig, args: &FlyArgs, modes: &[serde_json::Value]) -> String {
+    let mut s = format!(
+        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}\n\n",
+        args.worlds,
+        cfg.family.name(),
+        cfg.forest.spacing_m,
+        cfg.speed_mps,
+        args.seed,
+        cfg.nmpc.collision.weight
+    );
+    s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
+    for m in modes {
+        let cell = |k: &str| {
+            let r = &m[k];
+            format!(
+                "{} ({:.0}%, {:.0}-{:.0}%)",
+                r["count"],
+                r["rate"].as_f64().unwrap_or(0.0) * 100.0,
+                r["wilson95"][0].as_f64().unwrap_or(0.0) * 100.0,
+                r["wilson95"][1].as_f64().unwrap_or(0.0) * 100.0
+            )
+        };
+        let g = &m["oracle_grid_short_of_exact"];
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {}/{} frames, {:.2} m |\n",
+            m["perception"].as_str().unwrap_or(""),
+            cell("success"),
+            cell("collision"),
+            cell("timeout"),
+            m["mean_time_s"].as_f64().unwrap_or(0.0),
+            m["mean_speed_mps"].as_f64().unwrap_or(0.0),
+            m["mean_min_clearance_m"].as_f64().unwrap_or(0.0),
+            m["max_c"].as_f64().unwrap_or(0.0),
+            g["frames"],
+            g["of"],
+            g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
+        ));
+    }
+    s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
+    s
+}
+
+/// Flies every (mode, world) pair on `threads` threads; results in (mode, world) order.
+fn fly_all(
+    cfg: &FlyConfig,
+    args: &FlyArgs,
+    seed: u64,
+    modes: &[PerceptionMode],
+    out: Option<&Path>,
+    bar: &ProgressBar,
+) -> anyhow::Result<Vec<(FlightResult, FlightTiming)>> {
+    let jobs: Vec<(usize, u32)> = (0..modes.len())
+        .flat_map(|m| (0..args.worlds).map(move |w| (m, w)))
+        .collect();
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<(FlightResult, FlightTiming)>>> =
+        Mutex::new(vec![None; jobs.len()]);
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let mut metadata = BTreeMap::new();
+    metadata.insert("config".into(), serde_json::to_string(cfg)?);
+    metadata.insert("seed".into(), seed.to_string());
+    metadata.insert("depthgen".into(), env!("CARGO_PKG_VERSION").into());
+    metadata.insert("mujoco".into(), depthgen_gen::dataset::MUJOCO_VERSION.into());
+    std::thread::scope(|scope| {
+        for _ in 0..args.threads.min(jobs.len()) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    if i >= jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
+                        return;
+                    }
+                    let (m, w) = jobs[i];
+                    let mode = &modes[m];
+                    let run = || -> anyhow::Result<(FlightResult, FlightTiming)> {
+                        let mut adapter = match mode {
+                            PerceptionMode::Run(dir) => Some(RunAdapter(
+                                RunPerception::load(Path::new(dir))
+                                    .with_context(|| format!("--perception run:{dir}"))?,
+                            )),
+                            _ => None,
+                        };
+                        let dir = out.map(|o| o.join(mode_dir(mode)));
+                        if let Some(d) = &dir {
+                            std::fs::create_dir_all(d)
+                                .with_context(|| format!("creating {}", d.display()))?;
+                        }
+                        let mcap = dir
+                            .as_ref()
+                            .filter(|_| !args.no_mcap)
+                            .map(|d| d.join(format!("flight-{w:05}.mcap")));
+                        let png = dir.as_ref().map(|d| d.join(format!("flight-{w:05}.png")));
+                        let perception = adapter.as_mut().map(|a| a as &mut dyn Perception);
+                        fly_one(
+                            cfg,
+                            seed,
+                            w,
+                            mode,
+                            perception,
+                            FlightOutputs {
+                                mcap: mcap.as_deref(),
+                                png: png.as_deref(),
+                            },
+                            &metadata,
+                        )
+                        .map_err(|e| anyhow::anyhow!("flight {w} ({}): {e}", mode.name()))
+                    };
+                    match run() {
+                        Ok(r) => {
+                            if let Ok(mut all) = results.lock() {
+                                all[i] = Some(r);
+                            }
+                            bar.inc(1);
+                        }
+                        Err(e) => {
+                            if let Ok(mut slot) = first_error.lock() {
+                                slot.get_or_insert(e);
+                            }
+                            return;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let all = results
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a flight thread panicked"))?;
+    all.into_iter()
+        .map(|r| r.context("a flight did not finish"))
+        .collect()
+}
+
+/// A file-system-safe folder name for a mode.
+fn mode_dir(mode: &PerceptionMode) -> String {
+    match mode {
+        PerceptionMode::Run(dir) => format!(
+            "run-{}",
+            Path::new(dir)
+                .file_name()
+                .and_then(|s| s.to_str())
+                .unwrap_or("model")
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+                .collect::<String>()
+        ),
+        m => m.name(),
+    }
+}
+
+fn progress(total: u64, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} flights {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
+    let mut per_mode: BTreeMap<String, (Vec<f64>, f64, f64)> = BTreeMap::new();
+    for (r, t) in flights {
+        let e = per_mode.entry(r.perception.clone()).or_default();
+        e.0.extend_from_slice(&t.solve_us);
+        e.1 += t.sim_s;
+        e.2 += t.wall_s;
+    }
+    let modes: Vec<_> = per_mode
+        .into_iter()
+        .map(|(mode, (mut solve, sim, wall))| {
+            solve.sort_by(f64::total_cmp);
+            serde_json::json!({
+                "perception": mode,
+                "solve_us_median": percentile(&solve, 50.0),
+                "solve_us_p99": percentile(&solve, 99.0),
+                "control_steps": solve.len(),
+                "sim_s_per_wall_s": sim / wall.max(1e-9),
+            })
+        })
+        .collect();
+    serde_json::json!({ "modes": modes })
+}
+
+pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
+    let cfg = fly_config(args)?;
+    if let Some(sweep) = &args.sweep {
+        return run_sweep(&cfg, args, sweep);
+    }
+    let modes = args
+        .compare
+        .clone()
+        .unwrap_or_else(|| vec![args.perception.clone()]);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating --out {}", args.out.display()))?;
+    let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
+    let flights = fly_all(&cfg, args, args.seed, &modes, Some(&args.out), &bar)?;
+    bar.finish_and_clear();
+    let summaries: Vec<_> = modes
+        .iter()
+        .map(|m| {
+            let name = m.name();
+            let of: Vec<&FlightResult> = flights
+                .iter()
+                .map(|(r, _)| r)
+                .filter(|r| r.perception == name)
+                .collect();
+            mode_summary(&name, &of)
+        })
+        .collect();
+    let summary = serde_json::json!({
+        "seed": args.seed,
+        "worlds": args.worlds,
+        "config": cfg,
+        "versions": { "depthgen": env!("CARGO_PKG_VERSION"), "mujoco": depthgen_gen::dataset::MUJOCO_VERSION },
+        "modes": summaries,
+    });
+    let out = &args.out;
+    write_atomic(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    let md = summary_md(&cfg, args, &summaries);
+    write_atomic(&out.join("summary.md"), md.as_bytes())?;
+    let lines: String = flights
+        .iter()
+        .map(|(r, _)| serde_json::to_string(r).map(|s| s + "\n"))
+        .collect::<Result<_, _>>()?;
+    write_atomic(&out.join("flights.json"), lines.as_bytes())?;
+    let timing = timing_json(&flights);
+    write_atomic(
+        &out.join("timing.json"),
+        serde_json::to_string_pretty(&timing)?.as_bytes(),
+    )?;
+    if !args.quiet {
+        use std::io::Write as _;
+        let mut stdout = std::io::stdout().lock();
+        let _ = writeln!(stdout, "{md}");
+        let _ = writeln!(stdout, "{}", serde_json::to_string(&timing)?);
+    }
+    Ok(())
+}
+
+/// `--sweep qc=a,b,c`: each value on the tuning worlds (seed + 1000000, never the evaluation
+/// worlds), with the first mode of --compare / --perception; prints one JSON line per value and
+/// the best (most successes, then fewest collisions, then the smaller weight).
+fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()> {
+    let (key, values) = sweep
+        .split_once('=')
+        .context("--sweep: expected KEY=V1,V2,... e.g. qc=1,1e3,1e4")?;
+    let values: Vec<f64> = values
+        .split(',')
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .map_err(|_| anyhow::anyhow!("--sweep {key}: '{v}' is not a number"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let mode = args
+        .compare
+        .as_ref()
+        .and_then(|c| c.first().cloned())
+        .unwrap_or_else(|| args.perception.clone());
+    let tuning_seed = args.seed.wrapping_add(1_000_000);
+    let mut best: Option<(usize, usize, f64)> = None;
+    let mut lines = String::new();
+    for &v in &values {
+        let mut c = cfg.clone();
+        match key {
+            "qc" => c.nmpc.collision.weight = v,
+            "corridor" => c.nmpc.collision.smoothing.corridor_m = v,
+            "depth" => c.nmpc.collision.smoothing.depth_m = v,
+            other => bail!("--sweep: unknown key '{other}' (expected qc, corridor or depth)"),
+        }
+        c.validate().map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
+        let bar = progress(u64::from(args.worlds), args.quiet);
+        let flights = fly_all(&c, args, tuning_seed, std::slice::from_ref(&mode), None, &bar)?;
+        bar.finish_and_clear();
+        let results: Vec<&FlightResult> = flights.iter().map(|(r, _)| r).collect();
+        let s = mode_summary(&mode.name(), &results);
+        let succ = s["success"]["count"].as_u64().unwrap_or(0) as usize;
+        let coll = s["collision"]["count"].as_u64().unwrap_or(0) as usize;
+        let line = serde_json::json!({ "sweep": key, "value": v, "tuning_seed": tuning_seed, "summary": s });
+        lines.push_str(&serde_json::to_string(&line)?);
+        lines.push('\n');
+        println!("{}", serde_json::to_string(&line)?);
+        let better = match best {
+            None => true,
+            Some((bs, bc, _)) => succ > bs || (succ == bs && coll < bc),
+        };
+        if better {
+            best = Some((succ, coll, v));
+        }
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating --out {}", args.out.display()))?;
+    write_atomic(&args.out.join("sweep.jsonl"), lines.as_bytes())?;
+    if let Some((s, c, v)) = best {
+        println!("{{\"best\":{{\"{key}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}", args.worlds);
+    }
+    Ok(())
+}

@@ -1,0 +1,102 @@
+//! A trained run as the closed loop's perception (`depthgen fly --perception run:DIR`): frames
+//! in, the 4 x 7 grid out, with a ring of the last frames so each frame is prepared once.
+//! Scratch-baseline runs read RGB directly; cached-encoder runs need the encoder (not wired yet).
+
+use std::collections::VecDeque;
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::data::resize_area_chw;
+use crate::model::{DepthModel, EncoderKind, SCRATCH_STRIDE, bins_tensor};
+use crate::trainer::{RunConfig, TrainError, load_run};
+
+const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// A loaded run and its frame ring.
+#[derive(Debug)]
+pub struct RunPerception {
+    run: RunConfig,
+    model: DepthModel,
+    bins: Tensor<1>,
+    device: Device,
+    /// Prepared frames, newest last; holds (history - 1) * stride + 1 of them.
+    ring: VecDeque<Vec<f32>>,
+}
+
+impl RunPerception {
+    /// Loads `run_dir` (config.json + weights.safetensors) on the CPU.
+    pub fn load(run_dir: &Path) -> Result<Self, TrainError> {
+        let device = Device::flex();
+        let (run, model) = load_run(run_dir, &device)?;
+        if run.shape.encoder != EncoderKind::Scratch {
+            return Err(TrainError::Run {
+                path: run_dir.to_path_buf(),
+                message: "a cached-encoder run needs the Depth-Anything encoder in the loop; fly supports scratch-baseline runs (train --encoder scratch)".into(),
+            });
+        }
+        let bins = bins_tensor(&run.bins_m, &device);
+        Ok(Self {
+            run,
+            model,
+            bins,
+            device,
+            ring: VecDeque::new(),
+        })
+    }
+
+    /// The run's config.
+    pub fn run_config(&self) -> &RunConfig {
+        &self.run
+    }
+
+    /// Adds one RGB frame (row-major interleaved, `width` x `height`) and returns the grid (m,
+    /// row-major) predicted from the last `history` frames at the run's stride (the first frame
+    /// repeated until the ring is full).
+    pub fn grid(&mut self, rgb: &[u8], width: u32, height: u32) -> Result<Vec<f32>, TrainError> {
+        let (w, h) = (width as usize, height as usize);
+        if rgb.len() != w * h * 3 {
+            return Err(TrainError::Config(format!(
+                "frame of {} bytes, expected {w} x {h} x 3",
+                rgb.len()
+            )));
+        }
+        let (fh, fw) = self.run.config.scratch_feature_hw;
+        let (oh, ow) = (fh * SCRATCH_STRIDE, fw * SCRATCH_STRIDE);
+        let planar = resize_area_chw(rgb, (h, w), (oh, ow));
+        let plane = oh * ow;
+        let frame: Vec<f32> = planar
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let ch = i / plane;
+                (f32::from(p) / 255.0 - MEAN[ch]) / STD[ch]
+            })
+            .collect();
+        let (history, stride) = (self.run.config.history.max(1), self.run.config.stride.max(1));
+        let span = (history - 1) * stride + 1;
+        if self.ring.is_empty() {
+            for _ in 0..span {
+                self.ring.push_back(frame.clone());
+            }
+        } else {
+            self.ring.push_back(frame);
+            while self.ring.len() > span {
+                self.ring.pop_front();
+            }
+        }
+        let mut x = Vec::with_capacity(history * 3 * plane);
+        for j in 0..history {
+            x.extend_from_slice(&self.ring[j * stride]);
+        }
+        let input = Tensor::<4>::from_data(
+            TensorData::new(x, [1, history * 3, oh, ow]),
+            &self.device,
+        );
+        let grid = self.model.forward(input, &self.bins);
+        grid.into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| TrainError::Config(format!("reading the predicted grid: {e:?}")))
+    }
+}
