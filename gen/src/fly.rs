@@ -91,6 +91,10 @@ pub struct FlyConfig {
     pub camera: CameraConfig,
     /// Perception latency: a frame's obstacles reach the NMPC this long after it, s.
     pub latency_s: f64,
+    /// Obstacles of past frames that have left the camera's view are kept this long (and within
+    /// `memory_range_m` of the drone), s; 0 = the latest frame only (the thesis).
+    pub memory_s: f64,
+    pub memory_range_m: f64,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -119,6 +123,8 @@ impl Default for FlyConfig {
                 position_m: [0.12, 0.0, 0.0],
             },
             latency_s: 1.0 / 30.0,
+            memory_s: 1.0,
+            memory_range_m: 4.0,
             depth_block_px: 8,
             state_noise: [0.0, 0.0],
             physics_dt_s: 0.002,
@@ -161,6 +167,13 @@ impl FlyConfig {
         }
         if !(0.0..=1.0).contains(&self.latency_s) {
             return bad("latency", self.latency_s.to_string(), "0..=1 s");
+        }
+        if !(0.0..=10.0).contains(&self.memory_s) || !(0.0..=20.0).contains(&self.memory_range_m) {
+            return bad(
+                "memory_s / memory_range_m",
+                format!("{} / {}", self.memory_s, self.memory_range_m),
+                "0..=10 s and 0..=20 m",
+            );
         }
         if !(1..=64).contains(&self.depth_block_px) {
             return bad("depth_block_px", self.depth_block_px.to_string(), "1..=64");
@@ -310,6 +323,14 @@ fn depth_patches(
     }
 }
 
+/// R(q) for a unit quaternion (w, x, y, z).
+fn rotation_world_from(q: &[f64; 4]) -> [[f64; 3]; 3] {
+    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+        .to_rotation_matrix();
+    let m = r.matrix();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
 /// Output files of one flight (None: nothing written).
 #[derive(Debug, Clone, Copy)]
 pub struct FlightOutputs<'a> {
@@ -423,6 +444,9 @@ pub fn fly_one(
     let mut rotor_krpm = [hover; 4];
     let mut command_krpm = [hover; 4];
     let mut pending: VecDeque<(u64, Vec<WorldPatch>)> = VecDeque::new();
+    let mut memory: VecDeque<(u64, Vec<WorldPatch>)> = VecDeque::new();
+    let mut frame_poses: Vec<(u64, [f64; 3], [f64; 4])> = Vec::new();
+    let mut obstacles: Vec<WorldPatch> = Vec::new();
     let (mut rgb, mut depth) = (Vec::new(), Vec::new());
     let mut camera_patches = Vec::new();
     let mut timing = FlightTiming::default();
@@ -529,12 +553,45 @@ pub fn fly_one(
                 w.write_grid(time_ns, &grid, exact_d)?;
             }
             pending.push_back((step + latency_steps, world_patches));
+            frame_poses.push((step, pc, qc));
             next_frame += 1;
         }
         while pending.front().is_some_and(|(due, _)| *due <= step) {
-            let (_, patches) = pending.pop_front().expect("checked");
-            nmpc.set_obstacles(&patches)
+            let (due, patches) = pending.pop_front().expect("checked");
+            let frame_step = due - latency_steps;
+            // The frame's pose: obstacles of older frames count only where this frame cannot
+            // see (outside its horizontal field of view) and near the drone.
+            let (pc, qc) = frame_poses
+                .iter()
+                .find(|(s, _, _)| *s == frame_step)
+                .map(|(_, p, q)| (*p, *q))
+                .unwrap_or(([0.0; 3], [1.0, 0.0, 0.0, 0.0]));
+            let tan_half_fovx = f64::from(camera.width) / 2.0 / camera.fx;
+            obstacles.clear();
+            obstacles.extend_from_slice(&patches);
+            let keep_steps = (cfg.memory_s / dt_s).round() as u64;
+            memory.retain(|(s, _)| s + keep_steps >= frame_step);
+            for (_, old) in &memory {
+                for patch in old {
+                    let r = rotation_world_from(&qc);
+                    let d: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pc[i]);
+                    // camera_from_world = R^T
+                    let z = r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2];
+                    let x = r[0][0] * d[0] + r[1][0] * d[1] + r[2][0] * d[2];
+                    let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                    let unseen = z <= 0.0 || x.abs() > z * tan_half_fovx;
+                    if unseen && range <= cfg.memory_range_m {
+                        obstacles.push(*patch);
+                    }
+                }
+            }
+            obstacles.truncate(nmpc_cfg.collision.max_patches);
+            nmpc.set_obstacles(&obstacles)
                 .map_err(|e| GenError::Plan(format!("obstacles: {e}")))?;
+            if cfg.memory_s > 0.0 {
+                memory.push_back((frame_step, patches));
+            }
+            frame_poses.retain(|(s, _, _)| *s > frame_step);
         }
 
         if step.is_multiple_of(control_every) {
