@@ -748,6 +748,29 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
         serde_json::from_slice(&std::fs::read(scratch_run.join("eval-val.json")).unwrap()).unwrap();
     assert_eq!(metrics["model"], "scratch baseline");
 
+    // The trained baseline flies as the closed loop's perception.
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let flights = dir.path().join("flights");
+    let perception = format!("run:{}", scratch_run.display());
+    let o = run(&[
+        "fly",
+        "--out",
+        flights.to_str().unwrap(),
+        "--worlds",
+        "1",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--perception",
+        &perception,
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(flights.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["modes"][0]["flights"], 1);
+    assert!(flights.join("run-scratch/flight-00000.png").exists());
+
     let ab = runs.join("ablate");
     let o = run(&[
         "ablate",
@@ -861,4 +884,120 @@ fn encoder_weights_resolve_a_model_id_through_the_hf_cache() {
     );
     let o = encode("no/such/thing", &dir.path().join("y.safetensors"));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no such file"));
+}
+
+/// A short forest hall and a small camera: flights of a few simulated seconds.
+const TINY_FLY: &str = r#"{"forest": {"length_m": 12.0, "width_m": 6.0, "clear_start_m": 3.0},
+  "camera": {"width": 64, "height": 36, "fovy_deg": 60.0, "rate_hz": 15.0, "position_m": [0.12, 0.0, 0.0]},
+  "latency_s": 0.0667, "extra_time_s": 4.0}"#;
+
+fn fly_outputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files = Vec::new();
+    for entry in walk(dir) {
+        let name = entry.strip_prefix(dir).unwrap().display().to_string();
+        if name != "timing.json" {
+            files.push((name, std::fs::read(&entry).unwrap()));
+        }
+    }
+    files.sort();
+    files
+}
+
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+#[test]
+fn fly_runs_every_mode_with_the_same_bytes_whatever_the_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let fly = |out: &Path, threads: &str| {
+        let o = run(&[
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--worlds",
+            "2",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--compare",
+            "oracle,depth,none",
+            "--threads",
+            threads,
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    fly(&a, "1");
+    fly(&b, "2");
+    let (fa, fb) = (fly_outputs(&a), fly_outputs(&b));
+    assert_eq!(
+        fa.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        fb.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(x == y, "{name} differs between --threads 1 and 2");
+    }
+    for mode in ["oracle", "depth", "none"] {
+        for w in 0..2 {
+            assert!(a.join(format!("{mode}/flight-{w:05}.png")).exists());
+            assert!(a.join(format!("{mode}/flight-{w:05}.mcap")).exists());
+        }
+    }
+    let flights = std::fs::read_to_string(a.join("flights.json")).unwrap();
+    assert_eq!(flights.lines().count(), 6);
+    for line in flights.lines() {
+        let f: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert!(["success", "collision", "timeout"].contains(&f["outcome"].as_str().unwrap()));
+        if f["perception"] == "none" {
+            assert_eq!(f["max_c"], 0.0, "the baseline has no collision term");
+        }
+    }
+    let md = std::fs::read_to_string(a.join("summary.md")).unwrap();
+    assert!(md.contains("| oracle |") && md.contains("| none |"), "{md}");
+    let timing: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("timing.json")).unwrap()).unwrap();
+    assert!(timing["modes"][0]["solve_us_median"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn fly_names_bad_arguments() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("f");
+    let o_str = out.to_str().unwrap();
+    let bad_config = dir.path().join("bad.json");
+    std::fs::write(&bad_config, r#"{"sped_mps": 2.0}"#).unwrap();
+    let cases: [(&[&str], &str); 6] = [
+        (&["--speed", "9"], "speed"),
+        (&["--spacing", "0.5"], "spacing"),
+        (
+            &["--perception", "lidar"],
+            "expected none, oracle, depth or run:DIR",
+        ),
+        (
+            &["--perception", "run:/nonexistent/run"],
+            "/nonexistent/run",
+        ),
+        (&["--config", bad_config.to_str().unwrap()], "sped_mps"),
+        (&["--sweep", "qc=1,abc"], "abc"),
+    ];
+    for (extra, needle) in cases {
+        let mut args = vec!["fly", "--out", o_str, "--worlds", "1", "--quiet"];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{extra:?} succeeded");
+        assert!(err.contains(needle), "{extra:?}: {err}");
+    }
 }

@@ -11,7 +11,6 @@ use crate::PinholeCamera;
 /// NMPC's collision residual, thesis ch. 4.2.3).
 pub mod smooth;
 
-
 /// Rows and columns of the coarse depth grid (thesis: 4 x 7).
 pub const GRID_ROWS: usize = 4;
 pub const GRID_COLS: usize = 7;

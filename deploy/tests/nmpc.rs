@@ -215,7 +215,11 @@ fn collision_term_keeps_clear_of_a_wall_the_baseline_hits() {
     let mut baseline = NmpcConfig::default();
     baseline.collision.weight = 0.0;
     let rows = run(&baseline, &scenario).unwrap();
-    assert!(front(&rows) > 4.0, "baseline front reached {}", front(&rows));
+    assert!(
+        front(&rows) > 4.0,
+        "baseline front reached {}",
+        front(&rows)
+    );
     let rows = run(&NmpcConfig::default(), &scenario).unwrap();
     let reached = front(&rows);
     eprintln!("with the collision term the front reached x = {reached:.3} m (wall at 4 m)");

@@ -149,16 +149,23 @@ impl FlyConfig {
             return bad("spacing", self.forest.spacing_m.to_string(), "1.5..=3 m");
         }
         if !(10.0..=200.0).contains(&self.forest.length_m) {
-            return bad("forest.length_m", self.forest.length_m.to_string(), "10..=200 m");
+            return bad(
+                "forest.length_m",
+                self.forest.length_m.to_string(),
+                "10..=200 m",
+            );
         }
         if !(3.0..=50.0).contains(&self.forest.width_m) {
-            return bad("forest.width_m", self.forest.width_m.to_string(), "3..=50 m");
+            return bad(
+                "forest.width_m",
+                self.forest.width_m.to_string(),
+                "3..=50 m",
+            );
         }
         if !(1.0..=120.0).contains(&self.camera.rate_hz) {
             return bad("camera rate", self.camera.rate_hz.to_string(), "1..=120 Hz");
         }
-        if !(16..=1920).contains(&self.camera.width) || !(16..=1080).contains(&self.camera.height)
-        {
+        if !(16..=1920).contains(&self.camera.width) || !(16..=1080).contains(&self.camera.height) {
             return bad(
                 "camera size",
                 format!("{}x{}", self.camera.width, self.camera.height),
@@ -182,9 +189,16 @@ impl FlyConfig {
             return bad("altitude_m", self.altitude_m.to_string(), "0.5..=3 m");
         }
         if !(self.state_noise.iter().all(|s| (0.0..=1.0).contains(s))) {
-            return bad("state_noise", format!("{:?}", self.state_noise), "0..=1 each");
+            return bad(
+                "state_noise",
+                format!("{:?}", self.state_noise),
+                "0..=1 each",
+            );
         }
-        if (self.control_hz * self.physics_dt_s - 1.0 / (1.0 / (self.control_hz * self.physics_dt_s)).round()).abs() > 1e-9
+        if (self.control_hz * self.physics_dt_s
+            - 1.0 / (1.0 / (self.control_hz * self.physics_dt_s)).round())
+        .abs()
+            > 1e-9
         {
             return bad(
                 "control_hz",
@@ -262,7 +276,12 @@ fn start_and_goal(cfg: &FlyConfig, world: &World) -> ([f64; 3], [f64; 3]) {
         (0..40)
             .map(|i| {
                 let k = f64::from(i);
-                ly / 2.0 + if i % 2 == 0 { k / 2.0 } else { -(k + 1.0) / 2.0 } * 0.25
+                ly / 2.0
+                    + if i % 2 == 0 {
+                        k / 2.0
+                    } else {
+                        -(k + 1.0) / 2.0
+                    } * 0.25
             })
             .find(|&y| y > 0.5 && y < ly - 0.5 && world.sdf([x, y, z]) > 0.8)
             .unwrap_or(ly / 2.0)
@@ -325,8 +344,10 @@ fn depth_patches(
 
 /// R(q) for a unit quaternion (w, x, y, z).
 fn rotation_world_from(q: &[f64; 4]) -> [[f64; 3]; 3] {
-    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
-        .to_rotation_matrix();
+    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[0], q[1], q[2], q[3],
+    ))
+    .to_rotation_matrix();
     let m = r.matrix();
     std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
 }
@@ -422,7 +443,10 @@ pub fn fly_one(
     } else {
         1.0
     };
-    let len = (0..3).map(|i| (goal[i] - start[i]).powi(2)).sum::<f64>().sqrt();
+    let len = (0..3)
+        .map(|i| (goal[i] - start[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let time_limit = 0.5 + len / cfg.speed_mps + cfg.extra_time_s;
     let latency_steps = (cfg.latency_s / dt_s).round() as u64;
 
@@ -608,7 +632,8 @@ pub fn fly_one(
             xm[8] = q.j;
             xm[9] = q.k;
             for (j, node) in x_ref.iter_mut().enumerate() {
-                let (rp, rv) = reference_at(&start, &goal, cfg.speed_mps, t + j as f64 * nmpc_cfg.dt_s);
+                let (rp, rv) =
+                    reference_at(&start, &goal, cfg.speed_mps, t + j as f64 * nmpc_cfg.dt_s);
                 *node = State::zeros();
                 node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
                 node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
@@ -618,9 +643,7 @@ pub fn fly_one(
             let result = nmpc.step(&xm, &x_ref, &u_ref);
             timing.solve_us.push(t0.elapsed().as_secs_f64() * 1e6);
             command_krpm = match result {
-                Ok(info) => {
-                    std::array::from_fn(|i| info.u0[i].clamp(0.0, params.rotor_krpm_max))
-                }
+                Ok(info) => std::array::from_fn(|i| info.u0[i].clamp(0.0, params.rotor_krpm_max)),
                 Err(_) => {
                     // NaN or QP failure: hover, and start the next step from scratch.
                     nmpc = Nmpc::new(nmpc_cfg.clone(), &xm);
@@ -636,7 +659,10 @@ pub fn fly_one(
             max_speed = max_speed.max(speed);
             speed_sum += speed;
             speed_n += 1;
-            path_length += (0..3).map(|i| (p[i] - last_p[i]).powi(2)).sum::<f64>().sqrt();
+            path_length += (0..3)
+                .map(|i| (p[i] - last_p[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
             last_p = p;
             let (p_ref, v_ref) = reference_at(&start, &goal, cfg.speed_mps, t);
             if step.is_multiple_of(control_every * 2) {
@@ -644,7 +670,16 @@ pub fn fly_one(
             }
             if let Some(w) = writer.as_mut() {
                 let qd = [q.w, q.i, q.j, q.k];
-                w.write_control(time_ns, &state, qd, p_ref, v_ref, &nmpc, &x_ref, min_clearance)?;
+                w.write_control(
+                    time_ns,
+                    &state,
+                    qd,
+                    p_ref,
+                    v_ref,
+                    &nmpc,
+                    &x_ref,
+                    min_clearance,
+                )?;
             }
         }
 
@@ -669,7 +704,11 @@ pub fn fly_one(
         contact_geom,
         time_s,
         path_length_m: path_length,
-        mean_speed_mps: if speed_n > 0 { speed_sum / speed_n as f64 } else { 0.0 },
+        mean_speed_mps: if speed_n > 0 {
+            speed_sum / speed_n as f64
+        } else {
+            0.0
+        },
         max_speed_mps: max_speed,
         min_clearance_m: min_clearance,
         mean_c: if c_n > 0 { c_sum / c_n as f64 } else { 0.0 },
@@ -739,9 +778,13 @@ impl FlightWriter {
         let plan = inner.add_json_channel("/nmpc/plan", "depthgen.NmpcPlan", PLAN_SCHEMA)?;
         let reference =
             inner.add_json_channel("/nmpc/reference", "depthgen.NmpcPlan", PLAN_SCHEMA)?;
-        let collision =
-            inner.add_json_channel("/nmpc/collision", "depthgen.NmpcCollision", COLLISION_SCHEMA)?;
-        let grid = inner.add_json_channel("/perception/grid", "depthgen.FlightGrid", GRID_SCHEMA)?;
+        let collision = inner.add_json_channel(
+            "/nmpc/collision",
+            "depthgen.NmpcCollision",
+            COLLISION_SCHEMA,
+        )?;
+        let grid =
+            inner.add_json_channel("/perception/grid", "depthgen.FlightGrid", GRID_SCHEMA)?;
         Ok(Self {
             inner,
             state,
@@ -862,12 +905,18 @@ fn top_down(
     }
     c.rect(x0, y0, x1, y1, 2, viz::BLACK);
     for pair in path.windows(2) {
-        let (a, b) = (to_px(pair[0].p_ref[0], pair[0].p_ref[1]), to_px(pair[1].p_ref[0], pair[1].p_ref[1]));
+        let (a, b) = (
+            to_px(pair[0].p_ref[0], pair[0].p_ref[1]),
+            to_px(pair[1].p_ref[0], pair[1].p_ref[1]),
+        );
         c.line(a.0, a.1, b.0, b.1, viz::RED);
     }
     for pair in path.windows(2) {
         let colour = viz::turbo((pair[1].c / 0.5).clamp(0.0, 1.0));
-        let (a, b) = (to_px(pair[0].p[0], pair[0].p[1]), to_px(pair[1].p[0], pair[1].p[1]));
+        let (a, b) = (
+            to_px(pair[0].p[0], pair[0].p[1]),
+            to_px(pair[1].p[0], pair[1].p[1]),
+        );
         for d in -1..=1 {
             c.line(a.0, a.1 + d, b.0, b.1 + d, colour);
         }
@@ -898,7 +947,11 @@ fn top_down(
         result.min_clearance_m,
         result.max_c
     );
-    let scale = if viz::text_width(&title, 2) < w as i64 - 20 { 2 } else { 1 };
+    let scale = if viz::text_width(&title, 2) < w as i64 - 20 {
+        2
+    } else {
+        1
+    };
     c.text(10, 8, scale, viz::BLACK, &title);
     let _ = DRONE_RADIUS_M;
     c
@@ -926,9 +979,12 @@ mod tests {
     fn wilson_by_hand() {
         // 8 of 10: (0.4902, 0.9433) (Wilson 1927, z = 1.96).
         let (lo, hi) = wilson_interval(8, 10);
-        assert!((lo - 0.4902).abs() < 1e-3 && (hi - 0.9433).abs() < 1e-3, "{lo} {hi}");
+        assert!(
+            (lo - 0.4902).abs() < 1e-3 && (hi - 0.9433).abs() < 1e-3,
+            "{lo} {hi}"
+        );
         let (lo, hi) = wilson_interval(0, 50);
-        assert_eq!(lo, 0.0);
+        assert!(lo.abs() < 1e-12);
         assert!((hi - 0.0713).abs() < 1e-3, "{hi}");
     }
 
@@ -948,10 +1004,10 @@ mod tests {
         let trees: Vec<_> = w
             .obstacles
             .iter()
-            .filter_map(|o| match o.shape {
-                Shape::Cylinder { center, .. } => Some(center),
-                Shape::Box { center, half } if half[0] <= 0.5 => Some([center[0], center[1]]),
-                _ => None,
+            .filter(|o| o.name.starts_with("pole") || o.name.starts_with("box"))
+            .map(|o| match o.shape {
+                Shape::Cylinder { center, .. } => center,
+                Shape::Box { center, .. } => [center[0], center[1]],
             })
             .collect();
         assert!(trees.len() > 20, "{} obstacles", trees.len());
@@ -966,12 +1022,20 @@ mod tests {
 
     #[test]
     fn perception_modes_parse() {
-        assert_eq!("oracle".parse::<PerceptionMode>(), Ok(PerceptionMode::Oracle));
+        assert_eq!(
+            "oracle".parse::<PerceptionMode>(),
+            Ok(PerceptionMode::Oracle)
+        );
         assert_eq!(
             "run:runs/a".parse::<PerceptionMode>(),
             Ok(PerceptionMode::Run("runs/a".into()))
         );
         assert!("run:".parse::<PerceptionMode>().is_err());
-        assert!("lidar".parse::<PerceptionMode>().unwrap_err().contains("expected"));
+        assert!(
+            "lidar"
+                .parse::<PerceptionMode>()
+                .unwrap_err()
+                .contains("expected")
+        );
     }
 }

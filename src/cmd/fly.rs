@@ -228,7 +228,10 @@ fn fly_all(
     metadata.insert("config".into(), serde_json::to_string(cfg)?);
     metadata.insert("seed".into(), seed.to_string());
     metadata.insert("depthgen".into(), env!("CARGO_PKG_VERSION").into());
-    metadata.insert("mujoco".into(), depthgen_gen::dataset::MUJOCO_VERSION.into());
+    metadata.insert(
+        "mujoco".into(),
+        depthgen_gen::dataset::MUJOCO_VERSION.into(),
+    );
     std::thread::scope(|scope| {
         for _ in 0..args.threads.min(jobs.len()) {
             scope.spawn(|| {
@@ -311,7 +314,11 @@ fn mode_dir(mode: &PerceptionMode) -> String {
                 .and_then(|s| s.to_str())
                 .unwrap_or("model")
                 .chars()
-                .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+                .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                    c
+                } else {
+                    '_'
+                })
                 .collect::<String>()
         ),
         m => m.name(),
@@ -444,9 +451,17 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
             "depth" => c.nmpc.collision.smoothing.depth_m = v,
             other => bail!("--sweep: unknown key '{other}' (expected qc, corridor or depth)"),
         }
-        c.validate().map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
+        c.validate()
+            .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
         let bar = progress(u64::from(args.worlds), args.quiet);
-        let flights = fly_all(&c, args, tuning_seed, std::slice::from_ref(&mode), None, &bar)?;
+        let flights = fly_all(
+            &c,
+            args,
+            tuning_seed,
+            std::slice::from_ref(&mode),
+            None,
+            &bar,
+        )?;
         bar.finish_and_clear();
         let results: Vec<&FlightResult> = flights.iter().map(|(r, _)| r).collect();
         let s = mode_summary(&mode.name(), &results);
@@ -468,7 +483,10 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .with_context(|| format!("creating --out {}", args.out.display()))?;
     write_atomic(&args.out.join("sweep.jsonl"), lines.as_bytes())?;
     if let Some((s, c, v)) = best {
-        println!("{{\"best\":{{\"{key}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}", args.worlds);
+        println!(
+            "{{\"best\":{{\"{key}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}",
+            args.worlds
+        );
     }
     Ok(())
 }

@@ -74,7 +74,10 @@ impl RunPerception {
                 (f32::from(p) / 255.0 - MEAN[ch]) / STD[ch]
             })
             .collect();
-        let (history, stride) = (self.run.config.history.max(1), self.run.config.stride.max(1));
+        let (history, stride) = (
+            self.run.config.history.max(1),
+            self.run.config.stride.max(1),
+        );
         let span = (history - 1) * stride + 1;
         if self.ring.is_empty() {
             for _ in 0..span {
@@ -90,10 +93,8 @@ impl RunPerception {
         for j in 0..history {
             x.extend_from_slice(&self.ring[j * stride]);
         }
-        let input = Tensor::<4>::from_data(
-            TensorData::new(x, [1, history * 3, oh, ow]),
-            &self.device,
-        );
+        let input =
+            Tensor::<4>::from_data(TensorData::new(x, [1, history * 3, oh, ow]), &self.device);
         let grid = self.model.forward(input, &self.bins);
         grid.into_data()
             .try_to_vec::<f32>()

@@ -143,9 +143,8 @@ fn rotation_derivatives(q: &[f64; 4]) -> [Mat3; 4] {
 fn in_camera(r: &Mat3, pose: &Pose, mount: &CameraMount, centre: &[f64; 3]) -> [f64; 3] {
     let u: [f64; 3] = std::array::from_fn(|i| centre[i] - pose.p[i]);
     let t = mount.position_in_body_m;
-    let b: [f64; 3] = std::array::from_fn(|i| {
-        r[0][i] * u[0] + r[1][i] * u[1] + r[2][i] * u[2] - t[i]
-    });
+    let b: [f64; 3] =
+        std::array::from_fn(|i| r[0][i] * u[0] + r[1][i] * u[1] + r[2][i] * u[2] - t[i]);
     [-b[1], -b[2], b[0]]
 }
 
@@ -204,7 +203,12 @@ impl CollisionModel {
 
     /// The exact c of `pose` against `patches`: d = clipped minimum depth of the patches in the
     /// corridor (`max_depth_m` when none), TTC = d / v_fwd, c by eq. 4.4.
-    pub fn pose_probability(&self, patches: &[WorldPatch], mount: &CameraMount, pose: &Pose) -> f64 {
+    pub fn pose_probability(
+        &self,
+        patches: &[WorldPatch],
+        mount: &CameraMount,
+        pose: &Pose,
+    ) -> f64 {
         let r = rotation(&pose.q);
         let f = [r[0][0], r[1][0], r[2][0]];
         let pitch = tan_pitch(&f).atan();
@@ -332,7 +336,11 @@ impl CollisionModel {
         }
         // tan(pitch) = f_z / h, h = |f_xy|.
         let h = f[0].hypot(f[1]).max(1e-12);
-        let dtp_df = [-f[2] * f[0] / (h * h * h), -f[2] * f[1] / (h * h * h), 1.0 / h];
+        let dtp_df = [
+            -f[2] * f[0] / (h * h * h),
+            -f[2] * f[1] / (h * h * h),
+            1.0 / h,
+        ];
         for (m, dr) in rotation_derivatives(&pose.q).iter().enumerate() {
             // d lse / dq_m = <dR/dq_m, sum_j u_j g_j^T> + d lse / d tp * d tp / d f . dR/dq_m e_x
             let mut frob = 0.0;
@@ -468,7 +476,9 @@ mod tests {
             half_x_m: 0.1,
             ..beside[0]
         }];
-        assert!((m.pose_probability(&wide, &mount, &level_pose([2.0, 0.0, 0.0])) - c).abs() < 1e-12);
+        assert!(
+            (m.pose_probability(&wide, &mount, &level_pose([2.0, 0.0, 0.0])) - c).abs() < 1e-12
+        );
         let smooth = Smoothing {
             depth_m: 1e-3,
             corridor_m: 1e-6,
@@ -518,13 +528,18 @@ mod tests {
 
     fn patches_strategy() -> impl Strategy<Value = Vec<WorldPatch>> {
         proptest::collection::vec(
-            (0.3f64..12.0, -1.5f64..1.5, 0.8f64..2.2, 0.0f64..0.4, 0.0f64..0.3).prop_map(
-                |(x, y, z, hx, hy)| WorldPatch {
+            (
+                0.3f64..12.0,
+                -1.5f64..1.5,
+                0.8f64..2.2,
+                0.0f64..0.4,
+                0.0f64..0.3,
+            )
+                .prop_map(|(x, y, z, hx, hy)| WorldPatch {
                     centre_in_world: [x, y, z],
                     half_x_m: hx,
                     half_y_m: hy,
-                },
-            ),
+                }),
             0..30,
         )
     }

@@ -241,10 +241,15 @@ impl Nmpc {
         }
         let sm = &c.smoothing;
         if !(sm.depth_m > 0.0 && sm.corridor_m > 0.0 && sm.speed_mps > 0.0) {
-            return bad(format!("collision.smoothing = {sm:?}: every scale must be > 0"));
+            return bad(format!(
+                "collision.smoothing = {sm:?}: every scale must be > 0"
+            ));
         }
         if c.max_patches > 1 << 20 {
-            return bad(format!("collision.max_patches = {}: expected <= 2^20", c.max_patches));
+            return bad(format!(
+                "collision.max_patches = {}: expected <= 2^20",
+                c.max_patches
+            ));
         }
         if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode {
             if !((0.0..=1.0).contains(&bound) && l2 >= 0.0 && l1 >= 0.0) {
@@ -380,9 +385,9 @@ impl Nmpc {
                 v: [x[3], x[4], x[5]],
                 q: [x[6], x[7], x[8], x[9]],
             };
-            let g = cc
-                .model
-                .smooth_pose_probability(&cc.smoothing, &self.patches, &cc.mount, &pose);
+            let g =
+                cc.model
+                    .smooth_pose_probability(&cc.smoothing, &self.patches, &cc.mount, &pose);
             let j = &mut self.collision_j[k];
             j.fill(0.0);
             for i in 0..3 {

@@ -6,8 +6,8 @@ use std::fmt::Write as _;
 use serde::Deserialize;
 
 use super::model::{Input, NX, State, rk4};
-use crate::collision::smooth::WorldPatch;
 use super::{Nmpc, NmpcConfig, NmpcError};
+use crate::collision::smooth::WorldPatch;
 
 /// A scenario that does not follow the schema; names the key.
 #[derive(Debug, thiserror::Error)]
@@ -128,12 +128,7 @@ impl Scenario {
         let mut out = Vec::new();
         for o in &self.obstacles {
             match *o {
-                Obstacle::Wall {
-                    x,
-                    y,
-                    z,
-                    spacing,
-                } => {
+                Obstacle::Wall { x, y, z, spacing } => {
                     let ny = ((y[1] - y[0]) / spacing).floor() as usize;
                     let nz = ((z[1] - z[0]) / spacing).floor() as usize;
                     for i in 0..=ny {
@@ -312,7 +307,11 @@ pub fn run(cfg: &NmpcConfig, scenario: &Scenario) -> Result<Vec<Row>, NmpcError>
             u,
             solve_us,
             qp_iterations: info.qp_iterations,
-            c_max: nmpc.collision_probabilities().iter().copied().fold(0.0, f64::max),
+            c_max: nmpc
+                .collision_probabilities()
+                .iter()
+                .copied()
+                .fold(0.0, f64::max),
         });
     }
     Ok(rows)
