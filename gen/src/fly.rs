@@ -925,8 +925,10 @@ fn top_down(
         let (x, y) = to_px(p[0], p[1]);
         c.fill_rect(x - 5, y - 5, x + 5, y + 5, colour);
     }
-    if result.outcome == Outcome::Collision {
-        if let Some(last) = path.last() {
+    if result.outcome == Outcome::Collision
+        && let Some(last) = path.last()
+    {
+        {
             let (x, y) = to_px(last.p[0], last.p[1]);
             for d in -8..=8 {
                 for t in -1..=1 {

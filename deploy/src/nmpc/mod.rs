@@ -251,8 +251,10 @@ impl Nmpc {
                 c.max_patches
             ));
         }
-        if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode {
-            if !((0.0..=1.0).contains(&bound) && l2 >= 0.0 && l1 >= 0.0) {
+        if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode
+            && !((0.0..=1.0).contains(&bound) && l2 >= 0.0 && l1 >= 0.0)
+        {
+            {
                 return bad(format!(
                     "collision.mode soft_constraint bound {bound}, l2 {l2}, l1 {l1}: expected bound in [0, 1], weights >= 0"
                 ));
