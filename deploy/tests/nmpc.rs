@@ -229,3 +229,25 @@ fn collision_term_keeps_clear_of_a_wall_the_baseline_hits() {
     let last = rows.last().unwrap();
     assert!(last.x[3].abs() < 0.5, "final speed {}", last.x[3]);
 }
+
+/// A pole of 0.3 m radius 4 m ahead, just off the straight reference (fixture `pole.json`): the
+/// collision term steers round it and reaches the goal; the baseline flies into it.
+#[test]
+fn collision_term_steers_round_a_pole() {
+    let scenario = Scenario::from_json(&fixture("pole.json"), "pole").unwrap();
+    let clearance = |rows: &[depthgen_deploy::nmpc::scenario::Row]| {
+        rows.iter()
+            .map(|r| (r.x[0] - 4.0).hypot(r.x[1] - 0.1) - 0.3)
+            .fold(f64::MAX, f64::min)
+    };
+    let mut baseline = NmpcConfig::default();
+    baseline.collision.weight = 0.0;
+    let rows = run(&baseline, &scenario).unwrap();
+    assert!(clearance(&rows) < 0.3, "baseline clearance {}", clearance(&rows));
+    let rows = run(&NmpcConfig::default(), &scenario).unwrap();
+    let c = clearance(&rows);
+    eprintln!("clearance to the pole with the collision term: {c:.3} m");
+    assert!(c > 0.3, "clearance {c}: the drone's 0.3 m radius touches the pole");
+    let last = rows.last().unwrap();
+    assert!((last.x[0] - 10.0).abs() < 0.5 && last.x[1].abs() < 0.5, "ends at {:?}", &last.x.as_slice()[..3]);
+}

@@ -77,7 +77,7 @@ pub struct FlyConfig {
     pub forest: ForestConfig,
     /// Cruise speed of the reference, m/s (0.5..=5).
     pub speed_mps: f64,
-    /// Distance from start to goal along x, m (forest: the hall length minus 3 m when 0).
+    /// Distance from start to goal along x, m (0: the world's length minus 3.5 m).
     pub goal_distance_m: f64,
     /// Flight altitude, m.
     pub altitude_m: f64,
@@ -123,9 +123,9 @@ impl Default for FlyConfig {
                 position_m: [0.12, 0.0, 0.0],
             },
             latency_s: 1.0 / 30.0,
-            memory_s: 1.0,
-            memory_range_m: 4.0,
-            depth_block_px: 8,
+            memory_s: 0.5,
+            memory_range_m: 3.0,
+            depth_block_px: 12,
             state_noise: [0.0, 0.0],
             physics_dt_s: 0.002,
             control_hz: 100.0,
@@ -289,7 +289,7 @@ fn start_and_goal(cfg: &FlyConfig, world: &World) -> ([f64; 3], [f64; 3]) {
     let length = if cfg.goal_distance_m > 0.0 {
         cfg.goal_distance_m
     } else {
-        lx - x0 - 1.5
+        lx - x0 - 2.0
     };
     let x1 = (x0 + length).min(lx - 1.0);
     ([x0, free_y(x0), z], [x1, free_y(x1), z])

@@ -43,7 +43,7 @@ impl Default for ForestConfig {
             length_m: 28.0,
             width_m: 10.0,
             clear_start_m: 4.0,
-            clear_end_m: 2.5,
+            clear_end_m: 4.0,
         }
     }
 }

@@ -71,11 +71,14 @@ pub struct Smoothing {
 }
 
 impl Default for Smoothing {
-    /// tau / s = 10: an obstacle 0.1 m beside the corridor weighs as if 1 m further away.
+    /// Tuned for control, not for closeness to the exact c: a corridor edge 0.2 m wide gives the
+    /// NMPC a lateral gradient across the whole corridor (with 0.01 m it only brakes in front of
+    /// an obstacle, never steers round it: `deploy/tests/nmpc.rs`), and tau / s = 2.5 lets an
+    /// obstacle 0.4 m beside the corridor weigh as if 1 m further away.
     fn default() -> Self {
         Self {
-            depth_m: 0.1,
-            corridor_m: 0.01,
+            depth_m: 0.5,
+            corridor_m: 0.2,
             speed_mps: 0.1,
         }
     }
