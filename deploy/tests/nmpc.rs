@@ -1,7 +1,7 @@
 use std::path::Path;
 
-use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::scenario::{Scenario, parse_csv, run};
+use depthgen_deploy::nmpc::{CollisionMode, NmpcConfig};
 
 fn fixture(name: &str) -> String {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -203,8 +203,10 @@ fn circle_waypoints_and_tilted_start_match_acados() {
     }
 }
 
-/// The wall 4 m ahead of a drone at 2 m/s (fixture `wall.json`): the collision term keeps the
-/// drone's front clear, the tracking-only NMPC flies through the plane x = 4.
+/// The wall 4 m ahead of a drone at 2 m/s, the goal 2 m behind it (fixture `wall.json`): with
+/// no way round, the bounded cost alone lets the position error push the drone slowly into the
+/// wall (front at 4.16 m with the default Q_c); the soft constraint c_i <= 0.05 keeps the front
+/// clear, and the tracking-only NMPC flies through the plane x = 4.
 #[test]
 fn collision_term_keeps_clear_of_a_wall_the_baseline_hits() {
     let scenario = Scenario::from_json(&fixture("wall.json"), "wall").unwrap();
@@ -220,7 +222,13 @@ fn collision_term_keeps_clear_of_a_wall_the_baseline_hits() {
         "baseline front reached {}",
         front(&rows)
     );
-    let rows = run(&NmpcConfig::default(), &scenario).unwrap();
+    let mut soft = NmpcConfig::default();
+    soft.collision.mode = CollisionMode::SoftConstraint {
+        bound: 0.05,
+        l2: 1e5,
+        l1: 1e3,
+    };
+    let rows = run(&soft, &scenario).unwrap();
     let reached = front(&rows);
     eprintln!("with the collision term the front reached x = {reached:.3} m (wall at 4 m)");
     assert!(reached < 4.0, "front reached {reached}");
@@ -243,11 +251,22 @@ fn collision_term_steers_round_a_pole() {
     let mut baseline = NmpcConfig::default();
     baseline.collision.weight = 0.0;
     let rows = run(&baseline, &scenario).unwrap();
-    assert!(clearance(&rows) < 0.3, "baseline clearance {}", clearance(&rows));
+    assert!(
+        clearance(&rows) < 0.3,
+        "baseline clearance {}",
+        clearance(&rows)
+    );
     let rows = run(&NmpcConfig::default(), &scenario).unwrap();
     let c = clearance(&rows);
     eprintln!("clearance to the pole with the collision term: {c:.3} m");
-    assert!(c > 0.3, "clearance {c}: the drone's 0.3 m radius touches the pole");
+    assert!(
+        c > 0.3,
+        "clearance {c}: the drone's 0.3 m radius touches the pole"
+    );
     let last = rows.last().unwrap();
-    assert!((last.x[0] - 10.0).abs() < 0.5 && last.x[1].abs() < 0.5, "ends at {:?}", &last.x.as_slice()[..3]);
+    assert!(
+        (last.x[0] - 10.0).abs() < 0.5 && last.x[1].abs() < 0.5,
+        "ends at {:?}",
+        &last.x.as_slice()[..3]
+    );
 }

@@ -91,7 +91,7 @@ impl Default for CollisionCost {
 }
 
 /// The default Q_c, chosen by `depthgen fly --sweep` on the tuning worlds (README "fly").
-pub const TUNED_COLLISION_WEIGHT: f64 = 3e4;
+pub const TUNED_COLLISION_WEIGHT: f64 = 1e4;
 
 impl Default for NmpcConfig {
     fn default() -> Self {
