@@ -232,7 +232,7 @@ impl CollisionModel {
     }
 
     /// The smooth c of `pose` against `patches` and its exact gradient (see the module docs).
-    /// Allocates nothing; O(patches).
+    /// Allocates: [`Self::smooth_pose_probability_in`] is the allocation-free form.
     pub fn smooth_pose_probability(
         &self,
         smoothing: &Smoothing,
@@ -240,6 +240,22 @@ impl CollisionModel {
         mount: &CameraMount,
         pose: &Pose,
     ) -> ProbabilityGradient {
+        let mut scratch = vec![0.0; patches.len()];
+        self.smooth_pose_probability_in(smoothing, patches, mount, pose, &mut scratch)
+    }
+
+    /// [`Self::smooth_pose_probability`] with a caller's buffer for the patches' log-weights
+    /// (`scratch.len() >= patches.len()`; patches beyond it are ignored). One pass computes the
+    /// log-weights; the gradient pass visits only patches whose soft-min weight exceeds e^-40.
+    pub fn smooth_pose_probability_in(
+        &self,
+        smoothing: &Smoothing,
+        patches: &[WorldPatch],
+        mount: &CameraMount,
+        pose: &Pose,
+        scratch: &mut [f64],
+    ) -> ProbabilityGradient {
+        let patches = &patches[..patches.len().min(scratch.len())];
         let (tau, s, nu) = (smoothing.depth_m, smoothing.corridor_m, smoothing.speed_mps);
         let (half_w, half_h) = (self.width_m / 2.0, self.height_m / 2.0);
         let r = rotation(&pose.q);
@@ -267,14 +283,14 @@ impl CollisionModel {
             (self.max_depth_m - p[2]) / tau - m
         };
         let mut t_max = 0.0f64;
-        for patch in patches {
+        for (patch, t) in patches.iter().zip(scratch.iter_mut()) {
             let p = in_camera(&r, pose, mount, &patch.centre_in_world);
-            t_max = t_max.max(log_weight(&p, patch));
+            *t = log_weight(&p, patch);
+            t_max = t_max.max(*t);
         }
         let mut sum = (-t_max).exp();
-        for patch in patches {
-            let p = in_camera(&r, pose, mount, &patch.centre_in_world);
-            sum += (log_weight(&p, patch) - t_max).exp();
+        for &t in &scratch[..patches.len()] {
+            sum += (t - t_max).exp();
         }
         let lse = t_max + sum.ln();
         // Pass 2: gradients of lse with respect to each patch's body-frame offset b_j, summed
@@ -282,12 +298,12 @@ impl CollisionModel {
         let mut g_sum = [0.0f64; 3];
         let mut outer = [[0.0f64; 3]; 3];
         let mut dlse_dtp = 0.0;
-        for patch in patches {
-            let p = in_camera(&r, pose, mount, &patch.centre_in_world);
-            let omega = (log_weight(&p, patch) - lse).exp();
-            if omega < 1e-300 {
+        for (patch, &t) in patches.iter().zip(scratch.iter()) {
+            if t - lse < -40.0 {
                 continue;
             }
+            let omega = (t - lse).exp();
+            let p = in_camera(&r, pose, mount, &patch.centre_in_world);
             let x = margins(&p, patch);
             // d log sigmoid(x_k) / d margin_k = sigmoid(-x_k) / s; margins: w - X, w + X,
             // h - e, h + e, Z with e = Y - Z tan(pitch).

@@ -194,6 +194,8 @@ pub struct Nmpc {
     collision_j: Vec<State>,
     collision_w: Vec<f64>,
     collision_g: Vec<f64>,
+    /// Log-weights of the patches (capacity `collision.max_patches`).
+    collision_scratch: Vec<f64>,
 }
 
 impl Nmpc {
@@ -222,6 +224,7 @@ impl Nmpc {
             collision_j: vec![State::zeros(); n + 1],
             collision_w: vec![0.0; n + 1],
             collision_g: vec![0.0; n + 1],
+            collision_scratch: vec![0.0; cfg.collision.max_patches],
             cfg,
         }
     }
