@@ -122,6 +122,18 @@ fn control_step_allocates_nothing() {
             info.active_constraints
         );
     }
+    // With obstacles the collision term runs too: still no allocation, in set_obstacles or step.
+    let pole = Scenario::from_json(&fixture("pole.json"), "pole").unwrap();
+    let patches = pole.obstacle_patches();
+    for _ in 0..3 {
+        let (result, allocations) = allocations::count(|| {
+            nmpc.set_obstacles(&patches)?;
+            nmpc.step(&x, &x_ref, &u_ref)
+        });
+        result.unwrap();
+        assert_eq!(allocations, 0, "a control step with obstacles allocated");
+    }
+    assert!(nmpc.collision_probabilities().iter().any(|&c| c > 0.0));
 }
 
 #[test]

@@ -390,9 +390,13 @@ impl Nmpc {
                 v: [x[3], x[4], x[5]],
                 q: [x[6], x[7], x[8], x[9]],
             };
-            let g =
-                cc.model
-                    .smooth_pose_probability(&cc.smoothing, &self.patches, &cc.mount, &pose);
+            let g = cc.model.smooth_pose_probability_in(
+                &cc.smoothing,
+                &self.patches,
+                &cc.mount,
+                &pose,
+                &mut self.collision_scratch,
+            );
             let j = &mut self.collision_j[k];
             j.fill(0.0);
             for i in 0..3 {
