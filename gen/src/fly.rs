@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::GenError;
 use crate::config::CameraConfig;
-use crate::drone::{self, DRONE_RADIUS_M, names};
+use crate::drone::{self, names};
 use crate::render::CameraRenderer;
 use crate::sequence::{body_state, frame_step, mix_seed, steps_per};
 use crate::world::{Family, ForestConfig, SceneOptions, Shape, World};
@@ -485,7 +485,6 @@ pub fn fly_one(
     let outcome;
     let mut contact_geom = None;
     let mut step = 0u64;
-    let mut c_now = 0.0;
     loop {
         let time_ns = step * dt_ns;
         let t = time_ns as f64 * 1e-9;
@@ -651,7 +650,7 @@ pub fn fly_one(
                 }
             };
             let cs = nmpc.collision_probabilities();
-            c_now = cs.first().copied().unwrap_or(0.0);
+            let c_now = cs.first().copied().unwrap_or(0.0);
             c_sum += c_now;
             c_n += 1;
             c_max = c_max.max(c_now);
@@ -721,7 +720,6 @@ pub fn fly_one(
             0.0
         },
     };
-    let _ = c_now;
     if let Some(w) = writer {
         let mut meta = metadata.clone();
         meta.insert(
@@ -955,7 +953,6 @@ fn top_down(
         1
     };
     c.text(10, 8, scale, viz::BLACK, &title);
-    let _ = DRONE_RADIUS_M;
     c
 }
 
