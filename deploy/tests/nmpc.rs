@@ -282,3 +282,27 @@ fn collision_term_steers_round_a_pole() {
         &last.x.as_slice()[..3]
     );
 }
+
+/// Configs are range-checked before any buffer is sized from them; errors name the key.
+#[test]
+fn invalid_configs_are_named_before_any_work() {
+    use depthgen_deploy::nmpc::Nmpc;
+    let check = |edit: &dyn Fn(&mut NmpcConfig), needle: &str| {
+        let mut cfg = NmpcConfig::default();
+        edit(&mut cfg);
+        let err = Nmpc::validate(&cfg).expect_err(needle).to_string();
+        assert!(err.contains(needle), "{err}");
+    };
+    assert!(Nmpc::validate(&NmpcConfig::default()).is_ok());
+    check(&|c| c.horizon = 0, "horizon");
+    check(&|c| c.horizon = 1 << 40, "horizon");
+    check(&|c| c.quadrotor.mass_kg = 0.0, "quadrotor");
+    check(&|c| c.quadrotor.kf = f64::NAN, "quadrotor");
+    check(&|c| c.quadrotor.mass_kg = 5.0, "hover");
+    check(&|c| c.collision.model.width_m = -1.0, "collision.model");
+    check(&|c| c.collision.weight = f64::INFINITY, "collision.weight");
+    check(
+        &|c| c.collision.smoothing.depth_m = 0.0,
+        "collision.smoothing",
+    );
+}

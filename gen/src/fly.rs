@@ -11,12 +11,16 @@ use std::time::Instant;
 use depthgen_datasets::viz::{self, Canvas};
 use depthgen_datasets::{DroneState, WriterOptions};
 use depthgen_deploy::PinholeCamera;
-use depthgen_deploy::collision::smooth::{CameraPatch, WorldPatch, camera_pose, patches_in_world};
+use depthgen_deploy::collision::smooth::{
+    CameraMount, CameraPatch, WorldPatch, camera_pose, patches_in_world,
+};
 use depthgen_deploy::collision::{GRID_COLS, GRID_ROWS};
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use mujoco_rs::prelude::*;
 use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::GenError;
@@ -195,15 +199,37 @@ impl FlyConfig {
                 "0..=1 each",
             );
         }
-        if (self.control_hz * self.physics_dt_s
-            - 1.0 / (1.0 / (self.control_hz * self.physics_dt_s)).round())
-        .abs()
-            > 1e-9
-        {
+        if !(self.physics_dt_s > 0.0 && self.physics_dt_s <= 0.01) {
+            return bad("physics_dt_s", self.physics_dt_s.to_string(), "(0, 0.01] s");
+        }
+        let control_steps = 1.0 / (self.control_hz * self.physics_dt_s);
+        if !(control_steps >= 1.0 && (control_steps - control_steps.round()).abs() < 1e-9) {
             return bad(
                 "control_hz",
                 self.control_hz.to_string(),
                 "a rate whose period is a whole number of physics steps",
+            );
+        }
+        if !(10.0..=120.0).contains(&self.camera.fovy_deg)
+            || !self.camera.position_m.iter().all(|v| v.abs() <= 1.0)
+        {
+            return bad(
+                "camera",
+                format!(
+                    "fovy {} deg, position {:?}",
+                    self.camera.fovy_deg, self.camera.position_m
+                ),
+                "fovy 10..=120 deg, position within 1 m of the body",
+            );
+        }
+        let times = [self.extra_time_s, self.stall_s, self.goal_radius_m];
+        if !times.iter().all(|v| (0.1..=600.0).contains(v))
+            || !(0.0..=1000.0).contains(&self.goal_distance_m)
+        {
+            return bad(
+                "extra_time_s / stall_s / goal_radius_m / goal_distance_m",
+                format!("{times:?} / {}", self.goal_distance_m),
+                "0.1..=600 each, goal distance 0..=1000 m",
             );
         }
         Nmpc::validate(&self.nmpc).map_err(|e| GenError::Plan(e.to_string()))
@@ -342,6 +368,16 @@ fn depth_patches(
     }
 }
 
+/// One frame's obstacles on their way to the NMPC, with the camera pose they were seen from.
+#[derive(Debug)]
+struct Delivery {
+    due_step: u64,
+    frame_step: u64,
+    camera_in_world: [f64; 3],
+    world_from_camera: [f64; 4],
+    patches: Vec<WorldPatch>,
+}
+
 /// R(q) for a unit quaternion (w, x, y, z).
 fn rotation_world_from(q: &[f64; 4]) -> [[f64; 3]; 3] {
     let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
@@ -422,8 +458,12 @@ pub fn fly_one(
     let params = cfg.nmpc.quadrotor.clone();
     let camera = PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg);
     let model_c = cfg.nmpc.collision.model;
-    let mount = cfg.nmpc.collision.mount;
+    // The NMPC sees from where the render camera is.
+    let mount = CameraMount {
+        position_in_body_m: cfg.camera.position_m,
+    };
     let mut nmpc_cfg = cfg.nmpc.clone();
+    nmpc_cfg.collision.mount = mount;
     if *mode == PerceptionMode::None {
         nmpc_cfg.collision.weight = 0.0;
     }
@@ -454,22 +494,19 @@ pub fn fly_one(
         Some(path) => Some(FlightWriter::create(path)?),
         None => None,
     };
-    let mut rng_state = mix_seed(seed, u64::from(index) ^ 0x5eed);
+    let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::from(index) ^ 0x5eed));
     let mut noise = || {
-        // Box-Muller on a splitmix stream: deterministic per flight.
-        rng_state = mix_seed(rng_state, 1);
-        let u1 = ((rng_state >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-        rng_state = mix_seed(rng_state, 2);
-        let u2 = ((rng_state >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+        // Box-Muller: a standard normal draw, deterministic per flight.
+        let u1: f64 = 1.0 - rng.random::<f64>();
+        let u2: f64 = rng.random();
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     };
 
     let hover = params.hover_krpm();
     let mut rotor_krpm = [hover; 4];
     let mut command_krpm = [hover; 4];
-    let mut pending: VecDeque<(u64, Vec<WorldPatch>)> = VecDeque::new();
+    let mut pending: VecDeque<Delivery> = VecDeque::new();
     let mut memory: VecDeque<(u64, Vec<WorldPatch>)> = VecDeque::new();
-    let mut frame_poses: Vec<(u64, [f64; 3], [f64; 4])> = Vec::new();
     let mut obstacles: Vec<WorldPatch> = Vec::new();
     let (mut rgb, mut depth) = (Vec::new(), Vec::new());
     let mut camera_patches = Vec::new();
@@ -575,33 +612,33 @@ pub fn fly_one(
             if let Some(w) = writer.as_mut() {
                 w.write_grid(time_ns, &grid, exact_d)?;
             }
-            pending.push_back((step + latency_steps, world_patches));
-            frame_poses.push((step, pc, qc));
+            pending.push_back(Delivery {
+                due_step: step + latency_steps,
+                frame_step: step,
+                camera_in_world: pc,
+                world_from_camera: qc,
+                patches: world_patches,
+            });
             next_frame += 1;
         }
-        while pending.front().is_some_and(|(due, _)| *due <= step) {
-            let (due, patches) = pending.pop_front().expect("checked");
-            let frame_step = due - latency_steps;
-            // The frame's pose: obstacles of older frames count only where this frame cannot
-            // see (outside its horizontal field of view) and near the drone.
-            let (pc, qc) = frame_poses
-                .iter()
-                .find(|(s, _, _)| *s == frame_step)
-                .map(|(_, p, q)| (*p, *q))
-                .unwrap_or(([0.0; 3], [1.0, 0.0, 0.0, 0.0]));
+        while pending.front().is_some_and(|d| d.due_step <= step) {
+            let d = pending.pop_front().expect("checked");
+            // Obstacles of older frames count only where this frame cannot see (outside its
+            // horizontal field of view) and near the drone.
+            let pc = d.camera_in_world;
+            let r = rotation_world_from(&d.world_from_camera);
             let tan_half_fovx = f64::from(camera.width) / 2.0 / camera.fx;
             obstacles.clear();
-            obstacles.extend_from_slice(&patches);
+            obstacles.extend_from_slice(&d.patches);
             let keep_steps = (cfg.memory_s / dt_s).round() as u64;
-            memory.retain(|(s, _)| s + keep_steps >= frame_step);
+            memory.retain(|(s, _)| s + keep_steps >= d.frame_step);
             for (_, old) in &memory {
                 for patch in old {
-                    let r = rotation_world_from(&qc);
-                    let d: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pc[i]);
+                    let v: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pc[i]);
                     // camera_from_world = R^T
-                    let z = r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2];
-                    let x = r[0][0] * d[0] + r[1][0] * d[1] + r[2][0] * d[2];
-                    let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                    let z = r[0][2] * v[0] + r[1][2] * v[1] + r[2][2] * v[2];
+                    let x = r[0][0] * v[0] + r[1][0] * v[1] + r[2][0] * v[2];
+                    let range = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                     let unseen = z <= 0.0 || x.abs() > z * tan_half_fovx;
                     if unseen && range <= cfg.memory_range_m {
                         obstacles.push(*patch);
@@ -612,9 +649,8 @@ pub fn fly_one(
             nmpc.set_obstacles(&obstacles)
                 .map_err(|e| GenError::Plan(format!("obstacles: {e}")))?;
             if cfg.memory_s > 0.0 {
-                memory.push_back((frame_step, patches));
+                memory.push_back((d.frame_step, d.patches));
             }
-            frame_poses.retain(|(s, _, _)| *s > frame_step);
         }
 
         if step.is_multiple_of(control_every) {

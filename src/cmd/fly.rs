@@ -27,6 +27,7 @@ pub struct FlyArgs {
     /// Number of seeded worlds.
     #[arg(long, default_value_t = 10)]
     worlds: u32,
+    /// Seed of the worlds (world i depends on the seed and i only).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// World family (forest, corridor, room, warehouse).
@@ -68,6 +69,7 @@ pub struct FlyArgs {
     /// No MCAP per flight (PNG and summaries only).
     #[arg(long)]
     no_mcap: bool,
+    /// No progress bar and no summary on stdout (the files are written all the same).
     #[arg(long)]
     quiet: bool,
 }

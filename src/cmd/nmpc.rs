@@ -14,9 +14,9 @@ pub struct NmpcArgs {
 
 #[derive(Debug, Subcommand)]
 enum NmpcCommand {
-    /// Run a closed-loop scenario (the schema of shared/anchors/nmpc) and write its CSV.
+    /// Run a closed-loop scenario (JSON: x0, reference, optional obstacles) and write its CSV.
     #[command(
-        after_help = "Example:\n  depthgen nmpc sim --scenario deploy/tests/fixtures/nmpc/step.json --out step.csv\n  python3 ../shared/anchors/nmpc/compare.py step.csv deploy/tests/fixtures/nmpc/step.acados.csv"
+        after_help = "Example:\n  depthgen nmpc sim --scenario deploy/tests/fixtures/nmpc/step.json --out step.csv\n  depthgen nmpc sim --scenario deploy/tests/fixtures/nmpc/pole.json --out pole.csv   # collision term\n\nScenario fields and the acados reference CSVs: deploy/tests/fixtures/nmpc/README.md"
     )]
     Sim(SimArgs),
 }

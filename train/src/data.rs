@@ -382,8 +382,9 @@ pub fn has_split(data: &TrainData, split: Split) -> bool {
 }
 
 /// ImageNet mean and std (the scratch encoder normalises like the real one).
-const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-const STD: [f32; 3] = [0.229, 0.224, 0.225];
+/// ImageNet normalisation of RGB inputs (the scratch baseline's and the encoder's).
+pub(crate) const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub(crate) const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// Inputs (B, H*C, h, w) and targets (B, rows*cols) of `batch`, row-major f32.
 pub fn assemble(

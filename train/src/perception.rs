@@ -7,12 +7,9 @@ use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::data::resize_area_chw;
+use crate::data::{MEAN, STD, resize_area_chw};
 use crate::model::{DepthModel, EncoderKind, SCRATCH_STRIDE, bins_tensor};
 use crate::trainer::{RunConfig, TrainError, load_run};
-
-const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// A loaded run and its frame ring.
 #[derive(Debug)]

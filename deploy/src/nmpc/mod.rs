@@ -238,6 +238,43 @@ impl Nmpc {
         if !(cfg.dt_s > 0.0 && cfg.dt_s <= 1.0) {
             return bad(format!("dt_s = {}: expected (0, 1]", cfg.dt_s));
         }
+        let q = &cfg.quadrotor;
+        let positive = [
+            q.mass_kg,
+            q.arm_m,
+            q.kf,
+            q.ktau,
+            q.rotor_krpm_max,
+            q.inertia[0],
+            q.inertia[1],
+            q.inertia[2],
+        ];
+        if !positive.iter().all(|v| *v > 0.0 && v.is_finite())
+            || !(0.0..=1.0).contains(&q.motor_tau_s)
+        {
+            return bad(format!(
+                "quadrotor {q:?}: mass, arm, kf, ktau, rotor_krpm_max and inertia must be finite and > 0, motor_tau_s in [0, 1] s"
+            ));
+        }
+        if q.hover_krpm() >= q.rotor_krpm_max {
+            return bad(format!(
+                "quadrotor: hover needs {:.2} krpm, above rotor_krpm_max {}",
+                q.hover_krpm(),
+                q.rotor_krpm_max
+            ));
+        }
+        let m = &cfg.collision.model;
+        let model_ok = [m.width_m, m.height_m, m.min_depth_m, m.s, m.k]
+            .iter()
+            .all(|v| *v > 0.0 && v.is_finite())
+            && m.max_depth_m > m.min_depth_m
+            && m.max_depth_m.is_finite()
+            && m.ttc0_s.is_finite();
+        if !model_ok {
+            return bad(format!(
+                "collision.model {m:?}: sizes, depths, k and s must be finite and > 0, max_depth_m > min_depth_m"
+            ));
+        }
         let c = &cfg.collision;
         if !(c.weight >= 0.0 && c.weight.is_finite()) {
             return bad(format!("collision.weight = {}: expected >= 0", c.weight));
