@@ -1,5 +1,6 @@
-//! What runs on the drone: the pinhole camera, the quadrotor model and (later) the collision model
-//! and the NMPC. Lean on purpose: no MuJoCo, no ML, builds for aarch64.
+//! What runs on the drone: the pinhole camera, the quadrotor model, the collision model, the
+//! collision-aware NMPC and the `cfmpc` runtime. Lean on purpose: no MuJoCo, no ML, builds for
+//! aarch64.
 
 /// Pinhole camera intrinsics from image size and vertical field of view.
 pub mod camera;
@@ -9,6 +10,8 @@ pub mod collision;
 pub mod nmpc;
 /// Physical constants of the 1.3 kg quadrotor and its rotor mixer (thesis eq. 4.2-4.3).
 pub mod quadrotor;
+/// The deployment runtime: controller with fallbacks and the cfmpc UDP protocol.
+pub mod runtime;
 
 pub use camera::PinholeCamera;
 pub use collision::CollisionModel;

@@ -2,6 +2,7 @@ use clap::{Parser, Subcommand};
 
 mod augment;
 mod encode;
+mod export;
 mod fly;
 mod generate;
 mod inspect;
@@ -45,6 +46,10 @@ enum Command {
     Eval(train::EvalArgs),
     /// Train a grid of settings and tabulate train / test loss (thesis table 2.3).
     Ablate(train::AblateArgs),
+    /// Export a trained run for the drone: ONNX graphs, test case, engine build script, manifest.
+    Export(export::ExportArgs),
+    /// Deployment bundles: verify hashes and outputs.
+    Bundle(export::BundleArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
 }
@@ -65,5 +70,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train::train(&args),
         Command::Eval(args) => train::eval(&args),
         Command::Ablate(args) => train::ablate(&args),
+        Command::Export(args) => export::export(&args),
+        Command::Bundle(args) => export::bundle(&args),
     }
 }

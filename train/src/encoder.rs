@@ -193,6 +193,26 @@ impl Block {
     }
 }
 
+/// The encoder's weights for export: everything the forward pass up to the feature layer reads.
+#[derive(Debug, Clone)]
+pub struct EncoderWeights {
+    pub dim: usize,
+    pub heads: usize,
+    /// Patch side (14).
+    pub patch: usize,
+    /// (dim, 3, patch, patch).
+    pub patch_weight: Vec<f32>,
+    pub patch_bias: Vec<f32>,
+    /// The cls token with its position embedding added, (dim).
+    pub cls_with_position: Vec<f32>,
+    /// The block after which the decoder's features are taken (final-normed).
+    pub feature_block: usize,
+    pub blocks: Vec<FusedBlock>,
+    /// The final LayerNorm (weight, bias).
+    pub norm: (Vec<f32>, Vec<f32>),
+    pub ln_eps: f32,
+}
+
 /// The frozen encoder.
 #[derive(Debug)]
 pub struct Encoder {
@@ -527,6 +547,39 @@ impl Encoder {
             pos_cache: Mutex::new(HashMap::new()),
             device: device.clone(),
         }))
+    }
+
+    /// The weights as plain row-major arrays (linear layers as (in, out)), for export.
+    pub fn export_weights(&self) -> Result<EncoderWeights, EncoderError> {
+        let (blocks, norm) = match &self.blocks {
+            Blocks::Candle(blocks) => (
+                blocks
+                    .iter()
+                    .map(Block::to_fused)
+                    .collect::<Result<Vec<_>, _>>()?,
+                layer_norm_params(&self.norm)?,
+            ),
+            Blocks::FusedCpu { blocks, norm } => (blocks.clone(), norm.clone()),
+        };
+        let cls = to_vec(&self.cls.broadcast_add(&self.cls_pos)?)?;
+        Ok(EncoderWeights {
+            dim: self.dim,
+            heads: self.heads,
+            patch: PATCH,
+            patch_weight: to_vec(&self.patch_weight)?,
+            patch_bias: to_vec(&self.patch_bias)?,
+            cls_with_position: cls,
+            feature_block: self.cfg.version.blocks()[3],
+            blocks,
+            norm,
+            ln_eps: LN_EPS as f32,
+        })
+    }
+
+    /// The patch position embeddings for an h x w patch grid, (h w, dim) row-major: what the
+    /// forward pass adds, interpolated once (export bakes them as a constant).
+    pub fn position_embedding_values(&self, h: usize, w: usize) -> Result<Vec<f32>, EncoderError> {
+        to_vec(&self.position_embedding(h, w)?)
     }
 
     /// Embedding width (384 for ViT-S).

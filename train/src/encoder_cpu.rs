@@ -17,9 +17,10 @@ pub(crate) const LN_EPS: f32 = 1e-6;
 /// Query rows per attention task: 128 rows of scores (about 0.7 MB at 518 x 518) stay in L2.
 const QUERY_BLOCK: usize = 128;
 
-/// One pre-norm ViT block's weights, row-major, linear weights stored as (in, out).
-#[derive(Debug)]
-pub(crate) struct FusedBlock {
+/// One pre-norm ViT block's weights, row-major, linear weights stored as (in, out); LayerNorms
+/// as (weight, bias). Also what export writes into the ONNX graph.
+#[derive(Debug, Clone)]
+pub struct FusedBlock {
     pub norm1: (Vec<f32>, Vec<f32>),
     /// (dim, 3 dim): columns q, k, v, each split into heads.
     pub qkv_w: Vec<f32>,

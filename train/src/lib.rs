@@ -35,4 +35,5 @@ pub mod trainer;
 /// Encoder weights from a path or a Hugging Face model id (local HF cache, hf-hub download).
 pub mod weights;
 
-pub use encoder::{Compute, Encoder, EncoderConfig, Ops, PosInterp, Version};
+pub use encoder::{Compute, Encoder, EncoderConfig, EncoderWeights, Ops, PosInterp, Version};
+pub use encoder_cpu::FusedBlock;

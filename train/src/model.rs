@@ -83,6 +83,147 @@ pub const SCRATCH_CHANNELS: usize = 64;
 /// The scratch encoder downsamples by 8: its RGB input is 8h x 8w for an h x w feature grid.
 pub const SCRATCH_STRIDE: usize = 8;
 
+/// One convolution + batch norm layer of the architecture: what training builds and export
+/// writes, from the same table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvSpec {
+    pub cin: usize,
+    pub cout: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub groups: usize,
+    pub relu6: bool,
+    /// 2x2 max pooling (stride 2) after the activation.
+    pub pool: bool,
+}
+
+impl ConvSpec {
+    /// Output side for an input side `n` (padding kernel / 2, pooling floors).
+    pub fn out_size(&self, n: usize) -> usize {
+        let pad = self.kernel / 2;
+        let conv = (n + 2 * pad).saturating_sub(self.kernel) / self.stride + 1;
+        if self.pool { conv / 2 } else { conv }
+    }
+}
+
+/// One inverted residual block: expansion, stride and widths.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BlockSpec {
+    pub cin: usize,
+    pub cout: usize,
+    pub stride: usize,
+    pub expansion: usize,
+}
+
+impl BlockSpec {
+    /// 1x1 expand (ReLU6), 3x3 depthwise (ReLU6, the block's stride), 1x1 linear projection.
+    pub fn convs(&self) -> [ConvSpec; 3] {
+        let hidden = self.cin * self.expansion;
+        let conv = |cin, cout, kernel, stride, groups, relu6| ConvSpec {
+            cin,
+            cout,
+            kernel,
+            stride,
+            groups,
+            relu6,
+            pool: false,
+        };
+        [
+            conv(self.cin, hidden, 1, 1, 1, true),
+            conv(hidden, hidden, 3, self.stride, hidden, true),
+            conv(hidden, self.cout, 1, 1, 1, false),
+        ]
+    }
+
+    /// The skip connection exists when the block keeps the resolution and the width.
+    pub fn residual(&self) -> bool {
+        self.stride == 1 && self.cin == self.cout
+    }
+}
+
+/// A decoder variant's layers: stem convolutions, inverted residual blocks, the head's width.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DecoderLayout {
+    pub stem: Vec<ConvSpec>,
+    pub blocks: Vec<BlockSpec>,
+    pub width: usize,
+}
+
+impl DecoderLayout {
+    /// Feature side after the stem and blocks for an input side `n`.
+    pub fn out_size(&self, n: usize) -> usize {
+        let n = self.stem.iter().fold(n, |n, c| c.out_size(n));
+        self.blocks
+            .iter()
+            .fold(n, |n, b| b.convs().iter().fold(n, |n, c| c.out_size(n)))
+    }
+}
+
+/// The layers of each variant of thesis table 2.2 for `cin` stacked input channels.
+pub fn decoder_layout(kind: DecoderKind, cin: usize) -> DecoderLayout {
+    let conv = |cin, cout, kernel, stride, pool| ConvSpec {
+        cin,
+        cout,
+        kernel,
+        stride,
+        groups: 1,
+        relu6: true,
+        pool,
+    };
+    let block = |cin, cout, stride| BlockSpec {
+        cin,
+        cout,
+        stride,
+        expansion: 4,
+    };
+    match kind {
+        DecoderKind::Vanilla => DecoderLayout {
+            stem: vec![
+                conv(cin, 256, 3, 1, false),
+                conv(256, 256, 3, 2, false),
+                conv(256, 256, 3, 2, false),
+            ],
+            blocks: Vec::new(),
+            width: 256,
+        },
+        DecoderKind::Pool => DecoderLayout {
+            stem: vec![conv(cin, 256, 3, 1, true), conv(256, 256, 3, 1, true)],
+            blocks: Vec::new(),
+            width: 256,
+        },
+        // The stem squeezes the stacked history to 64 channels at full resolution; the
+        // expanded blocks run after the first stride 2, where activations are 4x smaller.
+        DecoderKind::Depthwise => DecoderLayout {
+            stem: vec![conv(cin, 64, 1, 1, false)],
+            blocks: vec![
+                block(64, 96, 2),
+                block(96, 96, 1),
+                block(96, 128, 2),
+                block(128, 128, 1),
+                block(128, 160, 1),
+            ],
+            width: 160,
+        },
+    }
+}
+
+/// The scratch baseline encoder: three 3x3 stride-2 convolutions, RGB to 64 channels.
+pub fn scratch_layout() -> [ConvSpec; 3] {
+    let conv = |cin, cout| ConvSpec {
+        cin,
+        cout,
+        kernel: 3,
+        stride: 2,
+        groups: 1,
+        relu6: true,
+        pool: false,
+    };
+    [conv(3, 16), conv(16, 32), conv(32, SCRATCH_CHANNELS)]
+}
+
+/// Batch-norm epsilon of every ConvBn (burn's default, as PyTorch's).
+pub const BN_EPS: f64 = 1e-5;
+
 /// Convolution (any kernel, stride, groups; 1x1 as a batched matmul), batch norm, optional ReLU6
 /// and 2x2 max pooling.
 #[derive(Module, Debug)]
@@ -117,7 +258,7 @@ impl ConvBn {
         );
         Self {
             weight: Param::from_tensor(weight),
-            bn: BatchNormConfig::new(cout).init(device),
+            bn: BatchNormConfig::new(cout).with_epsilon(BN_EPS).init(device),
             stride,
             groups,
             relu6,
@@ -171,12 +312,22 @@ pub struct InvertedResidual {
 
 impl InvertedResidual {
     fn new(device: &Device, cin: usize, cout: usize, stride: usize, expansion: usize) -> Self {
-        let hidden = cin * expansion;
+        let spec = BlockSpec {
+            cin,
+            cout,
+            stride,
+            expansion,
+        };
+        let [e, d, p] = spec.convs().map(|c| {
+            ConvBn::new(
+                device, c.cin, c.cout, c.kernel, c.stride, c.groups, c.relu6, c.pool,
+            )
+        });
         Self {
-            expand: ConvBn::new(device, cin, hidden, 1, 1, 1, true, false),
-            depthwise: ConvBn::new(device, hidden, hidden, 3, stride, hidden, true, false),
-            project: ConvBn::new(device, hidden, cout, 1, 1, 1, false, false),
-            residual: stride == 1 && cin == cout,
+            expand: e,
+            depthwise: d,
+            project: p,
+            residual: spec.residual(),
         }
     }
 
@@ -215,38 +366,19 @@ impl Decoder {
         bins: usize,
         grid: (usize, usize),
     ) -> Self {
-        let (stem, blocks, width) = match kind {
-            DecoderKind::Vanilla => (
-                vec![
-                    ConvBn::new(device, cin, 256, 3, 1, 1, true, false),
-                    ConvBn::new(device, 256, 256, 3, 2, 1, true, false),
-                    ConvBn::new(device, 256, 256, 3, 2, 1, true, false),
-                ],
-                Vec::new(),
-                256,
-            ),
-            DecoderKind::Pool => (
-                vec![
-                    ConvBn::new(device, cin, 256, 3, 1, 1, true, true),
-                    ConvBn::new(device, 256, 256, 3, 1, 1, true, true),
-                ],
-                Vec::new(),
-                256,
-            ),
-            DecoderKind::Depthwise => (
-                // The stem squeezes the stacked history to 64 channels at full resolution; the
-                // expanded blocks run after the first stride 2, where activations are 4x smaller.
-                vec![ConvBn::new(device, cin, 64, 1, 1, 1, true, false)],
-                vec![
-                    InvertedResidual::new(device, 64, 96, 2, 4),
-                    InvertedResidual::new(device, 96, 96, 1, 4),
-                    InvertedResidual::new(device, 96, 128, 2, 4),
-                    InvertedResidual::new(device, 128, 128, 1, 4),
-                    InvertedResidual::new(device, 128, 160, 1, 4),
-                ],
-                160,
-            ),
+        let layout = decoder_layout(kind, cin);
+        let conv = |c: &ConvSpec| {
+            ConvBn::new(
+                device, c.cin, c.cout, c.kernel, c.stride, c.groups, c.relu6, c.pool,
+            )
         };
+        let stem = layout.stem.iter().map(conv).collect();
+        let blocks = layout
+            .blocks
+            .iter()
+            .map(|b| InvertedResidual::new(device, b.cin, b.cout, b.stride, b.expansion))
+            .collect();
+        let width = layout.width;
         let bound = 1.0 / (width as f64).sqrt();
         let head = Head {
             weight: Param::from_tensor(Tensor::random(
@@ -294,11 +426,14 @@ pub struct ScratchEncoder {
 impl ScratchEncoder {
     fn new(device: &Device) -> Self {
         Self {
-            layers: vec![
-                ConvBn::new(device, 3, 16, 3, 2, 1, true, false),
-                ConvBn::new(device, 16, 32, 3, 2, 1, true, false),
-                ConvBn::new(device, 32, SCRATCH_CHANNELS, 3, 2, 1, true, false),
-            ],
+            layers: scratch_layout()
+                .iter()
+                .map(|c| {
+                    ConvBn::new(
+                        device, c.cin, c.cout, c.kernel, c.stride, c.groups, c.relu6, c.pool,
+                    )
+                })
+                .collect(),
         }
     }
 

@@ -59,18 +59,7 @@ impl RunPerception {
                 rgb.len()
             )));
         }
-        let (fh, fw) = self.run.config.scratch_feature_hw;
-        let (oh, ow) = (fh * SCRATCH_STRIDE, fw * SCRATCH_STRIDE);
-        let planar = resize_area_chw(rgb, (h, w), (oh, ow));
-        let plane = oh * ow;
-        let frame: Vec<f32> = planar
-            .iter()
-            .enumerate()
-            .map(|(i, &p)| {
-                let ch = i / plane;
-                (f32::from(p) / 255.0 - MEAN[ch]) / STD[ch]
-            })
-            .collect();
+        let frame = scratch_input(rgb, (h, w), self.run.config.scratch_feature_hw);
         let (history, stride) = (
             self.run.config.history.max(1),
             self.run.config.stride.max(1),
@@ -86,7 +75,9 @@ impl RunPerception {
                 self.ring.pop_front();
             }
         }
-        let mut x = Vec::with_capacity(history * 3 * plane);
+        let (fh, fw) = self.run.config.scratch_feature_hw;
+        let (oh, ow) = (fh * SCRATCH_STRIDE, fw * SCRATCH_STRIDE);
+        let mut x = Vec::with_capacity(history * 3 * oh * ow);
         for j in 0..history {
             x.extend_from_slice(&self.ring[j * stride]);
         }
@@ -97,4 +88,20 @@ impl RunPerception {
             .try_to_vec::<f32>()
             .map_err(|e| TrainError::Config(format!("reading the predicted grid: {e:?}")))
     }
+}
+
+/// One RGB frame (row-major interleaved, `h` x `w`) as the scratch baseline's input: area-resized
+/// to 8 x `feature_hw`, planar (3, H, W), ImageNet-normalised, as training reads frames.
+pub fn scratch_input(rgb: &[u8], (h, w): (usize, usize), feature_hw: (usize, usize)) -> Vec<f32> {
+    let (oh, ow) = (feature_hw.0 * SCRATCH_STRIDE, feature_hw.1 * SCRATCH_STRIDE);
+    let planar = resize_area_chw(rgb, (h, w), (oh, ow));
+    let plane = oh * ow;
+    planar
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let ch = i / plane;
+            (f32::from(p) / 255.0 - MEAN[ch]) / STD[ch]
+        })
+        .collect()
 }

@@ -1,0 +1,414 @@
+//! The deployment runtime behind `cfmpc`: a transport-free [`Controller`] that turns the state
+//! estimate, the latest perception grid (with its camera pose stamp) and a mission into rotor
+//! commands at the control rate, with the fallbacks a drone needs (stale perception: no
+//! collision term and a flag; NaN or a failed solve: hover and a restart). `depthgen fly` runs
+//! the same controller in process, so the in-process loop and the `cfmpc` process over UDP are
+//! one algorithm.
+
+/// The versioned UDP protocol (deploy/PROTOCOL.md).
+pub mod protocol;
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::PinholeCamera;
+use crate::collision::smooth::{CameraPatch, WorldPatch, patches_in_world};
+use crate::collision::{GRID_COLS, GRID_ROWS};
+use crate::nmpc::model::{Input, State};
+use crate::nmpc::{Nmpc, NmpcConfig, NmpcError};
+use protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg, TrajectoryMsg, status};
+
+/// Everything the controller is configured with (`cfmpc.json` in a bundle).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    pub nmpc: NmpcConfig,
+    /// The camera the grids come from (intrinsics decide each cell's patch).
+    pub camera: PinholeCamera,
+    /// Obstacles of frames up to this old stay where the newest frame cannot see them, s.
+    pub memory_s: f64,
+    /// ... and only within this range of the camera, m.
+    pub memory_range_m: f64,
+    /// A grid older than this (state stamp minus grid stamp) no longer counts, s.
+    pub perception_timeout_s: f64,
+    /// Without a state for this long, cfmpc sends hover commands, s.
+    pub state_timeout_s: f64,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            nmpc: NmpcConfig::default(),
+            camera: PinholeCamera::from_fovy(240, 136, 60.0),
+            memory_s: 0.5,
+            memory_range_m: 3.0,
+            perception_timeout_s: 0.25,
+            state_timeout_s: 0.05,
+        }
+    }
+}
+
+/// A mission: a straight line at constant speed after a hold, or sampled trajectory points.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reference {
+    Line {
+        start_ns: u64,
+        mission: MissionMsg,
+    },
+    Points {
+        start_ns: u64,
+        trajectory: TrajectoryMsg,
+    },
+}
+
+/// Position and velocity of a straight-line mission `t` s after its start: hold at the start
+/// for `hold_s`, then `speed_mps` along the line, then hold at the goal.
+pub fn line_reference(m: &MissionMsg, t: f64) -> ([f64; 3], [f64; 3]) {
+    let d: [f64; 3] = std::array::from_fn(|i| m.goal[i] - m.start[i]);
+    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
+    let s = (m.speed_mps * (t - m.hold_s)).clamp(0.0, len);
+    let moving = s > 0.0 && s < len;
+    (
+        std::array::from_fn(|i| m.start[i] + d[i] / len * s),
+        std::array::from_fn(|i| {
+            if moving {
+                d[i] / len * m.speed_mps
+            } else {
+                0.0
+            }
+        }),
+    )
+}
+
+impl Reference {
+    /// Position and velocity at stamp time + `t` s.
+    fn at(&self, stamp_ns: u64, t: f64) -> ([f64; 3], [f64; 3]) {
+        match self {
+            Reference::Line { start_ns, mission } => {
+                let since = stamp_ns.saturating_sub(*start_ns) as f64 * 1e-9;
+                line_reference(mission, since + t)
+            }
+            Reference::Points {
+                start_ns,
+                trajectory,
+            } => {
+                let since = stamp_ns.saturating_sub(*start_ns) as f64 * 1e-9 + t;
+                let last = trajectory.points.len() - 1;
+                let x = (since / trajectory.dt_s).max(0.0);
+                let i = (x.floor() as usize).min(last);
+                let j = (i + 1).min(last);
+                let f = if i == last { 0.0 } else { x - i as f64 };
+                let (p0, v0) = trajectory.points[i];
+                let (p1, v1) = trajectory.points[j];
+                (
+                    std::array::from_fn(|k| p0[k] + f * (p1[k] - p0[k])),
+                    std::array::from_fn(|k| v0[k] + f * (v1[k] - v0[k])),
+                )
+            }
+        }
+    }
+}
+
+/// The rotation matrix of a (w, x, y, z) quaternion, normalised first.
+fn rotation_world_from(q: &[f64; 4]) -> [[f64; 3]; 3] {
+    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[0], q[1], q[2], q[3],
+    ))
+    .to_rotation_matrix();
+    let m = r.matrix();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
+/// Obstacles of recent frames: the newest frame's patches, plus older frames' patches that the
+/// newest camera cannot see (behind it or outside its horizontal field of view) and that lie
+/// within range; the NMPC keeps avoiding what just left the image.
+#[derive(Debug, Clone, Default)]
+pub struct ObstacleMemory {
+    frames: VecDeque<(u64, Vec<WorldPatch>)>,
+}
+
+impl ObstacleMemory {
+    /// Delivers a frame's patches (fixed in the world) taken at `frame_ns` by a camera at
+    /// `camera_in_world` with attitude `world_from_camera`; writes the obstacles into `out`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn deliver(
+        &mut self,
+        frame_ns: u64,
+        camera_in_world: [f64; 3],
+        world_from_camera: [f64; 4],
+        tan_half_fovx: f64,
+        keep_ns: u64,
+        range_m: f64,
+        patches: Vec<WorldPatch>,
+        out: &mut Vec<WorldPatch>,
+    ) {
+        let pc = camera_in_world;
+        let r = rotation_world_from(&world_from_camera);
+        out.clear();
+        out.extend_from_slice(&patches);
+        self.frames.retain(|(s, _)| s + keep_ns >= frame_ns);
+        for (_, old) in &self.frames {
+            for patch in old {
+                let v: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pc[i]);
+                // camera_from_world = R^T
+                let z = r[0][2] * v[0] + r[1][2] * v[1] + r[2][2] * v[2];
+                let x = r[0][0] * v[0] + r[1][0] * v[1] + r[2][0] * v[2];
+                let range = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                let unseen = z <= 0.0 || x.abs() > z * tan_half_fovx;
+                if unseen && range <= range_m {
+                    out.push(*patch);
+                }
+            }
+        }
+        if keep_ns > 0 {
+            self.frames.push_back((frame_ns, patches));
+        }
+    }
+}
+
+/// The controller: NMPC, obstacles, mission and the latest stamps.
+#[derive(Debug)]
+pub struct Controller {
+    cfg: ControllerConfig,
+    nmpc: Nmpc,
+    x_ref: Vec<State>,
+    u_ref: Input,
+    reference: Option<Reference>,
+    memory: ObstacleMemory,
+    obstacles: Vec<WorldPatch>,
+    cells: Vec<CameraPatch>,
+    last_grid_ns: Option<u64>,
+    stale_cleared: bool,
+}
+
+/// Errors of the controller's inputs.
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    #[error(transparent)]
+    Nmpc(#[from] NmpcError),
+    #[error("{0}")]
+    Input(String),
+}
+
+impl Controller {
+    /// A controller whose solver starts at hover at `x0`.
+    pub fn new(cfg: ControllerConfig, x0: &State) -> Result<Self, ControllerError> {
+        Nmpc::validate(&cfg.nmpc)?;
+        let positive = |v: f64| v.is_finite() && v >= 0.0;
+        if !(positive(cfg.memory_s)
+            && positive(cfg.memory_range_m)
+            && positive(cfg.perception_timeout_s)
+            && cfg.state_timeout_s.is_finite()
+            && cfg.state_timeout_s > 0.0)
+        {
+            return Err(ControllerError::Input(
+                "memory_s, memory_range_m, perception_timeout_s must be >= 0 and state_timeout_s > 0".into(),
+            ));
+        }
+        if cfg.camera.width == 0
+            || cfg.camera.height == 0
+            || !cfg.camera.fx.is_finite()
+            || cfg.camera.fx <= 0.0
+        {
+            return Err(ControllerError::Input(format!(
+                "camera {:?}: needs a positive size and focal length",
+                cfg.camera
+            )));
+        }
+        let nmpc = Nmpc::new(cfg.nmpc.clone(), x0);
+        let n = cfg.nmpc.horizon;
+        let u_ref = nmpc.hover_command();
+        let capacity = cfg.nmpc.collision.max_patches;
+        Ok(Self {
+            nmpc,
+            x_ref: vec![State::zeros(); n + 1],
+            u_ref,
+            reference: None,
+            memory: ObstacleMemory::default(),
+            obstacles: Vec::with_capacity(capacity),
+            cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
+            last_grid_ns: None,
+            stale_cleared: false,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &ControllerConfig {
+        &self.cfg
+    }
+
+    /// The solver (predictions, obstacles, collision probabilities of the last step).
+    pub fn nmpc(&self) -> &Nmpc {
+        &self.nmpc
+    }
+
+    /// Starts a straight-line mission at `stamp_ns`.
+    pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
+        self.reference = Some(Reference::Line {
+            start_ns: stamp_ns,
+            mission,
+        });
+    }
+
+    /// Follows sampled points from `stamp_ns`.
+    pub fn set_trajectory(&mut self, stamp_ns: u64, trajectory: TrajectoryMsg) {
+        self.reference = Some(Reference::Points {
+            start_ns: stamp_ns,
+            trajectory,
+        });
+    }
+
+    /// A perception grid (4 x 7 minimum depths) taken at `frame_ns`: each cell becomes its
+    /// fronto-parallel patch, fixed in the world at the frame's camera pose.
+    pub fn on_grid(&mut self, frame_ns: u64, grid: &GridMsg) -> Result<(), ControllerError> {
+        if (usize::from(grid.rows), usize::from(grid.cols)) != (GRID_ROWS, GRID_COLS) {
+            return Err(ControllerError::Input(format!(
+                "grid of {} x {} cells, expected {GRID_ROWS} x {GRID_COLS}",
+                grid.rows, grid.cols
+            )));
+        }
+        self.cells.clear();
+        self.cfg.nmpc.collision.model.grid_patches(
+            &grid.depth_m,
+            &self.cfg.camera,
+            &mut self.cells,
+        );
+        let mut world = Vec::with_capacity(self.cells.len());
+        patches_in_world(
+            &self.cells,
+            grid.camera_in_world,
+            grid.world_from_camera,
+            &mut world,
+        );
+        self.on_patches(
+            frame_ns,
+            grid.camera_in_world,
+            grid.world_from_camera,
+            world,
+        )
+    }
+
+    /// A frame's obstacles as world patches (in-process perception that is not a grid).
+    pub fn on_patches(
+        &mut self,
+        frame_ns: u64,
+        camera_in_world: [f64; 3],
+        world_from_camera: [f64; 4],
+        patches: Vec<WorldPatch>,
+    ) -> Result<(), ControllerError> {
+        let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
+        let keep_ns = (self.cfg.memory_s * 1e9).round() as u64;
+        self.memory.deliver(
+            frame_ns,
+            camera_in_world,
+            world_from_camera,
+            tan_half_fovx,
+            keep_ns,
+            self.cfg.memory_range_m,
+            patches,
+            &mut self.obstacles,
+        );
+        self.obstacles.truncate(self.cfg.nmpc.collision.max_patches);
+        self.nmpc.set_obstacles(&self.obstacles)?;
+        self.last_grid_ns = Some(frame_ns);
+        self.stale_cleared = false;
+        Ok(())
+    }
+
+    /// The command for the state estimate stamped `stamp_ns`: one SQP-RTI step toward the
+    /// mission, or hover with the reason in the status bits.
+    pub fn on_state(&mut self, stamp_ns: u64, s: &StateMsg) -> CommandMsg {
+        let mut flags = 0;
+        match self.last_grid_ns {
+            None => flags |= status::NO_PERCEPTION,
+            Some(g) => {
+                let age = stamp_ns.saturating_sub(g) as f64 * 1e-9;
+                if age > self.cfg.perception_timeout_s {
+                    flags |= status::PERCEPTION_STALE;
+                    if !self.stale_cleared {
+                        // Never fails: an empty set fits any capacity.
+                        let _ = self.nmpc.set_obstacles(&[]);
+                        self.stale_cleared = true;
+                    }
+                }
+            }
+        }
+        let mut x = State::zeros();
+        for i in 0..3 {
+            x[i] = s.p[i];
+            x[3 + i] = s.v[i];
+            x[10 + i] = s.w[i];
+        }
+        for i in 0..4 {
+            x[6 + i] = s.q[i];
+        }
+        let hover = self.cfg.nmpc.quadrotor.hover_krpm();
+        let hover_cmd = |flags| CommandMsg {
+            rotor_krpm: [hover; 4],
+            status: flags,
+            qp_iterations: 0,
+            solve_us: 0.0,
+            collision_probability: 0.0,
+            obstacles: 0,
+        };
+        if !x.iter().all(|v| v.is_finite()) {
+            return hover_cmd(flags | status::INVALID_STATE | status::HOVER_FALLBACK);
+        }
+        let Some(reference) = &self.reference else {
+            return hover_cmd(flags | status::NO_REFERENCE);
+        };
+        let dt = self.cfg.nmpc.dt_s;
+        for (j, node) in self.x_ref.iter_mut().enumerate() {
+            let (rp, rv) = reference.at(stamp_ns, j as f64 * dt);
+            *node = State::zeros();
+            node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
+            node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
+            node[6] = 1.0;
+        }
+        let t0 = Instant::now();
+        let result = self.nmpc.step(&x, &self.x_ref, &self.u_ref);
+        let solve_us = t0.elapsed().as_secs_f64() * 1e6;
+        let max = self.cfg.nmpc.quadrotor.rotor_krpm_max;
+        match result {
+            Ok(info) => CommandMsg {
+                rotor_krpm: std::array::from_fn(|i| info.u0[i].clamp(0.0, max)),
+                status: flags | status::SOLVED,
+                qp_iterations: info.qp_iterations as u32,
+                solve_us: solve_us as f32,
+                collision_probability: self
+                    .nmpc
+                    .collision_probabilities()
+                    .first()
+                    .copied()
+                    .unwrap_or(0.0) as f32,
+                obstacles: self.nmpc.obstacles().len() as u32,
+            },
+            Err(_) => {
+                // NaN or QP failure: hover, and start the next step from the measured state
+                // (the obstacles stay).
+                self.nmpc = Nmpc::new(self.cfg.nmpc.clone(), &x);
+                if !self.stale_cleared {
+                    let _ = self.nmpc.set_obstacles(&self.obstacles);
+                }
+                CommandMsg {
+                    solve_us: solve_us as f32,
+                    ..hover_cmd(flags | status::HOVER_FALLBACK)
+                }
+            }
+        }
+    }
+
+    /// The command sent when no state arrived within the state timeout.
+    pub fn stale_state_command(&self) -> CommandMsg {
+        CommandMsg {
+            rotor_krpm: [self.cfg.nmpc.quadrotor.hover_krpm(); 4],
+            status: status::STALE_STATE | status::HOVER_FALLBACK,
+            qp_iterations: 0,
+            solve_us: 0.0,
+            collision_probability: 0.0,
+            obstacles: self.nmpc.obstacles().len() as u32,
+        }
+    }
+}

@@ -1,0 +1,740 @@
+//! The deployment bundle a user copies to the Jetson: `manifest.json` (versions, hashes, shapes,
+//! bindings, normalisation, camera, bins, corridor, NMPC config, opset and op list),
+//! `encoder.onnx` (cached-encoder runs) and `decoder.onnx`, a test case (frame, the graphs' inputs
+//! and outputs recorded from tract, the reference grid from burn/candle), `build_engines.sh` with
+//! `check_engines.py`. Written into a temporary folder and renamed into place; verified by hashes
+//! and by running the graphs on the test case again.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use depthgen_datasets::fsio;
+use depthgen_deploy::nmpc::NmpcConfig;
+use depthgen_deploy::{CollisionModel, PinholeCamera};
+use depthgen_train::model::{EncoderKind, bins_tensor};
+use depthgen_train::perception::scratch_input;
+use depthgen_train::preprocess::{IMAGENET_MEAN, IMAGENET_STD, preprocess};
+use depthgen_train::trainer::{RunConfig, load_run, read_safetensors};
+use depthgen_train::{Encoder, EncoderConfig};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::ExportError;
+use crate::decoder::decoder_graph;
+use crate::encoder::{EncoderInput, encoder_graph};
+use crate::graph::{Binding, ExportedGraph, IR_VERSION, OPSET};
+use crate::run::{OnnxModel, fma_count};
+use crate::unsupported_ops;
+
+/// Version of the bundle layout and manifest.
+pub const BUNDLE_FORMAT: u32 = 1;
+/// Largest difference between tract's grid and the reference implementation's (m).
+pub const GRID_TOLERANCE_M: f32 = 1e-4;
+/// Largest difference between tract's features and candle's (absolute).
+pub const FEATURE_TOLERANCE: f32 = 1e-4;
+
+/// What one ONNX file holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraphInfo {
+    pub file: String,
+    pub opset: i64,
+    pub ir_version: i64,
+    /// Every operator type the graph uses (all inside TensorRT 8.5's ONNX operator list).
+    pub op_types: Vec<String>,
+    pub inputs: Vec<Binding>,
+    pub outputs: Vec<Binding>,
+    /// Scalars in weight initializers (batch norm folded).
+    pub parameters: usize,
+    /// Multiply-accumulates per run (tract's cost model: convolutions and matrix products).
+    pub fma: u64,
+    /// Nodes the engine build keeps in FP32 (decomposed LayerNorms, NVIDIA/TensorRT#2564).
+    pub fp32_layers: Vec<String>,
+}
+
+/// How frames become the graphs' inputs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Preprocessing {
+    /// The encoder's (or the scratch baseline's) input, h x w.
+    pub input_hw: (usize, usize),
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    /// In words, what the caller does before the first graph.
+    pub description: String,
+}
+
+/// The recorded test case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TestCase {
+    /// The camera frame (PNG).
+    pub frame: String,
+    /// The encoder graph's input for that frame (raw little-endian f32), when there is an encoder.
+    pub encoder_input: Option<String>,
+    /// The encoder's output from tract (raw little-endian f32).
+    pub features: Option<String>,
+    /// The decoder's input: the frame's features (or frames) repeated `history` times, as the
+    /// ring holds them right after start (raw little-endian f32).
+    pub decoder_input: String,
+    /// The grid tract computes from `decoder_input` (m, row-major): what an engine must match.
+    pub expected_grid: Vec<f32>,
+    pub expected_probabilities: Vec<f32>,
+    /// The grid of the reference implementation (candle encoder + burn decoder).
+    pub reference_grid: Vec<f32>,
+    /// max |tract - reference| over the grid (m) and over the features.
+    pub grid_error_m: f32,
+    pub feature_error: Option<f32>,
+}
+
+/// A file of the bundle.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileEntry {
+    pub sha256: String,
+    pub bytes: u64,
+}
+
+/// `manifest.json` of a bundle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BundleManifest {
+    pub format_version: u32,
+    pub versions: BTreeMap<String, String>,
+    pub git_revision: String,
+    /// Every other file of the bundle with its hash (paths relative to the bundle).
+    pub files: BTreeMap<String, FileEntry>,
+    pub encoder: Option<GraphInfo>,
+    pub decoder: GraphInfo,
+    /// The encoder settings the weights need (heads, version, position interpolation).
+    pub encoder_config: Option<EncoderConfig>,
+    pub encoder_weights_sha256: Option<String>,
+    pub preprocessing: Preprocessing,
+    pub camera: PinholeCamera,
+    pub bins_m: Vec<f64>,
+    pub grid: (usize, usize),
+    pub history: usize,
+    /// Frames between the ring's entries (the run's training stride).
+    pub stride: usize,
+    pub collision_model: CollisionModel,
+    pub nmpc: NmpcConfig,
+    pub run: RunConfig,
+    pub test: TestCase,
+    /// The engine build: script, precision and what stays FP32.
+    pub engines: EngineBuild,
+}
+
+/// How the TensorRT engines are (or were) built.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EngineBuild {
+    pub script: String,
+    pub check: String,
+    pub precision: String,
+    pub tensorrt: String,
+    pub note: String,
+}
+
+/// The encoder half of an export: weights file, its settings, loaded on the CPU.
+#[derive(Debug)]
+pub struct EncoderSource {
+    pub weights: PathBuf,
+    pub config: EncoderConfig,
+    pub input: EncoderInputChoice,
+}
+
+/// Which encoder input the graph takes (see [`EncoderInput`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderInputChoice {
+    /// f32 NHWC pixel values at the camera size; resize and normalisation in the graph.
+    Camera,
+    /// f32 NCHW at the encoder size, normalised by the caller.
+    Normalized,
+}
+
+/// Everything an export needs.
+#[derive(Debug)]
+pub struct ExportRequest {
+    pub run_dir: PathBuf,
+    pub encoder: Option<EncoderSource>,
+    /// The test frame: RGB bytes, width, height.
+    pub frame: (Vec<u8>, u32, u32),
+    pub camera: PinholeCamera,
+    pub collision_model: CollisionModel,
+    pub nmpc: NmpcConfig,
+    pub git_revision: String,
+}
+
+/// What an export wrote.
+#[derive(Debug, Clone)]
+pub struct ExportReport {
+    pub manifest: BundleManifest,
+    pub dir: PathBuf,
+}
+
+fn file_error(path: &Path, message: impl Into<String>) -> ExportError {
+    ExportError::File {
+        path: path.display().to_string(),
+        message: message.into(),
+    }
+}
+
+fn le_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn from_le_bytes(path: &Path, bytes: &[u8], expected: usize) -> Result<Vec<f32>, ExportError> {
+    if bytes.len() != expected * 4 {
+        return Err(file_error(
+            path,
+            format!("{} bytes, expected {expected} float32 values", bytes.len()),
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    if a.len() != b.len() {
+        return f32::INFINITY;
+    }
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(
+            0.0,
+            |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) },
+        )
+}
+
+fn graph_info(file: &str, g: &ExportedGraph) -> Result<GraphInfo, ExportError> {
+    let bad = unsupported_ops(&g.op_types);
+    if !bad.is_empty() {
+        return Err(ExportError::Shape(format!(
+            "{file} uses operators outside TensorRT 8.5's set: {bad:?}"
+        )));
+    }
+    Ok(GraphInfo {
+        file: file.into(),
+        opset: OPSET,
+        ir_version: IR_VERSION,
+        op_types: g.op_types.iter().cloned().collect(),
+        inputs: g.inputs.clone(),
+        outputs: g.outputs.clone(),
+        parameters: g.parameters,
+        fma: fma_count(&g.bytes, file)?,
+        fp32_layers: g.fp32_layers.clone(),
+    })
+}
+
+/// Builds both graphs, runs them in tract on the test frame, compares with the reference
+/// implementations, and writes the bundle to `out` (which must not exist or be empty).
+pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, ExportError> {
+    let device = burn::tensor::Device::flex();
+    let (run, model) =
+        load_run(&req.run_dir, &device).map_err(|e| file_error(&req.run_dir, e.to_string()))?;
+    let weights_path = req.run_dir.join("weights.safetensors");
+    let (tensors, _) =
+        read_safetensors(&weights_path).map_err(|e| file_error(&weights_path, e.to_string()))?;
+    let shape = run.shape;
+    let (fh, fw) = shape.feature_hw;
+    let (rgb, width, height) = &req.frame;
+    let (width, height) = (*width as usize, *height as usize);
+    if rgb.len() != width * height * 3 || width == 0 || height == 0 {
+        return Err(ExportError::Shape(format!(
+            "test frame: {} bytes for {width}x{height} RGB",
+            rgb.len()
+        )));
+    }
+    if (req.camera.width as usize, req.camera.height as usize) != (width, height) {
+        return Err(ExportError::Shape(format!(
+            "test frame is {width}x{height}, the camera {}x{}",
+            req.camera.width, req.camera.height
+        )));
+    }
+
+    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
+    let history = shape.history;
+    // Encoder (cached runs) and the decoder's input for the test frame.
+    let (encoder_info, encoder_test, decoder_input, input_hw, description, weights_sha) =
+        match shape.encoder {
+            EncoderKind::Cached => {
+                let src = req.encoder.as_ref().ok_or_else(|| {
+                    ExportError::Weights(
+                        "this run decodes Depth-Anything features: give the encoder weights (--encoder-weights)".into(),
+                    )
+                })?;
+                let encoder = Encoder::load(&src.weights, src.config, &Device::Cpu)
+                    .map_err(|e| file_error(&src.weights, e.to_string()))?;
+                if encoder.dim() != shape.feature_channels {
+                    return Err(file_error(
+                        &src.weights,
+                        format!(
+                            "encoder width {} but the run decodes {} channels",
+                            encoder.dim(),
+                            shape.feature_channels
+                        ),
+                    ));
+                }
+                let (ih, iw) = (fh * 14, fw * 14);
+                let weights = encoder
+                    .export_weights()
+                    .map_err(|e| ExportError::Weights(e.to_string()))?;
+                let position = encoder
+                    .position_embedding_values(fh, fw)
+                    .map_err(|e| ExportError::Weights(e.to_string()))?;
+                let input = match src.input {
+                    EncoderInputChoice::Camera => EncoderInput::Camera { height, width },
+                    EncoderInputChoice::Normalized => EncoderInput::Normalized,
+                };
+                let graph = encoder_graph(&weights, &position, (ih, iw), input)?;
+                // Reference: candle on the preprocessed frame.
+                let pre = preprocess(rgb, (height, width), (ih, iw), &Device::Cpu)
+                    .map_err(|e| ExportError::Weights(e.to_string()))?;
+                let reference = encoder
+                    .forward(&pre)
+                    .map_err(|e| ExportError::Weights(e.to_string()))?;
+                let reference: Vec<f32> = reference[3]
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1())
+                    .map_err(|e| ExportError::Weights(e.to_string()))?;
+                let (input_shape, input_values): (Vec<usize>, Vec<f32>) = match input {
+                    EncoderInput::Camera { .. } => (
+                        vec![1, height, width, 3],
+                        rgb.iter().map(|&v| f32::from(v)).collect(),
+                    ),
+                    EncoderInput::Normalized => (
+                        vec![1, 3, ih, iw],
+                        pre.flatten_all()
+                            .and_then(|t| t.to_vec1())
+                            .map_err(|e| ExportError::Weights(e.to_string()))?,
+                    ),
+                };
+                let onnx = OnnxModel::load(&graph.bytes, "encoder.onnx")?;
+                let out = onnx.run(&[(&input_shape, &input_values)])?;
+                let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
+                let feature_error = max_abs_diff(&features, &reference);
+                if feature_error.is_nan() || feature_error > FEATURE_TOLERANCE {
+                    return Err(ExportError::Tract(format!(
+                        "encoder.onnx differs from the candle encoder by {feature_error} (tolerance {FEATURE_TOLERANCE})"
+                    )));
+                }
+                let info = graph_info("encoder.onnx", &graph)?;
+                let ring: Vec<f32> = (0..history)
+                    .flat_map(|_| features.iter().copied())
+                    .collect();
+                let reference_ring: Vec<f32> = (0..history)
+                    .flat_map(|_| reference.iter().copied())
+                    .collect();
+                files.push(("encoder.onnx".into(), graph.bytes));
+                files.push(("test/encoder_input.f32".into(), le_bytes(&input_values)));
+                files.push(("test/features.f32".into(), le_bytes(&features)));
+                let description = match input {
+                    EncoderInput::Camera { .. } => format!(
+                        "encoder.onnx takes the camera frame as float32 (1, {height}, {width}, 3) RGB values 0..255 and resizes (bicubic, A = -0.75, half-pixel) and normalises inside; decoder.onnx takes the last {history} feature maps, oldest first"
+                    ),
+                    EncoderInput::Normalized => format!(
+                        "resize the RGB frame to {ih}x{iw} (bicubic, A = -0.75, half-pixel, on values / 255), subtract mean and divide by std per channel, NCHW float32; decoder.onnx takes the last {history} feature maps, oldest first"
+                    ),
+                };
+                let sha = fsio::sha256_file(&src.weights)
+                    .map_err(|e| file_error(&src.weights, e.to_string()))?;
+                (
+                    Some(info),
+                    Some((feature_error, reference_ring)),
+                    ring,
+                    (ih, iw),
+                    description,
+                    Some(sha),
+                )
+            }
+            EncoderKind::Scratch => {
+                let frame = scratch_input(rgb, (height, width), (fh, fw));
+                let ring: Vec<f32> = (0..history).flat_map(|_| frame.iter().copied()).collect();
+                let (ih, iw) = (fh * 8, fw * 8);
+                (
+                    None,
+                    None,
+                    ring,
+                    (ih, iw),
+                    format!(
+                        "scratch baseline: area-resize the RGB frame to {ih}x{iw}, values / 255, subtract mean and divide by std per channel, planar (3, {ih}, {iw}) float32; decoder.onnx takes the last {history} frames, oldest first"
+                    ),
+                    None,
+                )
+            }
+        };
+
+    // Decoder: tract against burn on the same input.
+    let graph = decoder_graph(&run, &tensors)?;
+    let decoder_shape = graph
+        .inputs
+        .first()
+        .map(|b| b.shape.clone())
+        .unwrap_or_default();
+    let onnx = OnnxModel::load(&graph.bytes, "decoder.onnx")?;
+    let outputs = onnx.run(&[(&decoder_shape, &decoder_input)])?;
+    let output = |name: &str| {
+        graph
+            .outputs
+            .iter()
+            .position(|b| b.name == name)
+            .and_then(|i| outputs.get(i))
+            .map(|(_, v)| v.clone())
+            .ok_or_else(|| ExportError::Tract(format!("decoder.onnx has no output {name}")))
+    };
+    let expected_grid = output(crate::decoder::GRID_OUTPUT)?;
+    let expected_probabilities = output(crate::decoder::PROBABILITIES_OUTPUT)?;
+    let reference_input = match &encoder_test {
+        Some((_, reference_ring)) => reference_ring.clone(),
+        None => decoder_input.clone(),
+    };
+    let burn_shape = match shape.encoder {
+        EncoderKind::Cached => [1, history * shape.feature_channels, fh, fw],
+        EncoderKind::Scratch => [1, history * 3, fh * 8, fw * 8],
+    };
+    let x = burn::tensor::Tensor::<4>::from_data(
+        burn::tensor::TensorData::new(reference_input, burn_shape),
+        &device,
+    );
+    let reference_grid: Vec<f32> = model
+        .forward(x, &bins_tensor(&run.bins_m, &device))
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| ExportError::Weights(format!("reading burn's grid: {e:?}")))?;
+    let grid_error_m = max_abs_diff(&expected_grid, &reference_grid);
+    // With an encoder, tract's features feed tract's decoder and candle's feed burn's: the
+    // difference carries the encoder's too, still far under a millimetre.
+    if grid_error_m.is_nan() || grid_error_m > GRID_TOLERANCE_M {
+        return Err(ExportError::Tract(format!(
+            "decoder.onnx grid differs from burn's by {grid_error_m} m (tolerance {GRID_TOLERANCE_M} m)"
+        )));
+    }
+    let decoder_info = graph_info("decoder.onnx", &graph)?;
+    files.push(("decoder.onnx".into(), graph.bytes));
+    files.push(("test/decoder_input.f32".into(), le_bytes(&decoder_input)));
+    let mut png = Vec::new();
+    depthgen_datasets::image::encode_png_rgb(
+        rgb,
+        width as u32,
+        height as u32,
+        depthgen_datasets::image::PngLevel::Balanced,
+        &mut png,
+    )
+    .map_err(|e| ExportError::Shape(format!("encoding the test frame: {e}")))?;
+    files.push(("test/frame.png".into(), png));
+
+    let test = TestCase {
+        frame: "test/frame.png".into(),
+        encoder_input: encoder_info
+            .as_ref()
+            .map(|_| "test/encoder_input.f32".to_string()),
+        features: encoder_info
+            .as_ref()
+            .map(|_| "test/features.f32".to_string()),
+        decoder_input: "test/decoder_input.f32".into(),
+        expected_grid,
+        expected_probabilities,
+        reference_grid,
+        grid_error_m,
+        feature_error: encoder_test.as_ref().map(|(e, _)| *e),
+    };
+    let script = build_engines_script(encoder_info.as_ref());
+    files.push(("build_engines.sh".into(), script.into_bytes()));
+    files.push((
+        "check_engines.py".into(),
+        CHECK_ENGINES_PY.as_bytes().to_vec(),
+    ));
+
+    let manifest = BundleManifest {
+        format_version: BUNDLE_FORMAT,
+        versions: versions(),
+        git_revision: req.git_revision.clone(),
+        files: files
+            .iter()
+            .map(|(name, bytes)| {
+                (
+                    name.clone(),
+                    FileEntry {
+                        sha256: fsio::hex(&Sha256::digest(bytes)),
+                        bytes: bytes.len() as u64,
+                    },
+                )
+            })
+            .collect(),
+        encoder: encoder_info,
+        decoder: decoder_info,
+        encoder_config: req.encoder.as_ref().map(|e| e.config),
+        encoder_weights_sha256: weights_sha,
+        preprocessing: Preprocessing {
+            input_hw,
+            mean: IMAGENET_MEAN,
+            std: IMAGENET_STD,
+            description,
+        },
+        camera: req.camera,
+        bins_m: run.bins_m.clone(),
+        grid: shape.grid,
+        history,
+        stride: run.config.stride,
+        collision_model: req.collision_model,
+        nmpc: req.nmpc.clone(),
+        run: run.clone(),
+        test,
+        engines: EngineBuild {
+            script: "build_engines.sh".into(),
+            check: "check_engines.py".into(),
+            precision: "FP16, with the decomposed LayerNorm layers (encoder.fp32_layers) kept in FP32: TensorRT's FP16 overflows in their reductions (NVIDIA/TensorRT#2564)".into(),
+            tensorrt: "8.5 (JetPack 5.1); engines are tied to the device and TensorRT version, so they are built on the target".into(),
+            note: "build_engines.sh runs trtexec, then check_engines.py runs each engine on the test case and compares with the recorded tract outputs".into(),
+        },
+    };
+    write_files(out, &files, &manifest)?;
+    Ok(ExportReport {
+        manifest,
+        dir: out.to_path_buf(),
+    })
+}
+
+/// Versions recorded in the manifest.
+pub fn versions() -> BTreeMap<String, String> {
+    let mut v = depthgen_train::trainer::versions();
+    v.insert("tract-onnx".into(), "0.23.10".into());
+    v.insert("candle".into(), "0.11.1".into());
+    v.insert("onnx_opset".into(), OPSET.to_string());
+    v
+}
+
+/// Writes every file into `out.partial`, then renames it to `out`: a bundle is whole or absent.
+fn write_files(
+    out: &Path,
+    files: &[(String, Vec<u8>)],
+    manifest: &BundleManifest,
+) -> Result<(), ExportError> {
+    if out.exists() {
+        let empty = std::fs::read_dir(out)
+            .map(|mut d| d.next().is_none())
+            .unwrap_or(false);
+        if !empty {
+            return Err(file_error(
+                out,
+                "exists and is not empty: choose a new --out (a bundle is never overwritten)",
+            ));
+        }
+        std::fs::remove_dir(out).map_err(|e| file_error(out, e.to_string()))?;
+    }
+    let mut partial = out.as_os_str().to_os_string();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| file_error(&partial, e.to_string()))?;
+    }
+    let result = (|| -> Result<(), ExportError> {
+        std::fs::create_dir_all(partial.join("test"))
+            .map_err(|e| file_error(&partial, e.to_string()))?;
+        for (name, bytes) in files {
+            let path = partial.join(name);
+            std::fs::write(&path, bytes).map_err(|e| file_error(&path, e.to_string()))?;
+        }
+        set_executable(&partial.join("build_engines.sh"))?;
+        let text = serde_json::to_string_pretty(manifest)
+            .map_err(|e| ExportError::Shape(format!("manifest: {e}")))?;
+        let path = partial.join("manifest.json");
+        std::fs::write(&path, text + "\n").map_err(|e| file_error(&path, e.to_string()))?;
+        std::fs::rename(&partial, out).map_err(|e| file_error(out, e.to_string()))
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&partial);
+    }
+    result
+}
+
+#[cfg(unix)]
+fn set_executable(path: &Path) -> Result<(), ExportError> {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o755))
+        .map_err(|e| file_error(path, e.to_string()))
+}
+
+#[cfg(not(unix))]
+fn set_executable(_path: &Path) -> Result<(), ExportError> {
+    Ok(())
+}
+
+/// `build_engines.sh`: trtexec FP16 engines, the encoder's LayerNorm layers pinned to FP32, the
+/// workspace from `WORKSPACE_MIB`; then `check_engines.py` on the test case.
+fn build_engines_script(encoder: Option<&GraphInfo>) -> String {
+    let mut s = String::from(
+        "#!/bin/sh\n\
+         # Builds the TensorRT engines of this bundle on the target (Jetson Xavier NX, JetPack 5.1,\n\
+         # TensorRT 8.5): engines are tied to the device and the TensorRT version.\n\
+         # FP16, except the decomposed LayerNorm layers, which stay FP32 (their reductions overflow\n\
+         # in FP16: NVIDIA/TensorRT#2564). Then checks each engine on the bundle's test case.\n\
+         # Usage: ./build_engines.sh   (TRTEXEC=/path/to/trtexec WORKSPACE_MIB=2048 to override)\n\
+         set -eu\n\
+         cd \"$(dirname \"$0\")\"\n\
+         TRTEXEC=${TRTEXEC:-}\n\
+         if [ -z \"$TRTEXEC\" ]; then\n\
+         \x20 if command -v trtexec >/dev/null 2>&1; then TRTEXEC=trtexec;\n\
+         \x20 elif [ -x /usr/src/tensorrt/bin/trtexec ]; then TRTEXEC=/usr/src/tensorrt/bin/trtexec;\n\
+         \x20 else echo \"build_engines.sh: trtexec not found (JetPack installs it in /usr/src/tensorrt/bin)\" >&2; exit 1; fi\n\
+         fi\n\
+         WORKSPACE_MIB=${WORKSPACE_MIB:-2048}\n",
+    );
+    if let Some(enc) = encoder {
+        let layers: Vec<String> = enc
+            .fp32_layers
+            .iter()
+            .map(|n| format!("{n}:fp32"))
+            .collect();
+        s.push_str(&format!(
+            "\"$TRTEXEC\" --onnx=encoder.onnx --saveEngine=encoder.engine --fp16 \\\n  --precisionConstraints=obey \\\n  --layerPrecisions={} \\\n  --memPoolSize=workspace:\"$WORKSPACE_MIB\"\n",
+            layers.join(",")
+        ));
+    }
+    s.push_str(
+        "\"$TRTEXEC\" --onnx=decoder.onnx --saveEngine=decoder.engine --fp16 \\\n  --memPoolSize=workspace:\"$WORKSPACE_MIB\"\n\
+         python3 check_engines.py --trtexec \"$TRTEXEC\"\n",
+    );
+    s
+}
+
+/// Runs each engine on the recorded test inputs through trtexec (`--loadInputs`,
+/// `--exportOutput`) and compares with the recorded tract outputs; standard library only.
+const CHECK_ENGINES_PY: &str = include_str!("check_engines.py");
+
+/// What `bundle verify` found.
+#[derive(Debug, Clone)]
+pub struct VerifyReport {
+    pub files: usize,
+    pub grid_error_m: f32,
+    pub feature_error: Option<f32>,
+}
+
+/// A bundle-relative path from the manifest: plain names below the bundle, nothing else.
+fn bundle_path(dir: &Path, name: &str) -> Result<PathBuf, ExportError> {
+    let ok = !name.is_empty()
+        && !name.starts_with('/')
+        && !name.contains('\\')
+        && name
+            .split('/')
+            .all(|part| !part.is_empty() && part != "." && part != "..");
+    if ok {
+        Ok(dir.join(name))
+    } else {
+        Err(ExportError::Bundle {
+            path: dir.join("manifest.json").display().to_string(),
+            message: format!("file entry {name:?} is not a plain path inside the bundle"),
+        })
+    }
+}
+
+/// Checks a bundle: every file's size and hash, then both graphs run in tract on the test case
+/// and give the recorded outputs. The first mismatch is an error naming the file.
+pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
+    let manifest_path = dir.join("manifest.json");
+    let bundle_error = |message: String| ExportError::Bundle {
+        path: manifest_path.display().to_string(),
+        message,
+    };
+    let text = std::fs::read_to_string(&manifest_path)
+        .map_err(|e| file_error(&manifest_path, e.to_string()))?;
+    let manifest: BundleManifest = serde_json::from_str(&text)
+        .map_err(|e| bundle_error(format!("not a bundle manifest: {e}")))?;
+    if manifest.format_version != BUNDLE_FORMAT {
+        return Err(bundle_error(format!(
+            "bundle format {} (this depthgen reads {BUNDLE_FORMAT})",
+            manifest.format_version
+        )));
+    }
+    let mut contents: BTreeMap<String, Vec<u8>> = BTreeMap::new();
+    for (name, entry) in &manifest.files {
+        let path = bundle_path(dir, name)?;
+        let bytes = std::fs::read(&path).map_err(|e| file_error(&path, e.to_string()))?;
+        if bytes.len() as u64 != entry.bytes {
+            return Err(file_error(
+                &path,
+                format!("{} bytes, the manifest says {}", bytes.len(), entry.bytes),
+            ));
+        }
+        let sha = fsio::hex(&Sha256::digest(&bytes));
+        if sha != entry.sha256 {
+            return Err(file_error(
+                &path,
+                format!(
+                    "sha256 {sha}, the manifest says {} (file changed)",
+                    entry.sha256
+                ),
+            ));
+        }
+        contents.insert(name.clone(), bytes);
+    }
+    let get = |name: &str| {
+        contents
+            .get(name)
+            .ok_or_else(|| bundle_error(format!("{name} is not among the hashed files")))
+    };
+    let shape_of = |info: &GraphInfo, input: bool| -> Vec<usize> {
+        let b = if input { &info.inputs } else { &info.outputs };
+        b.first().map(|b| b.shape.clone()).unwrap_or_default()
+    };
+    let count = |s: &[usize]| s.iter().product::<usize>();
+    let mut feature_error = None;
+    if let Some(enc) = &manifest.encoder {
+        let (Some(input_name), Some(features_name)) =
+            (&manifest.test.encoder_input, &manifest.test.features)
+        else {
+            return Err(bundle_error(
+                "an encoder without its test input and features".into(),
+            ));
+        };
+        let in_shape = shape_of(enc, true);
+        let out_shape = shape_of(enc, false);
+        let input = from_le_bytes(&dir.join(input_name), get(input_name)?, count(&in_shape))?;
+        let recorded = from_le_bytes(
+            &dir.join(features_name),
+            get(features_name)?,
+            count(&out_shape),
+        )?;
+        let model = OnnxModel::load(get(&enc.file)?, &enc.file)?;
+        let out = model.run(&[(&in_shape, &input)])?;
+        let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
+        let e = max_abs_diff(&features, &recorded);
+        if e.is_nan() || e > FEATURE_TOLERANCE {
+            return Err(file_error(
+                &dir.join(&enc.file),
+                format!("features differ from the recorded ones by {e}"),
+            ));
+        }
+        feature_error = Some(e);
+    }
+    let dec = &manifest.decoder;
+    let in_shape = shape_of(dec, true);
+    let name = &manifest.test.decoder_input;
+    let input = from_le_bytes(&dir.join(name), get(name)?, count(&in_shape))?;
+    let model = OnnxModel::load(get(&dec.file)?, &dec.file)?;
+    let outputs = model.run(&[(&in_shape, &input)])?;
+    let grid = dec
+        .outputs
+        .iter()
+        .position(|b| b.name == crate::decoder::GRID_OUTPUT)
+        .and_then(|i| outputs.get(i))
+        .map(|(_, v)| v.clone())
+        .ok_or_else(|| bundle_error("decoder.onnx has no grid output".into()))?;
+    let grid_error_m = max_abs_diff(&grid, &manifest.test.expected_grid);
+    if grid_error_m.is_nan() || grid_error_m > GRID_TOLERANCE_M {
+        return Err(file_error(
+            &dir.join(&dec.file),
+            format!("grid differs from the recorded one by {grid_error_m} m"),
+        ));
+    }
+    Ok(VerifyReport {
+        files: manifest.files.len(),
+        grid_error_m,
+        feature_error,
+    })
+}

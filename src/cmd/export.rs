@@ -1,0 +1,274 @@
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, bail};
+use clap::{Args, Subcommand, ValueEnum};
+use depthgen_datasets::image::decode_png_rgb;
+use depthgen_datasets::{Manifest, SequenceReader};
+use depthgen_deploy::nmpc::NmpcConfig;
+use depthgen_export::bundle::{
+    EncoderInputChoice, EncoderSource, ExportRequest, verify_bundle, write_bundle,
+};
+use depthgen_train::{EncoderConfig, PosInterp, Version};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum VersionArg {
+    V1,
+    V2,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum InterpArg {
+    Official,
+    Transformers,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum InputArg {
+    /// float32 (1, H, W, 3) pixel values 0..255 at the camera size; resize + normalisation in the graph.
+    Camera,
+    /// float32 (1, 3, h, w) at the encoder size, normalised by the caller.
+    Normalized,
+}
+
+/// Export a trained run for the drone: ONNX graphs (TensorRT 8.5 op set), test case, engine
+/// build script, manifest with hashes.
+#[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+    depthgen export --run runs/dw --encoder-weights depth_anything_v2_vits.pth --out bundle\n  \
+    depthgen export --run runs/scratch --out bundle-scratch\n  \
+    depthgen bundle verify bundle")]
+pub struct ExportArgs {
+    /// The trained run (config.json + weights.safetensors).
+    #[arg(long)]
+    run: PathBuf,
+    /// The bundle folder to create (must not exist, or be empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// Depth-Anything checkpoint the run's features were made with (cached-encoder runs), or a
+    /// Hugging Face model id found in the local HF cache.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = VersionArg::V2)]
+    version: VersionArg,
+    #[arg(long, value_enum, default_value_t = InterpArg::Official)]
+    pos_interp: InterpArg,
+    /// Attention heads (default: width / 64, 6 for ViT-S).
+    #[arg(long)]
+    heads: Option<usize>,
+    /// What encoder.onnx takes.
+    #[arg(long, value_enum, default_value_t = InputArg::Camera)]
+    encoder_input: InputArg,
+    /// The dataset whose camera and collision model the bundle records [default: the run's].
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// The test frame (PNG at the camera size) [default: the middle frame of the dataset's
+    /// first test sequence].
+    #[arg(long)]
+    frame: Option<PathBuf>,
+    /// NMPC config (JSON, as `nmpc sim --config`) recorded for cfmpc [default: the shipped one].
+    #[arg(long)]
+    nmpc_config: Option<PathBuf>,
+    /// Also build the TensorRT engines here (needs trtexec on PATH, i.e. TensorRT installed).
+    #[arg(long)]
+    engine: bool,
+}
+
+/// Deployment bundles.
+#[derive(Debug, Args)]
+pub struct BundleArgs {
+    #[command(subcommand)]
+    command: BundleCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum BundleCommand {
+    /// Check a bundle: every file's hash, and both graphs run in tract on the test case give the
+    /// recorded outputs.
+    #[command(after_help = "Example:\n  depthgen bundle verify bundle")]
+    Verify {
+        /// The bundle folder.
+        bundle: PathBuf,
+    },
+}
+
+fn run_config(run: &Path) -> anyhow::Result<depthgen_train::trainer::RunConfig> {
+    let path = run.join("config.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("--run {}: reading {}", run.display(), path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a run config", path.display()))
+}
+
+/// The dataset's manifest and the test frame: the middle frame of the first test sequence (or
+/// the first sequence when there is no test split).
+fn dataset_frame(dir: &Path) -> anyhow::Result<(Manifest, Option<(Vec<u8>, u32, u32)>)> {
+    let manifest_path = dir.join("manifest.json");
+    let manifest = Manifest::read(&manifest_path)
+        .with_context(|| format!("dataset {}: reading its manifest", dir.display()))?;
+    let entry = manifest
+        .splits
+        .test
+        .first()
+        .and_then(|i| manifest.sequences.iter().find(|s| s.record.index == *i))
+        .or_else(|| manifest.sequences.first());
+    let frame = match entry {
+        None => None,
+        Some(e) => {
+            let path = dir.join(&e.file);
+            let mut reader = SequenceReader::open(&path)
+                .with_context(|| format!("opening {}", path.display()))?;
+            let n = reader.len();
+            if n == 0 {
+                None
+            } else {
+                let f = reader
+                    .frame(n / 2)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                Some((f.rgb, f.width, f.height))
+            }
+        }
+    };
+    Ok((manifest, frame))
+}
+
+pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
+    let run = run_config(&args.run)?;
+    let data_dir = args
+        .dataset
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(&run.data_dir));
+    let (manifest, dataset_frame) = dataset_frame(&data_dir).with_context(|| {
+        format!(
+            "the bundle records the dataset's camera and collision model: give --dataset DIR if {} moved",
+            data_dir.display()
+        )
+    })?;
+    let frame = match &args.frame {
+        Some(path) => {
+            let bytes =
+                std::fs::read(path).with_context(|| format!("--frame {}", path.display()))?;
+            decode_png_rgb(&bytes)
+                .with_context(|| format!("--frame {}: not an RGB PNG", path.display()))
+                .map(|(w, h, rgb)| (rgb, w, h))?
+        }
+        None => dataset_frame.with_context(|| {
+            format!(
+                "dataset {} has no frames: give --frame PNG",
+                data_dir.display()
+            )
+        })?,
+    };
+    let encoder = match &args.encoder_weights {
+        None => None,
+        Some(w) => Some(EncoderSource {
+            weights: depthgen_train::weights::resolve(w)?,
+            config: EncoderConfig {
+                version: match args.version {
+                    VersionArg::V1 => Version::V1,
+                    VersionArg::V2 => Version::V2,
+                },
+                pos_interp: match args.pos_interp {
+                    InterpArg::Official => PosInterp::Official,
+                    InterpArg::Transformers => PosInterp::Transformers,
+                },
+                heads: args.heads,
+            },
+            input: match args.encoder_input {
+                InputArg::Camera => EncoderInputChoice::Camera,
+                InputArg::Normalized => EncoderInputChoice::Normalized,
+            },
+        }),
+    };
+    if encoder.is_some() && run.shape.encoder == depthgen_train::model::EncoderKind::Scratch {
+        bail!(
+            "--encoder-weights: run {} is a scratch baseline (no Depth-Anything encoder)",
+            args.run.display()
+        );
+    }
+    let nmpc = match &args.nmpc_config {
+        None => NmpcConfig::default(),
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("--nmpc-config {}", path.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("--nmpc-config {}: not an NMPC config", path.display()))?
+        }
+    };
+    let req = ExportRequest {
+        run_dir: args.run.clone(),
+        encoder,
+        frame,
+        camera: manifest.camera,
+        collision_model: manifest.collision_model,
+        nmpc,
+        git_revision: env!("DEPTHGEN_GIT_REVISION").to_string(),
+    };
+    let report = write_bundle(&req, &args.out)?;
+    let m = &report.manifest;
+    if let Some(e) = &m.encoder {
+        println!(
+            "encoder.onnx: {} parameters, {:.2} GFMA, inputs {:?}, {} FP32 layers",
+            e.parameters,
+            e.fma as f64 / 1e9,
+            e.inputs.iter().map(|b| &b.shape).collect::<Vec<_>>(),
+            e.fp32_layers.len()
+        );
+    }
+    println!(
+        "decoder.onnx: {} parameters, {:.3} GFMA, input {:?}",
+        m.decoder.parameters,
+        m.decoder.fma as f64 / 1e9,
+        m.decoder.inputs.first().map(|b| &b.shape)
+    );
+    println!(
+        "test case: tract grid vs reference max error {:.2e} m{}",
+        m.test.grid_error_m,
+        m.test
+            .feature_error
+            .map(|e| format!(", features {e:.2e}"))
+            .unwrap_or_default()
+    );
+    println!("bundle written to {}", report.dir.display());
+    if args.engine {
+        build_engines(&report.dir)?;
+    }
+    Ok(())
+}
+
+/// Builds the engines with the bundle's own script where TensorRT is installed.
+fn build_engines(dir: &Path) -> anyhow::Result<()> {
+    let found = std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join("trtexec").is_file()));
+    if !found {
+        bail!(
+            "--engine: trtexec is not on PATH (TensorRT is not installed here); the bundle is written: run {}/build_engines.sh on the Jetson",
+            dir.display()
+        );
+    }
+    let status = std::process::Command::new("sh")
+        .arg(dir.join("build_engines.sh"))
+        .status()
+        .context("running build_engines.sh")?;
+    if !status.success() {
+        bail!("build_engines.sh failed ({status})");
+    }
+    Ok(())
+}
+
+pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
+    match &args.command {
+        BundleCommand::Verify { bundle } => {
+            let report = verify_bundle(bundle)?;
+            println!(
+                "{}: {} files match their hashes; decoder grid within {:.1e} m{} of the recorded test case",
+                bundle.display(),
+                report.files,
+                report.grid_error_m,
+                report
+                    .feature_error
+                    .map(|e| format!(", encoder features within {e:.1e}"))
+                    .unwrap_or_default()
+            );
+            Ok(())
+        }
+    }
+}
