@@ -1,3 +1,5 @@
-//! Integration tests of depthgen-deploy: NMPC equivalence with acados and its robustness.
+//! Integration tests of depthgen-deploy: NMPC equivalence with acados and its robustness; the
+//! cfmpc runtime and protocol.
 
 mod nmpc;
+mod runtime;

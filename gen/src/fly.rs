@@ -17,6 +17,9 @@ use depthgen_deploy::collision::smooth::{
 use depthgen_deploy::collision::{GRID_COLS, GRID_ROWS};
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
+use depthgen_deploy::runtime::client::CfmpcClient;
+use depthgen_deploy::runtime::protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg};
+use depthgen_deploy::runtime::{Controller, ControllerConfig, line_reference};
 use mujoco_rs::prelude::*;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -279,7 +282,10 @@ pub struct FlightResult {
 /// Wall-clock figures of one flight (kept apart: they differ between runs).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct FlightTiming {
+    /// NMPC solve time per control step, µs.
     pub solve_us: Vec<f64>,
+    /// State sent to command received (the solve plus, for cfmpc, the UDP round trip), µs.
+    pub link_us: Vec<f64>,
     pub wall_s: f64,
     pub sim_s: f64,
 }
@@ -321,19 +327,6 @@ fn start_and_goal(cfg: &FlyConfig, world: &World) -> ([f64; 3], [f64; 3]) {
     ([x0, free_y(x0), z], [x1, free_y(x1), z])
 }
 
-/// The straight reference of thesis fig. 4.1: hover 0.5 s, then the cruise speed toward the
-/// goal (ignoring obstacles), then hold.
-fn reference_at(start: &[f64; 3], goal: &[f64; 3], speed: f64, t: f64) -> ([f64; 3], [f64; 3]) {
-    let d: [f64; 3] = std::array::from_fn(|i| goal[i] - start[i]);
-    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
-    let s = (speed * (t - 0.5)).clamp(0.0, len);
-    let moving = s > 0.0 && s < len;
-    (
-        std::array::from_fn(|i| start[i] + d[i] / len * s),
-        std::array::from_fn(|i| if moving { d[i] / len * speed } else { 0.0 }),
-    )
-}
-
 /// Patches of the `depth` mode: the depth min-pooled into `block` px blocks.
 fn depth_patches(
     depth: &[f32],
@@ -372,20 +365,122 @@ fn depth_patches(
 #[derive(Debug)]
 struct Delivery {
     due_step: u64,
-    frame_step: u64,
+    frame_ns: u64,
     camera_in_world: [f64; 3],
     world_from_camera: [f64; 4],
-    patches: Vec<WorldPatch>,
+    obstacles: FrameObstacles,
 }
 
-/// R(q) for a unit quaternion (w, x, y, z).
-fn rotation_world_from(q: &[f64; 4]) -> [[f64; 3]; 3] {
-    let r = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        q[0], q[1], q[2], q[3],
-    ))
-    .to_rotation_matrix();
-    let m = r.matrix();
-    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+/// What a frame tells the controller.
+#[derive(Debug)]
+enum FrameObstacles {
+    /// The 4 x 7 grid (oracle, run:DIR): the deployment path, also over the cfmpc protocol.
+    Grid(Vec<f32>),
+    /// Patches already in the world (depth mode; in process only).
+    Patches(Vec<WorldPatch>),
+}
+
+/// Which controller closes the loop.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ControllerChoice {
+    /// The deployment controller in this process.
+    InProcess,
+    /// A `cfmpc` process started per flight, over the UDP protocol on loopback.
+    Cfmpc { binary: std::path::PathBuf },
+}
+
+/// The controller of one flight: in process, or a cfmpc process (with its config file).
+enum ControlLink {
+    Local(Box<Controller>),
+    Remote {
+        client: CfmpcClient,
+        _config: tempfile::NamedTempFile,
+    },
+}
+
+impl ControlLink {
+    fn open(
+        choice: &ControllerChoice,
+        cfg: ControllerConfig,
+        x0: &State,
+    ) -> Result<Self, GenError> {
+        match choice {
+            ControllerChoice::InProcess => Ok(ControlLink::Local(Box::new(
+                Controller::new(cfg, x0).map_err(|e| GenError::Plan(e.to_string()))?,
+            ))),
+            ControllerChoice::Cfmpc { binary } => {
+                let mut file = tempfile::NamedTempFile::new()
+                    .map_err(|e| GenError::Plan(format!("cfmpc config: {e}")))?;
+                serde_json::to_writer(&mut file, &cfg)
+                    .map_err(|e| GenError::Plan(format!("cfmpc config: {e}")))?;
+                let client =
+                    CfmpcClient::spawn(binary, file.path(), std::time::Duration::from_secs(5))
+                        .map_err(|e| GenError::Plan(e.to_string()))?;
+                Ok(ControlLink::Remote {
+                    client,
+                    _config: file,
+                })
+            }
+        }
+    }
+
+    fn mission(&mut self, stamp_ns: u64, m: MissionMsg) -> Result<(), GenError> {
+        match self {
+            ControlLink::Local(c) => {
+                c.set_mission(stamp_ns, m);
+                Ok(())
+            }
+            ControlLink::Remote { client, .. } => client
+                .mission(stamp_ns, m)
+                .map_err(|e| GenError::Plan(e.to_string())),
+        }
+    }
+
+    fn deliver(&mut self, d: Delivery) -> Result<(), GenError> {
+        let err = |e: String| GenError::Plan(format!("obstacles: {e}"));
+        let (frame_ns, pc, qc) = (d.frame_ns, d.camera_in_world, d.world_from_camera);
+        match (self, d.obstacles) {
+            (ControlLink::Local(c), FrameObstacles::Grid(depth_m)) => c
+                .on_grid(frame_ns, &grid_msg(pc, qc, depth_m))
+                .map_err(|e| err(e.to_string())),
+            (ControlLink::Local(c), FrameObstacles::Patches(p)) => c
+                .on_patches(frame_ns, pc, qc, p)
+                .map_err(|e| err(e.to_string())),
+            (ControlLink::Remote { client, .. }, FrameObstacles::Grid(depth_m)) => client
+                .grid(frame_ns, &grid_msg(pc, qc, depth_m))
+                .map_err(|e| err(e.to_string())),
+            (ControlLink::Remote { .. }, FrameObstacles::Patches(_)) => Err(err(
+                "cfmpc takes grids: the depth mode runs in process only".into(),
+            )),
+        }
+    }
+
+    fn state(&mut self, stamp_ns: u64, s: &StateMsg) -> Result<CommandMsg, GenError> {
+        match self {
+            ControlLink::Local(c) => Ok(c.on_state(stamp_ns, s)),
+            ControlLink::Remote { client, .. } => client
+                .state(stamp_ns, s)
+                .map_err(|e| GenError::Plan(e.to_string())),
+        }
+    }
+
+    /// The solver, where it runs in this process (its plan goes into the flight's MCAP).
+    fn nmpc(&self) -> Option<&Nmpc> {
+        match self {
+            ControlLink::Local(c) => Some(c.nmpc()),
+            ControlLink::Remote { .. } => None,
+        }
+    }
+}
+
+fn grid_msg(camera_in_world: [f64; 3], world_from_camera: [f64; 4], depth_m: Vec<f32>) -> GridMsg {
+    GridMsg {
+        camera_in_world,
+        world_from_camera,
+        rows: GRID_ROWS as u16,
+        cols: GRID_COLS as u16,
+        depth_m,
+    }
 }
 
 /// Output files of one flight (None: nothing written).
@@ -413,6 +508,7 @@ pub fn fly_one(
     perception: Option<&mut dyn Perception>,
     outputs: FlightOutputs<'_>,
     metadata: &BTreeMap<String, String>,
+    controller: &ControllerChoice,
 ) -> Result<(FlightResult, FlightTiming), GenError> {
     let wall = Instant::now();
     let world = flight_world(cfg, seed, index);
@@ -470,10 +566,8 @@ pub fn fly_one(
     let mut x = State::zeros();
     x.fixed_rows_mut::<3>(0).copy_from_slice(&start);
     x[6] = 1.0;
-    let mut nmpc = Nmpc::new(nmpc_cfg.clone(), &x);
     let n = nmpc_cfg.horizon;
     let mut x_ref = vec![State::zeros(); n + 1];
-    let u_ref = nmpc.hover_command();
 
     let dt_s = cfg.physics_dt_s;
     let dt_ns = (dt_s * 1e9).round() as u64;
@@ -489,6 +583,27 @@ pub fn fly_one(
         .sqrt();
     let time_limit = 0.5 + len / cfg.speed_mps + cfg.extra_time_s;
     let latency_steps = (cfg.latency_s / dt_s).round() as u64;
+    // The deployment controller (or cfmpc) with the render camera; memory in whole steps.
+    let keep_steps = (cfg.memory_s / dt_s).round() as u64;
+    let mut link = ControlLink::open(
+        controller,
+        ControllerConfig {
+            nmpc: nmpc_cfg.clone(),
+            camera,
+            memory_s: keep_steps as f64 * dt_s,
+            memory_range_m: cfg.memory_range_m,
+            perception_timeout_s: 0.25,
+            state_timeout_s: 1.0,
+        },
+        &x,
+    )?;
+    let mission = MissionMsg {
+        start,
+        goal,
+        speed_mps: cfg.speed_mps,
+        hold_s: 0.5,
+    };
+    link.mission(0, mission)?;
 
     let mut writer = match outputs.mcap {
         Some(path) => Some(FlightWriter::create(path)?),
@@ -506,8 +621,6 @@ pub fn fly_one(
     let mut rotor_krpm = [hover; 4];
     let mut command_krpm = [hover; 4];
     let mut pending: VecDeque<Delivery> = VecDeque::new();
-    let mut memory: VecDeque<(u64, Vec<WorldPatch>)> = VecDeque::new();
-    let mut obstacles: Vec<WorldPatch> = Vec::new();
     let (mut rgb, mut depth) = (Vec::new(), Vec::new());
     let mut camera_patches = Vec::new();
     let mut timing = FlightTiming::default();
@@ -565,7 +678,6 @@ pub fn fly_one(
         if needs_render && step == frame_step(next_frame, cfg.camera.rate_hz, dt_s) {
             let renderer = renderer.as_mut().expect("rendering modes have a renderer");
             renderer.render(&mut data, &mut rgb, &mut depth)?;
-            camera_patches.clear();
             let q = state.world_from_body.quaternion();
             let forward = state.world_from_body * Vector3::x();
             let pitch = depthgen_deploy::collision::camera_pitch(forward.into());
@@ -587,70 +699,49 @@ pub fn fly_one(
                 short_frames += 1;
                 short_sum += exact_d - grid_d;
             }
-            match mode {
-                PerceptionMode::Oracle => camera_patches.extend_from_slice(&cells),
-                PerceptionMode::Depth => depth_patches(
-                    &depth,
-                    &camera,
-                    cfg.depth_block_px,
-                    model_c.max_depth_m,
-                    &mut camera_patches,
-                ),
-                PerceptionMode::Run(_) => {
-                    let model_grid = perception
+            let (pc, qc) = camera_pose(p, [q.w, q.i, q.j, q.k], &mount);
+            let obstacles = match mode {
+                PerceptionMode::Oracle => FrameObstacles::Grid(grid.to_vec()),
+                PerceptionMode::Depth => {
+                    camera_patches.clear();
+                    depth_patches(
+                        &depth,
+                        &camera,
+                        cfg.depth_block_px,
+                        model_c.max_depth_m,
+                        &mut camera_patches,
+                    );
+                    let mut world_patches = Vec::with_capacity(camera_patches.len());
+                    patches_in_world(&camera_patches, pc, qc, &mut world_patches);
+                    FrameObstacles::Patches(world_patches)
+                }
+                PerceptionMode::Run(_) => FrameObstacles::Grid(
+                    perception
                         .as_mut()
                         .expect("checked above")
                         .grid(&rgb, camera.width, camera.height)
-                        .map_err(GenError::Plan)?;
-                    model_c.grid_patches(&model_grid, &camera, &mut camera_patches);
-                }
-                PerceptionMode::None => {}
-            }
-            let (pc, qc) = camera_pose(p, [q.w, q.i, q.j, q.k], &mount);
-            let mut world_patches = Vec::with_capacity(camera_patches.len());
-            patches_in_world(&camera_patches, pc, qc, &mut world_patches);
+                        .map_err(GenError::Plan)?
+                        .to_vec(),
+                ),
+                PerceptionMode::None => FrameObstacles::Patches(Vec::new()),
+            };
             if let Some(w) = writer.as_mut() {
                 w.write_grid(time_ns, &grid, exact_d)?;
             }
-            pending.push_back(Delivery {
-                due_step: step + latency_steps,
-                frame_step: step,
-                camera_in_world: pc,
-                world_from_camera: qc,
-                patches: world_patches,
-            });
+            if *mode != PerceptionMode::None {
+                pending.push_back(Delivery {
+                    due_step: step + latency_steps,
+                    frame_ns: time_ns,
+                    camera_in_world: pc,
+                    world_from_camera: qc,
+                    obstacles,
+                });
+            }
             next_frame += 1;
         }
         while pending.front().is_some_and(|d| d.due_step <= step) {
             let d = pending.pop_front().expect("checked");
-            // Obstacles of older frames count only where this frame cannot see (outside its
-            // horizontal field of view) and near the drone.
-            let pc = d.camera_in_world;
-            let r = rotation_world_from(&d.world_from_camera);
-            let tan_half_fovx = f64::from(camera.width) / 2.0 / camera.fx;
-            obstacles.clear();
-            obstacles.extend_from_slice(&d.patches);
-            let keep_steps = (cfg.memory_s / dt_s).round() as u64;
-            memory.retain(|(s, _)| s + keep_steps >= d.frame_step);
-            for (_, old) in &memory {
-                for patch in old {
-                    let v: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pc[i]);
-                    // camera_from_world = R^T
-                    let z = r[0][2] * v[0] + r[1][2] * v[1] + r[2][2] * v[2];
-                    let x = r[0][0] * v[0] + r[1][0] * v[1] + r[2][0] * v[2];
-                    let range = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                    let unseen = z <= 0.0 || x.abs() > z * tan_half_fovx;
-                    if unseen && range <= cfg.memory_range_m {
-                        obstacles.push(*patch);
-                    }
-                }
-            }
-            obstacles.truncate(nmpc_cfg.collision.max_patches);
-            nmpc.set_obstacles(&obstacles)
-                .map_err(|e| GenError::Plan(format!("obstacles: {e}")))?;
-            if cfg.memory_s > 0.0 {
-                memory.push_back((d.frame_step, d.patches));
-            }
+            link.deliver(d)?;
         }
 
         if step.is_multiple_of(control_every) {
@@ -666,27 +757,20 @@ pub fn fly_one(
             xm[7] = q.i;
             xm[8] = q.j;
             xm[9] = q.k;
-            for (j, node) in x_ref.iter_mut().enumerate() {
-                let (rp, rv) =
-                    reference_at(&start, &goal, cfg.speed_mps, t + j as f64 * nmpc_cfg.dt_s);
-                *node = State::zeros();
-                node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
-                node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
-                node[6] = 1.0;
-            }
             let t0 = Instant::now();
-            let result = nmpc.step(&xm, &x_ref, &u_ref);
-            timing.solve_us.push(t0.elapsed().as_secs_f64() * 1e6);
-            command_krpm = match result {
-                Ok(info) => std::array::from_fn(|i| info.u0[i].clamp(0.0, params.rotor_krpm_max)),
-                Err(_) => {
-                    // NaN or QP failure: hover, and start the next step from scratch.
-                    nmpc = Nmpc::new(nmpc_cfg.clone(), &xm);
-                    [hover; 4]
-                }
-            };
-            let cs = nmpc.collision_probabilities();
-            let c_now = cs.first().copied().unwrap_or(0.0);
+            let cmd = link.state(
+                time_ns,
+                &StateMsg {
+                    p: std::array::from_fn(|i| xm[i]),
+                    v: std::array::from_fn(|i| xm[3 + i]),
+                    q: std::array::from_fn(|i| xm[6 + i]),
+                    w: std::array::from_fn(|i| xm[10 + i]),
+                },
+            )?;
+            timing.solve_us.push(f64::from(cmd.solve_us));
+            timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
+            command_krpm = cmd.rotor_krpm;
+            let c_now = f64::from(cmd.collision_probability);
             c_sum += c_now;
             c_n += 1;
             c_max = c_max.max(c_now);
@@ -699,19 +783,25 @@ pub fn fly_one(
                 .sum::<f64>()
                 .sqrt();
             last_p = p;
-            let (p_ref, v_ref) = reference_at(&start, &goal, cfg.speed_mps, t);
+            let (p_ref, v_ref) = line_reference(&mission, t);
             if step.is_multiple_of(control_every * 2) {
                 path.push(PathSample { p, p_ref, c: c_now });
             }
             if let Some(w) = writer.as_mut() {
+                for (j, node) in x_ref.iter_mut().enumerate() {
+                    let (rp, rv) = line_reference(&mission, t + j as f64 * nmpc_cfg.dt_s);
+                    *node = State::zeros();
+                    node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
+                    node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
+                    node[6] = 1.0;
+                }
                 let qd = [q.w, q.i, q.j, q.k];
                 w.write_control(
                     time_ns,
                     &state,
                     qd,
-                    p_ref,
-                    v_ref,
-                    &nmpc,
+                    (p_ref, v_ref),
+                    (link.nmpc(), &cmd),
                     &x_ref,
                     min_clearance,
                 )?;
@@ -840,9 +930,8 @@ impl FlightWriter {
         time_ns: u64,
         state: &crate::controller::BodyState,
         q: [f64; 4],
-        p_ref: [f64; 3],
-        v_ref: [f64; 3],
-        nmpc: &Nmpc,
+        (p_ref, v_ref): ([f64; 3], [f64; 3]),
+        (nmpc, cmd): (Option<&Nmpc>, &CommandMsg),
         x_ref: &[State],
         min_clearance: f64,
     ) -> Result<(), GenError> {
@@ -858,20 +947,22 @@ impl FlightWriter {
             segment: 0,
         };
         self.inner.write_json(self.state, time_ns, &drone_state)?;
-        let xs = nmpc.predicted_states();
-        let p: Vec<[f64; 3]> = xs.iter().map(|x| [x[0], x[1], x[2]]).collect();
-        let v: Vec<[f64; 3]> = xs.iter().map(|x| [x[3], x[4], x[5]]).collect();
-        self.inner
-            .write_json(self.plan, time_ns, &PlanMessage { p: &p, v: &v })?;
+        // The plan is known where the solver runs in this process.
+        if let Some(nmpc) = nmpc {
+            let xs = nmpc.predicted_states();
+            let p: Vec<[f64; 3]> = xs.iter().map(|x| [x[0], x[1], x[2]]).collect();
+            let v: Vec<[f64; 3]> = xs.iter().map(|x| [x[3], x[4], x[5]]).collect();
+            self.inner
+                .write_json(self.plan, time_ns, &PlanMessage { p: &p, v: &v })?;
+        }
         let p: Vec<[f64; 3]> = x_ref.iter().map(|x| [x[0], x[1], x[2]]).collect();
         let v: Vec<[f64; 3]> = x_ref.iter().map(|x| [x[3], x[4], x[5]]).collect();
         self.inner
             .write_json(self.reference, time_ns, &PlanMessage { p: &p, v: &v })?;
-        let c = nmpc.collision_probabilities();
         let msg = CollisionMessage {
-            c,
-            c0: c.first().copied().unwrap_or(0.0),
-            obstacles: nmpc.obstacles().len(),
+            c: nmpc.map_or(&[], Nmpc::collision_probabilities),
+            c0: f64::from(cmd.collision_probability),
+            obstacles: cmd.obstacles as usize,
             min_clearance_m: min_clearance,
         };
         Ok(self.inner.write_json(self.collision, time_ns, &msg)?)
@@ -1021,15 +1112,6 @@ mod tests {
         let (lo, hi) = wilson_interval(0, 50);
         assert!(lo.abs() < 1e-12);
         assert!((hi - 0.0713).abs() < 1e-3, "{hi}");
-    }
-
-    #[test]
-    fn reference_goes_straight_then_holds() {
-        let (s, g) = ([0.0, 0.0, 1.5], [10.0, 0.0, 1.5]);
-        assert_eq!(reference_at(&s, &g, 2.0, 0.2), (s, [0.0; 3]));
-        let (p, v) = reference_at(&s, &g, 2.0, 2.5);
-        assert!((p[0] - 4.0).abs() < 1e-12 && v == [2.0, 0.0, 0.0]);
-        assert_eq!(reference_at(&s, &g, 2.0, 60.0), (g, [0.0; 3]));
     }
 
     #[test]

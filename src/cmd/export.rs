@@ -98,9 +98,12 @@ fn run_config(run: &Path) -> anyhow::Result<depthgen_train::trainer::RunConfig> 
     serde_json::from_str(&text).with_context(|| format!("{}: not a run config", path.display()))
 }
 
+/// RGB bytes, width, height.
+type RgbFrame = (Vec<u8>, u32, u32);
+
 /// The dataset's manifest and the test frame: the middle frame of the first test sequence (or
 /// the first sequence when there is no test split).
-fn dataset_frame(dir: &Path) -> anyhow::Result<(Manifest, Option<(Vec<u8>, u32, u32)>)> {
+fn dataset_frame(dir: &Path) -> anyhow::Result<(Manifest, Option<RgbFrame>)> {
     let manifest_path = dir.join("manifest.json");
     let manifest = Manifest::read(&manifest_path)
         .with_context(|| format!("dataset {}: reading its manifest", dir.display()))?;

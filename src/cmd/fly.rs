@@ -8,8 +8,8 @@ use clap::Args;
 use depthgen_datasets::fsio::write_atomic;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
 use depthgen_gen::fly::{
-    FlightOutputs, FlightResult, FlightTiming, FlyConfig, Outcome, Perception, PerceptionMode,
-    fly_one, wilson_interval,
+    ControllerChoice, FlightOutputs, FlightResult, FlightTiming, FlyConfig, Outcome, Perception,
+    PerceptionMode, fly_one, wilson_interval,
 };
 use depthgen_gen::world::Family;
 use depthgen_train::perception::RunPerception;
@@ -72,6 +72,44 @@ pub struct FlyArgs {
     /// No progress bar and no summary on stdout (the files are written all the same).
     #[arg(long)]
     quiet: bool,
+    /// Who closes the loop: the deployment controller in this process, or a `cfmpc` process
+    /// per flight over the UDP protocol on loopback (grids only: not with --perception depth).
+    #[arg(long, value_enum, default_value_t = ControllerArg::InProcess)]
+    controller: ControllerArg,
+    /// The cfmpc binary for --controller cfmpc [default: `cfmpc` beside this executable].
+    #[arg(long)]
+    cfmpc: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ControllerArg {
+    InProcess,
+    Cfmpc,
+}
+
+/// The controller of every flight; a cfmpc binary must exist before the first flight.
+fn controller_choice(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result<ControllerChoice> {
+    if args.controller == ControllerArg::InProcess {
+        return Ok(ControllerChoice::InProcess);
+    }
+    if modes.contains(&PerceptionMode::Depth) {
+        bail!(
+            "--controller cfmpc takes grids over the protocol: --perception depth runs in process only"
+        );
+    }
+    let binary = match &args.cfmpc {
+        Some(b) => b.clone(),
+        None => std::env::current_exe()
+            .context("locating this executable")?
+            .with_file_name("cfmpc"),
+    };
+    if !binary.is_file() {
+        bail!(
+            "--controller cfmpc: {} not found (build it with `cargo build -p depthgen-deploy --bin cfmpc`, or give --cfmpc PATH)",
+            binary.display()
+        );
+    }
+    Ok(ControllerChoice::Cfmpc { binary })
 }
 
 /// Adapts a trained run to the closed loop's perception interface.
@@ -226,6 +264,7 @@ fn fly_all(
     let results: Mutex<Vec<Option<(FlightResult, FlightTiming)>>> =
         Mutex::new(vec![None; jobs.len()]);
     let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let controller = controller_choice(args, modes)?;
     let mut metadata = BTreeMap::new();
     metadata.insert("config".into(), serde_json::to_string(cfg)?);
     metadata.insert("seed".into(), seed.to_string());
@@ -274,6 +313,7 @@ fn fly_all(
                                 png: png.as_deref(),
                             },
                             &metadata,
+                            &controller,
                         )
                         .map_err(|e| anyhow::anyhow!("flight {w} ({}): {e}", mode.name()))
                     };
@@ -340,21 +380,25 @@ fn progress(total: u64, quiet: bool) -> ProgressBar {
 }
 
 fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
-    let mut per_mode: BTreeMap<String, (Vec<f64>, f64, f64)> = BTreeMap::new();
+    let mut per_mode: BTreeMap<String, (Vec<f64>, Vec<f64>, f64, f64)> = BTreeMap::new();
     for (r, t) in flights {
         let e = per_mode.entry(r.perception.clone()).or_default();
         e.0.extend_from_slice(&t.solve_us);
-        e.1 += t.sim_s;
-        e.2 += t.wall_s;
+        e.1.extend_from_slice(&t.link_us);
+        e.2 += t.sim_s;
+        e.3 += t.wall_s;
     }
     let modes: Vec<_> = per_mode
         .into_iter()
-        .map(|(mode, (mut solve, sim, wall))| {
+        .map(|(mode, (mut solve, mut link, sim, wall))| {
             solve.sort_by(f64::total_cmp);
+            link.sort_by(f64::total_cmp);
             serde_json::json!({
                 "perception": mode,
                 "solve_us_median": percentile(&solve, 50.0),
                 "solve_us_p99": percentile(&solve, 99.0),
+                "state_to_command_us_median": percentile(&link, 50.0),
+                "state_to_command_us_p99": percentile(&link, 99.0),
                 "control_steps": solve.len(),
                 "sim_s_per_wall_s": sim / wall.max(1e-9),
             })

@@ -5,6 +5,8 @@
 //! the same controller in process, so the in-process loop and the `cfmpc` process over UDP are
 //! one algorithm.
 
+/// A UDP client of cfmpc (spawns the process for `fly --controller cfmpc`).
+pub mod client;
 /// The versioned UDP protocol (deploy/PROTOCOL.md).
 pub mod protocol;
 
@@ -181,6 +183,8 @@ pub struct Controller {
     cells: Vec<CameraPatch>,
     last_grid_ns: Option<u64>,
     stale_cleared: bool,
+    /// Whether the solver has stepped (before that, a mission moves its first guess).
+    stepped: bool,
 }
 
 /// Errors of the controller's inputs.
@@ -231,6 +235,7 @@ impl Controller {
             cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
             last_grid_ns: None,
             stale_cleared: false,
+            stepped: false,
             cfg,
         })
     }
@@ -244,8 +249,23 @@ impl Controller {
         &self.nmpc
     }
 
+    /// Before the first step, the solver's first guess becomes hover at `p` (as the drone
+    /// waits at a mission's start), so every controller given the same messages agrees.
+    fn first_guess_at(&mut self, p: [f64; 3]) {
+        if self.stepped {
+            return;
+        }
+        let mut x0 = State::zeros();
+        x0.fixed_rows_mut::<3>(0).copy_from_slice(&p);
+        x0[6] = 1.0;
+        self.nmpc = Nmpc::new(self.cfg.nmpc.clone(), &x0);
+        // The obstacles fitted the same capacity before.
+        let _ = self.nmpc.set_obstacles(&self.obstacles);
+    }
+
     /// Starts a straight-line mission at `stamp_ns`.
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
+        self.first_guess_at(mission.start);
         self.reference = Some(Reference::Line {
             start_ns: stamp_ns,
             mission,
@@ -254,6 +274,9 @@ impl Controller {
 
     /// Follows sampled points from `stamp_ns`.
     pub fn set_trajectory(&mut self, stamp_ns: u64, trajectory: TrajectoryMsg) {
+        if let Some((p, _)) = trajectory.points.first() {
+            self.first_guess_at(*p);
+        }
         self.reference = Some(Reference::Points {
             start_ns: stamp_ns,
             trajectory,
@@ -368,6 +391,7 @@ impl Controller {
             node[6] = 1.0;
         }
         let t0 = Instant::now();
+        self.stepped = true;
         let result = self.nmpc.step(&x, &self.x_ref, &self.u_ref);
         let solve_us = t0.elapsed().as_secs_f64() * 1e6;
         let max = self.cfg.nmpc.quadrotor.rotor_krpm_max;

@@ -1,0 +1,198 @@
+//! cfmpc: the collision-aware NMPC of the drone as a UDP service (protocol: deploy/PROTOCOL.md).
+//! Each state estimate is answered with rotor commands from one SQP-RTI step; grids with their
+//! camera pose stamps update the obstacles; a mission or trajectory sets the reference. Without a
+//! state for `state_timeout_s` it sends hover commands flagged STALE_STATE to the last sender.
+
+use std::io::Write as _;
+use std::net::{SocketAddr, UdpSocket};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use depthgen_deploy::nmpc::model::State;
+use depthgen_deploy::runtime::protocol::{self, Message};
+use depthgen_deploy::runtime::{Controller, ControllerConfig};
+
+/// The collision-aware NMPC at the control rate, over UDP.
+#[derive(Debug, Parser)]
+#[command(
+    name = "cfmpc",
+    version,
+    after_help = "Example:\n  cfmpc --config bundle/cfmpc.json --listen 0.0.0.0:47800"
+)]
+struct Args {
+    /// Controller config (JSON: nmpc, camera, memory, timeouts; `cfmpc.json` of a bundle)
+    /// [default: the shipped settings].
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Address to listen on (port 0: any free port; the address is printed first on stdout).
+    #[arg(long, default_value = "127.0.0.1:47800")]
+    listen: SocketAddr,
+    /// Send commands here [default: the sender of the latest state].
+    #[arg(long)]
+    reply_to: Option<SocketAddr>,
+    /// Exit after this many seconds without a datagram, printing the timing summary.
+    #[arg(long)]
+    exit_when_idle: Option<f64>,
+    /// Print the effective config as JSON and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+fn load_config(args: &Args) -> Result<ControllerConfig, String> {
+    let Some(path) = &args.config else {
+        return Ok(ControllerConfig::default());
+    };
+    let text =
+        std::fs::read_to_string(path).map_err(|e| format!("--config {}: {e}", path.display()))?;
+    serde_json::from_str(&text)
+        .map_err(|e| format!("--config {}: not a cfmpc config: {e}", path.display()))
+}
+
+/// Median, 99th percentile and maximum of solve times (µs).
+fn summary(solve_us: &mut [f32]) -> String {
+    if solve_us.is_empty() {
+        return "no control steps".into();
+    }
+    solve_us.sort_by(f32::total_cmp);
+    let at = |q: f64| solve_us[((solve_us.len() - 1) as f64 * q).round() as usize];
+    format!(
+        "{} steps, solve median {:.0} us, p99 {:.0} us, max {:.0} us",
+        solve_us.len(),
+        at(0.5),
+        at(0.99),
+        at(1.0)
+    )
+}
+
+fn run(args: &Args) -> Result<(), String> {
+    let cfg = load_config(args)?;
+    if args.print_config {
+        let text = serde_json::to_string_pretty(&cfg).map_err(|e| e.to_string())?;
+        let _ = writeln!(std::io::stdout(), "{text}");
+        return Ok(());
+    }
+    let mut x0 = State::zeros();
+    x0[6] = 1.0;
+    let state_timeout = Duration::from_secs_f64(cfg.state_timeout_s);
+    let mut controller = Controller::new(cfg, &x0).map_err(|e| format!("config: {e}"))?;
+    let socket =
+        UdpSocket::bind(args.listen).map_err(|e| format!("--listen {}: {e}", args.listen))?;
+    let local = socket.local_addr().map_err(|e| e.to_string())?;
+    socket
+        .set_read_timeout(Some(state_timeout))
+        .map_err(|e| e.to_string())?;
+    {
+        let mut out = std::io::stdout();
+        let _ = writeln!(out, "cfmpc listening on {local}");
+        let _ = out.flush();
+    }
+    let probe_reply = serde_json::json!({
+        "protocol": protocol::VERSION,
+        "cfmpc": env!("CARGO_PKG_VERSION"),
+        "config": controller.config(),
+    })
+    .to_string();
+    let mut buf = vec![0u8; 65536];
+    let mut out = Vec::with_capacity(512);
+    let mut peer = args.reply_to;
+    let mut solve_us: Vec<f32> = Vec::new();
+    let mut bad = 0u64;
+    let mut last_rx = Instant::now();
+    // When, and the seq and stamp of the latest state (stale hovers echo them).
+    let mut last_state: Option<(Instant, u32, u64)> = None;
+    let mut last_stale_sent = Instant::now();
+    loop {
+        match socket.recv_from(&mut buf) {
+            Ok((n, from)) => {
+                last_rx = Instant::now();
+                match protocol::decode(&buf[..n]) {
+                    Ok((h, Message::State(s))) => {
+                        if args.reply_to.is_none() {
+                            peer = Some(from);
+                        }
+                        let cmd = controller.on_state(h.stamp_ns, &s);
+                        if cmd.status & protocol::status::SOLVED != 0 {
+                            solve_us.push(cmd.solve_us);
+                        }
+                        protocol::encode(h.seq, h.stamp_ns, &Message::Command(cmd), &mut out);
+                        if let Some(to) = peer {
+                            let _ = socket.send_to(&out, to);
+                        }
+                        last_state = Some((Instant::now(), h.seq, h.stamp_ns));
+                    }
+                    Ok((h, Message::Grid(g))) => {
+                        if let Err(e) = controller.on_grid(h.stamp_ns, &g) {
+                            bad += 1;
+                            eprintln_quiet(&format!("cfmpc: grid {} from {from}: {e}", h.seq));
+                        }
+                    }
+                    Ok((h, Message::Mission(m))) => controller.set_mission(h.stamp_ns, m),
+                    Ok((h, Message::Trajectory(t))) => controller.set_trajectory(h.stamp_ns, t),
+                    Ok((h, Message::Probe)) => {
+                        protocol::encode(
+                            h.seq,
+                            h.stamp_ns,
+                            &Message::ProbeReply(probe_reply.clone()),
+                            &mut out,
+                        );
+                        let _ = socket.send_to(&out, from);
+                    }
+                    Ok((h, other)) => {
+                        bad += 1;
+                        eprintln_quiet(&format!(
+                            "cfmpc: ignoring {:?} {} from {from}",
+                            other.kind(),
+                            h.seq
+                        ));
+                    }
+                    Err(e) => {
+                        bad += 1;
+                        if bad <= 10 {
+                            eprintln_quiet(&format!("cfmpc: datagram from {from}: {e}"));
+                        }
+                    }
+                }
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(e) => return Err(format!("receiving on {local}: {e}")),
+        }
+        // Stale state: hover commands at the timeout's rate until states come back.
+        if let (Some((at, seq, stamp)), Some(to)) = (last_state, peer)
+            && at.elapsed() > state_timeout
+            && last_stale_sent.elapsed() > state_timeout
+        {
+            let cmd = controller.stale_state_command();
+            protocol::encode(seq, stamp, &Message::Command(cmd), &mut out);
+            let _ = socket.send_to(&out, to);
+            last_stale_sent = Instant::now();
+        }
+        if let Some(idle) = args.exit_when_idle
+            && last_rx.elapsed().as_secs_f64() > idle
+        {
+            break;
+        }
+    }
+    eprintln_quiet(&format!(
+        "cfmpc: {}; {bad} datagrams refused",
+        summary(&mut solve_us)
+    ));
+    Ok(())
+}
+
+/// Writes a line to stderr, ignoring a closed stream.
+fn eprintln_quiet(line: &str) {
+    let _ = writeln!(std::io::stderr(), "{line}");
+}
+
+fn main() {
+    let args = Args::parse();
+    if let Err(e) = run(&args) {
+        eprintln_quiet(&format!("cfmpc: {e}"));
+        std::process::exit(2);
+    }
+}

@@ -1,0 +1,308 @@
+//! The deployment runtime: protocol round trips and refusals, the controller's fallbacks, and
+//! the cfmpc process over UDP on loopback giving bit-identical commands to the in-process
+//! controller in a closed loop (the quadrotor model as the plant, a wall seen through grids).
+
+use std::time::Duration;
+
+use depthgen_deploy::collision::smooth::camera_pose;
+use depthgen_deploy::nmpc::model::{Input, State, rk4};
+use depthgen_deploy::runtime::client::CfmpcClient;
+use depthgen_deploy::runtime::protocol::{
+    self, CommandMsg, GridMsg, Message, MissionMsg, ProtocolError, StateMsg, TrajectoryMsg, status,
+};
+use depthgen_deploy::runtime::{Controller, ControllerConfig, line_reference};
+use proptest::prelude::*;
+
+fn state_msg(x: &State) -> StateMsg {
+    StateMsg {
+        p: std::array::from_fn(|i| x[i]),
+        v: std::array::from_fn(|i| x[3 + i]),
+        q: std::array::from_fn(|i| x[6 + i]),
+        w: std::array::from_fn(|i| x[10 + i]),
+    }
+}
+
+fn hover_at(p: [f64; 3]) -> State {
+    let mut x = State::zeros();
+    x.fixed_rows_mut::<3>(0).copy_from_slice(&p);
+    x[6] = 1.0;
+    x
+}
+
+/// The grid a camera at `x` sees of a wall filling the view at x = `wall_x` (level flight).
+fn wall_grid(cfg: &ControllerConfig, x: &State, wall_x: f64) -> GridMsg {
+    let q = [x[6], x[7], x[8], x[9]];
+    let (pc, qc) = camera_pose([x[0], x[1], x[2]], q, &cfg.nmpc.collision.mount);
+    let d = (wall_x - pc[0]).clamp(0.05, 10.0) as f32;
+    GridMsg {
+        camera_in_world: pc,
+        world_from_camera: qc,
+        rows: 4,
+        cols: 7,
+        depth_m: vec![d; 28],
+    }
+}
+
+fn round_trip(m: &Message) -> Message {
+    let mut buf = Vec::new();
+    protocol::encode(7, 123_456_789, m, &mut buf);
+    let (h, back) = protocol::decode(&buf).unwrap();
+    assert_eq!((h.seq, h.stamp_ns, h.kind), (7, 123_456_789, m.kind()));
+    back
+}
+
+#[test]
+fn every_message_round_trips_with_the_documented_sizes() {
+    let x = hover_at([1.0, -2.0, 1.5]);
+    let cfg = ControllerConfig::default();
+    let messages = [
+        (Message::State(state_msg(&x)), 128),
+        (Message::Grid(wall_grid(&cfg, &x, 4.0)), 200),
+        (
+            Message::Mission(MissionMsg {
+                start: [0.0, 0.0, 1.5],
+                goal: [20.0, 1.0, 1.5],
+                speed_mps: 2.0,
+                hold_s: 0.5,
+            }),
+            88,
+        ),
+        (
+            Message::Trajectory(TrajectoryMsg {
+                dt_s: 0.1,
+                points: vec![([0.0, 0.0, 1.0], [1.0, 0.0, 0.0]); 3],
+            }),
+            40 + 48 * 3,
+        ),
+        (
+            Message::Command(CommandMsg {
+                rotor_krpm: [7.0, 7.1, 7.2, 7.3],
+                status: status::SOLVED | status::NO_PERCEPTION,
+                qp_iterations: 12,
+                solve_us: 420.5,
+                collision_probability: 0.25,
+                obstacles: 28,
+            }),
+            80,
+        ),
+        (Message::Probe, 24),
+        (Message::ProbeReply("{\"protocol\":1}".into()), 24 + 14),
+    ];
+    for (m, size) in &messages {
+        let mut buf = Vec::new();
+        protocol::encode(1, 0, m, &mut buf);
+        assert_eq!(buf.len(), *size, "{:?}", m.kind());
+        assert_eq!(&round_trip(m), m);
+    }
+}
+
+#[test]
+fn malformed_datagrams_are_refused_by_reason() {
+    let x = hover_at([0.0, 0.0, 1.0]);
+    let mut buf = Vec::new();
+    protocol::encode(1, 0, &Message::State(state_msg(&x)), &mut buf);
+    assert_eq!(protocol::decode(&buf[..10]), Err(ProtocolError::Short(10)));
+    let mut bad = buf.clone();
+    bad[0] = b'X';
+    assert!(matches!(
+        protocol::decode(&bad),
+        Err(ProtocolError::Magic(_))
+    ));
+    let mut bad = buf.clone();
+    bad[4] = 2;
+    assert_eq!(protocol::decode(&bad), Err(ProtocolError::Version(2)));
+    let mut bad = buf.clone();
+    bad[6] = 99;
+    assert_eq!(protocol::decode(&bad), Err(ProtocolError::Kind(99)));
+    assert!(matches!(
+        protocol::decode(&buf[..buf.len() - 8]),
+        Err(ProtocolError::Length {
+            got: 96,
+            expected: 104,
+            ..
+        })
+    ));
+    let cfg = ControllerConfig::default();
+    let mut grid = wall_grid(&cfg, &x, 3.0);
+    grid.depth_m[5] = f32::NAN;
+    protocol::encode(2, 0, &Message::Grid(grid), &mut buf);
+    let e = protocol::decode(&buf).unwrap_err();
+    assert!(e.to_string().contains("cell 5"), "{e}");
+}
+
+proptest! {
+    /// No byte string panics the decoder; a valid header over random bytes is refused or decoded.
+    #[test]
+    fn decoding_arbitrary_bytes_never_panics(body in proptest::collection::vec(any::<u8>(), 0..400), kind in 0u16..10) {
+        let mut bytes = b"CFMP".to_vec();
+        bytes.extend_from_slice(&1u16.to_le_bytes());
+        bytes.extend_from_slice(&kind.to_le_bytes());
+        bytes.extend_from_slice(&[0; 16]);
+        bytes.extend_from_slice(&body);
+        let _ = protocol::decode(&bytes);
+        let _ = protocol::decode(&body);
+    }
+}
+
+#[test]
+fn the_line_reference_holds_moves_and_stops() {
+    let m = MissionMsg {
+        start: [0.0, 0.0, 1.5],
+        goal: [10.0, 0.0, 1.5],
+        speed_mps: 2.0,
+        hold_s: 0.5,
+    };
+    assert_eq!(line_reference(&m, 0.2), (m.start, [0.0; 3]));
+    let (p, v) = line_reference(&m, 2.5);
+    assert!((p[0] - 4.0).abs() < 1e-12 && v == [2.0, 0.0, 0.0]);
+    assert_eq!(line_reference(&m, 60.0), (m.goal, [0.0; 3]));
+}
+
+#[test]
+fn the_controller_falls_back_to_hover_and_flags_why() {
+    let cfg = ControllerConfig::default();
+    let hover = cfg.nmpc.quadrotor.hover_krpm();
+    let x = hover_at([0.0, 0.0, 1.5]);
+    let mut c = Controller::new(cfg.clone(), &x).unwrap();
+    // No mission yet: hover, flagged.
+    let cmd = c.on_state(0, &state_msg(&x));
+    assert_eq!(cmd.rotor_krpm, [hover; 4]);
+    assert_eq!(cmd.status, status::NO_REFERENCE | status::NO_PERCEPTION);
+    c.set_mission(
+        0,
+        MissionMsg {
+            start: [0.0, 0.0, 1.5],
+            goal: [10.0, 0.0, 1.5],
+            speed_mps: 2.0,
+            hold_s: 0.0,
+        },
+    );
+    let cmd = c.on_state(10_000_000, &state_msg(&x));
+    assert_eq!(cmd.status, status::SOLVED | status::NO_PERCEPTION);
+    // A grid: 28 patches, no flag while fresh.
+    c.on_grid(20_000_000, &wall_grid(&cfg, &x, 3.0)).unwrap();
+    let cmd = c.on_state(30_000_000, &state_msg(&x));
+    assert_eq!(cmd.status, status::SOLVED);
+    assert_eq!(cmd.obstacles, 28);
+    assert!(cmd.collision_probability > 0.0);
+    // Stale perception: no collision term, flagged.
+    let late = 20_000_000 + (cfg.perception_timeout_s * 1e9) as u64 + 1_000_000;
+    let cmd = c.on_state(late, &state_msg(&x));
+    assert_eq!(cmd.status, status::SOLVED | status::PERCEPTION_STALE);
+    assert_eq!(cmd.obstacles, 0);
+    assert!(c.nmpc().obstacles().is_empty());
+    // NaN in the state: hover.
+    let mut nan = state_msg(&x);
+    nan.v[1] = f64::NAN;
+    let cmd = c.on_state(late + 10_000_000, &nan);
+    assert_eq!(cmd.rotor_krpm, [hover; 4]);
+    assert_ne!(cmd.status & status::INVALID_STATE, 0);
+    assert_ne!(cmd.status & status::HOVER_FALLBACK, 0);
+    // A grid of the wrong size is an error, not a panic.
+    let mut g = wall_grid(&cfg, &x, 3.0);
+    g.rows = 2;
+    g.depth_m.truncate(14);
+    assert!(c.on_grid(late, &g).is_err());
+    // Stale state (cfmpc's timer): hover.
+    assert_eq!(c.stale_state_command().rotor_krpm, [hover; 4]);
+}
+
+/// The closed loop through the real cfmpc process equals the in-process controller step for
+/// step, bit for bit; the wall ahead makes the collision term work.
+#[test]
+fn cfmpc_over_udp_on_loopback_equals_the_in_process_controller() {
+    let cfg = ControllerConfig::default();
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("cfmpc.json");
+    std::fs::write(&config, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let mut remote = CfmpcClient::spawn(
+        std::path::Path::new(env!("CARGO_BIN_EXE_cfmpc")),
+        &config,
+        Duration::from_secs(10),
+    )
+    .unwrap();
+    let probe = remote.probe().unwrap();
+    let probe: serde_json::Value = serde_json::from_str(&probe).unwrap();
+    assert_eq!(probe["protocol"], 1);
+    assert_eq!(probe["config"]["nmpc"]["horizon"], cfg.nmpc.horizon);
+
+    let start = [0.0, 0.0, 1.5];
+    let mission = MissionMsg {
+        start,
+        goal: [12.0, 0.0, 1.5],
+        speed_mps: 2.0,
+        hold_s: 0.5,
+    };
+    let mut x = hover_at(start);
+    let mut local = Controller::new(cfg.clone(), &x).unwrap();
+    local.set_mission(0, mission);
+    remote.mission(0, mission).unwrap();
+    let wall_x = 5.0;
+    let (mut max_c, mut min_gap) = (0.0f32, f64::INFINITY);
+    for step in 0..300u64 {
+        let stamp = step * 10_000_000;
+        if step % 3 == 0 {
+            let g = wall_grid(&cfg, &x, wall_x);
+            local.on_grid(stamp, &g).unwrap();
+            remote.grid(stamp, &g).unwrap();
+        }
+        let s = state_msg(&x);
+        let a = local.on_state(stamp, &s);
+        let b = remote.state(stamp, &s).unwrap();
+        assert_eq!(a.rotor_krpm, b.rotor_krpm, "step {step}");
+        assert_eq!(
+            (
+                a.status,
+                a.qp_iterations,
+                a.obstacles,
+                a.collision_probability
+            ),
+            (
+                b.status,
+                b.qp_iterations,
+                b.obstacles,
+                b.collision_probability
+            ),
+            "step {step}"
+        );
+        max_c = max_c.max(b.collision_probability);
+        let u = Input::from_column_slice(&b.rotor_krpm);
+        x = rk4(&cfg.nmpc.quadrotor, &x, &u, 0.01);
+        min_gap = min_gap.min(wall_x - x[0]);
+    }
+    assert!(
+        max_c > 0.05,
+        "the wall entered the collision term (max c {max_c})"
+    );
+    assert!(
+        min_gap > 0.3,
+        "the drone kept clear of the wall ({min_gap} m)"
+    );
+}
+
+#[test]
+fn cfmpc_sends_flagged_hover_when_states_stop() {
+    let cfg = ControllerConfig {
+        state_timeout_s: 0.05,
+        ..ControllerConfig::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("cfmpc.json");
+    std::fs::write(&config, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let mut client = CfmpcClient::spawn(
+        std::path::Path::new(env!("CARGO_BIN_EXE_cfmpc")),
+        &config,
+        Duration::from_secs(10),
+    )
+    .unwrap();
+    let x = hover_at([0.0, 0.0, 1.5]);
+    let first = client.state(0, &state_msg(&x)).unwrap();
+    assert_ne!(first.status & status::NO_REFERENCE, 0);
+    let stale = client.next_command().unwrap();
+    assert_eq!(
+        stale.status,
+        status::STALE_STATE | status::HOVER_FALLBACK,
+        "no state for longer than the timeout"
+    );
+    assert_eq!(stale.rotor_krpm, [cfg.nmpc.quadrotor.hover_krpm(); 4]);
+}
