@@ -24,7 +24,7 @@ fn tiny<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
 fn help_lists_subcommands_and_each_has_an_example() {
     let out = run(&["--help"]);
     let text = String::from_utf8_lossy(&out.stdout);
-    for sub in ["gen", "world", "merge"] {
+    for sub in ["gen", "world", "merge", "fly", "export", "bundle"] {
         assert!(text.contains(sub), "{text}");
         let sub_help = run(&[sub, "--help"]);
         assert!(
@@ -770,6 +770,29 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
         serde_json::from_slice(&std::fs::read(flights.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["modes"][0]["flights"], 1);
     assert!(flights.join("run-scratch/flight-00000.png").exists());
+    // The same flight through a cfmpc process over UDP: the same record, byte for byte.
+    let via_cfmpc = dir.path().join("flights-cfmpc");
+    let o = run(&[
+        "fly",
+        "--out",
+        via_cfmpc.to_str().unwrap(),
+        "--worlds",
+        "1",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--perception",
+        &perception,
+        "--controller",
+        "cfmpc",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read(flights.join("flights.json")).unwrap(),
+        std::fs::read(via_cfmpc.join("flights.json")).unwrap()
+    );
+
+    export_and_verify_bundles(dir.path(), &cached_run, &scratch_run);
 
     let ab = runs.join("ablate");
     let o = run(&[
@@ -820,6 +843,126 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     }
     let tpu = run(&["train", "--data", d, "--out", unused, "--device", "tpu"]);
     assert!(String::from_utf8_lossy(&tpu.stderr).contains("expected cpu, gpu or cuda"));
+}
+
+/// Bundles of both runs verify; a changed byte, a path out of the bundle, a missing encoder and
+/// an existing output are refused by name.
+fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) {
+    let bundle = dir.join("bundle");
+    let o = run(&[
+        "export",
+        "--run",
+        cached_run.to_str().unwrap(),
+        "--encoder-weights",
+        REDUCED_ENCODER,
+        "--heads",
+        "2",
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in [
+        "manifest.json",
+        "encoder.onnx",
+        "decoder.onnx",
+        "build_engines.sh",
+        "check_engines.py",
+        "cfmpc.json",
+        "test/frame.png",
+        "test/features.f32",
+    ] {
+        assert!(bundle.join(f).exists(), "{f}");
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(bundle.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["encoder"]["opset"], 17);
+    let ops: Vec<&str> = manifest["encoder"]["op_types"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert!(
+        ops.contains(&"Erf") && !ops.contains(&"LayerNormalization"),
+        "{ops:?}"
+    );
+    let script = std::fs::read_to_string(bundle.join("build_engines.sh")).unwrap();
+    assert!(
+        script.contains("--layerPrecisions=blocks.0.norm1.mean:fp32"),
+        "{script}"
+    );
+    assert!(script.contains("--precisionConstraints=obey") && script.contains("--fp16"));
+    let v = run(&["bundle", "verify", bundle.to_str().unwrap()]);
+    let out = String::from_utf8_lossy(&v.stdout);
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    assert!(out.contains("answered a probe"), "{out}");
+
+    // One changed byte in the decoder is named.
+    let tampered = dir.join("tampered");
+    std::fs::create_dir_all(tampered.join("test")).unwrap();
+    for entry in walk(&bundle) {
+        let rel = entry.strip_prefix(&bundle).unwrap();
+        std::fs::copy(&entry, tampered.join(rel)).unwrap();
+    }
+    let mut bytes = std::fs::read(tampered.join("decoder.onnx")).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 1;
+    std::fs::write(tampered.join("decoder.onnx"), &bytes).unwrap();
+    let v = run(&["bundle", "verify", tampered.to_str().unwrap()]);
+    let msg = String::from_utf8_lossy(&v.stderr);
+    assert!(
+        !v.status.success() && msg.contains("decoder.onnx") && msg.contains("sha256"),
+        "{msg}"
+    );
+    // A manifest entry outside the bundle.
+    std::fs::write(tampered.join("decoder.onnx"), {
+        bytes[mid] ^= 1;
+        &bytes
+    })
+    .unwrap();
+    let text = std::fs::read_to_string(tampered.join("manifest.json"))
+        .unwrap()
+        .replace("\"test/frame.png\"", "\"../frame.png\"");
+    std::fs::write(tampered.join("manifest.json"), text).unwrap();
+    let v = run(&["bundle", "verify", tampered.to_str().unwrap()]);
+    let msg = String::from_utf8_lossy(&v.stderr);
+    assert!(!v.status.success() && msg.contains("../frame.png"), "{msg}");
+
+    // The scratch baseline exports without encoder weights; the cached run needs them.
+    let scratch_bundle = dir.join("bundle-scratch");
+    let o = run(&[
+        "export",
+        "--run",
+        scratch_run.to_str().unwrap(),
+        "--out",
+        scratch_bundle.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!scratch_bundle.join("encoder.onnx").exists());
+    let v = run(&["bundle", "verify", scratch_bundle.to_str().unwrap()]);
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    let o = run(&[
+        "export",
+        "--run",
+        cached_run.to_str().unwrap(),
+        "--out",
+        dir.join("no-encoder").to_str().unwrap(),
+    ]);
+    let msg = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && msg.contains("--encoder-weights"),
+        "{msg}"
+    );
+    assert!(!dir.join("no-encoder").exists());
+    let o = run(&[
+        "export",
+        "--run",
+        scratch_run.to_str().unwrap(),
+        "--out",
+        scratch_bundle.to_str().unwrap(),
+    ]);
+    let msg = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && msg.contains("not empty"), "{msg}");
 }
 
 #[test]

@@ -11,6 +11,8 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use depthgen_datasets::fsio;
 use depthgen_deploy::nmpc::NmpcConfig;
+use depthgen_deploy::runtime::ControllerConfig;
+use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::{CollisionModel, PinholeCamera};
 use depthgen_train::model::{EncoderKind, bins_tensor};
 use depthgen_train::perception::scratch_input;
@@ -123,6 +125,18 @@ pub struct BundleManifest {
     pub test: TestCase,
     /// The engine build: script, precision and what stays FP32.
     pub engines: EngineBuild,
+    /// The controller's config (`cfmpc.json`) and the cfmpc builds in the bundle.
+    pub cfmpc: CfmpcInfo,
+}
+
+/// The deployment binary in the bundle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CfmpcInfo {
+    pub config: String,
+    /// (target triple, file).
+    pub binaries: Vec<(String, String)>,
+    pub protocol_version: u16,
 }
 
 /// How the TensorRT engines are (or were) built.
@@ -165,6 +179,8 @@ pub struct ExportRequest {
     pub collision_model: CollisionModel,
     pub nmpc: NmpcConfig,
     pub git_revision: String,
+    /// cfmpc builds to include: (target triple, binary).
+    pub cfmpc: Vec<(String, PathBuf)>,
 }
 
 /// What an export wrote.
@@ -449,6 +465,21 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
         "check_engines.py".into(),
         CHECK_ENGINES_PY.as_bytes().to_vec(),
     ));
+    let controller = ControllerConfig {
+        nmpc: req.nmpc.clone(),
+        camera: req.camera,
+        ..ControllerConfig::default()
+    };
+    let text = serde_json::to_string_pretty(&controller)
+        .map_err(|e| ExportError::Shape(format!("cfmpc.json: {e}")))?;
+    files.push(("cfmpc.json".into(), (text + "\n").into_bytes()));
+    let mut binaries = Vec::new();
+    for (target, path) in &req.cfmpc {
+        let bytes = std::fs::read(path).map_err(|e| file_error(path, e.to_string()))?;
+        let name = format!("cfmpc-{target}");
+        binaries.push((target.clone(), name.clone()));
+        files.push((name, bytes));
+    }
 
     let manifest = BundleManifest {
         format_version: BUNDLE_FORMAT,
@@ -491,6 +522,11 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
             precision: "FP16, with the decomposed LayerNorm layers (encoder.fp32_layers) kept in FP32: TensorRT's FP16 overflows in their reductions (NVIDIA/TensorRT#2564)".into(),
             tensorrt: "8.5 (JetPack 5.1); engines are tied to the device and TensorRT version, so they are built on the target".into(),
             note: "build_engines.sh runs trtexec, then check_engines.py runs each engine on the test case and compares with the recorded tract outputs".into(),
+        },
+        cfmpc: CfmpcInfo {
+            config: "cfmpc.json".into(),
+            binaries,
+            protocol_version: depthgen_deploy::runtime::protocol::VERSION,
         },
     };
     write_files(out, &files, &manifest)?;
@@ -541,6 +577,11 @@ fn write_files(
             std::fs::write(&path, bytes).map_err(|e| file_error(&path, e.to_string()))?;
         }
         set_executable(&partial.join("build_engines.sh"))?;
+        for (name, _) in files {
+            if name.starts_with("cfmpc-") {
+                set_executable(&partial.join(name))?;
+            }
+        }
         let text = serde_json::to_string_pretty(manifest)
             .map_err(|e| ExportError::Shape(format!("manifest: {e}")))?;
         let path = partial.join("manifest.json");
@@ -613,6 +654,60 @@ pub struct VerifyReport {
     pub files: usize,
     pub grid_error_m: f32,
     pub feature_error: Option<f32>,
+    /// Per cfmpc build: target and what its probe said (or why it was not run).
+    pub cfmpc: Vec<(String, String)>,
+}
+
+/// The launcher a cfmpc build for `target` needs here: none for the host's architecture,
+/// `qemu-aarch64` (user mode, when on PATH) for aarch64 elsewhere.
+fn launcher_for(target: &str) -> Result<Option<PathBuf>, String> {
+    let arch = target.split('-').next().unwrap_or_default();
+    if arch == std::env::consts::ARCH {
+        return Ok(None);
+    }
+    if arch == "aarch64" {
+        let found = std::env::var_os("PATH").and_then(|p| {
+            std::env::split_paths(&p)
+                .map(|d| d.join("qemu-aarch64"))
+                .find(|q| q.is_file())
+        });
+        return found
+            .map(Some)
+            .ok_or_else(|| "not run: qemu-aarch64 is not on PATH".to_string());
+    }
+    Err(format!("not run: no way to run {arch} here"))
+}
+
+/// Starts a cfmpc build with the bundle's config and asks it for its versions.
+fn probe_cfmpc(dir: &Path, file: &str, target: &str, config: &str) -> Result<String, ExportError> {
+    let launcher = match launcher_for(target) {
+        Ok(l) => l,
+        Err(why) => return Ok(why),
+    };
+    let binary = dir.join(file);
+    let mut client = CfmpcClient::spawn_via(
+        launcher.as_deref(),
+        &binary,
+        &dir.join(config),
+        std::time::Duration::from_secs(20),
+    )
+    .map_err(|e| file_error(&binary, e.to_string()))?;
+    let reply = client
+        .probe()
+        .map_err(|e| file_error(&binary, format!("no probe reply: {e}")))?;
+    let v: serde_json::Value = serde_json::from_str(&reply)
+        .map_err(|e| file_error(&binary, format!("probe reply is not JSON: {e}")))?;
+    let version = depthgen_deploy::runtime::protocol::VERSION;
+    if v["protocol"] != serde_json::json!(version) {
+        return Err(file_error(
+            &binary,
+            format!("speaks protocol {}, this bundle {version}", v["protocol"]),
+        ));
+    }
+    Ok(format!(
+        "answered a probe (cfmpc {}, protocol {})",
+        v["cfmpc"], v["protocol"]
+    ))
 }
 
 /// A bundle-relative path from the manifest: plain names below the bundle, nothing else.
@@ -732,9 +827,17 @@ pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
             format!("grid differs from the recorded one by {grid_error_m} m"),
         ));
     }
+    let mut cfmpc = Vec::new();
+    for (target, file) in &manifest.cfmpc.binaries {
+        get(file)?;
+        get(&manifest.cfmpc.config)?;
+        let said = probe_cfmpc(dir, file, target, &manifest.cfmpc.config)?;
+        cfmpc.push((target.clone(), said));
+    }
     Ok(VerifyReport {
         files: manifest.files.len(),
         grid_error_m,
         feature_error,
+        cfmpc,
     })
 }

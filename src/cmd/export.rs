@@ -71,10 +71,15 @@ pub struct ExportArgs {
     /// Also build the TensorRT engines here (needs trtexec on PATH, i.e. TensorRT installed).
     #[arg(long)]
     engine: bool,
+    /// A cfmpc built for the Jetson (aarch64-unknown-linux-gnu, glibc <= 2.31; `make bundle`
+    /// builds it) to include beside the host's.
+    #[arg(long)]
+    cfmpc_aarch64: Option<PathBuf>,
 }
 
 /// Deployment bundles.
 #[derive(Debug, Args)]
+#[command(after_help = "Example:\n  depthgen bundle verify bundle")]
 pub struct BundleArgs {
     #[command(subcommand)]
     command: BundleCommand,
@@ -204,6 +209,7 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
         collision_model: manifest.collision_model,
         nmpc,
         git_revision: env!("DEPTHGEN_GIT_REVISION").to_string(),
+        cfmpc: cfmpc_builds(args)?,
     };
     let report = write_bundle(&req, &args.out)?;
     let m = &report.manifest;
@@ -235,6 +241,30 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
         build_engines(&report.dir)?;
     }
     Ok(())
+}
+
+/// The host's cfmpc (beside this executable) and the aarch64 build when given.
+fn cfmpc_builds(args: &ExportArgs) -> anyhow::Result<Vec<(String, PathBuf)>> {
+    let mut builds = Vec::new();
+    let host = std::env::current_exe()
+        .context("locating this executable")?
+        .with_file_name("cfmpc");
+    if host.is_file() {
+        let target = format!("{}-unknown-linux-gnu", std::env::consts::ARCH);
+        builds.push((target, host));
+    } else {
+        eprintln!(
+            "note: no cfmpc beside depthgen ({}); the bundle carries none for this host",
+            host.display()
+        );
+    }
+    if let Some(path) = &args.cfmpc_aarch64 {
+        if !path.is_file() {
+            bail!("--cfmpc-aarch64 {}: no such file", path.display());
+        }
+        builds.push(("aarch64-unknown-linux-gnu".into(), path.clone()));
+    }
+    Ok(builds)
 }
 
 /// Builds the engines with the bundle's own script where TensorRT is installed.
@@ -271,6 +301,9 @@ pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
                     .map(|e| format!(", encoder features within {e:.1e}"))
                     .unwrap_or_default()
             );
+            for (target, said) in &report.cfmpc {
+                println!("cfmpc-{target}: {said}");
+            }
             Ok(())
         }
     }

@@ -70,7 +70,25 @@ impl CfmpcClient {
     /// Starts `binary --listen 127.0.0.1:0 --config CONFIG --exit-when-idle 5` and connects to
     /// the address it prints on its first stdout line.
     pub fn spawn(binary: &Path, config: &Path, timeout: Duration) -> Result<Self, ClientError> {
-        let mut child = Command::new(binary)
+        Self::spawn_via(None, binary, config, timeout)
+    }
+
+    /// [`CfmpcClient::spawn`] through a launcher (`qemu-aarch64` for a cross-built binary).
+    pub fn spawn_via(
+        launcher: Option<&Path>,
+        binary: &Path,
+        config: &Path,
+        timeout: Duration,
+    ) -> Result<Self, ClientError> {
+        let mut command = match launcher {
+            Some(l) => {
+                let mut c = Command::new(l);
+                c.arg(binary);
+                c
+            }
+            None => Command::new(binary),
+        };
+        let mut child = command
             .args([
                 "--listen",
                 "127.0.0.1:0",
