@@ -897,6 +897,26 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
     assert!(out.contains("answered a probe"), "{out}");
 
+    // `bundle run` on the test frame alone gives the recorded grid (the ring starts full of it).
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    std::fs::copy(bundle.join("test/frame.png"), frames.join("a.png")).unwrap();
+    let r = run(&[
+        "bundle",
+        "run",
+        bundle.to_str().unwrap(),
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let expected = manifest["test"]["expected_grid"].as_array().unwrap();
+    let got = line["grid"].as_array().unwrap();
+    assert_eq!(got.len(), 28);
+    for (g, e) in got.iter().zip(expected) {
+        assert!((g.as_f64().unwrap() - e.as_f64().unwrap()).abs() < 1e-5);
+    }
+
     // One changed byte in the decoder is named.
     let tampered = dir.join("tampered");
     std::fs::create_dir_all(tampered.join("test")).unwrap();

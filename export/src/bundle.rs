@@ -465,6 +465,7 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
         "check_engines.py".into(),
         CHECK_ENGINES_PY.as_bytes().to_vec(),
     ));
+    files.push(("perception.py".into(), PERCEPTION_PY.as_bytes().to_vec()));
     let controller = ControllerConfig {
         nmpc: req.nmpc.clone(),
         camera: req.camera,
@@ -648,6 +649,10 @@ fn build_engines_script(encoder: Option<&GraphInfo>) -> String {
 /// `--exportOutput`) and compares with the recorded tract outputs; standard library only.
 const CHECK_ENGINES_PY: &str = include_str!("check_engines.py");
 
+/// The perception side on the Jetson: frames -> engines (or onnxruntime) -> ring -> grid ->
+/// GRID messages to cfmpc; the algorithm of [`crate::perception::BundlePerception`].
+const PERCEPTION_PY: &str = include_str!("perception.py");
+
 /// What `bundle verify` found.
 #[derive(Debug, Clone)]
 pub struct VerifyReport {
@@ -710,6 +715,40 @@ fn probe_cfmpc(dir: &Path, file: &str, target: &str, config: &str) -> Result<Str
     ))
 }
 
+/// Reads and checks `manifest.json` of the bundle in `dir`: the format version, and every path
+/// it names is a plain path inside the bundle.
+pub fn read_manifest(dir: &Path) -> Result<BundleManifest, ExportError> {
+    let manifest_path = dir.join("manifest.json");
+    let bundle_error = |message: String| ExportError::Bundle {
+        path: manifest_path.display().to_string(),
+        message,
+    };
+    let text = std::fs::read_to_string(&manifest_path)
+        .map_err(|e| file_error(&manifest_path, e.to_string()))?;
+    let manifest: BundleManifest = serde_json::from_str(&text)
+        .map_err(|e| bundle_error(format!("not a bundle manifest: {e}")))?;
+    if manifest.format_version != BUNDLE_FORMAT {
+        return Err(bundle_error(format!(
+            "bundle format {} (this depthgen reads {BUNDLE_FORMAT})",
+            manifest.format_version
+        )));
+    }
+    let t = &manifest.test;
+    let mut named: Vec<&str> = vec![&manifest.decoder.file, &t.frame, &t.decoder_input];
+    named.extend(manifest.encoder.as_ref().map(|e| e.file.as_str()));
+    named.extend(t.encoder_input.as_deref());
+    named.extend(t.features.as_deref());
+    named.push(&manifest.cfmpc.config);
+    named.extend(manifest.cfmpc.binaries.iter().map(|(_, f)| f.as_str()));
+    for name in named
+        .into_iter()
+        .chain(manifest.files.keys().map(String::as_str))
+    {
+        bundle_path(dir, name)?;
+    }
+    Ok(manifest)
+}
+
 /// A bundle-relative path from the manifest: plain names below the bundle, nothing else.
 fn bundle_path(dir: &Path, name: &str) -> Result<PathBuf, ExportError> {
     let ok = !name.is_empty()
@@ -736,16 +775,7 @@ pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
         path: manifest_path.display().to_string(),
         message,
     };
-    let text = std::fs::read_to_string(&manifest_path)
-        .map_err(|e| file_error(&manifest_path, e.to_string()))?;
-    let manifest: BundleManifest = serde_json::from_str(&text)
-        .map_err(|e| bundle_error(format!("not a bundle manifest: {e}")))?;
-    if manifest.format_version != BUNDLE_FORMAT {
-        return Err(bundle_error(format!(
-            "bundle format {} (this depthgen reads {BUNDLE_FORMAT})",
-            manifest.format_version
-        )));
-    }
+    let manifest = read_manifest(dir)?;
     let mut contents: BTreeMap<String, Vec<u8>> = BTreeMap::new();
     for (name, entry) in &manifest.files {
         let path = bundle_path(dir, name)?;

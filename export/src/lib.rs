@@ -10,6 +10,8 @@ pub mod decoder;
 pub mod encoder;
 /// The one ONNX graph builder every model is written with.
 pub mod graph;
+/// A bundle as CPU perception: frames -> grid through its graphs in tract.
+pub mod perception;
 /// Running ONNX files in tract.
 pub mod run;
 

@@ -94,6 +94,52 @@ enum BundleCommand {
         /// The bundle folder.
         bundle: PathBuf,
     },
+    /// Run the bundle's graphs in tract on a folder of frames (PNG, sorted by name) with the
+    /// ring of the last H frames; one JSON line per frame: {"frame", "grid"} (m, row-major).
+    /// What the bundle's perception.py must reproduce on the Jetson.
+    #[command(after_help = "Example:\n  depthgen bundle run bundle --frames frames/ > grids.jsonl")]
+    Run {
+        /// The bundle folder.
+        bundle: PathBuf,
+        /// A folder of RGB PNG frames at the camera size.
+        #[arg(long)]
+        frames: PathBuf,
+    },
+}
+
+/// PNG files of a folder, sorted by name.
+fn png_frames(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut frames: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("--frames {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
+        .collect();
+    frames.sort();
+    if frames.is_empty() {
+        bail!("--frames {}: no PNG files", dir.display());
+    }
+    Ok(frames)
+}
+
+fn run_bundle(bundle: &Path, frames: &Path) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let mut perception = depthgen_export::perception::BundlePerception::load(bundle)?;
+    let mut stdout = std::io::stdout().lock();
+    for path in png_frames(frames)? {
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let (w, h, rgb) = decode_png_rgb(&bytes)
+            .with_context(|| format!("{}: not an RGB PNG", path.display()))?;
+        let grid = perception
+            .grid(&rgb, w as usize, h as usize)
+            .with_context(|| format!("{}", path.display()))?;
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+        let line = serde_json::json!({ "frame": name, "grid": grid });
+        if writeln!(stdout, "{line}").is_err() {
+            // A closed stdout (a pipe into head) ends the run quietly.
+            return Ok(());
+        }
+    }
+    Ok(())
 }
 
 fn run_config(run: &Path) -> anyhow::Result<depthgen_train::trainer::RunConfig> {
@@ -306,5 +352,6 @@ pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        BundleCommand::Run { bundle, frames } => run_bundle(bundle, frames),
     }
 }

@@ -1,0 +1,128 @@
+//! A bundle as perception on the CPU: frames in, the 4 x 7 grid out, through the bundle's own
+//! ONNX files in tract, with the ring of the last H encoder outputs (the first frame repeated
+//! until the ring is full, every `stride`-th frame). The same algorithm as the bundle's
+//! `perception.py` on the Jetson; `depthgen bundle run` prints its grids to check that script.
+
+use std::collections::VecDeque;
+use std::path::Path;
+
+use candle_core::Device;
+use depthgen_train::perception::scratch_input;
+use depthgen_train::preprocess::preprocess;
+
+use crate::ExportError;
+use crate::bundle::{BundleManifest, read_manifest};
+use crate::decoder::GRID_OUTPUT;
+use crate::run::OnnxModel;
+
+/// Loaded graphs and the ring.
+#[derive(Debug)]
+pub struct BundlePerception {
+    manifest: BundleManifest,
+    encoder: Option<OnnxModel>,
+    decoder: OnnxModel,
+    ring: VecDeque<Vec<f32>>,
+}
+
+impl BundlePerception {
+    /// Loads the bundle in `dir` (its manifest and graphs; run `bundle verify` for the hashes).
+    pub fn load(dir: &Path) -> Result<Self, ExportError> {
+        let manifest = read_manifest(dir)?;
+        let read = |file: &str| {
+            let path = dir.join(file);
+            std::fs::read(&path).map_err(|e| ExportError::File {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })
+        };
+        let encoder = match &manifest.encoder {
+            Some(e) => Some(OnnxModel::load(&read(&e.file)?, &e.file)?),
+            None => None,
+        };
+        let decoder = OnnxModel::load(&read(&manifest.decoder.file)?, &manifest.decoder.file)?;
+        Ok(Self {
+            manifest,
+            encoder,
+            decoder,
+            ring: VecDeque::new(),
+        })
+    }
+
+    pub fn manifest(&self) -> &BundleManifest {
+        &self.manifest
+    }
+
+    /// One frame's entry of the ring: its features, or the scratch baseline's normalised frame.
+    fn ring_entry(&self, rgb: &[u8], width: usize, height: usize) -> Result<Vec<f32>, ExportError> {
+        let m = &self.manifest;
+        let (Some(encoder), Some(info)) = (&self.encoder, &m.encoder) else {
+            let (ih, iw) = m.preprocessing.input_hw;
+            return Ok(scratch_input(rgb, (height, width), (ih / 8, iw / 8)));
+        };
+        let shape = info
+            .inputs
+            .first()
+            .map(|b| b.shape.clone())
+            .unwrap_or_default();
+        let input: Vec<f32> = if shape.len() == 4 && shape[3] == 3 {
+            // Camera input: float32 pixels, NHWC, at the camera size.
+            if (shape[1], shape[2]) != (height, width) {
+                return Err(ExportError::Shape(format!(
+                    "frame is {width}x{height}, encoder.onnx takes {}x{}",
+                    shape[2], shape[1]
+                )));
+            }
+            rgb.iter().map(|&v| f32::from(v)).collect()
+        } else {
+            let (ih, iw) = m.preprocessing.input_hw;
+            preprocess(rgb, (height, width), (ih, iw), &Device::Cpu)
+                .and_then(|t| Ok(t.flatten_all()?.to_vec1()?))
+                .map_err(|e| ExportError::Shape(e.to_string()))?
+        };
+        let out = encoder.run(&[(&shape, &input)])?;
+        Ok(out.into_iter().next().map(|(_, v)| v).unwrap_or_default())
+    }
+
+    /// Adds an RGB frame (row-major, interleaved) and returns the grid (m, row-major).
+    pub fn grid(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<Vec<f32>, ExportError> {
+        if rgb.len() != width * height * 3 {
+            return Err(ExportError::Shape(format!(
+                "frame of {} bytes, expected {width} x {height} x 3",
+                rgb.len()
+            )));
+        }
+        let entry = self.ring_entry(rgb, width, height)?;
+        let (history, stride) = (self.manifest.history.max(1), self.manifest.stride.max(1));
+        let span = (history - 1) * stride + 1;
+        if self.ring.is_empty() {
+            self.ring.extend(std::iter::repeat_n(entry, span));
+        } else {
+            self.ring.push_back(entry);
+            while self.ring.len() > span {
+                self.ring.pop_front();
+            }
+        }
+        let mut x = Vec::new();
+        for j in 0..history {
+            x.extend_from_slice(&self.ring[j * stride]);
+        }
+        let info = &self.manifest.decoder;
+        let shape = info
+            .inputs
+            .first()
+            .map(|b| b.shape.clone())
+            .unwrap_or_default();
+        let outputs = self.decoder.run(&[(&shape, &x)])?;
+        info.outputs
+            .iter()
+            .position(|b| b.name == GRID_OUTPUT)
+            .and_then(|i| outputs.into_iter().nth(i))
+            .map(|(_, v)| v)
+            .ok_or_else(|| ExportError::Tract("decoder.onnx has no grid output".into()))
+    }
+}
