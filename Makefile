@@ -1,5 +1,5 @@
 # The two commands of the README. Both bootstrap what they need (idempotent).
-.PHONY: demo test bootstrap bench lint
+.PHONY: demo test bootstrap bench lint bundle
 
 bootstrap:
 	@bash scripts/bootstrap.sh
@@ -17,6 +17,10 @@ demo: bootstrap
 ## Run the whole test suite.
 test: bootstrap
 	cargo test --workspace
+
+## cfmpc for the Jetson (aarch64, glibc 2.31), checked under qemu; RUN=<run> also writes a bundle.
+bundle: bootstrap
+	bash scripts/bundle.sh
 
 bench: bootstrap
 	cargo build --release --bin depthgen
