@@ -58,10 +58,21 @@ qemu-aarch64 "$BIN" --version
 CFMPC_CROSS_BIN="$BIN" CFMPC_CROSS_LAUNCHER="$(command -v qemu-aarch64)" \
   cargo test -p depthgen-deploy --test deploy cross_built -- --ignored --nocapture
 
+# --- cfmpc's source, vendored, built offline from the tar as the Jetson would ---------------------
+SRC_DIR="$ROOT/target/cfmpc-src"
+python3 scripts/vendor_cfmpc.py "$SRC_DIR"
+tar --sort=name --mtime=@0 --owner=0 --group=0 --numeric-owner -C "$ROOT/target" -cf "$ROOT/target/cfmpc-src.tar" cfmpc-src
+CHECK_DIR="$(mktemp -d)"
+tar -C "$CHECK_DIR" -xf "$ROOT/target/cfmpc-src.tar"
+(cd "$CHECK_DIR/cfmpc-src" && CARGO_TARGET_DIR="$CHECK_DIR/target" cargo build --release --offline --locked -q)
+"$CHECK_DIR/target/release/cfmpc" --version
+rm -rf "$CHECK_DIR"
+log "cfmpc-src.tar builds offline"
+
 # --- the bundle --------------------------------------------------------------------------------
 if [ -n "${RUN:-}" ]; then
   cargo build --release -p depthgen -p depthgen-deploy --bins
-  args=(export --run "$RUN" --out "${OUT:-out/bundle}" --cfmpc-aarch64 "$BIN")
+  args=(export --run "$RUN" --out "${OUT:-out/bundle}" --cfmpc-aarch64 "$BIN" --cfmpc-source "$ROOT/target/cfmpc-src.tar")
   [ -n "${ENCODER:-}" ] && args+=(--encoder-weights "$ENCODER")
   [ -n "${HEADS:-}" ] && args+=(--heads "$HEADS")
   ./target/release/depthgen "${args[@]}"

@@ -136,6 +136,8 @@ pub struct CfmpcInfo {
     pub config: String,
     /// (target triple, file).
     pub binaries: Vec<(String, String)>,
+    /// `cfmpc-src.tar`: `tar xf cfmpc-src.tar && cd cfmpc-src && cargo build --release --offline`.
+    pub source: Option<String>,
     pub protocol_version: u16,
 }
 
@@ -181,6 +183,8 @@ pub struct ExportRequest {
     pub git_revision: String,
     /// cfmpc builds to include: (target triple, binary).
     pub cfmpc: Vec<(String, PathBuf)>,
+    /// cfmpc's source with Cargo.lock and vendored crates, as a tar (`scripts/vendor_cfmpc.py`).
+    pub cfmpc_source: Option<PathBuf>,
 }
 
 /// What an export wrote.
@@ -481,6 +485,14 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
         binaries.push((target.clone(), name.clone()));
         files.push((name, bytes));
     }
+    let source = match &req.cfmpc_source {
+        None => None,
+        Some(path) => {
+            let bytes = std::fs::read(path).map_err(|e| file_error(path, e.to_string()))?;
+            files.push(("cfmpc-src.tar".into(), bytes));
+            Some("cfmpc-src.tar".to_string())
+        }
+    };
 
     let manifest = BundleManifest {
         format_version: BUNDLE_FORMAT,
@@ -527,6 +539,7 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
         cfmpc: CfmpcInfo {
             config: "cfmpc.json".into(),
             binaries,
+            source,
             protocol_version: depthgen_deploy::runtime::protocol::VERSION,
         },
     };

@@ -75,6 +75,10 @@ pub struct ExportArgs {
     /// builds it) to include beside the host's.
     #[arg(long)]
     cfmpc_aarch64: Option<PathBuf>,
+    /// cfmpc's source tree as a tar (Cargo.lock + vendored crates; `make bundle` makes it with
+    /// scripts/vendor_cfmpc.py) to include, so it builds offline on the Jetson.
+    #[arg(long)]
+    cfmpc_source: Option<PathBuf>,
 }
 
 /// Deployment bundles.
@@ -256,6 +260,7 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
         nmpc,
         git_revision: env!("DEPTHGEN_GIT_REVISION").to_string(),
         cfmpc: cfmpc_builds(args)?,
+        cfmpc_source: args.cfmpc_source.clone(),
     };
     let report = write_bundle(&req, &args.out)?;
     let m = &report.manifest;
