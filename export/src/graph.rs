@@ -166,25 +166,24 @@ impl GraphBuilder {
         if weight {
             self.parameters += count;
         }
-        let name = self.unique(name);
-        self.initializers.push(pb::TensorProto {
-            dims: dims.iter().map(|&d| d as i64).collect(),
-            data_type: Elem::F32.onnx(),
-            name: name.clone(),
-            raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            ..Default::default()
-        });
-        Ok(name)
+        let raw = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        Ok(self.initializer(name, dims, Elem::F32, raw))
     }
 
     /// An i64 initializer (shapes, axes, indices).
     pub fn constant_i64(&mut self, name: &str, dims: &[usize], data: &[i64]) -> String {
+        let raw = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.initializer(name, dims, Elem::I64, raw)
+    }
+
+    /// Adds an initializer of little-endian `raw` bytes under a unique name.
+    fn initializer(&mut self, name: &str, dims: &[usize], elem: Elem, raw: Vec<u8>) -> String {
         let name = self.unique(name);
         self.initializers.push(pb::TensorProto {
             dims: dims.iter().map(|&d| d as i64).collect(),
-            data_type: Elem::I64.onnx(),
+            data_type: elem.onnx(),
             name: name.clone(),
-            raw_data: data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            raw_data: raw,
             ..Default::default()
         });
         name

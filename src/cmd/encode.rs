@@ -9,16 +9,36 @@ use depthgen_train::preprocess::preprocess;
 use depthgen_train::{Compute, Encoder, EncoderConfig, Ops, PosInterp, Version};
 use indicatif::{ProgressBar, ProgressStyle};
 
+/// Depth-Anything release (`--version`), shared by encode, features and export.
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum VersionArg {
+pub(crate) enum VersionArg {
     V1,
     V2,
 }
 
+impl From<VersionArg> for Version {
+    fn from(v: VersionArg) -> Self {
+        match v {
+            VersionArg::V1 => Version::V1,
+            VersionArg::V2 => Version::V2,
+        }
+    }
+}
+
+/// Position-embedding interpolation (`--pos-interp`), shared by encode, features and export.
 #[derive(Debug, Clone, Copy, ValueEnum)]
-enum InterpArg {
+pub(crate) enum InterpArg {
     Official,
     Transformers,
+}
+
+impl From<InterpArg> for PosInterp {
+    fn from(v: InterpArg) -> Self {
+        match v {
+            InterpArg::Official => PosInterp::Official,
+            InterpArg::Transformers => PosInterp::Transformers,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -79,14 +99,8 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 impl EncoderArgs {
     fn config(&self) -> EncoderConfig {
         EncoderConfig {
-            version: match self.version {
-                VersionArg::V1 => Version::V1,
-                VersionArg::V2 => Version::V2,
-            },
-            pos_interp: match self.pos_interp {
-                InterpArg::Official => PosInterp::Official,
-                InterpArg::Transformers => PosInterp::Transformers,
-            },
+            version: self.version.into(),
+            pos_interp: self.pos_interp.into(),
             heads: self.heads,
         }
     }

@@ -8,19 +8,9 @@ use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_export::bundle::{
     EncoderInputChoice, EncoderSource, ExportRequest, verify_bundle, write_bundle,
 };
-use depthgen_train::{EncoderConfig, PosInterp, Version};
+use depthgen_train::EncoderConfig;
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum VersionArg {
-    V1,
-    V2,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum InterpArg {
-    Official,
-    Transformers,
-}
+use super::encode::{InterpArg, VersionArg};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum InputArg {
@@ -220,14 +210,8 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
         Some(w) => Some(EncoderSource {
             weights: depthgen_train::weights::resolve(w)?,
             config: EncoderConfig {
-                version: match args.version {
-                    VersionArg::V1 => Version::V1,
-                    VersionArg::V2 => Version::V2,
-                },
-                pos_interp: match args.pos_interp {
-                    InterpArg::Official => PosInterp::Official,
-                    InterpArg::Transformers => PosInterp::Transformers,
-                },
+                version: args.version.into(),
+                pos_interp: args.pos_interp.into(),
                 heads: args.heads,
             },
             input: match args.encoder_input {
