@@ -206,7 +206,7 @@ fn le_bytes(values: &[f32]) -> Vec<u8> {
 }
 
 fn from_le_bytes(path: &Path, bytes: &[u8], expected: usize) -> Result<Vec<f32>, ExportError> {
-    if bytes.len() != expected * 4 {
+    if bytes.len() != expected.saturating_mul(4) {
         return Err(file_error(
             path,
             format!("{} bytes, expected {expected} float32 values", bytes.len()),
@@ -820,7 +820,12 @@ pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
         let b = if input { &info.inputs } else { &info.outputs };
         b.first().map(|b| b.shape.clone()).unwrap_or_default()
     };
-    let count = |s: &[usize]| s.iter().product::<usize>();
+    // Shapes come from the manifest: an overflowing product is a mismatch, not a panic.
+    let count = |s: &[usize]| {
+        s.iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .unwrap_or(usize::MAX)
+    };
     let mut feature_error = None;
     if let Some(enc) = &manifest.encoder {
         let (Some(input_name), Some(features_name)) =

@@ -58,8 +58,10 @@ pub struct EncoderArgs {
     /// Encoder input HxW, multiples of 14.
     #[arg(long, default_value = "266x476", value_parser = parse_size)]
     input: (usize, usize),
+    /// Depth-Anything release of the weights (decides the intermediate blocks taken).
     #[arg(long, value_enum, default_value_t = VersionArg::V2)]
     version: VersionArg,
+    /// How the position embeddings are interpolated to the input size.
     #[arg(long, value_enum, default_value_t = InterpArg::Official)]
     pos_interp: InterpArg,
     /// Attention heads (default: width / 64, 6 for ViT-S).

@@ -38,8 +38,10 @@ pub struct ExportArgs {
     /// Hugging Face model id found in the local HF cache.
     #[arg(long)]
     encoder_weights: Option<PathBuf>,
+    /// Depth-Anything release of the weights (decides the feature block).
     #[arg(long, value_enum, default_value_t = VersionArg::V2)]
     version: VersionArg,
+    /// How the position embeddings are interpolated to the input size (as the features were made).
     #[arg(long, value_enum, default_value_t = InterpArg::Official)]
     pos_interp: InterpArg,
     /// Attention heads (default: width / 64, 6 for ViT-S).

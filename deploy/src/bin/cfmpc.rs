@@ -74,8 +74,9 @@ fn run(args: &Args) -> Result<(), String> {
     }
     let mut x0 = State::zeros();
     x0[6] = 1.0;
-    let state_timeout = Duration::from_secs_f64(cfg.state_timeout_s);
+    // The controller checks the config first: state_timeout_s is then finite and > 0.
     let mut controller = Controller::new(cfg, &x0).map_err(|e| format!("config: {e}"))?;
+    let state_timeout = Duration::from_secs_f64(controller.config().state_timeout_s);
     let socket =
         UdpSocket::bind(args.listen).map_err(|e| format!("--listen {}: {e}", args.listen))?;
     let local = socket.local_addr().map_err(|e| e.to_string())?;

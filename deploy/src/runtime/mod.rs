@@ -274,9 +274,11 @@ impl Controller {
 
     /// Follows sampled points from `stamp_ns`.
     pub fn set_trajectory(&mut self, stamp_ns: u64, trajectory: TrajectoryMsg) {
-        if let Some((p, _)) = trajectory.points.first() {
-            self.first_guess_at(*p);
-        }
+        let Some((p, _)) = trajectory.points.first() else {
+            // No points: nothing to follow (the protocol refuses such a message already).
+            return;
+        };
+        self.first_guess_at(*p);
         self.reference = Some(Reference::Points {
             start_ns: stamp_ns,
             trajectory,
