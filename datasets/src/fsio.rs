@@ -26,6 +26,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     })
 }
 
+/// True when `name` (read from a file) is a plain file name: not empty, no path separator, not
+/// `.` or `..`, no NUL. Every path a manifest names must pass, so a manifest cannot make a
+/// command read or write outside its folder.
+pub fn is_plain_file_name(name: &str) -> bool {
+    !name.is_empty()
+        && name != "."
+        && name != ".."
+        && !name.contains(['/', '\\', '\0'])
+        && !Path::new(name).is_absolute()
+}
+
 /// SHA-256 of a file, lowercase hex.
 pub fn sha256_file(path: &Path) -> Result<String, DatasetError> {
     use sha2::{Digest, Sha256};

@@ -356,7 +356,82 @@ impl Manifest {
                 ),
             ));
         }
+        manifest
+            .check()
+            .map_err(|what| DatasetError::invalid(path, what))?;
         Ok(manifest)
+    }
+
+    /// Checks what later code trusts: file names are plain names (no separators, no `..`),
+    /// checksums are SHA-256 hex, indices and files are unique, the camera and bins are usable.
+    pub fn check(&self) -> Result<(), String> {
+        let mut indices = std::collections::BTreeSet::new();
+        let mut files = std::collections::BTreeSet::new();
+        for (i, s) in self.sequences.iter().enumerate() {
+            let entry = format!("sequences[{i}]");
+            if !crate::fsio::is_plain_file_name(&s.file) {
+                return Err(format!(
+                    "{entry}.file = {:?}: expected a plain file name in the dataset folder (no separators, no ..)",
+                    s.file
+                ));
+            }
+            if !is_sha256_hex(&s.sha256) {
+                return Err(format!(
+                    "{entry}.sha256 = {:?}: expected 64 lowercase hex digits",
+                    s.sha256
+                ));
+            }
+            if let Some(a) = &s.record.augmentation {
+                if !crate::fsio::is_plain_file_name(&a.source_file) {
+                    return Err(format!(
+                        "{entry}.augmentation.source_file = {:?}: expected a plain file name",
+                        a.source_file
+                    ));
+                }
+            }
+            if !indices.insert(s.record.index) {
+                return Err(format!(
+                    "{entry}.index = {}: the index appears twice",
+                    s.record.index
+                ));
+            }
+            if !files.insert(s.file.as_str()) {
+                return Err(format!(
+                    "{entry}.file = {:?}: the file appears twice",
+                    s.file
+                ));
+            }
+            if s.record.frames == 0
+                || !(s.record.duration_s.is_finite() && s.record.duration_s > 0.0)
+            {
+                return Err(format!(
+                    "{entry}: frames {} and duration_s {}: expected a positive count and a finite positive duration",
+                    s.record.frames, s.record.duration_s
+                ));
+            }
+        }
+        let c = &self.camera;
+        let camera_ok = c.width > 0
+            && c.height > 0
+            && [c.fx, c.fy].iter().all(|v| v.is_finite() && *v > 0.0)
+            && [c.cx, c.cy].iter().all(|v| v.is_finite());
+        if !camera_ok {
+            return Err(format!(
+                "camera {c:?}: expected a positive size and finite intrinsics with fx, fy > 0"
+            ));
+        }
+        let bins_ok = !self.bins_m.is_empty()
+            && self.bins_m.iter().all(|b| b.is_finite() && *b > 0.0)
+            && self.bins_m.windows(2).all(|w| w[0] < w[1]);
+        if !bins_ok {
+            return Err(format!(
+                "bins_m {:?}: expected finite, positive, increasing depths",
+                self.bins_m
+            ));
+        }
+        self.collision_model
+            .validate()
+            .map_err(|e| format!("collision_model: {e}"))
     }
 
     /// Writes the manifest atomically as pretty JSON.
@@ -368,6 +443,13 @@ impl Manifest {
         bytes.push(b'\n');
         write_atomic(path, &bytes)
     }
+}
+
+/// True for 64 lowercase hex digits.
+fn is_sha256_hex(s: &str) -> bool {
+    s.len() == 64
+        && s.bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
 #[cfg(test)]

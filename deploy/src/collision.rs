@@ -68,7 +68,59 @@ pub fn camera_pitch(forward_in_world: [f64; 3]) -> f64 {
     z.atan2(x.hypot(y))
 }
 
+/// A [`CollisionModel`] parameter outside its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field} = {value}: expected {expected}")]
+pub struct CollisionModelError {
+    pub field: &'static str,
+    pub value: f64,
+    pub expected: &'static str,
+}
+
 impl CollisionModel {
+    /// Checks every parameter (finite, in range) in the order a reader fixes them: the depth
+    /// range's upper end before the lower one that is checked against it.
+    pub fn validate(&self) -> Result<(), CollisionModelError> {
+        let check = |field, value: f64, ok: bool, expected| {
+            if ok && value.is_finite() {
+                Ok(())
+            } else {
+                Err(CollisionModelError {
+                    field,
+                    value,
+                    expected,
+                })
+            }
+        };
+        check(
+            "width_m",
+            self.width_m,
+            self.width_m > 0.0 && self.width_m <= 5.0,
+            "in (0, 5] m",
+        )?;
+        check(
+            "height_m",
+            self.height_m,
+            self.height_m > 0.0 && self.height_m <= 5.0,
+            "in (0, 5] m",
+        )?;
+        check(
+            "max_depth_m",
+            self.max_depth_m,
+            self.max_depth_m > 0.0 && self.max_depth_m <= 100.0,
+            "in (0, 100] m",
+        )?;
+        check(
+            "min_depth_m",
+            self.min_depth_m,
+            self.min_depth_m > 0.0 && self.min_depth_m < self.max_depth_m,
+            "in (0, max_depth_m) m",
+        )?;
+        check("k", self.k, self.k > 0.0, "finite and > 0")?;
+        check("ttc0_s", self.ttc0_s, true, "a finite time in s")?;
+        check("s", self.s, self.s > 0.0, "finite and > 0 s")
+    }
+
     /// True when a camera point lies in the drone's corridor: |X| <= w/2 and
     /// |Y - Z tan(pitch)| <= h/2 (pitch compensation, DESIGN.md "Labels").
     pub fn in_corridor(&self, p_in_camera: [f64; 3], pitch: f64) -> bool {

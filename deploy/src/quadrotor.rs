@@ -8,7 +8,7 @@ pub const GRAVITY: f64 = 9.81;
 /// (+l,+l), (-l,+l), (-l,-l), (+l,-l) in the body frame, spinning +,-,+,- about body z.
 /// Thrust per rotor = kf * u^2 with u in krpm; yaw torque = ktau * u^2 (thesis eq. 4.2-4.3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct QuadrotorParams {
     pub mass_kg: f64,
     /// Diagonal of the body inertia, kg m^2.

@@ -12,7 +12,7 @@ use crate::world::Family;
 pub enum ConfigError {
     #[error("invalid config: {key} = {value}: {expected}")]
     OutOfRange {
-        key: &'static str,
+        key: String,
         value: String,
         expected: String,
     },
@@ -204,7 +204,7 @@ fn check<T: std::fmt::Display>(
         Ok(())
     } else {
         Err(ConfigError::OutOfRange {
-            key,
+            key: key.to_string(),
             value: value.to_string(),
             expected: expected.into(),
         })
@@ -412,33 +412,13 @@ impl GenConfig {
             (0.0..=0.2).contains(&q.motor_tau_s),
             "in [0, 0.2] s",
         )?;
-        let l = &self.labels;
-        check(
-            "labels.width_m",
-            l.width_m,
-            l.width_m > 0.0 && l.width_m <= 5.0,
-            "in (0, 5] m",
-        )?;
-        check(
-            "labels.height_m",
-            l.height_m,
-            l.height_m > 0.0 && l.height_m <= 5.0,
-            "in (0, 5] m",
-        )?;
-        check(
-            "labels.min_depth_m",
-            l.min_depth_m,
-            l.min_depth_m > 0.0 && l.min_depth_m < l.max_depth_m,
-            "in (0, max_depth_m)",
-        )?;
-        check(
-            "labels.max_depth_m",
-            l.max_depth_m,
-            l.max_depth_m <= 100.0,
-            "<= 100 m",
-        )?;
-        check("labels.k", l.k, l.k > 0.0, "> 0")?;
-        check("labels.s", l.s, l.s > 0.0, "> 0")?;
+        self.labels
+            .validate()
+            .map_err(|e| ConfigError::OutOfRange {
+                key: format!("labels.{}", e.field),
+                value: e.value.to_string(),
+                expected: e.expected.to_string(),
+            })?;
         let o = &self.output;
         check(
             "output.chunk_size_bytes",

@@ -179,7 +179,7 @@ pub fn run(args: &AugmentArgs) -> anyhow::Result<()> {
         .with_context(|| format!("augmenting {} into {}", dir.display(), out.display()))?;
     bar.finish_and_clear();
     if !args.quiet {
-        println!(
+        outln!(
             "{} sequences in {}",
             manifest.sequences.len(),
             out.join("manifest.json").display()

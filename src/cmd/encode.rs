@@ -169,7 +169,7 @@ pub fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
     candle_core::safetensors::save(&named, &tmp)
         .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
-    println!(
+    outln!(
         "wrote {} (4 layers of {}x{}x{})",
         args.out.display(),
         encoder.dim(),
@@ -262,7 +262,7 @@ pub fn features(args: &FeaturesArgs) -> anyhow::Result<()> {
     .with_context(|| format!("caching features of {}", args.dir.display()))?;
     bar.finish_and_clear();
     if !args.quiet {
-        println!(
+        outln!(
             "{} written, {} kept, in {}",
             report.written,
             report.kept,

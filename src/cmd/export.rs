@@ -251,7 +251,7 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let report = write_bundle(&req, &args.out)?;
     let m = &report.manifest;
     if let Some(e) = &m.encoder {
-        println!(
+        outln!(
             "encoder.onnx: {} parameters, {:.2} GFMA, inputs {:?}, {} FP32 layers",
             e.parameters,
             e.fma as f64 / 1e9,
@@ -259,13 +259,13 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
             e.fp32_layers.len()
         );
     }
-    println!(
+    outln!(
         "decoder.onnx: {} parameters, {:.3} GFMA, input {:?}",
         m.decoder.parameters,
         m.decoder.fma as f64 / 1e9,
         m.decoder.inputs.first().map(|b| &b.shape)
     );
-    println!(
+    outln!(
         "test case: tract grid vs reference max error {:.2e} m{}",
         m.test.grid_error_m,
         m.test
@@ -273,7 +273,7 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
             .map(|e| format!(", features {e:.2e}"))
             .unwrap_or_default()
     );
-    println!("bundle written to {}", report.dir.display());
+    outln!("bundle written to {}", report.dir.display());
     if args.engine {
         build_engines(&report.dir)?;
     }
@@ -328,7 +328,7 @@ pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
     match &args.command {
         BundleCommand::Verify { bundle } => {
             let report = verify_bundle(bundle)?;
-            println!(
+            outln!(
                 "{}: {} files match their hashes; decoder grid within {:.1e} m{} of the recorded test case",
                 bundle.display(),
                 report.files,
@@ -339,7 +339,7 @@ pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
                     .unwrap_or_default()
             );
             for (target, said) in &report.cfmpc {
-                println!("cfmpc-{target}: {said}");
+                outln!("cfmpc-{target}: {said}");
             }
             Ok(())
         }

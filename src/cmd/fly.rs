@@ -516,7 +516,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         let line = serde_json::json!({ "sweep": key, "value": v, "tuning_seed": tuning_seed, "summary": s });
         lines.push_str(&serde_json::to_string(&line)?);
         lines.push('\n');
-        println!("{}", serde_json::to_string(&line)?);
+        outln!("{}", serde_json::to_string(&line)?);
         let better = match best {
             None => true,
             Some((bs, bc, _)) => succ > bs || (succ == bs && coll < bc),
@@ -529,7 +529,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .with_context(|| format!("creating --out {}", args.out.display()))?;
     write_atomic(&args.out.join("sweep.jsonl"), lines.as_bytes())?;
     if let Some((s, c, v)) = best {
-        println!(
+        outln!(
             "{{\"best\":{{\"{key}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}",
             args.worlds
         );

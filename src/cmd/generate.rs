@@ -132,12 +132,12 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         .with_context(|| format!("generating into {}", out.display()))?;
     bar.finish_and_clear();
     if !args.quiet {
-        print_summary(&report, out);
+        print_summary(&report, out)?;
     }
     Ok(())
 }
 
-fn print_summary(report: &GenReport, out: &Path) {
+fn print_summary(report: &GenReport, out: &Path) -> anyhow::Result<()> {
     let m = &report.manifest;
     let frames: u64 = m.sequences.iter().map(|s| u64::from(s.record.frames)).sum();
     let bytes: u64 = m.sequences.iter().map(|s| s.bytes).sum();
@@ -146,7 +146,7 @@ fn print_summary(report: &GenReport, out: &Path) {
         .iter()
         .filter(|s| s.record.ended_by_contact)
         .count();
-    println!(
+    outln!(
         "{} sequences ({} generated, {} kept), {frames} frames, {:.1} MB ({:.0} kB/frame), {contacts} ended by contact, {:.1} s",
         m.sequences.len(),
         report.generated,
@@ -155,11 +155,12 @@ fn print_summary(report: &GenReport, out: &Path) {
         bytes as f64 / frames.max(1) as f64 / 1e3,
         report.wall_s
     );
-    println!("manifest: {}", report.manifest_path.display());
-    println!(
+    outln!("manifest: {}", report.manifest_path.display());
+    outln!(
         "open any {}/seq-*.mcap in Foxglove (https://app.foxglove.dev, Open local file): image panel on /camera/image, 3D panel on /tf",
         out.display()
     );
+    Ok(())
 }
 
 fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
@@ -207,7 +208,7 @@ fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
             "write_ms_per_frame": ms(t.write_s),
             "bytes_per_frame": (t.bytes as f64 / frames).round(),
         });
-        println!("{line}");
+        outln!("{line}");
     }
     Ok(())
 }

@@ -48,6 +48,6 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<()> {
     };
     let written = inspect(&args.dir, &args.out, &opts)
         .with_context(|| format!("inspecting {}", args.dir.display()))?;
-    println!("wrote {} pictures to {}", written.len(), args.out.display());
+    outln!("wrote {} pictures to {}", written.len(), args.out.display());
     Ok(())
 }

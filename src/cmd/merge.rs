@@ -18,7 +18,7 @@ pub struct MergeArgs {
 
 pub fn run(args: &MergeArgs) -> anyhow::Result<()> {
     let manifest = depthgen_gen::merge::merge(&args.inputs, &args.out)?;
-    println!(
+    outln!(
         "merged {} sequences into {}",
         manifest.sequences.len(),
         args.out.join("manifest.json").display()

@@ -1,5 +1,42 @@
 use clap::{Parser, Subcommand};
 
+/// `println!` for the CLI's results: an error (not a panic) when stdout is closed, so that
+/// `depthgen stats DIR | head -1` ends quietly (see `main`).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*).map_err($crate::cmd::StdoutClosed::from_io)?
+    }};
+}
+
+/// `print!` with the same handling as [`outln!`].
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout().lock(), $($arg)*).map_err($crate::cmd::StdoutClosed::from_io)?
+    }};
+}
+
+/// Writing a result to stdout failed; `BrokenPipe` means the reader went away (`| head`).
+#[derive(Debug, thiserror::Error)]
+#[error("writing to stdout: {0}")]
+pub struct StdoutClosed(pub std::io::Error);
+
+impl StdoutClosed {
+    /// Wraps the io error for `?` in functions returning `anyhow::Result`.
+    pub fn from_io(e: std::io::Error) -> anyhow::Error {
+        anyhow::Error::new(Self(e))
+    }
+
+    /// Whether `e` is a write to a stdout whose reader has gone (a closed pipe).
+    pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
+        e.chain().any(|c| {
+            c.downcast_ref::<Self>()
+                .is_some_and(|s| s.0.kind() == std::io::ErrorKind::BrokenPipe)
+        })
+    }
+}
+
 mod augment;
 mod encode;
 mod export;

@@ -77,6 +77,6 @@ pub fn run_cmd(args: &NmpcArgs) -> anyhow::Result<()> {
         "qp_iter_max": iters[iters.len() - 1],
         "csv": sim.out.display().to_string(),
     });
-    println!("{line}");
+    outln!("{line}");
     Ok(())
 }

@@ -18,9 +18,9 @@ pub struct StatsArgs {
     json: bool,
 }
 
-fn table(name: &str, unit: &str, h: &Histogram) {
+fn table(name: &str, unit: &str, h: &Histogram) -> anyhow::Result<()> {
     let total = h.total().max(1) as f64;
-    println!("{name} ({unit}), {} frames", h.total());
+    outln!("{name} ({unit}), {} frames", h.total());
     for (i, count) in h.counts.iter().enumerate() {
         let hi = h
             .edges
@@ -28,12 +28,13 @@ fn table(name: &str, unit: &str, h: &Histogram) {
             .map_or_else(|| "...".to_string(), |e| format!("{e:.2}"));
         let share = *count as f64 / total;
         let bar = "#".repeat((share * 50.0).round() as usize);
-        println!(
+        outln!(
             "  {:>6.2} - {hi:>6}  {count:>8}  {:>5.1}%  {bar}",
             h.edges[i],
             share * 100.0
         );
     }
+    Ok(())
 }
 
 pub fn run(args: &StatsArgs) -> anyhow::Result<()> {
@@ -58,27 +59,34 @@ pub fn run(args: &StatsArgs) -> anyhow::Result<()> {
             "collision_probability": s.collision_probability, "clearance_m": s.clearance_m,
             "sequences": per_sequence,
         });
-        println!("{out}");
+        outln!("{out}");
         return Ok(());
     }
-    println!(
+    outln!(
         "{}: {} sequences, {} frames",
         args.dir.display(),
         m.sequences.len(),
         s.distance_m.total()
     );
-    table("d: minimum depth in the corridor", "m", &s.distance_m);
-    table("forward speed", "m/s", &s.speed_mps);
-    table("c: collision probability", "-", &s.collision_probability);
-    table("clearance: camera to nearest surface", "m", &s.clearance_m);
-    println!("per sequence:");
-    println!(
+    table("d: minimum depth in the corridor", "m", &s.distance_m)?;
+    table("forward speed", "m/s", &s.speed_mps)?;
+    table("c: collision probability", "-", &s.collision_probability)?;
+    table("clearance: camera to nearest surface", "m", &s.clearance_m)?;
+    outln!("per sequence:");
+    outln!(
         "  {:>5} {:>10} {:>6} {:>6} {:>8} {:>8} {:>6} {:>9} contact",
-        "index", "family", "split", "frames", "d_min", "d_max", "c_max", "speed_max"
+        "index",
+        "family",
+        "split",
+        "frames",
+        "d_min",
+        "d_max",
+        "c_max",
+        "speed_max"
     );
     for e in &m.sequences {
         let r = &e.record;
-        println!(
+        outln!(
             "  {:>5} {:>10} {:>6} {:>6} {:>8.2} {:>8.2} {:>6.2} {:>9.2} {}",
             r.index,
             r.family,

@@ -286,7 +286,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     if !args.flags.quiet {
         let last = report.history.last();
-        println!(
+        outln!(
             "{tag}{} epochs, {} parameters, {:.1} s; last: train loss {:.4}, val MAE {} m (constant mean {} m); {}",
             report.epochs_done,
             report.parameters,
@@ -359,7 +359,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     if !args.quiet {
         let (m, b) = (&ev.metrics, &ev.baseline);
-        println!(
+        outln!(
             "{name} on {split} ({} windows)        model   constant-mean",
             m.samples
         );
@@ -373,15 +373,19 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             ("delta<1.25", m.delta1, b.delta1),
             ("d error, m", m.d_error_m, b.d_error_m),
         ] {
-            println!("  {label:<16} {a:>10.4} {c:>12.4}");
+            outln!("  {label:<16} {a:>10.4} {c:>12.4}");
         }
         for (bm, bb) in m.bands.iter().zip(&b.bands) {
-            println!(
+            outln!(
                 "  band {:>4.1}-{:<4.1} m  {:>10.4} {:>12.4}  ({} cells)",
-                bm.lo_m, bm.hi_m, bm.mae_m, bb.mae_m, bm.cells
+                bm.lo_m,
+                bm.hi_m,
+                bm.mae_m,
+                bb.mae_m,
+                bm.cells
             );
         }
-        println!("wrote {}", out.display());
+        outln!("wrote {}", out.display());
     }
     Ok(())
 }
@@ -411,8 +415,8 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     if !args.flags.quiet {
         let md = std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default();
-        print!("{md}");
-        println!(
+        out!("{md}");
+        outln!(
             "{} runs; {}",
             rows.len(),
             args.out.join("ablation.csv").display()
@@ -485,7 +489,7 @@ fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
         let decode_s = median_s(21, || {
             let _ = eval.forward(x.clone(), &bins).into_data();
         });
-        println!(
+        outln!(
             "{}",
             serde_json::json!({
                 "bench": "decoder", "decoder": decoder.to_string(), "device": device_name,

@@ -45,6 +45,6 @@ pub fn run(args: &WorldArgs) -> anyhow::Result<()> {
     };
     depthgen_datasets::fsio::write_atomic(&args.out, xml.as_bytes())
         .with_context(|| format!("writing {}", args.out.display()))?;
-    println!("wrote {}", args.out.display());
+    outln!("wrote {}", args.out.display());
     Ok(())
 }

@@ -284,6 +284,140 @@ fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>,
         .collect()
 }
 
+/// Blocks a checkpoint holds: one more than the largest `{prefix}{i}.` index any tensor names.
+fn block_count<'a>(names: impl Iterator<Item = &'a String>, prefix: &str) -> usize {
+    names
+        .filter_map(|n| {
+            n.strip_prefix(prefix)?
+                .split('.')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        })
+        .filter(|i| *i < MAX_BLOCKS)
+        .map(|i| i + 1)
+        .max()
+        .unwrap_or(0)
+}
+
+/// Block indices beyond this are not a ViT (ViT-g has 40); they are reported as unexpected.
+const MAX_BLOCKS: usize = 64;
+
+/// The shape each encoder tensor must have, from the embedding width `dim` (the cls token's) and
+/// ViT's MLP ratio of 4 (ViT-S/14: dim 384, hidden 1536, 14x14 RGB patches).
+fn expected_shape(name: &str, layout: Layout, dim: usize) -> Option<Vec<usize>> {
+    let hidden = 4 * dim;
+    let (emb, block_prefix) = match layout {
+        Layout::Official => ("pretrained.", "pretrained.blocks."),
+        Layout::Transformers => ("backbone.embeddings.", "backbone.encoder.layer."),
+    };
+    if let Some(rest) = name.strip_prefix(block_prefix) {
+        let (_, param) = rest.split_once('.')?;
+        let shape = match param {
+            "attn.qkv.weight" => vec![3 * dim, dim],
+            "attn.qkv.bias" => vec![3 * dim],
+            "attention.attention.query.weight"
+            | "attention.attention.key.weight"
+            | "attention.attention.value.weight"
+            | "attn.proj.weight"
+            | "attention.output.dense.weight" => vec![dim, dim],
+            "mlp.fc1.weight" => vec![hidden, dim],
+            "mlp.fc1.bias" => vec![hidden],
+            "mlp.fc2.weight" => vec![dim, hidden],
+            "norm1.weight"
+            | "norm1.bias"
+            | "norm2.weight"
+            | "norm2.bias"
+            | "attn.proj.bias"
+            | "attention.output.dense.bias"
+            | "attention.attention.query.bias"
+            | "attention.attention.key.bias"
+            | "attention.attention.value.bias"
+            | "mlp.fc2.bias"
+            | "ls1.gamma"
+            | "ls2.gamma"
+            | "layer_scale1.lambda1"
+            | "layer_scale2.lambda1" => vec![dim],
+            _ => return None, // not an encoder tensor: listed as unexpected
+        };
+        return Some(shape);
+    }
+    let rest = name.strip_prefix(emb);
+    match rest {
+        Some("cls_token") => Some(vec![1, 1, dim]),
+        Some("patch_embed.proj.weight" | "patch_embeddings.projection.weight") => {
+            Some(vec![dim, 3, 14, 14])
+        }
+        Some("patch_embed.proj.bias" | "patch_embeddings.projection.bias") => Some(vec![dim]),
+        _ => match name {
+            "pretrained.norm.weight"
+            | "pretrained.norm.bias"
+            | "backbone.layernorm.weight"
+            | "backbone.layernorm.bias" => Some(vec![dim]),
+            _ => None,
+        },
+    }
+}
+
+/// Checks every encoder tensor's shape against the architecture the cls token's width implies,
+/// and that every value is finite, before any tensor is used (a wrong shape would otherwise
+/// surface as a panic deep in the kernels, a NaN as all-NaN features).
+fn check_architecture(tensors: &HashMap<String, Tensor>, layout: Layout) -> Result<(), String> {
+    let (cls_name, pos_name) = match layout {
+        Layout::Official => ("pretrained.cls_token", "pretrained.pos_embed"),
+        Layout::Transformers => (
+            "backbone.embeddings.cls_token",
+            "backbone.embeddings.position_embeddings",
+        ),
+    };
+    let dim = match tensors.get(cls_name).map(|t| t.dims().to_vec()) {
+        Some(d) if d.len() == 3 && d[0] == 1 && d[1] == 1 && d[2] > 0 => d[2],
+        Some(d) => {
+            return Err(format!(
+                "tensor {cls_name}: expected shape [1, 1, dim], found {d:?}"
+            ));
+        }
+        None => return Ok(()), // reported with the other missing tensors
+    };
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for name in names {
+        let t = &tensors[name];
+        let found = t.dims();
+        if name == pos_name {
+            let square = found.len() == 3 && found[0] == 1 && found[1] > 1 && found[2] == dim && {
+                let p = found[1] - 1;
+                let g = (p as f64).sqrt().round() as usize;
+                g * g == p
+            };
+            if !square {
+                return Err(format!(
+                    "tensor {name}: expected shape [1, 1 + g*g, {dim}] (cls + a square patch grid), found {found:?}"
+                ));
+            }
+        } else if let Some(expected) = expected_shape(name, layout, dim) {
+            if found != expected.as_slice() {
+                return Err(format!(
+                    "tensor {name}: expected shape {expected:?} (embedding width {dim} from {cls_name}), found {found:?}"
+                ));
+            }
+        } else {
+            continue;
+        }
+        let values: Vec<f32> = t
+            .flatten_all()
+            .and_then(|v| v.to_vec1())
+            .map_err(|e| format!("tensor {name}: {e}"))?;
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(format!(
+                "tensor {name}: value {} at flat index {i} is not finite",
+                values[i]
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Decides the layout from the tensor names.
 pub fn detect_layout(names: impl Iterator<Item = String>) -> Option<Layout> {
     let mut layout = None;
@@ -329,6 +463,7 @@ impl Encoder {
                 "no Depth-Anything encoder tensors (expected `pretrained.*` or `backbone.embeddings.*`); found e.g. {names:?}"
             ))
         })?;
+        check_architecture(&tensors, layout).map_err(err)?;
         let mut w = Weights {
             tensors,
             used: BTreeSet::new(),
@@ -422,11 +557,10 @@ impl Encoder {
         let norm_w = w.take(&format!("{norm_prefix}.weight"));
         let norm_b = w.take(&format!("{norm_prefix}.bias"));
         let mut blocks = Vec::new();
-        for i in 0.. {
+        // Every block index that any tensor names: a block missing one tensor is reported by
+        // that tensor's name, not as a shorter model.
+        for i in 0..block_count(w.tensors.keys(), block_prefix) {
             let p = format!("{block_prefix}{i}.");
-            if !w.tensors.contains_key(&format!("{p}norm1.weight")) {
-                break;
-            }
             let mut t = |n: &str| w.take(&format!("{p}{n}"));
             let lin = |wt: Option<Tensor>, b: Option<Tensor>| {
                 wt.zip(b).map(|(a, b)| Linear::new(a, Some(b)))

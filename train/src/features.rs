@@ -70,6 +70,8 @@ pub enum FeatureError {
         #[source]
         source: std::io::Error,
     },
+    #[error("{0}")]
+    Invalid(String),
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> FeatureError + '_ {
@@ -197,8 +199,41 @@ fn cached_matches(path: &Path, source_sha256: &str, frames: u32) -> bool {
     ok_meta && ok_shape && safetensors::SafeTensors::deserialize(&bytes).is_ok()
 }
 
+/// [`write_sequence`], removing its temporaries when it fails: an error leaves no `.tmp` or
+/// `.part` file behind for a later run to trip over.
 #[allow(clippy::too_many_arguments)]
 fn encode_sequence(
+    encoder: &Encoder,
+    reader: &mut SequenceReader,
+    path: &Path,
+    source_sha256: &str,
+    id: &str,
+    augmentation: &str,
+    opts: &FeatureOptions,
+    device: &Device,
+) -> Result<(), FeatureError> {
+    let result = write_sequence(
+        encoder,
+        reader,
+        path,
+        source_sha256,
+        id,
+        augmentation,
+        opts,
+        device,
+    );
+    if result.is_err() {
+        let tmp = depthgen_datasets::fsio::temp_path(path);
+        for name in ["features", "layer0", "layer1", "layer2", "layer3"] {
+            let _ = std::fs::remove_file(tmp.with_extension(format!("{name}.part")));
+        }
+        let _ = std::fs::remove_file(tmp);
+    }
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+fn write_sequence(
     encoder: &Encoder,
     reader: &mut SequenceReader,
     path: &Path,
@@ -311,14 +346,22 @@ fn encode_sequence(
     Ok(())
 }
 
+/// The little-endian bytes of a feature map; a non-finite value (NaN weights, an f16 overflow)
+/// is an error rather than a cache that trains to NaN.
 fn tensor_bytes(t: &Tensor, precision: Precision) -> Result<Vec<u8>, FeatureError> {
     let flat = t.flatten_all()?;
+    let values = flat.to_vec1::<f32>()?;
+    let limit = match precision {
+        Precision::F32 => f32::MAX,
+        Precision::F16 => f32::from(half::f16::MAX),
+    };
+    if let Some(v) = values.iter().find(|v| !(v.abs() <= limit)) {
+        return Err(FeatureError::Invalid(format!(
+            "the encoder produced {v}, not a finite {precision:?} feature value (check the weights; --dtype f32 if features exceed the f16 range)"
+        )));
+    }
     Ok(match precision {
-        Precision::F32 => flat
-            .to_vec1::<f32>()?
-            .iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect(),
+        Precision::F32 => values.iter().flat_map(|v| v.to_le_bytes()).collect(),
         Precision::F16 => flat
             .to_dtype(DType::F16)?
             .to_vec1::<half::f16>()?

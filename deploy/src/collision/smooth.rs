@@ -45,7 +45,7 @@ pub struct CameraPatch {
 /// Where the camera sits on the body: the optical frame's origin in the body frame. Its axes are
 /// fixed: optical x = -body y, y = -body z, z = body x (a forward camera, DESIGN.md conventions).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct CameraMount {
     pub position_in_body_m: [f64; 3],
 }

@@ -263,17 +263,8 @@ impl Nmpc {
                 q.rotor_krpm_max
             ));
         }
-        let m = &cfg.collision.model;
-        let model_ok = [m.width_m, m.height_m, m.min_depth_m, m.s, m.k]
-            .iter()
-            .all(|v| *v > 0.0 && v.is_finite())
-            && m.max_depth_m > m.min_depth_m
-            && m.max_depth_m.is_finite()
-            && m.ttc0_s.is_finite();
-        if !model_ok {
-            return bad(format!(
-                "collision.model {m:?}: sizes, depths, k and s must be finite and > 0, max_depth_m > min_depth_m"
-            ));
+        if let Err(e) = cfg.collision.model.validate() {
+            return bad(format!("collision.model.{e}"));
         }
         let c = &cfg.collision;
         if !(c.weight >= 0.0 && c.weight.is_finite()) {
