@@ -81,7 +81,18 @@ pub fn expand(src: &Path, out: &Path, opts: &ExpandOptions) -> Result<Manifest, 
             "nothing to do: give at least one op and copies >= 1",
         ));
     }
+    let same_folder = match (src.canonicalize(), out.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    if same_folder {
+        return Err(DatasetError::invalid(
+            out,
+            "--out is the source dataset: augmenting in place would replace its manifest; choose a new folder",
+        ));
+    }
     std::fs::create_dir_all(out).map_err(|e| DatasetError::io(out, e))?;
+    let _lock = crate::fsio::FolderLock::acquire(out)?;
     let total_src = source.total_sequences;
     let per_source = opts.policies.len() as u32 * opts.copies;
     let mut entries = Vec::new();
@@ -89,6 +100,9 @@ pub fn expand(src: &Path, out: &Path, opts: &ExpandOptions) -> Result<Manifest, 
         // The original, copied unchanged.
         let src_path = src.join(&entry.file);
         let dst_path = out.join(&entry.file);
+        // The source must be the file its manifest describes (size, hash, frames) before
+        // anything is copied or augmented from it.
+        drop(entry.open_verified(src)?);
         if !(dst_path.exists() && sha256_file(&dst_path)? == entry.sha256) {
             let tmp = temp_path(&dst_path);
             std::fs::copy(&src_path, &tmp).map_err(|e| DatasetError::io(&tmp, e))?;

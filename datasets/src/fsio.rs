@@ -56,3 +56,75 @@ pub fn hex(bytes: &[u8]) -> String {
             s
         })
 }
+
+/// An exclusive lock on a folder (`.depthgen.lock` in it), held while a job writes there: a second
+/// job on the same folder fails at once instead of corrupting the first one's temporaries.
+/// The OS releases the lock when the process ends, so a killed run leaves no stale lock.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: File,
+}
+
+/// Name of the lock file [`FolderLock`] holds.
+pub const LOCK_FILE: &str = ".depthgen.lock";
+
+impl FolderLock {
+    /// Takes the lock on `dir` (which must exist), or fails naming the folder.
+    pub fn acquire(dir: &Path) -> Result<Self, DatasetError> {
+        let path = dir.join(LOCK_FILE);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| DatasetError::io(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => Ok(Self { _file: file }),
+            Err(std::fs::TryLockError::WouldBlock) => Err(DatasetError::invalid(
+                dir,
+                "another depthgen job is writing into this folder (wait for it, or choose another --out)",
+            )),
+            Err(std::fs::TryLockError::Error(e)) => Err(DatasetError::io(&path, e)),
+        }
+    }
+}
+
+/// The settings where two JSON configs differ, as `key.path: old -> new` lines (at most `limit`;
+/// a last line says how many more), so a refusal can say which setting changed.
+pub fn json_differences(
+    old: &serde_json::Value,
+    new: &serde_json::Value,
+    limit: usize,
+) -> Vec<String> {
+    fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        use serde_json::Value;
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    match (x.get(k), y.get(k)) {
+                        (Some(va), Some(vb)) => walk(&key, va, vb, out),
+                        (Some(va), None) => out.push(format!("{key}: {va} -> (absent)")),
+                        (None, Some(vb)) => out.push(format!("{key}: (absent) -> {vb}")),
+                        (None, None) => {}
+                    }
+                }
+            }
+            _ if a != b => out.push(format!("{prefix}: {a} -> {b}")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", old, new, &mut out);
+    if out.len() > limit {
+        let more = out.len() - limit;
+        out.truncate(limit);
+        out.push(format!("... and {more} more"));
+    }
+    out
+}

@@ -81,6 +81,13 @@ impl Histogram {
     pub fn total(&self) -> u64 {
         self.counts.iter().sum()
     }
+
+    /// True when the histogram is well formed: one count per edge, finite increasing edges.
+    pub fn is_valid(&self) -> bool {
+        self.edges.len() == self.counts.len()
+            && self.edges.iter().all(|e| e.is_finite())
+            && self.edges.windows(2).all(|w| w[0] < w[1])
+    }
 }
 
 /// Per-sequence statistics used to judge the distance distribution.
@@ -156,6 +163,21 @@ impl SequenceStats {
         self.distance_min_m = self.distance_min_m.min(d_m);
         self.distance_max_m = self.distance_max_m.max(d_m);
         self.collision_probability_max = self.collision_probability_max.max(c);
+    }
+}
+
+impl SequenceStats {
+    /// True when every histogram is well formed.
+    pub fn is_valid(&self) -> bool {
+        [
+            &self.clearance_m,
+            &self.min_depth_m,
+            &self.speed_mps,
+            &self.distance_m,
+            &self.collision_probability,
+        ]
+        .iter()
+        .all(|h| h.is_valid())
     }
 }
 
@@ -260,6 +282,62 @@ impl SequenceEntry {
             ),
             record,
         })
+    }
+}
+
+impl SequenceEntry {
+    /// Opens this entry's file in the dataset folder `dir` after checking it is the file the
+    /// manifest promises: its size, its SHA-256 (one pass over the bytes) and its frame count.
+    /// A sequence swapped for another valid MCAP is an error naming the file.
+    pub fn open_verified(&self, dir: &Path) -> Result<SequenceReader, DatasetError> {
+        let path = dir.join(&self.file);
+        let bytes = std::fs::metadata(&path)
+            .map_err(|e| DatasetError::io(&path, e))?
+            .len();
+        if bytes != self.bytes {
+            return Err(DatasetError::invalid(
+                &path,
+                format!("{bytes} bytes, the manifest says {}", self.bytes),
+            ));
+        }
+        if sha256_file(&path)? != self.sha256 {
+            return Err(DatasetError::invalid(
+                &path,
+                "its SHA-256 differs from the manifest's: not the file the manifest describes",
+            ));
+        }
+        let reader = SequenceReader::open(&path)?;
+        if reader.len() != self.record.frames as usize {
+            return Err(DatasetError::invalid(
+                &path,
+                format!(
+                    "{} frames, the manifest says {}",
+                    reader.len(),
+                    self.record.frames
+                ),
+            ));
+        }
+        Ok(reader)
+    }
+}
+
+impl SequenceStats {
+    /// The statistics a sequence file itself gives: speed and clearance from `/drone/state`, d
+    /// and c from `/labels`, one value per camera frame (the depth maps' minimum is not read,
+    /// so `min_depth_m` stays empty).
+    pub fn from_sequence(reader: &SequenceReader) -> Result<Self, DatasetError> {
+        let mut stats = Self::new();
+        for (_, state) in reader.states()? {
+            let speed = state.v.iter().map(|v| v * v).sum::<f64>().sqrt();
+            stats.speed_mps.add(speed);
+            stats.speed_max_mps = stats.speed_max_mps.max(speed);
+            stats.clearance_m.add(state.camera_clearance_m);
+            stats.clearance_min_m = stats.clearance_min_m.min(state.camera_clearance_m);
+        }
+        for (_, labels) in reader.labels()? {
+            stats.add_labels(labels.d_m, labels.c);
+        }
+        Ok(stats)
     }
 }
 
@@ -401,6 +479,11 @@ impl Manifest {
                     s.file
                 ));
             }
+            if !s.record.stats.is_valid() {
+                return Err(format!(
+                    "{entry}.stats: a histogram whose edges and counts differ in length or whose edges do not increase"
+                ));
+            }
             if s.record.frames == 0
                 || !(s.record.duration_s.is_finite() && s.record.duration_s > 0.0)
             {
@@ -409,6 +492,17 @@ impl Manifest {
                     s.record.frames, s.record.duration_s
                 ));
             }
+        }
+        if !self.stats.is_valid() {
+            return Err("stats: a histogram whose edges and counts differ in length or whose edges do not increase".into());
+        }
+        if let Some(shard) = self.shard
+            && (shard.count == 0 || shard.index >= shard.count)
+        {
+            return Err(format!(
+                "shard {}/{}: expected index < count",
+                shard.index, shard.count
+            ));
         }
         let c = &self.camera;
         let camera_ok = c.width > 0

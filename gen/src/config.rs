@@ -452,8 +452,19 @@ impl GenConfig {
     /// SHA-256 of the canonical JSON of this config: sequences made under another hash are stale.
     pub fn hash(&self) -> String {
         use sha2::{Digest, Sha256};
-        let json = serde_json::to_vec(self).expect("the config serialises");
+        let json = serde_json::to_vec(&self.sequence_identity()).expect("a Value serialises");
         depthgen_datasets::fsio::hex(&Sha256::digest(&json))
+    }
+
+    /// The settings a sequence depends on: everything but the sequence count (sequence i is a
+    /// function of the seed, i and these), so growing a dataset keeps the sequences it has.
+    pub fn sequence_identity(&self) -> serde_json::Value {
+        // Invariant: every field is a plain number, string, bool, list or table.
+        let mut value = serde_json::to_value(self).expect("the config serialises");
+        if let Some(map) = value.as_object_mut() {
+            map.remove("sequences");
+        }
+        value
     }
 }
 

@@ -26,6 +26,9 @@ pub struct RunOptions {
     /// Sequences generated in parallel (each with a simulator/render thread and a writer thread).
     pub threads: usize,
     pub shard: Option<Shard>,
+    /// Replace what a run would otherwise refuse to touch: sequences made with other settings,
+    /// and sequences beyond `sequences` when the dataset shrinks (removed).
+    pub force: bool,
     /// Called with the number of newly finished camera frames.
     pub progress: Arc<dyn Fn(u64) + Send + Sync>,
 }
@@ -35,6 +38,7 @@ impl std::fmt::Debug for RunOptions {
         f.debug_struct("RunOptions")
             .field("threads", &self.threads)
             .field("shard", &self.shard)
+            .field("force", &self.force)
             .finish_non_exhaustive()
     }
 }
@@ -44,6 +48,7 @@ impl Default for RunOptions {
         Self {
             threads: 1,
             shard: None,
+            force: false,
             progress: Arc::new(|_| {}),
         }
     }
@@ -150,10 +155,12 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
     }
     let started = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
+    let _lock = depthgen_datasets::fsio::FolderLock::acquire(out)?;
     remove_temp_files(out)?;
     let indices: Vec<u32> = (0..cfg.sequences)
         .filter(|&i| run.shard.is_none_or(|s| s.contains(i)))
         .collect();
+    check_existing(cfg, out, run)?;
 
     let mut entries = Vec::new();
     let mut pending = Vec::new();
@@ -214,6 +221,89 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
         times,
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// Index of a `seq-NNNNN.mcap` file name.
+fn sequence_index(name: &str) -> Option<u32> {
+    name.strip_prefix("seq-")?.strip_suffix(".mcap")?.parse().ok()
+}
+
+/// Refuses to replace data without a word: sequences beyond `cfg.sequences` (a shrinking
+/// dataset) and sequences of this run made with other settings are errors that name them and
+/// the settings that differ, unless `run.force` (then the extra files are removed and the
+/// others regenerated).
+fn check_existing(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<(), GenError> {
+    let mut extra = Vec::new();
+    let mut changed = Vec::new();
+    let identity = cfg.sequence_identity();
+    let hash = cfg.hash();
+    let mut names: Vec<(u32, PathBuf)> = std::fs::read_dir(out)
+        .map_err(|e| GenError::io(out, e))?
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name();
+            sequence_index(name.to_str()?).map(|i| (i, e.path()))
+        })
+        .collect();
+    names.sort();
+    for (index, path) in names {
+        if index >= cfg.sequences {
+            extra.push(path);
+            continue;
+        }
+        if run.shard.is_some_and(|s| !s.contains(index)) {
+            continue;
+        }
+        // Unreadable or incomplete files are what resume regenerates; only complete files made
+        // with other settings count as data that would be replaced.
+        let Ok(entry) = SequenceEntry::from_file(&path, cfg.sequences) else {
+            continue;
+        };
+        if entry.record.config_hash != hash {
+            let old = SequenceReader::open(&path)
+                .ok()
+                .and_then(|r| r.metadata(SEQUENCE_METADATA).ok().flatten())
+                .and_then(|m| serde_json::from_str::<serde_json::Value>(m.get("config")?).ok())
+                .map(|mut v| {
+                    if let Some(map) = v.as_object_mut() {
+                        map.remove("sequences");
+                    }
+                    v
+                });
+            let differences = old
+                .map(|old| depthgen_datasets::fsio::json_differences(&old, &identity, 6))
+                .unwrap_or_default();
+            let what = if differences.is_empty() {
+                "made by another depthgen version".to_string()
+            } else {
+                differences.join(", ")
+            };
+            changed.push(format!("{} ({what})", path.display()));
+        }
+    }
+    if run.force {
+        for path in &extra {
+            std::fs::remove_file(path).map_err(|e| GenError::io(path, e))?;
+        }
+        return Ok(());
+    }
+    if !extra.is_empty() {
+        return Err(GenError::Plan(format!(
+            "{} holds {} sequence(s) beyond --sequences {} (first: {}); pass --force to remove them, or raise --sequences",
+            out.display(),
+            extra.len(),
+            cfg.sequences,
+            extra[0].display()
+        )));
+    }
+    if !changed.is_empty() {
+        return Err(GenError::Plan(format!(
+            "{} sequence(s) were made with other settings and would be replaced: {}; pass --force to regenerate them, or choose another --out",
+            changed.len(),
+            changed.iter().take(3).cloned().collect::<Vec<_>>().join("; ")
+        )));
+    }
+    Ok(())
 }
 
 fn remove_temp_files(out: &Path) -> Result<(), GenError> {
@@ -280,7 +370,7 @@ pub fn generate_sequence(
         ),
         (
             "config".to_string(),
-            serde_json::to_string(cfg).expect("the config serialises"),
+            serde_json::to_string(&cfg.sequence_identity()).expect("a Value serialises"),
         ),
         ("seed".to_string(), cfg.seed.to_string()),
         (

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use depthgen_datasets::manifest::Histogram;
 use depthgen_datasets::viz::{self, Canvas, Rgb};
-use depthgen_datasets::{Frame, Manifest, SequenceReader};
+use depthgen_datasets::{Frame, Manifest};
 
 use crate::GenError;
 use crate::config::GenConfig;
@@ -40,7 +40,7 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
         if !opts.sequences.is_empty() && !opts.sequences.contains(&index) {
             continue;
         }
-        let mut reader = SequenceReader::open(&dir.join(&entry.file))?;
+        let mut reader = entry.open_verified(dir)?;
         let frames: Vec<usize> = match opts.frames {
             Some((a, b)) => (a..b.min(reader.len())).collect(),
             None => {

@@ -41,6 +41,21 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
     let (_, first) = shards
         .first()
         .ok_or_else(|| GenError::Merge("no inputs".into()))?;
+    // Merging in place is for shards written into one folder; copying other folders' sequences
+    // into an input would change that input.
+    let out_is_input = inputs
+        .iter()
+        .any(|d| d.canonicalize().ok().is_some_and(|d| Some(d) == out.canonicalize().ok()));
+    let folders: std::collections::BTreeSet<PathBuf> = inputs
+        .iter()
+        .map(|d| d.canonicalize().unwrap_or_else(|_| d.clone()))
+        .collect();
+    if out_is_input && folders.len() > 1 {
+        return Err(GenError::Merge(format!(
+            "--out {} is one of several inputs: merging would copy the others' sequences into it; choose a new folder",
+            out.display()
+        )));
+    }
     let mut merged = first.clone();
     let count = first.shard.map_or(0, |s| s.count);
     let mut seen = vec![false; count as usize];
@@ -50,12 +65,30 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
         let shard = m.shard.ok_or_else(|| {
             GenError::Merge(format!("{}: a manifest without a shard", dir.display()))
         })?;
-        if m.config_hash != first.config_hash || shard.count != count {
+        if shard.count != count || m.total_sequences != first.total_sequences {
             return Err(GenError::Merge(format!(
-                "{}: shard {}/{} was made with another config or shard count",
+                "{}: shard {}/{} of {} sequences does not belong with shard {}/{count} of {}",
                 dir.display(),
                 shard.index,
-                shard.count
+                shard.count,
+                m.total_sequences,
+                first.shard.map_or(0, |s| s.index),
+                first.total_sequences
+            )));
+        }
+        if m.config_hash != first.config_hash {
+            let differences =
+                depthgen_datasets::fsio::json_differences(&first.config, &m.config, 8);
+            return Err(GenError::Merge(format!(
+                "{}: shard {}/{} was made with other settings than the first shard ({})",
+                dir.display(),
+                shard.index,
+                shard.count,
+                if differences.is_empty() {
+                    "same config, other depthgen version".to_string()
+                } else {
+                    differences.join(", ")
+                }
             )));
         }
         if std::mem::replace(&mut seen[shard.index as usize], true) {

@@ -3,7 +3,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context as _, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use depthgen_datasets::image::decode_png_rgb;
-use depthgen_datasets::{Manifest, SequenceReader};
+use depthgen_datasets::Manifest;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_export::bundle::{
     EncoderInputChoice, EncoderSource, ExportRequest, verify_bundle, write_bundle,
@@ -164,8 +164,7 @@ fn dataset_frame(dir: &Path) -> anyhow::Result<(Manifest, Option<RgbFrame>)> {
         None => None,
         Some(e) => {
             let path = dir.join(&e.file);
-            let mut reader = SequenceReader::open(&path)
-                .with_context(|| format!("opening {}", path.display()))?;
+            let mut reader = e.open_verified(dir)?;
             let n = reader.len();
             if n == 0 {
                 None

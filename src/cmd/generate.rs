@@ -44,6 +44,10 @@ pub struct GenArgs {
     /// Generate only shard I of N (round robin over sequence indices), e.g. 0/4.
     #[arg(long, value_parser = parse_shard)]
     shard: Option<Shard>,
+    /// Replace what a rerun would otherwise refuse: sequences made with other settings are
+    /// regenerated, sequences beyond --sequences removed.
+    #[arg(long)]
+    force: bool,
     /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
@@ -126,6 +130,7 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
     let run = RunOptions {
         threads: args.threads,
         shard: args.shard,
+        force: args.force,
         progress: Arc::new(move |n| tick.inc(n)),
     };
     let report = depthgen_gen::generate(&cfg, out, &run)

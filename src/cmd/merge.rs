@@ -11,7 +11,7 @@ pub struct MergeArgs {
     /// Folders holding `manifest.shard-I-of-N.json` and their sequences.
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
-    /// Output dataset folder (may be one of the inputs).
+    /// Output dataset folder: a new folder, or the input itself when one folder holds every shard.
     #[arg(long)]
     out: PathBuf,
 }

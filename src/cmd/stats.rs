@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use clap::Args;
 use depthgen_datasets::Manifest;
-use depthgen_datasets::manifest::Histogram;
+use depthgen_datasets::manifest::{Histogram, SequenceStats};
 
 /// Print the label distributions of a dataset.
 #[derive(Debug, Args)]
@@ -40,17 +40,28 @@ fn table(name: &str, unit: &str, h: &Histogram) -> anyhow::Result<()> {
 pub fn run(args: &StatsArgs) -> anyhow::Result<()> {
     let path = args.dir.join("manifest.json");
     let m = Manifest::read(&path).with_context(|| format!("reading {}", path.display()))?;
-    let s = &m.stats;
+    // Statistics of the files themselves (each checked against the manifest's size, hash and
+    // frame count), not the manifest's copy of them.
+    let mut per_file = Vec::with_capacity(m.sequences.len());
+    let mut all = SequenceStats::new();
+    for entry in &m.sequences {
+        let reader = entry.open_verified(&args.dir)?;
+        let stats = SequenceStats::from_sequence(&reader)?;
+        all.merge(&stats);
+        per_file.push(stats);
+    }
+    let s = &all;
     if args.json {
         let per_sequence: Vec<_> = m
             .sequences
             .iter()
-            .map(|e| {
+            .zip(&per_file)
+            .map(|(e, fs)| {
                 serde_json::json!({
                     "index": e.record.index, "family": e.record.family, "frames": e.record.frames,
                     "split": e.split, "ended_by_contact": e.record.ended_by_contact,
-                    "d_min_m": e.record.stats.distance_min_m, "d_max_m": e.record.stats.distance_max_m,
-                    "c_max": e.record.stats.collision_probability_max, "speed_max_mps": e.record.stats.speed_max_mps,
+                    "d_min_m": fs.distance_min_m, "d_max_m": fs.distance_max_m,
+                    "c_max": fs.collision_probability_max, "speed_max_mps": fs.speed_max_mps,
                 })
             })
             .collect();
@@ -84,7 +95,7 @@ pub fn run(args: &StatsArgs) -> anyhow::Result<()> {
         "c_max",
         "speed_max"
     );
-    for e in &m.sequences {
+    for (e, fs) in m.sequences.iter().zip(&per_file) {
         let r = &e.record;
         outln!(
             "  {:>5} {:>10} {:>6} {:>6} {:>8.2} {:>8.2} {:>6.2} {:>9.2} {}",
@@ -92,10 +103,10 @@ pub fn run(args: &StatsArgs) -> anyhow::Result<()> {
             r.family,
             format!("{:?}", e.split).to_lowercase(),
             r.frames,
-            r.stats.distance_min_m,
-            r.stats.distance_max_m,
-            r.stats.collision_probability_max,
-            r.stats.speed_max_mps,
+            fs.distance_min_m,
+            fs.distance_max_m,
+            fs.collision_probability_max,
+            fs.speed_max_mps,
             r.contact_geom
                 .as_deref()
                 .unwrap_or(if r.ended_by_contact { "yes" } else { "-" })

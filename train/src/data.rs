@@ -112,7 +112,19 @@ pub fn feature_dir(data: &Path, id: Option<&str>) -> Result<PathBuf, DataError> 
     let mut ids: Vec<PathBuf> = entries
         .filter_map(Result::ok)
         .map(|e| e.path())
-        .filter(|p| p.is_dir())
+        // A folder without a finished cache file (a run that failed before its first
+        // sequence) is not a cache.
+        .filter(|p| {
+            std::fs::read_dir(p).is_ok_and(|mut files| {
+                files.any(|f| {
+                    f.is_ok_and(|f| {
+                        let name = f.file_name();
+                        let name = name.to_string_lossy();
+                        name.starts_with("seq-") && name.ends_with(".safetensors")
+                    })
+                })
+            })
+        })
         .collect();
     ids.sort();
     match ids.len() {
@@ -143,7 +155,7 @@ pub fn load(
     let mut grid = None;
     for entry in &manifest.sequences {
         let path = dir.join(&entry.file);
-        let reader = SequenceReader::open(&path)?;
+        let reader = entry.open_verified(dir)?;
         let labels = reader.labels()?;
         let times_ns: Vec<u64> = reader.frame_times_ns();
         if labels.len() != times_ns.len() {

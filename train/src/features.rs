@@ -134,6 +134,7 @@ pub fn build_cache(
     let id = encoder_id(weights, &cfg, opts)?;
     let out_dir = dir.join("features").join(&id);
     std::fs::create_dir_all(&out_dir).map_err(io(&out_dir))?;
+    let _lock = depthgen_datasets::fsio::FolderLock::acquire(&out_dir)?;
     let mut report = FeatureReport {
         dir: out_dir.clone(),
         encoder_id: id.clone(),
@@ -150,7 +151,7 @@ pub fn build_cache(
             (opts.progress)(u64::from(entry.record.frames));
             continue;
         }
-        let mut reader = SequenceReader::open(&dir.join(&entry.file))?;
+        let mut reader = entry.open_verified(dir)?;
         let augmentation = entry
             .record
             .augmentation
