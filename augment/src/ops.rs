@@ -112,14 +112,15 @@ fn one_minus(ratio: f64) -> f32 {
     (1.0 - ratio) as f32
 }
 
+/// Factors are used as f32 (as torchvision's float32 tensors): checked in that type.
 fn check_factor(param: &'static str, factor: f64) -> Result<(), AugmentError> {
-    if factor.is_finite() && factor >= 0.0 {
+    if (factor as f32).is_finite() && factor >= 0.0 {
         Ok(())
     } else {
         Err(AugmentError::InvalidParameter {
             param,
             value: factor.to_string(),
-            expected: "a finite number >= 0",
+            expected: "a number >= 0 that is finite as f32 (< 3.4e38)",
         })
     }
 }
@@ -387,11 +388,14 @@ pub fn gaussian_blur(
             expected: "an odd number >= 1",
         });
     }
-    if !(sigma.is_finite() && sigma > 0.0) {
+    // The kernel is computed in f32 (torchvision's float32): a sigma that is 0 or infinite
+    // there would give a NaN kernel and a black image.
+    let sigma32 = sigma as f32;
+    if !(sigma32.is_finite() && sigma32 > 0.0 && sigma32.is_normal()) {
         return Err(AugmentError::InvalidParameter {
             param: "sigma",
             value: sigma.to_string(),
-            expected: "> 0",
+            expected: "> 0 and a normal f32 (1.2e-38 ..= 3.4e38)",
         });
     }
     let (w, h) = (img.width as usize, img.height as usize);

@@ -225,7 +225,10 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
 
 /// Index of a `seq-NNNNN.mcap` file name.
 fn sequence_index(name: &str) -> Option<u32> {
-    name.strip_prefix("seq-")?.strip_suffix(".mcap")?.parse().ok()
+    name.strip_prefix("seq-")?
+        .strip_suffix(".mcap")?
+        .parse()
+        .ok()
 }
 
 /// Refuses to replace data without a word: sequences beyond `cfg.sequences` (a shrinking
@@ -300,7 +303,12 @@ fn check_existing(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<(), G
         return Err(GenError::Plan(format!(
             "{} sequence(s) were made with other settings and would be replaced: {}; pass --force to regenerate them, or choose another --out",
             changed.len(),
-            changed.iter().take(3).cloned().collect::<Vec<_>>().join("; ")
+            changed
+                .iter()
+                .take(3)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join("; ")
         )));
     }
     Ok(())

@@ -30,6 +30,19 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
     let manifest = Manifest::read(&dir.join("manifest.json"))?;
     let cfg: GenConfig = serde_json::from_value(manifest.config.clone())
         .map_err(|e| GenError::Plan(format!("{}: config in the manifest: {e}", dir.display())))?;
+    let known: Vec<u32> = manifest.sequences.iter().map(|s| s.record.index).collect();
+    if let Some(unknown) = opts.sequences.iter().find(|i| !known.contains(i)) {
+        return Err(GenError::Plan(format!(
+            "--seq {unknown}: {} has no such sequence (it holds {} sequences, indices {}..={})",
+            dir.display(),
+            known.len(),
+            known.iter().min().copied().unwrap_or(0),
+            known.iter().max().copied().unwrap_or(0)
+        )));
+    }
+    if opts.frames_per_sequence == 0 {
+        return Err(GenError::Plan("--per-sequence must be at least 1".into()));
+    }
     std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
     let mut written = Vec::new();
     let hist = out.join("histograms.png");
@@ -42,6 +55,12 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
         }
         let mut reader = entry.open_verified(dir)?;
         let frames: Vec<usize> = match opts.frames {
+            Some((a, _)) if a >= reader.len() => {
+                return Err(GenError::Plan(format!(
+                    "--frames {a}..: sequence {index} has {} frames",
+                    reader.len()
+                )));
+            }
             Some((a, b)) => (a..b.min(reader.len())).collect(),
             None => {
                 let n = opts.frames_per_sequence.max(1).min(reader.len());

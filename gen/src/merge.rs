@@ -43,9 +43,11 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
         .ok_or_else(|| GenError::Merge("no inputs".into()))?;
     // Merging in place is for shards written into one folder; copying other folders' sequences
     // into an input would change that input.
-    let out_is_input = inputs
-        .iter()
-        .any(|d| d.canonicalize().ok().is_some_and(|d| Some(d) == out.canonicalize().ok()));
+    let out_is_input = inputs.iter().any(|d| {
+        d.canonicalize()
+            .ok()
+            .is_some_and(|d| Some(d) == out.canonicalize().ok())
+    });
     let folders: std::collections::BTreeSet<PathBuf> = inputs
         .iter()
         .map(|d| d.canonicalize().unwrap_or_else(|_| d.clone()))

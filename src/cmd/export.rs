@@ -2,8 +2,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 use clap::{Args, Subcommand, ValueEnum};
-use depthgen_datasets::image::decode_png_rgb;
 use depthgen_datasets::Manifest;
+use depthgen_datasets::image::decode_png_rgb;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_export::bundle::{
     EncoderInputChoice, EncoderSource, ExportRequest, verify_bundle, write_bundle,

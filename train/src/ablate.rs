@@ -73,6 +73,28 @@ pub struct AblationRow {
     pub parameters: usize,
 }
 
+/// Refuses a grid that would silently merge or repeat runs: a setting varied twice, or a value
+/// listed twice for one setting.
+pub fn check_grid(vary: &[Vary]) -> Result<(), String> {
+    if vary.is_empty() {
+        return Err("give at least one --vary KEY=V1,V2,...".into());
+    }
+    for (i, v) in vary.iter().enumerate() {
+        if vary[..i].iter().any(|w| w.key == v.key) {
+            return Err(format!(
+                "--vary {}: given twice; list every value in one flag, e.g. --vary {}=1,2",
+                v.key, v.key
+            ));
+        }
+        for (j, value) in v.values.iter().enumerate() {
+            if v.values[..j].contains(value) {
+                return Err(format!("--vary {}: value {value} listed twice", v.key));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Every combination of the varied values over `base`.
 pub fn combinations(base: &TrainConfig, vary: &[Vary]) -> Vec<(String, TrainConfig)> {
     let mut out = vec![(String::new(), base.clone())];
@@ -105,6 +127,7 @@ pub fn ablate(
     out: &Path,
     progress: &mut dyn FnMut(&str, Progress),
 ) -> Result<Vec<AblationRow>, TrainError> {
+    check_grid(vary).map_err(TrainError::Config)?;
     let mut rows = Vec::new();
     let test_split = if data::has_split(data, Split::Test) {
         Split::Test

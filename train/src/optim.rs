@@ -70,6 +70,7 @@ struct Load<'a> {
     tensors: &'a BTreeMap<String, NamedTensor>,
     missing: Vec<String>,
     wrong_shape: Vec<String>,
+    non_finite: Vec<String>,
     seen: Vec<String>,
 }
 
@@ -94,6 +95,13 @@ impl ModuleMapper for Load<'_> {
                     .push(format!("{name}: file {:?}, model {:?}", t.shape, dims));
                 tensor
             }
+            Some(t) if t.values.iter().any(|v| !v.is_finite()) => {
+                let i = t.values.iter().position(|v| !v.is_finite()).unwrap_or(0);
+                self.non_finite
+                    .push(format!("{name}: value {} at flat index {i}", t.values[i]));
+                self.seen.push(name);
+                tensor
+            }
             Some(t) => {
                 self.seen.push(name);
                 let require_grad = tensor.is_require_grad();
@@ -108,8 +116,8 @@ impl ModuleMapper for Load<'_> {
     }
 }
 
-/// Replaces every tensor of `module` by the one of the same name. Errors list the missing,
-/// unexpected and mis-shaped names.
+/// Replaces every tensor of `module` by the one of the same name. Errors list the non-finite,
+/// missing, unexpected and mis-shaped names.
 pub fn load_named<M: Module>(
     module: M,
     tensors: &BTreeMap<String, NamedTensor>,
@@ -119,6 +127,7 @@ pub fn load_named<M: Module>(
         tensors,
         missing: Vec::new(),
         wrong_shape: Vec::new(),
+        non_finite: Vec::new(),
         seen: Vec::new(),
     };
     let module = module.map(&mut load);
@@ -132,6 +141,9 @@ pub fn load_named<M: Module>(
                     .any(|w| w.starts_with(&format!("{k}:")))
         })
         .collect();
+    if !load.non_finite.is_empty() {
+        return Err(format!("non-finite weights: {:?}", load.non_finite));
+    }
     if load.missing.is_empty() && load.wrong_shape.is_empty() && unexpected.is_empty() {
         Ok(module)
     } else {

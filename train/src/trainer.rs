@@ -227,8 +227,24 @@ fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
         return bad("--lr must be a positive number");
     }
-    if cfg.clip_norm.is_some_and(|c| c.is_nan() || c <= 0.0) {
-        return bad("--clip-norm must be positive");
+    if cfg.clip_norm.is_some_and(|c| !(c > 0.0 && c.is_finite())) {
+        return bad("--clip-norm must be a positive number");
+    }
+    if cfg.epochs == 0 {
+        return bad("--epochs must be at least 1");
+    }
+    if cfg.max_train_samples == Some(0) {
+        return bad("--max-train-samples must be at least 1 (leave it out to use every window)");
+    }
+    if !(cfg.adamw.weight_decay >= 0.0 && cfg.adamw.weight_decay.is_finite()) {
+        return bad("--weight-decay must be a finite number >= 0");
+    }
+    if !(cfg.adamw.eps > 0.0 && cfg.adamw.eps.is_finite()) {
+        return bad("--eps must be a positive number");
+    }
+    // The update runs in f32: a learning rate or eps that is 0 there does nothing.
+    if (cfg.lr as f32) == 0.0 || (cfg.adamw.eps as f32) == 0.0 {
+        return bad("--lr and --eps must be representable in f32 (>= 1e-38)");
     }
     Ok(())
 }
@@ -643,10 +659,22 @@ pub fn train(
             .map_err(|e| run_error(&config_path, format!("reading: {e}")))?;
         let old: RunConfig = serde_json::from_str(&text)
             .map_err(|e| run_error(&config_path, format!("not a run config: {e}")))?;
-        if old.config != run_config.config || old.shape != run_config.shape {
+        // More epochs extend a run; any other setting makes it another run.
+        let comparable = |c: &TrainConfig| TrainConfig {
+            epochs: 0,
+            ..c.clone()
+        };
+        if comparable(&old.config) != comparable(&run_config.config)
+            || old.shape != run_config.shape
+        {
+            let as_json = |c: &RunConfig| serde_json::json!({"config": comparable(&c.config), "shape": c.shape});
+            let differences =
+                fsio::json_differences(&as_json(&old), &as_json(&run_config), 8).join(", ");
             return Err(run_error(
                 &config_path,
-                "--resume with a different config than the run was started with",
+                format!(
+                    "--resume with other settings than the run was started with ({differences}); only --epochs may change"
+                ),
             ));
         }
         let (tensors, meta) = read_safetensors(&ckpt_path)?;

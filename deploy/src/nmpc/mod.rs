@@ -134,12 +134,19 @@ pub enum NmpcError {
     NonFinite { what: &'static str },
     #[error("reference has {got} nodes, the horizon needs {expected}")]
     ReferenceLength { got: usize, expected: usize },
-    #[error("QP: {0}")]
+    #[error("QP: {0} ({hint})", hint = .0.hint())]
     Qp(#[from] QpError),
     #[error("{got} obstacle patches, the buffer holds {capacity} (collision.max_patches)")]
     TooManyPatches { got: usize, capacity: usize },
     #[error("invalid NMPC config: {0}")]
     Config(String),
+    /// An error of one closed-loop step, with the step it happened at.
+    #[error("control step {step} (t = {t_s:.3} s): {error}")]
+    AtStep {
+        step: usize,
+        t_s: f64,
+        error: Box<NmpcError>,
+    },
 }
 
 /// What one control step did.

@@ -18,6 +18,19 @@ pub enum QpError {
     IterationLimit(usize),
 }
 
+impl QpError {
+    /// What a user can change when this happens.
+    pub fn hint(&self) -> &'static str {
+        match self {
+            QpError::NotPositiveDefinite => "every weight in q_* and r must be > 0 and finite",
+            QpError::Infeasible => {
+                "the input bounds leave no feasible step: check quadrotor.rotor_krpm_max and the soft-constraint bound"
+            }
+            QpError::IterationLimit(_) => "raise qp_max_iterations, or lower the collision weight",
+        }
+    }
+}
+
 /// Outcome of a solve.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QpInfo {

@@ -297,7 +297,13 @@ pub fn run(cfg: &NmpcConfig, scenario: &Scenario) -> Result<Vec<Row>, NmpcError>
         let t = k as f64 * scenario.plant_dt;
         reference_nodes(&scenario.reference, t, cfg.dt_s, &mut x_ref);
         let start = std::time::Instant::now();
-        let info = nmpc.step(&x, &x_ref, &u_ref)?;
+        let info = nmpc
+            .step(&x, &x_ref, &u_ref)
+            .map_err(|e| NmpcError::AtStep {
+                step: k,
+                t_s: t,
+                error: Box::new(e),
+            })?;
         let solve_us = start.elapsed().as_secs_f64() * 1e6;
         let (next, u) = plant_step(cfg, &x, &info.u0, scenario.plant_dt);
         x = next;
