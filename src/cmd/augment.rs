@@ -28,11 +28,13 @@ pub struct AugmentArgs {
     /// Augmented copies per op and sequence.
     #[arg(long, default_value_t = 1)]
     copies: u32,
+    /// Seed of the augmentation parameters (the same seed gives the same bytes).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Draw parameters per frame (thesis) or once per sequence.
     #[arg(long, value_enum, default_value_t = DrawArg::Frame)]
     draw: DrawArg,
+    /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
 }
@@ -65,25 +67,35 @@ enum OpArg {
 
 #[derive(Debug, Args)]
 struct ApplyArgs {
+    /// Input image: an 8-bit RGB PNG.
     input: PathBuf,
+    /// Output PNG (8-bit RGB), written atomically.
     output: PathBuf,
+    /// The torchvision op to apply.
     #[arg(long, value_enum)]
     op: OpArg,
     /// brightness / contrast / saturation factor (>= 0) or hue shift in [-0.5, 0.5].
     #[arg(long, allow_negative_numbers = true)]
     factor: Option<f64>,
+    /// gaussian-blur kernel size, px (odd, >= 1).
     #[arg(long)]
     kernel: Option<usize>,
+    /// gaussian-blur standard deviation, px (> 0).
     #[arg(long)]
     sigma: Option<f64>,
+    /// erase: first row of the region, px.
     #[arg(long)]
     top: Option<u32>,
+    /// erase: first column of the region, px.
     #[arg(long)]
     left: Option<u32>,
+    /// erase: region height, px.
     #[arg(long)]
     height: Option<u32>,
+    /// erase: region width, px.
     #[arg(long)]
     width: Option<u32>,
+    /// erase: fill value of every channel, 0..=255 [default: 0].
     #[arg(long)]
     value: Option<f64>,
 }

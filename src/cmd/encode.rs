@@ -67,6 +67,7 @@ pub struct EncoderArgs {
     /// Attention heads (default: width / 64, 6 for ViT-S).
     #[arg(long)]
     heads: Option<usize>,
+    /// Where the encoder runs: cpu, or cuda (a binary built with --features cuda).
     #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
     device: DeviceArg,
     /// Arithmetic of the matrix products [default: f16 on cuda, f32 on cpu]. f16 runs them as
@@ -144,9 +145,11 @@ impl EncoderArgs {
     after_help = "Example:\n  depthgen encode frame.png --encoder-weights depth_anything_v2_vits.pth --out frame.safetensors"
 )]
 pub struct EncodeArgs {
+    /// Input image: an 8-bit RGB PNG (any size; resized to --input).
     image: PathBuf,
     #[command(flatten)]
     encoder: EncoderArgs,
+    /// Output safetensors file with the four intermediate layers (layer0..layer3).
     #[arg(long)]
     out: PathBuf,
 }
@@ -197,18 +200,23 @@ enum DtypeArg {
     after_help = "Example:\n  depthgen features data/d1 --encoder-weights depth_anything_v2_vits.pth --batch 4"
 )]
 pub struct FeaturesArgs {
+    /// Dataset folder (manifest.json + seq-*.mcap); the cache goes to DIR/features/<id>/.
     dir: PathBuf,
     #[command(flatten)]
     encoder: EncoderArgs,
+    /// Which intermediate layers to cache: the last (what the decoder reads) or all four.
     #[arg(long, value_enum, default_value_t = LayersArg::Last)]
     layers: LayersArg,
+    /// Storage type of the cached features (f16 halves the size).
     #[arg(long, value_enum, default_value_t = DtypeArg::F16)]
     dtype: DtypeArg,
+    /// Frames per encoder forward pass.
     #[arg(long, default_value_t = 4)]
     batch: usize,
     /// Only shard I of N (round robin over sequence indices).
     #[arg(long, value_parser = parse_shard)]
     shard: Option<(u32, u32)>,
+    /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
 }

@@ -21,21 +21,25 @@ pub struct GenArgs {
     /// TOML config; flags below override its values.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Number of sequences (flights), one world each [default: 4, or the config's].
     #[arg(long)]
     sequences: Option<u32>,
-    /// Camera frames per sequence (overrides --duration).
-    #[arg(long, conflicts_with = "duration")]
+    /// Camera frames per sequence, >= 1 (instead of --duration).
+    #[arg(long, conflicts_with = "duration", value_parser = clap::value_parser!(u32).range(1..))]
     frames: Option<u32>,
-    /// Seconds of flight per sequence.
+    /// Seconds of flight per sequence, (0, 3600] [default: 5].
     #[arg(long)]
     duration: Option<f64>,
+    /// Dataset seed: sequence i depends only on it, i and the settings [default: 0].
     #[arg(long)]
     seed: Option<u64>,
     /// World families, comma separated (corridor, room, warehouse).
     #[arg(long, value_delimiter = ',')]
     family: Option<Vec<Family>>,
+    /// Image height, px [default: 544].
     #[arg(long)]
     height: Option<u32>,
+    /// Image width, px [default: 960].
     #[arg(long)]
     width: Option<u32>,
     /// Sequences generated in parallel.

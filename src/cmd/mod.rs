@@ -111,3 +111,54 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bundle(args) => export::bundle(&args),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory as _;
+
+    /// Every flag and positional of every subcommand, with what is missing from its help.
+    fn undocumented(cmd: &clap::Command, path: &str, out: &mut Vec<String>) {
+        for arg in cmd.get_arguments() {
+            let id = arg.get_id().as_str();
+            if id == "help" || id == "version" {
+                continue;
+            }
+            if arg
+                .get_help()
+                .is_none_or(|h| h.to_string().trim().is_empty())
+            {
+                out.push(format!("{path} {id}: no description"));
+            }
+            let takes_value = arg.get_num_args().is_some_and(|n| n.takes_values());
+            if takes_value && !arg.get_possible_values().is_empty() {
+                let help = arg.get_help().map(ToString::to_string).unwrap_or_default();
+                let listed = arg.is_hide_possible_values_set();
+                if listed {
+                    out.push(format!("{path} {id}: choices hidden ({help})"));
+                }
+            }
+        }
+        let subcommands: Vec<_> = cmd.get_subcommands().collect();
+        if subcommands.is_empty() || cmd.is_args_conflicts_with_subcommands_set() {
+            let example = cmd
+                .get_after_help()
+                .is_some_and(|h| h.to_string().contains("Example"));
+            if !example && !path.is_empty() {
+                out.push(format!("{path}: no example"));
+            }
+        }
+        for sub in subcommands {
+            if sub.get_name() == "help" {
+                continue;
+            }
+            undocumented(sub, &format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn every_flag_has_a_description_and_every_command_an_example() {
+        let mut missing = Vec::new();
+        undocumented(&super::Cli::command(), "", &mut missing);
+        assert!(missing.is_empty(), "{}", missing.join("\n"));
+    }
+}

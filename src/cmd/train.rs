@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
+use clap::builder::TypedValueParser as _;
 use depthgen_datasets::Split;
 use depthgen_train::ablate::{self, Vary};
 use depthgen_train::data::{self, TrainData};
@@ -27,7 +28,7 @@ pub struct TrainFlags {
     bench: bool,
     /// `cached`: Depth-Anything features from `depthgen features`; `scratch`: the baseline CNN
     /// trained end to end on RGB.
-    #[arg(long, default_value = "cached", value_parser = parse_encoder)]
+    #[arg(long, default_value = "cached", value_parser = clap::builder::PossibleValuesParser::new(["cached", "scratch"]).try_map(|s: String| parse_encoder(&s)))]
     encoder: EncoderKind,
     /// Feature cache id under DATA/features/ (default: the only one).
     #[arg(long)]
@@ -36,34 +37,46 @@ pub struct TrainFlags {
     /// 266x476 encoder input's 19x34).
     #[arg(long, default_value = "19x34", value_parser = parse_hw)]
     scratch_features: (usize, usize),
-    #[arg(long, default_value = "depthwise")]
+    /// Decoder architecture (thesis table 2.3).
+    #[arg(long, default_value = "depthwise", value_parser = clap::builder::PossibleValuesParser::new(["vanilla", "pool", "depthwise"]).try_map(|s: String| s.parse::<DecoderKind>()))]
     decoder: DecoderKind,
+    /// Frames of history the decoder sees (the newest and H - 1 before it).
     #[arg(long, default_value_t = 4)]
     history: usize,
+    /// Frames between the history's frames.
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Depth bins K of the softmax, exponentially spaced over the label range.
     #[arg(long, default_value_t = 8)]
     bins: usize,
-    #[arg(long, default_value = "l1")]
+    /// Training loss: L1 on the expected depth, band-weighted L1, or cross-entropy + L1.
+    #[arg(long, default_value = "l1", value_parser = clap::builder::PossibleValuesParser::new(["l1", "weighted-l1", "ce-l1"]).try_map(|s: String| s.parse::<LossKind>()))]
     loss: LossKind,
+    /// AdamW learning rate.
     #[arg(long, default_value_t = 3e-4)]
     lr: f64,
     /// AdamW decoupled weight decay (PyTorch's default).
     #[arg(long, default_value_t = 0.01)]
     weight_decay: f64,
+    /// AdamW epsilon.
     #[arg(long, default_value_t = 1e-8)]
     eps: f64,
-    #[arg(long, default_value = "constant")]
+    /// Learning-rate schedule over the run's steps.
+    #[arg(long, default_value = "constant", value_parser = clap::builder::PossibleValuesParser::new(["constant", "cosine"]).try_map(|s: String| s.parse::<Schedule>()))]
     schedule: Schedule,
+    /// Linear learning-rate warm-up, optimizer steps.
     #[arg(long, default_value_t = 0)]
     warmup_steps: u64,
     /// Clip the global gradient norm.
     #[arg(long)]
     clip_norm: Option<f64>,
+    /// Samples per optimizer step.
     #[arg(long, default_value_t = 16)]
     batch: usize,
+    /// Epochs to train (with --resume: the new total).
     #[arg(long, default_value_t = 10)]
     epochs: usize,
+    /// Seed of the initial weights and the sample order.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Train on a fixed, seeded subset of this many windows per epoch.
@@ -71,8 +84,9 @@ pub struct TrainFlags {
     max_train_samples: Option<usize>,
     /// `cpu` (burn Flex), or `gpu` / `cuda` (the first GPU through burn's wgpu backend, Vulkan on
     /// NVIDIA; a binary built with `--features wgpu`).
-    #[arg(long = "device", default_value = "cpu", value_name = "DEVICE", value_parser = parse_gpu, action = clap::ArgAction::Set)]
+    #[arg(long = "device", default_value = "cpu", value_name = "DEVICE", value_parser = clap::builder::PossibleValuesParser::new(["cpu", "gpu", "cuda"]).try_map(|s: String| parse_gpu(&s)), action = clap::ArgAction::Set)]
     gpu: bool,
+    /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
 }
@@ -152,15 +166,19 @@ pub struct TrainArgs {
 #[derive(Debug, Args)]
 #[command(after_help = "Example:\n  depthgen eval --run runs/dw4 --data data/d1 --split test")]
 pub struct EvalArgs {
+    /// Run folder written by `depthgen train` (config.json + weights.safetensors).
     #[arg(long)]
     run: PathBuf,
+    /// Dataset folder to evaluate on (the run's own or another with the same camera).
     #[arg(long)]
     data: PathBuf,
-    #[arg(long, default_value = "test", value_parser = parse_split)]
+    /// Which split to evaluate.
+    #[arg(long, default_value = "test", value_parser = clap::builder::PossibleValuesParser::new(["train", "val", "test"]).try_map(|s: String| parse_split(&s)))]
     split: Split,
     /// Panels (RGB, target, prediction, error) in panels-<split>.png.
     #[arg(long, default_value_t = 6)]
     panels: usize,
+    /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
 }
