@@ -4,15 +4,15 @@ use std::time::{Duration, Instant};
 
 use depthgen_datasets::{Manifest, SequenceReader};
 
-fn depthgen() -> Command {
+pub(crate) fn depthgen() -> Command {
     Command::new(env!("CARGO_BIN_EXE_depthgen"))
 }
 
-fn run(args: &[&str]) -> Output {
+pub(crate) fn run(args: &[&str]) -> Output {
     depthgen().args(args).output().expect("depthgen runs")
 }
 
-fn tiny<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+pub(crate) fn tiny<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
     let mut args = vec![
         "gen", "--out", out, "--height", "64", "--width", "96", "--quiet",
     ];
@@ -262,7 +262,7 @@ fn nmpc_sim_writes_the_reference_csv_and_timings() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("plant_hz"));
 }
 
-fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) {
+pub(crate) fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) {
     let mut png = Vec::new();
     depthgen_datasets::image::encode_png_rgb(
         rgb,
@@ -442,7 +442,7 @@ fn augment_expands_a_dataset_keeping_depth_and_labels() {
     assert!(sequence_files(&aug) == sequence_files(&again));
 }
 
-const REDUCED_ENCODER: &str = concat!(
+pub(crate) const REDUCED_ENCODER: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/train/tests/fixtures/encoder_official.safetensors"
 );

@@ -1,3 +1,4 @@
 //! End-to-end tests of the `depthgen` CLI on tiny settings.
 
 mod cli;
+mod hardening;

@@ -280,6 +280,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     }
     let data_dir = args.flags.data_dir()?;
     let out = args.out.as_deref().context("--out DIR is required")?;
+    trainer::validate(&cfg)?;
     let data = load_data(&cfg, data_dir, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let started = Instant::now();
@@ -417,6 +418,8 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
         bail!("--device: ablate trains on the CPU");
     }
     let data_dir = args.flags.data_dir()?;
+    trainer::validate(&cfg)?;
+    ablate::check_grid(&args.vary).map_err(anyhow::Error::msg)?;
     let data = load_data(&cfg, data_dir, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let rows = ablate::ablate(

@@ -559,7 +559,8 @@ impl Encoder {
         let mut blocks = Vec::new();
         // Every block index that any tensor names: a block missing one tensor is reported by
         // that tensor's name, not as a shorter model.
-        for i in 0..block_count(w.tensors.keys(), block_prefix) {
+        let present = block_count(w.tensors.keys(), block_prefix);
+        for i in 0..present {
             let p = format!("{block_prefix}{i}.");
             let mut t = |n: &str| w.take(&format!("{p}{n}"));
             let lin = |wt: Option<Tensor>, b: Option<Tensor>| {
@@ -636,11 +637,11 @@ impl Encoder {
             }
         }
         let needed = cfg.version.blocks().iter().copied().max().unwrap_or(0) + 1;
-        if blocks.len() < needed {
+        // A block with a missing tensor is already named by that tensor.
+        if present < needed {
             w.missing.push(format!(
-                "{block_prefix}{} (only {} blocks found, {needed} needed)",
-                blocks.len(),
-                blocks.len()
+                "{block_prefix}{present}.* .. {block_prefix}{}.* (the checkpoint has {present} blocks, {needed} are needed)",
+                needed - 1
             ));
         }
         let (Some(cls), Some(pos), Some(pw), Some(pb), Some(nw), Some(nb)) =

@@ -210,7 +210,8 @@ pub fn bins_m(cfg: &TrainConfig, data: &TrainData) -> Vec<f64> {
     depthgen_deploy::collision::depth_bins(cfg.bins, m.min_depth_m, m.max_depth_m)
 }
 
-fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
+/// Range-checks every setting before any data is read.
+pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     let bad = |m: &str| Err(TrainError::Config(m.to_string()));
     if cfg.history == 0 {
         return bad("--history must be at least 1");

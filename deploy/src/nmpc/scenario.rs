@@ -43,6 +43,21 @@ pub enum Reference {
 }
 
 impl Reference {
+    /// True when every number of the reference is finite.
+    pub fn is_finite(&self) -> bool {
+        let all = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        match self {
+            Reference::Step { p } => all(p),
+            Reference::Ramp { p0, v } => all(p0) && all(v),
+            Reference::Circle {
+                center,
+                radius,
+                period,
+            } => all(center) && all(&[*radius, *period]),
+            Reference::Waypoints { t, p } => all(t) && p.iter().all(|q| all(q)),
+        }
+    }
+
     /// Position and velocity at time `t` (as reference.py's `ref_pos_vel`).
     pub fn at(&self, t: f64) -> ([f64; 3], [f64; 3]) {
         match self {
@@ -164,6 +179,9 @@ fn default_plant_dt() -> f64 {
     0.01
 }
 
+/// Closed-loop steps a scenario may ask for (a day at 100 Hz): the rows are kept in memory.
+pub const MAX_STEPS: usize = 10_000_000;
+
 impl Scenario {
     /// Parses and checks a scenario; `source` names it in errors.
     pub fn from_json(text: &str, source: &str) -> Result<Self, ScenarioError> {
@@ -173,11 +191,19 @@ impl Scenario {
         if s.name.is_empty() {
             return fail("name: expected a non-empty string".into());
         }
-        if s.steps < 1 {
-            return fail(format!(
-                "steps: expected a positive integer, got {}",
-                s.steps
-            ));
+        if !(1..=MAX_STEPS).contains(&s.steps) {
+            return fail(format!("steps: expected 1..={MAX_STEPS}, got {}", s.steps));
+        }
+        let x0 = &s.x0;
+        if !x0
+            .p
+            .iter()
+            .chain(&x0.v)
+            .chain(&x0.q)
+            .chain(&x0.w)
+            .all(|v| v.is_finite())
+        {
+            return fail("x0: every value must be finite".into());
         }
         if !(s.plant_dt > 0.0 && s.plant_dt.is_finite()) {
             return fail(format!("plant_dt must be > 0, got {}", s.plant_dt));
@@ -188,9 +214,12 @@ impl Scenario {
                 "x0.q must be a unit quaternion (w,x,y,z), |q| = {norm}"
             ));
         }
+        if !s.reference.is_finite() {
+            return fail("reference: every number must be finite".into());
+        }
         match &s.reference {
-            Reference::Circle { period, .. } if *period <= 0.0 => {
-                return fail("reference.period must be > 0".into());
+            Reference::Circle { period, .. } if !(*period > 0.0 && period.is_finite()) => {
+                return fail("reference.period must be finite and > 0".into());
             }
             Reference::Waypoints { t, p } => {
                 if t.is_empty() {
