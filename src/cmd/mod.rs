@@ -162,3 +162,74 @@ mod tests {
         assert!(missing.is_empty(), "{}", missing.join("\n"));
     }
 }
+
+#[cfg(test)]
+mod fuzz {
+    use clap::{CommandFactory as _, Parser as _};
+    use proptest::prelude::*;
+
+    /// Every subcommand name and long flag of the CLI, and values that stress their parsers.
+    fn vocabulary() -> Vec<String> {
+        fn walk(cmd: &clap::Command, out: &mut Vec<String>) {
+            out.push(cmd.get_name().to_string());
+            for arg in cmd.get_arguments() {
+                if let Some(long) = arg.get_long() {
+                    out.push(format!("--{long}"));
+                }
+            }
+            for sub in cmd.get_subcommands() {
+                walk(sub, out);
+            }
+        }
+        let mut words = Vec::new();
+        walk(&super::Cli::command(), &mut words);
+        words.extend(
+            [
+                "0",
+                "-1",
+                "1",
+                "nan",
+                "inf",
+                "1e999",
+                "1e-46",
+                "x",
+                "../a",
+                "",
+                "3/2",
+                "0/0",
+                "1/0",
+                "10..5",
+                "5..",
+                "64x96",
+                "0x14",
+                "1,2",
+                "history=1",
+                "=",
+                "a=b",
+            ]
+            .map(String::from),
+        );
+        words.sort();
+        words.dedup();
+        words
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() })]
+
+        /// Random command lines over the CLI's own words: a parse result or a clap error, never
+        /// a panic (clap's debug checks of the command definitions run too).
+        #[test]
+        fn the_argument_parser_never_panics(
+            sub in any::<prop::sample::Index>(),
+            picks in prop::collection::vec(any::<prop::sample::Index>(), 0..10),
+        ) {
+            let words = vocabulary();
+            let command = super::Cli::command();
+            let subs: Vec<&str> = command.get_subcommands().map(clap::Command::get_name).collect();
+            let mut argv = vec!["depthgen".to_string(), subs[sub.index(subs.len())].to_string()];
+            argv.extend(picks.iter().map(|i| words[i.index(words.len())].clone()));
+            let _ = super::Cli::try_parse_from(argv);
+        }
+    }
+}

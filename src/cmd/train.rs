@@ -496,14 +496,21 @@ fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
         };
         let shape = trainer::model_shape(&cfg, &data);
         let mut model = Some(DepthModel::new(&ad, &shape));
-        let parameters = trainable_count(model.as_ref().expect("model"));
+        let parameters = model.as_ref().map_or(0, trainable_count);
         let mut adamw = AdamW::new(cfg.adamw);
+        let mut failure = None;
         let step_s = median_s(5, || {
-            let m = model.take().expect("model");
-            let (m, _) =
-                train_step(m, &mut adamw, &data, batch, &cfg, &li, cfg.lr, &ad).expect("step");
-            model = Some(m);
+            // A failed step leaves `model` empty; the later repeats skip and the error is returned.
+            if let Some(m) = model.take() {
+                match train_step(m, &mut adamw, &data, batch, &cfg, &li, cfg.lr, &ad) {
+                    Ok((m, _)) => model = Some(m),
+                    Err(e) => failure = Some(e),
+                }
+            }
         });
+        if let Some(e) = failure {
+            return Err(e).context("benchmark training step");
+        }
         let eval = DepthModel::new(&device, &shape).valid();
         let bins = bins_tensor(&bins_m, &device);
         let x = burn::tensor::Tensor::<4>::zeros([1, cfg.history * 384, 19, 34], &device);

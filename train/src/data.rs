@@ -285,6 +285,20 @@ fn read_features(
             ));
         }
     };
+    let non_finite = match &inputs {
+        FrameInputs::F16(v) => v.iter().position(|x| !x.is_finite()),
+        FrameInputs::F32(v) => v.iter().position(|x| !x.is_finite()),
+        FrameInputs::Rgb(_) => None,
+    };
+    if let Some(i) = non_finite {
+        return Err(invalid(
+            file,
+            format!(
+                "feature value {i} (frame {}) is not finite: rerun `depthgen features` with good weights",
+                i / (c * h * w).max(1)
+            ),
+        ));
+    }
     Ok((inputs, (c, h, w)))
 }
 
