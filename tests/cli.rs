@@ -842,7 +842,7 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
         assert!(!Path::new(unused).exists());
     }
     let tpu = run(&["train", "--data", d, "--out", unused, "--device", "tpu"]);
-    assert!(String::from_utf8_lossy(&tpu.stderr).contains("expected cpu, gpu or cuda"));
+    assert!(String::from_utf8_lossy(&tpu.stderr).contains("possible values: cpu, gpu, cuda"));
 }
 
 /// Bundles of both runs verify; a changed byte, a path out of the bundle, a missing encoder and

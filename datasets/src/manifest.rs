@@ -459,13 +459,13 @@ impl Manifest {
                     s.sha256
                 ));
             }
-            if let Some(a) = &s.record.augmentation {
-                if !crate::fsio::is_plain_file_name(&a.source_file) {
-                    return Err(format!(
-                        "{entry}.augmentation.source_file = {:?}: expected a plain file name",
-                        a.source_file
-                    ));
-                }
+            if let Some(a) = &s.record.augmentation
+                && !crate::fsio::is_plain_file_name(&a.source_file)
+            {
+                return Err(format!(
+                    "{entry}.augmentation.source_file = {:?}: expected a plain file name",
+                    a.source_file
+                ));
             }
             if !indices.insert(s.record.index) {
                 return Err(format!(

@@ -73,7 +73,7 @@ pub struct TrainFlags {
     /// Samples per optimizer step.
     #[arg(long, default_value_t = 16)]
     batch: usize,
-    /// Epochs to train (with --resume: the new total).
+    /// Epochs to train (with --resume: the run's own count).
     #[arg(long, default_value_t = 10)]
     epochs: usize,
     /// Seed of the initial weights and the sample order.
@@ -150,7 +150,7 @@ impl TrainFlags {
 
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Examples:\n  depthgen train --data data/d1 --out runs/dw4 --epochs 20\n  depthgen train --data data/d1 --out runs/scratch --encoder scratch --epochs 5\n  depthgen train --data data/d1 --out runs/dw4 --epochs 30 --resume"
+    after_help = "Examples:\n  depthgen train --data data/d1 --out runs/dw4 --epochs 20\n  depthgen train --data data/d1 --out runs/scratch --encoder scratch --epochs 5\n  depthgen train --data data/d1 --out runs/dw4 --epochs 20 --resume   # after an interruption"
 )]
 pub struct TrainArgs {
     #[command(flatten)]

@@ -83,7 +83,7 @@ fn edit_node(v: &mut Value, k: &mut usize, edit: &Edit) -> bool {
                     o.insert(key, new.clone());
                 }
                 (Edit::Replace(_, new), Value::Array(a)) => {
-                    a[key.parse::<usize>().unwrap()] = new.clone()
+                    a[key.parse::<usize>().unwrap()] = new.clone();
                 }
                 (Edit::Remove(_), Value::Object(o)) => {
                     o.remove(&key);
@@ -253,7 +253,12 @@ fn nmpc_config_property(base: &Value, edits: &[Edit]) -> Result<(), TestCaseErro
         && Nmpc::validate(&cfg).is_ok()
     {
         let x0 = depthgen_deploy::nmpc::model::State::zeros();
-        let _ = Nmpc::new(cfg, &x0);
+        let nmpc = Nmpc::new(cfg, &x0);
+        prop_assert!(
+            nmpc.hover_command()
+                .iter()
+                .all(|u| u.is_finite() && *u > 0.0)
+        );
     }
     Ok(())
 }
@@ -283,7 +288,13 @@ fn safetensors_property(
     if let Ok(encoder) = Encoder::load(&path, cfg, &Device::Cpu) {
         let x = candle_core::Tensor::zeros((1, 3, 28, 28), candle_core::DType::F32, &Device::Cpu)
             .unwrap();
-        let _ = encoder.forward(&x);
+        // Weights that pass the load checks give finite features.
+        if let Ok(layers) = encoder.forward(&x) {
+            for layer in layers {
+                let values: Vec<f32> = layer.flatten_all().unwrap().to_vec1().unwrap();
+                prop_assert!(values.iter().all(|v| v.is_finite()));
+            }
+        }
     }
     Ok(())
 }

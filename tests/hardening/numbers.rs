@@ -139,13 +139,17 @@ fn counts_of_zero_unknown_sequences_and_merged_grids_are_errors() {
         ]),
         &["listed twice"],
     );
-    // A run resumed with another setting names it; more epochs extend it.
+    // A run resumed with another setting names it; its own settings resume it.
     let o = train(&["--epochs", "1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_refused(
-        &train(&["--epochs", "2", "--resume", "--lr", "0.001"]),
+        &train(&["--epochs", "1", "--resume", "--lr", "0.001"]),
         &["config.lr: 0.0003 -> 0.001"],
     );
-    let o = train(&["--epochs", "2", "--resume"]);
+    assert_refused(
+        &train(&["--epochs", "2", "--resume"]),
+        &["config.epochs: 1 -> 2"],
+    );
+    let o = train(&["--epochs", "1", "--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }

@@ -356,7 +356,7 @@ fn tensor_bytes(t: &Tensor, precision: Precision) -> Result<Vec<u8>, FeatureErro
         Precision::F32 => f32::MAX,
         Precision::F16 => f32::from(half::f16::MAX),
     };
-    if let Some(v) = values.iter().find(|v| !(v.abs() <= limit)) {
+    if let Some(v) = values.iter().find(|v| v.is_nan() || v.abs() > limit) {
         return Err(FeatureError::Invalid(format!(
             "the encoder produced {v}, not a finite {precision:?} feature value (check the weights; --dtype f32 if features exceed the f16 range)"
         )));

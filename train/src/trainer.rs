@@ -660,21 +660,16 @@ pub fn train(
             .map_err(|e| run_error(&config_path, format!("reading: {e}")))?;
         let old: RunConfig = serde_json::from_str(&text)
             .map_err(|e| run_error(&config_path, format!("not a run config: {e}")))?;
-        // More epochs extend a run; any other setting makes it another run.
-        let comparable = |c: &TrainConfig| TrainConfig {
-            epochs: 0,
-            ..c.clone()
-        };
-        if comparable(&old.config) != comparable(&run_config.config)
-            || old.shape != run_config.shape
-        {
-            let as_json = |c: &RunConfig| serde_json::json!({"config": comparable(&c.config), "shape": c.shape});
+        // Every setting, the epoch count included (it shapes the learning-rate schedule), must
+        // match: a resumed run repeats an uninterrupted one exactly.
+        if old.config != run_config.config || old.shape != run_config.shape {
+            let as_json = |c: &RunConfig| serde_json::json!({"config": c.config, "shape": c.shape});
             let differences =
                 fsio::json_differences(&as_json(&old), &as_json(&run_config), 8).join(", ");
             return Err(run_error(
                 &config_path,
                 format!(
-                    "--resume with other settings than the run was started with ({differences}); only --epochs may change"
+                    "--resume with other settings than the run was started with ({differences}); resume with the run's own settings, or train into another --out"
                 ),
             ));
         }

@@ -263,11 +263,47 @@ impl Nmpc {
                 "quadrotor {q:?}: mass, arm, kf, ktau, rotor_krpm_max and inertia must be finite and > 0, motor_tau_s in [0, 1] s"
             ));
         }
+        let hover = q.hover_krpm();
+        if !(hover.is_finite() && hover > 0.0) {
+            return bad(format!(
+                "quadrotor: hover needs {hover} krpm (mass_kg {} and kf {} out of any physical range)",
+                q.mass_kg, q.kf
+            ));
+        }
         if q.hover_krpm() >= q.rotor_krpm_max {
             return bad(format!(
                 "quadrotor: hover needs {:.2} krpm, above rotor_krpm_max {}",
                 q.hover_krpm(),
                 q.rotor_krpm_max
+            ));
+        }
+        let weights = cfg
+            .q_position
+            .iter()
+            .chain(&cfg.q_velocity)
+            .chain(&cfg.q_attitude)
+            .chain(&cfg.q_rate)
+            .chain(&cfg.q_input)
+            .chain(std::iter::once(&cfg.levenberg_marquardt));
+        for w in weights {
+            if !(w.is_finite() && (0.0..=1e12).contains(w)) {
+                return bad(format!(
+                    "weight {w}: every q_*, q_input and levenberg_marquardt must be finite, in [0, 1e12]"
+                ));
+            }
+        }
+        for (name, v) in [
+            ("v_max_mps", cfg.v_max_mps),
+            ("w_max_radps", cfg.w_max_radps),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{name} = {v}: expected finite and > 0"));
+            }
+        }
+        if !(1..=100_000).contains(&cfg.qp_max_iterations) {
+            return bad(format!(
+                "qp_max_iterations = {}: expected 1..=100000",
+                cfg.qp_max_iterations
             ));
         }
         if let Err(e) = cfg.collision.model.validate() {
@@ -278,7 +314,10 @@ impl Nmpc {
             return bad(format!("collision.weight = {}: expected >= 0", c.weight));
         }
         let sm = &c.smoothing;
-        if !(sm.depth_m > 0.0 && sm.corridor_m > 0.0 && sm.speed_mps > 0.0) {
+        if ![sm.depth_m, sm.corridor_m, sm.speed_mps]
+            .iter()
+            .all(|v| v.is_finite() && *v > 0.0)
+        {
             return bad(format!(
                 "collision.smoothing = {sm:?}: every scale must be > 0"
             ));
@@ -290,7 +329,11 @@ impl Nmpc {
             ));
         }
         if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode
-            && !((0.0..=1.0).contains(&bound) && l2 >= 0.0 && l1 >= 0.0)
+            && !((0.0..=1.0).contains(&bound)
+                && l2.is_finite()
+                && l2 >= 0.0
+                && l1.is_finite()
+                && l1 >= 0.0)
         {
             {
                 return bad(format!(
