@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, VecDeque};
 use std::path::Path;
 use std::time::Instant;
 
-use depthgen_datasets::viz::{self, Canvas};
+use depthgen_datasets::viz;
 use depthgen_datasets::{DroneState, WriterOptions};
 use depthgen_deploy::PinholeCamera;
 use depthgen_deploy::collision::smooth::{
@@ -20,6 +20,7 @@ use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::runtime::protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg};
 use depthgen_deploy::runtime::{Controller, ControllerConfig, line_reference};
+use depthgen_plot::{self as plot, MapChart, Panel};
 use mujoco_rs::prelude::*;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -31,7 +32,7 @@ use crate::config::CameraConfig;
 use crate::drone::{self, names};
 use crate::render::CameraRenderer;
 use crate::sequence::{body_state, frame_step, mix_seed, steps_per};
-use crate::world::{Family, ForestConfig, SceneOptions, Shape, World};
+use crate::world::{Family, ForestConfig, SceneOptions, World};
 
 /// What the NMPC sees of the world.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -493,6 +494,7 @@ pub struct FlightOutputs<'a> {
 /// A sample of the flown path for pictures.
 #[derive(Debug, Clone, Copy)]
 struct PathSample {
+    t: f64,
     p: [f64; 3],
     p_ref: [f64; 3],
     c: f64,
@@ -785,7 +787,12 @@ pub fn fly_one(
             last_p = p;
             let (p_ref, v_ref) = line_reference(&mission, t);
             if step.is_multiple_of(control_every * 2) {
-                path.push(PathSample { p, p_ref, c: c_now });
+                path.push(PathSample {
+                    t,
+                    p,
+                    p_ref,
+                    c: c_now,
+                });
             }
             if let Some(w) = writer.as_mut() {
                 for (j, node) in x_ref.iter_mut().enumerate() {
@@ -855,7 +862,27 @@ pub fn fly_one(
         w.finish(meta)?;
     }
     if let Some(png) = outputs.png {
-        top_down(&world, &start, &goal, &path, &result).save(png)?;
+        let map = top_down(&world, &start, &goal, &path, &result);
+        plot::save_png(png, &[Panel::Map(map)], &crate::inspect::map_layout(&world))?;
+        let mut name = png.file_stem().unwrap_or_default().to_os_string();
+        name.push("-axes.png");
+        let t: Vec<f64> = path.iter().map(|s| s.t).collect();
+        let p: Vec<[f64; 3]> = path.iter().map(|s| s.p).collect();
+        let p_ref: Vec<[f64; 3]> = path.iter().map(|s| s.p_ref).collect();
+        let c: Vec<f64> = path.iter().map(|s| s.c).collect();
+        let panels = plot::position_panels(
+            &format!("world {} {}", result.world, result.perception),
+            &t,
+            &p,
+            &p_ref,
+            &c,
+        );
+        let layout = plot::Layout {
+            panel_width: 720,
+            panel_height: 260,
+            columns: 1,
+        };
+        plot::save_png(&png.with_file_name(name), &panels, &layout)?;
     }
     timing.wall_s = wall.elapsed().as_secs_f64();
     timing.sim_s = time_s;
@@ -974,7 +1001,7 @@ impl FlightWriter {
     }
 }
 
-/// Thesis fig. 4.1 from above: obstacles, the reference (red), the flown path coloured by c
+/// Thesis fig. 4.1 from above: obstacles, the reference (dashed), the flown path coloured by c
 /// (turbo, 0 to 0.5), start, goal, and a cross where a collision happened.
 fn top_down(
     world: &World,
@@ -982,87 +1009,7 @@ fn top_down(
     goal: &[f64; 3],
     path: &[PathSample],
     result: &FlightResult,
-) -> Canvas {
-    let [lx, ly, _] = world.size;
-    let px_per_m = (1100.0 / lx.max(ly)).min(60.0);
-    let margin = 30.0;
-    let title_h = 34.0;
-    let (w, h) = (
-        (lx * px_per_m + 2.0 * margin) as usize,
-        (ly * px_per_m + 2.0 * margin + title_h) as usize,
-    );
-    let mut c = Canvas::new(w, h, viz::WHITE);
-    let to_px = |x: f64, y: f64| -> (i64, i64) {
-        (
-            (margin + x * px_per_m) as i64,
-            (title_h + margin + (ly - y) * px_per_m) as i64,
-        )
-    };
-    let (x0, y0) = to_px(0.0, ly);
-    let (x1, y1) = to_px(lx, 0.0);
-    c.fill_rect(x0, y0, x1, y1, [240, 240, 232]);
-    for o in &world.obstacles {
-        if o.name.starts_with("ceiling") {
-            continue;
-        }
-        match o.shape {
-            Shape::Box { center, half } => {
-                if center[2] - half[2] > 1.8 {
-                    continue;
-                }
-                let (a, b) = to_px(center[0] - half[0], center[1] + half[1]);
-                let (e, f) = to_px(center[0] + half[0], center[1] - half[1]);
-                c.fill_rect(a, b, e.max(a + 1), f.max(b + 1), [90, 90, 90]);
-            }
-            Shape::Cylinder { center, radius, .. } => {
-                let (cx, cy) = to_px(center[0], center[1]);
-                let r = (radius * px_per_m).max(1.0);
-                let ri = r.ceil() as i64;
-                for dy in -ri..=ri {
-                    for dx in -ri..=ri {
-                        if ((dx * dx + dy * dy) as f64) <= r * r {
-                            c.set(cx + dx, cy + dy, [90, 90, 90]);
-                        }
-                    }
-                }
-            }
-        }
-    }
-    c.rect(x0, y0, x1, y1, 2, viz::BLACK);
-    for pair in path.windows(2) {
-        let (a, b) = (
-            to_px(pair[0].p_ref[0], pair[0].p_ref[1]),
-            to_px(pair[1].p_ref[0], pair[1].p_ref[1]),
-        );
-        c.line(a.0, a.1, b.0, b.1, viz::RED);
-    }
-    for pair in path.windows(2) {
-        let colour = viz::turbo((pair[1].c / 0.5).clamp(0.0, 1.0));
-        let (a, b) = (
-            to_px(pair[0].p[0], pair[0].p[1]),
-            to_px(pair[1].p[0], pair[1].p[1]),
-        );
-        for d in -1..=1 {
-            c.line(a.0, a.1 + d, b.0, b.1 + d, colour);
-        }
-    }
-    for (p, colour) in [(start, viz::BLUE), (goal, viz::GREEN)] {
-        let (x, y) = to_px(p[0], p[1]);
-        c.fill_rect(x - 5, y - 5, x + 5, y + 5, colour);
-    }
-    if result.outcome == Outcome::Collision
-        && let Some(last) = path.last()
-    {
-        {
-            let (x, y) = to_px(last.p[0], last.p[1]);
-            for d in -8..=8 {
-                for t in -1..=1 {
-                    c.set(x + d, y + d + t, viz::RED);
-                    c.set(x + d, y - d + t, viz::RED);
-                }
-            }
-        }
-    }
+) -> MapChart {
     let title = format!(
         "world {} ({}), {}: {:?} after {:.1} s, path {:.1} m, min clearance {:.2} m, max c {:.2}",
         result.world,
@@ -1074,13 +1021,42 @@ fn top_down(
         result.min_clearance_m,
         result.max_c
     );
-    let scale = if viz::text_width(&title, 2) < w as i64 - 20 {
-        2
-    } else {
-        1
-    };
-    c.text(10, 8, scale, viz::BLACK, &title);
-    c
+    let mut map = crate::inspect::obstacle_map(world, title);
+    map.paths.push(plot::Series::dashed(
+        "reference",
+        plot::RED,
+        path.iter().map(|s| (s.p_ref[0], s.p_ref[1])).collect(),
+    ));
+    map.paths.push(plot::Series {
+        point_colours: path
+            .iter()
+            .map(|s| viz::turbo((s.c / 0.5).clamp(0.0, 1.0)))
+            .collect(),
+        ..plot::Series::line(
+            "flown path, coloured by c (0 blue .. 0.5 red)",
+            viz::turbo(0.0),
+            path.iter().map(|s| (s.p[0], s.p[1])).collect(),
+        )
+    });
+    for (name, p, colour) in [("start", start, plot::BLUE), ("goal", goal, plot::GREEN)] {
+        map.markers.push(plot::Marker {
+            name: name.into(),
+            at: [p[0], p[1]],
+            colour,
+            shape: plot::MarkerShape::Square,
+        });
+    }
+    if result.outcome == Outcome::Collision
+        && let Some(last) = path.last()
+    {
+        map.markers.push(plot::Marker {
+            name: "collision".into(),
+            at: [last.p[0], last.p[1]],
+            colour: plot::RED,
+            shape: plot::MarkerShape::Cross,
+        });
+    }
+    map
 }
 
 /// Wilson score interval (95%) of k successes in n trials.
@@ -1100,6 +1076,7 @@ pub fn wilson_interval(k: usize, n: usize) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::world::Shape;
 
     #[test]
     fn wilson_by_hand() {

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use depthgen_datasets::manifest::Histogram;
 use depthgen_datasets::viz::{self, Canvas, Rgb};
 use depthgen_datasets::{Frame, Manifest};
+use depthgen_plot::{self as plot, BarChart, Layout, MapChart, Marker, MarkerShape, Panel, Series};
 
 use crate::GenError;
 use crate::config::GenConfig;
@@ -46,7 +47,8 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
     std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
     let mut written = Vec::new();
     let hist = out.join("histograms.png");
-    histograms(&manifest).save(&hist)?;
+    let (panels, layout) = histograms(&manifest);
+    plot::save_png(&hist, &panels, &layout)?;
     written.push(hist);
     for entry in &manifest.sequences {
         let index = entry.record.index;
@@ -83,7 +85,8 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
             .map(|(_, s)| (s.p, s.v.iter().map(|v| v * v).sum::<f64>().sqrt()))
             .collect();
         let map = out.join(format!("map-seq-{index:05}.png"));
-        world_map(&world, &path_xy, entry.record.ended_by_contact, index).save(&map)?;
+        let chart = world_map(&world, &path_xy, entry.record.ended_by_contact, index);
+        plot::save_png(&map, &[Panel::Map(chart)], &map_layout(&world))?;
         written.push(map);
     }
     Ok(written)
@@ -176,85 +179,49 @@ pub fn frame_panel(frame: &Frame, sequence: u32) -> Canvas {
     c
 }
 
-fn histogram_panel(c: &mut Canvas, x: i64, y: i64, w: i64, h: i64, title: &str, hist: &Histogram) {
-    c.fill_rect(x, y, x + w, y + h, [245, 245, 245]);
-    c.text(x + 8, y + 6, 2, viz::BLACK, title);
-    let (left, bottom, top) = (x + 50, y + h - 50, y + 34);
-    let n = hist.counts.len().max(1) as i64;
-    let bar_w = (w - 70) / n;
-    let max = hist.counts.iter().copied().max().unwrap_or(1).max(1) as f64;
-    let total = hist.total().max(1) as f64;
-    for (i, &count) in hist.counts.iter().enumerate() {
-        let bx = left + i as i64 * bar_w;
-        let bh = ((bottom - top) as f64 * count as f64 / max) as i64;
-        c.fill_rect(bx + 2, bottom - bh, bx + bar_w - 2, bottom, viz::BLUE);
-        c.text(
-            bx + 2,
-            bottom - bh - 10,
-            1,
-            viz::BLACK,
-            &format!("{:.0}%", 100.0 * count as f64 / total),
-        );
-        c.text(bx, bottom + 6, 1, viz::BLACK, &format!("{}", hist.edges[i]));
-    }
-    c.line(left, bottom, left + n * bar_w, bottom, viz::BLACK);
-    c.line(left, bottom, left, top, viz::BLACK);
-    c.text(
-        left,
-        bottom + 22,
-        1,
-        viz::BLACK,
-        &format!("LOWER BIN EDGE, {} FRAMES", hist.total()),
-    );
+/// One histogram panel of the label distributions.
+fn histogram_panel(title: &str, x_label: &str, hist: &Histogram) -> Panel {
+    Panel::Bar(BarChart {
+        title: format!("{title}, {} frames", hist.total()),
+        x_label: x_label.into(),
+        y_label: "frames".into(),
+        edges: hist.edges.clone(),
+        counts: hist.counts.clone(),
+        colour: plot::BLUE,
+        shares: true,
+    })
 }
 
-/// Histograms of d, speed and c of the whole dataset.
-pub fn histograms(manifest: &Manifest) -> Canvas {
-    let (w, h) = (560, 320);
-    let mut c = Canvas::new(3 * w as usize, h as usize, viz::WHITE);
+/// Histograms of d, speed and c of the whole dataset, side by side.
+pub fn histograms(manifest: &Manifest) -> (Vec<Panel>, Layout) {
     let s = &manifest.stats;
-    histogram_panel(
-        &mut c,
-        0,
-        0,
-        w - 8,
-        h,
-        "D: MIN DEPTH IN CORRIDOR (M)",
-        &s.distance_m,
-    );
-    histogram_panel(&mut c, w, 0, w - 8, h, "FORWARD SPEED (M/S)", &s.speed_mps);
-    histogram_panel(
-        &mut c,
-        2 * w,
-        0,
-        w - 8,
-        h,
-        "C: COLLISION PROBABILITY",
-        &s.collision_probability,
-    );
-    c
+    let panels = vec![
+        histogram_panel(
+            "d: minimum depth in the corridor",
+            "lower bin edge (m)",
+            &s.distance_m,
+        ),
+        histogram_panel("forward speed", "lower bin edge (m/s)", &s.speed_mps),
+        histogram_panel(
+            "c: collision probability",
+            "lower bin edge (-)",
+            &s.collision_probability,
+        ),
+    ];
+    let layout = Layout {
+        panel_width: 600,
+        panel_height: 340,
+        columns: 3,
+    };
+    (panels, layout)
 }
 
-/// Top-down map: obstacles (darker = taller), the flown path coloured by speed (turbo over
-/// 0..3 m/s), start (green), end (blue) or collision (red X), and a 1 m scale bar.
-pub fn world_map(world: &World, path: &[([f64; 3], f64)], collided: bool, sequence: u32) -> Canvas {
+/// The world from above as a map: floor, obstacles below 1.8 m (darker = taller; lintels and
+/// ceilings the drone flies under are left out). Callers add paths and markers.
+pub fn obstacle_map(world: &World, title: String) -> MapChart {
     let [lx, ly, lz] = world.size;
-    let px_per_m = (900.0 / lx.max(ly)).min(80.0);
-    let margin = 30.0;
-    let (w, h) = (
-        (lx * px_per_m + 2.0 * margin) as usize,
-        (ly * px_per_m + 2.0 * margin + 30.0) as usize,
-    );
-    let mut c = Canvas::new(w, h, viz::WHITE);
-    let to_px = |x: f64, y: f64| -> (i64, i64) {
-        (
-            (margin + x * px_per_m) as i64,
-            (margin + (ly - y) * px_per_m) as i64,
-        )
-    };
-    let (x0, y0) = to_px(0.0, ly);
-    let (x1, y1) = to_px(lx, 0.0);
-    c.fill_rect(x0, y0, x1, y1, [235, 235, 225]);
+    let mut rects = vec![([0.0, 0.0, lx, ly], [240, 240, 232])];
+    let mut discs = Vec::new();
     for o in &world.obstacles {
         if o.name.starts_with("ceiling") {
             continue;
@@ -264,69 +231,86 @@ pub fn world_map(world: &World, path: &[([f64; 3], f64)], collided: bool, sequen
             Shape::Cylinder { z_min, z_max, .. } => (z_min, z_max),
         };
         if bottom > 1.8 {
-            // Overhead (lintels): the drone flies under them.
             continue;
         }
-        let shade = (200.0 - 150.0 * (top / lz).min(1.0)) as u8;
+        let shade = (180.0 - 130.0 * (top / lz).clamp(0.0, 1.0)) as u8;
         match o.shape {
             Shape::Box { .. } => {
                 let fp = o.shape.footprint();
-                let (ax, ay) = to_px(fp[0], fp[3]);
-                let (bx, by) = to_px(fp[2], fp[1]);
-                c.fill_rect(ax, ay, bx.max(ax + 1), by.max(ay + 1), [shade; 3]);
+                rects.push(([fp[0], fp[1], fp[2], fp[3]], [shade; 3]));
             }
             Shape::Cylinder { center, radius, .. } => {
-                let (cx, cy) = to_px(center[0], center[1]);
-                let r = (radius * px_per_m).max(1.0) as i64;
-                for dy in -r..=r {
-                    for dx in -r..=r {
-                        if dx * dx + dy * dy <= r * r {
-                            c.set(cx + dx, cy + dy, [shade; 3]);
-                        }
-                    }
-                }
+                discs.push(([center[0], center[1]], radius, [shade; 3]));
             }
         }
     }
-    for pair in path.windows(2) {
-        let (a, b) = (
-            to_px(pair[0].0[0], pair[0].0[1]),
-            to_px(pair[1].0[0], pair[1].0[1]),
-        );
-        let colour = viz::turbo(pair[1].1 / 3.0);
-        for (ox, oy) in [(0, 0), (1, 0), (0, 1)] {
-            c.line(a.0 + ox, a.1 + oy, b.0 + ox, b.1 + oy, colour);
-        }
+    MapChart {
+        title,
+        extent: [0.0, lx, 0.0, ly],
+        rects,
+        discs,
+        paths: Vec::new(),
+        markers: Vec::new(),
     }
-    if let (Some(first), Some(last)) = (path.first(), path.last()) {
-        let (sx, sy) = to_px(first.0[0], first.0[1]);
-        c.fill_rect(sx - 5, sy - 5, sx + 5, sy + 5, viz::GREEN);
-        let (ex, ey) = to_px(last.0[0], last.0[1]);
-        if collided {
-            for t in -2..=2 {
-                c.line(ex - 9, ey - 9 + t, ex + 9, ey + 9 + t, viz::RED);
-                c.line(ex - 9, ey + 9 + t, ex + 9, ey - 9 + t, viz::RED);
-            }
-        } else {
-            c.fill_rect(ex - 5, ey - 5, ex + 5, ey + 5, viz::BLUE);
-        }
-    }
-    let (bx, by) = to_px(0.0, 0.0);
-    c.fill_rect(bx, by + 8, bx + px_per_m as i64, by + 12, viz::BLACK);
-    c.text(bx + px_per_m as i64 + 6, by + 6, 1, viz::BLACK, "1 M");
-    c.text(
-        bx + px_per_m as i64 + 50,
-        by + 6,
-        1,
-        viz::BLACK,
-        &format!(
-            "SEQ {sequence} {} {:.1} X {:.1} X {:.1} M  PATH COLOUR = SPEED 0..3 M/S{}",
-            world.family.name(),
-            lx,
-            ly,
-            lz,
-            if collided { "  X = COLLISION" } else { "" }
+}
+
+/// Top-down map of one sequence: obstacles, the flown path coloured by speed (turbo over
+/// 0..3 m/s), start, end or collision.
+pub fn world_map(
+    world: &World,
+    path: &[([f64; 3], f64)],
+    collided: bool,
+    sequence: u32,
+) -> MapChart {
+    let [lx, ly, lz] = world.size;
+    let mut map = obstacle_map(
+        world,
+        format!(
+            "seq {sequence}: {} {lx:.1} x {ly:.1} x {lz:.1} m, path coloured by speed (0 blue .. 3 m/s red)",
+            world.family.name()
         ),
     );
-    c
+    map.paths.push(Series {
+        point_colours: path.iter().map(|(_, v)| viz::turbo(v / 3.0)).collect(),
+        ..Series::line(
+            "flown path",
+            viz::turbo(0.5),
+            path.iter().map(|(p, _)| (p[0], p[1])).collect(),
+        )
+    });
+    if let (Some(first), Some(last)) = (path.first(), path.last()) {
+        map.markers.push(Marker {
+            name: "start".into(),
+            at: [first.0[0], first.0[1]],
+            colour: plot::GREEN,
+            shape: MarkerShape::Square,
+        });
+        map.markers.push(if collided {
+            Marker {
+                name: "collision".into(),
+                at: [last.0[0], last.0[1]],
+                colour: plot::RED,
+                shape: MarkerShape::Cross,
+            }
+        } else {
+            Marker {
+                name: "end".into(),
+                at: [last.0[0], last.0[1]],
+                colour: plot::BLUE,
+                shape: MarkerShape::Square,
+            }
+        });
+    }
+    map
+}
+
+/// A map figure sized to the world's aspect (about 900 px on its long side).
+pub fn map_layout(world: &World) -> Layout {
+    let [lx, ly, _] = world.size;
+    let px_per_m = (900.0 / lx.max(ly)).min(80.0);
+    Layout {
+        panel_width: (lx * px_per_m) as u32 + 120,
+        panel_height: (ly * px_per_m) as u32 + 130,
+        columns: 1,
+    }
 }

@@ -47,6 +47,8 @@ pub enum GenError {
     Plan(String),
     #[error("merge: {0}")]
     Merge(String),
+    #[error(transparent)]
+    Plot(#[from] depthgen_plot::PlotError),
     #[error("the writer thread stopped")]
     WriterGone,
     #[error("{path}: {source}")]

@@ -18,7 +18,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// Closed-loop flights through cluttered worlds with the collision-aware NMPC.
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n\nOutputs: summary.md / summary.json (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove: /drone/state, /nmpc/plan, /nmpc/reference, /nmpc/collision,\n/perception/grid) and <mode>/flight-NNNNN.png (top-down: reference red, path coloured by c)."
+    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n\nOutputs: summary.md / summary.json (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove: /drone/state, /nmpc/plan, /nmpc/reference, /nmpc/collision,\n/perception/grid) and <mode>/flight-NNNNN.png (top-down, thesis fig. 4.1: reference dashed red, path coloured by c) and
+<mode>/flight-NNNNN-axes.png (fig. 4.4: x, y, z against the reference and c over time)."
 )]
 pub struct FlyArgs {
     /// Output folder.

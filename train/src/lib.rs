@@ -22,8 +22,6 @@ pub mod model;
 pub mod optim;
 /// A trained run as the closed loop's perception: frames in, grid out, a ring of frames.
 pub mod perception;
-/// PNG line charts.
-pub mod plot;
 /// Image preprocessing for the encoder (resize, ImageNet normalisation).
 pub mod preprocess;
 /// Evaluation pictures: fig. 2.20/2.21 panels and fig. 2.11 curves.

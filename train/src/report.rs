@@ -8,7 +8,7 @@ use depthgen_datasets::viz::{self, BLACK, Canvas, WHITE};
 use depthgen_datasets::{DatasetError, SequenceReader};
 
 use crate::data::{Sample, TrainData};
-use crate::plot::{Chart, Series, save_charts};
+use depthgen_plot::{self as plot, Axis, LineChart, Panel, PlotError, Series};
 
 const THUMB_W: usize = 280;
 const CELL: usize = 40;
@@ -128,13 +128,13 @@ pub fn save_sequence_curves(
     predictions: &[f32],
     sequence: usize,
     title: &str,
-) -> Result<(), DatasetError> {
+) -> Result<(), PlotError> {
     let cells = data.grid.0 * data.grid.1;
     let seq = &data.sequences[sequence];
     let mut series = [
-        ("min", viz::BLUE, Vec::new()),
-        ("mean", viz::GREEN, Vec::new()),
-        ("max", viz::RED, Vec::new()),
+        ("grid min", plot::BLUE, Vec::new()),
+        ("grid mean", plot::GREEN, Vec::new()),
+        ("grid max", plot::RED, Vec::new()),
     ];
     for (i, s) in samples
         .iter()
@@ -154,18 +154,15 @@ pub fn save_sequence_curves(
             pts.push((s.frame as f64, (stat(pred, k) - stat(target, k)).abs()));
         }
     }
-    let chart = Chart {
-        title: title.to_string(),
-        x_label: "frame".into(),
-        y_label: "abs error, m".into(),
-        series: series
+    let mut chart = LineChart::new(
+        title,
+        "frame",
+        "abs error (m)",
+        series
             .into_iter()
-            .map(|(name, colour, points)| Series {
-                name: name.into(),
-                colour,
-                points,
-            })
+            .map(|(name, colour, points)| Series::line(name, colour, points))
             .collect(),
-    };
-    save_charts(path, &[chart])
+    );
+    chart.x_axis = Axis::Integer;
+    plot::save_png(path, &[Panel::Line(chart)], &plot::Layout::column())
 }

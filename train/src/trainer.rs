@@ -24,8 +24,8 @@ use crate::data::{self, Sample, TrainData};
 use crate::metrics::{BANDS_M, GridMetrics, MetricsAccumulator, cells_in_box};
 use crate::model::{DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth};
 use crate::optim::{self, AdamW, AdamWConfig, NamedTensor, Schedule};
-use crate::plot::{Chart, Series, save_charts};
 use crate::safetensors_header::{self, Entry};
+use depthgen_plot::{self as plot, Axis, LineChart, Panel, Series};
 
 /// Training losses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -110,6 +110,8 @@ pub enum TrainError {
     Data(#[from] data::DataError),
     #[error(transparent)]
     Dataset(#[from] depthgen_datasets::DatasetError),
+    #[error(transparent)]
+    Plot(#[from] depthgen_plot::PlotError),
     #[error("{path}: {message}")]
     Run { path: PathBuf, message: String },
     #[error("invalid setting: {0}")]
@@ -851,43 +853,31 @@ pub fn save_curves(
     } else {
         ""
     };
+    let epochs = |mut chart: LineChart| {
+        chart.x_axis = Axis::Integer;
+        Panel::Line(chart)
+    };
     let charts = [
-        Chart {
-            title: format!("loss{tag}"),
-            x_label: "epoch".into(),
-            y_label: "loss".into(),
-            series: vec![
-                Series {
-                    name: "train".into(),
-                    colour: depthgen_datasets::viz::BLUE,
-                    points: pts(&|h| Some(h.train_loss)),
-                },
-                Series {
-                    name: "val".into(),
-                    colour: depthgen_datasets::viz::RED,
-                    points: pts(&|h| h.val_loss),
-                },
+        epochs(LineChart::new(
+            format!("loss per epoch{tag}"),
+            "epoch",
+            "loss",
+            vec![
+                Series::line("train", plot::BLUE, pts(&|h| Some(h.train_loss))),
+                Series::line("val", plot::RED, pts(&|h| h.val_loss)),
             ],
-        },
-        Chart {
-            title: format!("val grid MAE{tag}"),
-            x_label: "epoch".into(),
-            y_label: "MAE, m".into(),
-            series: vec![
-                Series {
-                    name: "model".into(),
-                    colour: depthgen_datasets::viz::BLUE,
-                    points: pts(&|h| h.val_mae_m),
-                },
-                Series {
-                    name: "constant mean".into(),
-                    colour: depthgen_datasets::viz::GREY,
-                    points: pts(&|h| h.val_baseline_mae_m),
-                },
+        )),
+        epochs(LineChart::new(
+            format!("validation MAE of the grid{tag}"),
+            "epoch",
+            "MAE (m)",
+            vec![
+                Series::line("model", plot::BLUE, pts(&|h| h.val_mae_m)),
+                Series::dashed("constant mean", plot::GREY, pts(&|h| h.val_baseline_mae_m)),
             ],
-        },
+        )),
     ];
-    save_charts(path, &charts)?;
+    plot::save_png(path, &charts, &plot::Layout::column())?;
     Ok(())
 }
 
