@@ -474,7 +474,7 @@ pub fn versions() -> BTreeMap<String, String> {
 
 /// Writes F32 tensors as safetensors with a sorted header (tensors by name, metadata by key), so
 /// equal weights give equal bytes.
-fn write_safetensors(
+pub fn write_safetensors(
     path: &Path,
     tensors: &BTreeMap<String, NamedTensor>,
     metadata: &BTreeMap<String, String>,

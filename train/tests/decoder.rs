@@ -221,6 +221,21 @@ fn weights_round_trip_through_safetensors() {
     partial.remove("decoder.head.bias");
     let err = optim::load_named(DepthModel::new(&device, &rc.shape), &partial).unwrap_err();
     assert!(err.contains("decoder.head.bias"), "{err}");
+    // A NaN weight (or running statistic) is named instead of evaluating to null metrics.
+    for name in ["decoder.head.weight", "decoder.stem.0.bn.running_var"] {
+        let mut poisoned = tensors.clone();
+        poisoned.get_mut(name).unwrap().values[1] = f32::NAN;
+        let err = optim::load_named(DepthModel::new(&device, &rc.shape), &poisoned).unwrap_err();
+        assert!(err.contains(name) && err.contains("non-finite"), "{err}");
+    }
+    // Through the run folder too: `eval` and `export` load weights.safetensors this way.
+    let mut poisoned = tensors.clone();
+    poisoned.get_mut("decoder.head.bias").unwrap().values[0] = f32::INFINITY;
+    trainer::write_safetensors(&dir.path().join("weights.safetensors"), &poisoned, &meta).unwrap();
+    let err = trainer::load_run(dir.path(), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("decoder.head.bias"), "{err}");
 }
 
 #[test]
