@@ -524,17 +524,11 @@ fn draw_line_chart(area: &Area<'_>, chart: &LineChart) -> Result<(), PlotError> 
     let (xt, xs) = axis_ticks(x0, x1, chart.x_axis, w.saturating_sub(80));
     let (yt, ys) = axis_ticks(y0, y1, chart.y_axis, h.saturating_sub(60));
     let (xr, yr) = (xt[0]..xt[xt.len() - 1], yt[0]..yt[yt.len() - 1]);
-    let mut cc = ChartBuilder::on(&body)
-        .margin_left(8)
-        .margin_right(20)
-        .margin_top(6)
-        .x_label_area_size(44)
-        .y_label_area_size(66)
-        .build_cartesian_2d(
-            TickedAxis::new(xr.start, xr.end, xt.clone()),
-            TickedAxis::new(yr.start, yr.end, yt.clone()),
-        )
-        .map_err(draw_error)?;
+    let mut cc = chart_on(
+        &body,
+        TickedAxis::new(xr.start, xr.end, xt.clone()),
+        TickedAxis::new(yr.start, yr.end, yt.clone()),
+    )?;
     let label_font = (FAMILY, 13).into_font();
     cc.configure_mesh()
         .x_labels(xt.len() + 1)
@@ -568,6 +562,22 @@ fn draw_line_chart(area: &Area<'_>, chart: &LineChart) -> Result<(), PlotError> 
 }
 
 type Cartesian = Cartesian2d<TickedAxis, TickedAxis>;
+
+/// The plotting area of every panel: the same margins and label areas, the given axes.
+fn chart_on<'a, 'b>(
+    body: &'a Area<'b>,
+    x: TickedAxis,
+    y: TickedAxis,
+) -> Result<ChartContext<'a, BitMapBackend<'b>, Cartesian>, PlotError> {
+    ChartBuilder::on(body)
+        .margin_left(8)
+        .margin_right(20)
+        .margin_top(6)
+        .x_label_area_size(44)
+        .y_label_area_size(66)
+        .build_cartesian_2d(x, y)
+        .map_err(draw_error)
+}
 
 fn draw_series(
     cc: &mut ChartContext<'_, BitMapBackend<'_>, Cartesian>,
@@ -644,17 +654,11 @@ fn draw_bar_chart(area: &Area<'_>, chart: &BarChart) -> Result<(), PlotError> {
     let (yt, ys) = axis_ticks(0.0, top, Axis::Integer, h.saturating_sub(60));
     let xt: Vec<f64> = (0..n).map(|i| i as f64).collect();
     let edges = chart.edges.clone();
-    let mut cc = ChartBuilder::on(&body)
-        .margin_left(8)
-        .margin_right(20)
-        .margin_top(6)
-        .x_label_area_size(44)
-        .y_label_area_size(66)
-        .build_cartesian_2d(
-            TickedAxis::new(0.0, n as f64, xt),
-            TickedAxis::new(0.0, yt[yt.len() - 1], yt.clone()),
-        )
-        .map_err(draw_error)?;
+    let mut cc = chart_on(
+        &body,
+        TickedAxis::new(0.0, n as f64, xt),
+        TickedAxis::new(0.0, yt[yt.len() - 1], yt.clone()),
+    )?;
     // As many decimals as the edges need to print exactly (0.75 stays 0.75), at most 3.
     let decimals = edges
         .iter()
@@ -749,17 +753,11 @@ fn draw_map(area: &Area<'_>, map: &MapChart) -> Result<(), PlotError> {
             .collect()
     };
     let (xt, yt) = (inside(x0, x1, x_step), inside(y0, y1, y_step));
-    let mut cc = ChartBuilder::on(&body)
-        .margin_left(8)
-        .margin_right(20)
-        .margin_top(6)
-        .x_label_area_size(44)
-        .y_label_area_size(66)
-        .build_cartesian_2d(
-            TickedAxis::new(x0, x1, xt.clone()),
-            TickedAxis::new(y0, y1, yt.clone()),
-        )
-        .map_err(draw_error)?;
+    let mut cc = chart_on(
+        &body,
+        TickedAxis::new(x0, x1, xt.clone()),
+        TickedAxis::new(y0, y1, yt.clone()),
+    )?;
     cc.configure_mesh()
         .x_labels(xt.len() + 1)
         .y_labels(yt.len() + 1)

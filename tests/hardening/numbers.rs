@@ -109,36 +109,18 @@ fn counts_of_zero_unknown_sequences_and_merged_grids_are_errors() {
         ]),
         &["--seq 9", "no such sequence"],
     );
+    let ablate = |vary: &[&str]| {
+        let mut args = vec!["ablate", "--data", d, "--out", r, "--encoder", "scratch"];
+        for v in vary {
+            args.extend(["--vary", v]);
+        }
+        run(&args)
+    };
     assert_refused(
-        &run(&[
-            "ablate",
-            "--data",
-            d,
-            "--out",
-            r,
-            "--encoder",
-            "scratch",
-            "--vary",
-            "history=1",
-            "--vary",
-            "history=2",
-        ]),
+        &ablate(&["history=1", "history=2"]),
         &["--vary history", "given twice"],
     );
-    assert_refused(
-        &run(&[
-            "ablate",
-            "--data",
-            d,
-            "--out",
-            r,
-            "--encoder",
-            "scratch",
-            "--vary",
-            "history=1,1",
-        ]),
-        &["listed twice"],
-    );
+    assert_refused(&ablate(&["history=1,1"]), &["listed twice"]);
     // A run resumed with another setting names it; its own settings resume it.
     let o = train(&["--epochs", "1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
