@@ -150,6 +150,17 @@ pub struct BarChart {
     pub shares: bool,
 }
 
+/// Grouped bars of rates in [0, 1] with their confidence intervals (outcome rates per
+/// perception mode): `values[c][g]` = (rate, low, high) of group g in category c.
+#[derive(Debug, Clone)]
+pub struct RateChart {
+    pub title: String,
+    pub y_label: String,
+    pub categories: Vec<String>,
+    pub groups: Vec<(String, Rgb)>,
+    pub values: Vec<Vec<(f64, f64, f64)>>,
+}
+
 /// A marker on a map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MarkerShape {
@@ -188,6 +199,7 @@ pub enum Panel {
     Line(LineChart),
     Bar(BarChart),
     Map(MapChart),
+    Rates(RateChart),
 }
 
 /// Panel size in pixels and how many panels per row.
@@ -718,6 +730,79 @@ fn draw_bar_chart(area: &Area<'_>, chart: &BarChart) -> Result<(), PlotError> {
     Ok(())
 }
 
+fn draw_rates(area: &Area<'_>, chart: &RateChart) -> Result<(), PlotError> {
+    let groups = chart.groups.len().max(1);
+    if chart.values.len() != chart.categories.len()
+        || chart.values.iter().any(|v| v.len() != chart.groups.len())
+    {
+        return Err(PlotError::Invalid(format!(
+            "{}: values for {} categories x {} groups expected",
+            chart.title,
+            chart.categories.len(),
+            chart.groups.len()
+        )));
+    }
+    let legend: Vec<(String, Rgb, Mark)> = chart
+        .groups
+        .iter()
+        .map(|(n, c)| (n.clone(), *c, Mark::Points))
+        .collect();
+    let body = title_and_legend(area, &chart.title, &legend)?;
+    let n = chart.categories.len().max(1);
+    let yt = vec![0.0, 0.2, 0.4, 0.6, 0.8, 1.0];
+    let xt: Vec<f64> = (0..n).map(|i| i as f64 + 0.5).collect();
+    let mut cc = chart_on(
+        &body,
+        TickedAxis::new(0.0, n as f64, xt),
+        TickedAxis::new(0.0, 1.0, yt),
+    )?;
+    let names = chart.categories.clone();
+    cc.configure_mesh()
+        .x_labels(n + 1)
+        .y_labels(7)
+        .x_label_formatter(&|v| names.get(v.floor() as usize).cloned().unwrap_or_default())
+        .y_label_formatter(&|v| format!("{:.0}%", v * 100.0))
+        .y_desc(chart.y_label.as_str())
+        .label_style((FAMILY, 13).into_font())
+        .axis_desc_style((FAMILY, 14).into_font())
+        .bold_line_style(RGBColor(225, 225, 225))
+        .light_line_style(TRANSPARENT)
+        .disable_x_mesh()
+        .draw()
+        .map_err(draw_error)?;
+    let width = 0.8 / groups as f64;
+    for (c, row) in chart.values.iter().enumerate() {
+        for (g, &(rate, lo, hi)) in row.iter().enumerate() {
+            let x0 = c as f64 + 0.1 + g as f64 * width;
+            let fill = colour(chart.groups[g].1);
+            if rate.is_finite() {
+                cc.draw_series(std::iter::once(Rectangle::new(
+                    [(x0 + 0.01, 0.0), (x0 + width - 0.01, rate.clamp(0.0, 1.0))],
+                    fill.filled(),
+                )))
+                .map_err(draw_error)?;
+            }
+            if lo.is_finite() && hi.is_finite() {
+                let xm = x0 + width / 2.0;
+                let (lo, hi) = (lo.clamp(0.0, 1.0), hi.clamp(0.0, 1.0));
+                cc.draw_series(std::iter::once(PathElement::new(
+                    vec![(xm, lo), (xm, hi)],
+                    BLACK_RGB.stroke_width(2),
+                )))
+                .map_err(draw_error)?;
+                for y in [lo, hi] {
+                    cc.draw_series(std::iter::once(
+                        EmptyElement::at((xm, y))
+                            + PathElement::new(vec![(-5, 0), (5, 0)], BLACK_RGB.stroke_width(2)),
+                    ))
+                    .map_err(draw_error)?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 fn draw_map(area: &Area<'_>, map: &MapChart) -> Result<(), PlotError> {
     let mut legend = legend_of(&map.paths);
     legend.extend(
@@ -839,6 +924,7 @@ pub fn render(panels: &[Panel], layout: &Layout) -> Result<(u32, u32, Vec<u8>), 
                 Panel::Line(c) => draw_line_chart(area, c)?,
                 Panel::Bar(c) => draw_bar_chart(area, c)?,
                 Panel::Map(c) => draw_map(area, c)?,
+                Panel::Rates(c) => draw_rates(area, c)?,
             }
         }
         root.present().map_err(draw_error)?;
@@ -877,7 +963,8 @@ pub fn save_png(path: &Path, panels: &[Panel], layout: &Layout) -> Result<(), Pl
 }
 
 /// Thesis fig. 4.4: one panel per axis with the position and its reference over time, and one
-/// with the collision probability. `t` in s, positions in m.
+/// with the collision probability (the controller's c at its current node). `t` in s, positions
+/// in m.
 pub fn position_panels(
     title: &str,
     t: &[f64],
@@ -910,7 +997,7 @@ pub fn position_panels(
         "time (s)",
         "c (-)",
         vec![Series::line(
-            "max c over the horizon",
+            "c at the current node",
             RED,
             t.iter()
                 .copied()
@@ -1040,11 +1127,25 @@ mod tests {
                     }],
                 }),
             ];
+            let mut panels = panels.to_vec();
+            panels.push(Panel::Rates(RateChart {
+                title: "outcomes".into(),
+                y_label: "flights".into(),
+                categories: vec!["oracle".into(), "none".into()],
+                groups: vec![("success".into(), GREEN), ("collision".into(), RED)],
+                values: vec![
+                    vec![(0.74, 0.6, 0.85), (0.2, 0.1, 0.35)],
+                    vec![
+                        (points.len() as f64 / 5.0, f64::NAN, 1.0),
+                        (f64::NAN, 0.0, 0.1),
+                    ],
+                ],
+            }));
             let (w, h, rgb) = render(&panels, &layout).unwrap();
             assert_eq!((w, h), (960, 600));
             assert_eq!(rgb.len(), 960 * 600 * 3);
             // Something is drawn in every panel (not all white).
-            for (px, py) in [(0, 0), (480, 0), (0, 300)] {
+            for (px, py) in [(0, 0), (480, 0), (0, 300), (480, 300)] {
                 let ink = (py..py + 300)
                     .flat_map(|y| (px..px + 480).map(move |x| (y * 960 + x) * 3))
                     .filter(|&i| rgb[i] < 128)

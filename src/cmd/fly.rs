@@ -18,7 +18,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// Closed-loop flights through cluttered worlds with the collision-aware NMPC.
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n\nOutputs: summary.md / summary.json (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove: /drone/state, /nmpc/plan, /nmpc/reference, /nmpc/collision,\n/perception/grid) and <mode>/flight-NNNNN.png (top-down, thesis fig. 4.1: reference dashed red, path coloured by c) and
+    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n\nOutputs: summary.md / summary.json / summary.png (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove: /drone/state, /nmpc/plan, /nmpc/reference, /nmpc/collision,\n/perception/grid) and <mode>/flight-NNNNN.png (top-down, thesis fig. 4.1: reference dashed red, path coloured by c) and
 <mode>/flight-NNNNN-axes.png (fig. 4.4: x, y, z against the reference and c over time)."
 )]
 pub struct FlyArgs {
@@ -197,6 +197,57 @@ fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value {
         "max_c": flights.iter().map(|f| f.max_c).fold(0.0, f64::max),
         "oracle_grid_short_of_exact": { "frames": short, "of": frames, "mean_shortfall_m": short_m },
     })
+}
+
+/// `summary.png`: success, collision and timeout rates per mode with their 95% Wilson intervals.
+fn save_rates_chart(
+    path: &std::path::Path,
+    summaries: &[serde_json::Value],
+    worlds: u32,
+) -> anyhow::Result<()> {
+    use depthgen_plot as plot;
+    let outcomes = [
+        ("success", plot::GREEN),
+        ("collision", plot::RED),
+        ("timeout", plot::ORANGE),
+    ];
+    let values = summaries
+        .iter()
+        .map(|s| {
+            outcomes
+                .iter()
+                .map(|(o, _)| {
+                    let r = &s[*o];
+                    let interval = |i: usize| r["wilson95"][i].as_f64().unwrap_or(f64::NAN);
+                    (
+                        r["rate"].as_f64().unwrap_or(f64::NAN),
+                        interval(0),
+                        interval(1),
+                    )
+                })
+                .collect()
+        })
+        .collect();
+    let chart = plot::RateChart {
+        title: format!("outcomes per perception mode, {worlds} worlds each (95% Wilson intervals)"),
+        y_label: "flights".into(),
+        categories: summaries
+            .iter()
+            .map(|s| s["perception"].as_str().unwrap_or("?").to_string())
+            .collect(),
+        groups: outcomes
+            .iter()
+            .map(|(o, c)| ((*o).to_string(), *c))
+            .collect(),
+        values,
+    };
+    let layout = plot::Layout {
+        panel_width: (260 + 160 * summaries.len() as u32).min(1600),
+        panel_height: 380,
+        columns: 1,
+    };
+    plot::save_png(path, &[plot::Panel::Rates(chart)], &layout)?;
+    Ok(())
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -448,6 +499,7 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
     )?;
     let md = summary_md(&cfg, args, &summaries);
     write_atomic(&out.join("summary.md"), md.as_bytes())?;
+    save_rates_chart(&out.join("summary.png"), &summaries, args.worlds)?;
     let lines: String = flights
         .iter()
         .map(|(r, _)| serde_json::to_string(r).map(|s| s + "\n"))
