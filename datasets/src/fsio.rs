@@ -84,6 +84,11 @@ impl FolderLock {
                 dir,
                 "another depthgen job is writing into this folder (wait for it, or choose another --out)",
             )),
+            // A filesystem without file locks (some network mounts) must not stop a job: it
+            // runs unlocked there, as before locks existed.
+            Err(std::fs::TryLockError::Error(e)) if e.kind() == std::io::ErrorKind::Unsupported => {
+                Ok(Self { _file: file })
+            }
             Err(std::fs::TryLockError::Error(e)) => Err(DatasetError::io(&path, e)),
         }
     }
