@@ -983,6 +983,40 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     ]);
     let msg = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && msg.contains("not empty"), "{msg}");
+    // A bundle flies as perception (tract), like the run it was exported from.
+    let cfg = dir.join("fly-bundle.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let flights = dir.join("flights-bundle");
+    let perception = format!("run:{}", scratch_bundle.display());
+    let o = run(&[
+        "fly",
+        "--out",
+        flights.to_str().unwrap(),
+        "--worlds",
+        "1",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--perception",
+        &perception,
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let line = std::fs::read_to_string(flights.join("flights.json")).unwrap();
+    let f: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
+    assert_eq!(f["perception"], perception.as_str());
+    let from_run = std::fs::read_to_string(dir.join("flights/flights.json")).unwrap();
+    let r: serde_json::Value = serde_json::from_str(from_run.lines().next().unwrap()).unwrap();
+    // tract and burn agree to float rounding, so the flights agree to far below a millimetre.
+    for key in ["outcome", "time_s", "contact_geom", "grid_frames"] {
+        assert_eq!(f[key], r[key], "{key}: bundle {f} run {r}");
+    }
+    for key in ["path_length_m", "max_c", "mean_speed_mps"] {
+        let (a, b) = (f[key].as_f64().unwrap(), r[key].as_f64().unwrap());
+        assert!(
+            (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+            "{key}: {a} vs {b}"
+        );
+    }
 }
 
 #[test]

@@ -7,6 +7,7 @@ use anyhow::{Context as _, bail};
 use clap::Args;
 use depthgen_datasets::fsio::write_atomic;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
+use depthgen_export::perception::BundlePerception;
 use depthgen_gen::fly::{
     ControllerChoice, FlightOutputs, FlightResult, FlightTiming, FlyConfig, Outcome, Perception,
     PerceptionMode, fly_one, wilson_interval,
@@ -40,7 +41,8 @@ pub struct FlyArgs {
     /// Cruise speed of the reference, m/s (0.5..5).
     #[arg(long)]
     speed: Option<f64>,
-    /// Perception: oracle, depth, none, or run:DIR (a scratch-baseline run folder).
+    /// Perception: oracle, depth, none, or run:DIR (a scratch-baseline run folder, or a bundle
+    /// from `depthgen export`, which flies any run, Depth-Anything encoder included).
     #[arg(long, default_value = "oracle")]
     perception: PerceptionMode,
     /// Several perception modes on the same worlds, in one table (replaces --perception).
@@ -113,14 +115,39 @@ fn controller_choice(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result
     Ok(ControllerChoice::Cfmpc { binary })
 }
 
-/// Adapts a trained run to the closed loop's perception interface.
-struct RunAdapter(RunPerception);
+/// A trained model as the closed loop's perception: a run folder (burn, scratch-baseline runs),
+/// or a bundle from `depthgen export` (tract; any run, the Depth-Anything encoder included).
+enum RunAdapter {
+    Run(Box<RunPerception>),
+    Bundle(Box<BundlePerception>),
+}
+
+impl RunAdapter {
+    /// A run folder holds `config.json`, a bundle `manifest.json` and its graphs.
+    fn load(dir: &Path) -> anyhow::Result<Self> {
+        if dir.join("config.json").exists() {
+            Ok(Self::Run(Box::new(RunPerception::load(dir)?)))
+        } else if dir.join("manifest.json").exists() {
+            Ok(Self::Bundle(Box::new(BundlePerception::load(dir)?)))
+        } else {
+            bail!(
+                "{}: neither a run folder (config.json) nor a bundle (manifest.json)",
+                dir.display()
+            )
+        }
+    }
+}
 
 impl Perception for RunAdapter {
     fn grid(&mut self, rgb: &[u8], width: u32, height: u32) -> Result<[f32; 28], String> {
-        let g = self.0.grid(rgb, width, height).map_err(|e| e.to_string())?;
+        let g = match self {
+            Self::Run(p) => p.grid(rgb, width, height).map_err(|e| e.to_string())?,
+            Self::Bundle(p) => p
+                .grid(rgb, width as usize, height as usize)
+                .map_err(|e| e.to_string())?,
+        };
         g.try_into()
-            .map_err(|g: Vec<f32>| format!("the run predicts {} cells, expected 4 x 7", g.len()))
+            .map_err(|g: Vec<f32>| format!("the model predicts {} cells, expected 4 x 7", g.len()))
     }
 }
 
@@ -337,10 +364,10 @@ fn fly_all(
                     let mode = &modes[m];
                     let run = || -> anyhow::Result<(FlightResult, FlightTiming)> {
                         let mut adapter = match mode {
-                            PerceptionMode::Run(dir) => Some(RunAdapter(
-                                RunPerception::load(Path::new(dir))
+                            PerceptionMode::Run(dir) => Some(
+                                RunAdapter::load(Path::new(dir))
                                     .with_context(|| format!("--perception run:{dir}"))?,
-                            )),
+                            ),
                             _ => None,
                         };
                         let dir = out.map(|o| o.join(mode_dir(mode)));

@@ -1,6 +1,7 @@
 //! A trained run as the closed loop's perception (`depthgen fly --perception run:DIR`): frames
 //! in, the 4 x 7 grid out, with a ring of the last frames so each frame is prepared once.
-//! Scratch-baseline runs read RGB directly; cached-encoder runs need the encoder (not wired yet).
+//! Scratch-baseline runs read RGB directly; cached-encoder runs fly as an exported bundle
+//! (`depthgen_export::perception::BundlePerception`), which holds the encoder graph.
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -30,7 +31,7 @@ impl RunPerception {
         if run.shape.encoder != EncoderKind::Scratch {
             return Err(TrainError::Run {
                 path: run_dir.to_path_buf(),
-                message: "a cached-encoder run needs the Depth-Anything encoder in the loop; fly supports scratch-baseline runs (train --encoder scratch)".into(),
+                message: "a cached-encoder run needs the Depth-Anything encoder in the loop: export it (`depthgen export --run DIR --encoder-weights W --input HxW --out B`) and fly the bundle (`--perception run:B`)".into(),
             });
         }
         let bins = bins_tensor(&run.bins_m, &device);
