@@ -1006,6 +1006,38 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     assert_eq!(f["perception"], perception.as_str());
     let from_run = std::fs::read_to_string(dir.join("flights/flights.json")).unwrap();
     let r: serde_json::Value = serde_json::from_str(from_run.lines().next().unwrap()).unwrap();
+    // A cached-encoder run flies too, as a bundle whose encoder takes normalised frames of any
+    // camera (the bundle resizes them as the feature cache did).
+    let cached_bundle = dir.join("bundle-normalized");
+    let o = run(&[
+        "export",
+        "--run",
+        cached_run.to_str().unwrap(),
+        "--encoder-weights",
+        REDUCED_ENCODER,
+        "--heads",
+        "2",
+        "--encoder-input",
+        "normalized",
+        "--out",
+        cached_bundle.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cached_flights = dir.join("flights-cached");
+    let o = run(&[
+        "fly",
+        "--out",
+        cached_flights.to_str().unwrap(),
+        "--worlds",
+        "1",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--perception",
+        &format!("run:{}", cached_bundle.display()),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(cached_flights.join("flights.json").exists());
     // tract and burn agree to float rounding, so the flights agree to far below a millimetre.
     for key in ["outcome", "time_s", "contact_geom", "grid_frames"] {
         assert_eq!(f[key], r[key], "{key}: bundle {f} run {r}");

@@ -31,7 +31,7 @@ impl RunPerception {
         if run.shape.encoder != EncoderKind::Scratch {
             return Err(TrainError::Run {
                 path: run_dir.to_path_buf(),
-                message: "a cached-encoder run needs the Depth-Anything encoder in the loop: export it (`depthgen export --run DIR --encoder-weights W --input HxW --out B`) and fly the bundle (`--perception run:B`)".into(),
+                message: "a cached-encoder run needs the Depth-Anything encoder in the loop: export it (`depthgen export --run DIR --encoder-weights W --encoder-input normalized --out B`: any camera size) and fly the bundle (`--perception run:B`)".into(),
             });
         }
         let bins = bins_tensor(&run.bins_m, &device);
