@@ -458,7 +458,7 @@ const BLACK_RGB: RGBColor = RGBColor(0, 0, 0);
 
 /// Tick count that fits an axis of `pixels`.
 fn tick_budget(pixels: u32) -> usize {
-    ((pixels / 70) as usize).clamp(3, 10)
+    ((pixels / 60) as usize).clamp(3, 10)
 }
 
 fn axis_ticks(lo: f64, hi: f64, axis: Axis, pixels: u32) -> (Vec<f64>, f64) {
