@@ -753,18 +753,7 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     std::fs::write(&cfg, TINY_FLY).unwrap();
     let flights = dir.path().join("flights");
     let perception = format!("run:{}", scratch_run.display());
-    let o = run(&[
-        "fly",
-        "--out",
-        flights.to_str().unwrap(),
-        "--worlds",
-        "1",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--perception",
-        &perception,
-        "--quiet",
-    ]);
+    let o = fly_one_world(&flights, &cfg, &perception, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(flights.join("summary.json")).unwrap()).unwrap();
@@ -772,20 +761,7 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     assert!(flights.join("run-scratch/flight-00000.png").exists());
     // The same flight through a cfmpc process over UDP: the same record, byte for byte.
     let via_cfmpc = dir.path().join("flights-cfmpc");
-    let o = run(&[
-        "fly",
-        "--out",
-        via_cfmpc.to_str().unwrap(),
-        "--worlds",
-        "1",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--perception",
-        &perception,
-        "--controller",
-        "cfmpc",
-        "--quiet",
-    ]);
+    let o = fly_one_world(&via_cfmpc, &cfg, &perception, &["--controller", "cfmpc"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(
         std::fs::read(flights.join("flights.json")).unwrap(),
@@ -988,18 +964,7 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     std::fs::write(&cfg, TINY_FLY).unwrap();
     let flights = dir.join("flights-bundle");
     let perception = format!("run:{}", scratch_bundle.display());
-    let o = run(&[
-        "fly",
-        "--out",
-        flights.to_str().unwrap(),
-        "--worlds",
-        "1",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--perception",
-        &perception,
-        "--quiet",
-    ]);
+    let o = fly_one_world(&flights, &cfg, &perception, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let line = std::fs::read_to_string(flights.join("flights.json")).unwrap();
     let f: serde_json::Value = serde_json::from_str(line.lines().next().unwrap()).unwrap();
@@ -1024,18 +989,12 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let cached_flights = dir.join("flights-cached");
-    let o = run(&[
-        "fly",
-        "--out",
-        cached_flights.to_str().unwrap(),
-        "--worlds",
-        "1",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--perception",
+    let o = fly_one_world(
+        &cached_flights,
+        &cfg,
         &format!("run:{}", cached_bundle.display()),
-        "--quiet",
-    ]);
+        &[],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(cached_flights.join("flights.json").exists());
     // tract and burn agree to float rounding, so the flights agree to far below a millimetre.
@@ -1119,6 +1078,24 @@ fn encoder_weights_resolve_a_model_id_through_the_hf_cache() {
 const TINY_FLY: &str = r#"{"forest": {"length_m": 12.0, "width_m": 6.0, "clear_start_m": 3.0},
   "camera": {"width": 64, "height": 36, "fovy_deg": 60.0, "rate_hz": 15.0, "position_m": [0.12, 0.0, 0.0]},
   "latency_s": 0.0667, "extra_time_s": 4.0}"#;
+
+/// `depthgen fly` over one world with the tiny config `cfg` and `perception`, plus `extra` flags.
+fn fly_one_world(out: &Path, cfg: &Path, perception: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "fly",
+        "--out",
+        out.to_str().unwrap(),
+        "--worlds",
+        "1",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--perception",
+        perception,
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
 
 fn fly_outputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut files = Vec::new();

@@ -542,17 +542,13 @@ fn draw_line_chart(area: &Area<'_>, chart: &LineChart) -> Result<(), PlotError> 
         TickedAxis::new(yr.start, yr.end, yt.clone()),
     )?;
     let label_font = (FAMILY, 13).into_font();
-    cc.configure_mesh()
+    mesh(&mut cc, 13, 225)
         .x_labels(xt.len() + 1)
         .y_labels(yt.len() + 1)
         .x_label_formatter(&|v| tick_label(*v, xs))
         .y_label_formatter(&|v| tick_label(*v, ys))
         .x_desc(chart.x_label.as_str())
         .y_desc(chart.y_label.as_str())
-        .label_style(label_font.clone())
-        .axis_desc_style((FAMILY, 14).into_font())
-        .bold_line_style(RGBColor(225, 225, 225))
-        .light_line_style(TRANSPARENT)
         .draw()
         .map_err(draw_error)?;
     for s in &chart.series {
@@ -574,6 +570,21 @@ fn draw_line_chart(area: &Area<'_>, chart: &LineChart) -> Result<(), PlotError> 
 }
 
 type Cartesian = Cartesian2d<TickedAxis, TickedAxis>;
+
+/// The mesh every panel shares: axis fonts, grey grid lines at the ticks, no minor lines.
+fn mesh<'a, 'b, 'c>(
+    cc: &'b mut ChartContext<'a, BitMapBackend<'c>, Cartesian>,
+    label_px: u32,
+    grid_grey: u8,
+) -> plotters::chart::MeshStyle<'a, 'b, TickedAxis, TickedAxis, BitMapBackend<'c>> {
+    let mut style = cc.configure_mesh();
+    style
+        .label_style((FAMILY, label_px).into_font())
+        .axis_desc_style((FAMILY, 14).into_font())
+        .bold_line_style(RGBColor(grid_grey, grid_grey, grid_grey))
+        .light_line_style(TRANSPARENT);
+    style
+}
 
 /// The plotting area of every panel: the same margins and label areas, the given axes.
 fn chart_on<'a, 'b>(
@@ -684,7 +695,7 @@ fn draw_bar_chart(area: &Area<'_>, chart: &BarChart) -> Result<(), PlotError> {
         })
         .max()
         .unwrap_or(0) as usize;
-    cc.configure_mesh()
+    mesh(&mut cc, 12, 225)
         .x_labels(n + 1)
         .y_labels(yt.len() + 1)
         .x_label_formatter(&|v| {
@@ -696,10 +707,6 @@ fn draw_bar_chart(area: &Area<'_>, chart: &BarChart) -> Result<(), PlotError> {
         .y_label_formatter(&|v| tick_label(*v, ys))
         .x_desc(chart.x_label.as_str())
         .y_desc(chart.y_label.as_str())
-        .label_style((FAMILY, 12).into_font())
-        .axis_desc_style((FAMILY, 14).into_font())
-        .bold_line_style(RGBColor(225, 225, 225))
-        .light_line_style(TRANSPARENT)
         .disable_x_mesh()
         .draw()
         .map_err(draw_error)?;
@@ -757,16 +764,12 @@ fn draw_rates(area: &Area<'_>, chart: &RateChart) -> Result<(), PlotError> {
         TickedAxis::new(0.0, 1.0, yt),
     )?;
     let names = chart.categories.clone();
-    cc.configure_mesh()
+    mesh(&mut cc, 13, 225)
         .x_labels(n + 1)
         .y_labels(7)
         .x_label_formatter(&|v| names.get(v.floor() as usize).cloned().unwrap_or_default())
         .y_label_formatter(&|v| format!("{:.0}%", v * 100.0))
         .y_desc(chart.y_label.as_str())
-        .label_style((FAMILY, 13).into_font())
-        .axis_desc_style((FAMILY, 14).into_font())
-        .bold_line_style(RGBColor(225, 225, 225))
-        .light_line_style(TRANSPARENT)
         .disable_x_mesh()
         .draw()
         .map_err(draw_error)?;
@@ -843,17 +846,13 @@ fn draw_map(area: &Area<'_>, map: &MapChart) -> Result<(), PlotError> {
         TickedAxis::new(x0, x1, xt.clone()),
         TickedAxis::new(y0, y1, yt.clone()),
     )?;
-    cc.configure_mesh()
+    mesh(&mut cc, 13, 235)
         .x_labels(xt.len() + 1)
         .y_labels(yt.len() + 1)
         .x_label_formatter(&|v| tick_label(*v, x_step))
         .y_label_formatter(&|v| tick_label(*v, y_step))
         .x_desc("x (m)")
         .y_desc("y (m)")
-        .label_style((FAMILY, 13).into_font())
-        .axis_desc_style((FAMILY, 14).into_font())
-        .bold_line_style(RGBColor(235, 235, 235))
-        .light_line_style(TRANSPARENT)
         .draw()
         .map_err(draw_error)?;
     let px_per_m = pw / (x1 - x0);
