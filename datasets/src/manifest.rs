@@ -539,6 +539,46 @@ impl Manifest {
     }
 }
 
+/// The settings where two JSON configs differ, as `key.path: old -> new` lines (at most `limit`;
+/// a last line says how many more), so a refusal can say which setting changed.
+pub fn json_differences(
+    old: &serde_json::Value,
+    new: &serde_json::Value,
+    limit: usize,
+) -> Vec<String> {
+    fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        use serde_json::Value;
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    match (x.get(k), y.get(k)) {
+                        (Some(va), Some(vb)) => walk(&key, va, vb, out),
+                        (Some(va), None) => out.push(format!("{key}: {va} -> (absent)")),
+                        (None, Some(vb)) => out.push(format!("{key}: (absent) -> {vb}")),
+                        (None, None) => {}
+                    }
+                }
+            }
+            _ if a != b => out.push(format!("{prefix}: {a} -> {b}")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", old, new, &mut out);
+    if out.len() > limit {
+        let more = out.len() - limit;
+        out.truncate(limit);
+        out.push(format!("... and {more} more"));
+    }
+    out
+}
+
 /// True for 64 lowercase hex digits.
 fn is_sha256_hex(s: &str) -> bool {
     s.len() == 64

@@ -258,15 +258,24 @@ fn check_existing(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<(), G
             continue;
         }
         // Unreadable or incomplete files are what resume regenerates; only complete files made
-        // with other settings count as data that would be replaced.
-        let Ok(entry) = SequenceEntry::from_file(&path, cfg.sequences) else {
+        // with other settings count as data that would be replaced. Only the metadata is read
+        // here: `reusable` hashes the files resume keeps.
+        let Some(metadata) = SequenceReader::open(&path)
+            .ok()
+            .and_then(|r| r.metadata(SEQUENCE_METADATA).ok().flatten())
+        else {
             continue;
         };
-        if entry.record.config_hash != hash {
-            let old = SequenceReader::open(&path)
-                .ok()
-                .and_then(|r| r.metadata(SEQUENCE_METADATA).ok().flatten())
-                .and_then(|m| serde_json::from_str::<serde_json::Value>(m.get("config")?).ok())
+        let Some(record) = metadata
+            .get("record")
+            .and_then(|r| serde_json::from_str::<SequenceRecord>(r).ok())
+        else {
+            continue;
+        };
+        if record.config_hash != hash {
+            let old = metadata
+                .get("config")
+                .and_then(|c| serde_json::from_str::<serde_json::Value>(c).ok())
                 .map(|mut v| {
                     if let Some(map) = v.as_object_mut() {
                         map.remove("sequences");
@@ -274,7 +283,7 @@ fn check_existing(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<(), G
                     v
                 });
             let differences = old
-                .map(|old| depthgen_datasets::fsio::json_differences(&old, &identity, 6))
+                .map(|old| depthgen_datasets::manifest::json_differences(&old, &identity, 6))
                 .unwrap_or_default();
             let what = if differences.is_empty() {
                 "made by another depthgen version".to_string()

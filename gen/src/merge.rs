@@ -43,15 +43,11 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
         .ok_or_else(|| GenError::Merge("no inputs".into()))?;
     // Merging in place is for shards written into one folder; copying other folders' sequences
     // into an input would change that input.
-    let out_is_input = inputs.iter().any(|d| {
-        d.canonicalize()
-            .ok()
-            .is_some_and(|d| Some(d) == out.canonicalize().ok())
-    });
     let folders: std::collections::BTreeSet<PathBuf> = inputs
         .iter()
         .map(|d| d.canonicalize().unwrap_or_else(|_| d.clone()))
         .collect();
+    let out_is_input = out.canonicalize().is_ok_and(|o| folders.contains(&o));
     if out_is_input && folders.len() > 1 {
         return Err(GenError::Merge(format!(
             "--out {} is one of several inputs: merging would copy the others' sequences into it; choose a new folder",
@@ -80,7 +76,7 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Manifest, GenError> {
         }
         if m.config_hash != first.config_hash {
             let differences =
-                depthgen_datasets::fsio::json_differences(&first.config, &m.config, 8);
+                depthgen_datasets::manifest::json_differences(&first.config, &m.config, 8);
             return Err(GenError::Merge(format!(
                 "{}: shard {}/{} was made with other settings than the first shard ({})",
                 dir.display(),

@@ -74,6 +74,27 @@ fn nmpc_step_errors_say_which_step_and_what_to_change() {
     assert!(text.contains("control step 17 (t = 0.170 s)"), "{text}");
     assert!(text.contains("rotor_krpm_max"), "{text}");
     assert_eq!(text.matches("infeasible").count(), 1, "{text}");
+    // And from a real closed loop: one QP iteration cannot steer round the pole.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("c.json");
+    std::fs::write(&cfg, r#"{"qp_max_iterations": 1}"#).unwrap();
+    let o = run(&[
+        "nmpc",
+        "sim",
+        "--scenario",
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/deploy/tests/fixtures/nmpc/pole.json"
+        ),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("o.csv").to_str().unwrap(),
+    ]);
+    assert_refused(
+        &o,
+        &["scenario pole: control step", "raise qp_max_iterations"],
+    );
 }
 
 #[test]

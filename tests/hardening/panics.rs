@@ -104,6 +104,37 @@ fn a_bad_checkpoint_leaves_no_feature_cache_behind() {
         .filter(|p| p.starts_with("features"))
         .count();
     assert_eq!(leftovers, 0);
+    // Features that overflow f16 fail mid-sequence: the half-written file and its parts go.
+    let huge = reduced_encoder_with(dir.path(), "huge.safetensors", |t| {
+        let name = "pretrained.norm.weight";
+        let scaled = (&t[name] * 1e6).unwrap();
+        t.insert(name.into(), scaled);
+    });
+    let o = run(&[
+        "features",
+        data.to_str().unwrap(),
+        "--encoder-weights",
+        huge.to_str().unwrap(),
+        "--heads",
+        "2",
+        "--input",
+        "70x98",
+        "--layers",
+        "all",
+        "--dtype",
+        "f16",
+        "--quiet",
+    ]);
+    assert_refused(&o, &["f16"]);
+    let partial: Vec<_> = super::files_below(&data)
+        .into_iter()
+        .filter(|p| {
+            p.starts_with("features")
+                && p.file_name()
+                    .is_some_and(|n| n != depthgen_datasets::fsio::LOCK_FILE)
+        })
+        .collect();
+    assert!(partial.is_empty(), "left behind: {partial:?}");
 }
 
 #[test]

@@ -89,6 +89,19 @@ pub struct TrainData {
     pub grid: (usize, usize),
 }
 
+/// True when `dir` holds a finished cache file: a folder left by a run that failed before its
+/// first sequence is not a cache.
+fn holds_cache_file(dir: &Path) -> bool {
+    let Ok(files) = std::fs::read_dir(dir) else {
+        return false;
+    };
+    files.flatten().any(|f| {
+        let name = f.file_name();
+        let name = name.to_string_lossy();
+        name.starts_with("seq-") && name.ends_with(".safetensors")
+    })
+}
+
 /// Finds the feature cache to train on: `id` when given, else the only one under `DIR/features`.
 pub fn feature_dir(data: &Path, id: Option<&str>) -> Result<PathBuf, DataError> {
     let root = data.join("features");
@@ -112,19 +125,7 @@ pub fn feature_dir(data: &Path, id: Option<&str>) -> Result<PathBuf, DataError> 
     let mut ids: Vec<PathBuf> = entries
         .filter_map(Result::ok)
         .map(|e| e.path())
-        // A folder without a finished cache file (a run that failed before its first
-        // sequence) is not a cache.
-        .filter(|p| {
-            std::fs::read_dir(p).is_ok_and(|mut files| {
-                files.any(|f| {
-                    f.is_ok_and(|f| {
-                        let name = f.file_name();
-                        let name = name.to_string_lossy();
-                        name.starts_with("seq-") && name.ends_with(".safetensors")
-                    })
-                })
-            })
-        })
+        .filter(|p| holds_cache_file(p))
         .collect();
     ids.sort();
     match ids.len() {

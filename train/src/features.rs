@@ -200,41 +200,28 @@ fn cached_matches(path: &Path, source_sha256: &str, frames: u32) -> bool {
     ok_meta && ok_shape && safetensors::SafeTensors::deserialize(&bytes).is_ok()
 }
 
-/// [`write_sequence`], removing its temporaries when it fails: an error leaves no `.tmp` or
-/// `.part` file behind for a later run to trip over.
-#[allow(clippy::too_many_arguments)]
-fn encode_sequence(
-    encoder: &Encoder,
-    reader: &mut SequenceReader,
-    path: &Path,
-    source_sha256: &str,
-    id: &str,
-    augmentation: &str,
-    opts: &FeatureOptions,
-    device: &Device,
-) -> Result<(), FeatureError> {
-    let result = write_sequence(
-        encoder,
-        reader,
-        path,
-        source_sha256,
-        id,
-        augmentation,
-        opts,
-        device,
-    );
-    if result.is_err() {
-        let tmp = depthgen_datasets::fsio::temp_path(path);
-        for name in ["features", "layer0", "layer1", "layer2", "layer3"] {
-            let _ = std::fs::remove_file(tmp.with_extension(format!("{name}.part")));
-        }
-        let _ = std::fs::remove_file(tmp);
+/// Removes the files it holds when dropped, unless [`Temporaries::keep`] was called: a failed
+/// (or panicking) sequence leaves no `.tmp` or `.part` file for a later run to trip over.
+struct Temporaries {
+    paths: Vec<PathBuf>,
+}
+
+impl Temporaries {
+    fn keep(mut self) {
+        self.paths.clear();
     }
-    result
+}
+
+impl Drop for Temporaries {
+    fn drop(&mut self) {
+        for p in &self.paths {
+            let _ = std::fs::remove_file(p);
+        }
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn write_sequence(
+fn encode_sequence(
     encoder: &Encoder,
     reader: &mut SequenceReader,
     path: &Path,
@@ -281,6 +268,9 @@ fn write_sequence(
         }),
     );
     let tmp = depthgen_datasets::fsio::temp_path(path);
+    let mut temporaries = Temporaries {
+        paths: vec![tmp.clone()],
+    };
     let file = File::create(&tmp).map_err(io(&tmp))?;
     let mut out = BufWriter::with_capacity(1 << 22, file);
     out.write_all(&head).map_err(io(&tmp))?;
@@ -292,6 +282,7 @@ fn write_sequence(
     let mut layer_files: Vec<(PathBuf, BufWriter<File>)> = Vec::new();
     for name in names.iter().skip(1) {
         let p = tmp.with_extension(format!("{name}.part"));
+        temporaries.paths.push(p.clone());
         let f = File::create(&p).map_err(io(&p))?;
         layer_files.push((p, BufWriter::new(f)));
     }
@@ -344,6 +335,7 @@ fn write_sequence(
         .sync_all()
         .map_err(io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(io(path))?;
+    temporaries.keep();
     Ok(())
 }
 

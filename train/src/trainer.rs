@@ -666,8 +666,12 @@ pub fn train(
         // match: a resumed run repeats an uninterrupted one exactly.
         if old.config != run_config.config || old.shape != run_config.shape {
             let as_json = |c: &RunConfig| serde_json::json!({"config": c.config, "shape": c.shape});
-            let differences =
-                fsio::json_differences(&as_json(&old), &as_json(&run_config), 8).join(", ");
+            let differences = depthgen_datasets::manifest::json_differences(
+                &as_json(&old),
+                &as_json(&run_config),
+                8,
+            )
+            .join(", ");
             return Err(run_error(
                 &config_path,
                 format!(
