@@ -10,6 +10,8 @@ pub mod expand;
 pub mod fsio;
 /// PNG encoding and decoding of RGB frames.
 pub mod image;
+/// Importers of real RGB-D data: NYU Depth V2 (labeled .mat, BTS, fast-depth) and RGB-D folders.
+pub mod import;
 /// `manifest.json`: config, seed, versions, per-sequence entries, splits by world.
 pub mod manifest;
 /// The custom (JSON) message types and the topic names.

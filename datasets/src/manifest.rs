@@ -11,7 +11,7 @@ use crate::{DatasetError, SequenceReader};
 pub const SEQUENCE_METADATA: &str = "depthgen.sequence";
 
 /// Which part of the data a sequence (and so its world) belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     Train,
@@ -208,6 +208,10 @@ pub struct SequenceRecord {
     /// Present on sequences made by `depthgen augment` from another sequence.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub augmentation: Option<AugmentationRecord>,
+    /// Present on sequences made by `depthgen import` from real RGB-D data: format, scene,
+    /// official split, source frames and files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub import: Option<crate::import::ImportRecord>,
 }
 
 /// How an augmented sequence was made, and from what.
@@ -276,10 +280,11 @@ impl SequenceEntry {
                 .unwrap_or_default(),
             sha256: sha256_file(path)?,
             bytes,
-            split: record.augmentation.as_ref().map_or_else(
-                || Split::of(record.index, total_sequences),
-                |a| a.source_split,
-            ),
+            split: match (&record.augmentation, &record.import) {
+                (Some(a), _) => a.source_split,
+                (None, Some(i)) => i.split,
+                (None, None) => Split::of(record.index, total_sequences),
+            },
             record,
         })
     }

@@ -1,3 +1,5 @@
+use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::{CollisionModel, GRID_COLS, GRID_ROWS};
 use serde::{Deserialize, Serialize};
 
 /// Topic names of a sequence (documented field by field in datasets/README.md).
@@ -86,6 +88,61 @@ pub struct Labels {
     pub forward_speed_mps: f64,
     /// The corridor's rectangle in the image at depth d: [u_min, v_min, u_max, v_max], px.
     pub box_px: [f64; 4],
+    /// Per cell (row-major), whether it holds at least one measured depth pixel. Written only for
+    /// imported real data, where missing depth (+inf) is no measurement rather than "far"; absent
+    /// on simulated data, where every cell is measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid_valid: Option<Vec<bool>>,
+}
+
+impl Labels {
+    /// The labels of one depth map (row-major `camera.width x camera.height`, metric z, +inf
+    /// where nothing was seen) for a camera at `pitch_rad` moving forward at `forward_speed_mps`:
+    /// the coarse grid, the corridor distance d, TTC and c (thesis eq. 4.4), and the box at d.
+    /// Simulated and imported frames both go through here, so their labels mean the same.
+    pub fn from_depth(
+        model: &CollisionModel,
+        camera: &PinholeCamera,
+        depth: &[f32],
+        pitch_rad: f64,
+        forward_speed_mps: f64,
+    ) -> Self {
+        let d = model.min_distance(depth, camera, pitch_rad);
+        let ttc = model.ttc(d, forward_speed_mps);
+        let mut grid = [0.0f32; GRID_ROWS * GRID_COLS];
+        model.coarse_grid(depth, camera.width as usize, &mut grid);
+        Self {
+            grid_m: grid.to_vec(),
+            grid_rows: GRID_ROWS as u32,
+            grid_cols: GRID_COLS as u32,
+            d_m: d,
+            ttc_s: ttc.is_finite().then_some(ttc),
+            c: model.collision_probability(ttc),
+            pitch_rad,
+            forward_speed_mps,
+            box_px: model.corridor_box(camera, d, pitch_rad),
+            grid_valid: None,
+        }
+    }
+}
+
+/// Per grid cell (cell bounds as in `CollisionModel::coarse_grid`), whether any of its depth
+/// pixels is finite and positive: a measured cell.
+pub fn measured_cells(depth: &[f32], width: usize) -> Vec<bool> {
+    let height = depth.len().checked_div(width).unwrap_or(0);
+    let mut out = vec![false; GRID_ROWS * GRID_COLS];
+    for r in 0..GRID_ROWS {
+        for c in 0..GRID_COLS {
+            let (c0, c1) = (c * width / GRID_COLS, (c + 1) * width / GRID_COLS);
+            out[r * GRID_COLS + c] =
+                (r * height / GRID_ROWS..(r + 1) * height / GRID_ROWS).any(|row| {
+                    depth[row * width + c0..row * width + c1]
+                        .iter()
+                        .any(|z| z.is_finite() && *z > 0.0)
+                });
+        }
+    }
+    out
 }
 
 /// JSON Schemas (draft 2020-12) of the custom topics, stored in the MCAP so Foxglove shows fields.

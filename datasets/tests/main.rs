@@ -1,5 +1,7 @@
 //! Round trips through the writer and reader, and the errors a damaged file gives.
 
+mod import;
+
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -39,6 +41,7 @@ fn labels(k: usize) -> Labels {
         pitch_rad: -0.1,
         forward_speed_mps: 2.0,
         box_px: [10.0, 5.0, 20.0, 9.0],
+        grid_valid: None,
     }
 }
 

@@ -379,6 +379,7 @@ pub fn generate_sequence(
         stats: summary.stats,
         config_hash: cfg.hash(),
         augmentation: None,
+        import: None,
     };
     let metadata = BTreeMap::from([
         (

@@ -4,7 +4,7 @@ use depthgen_datasets::manifest::SequenceStats;
 use depthgen_datasets::writer::Transform;
 use depthgen_datasets::{DroneState, Imu, Labels, Motors};
 use depthgen_deploy::PinholeCamera;
-use depthgen_deploy::collision::{GRID_COLS, GRID_ROWS, camera_pitch};
+use depthgen_deploy::collision::camera_pitch;
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -127,25 +127,9 @@ pub fn frame_labels(
     depth: &[f32],
     state: &BodyState,
 ) -> Labels {
-    let model = &cfg.labels;
     let forward = state.world_from_body * Vector3::x();
     let pitch = camera_pitch(forward.into());
-    let forward_speed = state.v.dot(&forward);
-    let d = model.min_distance(depth, camera, pitch);
-    let ttc = model.ttc(d, forward_speed);
-    let mut grid = [0.0f32; GRID_ROWS * GRID_COLS];
-    model.coarse_grid(depth, camera.width as usize, &mut grid);
-    Labels {
-        grid_m: grid.to_vec(),
-        grid_rows: GRID_ROWS as u32,
-        grid_cols: GRID_COLS as u32,
-        d_m: d,
-        ttc_s: ttc.is_finite().then_some(ttc),
-        c: model.collision_probability(ttc),
-        pitch_rad: pitch,
-        forward_speed_mps: forward_speed,
-        box_px: model.corridor_box(camera, d, pitch),
-    }
+    Labels::from_depth(&cfg.labels, camera, depth, pitch, state.v.dot(&forward))
 }
 
 /// Reads the free-joint state (qvel's angular part is in the body frame).

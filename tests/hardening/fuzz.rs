@@ -138,6 +138,7 @@ fn base_manifest() -> Value {
         stats,
         config_hash: cfg.hash(),
         augmentation: None,
+        import: None,
     };
     m.sequences.push(depthgen_datasets::SequenceEntry {
         file: "seq-00000.mcap".into(),

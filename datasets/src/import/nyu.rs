@@ -1,0 +1,392 @@
+//! NYU Depth V2's labeled set: `nyu_depth_v2_labeled.mat` is MATLAB v7.3, an HDF5 file (read
+//! with the HDF5 library through `hdf5-metno`) whose arrays are stored column-major, so HDF5
+//! shows them with reversed axes: `images` is (N, 3, W, H) uint8, `depths` and `rawDepths` are
+//! (N, W, H) in metres, `scenes` is (1, N) object references to UTF-16 scene names. The official
+//! split `splits.mat` is MATLAB v5 (read with `matfile`): `trainNdxs` (795) and `testNdxs` (654),
+//! 1-based frame indices.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use depthgen_deploy::PinholeCamera;
+use hdf5::types::{IntSize, TypeDescriptor};
+use hdf5::{Dataset, File, ObjectReference1, ReferencedObject};
+use ndarray::{Ix2, Ix3, s};
+
+use super::{FrameSource, NYU_CAMERA, RgbdFrame, Scene, SourceFile, sensor_depth};
+use crate::fsio::sha256_file;
+use crate::{DatasetError, Split};
+
+/// The HDF5 library's version, for the records.
+pub fn hdf5_version() -> String {
+    let (a, b, c) = hdf5::library_version();
+    format!("{a}.{b}.{c}")
+}
+
+/// Which depth of the labeled set to import.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NyuDepth {
+    /// `rawDepths`: the Kinect's projected depth, 0 where it saw nothing (what BTS extracts).
+    Raw,
+    /// `depths`: NYU's colourisation-inpainted depth, no holes.
+    Filled,
+}
+
+impl NyuDepth {
+    fn dataset(self) -> &'static str {
+        match self {
+            Self::Raw => "rawDepths",
+            Self::Filled => "depths",
+        }
+    }
+}
+
+/// The labeled set opened for import.
+#[derive(Debug)]
+pub struct NyuLabeled {
+    path: PathBuf,
+    file_name: String,
+    images: Dataset,
+    depths: Dataset,
+    depth: NyuDepth,
+    /// Frames in the file.
+    count: usize,
+    width: usize,
+    height: usize,
+    scenes: Vec<Scene>,
+    sources: Vec<SourceFile>,
+}
+
+fn err(path: &Path, what: impl Into<String>) -> DatasetError {
+    DatasetError::invalid(path, what)
+}
+
+/// Opens dataset `name` of `file` or names what is missing.
+fn dataset(file: &File, path: &Path, name: &str, what: &str) -> Result<Dataset, DatasetError> {
+    file.dataset(name).map_err(|_| {
+        err(
+            path,
+            format!("no dataset `{name}` ({what}): not NYU Depth V2's nyu_depth_v2_labeled.mat"),
+        )
+    })
+}
+
+/// Reads the scene names behind the `scenes` references.
+fn scene_names(file: &File, path: &Path, count: usize) -> Result<Vec<String>, DatasetError> {
+    let ds = dataset(file, path, "scenes", "the scene name of every frame")?;
+    if ds.size() != count {
+        return Err(err(
+            path,
+            format!(
+                "`scenes` holds {} entries, `images` {count} frames",
+                ds.size()
+            ),
+        ));
+    }
+    let refs: Vec<ObjectReference1> = ds.read_raw().map_err(|e| {
+        err(
+            path,
+            format!("`scenes`: expected object references to scene names: {e}"),
+        )
+    })?;
+    refs.iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let object = file
+                .dereference(r)
+                .map_err(|e| err(path, format!("`scenes`[{i}]: a dangling reference: {e}")))?;
+            let ReferencedObject::Dataset(name) = object else {
+                return Err(err(
+                    path,
+                    format!("`scenes`[{i}]: expected a character array"),
+                ));
+            };
+            let chars: Vec<u16> = name.read_raw().map_err(|e| {
+                err(
+                    path,
+                    format!("`scenes`[{i}]: expected UTF-16 characters: {e}"),
+                )
+            })?;
+            let name = String::from_utf16(&chars)
+                .map_err(|_| err(path, format!("`scenes`[{i}]: not UTF-16 text")))?;
+            if name.is_empty() || name.contains(['/', '\\', '\0']) {
+                return Err(err(
+                    path,
+                    format!("`scenes`[{i}] = {name:?}: expected a plain scene name"),
+                ));
+            }
+            Ok(name)
+        })
+        .collect()
+}
+
+/// The 1-based frame indices of `name` in a MATLAB v5 file.
+fn split_indices(
+    mat: &matfile::MatFile,
+    path: &Path,
+    name: &str,
+    count: usize,
+) -> Result<Vec<usize>, DatasetError> {
+    let array = mat
+        .find_by_name(name)
+        .ok_or_else(|| err(path, format!("no variable `{name}`: not NYU's splits.mat")))?;
+    use matfile::NumericData as N;
+    let values: Vec<f64> = match array.data() {
+        N::Double { real, .. } => real.clone(),
+        N::Single { real, .. } => real.iter().map(|&v| f64::from(v)).collect(),
+        N::UInt16 { real, .. } => real.iter().map(|&v| f64::from(v)).collect(),
+        N::Int32 { real, .. } => real.iter().map(|&v| f64::from(v)).collect(),
+        N::UInt32 { real, .. } => real.iter().map(|&v| f64::from(v)).collect(),
+        _ => {
+            return Err(err(
+                path,
+                format!("`{name}`: expected a numeric array of frame indices"),
+            ));
+        }
+    };
+    values
+        .iter()
+        .map(|&v| {
+            if v.fract() == 0.0 && v >= 1.0 && v <= count as f64 {
+                Ok(v as usize)
+            } else {
+                Err(err(
+                    path,
+                    format!("`{name}` holds {v}: expected 1-based frame indices in 1..={count}"),
+                ))
+            }
+        })
+        .collect()
+}
+
+/// The split of every frame (None: in neither list) from `splits.mat`.
+fn read_splits(path: &Path, count: usize) -> Result<Vec<Option<Split>>, DatasetError> {
+    let file = std::fs::File::open(path).map_err(|e| DatasetError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let mat = matfile::MatFile::parse(std::io::BufReader::new(file))
+        .map_err(|e| err(path, format!("not a MATLAB v5 .mat file: {e}")))?;
+    let mut split = vec![None; count];
+    for (name, which) in [("trainNdxs", Split::Train), ("testNdxs", Split::Test)] {
+        for i in split_indices(&mat, path, name, count)? {
+            if let Some(other) = split[i - 1] {
+                return Err(err(
+                    path,
+                    format!("frame {i} is in `{name}` and already in the {other:?} split"),
+                ));
+            }
+            split[i - 1] = Some(which);
+        }
+    }
+    Ok(split)
+}
+
+impl NyuLabeled {
+    /// Opens the labeled set `mat` with the split file `splits`: checks the datasets' names,
+    /// types and shapes, reads the scene names and the split, hashes both files.
+    pub fn open(mat: &Path, splits: &Path, depth: NyuDepth) -> Result<Self, DatasetError> {
+        if !mat.is_file() {
+            return Err(err(mat, "no such file (expected nyu_depth_v2_labeled.mat)"));
+        }
+        let file = File::open(mat).map_err(|e| {
+            err(
+                mat,
+                format!("not a MATLAB v7.3 (HDF5) file: {}", first_line(&e)),
+            )
+        })?;
+        let images = dataset(&file, mat, "images", "RGB frames, uint8 (N, 3, W, H)")?;
+        let depths = dataset(&file, mat, depth.dataset(), "depth in metres, (N, W, H)")?;
+        let &[count, 3, width, height] = images.shape().as_slice() else {
+            return Err(err(
+                mat,
+                format!(
+                    "`images` has shape {:?}, expected (N, 3, W, H) (MATLAB's H x W x 3 x N)",
+                    images.shape()
+                ),
+            ));
+        };
+        let is_u8 = images
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .is_ok_and(|d| d == TypeDescriptor::Unsigned(IntSize::U1));
+        if !is_u8 {
+            return Err(err(mat, "`images`: expected uint8 pixels"));
+        }
+        if depths.shape() != [count, width, height] {
+            return Err(err(
+                mat,
+                format!(
+                    "`{}` has shape {:?}, expected [{count}, {width}, {height}] like `images`",
+                    depth.dataset(),
+                    depths.shape()
+                ),
+            ));
+        }
+        let is_float = depths
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .is_ok_and(|d| matches!(d, TypeDescriptor::Float(_)));
+        if !is_float {
+            return Err(err(
+                mat,
+                format!("`{}`: expected floating-point metres", depth.dataset()),
+            ));
+        }
+        let names = scene_names(&file, mat, count)?;
+        let split = read_splits(splits, count)?;
+        // One scene per (name, split), in order of first appearance.
+        let mut order: Vec<(String, Split)> = Vec::new();
+        let mut frames: BTreeMap<(String, Split), Vec<usize>> = BTreeMap::new();
+        for (i, (name, split)) in names.iter().zip(&split).enumerate() {
+            let Some(split) = *split else { continue };
+            let key = (name.clone(), split);
+            frames
+                .entry(key.clone())
+                .or_insert_with(|| {
+                    order.push(key);
+                    Vec::new()
+                })
+                .push(i);
+        }
+        let scenes = order
+            .into_iter()
+            .map(|key| Scene {
+                frames: frames.remove(&key).unwrap_or_default(),
+                name: key.0,
+                split: key.1,
+            })
+            .collect();
+        let name_of = |p: &Path| {
+            p.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        };
+        let sources = [mat, splits]
+            .iter()
+            .map(|p| {
+                Ok(SourceFile {
+                    name: name_of(p),
+                    sha256: sha256_file(p)?,
+                    bytes: std::fs::metadata(p)
+                        .map_err(|e| DatasetError::Io {
+                            path: p.to_path_buf(),
+                            source: e,
+                        })?
+                        .len(),
+                })
+            })
+            .collect::<Result<_, DatasetError>>()?;
+        Ok(Self {
+            path: mat.to_path_buf(),
+            file_name: name_of(mat),
+            images,
+            depths,
+            depth,
+            count,
+            width,
+            height,
+            scenes,
+            sources,
+        })
+    }
+
+    /// Frames in the file (listed in a split or not).
+    pub fn len(&self) -> usize {
+        self.count
+    }
+
+    /// True for a file without frames.
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+
+    /// Frame `i` (0-based): RGB transposed from (3, W, H) to H x W x 3, depth from (W, H) to
+    /// H x W, missing depth as +inf.
+    pub fn frame(&self, i: usize) -> Result<RgbdFrame, DatasetError> {
+        let (w, h) = (self.width, self.height);
+        let planes = self
+            .images
+            .read_slice::<u8, _, Ix3>(s![i, .., .., ..])
+            .map_err(|e| err(&self.path, format!("`images` frame {}: {e}", i + 1)))?;
+        let planes = planes.as_standard_layout();
+        let planes = planes.as_slice().expect("standard layout");
+        let mut rgb = vec![0u8; w * h * 3];
+        for c in 0..3 {
+            let plane = &planes[c * w * h..(c + 1) * w * h];
+            for x in 0..w {
+                let column = &plane[x * h..(x + 1) * h];
+                for (y, &v) in column.iter().enumerate() {
+                    rgb[(y * w + x) * 3 + c] = v;
+                }
+            }
+        }
+        let d = self
+            .depths
+            .read_slice::<f32, _, Ix2>(s![i, .., ..])
+            .map_err(|e| {
+                err(
+                    &self.path,
+                    format!("`{}` frame {}: {e}", self.depth.dataset(), i + 1),
+                )
+            })?;
+        let d = d.as_standard_layout();
+        let d = d.as_slice().expect("standard layout");
+        let mut depth = vec![0f32; w * h];
+        for x in 0..w {
+            for (y, &v) in d[x * h..(x + 1) * h].iter().enumerate() {
+                depth[y * w + x] = sensor_depth(v);
+            }
+        }
+        Ok(RgbdFrame {
+            width: w,
+            height: h,
+            rgb,
+            depth,
+        })
+    }
+}
+
+/// The first line of an HDF5 error (its full text is a stack of library frames).
+fn first_line(e: &hdf5::Error) -> String {
+    e.to_string().lines().next().unwrap_or_default().to_string()
+}
+
+impl FrameSource for NyuLabeled {
+    fn format(&self) -> &'static str {
+        "nyu-labeled"
+    }
+
+    fn camera(&self) -> PinholeCamera {
+        PinholeCamera {
+            width: self.width as u32,
+            height: self.height as u32,
+            ..NYU_CAMERA
+        }
+    }
+
+    fn croppable(&self) -> bool {
+        (self.width, self.height) == (640, 480)
+    }
+
+    fn scenes(&self) -> &[Scene] {
+        &self.scenes
+    }
+
+    fn read(&self, frame: usize) -> Result<(RgbdFrame, Vec<SourceFile>), DatasetError> {
+        Ok((self.frame(frame)?, Vec::new()))
+    }
+
+    fn frame_name(&self, frame: usize) -> String {
+        format!("{}#{}", self.file_name, frame + 1)
+    }
+
+    fn shared_sources(&self) -> Vec<SourceFile> {
+        self.sources.clone()
+    }
+
+    fn identity(&self) -> serde_json::Value {
+        serde_json::json!({ "depth": self.depth })
+    }
+}
