@@ -42,6 +42,7 @@ mod encode;
 mod export;
 mod fly;
 mod generate;
+mod import;
 mod inspect;
 mod merge;
 mod nmpc;
@@ -63,6 +64,8 @@ enum Command {
     Gen(generate::GenArgs),
     /// Write one procedural world as MJCF, to open in MuJoCo's viewer.
     World(world::WorldArgs),
+    /// Import real RGB-D data: NYU Depth V2 (labeled .mat, BTS, fast-depth) and RGB-D folders.
+    Import(import::ImportArgs),
     /// Join shard manifests (from `gen --shard I/N`) into one dataset.
     Merge(merge::MergeArgs),
     /// Draw a dataset: frames with collision box and grid, depth, histograms, world maps.
@@ -97,6 +100,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Gen(args) => generate::run(args),
         Command::World(args) => world::run(&args),
         Command::Merge(args) => merge::run(&args),
+        Command::Import(args) => import::run(&args),
         Command::Stats(args) => stats::run(&args),
         Command::Augment(args) => augment::run(&args),
         Command::Encode(args) => encode::encode(&args),

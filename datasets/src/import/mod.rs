@@ -289,6 +289,28 @@ pub fn carve_val(scenes: &mut [Scene], val_fraction: f64, seed: u64) {
 /// Progress of an import, in frames.
 pub type Progress<'a> = &'a (dyn Fn(u64) + Sync);
 
+/// Seconds spent per stage, summed over the worker threads.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageTimes {
+    /// Reading and decoding the source (HDF5 inflate, JPEG / PNG decode, transposes).
+    pub read_s: f64,
+    /// Labels: grid, corridor distance, measured cells, clearance.
+    pub label_s: f64,
+    /// PNG encoding of `/camera/image`.
+    pub png_s: f64,
+    /// MCAP serialisation and chunk compression.
+    pub write_s: f64,
+}
+
+impl StageTimes {
+    fn add(&mut self, other: &Self) {
+        self.read_s += other.read_s;
+        self.label_s += other.label_s;
+        self.png_s += other.png_s;
+        self.write_s += other.write_s;
+    }
+}
+
 /// The config stored in the manifest and every sequence: the settings plus the source's identity.
 fn import_config(source: &dyn FrameSource, settings: &ImportSettings) -> serde_json::Value {
     serde_json::json!({
@@ -367,7 +389,9 @@ fn write_scene(
     index: u32,
     path: &Path,
     progress: Progress<'_>,
+    times: &mut StageTimes,
 ) -> Result<SequenceEntry, DatasetError> {
+    use std::time::Instant;
     let crop = if source.croppable() {
         settings.crop
     } else {
@@ -384,6 +408,7 @@ fn write_scene(
     let mut names = Vec::with_capacity(scene.frames.len());
     let mut png = Vec::new();
     for (k, &frame) in scene.frames.iter().enumerate() {
+        let t0 = Instant::now();
         let (raw, files) = source.read(frame)?;
         let name = source.frame_name(frame);
         if (raw.width, raw.height) != (source_camera.width as usize, source_camera.height as usize)
@@ -397,6 +422,7 @@ fn write_scene(
             ));
         }
         let f = raw.cropped(crop);
+        let t1 = Instant::now();
         let mut labels = Labels::from_depth(model, &camera, &f.depth, pitch, speed);
         labels.grid_valid = Some(measured_cells(&f.depth, f.width));
         let clearance = nearest_point_m(&f.depth, &camera, model.max_depth_m);
@@ -408,8 +434,10 @@ fn write_scene(
         stats.clearance_m.add(clearance);
         stats.clearance_min_m = stats.clearance_min_m.min(clearance);
         stats.add_labels(labels.d_m, labels.c);
+        let t2 = Instant::now();
         encode_png_rgb(&f.rgb, camera.width, camera.height, settings.png, &mut png)
             .map_err(|e| DatasetError::invalid(path, e.to_string()))?;
+        let t3 = Instant::now();
         writer.write_camera_frame(&CameraFrame {
             time_ns: k as u64 * FRAME_PERIOD_NS,
             png: &png,
@@ -426,6 +454,10 @@ fn write_scene(
                 rotation: BODY_FROM_CAMERA,
             },
         })?;
+        times.read_s += (t1 - t0).as_secs_f64();
+        times.label_s += (t2 - t1).as_secs_f64();
+        times.png_s += (t3 - t2).as_secs_f64();
+        times.write_s += t3.elapsed().as_secs_f64();
         names.push(name);
         sources.extend(files);
         progress(1);
@@ -466,8 +498,11 @@ fn write_scene(
             serde_json::to_string(&versions()).expect("versions serialise"),
         ),
     ]);
+    let t = Instant::now();
     writer.finish(SEQUENCE_METADATA, metadata)?;
-    SequenceEntry::from_file(path, 0)
+    let entry = SequenceEntry::from_file(path, 0);
+    times.write_s += t.elapsed().as_secs_f64();
+    entry
 }
 
 /// An existing sequence file that is complete and was made from the same scene under the same
@@ -493,6 +528,8 @@ pub struct ImportSummary {
     pub manifest: Manifest,
     /// Sequences kept from an interrupted earlier run.
     pub reused: usize,
+    /// Where the time went (sequences written this run).
+    pub times: StageTimes,
 }
 
 /// Imports every scene of `source` into the dataset folder `out` (one sequence per scene, in the
@@ -541,7 +578,7 @@ pub fn import(
         }
     }
     let total = scenes.len() as u32;
-    let results: Vec<Result<(SequenceEntry, bool), DatasetError>> = scenes
+    let results: Vec<Result<(SequenceEntry, bool, StageTimes), DatasetError>> = scenes
         .par_iter()
         .enumerate()
         .map(|(i, scene)| {
@@ -549,19 +586,22 @@ pub fn import(
             let path = out.join(crate::sequence_file_name(index));
             if let Some(entry) = reusable(&path, &hash, scene) {
                 progress(scene.frames.len() as u64);
-                return Ok((entry, true));
+                return Ok((entry, true, StageTimes::default()));
             }
+            let mut times = StageTimes::default();
             write_scene(
-                source, settings, &config, &hash, scene, index, &path, progress,
+                source, settings, &config, &hash, scene, index, &path, progress, &mut times,
             )
-            .map(|e| (e, false))
+            .map(|e| (e, false, times))
         })
         .collect();
     let mut sequences = Vec::with_capacity(results.len());
     let mut reused = 0;
+    let mut times = StageTimes::default();
     for r in results {
-        let (entry, kept) = r?;
+        let (entry, kept, t) = r?;
         reused += usize::from(kept);
+        times.add(&t);
         sequences.push(entry);
     }
     // Files of a larger earlier import under the same settings would linger unlisted: remove them.
@@ -590,7 +630,11 @@ pub fn import(
     };
     manifest.finalize();
     manifest.write(&manifest_path)?;
-    Ok(ImportSummary { manifest, reused })
+    Ok(ImportSummary {
+        manifest,
+        reused,
+        times,
+    })
 }
 
 /// Deletes `seq-NNNNN.mcap` files with an index >= `total` and stale temporaries.

@@ -313,14 +313,11 @@ impl NyuLabeled {
         let planes = planes.as_standard_layout();
         let planes = planes.as_slice().expect("standard layout");
         let mut rgb = vec![0u8; w * h * 3];
+        // Column-major planes to interleaved rows, in 16 x 16 tiles (the strided side stays in
+        // cache).
         for c in 0..3 {
             let plane = &planes[c * w * h..(c + 1) * w * h];
-            for x in 0..w {
-                let column = &plane[x * h..(x + 1) * h];
-                for (y, &v) in column.iter().enumerate() {
-                    rgb[(y * w + x) * 3 + c] = v;
-                }
-            }
+            transpose_tiles(plane, (w, h), &mut rgb[c..], 3, |v| v);
         }
         let d = self
             .depths
@@ -334,17 +331,37 @@ impl NyuLabeled {
         let d = d.as_standard_layout();
         let d = d.as_slice().expect("standard layout");
         let mut depth = vec![0f32; w * h];
-        for x in 0..w {
-            for (y, &v) in d[x * h..(x + 1) * h].iter().enumerate() {
-                depth[y * w + x] = sensor_depth(v);
-            }
-        }
+        transpose_tiles(d, (w, h), &mut depth, 1, sensor_depth);
         Ok(RgbdFrame {
             width: w,
             height: h,
             rgb,
             depth,
         })
+    }
+}
+
+/// Writes the column-major `w x h` image `columns` (column x at `x * h`) row-major into `out`,
+/// `step` elements a pixel (`out[(y * w + x) * step]`), through `f`, in 32 x 32 tiles so the
+/// strided side stays in cache.
+fn transpose_tiles<T: Copy, U>(
+    columns: &[T],
+    (w, h): (usize, usize),
+    out: &mut [U],
+    step: usize,
+    f: impl Fn(T) -> U,
+) {
+    const TILE: usize = 32;
+    for y0 in (0..h).step_by(TILE) {
+        let y1 = (y0 + TILE).min(h);
+        for x0 in (0..w).step_by(TILE) {
+            for x in x0..(x0 + TILE).min(w) {
+                let column = &columns[x * h + y0..x * h + y1];
+                for (dy, &v) in column.iter().enumerate() {
+                    out[((y0 + dy) * w + x) * step] = f(v);
+                }
+            }
+        }
     }
 }
 

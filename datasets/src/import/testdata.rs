@@ -53,60 +53,92 @@ pub fn write_labeled_mat(
     frames: &LabeledFrames,
     compressed: bool,
 ) -> Result<(), DatasetError> {
-    let (w, h, n) = (frames.width, frames.height, frames.rgb.len());
+    write_labeled_mat_with(
+        path,
+        (frames.width, frames.height),
+        &frames.scenes,
+        compressed,
+        |i| {
+            (
+                frames.rgb[i].clone(),
+                frames.depths[i].clone(),
+                frames.raw_depths[i].clone(),
+            )
+        },
+    )
+}
+
+/// [`write_labeled_mat`] with frame `i` = (RGB, depths, rawDepths) made by `frame(i)` one at a
+/// time (a full-size synthetic set does not fit in memory), `scenes.len()` frames.
+pub fn write_labeled_mat_with(
+    path: &Path,
+    (w, h): (usize, usize),
+    scenes: &[String],
+    compressed: bool,
+    frame: impl Fn(usize) -> (Vec<u8>, Vec<f32>, Vec<f32>),
+) -> Result<(), DatasetError> {
+    let n = scenes.len();
     {
         let file = File::with_options()
             .with_fcpl(|p| p.userblock(512))
             .create(path)
             .map_err(|e| h5(path, e))?;
-        let mut images = vec![0u8; n * 3 * w * h];
-        for (i, rgb) in frames.rgb.iter().enumerate() {
-            for y in 0..h {
-                for x in 0..w {
-                    for c in 0..3 {
-                        images[((i * 3 + c) * w + x) * h + y] = rgb[(y * w + x) * 3 + c];
-                    }
-                }
-            }
-        }
         let builder = file.new_dataset::<u8>().chunk([1, 3, w, h]);
         let builder = if compressed {
             builder.deflate(3)
         } else {
             builder
         };
-        builder
+        let images = builder
             .shape([n, 3, w, h])
             .create("images")
-            .and_then(|d| d.write_raw(&images))
             .map_err(|e| h5(path, e))?;
-        for (name, maps) in [
-            ("depths", &frames.depths),
-            ("rawDepths", &frames.raw_depths),
-        ] {
-            let mut columns = vec![0f32; n * w * h];
-            for (i, d) in maps.iter().enumerate() {
-                for y in 0..h {
-                    for x in 0..w {
-                        columns[(i * w + x) * h + y] = d[y * w + x];
-                    }
-                }
-            }
+        let mut depth_sets = Vec::new();
+        for name in ["depths", "rawDepths"] {
             let builder = file.new_dataset::<f32>().chunk([1, w, h]);
             let builder = if compressed {
                 builder.deflate(3)
             } else {
                 builder
             };
-            builder
-                .shape([n, w, h])
-                .create(name)
-                .and_then(|d| d.write_raw(&columns))
+            depth_sets.push(
+                builder
+                    .shape([n, w, h])
+                    .create(name)
+                    .map_err(|e| h5(path, e))?,
+            );
+        }
+        let mut planes = vec![0u8; 3 * w * h];
+        let mut columns = vec![0f32; w * h];
+        for i in 0..n {
+            let (rgb, depths, raw) = frame(i);
+            for y in 0..h {
+                for x in 0..w {
+                    for c in 0..3 {
+                        planes[(c * w + x) * h + y] = rgb[(y * w + x) * 3 + c];
+                    }
+                }
+            }
+            let view = ndarray::ArrayView3::from_shape((3, w, h), &planes)
+                .expect("the buffer has the frame's size");
+            images
+                .write_slice(view, ndarray::s![i, .., .., ..])
                 .map_err(|e| h5(path, e))?;
+            for (set, map) in depth_sets.iter().zip([&depths, &raw]) {
+                for y in 0..h {
+                    for x in 0..w {
+                        columns[x * h + y] = map[y * w + x];
+                    }
+                }
+                let view = ndarray::ArrayView2::from_shape((w, h), &columns)
+                    .expect("the buffer has the frame's size");
+                set.write_slice(view, ndarray::s![i, .., ..])
+                    .map_err(|e| h5(path, e))?;
+            }
         }
         let refs = file.create_group("#refs#").map_err(|e| h5(path, e))?;
         let mut scene_refs = Vec::with_capacity(n);
-        for (i, scene) in frames.scenes.iter().enumerate() {
+        for (i, scene) in scenes.iter().enumerate() {
             let chars: Vec<u16> = scene.encode_utf16().collect();
             let name = format!("s{i}");
             refs.new_dataset::<u16>()
@@ -262,13 +294,19 @@ pub fn synthetic_frame(
             } else {
                 f32::INFINITY
             };
-            let z = wall.min(floor).min(object).min(8.0);
+            // Sensor noise (a few grey levels, a few mm) makes it compress like a photograph.
+            let noise = crate::mix_seed(seed as u64, i as u64);
+            // Depth in whole millimetres, as the Kinect's quantised depth comes.
+            let z = ((wall.min(floor).min(object).min(8.0) + (noise % 8) as f32 * 1e-3) * 1e3)
+                .round()
+                * 1e-3;
             let hole = holes && (x * 7 + y * 13 + seed) % 97 == 0;
             depth[i] = if hole { 0.0 } else { z };
             let shade = (255.0 / (1.0 + 0.3 * z)) as u8;
-            rgb[i * 3] = shade.wrapping_add((x / 8) as u8);
-            rgb[i * 3 + 1] = shade.wrapping_add((y / 8) as u8);
-            rgb[i * 3 + 2] = shade / 2 + (seed % 64) as u8;
+            let n = |k: u32| ((noise >> k) % 12) as u8;
+            rgb[i * 3] = shade.wrapping_add((x / 8) as u8).wrapping_add(n(8));
+            rgb[i * 3 + 1] = shade.wrapping_add((y / 8) as u8).wrapping_add(n(16));
+            rgb[i * 3 + 2] = (shade / 2 + (seed % 64) as u8).wrapping_add(n(24));
         }
     }
     (rgb, depth)

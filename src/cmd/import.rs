@@ -1,0 +1,364 @@
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context as _;
+use clap::{Args, Subcommand, ValueEnum};
+use depthgen_datasets::Split;
+use depthgen_datasets::import::folders::{FolderSource, Layout, RgbdOptions};
+use depthgen_datasets::import::nyu::{NyuDepth, NyuLabeled};
+use depthgen_datasets::import::testdata::{synthetic_frame, write_labeled_mat_with};
+use depthgen_datasets::import::{Crop, FrameSource, ImportSettings, import};
+use depthgen_deploy::CollisionModel;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Import real RGB-D data (NYU Depth V2 and RGB-D folders) into the dataset format, with labels.
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Examples:\n  depthgen import nyu-labeled nyu_depth_v2_labeled.mat --splits splits.mat --out data/nyu\n  depthgen import nyu-labeled nyu_depth_v2_labeled.mat --splits splits.mat --out data/nyu-eigen --crop eigen --depth filled\n  depthgen import bts sync/ --out data/nyu-bts-train --split train\n  depthgen import fast-depth nyudepthv2/ --out data/nyu-fd\n  depthgen import rgbd capture/ --out data/capture --depth-scale 0.001 --fx 525 --fy 525 --cx 319.5 --cy 239.5\n  depthgen import bench --frames 1449"
+)]
+pub struct ImportArgs {
+    #[command(subcommand)]
+    format: ImportFormat,
+}
+
+#[derive(Debug, Subcommand)]
+enum ImportFormat {
+    /// NYU Depth V2's labeled set: nyu_depth_v2_labeled.mat (v7.3) with the official splits.mat.
+    NyuLabeled(NyuArgs),
+    /// BTS-style folders: rgb_NNNNN.jpg beside sync_depth_NNNNN.png (uint16 mm), one per scene.
+    Bts(FolderArgs),
+    /// fast-depth's layout: one .h5 per frame with `rgb` (3, H, W) and `depth` (H, W) in m.
+    FastDepth(FolderArgs),
+    /// A generic folder: rgb/NAME.{png,jpg} with depth/NAME.png (16-bit), scale and intrinsics.
+    Rgbd(RgbdArgs),
+    /// Benchmark: write a synthetic labeled set of the real one's shape, import it, print JSON.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum DepthArg {
+    /// rawDepths: the sensor's depth, holes as missing (+inf), as BTS extracts it.
+    Raw,
+    /// depths: NYU's inpainted depth without holes.
+    Filled,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum CropArg {
+    /// The full 640 x 480 frame.
+    None,
+    /// Eigen's evaluation crop, rows 45..471, columns 41..601.
+    Eigen,
+    /// Inside the labeled set's white border, rows 7..474, columns 7..632.
+    Border,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum SplitArg {
+    Train,
+    Val,
+    Test,
+}
+
+/// Settings every format shares.
+#[derive(Debug, Args)]
+struct CommonArgs {
+    /// Output dataset folder (sequences and manifest.json appear there).
+    #[arg(long)]
+    out: PathBuf,
+    /// Virtual forward speed for TTC and collision probability, m/s (the frames do not move).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Virtual camera pitch, degrees, positive nose up (moves the corridor in the image).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pitch_deg: f64,
+    /// Crop of NYU's 640 x 480 frames (not for the generic layout).
+    #[arg(long, value_enum, default_value_t = CropArg::None)]
+    crop: CropArg,
+    /// Share of the training scenes moved into val, chosen by scene.
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// Seed of the val carving.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Replace a dataset in --out that was imported with other settings or sources.
+    #[arg(long)]
+    force: bool,
+    /// No progress bar or summary.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Args)]
+struct NyuArgs {
+    /// nyu_depth_v2_labeled.mat (MATLAB v7.3 / HDF5).
+    mat: PathBuf,
+    /// The official split file splits.mat (trainNdxs, testNdxs).
+    #[arg(long)]
+    splits: PathBuf,
+    /// Which depth to import.
+    #[arg(long, value_enum, default_value_t = DepthArg::Raw)]
+    depth: DepthArg,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+struct FolderArgs {
+    /// The folder to import (searched six levels deep; each folder with frames is a scene).
+    dir: PathBuf,
+    /// Split of every scene (default: from a `train` / `test` folder in the path, else train).
+    #[arg(long, value_enum)]
+    split: Option<SplitArg>,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+struct RgbdArgs {
+    /// The folder: rgb/ and depth/ in it, or in each of its scene folders.
+    dir: PathBuf,
+    /// Metres per depth-PNG unit (0.001: millimetres).
+    #[arg(long)]
+    depth_scale: Option<f64>,
+    /// Focal length x, px.
+    #[arg(long)]
+    fx: Option<f64>,
+    /// Focal length y, px.
+    #[arg(long)]
+    fy: Option<f64>,
+    /// Principal point x, px (pixel centres at +0.5).
+    #[arg(long)]
+    cx: Option<f64>,
+    /// Principal point y, px.
+    #[arg(long)]
+    cy: Option<f64>,
+    /// TOML with depth_scale_m, fx, fy, cx, cy (flags override its values).
+    #[arg(long)]
+    intrinsics: Option<PathBuf>,
+    /// Split of every scene (default: from a `train` / `test` folder in the path, else train).
+    #[arg(long, value_enum)]
+    split: Option<SplitArg>,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+struct BenchArgs {
+    /// Frames of the synthetic labeled set (the real one has 1449).
+    #[arg(long, default_value_t = 1449, value_parser = clap::value_parser!(u32).range(1..))]
+    frames: u32,
+    /// Keep the synthetic files in this folder (default: a temporary folder, removed after).
+    #[arg(long)]
+    keep: Option<PathBuf>,
+}
+
+fn split_of(arg: Option<SplitArg>) -> Option<Split> {
+    arg.map(|s| match s {
+        SplitArg::Train => Split::Train,
+        SplitArg::Val => Split::Val,
+        SplitArg::Test => Split::Test,
+    })
+}
+
+fn settings_of(common: &CommonArgs) -> anyhow::Result<ImportSettings> {
+    let settings = ImportSettings {
+        forward_speed_mps: common.speed,
+        pitch_deg: common.pitch_deg,
+        collision_model: CollisionModel::default(),
+        val_fraction: common.val_fraction,
+        seed: common.seed,
+        crop: match common.crop {
+            CropArg::None => Crop::None,
+            CropArg::Eigen => Crop::Eigen,
+            CropArg::Border => Crop::Border,
+        },
+        ..ImportSettings::default()
+    };
+    settings
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--speed / --pitch-deg / --val-fraction: {e}"))?;
+    Ok(settings)
+}
+
+/// The generic layout's scale and intrinsics from the TOML file and the flags.
+fn rgbd_options(args: &RgbdArgs) -> anyhow::Result<RgbdOptions> {
+    #[derive(serde::Deserialize, Default)]
+    #[serde(deny_unknown_fields)]
+    struct FileOptions {
+        depth_scale_m: Option<f64>,
+        fx: Option<f64>,
+        fy: Option<f64>,
+        cx: Option<f64>,
+        cy: Option<f64>,
+    }
+    let file: FileOptions = match &args.intrinsics {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("--intrinsics {}", path.display()))?;
+            toml::from_str(&text).with_context(|| {
+                format!(
+                    "--intrinsics {}: expected TOML with depth_scale_m, fx, fy, cx, cy",
+                    path.display()
+                )
+            })?
+        }
+        None => FileOptions::default(),
+    };
+    let need = |flag: &str, a: Option<f64>, b: Option<f64>| {
+        a.or(b).with_context(|| {
+            format!("--{flag}: required for the generic layout (or give it in --intrinsics FILE)")
+        })
+    };
+    Ok(RgbdOptions {
+        depth_scale_m: need("depth-scale", args.depth_scale, file.depth_scale_m)?,
+        fx: need("fx", args.fx, file.fx)?,
+        fy: need("fy", args.fy, file.fy)?,
+        cx: need("cx", args.cx, file.cx)?,
+        cy: need("cy", args.cy, file.cy)?,
+    })
+}
+
+fn frame_bar(total: u64, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames  {per_sec}  ETA {eta}",
+        )
+        .expect("the template is valid"),
+    );
+    bar
+}
+
+/// Imports `source` with a progress bar and prints the summary.
+fn run_import(source: &dyn FrameSource, common: &CommonArgs) -> anyhow::Result<()> {
+    let settings = settings_of(common)?;
+    let total: usize = source.scenes().iter().map(|s| s.frames.len()).sum();
+    let bar = frame_bar(total as u64, common.quiet);
+    let tick = bar.clone();
+    let started = Instant::now();
+    let summary = import(source, &settings, &common.out, common.force, &move |n| {
+        tick.inc(n);
+    })
+    .with_context(|| format!("importing into {}", common.out.display()))?;
+    bar.finish_and_clear();
+    if !common.quiet {
+        let m = &summary.manifest;
+        let frames: u32 = m.sequences.iter().map(|s| s.record.frames).sum();
+        outln!(
+            "{frames} frames in {} scenes ({} train, {} val, {} test; {} kept from an earlier run) in {:.1} s: {}",
+            m.sequences.len(),
+            m.splits.train.len(),
+            m.splits.val.len(),
+            m.splits.test.len(),
+            summary.reused,
+            started.elapsed().as_secs_f64(),
+            common.out.join("manifest.json").display()
+        );
+    }
+    Ok(())
+}
+
+pub fn run(args: &ImportArgs) -> anyhow::Result<()> {
+    match &args.format {
+        ImportFormat::NyuLabeled(a) => {
+            settings_of(&a.common)?;
+            let depth = match a.depth {
+                DepthArg::Raw => NyuDepth::Raw,
+                DepthArg::Filled => NyuDepth::Filled,
+            };
+            let source = NyuLabeled::open(&a.mat, &a.splits, depth)
+                .with_context(|| format!("opening {}", a.mat.display()))?;
+            run_import(&source, &a.common)
+        }
+        ImportFormat::Bts(a) | ImportFormat::FastDepth(a) => {
+            settings_of(&a.common)?;
+            let layout = if matches!(args.format, ImportFormat::Bts(_)) {
+                Layout::Bts
+            } else {
+                Layout::FastDepth
+            };
+            let source = FolderSource::open(&a.dir, layout, split_of(a.split), None)
+                .with_context(|| format!("opening {}", a.dir.display()))?;
+            run_import(&source, &a.common)
+        }
+        ImportFormat::Rgbd(a) => {
+            settings_of(&a.common)?;
+            let options = rgbd_options(a)?;
+            let source = FolderSource::open(&a.dir, Layout::Rgbd, split_of(a.split), Some(options))
+                .with_context(|| format!("opening {}", a.dir.display()))?;
+            run_import(&source, &a.common)
+        }
+        ImportFormat::Bench(a) => bench(a),
+    }
+}
+
+/// Writes a synthetic labeled set (640 x 480, compressed like MATLAB's, 3 frames a scene,
+/// 80 % train), imports it and prints one JSON line with the import rate.
+fn bench(args: &BenchArgs) -> anyhow::Result<()> {
+    let temp;
+    let dir: &Path = match &args.keep {
+        Some(d) => {
+            std::fs::create_dir_all(d).with_context(|| format!("--keep {}", d.display()))?;
+            d
+        }
+        None => {
+            temp = tempfile::tempdir().context("creating a temporary folder")?;
+            temp.path()
+        }
+    };
+    let n = args.frames as usize;
+    let mat = dir.join("nyu_depth_v2_labeled.mat");
+    let splits = dir.join("splits.mat");
+    let scenes: Vec<String> = (0..n).map(|i| format!("scene_{:04}", i / 3)).collect();
+    let started = Instant::now();
+    write_labeled_mat_with(&mat, (640, 480), &scenes, true, |i| {
+        let (rgb, depth) = synthetic_frame(640, 480, i, false);
+        let (_, raw) = synthetic_frame(640, 480, i, true);
+        (rgb, depth, raw)
+    })
+    .context("writing the synthetic labeled set")?;
+    let (train, test): (Vec<f64>, Vec<f64>) = (1..=n)
+        .map(|i| i as f64)
+        .partition(|&i| ((i as usize - 1) / 3) % 5 != 4);
+    depthgen_datasets::import::testdata::write_v5_mat(
+        &splits,
+        &[("trainNdxs", &train), ("testNdxs", &test)],
+    )?;
+    let write_s = started.elapsed().as_secs_f64();
+    let out = dir.join("imported");
+    if out.exists() {
+        std::fs::remove_dir_all(&out).with_context(|| format!("clearing {}", out.display()))?;
+    }
+    let started = Instant::now();
+    let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
+    let open_s = started.elapsed().as_secs_f64();
+    let summary = import(&source, &ImportSettings::default(), &out, false, &|_| {})?;
+    let import_s = started.elapsed().as_secs_f64();
+    let bytes: u64 = summary.manifest.sequences.iter().map(|s| s.bytes).sum();
+    let mat_bytes = std::fs::metadata(&mat).map(|m| m.len()).unwrap_or(0);
+    let line = serde_json::json!({
+        "bench": "import_nyu_labeled",
+        "frames": n,
+        "size": [640, 480],
+        "threads": rayon::current_num_threads(),
+        "mat_bytes": mat_bytes,
+        "write_synthetic_s": write_s,
+        "open_and_hash_s": open_s,
+        "import_s": import_s,
+        "frames_per_s": n as f64 / import_s,
+        "ms_per_frame_summed_over_threads": {
+            "read": summary.times.read_s * 1e3 / n as f64,
+            "labels": summary.times.label_s * 1e3 / n as f64,
+            "png": summary.times.png_s * 1e3 / n as f64,
+            "write": summary.times.write_s * 1e3 / n as f64,
+        },
+        "dataset_bytes_per_frame": bytes as f64 / n as f64,
+        "target_frames_per_s": 100,
+    });
+    outln!("{line}");
+    Ok(())
+}
