@@ -29,8 +29,17 @@ const FAR_M: f64 = 10.0;
 /// Writes the pictures of `dir` into `out`; returns their paths.
 pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<PathBuf>, GenError> {
     let manifest = Manifest::read(&dir.join("manifest.json"))?;
-    let cfg: GenConfig = serde_json::from_value(manifest.config.clone())
-        .map_err(|e| GenError::Plan(format!("{}: config in the manifest: {e}", dir.display())))?;
+    // Imported real data has no simulated world to map (and no generator config).
+    let simulated = manifest.sequences.iter().any(|s| s.record.import.is_none());
+    let cfg: Option<GenConfig> = if simulated {
+        Some(
+            serde_json::from_value(manifest.config.clone()).map_err(|e| {
+                GenError::Plan(format!("{}: config in the manifest: {e}", dir.display()))
+            })?,
+        )
+    } else {
+        None
+    };
     let known: Vec<u32> = manifest.sequences.iter().map(|s| s.record.index).collect();
     if let Some(unknown) = opts.sequences.iter().find(|i| !known.contains(i)) {
         return Err(GenError::Plan(format!(
@@ -77,6 +86,9 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
             frame_panel(&frame, index).save(&path)?;
             written.push(path);
         }
+        let Some(cfg) = cfg.as_ref().filter(|_| entry.record.import.is_none()) else {
+            continue;
+        };
         let family: Family = entry.record.family.parse().map_err(GenError::Plan)?;
         let world = World::generate(entry.record.world_seed, family, &cfg.world);
         let path_xy: Vec<([f64; 3], f64)> = reader

@@ -67,7 +67,7 @@ struct CommonArgs {
     #[arg(long)]
     out: PathBuf,
     /// Virtual forward speed for TTC and collision probability, m/s (the frames do not move).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     speed: f64,
     /// Virtual camera pitch, degrees, positive nose up (moves the corridor in the image).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]

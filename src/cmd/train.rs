@@ -329,6 +329,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let (samples, ev) = trainer::evaluate(&rc, &model, &data, args.split)
         .with_context(|| format!("evaluating {}", args.run.display()))?;
     let split = format!("{:?}", args.split).to_lowercase();
+    let nyu = is_nyu(&args.data);
     let name = if rc.baseline {
         "scratch baseline"
     } else {
@@ -344,6 +345,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         "loss": ev.loss,
         "metrics": ev.metrics,
         "constant_mean_baseline": ev.baseline,
+        "published_depth_anything_s_nyu": nyu.then(|| serde_json::json!({
+            "delta1": DA_S_NYU.0, "abs_rel": DA_S_NYU.1, "rmse_m": DA_S_NYU.2,
+            "note": "full-resolution depth maps; metrics.depth is over 4x7 grid minima",
+        })),
         "versions": trainer::versions(),
     });
     let out = args.run.join(format!("eval-{split}.json"));
@@ -404,9 +409,62 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                 bm.cells
             );
         }
+        let (d, bd) = (&m.depth, &b.depth);
+        outln!(
+            "standard depth metrics over {} measured cells (target in (1e-3, 10] m; 4x7 grid minima, not pixels)",
+            d.cells
+        );
+        outln!(
+            "  {:<16} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}",
+            "",
+            "AbsRel",
+            "RMSE",
+            "log10",
+            "d1",
+            "d2",
+            "d3"
+        );
+        for (label, x) in [("model", d), ("constant-mean", bd)] {
+            outln!(
+                "  {label:<16} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4}",
+                x.abs_rel,
+                x.rmse_m,
+                x.log10,
+                x.delta1,
+                x.delta2,
+                x.delta3
+            );
+        }
+        if nyu {
+            outln!(
+                "  {:<16} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8}   published, on full-resolution NYU depth maps: not the same quantity",
+                "Depth-Anything-S",
+                DA_S_NYU.1,
+                DA_S_NYU.2,
+                "-",
+                DA_S_NYU.0,
+                "-",
+                "-"
+            );
+        }
         outln!("wrote {}", out.display());
     }
     Ok(())
+}
+
+/// Depth-Anything-S (metric, fine-tuned) on NYU Depth V2 as published: (delta1, AbsRel, RMSE m).
+const DA_S_NYU: (f64, f64, f64) = (0.961, 0.073, 0.261);
+
+/// True when the dataset in `dir` was imported from NYU Depth V2 (any of its layouts).
+fn is_nyu(dir: &std::path::Path) -> bool {
+    depthgen_datasets::Manifest::read(&dir.join("manifest.json")).is_ok_and(|m| {
+        m.sequences.iter().any(|s| {
+            s.record
+                .import
+                .as_ref()
+                .is_some_and(|i| matches!(i.format.as_str(), "nyu-labeled" | "bts" | "fast-depth"))
+        })
+    })
 }
 
 pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {

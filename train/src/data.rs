@@ -58,11 +58,22 @@ pub struct SequenceData {
     /// Corridor box per frame, px.
     pub boxes_px: Vec<[f64; 4]>,
     pub inputs: FrameInputs,
+    /// Per frame and cell (T, rows * cols), whether the target cell holds a measured depth
+    /// (false only on imported real data, for cells whose pixels all lack depth).
+    pub measured: Vec<bool>,
+    /// The frames are independent stills (imported data), not a flight: a history window
+    /// repeats its one frame instead of reaching back in time.
+    pub independent_frames: bool,
 }
 
 impl SequenceData {
     pub fn frames(&self) -> usize {
         self.times_ns.len()
+    }
+
+    /// The history stride inside this sequence: 0 (the frame repeated) for independent stills.
+    pub fn stride(&self, stride: usize) -> usize {
+        if self.independent_frames { 0 } else { stride }
     }
 }
 
@@ -166,12 +177,23 @@ pub fn load(
             ));
         }
         let mut grids = Vec::with_capacity(labels.len() * 28);
+        let mut measured = Vec::with_capacity(labels.len() * 28);
         for (_, l) in &labels {
             let g = (l.grid_rows as usize, l.grid_cols as usize);
             if *grid.get_or_insert(g) != g || l.grid_m.len() != g.0 * g.1 {
                 return Err(invalid(&path, "labels with different grid sizes"));
             }
             grids.extend_from_slice(&l.grid_m);
+            match &l.grid_valid {
+                Some(v) if v.len() == l.grid_m.len() => measured.extend_from_slice(v),
+                Some(_) => {
+                    return Err(invalid(
+                        &path,
+                        "labels whose grid_valid differs in size from grid_m",
+                    ));
+                }
+                None => measured.extend(std::iter::repeat_n(true, l.grid_m.len())),
+            }
         }
         let (inputs, shape) = match source {
             Source::Features(fdir) => {
@@ -202,6 +224,8 @@ pub fn load(
             times_ns,
             grids,
             inputs,
+            measured,
+            independent_frames: entry.record.import.is_some(),
         });
     }
     let frame_shape = frame_shape
@@ -395,7 +419,7 @@ pub fn samples(data: &TrainData, split: Split, history: usize, stride: usize) ->
         .enumerate()
         .filter(|(_, s)| s.split == split)
         .flat_map(|(i, s)| {
-            window_ends(s.frames(), history, stride).map(move |t| Sample {
+            window_ends(s.frames(), history, s.stride(stride)).map(move |t| Sample {
                 sequence: i,
                 frame: t,
             })
@@ -427,7 +451,7 @@ pub fn assemble(
     let mut y = Vec::with_capacity(batch.len() * cells);
     for (b, s) in batch.iter().enumerate() {
         let seq = &data.sequences[s.sequence];
-        for (j, f) in window_frames(s.frame, history, stride).enumerate() {
+        for (j, f) in window_frames(s.frame, history, seq.stride(stride)).enumerate() {
             let dst = &mut x[(b * history + j) * per_frame..][..per_frame];
             let src = f * per_frame;
             match &seq.inputs {
@@ -487,6 +511,8 @@ pub fn synthetic(
                     .map(|_| rng.random_range(-1.0f32..1.0))
                     .collect(),
             ),
+            measured: vec![true; frames * 28],
+            independent_frames: false,
         })
         .collect();
     TrainData {

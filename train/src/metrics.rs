@@ -34,6 +34,30 @@ pub struct GridMetrics {
     /// corridor box overlaps.
     pub d_error_m: f64,
     pub bands: Vec<BandError>,
+    /// The standard monocular-depth metrics over the measured cells (BTS's protocol on a grid).
+    #[serde(default)]
+    pub depth: DepthMetrics,
+}
+
+/// Valid target depths of the standard metrics, m: (1e-3, 10], as BTS evaluates NYU.
+pub const VALID_DEPTH_M: (f32, f32) = (1e-3, 10.0);
+
+/// The metrics NYU Depth V2 results are quoted in (Eigen et al.; BTS), computed here over grid
+/// cells whose target is measured and inside [`VALID_DEPTH_M`], not over full-resolution pixels.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DepthMetrics {
+    /// Cells counted.
+    pub cells: u64,
+    /// mean |p - t| / t.
+    pub abs_rel: f64,
+    /// sqrt(mean (p - t)^2), m.
+    pub rmse_m: f64,
+    /// mean |log10 p - log10 t|.
+    pub log10: f64,
+    /// Shares of cells with max(p/t, t/p) below 1.25, 1.25^2, 1.25^3.
+    pub delta1: f64,
+    pub delta2: f64,
+    pub delta3: f64,
 }
 
 /// Accumulates [`GridMetrics`] batch by batch.
@@ -51,6 +75,11 @@ pub struct MetricsAccumulator {
     d_e: f64,
     band_abs: [f64; 4],
     band_n: [u64; 4],
+    std_n: u64,
+    std_rel: f64,
+    std_sq: f64,
+    std_log10: f64,
+    std_delta: [u64; 3],
 }
 
 /// Cells of a `rows x cols` grid over a `width x height` image that the box [u0, v0, u1, v1]
@@ -100,14 +129,55 @@ impl MetricsAccumulator {
             d_e: 0.0,
             band_abs: [0.0; 4],
             band_n: [0; 4],
+            std_n: 0,
+            std_rel: 0.0,
+            std_sq: 0.0,
+            std_log10: 0.0,
+            std_delta: [0; 3],
+        }
+    }
+
+    /// The standard metrics of one cell (only a target inside [`VALID_DEPTH_M`] counts).
+    fn standard(&mut self, p: f32, t: f32) {
+        let (lo, hi) = VALID_DEPTH_M;
+        if !(t > lo && t <= hi && p > 0.0) {
+            return;
+        }
+        let (p, t) = (f64::from(p), f64::from(t));
+        self.std_n += 1;
+        self.std_rel += (p - t).abs() / t;
+        self.std_sq += (p - t) * (p - t);
+        self.std_log10 += (p.log10() - t.log10()).abs();
+        let ratio = (p / t).max(t / p);
+        for (k, limit) in [1.25, 1.25f64.powi(2), 1.25f64.powi(3)].iter().enumerate() {
+            if ratio < *limit {
+                self.std_delta[k] += 1;
+            }
         }
     }
 
     /// Adds one grid with its corridor label `d_m` and the cells its corridor box overlaps.
     pub fn add(&mut self, pred: &[f32], target: &[f32], d_m: f32, box_cells: &[usize]) {
+        self.add_measured(pred, target, &vec![true; target.len()], d_m, box_cells);
+    }
+
+    /// [`Self::add`] with a mask of measured target cells: every cell counts in the grid
+    /// metrics (an unmeasured cell's target is the range maximum), only measured cells with a
+    /// target in [`VALID_DEPTH_M`] in the standard depth metrics.
+    pub fn add_measured(
+        &mut self,
+        pred: &[f32],
+        target: &[f32],
+        measured: &[bool],
+        d_m: f32,
+        box_cells: &[usize],
+    ) {
         debug_assert_eq!(pred.len(), self.cells);
         self.n += 1;
-        for (&p, &t) in pred.iter().zip(target) {
+        for ((&p, &t), &m) in pred.iter().zip(target).zip(measured) {
+            if m {
+                self.standard(p, t);
+            }
             let e = f64::from((p - t).abs());
             self.abs += e;
             self.sq += e * e;
@@ -162,6 +232,49 @@ impl MetricsAccumulator {
                     },
                 })
                 .collect(),
+            depth: {
+                let n = self.std_n.max(1) as f64;
+                DepthMetrics {
+                    cells: self.std_n,
+                    abs_rel: self.std_rel / n,
+                    rmse_m: (self.std_sq / n).sqrt(),
+                    log10: self.std_log10 / n,
+                    delta1: self.std_delta[0] as f64 / n,
+                    delta2: self.std_delta[1] as f64 / n,
+                    delta3: self.std_delta[2] as f64 / n,
+                }
+            },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn standard_metrics_count_measured_cells_inside_the_valid_range() {
+        let mut acc = MetricsAccumulator::new(4);
+        // Cells: counted (2 vs 1), counted (1 vs 1), unmeasured, target beyond 10 m.
+        acc.add_measured(
+            &[2.0, 1.0, 4.0, 9.0],
+            &[1.0, 1.0, 5.0, 12.0],
+            &[true, true, false, true],
+            1.0,
+            &[],
+        );
+        let m = acc.finish();
+        let d = &m.depth;
+        assert_eq!(d.cells, 2);
+        assert!((d.abs_rel - 0.5).abs() < 1e-12);
+        assert!((d.rmse_m - 0.5f64.sqrt()).abs() < 1e-12);
+        assert!((d.log10 - 2f64.log10() / 2.0).abs() < 1e-12);
+        // Ratio 2 is above 1.25, 1.5625 and 1.953125; ratio 1 below all three.
+        assert_eq!((d.delta1, d.delta2, d.delta3), (0.5, 0.5, 0.5));
+        // The grid metrics still count every cell.
+        assert!((m.mae_m - (1.0 + 0.0 + 1.0 + 3.0) / 4.0).abs() < 1e-12);
+        let mut near = MetricsAccumulator::new(1);
+        near.add(&[1.9], &[1.0], 1.0, &[]);
+        assert_eq!(near.finish().depth.delta3, 1.0, "1.9 < 1.25^3");
     }
 }

@@ -448,8 +448,9 @@ fn evaluate_samples(
             );
             let p = &pred[i * cells..][..cells];
             let t = &y[i * cells..][..cells];
-            acc.add(p, t, seq.d_m[s.frame], &box_cells);
-            base.add(baseline, t, seq.d_m[s.frame], &box_cells);
+            let measured = &seq.measured[s.frame * cells..][..cells];
+            acc.add_measured(p, t, measured, seq.d_m[s.frame], &box_cells);
+            base.add_measured(baseline, t, measured, seq.d_m[s.frame], &box_cells);
         }
         predictions.extend_from_slice(&pred);
     }

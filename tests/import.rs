@@ -1,0 +1,236 @@
+//! `depthgen import` end to end: a small labeled set in, then every downstream command on the
+//! imported dataset unchanged (stats, inspect, augment, features, train, eval).
+
+use std::path::Path;
+
+use depthgen_datasets::import::testdata::{
+    LabeledFrames, synthetic_frame, write_labeled_mat, write_v5_mat,
+};
+
+use crate::cli::{REDUCED_ENCODER, run};
+
+const W: usize = 96;
+const H: usize = 64;
+
+/// Twelve frames in four scenes; scenes 0-2 train, scene 3 test.
+fn labeled_set(dir: &Path) -> (String, String) {
+    let n = 12;
+    let frames: Vec<(Vec<u8>, Vec<f32>)> =
+        (0..n).map(|i| synthetic_frame(W, H, i, false)).collect();
+    let raw: Vec<Vec<f32>> = (0..n).map(|i| synthetic_frame(W, H, i, true).1).collect();
+    let set = LabeledFrames {
+        width: W,
+        height: H,
+        rgb: frames.iter().map(|f| f.0.clone()).collect(),
+        depths: frames.iter().map(|f| f.1.clone()).collect(),
+        raw_depths: raw,
+        scenes: (0..n).map(|i| format!("room_{:04}", i / 3)).collect(),
+    };
+    let mat = dir.join("nyu_depth_v2_labeled.mat");
+    write_labeled_mat(&mat, &set, true).unwrap();
+    let splits = dir.join("splits.mat");
+    let train: Vec<f64> = (1..=9).map(f64::from).collect();
+    write_v5_mat(
+        &splits,
+        &[("trainNdxs", &train), ("testNdxs", &[10.0, 11.0, 12.0])],
+    )
+    .unwrap();
+    (
+        mat.to_str().unwrap().to_string(),
+        splits.to_str().unwrap().to_string(),
+    )
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn an_imported_labeled_set_goes_through_every_downstream_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mat, splits) = labeled_set(dir.path());
+    let data = dir.path().join("nyu");
+    let d = data.to_str().unwrap();
+    let said = ok(&[
+        "import",
+        "nyu-labeled",
+        &mat,
+        "--splits",
+        &splits,
+        "--out",
+        d,
+        "--val-fraction",
+        "0.34",
+        "--speed",
+        "2",
+    ]);
+    assert!(
+        said.contains("12 frames in 4 scenes (2 train, 1 val, 1 test"),
+        "{said}"
+    );
+    let stats = ok(&["stats", d]);
+    assert!(stats.contains("4"), "{stats}");
+    let pics = dir.path().join("pics");
+    ok(&[
+        "inspect",
+        d,
+        "--out",
+        pics.to_str().unwrap(),
+        "--per-sequence",
+        "1",
+    ]);
+    let names: Vec<String> = std::fs::read_dir(&pics)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(names.contains(&"histograms.png".to_string()), "{names:?}");
+    assert_eq!(
+        names.iter().filter(|n| n.contains("-frame-")).count(),
+        4,
+        "{names:?}"
+    );
+    assert!(
+        !names.iter().any(|n| n.starts_with("map-")),
+        "no world to map: {names:?}"
+    );
+    let aug = dir.path().join("aug");
+    ok(&[
+        "augment",
+        d,
+        "--out",
+        aug.to_str().unwrap(),
+        "--ops",
+        "gray",
+        "--quiet",
+    ]);
+    let augmented = depthgen_datasets::Manifest::read(&aug.join("manifest.json")).unwrap();
+    assert_eq!(augmented.sequences.len(), 8);
+    assert_eq!(
+        augmented.splits.test.len(),
+        2,
+        "copies stay in their scene's split"
+    );
+    ok(&[
+        "features",
+        d,
+        "--encoder-weights",
+        REDUCED_ENCODER,
+        "--heads",
+        "2",
+        "--input",
+        "56x84",
+        "--quiet",
+    ]);
+    let run_dir = dir.path().join("run");
+    let r = run_dir.to_str().unwrap();
+    ok(&[
+        "train",
+        "--data",
+        d,
+        "--out",
+        r,
+        "--history",
+        "2",
+        "--batch",
+        "4",
+        "--epochs",
+        "1",
+        "--quiet",
+    ]);
+    let eval = ok(&["eval", "--run", r, "--data", d, "--split", "test"]);
+    assert!(
+        eval.contains("(3 windows)"),
+        "every still is a window: {eval}"
+    );
+    assert!(eval.contains("standard depth metrics over"), "{eval}");
+    assert!(eval.contains("Depth-Anything-S"), "{eval}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("eval-test.json")).unwrap()).unwrap();
+    let cells = json["metrics"]["depth"]["cells"].as_u64().unwrap();
+    assert!(cells > 0 && cells <= 3 * 28, "{cells}");
+    assert_eq!(json["published_depth_anything_s_nyu"]["delta1"], 0.961);
+    // The scratch baseline trains on the imported RGB too.
+    let scratch = dir.path().join("scratch");
+    ok(&[
+        "train",
+        "--data",
+        d,
+        "--out",
+        scratch.to_str().unwrap(),
+        "--encoder",
+        "scratch",
+        "--batch",
+        "4",
+        "--epochs",
+        "1",
+        "--quiet",
+    ]);
+}
+
+#[test]
+fn import_names_missing_and_bad_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mat, _) = labeled_set(dir.path());
+    let out = dir.path().join("o");
+    let o = out.to_str().unwrap();
+    let missing = dir.path().join("nope.mat");
+    let e = run(&[
+        "import",
+        "nyu-labeled",
+        &mat,
+        "--splits",
+        missing.to_str().unwrap(),
+        "--out",
+        o,
+    ]);
+    assert!(!e.status.success());
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(err.contains("nope.mat"), "{err}");
+    let e = run(&[
+        "import",
+        "rgbd",
+        dir.path().to_str().unwrap(),
+        "--out",
+        o,
+        "--fx",
+        "500",
+    ]);
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(
+        !e.status.success() && err.contains("--depth-scale"),
+        "{err}"
+    );
+    let e = run(&[
+        "import",
+        "bts",
+        dir.path().join("none").to_str().unwrap(),
+        "--out",
+        o,
+    ]);
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(
+        !e.status.success() && err.contains("no such folder"),
+        "{err}"
+    );
+    let e = run(&[
+        "import",
+        "nyu-labeled",
+        &mat,
+        "--splits",
+        &mat,
+        "--out",
+        o,
+        "--speed",
+        "-1",
+    ]);
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success() && err.contains("speed"), "{err}");
+    assert!(!out.join("manifest.json").exists());
+}
