@@ -84,6 +84,9 @@ struct CommonArgs {
     /// Replace a dataset in --out that was imported with other settings or sources.
     #[arg(long)]
     force: bool,
+    /// Chunk compression of the sequences.
+    #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
+    compression: CompressionArg,
     /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
@@ -151,6 +154,36 @@ struct BenchArgs {
     /// Keep the synthetic files in this folder (default: a temporary folder, removed after).
     #[arg(long)]
     keep: Option<PathBuf>,
+    /// Store the synthetic set contiguous, without MATLAB's per-frame deflate.
+    #[arg(long)]
+    uncompressed: bool,
+    /// Chunk compression of the imported sequences.
+    #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
+    compression: CompressionArg,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum CompressionArg {
+    /// zstd level 1: small files, the default.
+    Zstd,
+    /// lz4: faster, larger files.
+    Lz4,
+    /// No chunk compression.
+    None,
+}
+
+impl CompressionArg {
+    fn writer(self) -> depthgen_datasets::WriterOptions {
+        use depthgen_datasets::ChunkCompression as C;
+        depthgen_datasets::WriterOptions {
+            compression: match self {
+                Self::Zstd => C::Zstd,
+                Self::Lz4 => C::Lz4,
+                Self::None => C::None,
+            },
+            ..Default::default()
+        }
+    }
 }
 
 fn split_of(arg: Option<SplitArg>) -> Option<Split> {
@@ -173,6 +206,7 @@ fn settings_of(common: &CommonArgs) -> anyhow::Result<ImportSettings> {
             CropArg::Eigen => Crop::Eigen,
             CropArg::Border => Crop::Border,
         },
+        writer: common.compression.writer(),
         ..ImportSettings::default()
     };
     settings
@@ -315,7 +349,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let splits = dir.join("splits.mat");
     let scenes: Vec<String> = (0..n).map(|i| format!("scene_{:04}", i / 3)).collect();
     let started = Instant::now();
-    write_labeled_mat_with(&mat, (640, 480), &scenes, true, |i| {
+    write_labeled_mat_with(&mat, (640, 480), &scenes, !args.uncompressed, |i| {
         let (rgb, depth) = synthetic_frame(640, 480, i, false);
         let (_, raw) = synthetic_frame(640, 480, i, true);
         (rgb, depth, raw)
@@ -336,7 +370,11 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
     let open_s = started.elapsed().as_secs_f64();
-    let summary = import(&source, &ImportSettings::default(), &out, false, &|_| {})?;
+    let settings = ImportSettings {
+        writer: args.compression.writer(),
+        ..ImportSettings::default()
+    };
+    let summary = import(&source, &settings, &out, false, &|_| {})?;
     let import_s = started.elapsed().as_secs_f64();
     let bytes: u64 = summary.manifest.sequences.iter().map(|s| s.bytes).sum();
     let mat_bytes = std::fs::metadata(&mat).map(|m| m.len()).unwrap_or(0);
@@ -345,6 +383,8 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         "frames": n,
         "size": [640, 480],
         "threads": rayon::current_num_threads(),
+        "source_deflate": !args.uncompressed,
+        "compression": format!("{:?}", args.compression).to_lowercase(),
         "mat_bytes": mat_bytes,
         "write_synthetic_s": write_s,
         "open_and_hash_s": open_s,

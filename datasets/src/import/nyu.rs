@@ -312,13 +312,7 @@ impl NyuLabeled {
             .map_err(|e| err(&self.path, format!("`images` frame {}: {e}", i + 1)))?;
         let planes = planes.as_standard_layout();
         let planes = planes.as_slice().expect("standard layout");
-        let mut rgb = vec![0u8; w * h * 3];
-        // Column-major planes to interleaved rows, in 16 x 16 tiles (the strided side stays in
-        // cache).
-        for c in 0..3 {
-            let plane = &planes[c * w * h..(c + 1) * w * h];
-            transpose_tiles(plane, (w, h), &mut rgb[c..], 3, |v| v);
-        }
+        let rgb = interleave_columns(planes, (w, h));
         let d = self
             .depths
             .read_slice::<f32, _, Ix2>(s![i, .., ..])
@@ -341,6 +335,30 @@ impl NyuLabeled {
     }
 }
 
+/// Column-major planes (3, W, H) to interleaved rows H x W x 3, in 32 x 32 tiles: each output
+/// row segment is written once, and the 32 columns it reads stay in cache across the tile.
+fn interleave_columns(planes: &[u8], (w, h): (usize, usize)) -> Vec<u8> {
+    const TILE: usize = 32;
+    let (r, rest) = planes.split_at(w * h);
+    let (g, b) = rest.split_at(w * h);
+    let mut out = vec![0u8; w * h * 3];
+    for y0 in (0..h).step_by(TILE) {
+        for x0 in (0..w).step_by(TILE) {
+            let x1 = (x0 + TILE).min(w);
+            for y in y0..(y0 + TILE).min(h) {
+                let row = &mut out[(y * w + x0) * 3..(y * w + x1) * 3];
+                for (px, x) in row.chunks_exact_mut(3).zip(x0..x1) {
+                    let i = x * h + y;
+                    px[0] = r[i];
+                    px[1] = g[i];
+                    px[2] = b[i];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Writes the column-major `w x h` image `columns` (column x at `x * h`) row-major into `out`,
 /// `step` elements a pixel (`out[(y * w + x) * step]`), through `f`, in 32 x 32 tiles so the
 /// strided side stays in cache.
@@ -353,12 +371,12 @@ fn transpose_tiles<T: Copy, U>(
 ) {
     const TILE: usize = 32;
     for y0 in (0..h).step_by(TILE) {
-        let y1 = (y0 + TILE).min(h);
         for x0 in (0..w).step_by(TILE) {
-            for x in x0..(x0 + TILE).min(w) {
-                let column = &columns[x * h + y0..x * h + y1];
-                for (dy, &v) in column.iter().enumerate() {
-                    out[((y0 + dy) * w + x) * step] = f(v);
+            let x1 = (x0 + TILE).min(w);
+            for y in y0..(y0 + TILE).min(h) {
+                let row = &mut out[(y * w + x0) * step..(y * w + x1 - 1) * step + 1];
+                for (px, x) in row.iter_mut().step_by(step).zip(x0..x1) {
+                    *px = f(columns[x * h + y]);
                 }
             }
         }
