@@ -15,12 +15,6 @@ use depthgen_deploy::CollisionModel;
 use depthgen_deploy::collision::{GRID_COLS, GRID_ROWS};
 
 const W: usize = 28;
-
-thread_local! {
-    /// The camera of the dataset `frames_of` last read (labels are checked against it).
-    static CAMERA: std::cell::Cell<Option<depthgen_deploy::PinholeCamera>> =
-        const { std::cell::Cell::new(None) };
-}
 const H: usize = 20;
 
 /// Distinct values per pixel, channel and frame, so a wrong transpose cannot pass.
@@ -45,7 +39,7 @@ fn raw_of(i: usize, w: usize, h: usize) -> Vec<f32> {
     depth_of(i, w, h)
         .into_iter()
         .enumerate()
-        .map(|(p, d)| if (p + i) % 5 == 0 { 0.0 } else { d })
+        .map(|(p, d)| if (p + i).is_multiple_of(5) { 0.0 } else { d })
         .collect()
 }
 
@@ -89,8 +83,16 @@ fn no_val() -> ImportSettings {
 
 fn quiet(_: u64) {}
 
-/// Every frame of `dir` with its scene and split; the camera of the last sequence.
-fn frames_of(dir: &Path) -> Vec<(String, Split, depthgen_datasets::Frame)> {
+/// One imported frame with its scene, split and the camera of its calibration topic.
+struct Imported {
+    scene: String,
+    split: Split,
+    frame: depthgen_datasets::Frame,
+    camera: depthgen_deploy::PinholeCamera,
+}
+
+/// Every frame of `dir`, sequence by sequence.
+fn frames_of(dir: &Path) -> Vec<Imported> {
     let manifest = Manifest::read(&dir.join("manifest.json")).unwrap();
     let mut out = Vec::new();
     for s in &manifest.sequences {
@@ -101,20 +103,28 @@ fn frames_of(dir: &Path) -> Vec<(String, Split, depthgen_datasets::Frame)> {
             camera, manifest.camera,
             "calibration topic = manifest camera"
         );
-        CAMERA.with(|c| c.set(Some(camera)));
         for k in 0..reader.len() {
-            out.push((import.scene.clone(), s.split, reader.frame(k).unwrap()));
+            out.push(Imported {
+                scene: import.scene.clone(),
+                split: s.split,
+                frame: reader.frame(k).unwrap(),
+                camera,
+            });
         }
     }
     out
 }
 
 /// The labels `deploy::collision` gives on `depth`, checked field by field.
-fn check_labels(frame: &depthgen_datasets::Frame, depth: &[f32], speed: f64, pitch: f64) {
+fn check_labels(
+    frame: &depthgen_datasets::Frame,
+    camera: &depthgen_deploy::PinholeCamera,
+    depth: &[f32],
+    speed: f64,
+    pitch: f64,
+) {
     let model = CollisionModel::default();
-    let manifest_camera = CAMERA.with(|c| c.get()).expect("frames_of read a camera");
-    let camera = manifest_camera;
-    let d = model.min_distance(depth, &camera, pitch);
+    let d = model.min_distance(depth, camera, pitch);
     let mut grid = [0f32; GRID_ROWS * GRID_COLS];
     model.coarse_grid(depth, camera.width as usize, &mut grid);
     let l = &frame.labels;
@@ -125,7 +135,7 @@ fn check_labels(frame: &depthgen_datasets::Frame, depth: &[f32], speed: f64, pit
     let ttc = d / speed;
     assert!((l.ttc_s.unwrap() - ttc).abs() < 1e-12);
     assert!((l.c - model.collision_probability(ttc)).abs() < 1e-12);
-    assert_eq!(l.box_px, model.corridor_box(&camera, d, pitch));
+    assert_eq!(l.box_px, model.corridor_box(camera, d, pitch));
 }
 
 #[test]
@@ -170,7 +180,16 @@ fn the_labeled_set_imports_pixel_for_pixel_with_its_split_and_labels() {
     );
     let frames = frames_of(&out);
     // Frame order: kitchen 1, 4; office 2, 5; bedroom 3, 6 (0-based 0, 3, 1, 4, 2, 5).
-    for ((scene, split, frame), i) in frames.iter().zip([0, 3, 1, 4, 2, 5]) {
+    for (
+        Imported {
+            scene,
+            split,
+            frame,
+            camera,
+        },
+        i,
+    ) in frames.iter().zip([0, 3, 1, 4, 2, 5])
+    {
         assert_eq!(
             scene,
             ["kitchen_0001", "office_0002", "bedroom_0003"][i % 3]
@@ -197,7 +216,7 @@ fn the_labeled_set_imports_pixel_for_pixel_with_its_split_and_labels() {
             frame.depth, expected,
             "raw depth of frame {i}: 0 becomes +inf"
         );
-        check_labels(frame, &expected, 2.0, (-5f64).to_radians());
+        check_labels(frame, camera, &expected, 2.0, (-5f64).to_radians());
         let valid = frame.labels.grid_valid.as_ref().unwrap();
         assert!(valid.iter().all(|&v| v), "every cell holds measured pixels");
     }
@@ -215,7 +234,7 @@ fn the_labeled_set_imports_pixel_for_pixel_with_its_split_and_labels() {
     let out2 = dir.path().join("filled");
     import(&filled, &no_val(), &out2, false, &quiet).unwrap();
     let frames = frames_of(&out2);
-    assert_eq!(frames[1].2.depth, depth_of(3, W, H));
+    assert_eq!(frames[1].frame.depth, depth_of(3, W, H));
 }
 
 #[test]
@@ -237,7 +256,7 @@ fn crops_cut_nyu_frames_and_move_the_principal_point() {
     assert_eq!((m.camera.width, m.camera.height), (560, 426));
     assert!((m.camera.cx - (NYU_CAMERA.cx - 41.0)).abs() < 1e-12);
     let frames = frames_of(&out);
-    let frame = &frames[0].2;
+    let Imported { frame, camera, .. } = &frames[0];
     let (rgb, depth) = (rgb_of(0, 640, 480), depth_of(0, 640, 480));
     for (y, x) in [(0, 0), (425, 559), (100, 300)] {
         let (sy, sx) = (y + 45, x + 41);
@@ -247,7 +266,7 @@ fn crops_cut_nyu_frames_and_move_the_principal_point() {
             rgb[(sy * 640 + sx) * 3..][..3]
         );
     }
-    check_labels(frame, &frame.depth, 1.0, 0.0);
+    check_labels(frame, camera, &frame.depth, 1.0, 0.0);
 }
 
 #[test]
@@ -355,7 +374,16 @@ fn bts_folders_import_with_millimetre_depth_and_jpeg_rgb() {
     import(&source, &no_val(), &out, false, &quiet).unwrap();
     let frames = frames_of(&out);
     assert_eq!(frames.len(), 4);
-    for ((scene, split, frame), (name, _, mm)) in frames.iter().zip(&written) {
+    for (
+        Imported {
+            scene,
+            split,
+            frame,
+            camera,
+        },
+        (name, _, mm),
+    ) in frames.iter().zip(&written)
+    {
         assert!(name.starts_with(scene.as_str()), "{name} in scene {scene}");
         assert_eq!(*split, Split::Train);
         let jpeg = image::open(root.join(name)).unwrap().to_rgb8().into_raw();
@@ -371,7 +399,7 @@ fn bts_folders_import_with_millimetre_depth_and_jpeg_rgb() {
             })
             .collect();
         assert_eq!(frame.depth, metres);
-        check_labels(frame, &metres, 1.0, 0.0);
+        check_labels(frame, camera, &metres, 1.0, 0.0);
     }
     // A depth map without its RGB partner is named.
     std::fs::remove_file(root.join("sync/office_0002/rgb_00003.jpg")).unwrap();
@@ -410,7 +438,7 @@ fn fast_depth_h5_frames_import_with_their_folder_split() {
         "fast-depth's val/ is NYU's test set"
     );
     let frames = frames_of(&out);
-    for ((_, _, frame), i) in frames.iter().zip([0, 1]) {
+    for (Imported { frame, .. }, i) in frames.iter().zip([0, 1]) {
         assert_eq!(frame.rgb, rgb_of(i, W, H), "(3, H, W) planes interleaved");
         let expected: Vec<f32> = raw_of(i, W, H)
             .into_iter()
@@ -483,7 +511,7 @@ fn generic_rgbd_folders_pair_by_name_with_their_scale_and_intrinsics() {
     );
     assert_eq!(m.splits.test, vec![0]);
     let frames = frames_of(&out);
-    for (k, (_, _, frame)) in frames.iter().enumerate() {
+    for (k, Imported { frame, camera, .. }) in frames.iter().enumerate() {
         assert_eq!(frame.rgb, rgb_of(k, W, H));
         let metres: Vec<f32> = raw[k]
             .iter()
@@ -496,7 +524,7 @@ fn generic_rgbd_folders_pair_by_name_with_their_scale_and_intrinsics() {
             })
             .collect();
         assert_eq!(frame.depth, metres);
-        check_labels(frame, &metres, 1.0, 0.0);
+        check_labels(frame, camera, &metres, 1.0, 0.0);
     }
     // Crops are NYU's only.
     let settings = ImportSettings {

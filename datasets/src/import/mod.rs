@@ -379,19 +379,32 @@ fn nearest_point_m(depth: &[f32], camera: &PinholeCamera, fallback: f64) -> f64 
 /// The rotation `base_link_from_camera_optical` (optical z = body x, x = -body y, y = -body z).
 const BODY_FROM_CAMERA: [f64; 4] = [0.5, -0.5, 0.5, -0.5];
 
+/// What every scene of one import shares.
+struct Job<'a> {
+    source: &'a dyn FrameSource,
+    settings: &'a ImportSettings,
+    /// The config stored in every sequence, and its hash.
+    config: &'a serde_json::Value,
+    hash: &'a str,
+    progress: Progress<'a>,
+}
+
 /// Writes scene `index` as one sequence file; returns its entry.
 fn write_scene(
-    source: &dyn FrameSource,
-    settings: &ImportSettings,
-    config: &serde_json::Value,
-    hash: &str,
+    job: &Job<'_>,
     scene: &Scene,
     index: u32,
     path: &Path,
-    progress: Progress<'_>,
     times: &mut StageTimes,
 ) -> Result<SequenceEntry, DatasetError> {
     use std::time::Instant;
+    let Job {
+        source,
+        settings,
+        config,
+        hash,
+        progress,
+    } = *job;
     let crop = if source.croppable() {
         settings.crop
     } else {
@@ -578,6 +591,13 @@ pub fn import(
         }
     }
     let total = scenes.len() as u32;
+    let job = Job {
+        source,
+        settings,
+        config: &config,
+        hash: &hash,
+        progress,
+    };
     let results: Vec<Result<(SequenceEntry, bool, StageTimes), DatasetError>> = scenes
         .par_iter()
         .enumerate()
@@ -589,10 +609,7 @@ pub fn import(
                 return Ok((entry, true, StageTimes::default()));
             }
             let mut times = StageTimes::default();
-            write_scene(
-                source, settings, &config, &hash, scene, index, &path, progress, &mut times,
-            )
-            .map(|e| (e, false, times))
+            write_scene(&job, scene, index, &path, &mut times).map(|e| (e, false, times))
         })
         .collect();
     let mut sequences = Vec::with_capacity(results.len());

@@ -300,7 +300,7 @@ pub fn synthetic_frame(
             let z = ((wall.min(floor).min(object).min(8.0) + (noise % 8) as f32 * 1e-3) * 1e3)
                 .round()
                 * 1e-3;
-            let hole = holes && (x * 7 + y * 13 + seed) % 97 == 0;
+            let hole = holes && (x * 7 + y * 13 + seed).is_multiple_of(97);
             depth[i] = if hole { 0.0 } else { z };
             let shade = (255.0 / (1.0 + 0.3 * z)) as u8;
             let n = |k: u32| ((noise >> k) % 12) as u8;
