@@ -24,14 +24,29 @@ pub struct ImportArgs {
 #[derive(Debug, Subcommand)]
 enum ImportFormat {
     /// NYU Depth V2's labeled set: nyu_depth_v2_labeled.mat (v7.3) with the official splits.mat.
+    #[command(
+        after_help = "Examples:\n  depthgen import nyu-labeled nyu_depth_v2_labeled.mat --splits splits.mat --out data/nyu\n  depthgen import nyu-labeled nyu_depth_v2_labeled.mat --splits splits.mat --out data/nyu-eigen --crop eigen --depth filled --speed 2"
+    )]
     NyuLabeled(NyuArgs),
     /// BTS-style folders: rgb_NNNNN.jpg beside sync_depth_NNNNN.png (uint16 mm), one per scene.
+    #[command(
+        after_help = "Examples:\n  depthgen import bts sync --out data/nyu-bts-train --split train\n  depthgen import bts official_splits --out data/nyu-bts   # train/ and test/ folders give the split"
+    )]
     Bts(FolderArgs),
     /// fast-depth's layout: one .h5 per frame with `rgb` (3, H, W) and `depth` (H, W) in m.
+    #[command(
+        after_help = "Examples:\n  depthgen import fast-depth nyudepthv2 --out data/nyu-fd   # train/ is train, val/ is NYU's test set"
+    )]
     FastDepth(FolderArgs),
     /// A generic folder: rgb/NAME.{png,jpg} with depth/NAME.png (16-bit), scale and intrinsics.
+    #[command(
+        after_help = "Examples:\n  depthgen import rgbd capture --out data/capture --depth-scale 0.001 --fx 525 --fy 525 --cx 319.5 --cy 239.5\n  depthgen import rgbd capture --out data/capture --intrinsics camera.toml --split test"
+    )]
     Rgbd(RgbdArgs),
     /// Benchmark: write a synthetic labeled set of the real one's shape, import it, print JSON.
+    #[command(
+        after_help = "Examples:\n  depthgen import bench                       # 1449 frames, deflate-compressed like MATLAB's file\n  depthgen import bench --frames 200 --uncompressed --compression lz4"
+    )]
     Bench(BenchArgs),
 }
 
