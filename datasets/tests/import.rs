@@ -43,6 +43,28 @@ fn raw_of(i: usize, w: usize, h: usize) -> Vec<f32> {
         .collect()
 }
 
+/// Sensor units to metres, 0 (no return) as +inf: what every importer must produce.
+fn metres(units: &[u16], scale_m: f64) -> Vec<f32> {
+    units
+        .iter()
+        .map(|&v| {
+            if v == 0 {
+                f32::INFINITY
+            } else {
+                (f64::from(v) * scale_m) as f32
+            }
+        })
+        .collect()
+}
+
+/// Depth in metres with Kinect holes (0) as +inf.
+fn holes_as_inf(depth: Vec<f32>) -> Vec<f32> {
+    depth
+        .into_iter()
+        .map(|d| if d == 0.0 { f32::INFINITY } else { d })
+        .collect()
+}
+
 fn labeled(n: usize, scenes: &[&str], (w, h): (usize, usize)) -> LabeledFrames {
     LabeledFrames {
         width: w,
@@ -208,10 +230,7 @@ fn the_labeled_set_imports_pixel_for_pixel_with_its_split_and_labels() {
             rgb_of(i, W, H),
             "RGB of frame {i} transposed to H x W x 3"
         );
-        let expected: Vec<f32> = raw_of(i, W, H)
-            .into_iter()
-            .map(|d| if d == 0.0 { f32::INFINITY } else { d })
-            .collect();
+        let expected = holes_as_inf(raw_of(i, W, H));
         assert_eq!(
             frame.depth, expected,
             "raw depth of frame {i}: 0 becomes +inf"
@@ -235,6 +254,37 @@ fn the_labeled_set_imports_pixel_for_pixel_with_its_split_and_labels() {
     import(&filled, &no_val(), &out2, false, &quiet).unwrap();
     let frames = frames_of(&out2);
     assert_eq!(frames[1].frame.depth, depth_of(3, W, H));
+}
+
+#[test]
+fn double_precision_depths_import_like_single() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mat, splits) = nyu_files(dir.path(), false);
+    {
+        // MATLAB saves `double` arrays as f64: the same metres must come out.
+        let f = hdf5::File::open_rw(&mat).unwrap();
+        f.unlink("rawDepths").unwrap();
+        let mut columns = vec![0f64; 6 * W * H];
+        for i in 0..6 {
+            let raw = raw_of(i, W, H);
+            for y in 0..H {
+                for x in 0..W {
+                    columns[(i * W + x) * H + y] = f64::from(raw[y * W + x]);
+                }
+            }
+        }
+        f.new_dataset::<f64>()
+            .shape([6, W, H])
+            .create("rawDepths")
+            .unwrap()
+            .write_raw(&columns)
+            .unwrap();
+    }
+    let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw).unwrap();
+    assert_eq!(
+        source.frame(4).unwrap().depth,
+        holes_as_inf(raw_of(4, W, H))
+    );
 }
 
 #[test]
@@ -388,16 +438,7 @@ fn bts_folders_import_with_millimetre_depth_and_jpeg_rgb() {
         assert_eq!(*split, Split::Train);
         let jpeg = image::open(root.join(name)).unwrap().to_rgb8().into_raw();
         assert_eq!(frame.rgb, jpeg, "the decoded JPEG, pixel for pixel");
-        let metres: Vec<f32> = mm
-            .iter()
-            .map(|&v| {
-                if v == 0 {
-                    f32::INFINITY
-                } else {
-                    (f64::from(v) * 0.001) as f32
-                }
-            })
-            .collect();
+        let metres = metres(mm, 0.001);
         assert_eq!(frame.depth, metres);
         check_labels(frame, camera, &metres, 1.0, 0.0);
     }
@@ -440,10 +481,7 @@ fn fast_depth_h5_frames_import_with_their_folder_split() {
     let frames = frames_of(&out);
     for (Imported { frame, .. }, i) in frames.iter().zip([0, 1]) {
         assert_eq!(frame.rgb, rgb_of(i, W, H), "(3, H, W) planes interleaved");
-        let expected: Vec<f32> = raw_of(i, W, H)
-            .into_iter()
-            .map(|d| if d == 0.0 { f32::INFINITY } else { d })
-            .collect();
+        let expected = holes_as_inf(raw_of(i, W, H));
         assert_eq!(frame.depth, expected);
     }
     // A frame file without `depth`.
@@ -513,16 +551,7 @@ fn generic_rgbd_folders_pair_by_name_with_their_scale_and_intrinsics() {
     let frames = frames_of(&out);
     for (k, Imported { frame, camera, .. }) in frames.iter().enumerate() {
         assert_eq!(frame.rgb, rgb_of(k, W, H));
-        let metres: Vec<f32> = raw[k]
-            .iter()
-            .map(|&v| {
-                if v == 0 {
-                    f32::INFINITY
-                } else {
-                    (f64::from(v) * 0.0002) as f32
-                }
-            })
-            .collect();
+        let metres = metres(&raw[k], 0.0002);
         assert_eq!(frame.depth, metres);
         check_labels(frame, camera, &metres, 1.0, 0.0);
     }

@@ -105,7 +105,8 @@ fn config_from(args: &GenArgs) -> anyhow::Result<GenConfig> {
     Ok(cfg)
 }
 
-fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
+/// A frame-counting progress bar (hidden when `quiet`).
+pub(super) fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
     if quiet {
         return ProgressBar::hidden();
     }

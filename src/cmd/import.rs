@@ -9,7 +9,6 @@ use depthgen_datasets::import::nyu::{NyuDepth, NyuLabeled};
 use depthgen_datasets::import::testdata::{synthetic_frame, write_labeled_mat_with};
 use depthgen_datasets::import::{Crop, FrameSource, ImportSettings, import};
 use depthgen_deploy::CollisionModel;
-use indicatif::{ProgressBar, ProgressStyle};
 
 /// Import real RGB-D data (NYU Depth V2 and RGB-D folders) into the dataset format, with labels.
 #[derive(Debug, Args)]
@@ -268,25 +267,11 @@ fn rgbd_options(args: &RgbdArgs) -> anyhow::Result<RgbdOptions> {
     })
 }
 
-fn frame_bar(total: u64, quiet: bool) -> ProgressBar {
-    if quiet {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames  {per_sec}  ETA {eta}",
-        )
-        .expect("the template is valid"),
-    );
-    bar
-}
-
 /// Imports `source` with a progress bar and prints the summary.
 fn run_import(source: &dyn FrameSource, common: &CommonArgs) -> anyhow::Result<()> {
     let settings = settings_of(common)?;
     let total: usize = source.scenes().iter().map(|s| s.frames.len()).sum();
-    let bar = frame_bar(total as u64, common.quiet);
+    let bar = super::generate::progress_bar(total as u64, common.quiet);
     let tick = bar.clone();
     let started = Instant::now();
     let summary = import(source, &settings, &common.out, common.force, &move |n| {
