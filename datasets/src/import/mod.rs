@@ -518,9 +518,14 @@ fn write_scene(
     entry
 }
 
-/// An existing sequence file that is complete and was made from the same scene under the same
-/// config (an interrupted import resumes with it).
-fn reusable(path: &Path, hash: &str, scene: &Scene) -> Option<SequenceEntry> {
+/// An existing sequence file that is complete and was made from the same scene's frames (by
+/// name) under the same config (an interrupted import resumes with it).
+fn reusable(
+    path: &Path,
+    hash: &str,
+    scene: &Scene,
+    source: &dyn FrameSource,
+) -> Option<SequenceEntry> {
     if !path.exists() {
         return None;
     }
@@ -531,7 +536,12 @@ fn reusable(path: &Path, hash: &str, scene: &Scene) -> Option<SequenceEntry> {
     (entry.record.config_hash == hash
         && import.scene == scene.name
         && import.split == scene.split
-        && import.frames.len() == scene.frames.len())
+        && import.frames.len() == scene.frames.len()
+        && import
+            .frames
+            .iter()
+            .zip(&scene.frames)
+            .all(|(name, &frame)| *name == source.frame_name(frame)))
     .then_some(entry)
 }
 
@@ -604,7 +614,7 @@ pub fn import(
         .map(|(i, scene)| {
             let index = i as u32;
             let path = out.join(crate::sequence_file_name(index));
-            if let Some(entry) = reusable(&path, &hash, scene) {
+            if let Some(entry) = reusable(&path, &hash, scene, source) {
                 progress(scene.frames.len() as u64);
                 return Ok((entry, true, StageTimes::default()));
             }
