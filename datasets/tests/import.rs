@@ -7,7 +7,7 @@ use depthgen_datasets::import::folders::{FolderSource, Layout, RgbdOptions};
 use depthgen_datasets::import::nyu::{NyuDepth, NyuLabeled};
 use depthgen_datasets::import::testdata::{
     LabeledFrames, write_depth_png, write_fast_depth_h5, write_labeled_mat, write_rgb_image,
-    write_v5_mat,
+    write_v5_mat, write_v7_mat,
 };
 use depthgen_datasets::import::{Crop, FrameSource, ImportSettings, NYU_CAMERA, import};
 use depthgen_datasets::{Manifest, SequenceReader, Split};

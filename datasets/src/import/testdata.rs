@@ -180,6 +180,21 @@ fn element(out: &mut Vec<u8>, data_type: u32, payload: &[u8]) {
 /// Writes a MATLAB v5 file of double column vectors `name -> values` (as `splits.mat` holds
 /// `trainNdxs` and `testNdxs`).
 pub fn write_v5_mat(path: &Path, variables: &[(&str, &[f64])]) -> Result<(), DatasetError> {
+    write_mat(path, variables, false)
+}
+
+/// [`write_v5_mat`] as MATLAB's default `save` (v7) writes it: each variable's miMATRIX element
+/// zlib-compressed inside a miCOMPRESSED element.
+pub fn write_v7_mat(path: &Path, variables: &[(&str, &[f64])]) -> Result<(), DatasetError> {
+    write_mat(path, variables, true)
+}
+
+fn write_mat(
+    path: &Path,
+    variables: &[(&str, &[f64])],
+    compressed: bool,
+) -> Result<(), DatasetError> {
+    const MI_COMPRESSED: u32 = 15;
     const MI_INT8: u32 = 1;
     const MI_INT32: u32 = 5;
     const MI_UINT32: u32 = 6;
@@ -200,7 +215,19 @@ pub fn write_v5_mat(path: &Path, variables: &[(&str, &[f64])]) -> Result<(), Dat
         element(&mut matrix, MI_INT8, name.as_bytes());
         let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         element(&mut matrix, MI_DOUBLE, &data);
-        element(&mut out, MI_MATRIX, &matrix);
+        if compressed {
+            let mut whole = Vec::new();
+            element(&mut whole, MI_MATRIX, &matrix);
+            let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
+            z.write_all(&whole).map_err(|e| io(path, e))?;
+            let zipped = z.finish().map_err(|e| io(path, e))?;
+            // Compressed elements are not padded.
+            out.extend_from_slice(&MI_COMPRESSED.to_le_bytes());
+            out.extend_from_slice(&(zipped.len() as u32).to_le_bytes());
+            out.extend_from_slice(&zipped);
+        } else {
+            element(&mut out, MI_MATRIX, &matrix);
+        }
     }
     std::fs::write(path, out).map_err(|e| io(path, e))
 }
