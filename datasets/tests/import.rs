@@ -285,6 +285,19 @@ fn double_precision_depths_import_like_single() {
         source.frame(4).unwrap().depth,
         holes_as_inf(raw_of(4, W, H))
     );
+    // MATLAB's default save format compresses each variable: the same split comes out.
+    let v7 = dir.path().join("splits-v7.mat");
+    write_v7_mat(
+        &v7,
+        &[
+            ("trainNdxs", &[1.0, 2.0, 4.0, 5.0]),
+            ("testNdxs", &[3.0, 6.0]),
+        ],
+    )
+    .unwrap();
+    let zipped = NyuLabeled::open(&mat, &v7, NyuDepth::Raw).unwrap();
+    assert_eq!(zipped.scenes(), source.scenes());
+    assert_eq!(zipped.scenes().len(), 3);
 }
 
 #[test]
