@@ -395,7 +395,7 @@ impl FolderSource {
 
     fn read_h5_frame(&self, path: &Path) -> Result<(RgbdFrame, Vec<SourceFile>), DatasetError> {
         let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
-        let file = hdf5::File::open(path).map_err(|_| {
+        let file = super::nyu::open_unlocked(path).map_err(|_| {
             err(
                 path,
                 "not an HDF5 file (fast-depth layout: one .h5 per frame)",

@@ -190,7 +190,7 @@ impl NyuLabeled {
         if !mat.is_file() {
             return Err(err(mat, "no such file (expected nyu_depth_v2_labeled.mat)"));
         }
-        let file = File::open(mat).map_err(|e| {
+        let file = open_unlocked(mat).map_err(|e| {
             err(
                 mat,
                 format!("not a MATLAB v7.3 (HDF5) file: {}", first_line(&e)),
@@ -381,6 +381,15 @@ fn transpose_tiles<T: Copy, U>(
             }
         }
     }
+}
+
+/// Opens an HDF5 file read-only without HDF5's file lock: reading needs none, locks fail on
+/// some network filesystems, and a lock held through a descriptor a child process inherited
+/// would make the file unreadable to everyone else while that child runs.
+pub fn open_unlocked(path: &Path) -> hdf5::Result<File> {
+    File::with_options()
+        .with_fapl(|p| p.file_locking(false))
+        .open(path)
 }
 
 /// The first line of an HDF5 error (its full text is a stack of library frames).

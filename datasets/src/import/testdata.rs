@@ -79,8 +79,10 @@ pub fn write_labeled_mat_with(
 ) -> Result<(), DatasetError> {
     let n = scenes.len();
     {
+        // No HDF5 file lock: a child process spawned meanwhile would inherit it.
         let file = File::with_options()
             .with_fcpl(|p| p.userblock(512))
+            .with_fapl(|p| p.file_locking(false))
             .create(path)
             .map_err(|e| h5(path, e))?;
         let builder = file.new_dataset::<u8>().chunk([1, 3, w, h]);
@@ -239,7 +241,10 @@ pub fn write_fast_depth_h5(
     rgb: &[u8],
     depth: &[f32],
 ) -> Result<(), DatasetError> {
-    let file = File::create(path).map_err(|e| h5(path, e))?;
+    let file = File::with_options()
+        .with_fapl(|p| p.file_locking(false))
+        .create(path)
+        .map_err(|e| h5(path, e))?;
     let mut planes = vec![0u8; 3 * width * height];
     for i in 0..width * height {
         for c in 0..3 {
