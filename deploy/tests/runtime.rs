@@ -10,7 +10,7 @@ use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::runtime::protocol::{
     self, CommandMsg, GridMsg, Message, MissionMsg, ProtocolError, StateMsg, TrajectoryMsg, status,
 };
-use depthgen_deploy::runtime::{Controller, ControllerConfig, line_reference};
+use depthgen_deploy::runtime::{Controller, ControllerConfig, ReferenceGovernor, line_reference};
 use proptest::prelude::*;
 
 fn state_msg(x: &State) -> StateMsg {
@@ -156,6 +156,47 @@ fn the_line_reference_holds_moves_and_stops() {
     let (p, v) = line_reference(&m, 2.5);
     assert!((p[0] - 4.0).abs() < 1e-12 && v == [2.0, 0.0, 0.0]);
     assert_eq!(line_reference(&m, 60.0), (m.goal, [0.0; 3]));
+}
+
+#[test]
+fn the_governed_mission_clock_waits_for_a_held_back_drone() {
+    let m = MissionMsg {
+        start: [0.0, 0.0, 1.5],
+        goal: [20.0, 0.0, 1.5],
+        speed_mps: 2.0,
+        hold_s: 0.5,
+    };
+    let ms = 10_000_000u64;
+    // Off: the mission time is the time since the start, whatever the drone does.
+    let mut off = ReferenceGovernor::new(0.0);
+    assert_eq!(off.advance(&m, 0, 300 * ms, m.start), 3.0);
+    // A drone that tracks the reference exactly is never held back.
+    let mut g = ReferenceGovernor::new(0.5);
+    for k in 0..=300u64 {
+        let t = k as f64 * 0.01;
+        let (p, _) = line_reference(&m, t);
+        assert!((g.advance(&m, 0, k * ms, p) - t).abs() < 1e-9, "step {k}");
+    }
+    // A drone stopped at x = 4 m (mission time 2.5 s): the clock stops at hold + 4 / 2 + lead
+    // = 3.0 s, the reference 1 m (0.5 s x 2 m/s) ahead of it, and never runs backwards.
+    let mut g = ReferenceGovernor::new(0.5);
+    let stopped = [4.0, 0.3, 1.5];
+    let mut t = 0.0;
+    for k in 0..=800u64 {
+        let p = if k <= 250 {
+            line_reference(&m, k as f64 * 0.01).0
+        } else {
+            stopped
+        };
+        t = g.advance(&m, 0, k * ms, p);
+    }
+    assert!((t - 3.0).abs() < 1e-9, "{t}");
+    let (p_ref, _) = line_reference(&m, t);
+    assert!((p_ref[0] - 5.0).abs() < 1e-9);
+    assert_eq!(g.advance(&m, 0, 801 * ms, [1.0, 0.0, 1.5]), t);
+    // Released, it runs on at the mission's rate (no jump to the wall-clock time).
+    let t2 = g.advance(&m, 0, 811 * ms, [8.0, 0.0, 1.5]);
+    assert!((t2 - (t + 0.1)).abs() < 1e-9, "{t2}");
 }
 
 #[test]

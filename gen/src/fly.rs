@@ -19,7 +19,7 @@ use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::runtime::protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg};
-use depthgen_deploy::runtime::{Controller, ControllerConfig, line_reference};
+use depthgen_deploy::runtime::{Controller, ControllerConfig, ReferenceGovernor, line_reference};
 use depthgen_plot::{self as plot, MapChart, Panel};
 use mujoco_rs::prelude::*;
 use nalgebra::Vector3;
@@ -103,6 +103,9 @@ pub struct FlyConfig {
     /// `memory_range_m` of the drone), s; 0 = the latest frame only (the thesis).
     pub memory_s: f64,
     pub memory_range_m: f64,
+    /// Reference governor: the line reference stays at most this many seconds (of the mission
+    /// speed) ahead of the drone; 0 = off, the thesis' reference that runs on regardless.
+    pub reference_lead_s: f64,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -133,6 +136,7 @@ impl Default for FlyConfig {
             latency_s: 1.0 / 30.0,
             memory_s: 0.5,
             memory_range_m: 3.0,
+            reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             physics_dt_s: 0.002,
@@ -188,6 +192,13 @@ impl FlyConfig {
                 "memory_s / memory_range_m",
                 format!("{} / {}", self.memory_s, self.memory_range_m),
                 "0..=10 s and 0..=20 m",
+            );
+        }
+        if !(0.0..=60.0).contains(&self.reference_lead_s) {
+            return bad(
+                "reference_lead_s",
+                self.reference_lead_s.to_string(),
+                "0..=60 s (0 = off)",
             );
         }
         if !(1..=64).contains(&self.depth_block_px) {
@@ -596,6 +607,7 @@ pub fn fly_one(
             memory_range_m: cfg.memory_range_m,
             perception_timeout_s: 0.25,
             state_timeout_s: 1.0,
+            reference_lead_s: cfg.reference_lead_s,
         },
         &x,
     )?;
@@ -606,6 +618,8 @@ pub fn fly_one(
         hold_s: 0.5,
     };
     link.mission(0, mission)?;
+    // The controller's mission clock, replayed here for the pictures (same states, same clock).
+    let mut governor = ReferenceGovernor::new(cfg.reference_lead_s);
 
     let mut writer = match outputs.mcap {
         Some(path) => Some(FlightWriter::create(path)?),
@@ -759,6 +773,7 @@ pub fn fly_one(
             xm[7] = q.i;
             xm[8] = q.j;
             xm[9] = q.k;
+            let cmd_p: [f64; 3] = std::array::from_fn(|i| xm[i]);
             let t0 = Instant::now();
             let cmd = link.state(
                 time_ns,
@@ -785,7 +800,8 @@ pub fn fly_one(
                 .sum::<f64>()
                 .sqrt();
             last_p = p;
-            let (p_ref, v_ref) = line_reference(&mission, t);
+            let mission_t = governor.advance(&mission, 0, time_ns, cmd_p);
+            let (p_ref, v_ref) = line_reference(&mission, mission_t);
             if step.is_multiple_of(control_every * 2) {
                 path.push(PathSample {
                     t,
@@ -796,7 +812,7 @@ pub fn fly_one(
             }
             if let Some(w) = writer.as_mut() {
                 for (j, node) in x_ref.iter_mut().enumerate() {
-                    let (rp, rv) = line_reference(&mission, t + j as f64 * nmpc_cfg.dt_s);
+                    let (rp, rv) = line_reference(&mission, mission_t + j as f64 * nmpc_cfg.dt_s);
                     *node = State::zeros();
                     node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
                     node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);

@@ -575,7 +575,8 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
             "qc" => c.nmpc.collision.weight = v,
             "corridor" => c.nmpc.collision.smoothing.corridor_m = v,
             "depth" => c.nmpc.collision.smoothing.depth_m = v,
-            other => bail!("--sweep: unknown key '{other}' (expected qc, corridor or depth)"),
+            "lead" => c.reference_lead_s = v,
+            other => bail!("--sweep: unknown key '{other}' (expected qc, corridor, depth or lead)"),
         }
         c.validate()
             .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;

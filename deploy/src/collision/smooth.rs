@@ -151,6 +151,22 @@ fn in_camera(r: &Mat3, pose: &Pose, mount: &CameraMount, centre: &[f64; 3]) -> [
     [-b[1], -b[2], b[0]]
 }
 
+/// The speed toward the corridor's obstacles: the horizontal velocity along the heading (f = R e_x
+/// projected on the ground plane), the axis of the pitch-compensated corridor. The camera-axis
+/// speed f . v would let the optimiser zero the TTC by pitching the nose down while it climbs
+/// into an obstacle (measured in `fly`); along the heading, pitching changes nothing.
+/// Returns v_fwd and d v_fwd / d f (d v_fwd / d v is (f_x, f_y, 0) / |f_xy|).
+fn heading_speed(f: &[f64; 3], v: &[f64; 3]) -> (f64, [f64; 3]) {
+    let h = f[0].hypot(f[1]).max(1e-12);
+    let a = f[0] * v[0] + f[1] * v[1];
+    let v_fwd = a / h;
+    let h3 = h * h * h;
+    (
+        v_fwd,
+        [v[0] / h - a * f[0] / h3, v[1] / h - a * f[1] / h3, 0.0],
+    )
+}
+
 /// tan(pitch) of the camera's forward axis f = R e_x: f_z / |f_xy|.
 fn tan_pitch(f: &[f64; 3]) -> f64 {
     f[2] / f[0].hypot(f[1]).max(1e-12)
@@ -227,7 +243,7 @@ impl CollisionModel {
         } else {
             self.max_depth_m
         };
-        let v_fwd = f[0] * pose.v[0] + f[1] * pose.v[1] + f[2] * pose.v[2];
+        let (v_fwd, _) = heading_speed(&f, &pose.v);
         self.collision_probability(self.ttc(d, v_fwd))
     }
 
@@ -327,7 +343,7 @@ impl CollisionModel {
         let clip_arg = (d_raw - self.min_depth_m) / tau;
         let d = self.min_depth_m + tau * softplus(clip_arg);
         let dd_dlse = -tau * sigmoid(clip_arg);
-        let v_fwd = f[0] * pose.v[0] + f[1] * pose.v[1] + f[2] * pose.v[2];
+        let (v_fwd, dvfwd_df) = heading_speed(&f, &pose.v);
         let v_pos = nu * softplus(v_fwd / nu);
         let ttc = if v_pos > 0.0 {
             d / v_pos
@@ -348,13 +364,14 @@ impl CollisionModel {
         let dc_dlse = dc_dttc / v_pos * dd_dlse;
         let dc_dvfwd = -dc_dttc * d / (v_pos * v_pos) * sigmoid(v_fwd / nu);
         // lse depends on p through b_j = R^T (P_j - p) - t: d/dp = -R g_sum.
+        // tan(pitch) = f_z / h, h = |f_xy|.
+        let h = f[0].hypot(f[1]).max(1e-12);
+        let heading = [f[0] / h, f[1] / h, 0.0];
         for i in 0..3 {
             let rg = r[i][0] * g_sum[0] + r[i][1] * g_sum[1] + r[i][2] * g_sum[2];
             out.dc_dp[i] = -dc_dlse * rg;
-            out.dc_dv[i] = dc_dvfwd * f[i];
+            out.dc_dv[i] = dc_dvfwd * heading[i];
         }
-        // tan(pitch) = f_z / h, h = |f_xy|.
-        let h = f[0].hypot(f[1]).max(1e-12);
         let dtp_df = [
             -f[2] * f[0] / (h * h * h),
             -f[2] * f[1] / (h * h * h),
@@ -370,7 +387,7 @@ impl CollisionModel {
             }
             let df = [dr[0][0], dr[1][0], dr[2][0]];
             let dtp = dtp_df[0] * df[0] + dtp_df[1] * df[1] + dtp_df[2] * df[2];
-            let dvfwd = df[0] * pose.v[0] + df[1] * pose.v[1] + df[2] * pose.v[2];
+            let dvfwd = dvfwd_df[0] * df[0] + dvfwd_df[1] * df[1];
             out.dc_dq[m] = dc_dlse * (frob + dlse_dtp * dtp) + dc_dvfwd * dvfwd;
         }
         out
@@ -476,6 +493,37 @@ mod tests {
     }
 
     #[test]
+    fn pitching_does_not_hide_an_obstacle() {
+        // Nose down 46 degrees while climbing at 2.4 m/s and closing at 1.8 m/s: the camera-axis
+        // speed is negative (the flight that found this hit the box), the heading speed 1.8.
+        let m = CollisionModel::default();
+        let mount = CameraMount::default();
+        let half = 23f64.to_radians();
+        let pose = Pose {
+            p: [0.0, 0.0, 1.5],
+            v: [1.8, 0.0, 2.4],
+            q: [half.cos(), 0.0, half.sin(), 0.0],
+        };
+        let f = [rotation(&pose.q)[0][0], 0.0, rotation(&pose.q)[2][0]];
+        assert!(f[0] * pose.v[0] + f[2] * pose.v[2] < 0.0);
+        let (v_fwd, _) = heading_speed(&f, &pose.v);
+        assert!((v_fwd - 1.8).abs() < 1e-12, "{v_fwd}");
+        // A patch at depth 1.2 m on the horizontal path (the pitch-compensated corridor).
+        let (pc, qc) = camera_pose(pose.p, pose.q, &mount);
+        let mut world = Vec::new();
+        let patch = CameraPatch {
+            centre_in_camera: [0.0, 1.2 * tan_pitch(&f), 1.2],
+            half_x_m: 0.5,
+            half_y_m: 0.2,
+        };
+        patches_in_world(&[patch], pc, qc, &mut world);
+        let c = m.pose_probability(&world, &mount, &pose);
+        let expected = m.collision_probability(m.ttc(1.2, 1.8));
+        assert!((c - expected).abs() < 1e-12, "{c} vs {expected}");
+        assert!(c > 0.1);
+    }
+
+    #[test]
     fn wall_ahead_by_hand() {
         // A point 4.12 m ahead of the body = 4 m ahead of the camera, flying at 2 m/s:
         // TTC 2 s, c = 1 - 1 / (1 + 10^-2).
@@ -570,7 +618,7 @@ mod tests {
         let r = rotation(&pose.q);
         let f = [r[0][0], r[1][0], r[2][0]];
         let tp = tan_pitch(&f);
-        let v_fwd = f[0] * pose.v[0] + f[1] * pose.v[1] + f[2] * pose.v[2];
+        let (v_fwd, _) = heading_speed(&f, &pose.v);
         let mut gap = v_fwd.abs();
         for patch in patches {
             let [x, y, z] = in_camera(&r, pose, &mount, &patch.centre_in_world);

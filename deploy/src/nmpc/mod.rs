@@ -71,6 +71,13 @@ pub struct CollisionCost {
     /// (yaw), which hides an obstacle without avoiding it; without it the NMPC can only brake or
     /// move.
     pub attitude_gradient: bool,
+    /// Differentiate c through the height too. Off by default: the camera sees +-30 degrees
+    /// vertically and a 0.3 m tall corridor, so leaving it up or down looks cheapest to the
+    /// optimiser, but obstacles that reach floor and ceiling (a forest, walls) never clear
+    /// that way; measured in `fly`, the oracle's remaining collisions were metre-high dives and
+    /// climbs into poles. Without it the NMPC brakes or goes round in the horizontal plane;
+    /// c itself still counts at the predicted height.
+    pub vertical_gradient: bool,
 }
 
 /// Q_c of the thesis (ch. 4.2.3).
@@ -86,6 +93,7 @@ impl Default for CollisionCost {
             mount: CameraMount::default(),
             max_patches: 4096,
             attitude_gradient: false,
+            vertical_gradient: false,
         }
     }
 }
@@ -480,6 +488,9 @@ impl Nmpc {
             for i in 0..3 {
                 j[i] = g.dc_dp[i];
                 j[3 + i] = g.dc_dv[i];
+            }
+            if !cc.vertical_gradient {
+                j[2] = 0.0;
             }
             if cc.attitude_gradient {
                 for i in 0..4 {

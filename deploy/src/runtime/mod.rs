@@ -37,6 +37,10 @@ pub struct ControllerConfig {
     pub perception_timeout_s: f64,
     /// Without a state for this long, cfmpc sends hover commands, s.
     pub state_timeout_s: f64,
+    /// Reference governor of line missions: the reference stays at most this far ahead of the
+    /// drone along the line, in seconds of the mission speed (0 = off: the reference runs on
+    /// whatever the drone does, the thesis' setting). See [`ReferenceGovernor`].
+    pub reference_lead_s: f64,
 }
 
 impl Default for ControllerConfig {
@@ -48,7 +52,67 @@ impl Default for ControllerConfig {
             memory_range_m: 3.0,
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
+            reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
         }
+    }
+}
+
+/// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
+pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.2;
+
+/// The mission clock of a line reference, held back while the drone is held back: it advances
+/// with time but never past the point where the reference would be more than `lead_s` x speed
+/// ahead of the drone's projection on the line, and never runs backwards. The reference still
+/// ignores the obstacles (it stays on the straight line); what changes is that a drone slowed
+/// or pushed aside by the collision term is not then pulled into the next obstacle by a
+/// reference metres ahead of it (measured: catch-up sprints at twice the mission speed and 45
+/// degrees of roll were the oracle's collisions in the tuning forests). A function of the
+/// stamped states only, so every copy fed the same states agrees (the in-process controller,
+/// cfmpc and `fly`'s pictures).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceGovernor {
+    lead_s: f64,
+    /// Mission time and the stamp it was taken at.
+    clock: Option<(u64, f64)>,
+}
+
+impl ReferenceGovernor {
+    /// A governor with the given lead (0 = off: the mission time is the time since its start).
+    pub fn new(lead_s: f64) -> Self {
+        Self {
+            lead_s,
+            clock: None,
+        }
+    }
+
+    /// The mission time of the state stamped `stamp_ns` at position `p` for `mission` started
+    /// at `start_ns`, s.
+    pub fn advance(
+        &mut self,
+        mission: &MissionMsg,
+        start_ns: u64,
+        stamp_ns: u64,
+        p: [f64; 3],
+    ) -> f64 {
+        let since = stamp_ns.saturating_sub(start_ns) as f64 * 1e-9;
+        if self.lead_s <= 0.0 {
+            return since;
+        }
+        let t = match self.clock {
+            None => since,
+            Some((last_ns, last_t)) => {
+                let dt = stamp_ns.saturating_sub(last_ns) as f64 * 1e-9;
+                let d: [f64; 3] = std::array::from_fn(|i| mission.goal[i] - mission.start[i]);
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
+                let along = (0..3)
+                    .map(|i| (p[i] - mission.start[i]) * d[i] / len)
+                    .sum::<f64>();
+                let cap = mission.hold_s + along.max(0.0) / mission.speed_mps + self.lead_s;
+                (last_t + dt).min(cap).max(last_t)
+            }
+        };
+        self.clock = Some((stamp_ns, t));
+        t
     }
 }
 
@@ -85,13 +149,10 @@ pub fn line_reference(m: &MissionMsg, t: f64) -> ([f64; 3], [f64; 3]) {
 }
 
 impl Reference {
-    /// Position and velocity at stamp time + `t` s.
-    fn at(&self, stamp_ns: u64, t: f64) -> ([f64; 3], [f64; 3]) {
+    /// Position and velocity at stamp time + `t` s; a line at mission time `line_t` + `t`.
+    fn at(&self, stamp_ns: u64, line_t: f64, t: f64) -> ([f64; 3], [f64; 3]) {
         match self {
-            Reference::Line { start_ns, mission } => {
-                let since = stamp_ns.saturating_sub(*start_ns) as f64 * 1e-9;
-                line_reference(mission, since + t)
-            }
+            Reference::Line { mission, .. } => line_reference(mission, line_t + t),
             Reference::Points {
                 start_ns,
                 trajectory,
@@ -178,6 +239,7 @@ pub struct Controller {
     x_ref: Vec<State>,
     u_ref: Input,
     reference: Option<Reference>,
+    governor: ReferenceGovernor,
     memory: ObstacleMemory,
     obstacles: Vec<WorldPatch>,
     cells: Vec<CameraPatch>,
@@ -201,6 +263,12 @@ impl Controller {
     pub fn new(cfg: ControllerConfig, x0: &State) -> Result<Self, ControllerError> {
         Nmpc::validate(&cfg.nmpc)?;
         let positive = |v: f64| v.is_finite() && v >= 0.0;
+        if !(positive(cfg.reference_lead_s) && cfg.reference_lead_s <= 60.0) {
+            return Err(ControllerError::Input(format!(
+                "reference_lead_s = {}: expected 0..=60 s (0 = off)",
+                cfg.reference_lead_s
+            )));
+        }
         if !(positive(cfg.memory_s)
             && positive(cfg.memory_range_m)
             && positive(cfg.perception_timeout_s)
@@ -230,6 +298,7 @@ impl Controller {
             x_ref: vec![State::zeros(); n + 1],
             u_ref,
             reference: None,
+            governor: ReferenceGovernor::new(cfg.reference_lead_s),
             memory: ObstacleMemory::default(),
             obstacles: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
@@ -266,6 +335,7 @@ impl Controller {
     /// Starts a straight-line mission at `stamp_ns`.
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
         self.first_guess_at(mission.start);
+        self.governor = ReferenceGovernor::new(self.cfg.reference_lead_s);
         self.reference = Some(Reference::Line {
             start_ns: stamp_ns,
             mission,
@@ -384,9 +454,15 @@ impl Controller {
         let Some(reference) = &self.reference else {
             return hover_cmd(flags | status::NO_REFERENCE);
         };
+        let line_t = match reference {
+            Reference::Line { start_ns, mission } => {
+                self.governor.advance(mission, *start_ns, stamp_ns, s.p)
+            }
+            Reference::Points { .. } => 0.0,
+        };
         let dt = self.cfg.nmpc.dt_s;
         for (j, node) in self.x_ref.iter_mut().enumerate() {
-            let (rp, rv) = reference.at(stamp_ns, j as f64 * dt);
+            let (rp, rv) = reference.at(stamp_ns, line_t, j as f64 * dt);
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
