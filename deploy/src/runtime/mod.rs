@@ -58,7 +58,7 @@ impl Default for ControllerConfig {
 }
 
 /// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
-pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.2;
+pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.5;
 
 /// The mission clock of a line reference, held back while the drone is held back: it advances
 /// with time but never past the point where the reference would be more than `lead_s` x speed
