@@ -1184,8 +1184,10 @@ fn fly_names_bad_arguments() {
     let o_str = out.to_str().unwrap();
     let bad_config = dir.path().join("bad.json");
     std::fs::write(&bad_config, r#"{"sped_mps": 2.0}"#).unwrap();
-    let cases: [(&[&str], &str); 6] = [
+    let cases: [(&[&str], &str); 8] = [
         (&["--speed", "9"], "speed"),
+        (&["--reference-lead=-1"], "reference_lead_s"),
+        (&["--sweep", "lead=0.5,nan"], "lead"),
         (&["--spacing", "0.5"], "spacing"),
         (
             &["--perception", "lidar"],

@@ -54,6 +54,10 @@ pub struct FlyArgs {
     /// The thesis' setting, Q_c = 1.
     #[arg(long)]
     thesis: bool,
+    /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
+    /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
+    #[arg(long)]
+    reference_lead: Option<f64>,
     /// Perception latency, s (default one camera period).
     #[arg(long)]
     latency: Option<f64>,
@@ -180,6 +184,9 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if args.thesis {
         cfg.nmpc.collision.weight = THESIS_COLLISION_WEIGHT;
+    }
+    if let Some(l) = args.reference_lead {
+        cfg.reference_lead_s = l;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     if !(1..=100_000).contains(&args.worlds) {
@@ -567,22 +574,31 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .and_then(|c| c.first().cloned())
         .unwrap_or_else(|| args.perception.clone());
     let tuning_seed = args.seed.wrapping_add(1_000_000);
+    // Every value is checked before the first flight.
+    let configs = values
+        .iter()
+        .map(|&v| {
+            let mut c = cfg.clone();
+            match key {
+                "qc" => c.nmpc.collision.weight = v,
+                "corridor" => c.nmpc.collision.smoothing.corridor_m = v,
+                "depth" => c.nmpc.collision.smoothing.depth_m = v,
+                "lead" => c.reference_lead_s = v,
+                other => {
+                    bail!("--sweep: unknown key '{other}' (expected qc, corridor, depth or lead)")
+                }
+            }
+            c.validate()
+                .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
+            Ok(c)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let mut best: Option<(usize, usize, f64)> = None;
     let mut lines = String::new();
-    for &v in &values {
-        let mut c = cfg.clone();
-        match key {
-            "qc" => c.nmpc.collision.weight = v,
-            "corridor" => c.nmpc.collision.smoothing.corridor_m = v,
-            "depth" => c.nmpc.collision.smoothing.depth_m = v,
-            "lead" => c.reference_lead_s = v,
-            other => bail!("--sweep: unknown key '{other}' (expected qc, corridor, depth or lead)"),
-        }
-        c.validate()
-            .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
+    for (&v, c) in values.iter().zip(&configs) {
         let bar = progress(u64::from(args.worlds), args.quiet);
         let flights = fly_all(
-            &c,
+            c,
             args,
             tuning_seed,
             std::slice::from_ref(&mode),
