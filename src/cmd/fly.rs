@@ -294,13 +294,14 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 fn summary_md(cfg: &FlyConfig, args: &FlyArgs, modes: &[serde_json::Value]) -> String {
     let mut s = format!(
-        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}\n\n",
+        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}, reference lead {} s\n\n",
         args.worlds,
         cfg.family.name(),
         cfg.forest.spacing_m,
         cfg.speed_mps,
         args.seed,
-        cfg.nmpc.collision.weight
+        cfg.nmpc.collision.weight,
+        cfg.reference_lead_s
     );
     s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
     for m in modes {
