@@ -119,7 +119,12 @@ impl Default for FlyConfig {
     fn default() -> Self {
         Self {
             family: Family::Forest,
-            forest: ForestConfig::default(),
+            // The benchmark's spacing (README "fly"): at 3 m the oracle flies 98% of the
+            // evaluation worlds, at 2.5 m 76%, at 2 m (the generator's default) 10%.
+            forest: ForestConfig {
+                spacing_m: 3.0,
+                ..ForestConfig::default()
+            },
             speed_mps: 2.0,
             goal_distance_m: 0.0,
             altitude_m: 1.5,

@@ -35,7 +35,7 @@ pub struct FlyArgs {
     /// World family (forest, corridor, room, warehouse).
     #[arg(long, default_value = "forest")]
     family: Family,
-    /// Smallest distance between forest obstacles, m (1.5..3).
+    /// Smallest distance between forest obstacles, m (1.5..3) [default: 3, the benchmark's].
     #[arg(long)]
     spacing: Option<f64>,
     /// Cruise speed of the reference, m/s (0.5..5).
