@@ -181,56 +181,28 @@ fn import_names_missing_and_bad_inputs() {
     let out = dir.path().join("o");
     let o = out.to_str().unwrap();
     let missing = dir.path().join("nope.mat");
-    let e = run(&[
-        "import",
-        "nyu-labeled",
-        &mat,
-        "--splits",
-        missing.to_str().unwrap(),
-        "--out",
-        o,
-    ]);
-    assert!(!e.status.success());
-    let err = String::from_utf8_lossy(&e.stderr);
-    assert!(err.contains("nope.mat"), "{err}");
-    let e = run(&[
-        "import",
-        "rgbd",
-        dir.path().to_str().unwrap(),
-        "--out",
-        o,
-        "--fx",
-        "500",
-    ]);
-    let err = String::from_utf8_lossy(&e.stderr);
-    assert!(
-        !e.status.success() && err.contains("--depth-scale"),
-        "{err}"
-    );
-    let e = run(&[
-        "import",
-        "bts",
-        dir.path().join("none").to_str().unwrap(),
-        "--out",
-        o,
-    ]);
-    let err = String::from_utf8_lossy(&e.stderr);
-    assert!(
-        !e.status.success() && err.contains("no such folder"),
-        "{err}"
-    );
-    let e = run(&[
-        "import",
-        "nyu-labeled",
-        &mat,
-        "--splits",
-        &mat,
-        "--out",
-        o,
-        "--speed",
-        "-1",
-    ]);
-    let err = String::from_utf8_lossy(&e.stderr);
-    assert!(!e.status.success() && err.contains("speed"), "{err}");
+    let root = dir.path().to_str().unwrap();
+    let no_folder = dir.path().join("none");
+    let cases: [(Vec<&str>, &str); 4] = [
+        (
+            vec!["nyu-labeled", &mat, "--splits", missing.to_str().unwrap()],
+            "nope.mat",
+        ),
+        (vec!["rgbd", root, "--fx", "500"], "--depth-scale"),
+        (vec!["bts", no_folder.to_str().unwrap()], "no such folder"),
+        (
+            vec!["nyu-labeled", &mat, "--splits", &mat, "--speed", "-1"],
+            "speed",
+        ),
+    ];
+    for (extra, needle) in cases {
+        let mut args = vec!["import"];
+        args.extend_from_slice(&extra);
+        args.extend_from_slice(&["--out", o]);
+        let e = run(&args);
+        let err = String::from_utf8_lossy(&e.stderr);
+        assert!(!e.status.success(), "{extra:?} succeeded");
+        assert!(err.contains(needle), "{extra:?}: {err}");
+    }
     assert!(!out.join("manifest.json").exists());
 }

@@ -170,6 +170,14 @@ fn the_governed_mission_clock_waits_for_a_held_back_drone() {
     // Off: the mission time is the time since the start, whatever the drone does.
     let mut off = ReferenceGovernor::new(0.0);
     assert_eq!(off.advance(&m, 0, 300 * ms, m.start), 3.0);
+    // A mission at speed 0 never moves: the clock is the time since its start, finite.
+    let still = MissionMsg {
+        speed_mps: 0.0,
+        ..m
+    };
+    let mut g = ReferenceGovernor::new(0.5);
+    assert_eq!(g.advance(&still, 0, 0, m.start), 0.0);
+    assert_eq!(g.advance(&still, 0, 300 * ms, m.start), 3.0);
     // A drone that tracks the reference exactly is never held back.
     let mut g = ReferenceGovernor::new(0.5);
     for k in 0..=300u64 {

@@ -95,7 +95,8 @@ impl ReferenceGovernor {
         p: [f64; 3],
     ) -> f64 {
         let since = stamp_ns.saturating_sub(start_ns) as f64 * 1e-9;
-        if self.lead_s <= 0.0 {
+        // Off, or a mission that never moves (speed 0): nothing to wait for.
+        if self.lead_s <= 0.0 || mission.speed_mps <= 0.0 {
             return since;
         }
         let t = match self.clock {
