@@ -52,6 +52,7 @@ fn gen_writes_a_dataset_whose_every_topic_reads_back() {
         for topic in [
             "/camera/image",
             "/camera/depth",
+            "/camera/depth_exact",
             "/camera/calibration",
             "/tf",
             "/drone/state",

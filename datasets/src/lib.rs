@@ -2,6 +2,8 @@
 //! The writer and reader here are the only code that touches the bytes; every later stage
 //! (labels, augmentation, features, training) reads sequences through [`SequenceReader`].
 
+/// Lossless coding of the exact f32 depth (gradient prediction, byte planes).
+pub mod depth_codec;
 /// Errors with the file they concern.
 pub mod error;
 /// Offline dataset expansion with augmentations (the thesis scheme: originals + one copy per op).
@@ -27,10 +29,14 @@ pub use error::DatasetError;
 pub use manifest::{Manifest, SequenceEntry, Split};
 pub use messages::{DroneState, Imu, Labels, Motors};
 pub use reader::{Frame, SequenceReader};
-pub use writer::{ChunkCompression, SequenceWriter, WriterOptions};
+pub use writer::{ChunkCompression, DepthStorage, SequenceWriter, WriterOptions};
 
-/// Version of the dataset layout; bumped on any incompatible change.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the dataset layout; bumped on any incompatible change. 2: the exact depth moved to
+/// `/camera/depth_exact` (coded), `/camera/depth` became a 16UC1 preview.
+pub const FORMAT_VERSION: u32 = 2;
+
+/// The oldest layout the reader still reads (format 1: exact 32FC1 on `/camera/depth`).
+pub const MIN_FORMAT_VERSION: u32 = 1;
 
 /// File name of sequence `index` inside a dataset folder.
 pub fn sequence_file_name(index: u32) -> String {

@@ -429,12 +429,13 @@ impl Manifest {
                 path: path.to_path_buf(),
                 source,
             })?;
-        if manifest.format_version != crate::FORMAT_VERSION {
+        if !(crate::MIN_FORMAT_VERSION..=crate::FORMAT_VERSION).contains(&manifest.format_version) {
             return Err(DatasetError::invalid(
                 path,
                 format!(
-                    "format_version {} is not supported (expected {})",
+                    "format_version {} is not supported (expected {} to {})",
                     manifest.format_version,
+                    crate::MIN_FORMAT_VERSION,
                     crate::FORMAT_VERSION
                 ),
             ));

@@ -5,7 +5,10 @@ use serde::{Deserialize, Serialize};
 /// Topic names of a sequence (documented field by field in datasets/README.md).
 pub mod topics {
     pub const IMAGE: &str = "/camera/image";
+    /// Foxglove's view of the depth: 16UC1 mm (format 2) or the exact 32FC1 (format 1, `raw32`).
     pub const DEPTH: &str = "/camera/depth";
+    /// The exact f32 depth, losslessly coded (`depthgen_datasets::depth_codec`).
+    pub const DEPTH_EXACT: &str = "/camera/depth_exact";
     pub const CALIBRATION: &str = "/camera/calibration";
     pub const TF: &str = "/tf";
     pub const STATE: &str = "/drone/state";

@@ -8,6 +8,7 @@ use mcap::Summary;
 use prost::Message as _;
 use serde::de::DeserializeOwned;
 
+use crate::depth_codec;
 use crate::image::decode_png_rgb;
 use crate::messages::topics;
 use crate::{DatasetError, DroneState, Imu, Labels, Motors};
@@ -38,7 +39,8 @@ struct Location {
 struct FrameLocation {
     time_ns: u64,
     image: Location,
-    depth: Location,
+    /// The exact depth: `/camera/depth_exact` (format 2) or a 32FC1 `/camera/depth` (format 1).
+    depth: (u16, Location),
     state: Location,
     labels: Location,
 }
@@ -114,10 +116,10 @@ impl SequenceReader {
                 }
             }
         }
+        static EMPTY_INDEX: BTreeMap<u64, Location> = BTreeMap::new();
         let lookup = |topic: &str| -> Result<&BTreeMap<u64, Location>, DatasetError> {
             let id = self.channel_id(topic)?;
-            static EMPTY: BTreeMap<u64, Location> = BTreeMap::new();
-            Ok(by_topic.get(&id).unwrap_or(&EMPTY))
+            Ok(by_topic.get(&id).unwrap_or(&EMPTY_INDEX))
         };
         let (images, depths, states, labels) = (
             lookup(topics::IMAGE)?,
@@ -125,6 +127,11 @@ impl SequenceReader {
             lookup(topics::STATE)?,
             lookup(topics::LABELS)?,
         );
+        let depth_id = self.channel_id(topics::DEPTH)?;
+        let exact = self
+            .channel_ids
+            .get(topics::DEPTH_EXACT)
+            .map(|&id| (id, by_topic.get(&id).unwrap_or(&EMPTY_INDEX)));
         images
             .values()
             .map(|&image| {
@@ -135,7 +142,13 @@ impl SequenceReader {
                 Ok(FrameLocation {
                     time_ns: t,
                     image,
-                    depth: *depths.get(&t).ok_or_else(|| missing(topics::DEPTH))?,
+                    depth: match exact.and_then(|(id, e)| Some((id, *e.get(&t)?))) {
+                        Some(found) => found,
+                        None => (
+                            depth_id,
+                            *depths.get(&t).ok_or_else(|| missing(topics::DEPTH))?,
+                        ),
+                    },
                     state: *states.get(&t).ok_or_else(|| missing(topics::STATE))?,
                     labels: *labels.get(&t).ok_or_else(|| missing(topics::LABELS))?,
                 })
@@ -221,9 +234,8 @@ impl SequenceReader {
                 index,
                 frames: self.frames.len(),
             })?;
-        let (image_id, depth_id, state_id, labels_id) = (
+        let (image_id, state_id, labels_id) = (
             self.channel_id(topics::IMAGE)?,
-            self.channel_id(topics::DEPTH)?,
             self.channel_id(topics::STATE)?,
             self.channel_id(topics::LABELS)?,
         );
@@ -232,7 +244,7 @@ impl SequenceReader {
             .map_err(|e| DatasetError::corrupt(&path, e))?;
         let (width, height, rgb) =
             decode_png_rgb(&image.data).map_err(|e| DatasetError::corrupt(&path, e))?;
-        let depth_msg = RawImage::decode(self.message(depth_id, at.depth)?)
+        let depth_msg = RawImage::decode(self.message(at.depth.0, at.depth.1)?)
             .map_err(|e| DatasetError::corrupt(&path, e))?;
         let depth = decode_depth(&path, &depth_msg, width, height)?;
         let state: DroneState = parse_json(&path, self.message(state_id, at.state)?)?;
@@ -407,30 +419,34 @@ fn parse_json<T: DeserializeOwned>(path: &Path, data: &[u8]) -> Result<T, Datase
     })
 }
 
+/// The exact depth of a `RawImage`: plain 32FC1 or coded ([`depth_codec::ENCODING`]).
 fn decode_depth(
     path: &Path,
     msg: &RawImage,
     width: u32,
     height: u32,
 ) -> Result<Vec<f32>, DatasetError> {
-    if msg.encoding != "32FC1"
-        || msg.width != width
-        || msg.height != height
-        || msg.step != width * 4
-    {
+    let known = msg.encoding == "32FC1" || msg.encoding == depth_codec::ENCODING;
+    let step = u64::from(width) * 4;
+    if !known || msg.width != width || msg.height != height || u64::from(msg.step) != step {
         return Err(DatasetError::corrupt(
             path,
             format!(
-                "depth is {} {}x{} step {}, expected 32FC1 {width}x{height} step {}",
+                "depth is {} {}x{} step {}, expected 32FC1 or {} {width}x{height} step {}",
                 msg.encoding,
                 msg.width,
                 msg.height,
                 msg.step,
-                width * 4
+                depth_codec::ENCODING,
+                step
             ),
         ));
     }
-    if msg.data.len() != (width * height * 4) as usize {
+    if msg.encoding == depth_codec::ENCODING {
+        return depth_codec::decode(&msg.data, width as usize, height as usize)
+            .map_err(|e| DatasetError::corrupt(path, e));
+    }
+    if msg.data.len() as u64 != step * u64::from(height) {
         return Err(DatasetError::corrupt(
             path,
             "depth data has the wrong length",

@@ -13,6 +13,7 @@ use foxglove::messages::{
 use mcap::records::{MessageHeader, Metadata};
 use serde::{Deserialize, Serialize};
 
+use crate::depth_codec;
 use crate::fsio::temp_path;
 use crate::messages::{frames, schemas, topics};
 use crate::{DatasetError, DroneState, Imu, Labels, Motors};
@@ -26,6 +27,18 @@ pub enum ChunkCompression {
     None,
 }
 
+/// How the exact depth of a frame is stored.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthStorage {
+    /// Exact f32 on `/camera/depth_exact`, coded losslessly ([`crate::depth_codec`]), and a
+    /// 16UC1 millimetre preview on `/camera/depth` for Foxglove: about a third of `raw32`'s bytes.
+    #[default]
+    Coded,
+    /// Exact f32 as plain 32FC1 on `/camera/depth` only (the format 1 layout).
+    Raw32,
+}
+
 /// How sequences are laid out in MCAP.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -35,6 +48,9 @@ pub struct WriterOptions {
     pub compression_level: u32,
     /// Target uncompressed chunk size in bytes; small chunks make random access cheap.
     pub chunk_size: u64,
+    /// Exact depth coded beside a preview, or plain 32FC1.
+    #[serde(default)]
+    pub depth: DepthStorage,
 }
 
 impl Default for WriterOptions {
@@ -43,6 +59,7 @@ impl Default for WriterOptions {
             compression: ChunkCompression::Zstd,
             compression_level: 1,
             chunk_size: 4 << 20,
+            depth: DepthStorage::Coded,
         }
     }
 }
@@ -73,6 +90,7 @@ pub struct CameraFrame<'a> {
 struct Channels {
     image: u16,
     depth: u16,
+    depth_exact: u16,
     calibration: u16,
     tf: u16,
     state: u16,
@@ -89,8 +107,11 @@ pub struct SequenceWriter {
     path: PathBuf,
     tmp_path: PathBuf,
     channels: Channels,
+    depth_storage: DepthStorage,
     sequence: u32,
     buf: Vec<u8>,
+    /// Scratch for a depth payload before it is wrapped in its message.
+    depth_buf: Vec<u8>,
     frames: u32,
 }
 
@@ -133,8 +154,10 @@ impl SequenceWriter {
             path: path.to_path_buf(),
             tmp_path,
             channels,
+            depth_storage: options.depth,
             sequence: 0,
             buf: Vec::with_capacity(4 << 20),
+            depth_buf: Vec::with_capacity(4 << 20),
             frames: 0,
         })
     }
@@ -166,20 +189,25 @@ impl SequenceWriter {
                 ),
             ));
         }
-        let mut depth_bytes = Vec::with_capacity(expected * 4);
-        for d in frame.depth {
-            depth_bytes.extend_from_slice(&d.to_le_bytes());
+        let size = (cam.width, cam.height);
+        match self.depth_storage {
+            DepthStorage::Coded => {
+                let (w, h) = (cam.width as usize, cam.height as usize);
+                depth_codec::encode(frame.depth, w, h, &mut self.depth_buf);
+                let exact = self.channels.depth_exact;
+                self.write_depth(exact, frame.time_ns, size, depth_codec::ENCODING, 4)?;
+                depth_codec::millimetres(frame.depth, &mut self.depth_buf);
+                self.write_depth(self.channels.depth, frame.time_ns, size, "16UC1", 2)?;
+            }
+            DepthStorage::Raw32 => {
+                self.depth_buf.clear();
+                self.depth_buf.reserve(expected * 4);
+                for d in frame.depth {
+                    self.depth_buf.extend_from_slice(&d.to_le_bytes());
+                }
+                self.write_depth(self.channels.depth, frame.time_ns, size, "32FC1", 4)?;
+            }
         }
-        let depth = RawImage {
-            timestamp: stamp,
-            frame_id: frames::CAMERA.into(),
-            width: cam.width,
-            height: cam.height,
-            encoding: "32FC1".into(),
-            step: cam.width * 4,
-            data: depth_bytes.into(),
-        };
-        self.write_proto(self.channels.depth, frame.time_ns, &depth)?;
 
         let calibration = CameraCalibration {
             timestamp: stamp,
@@ -211,6 +239,30 @@ impl SequenceWriter {
         Ok(())
     }
 
+    /// Wraps `self.depth_buf` (`bytes_per_pixel` a pixel) in a `RawImage` on `channel`.
+    fn write_depth(
+        &mut self,
+        channel: u16,
+        time_ns: u64,
+        (width, height): (u32, u32),
+        encoding: &str,
+        bytes_per_pixel: u32,
+    ) -> Result<(), DatasetError> {
+        let message = RawImage {
+            timestamp: Some(timestamp(time_ns)),
+            frame_id: frames::CAMERA.into(),
+            width,
+            height,
+            encoding: encoding.into(),
+            step: width * bytes_per_pixel,
+            // Moved in and out again: `Bytes` from a `Vec` and back reuses the allocation.
+            data: std::mem::take(&mut self.depth_buf).into(),
+        };
+        let written = self.write_proto(channel, time_ns, &message);
+        self.depth_buf = message.data.into();
+        written
+    }
+
     /// Writes one IMU sample.
     pub fn write_imu(&mut self, time_ns: u64, imu: &Imu) -> Result<(), DatasetError> {
         self.write_json(self.channels.imu, time_ns, imu)
@@ -227,6 +279,7 @@ impl SequenceWriter {
         Some(match topic {
             topics::IMAGE => c.image,
             topics::DEPTH => c.depth,
+            topics::DEPTH_EXACT => c.depth_exact,
             topics::CALIBRATION => c.calibration,
             topics::TF => c.tf,
             topics::STATE => c.state,
@@ -404,6 +457,7 @@ fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<Channels, mc
     Ok(Channels {
         image: add_proto::<CompressedImage>(mcap, topics::IMAGE)?,
         depth: add_proto::<RawImage>(mcap, topics::DEPTH)?,
+        depth_exact: add_proto::<RawImage>(mcap, topics::DEPTH_EXACT)?,
         calibration: add_proto::<CameraCalibration>(mcap, topics::CALIBRATION)?,
         tf: add_proto::<FrameTransforms>(mcap, topics::TF)?,
         state: add_json(

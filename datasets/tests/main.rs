@@ -8,7 +8,7 @@ use std::path::Path;
 use depthgen_datasets::image::{PngLevel, encode_png_rgb};
 use depthgen_datasets::writer::{CameraFrame, Transform};
 use depthgen_datasets::{
-    ChunkCompression, DatasetError, DroneState, Imu, Labels, Motors, SequenceReader,
+    ChunkCompression, DatasetError, DepthStorage, DroneState, Imu, Labels, Motors, SequenceReader,
     SequenceWriter, WriterOptions,
 };
 use depthgen_deploy::PinholeCamera;
@@ -62,10 +62,20 @@ fn image(k: usize) -> (Vec<u8>, Vec<f32>) {
 }
 
 fn write_sequence(path: &Path, frames: usize, compression: ChunkCompression) {
+    write_sequence_with(path, frames, compression, DepthStorage::Coded);
+}
+
+fn write_sequence_with(
+    path: &Path,
+    frames: usize,
+    compression: ChunkCompression,
+    depth: DepthStorage,
+) {
     let options = WriterOptions {
         compression,
         compression_level: 0,
         chunk_size: 1 << 16,
+        depth,
     };
     let camera = PinholeCamera::from_fovy(W, H, 60.0);
     let mut writer = SequenceWriter::create(path, &options).unwrap();
@@ -119,14 +129,16 @@ fn write_sequence(path: &Path, frames: usize, compression: ChunkCompression) {
 
 #[test]
 fn frames_round_trip_in_order_and_by_random_access() {
-    for compression in [
-        ChunkCompression::Zstd,
-        ChunkCompression::Lz4,
-        ChunkCompression::None,
-    ] {
+    let cases = [
+        (ChunkCompression::Zstd, DepthStorage::Coded),
+        (ChunkCompression::Lz4, DepthStorage::Coded),
+        (ChunkCompression::None, DepthStorage::Coded),
+        (ChunkCompression::Zstd, DepthStorage::Raw32),
+    ];
+    for (compression, storage) in cases {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("seq-00000.mcap");
-        write_sequence(&path, 40, compression);
+        write_sequence_with(&path, 40, compression, storage);
         assert!(!dir.path().join("seq-00000.mcap.tmp").exists());
         let mut reader = SequenceReader::open(&path).unwrap();
         assert_eq!(reader.len(), 40);
@@ -134,14 +146,8 @@ fn frames_round_trip_in_order_and_by_random_access() {
             let frame = reader.frame(k).unwrap();
             let (rgb, depth) = image(k);
             assert_eq!(frame.rgb, rgb);
-            assert_eq!(frame.depth.len(), depth.len());
-            assert!(
-                frame
-                    .depth
-                    .iter()
-                    .zip(&depth)
-                    .all(|(a, b)| a == b || (a.is_infinite() && b.is_infinite()))
-            );
+            let bits = |d: &[f32]| d.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&frame.depth), bits(&depth), "{storage:?}");
             assert_eq!(frame.state, state(k));
             assert_eq!(frame.labels, labels(k));
             assert_eq!(frame.time_ns, k as u64 * 16_666_667);
@@ -156,12 +162,49 @@ fn frames_round_trip_in_order_and_by_random_access() {
             PinholeCamera::from_fovy(W, H, 60.0)
         );
         assert_eq!(reader.metadata("test").unwrap().unwrap()["seed"], "7");
-        assert_eq!(SequenceReader::verify(&path).unwrap(), 40 * 9);
+        let per_frame = match storage {
+            DepthStorage::Coded => 10,
+            DepthStorage::Raw32 => 9,
+        };
+        assert_eq!(SequenceReader::verify(&path).unwrap(), 40 * per_frame);
         assert!(matches!(
             reader.frame(40),
             Err(DatasetError::FrameOutOfRange { .. })
         ));
     }
+}
+
+#[test]
+fn the_depth_preview_is_16_bit_millimetres_foxglove_reads() {
+    use foxglove::messages::RawImage;
+    use prost::Message as _;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seq-00000.mcap");
+    write_sequence(&path, 3, ChunkCompression::Zstd);
+    let reader = SequenceReader::open(&path).unwrap();
+    let previews = reader.raw_messages("/camera/depth").unwrap();
+    assert_eq!(previews.len(), 3);
+    let msg = RawImage::decode(previews[2].1.as_slice()).unwrap();
+    assert_eq!(
+        (msg.encoding.as_str(), msg.width, msg.height),
+        ("16UC1", W, H)
+    );
+    assert_eq!(msg.step, W * 2);
+    let (_, depth) = image(2);
+    for (i, d) in depth.iter().enumerate() {
+        let mm = u16::from_le_bytes([msg.data[2 * i], msg.data[2 * i + 1]]);
+        // 0 is no return; otherwise the nearest millimetre.
+        let expected = if d.is_finite() {
+            (d * 1e3).round() as u16
+        } else {
+            0
+        };
+        assert_eq!(mm, expected, "pixel {i}");
+    }
+    let exact = reader.raw_messages("/camera/depth_exact").unwrap();
+    let msg = RawImage::decode(exact[0].1.as_slice()).unwrap();
+    assert_eq!(msg.encoding, depthgen_datasets::depth_codec::ENCODING);
+    assert_eq!(msg.data.len(), (W * H * 4) as usize);
 }
 
 #[test]

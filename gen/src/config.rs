@@ -1,7 +1,7 @@
 use std::path::Path;
 
 use depthgen_datasets::image::PngLevel;
-use depthgen_datasets::{ChunkCompression, WriterOptions};
+use depthgen_datasets::{ChunkCompression, DepthStorage, WriterOptions};
 use depthgen_deploy::{CollisionModel, QuadrotorParams};
 use serde::{Deserialize, Serialize};
 
@@ -131,6 +131,8 @@ pub struct OutputConfig {
     pub compression: ChunkCompression,
     pub compression_level: u32,
     pub chunk_size_bytes: u64,
+    /// `coded`: exact depth losslessly coded + a 16-bit mm preview; `raw32`: plain 32FC1.
+    pub depth: DepthStorage,
 }
 
 impl Default for OutputConfig {
@@ -141,6 +143,7 @@ impl Default for OutputConfig {
             compression: w.compression,
             compression_level: w.compression_level,
             chunk_size_bytes: w.chunk_size,
+            depth: w.depth,
         }
     }
 }
@@ -152,6 +155,7 @@ impl OutputConfig {
             compression: self.compression,
             compression_level: self.compression_level,
             chunk_size: self.chunk_size_bytes,
+            depth: self.depth,
         }
     }
 }

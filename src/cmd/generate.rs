@@ -217,6 +217,8 @@ fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
             "png_ms_per_frame": ms(t.encode_s),
             "write_ms_per_frame": ms(t.write_s),
             "bytes_per_frame": (t.bytes as f64 / frames).round(),
+            "depth_storage": cfg.output.depth,
+            "anchor": format!("benches/anchors/run.sh render {height} {width}"),
         });
         outln!("{line}");
     }

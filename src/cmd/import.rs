@@ -101,6 +101,9 @@ struct CommonArgs {
     /// Chunk compression of the sequences.
     #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
     compression: CompressionArg,
+    /// How the exact depth is stored.
+    #[arg(long, value_enum, default_value_t = DepthStorageArg::Coded)]
+    depth_storage: DepthStorageArg,
     /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
@@ -174,6 +177,17 @@ struct BenchArgs {
     /// Chunk compression of the imported sequences.
     #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
     compression: CompressionArg,
+    /// How the exact depth is stored.
+    #[arg(long, value_enum, default_value_t = DepthStorageArg::Coded)]
+    depth_storage: DepthStorageArg,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum DepthStorageArg {
+    /// Exact f32 losslessly coded on /camera/depth_exact, a 16-bit mm preview on /camera/depth.
+    Coded,
+    /// Exact f32 as plain 32FC1 on /camera/depth (format 1's layout, 2-4x the bytes).
+    Raw32,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -187,9 +201,13 @@ enum CompressionArg {
 }
 
 impl CompressionArg {
-    fn writer(self) -> depthgen_datasets::WriterOptions {
+    fn writer(self, depth: DepthStorageArg) -> depthgen_datasets::WriterOptions {
         use depthgen_datasets::ChunkCompression as C;
         depthgen_datasets::WriterOptions {
+            depth: match depth {
+                DepthStorageArg::Coded => depthgen_datasets::DepthStorage::Coded,
+                DepthStorageArg::Raw32 => depthgen_datasets::DepthStorage::Raw32,
+            },
             compression: match self {
                 Self::Zstd => C::Zstd,
                 Self::Lz4 => C::Lz4,
@@ -220,7 +238,7 @@ fn settings_of(common: &CommonArgs) -> anyhow::Result<ImportSettings> {
             CropArg::Eigen => Crop::Eigen,
             CropArg::Border => Crop::Border,
         },
-        writer: common.compression.writer(),
+        writer: common.compression.writer(common.depth_storage),
         ..ImportSettings::default()
     };
     settings
@@ -371,7 +389,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
     let open_s = started.elapsed().as_secs_f64();
     let settings = ImportSettings {
-        writer: args.compression.writer(),
+        writer: args.compression.writer(args.depth_storage),
         ..ImportSettings::default()
     };
     let summary = import(&source, &settings, &out, false, &|_| {})?;
@@ -385,6 +403,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         "threads": rayon::current_num_threads(),
         "source_deflate": !args.uncompressed,
         "compression": format!("{:?}", args.compression).to_lowercase(),
+        "depth_storage": format!("{:?}", args.depth_storage).to_lowercase(),
         "mat_bytes": mat_bytes,
         "write_synthetic_s": write_s,
         "open_and_hash_s": open_s,

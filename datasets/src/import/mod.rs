@@ -9,6 +9,8 @@
 //! flying into it at that speed.
 
 /// BTS, fast-depth and generic RGB-D folders.
+/// Direct chunk reads of HDF5 datasets, inflated outside HDF5's lock.
+mod chunks;
 pub mod folders;
 /// The NYU Depth V2 labeled set (`nyu_depth_v2_labeled.mat`, HDF5) and `splits.mat` (MATLAB v5).
 pub mod nyu;

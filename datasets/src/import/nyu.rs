@@ -9,10 +9,11 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use depthgen_deploy::PinholeCamera;
-use hdf5::types::{IntSize, TypeDescriptor};
+use hdf5::types::{FloatSize, IntSize, TypeDescriptor};
 use hdf5::{Dataset, File, ObjectReference1, ReferencedObject};
 use ndarray::{Ix2, Ix3, s};
 
+use super::chunks::ChunkedDataset;
 use super::{FrameSource, NYU_CAMERA, RgbdFrame, Scene, SourceFile, sensor_depth};
 use crate::fsio::sha256_file;
 use crate::{DatasetError, Split};
@@ -49,6 +50,9 @@ pub struct NyuLabeled {
     file_name: String,
     images: Dataset,
     depths: Dataset,
+    /// The same datasets read chunk by chunk outside HDF5's lock, where their layout allows.
+    images_chunks: Option<ChunkedDataset>,
+    depths_chunks: Option<ChunkedDataset>,
     depth: NyuDepth,
     /// Frames in the file.
     count: usize,
@@ -278,9 +282,15 @@ impl NyuLabeled {
                 })
             })
             .collect::<Result<_, DatasetError>>()?;
+        let is_f32 = depths
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .is_ok_and(|d| d == TypeDescriptor::Float(FloatSize::U4));
         Ok(Self {
             path: mat.to_path_buf(),
             file_name: name_of(mat),
+            images_chunks: ChunkedDataset::new(&images, 1),
+            depths_chunks: is_f32.then(|| ChunkedDataset::new(&depths, 4)).flatten(),
             images,
             depths,
             depth,
@@ -306,32 +316,51 @@ impl NyuLabeled {
     /// H x W, missing depth as +inf.
     pub fn frame(&self, i: usize) -> Result<RgbdFrame, DatasetError> {
         let (w, h) = (self.width, self.height);
-        let planes = self
-            .images
-            .read_slice::<u8, _, Ix3>(s![i, .., .., ..])
-            .map_err(|e| err(&self.path, format!("`images` frame {}: {e}", i + 1)))?;
-        let planes = planes.as_standard_layout();
-        let planes = planes.as_slice().expect("standard layout");
-        let rgb = interleave_columns(planes, (w, h));
-        let d = self
-            .depths
-            .read_slice::<f32, _, Ix2>(s![i, .., ..])
-            .map_err(|e| {
-                err(
-                    &self.path,
-                    format!("`{}` frame {}: {e}", self.depth.dataset(), i + 1),
-                )
-            })?;
-        let d = d.as_standard_layout();
-        let d = d.as_slice().expect("standard layout");
+        let rgb = interleave_columns(&self.planes(i)?, (w, h));
+        let d = self.depth_columns(i)?;
         let mut depth = vec![0f32; w * h];
-        transpose_tiles(d, (w, h), &mut depth, 1, sensor_depth);
+        transpose_tiles(&d, (w, h), &mut depth, 1, sensor_depth);
         Ok(RgbdFrame {
             width: w,
             height: h,
             rgb,
             depth,
         })
+    }
+
+    /// Frame `i`'s colour planes (3, W, H), column-major as stored.
+    fn planes(&self, i: usize) -> Result<Vec<u8>, DatasetError> {
+        let what = |e: String| err(&self.path, format!("`images` frame {}: {e}", i + 1));
+        if let Some(chunks) = &self.images_chunks {
+            return chunks.read(i).map_err(what);
+        }
+        let planes = self
+            .images
+            .read_slice::<u8, _, Ix3>(s![i, .., .., ..])
+            .map_err(|e| what(e.to_string()))?;
+        Ok(planes.as_standard_layout().iter().copied().collect())
+    }
+
+    /// Frame `i`'s depth (W, H) in metres, column-major as stored.
+    fn depth_columns(&self, i: usize) -> Result<Vec<f32>, DatasetError> {
+        let what = |e: String| {
+            err(
+                &self.path,
+                format!("`{}` frame {}: {e}", self.depth.dataset(), i + 1),
+            )
+        };
+        if let Some(chunks) = &self.depths_chunks {
+            let bytes = chunks.read(i).map_err(what)?;
+            return Ok(bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect());
+        }
+        let d = self
+            .depths
+            .read_slice::<f32, _, Ix2>(s![i, .., ..])
+            .map_err(|e| what(e.to_string()))?;
+        Ok(d.as_standard_layout().iter().copied().collect())
     }
 }
 

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Runs one same-machine anchor (what a user would run instead of depthgen) in a Python venv kept
+# outside the repository, installing its packages on first use. Prints the anchor's JSON line.
+#   benches/anchors/run.sh render [H W]    MuJoCo's Python renderer on a depthgen world (needs target/release/depthgen)
+#   benches/anchors/run.sh decoder         PyTorch training of the depthwise decoder
+#   benches/anchors/run.sh encoder [HxW B] transformers' ViT-S/14 (PyTorch) on the CPU
+#   benches/anchors/run.sh ort [HxW B]     the same model through onnxruntime
+set -euo pipefail
+here="$(cd "$(dirname "$0")" && pwd)"
+repo="$(cd "$here/../.." && pwd)"
+venv="${DEPTHGEN_ANCHOR_VENV:-${XDG_CACHE_HOME:-$HOME/.cache}/depthgen-anchors}"
+threads="${THREADS:-2}"
+which="${1:-}"
+shift || true
+
+need() {
+  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+  "$venv/bin/python" -c "import $1" 2>/dev/null || "$venv/bin/pip" install -q "${@:2}"
+}
+
+case "$which" in
+  render)
+    need mujoco mujoco==3.17.0 numpy
+    h="${1:-544}"; w="${2:-960}"
+    bin="$repo/target/release/depthgen"
+    [ -x "$bin" ] || { echo "build depthgen first: cargo build --release --bin depthgen" >&2; exit 2; }
+    world="$(mktemp -d)/world.xml"
+    "$bin" world --seed 0 --with-drone --out "$world" >/dev/null
+    "$venv/bin/python" "$here/mujoco_render_bench.py" "$world" "$h" "$w" 240
+    ;;
+  decoder)
+    need torch torch --index-url https://download.pytorch.org/whl/cpu
+    "$venv/bin/python" "$here/torch_decoder_bench.py" "$threads"
+    ;;
+  encoder)
+    need transformers torch transformers
+    "$venv/bin/python" "$here/torch_encoder_bench.py" "${1:-266x476}" "${2:-4}" "$threads"
+    ;;
+  ort)
+    need onnxruntime torch transformers onnx onnxruntime
+    "$venv/bin/python" "$here/ort_encoder_bench.py" "${1:-266x476}" "${2:-4}" "$threads"
+    ;;
+  *)
+    sed -n '2,8p' "$0" >&2
+    exit 2
+    ;;
+esac
