@@ -168,7 +168,7 @@ fn manifest_property(dir: &Path, base: &Value, edits: &[Edit]) -> Result<(), Tes
 }
 
 /// TOML keys of the generator config and values that stress them.
-const GEN_KEYS: [(&str, &str); 20] = [
+const GEN_KEYS: [(&str, &str); 21] = [
     ("", "sequences"),
     ("", "frames"),
     ("", "duration_s"),
@@ -189,6 +189,7 @@ const GEN_KEYS: [(&str, &str); 20] = [
     ("labels", "s"),
     ("quadrotor", "mass_kg"),
     ("output", "chunk_size_bytes"),
+    ("output", "depth"),
 ];
 const TOML_VALUES: [&str; 14] = [
     "0",
