@@ -30,6 +30,9 @@ enum Pipeline {
     ShuffleDeflate,
 }
 
+/// An inflated chunk and its offset in the dataset.
+type CachedChunk = (Vec<u64>, Arc<Vec<u8>>);
+
 /// A chunked dataset read by first-axis index, with the chunk last inflated kept for the next
 /// index it also covers.
 #[derive(Debug)]
@@ -40,7 +43,7 @@ pub(crate) struct ChunkedDataset {
     element: usize,
     pipeline: Pipeline,
     chunks: HashMap<Vec<u64>, ChunkEntry>,
-    last: Mutex<Option<(Vec<u64>, Arc<Vec<u8>>)>>,
+    last: Mutex<Option<CachedChunk>>,
 }
 
 impl ChunkedDataset {
