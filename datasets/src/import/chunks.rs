@@ -2,7 +2,7 @@
 //!
 //! `Dataset::read_slice` runs HDF5's filter pipeline (zlib) inside the library's global lock, so
 //! parallel import threads inflated one frame at a time. Here only the raw chunk bytes are read
-//! under the lock (`H5Dread_chunk`); inflating (zlib-rs) and unshuffling run on the caller's
+//! under the lock (`H5Dread_chunk`); inflating (libdeflate) and unshuffling run on the caller's
 //! thread. Datasets outside this path (not chunked, other filters, big-endian data) return
 //! `None` from [`ChunkedDataset::new`] and are read through HDF5 as before.
 
@@ -232,14 +232,13 @@ impl ChunkedDataset {
     }
 }
 
-/// zlib-wrapped deflate (HDF5's deflate filter) into exactly `expected` bytes.
+/// zlib-wrapped deflate (HDF5's deflate filter, adler32 checked) into exactly `expected` bytes,
+/// with libdeflate: whole-buffer inflation, about twice zlib's rate on image data.
 fn inflate(raw: &[u8], expected: usize) -> Result<Vec<u8>, String> {
     let mut out = vec![0u8; expected];
-    let (done, code) = zlib_rs::decompress_slice(&mut out, raw, zlib_rs::InflateConfig::default());
-    if code != zlib_rs::ReturnCode::Ok {
-        return Err(format!("deflate stream does not inflate: {code:?}"));
-    }
-    let n = done.len();
+    let n = libdeflater::Decompressor::new()
+        .zlib_decompress(raw, &mut out)
+        .map_err(|e| format!("deflate stream does not inflate: {e:?}"))?;
     out.truncate(n);
     Ok(out)
 }
