@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs one same-machine anchor (what a user would run instead of depthgen) in a Python venv kept
 # outside the repository, installing its packages on first use. Prints the anchor's JSON line.
-#   benches/anchors/run.sh render [H W]    MuJoCo's Python renderer on a depthgen world (needs target/release/depthgen)
+#   benches/anchors/run.sh render [H W [SEED:SEQ ...]]  MuJoCo's Python renderer on `gen --seed SEED`'s scenes (needs target/release/depthgen)
 #   benches/anchors/run.sh decoder         PyTorch training of the depthwise decoder
 #   benches/anchors/run.sh encoder [HxW B] transformers' ViT-S/14 (PyTorch) on the CPU
 #   benches/anchors/run.sh ort [HxW B]     the same model through onnxruntime
@@ -22,11 +22,27 @@ case "$which" in
   render)
     need mujoco mujoco==3.17.0 numpy
     h="${1:-544}"; w="${2:-960}"
+    shift 2 || shift $#
     bin="$repo/target/release/depthgen"
     [ -x "$bin" ] || { echo "build depthgen first: cargo build --release --bin depthgen" >&2; exit 2; }
-    world="$(mktemp -d)/world.xml"
-    "$bin" world --seed 0 --with-drone --out "$world" >/dev/null
-    "$venv/bin/python" "$here/mujoco_render_bench.py" "$world" "$h" "$w" 240
+    # The scenes `depthgen gen --bench` flew (SEED:SEQUENCE, from its `anchor` field), else 0:0.
+    worlds=("$@"); [ ${#worlds[@]} -gt 0 ] || worlds=("0:0")
+    tmp="$(mktemp -d)"; trap 'rm -rf "$tmp"' EXIT
+    for world in "${worlds[@]}"; do
+      seed="${world%%:*}"; sequence="${world#*:}"
+      "$bin" world --seed "$seed" --sequence "${sequence:-0}" --with-drone --out "$tmp/w.xml" >/dev/null
+      "$venv/bin/python" "$here/mujoco_render_bench.py" "$tmp/w.xml" "$h" "$w" 120 >>"$tmp/runs.jsonl"
+    done
+    # One line over all worlds: frames / total time.
+    "$venv/bin/python" - "$tmp/runs.jsonl" "${worlds[*]}" <<'PY'
+import json, sys
+runs = [json.loads(l) for l in open(sys.argv[1])]
+frames = sum(r["frames"] for r in runs)
+seconds = sum(r["frames"] / r["frames_per_s"] for r in runs)
+print(json.dumps({"anchor": "mujoco-python", "mujoco": runs[0]["mujoco"], "resolution": runs[0]["resolution"],
+                  "worlds": sys.argv[2].split(), "frames": frames, "frames_per_s": frames / seconds,
+                  "per_world_frames_per_s": [round(r["frames_per_s"], 1) for r in runs]}))
+PY
     ;;
   decoder)
     need torch torch --index-url https://download.pytorch.org/whl/cpu

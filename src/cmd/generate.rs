@@ -218,7 +218,13 @@ fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
             "write_ms_per_frame": ms(t.write_s),
             "bytes_per_frame": (t.bytes as f64 / frames).round(),
             "depth_storage": cfg.output.depth,
-            "anchor": format!("benches/anchors/run.sh render {height} {width}"),
+            "anchor": format!(
+                "benches/anchors/run.sh render {height} {width} {}",
+                (0..cfg.sequences)
+                    .map(|i| format!("{}:{i}", cfg.seed))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            ),
         });
         outln!("{line}");
     }

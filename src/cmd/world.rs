@@ -24,6 +24,10 @@ pub struct WorldArgs {
     /// Add the quadrotor at the start of a planned flight.
     #[arg(long)]
     with_drone: bool,
+    /// With --with-drone: the scene of sequence I of a `gen --seed SEED` dataset (default
+    /// settings), the drone at the start of its flight.
+    #[arg(long, default_value_t = 0, requires = "with_drone")]
+    sequence: u32,
     /// Output MJCF file.
     #[arg(long, default_value = "world.xml")]
     out: PathBuf,
@@ -38,7 +42,7 @@ pub fn run(args: &WorldArgs) -> anyhow::Result<()> {
     cfg.validate()?;
     let xml = if args.with_drone {
         cfg.seed = args.seed;
-        SequencePlan::new(&cfg, 0)?.scene_mjcf(&cfg)
+        SequencePlan::new(&cfg, args.sequence)?.scene_mjcf(&cfg)
     } else {
         let family = args.family.unwrap_or(Family::ALL[(args.seed % 3) as usize]);
         World::generate(args.seed, family, &cfg.world).to_mjcf()
