@@ -261,6 +261,24 @@ impl SequenceReader {
         })
     }
 
+    /// Decodes only the RGB image of frame `index` (width, height, row-major RGB): what the
+    /// encoder and the scratch baseline read, without the depth, state and labels.
+    pub fn image(&mut self, index: usize) -> Result<(u32, u32, Vec<u8>), DatasetError> {
+        let at = *self
+            .frames
+            .get(index)
+            .ok_or(DatasetError::FrameOutOfRange {
+                path: self.path.clone(),
+                index,
+                frames: self.frames.len(),
+            })?;
+        let image_id = self.channel_id(topics::IMAGE)?;
+        let path = self.path.clone();
+        let image = CompressedImage::decode(self.message(image_id, at.image)?)
+            .map_err(|e| DatasetError::corrupt(&path, e))?;
+        decode_png_rgb(&image.data).map_err(|e| DatasetError::corrupt(&path, e))
+    }
+
     /// Iterates over all frames in order.
     pub fn frames(&mut self) -> impl Iterator<Item = Result<Frame, DatasetError>> + '_ {
         (0..self.len()).map(move |i| self.frame(i))

@@ -146,6 +146,7 @@ fn frames_round_trip_in_order_and_by_random_access() {
             let frame = reader.frame(k).unwrap();
             let (rgb, depth) = image(k);
             assert_eq!(frame.rgb, rgb);
+            assert_eq!(reader.image(k).unwrap(), (W, H, rgb.clone()));
             let bits = |d: &[f32]| d.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&frame.depth), bits(&depth), "{storage:?}");
             assert_eq!(frame.state, state(k));

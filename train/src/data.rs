@@ -335,13 +335,13 @@ fn read_rgb(
     let (oh, ow) = (feature_hw.0 * SCRATCH_STRIDE, feature_hw.1 * SCRATCH_STRIDE);
     let mut out = Vec::with_capacity(reader.len() * 3 * oh * ow);
     for k in 0..reader.len() {
-        let f = reader.frame(k)?;
-        if f.rgb.len() != (f.width * f.height * 3) as usize {
+        let (width, height, rgb) = reader.image(k)?;
+        if rgb.len() != (width * height * 3) as usize {
             return Err(invalid(path, "frame size differs from its image"));
         }
         out.extend(resize_area_chw(
-            &f.rgb,
-            (f.height as usize, f.width as usize),
+            &rgb,
+            (height as usize, width as usize),
             (oh, ow),
         ));
     }

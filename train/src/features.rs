@@ -290,35 +290,41 @@ fn encode_sequence(
         Layers::Last => vec![3],
         Layers::All => vec![0, 1, 2, 3],
     };
-    let mut start = 0;
-    while start < frames {
-        let end = (start + opts.batch.max(1)).min(frames);
-        let mut inputs = Vec::with_capacity(end - start);
-        for k in start..end {
-            let f = reader.frame(k)?;
-            inputs.push(preprocess(
-                &f.rgb,
-                (f.height as usize, f.width as usize),
-                opts.input,
-                device,
-            )?);
-        }
-        let batch = Tensor::cat(&inputs, 0)?;
-        let layers = encoder.forward(&batch)?;
-        for (slot, &li) in layer_index.iter().enumerate() {
-            let bytes = tensor_bytes(&layers[li], opts.precision)?;
-            if slot == 0 {
-                out.write_all(&bytes).map_err(io(&tmp))?;
-            } else {
-                layer_files[slot - 1]
-                    .1
-                    .write_all(&bytes)
-                    .map_err(io(&tmp))?;
+    // A second thread reads, decodes and resizes the next batch while the encoder runs this one.
+    let step = opts.batch.max(1);
+    let input = opts.input;
+    std::thread::scope(|scope| -> Result<(), FeatureError> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, Tensor), FeatureError>>(1);
+        scope.spawn(move || {
+            for start in (0..frames).step_by(step) {
+                let batch = read_batch(reader, start..(start + step).min(frames), input, device);
+                let failed = batch.is_err();
+                // A closed channel means the encoder side stopped: nothing more to read.
+                if tx.send(batch.map(|b| (start, b))).is_err() || failed {
+                    return;
+                }
             }
+        });
+        for batch in rx {
+            let (start, batch) = batch?;
+            let n = batch.dim(0)?;
+            let layers = encoder.forward(&batch)?;
+            for (slot, &li) in layer_index.iter().enumerate() {
+                let bytes = tensor_bytes(&layers[li], opts.precision)?;
+                if slot == 0 {
+                    out.write_all(&bytes).map_err(io(&tmp))?;
+                } else {
+                    layer_files[slot - 1]
+                        .1
+                        .write_all(&bytes)
+                        .map_err(io(&tmp))?;
+                }
+            }
+            (opts.progress)(n as u64);
+            debug_assert!(start + n <= frames);
         }
-        (opts.progress)((end - start) as u64);
-        start = end;
-    }
+        Ok(())
+    })?;
     for (p, mut f) in layer_files {
         f.flush().map_err(io(&p))?;
         drop(f);
@@ -337,6 +343,27 @@ fn encode_sequence(
     std::fs::rename(&tmp, path).map_err(io(path))?;
     temporaries.keep();
     Ok(())
+}
+
+/// Frames `range` of `reader` as one preprocessed encoder batch (N, 3, h, w).
+fn read_batch(
+    reader: &mut SequenceReader,
+    range: std::ops::Range<usize>,
+    input: (usize, usize),
+    device: &Device,
+) -> Result<Tensor, FeatureError> {
+    let inputs = range
+        .map(|k| {
+            let (width, height, rgb) = reader.image(k)?;
+            Ok(preprocess(
+                &rgb,
+                (height as usize, width as usize),
+                input,
+                device,
+            )?)
+        })
+        .collect::<Result<Vec<_>, FeatureError>>()?;
+    Ok(Tensor::cat(&inputs, 0)?)
 }
 
 /// The little-endian bytes of a feature map; a non-finite value (NaN weights, an f16 overflow)
