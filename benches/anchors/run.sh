@@ -18,6 +18,11 @@ need() {
   "$venv/bin/python" -c "import $1" 2>/dev/null || "$venv/bin/pip" install -q "${@:2}"
 }
 
+# torch's CPU-only wheels where its index is reachable, else PyPI's.
+need_torch() {
+  need torch torch --index-url https://download.pytorch.org/whl/cpu || need torch torch
+}
+
 case "$which" in
   render)
     need mujoco mujoco==3.17.0 numpy
@@ -45,15 +50,17 @@ print(json.dumps({"anchor": "mujoco-python", "mujoco": runs[0]["mujoco"], "resol
 PY
     ;;
   decoder)
-    need torch torch --index-url https://download.pytorch.org/whl/cpu
+    need_torch
     "$venv/bin/python" "$here/torch_decoder_bench.py" "$threads"
     ;;
   encoder)
-    need transformers torch transformers
+    need_torch
+    need transformers transformers
     "$venv/bin/python" "$here/torch_encoder_bench.py" "${1:-266x476}" "${2:-4}" "$threads"
     ;;
   ort)
-    need onnxruntime torch transformers onnx onnxruntime
+    need_torch
+    need onnxruntime transformers onnx onnxruntime
     "$venv/bin/python" "$here/ort_encoder_bench.py" "${1:-266x476}" "${2:-4}" "$threads"
     ;;
   *)
