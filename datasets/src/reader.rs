@@ -224,16 +224,20 @@ impl SequenceReader {
             })
     }
 
-    /// Decodes frame `index`: RGB, depth and state.
-    pub fn frame(&mut self, index: usize) -> Result<Frame, DatasetError> {
-        let at = *self
-            .frames
+    fn location(&self, index: usize) -> Result<FrameLocation, DatasetError> {
+        self.frames
             .get(index)
+            .copied()
             .ok_or(DatasetError::FrameOutOfRange {
                 path: self.path.clone(),
                 index,
                 frames: self.frames.len(),
-            })?;
+            })
+    }
+
+    /// Decodes frame `index`: RGB, depth and state.
+    pub fn frame(&mut self, index: usize) -> Result<Frame, DatasetError> {
+        let at = self.location(index)?;
         let (image_id, state_id, labels_id) = (
             self.channel_id(topics::IMAGE)?,
             self.channel_id(topics::STATE)?,
@@ -264,14 +268,7 @@ impl SequenceReader {
     /// Decodes only the RGB image of frame `index` (width, height, row-major RGB): what the
     /// encoder and the scratch baseline read, without the depth, state and labels.
     pub fn image(&mut self, index: usize) -> Result<(u32, u32, Vec<u8>), DatasetError> {
-        let at = *self
-            .frames
-            .get(index)
-            .ok_or(DatasetError::FrameOutOfRange {
-                path: self.path.clone(),
-                index,
-                frames: self.frames.len(),
-            })?;
+        let at = self.location(index)?;
         let image_id = self.channel_id(topics::IMAGE)?;
         let path = self.path.clone();
         let image = CompressedImage::decode(self.message(image_id, at.image)?)
