@@ -101,8 +101,9 @@ struct CommonArgs {
     /// Chunk compression of the sequences.
     #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
     compression: CompressionArg,
-    /// How the exact depth is stored.
-    #[arg(long, value_enum, default_value_t = DepthStorageArg::Coded)]
+    /// How the exact depth is stored (plain 32FC1 by default: sensor depth is too noisy for the
+    /// coding to pay).
+    #[arg(long, value_enum, default_value_t = DepthStorageArg::Raw32)]
     depth_storage: DepthStorageArg,
     /// No progress bar or summary.
     #[arg(long)]
@@ -177,8 +178,9 @@ struct BenchArgs {
     /// Chunk compression of the imported sequences.
     #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
     compression: CompressionArg,
-    /// How the exact depth is stored.
-    #[arg(long, value_enum, default_value_t = DepthStorageArg::Coded)]
+    /// How the exact depth is stored (plain 32FC1 by default: sensor depth is too noisy for the
+    /// coding to pay).
+    #[arg(long, value_enum, default_value_t = DepthStorageArg::Raw32)]
     depth_storage: DepthStorageArg,
 }
 
@@ -186,7 +188,7 @@ struct BenchArgs {
 enum DepthStorageArg {
     /// Exact f32 losslessly coded on /camera/depth_exact, a 16-bit mm preview on /camera/depth.
     Coded,
-    /// Exact f32 as plain 32FC1 on /camera/depth (format 1's layout, 2-4x the bytes).
+    /// Exact f32 as plain 32FC1 on /camera/depth (format 1's layout; the smaller one for noisy sensor depth).
     Raw32,
 }
 

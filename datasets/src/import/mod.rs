@@ -119,7 +119,12 @@ impl Default for ImportSettings {
             seed: 0,
             crop: Crop::None,
             png: PngLevel::Fast,
-            writer: WriterOptions::default(),
+            // Sensor depth is noisy per pixel: the gradient coding makes it larger, not smaller
+            // (1.44 vs 1.15 MB a 640 x 480 frame in `import bench`), so imports keep plain 32FC1.
+            writer: WriterOptions {
+                depth: crate::DepthStorage::Raw32,
+                ..WriterOptions::default()
+            },
         }
     }
 }
