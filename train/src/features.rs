@@ -294,19 +294,19 @@ fn encode_sequence(
     let step = opts.batch.max(1);
     let input = opts.input;
     std::thread::scope(|scope| -> Result<(), FeatureError> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, Tensor), FeatureError>>(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Tensor, FeatureError>>(1);
         scope.spawn(move || {
             for start in (0..frames).step_by(step) {
                 let batch = read_batch(reader, start..(start + step).min(frames), input, device);
                 let failed = batch.is_err();
                 // A closed channel means the encoder side stopped: nothing more to read.
-                if tx.send(batch.map(|b| (start, b))).is_err() || failed {
+                if tx.send(batch).is_err() || failed {
                     return;
                 }
             }
         });
         for batch in rx {
-            let (start, batch) = batch?;
+            let batch = batch?;
             let n = batch.dim(0)?;
             let layers = encoder.forward(&batch)?;
             for (slot, &li) in layer_index.iter().enumerate() {
@@ -321,7 +321,6 @@ fn encode_sequence(
                 }
             }
             (opts.progress)(n as u64);
-            debug_assert!(start + n <= frames);
         }
         Ok(())
     })?;

@@ -67,6 +67,11 @@ impl ChunkedDataset {
             [Filter::Shuffle, Filter::Deflate(_)] => Pipeline::ShuffleDeflate,
             _ => return None,
         };
+        // A chunk is inflated whole; larger ones than this are left to HDF5's own chunk cache.
+        const MAX_CHUNK_BYTES: usize = 256 << 20;
+        if chunk.iter().try_fold(element, |n, &c| n.checked_mul(c))? > MAX_CHUNK_BYTES {
+            return None;
+        }
         let mut chunks = HashMap::new();
         for k in 0..dataset.num_chunks()? {
             let info = dataset.chunk_info(k)?;
@@ -101,25 +106,15 @@ impl ChunkedDataset {
         let n_rest: usize = rest.iter().product();
         let mut out = vec![0u8; n_rest * self.element];
         let first = (i - i % self.chunk[0]) as u64;
-        // Every chunk of the slab: offsets over the axes after the first.
+        // Every chunk of the slab: corners over the axes after the first.
         let mut corner = vec![0usize; rest.len()];
         loop {
             let mut offset = vec![first];
             offset.extend(corner.iter().map(|&c| c as u64));
             let data = self.chunk_bytes(&offset)?;
             self.copy_slab(&data, i - first as usize, &corner, &mut out);
-            // Next chunk corner (odometer over the axes after the first).
-            let mut axis = rest.len();
-            loop {
-                if axis == 0 {
-                    return Ok(out);
-                }
-                axis -= 1;
-                corner[axis] += c_rest[axis];
-                if corner[axis] < rest[axis] {
-                    break;
-                }
-                corner[axis] = 0;
+            if !advance(&mut corner, c_rest, rest) {
+                return Ok(out);
             }
         }
     }
@@ -131,31 +126,22 @@ impl ChunkedDataset {
         let c_rest = &self.chunk[1..];
         let last = rest.len() - 1;
         let run = c_rest[last].min(rest[last] - corner[last]) * self.element;
-        // Iterate over the chunk's rows (all axes but the last) that are inside the dataset.
-        let mut row = vec![0usize; last];
+        // The chunk's rows (all axes but the last) that lie inside the dataset.
+        let rows: Vec<usize> = (0..last)
+            .map(|a| c_rest[a].min(rest[a] - corner[a]))
+            .collect();
+        let (mut row, ones) = (vec![0usize; last], vec![1usize; last]);
         loop {
-            let inside = (0..last).all(|a| corner[a] + row[a] < rest[a]);
-            if inside {
-                let (mut src, mut dst) = (within, 0usize);
-                for a in 0..last {
-                    src = src * c_rest[a] + row[a];
-                    dst = dst * rest[a] + corner[a] + row[a];
-                }
-                let src = src * c_rest[last] * self.element;
-                let dst = (dst * rest[last] + corner[last]) * self.element;
-                out[dst..dst + run].copy_from_slice(&data[src..src + run]);
+            let (mut src, mut dst) = (within, 0usize);
+            for a in 0..last {
+                src = src * c_rest[a] + row[a];
+                dst = dst * rest[a] + corner[a] + row[a];
             }
-            let mut axis = last;
-            loop {
-                if axis == 0 {
-                    return;
-                }
-                axis -= 1;
-                row[axis] += 1;
-                if row[axis] < c_rest[axis] {
-                    break;
-                }
-                row[axis] = 0;
+            let src = src * c_rest[last] * self.element;
+            let dst = (dst * rest[last] + corner[last]) * self.element;
+            out[dst..dst + run].copy_from_slice(&data[src..src + run]);
+            if !advance(&mut row, &ones, &rows) {
+                return;
             }
         }
     }
@@ -230,6 +216,19 @@ impl ChunkedDataset {
         }
         Ok((raw, mask))
     }
+}
+
+/// Steps the multi-index `index` (last axis fastest) by `step` within `limit`; false once it
+/// has wrapped round to all zeros.
+fn advance(index: &mut [usize], step: &[usize], limit: &[usize]) -> bool {
+    for axis in (0..index.len()).rev() {
+        index[axis] += step[axis];
+        if index[axis] < limit[axis] {
+            return true;
+        }
+        index[axis] = 0;
+    }
+    false
 }
 
 /// zlib-wrapped deflate (HDF5's deflate filter, adler32 checked) into exactly `expected` bytes,
