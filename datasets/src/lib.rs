@@ -29,7 +29,9 @@ pub use error::DatasetError;
 pub use manifest::{Manifest, SequenceEntry, Split};
 pub use messages::{DroneState, Imu, Labels, Motors};
 pub use reader::{Frame, SequenceReader};
-pub use writer::{ChunkCompression, DepthStorage, SequenceWriter, WriterOptions};
+pub use writer::{
+    BackgroundCommits, ChunkCompression, DepthStorage, SequenceWriter, UnsyncedFile, WriterOptions,
+};
 
 /// Version of the dataset layout; bumped on any incompatible change. 2: the exact depth moved to
 /// `/camera/depth_exact` (coded), `/camera/depth` became a 16UC1 preview.

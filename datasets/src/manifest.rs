@@ -247,6 +247,20 @@ pub struct SequenceEntry {
 impl SequenceEntry {
     /// Builds the entry of a finished sequence file: reads its record, hashes its bytes.
     pub fn from_file(path: &Path, total_sequences: u32) -> Result<Self, DatasetError> {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        Self::from_file_named(path, name, total_sequences)
+    }
+
+    /// [`SequenceEntry::from_file`] for bytes still under a temporary name: the entry is for
+    /// `file`, the name the bytes at `path` will be renamed to.
+    pub fn from_file_named(
+        path: &Path,
+        file: String,
+        total_sequences: u32,
+    ) -> Result<Self, DatasetError> {
         let reader = SequenceReader::open(path)?;
         let metadata = reader.metadata(SEQUENCE_METADATA)?.ok_or_else(|| {
             DatasetError::corrupt(path, format!("no {SEQUENCE_METADATA} metadata"))
@@ -274,10 +288,7 @@ impl SequenceEntry {
             .map_err(|e| DatasetError::io(path, e))?
             .len();
         Ok(Self {
-            file: path
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default(),
+            file,
             sha256: sha256_file(path)?,
             bytes,
             split: match (&record.augmentation, &record.import) {

@@ -200,10 +200,10 @@ impl SequenceWriter {
                 self.write_depth(self.channels.depth, frame.time_ns, size, "16UC1", 2)?;
             }
             DepthStorage::Raw32 => {
-                self.depth_buf.clear();
-                self.depth_buf.reserve(expected * 4);
-                for d in frame.depth {
-                    self.depth_buf.extend_from_slice(&d.to_le_bytes());
+                self.depth_buf.resize(expected * 4, 0);
+                let (bytes, _) = self.depth_buf.as_chunks_mut::<4>();
+                for (b, d) in bytes.iter_mut().zip(frame.depth) {
+                    *b = d.to_le_bytes();
                 }
                 self.write_depth(self.channels.depth, frame.time_ns, size, "32FC1", 4)?;
             }
@@ -375,12 +375,30 @@ impl SequenceWriter {
 
     /// Writes the metadata record `name`, completes the file, syncs it and renames it into place.
     pub fn finish(
-        mut self,
+        self,
         name: &str,
         metadata: BTreeMap<String, String>,
     ) -> Result<PathBuf, DatasetError> {
+        self.finish_unsynced(name, metadata)?.commit()
+    }
+
+    /// Writes `metadata` and the summary like [`SequenceWriter::finish`] but leaves the file
+    /// under its temporary name, not yet synced: [`UnsyncedFile::commit`] (or a
+    /// [`BackgroundCommits`] thread) syncs and renames it, so the writer's thread does not wait
+    /// on the disk.
+    pub fn finish_unsynced(
+        mut self,
+        name: &str,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<UnsyncedFile, DatasetError> {
         let mut mcap = self.mcap.take().expect("finish is called once");
         let tmp = self.tmp_path.clone();
+        // From here on the temporary file belongs to the returned value (or is removed on error).
+        let mut unsynced = UnsyncedFile {
+            file: None,
+            tmp_path: tmp.clone(),
+            path: self.path.clone(),
+        };
         mcap.write_metadata(&Metadata {
             name: name.into(),
             metadata,
@@ -391,10 +409,111 @@ impl SequenceWriter {
             .into_inner()
             .into_inner()
             .map_err(|e| DatasetError::io(&tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| DatasetError::io(&tmp, e))?;
-        drop(file);
-        std::fs::rename(&tmp, &self.path).map_err(|e| DatasetError::io(&self.path, e))?;
+        unsynced.file = Some(file);
+        Ok(unsynced)
+    }
+}
+
+/// A finished sequence still under its temporary name: [`UnsyncedFile::commit`] syncs it to
+/// disk and renames it into place; dropping it uncommitted deletes the temporary file.
+#[derive(Debug)]
+pub struct UnsyncedFile {
+    file: Option<File>,
+    tmp_path: PathBuf,
+    path: PathBuf,
+}
+
+impl UnsyncedFile {
+    /// Where the finished bytes are until the commit.
+    pub fn tmp_path(&self) -> &Path {
+        &self.tmp_path
+    }
+
+    /// Where the file goes.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Syncs the file and renames it into place (a reader sees no file or the whole one).
+    pub fn commit(mut self) -> Result<PathBuf, DatasetError> {
+        if let Some(file) = self.file.take() {
+            file.sync_all()
+                .map_err(|e| DatasetError::io(&self.tmp_path, e))?;
+        }
+        std::fs::rename(&self.tmp_path, &self.path).map_err(|e| DatasetError::io(&self.path, e))?;
+        self.tmp_path = PathBuf::new();
         Ok(self.path.clone())
+    }
+}
+
+impl Drop for UnsyncedFile {
+    fn drop(&mut self) {
+        if !self.tmp_path.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.tmp_path);
+        }
+    }
+}
+
+/// A thread that commits [`UnsyncedFile`]s as they come, so the threads writing them go on
+/// computing while the disk catches up. [`BackgroundCommits::finish`] waits for the last one and
+/// returns the first error; files after an error are dropped (their temporaries deleted).
+#[derive(Debug)]
+pub struct BackgroundCommits {
+    sender: Option<std::sync::mpsc::Sender<UnsyncedFile>>,
+    thread: Option<std::thread::JoinHandle<Result<(), DatasetError>>>,
+}
+
+impl BackgroundCommits {
+    /// Starts the committing thread.
+    pub fn start() -> Self {
+        let (sender, receiver) = std::sync::mpsc::channel::<UnsyncedFile>();
+        let thread = std::thread::spawn(move || {
+            let mut first_error = None;
+            for file in receiver {
+                if first_error.is_none()
+                    && let Err(e) = file.commit()
+                {
+                    first_error = Some(e);
+                }
+            }
+            first_error.map_or(Ok(()), Err)
+        });
+        Self {
+            sender: Some(sender),
+            thread: Some(thread),
+        }
+    }
+
+    /// Queues `file` for its sync and rename.
+    pub fn push(&self, file: UnsyncedFile) {
+        if let Some(sender) = &self.sender {
+            // The receiver lives until `finish`: a send cannot fail before it.
+            let _ = sender.send(file);
+        }
+    }
+
+    /// Waits until every queued file is committed; the first error, if any.
+    pub fn finish(mut self) -> Result<(), DatasetError> {
+        self.wait()
+    }
+
+    fn wait(&mut self) -> Result<(), DatasetError> {
+        self.sender = None;
+        match self.thread.take().map(std::thread::JoinHandle::join) {
+            Some(Ok(result)) => result,
+            Some(Err(_)) => Err(DatasetError::invalid(
+                PathBuf::from("."),
+                "the thread committing finished sequences panicked",
+            )),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for BackgroundCommits {
+    fn drop(&mut self) {
+        // An import that failed still leaves only whole, renamed files behind.
+        let _ = self.wait();
     }
 }
 

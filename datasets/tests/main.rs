@@ -8,8 +8,8 @@ use std::path::Path;
 use depthgen_datasets::image::{PngLevel, encode_png_rgb};
 use depthgen_datasets::writer::{CameraFrame, Transform};
 use depthgen_datasets::{
-    ChunkCompression, DatasetError, DepthStorage, DroneState, Imu, Labels, Motors, SequenceReader,
-    SequenceWriter, WriterOptions,
+    BackgroundCommits, ChunkCompression, DatasetError, DepthStorage, DroneState, Imu, Labels,
+    Motors, SequenceReader, SequenceWriter, UnsyncedFile, WriterOptions,
 };
 use depthgen_deploy::PinholeCamera;
 
@@ -258,4 +258,64 @@ fn dropped_writer_leaves_nothing_behind() {
         assert!(dir.path().join("seq-00000.mcap.tmp").exists());
     }
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+/// A writer with one IMU sample, finished but not yet committed.
+fn unsynced(path: &Path) -> UnsyncedFile {
+    let mut writer = SequenceWriter::create(path, &WriterOptions::default()).unwrap();
+    writer
+        .write_imu(
+            0,
+            &Imu {
+                accel: [0.0; 3],
+                gyro: [0.0; 3],
+            },
+        )
+        .unwrap();
+    writer.finish_unsynced("test", BTreeMap::new()).unwrap()
+}
+
+#[test]
+fn background_commits_put_whole_files_in_place_and_report_failures() {
+    let dir = tempfile::tempdir().unwrap();
+    let names = ["seq-00000.mcap", "seq-00001.mcap", "seq-00002.mcap"];
+    let commits = BackgroundCommits::start();
+    for name in names {
+        let file = unsynced(&dir.path().join(name));
+        // Until the commit, the bytes are only under the temporary name.
+        assert!(file.tmp_path().exists() && !file.path().exists());
+        commits.push(file);
+    }
+    commits.finish().unwrap();
+    let mut left: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, names);
+    for name in names {
+        let reader = SequenceReader::open(&dir.path().join(name)).unwrap();
+        assert!(reader.metadata("test").unwrap().is_some(), "{name}");
+    }
+
+    // A file that cannot be renamed into place (its folder is gone) is an error naming it;
+    // the files after it are dropped, their temporaries removed.
+    let gone = dir.path().join("gone");
+    std::fs::create_dir(&gone).unwrap();
+    let doomed = unsynced(&gone.join("seq-00000.mcap"));
+    let later = unsynced(&dir.path().join("seq-00009.mcap"));
+    let later_tmp = later.tmp_path().to_path_buf();
+    std::fs::rename(&gone, dir.path().join("moved")).unwrap();
+    let commits = BackgroundCommits::start();
+    commits.push(doomed);
+    commits.push(later);
+    let error = commits.finish().unwrap_err().to_string();
+    assert!(error.contains("seq-00000.mcap"), "{error}");
+    assert!(!later_tmp.exists() && !dir.path().join("seq-00009.mcap").exists());
+
+    // Dropped uncommitted: nothing is left behind.
+    let dropped = unsynced(&dir.path().join("seq-00005.mcap"));
+    let tmp = dropped.tmp_path().to_path_buf();
+    drop(dropped);
+    assert!(!tmp.exists() && !dir.path().join("seq-00005.mcap").exists());
 }

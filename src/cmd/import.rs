@@ -169,7 +169,8 @@ struct BenchArgs {
     /// Frames of the synthetic labeled set (the real one has 1449).
     #[arg(long, default_value_t = 1449, value_parser = clap::value_parser!(u32).range(1..))]
     frames: u32,
-    /// Keep the synthetic files in this folder (default: a temporary folder, removed after).
+    /// Keep the synthetic files in this folder (default: a temporary folder, removed after); a
+    /// later run with the same --frames and --uncompressed reuses them instead of writing again.
     #[arg(long)]
     keep: Option<PathBuf>,
     /// Store the synthetic set contiguous, without MATLAB's per-frame deflate.
@@ -368,20 +369,43 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let mat = dir.join("nyu_depth_v2_labeled.mat");
     let splits = dir.join("splits.mat");
     let scenes: Vec<String> = (0..n).map(|i| format!("scene_{:04}", i / 3)).collect();
-    let started = Instant::now();
-    write_labeled_mat_with(&mat, (640, 480), &scenes, !args.uncompressed, |i| {
-        let (rgb, depth) = synthetic_frame(640, 480, i, false);
-        let (_, raw) = synthetic_frame(640, 480, i, true);
-        (rgb, depth, raw)
+    // What the synthetic files were written with: a kept folder holding the same is reused.
+    let marker = dir.join("synthetic.json");
+    let written_with = serde_json::json!({
+        "frames": n,
+        "size": [640, 480],
+        "source_deflate": !args.uncompressed,
+        "generator": env!("CARGO_PKG_VERSION"),
     })
-    .context("writing the synthetic labeled set")?;
-    let (train, test): (Vec<f64>, Vec<f64>) = (1..=n)
-        .map(|i| i as f64)
-        .partition(|&i| ((i as usize - 1) / 3) % 5 != 4);
-    depthgen_datasets::import::testdata::write_v5_mat(
-        &splits,
-        &[("trainNdxs", &train), ("testNdxs", &test)],
-    )?;
+    .to_string();
+    let reusable = std::fs::read_to_string(&marker).is_ok_and(|s| s == written_with)
+        && mat.is_file()
+        && splits.is_file();
+    let started = Instant::now();
+    if !reusable {
+        // A marker from an earlier run must not outlive the files it describes.
+        if marker.exists() {
+            std::fs::remove_file(&marker)
+                .with_context(|| format!("removing {}", marker.display()))?;
+        }
+        write_labeled_mat_with(&mat, (640, 480), &scenes, !args.uncompressed, |i| {
+            let (rgb, depth) = synthetic_frame(640, 480, i, false);
+            let (_, raw) = synthetic_frame(640, 480, i, true);
+            (rgb, depth, raw)
+        })
+        .context("writing the synthetic labeled set")?;
+        let (train, test): (Vec<f64>, Vec<f64>) = (1..=n)
+            .map(|i| i as f64)
+            .partition(|&i| ((i as usize - 1) / 3) % 5 != 4);
+        depthgen_datasets::import::testdata::write_v5_mat(
+            &splits,
+            &[("trainNdxs", &train), ("testNdxs", &test)],
+        )?;
+        if args.keep.is_some() {
+            std::fs::write(&marker, &written_with)
+                .with_context(|| format!("writing {}", marker.display()))?;
+        }
+    }
     let write_s = started.elapsed().as_secs_f64();
     let out = dir.join("imported");
     if out.exists() {
@@ -408,6 +432,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         "depth_storage": format!("{:?}", args.depth_storage).to_lowercase(),
         "mat_bytes": mat_bytes,
         "write_synthetic_s": write_s,
+        "synthetic_reused": reusable,
         "open_and_hash_s": open_s,
         "import_s": import_s,
         "frames_per_s": n as f64 / import_s,

@@ -96,13 +96,19 @@ impl ChunkedDataset {
     }
 
     /// The values at first-axis index `i`, C order over the other axes, as raw little-endian
-    /// bytes; an error says what in the file was unexpected.
-    pub(crate) fn read(&self, i: usize) -> Result<Vec<u8>, String> {
+    /// bytes; an error says what in the file was unexpected. Where one chunk holds exactly that
+    /// slab (MATLAB's one chunk a frame), the inflated chunk itself is handed out, uncopied.
+    pub(crate) fn read(&self, i: usize) -> Result<Arc<Vec<u8>>, String> {
         if i >= self.dims[0] {
             return Err(format!("index {i} beyond {} entries", self.dims[0]));
         }
         let rest = &self.dims[1..];
         let c_rest = &self.chunk[1..];
+        if self.chunk[0] == 1 && c_rest == rest {
+            let mut offset = vec![i as u64];
+            offset.resize(self.dims.len(), 0);
+            return self.chunk_bytes(&offset);
+        }
         let n_rest: usize = rest.iter().product();
         let mut out = vec![0u8; n_rest * self.element];
         let first = (i - i % self.chunk[0]) as u64;
@@ -114,7 +120,7 @@ impl ChunkedDataset {
             let data = self.chunk_bytes(&offset)?;
             self.copy_slab(&data, i - first as usize, &corner, &mut out);
             if !advance(&mut corner, c_rest, rest) {
-                return Ok(out);
+                return Ok(Arc::new(out));
             }
         }
     }
@@ -336,7 +342,7 @@ mod tests {
             let fast = ChunkedDataset::new(&ds, 1).expect("a chunked layout of the fast path");
             for i in 0..dims[0] {
                 assert_eq!(
-                    fast.read(i).unwrap(),
+                    fast.read(i).unwrap().as_slice(),
                     hdf5_slab(&ds, i, |v: u8| vec![v]),
                     "{chunk:?} frame {i}"
                 );
@@ -353,7 +359,11 @@ mod tests {
             let fast = ChunkedDataset::new(&ds, 4).unwrap();
             for i in (0..5).rev() {
                 let expected = hdf5_slab(&ds, i, |v: f32| v.to_le_bytes().to_vec());
-                assert_eq!(fast.read(i).unwrap(), expected, "{f_chunk:?} frame {i}");
+                assert_eq!(
+                    fast.read(i).unwrap().as_slice(),
+                    expected,
+                    "{f_chunk:?} frame {i}"
+                );
             }
             assert!(fast.read(5).is_err());
         }

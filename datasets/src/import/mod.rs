@@ -31,7 +31,7 @@ use crate::manifest::{
     SEQUENCE_METADATA, SequenceEntry, SequenceRecord, SequenceStats, Shard, json_differences,
 };
 use crate::messages::measured_cells;
-use crate::writer::{CameraFrame, Transform};
+use crate::writer::{BackgroundCommits, CameraFrame, Transform};
 use crate::{DatasetError, DroneState, Labels, Manifest, SequenceWriter, Split, WriterOptions};
 
 /// NYU Depth V2's RGB camera (the toolbox's `camera_params.m`) at 640 x 480, as every NYU tool
@@ -260,7 +260,7 @@ pub trait FrameSource: Sync {
 pub fn source_file(name: String, bytes: &[u8]) -> SourceFile {
     SourceFile {
         name,
-        sha256: hex(&Sha256::digest(bytes)),
+        sha256: crate::fsio::sha256_hex(bytes),
         bytes: bytes.len() as u64,
     }
 }
@@ -367,19 +367,39 @@ fn still_state(pitch: f64, speed: f64, clearance_m: f64) -> DroneState {
     }
 }
 
-/// Distance from the camera centre to the nearest measured point, m (`fallback` when none).
+/// Distance from the camera centre to the nearest measured point, m (`fallback` when none):
+/// the minimum over pixels of z * sqrt(1 + a^2 + b^2), a and b the pixel centre's normalised
+/// coordinates, taken over squares so the square root is drawn once.
 fn nearest_point_m(depth: &[f32], camera: &PinholeCamera, fallback: f64) -> f64 {
+    const LANES: usize = 8;
     let width = camera.width as usize;
-    let mut best = f64::INFINITY;
+    let a2: Vec<f64> = (0..width)
+        .map(|col| ((col as f64 + 0.5 - camera.cx) / camera.fx).powi(2))
+        .collect();
+    let square = |z: f32, ray2: f64| {
+        let z = f64::from(z);
+        if z.is_finite() {
+            z * z * ray2
+        } else {
+            f64::INFINITY
+        }
+    };
+    let mut best2 = [f64::INFINITY; LANES];
     for (row, line) in depth.chunks_exact(width).enumerate() {
-        let b = (row as f64 + 0.5 - camera.cy) / camera.fy;
-        for (col, &z) in line.iter().enumerate() {
-            if z.is_finite() && f64::from(z) < best {
-                let a = (col as f64 + 0.5 - camera.cx) / camera.fx;
-                best = best.min(f64::from(z) * (1.0 + a * a + b * b).sqrt());
+        let b2 = 1.0 + ((row as f64 + 0.5 - camera.cy) / camera.fy).powi(2);
+        // Eight running minima the compiler can keep in vector registers.
+        let (zs, z_rest) = line.as_chunks::<LANES>();
+        let (as_, a_rest) = a2.as_chunks::<LANES>();
+        for (z, a) in zs.iter().zip(as_) {
+            for k in 0..LANES {
+                best2[k] = best2[k].min(square(z[k], b2 + a[k]));
             }
         }
+        for (&z, &a) in z_rest.iter().zip(a_rest) {
+            best2[0] = best2[0].min(square(z, b2 + a));
+        }
     }
+    let best = best2.iter().copied().fold(f64::INFINITY, f64::min).sqrt();
     if best.is_finite() { best } else { fallback }
 }
 
@@ -394,6 +414,8 @@ struct Job<'a> {
     config: &'a serde_json::Value,
     hash: &'a str,
     progress: Progress<'a>,
+    /// Syncs and renames the finished sequence files off the worker threads.
+    commits: &'a BackgroundCommits,
 }
 
 /// Writes scene `index` as one sequence file; returns its entry.
@@ -411,6 +433,7 @@ fn write_scene(
         config,
         hash,
         progress,
+        commits: _,
     } = *job;
     let crop = if source.croppable() {
         settings.crop
@@ -519,10 +542,19 @@ fn write_scene(
         ),
     ]);
     let t = Instant::now();
-    writer.finish(SEQUENCE_METADATA, metadata)?;
-    let entry = SequenceEntry::from_file(path, 0);
+    let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
+    let entry = SequenceEntry::from_file_named(unsynced.tmp_path(), file_name(path), 0)?;
+    // The sync and rename run on the commit thread; this one goes on to the next scene.
+    job.commits.push(unsynced);
     times.write_s += t.elapsed().as_secs_f64();
-    entry
+    Ok(entry)
+}
+
+/// The last component of `path` as a string.
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// An existing sequence file that is complete and was made from the same scene's frames (by
@@ -608,12 +640,14 @@ pub fn import(
         }
     }
     let total = scenes.len() as u32;
+    let commits = BackgroundCommits::start();
     let job = Job {
         source,
         settings,
         config: &config,
         hash: &hash,
         progress,
+        commits: &commits,
     };
     let results: Vec<Result<(SequenceEntry, bool, StageTimes), DatasetError>> = scenes
         .par_iter()
@@ -629,6 +663,8 @@ pub fn import(
             write_scene(&job, scene, index, &path, &mut times).map(|e| (e, false, times))
         })
         .collect();
+    // Every file is synced and in place before the manifest names it.
+    commits.finish()?;
     let mut sequences = Vec::with_capacity(results.len());
     let mut reused = 0;
     let mut times = StageTimes::default();
@@ -751,6 +787,31 @@ mod tests {
         assert_eq!(e.depth[0], (45 * 640 + 41) as f32);
         assert_eq!(e.depth[560 * 426 - 1], (470 * 640 + 600) as f32);
         assert_eq!(e.rgb[0], frame.rgb[(45 * 640 + 41) * 3]);
+    }
+
+    #[test]
+    fn the_nearest_point_is_the_shortest_ray_not_the_smallest_depth() {
+        // 10 x 3 pixels, fx = fy = 1, centre at pixel (0.5, 1.5): the ray through pixel
+        // (col, row) has a = col, b = row - 1, length z * sqrt(1 + a^2 + b^2).
+        let camera = PinholeCamera {
+            width: 10,
+            height: 3,
+            fx: 1.0,
+            fy: 1.0,
+            cx: 0.5,
+            cy: 1.5,
+        };
+        let mut depth = vec![f32::INFINITY; 30];
+        assert_eq!(nearest_point_m(&depth, &camera, 7.0), 7.0);
+        depth[2 * 10 + 9] = 1.0; // a = 9, b = 1: sqrt(83) = 9.11 m
+        depth[10 + 3] = 3.0; // a = 3, b = 0: 3 * sqrt(10) = 9.487 m
+        depth[4] = f32::NAN;
+        assert!((nearest_point_m(&depth, &camera, 7.0) - 83f64.sqrt()).abs() < 1e-12);
+        depth[10] = 9.5; // on the axis: 9.5 m
+        depth[1] = 6.4; // a = 1, b = -1: 6.4 * sqrt(3) = 11.09 m
+        assert!((nearest_point_m(&depth, &camera, 7.0) - 83f64.sqrt()).abs() < 1e-12);
+        depth[10 + 8] = 0.5; // a = 8, b = 0: 0.5 * sqrt(65) = 4.03 m, in the odd tail lanes
+        assert!((nearest_point_m(&depth, &camera, 7.0) - 0.5 * 65f64.sqrt()).abs() < 1e-12);
     }
 
     #[test]

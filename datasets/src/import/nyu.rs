@@ -7,6 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use depthgen_deploy::PinholeCamera;
 use hdf5::types::{FloatSize, IntSize, TypeDescriptor};
@@ -194,6 +195,16 @@ impl NyuLabeled {
         if !mat.is_file() {
             return Err(err(mat, "no such file (expected nyu_depth_v2_labeled.mat)"));
         }
+        std::thread::scope(|scope| Self::open_in(scope, mat, splits, depth))
+    }
+
+    /// [`NyuLabeled::open`], hashing `mat` on a thread of `scope` once its layout is checked.
+    fn open_in<'s>(
+        scope: &'s std::thread::Scope<'s, '_>,
+        mat: &'s Path,
+        splits: &Path,
+        depth: NyuDepth,
+    ) -> Result<Self, DatasetError> {
         let file = open_unlocked(mat).map_err(|e| {
             err(
                 mat,
@@ -238,6 +249,9 @@ impl NyuLabeled {
                 format!("`{}`: expected floating-point metres", depth.dataset()),
             ));
         }
+        // Hashing the 2.8 GB file takes seconds: it runs beside the scene names, the split
+        // and the chunk index.
+        let mat_hash = scope.spawn(|| sha256_file(mat));
         let names = scene_names(&file, mat, count)?;
         let split = read_splits(splits, count)?;
         // One scene per (name, split), in order of first appearance.
@@ -267,30 +281,33 @@ impl NyuLabeled {
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default()
         };
-        let sources = [mat, splits]
-            .iter()
-            .map(|p| {
-                Ok(SourceFile {
-                    name: name_of(p),
-                    sha256: sha256_file(p)?,
-                    bytes: std::fs::metadata(p)
-                        .map_err(|e| DatasetError::Io {
-                            path: p.to_path_buf(),
-                            source: e,
-                        })?
-                        .len(),
-                })
+        let source = |p: &Path, sha256: String| {
+            Ok(SourceFile {
+                name: name_of(p),
+                sha256,
+                bytes: std::fs::metadata(p)
+                    .map_err(|e| DatasetError::io(p, e))?
+                    .len(),
             })
-            .collect::<Result<_, DatasetError>>()?;
+        };
         let is_f32 = depths
             .dtype()
             .and_then(|t| t.to_descriptor())
             .is_ok_and(|d| d == TypeDescriptor::Float(FloatSize::U4));
+        let images_chunks = ChunkedDataset::new(&images, 1);
+        let depths_chunks = is_f32.then(|| ChunkedDataset::new(&depths, 4)).flatten();
+        let mat_hash = mat_hash
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))?;
+        let sources = vec![
+            source(mat, mat_hash)?,
+            source(splits, sha256_file(splits)?)?,
+        ];
         Ok(Self {
             path: mat.to_path_buf(),
             file_name: name_of(mat),
-            images_chunks: ChunkedDataset::new(&images, 1),
-            depths_chunks: is_f32.then(|| ChunkedDataset::new(&depths, 4)).flatten(),
+            images_chunks,
+            depths_chunks,
             images,
             depths,
             depth,
@@ -316,10 +333,20 @@ impl NyuLabeled {
     /// H x W, missing depth as +inf.
     pub fn frame(&self, i: usize) -> Result<RgbdFrame, DatasetError> {
         let (w, h) = (self.width, self.height);
-        let rgb = interleave_columns(&self.planes(i)?, (w, h));
-        let d = self.depth_columns(i)?;
+        let mut rgb = vec![0u8; w * h * 3];
+        interleave_columns(&self.planes(i)?, (w, h), &mut rgb);
         let mut depth = vec![0f32; w * h];
-        transpose_tiles(&d, (w, h), &mut depth, 1, sensor_depth);
+        match self.depth_columns(i)? {
+            DepthColumns::Bytes(bytes) => {
+                let (values, _) = bytes.as_chunks::<4>();
+                transpose_columns(values, (w, h), &mut depth, |b| {
+                    sensor_depth(f32::from_le_bytes(b))
+                });
+            }
+            DepthColumns::Floats(values) => {
+                transpose_columns(&values, (w, h), &mut depth, sensor_depth);
+            }
+        }
         Ok(RgbdFrame {
             width: w,
             height: h,
@@ -329,7 +356,7 @@ impl NyuLabeled {
     }
 
     /// Frame `i`'s colour planes (3, W, H), column-major as stored.
-    fn planes(&self, i: usize) -> Result<Vec<u8>, DatasetError> {
+    fn planes(&self, i: usize) -> Result<Arc<Vec<u8>>, DatasetError> {
         let what = |e: String| err(&self.path, format!("`images` frame {}: {e}", i + 1));
         if let Some(chunks) = &self.images_chunks {
             return chunks.read(i).map_err(what);
@@ -338,11 +365,13 @@ impl NyuLabeled {
             .images
             .read_slice::<u8, _, Ix3>(s![i, .., .., ..])
             .map_err(|e| what(e.to_string()))?;
-        Ok(planes.as_standard_layout().iter().copied().collect())
+        Ok(Arc::new(
+            planes.as_standard_layout().iter().copied().collect(),
+        ))
     }
 
     /// Frame `i`'s depth (W, H) in metres, column-major as stored.
-    fn depth_columns(&self, i: usize) -> Result<Vec<f32>, DatasetError> {
+    fn depth_columns(&self, i: usize) -> Result<DepthColumns, DatasetError> {
         let what = |e: String| {
             err(
                 &self.path,
@@ -350,64 +379,112 @@ impl NyuLabeled {
             )
         };
         if let Some(chunks) = &self.depths_chunks {
-            let bytes = chunks.read(i).map_err(what)?;
-            return Ok(bytes
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect());
+            return chunks.read(i).map(DepthColumns::Bytes).map_err(what);
         }
         let d = self
             .depths
             .read_slice::<f32, _, Ix2>(s![i, .., ..])
             .map_err(|e| what(e.to_string()))?;
-        Ok(d.as_standard_layout().iter().copied().collect())
+        Ok(DepthColumns::Floats(
+            d.as_standard_layout().iter().copied().collect(),
+        ))
     }
 }
 
-/// Column-major planes (3, W, H) to interleaved rows H x W x 3, in 32 x 32 tiles: each output
-/// row segment is written once, and the 32 columns it reads stay in cache across the tile.
-fn interleave_columns(planes: &[u8], (w, h): (usize, usize)) -> Vec<u8> {
-    const TILE: usize = 32;
-    let (r, rest) = planes.split_at(w * h);
-    let (g, b) = rest.split_at(w * h);
-    let mut out = vec![0u8; w * h * 3];
-    for y0 in (0..h).step_by(TILE) {
-        for x0 in (0..w).step_by(TILE) {
-            let x1 = (x0 + TILE).min(w);
-            for y in y0..(y0 + TILE).min(h) {
-                let row = &mut out[(y * w + x0) * 3..(y * w + x1) * 3];
-                for (px, x) in row.chunks_exact_mut(3).zip(x0..x1) {
-                    let i = x * h + y;
-                    px[0] = r[i];
-                    px[1] = g[i];
-                    px[2] = b[i];
+/// One frame's depth columns as read: little-endian f32 bytes from the chunk reader, or values
+/// from HDF5's own reader.
+enum DepthColumns {
+    Bytes(Arc<Vec<u8>>),
+    Floats(Vec<f32>),
+}
+
+/// Side of the square blocks the transposes below work in.
+const BLOCK: usize = 8;
+
+/// Column-major planes (3, W, H) to interleaved rows H x W x 3 in `out`. Each plane is
+/// transposed in 8 x 8 byte blocks held in eight u64 words (three rounds of masked swaps), then
+/// the three blocks are interleaved row by row; the edges left over go pixel by pixel.
+fn interleave_columns(planes: &[u8], (w, h): (usize, usize), out: &mut [u8]) {
+    let n = w * h;
+    let plane = |c: usize| &planes[c * n..(c + 1) * n];
+    let (wb, hb) = (w - w % BLOCK, h - h % BLOCK);
+    for x0 in (0..wb).step_by(BLOCK) {
+        for y0 in (0..hb).step_by(BLOCK) {
+            // rows[c][k]: row y0 + k of channel c, pixels x0 .. x0 + 8 in its bytes.
+            let rows = [0, 1, 2].map(|c| {
+                let p = plane(c);
+                transpose_8x8(std::array::from_fn(|k| {
+                    let at = (x0 + k) * h + y0;
+                    u64::from_le_bytes(p[at..at + BLOCK].try_into().expect("8 bytes"))
+                }))
+            });
+            for k in 0..BLOCK {
+                let at = ((y0 + k) * w + x0) * 3;
+                let [r, g, b] = [0, 1, 2].map(|c| rows[c][k].to_le_bytes());
+                for (j, px) in out[at..at + 3 * BLOCK].chunks_exact_mut(3).enumerate() {
+                    px.copy_from_slice(&[r[j], g[j], b[j]]);
                 }
             }
         }
     }
-    out
+    // The right and bottom edges outside whole blocks.
+    let edge = (0..h).flat_map(|y| {
+        let xs = if y < hb { wb..w } else { 0..w };
+        xs.map(move |x| (x, y))
+    });
+    for (x, y) in edge {
+        for c in 0..3 {
+            out[(y * w + x) * 3 + c] = planes[c * n + x * h + y];
+        }
+    }
 }
 
-/// Writes the column-major `w x h` image `columns` (column x at `x * h`) row-major into `out`,
-/// `step` elements a pixel (`out[(y * w + x) * step]`), through `f`, in 32 x 32 tiles so the
-/// strided side stays in cache.
-fn transpose_tiles<T: Copy, U>(
+/// Transposes the 8 x 8 byte matrix whose row k is word k (byte j = column j, little-endian):
+/// swaps of 1-, 2- and 4-byte blocks (Hacker's Delight, sec. 7-3).
+fn transpose_8x8(mut m: [u64; 8]) -> [u64; 8] {
+    const ROUNDS: [(usize, u32, u64); 3] = [
+        (1, 8, 0x00ff_00ff_00ff_00ff),
+        (2, 16, 0x0000_ffff_0000_ffff),
+        (4, 32, 0x0000_0000_ffff_ffff),
+    ];
+    for (stride, shift, mask) in ROUNDS {
+        for a in (0..8).filter(|a| a & stride == 0) {
+            let b = a + stride;
+            let t = ((m[a] >> shift) ^ m[b]) & mask;
+            m[b] ^= t;
+            m[a] ^= t << shift;
+        }
+    }
+    m
+}
+
+/// Writes the column-major `w x h` image `columns` (column x at `x * h`) row-major into `out`
+/// through `f`, in 8 x 8 blocks: eight contiguous column runs in, eight row runs out.
+fn transpose_columns<T: Copy, U: Copy>(
     columns: &[T],
     (w, h): (usize, usize),
     out: &mut [U],
-    step: usize,
     f: impl Fn(T) -> U,
 ) {
-    const TILE: usize = 32;
-    for y0 in (0..h).step_by(TILE) {
-        for x0 in (0..w).step_by(TILE) {
-            let x1 = (x0 + TILE).min(w);
-            for y in y0..(y0 + TILE).min(h) {
-                let row = &mut out[(y * w + x0) * step..(y * w + x1 - 1) * step + 1];
-                for (px, x) in row.iter_mut().step_by(step).zip(x0..x1) {
-                    *px = f(columns[x * h + y]);
+    let (wb, hb) = (w - w % BLOCK, h - h % BLOCK);
+    for x0 in (0..wb).step_by(BLOCK) {
+        for y0 in (0..hb).step_by(BLOCK) {
+            let block: [[T; BLOCK]; BLOCK] = std::array::from_fn(|k| {
+                let at = (x0 + k) * h + y0;
+                columns[at..at + BLOCK].try_into().expect("8 values")
+            });
+            for k in 0..BLOCK {
+                let at = (y0 + k) * w + x0;
+                for (j, v) in out[at..at + BLOCK].iter_mut().enumerate() {
+                    *v = f(block[j][k]);
                 }
             }
+        }
+    }
+    for y in 0..h {
+        let xs = if y < hb { wb..w } else { 0..w };
+        for x in xs {
+            out[y * w + x] = f(columns[x * h + y]);
         }
     }
 }
@@ -461,5 +538,64 @@ impl FrameSource for NyuLabeled {
 
     fn identity(&self) -> serde_json::Value {
         serde_json::json!({ "depth": self.depth })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sizes with whole blocks only, edges on one side, on both, and smaller than one block.
+    const SIZES: [(usize, usize); 5] = [(16, 8), (21, 8), (16, 13), (23, 19), (5, 3)];
+
+    #[test]
+    fn interleave_matches_the_definition() {
+        for (w, h) in SIZES {
+            let planes: Vec<u8> = (0..3 * w * h).map(|k| (k * 37 % 251) as u8).collect();
+            let mut out = vec![0u8; w * h * 3];
+            interleave_columns(&planes, (w, h), &mut out);
+            for y in 0..h {
+                for x in 0..w {
+                    for c in 0..3 {
+                        assert_eq!(
+                            out[(y * w + x) * 3 + c],
+                            planes[c * w * h + x * h + y],
+                            "{w} x {h}: pixel ({x}, {y}) channel {c}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transpose_matches_the_definition() {
+        for (w, h) in SIZES {
+            let columns: Vec<u32> = (0..(w * h) as u32).collect();
+            let mut out = vec![0u64; w * h];
+            transpose_columns(&columns, (w, h), &mut out, |v| u64::from(v) + 1);
+            for y in 0..h {
+                for x in 0..w {
+                    assert_eq!(
+                        out[y * w + x],
+                        u64::from(columns[x * h + y]) + 1,
+                        "{w} x {h}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn an_8x8_byte_transpose_swaps_rows_and_columns() {
+        let m: [u64; 8] =
+            std::array::from_fn(|i| u64::from_le_bytes(std::array::from_fn(|j| (i * 8 + j) as u8)));
+        let t = transpose_8x8(m);
+        for (i, word) in t.iter().enumerate() {
+            assert_eq!(
+                word.to_le_bytes(),
+                std::array::from_fn(|j| (j * 8 + i) as u8)
+            );
+        }
     }
 }
