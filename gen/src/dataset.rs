@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use depthgen_datasets::image::encode_png_rgb;
 use depthgen_datasets::manifest::{SEQUENCE_METADATA, SequenceRecord, Shard};
-use depthgen_datasets::writer::CameraFrame;
+use depthgen_datasets::writer::{BackgroundCommits, CameraFrame};
 use depthgen_datasets::{
     Manifest, SequenceEntry, SequenceReader, SequenceWriter, sequence_file_name,
 };
@@ -180,13 +180,14 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
     let failed = AtomicBool::new(false);
     let results: Mutex<Vec<Result<(SequenceEntry, StageTimes), GenError>>> = Mutex::new(Vec::new());
     let threads = run.threads.clamp(1, pending.len().max(1));
+    let commits = BackgroundCommits::start();
     std::thread::scope(|scope| {
         for _ in 0..threads {
             scope.spawn(|| {
                 while !failed.load(Ordering::Relaxed) {
                     let k = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&index) = pending.get(k) else { break };
-                    let result = generate_sequence(cfg, out, index, run);
+                    let result = generate_sequence(cfg, out, index, run, &commits);
                     if result.is_err() {
                         failed.store(true, Ordering::Relaxed);
                     }
@@ -198,6 +199,8 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
             });
         }
     });
+    // Every sequence is synced and in place before the manifest names it.
+    commits.finish()?;
     let mut times = StageTimes::default();
     for result in results.into_inner().expect("threads joined") {
         let (entry, t) = result?;
@@ -342,6 +345,7 @@ pub fn generate_sequence(
     out: &Path,
     index: u32,
     run: &RunOptions,
+    commits: &BackgroundCommits,
 ) -> Result<(SequenceEntry, StageTimes), GenError> {
     let plan = SequencePlan::new(cfg, index)?;
     let path = out.join(sequence_file_name(index));
@@ -398,9 +402,12 @@ pub fn generate_sequence(
         ("world_mjcf".to_string(), plan.scene_mjcf(cfg)),
     ]);
     let t = Instant::now();
-    sequence_writer.finish(SEQUENCE_METADATA, metadata)?;
+    let unsynced = sequence_writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
     times.write_s += t.elapsed().as_secs_f64();
-    let entry = SequenceEntry::from_file(&path, cfg.sequences)?;
+    let name = sequence_file_name(index);
+    let entry = SequenceEntry::from_file_named(unsynced.tmp_path(), name, cfg.sequences)?;
+    // Synced and renamed on the commit thread while this one starts the next sequence.
+    commits.push(unsynced);
     times.bytes = entry.bytes;
     Ok((entry, times))
 }
