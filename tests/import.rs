@@ -206,3 +206,38 @@ fn import_names_missing_and_bad_inputs() {
     }
     assert!(!out.join("manifest.json").exists());
 }
+
+/// `depthgen bench --only import` runs the import benchmark end to end and prints one JSON line
+/// whose figures add up (a kept synthetic set is reused by a second `import bench`).
+#[test]
+fn the_bench_command_prints_the_import_figures() {
+    let line = ok(&["bench", "--only", "import", "--import-frames", "6"]);
+    let v: serde_json::Value = serde_json::from_str(line.trim()).expect("one JSON line");
+    assert_eq!(v["bench"], "import_nyu_labeled");
+    assert_eq!(v["frames"], 6);
+    let (fps, seconds) = (
+        v["frames_per_s"].as_f64().unwrap(),
+        v["import_s"].as_f64().unwrap(),
+    );
+    assert!(seconds > 0.0 && (fps * seconds - 6.0).abs() < 1e-6, "{v}");
+    assert!(v["dataset_bytes_per_frame"].as_f64().unwrap() > 0.0);
+    assert_eq!(v["synthetic_reused"], false);
+
+    let dir = tempfile::tempdir().unwrap();
+    let keep = dir.path().to_str().unwrap();
+    let args = ["import", "bench", "--frames", "3", "--keep", keep];
+    let first: serde_json::Value = serde_json::from_str(ok(&args).trim()).unwrap();
+    let second: serde_json::Value = serde_json::from_str(ok(&args).trim()).unwrap();
+    assert_eq!(
+        (&first["synthetic_reused"], &second["synthetic_reused"]),
+        (&false.into(), &true.into())
+    );
+    assert_eq!(
+        first["dataset_bytes_per_frame"],
+        second["dataset_bytes_per_frame"]
+    );
+    // Another frame count writes the set again.
+    let other = ["import", "bench", "--frames", "4", "--keep", keep];
+    let third: serde_json::Value = serde_json::from_str(ok(&other).trim()).unwrap();
+    assert_eq!(third["synthetic_reused"], false);
+}

@@ -173,7 +173,7 @@ fn print_summary(report: &GenReport, out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
+pub(super) fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
     for (height, width) in [(544, 960), (272, 480)] {
         let mut cfg = base.clone();
         cfg.camera.height = height;

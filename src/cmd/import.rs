@@ -351,6 +351,17 @@ pub fn run(args: &ImportArgs) -> anyhow::Result<()> {
     }
 }
 
+/// `import bench` at its defaults with `frames` frames, in a temporary folder.
+pub(super) fn bench_synthetic(frames: u32) -> anyhow::Result<()> {
+    bench(&BenchArgs {
+        frames,
+        keep: None,
+        uncompressed: false,
+        compression: CompressionArg::Zstd,
+        depth_storage: DepthStorageArg::Raw32,
+    })
+}
+
 /// Writes a synthetic labeled set (640 x 480, compressed like MATLAB's, 3 frames a scene,
 /// 80 % train), imports it and prints one JSON line with the import rate.
 fn bench(args: &BenchArgs) -> anyhow::Result<()> {
@@ -444,6 +455,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         },
         "dataset_bytes_per_frame": bytes as f64 / n as f64,
         "target_frames_per_s": 100,
+        "anchor": null,
     });
     outln!("{line}");
     Ok(())

@@ -38,6 +38,7 @@ impl StdoutClosed {
 }
 
 mod augment;
+mod bench;
 mod encode;
 mod export;
 mod fly;
@@ -92,6 +93,8 @@ enum Command {
     Bundle(export::BundleArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
+    /// Every speed figure in one run (generation, training, encoder, import), JSON with anchors.
+    Bench(bench::BenchArgs),
 }
 
 /// Runs the parsed command line.
@@ -113,6 +116,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ablate(args) => train::ablate(&args),
         Command::Export(args) => export::export(&args),
         Command::Bundle(args) => export::bundle(&args),
+        Command::Bench(args) => bench::run(&args),
     }
 }
 

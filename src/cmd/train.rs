@@ -519,7 +519,7 @@ fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// `depthgen train --bench [--device gpu]`: one JSON line per decoder variant.
-fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
+pub(super) fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
     use burn::module::Module;
     use depthgen_train::model::{DepthModel, bins_tensor};
     use depthgen_train::optim::{AdamW, trainable_count};

@@ -3,56 +3,9 @@
 //! The CPU runs the fused f32 kernels (and, for the ratio, candle's op-by-op path once). With `--features cuda` and DEPTHGEN_BENCH_DEVICE=cuda it
 //! runs on the GPU with f16 products (DEPTHGEN_BENCH_COMPUTE=f32 for f32) at batch 64 and 256.
 
-use std::collections::HashMap;
-
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use depthgen_train::{Compute, Encoder, EncoderConfig, Ops};
-
-/// A ViT-S/14 checkpoint with random weights in the official layout.
-fn random_vits(path: &std::path::Path) {
-    let dev = Device::Cpu;
-    let (c, hidden) = (384usize, 1536usize);
-    let r = |shape: &[usize], s: f64| Tensor::randn(0f32, s as f32, shape, &dev).unwrap();
-    let mut t: HashMap<String, Tensor> = HashMap::new();
-    t.insert("pretrained.cls_token".into(), r(&[1, 1, c], 0.02));
-    t.insert("pretrained.pos_embed".into(), r(&[1, 1 + 37 * 37, c], 0.02));
-    t.insert(
-        "pretrained.patch_embed.proj.weight".into(),
-        r(&[c, 3, 14, 14], 0.02),
-    );
-    t.insert("pretrained.patch_embed.proj.bias".into(), r(&[c], 0.02));
-    for i in 0..12 {
-        let p = format!("pretrained.blocks.{i}.");
-        for (n, shape) in [
-            ("norm1.weight", vec![c]),
-            ("norm1.bias", vec![c]),
-            ("attn.qkv.weight", vec![3 * c, c]),
-            ("attn.qkv.bias", vec![3 * c]),
-            ("attn.proj.weight", vec![c, c]),
-            ("attn.proj.bias", vec![c]),
-            ("ls1.gamma", vec![c]),
-            ("norm2.weight", vec![c]),
-            ("norm2.bias", vec![c]),
-            ("mlp.fc1.weight", vec![hidden, c]),
-            ("mlp.fc1.bias", vec![hidden]),
-            ("mlp.fc2.weight", vec![c, hidden]),
-            ("mlp.fc2.bias", vec![c]),
-            ("ls2.gamma", vec![c]),
-        ] {
-            t.insert(format!("{p}{n}"), r(&shape, 0.02));
-        }
-    }
-    t.insert(
-        "pretrained.norm.weight".into(),
-        Tensor::ones(c, DType::F32, &dev).unwrap(),
-    );
-    t.insert(
-        "pretrained.norm.bias".into(),
-        Tensor::zeros(c, DType::F32, &dev).unwrap(),
-    );
-    candle_core::safetensors::save(&t, path).unwrap();
-}
 
 fn bench(c: &mut Criterion) {
     let device = match std::env::var("DEPTHGEN_BENCH_DEVICE").as_deref() {
@@ -60,7 +13,7 @@ fn bench(c: &mut Criterion) {
         _ => Device::Cpu,
     };
     let path = std::env::temp_dir().join("depthgen-vits-random.safetensors");
-    random_vits(&path);
+    depthgen_train::encoder::write_random_vits(&path).unwrap();
     let compute = match (std::env::var("DEPTHGEN_BENCH_COMPUTE").as_deref(), &device) {
         (Ok("f32"), _) | (Err(_), Device::Cpu) => Compute::F32,
         _ => Compute::F16,

@@ -869,3 +869,51 @@ impl Encoder {
         Ok(outputs)
     }
 }
+
+/// Writes a ViT-S/14 checkpoint with random weights (N(0, 0.02), unit final norm) under the
+/// official Depth-Anything tensor names to `path`: what the benchmarks load where the real
+/// weights cannot be downloaded.
+pub fn write_random_vits(path: &std::path::Path) -> candle_core::Result<()> {
+    use candle_core::{DType, Device, Tensor};
+    let dev = Device::Cpu;
+    let (c, hidden) = (384usize, 1536usize);
+    let r = |shape: &[usize]| Tensor::randn(0f32, 0.02, shape, &dev);
+    let mut t: HashMap<String, Tensor> = HashMap::new();
+    t.insert("pretrained.cls_token".into(), r(&[1, 1, c])?);
+    t.insert("pretrained.pos_embed".into(), r(&[1, 1 + 37 * 37, c])?);
+    t.insert(
+        "pretrained.patch_embed.proj.weight".into(),
+        r(&[c, 3, 14, 14])?,
+    );
+    t.insert("pretrained.patch_embed.proj.bias".into(), r(&[c])?);
+    for i in 0..12 {
+        let p = format!("pretrained.blocks.{i}.");
+        for (n, shape) in [
+            ("norm1.weight", vec![c]),
+            ("norm1.bias", vec![c]),
+            ("attn.qkv.weight", vec![3 * c, c]),
+            ("attn.qkv.bias", vec![3 * c]),
+            ("attn.proj.weight", vec![c, c]),
+            ("attn.proj.bias", vec![c]),
+            ("ls1.gamma", vec![c]),
+            ("norm2.weight", vec![c]),
+            ("norm2.bias", vec![c]),
+            ("mlp.fc1.weight", vec![hidden, c]),
+            ("mlp.fc1.bias", vec![hidden]),
+            ("mlp.fc2.weight", vec![c, hidden]),
+            ("mlp.fc2.bias", vec![c]),
+            ("ls2.gamma", vec![c]),
+        ] {
+            t.insert(format!("{p}{n}"), r(&shape)?);
+        }
+    }
+    t.insert(
+        "pretrained.norm.weight".into(),
+        Tensor::ones(c, DType::F32, &dev)?,
+    );
+    t.insert(
+        "pretrained.norm.bias".into(),
+        Tensor::zeros(c, DType::F32, &dev)?,
+    );
+    candle_core::safetensors::save(&t, path)
+}

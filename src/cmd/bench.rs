@@ -1,0 +1,90 @@
+//! `depthgen bench`: every speed figure of the toolchain in one run, one JSON line each, with the
+//! same-machine anchor command to run beside it (`benches/anchors/run.sh`).
+
+use std::time::Instant;
+
+use anyhow::Context as _;
+use candle_core::{Device, Tensor};
+use clap::{Args, ValueEnum};
+use depthgen_train::{Compute, Encoder, EncoderConfig, Ops};
+
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Examples:\n  depthgen bench                      # everything, about 6 minutes on 2 cores\n  depthgen bench --only encoder,import --import-frames 300\n\nEach line names its anchor: run it on the same machine for the ratio, e.g.\n  benches/anchors/run.sh ort 266x476 4"
+)]
+pub struct BenchArgs {
+    /// Which benchmarks to run (comma-separated; default all).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    only: Vec<Which>,
+    /// Frames of the synthetic NYU labeled set the import benchmark writes and imports.
+    #[arg(long, default_value_t = 1449, value_parser = clap::value_parser!(u32).range(1..))]
+    import_frames: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Which {
+    /// Dataset generation at 544x960 and 272x480, one and two threads (`gen --bench`).
+    Gen,
+    /// Decoder training and decoding, the three variants (`train --bench`).
+    Train,
+    /// The ViT-S/14 encoder alone at 266x476, batch 4, random weights of the real shapes.
+    Encoder,
+    /// NYU labeled-set import of a synthetic file of the real one's shape (`import bench`).
+    Import,
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let wanted = |w: Which| args.only.is_empty() || args.only.contains(&w);
+    if wanted(Which::Gen) {
+        for threads in [1, 2] {
+            super::generate::bench(&depthgen_gen::GenConfig::default(), threads)?;
+        }
+    }
+    if wanted(Which::Train) {
+        super::train::bench(&depthgen_train::trainer::TrainConfig::default(), false)?;
+    }
+    if wanted(Which::Encoder) {
+        encoder_bench()?;
+    }
+    if wanted(Which::Import) {
+        super::import::bench_synthetic(args.import_frames)?;
+    }
+    Ok(())
+}
+
+/// The encoder alone on the CPU (fused f32 kernels): median of 3 batches after one warm-up.
+fn encoder_bench() -> anyhow::Result<()> {
+    const HW: (usize, usize) = (266, 476);
+    const BATCH: usize = 4;
+    let dir = tempfile::tempdir().context("creating a temporary folder")?;
+    let weights = dir.path().join("vits-random.safetensors");
+    depthgen_train::encoder::write_random_vits(&weights).context("writing random ViT-S weights")?;
+    let device = Device::Cpu;
+    let ops = Ops::for_device(&device, Compute::F32);
+    let encoder = Encoder::load_with_ops(&weights, EncoderConfig::default(), &device, ops)
+        .context("loading the random ViT-S weights")?;
+    let x = Tensor::randn(0f32, 1.0, (BATCH, 3, HW.0, HW.1), &device)?;
+    encoder.forward(&x)?;
+    let mut seconds = Vec::new();
+    for _ in 0..3 {
+        let start = Instant::now();
+        encoder.forward(&x)?;
+        seconds.push(start.elapsed().as_secs_f64());
+    }
+    seconds.sort_by(f64::total_cmp);
+    let batch_s = seconds[1];
+    let (h, w) = HW;
+    outln!(
+        "{}",
+        serde_json::json!({
+            "bench": "encoder", "model": "vits14 (random weights)", "device": "cpu",
+            "threads": rayon::current_num_threads(), "input": format!("{h}x{w}"),
+            "batch": BATCH, "ms_per_batch": batch_s * 1e3,
+            "images_per_s": BATCH as f64 / batch_s,
+            "anchor": format!("benches/anchors/run.sh ort {h}x{w} {BATCH}"),
+            "anchor_pytorch": format!("benches/anchors/run.sh encoder {h}x{w} {BATCH}"),
+            "target": "1.2x the onnxruntime anchor's images_per_s",
+        })
+    );
+    Ok(())
+}
