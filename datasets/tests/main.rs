@@ -245,23 +245,14 @@ fn dropped_writer_leaves_nothing_behind() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("seq-00000.mcap");
     {
-        let mut writer = SequenceWriter::create(&path, &WriterOptions::default()).unwrap();
-        writer
-            .write_imu(
-                0,
-                &Imu {
-                    accel: [0.0; 3],
-                    gyro: [0.0; 3],
-                },
-            )
-            .unwrap();
+        let _writer = writer_with_one_sample(&path);
         assert!(dir.path().join("seq-00000.mcap.tmp").exists());
     }
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
 }
 
-/// A writer with one IMU sample, finished but not yet committed.
-fn unsynced(path: &Path) -> UnsyncedFile {
+/// A writer at `path` holding one IMU sample.
+fn writer_with_one_sample(path: &Path) -> SequenceWriter {
     let mut writer = SequenceWriter::create(path, &WriterOptions::default()).unwrap();
     writer
         .write_imu(
@@ -272,7 +263,14 @@ fn unsynced(path: &Path) -> UnsyncedFile {
             },
         )
         .unwrap();
-    writer.finish_unsynced("test", BTreeMap::new()).unwrap()
+    writer
+}
+
+/// A writer with one IMU sample, finished but not yet committed.
+fn unsynced(path: &Path) -> UnsyncedFile {
+    writer_with_one_sample(path)
+        .finish_unsynced("test", BTreeMap::new())
+        .unwrap()
 }
 
 #[test]
