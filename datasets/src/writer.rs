@@ -459,14 +459,18 @@ impl Drop for UnsyncedFile {
 /// returns the first error; files after an error are dropped (their temporaries deleted).
 #[derive(Debug)]
 pub struct BackgroundCommits {
-    sender: Option<std::sync::mpsc::Sender<UnsyncedFile>>,
+    sender: Option<std::sync::mpsc::SyncSender<UnsyncedFile>>,
     thread: Option<std::thread::JoinHandle<Result<(), DatasetError>>>,
 }
 
 impl BackgroundCommits {
+    /// Files queued at most: past this the writers wait for the disk (each one holds a file
+    /// descriptor, and a disk far slower than the writers would otherwise run out of them).
+    const QUEUE: usize = 32;
+
     /// Starts the committing thread.
     pub fn start() -> Self {
-        let (sender, receiver) = std::sync::mpsc::channel::<UnsyncedFile>();
+        let (sender, receiver) = std::sync::mpsc::sync_channel::<UnsyncedFile>(Self::QUEUE);
         let thread = std::thread::spawn(move || {
             let mut first_error = None;
             for file in receiver {
@@ -484,7 +488,7 @@ impl BackgroundCommits {
         }
     }
 
-    /// Queues `file` for its sync and rename.
+    /// Queues `file` for its sync and rename (waits while the queue is full).
     pub fn push(&self, file: UnsyncedFile) {
         if let Some(sender) = &self.sender {
             // The receiver lives until `finish`: a send cannot fail before it.

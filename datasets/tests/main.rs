@@ -276,9 +276,10 @@ fn unsynced(path: &Path) -> UnsyncedFile {
 #[test]
 fn background_commits_put_whole_files_in_place_and_report_failures() {
     let dir = tempfile::tempdir().unwrap();
-    let names = ["seq-00000.mcap", "seq-00001.mcap", "seq-00002.mcap"];
+    // More files than the queue holds: the pushes past it wait for the commit thread.
+    let names: Vec<String> = (0..40).map(|i| format!("seq-{i:05}.mcap")).collect();
     let commits = BackgroundCommits::start();
-    for name in names {
+    for name in &names {
         let file = unsynced(&dir.path().join(name));
         // Until the commit, the bytes are only under the temporary name.
         assert!(file.tmp_path().exists() && !file.path().exists());
@@ -291,7 +292,7 @@ fn background_commits_put_whole_files_in_place_and_report_failures() {
         .collect();
     left.sort();
     assert_eq!(left, names);
-    for name in names {
+    for name in &names {
         let reader = SequenceReader::open(&dir.path().join(name)).unwrap();
         assert!(reader.metadata("test").unwrap().is_some(), "{name}");
     }
@@ -301,7 +302,7 @@ fn background_commits_put_whole_files_in_place_and_report_failures() {
     let gone = dir.path().join("gone");
     std::fs::create_dir(&gone).unwrap();
     let doomed = unsynced(&gone.join("seq-00000.mcap"));
-    let later = unsynced(&dir.path().join("seq-00009.mcap"));
+    let later = unsynced(&dir.path().join("seq-00099.mcap"));
     let later_tmp = later.tmp_path().to_path_buf();
     std::fs::rename(&gone, dir.path().join("moved")).unwrap();
     let commits = BackgroundCommits::start();
@@ -309,11 +310,11 @@ fn background_commits_put_whole_files_in_place_and_report_failures() {
     commits.push(later);
     let error = commits.finish().unwrap_err().to_string();
     assert!(error.contains("seq-00000.mcap"), "{error}");
-    assert!(!later_tmp.exists() && !dir.path().join("seq-00009.mcap").exists());
+    assert!(!later_tmp.exists() && !dir.path().join("seq-00099.mcap").exists());
 
     // Dropped uncommitted: nothing is left behind.
-    let dropped = unsynced(&dir.path().join("seq-00005.mcap"));
+    let dropped = unsynced(&dir.path().join("seq-00077.mcap"));
     let tmp = dropped.tmp_path().to_path_buf();
     drop(dropped);
-    assert!(!tmp.exists() && !dir.path().join("seq-00005.mcap").exists());
+    assert!(!tmp.exists() && !dir.path().join("seq-00077.mcap").exists());
 }
