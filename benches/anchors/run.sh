@@ -2,7 +2,7 @@
 # Runs one same-machine anchor (what a user would run instead of depthgen) in a Python venv kept
 # outside the repository, installing its packages on first use. Prints the anchor's JSON line.
 #   benches/anchors/run.sh render [H W [SEED:SEQ ...]]  MuJoCo's Python renderer on `gen --seed SEED`'s scenes (needs target/release/depthgen)
-#   benches/anchors/run.sh decoder         PyTorch training of the depthwise decoder
+#   benches/anchors/run.sh decoder [VARIANT]  PyTorch training of the decoder (depthwise, vanilla or pool)
 #   benches/anchors/run.sh encoder [HxW B] transformers' ViT-S/14 (PyTorch) on the CPU
 #   benches/anchors/run.sh ort [HxW B]     the same model through onnxruntime
 set -euo pipefail
@@ -51,7 +51,7 @@ PY
     ;;
   decoder)
     need_torch
-    "$venv/bin/python" "$here/torch_decoder_bench.py" "$threads"
+    "$venv/bin/python" "$here/torch_decoder_bench.py" "$threads" "${1:-depthwise}"
     ;;
   encoder)
     need_torch

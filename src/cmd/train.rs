@@ -584,8 +584,7 @@ pub(super) fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
                 "train_samples_per_s": batch.len() as f64 / step_s, "train_step_ms": step_s * 1e3,
                 "decode_ms_per_grid": decode_s * 1e3, "parameters": parameters,
                 "thesis_parameters": thesis_params, "thesis_decode_ms": thesis_ms,
-                "anchor": (decoder.to_string() == "depthwise")
-                    .then_some("benches/anchors/run.sh decoder"),
+                "anchor": format!("benches/anchors/run.sh decoder {decoder}"),
             })
         );
     }
