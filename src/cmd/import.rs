@@ -413,8 +413,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             &[("trainNdxs", &train), ("testNdxs", &test)],
         )?;
         if args.keep.is_some() {
-            std::fs::write(&marker, &written_with)
-                .with_context(|| format!("writing {}", marker.display()))?;
+            depthgen_datasets::fsio::write_atomic(&marker, written_with.as_bytes())?;
         }
     }
     let write_s = started.elapsed().as_secs_f64();
