@@ -37,6 +37,13 @@ pub fn is_plain_file_name(name: &str) -> bool {
         && !Path::new(name).is_absolute()
 }
 
+/// The last component of `path` as a string (empty for none): the name a manifest records.
+pub fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
 /// SHA-256 of a file, lowercase hex. Read in 1 MiB pieces (`io::copy`'s 8 KiB buffer costs a
 /// system call per 8 KiB) and hashed by ring, whose SHA-NI code is 1.6x the `sha2` crate's on
 /// multi-GB sources (1.7 s against 2.8 s for a 1.9 GB file on an AVX2 EPYC).

@@ -247,11 +247,7 @@ pub struct SequenceEntry {
 impl SequenceEntry {
     /// Builds the entry of a finished sequence file: reads its record, hashes its bytes.
     pub fn from_file(path: &Path, total_sequences: u32) -> Result<Self, DatasetError> {
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        Self::from_file_named(path, name, total_sequences)
+        Self::from_file_named(path, crate::fsio::file_name(path), total_sequences)
     }
 
     /// [`SequenceEntry::from_file`] for bytes still under a temporary name: the entry is for

@@ -391,26 +391,28 @@ impl SequenceWriter {
         name: &str,
         metadata: BTreeMap<String, String>,
     ) -> Result<UnsyncedFile, DatasetError> {
-        let mut mcap = self.mcap.take().expect("finish is called once");
         let tmp = self.tmp_path.clone();
-        // From here on the temporary file belongs to the returned value (or is removed on error).
-        let mut unsynced = UnsyncedFile {
-            file: None,
-            tmp_path: tmp.clone(),
-            path: self.path.clone(),
-        };
+        // Until the writer is taken out below, an error drops `self`, which deletes the file.
+        let mcap = self.mcap.as_mut().expect("finish is called once");
         mcap.write_metadata(&Metadata {
             name: name.into(),
             metadata,
         })
         .map_err(|e| mcap_err(&tmp, e))?;
         mcap.finish().map_err(|e| mcap_err(&tmp, e))?;
-        let file = mcap
-            .into_inner()
-            .into_inner()
-            .map_err(|e| DatasetError::io(&tmp, e.into_error()))?;
-        unsynced.file = Some(file);
-        Ok(unsynced)
+        let mcap = self.mcap.take().expect("present above");
+        match mcap.into_inner().into_inner() {
+            Ok(file) => Ok(UnsyncedFile {
+                file,
+                tmp_path: tmp,
+                path: self.path.clone(),
+                committed: false,
+            }),
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                Err(DatasetError::io(&tmp, e.into_error()))
+            }
+        }
     }
 }
 
@@ -418,9 +420,10 @@ impl SequenceWriter {
 /// disk and renames it into place; dropping it uncommitted deletes the temporary file.
 #[derive(Debug)]
 pub struct UnsyncedFile {
-    file: Option<File>,
+    file: File,
     tmp_path: PathBuf,
     path: PathBuf,
+    committed: bool,
 }
 
 impl UnsyncedFile {
@@ -436,19 +439,18 @@ impl UnsyncedFile {
 
     /// Syncs the file and renames it into place (a reader sees no file or the whole one).
     pub fn commit(mut self) -> Result<PathBuf, DatasetError> {
-        if let Some(file) = self.file.take() {
-            file.sync_all()
-                .map_err(|e| DatasetError::io(&self.tmp_path, e))?;
-        }
+        self.file
+            .sync_all()
+            .map_err(|e| DatasetError::io(&self.tmp_path, e))?;
         std::fs::rename(&self.tmp_path, &self.path).map_err(|e| DatasetError::io(&self.path, e))?;
-        self.tmp_path = PathBuf::new();
+        self.committed = true;
         Ok(self.path.clone())
     }
 }
 
 impl Drop for UnsyncedFile {
     fn drop(&mut self) {
-        if !self.tmp_path.as_os_str().is_empty() {
+        if !self.committed {
             let _ = std::fs::remove_file(&self.tmp_path);
         }
     }

@@ -1,8 +1,6 @@
 //! `depthgen bench`: every speed figure of the toolchain in one run, one JSON line each, with the
 //! same-machine anchor command to run beside it (`benches/anchors/run.sh`).
 
-use std::time::Instant;
-
 use anyhow::Context as _;
 use candle_core::{Device, Tensor};
 use clap::{Args, ValueEnum};
@@ -64,15 +62,17 @@ fn encoder_bench() -> anyhow::Result<()> {
     let encoder = Encoder::load_with_ops(&weights, EncoderConfig::default(), &device, ops)
         .context("loading the random ViT-S weights")?;
     let x = Tensor::randn(0f32, 1.0, (BATCH, 3, HW.0, HW.1), &device)?;
-    encoder.forward(&x)?;
-    let mut seconds = Vec::new();
-    for _ in 0..3 {
-        let start = Instant::now();
-        encoder.forward(&x)?;
-        seconds.push(start.elapsed().as_secs_f64());
+    let mut failure = None;
+    let batch_s = super::train::median_s(3, || {
+        if failure.is_none()
+            && let Err(e) = encoder.forward(&x)
+        {
+            failure = Some(e);
+        }
+    });
+    if let Some(e) = failure {
+        return Err(e).context("running the encoder");
     }
-    seconds.sort_by(f64::total_cmp);
-    let batch_s = seconds[1];
     let (h, w) = HW;
     outln!(
         "{}",

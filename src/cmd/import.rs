@@ -351,15 +351,16 @@ pub fn run(args: &ImportArgs) -> anyhow::Result<()> {
     }
 }
 
-/// `import bench` at its defaults with `frames` frames, in a temporary folder.
+/// `import bench --frames FRAMES` with every other flag at its default, in a temporary folder.
 pub(super) fn bench_synthetic(frames: u32) -> anyhow::Result<()> {
-    bench(&BenchArgs {
-        frames,
-        keep: None,
-        uncompressed: false,
-        compression: CompressionArg::Zstd,
-        depth_storage: DepthStorageArg::Raw32,
-    })
+    use clap::FromArgMatches as _;
+    let frames = frames.to_string();
+    let matches = BenchArgs::augment_args(clap::Command::new("bench")).try_get_matches_from([
+        "bench",
+        "--frames",
+        frames.as_str(),
+    ])?;
+    bench(&BenchArgs::from_arg_matches(&matches)?)
 }
 
 /// Writes a synthetic labeled set (640 x 480, compressed like MATLAB's, 3 frames a scene,

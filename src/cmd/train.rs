@@ -505,7 +505,7 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
 }
 
 /// Median of `f`'s wall time over `n` runs after one warm-up, s.
-fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
+pub(super) fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
     f();
     let mut t: Vec<f64> = (0..n)
         .map(|_| {

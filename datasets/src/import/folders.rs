@@ -14,6 +14,7 @@ use depthgen_deploy::PinholeCamera;
 use ndarray::{Ix2, Ix3};
 
 use super::{FrameSource, NYU_CAMERA, RgbdFrame, Scene, SourceFile, sensor_depth, source_file};
+use crate::fsio::file_name;
 use crate::{DatasetError, Split};
 
 /// The layout of a folder import.
@@ -132,12 +133,6 @@ fn walk(root: &Path) -> Result<Vec<(PathBuf, Vec<PathBuf>)>, DatasetError> {
     }
     out.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(out)
-}
-
-fn file_name(p: &Path) -> String {
-    p.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
 }
 
 /// The split a folder's path implies in `layout`, if any.

@@ -543,18 +543,12 @@ fn write_scene(
     ]);
     let t = Instant::now();
     let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
-    let entry = SequenceEntry::from_file_named(unsynced.tmp_path(), file_name(path), 0)?;
+    let entry =
+        SequenceEntry::from_file_named(unsynced.tmp_path(), crate::fsio::file_name(path), 0)?;
     // The sync and rename run on the commit thread; this one goes on to the next scene.
     job.commits.push(unsynced);
     times.write_s += t.elapsed().as_secs_f64();
     Ok(entry)
-}
-
-/// The last component of `path` as a string.
-fn file_name(path: &Path) -> String {
-    path.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
 }
 
 /// An existing sequence file that is complete and was made from the same scene's frames (by

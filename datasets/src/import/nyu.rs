@@ -16,7 +16,7 @@ use ndarray::{Ix2, Ix3, s};
 
 use super::chunks::ChunkedDataset;
 use super::{FrameSource, NYU_CAMERA, RgbdFrame, Scene, SourceFile, sensor_depth};
-use crate::fsio::sha256_file;
+use crate::fsio::{file_name, sha256_file};
 use crate::{DatasetError, Split};
 
 /// The HDF5 library's version, for the records.
@@ -276,14 +276,9 @@ impl NyuLabeled {
                 split: key.1,
             })
             .collect();
-        let name_of = |p: &Path| {
-            p.file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default()
-        };
         let source = |p: &Path, sha256: String| {
             Ok(SourceFile {
-                name: name_of(p),
+                name: file_name(p),
                 sha256,
                 bytes: std::fs::metadata(p)
                     .map_err(|e| DatasetError::io(p, e))?
@@ -305,7 +300,7 @@ impl NyuLabeled {
         ];
         Ok(Self {
             path: mat.to_path_buf(),
-            file_name: name_of(mat),
+            file_name: file_name(mat),
             images_chunks,
             depths_chunks,
             images,
