@@ -5,6 +5,11 @@ mod cmd;
 
 use clap::Parser;
 
+/// mimalloc keeps freed pages for reuse: training allocates and frees multi-megabyte activations
+/// every step, which glibc's allocator hands back to the kernel and faults in again.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
     let cli = cmd::Cli::parse();
     match cmd::run(cli) {

@@ -39,7 +39,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         }
     }
     if wanted(Which::Train) {
-        super::train::bench(&depthgen_train::trainer::TrainConfig::default(), false)?;
+        super::train::bench(&depthgen_train::trainer::TrainConfig::default(), false, &[])?;
     }
     if wanted(Which::Encoder) {
         encoder_bench()?;

@@ -26,6 +26,9 @@ pub struct TrainFlags {
     /// random 384 x 19 x 34 features (history 4, batch 16); one JSON line per decoder.
     #[arg(long)]
     bench: bool,
+    /// With `--bench`: only these decoders (comma-separated; default all three).
+    #[arg(long, value_delimiter = ',', requires = "bench", value_parser = clap::builder::PossibleValuesParser::new(["vanilla", "pool", "depthwise"]).try_map(|s: String| s.parse::<DecoderKind>()))]
+    bench_decoders: Vec<DecoderKind>,
     /// `cached`: Depth-Anything features from `depthgen features`; `scratch`: the baseline CNN
     /// trained end to end on RGB.
     #[arg(long, default_value = "cached", value_parser = clap::builder::PossibleValuesParser::new(["cached", "scratch"]).try_map(|s: String| parse_encoder(&s)))]
@@ -276,7 +279,7 @@ impl TrainFlags {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config();
     if args.flags.bench {
-        return bench(&cfg, args.flags.gpu);
+        return bench(&cfg, args.flags.gpu, &args.flags.bench_decoders);
     }
     let data_dir = args.flags.data_dir()?;
     let out = args.out.as_deref().context("--out DIR is required")?;
@@ -518,8 +521,9 @@ pub(super) fn median_s(n: usize, mut f: impl FnMut()) -> f64 {
     t[n / 2]
 }
 
-/// `depthgen train --bench [--device gpu]`: one JSON line per decoder variant.
-pub(super) fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
+/// `depthgen train --bench [--device gpu]`: one JSON line per decoder variant (`only`: those
+/// variants; empty: all three).
+pub(super) fn bench(base: &TrainConfig, gpu: bool, only: &[DecoderKind]) -> anyhow::Result<()> {
     use burn::module::Module;
     use depthgen_train::model::{DepthModel, bins_tensor};
     use depthgen_train::optim::{AdamW, trainable_count};
@@ -538,6 +542,9 @@ pub(super) fn bench(base: &TrainConfig, gpu: bool) -> anyhow::Result<()> {
         (DecoderKind::Depthwise, 9.34e6, 0.0148),
     ];
     for (decoder, thesis_params, thesis_ms) in thesis {
+        if !(only.is_empty() || only.contains(&decoder)) {
+            continue;
+        }
         let cfg = TrainConfig {
             decoder,
             ..base.clone()

@@ -14,6 +14,8 @@ pub mod encoder;
 pub mod encoder_cpu;
 /// The per-sequence feature cache (safetensors), keyed by an encoder id.
 pub mod features;
+/// Depthwise convolution and batch norm kernels with their own backward (burn extension).
+pub mod kernels;
 /// Grid metrics: MAE, min/mean/max errors, AbsRel, RMSE, delta, corridor d, distance bands.
 pub mod metrics;
 /// The bin-softmax decoder (vanilla / pool / depthwise) and the scratch baseline encoder (burn).

@@ -13,6 +13,8 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::module::{adaptive_avg_pool2d, conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
+
+use crate::kernels;
 use serde::{Deserialize, Serialize};
 
 /// The decoder variants of thesis table 2.2.
@@ -270,6 +272,8 @@ impl ConvBn {
         let [cout, cin_g, k, _] = self.weight.dims();
         let y = if k == 1 && self.groups == 1 && self.stride == 1 {
             pointwise(x, self.weight.val().reshape([cout, cin_g]))
+        } else if k == 3 && self.groups == cout && cin_g == 1 && kernels::is_flex(&x.device()) {
+            kernels::depthwise3x3(x, self.weight.val(), self.stride)
         } else {
             let pad = k / 2;
             conv2d(
@@ -279,16 +283,39 @@ impl ConvBn {
                 ConvOptions::new([self.stride, self.stride], [pad, pad], [1, 1], self.groups),
             )
         };
-        let mut y = self.bn.forward(y);
-        if self.relu6 {
-            // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.
-            y = relu(y).clamp_max(6.0);
-        }
+        let mut y = batch_norm_relu6(&self.bn, y, self.relu6);
         if self.pool {
             y = max_pool2d(y, MaxPoolOptions::new([2, 2]));
         }
         y
     }
+}
+
+/// `bn` on `y`, then ReLU6 when `relu6`. Training on Flex takes the fused kernel
+/// ([`kernels::batch_norm_train`]) and updates the running statistics as burn's `BatchNorm`
+/// does; elsewhere burn's `BatchNorm`, `relu` and `clamp_max`.
+fn batch_norm_relu6(bn: &BatchNorm, y: Tensor<4>, relu6: bool) -> Tensor<4> {
+    let device = y.device();
+    if !(device.is_autodiff() && bn.training.is_enabled() && kernels::is_flex(&device)) {
+        let y = bn.forward(y);
+        // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.
+        return if relu6 { relu(y).clamp_max(6.0) } else { y };
+    }
+    let (y, mean, var) =
+        kernels::batch_norm_train(y, bn.gamma.val(), bn.beta.val(), bn.epsilon, relu6);
+    let momentum = bn.momentum;
+    let update = |running: &burn::module::RunningState<Tensor<1>>, batch: Tensor<1>| {
+        let value = running.value_sync().to_device(&device);
+        running.update(
+            value
+                .mul_scalar(1.0 - momentum)
+                .add(batch.detach().mul_scalar(momentum))
+                .detach(),
+        );
+    };
+    update(&bn.running_mean, mean);
+    update(&bn.running_var, var);
+    y
 }
 
 /// A 1x1 convolution as one batched matmul: (Cout, Cin) x (B, Cin, HW). Flex's stock 1x1

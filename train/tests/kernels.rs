@@ -1,0 +1,214 @@
+//! The depthwise convolution and batch-norm kernels against hand-derived values and against
+//! burn's stock operations (forward and gradients), on contiguous and strided inputs.
+
+use burn::tensor::activation::relu;
+use burn::tensor::module::{batch_norm_train, conv2d};
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use depthgen_train::kernels;
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= tol * scale,
+            "{what}[{i}]: {g} vs {w} (scale {scale})"
+        );
+    }
+}
+
+fn stock_depthwise(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
+    let channels = weight.dims()[0];
+    conv2d(
+        x,
+        weight,
+        None,
+        ConvOptions::new([stride, stride], [1, 1], [1, 1], channels),
+    )
+}
+
+#[test]
+fn depthwise_by_hand() {
+    let device = Device::flex();
+    // A 3x3 plane of ones under an all-ones kernel: each output counts its in-image taps.
+    let x = Tensor::<4>::ones([1, 1, 3, 3], &device);
+    let w = Tensor::<4>::ones([1, 1, 3, 3], &device);
+    let y = values(kernels::depthwise3x3(x.clone(), w.clone(), 1));
+    assert_eq!(y, [4.0, 6.0, 4.0, 6.0, 9.0, 6.0, 4.0, 6.0, 4.0]);
+    // Stride 2 keeps rows and columns 0 and 2.
+    let y = values(kernels::depthwise3x3(x, w, 2));
+    assert_eq!(y, [4.0, 4.0, 4.0, 4.0]);
+    // A centre-only kernel per channel scales each channel.
+    let x = Tensor::<4>::from_data(
+        TensorData::new((0..8).map(|v| v as f32).collect::<Vec<_>>(), [1, 2, 2, 2]),
+        &device,
+    );
+    let mut k = vec![0.0f32; 18];
+    k[4] = 2.0;
+    k[13] = -1.0;
+    let w = Tensor::<4>::from_data(TensorData::new(k, [2, 1, 3, 3]), &device);
+    let y = values(kernels::depthwise3x3(x, w, 1));
+    assert_eq!(y, [0.0, 2.0, 4.0, 6.0, -4.0, -5.0, -6.0, -7.0]);
+}
+
+/// Forward, input and weight gradients of the kernel against burn's grouped conv2d.
+fn check_depthwise(shape: [usize; 4], stride: usize, strided_input: bool) {
+    let device = Device::flex().autodiff();
+    let [b, c, h, w] = shape;
+    let x0 = if strided_input {
+        // (B, C, W, H) transposed: the kernel sees a non-contiguous view.
+        Tensor::<4>::random([b, c, w, h], Distribution::Normal(0.0, 1.0), &device).swap_dims(2, 3)
+    } else {
+        Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device)
+    };
+    let w0 = Tensor::<4>::random([c, 1, 3, 3], Distribution::Normal(0.0, 1.0), &device);
+    let run = |custom: bool| {
+        let x = x0.clone().detach().require_grad();
+        let weight = w0.clone().detach().require_grad();
+        let y = if custom {
+            kernels::depthwise3x3(x.clone(), weight.clone(), stride)
+        } else {
+            stock_depthwise(x.clone(), weight.clone(), stride)
+        };
+        // A loss whose gradient differs per output element.
+        let r = Tensor::<4>::arange_like(&y);
+        let grads = (y.clone() * r).sum().backward();
+        (
+            values(y),
+            values(x.grad(&grads).unwrap()),
+            values(weight.grad(&grads).unwrap()),
+        )
+    };
+    let (y, dx, dw) = run(true);
+    let (y_ref, dx_ref, dw_ref) = run(false);
+    let what = format!("{shape:?} stride {stride}");
+    assert_close(&y, &y_ref, 1e-5, &format!("{what} output"));
+    assert_close(&dx, &dx_ref, 1e-5, &format!("{what} input gradient"));
+    assert_close(&dw, &dw_ref, 1e-4, &format!("{what} weight gradient"));
+}
+
+/// `arange` shaped like `t`, scaled to about 1.
+trait ArangeLike {
+    fn arange_like(t: &Self) -> Self;
+}
+
+impl ArangeLike for Tensor<4> {
+    fn arange_like(t: &Self) -> Self {
+        let dims = t.dims();
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        Tensor::from_data(TensorData::new(v, dims), &t.device())
+    }
+}
+
+#[test]
+fn depthwise_matches_burn_forward_and_gradients() {
+    check_depthwise([2, 3, 7, 9], 1, false);
+    check_depthwise([2, 3, 7, 9], 2, false);
+    check_depthwise([3, 4, 8, 6], 2, false);
+    check_depthwise([1, 5, 1, 4], 1, false);
+    check_depthwise([2, 3, 5, 6], 1, true);
+    check_depthwise([2, 3, 5, 6], 2, true);
+}
+
+#[test]
+fn batch_norm_by_hand() {
+    let device = Device::flex().autodiff();
+    // Channel 0 holds 1, 2, 3, 4 over two samples; channel 1 is constant 5.
+    let x = Tensor::<4>::from_data(
+        TensorData::new(
+            vec![1.0f32, 2.0, 5.0, 5.0, 3.0, 4.0, 5.0, 5.0],
+            [2, 2, 1, 2],
+        ),
+        &device,
+    );
+    let gamma = Tensor::<1>::from_data(TensorData::new(vec![2.0f32, 1.0], [2]), &device);
+    let beta = Tensor::<1>::from_data(TensorData::new(vec![0.5f32, -1.0], [2]), &device);
+    let (y, mean, var) = kernels::batch_norm_train(x, gamma, beta, 0.0, false);
+    assert_eq!(values(mean), [2.5, 5.0]);
+    assert_eq!(values(var), [1.25, 0.0]);
+    // (x - 2.5) / sqrt(1.25) * 2 + 0.5; channel 1 is 0 / 0 at epsilon 0, so only channel 0.
+    let y = values(y);
+    let s = 2.0 / 1.25f32.sqrt();
+    assert_close(
+        &[y[0], y[1], y[4], y[5]],
+        &[0.5 - 1.5 * s, 0.5 - 0.5 * s, 0.5 + 0.5 * s, 0.5 + 1.5 * s],
+        1e-6,
+        "normalised channel 0",
+    );
+}
+
+fn check_batch_norm(shape: [usize; 4], strided_input: bool, relu6: bool) {
+    let device = Device::flex().autodiff();
+    let [b, c, h, w] = shape;
+    let x0 = if strided_input {
+        Tensor::<4>::random([c, b, h, w], Distribution::Normal(3.0, 2.0), &device).swap_dims(0, 1)
+    } else {
+        Tensor::<4>::random(shape, Distribution::Normal(3.0, 2.0), &device)
+    };
+    let g0 = Tensor::<1>::random([c], Distribution::Uniform(0.5, 2.5), &device);
+    let b0 = Tensor::<1>::random([c], Distribution::Normal(1.0, 2.0), &device);
+    let run = |custom: bool| {
+        let x = x0.clone().detach().require_grad();
+        let gamma = g0.clone().detach().require_grad();
+        let beta = b0.clone().detach().require_grad();
+        let (y, mean, var) = if custom {
+            kernels::batch_norm_train(x.clone(), gamma.clone(), beta.clone(), 1e-5, relu6)
+        } else {
+            let r = batch_norm_train(x.clone(), gamma.clone(), beta.clone(), 1e-5);
+            let y = if relu6 {
+                relu(r.output).clamp_max(6.0)
+            } else {
+                r.output
+            };
+            (y, r.mean, r.variance)
+        };
+        let r = Tensor::<4>::arange_like(&y);
+        let grads = (y.clone() * r).sum().backward();
+        [
+            values(y),
+            values(mean),
+            values(var),
+            values(x.grad(&grads).unwrap()),
+            values(gamma.grad(&grads).unwrap()),
+            values(beta.grad(&grads).unwrap()),
+        ]
+    };
+    let got = run(true);
+    let want = run(false);
+    for (i, name) in [
+        "output",
+        "mean",
+        "variance",
+        "x grad",
+        "gamma grad",
+        "beta grad",
+    ]
+    .iter()
+    .enumerate()
+    {
+        assert_close(
+            &got[i],
+            &want[i],
+            2e-5,
+            &format!("{shape:?} relu6 {relu6} {name}"),
+        );
+    }
+}
+
+#[test]
+fn batch_norm_matches_burn_forward_and_gradients() {
+    for relu6 in [false, true] {
+        check_batch_norm([4, 3, 5, 7], false, relu6);
+        check_batch_norm([16, 8, 2, 3], false, relu6);
+        check_batch_norm([1, 2, 4, 4], false, relu6);
+        check_batch_norm([3, 4, 5, 2], true, relu6);
+    }
+}
