@@ -1210,3 +1210,44 @@ fn fly_names_bad_arguments() {
         assert!(err.contains(needle), "{extra:?}: {err}");
     }
 }
+
+#[test]
+fn train_bench_measures_the_chosen_decoders_only() {
+    let out = run(&["train", "--bench", "--bench-decoders", "depthwise"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    assert_eq!(lines.len(), 1, "{stdout}");
+    let v = &lines[0];
+    assert_eq!(v["decoder"], "depthwise");
+    assert_eq!(v["parameters"], 606_792);
+    // samples/s x step time = the batch.
+    let (rate, step_ms) = (
+        v["train_samples_per_s"].as_f64().unwrap(),
+        v["train_step_ms"].as_f64().unwrap(),
+    );
+    assert!((rate * step_ms / 1e3 - 16.0).abs() < 1e-6, "{v}");
+    assert_eq!(v["anchor"], "benches/anchors/run.sh decoder depthwise");
+
+    let out = run(&[
+        "train",
+        "--bench-decoders",
+        "pool",
+        "--data",
+        "x",
+        "--out",
+        "y",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--bench"));
+    let out = run(&["train", "--bench", "--bench-decoders", "wide"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("depthwise"));
+}

@@ -32,8 +32,11 @@ pub fn is_flex(device: &burn::tensor::Device) -> bool {
 /// A training-mode batch norm's output, batch mean and biased variance (C).
 #[derive(Debug, ExtensionType)]
 pub struct BatchNormOut<B: Backend> {
+    /// The normalised (and, with ReLU6, clamped) activations, shaped as the input.
     pub output: FloatTensor<B>,
+    /// Batch mean per channel.
     pub mean: FloatTensor<B>,
+    /// Biased batch variance per channel.
     pub variance: FloatTensor<B>,
 }
 
@@ -603,7 +606,6 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
 struct BatchNormBackward;
 
 impl<B: Backend + DecoderGrads> Backward<B, 3> for BatchNormBackward {
-    #[allow(clippy::type_complexity)]
     type State = ([NodeId; 3], FloatTensor<B>, FloatTensor<B>, f64, bool);
 
     fn backward(
