@@ -62,6 +62,20 @@ pub trait DecoderOps: Backend {
     ) -> BatchNormOut<Self> {
         stock_batch_norm::<Self>(x, gamma, beta, epsilon, relu6)
     }
+
+    /// Inference-mode batch norm with the running statistics, then ReLU6 when `relu6`.
+    fn batch_norm_eval_relu6(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        running_mean: FloatTensor<Self>,
+        running_var: FloatTensor<Self>,
+        epsilon: f64,
+        relu6: bool,
+    ) -> FloatTensor<Self> {
+        let stats = [gamma, beta, running_mean, running_var];
+        stock_batch_norm_eval::<Self>(x, stats, epsilon, relu6)
+    }
 }
 
 /// The f32 backward passes of [`DecoderOps`] on an execution backend, for its autodiff.
@@ -120,6 +134,20 @@ fn stock_batch_norm<B: Backend>(
     }
 }
 
+fn stock_batch_norm_eval<B: Backend>(
+    x: FloatTensor<B>,
+    [gamma, beta, mean, var]: [FloatTensor<B>; 4],
+    epsilon: f64,
+    relu6: bool,
+) -> FloatTensor<B> {
+    let y = B::batch_norm(x, gamma, beta, mean, var, epsilon);
+    if relu6 {
+        B::float_clamp_max(B::relu(y), Scalar::Float(6.0))
+    } else {
+        y
+    }
+}
+
 /// 3x3 depthwise convolution (padding 1): `x` (B, C, H, W), `weight` (C, 1, 3, 3).
 pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
     let channels = x.dims()[1];
@@ -156,6 +184,33 @@ pub fn batch_norm_train(
         Tensor::from_dispatch(out.mean),
         Tensor::from_dispatch(out.variance),
     )
+}
+
+/// Inference-mode batch norm of (B, C, H, W) with running statistics, then ReLU6 when `relu6`.
+pub fn batch_norm_eval(
+    x: Tensor<4>,
+    [gamma, beta, running_mean, running_var]: [Tensor<1>; 4],
+    epsilon: f64,
+    relu6: bool,
+) -> Tensor<4> {
+    let channels = x.dims()[1];
+    for (t, name) in [
+        (&gamma, "gamma"),
+        (&beta, "beta"),
+        (&running_mean, "mean"),
+        (&running_var, "variance"),
+    ] {
+        assert_eq!(t.dims(), [channels], "batch norm {name} shape");
+    }
+    Tensor::from_dispatch(<Dispatch as DecoderOps>::batch_norm_eval_relu6(
+        x.into_dispatch(),
+        gamma.into_dispatch(),
+        beta.into_dispatch(),
+        running_mean.into_dispatch(),
+        running_var.into_dispatch(),
+        epsilon,
+        relu6,
+    ))
 }
 
 // ---- Flex kernels -------------------------------------------------------------------------
@@ -524,6 +579,27 @@ fn flex_batch_norm_backward(
     ]
 }
 
+fn flex_batch_norm_eval(
+    x: FlexTensor,
+    stats: [&FlexTensor; 4],
+    epsilon: f64,
+    relu6: bool,
+) -> FlexTensor {
+    let shape = x.shape();
+    let (_, c, p) = bn_dims(&shape);
+    let xs = values(&x);
+    let [gamma, beta, mean, var] = stats.map(values);
+    let coef = affine(&gamma, &beta, &mean, &var, epsilon);
+    let mut out = vec![0.0f32; xs.len()];
+    out.par_chunks_mut(p).enumerate().for_each(|(plane, dst)| {
+        let (scale, shift) = coef[plane % c];
+        for (d, &v) in dst.iter_mut().zip(&xs[plane * p..][..p]) {
+            *d = activate(v * scale + shift, relu6);
+        }
+    });
+    flex_tensor(out, shape)
+}
+
 impl DecoderOps for Flex {
     fn depthwise3x3(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
         if all_f32::<Self>(&[&x, &weight]) {
@@ -545,6 +621,22 @@ impl DecoderOps for Flex {
         } else {
             stock_batch_norm::<Self>(x, gamma, beta, epsilon, relu6)
         }
+    }
+
+    fn batch_norm_eval_relu6(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        running_mean: FlexTensor,
+        running_var: FlexTensor,
+        epsilon: f64,
+        relu6: bool,
+    ) -> FlexTensor {
+        let stats = [&gamma, &beta, &running_mean, &running_var];
+        if all_f32::<Self>(&[&x, stats[0], stats[1], stats[2], stats[3]]) {
+            return flex_batch_norm_eval(x, stats, epsilon, relu6);
+        }
+        stock_batch_norm_eval::<Self>(x, [gamma, beta, running_mean, running_var], epsilon, relu6)
     }
 }
 

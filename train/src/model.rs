@@ -291,11 +291,21 @@ impl ConvBn {
     }
 }
 
-/// `bn` on `y`, then ReLU6 when `relu6`. Training on Flex takes the fused kernel
-/// ([`kernels::batch_norm_train`]) and updates the running statistics as burn's `BatchNorm`
-/// does; elsewhere burn's `BatchNorm`, `relu` and `clamp_max`.
+/// `bn` on `y`, then ReLU6 when `relu6`. On Flex, inference takes the fused
+/// [`kernels::batch_norm_eval`], and training the fused [`kernels::batch_norm_train`], updating
+/// the running statistics as burn's `BatchNorm` does; elsewhere burn's `BatchNorm`, `relu` and
+/// `clamp_max`.
 fn batch_norm_relu6(bn: &BatchNorm, y: Tensor<4>, relu6: bool) -> Tensor<4> {
     let device = y.device();
+    if !device.is_autodiff() && kernels::is_flex(&device) {
+        let stats = [
+            bn.gamma.val(),
+            bn.beta.val(),
+            bn.running_mean.value(),
+            bn.running_var.value(),
+        ];
+        return kernels::batch_norm_eval(y, stats, bn.epsilon, relu6);
+    }
     if !(device.is_autodiff() && bn.training.is_enabled() && kernels::is_flex(&device)) {
         let y = bn.forward(y);
         // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.

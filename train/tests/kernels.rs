@@ -212,3 +212,41 @@ fn batch_norm_matches_burn_forward_and_gradients() {
         check_batch_norm([3, 4, 5, 2], true, relu6);
     }
 }
+
+#[test]
+fn batch_norm_eval_matches_burn() {
+    let device = Device::flex();
+    for (shape, relu6, strided) in [
+        ([2, 5, 4, 3], true, false),
+        ([1, 3, 7, 7], false, false),
+        ([3, 4, 2, 5], true, true),
+    ] {
+        let [b, c, h, w] = shape;
+        let x = if strided {
+            Tensor::<4>::random([b, c, w, h], Distribution::Normal(1.0, 3.0), &device)
+                .swap_dims(2, 3)
+        } else {
+            Tensor::<4>::random(shape, Distribution::Normal(1.0, 3.0), &device)
+        };
+        let stat = |lo, hi| Tensor::<1>::random([c], Distribution::Uniform(lo, hi), &device);
+        let stats = [
+            stat(0.5, 2.5),
+            stat(-1.0, 3.0),
+            stat(-1.0, 1.0),
+            stat(0.2, 4.0),
+        ];
+        let got = values(kernels::batch_norm_eval(
+            x.clone(),
+            stats.clone(),
+            1e-5,
+            relu6,
+        ));
+        let [gamma, beta, mean, var] = stats;
+        let y = burn::tensor::module::batch_norm(x, gamma, beta, mean, var, 1e-5);
+        let want = values(if relu6 { relu(y).clamp_max(6.0) } else { y });
+        assert_close(&got, &want, 1e-5, &format!("{shape:?} relu6 {relu6}"));
+        if relu6 {
+            assert!(want.iter().any(|&v| v == 0.0) && want.iter().any(|&v| v == 6.0));
+        }
+    }
+}
