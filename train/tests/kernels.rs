@@ -246,7 +246,7 @@ fn batch_norm_eval_matches_burn() {
         let want = values(if relu6 { relu(y).clamp_max(6.0) } else { y });
         assert_close(&got, &want, 1e-5, &format!("{shape:?} relu6 {relu6}"));
         if relu6 {
-            assert!(want.iter().any(|&v| v == 0.0) && want.iter().any(|&v| v == 6.0));
+            assert!(want.contains(&0.0) && want.contains(&6.0));
         }
     }
 }
