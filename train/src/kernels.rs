@@ -344,82 +344,6 @@ fn flex_depthwise(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTenso
     flex_tensor(out, [b, c, ho, wo])
 }
 
-/// Input gradient (the transposed convolution of `output_grad`, plane-parallel) and weight
-/// gradient (channel-parallel, the batch summed inside a task) of the depthwise convolution.
-fn flex_depthwise_backward(
-    x: FlexTensor,
-    weight: FlexTensor,
-    output_grad: FlexTensor,
-    stride: usize,
-    x_grad: bool,
-) -> (Option<FlexTensor>, FlexTensor) {
-    let [b, c, h, w] = x.shape().dims();
-    let [_, _, ho, wo] = output_grad.shape().dims();
-    let (ws, gs) = (values(&weight), values(&output_grad));
-    let pw = w + 2;
-    let (plane_in, plane_out) = (h * w, ho * wo);
-    let dx = x_grad.then(|| {
-        let mut dx = vec![0.0f32; b * c * plane_in];
-        dx.par_chunks_mut(plane_in).enumerate().for_each_init(
-            || vec![0.0f32; (h + 2) * pw],
-            |dpadded, (plane, dst)| {
-                dpadded.fill(0.0);
-                let k = kernel_of(&ws, plane % c);
-                let g = &gs[plane * plane_out..(plane + 1) * plane_out];
-                for (oy, grow) in g.chunks_exact(wo).enumerate() {
-                    for ky in 0..3 {
-                        let row = &mut dpadded[(oy * stride + ky) * pw..][..pw];
-                        for kx in 0..3 {
-                            let kv = k[3 * ky + kx];
-                            if stride == 1 {
-                                axpy(&mut row[kx..kx + wo], kv, grow);
-                            } else {
-                                for (ox, gv) in grow.iter().enumerate() {
-                                    row[ox * stride + kx] += kv * gv;
-                                }
-                            }
-                        }
-                    }
-                }
-                for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
-                    drow.copy_from_slice(&dpadded[(y + 1) * pw + 1..][..w]);
-                }
-            },
-        );
-        flex_tensor(dx, [b, c, h, w])
-    });
-    let xs = values(&x);
-    let dw: Vec<[f32; 9]> = (0..c)
-        .into_par_iter()
-        .map_init(
-            || Scratch::new(h, w, wo),
-            |s, ch| {
-                let mut dk = [0.0f64; 9];
-                for n in 0..b {
-                    let plane = n * c + ch;
-                    pad_plane(&xs[plane * plane_in..][..plane_in], h, w, &mut s.padded);
-                    let g = &gs[plane * plane_out..][..plane_out];
-                    let mut tap = [0.0f32; 9];
-                    for (oy, grow) in g.chunks_exact(wo).enumerate() {
-                        for ky in 0..3 {
-                            let row = &s.padded[(oy * stride + ky) * pw..][..pw];
-                            for kx in 0..3 {
-                                tap[3 * ky + kx] +=
-                                    dot(grow, taps(row, kx, stride, wo, &mut s.taps));
-                            }
-                        }
-                    }
-                    for (d, t) in dk.iter_mut().zip(tap) {
-                        *d += f64::from(t);
-                    }
-                }
-                dk.map(|v| v as f32)
-            },
-        )
-        .collect();
-    (dx, flex_tensor(dw.concat(), [c, 1, 3, 3]))
-}
-
 /// (batch, channels, plane size) of a (B, C, ...) tensor.
 fn bn_dims(shape: &Shape) -> (usize, usize, usize) {
     let (b, c) = (shape[0], shape[1]);
@@ -496,89 +420,6 @@ fn flex_batch_norm(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn flex_batch_norm_backward(
-    x: FlexTensor,
-    gamma: FlexTensor,
-    beta: FlexTensor,
-    mean: FlexTensor,
-    variance: FlexTensor,
-    epsilon: f64,
-    relu6: bool,
-    output_grad: FlexTensor,
-) -> [FlexTensor; 3] {
-    let shape = x.shape();
-    let (b, c, p) = bn_dims(&shape);
-    let (xs, gs, ms, vs, dys) = (
-        values(&x),
-        values(&gamma),
-        values(&mean),
-        values(&variance),
-        values(&output_grad),
-    );
-    let count = (b * p) as f64;
-    let coef = affine(&gs, &values(&beta), &ms, &vs, epsilon);
-    // Per channel, with g the gradient behind ReLU6: sum(g) (beta's gradient) and
-    // sum(g (x - mean)), which times inv_std is sum(g x_hat) (gamma's gradient).
-    let sums: Vec<[f64; 2]> = (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            let ((scale, shift), m) = (coef[ch], ms[ch]);
-            let mut total = [0.0f64; 2];
-            for n in 0..b {
-                let o = (n * c + ch) * p;
-                let (mut sum_g, mut sum_gxc) = (0.0f32, 0.0f32);
-                for (&dy, &v) in dys[o..o + p].iter().zip(&xs[o..o + p]) {
-                    let g = through_relu6(dy, v * scale + shift, relu6);
-                    sum_g += g;
-                    sum_gxc += g * (v - m);
-                }
-                total[0] += f64::from(sum_g);
-                total[1] += f64::from(sum_gxc);
-            }
-            total
-        })
-        .collect();
-    let inv_std: Vec<f64> = vs
-        .iter()
-        .map(|&v| 1.0 / (f64::from(v) + epsilon).sqrt())
-        .collect();
-    // dx = gamma inv_std (g - mean(g) - x_hat mean(g x_hat))
-    //    = k g - k mean(g) - k inv_std^2 mean(g (x - mean)) (x - mean).
-    let dx_coef: Vec<[f32; 3]> = (0..c)
-        .map(|ch| {
-            let k = f64::from(gs[ch]) * inv_std[ch];
-            let [sum_g, sum_gxc] = sums[ch];
-            [
-                k as f32,
-                (k * sum_g / count) as f32,
-                (k * inv_std[ch] * inv_std[ch] * sum_gxc / count) as f32,
-            ]
-        })
-        .collect();
-    let mut dx = vec![0.0f32; xs.len()];
-    dx.par_chunks_mut(p).enumerate().for_each(|(plane, dst)| {
-        let ch = plane % c;
-        let ([k, offset, slope], (scale, shift), m) = (dx_coef[ch], coef[ch], ms[ch]);
-        let src = plane * p..(plane + 1) * p;
-        for ((d, &dy), &v) in dst.iter_mut().zip(&dys[src.clone()]).zip(&xs[src]) {
-            let g = through_relu6(dy, v * scale + shift, relu6);
-            *d = k * g - offset - slope * (v - m);
-        }
-    });
-    let dgamma = sums
-        .iter()
-        .zip(&inv_std)
-        .map(|(s, is)| (s[1] * is) as f32)
-        .collect();
-    let dbeta = sums.iter().map(|s| s[0] as f32).collect();
-    [
-        flex_tensor(dx, shape),
-        flex_tensor(dgamma, [c]),
-        flex_tensor(dbeta, [c]),
-    ]
-}
-
 fn flex_batch_norm_eval(
     x: FlexTensor,
     stats: [&FlexTensor; 4],
@@ -641,6 +482,8 @@ impl DecoderOps for Flex {
 }
 
 impl DecoderGrads for Flex {
+    /// Input gradient (the transposed convolution of `output_grad`, plane-parallel) and weight
+    /// gradient (channel-parallel, the batch summed inside a task) of the depthwise convolution.
     fn depthwise3x3_backward(
         x: FlexTensor,
         weight: FlexTensor,
@@ -648,7 +491,71 @@ impl DecoderGrads for Flex {
         stride: usize,
         x_grad: bool,
     ) -> (Option<FlexTensor>, FlexTensor) {
-        flex_depthwise_backward(x, weight, output_grad, stride, x_grad)
+        let [b, c, h, w] = x.shape().dims();
+        let [_, _, ho, wo] = output_grad.shape().dims();
+        let (ws, gs) = (values(&weight), values(&output_grad));
+        let pw = w + 2;
+        let (plane_in, plane_out) = (h * w, ho * wo);
+        let dx = x_grad.then(|| {
+            let mut dx = vec![0.0f32; b * c * plane_in];
+            dx.par_chunks_mut(plane_in).enumerate().for_each_init(
+                || vec![0.0f32; (h + 2) * pw],
+                |dpadded, (plane, dst)| {
+                    dpadded.fill(0.0);
+                    let k = kernel_of(&ws, plane % c);
+                    let g = &gs[plane * plane_out..(plane + 1) * plane_out];
+                    for (oy, grow) in g.chunks_exact(wo).enumerate() {
+                        for ky in 0..3 {
+                            let row = &mut dpadded[(oy * stride + ky) * pw..][..pw];
+                            for kx in 0..3 {
+                                let kv = k[3 * ky + kx];
+                                if stride == 1 {
+                                    axpy(&mut row[kx..kx + wo], kv, grow);
+                                } else {
+                                    for (ox, gv) in grow.iter().enumerate() {
+                                        row[ox * stride + kx] += kv * gv;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
+                        drow.copy_from_slice(&dpadded[(y + 1) * pw + 1..][..w]);
+                    }
+                },
+            );
+            flex_tensor(dx, [b, c, h, w])
+        });
+        let xs = values(&x);
+        let dw: Vec<[f32; 9]> = (0..c)
+            .into_par_iter()
+            .map_init(
+                || Scratch::new(h, w, wo),
+                |s, ch| {
+                    let mut dk = [0.0f64; 9];
+                    for n in 0..b {
+                        let plane = n * c + ch;
+                        pad_plane(&xs[plane * plane_in..][..plane_in], h, w, &mut s.padded);
+                        let g = &gs[plane * plane_out..][..plane_out];
+                        let mut tap = [0.0f32; 9];
+                        for (oy, grow) in g.chunks_exact(wo).enumerate() {
+                            for ky in 0..3 {
+                                let row = &s.padded[(oy * stride + ky) * pw..][..pw];
+                                for kx in 0..3 {
+                                    tap[3 * ky + kx] +=
+                                        dot(grow, taps(row, kx, stride, wo, &mut s.taps));
+                                }
+                            }
+                        }
+                        for (d, t) in dk.iter_mut().zip(tap) {
+                            *d += f64::from(t);
+                        }
+                    }
+                    dk.map(|v| v as f32)
+                },
+            )
+            .collect();
+        (dx, flex_tensor(dw.concat(), [c, 1, 3, 3]))
     }
 
     fn batch_norm_relu6_backward(
@@ -661,7 +568,76 @@ impl DecoderGrads for Flex {
         relu6: bool,
         output_grad: FlexTensor,
     ) -> [FlexTensor; 3] {
-        flex_batch_norm_backward(x, gamma, beta, mean, variance, epsilon, relu6, output_grad)
+        let shape = x.shape();
+        let (b, c, p) = bn_dims(&shape);
+        let (xs, gs, ms, vs, dys) = (
+            values(&x),
+            values(&gamma),
+            values(&mean),
+            values(&variance),
+            values(&output_grad),
+        );
+        let count = (b * p) as f64;
+        let coef = affine(&gs, &values(&beta), &ms, &vs, epsilon);
+        // Per channel, with g the gradient behind ReLU6: sum(g) (beta's gradient) and
+        // sum(g (x - mean)), which times inv_std is sum(g x_hat) (gamma's gradient).
+        let sums: Vec<[f64; 2]> = (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                let ((scale, shift), m) = (coef[ch], ms[ch]);
+                let mut total = [0.0f64; 2];
+                for n in 0..b {
+                    let o = (n * c + ch) * p;
+                    let (mut sum_g, mut sum_gxc) = (0.0f32, 0.0f32);
+                    for (&dy, &v) in dys[o..o + p].iter().zip(&xs[o..o + p]) {
+                        let g = through_relu6(dy, v * scale + shift, relu6);
+                        sum_g += g;
+                        sum_gxc += g * (v - m);
+                    }
+                    total[0] += f64::from(sum_g);
+                    total[1] += f64::from(sum_gxc);
+                }
+                total
+            })
+            .collect();
+        let inv_std: Vec<f64> = vs
+            .iter()
+            .map(|&v| 1.0 / (f64::from(v) + epsilon).sqrt())
+            .collect();
+        // dx = gamma inv_std (g - mean(g) - x_hat mean(g x_hat))
+        //    = k g - k mean(g) - k inv_std^2 mean(g (x - mean)) (x - mean).
+        let dx_coef: Vec<[f32; 3]> = (0..c)
+            .map(|ch| {
+                let k = f64::from(gs[ch]) * inv_std[ch];
+                let [sum_g, sum_gxc] = sums[ch];
+                [
+                    k as f32,
+                    (k * sum_g / count) as f32,
+                    (k * inv_std[ch] * inv_std[ch] * sum_gxc / count) as f32,
+                ]
+            })
+            .collect();
+        let mut dx = vec![0.0f32; xs.len()];
+        dx.par_chunks_mut(p).enumerate().for_each(|(plane, dst)| {
+            let ch = plane % c;
+            let ([k, offset, slope], (scale, shift), m) = (dx_coef[ch], coef[ch], ms[ch]);
+            let src = plane * p..(plane + 1) * p;
+            for ((d, &dy), &v) in dst.iter_mut().zip(&dys[src.clone()]).zip(&xs[src]) {
+                let g = through_relu6(dy, v * scale + shift, relu6);
+                *d = k * g - offset - slope * (v - m);
+            }
+        });
+        let dgamma = sums
+            .iter()
+            .zip(&inv_std)
+            .map(|(s, is)| (s[1] * is) as f32)
+            .collect();
+        let dbeta = sums.iter().map(|s| s[0] as f32).collect();
+        [
+            flex_tensor(dx, shape),
+            flex_tensor(dgamma, [c]),
+            flex_tensor(dbeta, [c]),
+        ]
     }
 }
 

@@ -22,6 +22,24 @@ fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
     }
 }
 
+/// A random (B, C, H, W) input; `strided`: a transposed (B, C, W, H) one, so the kernels see a
+/// non-contiguous view.
+fn random_input(
+    shape: [usize; 4],
+    strided: bool,
+    mean: f64,
+    std: f64,
+    device: &Device,
+) -> Tensor<4> {
+    let [b, c, h, w] = shape;
+    let dist = Distribution::Normal(mean, std);
+    if strided {
+        Tensor::<4>::random([b, c, w, h], dist, device).swap_dims(2, 3)
+    } else {
+        Tensor::<4>::random(shape, dist, device)
+    }
+}
+
 fn stock_depthwise(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
     let channels = weight.dims()[0];
     conv2d(
@@ -59,13 +77,8 @@ fn depthwise_by_hand() {
 /// Forward, input and weight gradients of the kernel against burn's grouped conv2d.
 fn check_depthwise(shape: [usize; 4], stride: usize, strided_input: bool) {
     let device = Device::flex().autodiff();
-    let [b, c, h, w] = shape;
-    let x0 = if strided_input {
-        // (B, C, W, H) transposed: the kernel sees a non-contiguous view.
-        Tensor::<4>::random([b, c, w, h], Distribution::Normal(0.0, 1.0), &device).swap_dims(2, 3)
-    } else {
-        Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device)
-    };
+    let c = shape[1];
+    let x0 = random_input(shape, strided_input, 0.0, 1.0, &device);
     let w0 = Tensor::<4>::random([c, 1, 3, 3], Distribution::Normal(0.0, 1.0), &device);
     let run = |custom: bool| {
         let x = x0.clone().detach().require_grad();
@@ -147,12 +160,8 @@ fn batch_norm_by_hand() {
 
 fn check_batch_norm(shape: [usize; 4], strided_input: bool, relu6: bool) {
     let device = Device::flex().autodiff();
-    let [b, c, h, w] = shape;
-    let x0 = if strided_input {
-        Tensor::<4>::random([c, b, h, w], Distribution::Normal(3.0, 2.0), &device).swap_dims(0, 1)
-    } else {
-        Tensor::<4>::random(shape, Distribution::Normal(3.0, 2.0), &device)
-    };
+    let c = shape[1];
+    let x0 = random_input(shape, strided_input, 3.0, 2.0, &device);
     let g0 = Tensor::<1>::random([c], Distribution::Uniform(0.5, 2.5), &device);
     let b0 = Tensor::<1>::random([c], Distribution::Normal(1.0, 2.0), &device);
     let run = |custom: bool| {
@@ -221,13 +230,8 @@ fn batch_norm_eval_matches_burn() {
         ([1, 3, 7, 7], false, false),
         ([3, 4, 2, 5], true, true),
     ] {
-        let [b, c, h, w] = shape;
-        let x = if strided {
-            Tensor::<4>::random([b, c, w, h], Distribution::Normal(1.0, 3.0), &device)
-                .swap_dims(2, 3)
-        } else {
-            Tensor::<4>::random(shape, Distribution::Normal(1.0, 3.0), &device)
-        };
+        let c = shape[1];
+        let x = random_input(shape, strided, 1.0, 3.0, &device);
         let stat = |lo, hi| Tensor::<1>::random([c], Distribution::Uniform(lo, hi), &device);
         let stats = [
             stat(0.5, 2.5),
