@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use depthgen_datasets::{Manifest, SequenceReader, Split};
 use depthgen_deploy::{CollisionModel, PinholeCamera};
 use half::f16;
+use half::slice::HalfFloatSliceExt;
 use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 
 use crate::model::SCRATCH_STRIDE;
 
@@ -448,33 +450,35 @@ pub fn assemble(
     let per_frame = c * h * w;
     let cells = data.grid.0 * data.grid.1;
     let mut x = vec![0.0f32; batch.len() * history * per_frame];
-    let mut y = Vec::with_capacity(batch.len() * cells);
-    for (b, s) in batch.iter().enumerate() {
-        let seq = &data.sequences[s.sequence];
-        for (j, f) in window_frames(s.frame, history, seq.stride(stride)).enumerate() {
-            let dst = &mut x[(b * history + j) * per_frame..][..per_frame];
-            let src = f * per_frame;
-            match &seq.inputs {
-                FrameInputs::F16(v) => {
-                    for (d, s) in dst.iter_mut().zip(&v[src..src + per_frame]) {
-                        *d = s.to_f32();
-                    }
-                }
-                FrameInputs::F32(v) => dst.copy_from_slice(&v[src..src + per_frame]),
-                FrameInputs::Rgb(v) => {
-                    let plane = h * w;
-                    for ch in 0..3 {
-                        let (m, sd) = (MEAN[ch], STD[ch]);
-                        for (d, &p) in dst[ch * plane..(ch + 1) * plane]
-                            .iter_mut()
-                            .zip(&v[src + ch * plane..src + (ch + 1) * plane])
-                        {
-                            *d = (f32::from(p) / 255.0 - m) / sd;
+    // One sample's window a task: a batch of cached ViT-S features is 64 MB to convert or copy.
+    x.par_chunks_mut(history * per_frame.max(1))
+        .zip(batch)
+        .for_each(|(window, s)| {
+            let seq = &data.sequences[s.sequence];
+            let frames = window_frames(s.frame, history, seq.stride(stride));
+            for (dst, f) in window.chunks_exact_mut(per_frame.max(1)).zip(frames) {
+                let src = f * per_frame;
+                match &seq.inputs {
+                    FrameInputs::F16(v) => v[src..src + per_frame].convert_to_f32_slice(dst),
+                    FrameInputs::F32(v) => dst.copy_from_slice(&v[src..src + per_frame]),
+                    FrameInputs::Rgb(v) => {
+                        let plane = h * w;
+                        for ch in 0..3 {
+                            let (m, sd) = (MEAN[ch], STD[ch]);
+                            for (d, &p) in dst[ch * plane..(ch + 1) * plane]
+                                .iter_mut()
+                                .zip(&v[src + ch * plane..src + (ch + 1) * plane])
+                            {
+                                *d = (f32::from(p) / 255.0 - m) / sd;
+                            }
                         }
                     }
                 }
             }
-        }
+        });
+    let mut y = Vec::with_capacity(batch.len() * cells);
+    for s in batch {
+        let seq = &data.sequences[s.sequence];
         y.extend_from_slice(&seq.grids[s.frame * cells..(s.frame + 1) * cells]);
     }
     (x, y)
