@@ -234,8 +234,12 @@ fn flex_tensor(values: Vec<f32>, shape: impl Into<Shape>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape.into()))
 }
 
+/// Whether the kernels here take these tensors: all f32 and none empty (an empty one has no
+/// planes to split the work into; burn's operations handle it).
 fn all_f32<B: Backend>(tensors: &[&FloatTensor<B>]) -> bool {
-    tensors.iter().all(|t| t.dtype() == DType::F32)
+    tensors
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.shape().num_elements() > 0)
 }
 
 /// Sum of `a[i] * b[i]` in eight lanes (vectorises; plain f32 folding would not).
@@ -364,6 +368,18 @@ fn affine(gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32], epsilon: f64) 
         .collect()
 }
 
+/// `activate(v * scale + shift)` over (B, C, p) values, `coef` per channel, one plane a task.
+fn normalise(xs: &[f32], coef: &[(f32, f32)], p: usize, relu6: bool) -> Vec<f32> {
+    let mut out = vec![0.0f32; xs.len()];
+    out.par_chunks_mut(p).enumerate().for_each(|(plane, dst)| {
+        let (scale, shift) = coef[plane % coef.len()];
+        for (d, &v) in dst.iter_mut().zip(&xs[plane * p..][..p]) {
+            *d = activate(v * scale + shift, relu6);
+        }
+    });
+    out
+}
+
 /// The layer's output from its pre-activation `v * scale + shift`.
 fn activate(pre: f32, relu6: bool) -> f32 {
     if relu6 { pre.clamp(0.0, 6.0) } else { pre }
@@ -406,13 +422,7 @@ fn flex_batch_norm(
         .collect();
     let (mean, var): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
     let coef = affine(&values(&gamma), &values(&beta), &mean, &var, epsilon);
-    let mut out = vec![0.0f32; xs.len()];
-    out.par_chunks_mut(p).enumerate().for_each(|(plane, dst)| {
-        let (scale, shift) = coef[plane % c];
-        for (d, &v) in dst.iter_mut().zip(&xs[plane * p..][..p]) {
-            *d = activate(v * scale + shift, relu6);
-        }
-    });
+    let out = normalise(&xs, &coef, p, relu6);
     BatchNormOut {
         output: flex_tensor(out, shape),
         mean: flex_tensor(mean, [c]),
@@ -427,17 +437,11 @@ fn flex_batch_norm_eval(
     relu6: bool,
 ) -> FlexTensor {
     let shape = x.shape();
-    let (_, c, p) = bn_dims(&shape);
+    let (_, _, p) = bn_dims(&shape);
     let xs = values(&x);
     let [gamma, beta, mean, var] = stats.map(values);
     let coef = affine(&gamma, &beta, &mean, &var, epsilon);
-    let mut out = vec![0.0f32; xs.len()];
-    out.par_chunks_mut(p).enumerate().for_each(|(plane, dst)| {
-        let (scale, shift) = coef[plane % c];
-        for (d, &v) in dst.iter_mut().zip(&xs[plane * p..][..p]) {
-            *d = activate(v * scale + shift, relu6);
-        }
-    });
+    let out = normalise(&xs, &coef, p, relu6);
     flex_tensor(out, shape)
 }
 

@@ -13,9 +13,9 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::module::{adaptive_avg_pool2d, conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
 
 use crate::kernels;
-use serde::{Deserialize, Serialize};
 
 /// The decoder variants of thesis table 2.2.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -297,19 +297,22 @@ impl ConvBn {
 /// `clamp_max`.
 fn batch_norm_relu6(bn: &BatchNorm, y: Tensor<4>, relu6: bool) -> Tensor<4> {
     let device = y.device();
-    if !device.is_autodiff() && kernels::is_flex(&device) {
-        let stats = [
-            bn.gamma.val(),
-            bn.beta.val(),
-            bn.running_mean.value(),
-            bn.running_var.value(),
-        ];
-        return kernels::batch_norm_eval(y, stats, bn.epsilon, relu6);
-    }
-    if !(device.is_autodiff() && bn.training.is_enabled() && kernels::is_flex(&device)) {
-        let y = bn.forward(y);
-        // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.
-        return if relu6 { relu(y).clamp_max(6.0) } else { y };
+    match (kernels::is_flex(&device), device.is_autodiff()) {
+        (true, false) => {
+            let stats = [
+                bn.gamma.val(),
+                bn.beta.val(),
+                bn.running_mean.value(),
+                bn.running_var.value(),
+            ];
+            return kernels::batch_norm_eval(y, stats, bn.epsilon, relu6);
+        }
+        (true, true) if bn.training.is_enabled() => {}
+        _ => {
+            let y = bn.forward(y);
+            // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.
+            return if relu6 { relu(y).clamp_max(6.0) } else { y };
+        }
     }
     let (y, mean, var) =
         kernels::batch_norm_train(y, bn.gamma.val(), bn.beta.val(), bn.epsilon, relu6);

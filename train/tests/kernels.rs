@@ -254,3 +254,16 @@ fn batch_norm_eval_matches_burn() {
         }
     }
 }
+
+#[test]
+fn empty_batches_pass_through() {
+    let device = Device::flex();
+    let x = Tensor::<4>::zeros([0, 2, 3, 3], &device);
+    let w = Tensor::<4>::ones([2, 1, 3, 3], &device);
+    assert_eq!(kernels::depthwise3x3(x.clone(), w, 2).dims(), [0, 2, 2, 2]);
+    let stats = [1.0, 0.0, 0.0, 1.0].map(|v| Tensor::<1>::full([2], v, &device));
+    assert_eq!(
+        kernels::batch_norm_eval(x, stats, 1e-5, true).dims(),
+        [0, 2, 3, 3]
+    );
+}
