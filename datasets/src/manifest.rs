@@ -283,9 +283,27 @@ impl SequenceEntry {
         let bytes = std::fs::metadata(path)
             .map_err(|e| DatasetError::io(path, e))?
             .len();
-        Ok(Self {
+        Ok(Self::new(
             file,
-            sha256: sha256_file(path)?,
+            sha256_file(path)?,
+            bytes,
+            record,
+            total_sequences,
+        ))
+    }
+
+    /// The entry of a sequence just written (its hash and size taken on the way out,
+    /// [`crate::UnsyncedFile`]): the split comes from the record, or from the index.
+    pub fn new(
+        file: String,
+        sha256: String,
+        bytes: u64,
+        record: SequenceRecord,
+        total_sequences: u32,
+    ) -> Self {
+        Self {
+            file,
+            sha256,
             bytes,
             split: match (&record.augmentation, &record.import) {
                 (Some(a), _) => a.source_split,
@@ -293,7 +311,7 @@ impl SequenceEntry {
                 (None, None) => Split::of(record.index, total_sequences),
             },
             record,
-        })
+        }
     }
 }
 

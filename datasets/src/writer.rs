@@ -1,6 +1,6 @@
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use depthgen_deploy::PinholeCamera;
@@ -27,6 +27,19 @@ pub enum ChunkCompression {
     None,
 }
 
+impl ChunkCompression {
+    /// The compressor levels accepted (0 = the compressor's default); `None` where there is
+    /// no compressor and the level is ignored. zstd's negative levels are its fast modes: no
+    /// Huffman pass over literals, for data that barely compresses.
+    pub fn levels(self) -> Option<std::ops::RangeInclusive<i32>> {
+        match self {
+            Self::Zstd => Some(-7..=19),
+            Self::Lz4 => Some(0..=12),
+            Self::None => None,
+        }
+    }
+}
+
 /// How the exact depth of a frame is stored.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -44,8 +57,8 @@ pub enum DepthStorage {
 #[serde(deny_unknown_fields)]
 pub struct WriterOptions {
     pub compression: ChunkCompression,
-    /// Compressor level; 0 = the compressor's default.
-    pub compression_level: u32,
+    /// Compressor level in [`ChunkCompression::levels`]; 0 = the compressor's default.
+    pub compression_level: i32,
     /// Target uncompressed chunk size in bytes; small chunks make random access cheap.
     pub chunk_size: u64,
     /// Exact depth coded beside a preview, or plain 32FC1.
@@ -60,6 +73,26 @@ impl Default for WriterOptions {
             compression_level: 1,
             chunk_size: 4 << 20,
             depth: DepthStorage::Coded,
+        }
+    }
+}
+
+impl WriterOptions {
+    /// Checks the level against the compression; the error says what is accepted.
+    pub fn validate(&self) -> Result<(), String> {
+        let Some(levels) = self.compression.levels() else {
+            return Ok(());
+        };
+        if levels.contains(&self.compression_level) {
+            Ok(())
+        } else {
+            Err(format!(
+                "compression level {} is outside {}..={} for {:?}",
+                self.compression_level,
+                levels.start(),
+                levels.end(),
+                self.compression
+            ))
         }
     }
 }
@@ -103,7 +136,7 @@ struct Channels {
 /// Writes one flight as MCAP under a temporary name; [`SequenceWriter::finish`] renames it into
 /// place, and dropping an unfinished writer deletes the temporary file.
 pub struct SequenceWriter {
-    mcap: Option<mcap::Writer<BufWriter<File>>>,
+    mcap: Option<mcap::Writer<McapSink>>,
     path: PathBuf,
     tmp_path: PathBuf,
     channels: Channels,
@@ -124,6 +157,31 @@ impl std::fmt::Debug for SequenceWriter {
     }
 }
 
+/// What the MCAP writer writes into: it never seeks (each chunk is compressed in memory, then
+/// written once), so every byte reaches the file in order and is hashed on the way.
+type McapSink = mcap::write::NoSeek<BufWriter<HashedFile>>;
+
+/// A file that hashes (SHA-256) and counts the bytes written to it: a finished sequence's
+/// manifest entry needs no second read of the file.
+struct HashedFile {
+    file: File,
+    hasher: ring::digest::Context,
+    bytes: u64,
+}
+
+impl Write for HashedFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        self.bytes += n as u64;
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
 fn mcap_err(path: &Path, e: mcap::McapError) -> DatasetError {
     DatasetError::invalid(path, format!("writing MCAP: {e}"))
 }
@@ -132,7 +190,15 @@ impl SequenceWriter {
     /// Starts `path` (written as `path.tmp` until finished).
     pub fn create(path: &Path, options: &WriterOptions) -> Result<Self, DatasetError> {
         let tmp_path = temp_path(path);
+        options
+            .validate()
+            .map_err(|what| DatasetError::invalid(path, what))?;
         let file = File::create(&tmp_path).map_err(|e| DatasetError::io(&tmp_path, e))?;
+        let file = HashedFile {
+            file,
+            hasher: ring::digest::Context::new(&ring::digest::SHA256),
+            bytes: 0,
+        };
         let compression = match options.compression {
             ChunkCompression::Zstd => Some(mcap::Compression::Zstd),
             ChunkCompression::Lz4 => Some(mcap::Compression::Lz4),
@@ -140,13 +206,19 @@ impl SequenceWriter {
         };
         let mut mcap = mcap::WriteOptions::new()
             .compression(compression)
-            .compression_level(options.compression_level)
+            // mcap takes a u32 and hands zstd `level as i32`: a negative level passes through
+            // by its bit pattern (test `negative_zstd_levels_reach_zstd`). Validated above.
+            .compression_level(options.compression_level as u32)
             // Single-threaded compression: zstd's multi-threaded output depends on the worker
             // count, which would make the bytes depend on the machine.
             .compression_threads(0)
             .chunk_size(Some(options.chunk_size))
             .profile("")
-            .create(BufWriter::with_capacity(1 << 20, file))
+            .disable_seeking(true)
+            .create(mcap::write::NoSeek::new(BufWriter::with_capacity(
+                1 << 20,
+                file,
+            )))
             .map_err(|e| mcap_err(&tmp_path, e))?;
         let channels = add_channels(&mut mcap).map_err(|e| mcap_err(&tmp_path, e))?;
         Ok(Self {
@@ -401,9 +473,15 @@ impl SequenceWriter {
         .map_err(|e| mcap_err(&tmp, e))?;
         mcap.finish().map_err(|e| mcap_err(&tmp, e))?;
         let mcap = self.mcap.take().expect("present above");
-        match mcap.into_inner().into_inner() {
-            Ok(file) => Ok(UnsyncedFile {
+        match mcap.into_inner().into_inner().into_inner() {
+            Ok(HashedFile {
                 file,
+                hasher,
+                bytes,
+            }) => Ok(UnsyncedFile {
+                file,
+                sha256: crate::fsio::hex(hasher.finish().as_ref()),
+                bytes,
                 tmp_path: tmp,
                 path: self.path.clone(),
                 committed: false,
@@ -421,6 +499,9 @@ impl SequenceWriter {
 #[derive(Debug)]
 pub struct UnsyncedFile {
     file: File,
+    /// SHA-256 of the bytes written, lowercase hex.
+    sha256: String,
+    bytes: u64,
     tmp_path: PathBuf,
     path: PathBuf,
     committed: bool,
@@ -435,6 +516,16 @@ impl UnsyncedFile {
     /// Where the file goes.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// SHA-256 of the file's bytes, lowercase hex, hashed as they were written.
+    pub fn sha256(&self) -> &str {
+        &self.sha256
+    }
+
+    /// The file's size in bytes.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
     }
 
     /// Syncs the file and renames it into place (a reader sees no file or the whole one).
@@ -560,7 +651,7 @@ fn frame_transform(
 }
 
 fn add_proto<T: Encode>(
-    mcap: &mut mcap::Writer<BufWriter<File>>,
+    mcap: &mut mcap::Writer<McapSink>,
     topic: &str,
 ) -> Result<u16, mcap::McapError> {
     let schema = T::get_schema().expect("Foxglove well-known types carry a schema");
@@ -569,7 +660,7 @@ fn add_proto<T: Encode>(
 }
 
 fn add_json(
-    mcap: &mut mcap::Writer<BufWriter<File>>,
+    mcap: &mut mcap::Writer<McapSink>,
     topic: &str,
     schema_name: &str,
     json_schema: &str,
@@ -578,7 +669,7 @@ fn add_json(
     mcap.add_channel(schema_id, topic, "json", &BTreeMap::new())
 }
 
-fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<Channels, mcap::McapError> {
+fn add_channels(mcap: &mut mcap::Writer<McapSink>) -> Result<Channels, mcap::McapError> {
     Ok(Channels {
         image: add_proto::<CompressedImage>(mcap, topics::IMAGE)?,
         depth: add_proto::<RawImage>(mcap, topics::DEPTH)?,

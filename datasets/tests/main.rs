@@ -77,8 +77,12 @@ fn write_sequence_with(
         chunk_size: 1 << 16,
         depth,
     };
+    write_sequence_opts(path, frames, &options);
+}
+
+fn write_sequence_opts(path: &Path, frames: usize, options: &WriterOptions) {
     let camera = PinholeCamera::from_fovy(W, H, 60.0);
-    let mut writer = SequenceWriter::create(path, &options).unwrap();
+    let mut writer = SequenceWriter::create(path, options).unwrap();
     let tf = Transform {
         translation: [0.1, 0.0, 0.0],
         rotation: [0.5, -0.5, 0.5, -0.5],
@@ -172,6 +176,82 @@ fn frames_round_trip_in_order_and_by_random_access() {
             reader.frame(40),
             Err(DatasetError::FrameOutOfRange { .. })
         ));
+    }
+}
+
+#[test]
+fn negative_zstd_levels_reach_zstd() {
+    // mcap takes the level as a u32 and casts it back to i32 for zstd: a fast level must
+    // arrive as itself (a clamp to 0 would give zstd's default 3, smaller than level 1).
+    let dir = tempfile::tempdir().unwrap();
+    let size_at = |level: i32| {
+        let path = dir.path().join(format!("seq-{}.mcap", level + 10));
+        let options = WriterOptions {
+            compression_level: level,
+            ..WriterOptions::default()
+        };
+        write_sequence_opts(&path, 40, &options);
+        let mut reader = SequenceReader::open(&path).unwrap();
+        assert_eq!(reader.frame(17).unwrap().rgb, image(17).0, "level {level}");
+        std::fs::metadata(&path).unwrap().len()
+    };
+    let (fast, one, three) = (size_at(-5), size_at(1), size_at(3));
+    assert!(fast > one, "level -5 gave {fast} bytes, level 1 {one}");
+    assert!(one > three, "level 1 gave {one} bytes, level 3 {three}");
+}
+
+#[test]
+fn levels_outside_the_compressors_range_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("seq-00000.mcap");
+    for (compression, level) in [
+        (ChunkCompression::Lz4, -1),
+        (ChunkCompression::Zstd, 20),
+        (ChunkCompression::Zstd, -8),
+    ] {
+        let options = WriterOptions {
+            compression,
+            compression_level: level,
+            ..WriterOptions::default()
+        };
+        let e = SequenceWriter::create(&path, &options)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&format!("compression level {level}")), "{e}");
+        assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
+    }
+}
+
+#[test]
+fn the_hash_taken_while_writing_is_the_files() {
+    let dir = tempfile::tempdir().unwrap();
+    for compression in [ChunkCompression::Zstd, ChunkCompression::None] {
+        let path = dir.path().join("seq-00000.mcap");
+        let mut writer = SequenceWriter::create(
+            &path,
+            &WriterOptions {
+                compression,
+                chunk_size: 1 << 16,
+                ..WriterOptions::default()
+            },
+        )
+        .unwrap();
+        // Several chunks' worth, so chunks are written out while the file grows.
+        for k in 0..400 {
+            let imu = Imu {
+                accel: [k as f64, 0.0, 9.81],
+                gyro: [0.0; 3],
+            };
+            writer.write_imu(k * 1_000_000, &imu).unwrap();
+        }
+        let file = writer.finish_unsynced("test", BTreeMap::new()).unwrap();
+        let bytes = std::fs::read(file.tmp_path()).unwrap();
+        assert_eq!(file.bytes(), bytes.len() as u64);
+        assert_eq!(file.sha256(), depthgen_datasets::fsio::sha256_hex(&bytes));
+        let path = file.commit().unwrap();
+        let reader = SequenceReader::open(&path).unwrap();
+        assert_eq!(reader.imu().unwrap().len(), 400);
+        assert_eq!(reader.imu().unwrap()[399].1.accel[0], 399.0);
     }
 }
 

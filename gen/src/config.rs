@@ -129,7 +129,7 @@ impl Default for SimConfig {
 pub struct OutputConfig {
     pub png: PngLevel,
     pub compression: ChunkCompression,
-    pub compression_level: u32,
+    pub compression_level: i32,
     pub chunk_size_bytes: u64,
     /// `coded`: exact depth losslessly coded + a 16-bit mm preview; `raw32`: plain 32FC1.
     pub depth: DepthStorage,
@@ -430,17 +430,19 @@ impl GenConfig {
             (1 << 16..=1 << 30).contains(&o.chunk_size_bytes),
             "in [65536, 1073741824]",
         )?;
-        let max_level = match o.compression {
-            ChunkCompression::Zstd => 19,
-            ChunkCompression::Lz4 => 12,
-            ChunkCompression::None => 0,
-        };
-        check(
-            "output.compression_level",
-            o.compression_level,
-            o.compression_level <= max_level,
-            format!("0..={max_level} for {:?}", o.compression),
-        )?;
+        if let Some(levels) = o.compression.levels() {
+            check(
+                "output.compression_level",
+                o.compression_level,
+                levels.contains(&o.compression_level),
+                format!(
+                    "{}..={} for {:?}",
+                    levels.start(),
+                    levels.end(),
+                    o.compression
+                ),
+            )?;
+        }
         Ok(())
     }
 

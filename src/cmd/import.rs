@@ -101,6 +101,10 @@ struct CommonArgs {
     /// Chunk compression of the sequences.
     #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
     compression: CompressionArg,
+    /// Compressor level: zstd -7..=19 (default -1), lz4 0..=12 (default 0, lz4's own); ignored
+    /// with `--compression none`.
+    #[arg(long, allow_hyphen_values = true)]
+    compression_level: Option<i32>,
     /// How the exact depth is stored (plain 32FC1 by default: sensor depth is too noisy for the
     /// coding to pay).
     #[arg(long, value_enum, default_value_t = DepthStorageArg::Raw32)]
@@ -179,6 +183,10 @@ struct BenchArgs {
     /// Chunk compression of the imported sequences.
     #[arg(long, value_enum, default_value_t = CompressionArg::Zstd)]
     compression: CompressionArg,
+    /// Compressor level: zstd -7..=19 (default -1), lz4 0..=12 (default 0, lz4's own); ignored
+    /// with `--compression none`.
+    #[arg(long, allow_hyphen_values = true)]
+    compression_level: Option<i32>,
     /// How the exact depth is stored (plain 32FC1 by default: sensor depth is too noisy for the
     /// coding to pay).
     #[arg(long, value_enum, default_value_t = DepthStorageArg::Raw32)]
@@ -195,7 +203,8 @@ enum DepthStorageArg {
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum CompressionArg {
-    /// zstd level 1: small files, the default.
+    /// zstd, level -1 by default: its fast mode skips the Huffman pass that sensor depth
+    /// barely pays for (about 3 % more bytes than level 1, a third less zstd time).
     Zstd,
     /// lz4: faster, larger files.
     Lz4,
@@ -204,20 +213,31 @@ enum CompressionArg {
 }
 
 impl CompressionArg {
-    fn writer(self, depth: DepthStorageArg) -> depthgen_datasets::WriterOptions {
+    /// The writer options for this compression at `level` (its default when `None`).
+    fn writer(
+        self,
+        level: Option<i32>,
+        depth: DepthStorageArg,
+    ) -> anyhow::Result<depthgen_datasets::WriterOptions> {
         use depthgen_datasets::ChunkCompression as C;
-        depthgen_datasets::WriterOptions {
+        let (compression, default_level) = match self {
+            Self::Zstd => (C::Zstd, -1),
+            Self::Lz4 => (C::Lz4, 0),
+            Self::None => (C::None, 0),
+        };
+        let options = depthgen_datasets::WriterOptions {
             depth: match depth {
                 DepthStorageArg::Coded => depthgen_datasets::DepthStorage::Coded,
                 DepthStorageArg::Raw32 => depthgen_datasets::DepthStorage::Raw32,
             },
-            compression: match self {
-                Self::Zstd => C::Zstd,
-                Self::Lz4 => C::Lz4,
-                Self::None => C::None,
-            },
+            compression,
+            compression_level: level.unwrap_or(default_level),
             ..Default::default()
-        }
+        };
+        options
+            .validate()
+            .map_err(|what| anyhow::anyhow!("--compression-level: {what}"))?;
+        Ok(options)
     }
 }
 
@@ -241,7 +261,9 @@ fn settings_of(common: &CommonArgs) -> anyhow::Result<ImportSettings> {
             CropArg::Eigen => Crop::Eigen,
             CropArg::Border => Crop::Border,
         },
-        writer: common.compression.writer(common.depth_storage),
+        writer: common
+            .compression
+            .writer(common.compression_level, common.depth_storage)?,
         ..ImportSettings::default()
     };
     settings
@@ -426,7 +448,9 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
     let open_s = started.elapsed().as_secs_f64();
     let settings = ImportSettings {
-        writer: args.compression.writer(args.depth_storage),
+        writer: args
+            .compression
+            .writer(args.compression_level, args.depth_storage)?,
         ..ImportSettings::default()
     };
     let summary = import(&source, &settings, &out, false, &|_| {})?;
@@ -440,6 +464,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         "threads": rayon::current_num_threads(),
         "source_deflate": !args.uncompressed,
         "compression": format!("{:?}", args.compression).to_lowercase(),
+        "compression_level": settings.writer.compression_level,
         "depth_storage": format!("{:?}", args.depth_storage).to_lowercase(),
         "mat_bytes": mat_bytes,
         "write_synthetic_s": write_s,

@@ -121,8 +121,11 @@ impl Default for ImportSettings {
             png: PngLevel::Fast,
             // Sensor depth is noisy per pixel: the gradient coding makes it larger, not smaller
             // (1.44 vs 1.15 MB a 640 x 480 frame in `import bench`), so imports keep plain 32FC1.
+            // zstd's fast level -1 skips the Huffman pass over literals, which noisy sensor
+            // depth barely pays for: `import bench` gave 1.18 vs 1.15 MB a frame at level 1.
             writer: WriterOptions {
                 depth: crate::DepthStorage::Raw32,
+                compression_level: -1,
                 ..WriterOptions::default()
             },
         }
@@ -150,6 +153,7 @@ impl ImportSettings {
                 self.val_fraction
             ));
         }
+        self.writer.validate()?;
         self.collision_model
             .validate()
             .map_err(|e| format!("collision model: {e}"))
@@ -543,8 +547,13 @@ fn write_scene(
     ]);
     let t = Instant::now();
     let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
-    let entry =
-        SequenceEntry::from_file_named(unsynced.tmp_path(), crate::fsio::file_name(path), 0)?;
+    let entry = SequenceEntry::new(
+        crate::fsio::file_name(path),
+        unsynced.sha256().to_string(),
+        unsynced.bytes(),
+        record,
+        0,
+    );
     // The sync and rename run on the commit thread; this one goes on to the next scene.
     job.commits.push(unsynced);
     times.write_s += t.elapsed().as_secs_f64();
