@@ -183,7 +183,7 @@ fn import_names_missing_and_bad_inputs() {
     let missing = dir.path().join("nope.mat");
     let root = dir.path().to_str().unwrap();
     let no_folder = dir.path().join("none");
-    let cases: [(Vec<&str>, &str); 4] = [
+    let cases: [(Vec<&str>, &str); 6] = [
         (
             vec!["nyu-labeled", &mat, "--splits", missing.to_str().unwrap()],
             "nope.mat",
@@ -193,6 +193,30 @@ fn import_names_missing_and_bad_inputs() {
         (
             vec!["nyu-labeled", &mat, "--splits", &mat, "--speed", "-1"],
             "speed",
+        ),
+        (
+            vec![
+                "nyu-labeled",
+                &mat,
+                "--splits",
+                &mat,
+                "--compression-level",
+                "20",
+            ],
+            "--compression-level: compression level 20 is outside -7..=19 for Zstd",
+        ),
+        (
+            vec![
+                "nyu-labeled",
+                &mat,
+                "--splits",
+                &mat,
+                "--compression",
+                "lz4",
+                "--compression-level",
+                "-1",
+            ],
+            "outside 0..=12 for Lz4",
         ),
     ];
     for (extra, needle) in cases {
@@ -222,6 +246,14 @@ fn the_bench_command_prints_the_import_figures() {
     assert!(seconds > 0.0 && (fps * seconds - 6.0).abs() < 1e-6, "{v}");
     assert!(v["dataset_bytes_per_frame"].as_f64().unwrap() > 0.0);
     assert_eq!(v["synthetic_reused"], false);
+    // The import default: zstd's fast level.
+    assert_eq!(v["compression_level"], -1);
+    // The process's CPU time (Linux): at least nothing, at most every core busy all along.
+    let cores = std::thread::available_parallelism().map_or(64, std::num::NonZero::get) as f64;
+    let cpu_ms = v["cpu_ms_per_frame"].as_f64().expect("cpu_ms_per_frame");
+    let busy = v["cores_busy"].as_f64().expect("cores_busy");
+    assert!(cpu_ms >= 0.0 && (0.0..=cores + 0.5).contains(&busy), "{v}");
+    assert!((cpu_ms * 6.0 / 1e3 / seconds - busy).abs() < 1e-6, "{v}");
 
     let dir = tempfile::tempdir().unwrap();
     let keep = dir.path().to_str().unwrap();

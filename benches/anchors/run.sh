@@ -44,9 +44,11 @@ import json, sys
 runs = [json.loads(l) for l in open(sys.argv[1])]
 frames = sum(r["frames"] for r in runs)
 seconds = sum(r["frames"] / r["frames_per_s"] for r in runs)
+cpu = sum(r["frames"] * r["cpu_ms_per_frame"] * 1e-3 for r in runs)
 print(json.dumps({"anchor": "mujoco-python", "mujoco": runs[0]["mujoco"], "resolution": runs[0]["resolution"],
                   "worlds": sys.argv[2].split(), "frames": frames, "frames_per_s": frames / seconds,
-                  "per_world_frames_per_s": [round(r["frames_per_s"], 1) for r in runs]}))
+                  "per_world_frames_per_s": [round(r["frames_per_s"], 1) for r in runs],
+                  "cpu_ms_per_frame": cpu / frames * 1e3, "cores_busy": cpu / seconds}))
 PY
     ;;
   decoder)

@@ -88,3 +88,34 @@ fn encoder_bench() -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// CPU seconds this process has used so far, all threads (llvmpipe's render threads included),
+/// from `/proc/self/stat`; `None` where that is not readable (not Linux).
+pub(super) fn process_cpu_s() -> Option<f64> {
+    cpu_s_of_stat(&std::fs::read_to_string("/proc/self/stat").ok()?)
+}
+
+/// utime + stime of a `/proc/PID/stat` line, in seconds. The fields count in USER_HZ ticks,
+/// which Linux fixes at 100 a second for this interface.
+fn cpu_s_of_stat(stat: &str) -> Option<f64> {
+    // The command name (field 2) is in parentheses and may hold spaces: count after it.
+    let (_, rest) = stat.rsplit_once(')')?;
+    let mut fields = rest.split_whitespace().skip(11);
+    let utime: u64 = fields.next()?.parse().ok()?;
+    let stime: u64 = fields.next()?.parse().ok()?;
+    Some((utime + stime) as f64 / 100.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpu_time_is_utime_plus_stime() {
+        // Fields 14 and 15 (utime 1234, stime 56); the name holds a space and a parenthesis.
+        let stat = "4242 (depth gen) x) R 1 4242 4242 0 -1 4194304 150 0 0 0 1234 56 0 0 20 0 3";
+        assert_eq!(cpu_s_of_stat(stat), Some(12.9));
+        assert_eq!(cpu_s_of_stat("4242 (depthgen) R 1"), None);
+        assert!(process_cpu_s().is_some_and(|s| s >= 0.0));
+    }
+}

@@ -200,7 +200,11 @@ pub(super) fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
             threads,
             ..RunOptions::default()
         };
+        let cpu_before = super::bench::process_cpu_s();
         let r = depthgen_gen::generate(&cfg, dir.path(), &run)?;
+        let cpu_s = super::bench::process_cpu_s()
+            .zip(cpu_before)
+            .map(|(after, before)| after - before);
         let t = &r.times;
         let frames = t.frames.max(1) as f64;
         let ms = |s: f64| (s / frames * 1e3 * 1000.0).round() / 1000.0;
@@ -217,6 +221,10 @@ pub(super) fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
             "png_ms_per_frame": ms(t.encode_s),
             "write_ms_per_frame": ms(t.write_s),
             "bytes_per_frame": (t.bytes as f64 / frames).round(),
+            // CPU of the whole process (render threads too), to set beside the anchor's: on a
+            // machine the renderer already fills, the ratio is bounded by theirs.
+            "cpu_ms_per_frame": cpu_s.map(ms),
+            "cores_busy": cpu_s.map(|s| (s / r.wall_s * 100.0).round() / 100.0),
             "depth_storage": cfg.output.depth,
             "anchor": format!(
                 "benches/anchors/run.sh render {height} {width} {}",

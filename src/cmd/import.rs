@@ -445,6 +445,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         std::fs::remove_dir_all(&out).with_context(|| format!("clearing {}", out.display()))?;
     }
     let started = Instant::now();
+    let cpu_before = super::bench::process_cpu_s();
     let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
     let open_s = started.elapsed().as_secs_f64();
     let settings = ImportSettings {
@@ -455,6 +456,9 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     };
     let summary = import(&source, &settings, &out, false, &|_| {})?;
     let import_s = started.elapsed().as_secs_f64();
+    let cpu_s = super::bench::process_cpu_s()
+        .zip(cpu_before)
+        .map(|(after, before)| after - before);
     let bytes: u64 = summary.manifest.sequences.iter().map(|s| s.bytes).sum();
     let mat_bytes = std::fs::metadata(&mat).map(|m| m.len()).unwrap_or(0);
     let line = serde_json::json!({
@@ -479,6 +483,9 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             "write": summary.times.write_s * 1e3 / n as f64,
         },
         "dataset_bytes_per_frame": bytes as f64 / n as f64,
+        // Open, hash and import, every thread: on 2 cores 100 frames/s needs under 20 ms.
+        "cpu_ms_per_frame": cpu_s.map(|s| s * 1e3 / n as f64),
+        "cores_busy": cpu_s.map(|s| s / import_s),
         "target_frames_per_s": 100,
         "anchor": null,
     });
