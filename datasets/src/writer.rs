@@ -59,7 +59,8 @@ pub struct WriterOptions {
     pub compression: ChunkCompression,
     /// Compressor level in [`ChunkCompression::levels`]; 0 = the compressor's default.
     pub compression_level: i32,
-    /// Target uncompressed chunk size in bytes; small chunks make random access cheap.
+    /// Target uncompressed chunk size in bytes; small chunks make random access cheap. A chunk
+    /// is compressed in memory before it is written, so each open writer holds up to this much.
     pub chunk_size: u64,
     /// Exact depth coded beside a preview, or plain 32FC1.
     #[serde(default)]

@@ -501,6 +501,30 @@ mod tests {
     }
 
     #[test]
+    fn compression_levels_follow_the_compressor() {
+        let with = |compression, level| {
+            let mut c = GenConfig::default();
+            c.output.compression = compression;
+            c.output.compression_level = level;
+            c.validate().map_err(|e| e.to_string())
+        };
+        // zstd's fast levels; no compressor ignores the level.
+        assert!(with(ChunkCompression::Zstd, -7).is_ok());
+        assert!(with(ChunkCompression::None, 5).is_ok());
+        for (compression, level, range) in [
+            (ChunkCompression::Zstd, -8, "-7..=19"),
+            (ChunkCompression::Zstd, 20, "-7..=19"),
+            (ChunkCompression::Lz4, -1, "0..=12"),
+        ] {
+            let e = with(compression, level).unwrap_err();
+            assert!(
+                e.contains("output.compression_level") && e.contains(range),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
     fn unknown_key_is_named() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("gen.toml");
