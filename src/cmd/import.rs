@@ -204,7 +204,7 @@ enum DepthStorageArg {
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum CompressionArg {
     /// zstd, level -1 by default: its fast mode skips the Huffman pass that sensor depth
-    /// barely pays for (about 3 % more bytes than level 1, a third less zstd time).
+    /// barely pays for (about 3 % more bytes than level 1).
     Zstd,
     /// lz4: faster, larger files.
     Lz4,
