@@ -292,9 +292,21 @@ impl SequenceEntry {
         ))
     }
 
-    /// The entry of a sequence just written (its hash and size taken on the way out,
-    /// [`crate::UnsyncedFile`]): the split comes from the record, or from the index.
-    pub fn new(
+    /// The entry of the sequence `unsynced` holds, to be renamed to `file`: its hash and size
+    /// were taken as it was written, so the file is not read again.
+    pub fn written(
+        file: String,
+        unsynced: &crate::UnsyncedFile,
+        record: SequenceRecord,
+        total_sequences: u32,
+    ) -> Self {
+        let sha256 = unsynced.sha256().to_string();
+        Self::new(file, sha256, unsynced.bytes(), record, total_sequences)
+    }
+
+    /// The entry of `file` with its hash and size: the split comes from the record, or from
+    /// the index.
+    fn new(
         file: String,
         sha256: String,
         bytes: u64,

@@ -405,13 +405,7 @@ pub fn generate_sequence(
     let unsynced = sequence_writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
     times.write_s += t.elapsed().as_secs_f64();
     let name = sequence_file_name(index);
-    let entry = SequenceEntry::new(
-        name,
-        unsynced.sha256().to_string(),
-        unsynced.bytes(),
-        record,
-        cfg.sequences,
-    );
+    let entry = SequenceEntry::written(name, &unsynced, record, cfg.sequences);
     // Synced and renamed on the commit thread while this one starts the next sequence.
     commits.push(unsynced);
     times.bytes = entry.bytes;

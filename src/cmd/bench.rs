@@ -95,6 +95,13 @@ pub(super) fn process_cpu_s() -> Option<f64> {
     cpu_s_of_stat(&std::fs::read_to_string("/proc/self/stat").ok()?)
 }
 
+/// CPU seconds since `before` (a [`process_cpu_s`] reading); `None` where either is missing.
+pub(super) fn process_cpu_s_since(before: Option<f64>) -> Option<f64> {
+    process_cpu_s()
+        .zip(before)
+        .map(|(after, before)| after - before)
+}
+
 /// utime + stime of a `/proc/PID/stat` line, in seconds. The fields count in USER_HZ ticks,
 /// which Linux fixes at 100 a second for this interface.
 fn cpu_s_of_stat(stat: &str) -> Option<f64> {

@@ -202,9 +202,7 @@ pub(super) fn bench(base: &GenConfig, threads: usize) -> anyhow::Result<()> {
         };
         let cpu_before = super::bench::process_cpu_s();
         let r = depthgen_gen::generate(&cfg, dir.path(), &run)?;
-        let cpu_s = super::bench::process_cpu_s()
-            .zip(cpu_before)
-            .map(|(after, before)| after - before);
+        let cpu_s = super::bench::process_cpu_s_since(cpu_before);
         let t = &r.times;
         let frames = t.frames.max(1) as f64;
         let ms = |s: f64| (s / frames * 1e3 * 1000.0).round() / 1000.0;

@@ -399,6 +399,13 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             temp.path()
         }
     };
+    // A bad flag fails before the synthetic set is written (minutes for the real size).
+    let settings = ImportSettings {
+        writer: args
+            .compression
+            .writer(args.compression_level, args.depth_storage)?,
+        ..ImportSettings::default()
+    };
     let n = args.frames as usize;
     let mat = dir.join("nyu_depth_v2_labeled.mat");
     let splits = dir.join("splits.mat");
@@ -448,17 +455,9 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let cpu_before = super::bench::process_cpu_s();
     let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
     let open_s = started.elapsed().as_secs_f64();
-    let settings = ImportSettings {
-        writer: args
-            .compression
-            .writer(args.compression_level, args.depth_storage)?,
-        ..ImportSettings::default()
-    };
     let summary = import(&source, &settings, &out, false, &|_| {})?;
     let import_s = started.elapsed().as_secs_f64();
-    let cpu_s = super::bench::process_cpu_s()
-        .zip(cpu_before)
-        .map(|(after, before)| after - before);
+    let cpu_s = super::bench::process_cpu_s_since(cpu_before);
     let bytes: u64 = summary.manifest.sequences.iter().map(|s| s.bytes).sum();
     let mat_bytes = std::fs::metadata(&mat).map(|m| m.len()).unwrap_or(0);
     let line = serde_json::json!({

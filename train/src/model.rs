@@ -305,15 +305,21 @@ fn batch_norm_relu6(bn: &BatchNorm, y: Tensor<4>, relu6: bool) -> Tensor<4> {
                 bn.running_mean.value(),
                 bn.running_var.value(),
             ];
-            return kernels::batch_norm_eval(y, stats, bn.epsilon, relu6);
+            kernels::batch_norm_eval(y, stats, bn.epsilon, relu6)
         }
-        (true, true) if bn.training.is_enabled() => {}
+        (true, true) if bn.training.is_enabled() => flex_batch_norm_train(bn, y, relu6),
         _ => {
             let y = bn.forward(y);
             // relu then clamp_max: Flex's two-sided clamp backward is about twice as slow.
-            return if relu6 { relu(y).clamp_max(6.0) } else { y };
+            if relu6 { relu(y).clamp_max(6.0) } else { y }
         }
     }
+}
+
+/// Training on Flex: the fused [`kernels::batch_norm_train`], then the running statistics
+/// updated with `bn.momentum` as burn's `BatchNorm` updates them.
+fn flex_batch_norm_train(bn: &BatchNorm, y: Tensor<4>, relu6: bool) -> Tensor<4> {
+    let device = y.device();
     let (y, mean, var) =
         kernels::batch_norm_train(y, bn.gamma.val(), bn.beta.val(), bn.epsilon, relu6);
     let momentum = bn.momentum;

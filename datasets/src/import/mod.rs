@@ -547,13 +547,7 @@ fn write_scene(
     ]);
     let t = Instant::now();
     let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
-    let entry = SequenceEntry::new(
-        crate::fsio::file_name(path),
-        unsynced.sha256().to_string(),
-        unsynced.bytes(),
-        record,
-        0,
-    );
+    let entry = SequenceEntry::written(crate::fsio::file_name(path), &unsynced, record, 0);
     // The sync and rename run on the commit thread; this one goes on to the next scene.
     job.commits.push(unsynced);
     times.write_s += t.elapsed().as_secs_f64();
