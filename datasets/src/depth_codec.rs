@@ -38,10 +38,16 @@ fn unzigzag(z: u32) -> u32 {
 /// Codes the row-major `width x height` image `depth` into `out` (replaced): 4 planes of
 /// `width * height` bytes.
 pub fn encode(depth: &[f32], width: usize, height: usize, out: &mut Vec<u8>) {
+    out.clear();
+    out.resize(4 * width * height, 0);
+    encode_into(depth, width, height, out);
+}
+
+/// [`encode`] into `out`, which holds exactly `4 x width x height` bytes (every one is written).
+pub fn encode_into(depth: &[f32], width: usize, height: usize, out: &mut [u8]) {
     let n = width * height;
     assert_eq!(depth.len(), n, "depth is width x height");
-    out.clear();
-    out.resize(4 * n, 0);
+    assert_eq!(out.len(), 4 * n, "the coded image is 4 bytes a pixel");
     let (p0, rest) = out.split_at_mut(n);
     let (p1, rest) = rest.split_at_mut(n);
     let (p2, p3) = rest.split_at_mut(n);
@@ -121,14 +127,21 @@ pub fn decode(data: &[u8], width: usize, height: usize) -> Result<Vec<f32>, Dept
 pub fn millimetres(depth: &[f32], out: &mut Vec<u8>) {
     out.clear();
     out.resize(depth.len() * 2, 0);
-    for (mm, &d) in out.chunks_exact_mut(2).zip(depth) {
-        // `as` saturates (negative -> 0, > 65535 -> 65535) and maps NaN to 0.
-        let v = if d < f32::INFINITY {
-            (d * 1000.0 + 0.5) as u16
+    millimetres_into(depth, out);
+}
+
+/// [`millimetres`] into `out`, which holds exactly 2 bytes a pixel.
+pub fn millimetres_into(depth: &[f32], out: &mut [u8]) {
+    assert_eq!(out.len(), 2 * depth.len(), "the preview is 2 bytes a pixel");
+    let (pairs, _) = out.as_chunks_mut::<2>();
+    for (mm, &d) in pairs.iter_mut().zip(depth) {
+        // NaN and +inf take the `else`; `as` saturates (negative -> 0, > 65535 -> 65535).
+        let scaled = if d < f32::INFINITY {
+            d * 1000.0 + 0.5
         } else {
-            0
+            0.0
         };
-        mm.copy_from_slice(&v.to_le_bytes());
+        *mm = (scaled as u16).to_le_bytes();
     }
 }
 

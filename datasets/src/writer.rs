@@ -144,8 +144,6 @@ pub struct SequenceWriter {
     depth_storage: DepthStorage,
     sequence: u32,
     buf: Vec<u8>,
-    /// Scratch for a depth payload before it is wrapped in its message.
-    depth_buf: Vec<u8>,
     frames: u32,
 }
 
@@ -230,7 +228,6 @@ impl SequenceWriter {
             depth_storage: options.depth,
             sequence: 0,
             buf: Vec::with_capacity(4 << 20),
-            depth_buf: Vec::with_capacity(4 << 20),
             frames: 0,
         })
     }
@@ -247,10 +244,18 @@ impl SequenceWriter {
         let image = CompressedImage {
             timestamp: stamp,
             frame_id: frames::CAMERA.into(),
-            data: foxglove::bytes::Bytes::copy_from_slice(frame.png),
+            data: Default::default(),
             format: "png".into(),
         };
-        self.write_proto(self.channels.image, frame.time_ns, &image)?;
+        let png = frame.png;
+        self.write_proto_with_payload(
+            self.channels.image,
+            frame.time_ns,
+            &image,
+            COMPRESSED_IMAGE_DATA_TAG,
+            png.len(),
+            |out| out.copy_from_slice(png),
+        )?;
 
         let expected = cam.width as usize * cam.height as usize;
         if frame.depth.len() != expected {
@@ -262,23 +267,50 @@ impl SequenceWriter {
                 ),
             ));
         }
-        let size = (cam.width, cam.height);
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let depth = frame.depth;
+        let raw_image = |encoding: &str, bytes_per_pixel: u32| RawImage {
+            timestamp: stamp,
+            frame_id: frames::CAMERA.into(),
+            width: cam.width,
+            height: cam.height,
+            encoding: encoding.into(),
+            step: cam.width * bytes_per_pixel,
+            data: Default::default(),
+        };
         match self.depth_storage {
             DepthStorage::Coded => {
-                let (w, h) = (cam.width as usize, cam.height as usize);
-                depth_codec::encode(frame.depth, w, h, &mut self.depth_buf);
-                let exact = self.channels.depth_exact;
-                self.write_depth(exact, frame.time_ns, size, depth_codec::ENCODING, 4)?;
-                depth_codec::millimetres(frame.depth, &mut self.depth_buf);
-                self.write_depth(self.channels.depth, frame.time_ns, size, "16UC1", 2)?;
+                self.write_proto_with_payload(
+                    self.channels.depth_exact,
+                    frame.time_ns,
+                    &raw_image(depth_codec::ENCODING, 4),
+                    RAW_IMAGE_DATA_TAG,
+                    4 * expected,
+                    |out| depth_codec::encode_into(depth, w, h, out),
+                )?;
+                self.write_proto_with_payload(
+                    self.channels.depth,
+                    frame.time_ns,
+                    &raw_image("16UC1", 2),
+                    RAW_IMAGE_DATA_TAG,
+                    2 * expected,
+                    |out| depth_codec::millimetres_into(depth, out),
+                )?;
             }
             DepthStorage::Raw32 => {
-                self.depth_buf.resize(expected * 4, 0);
-                let (bytes, _) = self.depth_buf.as_chunks_mut::<4>();
-                for (b, d) in bytes.iter_mut().zip(frame.depth) {
-                    *b = d.to_le_bytes();
-                }
-                self.write_depth(self.channels.depth, frame.time_ns, size, "32FC1", 4)?;
+                self.write_proto_with_payload(
+                    self.channels.depth,
+                    frame.time_ns,
+                    &raw_image("32FC1", 4),
+                    RAW_IMAGE_DATA_TAG,
+                    4 * expected,
+                    |out| {
+                        let (bytes, _) = out.as_chunks_mut::<4>();
+                        for (b, d) in bytes.iter_mut().zip(depth) {
+                            *b = d.to_le_bytes();
+                        }
+                    },
+                )?;
             }
         }
 
@@ -310,30 +342,6 @@ impl SequenceWriter {
         self.write_proto(self.channels.collision_box, frame.time_ns, &annotations)?;
         self.frames += 1;
         Ok(())
-    }
-
-    /// Wraps `self.depth_buf` (`bytes_per_pixel` a pixel) in a `RawImage` on `channel`.
-    fn write_depth(
-        &mut self,
-        channel: u16,
-        time_ns: u64,
-        (width, height): (u32, u32),
-        encoding: &str,
-        bytes_per_pixel: u32,
-    ) -> Result<(), DatasetError> {
-        let message = RawImage {
-            timestamp: Some(timestamp(time_ns)),
-            frame_id: frames::CAMERA.into(),
-            width,
-            height,
-            encoding: encoding.into(),
-            step: width * bytes_per_pixel,
-            // Moved in and out again: `Bytes` from a `Vec` and back reuses the allocation.
-            data: std::mem::take(&mut self.depth_buf).into(),
-        };
-        let written = self.write_proto(channel, time_ns, &message);
-        self.depth_buf = message.data.into();
-        written
     }
 
     /// Writes one IMU sample.
@@ -381,10 +389,17 @@ impl SequenceWriter {
         let image = CompressedImage {
             timestamp: Some(timestamp(time_ns)),
             frame_id: frames::CAMERA.into(),
-            data: foxglove::bytes::Bytes::copy_from_slice(png),
+            data: Default::default(),
             format: "png".into(),
         };
-        self.write_proto(self.channels.image, time_ns, &image)
+        self.write_proto_with_payload(
+            self.channels.image,
+            time_ns,
+            &image,
+            COMPRESSED_IMAGE_DATA_TAG,
+            png.len(),
+            |out| out.copy_from_slice(png),
+        )
     }
 
     /// Adds a channel with a JSON schema (for topics defined by later stages, e.g. labels).
@@ -429,6 +444,24 @@ impl SequenceWriter {
         self.buf.clear();
         message
             .encode(&mut self.buf)
+            .map_err(|e| DatasetError::invalid(&self.tmp_path, format!("protobuf: {e}")))?;
+        self.write_buf(channel, time_ns)
+    }
+
+    /// Serialises `header` (its bytes field left empty, so not encoded) onto `channel` with the
+    /// bytes field `data_tag` appended: `len` bytes that `fill` writes in place, so a large
+    /// payload goes into the message once instead of being copied in. Protobuf decoders accept
+    /// fields in any order.
+    fn write_proto_with_payload<T: Encode>(
+        &mut self,
+        channel: u16,
+        time_ns: u64,
+        header: &T,
+        data_tag: u32,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<(), DatasetError> {
+        encode_with_payload(&mut self.buf, header, data_tag, len, fill)
             .map_err(|e| DatasetError::invalid(&self.tmp_path, format!("protobuf: {e}")))?;
         self.write_buf(channel, time_ns)
     }
@@ -624,6 +657,40 @@ impl Drop for SequenceWriter {
     }
 }
 
+/// Field number of `data` in Foxglove's `CompressedImage`.
+const COMPRESSED_IMAGE_DATA_TAG: u32 = 2;
+/// Field number of `data` in Foxglove's `RawImage`.
+const RAW_IMAGE_DATA_TAG: u32 = 6;
+
+/// `header` as protobuf into `buf` (replaced), then the bytes field `data_tag` holding the `len`
+/// bytes `fill` writes in place ([`SequenceWriter::write_proto_with_payload`]).
+fn encode_with_payload<T: Encode>(
+    buf: &mut Vec<u8>,
+    header: &T,
+    data_tag: u32,
+    len: usize,
+    fill: impl FnOnce(&mut [u8]),
+) -> Result<(), T::Error> {
+    buf.clear();
+    header.encode(buf)?;
+    // Key: field number and wire type 2 (length-delimited), then the length, as varints.
+    put_varint(buf, u64::from(data_tag) << 3 | 2);
+    put_varint(buf, len as u64);
+    let start = buf.len();
+    buf.resize(start + len, 0);
+    fill(&mut buf[start..]);
+    Ok(())
+}
+
+/// Appends `value` as a protobuf varint (7 bits a byte, least significant first).
+fn put_varint(buf: &mut Vec<u8>, mut value: u64) {
+    while value >= 0x80 {
+        buf.push((value as u8 & 0x7f) | 0x80);
+        value >>= 7;
+    }
+    buf.push(value as u8);
+}
+
 fn timestamp(time_ns: u64) -> Timestamp {
     let sec = u32::try_from(time_ns / 1_000_000_000).unwrap_or(u32::MAX);
     Timestamp::new(sec, (time_ns % 1_000_000_000) as u32)
@@ -779,5 +846,70 @@ fn collision_annotations(
         points: vec![corridor, grid],
         texts,
         ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    #[test]
+    fn a_payload_appended_after_the_header_decodes_as_the_whole_message() {
+        let stamp = Some(timestamp(1_234_567_890_123));
+        let data: Vec<u8> = (0..=255u8).cycle().take(70_001).collect();
+        let whole = RawImage {
+            timestamp: stamp,
+            frame_id: frames::CAMERA.into(),
+            width: 7,
+            height: 3,
+            encoding: "16UC1".into(),
+            step: 14,
+            data: data.clone().into(),
+        };
+        let header = RawImage {
+            data: Default::default(),
+            ..whole.clone()
+        };
+        let mut buf = Vec::new();
+        encode_with_payload(&mut buf, &header, RAW_IMAGE_DATA_TAG, data.len(), |out| {
+            out.copy_from_slice(&data);
+        })
+        .unwrap();
+        assert_eq!(RawImage::decode(buf.as_slice()).unwrap(), whole);
+
+        let png = CompressedImage {
+            timestamp: stamp,
+            frame_id: frames::CAMERA.into(),
+            data: data[..300].to_vec().into(),
+            format: "png".into(),
+        };
+        let header = CompressedImage {
+            data: Default::default(),
+            ..png.clone()
+        };
+        encode_with_payload(&mut buf, &header, COMPRESSED_IMAGE_DATA_TAG, 300, |out| {
+            out.copy_from_slice(&data[..300]);
+        })
+        .unwrap();
+        assert_eq!(CompressedImage::decode(buf.as_slice()).unwrap(), png);
+        // The same bytes as prost's, but for the field order.
+        assert_eq!(buf.len(), Message::encoded_len(&png));
+    }
+
+    #[test]
+    fn varints_are_little_endian_base_128() {
+        for (value, bytes) in [
+            (0u64, vec![0u8]),
+            (1, vec![1]),
+            (127, vec![0x7f]),
+            (128, vec![0x80, 0x01]),
+            (300, vec![0xac, 0x02]),
+            (u64::MAX, [vec![0xff; 9], vec![0x01]].concat()),
+        ] {
+            let mut buf = Vec::new();
+            put_varint(&mut buf, value);
+            assert_eq!(buf, bytes, "{value}");
+        }
     }
 }

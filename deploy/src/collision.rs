@@ -220,19 +220,33 @@ impl CollisionModel {
         for r in 0..GRID_ROWS {
             for c in 0..GRID_COLS {
                 let (c0, c1) = (c * width / GRID_COLS, (c + 1) * width / GRID_COLS);
-                let mut m = f32::INFINITY;
-                for row in r * height / GRID_ROWS..(r + 1) * height / GRID_ROWS {
-                    for &z in &depth[row * width + c0..row * width + c1] {
-                        // `<` skips NaN.
-                        if z < m {
-                            m = z;
-                        }
-                    }
-                }
+                let m = (r * height / GRID_ROWS..(r + 1) * height / GRID_ROWS)
+                    .map(|row| min_depth(&depth[row * width + c0..row * width + c1]))
+                    .fold(f32::INFINITY, f32::min);
                 grid[r * GRID_COLS + c] = self.clip(f64::from(m)) as f32;
             }
         }
     }
+}
+
+/// Lanes of [`min_depth`]'s accumulators: independent lanes let the compiler vectorise the
+/// compare-and-select (a single running minimum is a serial dependency chain).
+const LANES: usize = 8;
+
+/// Smallest value of `values`, NaN skipped; +inf when empty or all NaN. The same as folding
+/// with `f32::min`, several times faster on a depth map.
+pub fn min_depth(values: &[f32]) -> f32 {
+    // `z < m` is false for NaN, so NaN never replaces the running minimum.
+    let pick = |m: f32, z: f32| if z < m { z } else { m };
+    let (chunks, rest) = values.as_chunks::<LANES>();
+    let mut m = [f32::INFINITY; LANES];
+    for z in chunks {
+        for i in 0..LANES {
+            m[i] = pick(m[i], z[i]);
+        }
+    }
+    let tail = rest.iter().fold(f32::INFINITY, |m, &z| pick(m, z));
+    m.into_iter().fold(tail, f32::min)
 }
 
 #[cfg(test)]
@@ -246,6 +260,50 @@ mod tests {
     /// Depth of a fronto-parallel wall at `z` seen by `cam`.
     fn wall(cam: &PinholeCamera, z: f32) -> Vec<f32> {
         vec![z; (cam.width * cam.height) as usize]
+    }
+
+    #[test]
+    fn coarse_grid_matches_a_plain_scan_with_nan_and_inf() {
+        let model = CollisionModel::default();
+        // xorshift64: a fixed pseudo-random depth map with NaN, +inf and negative pixels.
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for (w, h) in [(7, 4), (13, 9), (61, 35), (960, 544)] {
+            let depth: Vec<f32> = (0..w * h)
+                .map(|_| match next() % 20 {
+                    0 => f32::NAN,
+                    1 => f32::INFINITY,
+                    2 => -1.0,
+                    _ => 0.05 + (next() % 20_000) as f32 * 1e-3,
+                })
+                .collect();
+            let mut grid = [0.0; GRID_ROWS * GRID_COLS];
+            model.coarse_grid(&depth, w, &mut grid);
+            for r in 0..GRID_ROWS {
+                for c in 0..GRID_COLS {
+                    let mut m = f32::INFINITY;
+                    for row in r * h / GRID_ROWS..(r + 1) * h / GRID_ROWS {
+                        for col in c * w / GRID_COLS..(c + 1) * w / GRID_COLS {
+                            let z = depth[row * w + col];
+                            if z < m {
+                                m = z;
+                            }
+                        }
+                    }
+                    let expected = model.clip(f64::from(m)) as f32;
+                    assert_eq!(grid[r * GRID_COLS + c], expected, "{w}x{h} cell ({r}, {c})");
+                }
+            }
+            let plain = depth.iter().copied().fold(f32::INFINITY, f32::min);
+            assert_eq!(min_depth(&depth), plain, "{w}x{h}");
+        }
+        assert_eq!(min_depth(&[]), f32::INFINITY);
+        assert_eq!(min_depth(&[f32::NAN; 9]), f32::INFINITY);
     }
 
     #[test]

@@ -351,13 +351,16 @@ pub fn generate_sequence(
     let path = out.join(sequence_file_name(index));
     let camera = camera_of(cfg);
     let (tx, rx) = crossbeam_channel::bounded::<Packet>(32);
+    // Frame buffers the writer is done with, back to the simulator.
+    let (recycle_tx, recycle_rx) = crossbeam_channel::bounded::<(Vec<u8>, Vec<f32>)>(4);
     let mut sim_timers = SimTimers::default();
     let (summary, writer_times) = std::thread::scope(|scope| {
-        let writer = scope.spawn(|| write_packets(cfg, &path, &camera, rx, run));
+        let writer = scope.spawn(|| write_packets(cfg, &path, &camera, rx, recycle_tx, run));
         let summary = simulate(
             cfg,
             &plan,
             &mut |p| tx.send(p).map_err(|_| GenError::WriterGone),
+            &mut || recycle_rx.try_recv().unwrap_or_default(),
             &mut sim_timers,
         );
         drop(tx);
@@ -412,12 +415,14 @@ pub fn generate_sequence(
     Ok((entry, times))
 }
 
-/// The writer thread: PNG-encodes frames and writes every packet in arrival (= time) order.
+/// The writer thread: PNG-encodes frames and writes every packet in arrival (= time) order,
+/// handing each frame's buffers back on `recycle`.
 fn write_packets(
     cfg: &GenConfig,
     path: &Path,
     camera: &PinholeCamera,
     rx: crossbeam_channel::Receiver<Packet>,
+    recycle: crossbeam_channel::Sender<(Vec<u8>, Vec<f32>)>,
     run: &RunOptions,
 ) -> Result<(SequenceWriter, StageTimes), GenError> {
     let mut writer = SequenceWriter::create(path, &cfg.output.writer_options())?;
@@ -456,6 +461,8 @@ fn write_packets(
                 times.write_s += t1.elapsed().as_secs_f64();
                 times.frames += 1;
                 (run.progress)(1);
+                // Dropped instead when the simulator already holds enough spare buffers.
+                let _ = recycle.try_send((f.rgb, f.depth));
             }
             Packet::Imu(t, imu) => writer.write_imu(t, &imu)?,
             Packet::Motors(t, m) => writer.write_motors(t, &m)?,

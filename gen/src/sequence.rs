@@ -147,11 +147,14 @@ pub(crate) fn body_state<M: ModelType>(data: &MjData<M>) -> BodyState {
 }
 
 /// Flies `plan` in MuJoCo, renders the camera at its rate and hands every sample to `send`.
-/// Ends after the configured number of frames or at the first contact.
+/// Each frame is rendered into the (RGB, depth) buffers `buffers` gives: ones the writer has
+/// finished with, so a frame reuses memory instead of faulting in fresh pages. Ends after the
+/// configured number of frames or at the first contact.
 pub fn simulate(
     cfg: &GenConfig,
     plan: &SequencePlan,
     send: &mut dyn FnMut(Packet) -> Result<(), GenError>,
+    buffers: &mut dyn FnMut() -> (Vec<u8>, Vec<f32>),
     timers: &mut SimTimers,
 ) -> Result<FlightSummary, GenError> {
     let xml = plan.scene_mjcf(cfg);
@@ -241,13 +244,12 @@ pub fn simulate(
 
         if step == frame_step(next_frame, cfg.camera.rate_hz, dt_s) {
             let t1 = Instant::now();
-            let mut rgb = Vec::new();
-            let mut depth = Vec::new();
+            let (mut rgb, mut depth) = buffers();
             renderer.render(&mut data, &mut rgb, &mut depth)?;
             timers.render_s += t1.elapsed().as_secs_f64();
             let camera_in_world = state.p + state.world_from_body * camera_offset;
             let clearance = plan.world.sdf(camera_in_world.into());
-            let min_depth = depth.iter().copied().fold(f32::INFINITY, f32::min);
+            let min_depth = depthgen_deploy::collision::min_depth(&depth);
             let speed = state.v.norm();
             stats.clearance_m.add(clearance);
             stats.min_depth_m.add(f64::from(min_depth));

@@ -474,7 +474,7 @@ fn write_scene(
         labels.grid_valid = Some(measured_cells(&f.depth, f.width));
         let clearance = nearest_point_m(&f.depth, &camera, model.max_depth_m);
         let state = still_state(pitch, speed, clearance);
-        let min_depth = f.depth.iter().copied().fold(f32::INFINITY, f32::min);
+        let min_depth = depthgen_deploy::collision::min_depth(&f.depth);
         stats.min_depth_m.add(f64::from(min_depth));
         stats.speed_mps.add(speed);
         stats.speed_max_mps = stats.speed_max_mps.max(speed);
