@@ -43,8 +43,14 @@ fn writer(c: &mut Criterion) {
         .iter()
         .map(|f| {
             let mut png = Vec::new();
-            encode_png_rgb(&f.rgb, camera.width, camera.height, cfg.output.png, &mut png)
-                .expect("an RGB frame encodes");
+            encode_png_rgb(
+                &f.rgb,
+                camera.width,
+                camera.height,
+                cfg.output.png,
+                &mut png,
+            )
+            .expect("an RGB frame encodes");
             png
         })
         .collect();

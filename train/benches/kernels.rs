@@ -1,5 +1,6 @@
-//! The decoder's depthwise convolution and batch norm, forward and backward, against burn's stock
-//! operations on the same shapes (batch 16, the depthwise decoder's widest layers):
+//! The decoder's depthwise convolution and batch norm (batch 16, the depthwise decoder's widest
+//! layers) and the dense 3x3 convolution (the vanilla and pool decoders' stems), forward and
+//! backward, against burn's stock operations on the same shapes:
 //! `cargo bench -p depthgen-train --bench kernels`.
 
 use burn::tensor::module::{batch_norm_train, conv2d};
@@ -52,6 +53,43 @@ fn bench(c: &mut Criterion) {
                             batch_norm_train(x, gamma, beta, 1e-5).output,
                         )
                         .clamp_max(6.0)
+                    };
+                    y.sum().backward()
+                });
+            });
+        }
+        group.finish();
+    }
+    // The pool decoder's second stem layer (256 -> 256 at 9 x 17 after pooling, input gradient
+    // wanted) at batch 16, and the first layer of both stems (4 x 384 history channels -> 256
+    // at 19 x 34, frozen input) at batch 4.
+    for (batch, channels, h, w, x_grad) in [(16, 256, 9, 17, true), (4, 1536, 19, 34, false)] {
+        let x0 = Tensor::<4>::random(
+            [batch, channels, h, w],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let w0 = Tensor::<4>::random(
+            [256, channels, 3, 3],
+            Distribution::Normal(0.0, 0.1),
+            &device,
+        );
+        let mut group = c.benchmark_group(format!("kernels/conv3x3_{batch}x{channels}x{h}x{w}"));
+        group.sample_size(10);
+        for custom in [true, false] {
+            let name = if custom { "ours" } else { "burn" };
+            group.bench_function(format!("fwd_bwd/{name}"), |b| {
+                b.iter(|| {
+                    let x = if x_grad {
+                        x0.clone().detach().require_grad()
+                    } else {
+                        x0.clone().detach()
+                    };
+                    let weight = w0.clone().detach().require_grad();
+                    let y = if custom {
+                        kernels::conv3x3(x, weight)
+                    } else {
+                        conv2d(x, weight, None, ConvOptions::new([1, 1], [1, 1], [1, 1], 1))
                     };
                     y.sum().backward()
                 });

@@ -1,13 +1,15 @@
-//! The decoder's memory-bound layers as burn backend extensions with their own backward: the
-//! 3x3 depthwise convolution (MobileNetV2, thesis fig. 2.5) and training-mode batch norm fused
-//! with the ReLU6 after it.
+//! The decoder's layers as burn backend extensions with their own backward: the 3x3 depthwise
+//! convolution (MobileNetV2, thesis fig. 2.5), the dense 3x3 convolution (stride 1) of the
+//! vanilla and pool decoders, and training-mode batch norm fused with the ReLU6 after it.
 //!
 //! Burn Flex runs a depthwise convolution's weight gradient as one small convolution per channel
 //! (256-512 of them a layer), batch norm through transposing copies and about fifteen
 //! element-wise passes, and ReLU6 as two more passes forward and two masks backward. Here each
 //! layer is one pass over NCHW planes for the output and one or two for the gradients, parallel
-//! over planes or channels (rayon), f32 with f64 channel sums. Other backends (wgpu) and dtypes
-//! take burn's stock operations, which the tests use as the reference.
+//! over planes or channels (rayon), f32 with f64 channel sums. A dense 3x3 convolution in burn
+//! Flex builds its im2col matrix (9x the input) forward and backward; here it is nine GEMMs over
+//! shifted views of one zero-bordered copy of the input. Other backends (wgpu) and dtypes take
+//! burn's stock operations, which the tests use as the reference.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -52,6 +54,11 @@ pub trait DecoderOps: Backend {
         stock_depthwise::<Self>(x, weight, stride)
     }
 
+    /// Dense 3x3 convolution, stride 1, padding 1, `weight` (O, C, 3, 3), no bias.
+    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        stock_conv3x3::<Self>(x, weight)
+    }
+
     /// Training-mode batch norm over (B, C, ...), then ReLU6 when `relu6`.
     fn batch_norm_relu6(
         x: FloatTensor<Self>,
@@ -89,6 +96,14 @@ pub trait DecoderGrads: Backend {
         x_grad: bool,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>);
 
+    /// Gradients of [`DecoderOps::conv3x3`] for its input (when `x_grad`) and weight.
+    fn conv3x3_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        output_grad: FloatTensor<Self>,
+        x_grad: bool,
+    ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>);
+
     /// Gradients of [`DecoderOps::batch_norm_relu6`] for x, gamma and beta, from its inputs
     /// and the statistics it returned.
     #[allow(clippy::too_many_arguments)]
@@ -112,6 +127,10 @@ fn stock_depthwise<B: Backend>(
     let channels = weight.shape()[0];
     let options = ConvOptions::new([stride, stride], [1, 1], [1, 1], channels);
     B::conv2d(x, weight, None, options)
+}
+
+fn stock_conv3x3<B: Backend>(x: FloatTensor<B>, weight: FloatTensor<B>) -> FloatTensor<B> {
+    B::conv2d(x, weight, None, ConvOptions::new([1, 1], [1, 1], [1, 1], 1))
 }
 
 fn stock_batch_norm<B: Backend>(
@@ -157,6 +176,21 @@ pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4>
         x.into_dispatch(),
         weight.into_dispatch(),
         stride,
+    ))
+}
+
+/// Dense 3x3 convolution, stride 1, padding 1, no bias: `x` (B, C, H, W), `weight` (O, C, 3, 3).
+pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+    let channels = x.dims()[1];
+    let [_, cin, kh, kw] = weight.dims();
+    assert_eq!(
+        [cin, kh, kw],
+        [channels, 3, 3],
+        "3x3 convolution weight shape"
+    );
+    Tensor::from_dispatch(<Dispatch as DecoderOps>::conv3x3(
+        x.into_dispatch(),
+        weight.into_dispatch(),
     ))
 }
 
@@ -349,6 +383,337 @@ fn flex_depthwise(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTenso
 }
 
 /// (batch, channels, plane size) of a (B, C, ...) tensor.
+/// A matrix inside a slice: element (i, j) at `offset + i * rs + j * cs`.
+#[derive(Debug, Clone, Copy)]
+struct Strided {
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl Strided {
+    /// Index of the last element; the view fits a slice longer than this.
+    fn last(&self) -> usize {
+        self.offset + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs
+    }
+}
+
+/// `dst (+)= lhs rhs` (added to `dst` when `accumulate`, else replacing it) with gemm, on this
+/// thread or, with `parallelism`, on rayon's. Every view is checked to lie in its slice, and `dst`'s rows or columns not to overlap,
+/// so each destination element is written by one (row, column) only.
+fn gemm_strided(
+    dst: &mut [f32],
+    dst_view: Strided,
+    accumulate: bool,
+    lhs: (&[f32], Strided),
+    rhs: (&[f32], Strided),
+    parallelism: gemm::Parallelism,
+) {
+    let ((l, lv), (r, rv)) = (lhs, rhs);
+    let (m, k, n) = (lv.rows, lv.cols, rv.cols);
+    assert!(m > 0 && k > 0 && n > 0, "gemm on an empty matrix");
+    assert_eq!(k, rv.rows, "inner dimensions differ");
+    assert_eq!((dst_view.rows, dst_view.cols), (m, n), "destination shape");
+    assert!(
+        lv.last() < l.len() && rv.last() < r.len(),
+        "operand view out of bounds"
+    );
+    assert!(
+        dst_view.last() < dst.len(),
+        "destination view out of bounds"
+    );
+    let (rs, cs) = (dst_view.rs, dst_view.cs);
+    assert!(
+        (cs >= 1 && rs >= n * cs) || (rs >= 1 && cs >= m * rs),
+        "destination rows and columns overlap"
+    );
+    #[allow(unsafe_code)]
+    // SAFETY: every element gemm reads lies inside `l` / `r` and every element it writes inside
+    // `dst` (the views are checked above against their slices); distinct (row, column) pairs of
+    // `dst` are distinct elements (checked above); `dst` is borrowed mutably, so it aliases
+    // neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr().add(dst_view.offset),
+            cs as isize,
+            rs as isize,
+            accumulate,
+            l.as_ptr().add(lv.offset),
+            lv.cs as isize,
+            lv.rs as isize,
+            r.as_ptr().add(rv.offset),
+            rv.cs as isize,
+            rv.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+/// The dense 3x3 convolution's geometry: the input padded by one on every side, `pw = w + 2`
+/// wide, and outputs computed on rows `pw` wide (the last two columns of each row unused), so
+/// that tap (ky, kx) of every output is one input offset `ky pw + kx` away: each tap is a GEMM
+/// over a shifted view of the padded planes ("shifted GEMM"; no im2col matrix, 9x the input).
+#[derive(Debug, Clone, Copy)]
+struct Conv3x3Dims {
+    b: usize,
+    c: usize,
+    o: usize,
+    h: usize,
+    w: usize,
+}
+
+impl Conv3x3Dims {
+    fn pw(&self) -> usize {
+        self.w + 2
+    }
+    /// One padded input plane.
+    fn plane(&self) -> usize {
+        (self.h + 2) * self.pw()
+    }
+    /// Output positions a row of the GEMMs spans (h rows of pw).
+    fn n(&self) -> usize {
+        self.h * self.pw()
+    }
+    /// A batch element's padded planes, with two trailing zeros the last tap's unused
+    /// columns read.
+    fn padded_len(&self) -> usize {
+        self.c * self.plane() + 2
+    }
+    fn offset(&self, tap: usize) -> usize {
+        (tap / 3) * self.pw() + tap % 3
+    }
+    /// The padded input shifted to `tap`: (C, n), rows one plane apart.
+    fn shifted(&self, tap: usize) -> Strided {
+        Strided {
+            offset: self.offset(tap),
+            rows: self.c,
+            cols: self.n(),
+            rs: self.plane(),
+            cs: 1,
+        }
+    }
+}
+
+/// The weight (O, C, 3, 3) as nine contiguous (O, C) matrices, tap-major.
+fn taps_major(weight: &[f32], o: usize, c: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; 9 * o * c];
+    for (oc, kernel) in weight.chunks_exact(9).enumerate() {
+        for (tap, &v) in kernel.iter().enumerate() {
+            out[tap * o * c + oc] = v;
+        }
+    }
+    out
+}
+
+/// Copies batch element `bi`'s planes of `xs` into `padded` (zero borders and tail).
+fn pad_input(xs: &[f32], d: Conv3x3Dims, bi: usize, padded: &mut [f32]) {
+    let (hw, plane) = (d.h * d.w, d.plane());
+    for ch in 0..d.c {
+        let src = &xs[(bi * d.c + ch) * hw..][..hw];
+        pad_plane(src, d.h, d.w, &mut padded[ch * plane..][..plane]);
+    }
+    padded[d.c * plane..].fill(0.0);
+}
+
+/// Batch element `bi`'s output gradient on the pw-wide rows, zero in the unused columns.
+fn widen_grad(gs: &[f32], d: Conv3x3Dims, bi: usize, wide: &mut [f32]) {
+    let (hw, pw) = (d.h * d.w, d.pw());
+    for (oc, dst) in wide.chunks_exact_mut(d.n()).enumerate() {
+        let src = &gs[(bi * d.o + oc) * hw..][..hw];
+        for (drow, srow) in dst.chunks_exact_mut(pw).zip(src.chunks_exact(d.w)) {
+            drow[..d.w].copy_from_slice(srow);
+            drow[d.w..].fill(0.0);
+        }
+    }
+}
+
+/// Batch elements run in parallel, each GEMM on one thread; a batch smaller than the thread
+/// pool (inference on one sample) runs its GEMMs on all threads instead.
+fn inner_parallelism(batch: usize) -> gemm::Parallelism {
+    let threads = rayon::current_num_threads();
+    if batch >= threads {
+        gemm::Parallelism::None
+    } else {
+        gemm::Parallelism::Rayon(threads)
+    }
+}
+
+fn conv3x3_dims(x: &FlexTensor, weight: &FlexTensor) -> Conv3x3Dims {
+    let [b, c, h, w] = x.shape().dims();
+    let o = weight.shape().dims::<4>()[0];
+    Conv3x3Dims { b, c, o, h, w }
+}
+
+fn flex_conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+    let d = conv3x3_dims(&x, &weight);
+    let parallelism = inner_parallelism(d.b);
+    let (xs, wt) = (values(&x), taps_major(&values(&weight), d.o, d.c));
+    let (hw, n, pw) = (d.h * d.w, d.n(), d.pw());
+    let mut out = vec![0.0f32; d.b * d.o * hw];
+    out.par_chunks_mut(d.o * hw).enumerate().for_each_init(
+        || (vec![0.0f32; d.padded_len()], vec![0.0f32; d.o * n]),
+        |(padded, wide), (bi, dst)| {
+            pad_input(&xs, d, bi, padded);
+            for tap in 0..9 {
+                let lhs = Strided {
+                    offset: tap * d.o * d.c,
+                    rows: d.o,
+                    cols: d.c,
+                    rs: d.c,
+                    cs: 1,
+                };
+                let wide_view = Strided {
+                    offset: 0,
+                    rows: d.o,
+                    cols: n,
+                    rs: n,
+                    cs: 1,
+                };
+                gemm_strided(
+                    wide,
+                    wide_view,
+                    tap > 0,
+                    (&wt, lhs),
+                    (padded, d.shifted(tap)),
+                    parallelism,
+                );
+            }
+            for (orow, wrow) in dst.chunks_exact_mut(d.w).zip(wide.chunks_exact(pw)) {
+                orow.copy_from_slice(&wrow[..d.w]);
+            }
+        },
+    );
+    flex_tensor(out, [d.b, d.o, d.h, d.w])
+}
+
+/// Weight gradient (per tap: output gradient times the shifted input, transposed; the batch
+/// summed in per-thread partials) and, when `x_grad`, input gradient (per tap: the transposed
+/// weight times the output gradient, added into the shifted padded planes).
+fn flex_conv3x3_backward(
+    x: FlexTensor,
+    weight: FlexTensor,
+    output_grad: FlexTensor,
+    x_grad: bool,
+) -> (Option<FlexTensor>, FlexTensor) {
+    let d = conv3x3_dims(&x, &weight);
+    let parallelism = inner_parallelism(d.b);
+    let (xs, gs) = (values(&x), values(&output_grad));
+    let (hw, n, oc) = (d.h * d.w, d.n(), d.o * d.c);
+    let wide_grad = |bi: usize, wide: &mut [f32]| widen_grad(&gs, d, bi, wide);
+    let grad_view = Strided {
+        offset: 0,
+        rows: d.o,
+        cols: n,
+        rs: n,
+        cs: 1,
+    };
+    // One partial weight gradient per thread, not per batch element.
+    let per_thread = d.b.div_ceil(rayon::current_num_threads());
+    let dwt = (0..d.b)
+        .into_par_iter()
+        .with_min_len(per_thread)
+        .fold(
+            || {
+                (
+                    vec![0.0f32; 9 * oc],
+                    vec![0.0f32; d.padded_len()],
+                    vec![0.0f32; d.o * n],
+                )
+            },
+            |(mut dwt, mut padded, mut wide), bi| {
+                pad_input(&xs, d, bi, &mut padded);
+                wide_grad(bi, &mut wide);
+                for tap in 0..9 {
+                    let shifted = d.shifted(tap);
+                    let shifted_t = Strided {
+                        rows: shifted.cols,
+                        cols: shifted.rows,
+                        rs: shifted.cs,
+                        cs: shifted.rs,
+                        ..shifted
+                    };
+                    let dst = Strided {
+                        offset: tap * oc,
+                        rows: d.o,
+                        cols: d.c,
+                        rs: d.c,
+                        cs: 1,
+                    };
+                    gemm_strided(
+                        &mut dwt,
+                        dst,
+                        true,
+                        (&wide, grad_view),
+                        (&padded, shifted_t),
+                        parallelism,
+                    );
+                }
+                (dwt, padded, wide)
+            },
+        )
+        .map(|(dwt, _, _)| dwt)
+        .reduce_with(|mut a, b| {
+            for (x, y) in a.iter_mut().zip(&b) {
+                *x += y;
+            }
+            a
+        })
+        .unwrap_or_else(|| vec![0.0f32; 9 * oc]);
+    let mut dw = vec![0.0f32; 9 * oc];
+    for (tap, matrix) in dwt.chunks_exact(oc).enumerate() {
+        for (i, &v) in matrix.iter().enumerate() {
+            dw[i * 9 + tap] = v;
+        }
+    }
+    let dx = x_grad.then(|| {
+        let wt = taps_major(&values(&weight), d.o, d.c);
+        let (plane, pw) = (d.plane(), d.pw());
+        let mut dx = vec![0.0f32; d.b * d.c * hw];
+        dx.par_chunks_mut(d.c * hw).enumerate().for_each_init(
+            || (vec![0.0f32; d.padded_len()], vec![0.0f32; d.o * n]),
+            |(dpadded, wide), (bi, dst)| {
+                dpadded.fill(0.0);
+                wide_grad(bi, wide);
+                for tap in 0..9 {
+                    // W_tap transposed: (C, O).
+                    let lhs = Strided {
+                        offset: tap * oc,
+                        rows: d.c,
+                        cols: d.o,
+                        rs: 1,
+                        cs: d.c,
+                    };
+                    gemm_strided(
+                        dpadded,
+                        d.shifted(tap),
+                        true,
+                        (&wt, lhs),
+                        (wide, grad_view),
+                        parallelism,
+                    );
+                }
+                for (ch, dplane) in dst.chunks_exact_mut(hw).enumerate() {
+                    for (y, drow) in dplane.chunks_exact_mut(d.w).enumerate() {
+                        drow.copy_from_slice(&dpadded[ch * plane + (y + 1) * pw + 1..][..d.w]);
+                    }
+                }
+            },
+        );
+        flex_tensor(dx, [d.b, d.c, d.h, d.w])
+    });
+    (dx, flex_tensor(dw, [d.o, d.c, 3, 3]))
+}
+
 fn bn_dims(shape: &Shape) -> (usize, usize, usize) {
     let (b, c) = (shape[0], shape[1]);
     (b, c, shape.num_elements() / (b * c).max(1))
@@ -451,6 +816,14 @@ impl DecoderOps for Flex {
             flex_depthwise(x, weight, stride)
         } else {
             stock_depthwise::<Self>(x, weight, stride)
+        }
+    }
+
+    fn conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+        if all_f32::<Self>(&[&x, &weight]) {
+            flex_conv3x3(x, weight)
+        } else {
+            stock_conv3x3::<Self>(x, weight)
         }
     }
 
@@ -560,6 +933,15 @@ impl DecoderGrads for Flex {
             )
             .collect();
         (dx, flex_tensor(dw.concat(), [c, 1, 3, 3]))
+    }
+
+    fn conv3x3_backward(
+        x: FlexTensor,
+        weight: FlexTensor,
+        output_grad: FlexTensor,
+        x_grad: bool,
+    ) -> (Option<FlexTensor>, FlexTensor) {
+        flex_conv3x3_backward(x, weight, output_grad, x_grad)
     }
 
     fn batch_norm_relu6_backward(
@@ -675,6 +1057,33 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
 }
 
 #[derive(Debug)]
+struct Conv3x3Backward;
+
+impl<B: Backend + DecoderGrads> Backward<B, 2> for Conv3x3Backward {
+    type State = (NodeId, NodeId);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_weight] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
+        let (dx, dw) = B::conv3x3_backward(x, weight, grad, node_x.is_some());
+        if let (Some(node), Some(dx)) = (node_x, dx) {
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_weight {
+            grads.register::<B>(node.id, dw);
+        }
+    }
+}
+
+#[derive(Debug)]
 struct BatchNormBackward;
 
 impl<B: Backend + DecoderGrads> Backward<B, 3> for BatchNormBackward {
@@ -725,6 +1134,27 @@ impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps f
                 weight.into_primitive(),
                 stride,
             )),
+        }
+    }
+
+    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        if !all_f32::<Self>(&[&x, &weight]) {
+            return stock_conv3x3::<Self>(x, weight);
+        }
+        match Conv3x3Backward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let weight_state = prep.checkpoint(&weight);
+                let y = B::conv3x3(x.into_primitive(), weight.into_primitive());
+                prep.finish((x_state, weight_state), y)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::conv3x3(x.into_primitive(), weight.into_primitive()))
+            }
         }
     }
 

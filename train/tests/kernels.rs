@@ -1,5 +1,6 @@
-//! The depthwise convolution and batch-norm kernels against hand-derived values and against
-//! burn's stock operations (forward and gradients), on contiguous and strided inputs.
+//! The depthwise and dense 3x3 convolutions and the batch-norm kernels against hand-derived
+//! values and against burn's stock operations (forward and gradients), on contiguous and strided
+//! inputs.
 
 use burn::tensor::activation::relu;
 use burn::tensor::module::{batch_norm_train, conv2d};
@@ -129,6 +130,92 @@ fn depthwise_matches_burn_forward_and_gradients() {
     check_depthwise([1, 5, 1, 4], 1, false);
     check_depthwise([2, 3, 5, 6], 1, true);
     check_depthwise([2, 3, 5, 6], 2, true);
+}
+
+#[test]
+fn conv3x3_by_hand() {
+    let device = Device::flex();
+    // Two input channels of ones, one output channel summing both under all-ones kernels: each
+    // output counts its in-image taps twice.
+    let x = Tensor::<4>::ones([1, 2, 3, 3], &device);
+    let w = Tensor::<4>::ones([1, 2, 3, 3], &device);
+    let y = values(kernels::conv3x3(x, w));
+    assert_eq!(y, [8.0, 12.0, 8.0, 12.0, 18.0, 12.0, 8.0, 12.0, 8.0]);
+    // Output channel 0 takes the centre of input 1, output 1 the left neighbour (tap (1, 0)) of
+    // input 0: a shift right by one column, zero in column 0.
+    let x = Tensor::<4>::from_data(
+        TensorData::new((0..12).map(|v| v as f32).collect::<Vec<_>>(), [1, 2, 2, 3]),
+        &device,
+    );
+    let mut k = vec![0.0f32; 36];
+    k[9 + 4] = 1.0;
+    k[18 + 3] = 1.0;
+    let w = Tensor::<4>::from_data(TensorData::new(k, [2, 2, 3, 3]), &device);
+    let y = values(kernels::conv3x3(x, w));
+    assert_eq!(
+        y,
+        [6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 0.0, 0.0, 1.0, 0.0, 3.0, 4.0]
+    );
+}
+
+/// Forward, input and weight gradients of the dense kernel against burn's conv2d.
+fn check_conv3x3(shape: [usize; 4], out_channels: usize, strided_input: bool, x_grad: bool) {
+    let device = Device::flex().autodiff();
+    let c = shape[1];
+    let x0 = random_input(shape, strided_input, 0.0, 1.0, &device);
+    let w0 = Tensor::<4>::random(
+        [out_channels, c, 3, 3],
+        Distribution::Normal(0.0, 1.0),
+        &device,
+    );
+    let run = |custom: bool| {
+        let x = if x_grad {
+            x0.clone().detach().require_grad()
+        } else {
+            x0.clone().detach()
+        };
+        let weight = w0.clone().detach().require_grad();
+        let y = if custom {
+            kernels::conv3x3(x.clone(), weight.clone())
+        } else {
+            conv2d(
+                x.clone(),
+                weight.clone(),
+                None,
+                ConvOptions::new([1, 1], [1, 1], [1, 1], 1),
+            )
+        };
+        let r = Tensor::<4>::arange_like(&y);
+        let grads = (y.clone() * r).sum().backward();
+        (
+            values(y),
+            x.grad(&grads).map(values),
+            values(weight.grad(&grads).unwrap()),
+        )
+    };
+    let (y, dx, dw) = run(true);
+    let (y_ref, dx_ref, dw_ref) = run(false);
+    let what = format!("{shape:?} -> {out_channels}");
+    assert_close(&y, &y_ref, 1e-5, &format!("{what} output"));
+    assert_close(&dw, &dw_ref, 1e-4, &format!("{what} weight gradient"));
+    assert_eq!(
+        dx.is_some(),
+        x_grad,
+        "{what}: an input gradient only when asked"
+    );
+    if let (Some(dx), Some(dx_ref)) = (dx, dx_ref) {
+        assert_close(&dx, &dx_ref, 1e-5, &format!("{what} input gradient"));
+    }
+}
+
+#[test]
+fn conv3x3_matches_burn_forward_and_gradients() {
+    check_conv3x3([2, 3, 7, 9], 4, false, true);
+    check_conv3x3([3, 5, 4, 6], 2, false, true);
+    check_conv3x3([1, 2, 1, 5], 3, false, true);
+    check_conv3x3([2, 4, 6, 1], 3, false, true);
+    check_conv3x3([2, 3, 5, 6], 4, true, true);
+    check_conv3x3([5, 6, 6, 7], 8, false, false);
 }
 
 #[test]
