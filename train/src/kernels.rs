@@ -1029,6 +1029,34 @@ impl DecoderGrads for Flex {
 
 // ---- Autodiff: f32 through the inner backend's kernels, other dtypes through burn's ops -------
 
+/// The backward of a convolution whose parents are its input and weight: `grads_of(x, weight,
+/// output_grad, extra, x_grad)` gives the input gradient (when `x_grad`) and the weight's.
+fn conv_backward<B: Backend, S>(
+    ops: Ops<(NodeId, NodeId, S), 2>,
+    grads: &mut Gradients,
+    checkpointer: &mut Checkpointer,
+    grads_of: impl FnOnce(
+        FloatTensor<B>,
+        FloatTensor<B>,
+        FloatTensor<B>,
+        S,
+        bool,
+    ) -> (Option<FloatTensor<B>>, FloatTensor<B>),
+) {
+    let [node_x, node_weight] = ops.parents;
+    let grad = grads.consume::<B>(&ops.node);
+    let (x_state, weight_state, extra) = ops.state;
+    let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+    let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
+    let (dx, dw) = grads_of(x, weight, grad, extra, node_x.is_some());
+    if let (Some(node), Some(dx)) = (node_x, dx) {
+        grads.register::<B>(node.id, dx);
+    }
+    if let Some(node) = node_weight {
+        grads.register::<B>(node.id, dw);
+    }
+}
+
 #[derive(Debug)]
 struct DepthwiseBackward;
 
@@ -1041,18 +1069,7 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_x, node_weight] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let (x_state, weight_state, stride) = ops.state;
-        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
-        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
-        let (dx, dw) = B::depthwise3x3_backward(x, weight, grad, stride, node_x.is_some());
-        if let (Some(node), Some(dx)) = (node_x, dx) {
-            grads.register::<B>(node.id, dx);
-        }
-        if let Some(node) = node_weight {
-            grads.register::<B>(node.id, dw);
-        }
+        conv_backward::<B, _>(ops, grads, checkpointer, B::depthwise3x3_backward);
     }
 }
 
@@ -1060,7 +1077,7 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
 struct Conv3x3Backward;
 
 impl<B: Backend + DecoderGrads> Backward<B, 2> for Conv3x3Backward {
-    type State = (NodeId, NodeId);
+    type State = (NodeId, NodeId, ());
 
     fn backward(
         self,
@@ -1068,18 +1085,9 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for Conv3x3Backward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_x, node_weight] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let (x_state, weight_state) = ops.state;
-        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
-        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
-        let (dx, dw) = B::conv3x3_backward(x, weight, grad, node_x.is_some());
-        if let (Some(node), Some(dx)) = (node_x, dx) {
-            grads.register::<B>(node.id, dx);
-        }
-        if let Some(node) = node_weight {
-            grads.register::<B>(node.id, dw);
-        }
+        conv_backward::<B, _>(ops, grads, checkpointer, |x, weight, grad, (), x_grad| {
+            B::conv3x3_backward(x, weight, grad, x_grad)
+        });
     }
 }
 
@@ -1150,7 +1158,7 @@ impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps f
                 let x_state = prep.checkpoint(&x);
                 let weight_state = prep.checkpoint(&weight);
                 let y = B::conv3x3(x.into_primitive(), weight.into_primitive());
-                prep.finish((x_state, weight_state), y)
+                prep.finish((x_state, weight_state, ()), y)
             }
             OpsKind::UnTracked(prep) => {
                 prep.finish(B::conv3x3(x.into_primitive(), weight.into_primitive()))
