@@ -241,21 +241,7 @@ impl SequenceWriter {
     pub fn write_camera_frame(&mut self, frame: &CameraFrame<'_>) -> Result<(), DatasetError> {
         let stamp = Some(timestamp(frame.time_ns));
         let cam = frame.camera;
-        let image = CompressedImage {
-            timestamp: stamp,
-            frame_id: frames::CAMERA.into(),
-            data: Default::default(),
-            format: "png".into(),
-        };
-        let png = frame.png;
-        self.write_proto_with_payload(
-            self.channels.image,
-            frame.time_ns,
-            &image,
-            COMPRESSED_IMAGE_DATA_TAG,
-            png.len(),
-            |out| out.copy_from_slice(png),
-        )?;
+        self.write_image(frame.time_ns, frame.png)?;
 
         let expected = cam.width as usize * cam.height as usize;
         if frame.depth.len() != expected {

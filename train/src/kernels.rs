@@ -394,6 +394,28 @@ struct Strided {
 }
 
 impl Strided {
+    /// A contiguous row-major `rows x cols` matrix starting at `offset`.
+    fn row_major(offset: usize, rows: usize, cols: usize) -> Self {
+        Self {
+            offset,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// The same elements, rows and columns swapped.
+    fn transposed(self) -> Self {
+        Self {
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+            ..self
+        }
+    }
+
     /// Index of the last element; the view fits a slice longer than this.
     fn last(&self) -> usize {
         self.offset + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs
@@ -489,6 +511,14 @@ impl Conv3x3Dims {
     fn padded_len(&self) -> usize {
         self.c * self.plane() + 2
     }
+    /// Tap `tap` of the tap-major weight ([`taps_major`]), or of its gradient: (O, C).
+    fn tap_matrix(&self, tap: usize) -> Strided {
+        Strided::row_major(tap * self.o * self.c, self.o, self.c)
+    }
+    /// Outputs (or their gradient) on the pw-wide rows: (O, n).
+    fn wide(&self) -> Strided {
+        Strided::row_major(0, self.o, self.n())
+    }
     fn offset(&self, tap: usize) -> usize {
         (tap / 3) * self.pw() + tap % 3
     }
@@ -565,25 +595,11 @@ fn flex_conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
         |(padded, wide), (bi, dst)| {
             pad_input(&xs, d, bi, padded);
             for tap in 0..9 {
-                let lhs = Strided {
-                    offset: tap * d.o * d.c,
-                    rows: d.o,
-                    cols: d.c,
-                    rs: d.c,
-                    cs: 1,
-                };
-                let wide_view = Strided {
-                    offset: 0,
-                    rows: d.o,
-                    cols: n,
-                    rs: n,
-                    cs: 1,
-                };
                 gemm_strided(
                     wide,
-                    wide_view,
+                    d.wide(),
                     tap > 0,
-                    (&wt, lhs),
+                    (&wt, d.tap_matrix(tap)),
                     (padded, d.shifted(tap)),
                     parallelism,
                 );
@@ -610,13 +626,6 @@ fn flex_conv3x3_backward(
     let (xs, gs) = (values(&x), values(&output_grad));
     let (hw, n, oc) = (d.h * d.w, d.n(), d.o * d.c);
     let wide_grad = |bi: usize, wide: &mut [f32]| widen_grad(&gs, d, bi, wide);
-    let grad_view = Strided {
-        offset: 0,
-        rows: d.o,
-        cols: n,
-        rs: n,
-        cs: 1,
-    };
     // One partial weight gradient per thread, not per batch element.
     let per_thread = d.b.div_ceil(rayon::current_num_threads());
     let dwt = (0..d.b)
@@ -634,27 +643,12 @@ fn flex_conv3x3_backward(
                 pad_input(&xs, d, bi, &mut padded);
                 wide_grad(bi, &mut wide);
                 for tap in 0..9 {
-                    let shifted = d.shifted(tap);
-                    let shifted_t = Strided {
-                        rows: shifted.cols,
-                        cols: shifted.rows,
-                        rs: shifted.cs,
-                        cs: shifted.rs,
-                        ..shifted
-                    };
-                    let dst = Strided {
-                        offset: tap * oc,
-                        rows: d.o,
-                        cols: d.c,
-                        rs: d.c,
-                        cs: 1,
-                    };
                     gemm_strided(
                         &mut dwt,
-                        dst,
+                        d.tap_matrix(tap),
                         true,
-                        (&wide, grad_view),
-                        (&padded, shifted_t),
+                        (&wide, d.wide()),
+                        (&padded, d.shifted(tap).transposed()),
                         parallelism,
                     );
                 }
@@ -685,20 +679,12 @@ fn flex_conv3x3_backward(
                 dpadded.fill(0.0);
                 wide_grad(bi, wide);
                 for tap in 0..9 {
-                    // W_tap transposed: (C, O).
-                    let lhs = Strided {
-                        offset: tap * oc,
-                        rows: d.c,
-                        cols: d.o,
-                        rs: 1,
-                        cs: d.c,
-                    };
                     gemm_strided(
                         dpadded,
                         d.shifted(tap),
                         true,
-                        (&wt, lhs),
-                        (wide, grad_view),
+                        (&wt, d.tap_matrix(tap).transposed()),
+                        (wide, d.wide()),
                         parallelism,
                     );
                 }
@@ -1117,6 +1103,38 @@ impl<B: Backend + DecoderGrads> Backward<B, 3> for BatchNormBackward {
     }
 }
 
+/// `forward` of a convolution on the inner backend, recorded for `backward` when the input or
+/// the weight is tracked (both checkpointed, with `extra` beside them).
+fn tracked_conv<B, C, K, S>(
+    backward: K,
+    x: FloatTensor<Autodiff<B, C>>,
+    weight: FloatTensor<Autodiff<B, C>>,
+    extra: S,
+    forward: impl FnOnce(FloatTensor<B>, FloatTensor<B>) -> FloatTensor<B>,
+) -> FloatTensor<Autodiff<B, C>>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    K: Backward<B, 2, State = (NodeId, NodeId, S)>,
+    S: Clone + Send + std::fmt::Debug + 'static,
+{
+    match backward
+        .prepare::<C>([x.node(), weight.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(mut prep) => {
+            let x_state = prep.checkpoint(&x);
+            let weight_state = prep.checkpoint(&weight);
+            let y = forward(x.into_primitive(), weight.into_primitive());
+            prep.finish((x_state, weight_state, extra), y)
+        }
+        OpsKind::UnTracked(prep) => {
+            prep.finish(forward(x.into_primitive(), weight.into_primitive()))
+        }
+    }
+}
+
 impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps for Autodiff<B, C> {
     fn depthwise3x3(
         x: FloatTensor<Self>,
@@ -1126,44 +1144,16 @@ impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps f
         if !all_f32::<Self>(&[&x, &weight]) {
             return stock_depthwise::<Self>(x, weight, stride);
         }
-        match DepthwiseBackward
-            .prepare::<C>([x.node(), weight.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let x_state = prep.checkpoint(&x);
-                let weight_state = prep.checkpoint(&weight);
-                let y = B::depthwise3x3(x.into_primitive(), weight.into_primitive(), stride);
-                prep.finish((x_state, weight_state, stride), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(B::depthwise3x3(
-                x.into_primitive(),
-                weight.into_primitive(),
-                stride,
-            )),
-        }
+        tracked_conv::<B, C, _, _>(DepthwiseBackward, x, weight, stride, |x, weight| {
+            B::depthwise3x3(x, weight, stride)
+        })
     }
 
     fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
         if !all_f32::<Self>(&[&x, &weight]) {
             return stock_conv3x3::<Self>(x, weight);
         }
-        match Conv3x3Backward
-            .prepare::<C>([x.node(), weight.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let x_state = prep.checkpoint(&x);
-                let weight_state = prep.checkpoint(&weight);
-                let y = B::conv3x3(x.into_primitive(), weight.into_primitive());
-                prep.finish((x_state, weight_state, ()), y)
-            }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(B::conv3x3(x.into_primitive(), weight.into_primitive()))
-            }
-        }
+        tracked_conv::<B, C, _, _>(Conv3x3Backward, x, weight, (), B::conv3x3)
     }
 
     fn batch_norm_relu6(
