@@ -7,9 +7,10 @@
 //! element-wise passes, and ReLU6 as two more passes forward and two masks backward. Here each
 //! layer is one pass over NCHW planes for the output and one or two for the gradients, parallel
 //! over planes or channels (rayon), f32 with f64 channel sums. A dense 3x3 convolution in burn
-//! Flex builds its im2col matrix (9x the input) forward and backward; here it is nine GEMMs over
-//! shifted views of one zero-bordered copy of the input. Other backends (wgpu) and dtypes take
-//! burn's stock operations, which the tests use as the reference.
+//! Flex builds its im2col matrix (9x the input) forward and backward and multiplies 9 C products a
+//! output; here it is Winograd's F(2x2, 3x3): 16 GEMMs over transformed 4 x 4 tiles, 4 C products
+//! an output, forward and for both gradients. Other backends (wgpu) and dtypes take burn's stock
+//! operations, which the tests use as the reference.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -481,12 +482,16 @@ fn gemm_strided(
     }
 }
 
-/// The dense 3x3 convolution's geometry: the input padded by one on every side, `pw = w + 2`
-/// wide, and outputs computed on rows `pw` wide (the last two columns of each row unused), so
-/// that tap (ky, kx) of every output is one input offset `ky pw + kx` away: each tap is a GEMM
-/// over a shifted view of the padded planes ("shifted GEMM"; no im2col matrix, 9x the input).
+/// The dense 3x3 convolution as Winograd's minimal filtering F(2x2, 3x3) (Lavin and Gray, "Fast
+/// Algorithms for Convolutional Neural Networks", 2016). Each 2 x 2 output tile is
+/// `A^T [(G g G^T) . (B^T d B)] A` for its 4 x 4 tile `d` of the zero-bordered input (tiles 2
+/// apart), so the sums over channels become 16 GEMMs, one per transformed position, with 2.25x
+/// fewer multiplications than the direct convolution. The backward takes the same identity's
+/// other two derivatives: `dW = G^T [sum over tiles (A dY A^T) . (B^T d B)] G` and
+/// `dd = B [(A dY A^T) . (G g G^T)] B^T`, added into the overlapping input tiles. The transforms'
+/// coefficients are 0, +-1 and +-1/2.
 #[derive(Debug, Clone, Copy)]
-struct Conv3x3Dims {
+struct Winograd {
     b: usize,
     c: usize,
     o: usize,
@@ -494,209 +499,354 @@ struct Conv3x3Dims {
     w: usize,
 }
 
-impl Conv3x3Dims {
+/// Positions of a 4 x 4 transformed tile.
+const XI: usize = 16;
+
+impl Winograd {
+    fn new(x: &FlexTensor, weight: &FlexTensor) -> Self {
+        let [b, c, h, w] = x.shape().dims();
+        let o = weight.shape().dims::<4>()[0];
+        Self { b, c, o, h, w }
+    }
+    /// Tile columns (2 outputs each).
+    fn tw(&self) -> usize {
+        self.w.div_ceil(2)
+    }
+    /// Tiles of one plane.
+    fn tiles(&self) -> usize {
+        self.h.div_ceil(2) * self.tw()
+    }
+    /// Width of the zero-bordered plane the tiles read: 2 tw + 2.
     fn pw(&self) -> usize {
-        self.w + 2
+        2 * self.tw() + 2
     }
-    /// One padded input plane.
+    /// The zero-bordered plane: 2 th + 2 rows of `pw`.
     fn plane(&self) -> usize {
-        (self.h + 2) * self.pw()
+        (2 * self.h.div_ceil(2) + 2) * self.pw()
     }
-    /// Output positions a row of the GEMMs spans (h rows of pw).
-    fn n(&self) -> usize {
-        self.h * self.pw()
+    /// Element (r, s) of tile `t` in the bordered plane.
+    fn at(&self, t: usize, r: usize, s: usize) -> usize {
+        let (ty, tx) = (t / self.tw(), t % self.tw());
+        (2 * ty + r) * self.pw() + 2 * tx + s
     }
-    /// A batch element's padded planes, with two trailing zeros the last tap's unused
-    /// columns read.
-    fn padded_len(&self) -> usize {
-        self.c * self.plane() + 2
-    }
-    /// Tap `tap` of the tap-major weight ([`taps_major`]), or of its gradient: (O, C).
-    fn tap_matrix(&self, tap: usize) -> Strided {
-        Strided::row_major(tap * self.o * self.c, self.o, self.c)
-    }
-    /// Outputs (or their gradient) on the pw-wide rows: (O, n).
-    fn wide(&self) -> Strided {
-        Strided::row_major(0, self.o, self.n())
-    }
-    fn offset(&self, tap: usize) -> usize {
-        (tap / 3) * self.pw() + tap % 3
-    }
-    /// The padded input shifted to `tap`: (C, n), rows one plane apart.
-    fn shifted(&self, tap: usize) -> Strided {
+    /// Transformed weights `U`, laid out (O, 16, C): position `xi`'s (O, C) matrix.
+    fn u(&self, xi: usize) -> Strided {
         Strided {
-            offset: self.offset(tap),
-            rows: self.c,
-            cols: self.n(),
-            rs: self.plane(),
+            offset: xi * self.c,
+            rows: self.o,
+            cols: self.c,
+            rs: XI * self.c,
+            cs: 1,
+        }
+    }
+    /// Transformed tiles of `rows` planes, laid out (rows, 16, T): position `xi`'s (rows, T)
+    /// matrix. The input's (`V`, C rows) and the output gradient's (`Z`, O rows).
+    fn tiles_of(&self, rows: usize, xi: usize) -> Strided {
+        Strided {
+            offset: xi * self.tiles(),
+            rows,
+            cols: self.tiles(),
+            rs: XI * self.tiles(),
             cs: 1,
         }
     }
 }
 
-/// The weight (O, C, 3, 3) as nine contiguous (O, C) matrices, tap-major.
-fn taps_major(weight: &[f32], o: usize, c: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; 9 * o * c];
-    for (oc, kernel) in weight.chunks_exact(9).enumerate() {
-        for (tap, &v) in kernel.iter().enumerate() {
-            out[tap * o * c + oc] = v;
-        }
-    }
-    out
+/// `B v` on four values.
+#[inline(always)]
+fn b4(v: [f32; 4]) -> [f32; 4] {
+    [v[0], v[1] - v[2] + v[3], v[2] + v[1] - v[0], -v[3]]
+}
+/// `G g` on a 3-tap kernel.
+#[inline(always)]
+fn g3(g: [f32; 3]) -> [f32; 4] {
+    [
+        g[0],
+        0.5 * (g[0] + g[1] + g[2]),
+        0.5 * (g[0] - g[1] + g[2]),
+        g[2],
+    ]
+}
+/// `G^T s` back to 3 taps.
+#[inline(always)]
+fn gt4(s: [f32; 4]) -> [f32; 3] {
+    [
+        s[0] + 0.5 * (s[1] + s[2]),
+        0.5 * (s[1] - s[2]),
+        0.5 * (s[1] + s[2]) + s[3],
+    ]
+}
+/// `A^T m` to the two outputs.
+#[inline(always)]
+fn at4(m: [f32; 4]) -> [f32; 2] {
+    [m[0] + m[1] + m[2], m[1] - m[2] - m[3]]
+}
+/// `A y` from the two outputs' gradient.
+#[inline(always)]
+fn a2(y: [f32; 2]) -> [f32; 4] {
+    [y[0], y[0] + y[1], y[0] - y[1], -y[1]]
 }
 
-/// Copies batch element `bi`'s planes of `xs` into `padded` (zero borders and tail).
-fn pad_input(xs: &[f32], d: Conv3x3Dims, bi: usize, padded: &mut [f32]) {
-    let (hw, plane) = (d.h * d.w, d.plane());
-    for ch in 0..d.c {
-        let src = &xs[(bi * d.c + ch) * hw..][..hw];
-        pad_plane(src, d.h, d.w, &mut padded[ch * plane..][..plane]);
-    }
-    padded[d.c * plane..].fill(0.0);
+/// `F t F^T` for the 1D transform `f` (`v -> F v`) on a square tile.
+#[inline(always)]
+fn transform2d<const R: usize, const S: usize>(
+    tile: [[f32; R]; R],
+    f: impl Fn([f32; R]) -> [f32; S],
+) -> [[f32; S]; S] {
+    // cols[j] = F (column j of t) = column j of F t.
+    let cols: [[f32; S]; R] = std::array::from_fn(|j| f(std::array::from_fn(|r| tile[r][j])));
+    std::array::from_fn(|i| f(std::array::from_fn(|j| cols[j][i])))
 }
 
-/// Batch element `bi`'s output gradient on the pw-wide rows, zero in the unused columns.
-fn widen_grad(gs: &[f32], d: Conv3x3Dims, bi: usize, wide: &mut [f32]) {
-    let (hw, pw) = (d.h * d.w, d.pw());
-    for (oc, dst) in wide.chunks_exact_mut(d.n()).enumerate() {
-        let src = &gs[(bi * d.o + oc) * hw..][..hw];
-        for (drow, srow) in dst.chunks_exact_mut(pw).zip(src.chunks_exact(d.w)) {
-            drow[..d.w].copy_from_slice(srow);
-            drow[d.w..].fill(0.0);
-        }
-    }
-}
-
-/// Batch elements run in parallel, each GEMM on one thread; a batch smaller than the thread
-/// pool (inference on one sample) runs its GEMMs on all threads instead.
-fn inner_parallelism(batch: usize) -> gemm::Parallelism {
-    let threads = rayon::current_num_threads();
-    if batch >= threads {
-        gemm::Parallelism::None
-    } else {
-        gemm::Parallelism::Rayon(threads)
-    }
-}
-
-fn conv3x3_dims(x: &FlexTensor, weight: &FlexTensor) -> Conv3x3Dims {
-    let [b, c, h, w] = x.shape().dims();
-    let o = weight.shape().dims::<4>()[0];
-    Conv3x3Dims { b, c, o, h, w }
-}
-
-fn flex_conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
-    let d = conv3x3_dims(&x, &weight);
-    let parallelism = inner_parallelism(d.b);
-    let (xs, wt) = (values(&x), taps_major(&values(&weight), d.o, d.c));
-    let (hw, n, pw) = (d.h * d.w, d.n(), d.pw());
-    let mut out = vec![0.0f32; d.b * d.o * hw];
-    out.par_chunks_mut(d.o * hw).enumerate().for_each_init(
-        || (vec![0.0f32; d.padded_len()], vec![0.0f32; d.o * n]),
-        |(padded, wide), (bi, dst)| {
-            pad_input(&xs, d, bi, padded);
-            for tap in 0..9 {
-                gemm_strided(
-                    wide,
-                    d.wide(),
-                    tap > 0,
-                    (&wt, d.tap_matrix(tap)),
-                    (padded, d.shifted(tap)),
-                    parallelism,
-                );
+/// `U = G g G^T` of every (O, C) kernel of `weight` (O, C, 3, 3), laid out (O, 16, C).
+fn winograd_weights(weight: &[f32], d: Winograd) -> Vec<f32> {
+    let mut u = vec![0.0f32; d.o * XI * d.c];
+    u.par_chunks_mut(XI * d.c)
+        .zip(weight.par_chunks(9 * d.c))
+        .for_each(|(u_o, w_o)| {
+            for (ci, g) in w_o.chunks_exact(9).enumerate() {
+                let g = std::array::from_fn(|r| [g[3 * r], g[3 * r + 1], g[3 * r + 2]]);
+                for (xi, v) in transform2d(g, g3).as_flattened().iter().enumerate() {
+                    u_o[xi * d.c + ci] = *v;
+                }
             }
-            for (orow, wrow) in dst.chunks_exact_mut(d.w).zip(wide.chunks_exact(pw)) {
-                orow.copy_from_slice(&wrow[..d.w]);
+        });
+    u
+}
+
+/// `V = B^T d B` (`B^T d = [d0 - d2, d1 + d2, d2 - d1, d1 - d3]`) of every tile of batch element `bi`'s planes of `xs`, into `v` (C, 16, T).
+/// Row-wise, so that every pass is over contiguous slices: the bordered plane split into its
+/// even and odd columns (tile `tx` reads columns `2 tx .. 2 tx + 4`: even `tx, tx + 1` and odd
+/// `tx, tx + 1`), `B^T` down each tile row's four rows, then across.
+fn winograd_input(xs: &[f32], d: Winograd, bi: usize, v: &mut [f32]) {
+    let (hw, t_n, tw) = (d.h * d.w, d.tiles(), d.tw());
+    let (n, rows) = (tw + 1, 2 * d.h.div_ceil(2) + 2);
+    v.par_chunks_mut(XI * t_n).enumerate().for_each_init(
+        || vec![0.0f32; 2 * rows * n + 8 * n],
+        |buffer, (ci, v_c)| {
+            let plane = &xs[(bi * d.c + ci) * hw..][..hw];
+            let (even, rest) = buffer.split_at_mut(rows * n);
+            let (odd, q) = rest.split_at_mut(rows * n);
+            even.fill(0.0);
+            odd.fill(0.0);
+            // Bordered column s = x + 1: even columns hold odd x, odd columns even x.
+            for (y, row) in plane.chunks_exact(d.w).enumerate() {
+                let (e, o) = (&mut even[(y + 1) * n..][..n], &mut odd[(y + 1) * n..][..n]);
+                for (k, pair) in row.chunks(2).enumerate() {
+                    o[k] = pair[0];
+                    if let Some(&x) = pair.get(1) {
+                        e[k + 1] = x;
+                    }
+                }
+            }
+            for ty in 0..t_n / tw {
+                for (p, cols) in [&*even, &*odd].into_iter().enumerate() {
+                    let r = |k: usize| &cols[(2 * ty + k) * n..][..n];
+                    let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
+                    let qs = &mut q[4 * p * n..][..4 * n];
+                    let (q0, rest) = qs.split_at_mut(n);
+                    let (q1, rest) = rest.split_at_mut(n);
+                    let (q2, q3) = rest.split_at_mut(n);
+                    for k in 0..n {
+                        q0[k] = r0[k] - r2[k];
+                        q1[k] = r1[k] + r2[k];
+                        q2[k] = r2[k] - r1[k];
+                        q3[k] = r1[k] - r3[k];
+                    }
+                }
+                for i in 0..4 {
+                    let (qe, qo) = (&q[i * n..][..n], &q[(4 + i) * n..][..n]);
+                    let at = |j: usize| (4 * i + j) * t_n + ty * tw;
+                    combine(&mut v_c[at(0)..][..tw], qe, &qe[1..], |a, b| a - b);
+                    combine(&mut v_c[at(1)..][..tw], qo, &qe[1..], |a, b| a + b);
+                    combine(&mut v_c[at(2)..][..tw], &qe[1..], qo, |a, b| a - b);
+                    combine(&mut v_c[at(3)..][..tw], qo, &qo[1..], |a, b| a - b);
+                }
             }
         },
     );
+}
+
+/// `dst[k] = f(a[k], b[k])`, one vectorisable pass.
+#[inline(always)]
+fn combine(dst: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) {
+    for (x, (&a, &b)) in dst.iter_mut().zip(a.iter().zip(b)) {
+        *x = f(a, b);
+    }
+}
+
+/// `A^T m A` of every tile of `m` (16, O, T) into batch element `bi`'s output planes `out`
+/// (O, h, w), the tiles' parts past the plane's edge dropped.
+fn winograd_output(m: &[f32], d: Winograd, out: &mut [f32]) {
+    let (t_n, tw) = (d.tiles(), d.tw());
+    out.par_chunks_mut(d.h * d.w)
+        .enumerate()
+        .for_each(|(oi, plane)| {
+            for t in 0..t_n {
+                let at = |xi: usize| m[(xi * d.o + oi) * t_n + t];
+                let tile = std::array::from_fn(|i| std::array::from_fn(|j| at(4 * i + j)));
+                let y = transform2d(tile, at4);
+                let (y0, x0) = (2 * (t / tw), 2 * (t % tw));
+                for (p, row) in y.iter().enumerate().filter(|(p, _)| y0 + p < d.h) {
+                    for (q, &v) in row.iter().enumerate().filter(|(q, _)| x0 + q < d.w) {
+                        plane[(y0 + p) * d.w + x0 + q] = v;
+                    }
+                }
+            }
+        });
+}
+
+/// `Z = A dY A^T` of every 2 x 2 tile of batch element `bi`'s output gradient planes (zero past
+/// the edge), into `z` (O, 16, T).
+fn winograd_grad(gs: &[f32], d: Winograd, bi: usize, z: &mut [f32]) {
+    let (hw, t_n, tw) = (d.h * d.w, d.tiles(), d.tw());
+    z.par_chunks_mut(XI * t_n)
+        .enumerate()
+        .for_each(|(oi, z_o)| {
+            let plane = &gs[(bi * d.o + oi) * hw..][..hw];
+            for t in 0..t_n {
+                let (y0, x0) = (2 * (t / tw), 2 * (t % tw));
+                let dy = |p: usize, q: usize| {
+                    if y0 + p < d.h && x0 + q < d.w {
+                        plane[(y0 + p) * d.w + x0 + q]
+                    } else {
+                        0.0
+                    }
+                };
+                let tile = [[dy(0, 0), dy(0, 1)], [dy(1, 0), dy(1, 1)]];
+                for (xi, v) in transform2d(tile, a2).as_flattened().iter().enumerate() {
+                    z_o[xi * t_n + t] = *v;
+                }
+            }
+        });
+}
+
+/// `dW = G^T s G` of the transformed weight gradient `s` (16, O, C) into (O, C, 3, 3).
+fn winograd_weight_grad(s: &[f32], d: Winograd) -> Vec<f32> {
+    let oc = d.o * d.c;
+    let mut dw = vec![0.0f32; 9 * oc];
+    dw.par_chunks_mut(9 * d.c)
+        .enumerate()
+        .for_each(|(oi, dw_o)| {
+            for (ci, k) in dw_o.chunks_exact_mut(9).enumerate() {
+                let at = |xi: usize| s[xi * oc + oi * d.c + ci];
+                let tile = std::array::from_fn(|i| std::array::from_fn(|j| at(4 * i + j)));
+                k.copy_from_slice(transform2d(tile, gt4).as_flattened());
+            }
+        });
+    dw
+}
+
+/// `B dv B^T` of every tile of the transformed input gradient `dv` (16, C, T), added into the
+/// overlapping tiles of a bordered plane and cropped into batch element `bi`'s planes `dx`.
+fn winograd_input_grad(dv: &[f32], d: Winograd, dx: &mut [f32]) {
+    let t_n = d.tiles();
+    let pw = d.pw();
+    dx.par_chunks_mut(d.h * d.w).enumerate().for_each_init(
+        || vec![0.0f32; d.plane()],
+        |padded, (ci, dx_c)| {
+            padded.fill(0.0);
+            for t in 0..t_n {
+                let at = |xi: usize| dv[(xi * d.c + ci) * t_n + t];
+                let tile = std::array::from_fn(|i| std::array::from_fn(|j| at(4 * i + j)));
+                for (r, row) in transform2d(tile, b4).iter().enumerate() {
+                    for (s, &v) in row.iter().enumerate() {
+                        padded[d.at(t, r, s)] += v;
+                    }
+                }
+            }
+            for (y, row) in dx_c.chunks_exact_mut(d.w).enumerate() {
+                row.copy_from_slice(&padded[(y + 1) * pw + 1..][..d.w]);
+            }
+        },
+    );
+}
+
+/// The 16 transformed positions' GEMMs in parallel: `dst[xi] (+)= lhs(xi) rhs(xi)`, `dst` holding
+/// one contiguous (rows, cols) matrix per position.
+fn winograd_products(
+    dst: &mut [f32],
+    (rows, cols): (usize, usize),
+    accumulate: bool,
+    lhs: (&[f32], &(dyn Fn(usize) -> Strided + Sync)),
+    rhs: (&[f32], &(dyn Fn(usize) -> Strided + Sync)),
+) {
+    dst.par_chunks_mut(rows * cols)
+        .enumerate()
+        .for_each(|(xi, d)| {
+            gemm_strided(
+                d,
+                Strided::row_major(0, rows, cols),
+                accumulate,
+                (lhs.0, lhs.1(xi)),
+                (rhs.0, rhs.1(xi)),
+                gemm::Parallelism::None,
+            );
+        });
+}
+
+fn flex_conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+    let d = Winograd::new(&x, &weight);
+    let xs = values(&x);
+    let u = winograd_weights(&values(&weight), d);
+    let (hw, t_n) = (d.h * d.w, d.tiles());
+    let mut v = vec![0.0f32; d.c * XI * t_n];
+    let mut m = vec![0.0f32; XI * d.o * t_n];
+    let mut out = vec![0.0f32; d.b * d.o * hw];
+    for (bi, out_b) in out.chunks_exact_mut(d.o * hw).enumerate() {
+        winograd_input(&xs, d, bi, &mut v);
+        winograd_products(
+            &mut m,
+            (d.o, t_n),
+            false,
+            (&u, &|xi| d.u(xi)),
+            (&v, &|xi| d.tiles_of(d.c, xi)),
+        );
+        winograd_output(&m, d, out_b);
+    }
     flex_tensor(out, [d.b, d.o, d.h, d.w])
 }
 
-/// Weight gradient (per tap: output gradient times the shifted input, transposed; the batch
-/// summed in per-thread partials) and, when `x_grad`, input gradient (per tap: the transposed
-/// weight times the output gradient, added into the shifted padded planes).
+/// Weight gradient (the transformed products summed over the batch, then `G^T . G`) and, when
+/// `x_grad`, input gradient (per batch element, `B . B^T` of the transformed products).
 fn flex_conv3x3_backward(
     x: FlexTensor,
     weight: FlexTensor,
     output_grad: FlexTensor,
     x_grad: bool,
 ) -> (Option<FlexTensor>, FlexTensor) {
-    let d = conv3x3_dims(&x, &weight);
-    let parallelism = inner_parallelism(d.b);
+    let d = Winograd::new(&x, &weight);
     let (xs, gs) = (values(&x), values(&output_grad));
-    let (hw, n, oc) = (d.h * d.w, d.n(), d.o * d.c);
-    let wide_grad = |bi: usize, wide: &mut [f32]| widen_grad(&gs, d, bi, wide);
-    // One partial weight gradient per thread, not per batch element.
-    let per_thread = d.b.div_ceil(rayon::current_num_threads());
-    let dwt = (0..d.b)
-        .into_par_iter()
-        .with_min_len(per_thread)
-        .fold(
-            || {
-                (
-                    vec![0.0f32; 9 * oc],
-                    vec![0.0f32; d.padded_len()],
-                    vec![0.0f32; d.o * n],
-                )
-            },
-            |(mut dwt, mut padded, mut wide), bi| {
-                pad_input(&xs, d, bi, &mut padded);
-                wide_grad(bi, &mut wide);
-                for tap in 0..9 {
-                    gemm_strided(
-                        &mut dwt,
-                        d.tap_matrix(tap),
-                        true,
-                        (&wide, d.wide()),
-                        (&padded, d.shifted(tap).transposed()),
-                        parallelism,
-                    );
-                }
-                (dwt, padded, wide)
-            },
-        )
-        .map(|(dwt, _, _)| dwt)
-        .reduce_with(|mut a, b| {
-            for (x, y) in a.iter_mut().zip(&b) {
-                *x += y;
-            }
-            a
-        })
-        .unwrap_or_else(|| vec![0.0f32; 9 * oc]);
-    let mut dw = vec![0.0f32; 9 * oc];
-    for (tap, matrix) in dwt.chunks_exact(oc).enumerate() {
-        for (i, &v) in matrix.iter().enumerate() {
-            dw[i * 9 + tap] = v;
+    let (hw, t_n) = (d.h * d.w, d.tiles());
+    let u = x_grad.then(|| winograd_weights(&values(&weight), d));
+    let mut v = vec![0.0f32; d.c * XI * t_n];
+    let mut z = vec![0.0f32; d.o * XI * t_n];
+    let mut s = vec![0.0f32; XI * d.o * d.c];
+    let mut dv = vec![0.0f32; if x_grad { XI * d.c * t_n } else { 0 }];
+    let mut dx = vec![0.0f32; if x_grad { d.b * d.c * hw } else { 0 }];
+    for bi in 0..d.b {
+        winograd_input(&xs, d, bi, &mut v);
+        winograd_grad(&gs, d, bi, &mut z);
+        winograd_products(
+            &mut s,
+            (d.o, d.c),
+            bi > 0,
+            (&z, &|xi| d.tiles_of(d.o, xi)),
+            (&v, &|xi| d.tiles_of(d.c, xi).transposed()),
+        );
+        if let Some(u) = &u {
+            winograd_products(
+                &mut dv,
+                (d.c, t_n),
+                false,
+                (u, &|xi| d.u(xi).transposed()),
+                (&z, &|xi| d.tiles_of(d.o, xi)),
+            );
+            winograd_input_grad(&dv, d, &mut dx[bi * d.c * hw..][..d.c * hw]);
         }
     }
-    let dx = x_grad.then(|| {
-        let wt = taps_major(&values(&weight), d.o, d.c);
-        let (plane, pw) = (d.plane(), d.pw());
-        let mut dx = vec![0.0f32; d.b * d.c * hw];
-        dx.par_chunks_mut(d.c * hw).enumerate().for_each_init(
-            || (vec![0.0f32; d.padded_len()], vec![0.0f32; d.o * n]),
-            |(dpadded, wide), (bi, dst)| {
-                dpadded.fill(0.0);
-                wide_grad(bi, wide);
-                for tap in 0..9 {
-                    gemm_strided(
-                        dpadded,
-                        d.shifted(tap),
-                        true,
-                        (&wt, d.tap_matrix(tap).transposed()),
-                        (wide, d.wide()),
-                        parallelism,
-                    );
-                }
-                for (ch, dplane) in dst.chunks_exact_mut(hw).enumerate() {
-                    for (y, drow) in dplane.chunks_exact_mut(d.w).enumerate() {
-                        drow.copy_from_slice(&dpadded[ch * plane + (y + 1) * pw + 1..][..d.w]);
-                    }
-                }
-            },
-        );
-        flex_tensor(dx, [d.b, d.c, d.h, d.w])
-    });
+    let dw = winograd_weight_grad(&s, d);
+    let dx = x_grad.then(|| flex_tensor(dx, [d.b, d.c, d.h, d.w]));
     (dx, flex_tensor(dw, [d.o, d.c, 3, 3]))
 }
 

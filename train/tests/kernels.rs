@@ -216,6 +216,9 @@ fn conv3x3_matches_burn_forward_and_gradients() {
     check_conv3x3([2, 4, 6, 1], 3, false, true);
     check_conv3x3([2, 3, 5, 6], 4, true, true);
     check_conv3x3([5, 6, 6, 7], 8, false, false);
+    // Sums over many channels, odd and even planes: the decoders' shapes, smaller.
+    check_conv3x3([2, 96, 9, 17], 20, false, true);
+    check_conv3x3([1, 48, 19, 34], 8, true, false);
 }
 
 #[test]
