@@ -7,7 +7,7 @@
 //! element-wise passes, and ReLU6 as two more passes forward and two masks backward. Here each
 //! layer is one pass over NCHW planes for the output and one or two for the gradients, parallel
 //! over planes or channels (rayon), f32 with f64 channel sums. A dense 3x3 convolution in burn
-//! Flex builds its im2col matrix (9x the input) forward and backward and multiplies 9 C products a
+//! Flex builds its im2col matrix (9x the input) forward and backward and multiplies 9 C products an
 //! output; here it is Winograd's F(2x2, 3x3): 16 GEMMs over transformed 4 x 4 tiles, 4 C products
 //! an output, forward and for both gradients. Other backends (wgpu) and dtypes take burn's stock
 //! operations, which the tests use as the reference.
@@ -497,16 +497,41 @@ struct Winograd {
     o: usize,
     h: usize,
     w: usize,
+    /// Batch elements whose tiles one pass transforms and multiplies together.
+    g: usize,
 }
 
 /// Positions of a 4 x 4 transformed tile.
 const XI: usize = 16;
 
+/// Tiles (columns of the transformed matrices) a group of batch elements aims for: the GEMMs'
+/// packing costs little against their products from about this width.
+const GROUP_COLUMNS: usize = 512;
+
 impl Winograd {
     fn new(x: &FlexTensor, weight: &FlexTensor) -> Self {
         let [b, c, h, w] = x.shape().dims();
         let o = weight.shape().dims::<4>()[0];
-        Self { b, c, o, h, w }
+        Self {
+            b,
+            c,
+            o,
+            h,
+            w,
+            g: 1,
+        }
+    }
+    /// The same convolution on a group of `g` batch elements.
+    fn group(self, g: usize) -> Self {
+        Self { g, ..self }
+    }
+    /// Batch elements a group holds: enough for GEMMs at least `GROUP_COLUMNS` tiles wide.
+    fn group_size(&self) -> usize {
+        GROUP_COLUMNS.div_ceil(self.tiles()).clamp(1, self.b.max(1))
+    }
+    /// Tiles of a group: the transformed matrices' columns.
+    fn cols(&self) -> usize {
+        self.g * self.tiles()
     }
     /// Tile columns (2 outputs each).
     fn tw(&self) -> usize {
@@ -543,10 +568,10 @@ impl Winograd {
     /// matrix. The input's (`V`, C rows) and the output gradient's (`Z`, O rows).
     fn tiles_of(&self, rows: usize, xi: usize) -> Strided {
         Strided {
-            offset: xi * self.tiles(),
+            offset: xi * self.cols(),
             rows,
-            cols: self.tiles(),
-            rs: XI * self.tiles(),
+            cols: self.cols(),
+            rs: XI * self.cols(),
             cs: 1,
         }
     }
@@ -614,57 +639,63 @@ fn winograd_weights(weight: &[f32], d: Winograd) -> Vec<f32> {
     u
 }
 
-/// `V = B^T d B` (`B^T d = [d0 - d2, d1 + d2, d2 - d1, d1 - d3]`) of every tile of batch element `bi`'s planes of `xs`, into `v` (C, 16, T).
-/// Row-wise, so that every pass is over contiguous slices: the bordered plane split into its
-/// even and odd columns (tile `tx` reads columns `2 tx .. 2 tx + 4`: even `tx, tx + 1` and odd
-/// `tx, tx + 1`), `B^T` down each tile row's four rows, then across.
-fn winograd_input(xs: &[f32], d: Winograd, bi: usize, v: &mut [f32]) {
-    let (hw, t_n, tw) = (d.h * d.w, d.tiles(), d.tw());
+/// `V = B^T d B` (`B^T d = [d0 - d2, d1 + d2, d2 - d1, d1 - d3]`) of every tile of batch
+/// elements `b0 .. b0 + g`'s planes of `xs`, into `v` (C, 16, g T). Row-wise, so that every pass
+/// is over contiguous slices: the bordered plane split into its even and odd columns (tile `tx`
+/// reads columns `2 tx .. 2 tx + 4`: even `tx, tx + 1` and odd `tx, tx + 1`), `B^T` down each
+/// tile row's four rows, then across.
+fn winograd_input(xs: &[f32], d: Winograd, b0: usize, v: &mut [f32]) {
+    let (hw, t_n, tw, cols) = (d.h * d.w, d.tiles(), d.tw(), d.cols());
     let (n, rows) = (tw + 1, 2 * d.h.div_ceil(2) + 2);
-    v.par_chunks_mut(XI * t_n).enumerate().for_each_init(
-        || vec![0.0f32; 2 * rows * n + 8 * n],
-        |buffer, (ci, v_c)| {
-            let plane = &xs[(bi * d.c + ci) * hw..][..hw];
-            let (even, rest) = buffer.split_at_mut(rows * n);
-            let (odd, q) = rest.split_at_mut(rows * n);
-            even.fill(0.0);
-            odd.fill(0.0);
-            // Bordered column s = x + 1: even columns hold odd x, odd columns even x.
-            for (y, row) in plane.chunks_exact(d.w).enumerate() {
-                let (e, o) = (&mut even[(y + 1) * n..][..n], &mut odd[(y + 1) * n..][..n]);
-                for (k, pair) in row.chunks(2).enumerate() {
-                    o[k] = pair[0];
-                    if let Some(&x) = pair.get(1) {
-                        e[k + 1] = x;
+    v[..d.c * XI * cols]
+        .par_chunks_mut(XI * cols)
+        .enumerate()
+        .for_each_init(
+            || vec![0.0f32; 2 * rows * n + 8 * n],
+            |buffer, (ci, v_c)| {
+                for gi in 0..d.g {
+                    let plane = &xs[((b0 + gi) * d.c + ci) * hw..][..hw];
+                    let (even, rest) = buffer.split_at_mut(rows * n);
+                    let (odd, q) = rest.split_at_mut(rows * n);
+                    even.fill(0.0);
+                    odd.fill(0.0);
+                    // Bordered column s = x + 1: even columns hold odd x, odd columns even x.
+                    for (y, row) in plane.chunks_exact(d.w).enumerate() {
+                        let (e, o) = (&mut even[(y + 1) * n..][..n], &mut odd[(y + 1) * n..][..n]);
+                        for (k, pair) in row.chunks(2).enumerate() {
+                            o[k] = pair[0];
+                            if let Some(&x) = pair.get(1) {
+                                e[k + 1] = x;
+                            }
+                        }
+                    }
+                    for ty in 0..t_n / tw {
+                        for (p, parity) in [&*even, &*odd].into_iter().enumerate() {
+                            let r = |k: usize| &parity[(2 * ty + k) * n..][..n];
+                            let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
+                            let qs = &mut q[4 * p * n..][..4 * n];
+                            let (q0, rest) = qs.split_at_mut(n);
+                            let (q1, rest) = rest.split_at_mut(n);
+                            let (q2, q3) = rest.split_at_mut(n);
+                            for k in 0..n {
+                                q0[k] = r0[k] - r2[k];
+                                q1[k] = r1[k] + r2[k];
+                                q2[k] = r2[k] - r1[k];
+                                q3[k] = r1[k] - r3[k];
+                            }
+                        }
+                        for i in 0..4 {
+                            let (qe, qo) = (&q[i * n..][..n], &q[(4 + i) * n..][..n]);
+                            let at = |j: usize| (4 * i + j) * cols + gi * t_n + ty * tw;
+                            combine(&mut v_c[at(0)..][..tw], qe, &qe[1..], |a, b| a - b);
+                            combine(&mut v_c[at(1)..][..tw], qo, &qe[1..], |a, b| a + b);
+                            combine(&mut v_c[at(2)..][..tw], &qe[1..], qo, |a, b| a - b);
+                            combine(&mut v_c[at(3)..][..tw], qo, &qo[1..], |a, b| a - b);
+                        }
                     }
                 }
-            }
-            for ty in 0..t_n / tw {
-                for (p, cols) in [&*even, &*odd].into_iter().enumerate() {
-                    let r = |k: usize| &cols[(2 * ty + k) * n..][..n];
-                    let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
-                    let qs = &mut q[4 * p * n..][..4 * n];
-                    let (q0, rest) = qs.split_at_mut(n);
-                    let (q1, rest) = rest.split_at_mut(n);
-                    let (q2, q3) = rest.split_at_mut(n);
-                    for k in 0..n {
-                        q0[k] = r0[k] - r2[k];
-                        q1[k] = r1[k] + r2[k];
-                        q2[k] = r2[k] - r1[k];
-                        q3[k] = r1[k] - r3[k];
-                    }
-                }
-                for i in 0..4 {
-                    let (qe, qo) = (&q[i * n..][..n], &q[(4 + i) * n..][..n]);
-                    let at = |j: usize| (4 * i + j) * t_n + ty * tw;
-                    combine(&mut v_c[at(0)..][..tw], qe, &qe[1..], |a, b| a - b);
-                    combine(&mut v_c[at(1)..][..tw], qo, &qe[1..], |a, b| a + b);
-                    combine(&mut v_c[at(2)..][..tw], &qe[1..], qo, |a, b| a - b);
-                    combine(&mut v_c[at(3)..][..tw], qo, &qo[1..], |a, b| a - b);
-                }
-            }
-        },
-    );
+            },
+        );
 }
 
 /// `dst[k] = f(a[k], b[k])`, one vectorisable pass.
@@ -675,15 +706,16 @@ fn combine(dst: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) {
     }
 }
 
-/// `A^T m A` of every tile of `m` (16, O, T) into batch element `bi`'s output planes `out`
-/// (O, h, w), the tiles' parts past the plane's edge dropped.
+/// `A^T m A` of every tile of `m` (16, O, g T) into the group's output planes `out` (g, O, h,
+/// w), the tiles' parts past the plane's edge dropped.
 fn winograd_output(m: &[f32], d: Winograd, out: &mut [f32]) {
-    let (t_n, tw) = (d.tiles(), d.tw());
+    let (t_n, tw, cols) = (d.tiles(), d.tw(), d.cols());
     out.par_chunks_mut(d.h * d.w)
         .enumerate()
-        .for_each(|(oi, plane)| {
+        .for_each(|(plane_index, plane)| {
+            let (gi, oi) = (plane_index / d.o, plane_index % d.o);
             for t in 0..t_n {
-                let at = |xi: usize| m[(xi * d.o + oi) * t_n + t];
+                let at = |xi: usize| m[(xi * d.o + oi) * cols + gi * t_n + t];
                 let tile = std::array::from_fn(|i| std::array::from_fn(|j| at(4 * i + j)));
                 let y = transform2d(tile, at4);
                 let (y0, x0) = (2 * (t / tw), 2 * (t % tw));
@@ -696,26 +728,29 @@ fn winograd_output(m: &[f32], d: Winograd, out: &mut [f32]) {
         });
 }
 
-/// `Z = A dY A^T` of every 2 x 2 tile of batch element `bi`'s output gradient planes (zero past
-/// the edge), into `z` (O, 16, T).
-fn winograd_grad(gs: &[f32], d: Winograd, bi: usize, z: &mut [f32]) {
-    let (hw, t_n, tw) = (d.h * d.w, d.tiles(), d.tw());
-    z.par_chunks_mut(XI * t_n)
+/// `Z = A dY A^T` of every 2 x 2 tile of batch elements `b0 .. b0 + g`'s output gradient planes
+/// (zero past the edge), into `z` (O, 16, g T).
+fn winograd_grad(gs: &[f32], d: Winograd, b0: usize, z: &mut [f32]) {
+    let (hw, t_n, tw, cols) = (d.h * d.w, d.tiles(), d.tw(), d.cols());
+    z[..d.o * XI * cols]
+        .par_chunks_mut(XI * cols)
         .enumerate()
         .for_each(|(oi, z_o)| {
-            let plane = &gs[(bi * d.o + oi) * hw..][..hw];
-            for t in 0..t_n {
-                let (y0, x0) = (2 * (t / tw), 2 * (t % tw));
-                let dy = |p: usize, q: usize| {
-                    if y0 + p < d.h && x0 + q < d.w {
-                        plane[(y0 + p) * d.w + x0 + q]
-                    } else {
-                        0.0
+            for gi in 0..d.g {
+                let plane = &gs[((b0 + gi) * d.o + oi) * hw..][..hw];
+                for t in 0..t_n {
+                    let (y0, x0) = (2 * (t / tw), 2 * (t % tw));
+                    let dy = |p: usize, q: usize| {
+                        if y0 + p < d.h && x0 + q < d.w {
+                            plane[(y0 + p) * d.w + x0 + q]
+                        } else {
+                            0.0
+                        }
+                    };
+                    let tile = [[dy(0, 0), dy(0, 1)], [dy(1, 0), dy(1, 1)]];
+                    for (xi, v) in transform2d(tile, a2).as_flattened().iter().enumerate() {
+                        z_o[xi * cols + gi * t_n + t] = *v;
                     }
-                };
-                let tile = [[dy(0, 0), dy(0, 1)], [dy(1, 0), dy(1, 1)]];
-                for (xi, v) in transform2d(tile, a2).as_flattened().iter().enumerate() {
-                    z_o[xi * t_n + t] = *v;
                 }
             }
         });
@@ -737,17 +772,17 @@ fn winograd_weight_grad(s: &[f32], d: Winograd) -> Vec<f32> {
     dw
 }
 
-/// `B dv B^T` of every tile of the transformed input gradient `dv` (16, C, T), added into the
-/// overlapping tiles of a bordered plane and cropped into batch element `bi`'s planes `dx`.
+/// `B dv B^T` of every tile of the transformed input gradient `dv` (16, C, g T), added into the
+/// overlapping tiles of a bordered plane and cropped into the group's planes `dx` (g, C, h, w).
 fn winograd_input_grad(dv: &[f32], d: Winograd, dx: &mut [f32]) {
-    let t_n = d.tiles();
-    let pw = d.pw();
+    let (t_n, pw, cols) = (d.tiles(), d.pw(), d.cols());
     dx.par_chunks_mut(d.h * d.w).enumerate().for_each_init(
         || vec![0.0f32; d.plane()],
-        |padded, (ci, dx_c)| {
+        |padded, (plane_index, dx_c)| {
+            let (gi, ci) = (plane_index / d.c, plane_index % d.c);
             padded.fill(0.0);
             for t in 0..t_n {
-                let at = |xi: usize| dv[(xi * d.c + ci) * t_n + t];
+                let at = |xi: usize| dv[(xi * d.c + ci) * cols + gi * t_n + t];
                 let tile = std::array::from_fn(|i| std::array::from_fn(|j| at(4 * i + j)));
                 for (r, row) in transform2d(tile, b4).iter().enumerate() {
                     for (s, &v) in row.iter().enumerate() {
@@ -771,7 +806,8 @@ fn winograd_products(
     lhs: (&[f32], &(dyn Fn(usize) -> Strided + Sync)),
     rhs: (&[f32], &(dyn Fn(usize) -> Strided + Sync)),
 ) {
-    dst.par_chunks_mut(rows * cols)
+    dst[..XI * rows * cols]
+        .par_chunks_mut(rows * cols)
         .enumerate()
         .for_each(|(xi, d)| {
             gemm_strided(
@@ -785,30 +821,38 @@ fn winograd_products(
         });
 }
 
+/// Batch elements in groups of `d.group_size()`, the last one possibly smaller: (first, count).
+fn winograd_groups(d: Winograd) -> impl Iterator<Item = (usize, usize)> {
+    let g = d.group_size();
+    (0..d.b).step_by(g).map(move |b0| (b0, g.min(d.b - b0)))
+}
+
 fn flex_conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
     let d = Winograd::new(&x, &weight);
     let xs = values(&x);
     let u = winograd_weights(&values(&weight), d);
-    let (hw, t_n) = (d.h * d.w, d.tiles());
-    let mut v = vec![0.0f32; d.c * XI * t_n];
-    let mut m = vec![0.0f32; XI * d.o * t_n];
+    let hw = d.h * d.w;
+    let cols = d.group(d.group_size()).cols();
+    let mut v = vec![0.0f32; d.c * XI * cols];
+    let mut m = vec![0.0f32; XI * d.o * cols];
     let mut out = vec![0.0f32; d.b * d.o * hw];
-    for (bi, out_b) in out.chunks_exact_mut(d.o * hw).enumerate() {
-        winograd_input(&xs, d, bi, &mut v);
+    for (b0, g) in winograd_groups(d) {
+        let dg = d.group(g);
+        winograd_input(&xs, dg, b0, &mut v);
         winograd_products(
             &mut m,
-            (d.o, t_n),
+            (d.o, dg.cols()),
             false,
             (&u, &|xi| d.u(xi)),
-            (&v, &|xi| d.tiles_of(d.c, xi)),
+            (&v, &|xi| dg.tiles_of(d.c, xi)),
         );
-        winograd_output(&m, d, out_b);
+        winograd_output(&m, dg, &mut out[b0 * d.o * hw..][..g * d.o * hw]);
     }
     flex_tensor(out, [d.b, d.o, d.h, d.w])
 }
 
 /// Weight gradient (the transformed products summed over the batch, then `G^T . G`) and, when
-/// `x_grad`, input gradient (per batch element, `B . B^T` of the transformed products).
+/// `x_grad`, input gradient (per group, `B . B^T` of the transformed products).
 fn flex_conv3x3_backward(
     x: FlexTensor,
     weight: FlexTensor,
@@ -817,32 +861,34 @@ fn flex_conv3x3_backward(
 ) -> (Option<FlexTensor>, FlexTensor) {
     let d = Winograd::new(&x, &weight);
     let (xs, gs) = (values(&x), values(&output_grad));
-    let (hw, t_n) = (d.h * d.w, d.tiles());
+    let hw = d.h * d.w;
+    let cols = d.group(d.group_size()).cols();
     let u = x_grad.then(|| winograd_weights(&values(&weight), d));
-    let mut v = vec![0.0f32; d.c * XI * t_n];
-    let mut z = vec![0.0f32; d.o * XI * t_n];
+    let mut v = vec![0.0f32; d.c * XI * cols];
+    let mut z = vec![0.0f32; d.o * XI * cols];
     let mut s = vec![0.0f32; XI * d.o * d.c];
-    let mut dv = vec![0.0f32; if x_grad { XI * d.c * t_n } else { 0 }];
+    let mut dv = vec![0.0f32; if x_grad { XI * d.c * cols } else { 0 }];
     let mut dx = vec![0.0f32; if x_grad { d.b * d.c * hw } else { 0 }];
-    for bi in 0..d.b {
-        winograd_input(&xs, d, bi, &mut v);
-        winograd_grad(&gs, d, bi, &mut z);
+    for (b0, g) in winograd_groups(d) {
+        let dg = d.group(g);
+        winograd_input(&xs, dg, b0, &mut v);
+        winograd_grad(&gs, dg, b0, &mut z);
         winograd_products(
             &mut s,
             (d.o, d.c),
-            bi > 0,
-            (&z, &|xi| d.tiles_of(d.o, xi)),
-            (&v, &|xi| d.tiles_of(d.c, xi).transposed()),
+            b0 > 0,
+            (&z, &|xi| dg.tiles_of(d.o, xi)),
+            (&v, &|xi| dg.tiles_of(d.c, xi).transposed()),
         );
         if let Some(u) = &u {
             winograd_products(
                 &mut dv,
-                (d.c, t_n),
+                (d.c, dg.cols()),
                 false,
                 (u, &|xi| d.u(xi).transposed()),
-                (&z, &|xi| d.tiles_of(d.o, xi)),
+                (&z, &|xi| dg.tiles_of(d.o, xi)),
             );
-            winograd_input_grad(&dv, d, &mut dx[bi * d.c * hw..][..d.c * hw]);
+            winograd_input_grad(&dv, dg, &mut dx[b0 * d.c * hw..][..g * d.c * hw]);
         }
     }
     let dw = winograd_weight_grad(&s, d);

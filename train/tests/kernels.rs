@@ -219,6 +219,8 @@ fn conv3x3_matches_burn_forward_and_gradients() {
     // Sums over many channels, odd and even planes: the decoders' shapes, smaller.
     check_conv3x3([2, 96, 9, 17], 20, false, true);
     check_conv3x3([1, 48, 19, 34], 8, true, false);
+    // 289 tiles a plane: groups of two batch elements, the last one alone.
+    check_conv3x3([3, 4, 34, 33], 3, false, true);
 }
 
 #[test]
