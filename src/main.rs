@@ -10,7 +10,32 @@ use clap::Parser;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// `mi_option_purge_delay` in mimalloc.h (v3): milliseconds before freed memory is returned to
+/// the kernel.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Freed memory stays mapped this long. At mimalloc's default (1 s, and less for large blocks)
+/// a training step's freed activations went back to the kernel and were faulted in, zeroed, the
+/// next step: a fifth of the depthwise decoder's step (`perf`: `clear_page_erms`). An idle
+/// process still returns its memory after this delay.
+const PURGE_DELAY_MS: std::ffi::c_long = 10_000;
+
+/// Sets the purge delay unless the user set `MIMALLOC_PURGE_DELAY` (mimalloc reads it at start).
+fn keep_freed_pages() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+        return;
+    }
+    #[allow(unsafe_code)]
+    // SAFETY: `mi_option_set` stores a value in mimalloc's option table, which it reads
+    // atomically; it may be called from any thread at any time, and the option exists in the
+    // linked mimalloc (v3, the `mimalloc` crate's default).
+    unsafe {
+        libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS);
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    keep_freed_pages();
     let cli = cmd::Cli::parse();
     match cmd::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
