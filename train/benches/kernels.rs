@@ -61,9 +61,13 @@ fn bench(c: &mut Criterion) {
         group.finish();
     }
     // The pool decoder's second stem layer (256 -> 256 at 9 x 17 after pooling, input gradient
-    // wanted) at batch 16, and the first layer of both stems (4 x 384 history channels -> 256
-    // at 19 x 34, frozen input) at batch 4.
-    for (batch, channels, h, w, x_grad) in [(16, 256, 9, 17, true), (4, 1536, 19, 34, false)] {
+    // wanted) at batch 16, the first layer of both stems (4 x 384 history channels -> 256 at
+    // 19 x 34, frozen input) at batch 4, and the vanilla stem's second layer (stride 2) at 16.
+    for (batch, channels, h, w, stride, x_grad) in [
+        (16, 256, 9, 17, 1, true),
+        (4, 1536, 19, 34, 1, false),
+        (16, 256, 19, 34, 2, true),
+    ] {
         let x0 = Tensor::<4>::random(
             [batch, channels, h, w],
             Distribution::Normal(0.0, 1.0),
@@ -74,7 +78,9 @@ fn bench(c: &mut Criterion) {
             Distribution::Normal(0.0, 0.1),
             &device,
         );
-        let mut group = c.benchmark_group(format!("kernels/conv3x3_{batch}x{channels}x{h}x{w}"));
+        let mut group = c.benchmark_group(format!(
+            "kernels/conv3x3_{batch}x{channels}x{h}x{w}_stride{stride}"
+        ));
         group.sample_size(10);
         for custom in [true, false] {
             let name = if custom { "ours" } else { "burn" };
@@ -87,9 +93,10 @@ fn bench(c: &mut Criterion) {
                     };
                     let weight = w0.clone().detach().require_grad();
                     let y = if custom {
-                        kernels::conv3x3(x, weight)
+                        kernels::conv3x3(x, weight, stride)
                     } else {
-                        conv2d(x, weight, None, ConvOptions::new([1, 1], [1, 1], [1, 1], 1))
+                        let options = ConvOptions::new([stride, stride], [1, 1], [1, 1], 1);
+                        conv2d(x, weight, None, options)
                     };
                     y.sum().backward()
                 });

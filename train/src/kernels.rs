@@ -55,9 +55,13 @@ pub trait DecoderOps: Backend {
         stock_depthwise::<Self>(x, weight, stride)
     }
 
-    /// Dense 3x3 convolution, stride 1, padding 1, `weight` (O, C, 3, 3), no bias.
-    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
-        stock_conv3x3::<Self>(x, weight)
+    /// Dense 3x3 convolution, padding 1, `weight` (O, C, 3, 3), no bias.
+    fn conv3x3(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+    ) -> FloatTensor<Self> {
+        stock_conv3x3::<Self>(x, weight, stride)
     }
 
     /// Training-mode batch norm over (B, C, ...), then ReLU6 when `relu6`.
@@ -102,6 +106,7 @@ pub trait DecoderGrads: Backend {
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         output_grad: FloatTensor<Self>,
+        stride: usize,
         x_grad: bool,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>);
 
@@ -130,8 +135,13 @@ fn stock_depthwise<B: Backend>(
     B::conv2d(x, weight, None, options)
 }
 
-fn stock_conv3x3<B: Backend>(x: FloatTensor<B>, weight: FloatTensor<B>) -> FloatTensor<B> {
-    B::conv2d(x, weight, None, ConvOptions::new([1, 1], [1, 1], [1, 1], 1))
+fn stock_conv3x3<B: Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    stride: usize,
+) -> FloatTensor<B> {
+    let options = ConvOptions::new([stride, stride], [1, 1], [1, 1], 1);
+    B::conv2d(x, weight, None, options)
 }
 
 fn stock_batch_norm<B: Backend>(
@@ -180,8 +190,8 @@ pub fn depthwise3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4>
     ))
 }
 
-/// Dense 3x3 convolution, stride 1, padding 1, no bias: `x` (B, C, H, W), `weight` (O, C, 3, 3).
-pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+/// Dense 3x3 convolution, padding 1, no bias: `x` (B, C, H, W), `weight` (O, C, 3, 3).
+pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>, stride: usize) -> Tensor<4> {
     let channels = x.dims()[1];
     let [_, cin, kh, kw] = weight.dims();
     assert_eq!(
@@ -189,9 +199,11 @@ pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
         [channels, 3, 3],
         "3x3 convolution weight shape"
     );
+    assert!(stride >= 1, "3x3 convolution stride is at least 1");
     Tensor::from_dispatch(<Dispatch as DecoderOps>::conv3x3(
         x.into_dispatch(),
         weight.into_dispatch(),
+        stride,
     ))
 }
 
@@ -896,6 +908,253 @@ fn flex_conv3x3_backward(
     (dx, flex_tensor(dw, [d.o, d.c, 3, 3]))
 }
 
+/// A dense 3x3 convolution at stride `s >= 2` as nine GEMMs over shifted views of the input's
+/// polyphase planes: phase (p, q) of the zero-bordered input holds its pixels (s a + p, s b + q),
+/// so tap (u, v) of every output (i, j) reads phase (u % s, v % s) at (i + u / s, j + v / s), one
+/// constant offset. Outputs are computed on rows `pw` wide (the columns past `wo` unused): no
+/// im2col matrix (9x the output's inputs), the products of the direct convolution.
+#[derive(Debug, Clone, Copy)]
+struct Phased {
+    b: usize,
+    c: usize,
+    o: usize,
+    h: usize,
+    w: usize,
+    s: usize,
+}
+
+impl Phased {
+    fn new(x: &FlexTensor, weight: &FlexTensor, s: usize) -> Self {
+        let [b, c, h, w] = x.shape().dims();
+        let o = weight.shape().dims::<4>()[0];
+        Self { b, c, o, h, w, s }
+    }
+    /// Output rows and columns (padding 1).
+    fn out_hw(&self) -> (usize, usize) {
+        ((self.h - 1) / self.s + 1, (self.w - 1) / self.s + 1)
+    }
+    /// How far (in phase pixels) the last tap reaches: 2 / s.
+    fn reach(&self) -> usize {
+        2 / self.s
+    }
+    /// Width of a phase plane and of the rows the GEMMs compute.
+    fn pw(&self) -> usize {
+        self.out_hw().1 + self.reach()
+    }
+    fn plane(&self) -> usize {
+        (self.out_hw().0 + self.reach()) * self.pw()
+    }
+    /// A channel's phase planes.
+    fn channel(&self) -> usize {
+        self.s * self.s * self.plane()
+    }
+    /// Output positions a row of the GEMMs spans (ho rows of pw).
+    fn n(&self) -> usize {
+        self.out_hw().0 * self.pw()
+    }
+    /// A batch element's phase planes and the few zeros the last tap's unused columns read.
+    fn phased_len(&self) -> usize {
+        self.c * self.channel() + self.reach() + 1
+    }
+    /// Tap `tap` of the tap-major weight ([`taps_major`]), or of its gradient: (O, C).
+    fn tap_matrix(&self, tap: usize) -> Strided {
+        Strided::row_major(tap * self.o * self.c, self.o, self.c)
+    }
+    /// Outputs (or their gradient) on the pw-wide rows: (O, n).
+    fn wide(&self) -> Strided {
+        Strided::row_major(0, self.o, self.n())
+    }
+    /// The phase planes shifted to `tap`: (C, n), rows one channel apart.
+    fn shifted(&self, tap: usize) -> Strided {
+        let (u, v, s) = (tap / 3, tap % 3, self.s);
+        Strided {
+            offset: ((u % s) * s + v % s) * self.plane() + (u / s) * self.pw() + v / s,
+            rows: self.c,
+            cols: self.n(),
+            rs: self.channel(),
+            cs: 1,
+        }
+    }
+    /// Where input pixel (y, x) lies in a channel's phase planes; `None` for a pixel no output
+    /// reads (the last rows or columns at strides above 2).
+    fn phased_index(&self, y: usize, x: usize) -> Option<usize> {
+        let (yy, xx, s) = (y + 1, x + 1, self.s);
+        let (a, b) = (yy / s, xx / s);
+        (a < self.out_hw().0 + self.reach() && b < self.pw())
+            .then(|| ((yy % s) * s + xx % s) * self.plane() + a * self.pw() + b)
+    }
+}
+
+/// The weight (O, C, 3, 3) as nine contiguous (O, C) matrices, tap-major.
+fn taps_major(weight: &[f32], o: usize, c: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; 9 * o * c];
+    for (oc, kernel) in weight.chunks_exact(9).enumerate() {
+        for (tap, &v) in kernel.iter().enumerate() {
+            out[tap * o * c + oc] = v;
+        }
+    }
+    out
+}
+
+/// Batch element `bi`'s planes of `xs` into their phase planes (zero elsewhere).
+fn phase_input(xs: &[f32], d: Phased, bi: usize, phased: &mut [f32]) {
+    let hw = d.h * d.w;
+    phased.fill(0.0);
+    for ch in 0..d.c {
+        let src = &xs[(bi * d.c + ch) * hw..][..hw];
+        let dst = &mut phased[ch * d.channel()..][..d.channel()];
+        for (y, row) in src.chunks_exact(d.w).enumerate() {
+            for (x, &v) in row.iter().enumerate() {
+                if let Some(i) = d.phased_index(y, x) {
+                    dst[i] = v;
+                }
+            }
+        }
+    }
+}
+
+/// Batch element `bi`'s output gradient on the pw-wide rows, zero in the unused columns.
+fn widen_grad(gs: &[f32], d: Phased, bi: usize, wide: &mut [f32]) {
+    let ((ho, wo), pw) = (d.out_hw(), d.pw());
+    for (oc, dst) in wide.chunks_exact_mut(d.n()).enumerate() {
+        let src = &gs[(bi * d.o + oc) * ho * wo..][..ho * wo];
+        for (drow, srow) in dst.chunks_exact_mut(pw).zip(src.chunks_exact(wo)) {
+            drow[..wo].copy_from_slice(srow);
+            drow[wo..].fill(0.0);
+        }
+    }
+}
+
+/// Batch elements run in parallel, each GEMM on one thread; a batch smaller than the thread
+/// pool (inference on one sample) runs its GEMMs on all threads instead.
+fn inner_parallelism(batch: usize) -> gemm::Parallelism {
+    let threads = rayon::current_num_threads();
+    if batch >= threads {
+        gemm::Parallelism::None
+    } else {
+        gemm::Parallelism::Rayon(threads)
+    }
+}
+
+fn flex_conv3x3_strided(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
+    let d = Phased::new(&x, &weight, stride);
+    let parallelism = inner_parallelism(d.b);
+    let (xs, wt) = (values(&x), taps_major(&values(&weight), d.o, d.c));
+    let ((ho, wo), n, pw) = (d.out_hw(), d.n(), d.pw());
+    let mut out = vec![0.0f32; d.b * d.o * ho * wo];
+    out.par_chunks_mut(d.o * ho * wo).enumerate().for_each_init(
+        || (vec![0.0f32; d.phased_len()], vec![0.0f32; d.o * n]),
+        |(phased, wide), (bi, dst)| {
+            phase_input(&xs, d, bi, phased);
+            for tap in 0..9 {
+                gemm_strided(
+                    wide,
+                    d.wide(),
+                    tap > 0,
+                    (&wt, d.tap_matrix(tap)),
+                    (phased, d.shifted(tap)),
+                    parallelism,
+                );
+            }
+            for (orow, wrow) in dst.chunks_exact_mut(wo).zip(wide.chunks_exact(pw)) {
+                orow.copy_from_slice(&wrow[..wo]);
+            }
+        },
+    );
+    flex_tensor(out, [d.b, d.o, ho, wo])
+}
+
+/// Weight gradient (per tap: output gradient times the shifted phase planes, transposed; the
+/// batch summed in per-thread partials) and, when `x_grad`, input gradient (per tap: the
+/// transposed weight times the output gradient, added into the shifted phase planes).
+fn flex_conv3x3_strided_backward(
+    x: FlexTensor,
+    weight: FlexTensor,
+    output_grad: FlexTensor,
+    stride: usize,
+    x_grad: bool,
+) -> (Option<FlexTensor>, FlexTensor) {
+    let d = Phased::new(&x, &weight, stride);
+    let parallelism = inner_parallelism(d.b);
+    let (xs, gs) = (values(&x), values(&output_grad));
+    let (hw, n, oc) = (d.h * d.w, d.n(), d.o * d.c);
+    let wide_grad = |bi: usize, wide: &mut [f32]| widen_grad(&gs, d, bi, wide);
+    // One partial weight gradient per thread, not per batch element.
+    let per_thread = d.b.div_ceil(rayon::current_num_threads());
+    let dwt = (0..d.b)
+        .into_par_iter()
+        .with_min_len(per_thread)
+        .fold(
+            || {
+                (
+                    vec![0.0f32; 9 * oc],
+                    vec![0.0f32; d.phased_len()],
+                    vec![0.0f32; d.o * n],
+                )
+            },
+            |(mut dwt, mut phased, mut wide), bi| {
+                phase_input(&xs, d, bi, &mut phased);
+                wide_grad(bi, &mut wide);
+                for tap in 0..9 {
+                    gemm_strided(
+                        &mut dwt,
+                        d.tap_matrix(tap),
+                        true,
+                        (&wide, d.wide()),
+                        (&phased, d.shifted(tap).transposed()),
+                        parallelism,
+                    );
+                }
+                (dwt, phased, wide)
+            },
+        )
+        .map(|(dwt, _, _)| dwt)
+        .reduce_with(|mut a, b| {
+            for (x, y) in a.iter_mut().zip(&b) {
+                *x += y;
+            }
+            a
+        })
+        .unwrap_or_else(|| vec![0.0f32; 9 * oc]);
+    let mut dw = vec![0.0f32; 9 * oc];
+    for (tap, matrix) in dwt.chunks_exact(oc).enumerate() {
+        for (i, &v) in matrix.iter().enumerate() {
+            dw[i * 9 + tap] = v;
+        }
+    }
+    let dx = x_grad.then(|| {
+        let wt = taps_major(&values(&weight), d.o, d.c);
+        let mut dx = vec![0.0f32; d.b * d.c * hw];
+        dx.par_chunks_mut(d.c * hw).enumerate().for_each_init(
+            || (vec![0.0f32; d.phased_len()], vec![0.0f32; d.o * n]),
+            |(dphased, wide), (bi, dst)| {
+                dphased.fill(0.0);
+                wide_grad(bi, wide);
+                for tap in 0..9 {
+                    gemm_strided(
+                        dphased,
+                        d.shifted(tap),
+                        true,
+                        (&wt, d.tap_matrix(tap).transposed()),
+                        (wide, d.wide()),
+                        parallelism,
+                    );
+                }
+                for (ch, dplane) in dst.chunks_exact_mut(hw).enumerate() {
+                    let src = &dphased[ch * d.channel()..][..d.channel()];
+                    for (y, drow) in dplane.chunks_exact_mut(d.w).enumerate() {
+                        for (x, v) in drow.iter_mut().enumerate() {
+                            *v = d.phased_index(y, x).map_or(0.0, |i| src[i]);
+                        }
+                    }
+                }
+            },
+        );
+        flex_tensor(dx, [d.b, d.c, d.h, d.w])
+    });
+    (dx, flex_tensor(dw, [d.o, d.c, 3, 3]))
+}
+
 fn bn_dims(shape: &Shape) -> (usize, usize, usize) {
     let (b, c) = (shape[0], shape[1]);
     (b, c, shape.num_elements() / (b * c).max(1))
@@ -1001,11 +1260,13 @@ impl DecoderOps for Flex {
         }
     }
 
-    fn conv3x3(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
-        if all_f32::<Self>(&[&x, &weight]) {
+    fn conv3x3(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
+        if !all_f32::<Self>(&[&x, &weight]) {
+            stock_conv3x3::<Self>(x, weight, stride)
+        } else if stride == 1 {
             flex_conv3x3(x, weight)
         } else {
-            stock_conv3x3::<Self>(x, weight)
+            flex_conv3x3_strided(x, weight, stride)
         }
     }
 
@@ -1121,9 +1382,14 @@ impl DecoderGrads for Flex {
         x: FlexTensor,
         weight: FlexTensor,
         output_grad: FlexTensor,
+        stride: usize,
         x_grad: bool,
     ) -> (Option<FlexTensor>, FlexTensor) {
-        flex_conv3x3_backward(x, weight, output_grad, x_grad)
+        if stride == 1 {
+            flex_conv3x3_backward(x, weight, output_grad, x_grad)
+        } else {
+            flex_conv3x3_strided_backward(x, weight, output_grad, stride, x_grad)
+        }
     }
 
     fn batch_norm_relu6_backward(
@@ -1259,7 +1525,7 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
 struct Conv3x3Backward;
 
 impl<B: Backend + DecoderGrads> Backward<B, 2> for Conv3x3Backward {
-    type State = (NodeId, NodeId, ());
+    type State = (NodeId, NodeId, usize);
 
     fn backward(
         self,
@@ -1267,9 +1533,7 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for Conv3x3Backward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        conv_backward::<B, _>(ops, grads, checkpointer, |x, weight, grad, (), x_grad| {
-            B::conv3x3_backward(x, weight, grad, x_grad)
-        });
+        conv_backward::<B, _>(ops, grads, checkpointer, B::conv3x3_backward);
     }
 }
 
@@ -1345,11 +1609,17 @@ impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps f
         })
     }
 
-    fn conv3x3(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+    fn conv3x3(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+    ) -> FloatTensor<Self> {
         if !all_f32::<Self>(&[&x, &weight]) {
-            return stock_conv3x3::<Self>(x, weight);
+            return stock_conv3x3::<Self>(x, weight, stride);
         }
-        tracked_conv::<B, C, _, _>(Conv3x3Backward, x, weight, (), B::conv3x3)
+        tracked_conv::<B, C, _, _>(Conv3x3Backward, x, weight, stride, |x, weight| {
+            B::conv3x3(x, weight, stride)
+        })
     }
 
     fn batch_norm_relu6(

@@ -274,8 +274,8 @@ impl ConvBn {
             pointwise(x, self.weight.val().reshape([cout, cin_g]))
         } else if k == 3 && self.groups == cout && cin_g == 1 && kernels::is_flex(&x.device()) {
             kernels::depthwise3x3(x, self.weight.val(), self.stride)
-        } else if k == 3 && self.groups == 1 && self.stride == 1 && kernels::is_flex(&x.device()) {
-            kernels::conv3x3(x, self.weight.val())
+        } else if k == 3 && self.groups == 1 && kernels::is_flex(&x.device()) {
+            kernels::conv3x3(x, self.weight.val(), self.stride)
         } else {
             let pad = k / 2;
             conv2d(

@@ -139,7 +139,7 @@ fn conv3x3_by_hand() {
     // output counts its in-image taps twice.
     let x = Tensor::<4>::ones([1, 2, 3, 3], &device);
     let w = Tensor::<4>::ones([1, 2, 3, 3], &device);
-    let y = values(kernels::conv3x3(x, w));
+    let y = values(kernels::conv3x3(x, w, 1));
     assert_eq!(y, [8.0, 12.0, 8.0, 12.0, 18.0, 12.0, 8.0, 12.0, 8.0]);
     // Output channel 0 takes the centre of input 1, output 1 the left neighbour (tap (1, 0)) of
     // input 0: a shift right by one column, zero in column 0.
@@ -151,7 +151,7 @@ fn conv3x3_by_hand() {
     k[9 + 4] = 1.0;
     k[18 + 3] = 1.0;
     let w = Tensor::<4>::from_data(TensorData::new(k, [2, 2, 3, 3]), &device);
-    let y = values(kernels::conv3x3(x, w));
+    let y = values(kernels::conv3x3(x, w, 1));
     assert_eq!(
         y,
         [6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 0.0, 0.0, 1.0, 0.0, 3.0, 4.0]
@@ -160,6 +160,17 @@ fn conv3x3_by_hand() {
 
 /// Forward, input and weight gradients of the dense kernel against burn's conv2d.
 fn check_conv3x3(shape: [usize; 4], out_channels: usize, strided_input: bool, x_grad: bool) {
+    check_conv3x3_stride(shape, out_channels, 1, strided_input, x_grad);
+}
+
+/// [`check_conv3x3`] at `stride`.
+fn check_conv3x3_stride(
+    shape: [usize; 4],
+    out_channels: usize,
+    stride: usize,
+    strided_input: bool,
+    x_grad: bool,
+) {
     let device = Device::flex().autodiff();
     let c = shape[1];
     let x0 = random_input(shape, strided_input, 0.0, 1.0, &device);
@@ -176,13 +187,13 @@ fn check_conv3x3(shape: [usize; 4], out_channels: usize, strided_input: bool, x_
         };
         let weight = w0.clone().detach().require_grad();
         let y = if custom {
-            kernels::conv3x3(x.clone(), weight.clone())
+            kernels::conv3x3(x.clone(), weight.clone(), stride)
         } else {
             conv2d(
                 x.clone(),
                 weight.clone(),
                 None,
-                ConvOptions::new([1, 1], [1, 1], [1, 1], 1),
+                ConvOptions::new([stride, stride], [1, 1], [1, 1], 1),
             )
         };
         let r = Tensor::<4>::arange_like(&y);
@@ -195,7 +206,7 @@ fn check_conv3x3(shape: [usize; 4], out_channels: usize, strided_input: bool, x_
     };
     let (y, dx, dw) = run(true);
     let (y_ref, dx_ref, dw_ref) = run(false);
-    let what = format!("{shape:?} -> {out_channels}");
+    let what = format!("{shape:?} -> {out_channels} at stride {stride}");
     assert_close(&y, &y_ref, 1e-5, &format!("{what} output"));
     assert_close(&dw, &dw_ref, 1e-4, &format!("{what} weight gradient"));
     assert_eq!(
@@ -221,6 +232,21 @@ fn conv3x3_matches_burn_forward_and_gradients() {
     check_conv3x3([1, 48, 19, 34], 8, true, false);
     // 289 tiles a plane: groups of two batch elements, the last one alone.
     check_conv3x3([3, 4, 34, 33], 3, false, true);
+}
+
+#[test]
+fn strided_conv3x3_matches_burn_forward_and_gradients() {
+    // Odd and even sides (the last row read or not), one-pixel planes, a strided view, and the
+    // vanilla stem's second layer, smaller.
+    check_conv3x3_stride([2, 3, 7, 9], 4, 2, false, true);
+    check_conv3x3_stride([3, 5, 4, 6], 2, 2, false, true);
+    check_conv3x3_stride([1, 2, 1, 5], 3, 2, false, true);
+    check_conv3x3_stride([2, 4, 6, 1], 3, 2, true, true);
+    check_conv3x3_stride([2, 64, 19, 34], 16, 2, false, true);
+    check_conv3x3_stride([1, 8, 10, 17], 5, 2, false, false);
+    // Strides above 2: taps never reach the next phase pixel; pixels no output reads.
+    check_conv3x3_stride([2, 3, 9, 10], 4, 3, false, true);
+    check_conv3x3_stride([1, 2, 8, 7], 3, 4, true, true);
 }
 
 #[test]
