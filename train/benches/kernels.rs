@@ -62,11 +62,14 @@ fn bench(c: &mut Criterion) {
     }
     // The pool decoder's second stem layer (256 -> 256 at 9 x 17 after pooling, input gradient
     // wanted) at batch 16, the first layer of both stems (4 x 384 history channels -> 256 at
-    // 19 x 34, frozen input) at batch 4, and the vanilla stem's second layer (stride 2) at 16.
-    for (batch, channels, h, w, stride, x_grad) in [
-        (16, 256, 9, 17, 1, true),
-        (4, 1536, 19, 34, 1, false),
-        (16, 256, 19, 34, 2, true),
+    // 19 x 34, frozen input) at batch 4, the vanilla stem's second layer (stride 2) at 16, and
+    // the scratch encoder's first two layers (RGB at 152 x 272, stride 2) at 16.
+    for (batch, channels, h, w, out, stride, x_grad) in [
+        (16, 256, 9, 17, 256, 1, true),
+        (4, 1536, 19, 34, 256, 1, false),
+        (16, 256, 19, 34, 256, 2, true),
+        (16, 3, 152, 272, 16, 2, false),
+        (16, 16, 76, 136, 32, 2, true),
     ] {
         let x0 = Tensor::<4>::random(
             [batch, channels, h, w],
@@ -74,12 +77,12 @@ fn bench(c: &mut Criterion) {
             &device,
         );
         let w0 = Tensor::<4>::random(
-            [256, channels, 3, 3],
+            [out, channels, 3, 3],
             Distribution::Normal(0.0, 0.1),
             &device,
         );
         let mut group = c.benchmark_group(format!(
-            "kernels/conv3x3_{batch}x{channels}x{h}x{w}_stride{stride}"
+            "kernels/conv3x3_{batch}x{channels}x{h}x{w}_to{out}_stride{stride}"
         ));
         group.sample_size(10);
         for custom in [true, false] {
