@@ -1261,7 +1261,9 @@ impl DecoderOps for Flex {
     }
 
     fn conv3x3(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
-        if !all_f32::<Self>(&[&x, &weight]) {
+        // Empty tensors (no batch, channel or pixel) take burn's own convolution.
+        let empty = x.shape().num_elements() == 0 || weight.shape().num_elements() == 0;
+        if empty || !all_f32::<Self>(&[&x, &weight]) {
             stock_conv3x3::<Self>(x, weight, stride)
         } else if stride == 1 {
             flex_conv3x3(x, weight)
@@ -1385,7 +1387,11 @@ impl DecoderGrads for Flex {
         stride: usize,
         x_grad: bool,
     ) -> (Option<FlexTensor>, FlexTensor) {
-        if stride == 1 {
+        if x.shape().num_elements() == 0 || weight.shape().num_elements() == 0 {
+            let zeros =
+                |t: &FlexTensor| flex_tensor(vec![0.0; t.shape().num_elements()], t.shape());
+            (x_grad.then(|| zeros(&x)), zeros(&weight))
+        } else if stride == 1 {
             flex_conv3x3_backward(x, weight, output_grad, x_grad)
         } else {
             flex_conv3x3_strided_backward(x, weight, output_grad, stride, x_grad)

@@ -235,6 +235,20 @@ fn conv3x3_matches_burn_forward_and_gradients() {
 }
 
 #[test]
+fn conv3x3_on_an_empty_batch_is_empty() {
+    let device = Device::flex().autodiff();
+    for stride in [1, 2] {
+        let x = Tensor::<4>::zeros([0, 3, 5, 6], &device).require_grad();
+        let w = Tensor::<4>::ones([4, 3, 3, 3], &device).require_grad();
+        let y = kernels::conv3x3(x.clone(), w.clone(), stride);
+        let side = |n: usize| (n - 1) / stride + 1;
+        assert_eq!(y.dims(), [0, 4, side(5), side(6)], "stride {stride}");
+        let grads = y.sum().backward();
+        assert_eq!(values(w.grad(&grads).unwrap()), vec![0.0; 4 * 27]);
+    }
+}
+
+#[test]
 fn strided_conv3x3_matches_burn_forward_and_gradients() {
     // Odd and even sides (the last row read or not), one-pixel planes, a strided view, and the
     // vanilla stem's second layer, smaller.
