@@ -74,19 +74,39 @@ fn encoder_bench() -> anyhow::Result<()> {
         return Err(e).context("running the encoder");
     }
     let (h, w) = HW;
+    let threads = rayon::current_num_threads();
+    let gflop_per_image = vits14_flops(h, w) / 1e9;
+    let gflops = gflop_per_image * BATCH as f64 / batch_s;
+    let peak = depthgen_train::peak::fma_peak_gflops(threads, 3);
     outln!(
         "{}",
         serde_json::json!({
             "bench": "encoder", "model": "vits14 (random weights)", "device": "cpu",
-            "threads": rayon::current_num_threads(), "input": format!("{h}x{w}"),
+            "threads": threads, "input": format!("{h}x{w}"),
             "batch": BATCH, "ms_per_batch": batch_s * 1e3,
             "images_per_s": BATCH as f64 / batch_s,
+            "gflop_per_image": gflop_per_image, "gflops_per_s": gflops,
+            "fma_peak_gflops_per_s": peak, "of_fma_peak": peak.map(|p| gflops / p),
             "anchor": format!("benches/anchors/run.sh ort {h}x{w} {BATCH}"),
             "anchor_pytorch": format!("benches/anchors/run.sh encoder {h}x{w} {BATCH}"),
             "target": "1.2x the onnxruntime anchor's images_per_s",
         })
     );
     Ok(())
+}
+
+/// FLOPs of one ViT-S/14 forward pass at `h x w` (multiply-adds count 2): per block the qkv,
+/// projection and MLP products over the patch tokens and the class token, and attention's two
+/// products per head; the patch embedding once.
+fn vits14_flops(h: usize, w: usize) -> f64 {
+    const DIM: f64 = 384.0;
+    const BLOCKS: f64 = 12.0;
+    let patches = ((h / 14) * (w / 14)) as f64;
+    let tokens = patches + 1.0;
+    let linear = 2.0 * tokens * DIM * (3.0 * DIM + DIM + 2.0 * 4.0 * DIM);
+    let attention = 2.0 * 2.0 * tokens * tokens * DIM;
+    let patch_embed = 2.0 * patches * (3.0 * 14.0 * 14.0) * DIM;
+    BLOCKS * (linear + attention) + patch_embed
 }
 
 /// CPU seconds this process has used so far, all threads (llvmpipe's render threads included),
@@ -116,6 +136,18 @@ fn cpu_s_of_stat(stat: &str) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn vits14_flops_by_hand() {
+        // 266x476: 19 x 34 = 646 patches, 647 tokens. Per block: 2 x 647 x 384 x 4608 (qkv,
+        // projection, MLP) + 4 x 647^2 x 384 (scores and values); the patch embedding
+        // 2 x 646 x 588 x 384.
+        let block: u64 = 2 * 647 * 384 * 4608 + 4 * 647 * 647 * 384;
+        let want = 12 * block + 2 * 646 * 588 * 384u64;
+        assert_eq!(vits14_flops(266, 476), want as f64);
+        // A remainder past a multiple of 14 is dropped, as the stride-14 patch embedding does.
+        assert_eq!(vits14_flops(279, 489), want as f64);
+    }
 
     #[test]
     fn cpu_time_is_utime_plus_stime() {

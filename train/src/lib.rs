@@ -22,6 +22,8 @@ pub mod metrics;
 pub mod model;
 /// Named parameters, AdamW with PyTorch semantics, clipping, learning-rate schedules.
 pub mod optim;
+/// This CPU's f32 FMA peak, the ceiling of the matrix products.
+pub mod peak;
 /// A trained run as the closed loop's perception: frames in, grid out, a ring of frames.
 pub mod perception;
 /// Image preprocessing for the encoder (resize, ImageNet normalisation).
