@@ -14,10 +14,10 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// the kernel.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
-/// Freed memory stays mapped this long. At mimalloc's default (1 s, and less for large blocks)
-/// a training step's freed activations went back to the kernel and were faulted in, zeroed, the
-/// next step: a fifth of the depthwise decoder's step (`perf`: `clear_page_erms`). An idle
-/// process still returns its memory after this delay.
+/// Freed memory stays mapped this long. At mimalloc's default (1 s) a training step's freed
+/// activations went back to the kernel and were faulted in, zeroed, the next step: a fifth of the
+/// depthwise decoder's step (`perf`: `clear_page_erms`). An idle process still returns its
+/// memory after this delay.
 const PURGE_DELAY_MS: std::ffi::c_long = 10_000;
 
 /// Sets the purge delay unless the user set `MIMALLOC_PURGE_DELAY` (mimalloc reads it at start).

@@ -68,16 +68,7 @@ fn fma_peak(c: &mut Criterion) {
         let flops = depthgen_train::peak::FLOPS_PER_RUN * threads as u64;
         group.throughput(Throughput::Elements(flops));
         group.bench_function(format!("threads{threads}"), |b| {
-            b.iter(|| {
-                std::thread::scope(|s| {
-                    let runs: Vec<_> = (0..threads)
-                        .map(|t| s.spawn(move || depthgen_train::peak::fma_run(1.0 + t as f32)))
-                        .collect();
-                    runs.into_iter()
-                        .map(|r| r.join().ok().flatten().unwrap_or(0.0))
-                        .sum::<f32>()
-                })
-            });
+            b.iter(|| depthgen_train::peak::fma_runs(threads));
         });
     }
     group.finish();

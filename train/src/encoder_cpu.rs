@@ -8,8 +8,9 @@
 
 use std::cell::RefCell;
 
-use gemm::Parallelism;
 use rayon::prelude::*;
+
+use crate::matmul::{Strided, gemm_strided};
 
 /// LayerNorm epsilon of DINOv2.
 pub(crate) const LN_EPS: f32 = 1e-6;
@@ -131,44 +132,22 @@ impl<'a> View<'a> {
 
 /// dst = beta lhs rhs, dst row-major with row stride `dst_rs`; gemm on `threads` threads.
 fn matmul(dst: &mut [f32], dst_rs: usize, lhs: View, rhs: View, beta: f32, threads: usize) {
-    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    assert_eq!(k, rhs.rows, "inner dimensions differ");
-    assert!(
-        n <= dst_rs && (m - 1) * dst_rs + n <= dst.len(),
-        "destination too small"
-    );
-    let parallelism = if threads > 1 {
-        Parallelism::Rayon(threads)
-    } else {
-        Parallelism::None
+    let view = |v: View| Strided {
+        offset: 0,
+        rows: v.rows,
+        cols: v.cols,
+        rs: v.rs,
+        cs: v.cs,
     };
-    #[allow(unsafe_code)]
-    // SAFETY: every element gemm reads lies inside `lhs.data` / `rhs.data` and every element it
-    // writes inside `dst`, each written once (checked above: views in bounds, n <= dst_rs);
-    // `dst` is borrowed mutably, so it aliases neither operand.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            false,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            0.0,
-            beta,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
+    let dst_view = Strided {
+        offset: 0,
+        rows: lhs.rows,
+        cols: rhs.cols,
+        rs: dst_rs,
+        cs: 1,
+    };
+    let operands = ((lhs.data, view(lhs)), (rhs.data, view(rhs)));
+    gemm_strided(dst, dst_view, false, operands.0, operands.1, beta, threads);
 }
 
 /// out = x W for row-major x (rows, k) and W (k, n), on all threads.

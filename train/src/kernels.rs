@@ -1,6 +1,6 @@
 //! The decoder's layers as burn backend extensions with their own backward: the 3x3 depthwise
-//! convolution (MobileNetV2, thesis fig. 2.5), the dense 3x3 convolution (stride 1) of the
-//! vanilla and pool decoders, and training-mode batch norm fused with the ReLU6 after it.
+//! convolution (MobileNetV2, thesis fig. 2.5), the dense 3x3 convolution of the vanilla and pool
+//! decoders and the scratch encoder, and training-mode batch norm fused with the ReLU6 after it.
 //!
 //! Burn Flex runs a depthwise convolution's weight gradient as one small convolution per channel
 //! (256-512 of them a layer), batch norm through transposing copies and about fifteen
@@ -8,8 +8,9 @@
 //! layer is one pass over NCHW planes for the output and one or two for the gradients, parallel
 //! over planes or channels (rayon), f32 with f64 channel sums. A dense 3x3 convolution in burn
 //! Flex builds its im2col matrix (9x the input) forward and backward and multiplies 9 C products an
-//! output; here it is Winograd's F(2x2, 3x3): 16 GEMMs over transformed 4 x 4 tiles, 4 C products
-//! an output, forward and for both gradients. Other backends (wgpu) and dtypes take burn's stock
+//! output; here it is Winograd's F(2x2, 3x3) at stride 1 (16 GEMMs over transformed 4 x 4 tiles,
+//! 4 C products an output, forward and for both gradients) and nine GEMMs over the input's
+//! polyphase planes at larger strides. Other backends (wgpu) and dtypes take burn's stock
 //! operations, which the tests use as the reference.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -23,6 +24,8 @@ use burn::backend::{Scalar, backend_extension};
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{DType, Shape, Tensor, TensorData};
 use rayon::prelude::*;
+
+use crate::matmul::{Strided, gemm_strided};
 
 /// Whether `device` (autodiff or not) runs on burn Flex, where the kernels here apply.
 pub fn is_flex(device: &burn::tensor::Device) -> bool {
@@ -395,105 +398,6 @@ fn flex_depthwise(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTenso
     flex_tensor(out, [b, c, ho, wo])
 }
 
-/// (batch, channels, plane size) of a (B, C, ...) tensor.
-/// A matrix inside a slice: element (i, j) at `offset + i * rs + j * cs`.
-#[derive(Debug, Clone, Copy)]
-struct Strided {
-    offset: usize,
-    rows: usize,
-    cols: usize,
-    rs: usize,
-    cs: usize,
-}
-
-impl Strided {
-    /// A contiguous row-major `rows x cols` matrix starting at `offset`.
-    fn row_major(offset: usize, rows: usize, cols: usize) -> Self {
-        Self {
-            offset,
-            rows,
-            cols,
-            rs: cols,
-            cs: 1,
-        }
-    }
-
-    /// The same elements, rows and columns swapped.
-    fn transposed(self) -> Self {
-        Self {
-            rows: self.cols,
-            cols: self.rows,
-            rs: self.cs,
-            cs: self.rs,
-            ..self
-        }
-    }
-
-    /// Index of the last element; the view fits a slice longer than this.
-    fn last(&self) -> usize {
-        self.offset + (self.rows - 1) * self.rs + (self.cols - 1) * self.cs
-    }
-}
-
-/// `dst (+)= lhs rhs` (added to `dst` when `accumulate`, else replacing it) with gemm, on this
-/// thread or, with `parallelism`, on rayon's. Every view is checked to lie in its slice, and `dst`'s rows or columns not to overlap,
-/// so each destination element is written by one (row, column) only.
-fn gemm_strided(
-    dst: &mut [f32],
-    dst_view: Strided,
-    accumulate: bool,
-    lhs: (&[f32], Strided),
-    rhs: (&[f32], Strided),
-    parallelism: gemm::Parallelism,
-) {
-    let ((l, lv), (r, rv)) = (lhs, rhs);
-    let (m, k, n) = (lv.rows, lv.cols, rv.cols);
-    assert!(m > 0 && k > 0 && n > 0, "gemm on an empty matrix");
-    assert_eq!(k, rv.rows, "inner dimensions differ");
-    assert_eq!((dst_view.rows, dst_view.cols), (m, n), "destination shape");
-    assert!(
-        lv.last() < l.len() && rv.last() < r.len(),
-        "operand view out of bounds"
-    );
-    assert!(
-        dst_view.last() < dst.len(),
-        "destination view out of bounds"
-    );
-    let (rs, cs) = (dst_view.rs, dst_view.cs);
-    assert!(
-        (cs >= 1 && rs >= n * cs) || (rs >= 1 && cs >= m * rs),
-        "destination rows and columns overlap"
-    );
-    #[allow(unsafe_code)]
-    // SAFETY: every element gemm reads lies inside `l` / `r` and every element it writes inside
-    // `dst` (the views are checked above against their slices); distinct (row, column) pairs of
-    // `dst` are distinct elements (checked above); `dst` is borrowed mutably, so it aliases
-    // neither operand.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(dst_view.offset),
-            cs as isize,
-            rs as isize,
-            accumulate,
-            l.as_ptr().add(lv.offset),
-            lv.cs as isize,
-            lv.rs as isize,
-            r.as_ptr().add(rv.offset),
-            rv.cs as isize,
-            rv.rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-}
-
 /// The dense 3x3 convolution as Winograd's minimal filtering F(2x2, 3x3) (Lavin and Gray, "Fast
 /// Algorithms for Convolutional Neural Networks", 2016). Each 2 x 2 output tile is
 /// `A^T [(G g G^T) . (B^T d B)] A` for its 4 x 4 tile `d` of the zero-bordered input (tiles 2
@@ -828,7 +732,8 @@ fn winograd_products(
                 accumulate,
                 (lhs.0, lhs.1(xi)),
                 (rhs.0, rhs.1(xi)),
-                gemm::Parallelism::None,
+                1.0,
+                1,
             );
         });
 }
@@ -1027,18 +932,14 @@ fn widen_grad(gs: &[f32], d: Phased, bi: usize, wide: &mut [f32]) {
 
 /// Batch elements run in parallel, each GEMM on one thread; a batch smaller than the thread
 /// pool (inference on one sample) runs its GEMMs on all threads instead.
-fn inner_parallelism(batch: usize) -> gemm::Parallelism {
+fn inner_threads(batch: usize) -> usize {
     let threads = rayon::current_num_threads();
-    if batch >= threads {
-        gemm::Parallelism::None
-    } else {
-        gemm::Parallelism::Rayon(threads)
-    }
+    if batch >= threads { 1 } else { threads }
 }
 
 fn flex_conv3x3_strided(x: FlexTensor, weight: FlexTensor, stride: usize) -> FlexTensor {
     let d = Phased::new(&x, &weight, stride);
-    let parallelism = inner_parallelism(d.b);
+    let threads = inner_threads(d.b);
     let (xs, wt) = (values(&x), taps_major(&values(&weight), d.o, d.c));
     let ((ho, wo), n, pw) = (d.out_hw(), d.n(), d.pw());
     let mut out = vec![0.0f32; d.b * d.o * ho * wo];
@@ -1053,7 +954,8 @@ fn flex_conv3x3_strided(x: FlexTensor, weight: FlexTensor, stride: usize) -> Fle
                     tap > 0,
                     (&wt, d.tap_matrix(tap)),
                     (phased, d.shifted(tap)),
-                    parallelism,
+                    1.0,
+                    threads,
                 );
             }
             for (orow, wrow) in dst.chunks_exact_mut(wo).zip(wide.chunks_exact(pw)) {
@@ -1075,7 +977,7 @@ fn flex_conv3x3_strided_backward(
     x_grad: bool,
 ) -> (Option<FlexTensor>, FlexTensor) {
     let d = Phased::new(&x, &weight, stride);
-    let parallelism = inner_parallelism(d.b);
+    let threads = inner_threads(d.b);
     let (xs, gs) = (values(&x), values(&output_grad));
     let (hw, n, oc) = (d.h * d.w, d.n(), d.o * d.c);
     let wide_grad = |bi: usize, wide: &mut [f32]| widen_grad(&gs, d, bi, wide);
@@ -1102,7 +1004,8 @@ fn flex_conv3x3_strided_backward(
                         true,
                         (&wide, d.wide()),
                         (&phased, d.shifted(tap).transposed()),
-                        parallelism,
+                        1.0,
+                        threads,
                     );
                 }
                 (dwt, phased, wide)
@@ -1137,7 +1040,8 @@ fn flex_conv3x3_strided_backward(
                         true,
                         (&wt, d.tap_matrix(tap).transposed()),
                         (wide, d.wide()),
-                        parallelism,
+                        1.0,
+                        threads,
                     );
                 }
                 for (ch, dplane) in dst.chunks_exact_mut(hw).enumerate() {
@@ -1155,6 +1059,7 @@ fn flex_conv3x3_strided_backward(
     (dx, flex_tensor(dw, [d.o, d.c, 3, 3]))
 }
 
+/// (batch, channels, plane size) of a (B, C, ...) tensor.
 fn bn_dims(shape: &Shape) -> (usize, usize, usize) {
     let (b, c) = (shape[0], shape[1]);
     (b, c, shape.num_elements() / (b * c).max(1))
@@ -1483,38 +1388,27 @@ impl DecoderGrads for Flex {
 
 // ---- Autodiff: f32 through the inner backend's kernels, other dtypes through burn's ops -------
 
-/// The backward of a convolution whose parents are its input and weight: `grads_of(x, weight,
-/// output_grad, extra, x_grad)` gives the input gradient (when `x_grad`) and the weight's.
-fn conv_backward<B: Backend, S>(
-    ops: Ops<(NodeId, NodeId, S), 2>,
-    grads: &mut Gradients,
-    checkpointer: &mut Checkpointer,
-    grads_of: impl FnOnce(
-        FloatTensor<B>,
-        FloatTensor<B>,
-        FloatTensor<B>,
-        S,
-        bool,
-    ) -> (Option<FloatTensor<B>>, FloatTensor<B>),
-) {
-    let [node_x, node_weight] = ops.parents;
-    let grad = grads.consume::<B>(&ops.node);
-    let (x_state, weight_state, extra) = ops.state;
-    let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
-    let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
-    let (dx, dw) = grads_of(x, weight, grad, extra, node_x.is_some());
-    if let (Some(node), Some(dx)) = (node_x, dx) {
-        grads.register::<B>(node.id, dx);
-    }
-    if let Some(node) = node_weight {
-        grads.register::<B>(node.id, dw);
+/// A convolution's gradients for its input (when asked) and weight, from the input, the weight,
+/// the output gradient and the stride: [`DecoderGrads::depthwise3x3_backward`] or
+/// [`DecoderGrads::conv3x3_backward`].
+type ConvGrads<B> = fn(
+    FloatTensor<B>,
+    FloatTensor<B>,
+    FloatTensor<B>,
+    usize,
+    bool,
+) -> (Option<FloatTensor<B>>, FloatTensor<B>);
+
+/// The backward of a convolution (depthwise or dense) whose parents are its input and weight.
+struct ConvBackward<B: Backend>(ConvGrads<B>);
+
+impl<B: Backend> std::fmt::Debug for ConvBackward<B> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ConvBackward")
     }
 }
 
-#[derive(Debug)]
-struct DepthwiseBackward;
-
-impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
+impl<B: Backend> Backward<B, 2> for ConvBackward<B> {
     type State = (NodeId, NodeId, usize);
 
     fn backward(
@@ -1523,23 +1417,18 @@ impl<B: Backend + DecoderGrads> Backward<B, 2> for DepthwiseBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        conv_backward::<B, _>(ops, grads, checkpointer, B::depthwise3x3_backward);
-    }
-}
-
-#[derive(Debug)]
-struct Conv3x3Backward;
-
-impl<B: Backend + DecoderGrads> Backward<B, 2> for Conv3x3Backward {
-    type State = (NodeId, NodeId, usize);
-
-    fn backward(
-        self,
-        ops: Ops<Self::State, 2>,
-        grads: &mut Gradients,
-        checkpointer: &mut Checkpointer,
-    ) {
-        conv_backward::<B, _>(ops, grads, checkpointer, B::conv3x3_backward);
+        let [node_x, node_weight] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state, stride) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FloatTensor<B>>(weight_state);
+        let (dx, dw) = (self.0)(x, weight, grad, stride, node_x.is_some());
+        if let (Some(node), Some(dx)) = (node_x, dx) {
+            grads.register::<B>(node.id, dx);
+        }
+        if let Some(node) = node_weight {
+            grads.register::<B>(node.id, dw);
+        }
     }
 }
 
@@ -1570,19 +1459,17 @@ impl<B: Backend + DecoderGrads> Backward<B, 3> for BatchNormBackward {
 }
 
 /// `forward` of a convolution on the inner backend, recorded for `backward` when the input or
-/// the weight is tracked (both checkpointed, with `extra` beside them).
-fn tracked_conv<B, C, K, S>(
-    backward: K,
+/// the weight is tracked (both checkpointed, with the stride beside them).
+fn tracked_conv<B, C>(
+    backward: ConvBackward<B>,
     x: FloatTensor<Autodiff<B, C>>,
     weight: FloatTensor<Autodiff<B, C>>,
-    extra: S,
+    stride: usize,
     forward: impl FnOnce(FloatTensor<B>, FloatTensor<B>) -> FloatTensor<B>,
 ) -> FloatTensor<Autodiff<B, C>>
 where
     B: Backend,
     C: CheckpointStrategy,
-    K: Backward<B, 2, State = (NodeId, NodeId, S)>,
-    S: Clone + Send + std::fmt::Debug + 'static,
 {
     match backward
         .prepare::<C>([x.node(), weight.node()])
@@ -1593,7 +1480,7 @@ where
             let x_state = prep.checkpoint(&x);
             let weight_state = prep.checkpoint(&weight);
             let y = forward(x.into_primitive(), weight.into_primitive());
-            prep.finish((x_state, weight_state, extra), y)
+            prep.finish((x_state, weight_state, stride), y)
         }
         OpsKind::UnTracked(prep) => {
             prep.finish(forward(x.into_primitive(), weight.into_primitive()))
@@ -1610,9 +1497,13 @@ impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps f
         if !all_f32::<Self>(&[&x, &weight]) {
             return stock_depthwise::<Self>(x, weight, stride);
         }
-        tracked_conv::<B, C, _, _>(DepthwiseBackward, x, weight, stride, |x, weight| {
-            B::depthwise3x3(x, weight, stride)
-        })
+        tracked_conv::<B, C>(
+            ConvBackward(B::depthwise3x3_backward),
+            x,
+            weight,
+            stride,
+            |x, weight| B::depthwise3x3(x, weight, stride),
+        )
     }
 
     fn conv3x3(
@@ -1623,9 +1514,13 @@ impl<B: Backend + DecoderOps + DecoderGrads, C: CheckpointStrategy> DecoderOps f
         if !all_f32::<Self>(&[&x, &weight]) {
             return stock_conv3x3::<Self>(x, weight, stride);
         }
-        tracked_conv::<B, C, _, _>(Conv3x3Backward, x, weight, stride, |x, weight| {
-            B::conv3x3(x, weight, stride)
-        })
+        tracked_conv::<B, C>(
+            ConvBackward(B::conv3x3_backward),
+            x,
+            weight,
+            stride,
+            |x, weight| B::conv3x3(x, weight, stride),
+        )
     }
 
     fn batch_norm_relu6(

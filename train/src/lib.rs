@@ -16,6 +16,7 @@ pub mod encoder_cpu;
 pub mod features;
 /// Depthwise convolution and batch norm kernels with their own backward (burn extension).
 pub mod kernels;
+mod matmul;
 /// Grid metrics: MAE, min/mean/max errors, AbsRel, RMSE, delta, corridor d, distance bands.
 pub mod metrics;
 /// The bin-softmax decoder (vanilla / pool / depthwise) and the scratch baseline encoder (burn).

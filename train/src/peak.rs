@@ -44,6 +44,19 @@ pub fn fma_run(seed: f32) -> Option<f32> {
     }
 }
 
+/// One run of the loop on each of `threads` threads (at least 1) at once: `threads` x
+/// [`FLOPS_PER_RUN`] FLOPs; the runs' sum. `None` without AVX2 + FMA.
+pub fn fma_runs(threads: usize) -> Option<f32> {
+    std::thread::scope(|s| {
+        let runs: Vec<_> = (0..threads.max(1))
+            .map(|t| s.spawn(move || fma_run(1.0 + t as f32)))
+            .collect();
+        runs.into_iter()
+            .map(|run| run.join().ok().flatten())
+            .sum::<Option<f32>>()
+    })
+}
+
 /// GFLOP/s with `threads` threads running the loop at once, the best of `repeats` (at least 1);
 /// `None` without AVX2 + FMA.
 pub fn fma_peak_gflops(threads: usize, repeats: usize) -> Option<f64> {
@@ -54,14 +67,7 @@ pub fn fma_peak_gflops(threads: usize, repeats: usize) -> Option<f64> {
     let best = (0..repeats.max(1))
         .map(|_| {
             let start = Instant::now();
-            std::thread::scope(|s| {
-                let runs: Vec<_> = (0..threads)
-                    .map(|t| s.spawn(move || fma_run(1.0 + t as f32)))
-                    .collect();
-                for run in runs {
-                    std::hint::black_box(run.join().ok().flatten());
-                }
-            });
+            std::hint::black_box(fma_runs(threads));
             start.elapsed().as_secs_f64()
         })
         .fold(f64::INFINITY, f64::min);
@@ -113,7 +119,16 @@ mod tests {
         let n = STEPS as i32;
         let lane = a.powi(n) + b * (1.0 - a.powi(n)) / (1.0 - a);
         let want = 96.0 * lane;
-        assert!((f64::from(sum) - want).abs() < 0.05 * want, "{sum} vs {want}");
+        assert!(
+            (f64::from(sum) - want).abs() < 0.05 * want,
+            "{sum} vs {want}"
+        );
+        // Two threads at once: seeds 1 and 2, and the series is linear in the seed.
+        let two = fma_runs(2).expect("AVX2 + FMA found above");
+        assert!(
+            (f64::from(two) - 3.0 * want).abs() < 0.05 * 3.0 * want,
+            "{two}"
+        );
         assert!(fma_peak_gflops(1, 1).is_some_and(|g| g > 0.0));
     }
 }
