@@ -4,7 +4,7 @@
 //! parameters on `/augment`, and each manifest entry points back to its source.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use depthgen_augment::{AugmentParams, Policy, RgbImage};
 use foxglove::messages::CompressedImage;
@@ -97,52 +97,21 @@ pub fn expand(src: &Path, out: &Path, opts: &ExpandOptions) -> Result<Manifest, 
     let per_source = opts.policies.len() as u32 * opts.copies;
     let mut entries = Vec::new();
     for entry in &source.sequences {
-        // The original, copied unchanged.
-        let src_path = src.join(&entry.file);
-        let dst_path = out.join(&entry.file);
-        // The source must be the file its manifest describes (size, hash, frames) before
-        // anything is copied or augmented from it.
-        drop(entry.open_verified(src)?);
-        if !(dst_path.exists() && sha256_file(&dst_path)? == entry.sha256) {
-            let tmp = temp_path(&dst_path);
-            std::fs::copy(&src_path, &tmp).map_err(|e| DatasetError::io(&tmp, e))?;
-            std::fs::rename(&tmp, &dst_path).map_err(|e| DatasetError::io(&dst_path, e))?;
-        }
+        let src_path = copy_original(src, out, entry)?;
         (opts.progress)(u64::from(entry.record.frames));
-        entries.push(SequenceEntry::from_file(&dst_path, total_src)?);
+        entries.push(SequenceEntry::from_file(&out.join(&entry.file), total_src)?);
         for (p, policy) in opts.policies.iter().enumerate() {
             for copy in 0..opts.copies {
                 let index =
                     total_src + entry.record.index * per_source + p as u32 * opts.copies + copy;
-                let record = AugmentationRecord {
-                    policy: serde_json::to_value(policy).expect("policies serialise"),
-                    copy,
-                    seed: opts.seed,
-                    draw: opts.draw.name().to_string(),
-                    source_index: entry.record.index,
-                    source_file: entry.file.clone(),
-                    source_sha256: entry.sha256.clone(),
-                    source_split: entry.split,
-                };
                 let path = out.join(sequence_file_name(index));
-                let done = path.exists()
-                    && SequenceReader::verify(&path).is_ok()
-                    && SequenceEntry::from_file(&path, total_src).is_ok_and(|e| {
-                        e.record.augmentation.as_ref() == Some(&record) && e.record.index == index
-                    });
-                if done {
-                    (opts.progress)(u64::from(entry.record.frames));
-                } else {
-                    augment_sequence(
-                        &src_path,
-                        &path,
-                        &entry.record,
-                        index,
-                        policy,
-                        &record,
-                        opts,
-                    )?;
-                }
+                let copy_of = AugmentedCopy {
+                    src_path: &src_path,
+                    entry,
+                    index,
+                    record: augmentation_record(entry, policy, copy, opts),
+                };
+                copy_of.write_unless_done(&path, total_src, policy, opts)?;
                 entries.push(SequenceEntry::from_file(&path, total_src)?);
             }
         }
@@ -161,6 +130,79 @@ pub fn expand(src: &Path, out: &Path, opts: &ExpandOptions) -> Result<Manifest, 
     manifest.finalize();
     manifest.write(&out.join("manifest.json"))?;
     Ok(manifest)
+}
+
+/// The original sequence `entry`, verified against its manifest, copied unchanged into `out`
+/// unless an identical copy is there; returns the source's path.
+fn copy_original(src: &Path, out: &Path, entry: &SequenceEntry) -> Result<PathBuf, DatasetError> {
+    let src_path = src.join(&entry.file);
+    let dst_path = out.join(&entry.file);
+    // The source must be the file its manifest describes (size, hash, frames) before
+    // anything is copied or augmented from it.
+    drop(entry.open_verified(src)?);
+    if !(dst_path.exists() && sha256_file(&dst_path)? == entry.sha256) {
+        let tmp = temp_path(&dst_path);
+        std::fs::copy(&src_path, &tmp).map_err(|e| DatasetError::io(&tmp, e))?;
+        std::fs::rename(&tmp, &dst_path).map_err(|e| DatasetError::io(&dst_path, e))?;
+    }
+    Ok(src_path)
+}
+
+/// What an augmented copy records of its making.
+fn augmentation_record(
+    entry: &SequenceEntry,
+    policy: &Policy,
+    copy: u32,
+    opts: &ExpandOptions,
+) -> AugmentationRecord {
+    AugmentationRecord {
+        policy: serde_json::to_value(policy).expect("policies serialise"),
+        copy,
+        seed: opts.seed,
+        draw: opts.draw.name().to_string(),
+        source_index: entry.record.index,
+        source_file: entry.file.clone(),
+        source_sha256: entry.sha256.clone(),
+        source_split: entry.split,
+    }
+}
+
+/// One augmented copy of a source sequence, with the record it must carry.
+struct AugmentedCopy<'a> {
+    src_path: &'a Path,
+    entry: &'a SequenceEntry,
+    index: u32,
+    record: AugmentationRecord,
+}
+
+impl AugmentedCopy<'_> {
+    /// Writes the copy to `path` unless a complete file with the same record is there.
+    fn write_unless_done(
+        &self,
+        path: &Path,
+        total_src: u32,
+        policy: &Policy,
+        opts: &ExpandOptions,
+    ) -> Result<(), DatasetError> {
+        let done = path.exists()
+            && SequenceReader::verify(path).is_ok()
+            && SequenceEntry::from_file(path, total_src).is_ok_and(|e| {
+                e.record.augmentation.as_ref() == Some(&self.record) && e.record.index == self.index
+            });
+        if done {
+            (opts.progress)(u64::from(self.entry.record.frames));
+            return Ok(());
+        }
+        augment_sequence(
+            self.src_path,
+            path,
+            &self.entry.record,
+            self.index,
+            policy,
+            &self.record,
+            opts,
+        )
+    }
 }
 
 /// Writes one augmented copy of `src_path`.

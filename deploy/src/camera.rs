@@ -13,7 +13,7 @@ pub struct PinholeCamera {
 }
 
 impl PinholeCamera {
-    /// Intrinsics of an ideal camera: fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (DESIGN.md).
+    /// Intrinsics of an ideal camera: fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (ARCHITECTURE.md "Conventions").
     pub fn from_fovy(width: u32, height: u32, fovy_deg: f64) -> Self {
         let fy = f64::from(height) / 2.0 / (fovy_deg.to_radians() / 2.0).tan();
         Self {

@@ -16,7 +16,7 @@ pub const GRID_ROWS: usize = 4;
 pub const GRID_COLS: usize = 7;
 
 /// The decoder's fixed exponential depth bins b_k = d_min (d_max / d_min)^(k / (K - 1)),
-/// k = 0..K-1 (DESIGN.md "Model"; K = 8 in the thesis' best model).
+/// k = 0..K-1 (ARCHITECTURE.md "Model"; K = 8 in the thesis' best model).
 pub fn depth_bins(count: usize, min_depth_m: f64, max_depth_m: f64) -> Vec<f64> {
     match count {
         0 => Vec::new(),
@@ -122,7 +122,7 @@ impl CollisionModel {
     }
 
     /// True when a camera point lies in the drone's corridor: |X| <= w/2 and
-    /// |Y - Z tan(pitch)| <= h/2 (pitch compensation, DESIGN.md "Labels").
+    /// |Y - Z tan(pitch)| <= h/2 (pitch compensation, ARCHITECTURE.md "Labels").
     pub fn in_corridor(&self, p_in_camera: [f64; 3], pitch: f64) -> bool {
         let [x, y, z] = p_in_camera;
         z > 0.0

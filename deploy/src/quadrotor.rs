@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 /// Standard gravity in m/s^2.
 pub const GRAVITY: f64 = 9.81;
 
-/// The reference quadrotor of DESIGN.md ("Deployment"): X layout, rotors 0..3 at
+/// The reference quadrotor (ARCHITECTURE.md, "Deployment"): X layout, rotors 0..3 at
 /// (+l,+l), (-l,+l), (-l,-l), (+l,-l) in the body frame, spinning +,-,+,- about body z.
 /// Thrust per rotor = kf * u^2 with u in krpm; yaw torque = ktau * u^2 (thesis eq. 4.2-4.3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

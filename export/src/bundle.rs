@@ -14,7 +14,7 @@ use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::runtime::ControllerConfig;
 use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::{CollisionModel, PinholeCamera};
-use depthgen_train::model::{EncoderKind, bins_tensor};
+use depthgen_train::model::{DepthModel, EncoderKind, bins_tensor};
 use depthgen_train::perception::scratch_input;
 use depthgen_train::preprocess::{IMAGENET_MEAN, IMAGENET_STD, preprocess};
 use depthgen_train::trainer::{RunConfig, load_run, read_safetensors};
@@ -194,6 +194,44 @@ pub struct ExportReport {
     pub dir: PathBuf,
 }
 
+impl ExportReport {
+    /// What the export wrote, for the terminal: the graphs' sizes, the test case's agreement
+    /// and the folder; one line each, newline-terminated.
+    pub fn summary(&self) -> String {
+        use std::fmt::Write as _;
+        let m = &self.manifest;
+        let mut s = String::new();
+        if let Some(e) = &m.encoder {
+            let _ = writeln!(
+                s,
+                "encoder.onnx: {} parameters, {:.2} GFMA, inputs {:?}, {} FP32 layers",
+                e.parameters,
+                e.fma as f64 / 1e9,
+                e.inputs.iter().map(|b| &b.shape).collect::<Vec<_>>(),
+                e.fp32_layers.len()
+            );
+        }
+        let _ = writeln!(
+            s,
+            "decoder.onnx: {} parameters, {:.3} GFMA, input {:?}",
+            m.decoder.parameters,
+            m.decoder.fma as f64 / 1e9,
+            m.decoder.inputs.first().map(|b| &b.shape)
+        );
+        let _ = writeln!(
+            s,
+            "test case: tract grid vs reference max error {:.2e} m{}",
+            m.test.grid_error_m,
+            m.test
+                .feature_error
+                .map(|e| format!(", features {e:.2e}"))
+                .unwrap_or_default()
+        );
+        let _ = writeln!(s, "bundle written to {}", self.dir.display());
+        s
+    }
+}
+
 fn file_error(path: &Path, message: impl Into<String>) -> ExportError {
     ExportError::File {
         path: path.display().to_string(),
@@ -251,8 +289,32 @@ fn graph_info(file: &str, g: &ExportedGraph) -> Result<GraphInfo, ExportError> {
     })
 }
 
+/// The bundle's files in the order they are listed: (name, bytes).
+type BundleFiles = Vec<(String, Vec<u8>)>;
+
+/// The encoder's part of the bundle and the decoder's input for the test frame.
+struct EncoderPart {
+    info: Option<GraphInfo>,
+    /// max |tract - candle| over the features, and candle's features as the ring holds them.
+    test: Option<(f32, Vec<f32>)>,
+    decoder_input: Vec<f32>,
+    input_hw: (usize, usize),
+    description: String,
+    weights_sha256: Option<String>,
+}
+
+/// The decoder graph with its outputs on the test case and burn's reference grid.
+struct DecoderPart {
+    info: GraphInfo,
+    expected_grid: Vec<f32>,
+    expected_probabilities: Vec<f32>,
+    reference_grid: Vec<f32>,
+    grid_error_m: f32,
+}
+
 /// Builds both graphs, runs them in tract on the test frame, compares with the reference
-/// implementations, and writes the bundle to `out` (which must not exist or be empty).
+/// implementations, and writes the bundle to `out` (which must not exist or be empty). The
+/// steps: graphs (encoder, decoder), test case, scripts and cfmpc builds, manifest.
 pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, ExportError> {
     let device = burn::tensor::Device::flex();
     let (run, model) =
@@ -260,8 +322,31 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
     let weights_path = req.run_dir.join("weights.safetensors");
     let (tensors, _) =
         read_safetensors(&weights_path).map_err(|e| file_error(&weights_path, e.to_string()))?;
-    let shape = run.shape;
-    let (fh, fw) = shape.feature_hw;
+    let frame_hw = check_test_frame(req)?;
+    let mut files: BundleFiles = Vec::new();
+    let encoder = match run.shape.encoder {
+        EncoderKind::Cached => cached_encoder_part(req, &run, frame_hw, &mut files)?,
+        EncoderKind::Scratch => scratch_encoder_part(&req.frame.0, &run, frame_hw),
+    };
+    let decoder = decoder_part((&run, &model, &device), &tensors, &encoder, &mut files)?;
+    let test = test_case(
+        &req.frame.0,
+        frame_hw,
+        &encoder,
+        decoder.grids(),
+        &mut files,
+    )?;
+    let cfmpc = deploy_files(req, encoder.info.as_ref(), &mut files)?;
+    let manifest = bundle_manifest(req, &run, &files, encoder, decoder.info, test, cfmpc);
+    write_files(out, &files, &manifest)?;
+    Ok(ExportReport {
+        manifest,
+        dir: out.to_path_buf(),
+    })
+}
+
+/// The test frame's size (height, width), which must be the camera's.
+fn check_test_frame(req: &ExportRequest) -> Result<(usize, usize), ExportError> {
     let (rgb, width, height) = &req.frame;
     let (width, height) = (*width as usize, *height as usize);
     if rgb.len() != width * height * 3 || width == 0 || height == 0 {
@@ -276,128 +361,155 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
             req.camera.width, req.camera.height
         )));
     }
+    Ok((height, width))
+}
 
-    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
-    let history = shape.history;
-    // Encoder (cached runs) and the decoder's input for the test frame.
-    let (encoder_info, encoder_test, decoder_input, input_hw, description, weights_sha) =
-        match shape.encoder {
-            EncoderKind::Cached => {
-                let src = req.encoder.as_ref().ok_or_else(|| {
-                    ExportError::Weights(
-                        "this run decodes Depth-Anything features: give the encoder weights (--encoder-weights)".into(),
-                    )
-                })?;
-                let encoder = Encoder::load(&src.weights, src.config, &Device::Cpu)
-                    .map_err(|e| file_error(&src.weights, e.to_string()))?;
-                if encoder.dim() != shape.feature_channels {
-                    return Err(file_error(
-                        &src.weights,
-                        format!(
-                            "encoder width {} but the run decodes {} channels",
-                            encoder.dim(),
-                            shape.feature_channels
-                        ),
-                    ));
-                }
-                let (ih, iw) = (fh * 14, fw * 14);
-                let weights = encoder
-                    .export_weights()
-                    .map_err(|e| ExportError::Weights(e.to_string()))?;
-                let position = encoder
-                    .position_embedding_values(fh, fw)
-                    .map_err(|e| ExportError::Weights(e.to_string()))?;
-                let input = match src.input {
-                    EncoderInputChoice::Camera => EncoderInput::Camera { height, width },
-                    EncoderInputChoice::Normalized => EncoderInput::Normalized,
-                };
-                let graph = encoder_graph(&weights, &position, (ih, iw), input)?;
-                // Reference: candle on the preprocessed frame.
-                let pre = preprocess(rgb, (height, width), (ih, iw), &Device::Cpu)
-                    .map_err(|e| ExportError::Weights(e.to_string()))?;
-                let reference = encoder
-                    .forward(&pre)
-                    .map_err(|e| ExportError::Weights(e.to_string()))?;
-                let reference: Vec<f32> = reference[3]
-                    .flatten_all()
-                    .and_then(|t| t.to_vec1())
-                    .map_err(|e| ExportError::Weights(e.to_string()))?;
-                let (input_shape, input_values): (Vec<usize>, Vec<f32>) = match input {
-                    EncoderInput::Camera { .. } => (
-                        vec![1, height, width, 3],
-                        rgb.iter().map(|&v| f32::from(v)).collect(),
-                    ),
-                    EncoderInput::Normalized => (
-                        vec![1, 3, ih, iw],
-                        pre.flatten_all()
-                            .and_then(|t| t.to_vec1())
-                            .map_err(|e| ExportError::Weights(e.to_string()))?,
-                    ),
-                };
-                let onnx = OnnxModel::load(&graph.bytes, "encoder.onnx")?;
-                let out = onnx.run(&[(&input_shape, &input_values)])?;
-                let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
-                let feature_error = max_abs_diff(&features, &reference);
-                if feature_error.is_nan() || feature_error > FEATURE_TOLERANCE {
-                    return Err(ExportError::Tract(format!(
-                        "encoder.onnx differs from the candle encoder by {feature_error} (tolerance {FEATURE_TOLERANCE})"
-                    )));
-                }
-                let info = graph_info("encoder.onnx", &graph)?;
-                let ring: Vec<f32> = (0..history)
-                    .flat_map(|_| features.iter().copied())
-                    .collect();
-                let reference_ring: Vec<f32> = (0..history)
-                    .flat_map(|_| reference.iter().copied())
-                    .collect();
-                files.push(("encoder.onnx".into(), graph.bytes));
-                files.push(("test/encoder_input.f32".into(), le_bytes(&input_values)));
-                files.push(("test/features.f32".into(), le_bytes(&features)));
-                let description = match input {
-                    EncoderInput::Camera { .. } => format!(
-                        "encoder.onnx takes the camera frame as float32 (1, {height}, {width}, 3) RGB values 0..255 and resizes (bicubic, A = -0.75, half-pixel) and normalises inside; decoder.onnx takes the last {history} feature maps, oldest first"
-                    ),
-                    EncoderInput::Normalized => format!(
-                        "resize the RGB frame to {ih}x{iw} (bicubic, A = -0.75, half-pixel, on values / 255), subtract mean and divide by std per channel, NCHW float32; decoder.onnx takes the last {history} feature maps, oldest first"
-                    ),
-                };
-                let sha = fsio::sha256_file(&src.weights)
-                    .map_err(|e| file_error(&src.weights, e.to_string()))?;
-                (
-                    Some(info),
-                    Some((feature_error, reference_ring)),
-                    ring,
-                    (ih, iw),
-                    description,
-                    Some(sha),
-                )
-            }
-            EncoderKind::Scratch => {
-                let frame = scratch_input(rgb, (height, width), (fh, fw));
-                let ring: Vec<f32> = (0..history).flat_map(|_| frame.iter().copied()).collect();
-                let (ih, iw) = (fh * 8, fw * 8);
-                (
-                    None,
-                    None,
-                    ring,
-                    (ih, iw),
-                    format!(
-                        "scratch baseline: area-resize the RGB frame to {ih}x{iw}, values / 255, subtract mean and divide by std per channel, planar (3, {ih}, {iw}) float32; decoder.onnx takes the last {history} frames, oldest first"
-                    ),
-                    None,
-                )
-            }
-        };
+fn weights_error(e: impl std::fmt::Display) -> ExportError {
+    ExportError::Weights(e.to_string())
+}
 
-    // Decoder: tract against burn on the same input.
-    let graph = decoder_graph(&run, &tensors)?;
+/// A Depth-Anything run: the encoder graph checked in tract against candle on the test frame.
+fn cached_encoder_part(
+    req: &ExportRequest,
+    run: &RunConfig,
+    (height, width): (usize, usize),
+    files: &mut BundleFiles,
+) -> Result<EncoderPart, ExportError> {
+    let (shape, rgb, history) = (&run.shape, &req.frame.0, run.shape.history);
+    let src = req.encoder.as_ref().ok_or_else(|| {
+        ExportError::Weights(
+            "this run decodes Depth-Anything features: give the encoder weights (--encoder-weights)".into(),
+        )
+    })?;
+    let encoder = Encoder::load(&src.weights, src.config, &Device::Cpu)
+        .map_err(|e| file_error(&src.weights, e.to_string()))?;
+    if encoder.dim() != shape.feature_channels {
+        return Err(file_error(
+            &src.weights,
+            format!(
+                "encoder width {} but the run decodes {} channels",
+                encoder.dim(),
+                shape.feature_channels
+            ),
+        ));
+    }
+    let (fh, fw) = shape.feature_hw;
+    let (ih, iw) = (fh * 14, fw * 14);
+    let weights = encoder.export_weights().map_err(weights_error)?;
+    let position = encoder
+        .position_embedding_values(fh, fw)
+        .map_err(weights_error)?;
+    let input = match src.input {
+        EncoderInputChoice::Camera => EncoderInput::Camera { height, width },
+        EncoderInputChoice::Normalized => EncoderInput::Normalized,
+    };
+    let graph = encoder_graph(&weights, &position, (ih, iw), input)?;
+    // Reference: candle on the preprocessed frame.
+    let pre = preprocess(rgb, (height, width), (ih, iw), &Device::Cpu).map_err(weights_error)?;
+    let reference = encoder.forward(&pre).map_err(weights_error)?;
+    let reference: Vec<f32> = reference[3]
+        .flatten_all()
+        .and_then(|t| t.to_vec1())
+        .map_err(weights_error)?;
+    let (input_shape, input_values) = encoder_test_input(input, rgb, &pre, (ih, iw))?;
+    let onnx = OnnxModel::load(&graph.bytes, "encoder.onnx")?;
+    let out = onnx.run(&[(&input_shape, &input_values)])?;
+    let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
+    let feature_error = max_abs_diff(&features, &reference);
+    if feature_error.is_nan() || feature_error > FEATURE_TOLERANCE {
+        return Err(ExportError::Tract(format!(
+            "encoder.onnx differs from the candle encoder by {feature_error} (tolerance {FEATURE_TOLERANCE})"
+        )));
+    }
+    let info = graph_info("encoder.onnx", &graph)?;
+    let ring = |values: &[f32]| -> Vec<f32> {
+        (0..history).flat_map(|_| values.iter().copied()).collect()
+    };
+    files.push(("encoder.onnx".into(), graph.bytes));
+    files.push(("test/encoder_input.f32".into(), le_bytes(&input_values)));
+    files.push(("test/features.f32".into(), le_bytes(&features)));
+    let sha =
+        fsio::sha256_file(&src.weights).map_err(|e| file_error(&src.weights, e.to_string()))?;
+    Ok(EncoderPart {
+        info: Some(info),
+        test: Some((feature_error, ring(&reference))),
+        decoder_input: ring(&features),
+        input_hw: (ih, iw),
+        description: encoder_description(input, (ih, iw), history),
+        weights_sha256: Some(sha),
+    })
+}
+
+/// The encoder graph's test input: the camera frame as float pixels (NHWC), or the frame
+/// preprocessed by candle (NCHW); with its shape.
+fn encoder_test_input(
+    input: EncoderInput,
+    rgb: &[u8],
+    pre: &candle_core::Tensor,
+    (ih, iw): (usize, usize),
+) -> Result<(Vec<usize>, Vec<f32>), ExportError> {
+    Ok(match input {
+        EncoderInput::Camera { height, width } => (
+            vec![1, height, width, 3],
+            rgb.iter().map(|&v| f32::from(v)).collect(),
+        ),
+        EncoderInput::Normalized => (
+            vec![1, 3, ih, iw],
+            pre.flatten_all()
+                .and_then(|t| t.to_vec1())
+                .map_err(weights_error)?,
+        ),
+    })
+}
+
+/// How a user prepares the encoder's input, in words (the manifest's preprocessing).
+fn encoder_description(input: EncoderInput, (ih, iw): (usize, usize), history: usize) -> String {
+    match input {
+        EncoderInput::Camera { height, width } => format!(
+            "encoder.onnx takes the camera frame as float32 (1, {height}, {width}, 3) RGB values 0..255 and resizes (bicubic, A = -0.75, half-pixel) and normalises inside; decoder.onnx takes the last {history} feature maps, oldest first"
+        ),
+        EncoderInput::Normalized => format!(
+            "resize the RGB frame to {ih}x{iw} (bicubic, A = -0.75, half-pixel, on values / 255), subtract mean and divide by std per channel, NCHW float32; decoder.onnx takes the last {history} feature maps, oldest first"
+        ),
+    }
+}
+
+/// A scratch-baseline run: no encoder graph; the decoder takes the resized frames.
+fn scratch_encoder_part(rgb: &[u8], run: &RunConfig, frame_hw: (usize, usize)) -> EncoderPart {
+    let (fh, fw) = run.shape.feature_hw;
+    let history = run.shape.history;
+    let frame = scratch_input(rgb, frame_hw, (fh, fw));
+    let ring: Vec<f32> = (0..history).flat_map(|_| frame.iter().copied()).collect();
+    let (ih, iw) = (fh * 8, fw * 8);
+    EncoderPart {
+        info: None,
+        test: None,
+        decoder_input: ring,
+        input_hw: (ih, iw),
+        description: format!(
+            "scratch baseline: area-resize the RGB frame to {ih}x{iw}, values / 255, subtract mean and divide by std per channel, planar (3, {ih}, {iw}) float32; decoder.onnx takes the last {history} frames, oldest first"
+        ),
+        weights_sha256: None,
+    }
+}
+
+/// The decoder graph run in tract against burn on the same input.
+fn decoder_part(
+    (run, model, device): (&RunConfig, &DepthModel, &burn::tensor::Device),
+    tensors: &depthgen_train::trainer::NamedTensors,
+    encoder: &EncoderPart,
+    files: &mut BundleFiles,
+) -> Result<DecoderPart, ExportError> {
+    let (shape, history) = (&run.shape, run.shape.history);
+    let (fh, fw) = shape.feature_hw;
+    let graph = decoder_graph(run, tensors)?;
     let decoder_shape = graph
         .inputs
         .first()
         .map(|b| b.shape.clone())
         .unwrap_or_default();
     let onnx = OnnxModel::load(&graph.bytes, "decoder.onnx")?;
-    let outputs = onnx.run(&[(&decoder_shape, &decoder_input)])?;
+    let outputs = onnx.run(&[(&decoder_shape, &encoder.decoder_input)])?;
     let output = |name: &str| {
         graph
             .outputs
@@ -409,9 +521,9 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
     };
     let expected_grid = output(crate::decoder::GRID_OUTPUT)?;
     let expected_probabilities = output(crate::decoder::PROBABILITIES_OUTPUT)?;
-    let reference_input = match &encoder_test {
+    let reference_input = match &encoder.test {
         Some((_, reference_ring)) => reference_ring.clone(),
-        None => decoder_input.clone(),
+        None => encoder.decoder_input.clone(),
     };
     let burn_shape = match shape.encoder {
         EncoderKind::Cached => [1, history * shape.feature_channels, fh, fw],
@@ -419,10 +531,10 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
     };
     let x = burn::tensor::Tensor::<4>::from_data(
         burn::tensor::TensorData::new(reference_input, burn_shape),
-        &device,
+        device,
     );
     let reference_grid: Vec<f32> = model
-        .forward(x, &bins_tensor(&run.bins_m, &device))
+        .forward(x, &bins_tensor(&run.bins_m, device))
         .into_data()
         .try_to_vec::<f32>()
         .map_err(|e| ExportError::Weights(format!("reading burn's grid: {e:?}")))?;
@@ -434,9 +546,46 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
             "decoder.onnx grid differs from burn's by {grid_error_m} m (tolerance {GRID_TOLERANCE_M} m)"
         )));
     }
-    let decoder_info = graph_info("decoder.onnx", &graph)?;
+    let info = graph_info("decoder.onnx", &graph)?;
     files.push(("decoder.onnx".into(), graph.bytes));
-    files.push(("test/decoder_input.f32".into(), le_bytes(&decoder_input)));
+    files.push((
+        "test/decoder_input.f32".into(),
+        le_bytes(&encoder.decoder_input),
+    ));
+    Ok(DecoderPart {
+        info,
+        expected_grid,
+        expected_probabilities,
+        reference_grid,
+        grid_error_m,
+    })
+}
+
+impl DecoderPart {
+    /// The test case's grids: (expected, probabilities, reference, error).
+    fn grids(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>, f32) {
+        (
+            self.expected_grid.clone(),
+            self.expected_probabilities.clone(),
+            self.reference_grid.clone(),
+            self.grid_error_m,
+        )
+    }
+}
+
+/// The test frame as PNG and the test case that names the bundle's test files.
+fn test_case(
+    rgb: &[u8],
+    (height, width): (usize, usize),
+    encoder: &EncoderPart,
+    (expected_grid, expected_probabilities, reference_grid, grid_error_m): (
+        Vec<f32>,
+        Vec<f32>,
+        Vec<f32>,
+        f32,
+    ),
+    files: &mut BundleFiles,
+) -> Result<TestCase, ExportError> {
     let mut png = Vec::new();
     depthgen_datasets::image::encode_png_rgb(
         rgb,
@@ -447,23 +596,27 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
     )
     .map_err(|e| ExportError::Shape(format!("encoding the test frame: {e}")))?;
     files.push(("test/frame.png".into(), png));
-
-    let test = TestCase {
+    let with_encoder = |name: &str| encoder.info.as_ref().map(|_| name.to_string());
+    Ok(TestCase {
         frame: "test/frame.png".into(),
-        encoder_input: encoder_info
-            .as_ref()
-            .map(|_| "test/encoder_input.f32".to_string()),
-        features: encoder_info
-            .as_ref()
-            .map(|_| "test/features.f32".to_string()),
+        encoder_input: with_encoder("test/encoder_input.f32"),
+        features: with_encoder("test/features.f32"),
         decoder_input: "test/decoder_input.f32".into(),
         expected_grid,
         expected_probabilities,
         reference_grid,
         grid_error_m,
-        feature_error: encoder_test.as_ref().map(|(e, _)| *e),
-    };
-    let script = build_engines_script(encoder_info.as_ref());
+        feature_error: encoder.test.as_ref().map(|(e, _)| *e),
+    })
+}
+
+/// The engine scripts, `perception.py`, `cfmpc.json` and the cfmpc builds and source.
+fn deploy_files(
+    req: &ExportRequest,
+    encoder: Option<&GraphInfo>,
+    files: &mut BundleFiles,
+) -> Result<CfmpcInfo, ExportError> {
+    let script = build_engines_script(encoder);
     files.push(("build_engines.sh".into(), script.into_bytes()));
     files.push((
         "check_engines.py".into(),
@@ -493,61 +646,69 @@ pub fn write_bundle(req: &ExportRequest, out: &Path) -> Result<ExportReport, Exp
             Some("cfmpc-src.tar".to_string())
         }
     };
+    Ok(CfmpcInfo {
+        config: "cfmpc.json".into(),
+        binaries,
+        source,
+        protocol_version: depthgen_deploy::runtime::protocol::VERSION,
+    })
+}
 
-    let manifest = BundleManifest {
+/// The manifest: every file hashed, the graphs, the run, the camera and controller settings.
+fn bundle_manifest(
+    req: &ExportRequest,
+    run: &RunConfig,
+    files: &BundleFiles,
+    encoder: EncoderPart,
+    decoder: GraphInfo,
+    test: TestCase,
+    cfmpc: CfmpcInfo,
+) -> BundleManifest {
+    let entry = |bytes: &Vec<u8>| FileEntry {
+        sha256: fsio::hex(&Sha256::digest(bytes)),
+        bytes: bytes.len() as u64,
+    };
+    BundleManifest {
         format_version: BUNDLE_FORMAT,
         versions: versions(),
         git_revision: req.git_revision.clone(),
         files: files
             .iter()
-            .map(|(name, bytes)| {
-                (
-                    name.clone(),
-                    FileEntry {
-                        sha256: fsio::hex(&Sha256::digest(bytes)),
-                        bytes: bytes.len() as u64,
-                    },
-                )
-            })
+            .map(|(name, bytes)| (name.clone(), entry(bytes)))
             .collect(),
-        encoder: encoder_info,
-        decoder: decoder_info,
+        encoder: encoder.info,
+        decoder,
         encoder_config: req.encoder.as_ref().map(|e| e.config),
-        encoder_weights_sha256: weights_sha,
+        encoder_weights_sha256: encoder.weights_sha256,
         preprocessing: Preprocessing {
-            input_hw,
+            input_hw: encoder.input_hw,
             mean: IMAGENET_MEAN,
             std: IMAGENET_STD,
-            description,
+            description: encoder.description,
         },
         camera: req.camera,
         bins_m: run.bins_m.clone(),
-        grid: shape.grid,
-        history,
+        grid: run.shape.grid,
+        history: run.shape.history,
         stride: run.config.stride,
         collision_model: req.collision_model,
         nmpc: req.nmpc.clone(),
         run: run.clone(),
         test,
-        engines: EngineBuild {
-            script: "build_engines.sh".into(),
-            check: "check_engines.py".into(),
-            precision: "FP16, with the decomposed LayerNorm layers (encoder.fp32_layers) kept in FP32: TensorRT's FP16 overflows in their reductions (NVIDIA/TensorRT#2564)".into(),
-            tensorrt: "8.5 (JetPack 5.1); engines are tied to the device and TensorRT version, so they are built on the target".into(),
-            note: "build_engines.sh runs trtexec, then check_engines.py runs each engine on the test case and compares with the recorded tract outputs".into(),
-        },
-        cfmpc: CfmpcInfo {
-            config: "cfmpc.json".into(),
-            binaries,
-            source,
-            protocol_version: depthgen_deploy::runtime::protocol::VERSION,
-        },
-    };
-    write_files(out, &files, &manifest)?;
-    Ok(ExportReport {
-        manifest,
-        dir: out.to_path_buf(),
-    })
+        engines: engine_build(),
+        cfmpc,
+    }
+}
+
+/// How the engines are built on the target and checked against the test case.
+fn engine_build() -> EngineBuild {
+    EngineBuild {
+        script: "build_engines.sh".into(),
+        check: "check_engines.py".into(),
+        precision: "FP16, with the decomposed LayerNorm layers (encoder.fp32_layers) kept in FP32: TensorRT's FP16 overflows in their reductions (NVIDIA/TensorRT#2564)".into(),
+        tensorrt: "8.5 (JetPack 5.1); engines are tied to the device and TensorRT version, so they are built on the target".into(),
+        note: "build_engines.sh runs trtexec, then check_engines.py runs each engine on the test case and compares with the recorded tract outputs".into(),
+    }
 }
 
 /// Versions recorded in the manifest.
@@ -783,102 +944,17 @@ fn bundle_path(dir: &Path, name: &str) -> Result<PathBuf, ExportError> {
 /// Checks a bundle: every file's size and hash, then both graphs run in tract on the test case
 /// and give the recorded outputs. The first mismatch is an error naming the file.
 pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
-    let manifest_path = dir.join("manifest.json");
-    let bundle_error = |message: String| ExportError::Bundle {
-        path: manifest_path.display().to_string(),
-        message,
-    };
     let manifest = read_manifest(dir)?;
-    let mut contents: BTreeMap<String, Vec<u8>> = BTreeMap::new();
-    for (name, entry) in &manifest.files {
-        let path = bundle_path(dir, name)?;
-        let bytes = std::fs::read(&path).map_err(|e| file_error(&path, e.to_string()))?;
-        if bytes.len() as u64 != entry.bytes {
-            return Err(file_error(
-                &path,
-                format!("{} bytes, the manifest says {}", bytes.len(), entry.bytes),
-            ));
-        }
-        let sha = fsio::hex(&Sha256::digest(&bytes));
-        if sha != entry.sha256 {
-            return Err(file_error(
-                &path,
-                format!(
-                    "sha256 {sha}, the manifest says {} (file changed)",
-                    entry.sha256
-                ),
-            ));
-        }
-        contents.insert(name.clone(), bytes);
-    }
-    let get = |name: &str| {
-        contents
-            .get(name)
-            .ok_or_else(|| bundle_error(format!("{name} is not among the hashed files")))
+    let files = HashedFiles::read(dir, &manifest)?;
+    let feature_error = match &manifest.encoder {
+        Some(enc) => Some(verify_encoder(&files, enc, &manifest.test)?),
+        None => None,
     };
-    let shape_of = |info: &GraphInfo, input: bool| -> Vec<usize> {
-        let b = if input { &info.inputs } else { &info.outputs };
-        b.first().map(|b| b.shape.clone()).unwrap_or_default()
-    };
-    // Shapes come from the manifest: an overflowing product is a mismatch, not a panic.
-    let count = |s: &[usize]| {
-        s.iter()
-            .try_fold(1usize, |a, &d| a.checked_mul(d))
-            .unwrap_or(usize::MAX)
-    };
-    let mut feature_error = None;
-    if let Some(enc) = &manifest.encoder {
-        let (Some(input_name), Some(features_name)) =
-            (&manifest.test.encoder_input, &manifest.test.features)
-        else {
-            return Err(bundle_error(
-                "an encoder without its test input and features".into(),
-            ));
-        };
-        let in_shape = shape_of(enc, true);
-        let out_shape = shape_of(enc, false);
-        let input = from_le_bytes(&dir.join(input_name), get(input_name)?, count(&in_shape))?;
-        let recorded = from_le_bytes(
-            &dir.join(features_name),
-            get(features_name)?,
-            count(&out_shape),
-        )?;
-        let model = OnnxModel::load(get(&enc.file)?, &enc.file)?;
-        let out = model.run(&[(&in_shape, &input)])?;
-        let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
-        let e = max_abs_diff(&features, &recorded);
-        if e.is_nan() || e > FEATURE_TOLERANCE {
-            return Err(file_error(
-                &dir.join(&enc.file),
-                format!("features differ from the recorded ones by {e}"),
-            ));
-        }
-        feature_error = Some(e);
-    }
-    let dec = &manifest.decoder;
-    let in_shape = shape_of(dec, true);
-    let name = &manifest.test.decoder_input;
-    let input = from_le_bytes(&dir.join(name), get(name)?, count(&in_shape))?;
-    let model = OnnxModel::load(get(&dec.file)?, &dec.file)?;
-    let outputs = model.run(&[(&in_shape, &input)])?;
-    let grid = dec
-        .outputs
-        .iter()
-        .position(|b| b.name == crate::decoder::GRID_OUTPUT)
-        .and_then(|i| outputs.get(i))
-        .map(|(_, v)| v.clone())
-        .ok_or_else(|| bundle_error("decoder.onnx has no grid output".into()))?;
-    let grid_error_m = max_abs_diff(&grid, &manifest.test.expected_grid);
-    if grid_error_m.is_nan() || grid_error_m > GRID_TOLERANCE_M {
-        return Err(file_error(
-            &dir.join(&dec.file),
-            format!("grid differs from the recorded one by {grid_error_m} m"),
-        ));
-    }
+    let grid_error_m = verify_decoder(&files, &manifest.decoder, &manifest.test)?;
     let mut cfmpc = Vec::new();
     for (target, file) in &manifest.cfmpc.binaries {
-        get(file)?;
-        get(&manifest.cfmpc.config)?;
+        files.get(file)?;
+        files.get(&manifest.cfmpc.config)?;
         let said = probe_cfmpc(dir, file, target, &manifest.cfmpc.config)?;
         cfmpc.push((target.clone(), said));
     }
@@ -888,4 +964,120 @@ pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
         feature_error,
         cfmpc,
     })
+}
+
+/// Every file the manifest lists, read and checked against its size and SHA-256.
+struct HashedFiles<'a> {
+    dir: &'a Path,
+    contents: BTreeMap<String, Vec<u8>>,
+}
+
+impl<'a> HashedFiles<'a> {
+    fn read(dir: &'a Path, manifest: &BundleManifest) -> Result<Self, ExportError> {
+        let mut contents: BTreeMap<String, Vec<u8>> = BTreeMap::new();
+        for (name, entry) in &manifest.files {
+            let path = bundle_path(dir, name)?;
+            let bytes = std::fs::read(&path).map_err(|e| file_error(&path, e.to_string()))?;
+            if bytes.len() as u64 != entry.bytes {
+                return Err(file_error(
+                    &path,
+                    format!("{} bytes, the manifest says {}", bytes.len(), entry.bytes),
+                ));
+            }
+            let sha = fsio::hex(&Sha256::digest(&bytes));
+            if sha != entry.sha256 {
+                return Err(file_error(
+                    &path,
+                    format!(
+                        "sha256 {sha}, the manifest says {} (file changed)",
+                        entry.sha256
+                    ),
+                ));
+            }
+            contents.insert(name.clone(), bytes);
+        }
+        Ok(Self { dir, contents })
+    }
+
+    fn bundle_error(&self, message: String) -> ExportError {
+        ExportError::Bundle {
+            path: self.dir.join("manifest.json").display().to_string(),
+            message,
+        }
+    }
+
+    /// A hashed file's bytes; a name the manifest does not list is an error.
+    fn get(&self, name: &str) -> Result<&Vec<u8>, ExportError> {
+        self.contents
+            .get(name)
+            .ok_or_else(|| self.bundle_error(format!("{name} is not among the hashed files")))
+    }
+
+    /// A hashed file of raw little-endian f32 holding exactly the values of `shape`.
+    fn values(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, ExportError> {
+        // Shapes come from the manifest: an overflowing product is a mismatch, not a panic.
+        let count = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .unwrap_or(usize::MAX);
+        from_le_bytes(&self.dir.join(name), self.get(name)?, count)
+    }
+}
+
+/// The first input's (or output's) shape of a graph.
+fn binding_shape(info: &GraphInfo, input: bool) -> Vec<usize> {
+    let b = if input { &info.inputs } else { &info.outputs };
+    b.first().map(|b| b.shape.clone()).unwrap_or_default()
+}
+
+/// The encoder graph in tract on the test input against the recorded features.
+fn verify_encoder(
+    files: &HashedFiles<'_>,
+    enc: &GraphInfo,
+    test: &TestCase,
+) -> Result<f32, ExportError> {
+    let (Some(input_name), Some(features_name)) = (&test.encoder_input, &test.features) else {
+        return Err(files.bundle_error("an encoder without its test input and features".into()));
+    };
+    let in_shape = binding_shape(enc, true);
+    let input = files.values(input_name, &in_shape)?;
+    let recorded = files.values(features_name, &binding_shape(enc, false))?;
+    let model = OnnxModel::load(files.get(&enc.file)?, &enc.file)?;
+    let out = model.run(&[(&in_shape, &input)])?;
+    let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
+    let e = max_abs_diff(&features, &recorded);
+    if e.is_nan() || e > FEATURE_TOLERANCE {
+        return Err(file_error(
+            &files.dir.join(&enc.file),
+            format!("features differ from the recorded ones by {e}"),
+        ));
+    }
+    Ok(e)
+}
+
+/// The decoder graph in tract on the test input against the recorded grid.
+fn verify_decoder(
+    files: &HashedFiles<'_>,
+    dec: &GraphInfo,
+    test: &TestCase,
+) -> Result<f32, ExportError> {
+    let in_shape = binding_shape(dec, true);
+    let input = files.values(&test.decoder_input, &in_shape)?;
+    let model = OnnxModel::load(files.get(&dec.file)?, &dec.file)?;
+    let outputs = model.run(&[(&in_shape, &input)])?;
+    let grid = dec
+        .outputs
+        .iter()
+        .position(|b| b.name == crate::decoder::GRID_OUTPUT)
+        .and_then(|i| outputs.get(i))
+        .map(|(_, v)| v.clone())
+        .ok_or_else(|| files.bundle_error("decoder.onnx has no grid output".into()))?;
+    let grid_error_m = max_abs_diff(&grid, &test.expected_grid);
+    if grid_error_m.is_nan() || grid_error_m > GRID_TOLERANCE_M {
+        return Err(file_error(
+            &files.dir.join(&dec.file),
+            format!("grid differs from the recorded one by {grid_error_m} m"),
+        ));
+    }
+    Ok(grid_error_m)
 }

@@ -6,8 +6,8 @@
 use std::collections::BTreeMap;
 
 use depthgen_train::model::{
-    BN_EPS, ConvSpec, DecoderLayout, EncoderKind, SCRATCH_CHANNELS, SCRATCH_STRIDE, decoder_layout,
-    scratch_layout,
+    BN_EPS, ConvSpec, DecoderLayout, EncoderKind, ModelShape, SCRATCH_CHANNELS, SCRATCH_STRIDE,
+    decoder_layout, scratch_layout,
 };
 use depthgen_train::optim::NamedTensor;
 use depthgen_train::trainer::RunConfig;
@@ -147,7 +147,9 @@ pub fn adaptive_pool_matrix((h, w): (usize, usize), (rows, cols): (usize, usize)
     m
 }
 
-/// The decoder graph of a trained run, from its config and named weights (`weights.safetensors`).
+/// The decoder graph of a trained run, from its config and named weights (`weights.safetensors`),
+/// in order: the input (with the scratch encoder for baseline runs), the stacked history, the
+/// stem and inverted-residual blocks, the pool to the grid, and the bin-softmax head.
 pub fn decoder_graph(
     run: &RunConfig,
     tensors: &BTreeMap<String, NamedTensor>,
@@ -169,47 +171,11 @@ pub fn decoder_graph(
         )));
     }
     let mut g = GraphBuilder::new("depthgen_decoder");
-    let (input, per_frame) = match shape.encoder {
-        EncoderKind::Cached => {
-            let c = shape.feature_channels;
-            let x = g.input(FEATURES_INPUT, Elem::F32, &[history, c, h, w]);
-            (x, c)
-        }
-        EncoderKind::Scratch => {
-            let (ih, iw) = (h * SCRATCH_STRIDE, w * SCRATCH_STRIDE);
-            let mut x = g.input(FRAMES_INPUT, Elem::F32, &[history, 3, ih, iw]);
-            let mut side = (ih, iw);
-            for (i, spec) in scratch_layout().iter().enumerate() {
-                x = conv_bn(&mut g, tensors, &format!("scratch.0.layers.{i}"), spec, &x)?;
-                side = (spec.out_size(side.0), spec.out_size(side.1));
-            }
-            if side != (h, w) {
-                return Err(ExportError::Shape(format!(
-                    "scratch encoder maps {ih}x{iw} to {}x{}, the run expects {h}x{w}",
-                    side.0, side.1
-                )));
-            }
-            (x, SCRATCH_CHANNELS)
-        }
-    };
+    let (input, per_frame) = decoder_input(&mut g, shape, tensors)?;
     let cin = history * per_frame;
-    let mut x = g.reshape("stack", &input, &[1, cin as i64, h as i64, w as i64]);
+    let x = g.reshape("stack", &input, &[1, cin as i64, h as i64, w as i64]);
     let layout: DecoderLayout = decoder_layout(shape.decoder, cin);
-    for (i, spec) in layout.stem.iter().enumerate() {
-        x = conv_bn(&mut g, tensors, &format!("decoder.stem.{i}"), spec, &x)?;
-    }
-    for (j, block) in layout.blocks.iter().enumerate() {
-        let [e, d, p] = block.convs();
-        let prefix = format!("decoder.blocks.{j}");
-        let mut y = conv_bn(&mut g, tensors, &format!("{prefix}.expand"), &e, &x)?;
-        y = conv_bn(&mut g, tensors, &format!("{prefix}.depthwise"), &d, &y)?;
-        y = conv_bn(&mut g, tensors, &format!("{prefix}.project"), &p, &y)?;
-        x = if block.residual() {
-            g.op("Add", &format!("{prefix}.residual"), &[&x, &y], &[])
-        } else {
-            y
-        };
-    }
+    let x = decoder_body(&mut g, tensors, &layout, x)?;
     let (oh, ow) = (layout.out_size(h), layout.out_size(w));
     let width = layout.width;
     // Adaptive average pool to the grid: (1, C, oh ow) x (oh ow, rows cols).
@@ -226,17 +192,92 @@ pub fn decoder_graph(
         &pooled,
         &[1, width as i64, rows as i64, cols as i64],
     );
+    bin_softmax_head(&mut g, run, tensors, &pooled, width)?;
+    Ok(g.finish(&format!(
+        "depthgen {} decoder ({:?} encoder), history {history}, grid {rows}x{cols}, {k} bins",
+        shape.decoder, shape.encoder
+    )))
+}
+
+/// The graph's input: cached features, or frames through the scratch encoder. Returns the
+/// tensor and its channels per frame.
+fn decoder_input(
+    g: &mut GraphBuilder,
+    shape: &ModelShape,
+    tensors: &BTreeMap<String, NamedTensor>,
+) -> Result<(String, usize), ExportError> {
+    let (history, (h, w)) = (shape.history, shape.feature_hw);
+    match shape.encoder {
+        EncoderKind::Cached => {
+            let c = shape.feature_channels;
+            let x = g.input(FEATURES_INPUT, Elem::F32, &[history, c, h, w]);
+            Ok((x, c))
+        }
+        EncoderKind::Scratch => {
+            let (ih, iw) = (h * SCRATCH_STRIDE, w * SCRATCH_STRIDE);
+            let mut x = g.input(FRAMES_INPUT, Elem::F32, &[history, 3, ih, iw]);
+            let mut side = (ih, iw);
+            for (i, spec) in scratch_layout().iter().enumerate() {
+                x = conv_bn(g, tensors, &format!("scratch.0.layers.{i}"), spec, &x)?;
+                side = (spec.out_size(side.0), spec.out_size(side.1));
+            }
+            if side != (h, w) {
+                return Err(ExportError::Shape(format!(
+                    "scratch encoder maps {ih}x{iw} to {}x{}, the run expects {h}x{w}",
+                    side.0, side.1
+                )));
+            }
+            Ok((x, SCRATCH_CHANNELS))
+        }
+    }
+}
+
+/// The stem, then the inverted-residual blocks (expand, depthwise, project; residual where the
+/// shapes allow).
+fn decoder_body(
+    g: &mut GraphBuilder,
+    tensors: &BTreeMap<String, NamedTensor>,
+    layout: &DecoderLayout,
+    mut x: String,
+) -> Result<String, ExportError> {
+    for (i, spec) in layout.stem.iter().enumerate() {
+        x = conv_bn(g, tensors, &format!("decoder.stem.{i}"), spec, &x)?;
+    }
+    for (j, block) in layout.blocks.iter().enumerate() {
+        let [e, d, p] = block.convs();
+        let prefix = format!("decoder.blocks.{j}");
+        let mut y = conv_bn(g, tensors, &format!("{prefix}.expand"), &e, &x)?;
+        y = conv_bn(g, tensors, &format!("{prefix}.depthwise"), &d, &y)?;
+        y = conv_bn(g, tensors, &format!("{prefix}.project"), &p, &y)?;
+        x = if block.residual() {
+            g.op("Add", &format!("{prefix}.residual"), &[&x, &y], &[])
+        } else {
+            y
+        };
+    }
+    Ok(x)
+}
+
+/// The 1x1 head to K logits per cell, the softmax over bins and the grid as sum_k p_k b_k
+/// (thesis fig. 2.6); both are outputs.
+fn bin_softmax_head(
+    g: &mut GraphBuilder,
+    run: &RunConfig,
+    tensors: &BTreeMap<String, NamedTensor>,
+    pooled: &str,
+    width: usize,
+) -> Result<(), ExportError> {
+    use crate::graph::Attr;
+    let (k, (rows, cols)) = (run.shape.bins, run.shape.grid);
     let head_w = tensor(tensors, "decoder.head.weight", &[k, width])?;
     let head_b = tensor(tensors, "decoder.head.bias", &[k])?;
-    let logits = g.conv("head", &pooled, head_w, [k, width, 1, 1], head_b, 1, 1, 0)?;
-    use crate::graph::Attr;
+    let logits = g.conv("head", pooled, head_w, [k, width, 1, 1], head_b, 1, 1, 0)?;
     let p = g.op(
         "Softmax",
         PROBABILITIES_OUTPUT,
         &[&logits],
         &[("axis", Attr::Int(1))],
     );
-    // grid = sum_k p_k b_k (thesis fig. 2.6).
     let bins: Vec<f32> = run.bins_m.iter().map(|&b| b as f32).collect();
     let bins = g.constant("bins", &[1, k, 1, 1], &bins, false)?;
     let weighted = g.op("Mul", "grid.weighted", &[&p, &bins], &[]);
@@ -249,8 +290,5 @@ pub fn decoder_graph(
     );
     g.output(&p, Elem::F32, &[1, k, rows, cols]);
     g.output(&grid, Elem::F32, &[1, rows, cols]);
-    Ok(g.finish(&format!(
-        "depthgen {} decoder ({:?} encoder), history {history}, grid {rows}x{cols}, {k} bins",
-        shape.decoder, shape.encoder
-    )))
+    Ok(())
 }

@@ -20,7 +20,7 @@ pub enum ConfigError {
     Parse { path: String, message: String },
 }
 
-/// Camera settings (DESIGN.md: 544 x 960, fovy 60 deg, 60 Hz).
+/// Camera settings (ARCHITECTURE.md "Conventions": 544 x 960, fovy 60 deg, 60 Hz).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraConfig {
@@ -234,9 +234,20 @@ impl GenConfig {
         })
     }
 
-    /// Checks every value against its range before any work starts.
+    /// Checks every value against its range before any work starts, one section at a time.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let c = &self.camera;
+        self.validate_run()?;
+        self.validate_camera()?;
+        self.validate_world()?;
+        self.validate_flight()?;
+        self.validate_sim()?;
+        self.validate_quadrotor()?;
+        self.validate_labels()?;
+        self.validate_output()
+    }
+
+    /// Sequences and their length.
+    fn validate_run(&self) -> Result<(), ConfigError> {
         check(
             "sequences",
             self.sequences,
@@ -257,6 +268,12 @@ impl GenConfig {
                 "in (0, 3600] s",
             )?;
         }
+        Ok(())
+    }
+
+    /// `[camera]`: size, field of view, rate, mount.
+    fn validate_camera(&self) -> Result<(), ConfigError> {
+        let c = &self.camera;
         check(
             "camera.width",
             c.width,
@@ -287,6 +304,11 @@ impl GenConfig {
             c.position_m.iter().all(|v| v.abs() <= 0.5),
             "each within 0.5 m of the body origin",
         )?;
+        Ok(())
+    }
+
+    /// `[world]`: families, size, clutter.
+    fn validate_world(&self) -> Result<(), ConfigError> {
         let w = &self.world;
         check(
             "world.families",
@@ -312,6 +334,11 @@ impl GenConfig {
             (0.0..=4.0).contains(&w.clutter),
             "in [0, 4]",
         )?;
+        Ok(())
+    }
+
+    /// `[flight]`: speeds, approaches, margins, yaw rate.
+    fn validate_flight(&self) -> Result<(), ConfigError> {
         let f = &self.flight;
         check(
             "flight.min_speed_mps",
@@ -355,6 +382,11 @@ impl GenConfig {
             f.max_yaw_rate > 0.0 && f.max_yaw_rate <= 6.0,
             "in (0, 6] rad/s",
         )?;
+        Ok(())
+    }
+
+    /// `[sim]`: the physics step and the rates on it.
+    fn validate_sim(&self) -> Result<(), ConfigError> {
         let s = &self.sim;
         check(
             "sim.physics_dt_s",
@@ -376,6 +408,11 @@ impl GenConfig {
             s.imu_hz > 0.0 && is_multiple(1.0 / s.imu_hz, s.physics_dt_s),
             "a rate whose period is a whole number of physics steps",
         )?;
+        Ok(())
+    }
+
+    /// `[quadrotor]`: mass, inertia, arms, rotor coefficients, motor lag.
+    fn validate_quadrotor(&self) -> Result<(), ConfigError> {
         let q = &self.quadrotor;
         check(
             "quadrotor.mass_kg",
@@ -416,6 +453,11 @@ impl GenConfig {
             (0.0..=0.2).contains(&q.motor_tau_s),
             "in [0, 0.2] s",
         )?;
+        Ok(())
+    }
+
+    /// `[labels]`: the collision model, its errors keyed under `labels.`.
+    fn validate_labels(&self) -> Result<(), ConfigError> {
         self.labels
             .validate()
             .map_err(|e| ConfigError::OutOfRange {
@@ -423,6 +465,11 @@ impl GenConfig {
                 value: e.value.to_string(),
                 expected: e.expected.to_string(),
             })?;
+        Ok(())
+    }
+
+    /// `[output]`: chunk size and compression level.
+    fn validate_output(&self) -> Result<(), ConfigError> {
         let o = &self.output;
         check(
             "output.chunk_size_bytes",

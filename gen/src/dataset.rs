@@ -176,6 +176,35 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
     }
     let reused = entries.len();
 
+    let times = generate_pending(cfg, out, run, &pending, &mut entries)?;
+
+    let mut manifest = empty_manifest(cfg, run.shard);
+    manifest.sequences = entries;
+    manifest.finalize();
+    let manifest_path = out.join(
+        run.shard
+            .map_or_else(|| "manifest.json".to_string(), |s| s.manifest_name()),
+    );
+    manifest.write(&manifest_path)?;
+    Ok(GenReport {
+        manifest,
+        manifest_path,
+        reused,
+        generated: pending.len(),
+        times,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Generates the `pending` sequences on `run.threads` threads (the first failure stops the
+/// others), appends their entries and returns where the time went.
+fn generate_pending(
+    cfg: &GenConfig,
+    out: &Path,
+    run: &RunOptions,
+    pending: &[u32],
+    entries: &mut Vec<SequenceEntry>,
+) -> Result<StageTimes, GenError> {
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
     let results: Mutex<Vec<Result<(SequenceEntry, StageTimes), GenError>>> = Mutex::new(Vec::new());
@@ -207,23 +236,7 @@ pub fn generate(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<GenRepo
         times.add(&t);
         entries.push(entry);
     }
-
-    let mut manifest = empty_manifest(cfg, run.shard);
-    manifest.sequences = entries;
-    manifest.finalize();
-    let manifest_path = out.join(
-        run.shard
-            .map_or_else(|| "manifest.json".to_string(), |s| s.manifest_name()),
-    );
-    manifest.write(&manifest_path)?;
-    Ok(GenReport {
-        manifest,
-        manifest_path,
-        reused,
-        generated: pending.len(),
-        times,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+    Ok(times)
 }
 
 /// Index of a `seq-NNNNN.mcap` file name.
@@ -260,39 +273,7 @@ fn check_existing(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<(), G
         if run.shard.is_some_and(|s| !s.contains(index)) {
             continue;
         }
-        // Unreadable or incomplete files are what resume regenerates; only complete files made
-        // with other settings count as data that would be replaced. Only the metadata is read
-        // here: `reusable` hashes the files resume keeps.
-        let Some(metadata) = SequenceReader::open(&path)
-            .ok()
-            .and_then(|r| r.metadata(SEQUENCE_METADATA).ok().flatten())
-        else {
-            continue;
-        };
-        let Some(record) = metadata
-            .get("record")
-            .and_then(|r| serde_json::from_str::<SequenceRecord>(r).ok())
-        else {
-            continue;
-        };
-        if record.config_hash != hash {
-            let old = metadata
-                .get("config")
-                .and_then(|c| serde_json::from_str::<serde_json::Value>(c).ok())
-                .map(|mut v| {
-                    if let Some(map) = v.as_object_mut() {
-                        map.remove("sequences");
-                    }
-                    v
-                });
-            let differences = old
-                .map(|old| depthgen_datasets::manifest::json_differences(&old, &identity, 6))
-                .unwrap_or_default();
-            let what = if differences.is_empty() {
-                "made by another depthgen version".to_string()
-            } else {
-                differences.join(", ")
-            };
+        if let Some(what) = made_with_other_settings(&path, &hash, &identity) {
             changed.push(format!("{} ({what})", path.display()));
         }
     }
@@ -324,6 +305,42 @@ fn check_existing(cfg: &GenConfig, out: &Path, run: &RunOptions) -> Result<(), G
         )));
     }
     Ok(())
+}
+
+/// How a complete sequence file made with other settings than `hash` differs from `identity`
+/// (None for a file made with these settings, or unreadable or incomplete: what resume
+/// regenerates). Only the metadata is read: `reusable` hashes the files resume keeps.
+fn made_with_other_settings(
+    path: &Path,
+    hash: &str,
+    identity: &serde_json::Value,
+) -> Option<String> {
+    let metadata = SequenceReader::open(path)
+        .ok()
+        .and_then(|r| r.metadata(SEQUENCE_METADATA).ok().flatten())?;
+    let record = metadata
+        .get("record")
+        .and_then(|r| serde_json::from_str::<SequenceRecord>(r).ok())?;
+    if record.config_hash == hash {
+        return None;
+    }
+    let old = metadata
+        .get("config")
+        .and_then(|c| serde_json::from_str::<serde_json::Value>(c).ok())
+        .map(|mut v| {
+            if let Some(map) = v.as_object_mut() {
+                map.remove("sequences");
+            }
+            v
+        });
+    let differences = old
+        .map(|old| depthgen_datasets::manifest::json_differences(&old, identity, 6))
+        .unwrap_or_default();
+    Some(if differences.is_empty() {
+        "made by another depthgen version".to_string()
+    } else {
+        differences.join(", ")
+    })
 }
 
 fn remove_temp_files(out: &Path) -> Result<(), GenError> {

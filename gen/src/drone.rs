@@ -19,7 +19,7 @@ pub mod names {
     pub const GEOM_GROUP: usize = 3;
 }
 
-/// Rotor positions in the body frame (X layout of DESIGN.md), m.
+/// Rotor positions in the body frame (X layout, ARCHITECTURE.md "Deployment"), m.
 pub fn rotor_positions(params: &QuadrotorParams) -> [[f64; 3]; 4] {
     let l = params.arm_m;
     [[l, l, 0.02], [-l, l, 0.02], [-l, -l, 0.02], [l, -l, 0.02]]

@@ -15,6 +15,8 @@ pub mod fly;
 pub mod inspect;
 /// Joining shard manifests into one dataset.
 pub mod merge;
+/// The simulated plant: MuJoCo stepped in halves, rotors with their lag, contacts, camera.
+mod plant;
 /// Offscreen RGB + depth rendering of the drone camera.
 pub mod render;
 /// One sequence: its world and flight from the seed, and the simulation loop.

@@ -14,9 +14,9 @@ use rand_chacha::ChaCha8Rng;
 use crate::GenError;
 use crate::config::GenConfig;
 use crate::controller::{BodyState, Se3Controller};
-use crate::drone::{self, names};
-use crate::render::CameraRenderer;
-use crate::trajectory::{FlightPlan, plan_flight};
+use crate::drone;
+use crate::plant::{Plant, PlantSetup};
+use crate::trajectory::{FlightPlan, Reference, plan_flight};
 use crate::world::{Family, SceneOptions, World};
 
 pub use depthgen_datasets::mix_seed;
@@ -149,7 +149,8 @@ pub(crate) fn body_state<M: ModelType>(data: &MjData<M>) -> BodyState {
 /// Flies `plan` in MuJoCo, renders the camera at its rate and hands every sample to `send`.
 /// Each frame is rendered into the (RGB, depth) buffers `buffers` gives: ones the writer has
 /// finished with, so a frame reuses memory instead of faulting in fresh pages. Ends after the
-/// configured number of frames or at the first contact.
+/// configured number of frames or at the first contact. Each physics step runs the stages in
+/// order: plant half-step, contact, control, camera, actuation, IMU.
 pub fn simulate(
     cfg: &GenConfig,
     plan: &SequencePlan,
@@ -160,41 +161,24 @@ pub fn simulate(
     let xml = plan.scene_mjcf(cfg);
     let model = MjModel::from_xml_string(&xml)
         .map_err(|e| GenError::Mujoco(format!("loading the scene MJCF: {e}")))?;
-    let mut data = MjData::new(&model);
-    let camera_id = model
-        .name_to_id(MjtObjBase::mjOBJ_CAMERA, names::CAMERA)
-        .ok_or_else(|| GenError::Mujoco("no fpv camera in the scene".into()))?;
-    let mut renderer = CameraRenderer::new(&model, camera_id, cfg.camera.width, cfg.camera.height)?;
-
     let params = &cfg.quadrotor;
-    let controller = Se3Controller::new(params);
     let (start, _) = plan.flight.sample(0.0);
-    let start_q = UnitQuaternion::from_euler_angles(0.0, 0.0, start.yaw);
-    {
-        let qpos = data.qpos_mut();
-        qpos[..3].copy_from_slice(&start.p);
-        let q = start_q.quaternion();
-        qpos[3..7].copy_from_slice(&[q.w, q.i, q.j, q.k]);
-    }
-    data.forward();
-
+    let rotation = UnitQuaternion::from_euler_angles(0.0, 0.0, start.yaw);
+    let q = rotation.quaternion();
+    let setup = PlantSetup {
+        start_p: start.p,
+        start_q: [q.w, q.i, q.j, q.k],
+        physics_dt_s: cfg.sim.physics_dt_s,
+        render: Some((cfg.camera.width, cfg.camera.height)),
+    };
+    let mut plant = Plant::new(&model, params, setup)?;
+    let controller = Se3Controller::new(params);
     let dt_s = cfg.sim.physics_dt_s;
     let dt = dt_ns(cfg);
     let control_every = steps_per(cfg.sim.control_hz, dt_s);
     let imu_every = steps_per(cfg.sim.imu_hz, dt_s);
     let frames_wanted = u64::from(cfg.frames_per_sequence());
-    let lag = if params.motor_tau_s > 0.0 {
-        1.0 - (-dt_s / params.motor_tau_s).exp()
-    } else {
-        1.0
-    };
-    let camera_offset = Vector3::from(cfg.camera.position_m);
-    let camera = crate::dataset::camera_of(cfg);
-
-    let hover = params.hover_krpm();
-    let mut rotor_krpm = [hover; 4];
-    let mut command_krpm = [hover; 4];
-    let mut stats = SequenceStats::new();
+    let mut capture = FrameCapture::new(cfg, plan);
     let mut summary = FlightSummary {
         frames: 0,
         ended_by_contact: false,
@@ -202,116 +186,126 @@ pub fn simulate(
         contact_geom: None,
         stats: SequenceStats::new(),
     };
-    let mut next_frame = 0u64;
     let mut step = 0u64;
-    let mut segment = 0usize;
-    let mut reference = start;
-
-    while next_frame < frames_wanted {
+    let mut reference = (start, 0usize);
+    while capture.next_frame < frames_wanted {
         let t0 = Instant::now();
         let time_ns = step * dt;
         let t = time_ns as f64 * 1e-9;
-        data.step1();
-        if data.ffi().ncon > 0 {
-            let contact = &data.contact()[0];
-            let other = if model
-                .id_to_name(MjtObjBase::mjOBJ_GEOM, contact.geom1 as usize)
-                .is_some_and(|n| n.starts_with("drone_"))
-            {
-                contact.geom2
-            } else {
-                contact.geom1
-            };
+        plant.begin_step();
+        if let Some(geom) = plant.contact() {
             summary.ended_by_contact = true;
             summary.contact_time_s = Some(t);
-            summary.contact_geom = model
-                .id_to_name(MjtObjBase::mjOBJ_GEOM, other as usize)
-                .map(str::to_string);
+            summary.contact_geom = geom;
             break;
         }
-        let state = body_state(&data);
+        let state = plant.body();
         if step.is_multiple_of(control_every) {
-            (reference, segment) = plan.flight.sample(t);
-            command_krpm = controller.command(&state, &reference);
+            reference = plan.flight.sample(t);
+            let command_krpm = controller.command(&state, &reference.0);
             let motors = Motors {
                 command_krpm,
-                rotor_krpm,
-                thrust_n: rotor_krpm.map(|u| params.kf * u * u),
+                rotor_krpm: plant.rotor_krpm(),
+                thrust_n: plant.thrust_n(),
             };
             send(Packet::Motors(time_ns, motors))?;
+            plant.command(command_krpm);
         }
         timers.physics_s += t0.elapsed().as_secs_f64();
-
-        if step == frame_step(next_frame, cfg.camera.rate_hz, dt_s) {
-            let t1 = Instant::now();
-            let (mut rgb, mut depth) = buffers();
-            renderer.render(&mut data, &mut rgb, &mut depth)?;
-            timers.render_s += t1.elapsed().as_secs_f64();
-            let camera_in_world = state.p + state.world_from_body * camera_offset;
-            let clearance = plan.world.sdf(camera_in_world.into());
-            let min_depth = depthgen_deploy::collision::min_depth(&depth);
-            let speed = state.v.norm();
-            stats.clearance_m.add(clearance);
-            stats.min_depth_m.add(f64::from(min_depth));
-            stats.speed_mps.add(speed);
-            stats.clearance_min_m = stats.clearance_min_m.min(clearance);
-            let labels = frame_labels(cfg, &camera, &depth, &state);
-            stats.add_labels(labels.d_m, labels.c);
-            stats.speed_max_mps = stats.speed_max_mps.max(speed);
-            let q = state.world_from_body.quaternion();
-            let drone_state = DroneState {
-                p: state.p.into(),
-                v: state.v.into(),
-                q: [q.w, q.i, q.j, q.k],
-                w: state.w.into(),
-                p_ref: reference.p,
-                v_ref: reference.v,
-                yaw_ref: reference.yaw,
-                camera_clearance_m: clearance,
-                segment: segment as u32,
-            };
-            let world_from_body = Transform {
-                translation: state.p.into(),
-                rotation: [q.w, q.i, q.j, q.k],
-            };
-            send(Packet::Frame(Box::new(FramePacket {
-                time_ns,
-                rgb,
-                depth,
-                state: drone_state,
-                labels,
-                world_from_body,
-            })))?;
-            next_frame += 1;
+        if step == frame_step(capture.next_frame, cfg.camera.rate_hz, dt_s) {
+            let frame = capture.capture(&mut plant, buffers, timers, (&state, reference))?;
+            send(Packet::Frame(Box::new(FramePacket { time_ns, ..frame })))?;
         }
-
         let t2 = Instant::now();
-        for (i, u) in rotor_krpm.iter_mut().enumerate() {
-            *u += lag * (command_krpm[i] - *u);
-        }
-        {
-            let ctrl = data.ctrl_mut();
-            for i in 0..4 {
-                ctrl[i] = params.kf * rotor_krpm[i] * rotor_krpm[i];
-            }
-        }
-        data.step2();
+        plant.end_step();
         if step.is_multiple_of(imu_every) {
-            let s = data.sensordata();
-            send(Packet::Imu(
-                time_ns,
-                Imu {
-                    accel: [s[0], s[1], s[2]],
-                    gyro: [s[3], s[4], s[5]],
-                },
-            ))?;
+            let (accel, gyro) = plant.imu();
+            send(Packet::Imu(time_ns, Imu { accel, gyro }))?;
         }
         step += 1;
         timers.physics_s += t2.elapsed().as_secs_f64();
     }
-    summary.frames = next_frame as u32;
-    summary.stats = stats;
+    summary.frames = capture.next_frame as u32;
+    summary.stats = capture.stats;
     Ok(summary)
+}
+
+/// The camera stage of a sequence: renders a frame, labels it and adds it to the statistics.
+struct FrameCapture<'a> {
+    cfg: &'a GenConfig,
+    plan: &'a SequencePlan,
+    camera: PinholeCamera,
+    camera_offset: Vector3<f64>,
+    stats: SequenceStats,
+    next_frame: u64,
+}
+
+impl<'a> FrameCapture<'a> {
+    fn new(cfg: &'a GenConfig, plan: &'a SequencePlan) -> Self {
+        Self {
+            cfg,
+            plan,
+            camera: crate::dataset::camera_of(cfg),
+            camera_offset: Vector3::from(cfg.camera.position_m),
+            stats: SequenceStats::new(),
+            next_frame: 0,
+        }
+    }
+
+    /// The frame of the current state (its time stamp left at 0 for the caller to set).
+    fn capture(
+        &mut self,
+        plant: &mut Plant<'_>,
+        buffers: &mut dyn FnMut() -> (Vec<u8>, Vec<f32>),
+        timers: &mut SimTimers,
+        (state, (reference, segment)): (&BodyState, (Reference, usize)),
+    ) -> Result<FramePacket, GenError> {
+        let t1 = Instant::now();
+        let (mut rgb, mut depth) = buffers();
+        plant.render(&mut rgb, &mut depth)?;
+        timers.render_s += t1.elapsed().as_secs_f64();
+        let camera_in_world = state.p + state.world_from_body * self.camera_offset;
+        let clearance = self.plan.world.sdf(camera_in_world.into());
+        let labels = frame_labels(self.cfg, &self.camera, &depth, state);
+        self.add_stats(state, clearance, &depth, &labels);
+        let q = state.world_from_body.quaternion();
+        let drone_state = DroneState {
+            p: state.p.into(),
+            v: state.v.into(),
+            q: [q.w, q.i, q.j, q.k],
+            w: state.w.into(),
+            p_ref: reference.p,
+            v_ref: reference.v,
+            yaw_ref: reference.yaw,
+            camera_clearance_m: clearance,
+            segment: segment as u32,
+        };
+        let world_from_body = Transform {
+            translation: state.p.into(),
+            rotation: [q.w, q.i, q.j, q.k],
+        };
+        self.next_frame += 1;
+        Ok(FramePacket {
+            time_ns: 0,
+            rgb,
+            depth,
+            state: drone_state,
+            labels,
+            world_from_body,
+        })
+    }
+
+    fn add_stats(&mut self, state: &BodyState, clearance: f64, depth: &[f32], labels: &Labels) {
+        let stats = &mut self.stats;
+        let min_depth = depthgen_deploy::collision::min_depth(depth);
+        let speed = state.v.norm();
+        stats.clearance_m.add(clearance);
+        stats.min_depth_m.add(f64::from(min_depth));
+        stats.speed_mps.add(speed);
+        stats.clearance_min_m = stats.clearance_min_m.min(clearance);
+        stats.add_labels(labels.d_m, labels.c);
+        stats.speed_max_mps = stats.speed_max_mps.max(speed);
+    }
 }
 
 #[cfg(test)]

@@ -252,46 +252,14 @@ pub fn plan_flight(
             failures += 1;
             continue;
         }
-        let heading = wrap_to(yaw, (p1[1] - p[1]).atan2(p1[0] - p[0]));
-        let peak = log_uniform(rng, cfg.min_speed_mps, cfg.max_speed_mps);
-        let duration = (MIN_JERK_PEAK * dist(p, p1) / peak).max(0.6);
-        // The camera should face the flight direction before the drone is fast: turn during the
-        // first 30% of the move (speed below 0.6 x peak), in place first when that is too short.
-        let turn_time = (MIN_JERK_PEAK * (heading - yaw).abs() / cfg.max_yaw_rate).max(0.2);
-        let in_move = 0.3 * duration;
-        let mut yaw0 = yaw;
-        if turn_time > in_move {
-            yaw0 = yaw + (heading - yaw) * (1.0 - in_move / turn_time);
-            plan.push(Segment::Turn {
-                p,
-                yaw0: yaw,
-                yaw1: yaw0,
-                duration: (turn_time - in_move).max(0.2),
-            });
-        }
-        plan.push(Segment::Move {
-            p0: p,
-            p1,
-            yaw0,
-            yaw: heading,
-            turn: in_move,
-            duration,
-            approach,
-        });
-        if balancer.is_some() && approach && rng.random_bool(0.6) {
-            // Dwell where the balancer wanted frames.
-            plan.push(Segment::Hover {
-                p: p1,
-                yaw: heading,
-                duration: rng.random_range(0.3..1.2),
-            });
-        } else if rng.random_bool(0.15) {
-            plan.push(Segment::Hover {
-                p: p1,
-                yaw: heading,
-                duration: rng.random_range(0.1..0.4),
-            });
-        }
+        push_move(
+            &mut plan,
+            cfg,
+            rng,
+            (p, yaw),
+            (p1, approach),
+            balancer.is_some(),
+        );
     }
     if plan.duration() < duration_s {
         // A cramped world: finish the flight hovering rather than failing.
@@ -303,6 +271,58 @@ pub fn plan_flight(
         });
     }
     Some(plan)
+}
+
+/// The move from `p` (facing `yaw`) to `p1` with its turn to face the direction of flight,
+/// then sometimes a hover at `p1` (more often after an approach when `balancing`).
+fn push_move(
+    plan: &mut FlightPlan,
+    cfg: &FlightConfig,
+    rng: &mut ChaCha8Rng,
+    (p, yaw): ([f64; 3], f64),
+    (p1, approach): ([f64; 3], bool),
+    balancing: bool,
+) {
+    let heading = wrap_to(yaw, (p1[1] - p[1]).atan2(p1[0] - p[0]));
+    let peak = log_uniform(rng, cfg.min_speed_mps, cfg.max_speed_mps);
+    let duration = (MIN_JERK_PEAK * dist(p, p1) / peak).max(0.6);
+    // The camera should face the flight direction before the drone is fast: turn during the
+    // first 30% of the move (speed below 0.6 x peak), in place first when that is too short.
+    let turn_time = (MIN_JERK_PEAK * (heading - yaw).abs() / cfg.max_yaw_rate).max(0.2);
+    let in_move = 0.3 * duration;
+    let mut yaw0 = yaw;
+    if turn_time > in_move {
+        yaw0 = yaw + (heading - yaw) * (1.0 - in_move / turn_time);
+        plan.push(Segment::Turn {
+            p,
+            yaw0: yaw,
+            yaw1: yaw0,
+            duration: (turn_time - in_move).max(0.2),
+        });
+    }
+    plan.push(Segment::Move {
+        p0: p,
+        p1,
+        yaw0,
+        yaw: heading,
+        turn: in_move,
+        duration,
+        approach,
+    });
+    if balancing && approach && rng.random_bool(0.6) {
+        // Dwell where the balancer wanted frames.
+        plan.push(Segment::Hover {
+            p: p1,
+            yaw: heading,
+            duration: rng.random_range(0.3..1.2),
+        });
+    } else if rng.random_bool(0.15) {
+        plan.push(Segment::Hover {
+            p: p1,
+            yaw: heading,
+            duration: rng.random_range(0.1..0.4),
+        });
+    }
 }
 
 fn log_uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {

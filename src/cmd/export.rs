@@ -191,92 +191,84 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
             data_dir.display()
         )
     })?;
-    let frame = match &args.frame {
-        Some(path) => {
-            let bytes =
-                std::fs::read(path).with_context(|| format!("--frame {}", path.display()))?;
-            decode_png_rgb(&bytes)
-                .with_context(|| format!("--frame {}: not an RGB PNG", path.display()))
-                .map(|(w, h, rgb)| (rgb, w, h))?
-        }
-        None => dataset_frame.with_context(|| {
-            format!(
-                "dataset {} has no frames: give --frame PNG",
-                data_dir.display()
-            )
-        })?,
-    };
-    let encoder = match &args.encoder_weights {
-        None => None,
-        Some(w) => Some(EncoderSource {
-            weights: depthgen_train::weights::resolve(w)?,
-            config: EncoderConfig {
-                version: args.version.into(),
-                pos_interp: args.pos_interp.into(),
-                heads: args.heads,
-            },
-            input: match args.encoder_input {
-                InputArg::Camera => EncoderInputChoice::Camera,
-                InputArg::Normalized => EncoderInputChoice::Normalized,
-            },
-        }),
-    };
+    let frame = test_frame(args, &data_dir, dataset_frame)?;
+    let encoder = encoder_source(args)?;
     if encoder.is_some() && run.shape.encoder == depthgen_train::model::EncoderKind::Scratch {
         bail!(
             "--encoder-weights: run {} is a scratch baseline (no Depth-Anything encoder)",
             args.run.display()
         );
     }
-    let nmpc = match &args.nmpc_config {
-        None => NmpcConfig::default(),
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("--nmpc-config {}", path.display()))?;
-            serde_json::from_str(&text)
-                .with_context(|| format!("--nmpc-config {}: not an NMPC config", path.display()))?
-        }
-    };
     let req = ExportRequest {
         run_dir: args.run.clone(),
         encoder,
         frame,
         camera: manifest.camera,
         collision_model: manifest.collision_model,
-        nmpc,
+        nmpc: nmpc_config(args)?,
         git_revision: env!("DEPTHGEN_GIT_REVISION").to_string(),
         cfmpc: cfmpc_builds(args)?,
         cfmpc_source: args.cfmpc_source.clone(),
     };
     let report = write_bundle(&req, &args.out)?;
-    let m = &report.manifest;
-    if let Some(e) = &m.encoder {
-        outln!(
-            "encoder.onnx: {} parameters, {:.2} GFMA, inputs {:?}, {} FP32 layers",
-            e.parameters,
-            e.fma as f64 / 1e9,
-            e.inputs.iter().map(|b| &b.shape).collect::<Vec<_>>(),
-            e.fp32_layers.len()
-        );
-    }
-    outln!(
-        "decoder.onnx: {} parameters, {:.3} GFMA, input {:?}",
-        m.decoder.parameters,
-        m.decoder.fma as f64 / 1e9,
-        m.decoder.inputs.first().map(|b| &b.shape)
-    );
-    outln!(
-        "test case: tract grid vs reference max error {:.2e} m{}",
-        m.test.grid_error_m,
-        m.test
-            .feature_error
-            .map(|e| format!(", features {e:.2e}"))
-            .unwrap_or_default()
-    );
-    outln!("bundle written to {}", report.dir.display());
+    out!("{}", report.summary());
     if args.engine {
         build_engines(&report.dir)?;
     }
     Ok(())
+}
+
+/// `--frame PNG`, or the dataset's middle frame.
+fn test_frame(
+    args: &ExportArgs,
+    data_dir: &Path,
+    dataset_frame: Option<(Vec<u8>, u32, u32)>,
+) -> anyhow::Result<(Vec<u8>, u32, u32)> {
+    match &args.frame {
+        Some(path) => {
+            let bytes =
+                std::fs::read(path).with_context(|| format!("--frame {}", path.display()))?;
+            decode_png_rgb(&bytes)
+                .with_context(|| format!("--frame {}: not an RGB PNG", path.display()))
+                .map(|(w, h, rgb)| (rgb, w, h))
+        }
+        None => dataset_frame.with_context(|| {
+            format!(
+                "dataset {} has no frames: give --frame PNG",
+                data_dir.display()
+            )
+        }),
+    }
+}
+
+/// The Depth-Anything weights and settings of `--encoder-weights`, if given.
+fn encoder_source(args: &ExportArgs) -> anyhow::Result<Option<EncoderSource>> {
+    let Some(w) = &args.encoder_weights else {
+        return Ok(None);
+    };
+    Ok(Some(EncoderSource {
+        weights: depthgen_train::weights::resolve(w)?,
+        config: EncoderConfig {
+            version: args.version.into(),
+            pos_interp: args.pos_interp.into(),
+            heads: args.heads,
+        },
+        input: match args.encoder_input {
+            InputArg::Camera => EncoderInputChoice::Camera,
+            InputArg::Normalized => EncoderInputChoice::Normalized,
+        },
+    }))
+}
+
+/// `--nmpc-config JSON`, or the shipped NMPC settings.
+fn nmpc_config(args: &ExportArgs) -> anyhow::Result<NmpcConfig> {
+    let Some(path) = &args.nmpc_config else {
+        return Ok(NmpcConfig::default());
+    };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("--nmpc-config {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("--nmpc-config {}: not an NMPC config", path.display()))
 }
 
 /// The host's cfmpc (beside this executable) and the aarch64 build when given.

@@ -9,8 +9,8 @@ use depthgen_datasets::fsio::write_atomic;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
 use depthgen_export::perception::BundlePerception;
 use depthgen_gen::fly::{
-    ControllerChoice, FlightOutputs, FlightResult, FlightTiming, FlyConfig, Outcome, Perception,
-    PerceptionMode, fly_one, wilson_interval,
+    ControllerChoice, FlightOutputs, FlightResult, FlightTiming, FlyConfig, Perception,
+    PerceptionMode, fly_one, report,
 };
 use depthgen_gen::world::Family;
 use depthgen_train::perception::RunPerception;
@@ -64,7 +64,7 @@ pub struct FlyArgs {
     /// Camera (perception) rate, Hz.
     #[arg(long)]
     camera_rate: Option<f64>,
-    /// Every setting as JSON (the FlyConfig of gen/src/fly.rs); flags override it.
+    /// Every setting as JSON (the FlyConfig of gen/src/fly/mod.rs); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Flights in parallel.
@@ -198,143 +198,6 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     Ok(cfg)
 }
 
-/// Per-mode counts and means for the summary.
-fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value {
-    let n = flights.len();
-    let count = |o: Outcome| flights.iter().filter(|f| f.outcome == o).count();
-    let rate = |k: usize| {
-        let (lo, hi) = wilson_interval(k, n);
-        serde_json::json!({ "count": k, "rate": k as f64 / n.max(1) as f64, "wilson95": [lo, hi] })
-    };
-    let mean = |f: &dyn Fn(&FlightResult) -> f64| {
-        flights.iter().map(|r| f(r)).sum::<f64>() / n.max(1) as f64
-    };
-    let short: u32 = flights.iter().map(|f| f.grid_short_frames).sum();
-    let frames: u32 = flights.iter().map(|f| f.grid_frames).sum();
-    let short_m = flights
-        .iter()
-        .map(|f| f.grid_short_mean_m * f64::from(f.grid_short_frames))
-        .sum::<f64>()
-        / f64::from(short.max(1));
-    serde_json::json!({
-        "perception": mode,
-        "flights": n,
-        "success": rate(count(Outcome::Success)),
-        "collision": rate(count(Outcome::Collision)),
-        "timeout": rate(count(Outcome::Timeout)),
-        "mean_time_s": mean(&|f| f.time_s),
-        "mean_path_length_m": mean(&|f| f.path_length_m),
-        "mean_speed_mps": mean(&|f| f.mean_speed_mps),
-        "max_speed_mps": flights.iter().map(|f| f.max_speed_mps).fold(0.0, f64::max),
-        "mean_min_clearance_m": mean(&|f| f.min_clearance_m),
-        "mean_c": mean(&|f| f.mean_c),
-        "max_c": flights.iter().map(|f| f.max_c).fold(0.0, f64::max),
-        "oracle_grid_short_of_exact": { "frames": short, "of": frames, "mean_shortfall_m": short_m },
-    })
-}
-
-/// `summary.png`: success, collision and timeout rates per mode with their 95% Wilson intervals.
-fn save_rates_chart(
-    path: &std::path::Path,
-    summaries: &[serde_json::Value],
-    worlds: u32,
-) -> anyhow::Result<()> {
-    use depthgen_plot as plot;
-    let outcomes = [
-        ("success", plot::GREEN),
-        ("collision", plot::RED),
-        ("timeout", plot::ORANGE),
-    ];
-    let values = summaries
-        .iter()
-        .map(|s| {
-            outcomes
-                .iter()
-                .map(|(o, _)| {
-                    let r = &s[*o];
-                    let interval = |i: usize| r["wilson95"][i].as_f64().unwrap_or(f64::NAN);
-                    (
-                        r["rate"].as_f64().unwrap_or(f64::NAN),
-                        interval(0),
-                        interval(1),
-                    )
-                })
-                .collect()
-        })
-        .collect();
-    let chart = plot::RateChart {
-        title: format!("outcomes per perception mode, {worlds} worlds each (95% Wilson intervals)"),
-        y_label: "flights".into(),
-        categories: summaries
-            .iter()
-            .map(|s| s["perception"].as_str().unwrap_or("?").to_string())
-            .collect(),
-        groups: outcomes
-            .iter()
-            .map(|(o, c)| ((*o).to_string(), *c))
-            .collect(),
-        values,
-    };
-    let layout = plot::Layout {
-        panel_width: (260 + 160 * summaries.len() as u32).min(1600),
-        panel_height: 380,
-        columns: 1,
-    };
-    plot::save_png(path, &[plot::Panel::Rates(chart)], &layout)?;
-    Ok(())
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
-    sorted[rank.min(sorted.len() - 1)]
-}
-
-fn summary_md(cfg: &FlyConfig, args: &FlyArgs, modes: &[serde_json::Value]) -> String {
-    let mut s = format!(
-        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}, reference lead {} s\n\n",
-        args.worlds,
-        cfg.family.name(),
-        cfg.forest.spacing_m,
-        cfg.speed_mps,
-        args.seed,
-        cfg.nmpc.collision.weight,
-        cfg.reference_lead_s
-    );
-    s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
-    for m in modes {
-        let cell = |k: &str| {
-            let r = &m[k];
-            format!(
-                "{} ({:.0}%, {:.0}-{:.0}%)",
-                r["count"],
-                r["rate"].as_f64().unwrap_or(0.0) * 100.0,
-                r["wilson95"][0].as_f64().unwrap_or(0.0) * 100.0,
-                r["wilson95"][1].as_f64().unwrap_or(0.0) * 100.0
-            )
-        };
-        let g = &m["oracle_grid_short_of_exact"];
-        s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {}/{} frames, {:.2} m |\n",
-            m["perception"].as_str().unwrap_or(""),
-            cell("success"),
-            cell("collision"),
-            cell("timeout"),
-            m["mean_time_s"].as_f64().unwrap_or(0.0),
-            m["mean_speed_mps"].as_f64().unwrap_or(0.0),
-            m["mean_min_clearance_m"].as_f64().unwrap_or(0.0),
-            m["max_c"].as_f64().unwrap_or(0.0),
-            g["frames"],
-            g["of"],
-            g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
-        ));
-    }
-    s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
-    s
-}
-
 /// Flies every (mode, world) pair on `threads` threads; results in (mode, world) order.
 fn fly_all(
     cfg: &FlyConfig,
@@ -351,15 +214,14 @@ fn fly_all(
     let results: Mutex<Vec<Option<(FlightResult, FlightTiming)>>> =
         Mutex::new(vec![None; jobs.len()]);
     let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
-    let controller = controller_choice(args, modes)?;
-    let mut metadata = BTreeMap::new();
-    metadata.insert("config".into(), serde_json::to_string(cfg)?);
-    metadata.insert("seed".into(), seed.to_string());
-    metadata.insert("depthgen".into(), env!("CARGO_PKG_VERSION").into());
-    metadata.insert(
-        "mujoco".into(),
-        depthgen_gen::dataset::MUJOCO_VERSION.into(),
-    );
+    let job = FlightJob {
+        cfg,
+        seed,
+        out,
+        no_mcap: args.no_mcap,
+        controller: controller_choice(args, modes)?,
+        metadata: report::flight_metadata(cfg, seed)?,
+    };
     std::thread::scope(|scope| {
         for _ in 0..args.threads.min(jobs.len()) {
             scope.spawn(|| {
@@ -369,42 +231,7 @@ fn fly_all(
                         return;
                     }
                     let (m, w) = jobs[i];
-                    let mode = &modes[m];
-                    let run = || -> anyhow::Result<(FlightResult, FlightTiming)> {
-                        let mut adapter = match mode {
-                            PerceptionMode::Run(dir) => Some(
-                                RunAdapter::load(Path::new(dir))
-                                    .with_context(|| format!("--perception run:{dir}"))?,
-                            ),
-                            _ => None,
-                        };
-                        let dir = out.map(|o| o.join(mode_dir(mode)));
-                        if let Some(d) = &dir {
-                            std::fs::create_dir_all(d)
-                                .with_context(|| format!("creating {}", d.display()))?;
-                        }
-                        let mcap = dir
-                            .as_ref()
-                            .filter(|_| !args.no_mcap)
-                            .map(|d| d.join(format!("flight-{w:05}.mcap")));
-                        let png = dir.as_ref().map(|d| d.join(format!("flight-{w:05}.png")));
-                        let perception = adapter.as_mut().map(|a| a as &mut dyn Perception);
-                        fly_one(
-                            cfg,
-                            seed,
-                            w,
-                            mode,
-                            perception,
-                            FlightOutputs {
-                                mcap: mcap.as_deref(),
-                                png: png.as_deref(),
-                            },
-                            &metadata,
-                            &controller,
-                        )
-                        .map_err(|e| anyhow::anyhow!("flight {w} ({}): {e}", mode.name()))
-                    };
-                    match run() {
+                    match job.fly(&modes[m], w) {
                         Ok(r) => {
                             if let Ok(mut all) = results.lock() {
                                 all[i] = Some(r);
@@ -431,6 +258,54 @@ fn fly_all(
     all.into_iter()
         .map(|r| r.context("a flight did not finish"))
         .collect()
+}
+
+/// What every flight of a run shares: settings, output folder, controller, MCAP metadata.
+struct FlightJob<'a> {
+    cfg: &'a FlyConfig,
+    seed: u64,
+    out: Option<&'a Path>,
+    no_mcap: bool,
+    controller: ControllerChoice,
+    metadata: BTreeMap<String, String>,
+}
+
+impl FlightJob<'_> {
+    /// Flies world `w` with `mode`: its model loaded, its output files under `<out>/<mode>/`.
+    fn fly(&self, mode: &PerceptionMode, w: u32) -> anyhow::Result<(FlightResult, FlightTiming)> {
+        let mut adapter = match mode {
+            PerceptionMode::Run(dir) => Some(
+                RunAdapter::load(Path::new(dir))
+                    .with_context(|| format!("--perception run:{dir}"))?,
+            ),
+            _ => None,
+        };
+        let dir = self.out.map(|o| o.join(mode_dir(mode)));
+        if let Some(d) = &dir {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+        }
+        let mcap = dir
+            .as_ref()
+            .filter(|_| !self.no_mcap)
+            .map(|d| d.join(format!("flight-{w:05}.mcap")));
+        let png = dir.as_ref().map(|d| d.join(format!("flight-{w:05}.png")));
+        let perception = adapter.as_mut().map(|a| a as &mut dyn Perception);
+        let outputs = FlightOutputs {
+            mcap: mcap.as_deref(),
+            png: png.as_deref(),
+        };
+        fly_one(
+            self.cfg,
+            self.seed,
+            w,
+            mode,
+            perception,
+            outputs,
+            &self.metadata,
+            &self.controller,
+        )
+        .map_err(|e| anyhow::anyhow!("flight {w} ({}): {e}", mode.name()))
+    }
 }
 
 /// A file-system-safe folder name for a mode.
@@ -466,34 +341,6 @@ fn progress(total: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
-fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
-    let mut per_mode: BTreeMap<String, (Vec<f64>, Vec<f64>, f64, f64)> = BTreeMap::new();
-    for (r, t) in flights {
-        let e = per_mode.entry(r.perception.clone()).or_default();
-        e.0.extend_from_slice(&t.solve_us);
-        e.1.extend_from_slice(&t.link_us);
-        e.2 += t.sim_s;
-        e.3 += t.wall_s;
-    }
-    let modes: Vec<_> = per_mode
-        .into_iter()
-        .map(|(mode, (mut solve, mut link, sim, wall))| {
-            solve.sort_by(f64::total_cmp);
-            link.sort_by(f64::total_cmp);
-            serde_json::json!({
-                "perception": mode,
-                "solve_us_median": percentile(&solve, 50.0),
-                "solve_us_p99": percentile(&solve, 99.0),
-                "state_to_command_us_median": percentile(&link, 50.0),
-                "state_to_command_us_p99": percentile(&link, 99.0),
-                "control_steps": solve.len(),
-                "sim_s_per_wall_s": sim / wall.max(1e-9),
-            })
-        })
-        .collect();
-    serde_json::json!({ "modes": modes })
-}
-
 pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
     let cfg = fly_config(args)?;
     if let Some(sweep) = &args.sweep {
@@ -508,48 +355,12 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
     let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
     let flights = fly_all(&cfg, args, args.seed, &modes, Some(&args.out), &bar)?;
     bar.finish_and_clear();
-    let summaries: Vec<_> = modes
-        .iter()
-        .map(|m| {
-            let name = m.name();
-            let of: Vec<&FlightResult> = flights
-                .iter()
-                .map(|(r, _)| r)
-                .filter(|r| r.perception == name)
-                .collect();
-            mode_summary(&name, &of)
-        })
-        .collect();
-    let summary = serde_json::json!({
-        "seed": args.seed,
-        "worlds": args.worlds,
-        "config": cfg,
-        "versions": { "depthgen": env!("CARGO_PKG_VERSION"), "mujoco": depthgen_gen::dataset::MUJOCO_VERSION },
-        "modes": summaries,
-    });
-    let out = &args.out;
-    write_atomic(
-        &out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?.as_bytes(),
-    )?;
-    let md = summary_md(&cfg, args, &summaries);
-    write_atomic(&out.join("summary.md"), md.as_bytes())?;
-    save_rates_chart(&out.join("summary.png"), &summaries, args.worlds)?;
-    let lines: String = flights
-        .iter()
-        .map(|(r, _)| serde_json::to_string(r).map(|s| s + "\n"))
-        .collect::<Result<_, _>>()?;
-    write_atomic(&out.join("flights.json"), lines.as_bytes())?;
-    let timing = timing_json(&flights);
-    write_atomic(
-        &out.join("timing.json"),
-        serde_json::to_string_pretty(&timing)?.as_bytes(),
-    )?;
+    let report = report::write_report(&args.out, &cfg, (args.seed, args.worlds), &modes, &flights)?;
     if !args.quiet {
         use std::io::Write as _;
         let mut stdout = std::io::stdout().lock();
-        let _ = writeln!(stdout, "{md}");
-        let _ = writeln!(stdout, "{}", serde_json::to_string(&timing)?);
+        let _ = writeln!(stdout, "{}", report.summary_md);
+        let _ = writeln!(stdout, "{}", serde_json::to_string(&report.timing)?);
     }
     Ok(())
 }
@@ -579,16 +390,9 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
     let configs = values
         .iter()
         .map(|&v| {
-            let mut c = cfg.clone();
-            match key {
-                "qc" => c.nmpc.collision.weight = v,
-                "corridor" => c.nmpc.collision.smoothing.corridor_m = v,
-                "depth" => c.nmpc.collision.smoothing.depth_m = v,
-                "lead" => c.reference_lead_s = v,
-                other => {
-                    bail!("--sweep: unknown key '{other}' (expected qc, corridor, depth or lead)")
-                }
-            }
+            let c = cfg.with_tuned(key, v).with_context(|| {
+                format!("--sweep: unknown key '{key}' (expected qc, corridor, depth or lead)")
+            })?;
             c.validate()
                 .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
             Ok(c)
@@ -608,7 +412,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         )?;
         bar.finish_and_clear();
         let results: Vec<&FlightResult> = flights.iter().map(|(r, _)| r).collect();
-        let s = mode_summary(&mode.name(), &results);
+        let s = report::mode_summary(&mode.name(), &results);
         let succ = s["success"]["count"].as_u64().unwrap_or(0) as usize;
         let coll = s["collision"]["count"].as_u64().unwrap_or(0) as usize;
         let line = serde_json::json!({ "sweep": key, "value": v, "tuning_seed": tuning_seed, "summary": s });

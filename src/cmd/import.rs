@@ -6,7 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use depthgen_datasets::Split;
 use depthgen_datasets::import::folders::{FolderSource, Layout, RgbdOptions};
 use depthgen_datasets::import::nyu::{NyuDepth, NyuLabeled};
-use depthgen_datasets::import::testdata::{synthetic_frame, write_labeled_mat_with};
+use depthgen_datasets::import::testdata::SyntheticLabeledSet;
 use depthgen_datasets::import::{Crop, FrameSource, ImportSettings, import};
 use depthgen_deploy::CollisionModel;
 
@@ -407,45 +407,12 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
         ..ImportSettings::default()
     };
     let n = args.frames as usize;
-    let mat = dir.join("nyu_depth_v2_labeled.mat");
-    let splits = dir.join("splits.mat");
-    let scenes: Vec<String> = (0..n).map(|i| format!("scene_{:04}", i / 3)).collect();
-    // What the synthetic files were written with: a kept folder holding the same is reused.
-    let marker = dir.join("synthetic.json");
-    let written_with = serde_json::json!({
-        "frames": n,
-        "size": [640, 480],
-        "source_deflate": !args.uncompressed,
-        "generator": env!("CARGO_PKG_VERSION"),
-    })
-    .to_string();
-    let reusable = std::fs::read_to_string(&marker).is_ok_and(|s| s == written_with)
-        && mat.is_file()
-        && splits.is_file();
     let started = Instant::now();
-    if !reusable {
-        // A marker from an earlier run must not outlive the files it describes.
-        if marker.exists() {
-            std::fs::remove_file(&marker)
-                .with_context(|| format!("removing {}", marker.display()))?;
-        }
-        write_labeled_mat_with(&mat, (640, 480), &scenes, !args.uncompressed, |i| {
-            let (rgb, depth) = synthetic_frame(640, 480, i, false);
-            let (_, raw) = synthetic_frame(640, 480, i, true);
-            (rgb, depth, raw)
-        })
+    let set = SyntheticLabeledSet::in_folder(dir, n, !args.uncompressed);
+    let reusable = set
+        .write(args.keep.is_some())
         .context("writing the synthetic labeled set")?;
-        let (train, test): (Vec<f64>, Vec<f64>) = (1..=n)
-            .map(|i| i as f64)
-            .partition(|&i| ((i as usize - 1) / 3) % 5 != 4);
-        depthgen_datasets::import::testdata::write_v5_mat(
-            &splits,
-            &[("trainNdxs", &train), ("testNdxs", &test)],
-        )?;
-        if args.keep.is_some() {
-            depthgen_datasets::fsio::write_atomic(&marker, written_with.as_bytes())?;
-        }
-    }
+    let (mat, splits) = (&set.mat, &set.splits);
     let write_s = started.elapsed().as_secs_f64();
     let out = dir.join("imported");
     if out.exists() {
@@ -453,13 +420,13 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     }
     let started = Instant::now();
     let cpu_before = super::bench::process_cpu_s();
-    let source = NyuLabeled::open(&mat, &splits, NyuDepth::Raw)?;
+    let source = NyuLabeled::open(mat, splits, NyuDepth::Raw)?;
     let open_s = started.elapsed().as_secs_f64();
     let summary = import(&source, &settings, &out, false, &|_| {})?;
     let import_s = started.elapsed().as_secs_f64();
     let cpu_s = super::bench::process_cpu_s_since(cpu_before);
     let bytes: u64 = summary.manifest.sequences.iter().map(|s| s.bytes).sum();
-    let mat_bytes = std::fs::metadata(&mat).map(|m| m.len()).unwrap_or(0);
+    let mat_bytes = std::fs::metadata(mat).map(|m| m.len()).unwrap_or(0);
     let line = serde_json::json!({
         "bench": "import_nyu_labeled",
         "frames": n,

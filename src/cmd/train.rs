@@ -333,27 +333,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .with_context(|| format!("evaluating {}", args.run.display()))?;
     let split = format!("{:?}", args.split).to_lowercase();
     let nyu = is_nyu(&args.data);
-    let name = if rc.baseline {
-        "scratch baseline"
-    } else {
-        "model"
-    };
-    let json = serde_json::json!({
-        "run": args.run.display().to_string(),
-        "data": args.data.display().to_string(),
-        "split": split,
-        "model": name,
-        "encoder": rc.config.encoder,
-        "decoder": rc.config.decoder,
-        "loss": ev.loss,
-        "metrics": ev.metrics,
-        "constant_mean_baseline": ev.baseline,
-        "published_depth_anything_s_nyu": nyu.then(|| serde_json::json!({
-            "delta1": DA_S_NYU.0, "abs_rel": DA_S_NYU.1, "rmse_m": DA_S_NYU.2,
-            "note": "full-resolution depth maps; metrics.depth is over 4x7 grid minima",
-        })),
-        "versions": trainer::versions(),
-    });
+    let name = report::model_name(&rc);
+    let json = report::eval_json(&rc, (&args.run, &args.data), &split, &ev, nyu);
     let out = args.run.join(format!("eval-{split}.json"));
     depthgen_datasets::fsio::write_atomic(&out, &serde_json::to_vec_pretty(&json)?)
         .with_context(|| format!("writing {}", out.display()))?;
@@ -368,95 +349,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         &title,
     )
     .context("writing panels")?;
-    let mut seen = Vec::new();
-    for s in &samples {
-        if !seen.contains(&s.sequence) && seen.len() < 4 {
-            seen.push(s.sequence);
-            let index = data.sequences[s.sequence].index;
-            report::save_sequence_curves(
-                &args.run.join(format!("errors-{split}-seq{index:05}.png")),
-                &data,
-                &samples,
-                &ev.predictions,
-                s.sequence,
-                &format!("{name} - error of the grid min, mean, max - sequence {index}"),
-            )
-            .context("writing error curves")?;
-        }
-    }
+    report::save_error_curves(&args.run, (&split, name), &data, &samples, &ev.predictions)
+        .context("writing error curves")?;
     if !args.quiet {
-        let (m, b) = (&ev.metrics, &ev.baseline);
-        outln!(
-            "{name} on {split} ({} windows)        model   constant-mean",
-            m.samples
-        );
-        for (label, a, c) in [
-            ("grid MAE, m", m.mae_m, b.mae_m),
-            ("min error, m", m.min_error_m, b.min_error_m),
-            ("mean error, m", m.mean_error_m, b.mean_error_m),
-            ("max error, m", m.max_error_m, b.max_error_m),
-            ("AbsRel", m.abs_rel, b.abs_rel),
-            ("RMSE, m", m.rmse_m, b.rmse_m),
-            ("delta<1.25", m.delta1, b.delta1),
-            ("d error, m", m.d_error_m, b.d_error_m),
-        ] {
-            outln!("  {label:<16} {a:>10.4} {c:>12.4}");
-        }
-        for (bm, bb) in m.bands.iter().zip(&b.bands) {
-            outln!(
-                "  band {:>4.1}-{:<4.1} m  {:>10.4} {:>12.4}  ({} cells)",
-                bm.lo_m,
-                bm.hi_m,
-                bm.mae_m,
-                bb.mae_m,
-                bm.cells
-            );
-        }
-        let (d, bd) = (&m.depth, &b.depth);
-        outln!(
-            "standard depth metrics over {} measured cells (target in (1e-3, 10] m; 4x7 grid minima, not pixels)",
-            d.cells
-        );
-        outln!(
-            "  {:<16} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}",
-            "",
-            "AbsRel",
-            "RMSE",
-            "log10",
-            "d1",
-            "d2",
-            "d3"
-        );
-        for (label, x) in [("model", d), ("constant-mean", bd)] {
-            outln!(
-                "  {label:<16} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4}",
-                x.abs_rel,
-                x.rmse_m,
-                x.log10,
-                x.delta1,
-                x.delta2,
-                x.delta3
-            );
-        }
-        if nyu {
-            outln!(
-                "  {:<16} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8}   published, on full-resolution NYU depth maps: not the same quantity",
-                "Depth-Anything-S",
-                DA_S_NYU.1,
-                DA_S_NYU.2,
-                "-",
-                DA_S_NYU.0,
-                "-",
-                "-"
-            );
-        }
+        out!("{}", report::eval_table(name, &split, &ev, nyu));
         outln!("wrote {}", out.display());
     }
     Ok(())
 }
-
-/// Depth-Anything-S (metric, fine-tuned) on NYU Depth V2 as published: (delta1, AbsRel, RMSE m).
-const DA_S_NYU: (f64, f64, f64) = (0.961, 0.073, 0.261);
 
 /// True when the dataset in `dir` was imported from NYU Depth V2 (any of its layouts).
 fn is_nyu(dir: &std::path::Path) -> bool {

@@ -284,6 +284,87 @@ fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>,
         .collect()
 }
 
+/// Block `p` (a tensor-name prefix ending in '.') of either layout; None when any of its
+/// tensors is missing (each is already recorded by name in `w.missing`).
+fn take_block(w: &mut Weights, layout: Layout, p: &str) -> Result<Option<Block>, EncoderError> {
+    let mut t = |n: &str| w.take(&format!("{p}{n}"));
+    let lin =
+        |wt: Option<Tensor>, b: Option<Tensor>| wt.zip(b).map(|(a, b)| Linear::new(a, Some(b)));
+    let ln = |wt: Option<Tensor>, b: Option<Tensor>| {
+        wt.zip(b).map(|(a, b)| LayerNorm::new(a, b, LN_EPS))
+    };
+    let norm1 = ln(t("norm1.weight"), t("norm1.bias"));
+    let norm2 = ln(t("norm2.weight"), t("norm2.bias"));
+    let fc1 = lin(t("mlp.fc1.weight"), t("mlp.fc1.bias"));
+    let fc2 = lin(t("mlp.fc2.weight"), t("mlp.fc2.bias"));
+    let (qkv, proj, ls1, ls2) = match layout {
+        Layout::Official => (
+            lin(t("attn.qkv.weight"), t("attn.qkv.bias")),
+            lin(t("attn.proj.weight"), t("attn.proj.bias")),
+            t("ls1.gamma"),
+            t("ls2.gamma"),
+        ),
+        Layout::Transformers => (
+            transformers_qkv(&mut t)?,
+            lin(
+                t("attention.output.dense.weight"),
+                t("attention.output.dense.bias"),
+            ),
+            t("layer_scale1.lambda1"),
+            t("layer_scale2.lambda1"),
+        ),
+    };
+    let (
+        Some(norm1),
+        Some(qkv),
+        Some(proj),
+        Some(ls1),
+        Some(norm2),
+        Some(fc1),
+        Some(fc2),
+        Some(ls2),
+    ) = (norm1, qkv, proj, ls1, norm2, fc1, fc2, ls2)
+    else {
+        return Ok(None);
+    };
+    Ok(Some(Block {
+        norm1,
+        qkv: Dense::new(&qkv)?,
+        proj: Dense::new(&proj)?,
+        ls1,
+        norm2,
+        fc1: Dense::new(&fc1)?,
+        fc2: Dense::new(&fc2)?,
+        ls2,
+    }))
+}
+
+/// transformers' separate query, key and value layers fused into one qkv layer (the official
+/// layout's), in that order.
+fn transformers_qkv(
+    t: &mut dyn FnMut(&str) -> Option<Tensor>,
+) -> Result<Option<Linear>, EncoderError> {
+    let q = (
+        t("attention.attention.query.weight"),
+        t("attention.attention.query.bias"),
+    );
+    let k = (
+        t("attention.attention.key.weight"),
+        t("attention.attention.key.bias"),
+    );
+    let v = (
+        t("attention.attention.value.weight"),
+        t("attention.attention.value.bias"),
+    );
+    Ok(match (q, k, v) {
+        ((Some(qw), Some(qb)), (Some(kw), Some(kb)), (Some(vw), Some(vb))) => Some(Linear::new(
+            Tensor::cat(&[qw, kw, vw], 0)?,
+            Some(Tensor::cat(&[qb, kb, vb], 0)?),
+        )),
+        _ => None,
+    })
+}
+
 /// Blocks a checkpoint holds: one more than the largest `{prefix}{i}.` index any tensor names.
 fn block_count<'a>(names: impl Iterator<Item = &'a String>, prefix: &str) -> usize {
     names
@@ -561,79 +642,8 @@ impl Encoder {
         // that tensor's name, not as a shorter model.
         let present = block_count(w.tensors.keys(), block_prefix);
         for i in 0..present {
-            let p = format!("{block_prefix}{i}.");
-            let mut t = |n: &str| w.take(&format!("{p}{n}"));
-            let lin = |wt: Option<Tensor>, b: Option<Tensor>| {
-                wt.zip(b).map(|(a, b)| Linear::new(a, Some(b)))
-            };
-            let ln = |wt: Option<Tensor>, b: Option<Tensor>| {
-                wt.zip(b).map(|(a, b)| LayerNorm::new(a, b, LN_EPS))
-            };
-            let norm1 = ln(t("norm1.weight"), t("norm1.bias"));
-            let norm2 = ln(t("norm2.weight"), t("norm2.bias"));
-            let fc1 = lin(t("mlp.fc1.weight"), t("mlp.fc1.bias"));
-            let fc2 = lin(t("mlp.fc2.weight"), t("mlp.fc2.bias"));
-            let (qkv, proj, ls1, ls2) = match layout {
-                Layout::Official => (
-                    lin(t("attn.qkv.weight"), t("attn.qkv.bias")),
-                    lin(t("attn.proj.weight"), t("attn.proj.bias")),
-                    t("ls1.gamma"),
-                    t("ls2.gamma"),
-                ),
-                Layout::Transformers => {
-                    let q = (
-                        t("attention.attention.query.weight"),
-                        t("attention.attention.query.bias"),
-                    );
-                    let k = (
-                        t("attention.attention.key.weight"),
-                        t("attention.attention.key.bias"),
-                    );
-                    let v = (
-                        t("attention.attention.value.weight"),
-                        t("attention.attention.value.bias"),
-                    );
-                    let fused = match (q, k, v) {
-                        ((Some(qw), Some(qb)), (Some(kw), Some(kb)), (Some(vw), Some(vb))) => {
-                            Some(Linear::new(
-                                Tensor::cat(&[qw, kw, vw], 0)?,
-                                Some(Tensor::cat(&[qb, kb, vb], 0)?),
-                            ))
-                        }
-                        _ => None,
-                    };
-                    (
-                        fused,
-                        lin(
-                            t("attention.output.dense.weight"),
-                            t("attention.output.dense.bias"),
-                        ),
-                        t("layer_scale1.lambda1"),
-                        t("layer_scale2.lambda1"),
-                    )
-                }
-            };
-            if let (
-                Some(norm1),
-                Some(qkv),
-                Some(proj),
-                Some(ls1),
-                Some(norm2),
-                Some(fc1),
-                Some(fc2),
-                Some(ls2),
-            ) = (norm1, qkv, proj, ls1, norm2, fc1, fc2, ls2)
-            {
-                blocks.push(Block {
-                    norm1,
-                    qkv: Dense::new(&qkv)?,
-                    proj: Dense::new(&proj)?,
-                    ls1,
-                    norm2,
-                    fc1: Dense::new(&fc1)?,
-                    fc2: Dense::new(&fc2)?,
-                    ls2,
-                });
+            if let Some(block) = take_block(w, layout, &format!("{block_prefix}{i}."))? {
+                blocks.push(block);
             }
         }
         let needed = cfg.version.blocks().iter().copied().max().unwrap_or(0) + 1;
@@ -649,6 +659,17 @@ impl Encoder {
         else {
             return Ok(None);
         };
+        Self::assemble(cfg, [cls, pos, pw, pb, nw, nb], blocks, device).map(Some)
+    }
+
+    /// The encoder from its embedding tensors (cls, pos, patch weight, patch bias, norm weight,
+    /// norm bias) and blocks, after checking the position grid and the heads.
+    fn assemble(
+        cfg: EncoderConfig,
+        [cls, pos, pw, pb, nw, nb]: [Tensor; 6],
+        blocks: Vec<Block>,
+        device: &Device,
+    ) -> Result<Self, EncoderError> {
         let dim = cls.dim(D::Minus1)?;
         let positions = pos.dim(1)? - 1;
         let grid = (positions as f64).sqrt().round() as usize;
@@ -667,7 +688,7 @@ impl Encoder {
         let pos = pos.reshape((1 + positions, dim))?;
         let cls_pos = pos.i(0..1)?.reshape((1, 1, dim))?;
         let pos_grid: Vec<f32> = pos.i(1..)?.flatten_all()?.to_vec1()?;
-        Ok(Some(Self {
+        Ok(Self {
             cfg,
             dim,
             heads,
@@ -681,7 +702,7 @@ impl Encoder {
             norm: LayerNorm::new(nw, nb, LN_EPS),
             pos_cache: Mutex::new(HashMap::new()),
             device: device.clone(),
-        }))
+        })
     }
 
     /// The weights as plain row-major arrays (linear layers as (in, out)), for export.

@@ -165,16 +165,12 @@ pub fn build_cache(
                 )
             })
             .unwrap_or_else(|| "none".into());
-        encode_sequence(
-            &encoder,
-            &mut reader,
-            &path,
-            &entry.sha256,
-            &id,
-            &augmentation,
-            opts,
-            device,
-        )?;
+        let origin = FeatureOrigin {
+            source_sha256: &entry.sha256,
+            id: &id,
+            augmentation: &augmentation,
+        };
+        encode_sequence(&encoder, &mut reader, &path, origin, opts, device)?;
         report.written += 1;
         report.frames += u64::from(entry.record.frames);
     }
@@ -220,53 +216,30 @@ impl Drop for Temporaries {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Where a sequence's features come from: its source hash, the encoder id, the augmentation.
+struct FeatureOrigin<'a> {
+    source_sha256: &'a str,
+    id: &'a str,
+    augmentation: &'a str,
+}
+
+/// Encodes every frame of `reader` into the features file `path`: the safetensors header (shapes
+/// known from the frame count), the time stamps, then the feature data streamed batch by batch;
+/// written under a temporary name renamed into place.
 fn encode_sequence(
     encoder: &Encoder,
     reader: &mut SequenceReader,
     path: &Path,
-    source_sha256: &str,
-    id: &str,
-    augmentation: &str,
+    origin: FeatureOrigin<'_>,
     opts: &FeatureOptions,
     device: &Device,
 ) -> Result<(), FeatureError> {
     let frames = reader.len();
-    let (ih, iw) = opts.input;
-    let (h, w, c) = (ih / 14, iw / 14, encoder.dim());
     let names: Vec<String> = match opts.layers {
         Layers::Last => vec!["features".into()],
         Layers::All => (0..4).map(|i| format!("layer{i}")).collect(),
     };
-    let (dtype, width) = match opts.precision {
-        Precision::F16 => ("F16", 2),
-        Precision::F32 => ("F32", 4),
-    };
-    // Header first (shapes known from the frame count), then the data streamed batch by batch.
-    let per_frame = c * h * w * width;
-    let mut entries = vec![Entry {
-        name: "timestamps_ns",
-        dtype: "I64",
-        shape: vec![frames],
-        bytes: frames * 8,
-    }];
-    entries.extend(names.iter().map(|name| Entry {
-        name,
-        dtype,
-        shape: vec![frames, c, h, w],
-        bytes: frames * per_frame,
-    }));
-    let head = safetensors_header::encode(
-        &entries,
-        serde_json::json!({
-            "encoder_id": id,
-            "source_sha256": source_sha256,
-            "augmentation": augmentation,
-            "input": format!("{ih}x{iw}"),
-            "layers": names.join(","),
-            "compute": opts.compute,
-        }),
-    );
+    let head = features_header(encoder.dim(), frames, &names, &origin, opts);
     let tmp = depthgen_datasets::fsio::temp_path(path);
     let mut temporaries = Temporaries {
         paths: vec![tmp.clone()],
@@ -286,11 +259,90 @@ fn encode_sequence(
         let f = File::create(&p).map_err(io(&p))?;
         layer_files.push((p, BufWriter::new(f)));
     }
+    encode_batches(
+        encoder,
+        reader,
+        opts,
+        device,
+        (&tmp, &mut out),
+        &mut layer_files,
+    )?;
+    for (p, mut f) in layer_files {
+        f.flush().map_err(io(&p))?;
+        drop(f);
+        let mut src = File::open(&p).map_err(io(&p))?;
+        std::io::copy(&mut src, &mut out).map_err(io(&tmp))?;
+        std::fs::remove_file(&p).map_err(io(&p))?;
+    }
+    out.flush().map_err(io(&tmp))?;
+    out.into_inner()
+        .map_err(|e| FeatureError::Io {
+            path: tmp.clone(),
+            source: e.into_error(),
+        })?
+        .sync_all()
+        .map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    temporaries.keep();
+    Ok(())
+}
+
+/// The safetensors header of a features file: time stamps, then one (frames, c, h, w) tensor
+/// per layer, with the encoder id, source hash and settings as metadata.
+fn features_header(
+    c: usize,
+    frames: usize,
+    names: &[String],
+    origin: &FeatureOrigin<'_>,
+    opts: &FeatureOptions,
+) -> Vec<u8> {
+    let (ih, iw) = opts.input;
+    let (h, w) = (ih / 14, iw / 14);
+    let (dtype, width) = match opts.precision {
+        Precision::F16 => ("F16", 2),
+        Precision::F32 => ("F32", 4),
+    };
+    let per_frame = c * h * w * width;
+    let mut entries = vec![Entry {
+        name: "timestamps_ns",
+        dtype: "I64",
+        shape: vec![frames],
+        bytes: frames * 8,
+    }];
+    entries.extend(names.iter().map(|name| Entry {
+        name,
+        dtype,
+        shape: vec![frames, c, h, w],
+        bytes: frames * per_frame,
+    }));
+    safetensors_header::encode(
+        &entries,
+        serde_json::json!({
+            "encoder_id": origin.id,
+            "source_sha256": origin.source_sha256,
+            "augmentation": origin.augmentation,
+            "input": format!("{ih}x{iw}"),
+            "layers": names.join(","),
+            "compute": opts.compute,
+        }),
+    )
+}
+
+/// Runs the encoder over every batch: a second thread reads, decodes and resizes the next batch
+/// while the encoder runs this one. The first layer goes to `out`, the others to `layer_files`.
+fn encode_batches(
+    encoder: &Encoder,
+    reader: &mut SequenceReader,
+    opts: &FeatureOptions,
+    device: &Device,
+    (tmp, out): (&Path, &mut BufWriter<File>),
+    layer_files: &mut [(PathBuf, BufWriter<File>)],
+) -> Result<(), FeatureError> {
+    let frames = reader.len();
     let layer_index: Vec<usize> = match opts.layers {
         Layers::Last => vec![3],
         Layers::All => vec![0, 1, 2, 3],
     };
-    // A second thread reads, decodes and resizes the next batch while the encoder runs this one.
     let step = opts.batch.max(1);
     let input = opts.input;
     std::thread::scope(|scope| -> Result<(), FeatureError> {
@@ -312,36 +364,15 @@ fn encode_sequence(
             for (slot, &li) in layer_index.iter().enumerate() {
                 let bytes = tensor_bytes(&layers[li], opts.precision)?;
                 if slot == 0 {
-                    out.write_all(&bytes).map_err(io(&tmp))?;
+                    out.write_all(&bytes).map_err(io(tmp))?;
                 } else {
-                    layer_files[slot - 1]
-                        .1
-                        .write_all(&bytes)
-                        .map_err(io(&tmp))?;
+                    layer_files[slot - 1].1.write_all(&bytes).map_err(io(tmp))?;
                 }
             }
             (opts.progress)(n as u64);
         }
         Ok(())
-    })?;
-    for (p, mut f) in layer_files {
-        f.flush().map_err(io(&p))?;
-        drop(f);
-        let mut src = File::open(&p).map_err(io(&p))?;
-        std::io::copy(&mut src, &mut out).map_err(io(&tmp))?;
-        std::fs::remove_file(&p).map_err(io(&p))?;
-    }
-    out.flush().map_err(io(&tmp))?;
-    out.into_inner()
-        .map_err(|e| FeatureError::Io {
-            path: tmp.clone(),
-            source: e.into_error(),
-        })?
-        .sync_all()
-        .map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))?;
-    temporaries.keep();
-    Ok(())
+    })
 }
 
 /// Frames `range` of `reader` as one preprocessed encoder batch (N, 3, h, w).

@@ -8,6 +8,7 @@ use depthgen_datasets::viz::{self, BLACK, Canvas, WHITE};
 use depthgen_datasets::{DatasetError, SequenceReader};
 
 use crate::data::{Sample, TrainData};
+use crate::trainer::{Evaluation, RunConfig};
 use depthgen_plot::{self as plot, Axis, LineChart, Panel, PlotError, Series};
 
 const THUMB_W: usize = 280;
@@ -165,4 +166,135 @@ pub fn save_sequence_curves(
     );
     chart.x_axis = Axis::Integer;
     plot::save_png(path, &[Panel::Line(chart)], &plot::Layout::column())
+}
+
+/// Depth-Anything-S (metric, fine-tuned) on NYU Depth V2 as published: (delta1, AbsRel, RMSE m).
+pub const DA_S_NYU: (f64, f64, f64) = (0.961, 0.073, 0.261);
+
+/// What a run is called in reports.
+pub fn model_name(rc: &RunConfig) -> &'static str {
+    if rc.baseline {
+        "scratch baseline"
+    } else {
+        "model"
+    }
+}
+
+/// `eval-<split>.json`: the metrics beside the constant mean's, with the run's settings and
+/// versions; the published Depth-Anything-S figures for NYU data.
+pub fn eval_json(
+    rc: &RunConfig,
+    (run, data): (&Path, &Path),
+    split: &str,
+    ev: &Evaluation,
+    nyu: bool,
+) -> serde_json::Value {
+    serde_json::json!({
+        "run": run.display().to_string(),
+        "data": data.display().to_string(),
+        "split": split,
+        "model": model_name(rc),
+        "encoder": rc.config.encoder,
+        "decoder": rc.config.decoder,
+        "loss": ev.loss,
+        "metrics": ev.metrics,
+        "constant_mean_baseline": ev.baseline,
+        "published_depth_anything_s_nyu": nyu.then(|| serde_json::json!({
+            "delta1": DA_S_NYU.0, "abs_rel": DA_S_NYU.1, "rmse_m": DA_S_NYU.2,
+            "note": "full-resolution depth maps; metrics.depth is over 4x7 grid minima",
+        })),
+        "versions": crate::trainer::versions(),
+    })
+}
+
+/// `errors-<split>-seqNNNNN.png` (fig. 2.11) for the first four sequences `samples` visit.
+pub fn save_error_curves(
+    run: &Path,
+    (split, name): (&str, &str),
+    data: &TrainData,
+    samples: &[Sample],
+    predictions: &[f32],
+) -> Result<(), PlotError> {
+    let mut seen = Vec::new();
+    for s in samples {
+        if !seen.contains(&s.sequence) && seen.len() < 4 {
+            seen.push(s.sequence);
+            let index = data.sequences[s.sequence].index;
+            save_sequence_curves(
+                &run.join(format!("errors-{split}-seq{index:05}.png")),
+                data,
+                samples,
+                predictions,
+                s.sequence,
+                &format!("{name} - error of the grid min, mean, max - sequence {index}"),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// The terminal table of `depthgen eval`: grid errors and bands against the constant mean,
+/// then the standard depth metrics over the grid cells; one line each, newline-terminated.
+pub fn eval_table(name: &str, split: &str, ev: &Evaluation, nyu: bool) -> String {
+    use std::fmt::Write as _;
+    let (m, b) = (&ev.metrics, &ev.baseline);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{name} on {split} ({} windows)        model   constant-mean",
+        m.samples
+    );
+    for (label, a, c) in [
+        ("grid MAE, m", m.mae_m, b.mae_m),
+        ("min error, m", m.min_error_m, b.min_error_m),
+        ("mean error, m", m.mean_error_m, b.mean_error_m),
+        ("max error, m", m.max_error_m, b.max_error_m),
+        ("AbsRel", m.abs_rel, b.abs_rel),
+        ("RMSE, m", m.rmse_m, b.rmse_m),
+        ("delta<1.25", m.delta1, b.delta1),
+        ("d error, m", m.d_error_m, b.d_error_m),
+    ] {
+        let _ = writeln!(s, "  {label:<16} {a:>10.4} {c:>12.4}");
+    }
+    for (bm, bb) in m.bands.iter().zip(&b.bands) {
+        let _ = writeln!(
+            s,
+            "  band {:>4.1}-{:<4.1} m  {:>10.4} {:>12.4}  ({} cells)",
+            bm.lo_m, bm.hi_m, bm.mae_m, bb.mae_m, bm.cells
+        );
+    }
+    s.push_str(&depth_metrics_table(ev, nyu));
+    s
+}
+
+/// The standard depth metrics of the model and the constant mean (and the published figures).
+fn depth_metrics_table(ev: &Evaluation, nyu: bool) -> String {
+    use std::fmt::Write as _;
+    let (d, bd) = (&ev.metrics.depth, &ev.baseline.depth);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "standard depth metrics over {} measured cells (target in (1e-3, 10] m; 4x7 grid minima, not pixels)",
+        d.cells
+    );
+    let _ = writeln!(
+        s,
+        "  {:<16} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}",
+        "", "AbsRel", "RMSE", "log10", "d1", "d2", "d3"
+    );
+    for (label, x) in [("model", d), ("constant-mean", bd)] {
+        let _ = writeln!(
+            s,
+            "  {label:<16} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4}",
+            x.abs_rel, x.rmse_m, x.log10, x.delta1, x.delta2, x.delta3
+        );
+    }
+    if nyu {
+        let _ = writeln!(
+            s,
+            "  {:<16} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8}   published, on full-resolution NYU depth maps: not the same quantity",
+            "Depth-Anything-S", DA_S_NYU.1, DA_S_NYU.2, "-", DA_S_NYU.0, "-", "-"
+        );
+    }
+    s
 }

@@ -206,7 +206,7 @@ pub fn data_source(cfg: &TrainConfig, dir: &Path) -> Result<data::Source, TrainE
     })
 }
 
-/// The bins b_k over the label range of the dataset (DESIGN.md: 0.01 .. 10 m).
+/// The bins b_k over the label range of the dataset (ARCHITECTURE.md "Model": 0.01 .. 10 m).
 pub fn bins_m(cfg: &TrainConfig, data: &TrainData) -> Vec<f64> {
     let m = &data.collision_model;
     depthgen_deploy::collision::depth_bins(cfg.bins, m.min_depth_m, m.max_depth_m)
@@ -586,7 +586,9 @@ pub fn training_device(gpu: bool) -> Result<Device, TrainError> {
     }
 }
 
-/// Trains (or resumes) the run in `run_dir` on the dataset in `data_dir`.
+/// Trains (or resumes) the run in `run_dir` on the dataset in `data_dir`: set-up (samples,
+/// bins, loss inputs, the fresh or resumed state), then one epoch at a time, each ending in a
+/// checkpoint.
 pub fn train(
     cfg: &TrainConfig,
     data_dir: &Path,
@@ -602,7 +604,92 @@ pub fn train(
     let bins_m = bins_m(cfg, data);
     let bins = bins_tensor(&bins_m, &ad);
     let bins_eval = bins_tensor(&bins_m, &device);
+    let train_samples = training_samples(cfg, data)?;
+    let val_samples = data::samples(data, Split::Val, cfg.history, cfg.stride);
+    let baseline = constant_baseline(data, &train_samples);
+    let li = LossInputs {
+        kind: cfg.loss,
+        bins: &bins,
+        bins_m: &bins_m,
+        band_weights: band_weights(data, &train_samples),
+    };
+    std::fs::create_dir_all(run_dir)
+        .map_err(|e| run_error(run_dir, format!("creating run folder: {e}")))?;
+    let model = DepthModel::seeded(&ad, &shape, cfg.seed);
+    let parameters = optim::trainable_count(&model);
+    let run_config = new_run_config(cfg, (data_dir, data), shape, &bins_m, parameters);
+    let (mut model, mut adamw, mut history, start_epoch) =
+        fresh_or_resumed(cfg, run_dir, opts.resume, &run_config, model, &device)?;
+    fsio::write_atomic(
+        &run_dir.join("config.json"),
+        &serde_json::to_vec_pretty(&run_config).expect("config serialises"),
+    )?;
+    let steps_per_epoch = train_samples.len().div_ceil(cfg.batch) as u64;
+    let ctx = EpochContext {
+        cfg,
+        data,
+        train_samples: &train_samples,
+        val_samples: &val_samples,
+        li: &li,
+        li_eval: &LossInputs {
+            bins: &bins_eval,
+            ..li
+        },
+        baseline: &baseline,
+        device: &device,
+        ad: &ad,
+        steps_per_epoch,
+        total_steps: steps_per_epoch * cfg.epochs as u64,
+    };
+    for (epochs_this_call, epoch) in (start_epoch..cfg.epochs).enumerate() {
+        if opts
+            .stop_after_epochs
+            .is_some_and(|n| epochs_this_call >= n)
+        {
+            break;
+        }
+        let line;
+        (model, line) = run_epoch(&ctx, model, &mut adamw, epoch, progress)?;
+        let (train_loss, val_loss) = (line.train_loss, line.val_loss);
+        history.push(line);
+        save_checkpoint(run_dir, &run_config, &model, &adamw, epoch + 1, &history)?;
+        progress(Progress::EpochDone {
+            epoch,
+            train_loss,
+            val_loss,
+        });
+    }
+    Ok(TrainReport {
+        run_dir: run_dir.to_path_buf(),
+        epochs_done: history.len(),
+        history,
+        parameters,
+    })
+}
 
+/// The run's `config.json`: settings, model shape, bins, the dataset it trains on, versions.
+fn new_run_config(
+    cfg: &TrainConfig,
+    (data_dir, data): (&Path, &TrainData),
+    shape: ModelShape,
+    bins_m: &[f64],
+    parameters: usize,
+) -> RunConfig {
+    RunConfig {
+        config: cfg.clone(),
+        shape,
+        bins_m: bins_m.to_vec(),
+        data_dir: data_dir.display().to_string(),
+        data_seed: data.data_seed,
+        data_config_hash: data.data_config_hash.clone(),
+        parameters,
+        versions: versions(),
+        baseline: cfg.encoder == EncoderKind::Scratch,
+    }
+}
+
+/// The training windows, at most `max_train_samples` of them (a seeded subset, in order).
+fn training_samples(cfg: &TrainConfig, data: &TrainData) -> Result<Vec<Sample>, TrainError> {
     let mut train_samples = data::samples(data, Split::Train, cfg.history, cfg.stride);
     if train_samples.is_empty() {
         return Err(TrainError::Config(format!(
@@ -619,180 +706,159 @@ pub fn train(
         train_samples.truncate(max);
         train_samples.sort_by_key(|s| (s.sequence, s.frame));
     }
-    let val_samples = data::samples(data, Split::Val, cfg.history, cfg.stride);
-    let baseline = constant_baseline(data, &train_samples);
-    let li = LossInputs {
-        kind: cfg.loss,
-        bins: &bins,
-        bins_m: &bins_m,
-        band_weights: band_weights(data, &train_samples),
-    };
-    let li_eval = LossInputs {
-        bins: &bins_eval,
-        ..li
-    };
+    Ok(train_samples)
+}
 
-    std::fs::create_dir_all(run_dir)
-        .map_err(|e| run_error(run_dir, format!("creating run folder: {e}")))?;
+/// The fresh state (`model`, a new optimiser, epoch 0), or with `resume` the run's checkpoint,
+/// which must have been made with the same settings. A checkpoint without `resume` is refused.
+fn fresh_or_resumed(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    resume: bool,
+    run_config: &RunConfig,
+    model: DepthModel,
+    device: &Device,
+) -> Result<(DepthModel, AdamW, Vec<EpochMetrics>, usize), TrainError> {
     let ckpt_path = run_dir.join("checkpoint.safetensors");
-    let config_path = run_dir.join("config.json");
-    let run_config = RunConfig {
-        config: cfg.clone(),
-        shape,
-        bins_m: bins_m.clone(),
-        data_dir: data_dir.display().to_string(),
-        data_seed: data.data_seed,
-        data_config_hash: data.data_config_hash.clone(),
-        parameters: 0,
-        versions: versions(),
-        baseline: cfg.encoder == EncoderKind::Scratch,
-    };
-
-    // Fresh or resumed state.
-    let mut model = DepthModel::seeded(&ad, &shape, cfg.seed);
-    let parameters = optim::trainable_count(&model);
-    let run_config = RunConfig {
-        parameters,
-        ..run_config
-    };
-    let mut adamw = AdamW::new(cfg.adamw);
-    let mut history: Vec<EpochMetrics> = Vec::new();
-    let mut start_epoch = 0;
-    if opts.resume && ckpt_path.exists() {
-        let text = std::fs::read_to_string(&config_path)
-            .map_err(|e| run_error(&config_path, format!("reading: {e}")))?;
-        let old: RunConfig = serde_json::from_str(&text)
-            .map_err(|e| run_error(&config_path, format!("not a run config: {e}")))?;
-        // Every setting, the epoch count included (it shapes the learning-rate schedule), must
-        // match: a resumed run repeats an uninterrupted one exactly.
-        if old.config != run_config.config || old.shape != run_config.shape {
-            let as_json = |c: &RunConfig| serde_json::json!({"config": c.config, "shape": c.shape});
-            let differences = depthgen_datasets::manifest::json_differences(
-                &as_json(&old),
-                &as_json(&run_config),
-                8,
-            )
-            .join(", ");
-            return Err(run_error(
-                &config_path,
-                format!(
-                    "--resume with other settings than the run was started with ({differences}); resume with the run's own settings, or train into another --out"
-                ),
-            ));
-        }
-        let (tensors, meta) = read_safetensors(&ckpt_path)?;
-        let epoch: usize = meta
-            .get("epoch")
-            .and_then(|e| e.parse().ok())
-            .ok_or_else(|| run_error(&ckpt_path, "checkpoint has no epoch"))?;
-        let step: u64 = meta
-            .get("step")
-            .and_then(|e| e.parse().ok())
-            .ok_or_else(|| run_error(&ckpt_path, "checkpoint has no step"))?;
-        let (weights, moments): (BTreeMap<_, _>, BTreeMap<_, _>) = tensors
-            .into_iter()
-            .partition(|(n, _)| n.starts_with("model."));
-        let weights: BTreeMap<String, NamedTensor> = weights
-            .into_iter()
-            .map(|(n, t)| (n["model.".len()..].to_string(), t))
-            .collect();
-        model = optim::load_named(model, &weights).map_err(|e| run_error(&ckpt_path, e))?;
-        adamw = AdamW::import(cfg.adamw, step, &moments, &device)
-            .map_err(|e| run_error(&ckpt_path, e))?;
-        history = read_metrics(&run_dir.join("metrics.jsonl"))?;
-        history.truncate(epoch);
-        start_epoch = epoch;
-    } else if ckpt_path.exists() {
+    if !ckpt_path.exists() {
+        return Ok((model, AdamW::new(cfg.adamw), Vec::new(), 0));
+    }
+    if !resume {
         return Err(run_error(
             run_dir,
             "holds a run already: pass --resume to continue it, or choose another --out",
         ));
     }
-    fsio::write_atomic(
-        &config_path,
-        &serde_json::to_vec_pretty(&run_config).expect("config serialises"),
-    )?;
+    check_same_settings(&run_dir.join("config.json"), run_config)?;
+    let (tensors, meta) = read_safetensors(&ckpt_path)?;
+    let epoch: usize = meta
+        .get("epoch")
+        .and_then(|e| e.parse().ok())
+        .ok_or_else(|| run_error(&ckpt_path, "checkpoint has no epoch"))?;
+    let step: u64 = meta
+        .get("step")
+        .and_then(|e| e.parse().ok())
+        .ok_or_else(|| run_error(&ckpt_path, "checkpoint has no step"))?;
+    let (weights, moments): (BTreeMap<_, _>, BTreeMap<_, _>) = tensors
+        .into_iter()
+        .partition(|(n, _)| n.starts_with("model."));
+    let weights: BTreeMap<String, NamedTensor> = weights
+        .into_iter()
+        .map(|(n, t)| (n["model.".len()..].to_string(), t))
+        .collect();
+    let model = optim::load_named(model, &weights).map_err(|e| run_error(&ckpt_path, e))?;
+    let adamw =
+        AdamW::import(cfg.adamw, step, &moments, device).map_err(|e| run_error(&ckpt_path, e))?;
+    let mut history = read_metrics(&run_dir.join("metrics.jsonl"))?;
+    history.truncate(epoch);
+    Ok((model, adamw, history, epoch))
+}
 
-    let steps_per_epoch = train_samples.len().div_ceil(cfg.batch) as u64;
-    let total_steps = steps_per_epoch * cfg.epochs as u64;
-    for (epochs_this_call, epoch) in (start_epoch..cfg.epochs).enumerate() {
-        if opts
-            .stop_after_epochs
-            .is_some_and(|n| epochs_this_call >= n)
-        {
-            break;
-        }
-        let started = Instant::now();
-        progress(Progress::Epoch {
-            epoch,
-            steps: steps_per_epoch,
-        });
-        let mut order = train_samples.clone();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(
-            cfg.seed,
-            epoch as u64 + 1,
-        ));
-        order.shuffle(&mut rng);
-        let mut loss_sum = 0.0;
-        let mut lr = cfg.lr;
-        for chunk in order.chunks(cfg.batch) {
-            lr = optim::learning_rate(
-                cfg.schedule,
-                cfg.lr,
-                adamw.step,
-                total_steps,
-                cfg.warmup_steps,
-            );
-            let loss_value;
-            (model, loss_value) = train_step(model, &mut adamw, data, chunk, cfg, &li, lr, &ad)?;
-            loss_sum += loss_value * chunk.len() as f64;
-            progress(Progress::Step { loss: loss_value });
-        }
-        let train_loss = loss_sum / train_samples.len() as f64;
-        let train_seconds = started.elapsed().as_secs_f64();
-        let (val_loss, val_mae, val_base) = if val_samples.is_empty() {
-            (None, None, None)
-        } else {
-            let ev = evaluate_samples(
-                &model.valid(),
-                data,
-                &val_samples,
-                cfg,
-                &li_eval,
-                &baseline,
-                &device,
-            );
-            (
-                Some(ev.loss),
-                Some(ev.metrics.mae_m),
-                Some(ev.baseline.mae_m),
-            )
-        };
-        let line = EpochMetrics {
-            epoch: epoch + 1,
-            step: adamw.step,
-            lr,
-            train_loss,
-            val_loss,
-            val_mae_m: val_mae,
-            val_baseline_mae_m: val_base,
-            train_samples_per_s: train_samples.len() as f64 / train_seconds,
-            seconds: started.elapsed().as_secs_f64(),
-        };
-        history.push(line);
-        save_checkpoint(run_dir, &run_config, &model, &adamw, epoch + 1, &history)?;
-        progress(Progress::EpochDone {
-            epoch,
-            train_loss,
-            val_loss,
-        });
+/// Every setting, the epoch count included (it shapes the learning-rate schedule), must match
+/// the run's `config.json`: a resumed run repeats an uninterrupted one exactly.
+fn check_same_settings(config_path: &Path, run_config: &RunConfig) -> Result<(), TrainError> {
+    let text = std::fs::read_to_string(config_path)
+        .map_err(|e| run_error(config_path, format!("reading: {e}")))?;
+    let old: RunConfig = serde_json::from_str(&text)
+        .map_err(|e| run_error(config_path, format!("not a run config: {e}")))?;
+    if old.config == run_config.config && old.shape == run_config.shape {
+        return Ok(());
     }
-    Ok(TrainReport {
-        run_dir: run_dir.to_path_buf(),
-        epochs_done: history.len(),
-        history,
-        parameters,
-    })
+    let as_json = |c: &RunConfig| serde_json::json!({"config": c.config, "shape": c.shape});
+    let differences =
+        depthgen_datasets::manifest::json_differences(&as_json(&old), &as_json(run_config), 8)
+            .join(", ");
+    Err(run_error(
+        config_path,
+        format!(
+            "--resume with other settings than the run was started with ({differences}); resume with the run's own settings, or train into another --out"
+        ),
+    ))
+}
+
+/// What every epoch reads: settings, data and samples, the loss inputs, devices, step counts.
+struct EpochContext<'a> {
+    cfg: &'a TrainConfig,
+    data: &'a TrainData,
+    train_samples: &'a [Sample],
+    val_samples: &'a [Sample],
+    li: &'a LossInputs<'a>,
+    li_eval: &'a LossInputs<'a>,
+    baseline: &'a [f32],
+    device: &'a Device,
+    ad: &'a Device,
+    steps_per_epoch: u64,
+    total_steps: u64,
+}
+
+/// One epoch: the seeded shuffle, a step per batch, then the validation metrics.
+fn run_epoch(
+    ctx: &EpochContext<'_>,
+    mut model: DepthModel,
+    adamw: &mut AdamW,
+    epoch: usize,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(DepthModel, EpochMetrics), TrainError> {
+    let cfg = ctx.cfg;
+    let started = Instant::now();
+    progress(Progress::Epoch {
+        epoch,
+        steps: ctx.steps_per_epoch,
+    });
+    let mut order = ctx.train_samples.to_vec();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(
+        cfg.seed,
+        epoch as u64 + 1,
+    ));
+    order.shuffle(&mut rng);
+    let mut loss_sum = 0.0;
+    let mut lr = cfg.lr;
+    for chunk in order.chunks(cfg.batch) {
+        lr = optim::learning_rate(
+            cfg.schedule,
+            cfg.lr,
+            adamw.step,
+            ctx.total_steps,
+            cfg.warmup_steps,
+        );
+        let loss_value;
+        (model, loss_value) = train_step(model, adamw, ctx.data, chunk, cfg, ctx.li, lr, ctx.ad)?;
+        loss_sum += loss_value * chunk.len() as f64;
+        progress(Progress::Step { loss: loss_value });
+    }
+    let n = ctx.train_samples.len() as f64;
+    let train_loss = loss_sum / n;
+    let train_seconds = started.elapsed().as_secs_f64();
+    let (val_loss, val_mae, val_base) = if ctx.val_samples.is_empty() {
+        (None, None, None)
+    } else {
+        let ev = evaluate_samples(
+            &model.valid(),
+            ctx.data,
+            ctx.val_samples,
+            cfg,
+            ctx.li_eval,
+            ctx.baseline,
+            ctx.device,
+        );
+        (
+            Some(ev.loss),
+            Some(ev.metrics.mae_m),
+            Some(ev.baseline.mae_m),
+        )
+    };
+    let line = EpochMetrics {
+        epoch: epoch + 1,
+        step: adamw.step,
+        lr,
+        train_loss,
+        val_loss,
+        val_mae_m: val_mae,
+        val_baseline_mae_m: val_base,
+        train_samples_per_s: n / train_seconds,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    Ok((model, line))
 }
 
 fn read_metrics(path: &Path) -> Result<Vec<EpochMetrics>, TrainError> {

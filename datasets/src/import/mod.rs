@@ -422,6 +422,16 @@ struct Job<'a> {
     commits: &'a BackgroundCommits,
 }
 
+/// What every frame of one scene shares while it is written.
+struct SceneFrames<'a> {
+    source: &'a dyn FrameSource,
+    settings: &'a ImportSettings,
+    crop: Crop,
+    source_camera: PinholeCamera,
+    camera: PinholeCamera,
+    path: &'a Path,
+}
+
 /// Writes scene `index` as one sequence file; returns its entry.
 fn write_scene(
     job: &Job<'_>,
@@ -431,65 +441,90 @@ fn write_scene(
     times: &mut StageTimes,
 ) -> Result<SequenceEntry, DatasetError> {
     use std::time::Instant;
-    let Job {
-        source,
-        settings,
-        config,
-        hash,
-        progress,
-        commits: _,
-    } = *job;
+    let (source, settings) = (job.source, job.settings);
     let crop = if source.croppable() {
         settings.crop
     } else {
         Crop::None
     };
     let source_camera = source.camera();
-    let camera = crop.camera(&source_camera);
-    let model = &settings.collision_model;
-    let pitch = settings.pitch_deg.to_radians();
-    let speed = settings.forward_speed_mps;
+    let frames_of = SceneFrames {
+        source,
+        settings,
+        crop,
+        source_camera,
+        camera: crop.camera(&source_camera),
+        path,
+    };
     let mut writer = SequenceWriter::create(path, &settings.writer)?;
     let mut stats = SequenceStats::new();
     let mut sources = source.shared_sources();
     let mut names = Vec::with_capacity(scene.frames.len());
     let mut png = Vec::new();
     for (k, &frame) in scene.frames.iter().enumerate() {
+        let out = (&mut writer, &mut stats, &mut png);
+        let (name, files) = frames_of.write_frame(k, frame, out, times)?;
+        names.push(name);
+        sources.extend(files);
+        (job.progress)(1);
+    }
+    let record = scene_record(job, scene, index, stats, (names, sources));
+    let metadata = sequence_metadata(job, &record);
+    let t = Instant::now();
+    let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
+    let entry = SequenceEntry::written(crate::fsio::file_name(path), &unsynced, record, 0);
+    // The sync and rename run on the commit thread; this one goes on to the next scene.
+    job.commits.push(unsynced);
+    times.write_s += t.elapsed().as_secs_f64();
+    Ok(entry)
+}
+
+impl SceneFrames<'_> {
+    /// Reads, crops, labels, encodes and writes frame `k` (source frame `frame`); returns its
+    /// name and the source files it came from.
+    fn write_frame(
+        &self,
+        k: usize,
+        frame: usize,
+        (writer, stats, png): (&mut SequenceWriter, &mut SequenceStats, &mut Vec<u8>),
+        times: &mut StageTimes,
+    ) -> Result<(String, Vec<SourceFile>), DatasetError> {
+        use std::time::Instant;
+        let (source, settings, camera) = (self.source, self.settings, &self.camera);
         let t0 = Instant::now();
         let (raw, files) = source.read(frame)?;
         let name = source.frame_name(frame);
-        if (raw.width, raw.height) != (source_camera.width as usize, source_camera.height as usize)
-        {
+        let expected = (
+            self.source_camera.width as usize,
+            self.source_camera.height as usize,
+        );
+        if (raw.width, raw.height) != expected {
             return Err(DatasetError::invalid(
                 PathBuf::from(&name),
                 format!(
                     "{} x {} pixels, expected {} x {} like the rest of the source",
-                    raw.width, raw.height, source_camera.width, source_camera.height
+                    raw.width, raw.height, self.source_camera.width, self.source_camera.height
                 ),
             ));
         }
-        let f = raw.cropped(crop);
+        let f = raw.cropped(self.crop);
         let t1 = Instant::now();
-        let mut labels = Labels::from_depth(model, &camera, &f.depth, pitch, speed);
+        let (pitch, speed) = (settings.pitch_deg.to_radians(), settings.forward_speed_mps);
+        let model = &settings.collision_model;
+        let mut labels = Labels::from_depth(model, camera, &f.depth, pitch, speed);
         labels.grid_valid = Some(measured_cells(&f.depth, f.width));
-        let clearance = nearest_point_m(&f.depth, &camera, model.max_depth_m);
+        let clearance = nearest_point_m(&f.depth, camera, model.max_depth_m);
         let state = still_state(pitch, speed, clearance);
-        let min_depth = depthgen_deploy::collision::min_depth(&f.depth);
-        stats.min_depth_m.add(f64::from(min_depth));
-        stats.speed_mps.add(speed);
-        stats.speed_max_mps = stats.speed_max_mps.max(speed);
-        stats.clearance_m.add(clearance);
-        stats.clearance_min_m = stats.clearance_min_m.min(clearance);
-        stats.add_labels(labels.d_m, labels.c);
+        add_frame_stats(stats, &f.depth, (speed, clearance), &labels);
         let t2 = Instant::now();
-        encode_png_rgb(&f.rgb, camera.width, camera.height, settings.png, &mut png)
-            .map_err(|e| DatasetError::invalid(path, e.to_string()))?;
+        encode_png_rgb(&f.rgb, camera.width, camera.height, settings.png, png)
+            .map_err(|e| DatasetError::invalid(self.path, e.to_string()))?;
         let t3 = Instant::now();
         writer.write_camera_frame(&CameraFrame {
             time_ns: k as u64 * FRAME_PERIOD_NS,
-            png: &png,
+            png,
             depth: &f.depth,
-            camera: &camera,
+            camera,
             state: &state,
             labels: &labels,
             world_from_body: Transform {
@@ -505,53 +540,74 @@ fn write_scene(
         times.label_s += (t2 - t1).as_secs_f64();
         times.png_s += (t3 - t2).as_secs_f64();
         times.write_s += t3.elapsed().as_secs_f64();
-        names.push(name);
-        sources.extend(files);
-        progress(1);
+        Ok((name, files))
     }
+}
+
+/// One frame's depth, speed, clearance and labels into the sequence's statistics.
+fn add_frame_stats(
+    stats: &mut SequenceStats,
+    depth: &[f32],
+    (speed, clearance): (f64, f64),
+    labels: &Labels,
+) {
+    let min_depth = depthgen_deploy::collision::min_depth(depth);
+    stats.min_depth_m.add(f64::from(min_depth));
+    stats.speed_mps.add(speed);
+    stats.speed_max_mps = stats.speed_max_mps.max(speed);
+    stats.clearance_m.add(clearance);
+    stats.clearance_min_m = stats.clearance_min_m.min(clearance);
+    stats.add_labels(labels.d_m, labels.c);
+}
+
+/// The sequence record of an imported scene: its frames by name and the files they came from.
+fn scene_record(
+    job: &Job<'_>,
+    scene: &Scene,
+    index: u32,
+    stats: SequenceStats,
+    (names, sources): (Vec<String>, Vec<SourceFile>),
+) -> SequenceRecord {
     let frames = scene.frames.len() as u32;
-    let record = SequenceRecord {
+    SequenceRecord {
         index,
         world_seed: 0,
-        family: source.format().to_string(),
+        family: job.source.format().to_string(),
         frames,
         duration_s: f64::from(frames) * FRAME_PERIOD_NS as f64 * 1e-9,
         ended_by_contact: false,
         contact_time_s: None,
         contact_geom: None,
         stats,
-        config_hash: hash.to_string(),
+        config_hash: job.hash.to_string(),
         augmentation: None,
         import: Some(ImportRecord {
-            format: source.format().to_string(),
+            format: job.source.format().to_string(),
             scene: scene.name.clone(),
             split: scene.split,
             frames: names,
             sources,
         }),
-    };
-    let metadata = BTreeMap::from([
+    }
+}
+
+/// The sequence file's metadata: record, import config, seed and versions.
+fn sequence_metadata(job: &Job<'_>, record: &SequenceRecord) -> BTreeMap<String, String> {
+    BTreeMap::from([
         (
             "record".to_string(),
-            serde_json::to_string(&record).expect("the record serialises"),
+            serde_json::to_string(record).expect("the record serialises"),
         ),
         (
             "config".to_string(),
-            serde_json::to_string(config).expect("a Value serialises"),
+            serde_json::to_string(job.config).expect("a Value serialises"),
         ),
-        ("seed".to_string(), settings.seed.to_string()),
+        ("seed".to_string(), job.settings.seed.to_string()),
         (
             "versions".to_string(),
             serde_json::to_string(&versions()).expect("versions serialise"),
         ),
-    ]);
-    let t = Instant::now();
-    let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
-    let entry = SequenceEntry::written(crate::fsio::file_name(path), &unsynced, record, 0);
-    // The sync and rename run on the commit thread; this one goes on to the next scene.
-    job.commits.push(unsynced);
-    times.write_s += t.elapsed().as_secs_f64();
-    Ok(entry)
+    ])
 }
 
 /// An existing sequence file that is complete and was made from the same scene's frames (by
@@ -623,18 +679,8 @@ pub fn import(
     let config = import_config(source, settings);
     let hash = config_hash(&config);
     let manifest_path = out.join("manifest.json");
-    if manifest_path.exists() && !force {
-        let old = Manifest::read(&manifest_path)?;
-        if old.config_hash != hash {
-            let changes = json_differences(&old.config, &config, 8);
-            return Err(DatasetError::invalid(
-                out,
-                format!(
-                    "holds a dataset made with other import settings or sources ({}); choose another --out or pass --force to replace it",
-                    changes.join("; ")
-                ),
-            ));
-        }
+    if !force {
+        check_same_import(out, &config, &hash)?;
     }
     let total = scenes.len() as u32;
     let commits = BackgroundCommits::start();
@@ -673,18 +719,61 @@ pub fn import(
     }
     // Files of a larger earlier import under the same settings would linger unlisted: remove them.
     remove_extra_sequences(out, total)?;
+    let mut manifest = import_manifest(source, settings, (config, hash), total, sequences);
+    manifest.finalize();
+    manifest.write(&manifest_path)?;
+    Ok(ImportSummary {
+        manifest,
+        reused,
+        times,
+    })
+}
+
+/// An existing dataset in the folder must have been made with the same import settings.
+fn check_same_import(
+    out: &Path,
+    config: &serde_json::Value,
+    hash: &str,
+) -> Result<(), DatasetError> {
+    let manifest_path = out.join("manifest.json");
+    if !manifest_path.exists() {
+        return Ok(());
+    }
+    let old = Manifest::read(&manifest_path)?;
+    if old.config_hash == hash {
+        return Ok(());
+    }
+    let changes = json_differences(&old.config, config, 8);
+    Err(DatasetError::invalid(
+        out,
+        format!(
+            "holds a dataset made with other import settings or sources ({}); choose another --out or pass --force to replace it",
+            changes.join("; ")
+        ),
+    ))
+}
+
+/// The manifest of an import (before `finalize`): camera after the crop, the collision model and
+/// its bins, the sequences written or kept.
+fn import_manifest(
+    source: &dyn FrameSource,
+    settings: &ImportSettings,
+    (config, config_hash): (serde_json::Value, String),
+    total: u32,
+    sequences: Vec<SequenceEntry>,
+) -> Manifest {
     let model = settings.collision_model;
     let crop = if source.croppable() {
         settings.crop
     } else {
         Crop::None
     };
-    let mut manifest = Manifest {
+    Manifest {
         format_version: crate::FORMAT_VERSION,
         versions: versions(),
         seed: settings.seed,
         config,
-        config_hash: hash,
+        config_hash,
         camera: crop.camera(&source.camera()),
         collision_model: model,
         bins_m: depth_bins(8, model.min_depth_m, model.max_depth_m),
@@ -694,14 +783,7 @@ pub fn import(
         splits: Default::default(),
         stats: SequenceStats::new(),
         augmentation: None,
-    };
-    manifest.finalize();
-    manifest.write(&manifest_path)?;
-    Ok(ImportSummary {
-        manifest,
-        reused,
-        times,
-    })
+    }
 }
 
 /// Deletes `seq-NNNNN.mcap` files with an index >= `total` and stale temporaries.

@@ -213,78 +213,13 @@ impl NyuLabeled {
         })?;
         let images = dataset(&file, mat, "images", "RGB frames, uint8 (N, 3, W, H)")?;
         let depths = dataset(&file, mat, depth.dataset(), "depth in metres, (N, W, H)")?;
-        let &[count, 3, width, height] = images.shape().as_slice() else {
-            return Err(err(
-                mat,
-                format!(
-                    "`images` has shape {:?}, expected (N, 3, W, H) (MATLAB's H x W x 3 x N)",
-                    images.shape()
-                ),
-            ));
-        };
-        let is_u8 = images
-            .dtype()
-            .and_then(|t| t.to_descriptor())
-            .is_ok_and(|d| d == TypeDescriptor::Unsigned(IntSize::U1));
-        if !is_u8 {
-            return Err(err(mat, "`images`: expected uint8 pixels"));
-        }
-        if depths.shape() != [count, width, height] {
-            return Err(err(
-                mat,
-                format!(
-                    "`{}` has shape {:?}, expected [{count}, {width}, {height}] like `images`",
-                    depth.dataset(),
-                    depths.shape()
-                ),
-            ));
-        }
-        let is_float = depths
-            .dtype()
-            .and_then(|t| t.to_descriptor())
-            .is_ok_and(|d| matches!(d, TypeDescriptor::Float(_)));
-        if !is_float {
-            return Err(err(
-                mat,
-                format!("`{}`: expected floating-point metres", depth.dataset()),
-            ));
-        }
+        let (count, width, height) = check_layout(mat, &images, &depths, depth)?;
         // Hashing the 2.8 GB file takes seconds: it runs beside the scene names, the split
         // and the chunk index.
         let mat_hash = scope.spawn(|| sha256_file(mat));
         let names = scene_names(&file, mat, count)?;
         let split = read_splits(splits, count)?;
-        // One scene per (name, split), in order of first appearance.
-        let mut order: Vec<(String, Split)> = Vec::new();
-        let mut frames: BTreeMap<(String, Split), Vec<usize>> = BTreeMap::new();
-        for (i, (name, split)) in names.iter().zip(&split).enumerate() {
-            let Some(split) = *split else { continue };
-            let key = (name.clone(), split);
-            frames
-                .entry(key.clone())
-                .or_insert_with(|| {
-                    order.push(key);
-                    Vec::new()
-                })
-                .push(i);
-        }
-        let scenes = order
-            .into_iter()
-            .map(|key| Scene {
-                frames: frames.remove(&key).unwrap_or_default(),
-                name: key.0,
-                split: key.1,
-            })
-            .collect();
-        let source = |p: &Path, sha256: String| {
-            Ok(SourceFile {
-                name: file_name(p),
-                sha256,
-                bytes: std::fs::metadata(p)
-                    .map_err(|e| DatasetError::io(p, e))?
-                    .len(),
-            })
-        };
+        let scenes = group_scenes(&names, &split);
         let is_f32 = depths
             .dtype()
             .and_then(|t| t.to_descriptor())
@@ -295,8 +230,8 @@ impl NyuLabeled {
             .join()
             .unwrap_or_else(|panic| std::panic::resume_unwind(panic))?;
         let sources = vec![
-            source(mat, mat_hash)?,
-            source(splits, sha256_file(splits)?)?,
+            source_file(mat, mat_hash)?,
+            source_file(splits, sha256_file(splits)?)?,
         ];
         Ok(Self {
             path: mat.to_path_buf(),
@@ -534,6 +469,89 @@ impl FrameSource for NyuLabeled {
     fn identity(&self) -> serde_json::Value {
         serde_json::json!({ "depth": self.depth })
     }
+}
+
+/// `images` as uint8 (N, 3, W, H) and the depth as floating-point (N, W, H) of the same N, W, H;
+/// returns (N, W, H).
+fn check_layout(
+    mat: &Path,
+    images: &hdf5::Dataset,
+    depths: &hdf5::Dataset,
+    depth: NyuDepth,
+) -> Result<(usize, usize, usize), DatasetError> {
+    let &[count, 3, width, height] = images.shape().as_slice() else {
+        return Err(err(
+            mat,
+            format!(
+                "`images` has shape {:?}, expected (N, 3, W, H) (MATLAB's H x W x 3 x N)",
+                images.shape()
+            ),
+        ));
+    };
+    let is_u8 = images
+        .dtype()
+        .and_then(|t| t.to_descriptor())
+        .is_ok_and(|d| d == TypeDescriptor::Unsigned(IntSize::U1));
+    if !is_u8 {
+        return Err(err(mat, "`images`: expected uint8 pixels"));
+    }
+    if depths.shape() != [count, width, height] {
+        return Err(err(
+            mat,
+            format!(
+                "`{}` has shape {:?}, expected [{count}, {width}, {height}] like `images`",
+                depth.dataset(),
+                depths.shape()
+            ),
+        ));
+    }
+    let is_float = depths
+        .dtype()
+        .and_then(|t| t.to_descriptor())
+        .is_ok_and(|d| matches!(d, TypeDescriptor::Float(_)));
+    if !is_float {
+        return Err(err(
+            mat,
+            format!("`{}`: expected floating-point metres", depth.dataset()),
+        ));
+    }
+    Ok((count, width, height))
+}
+
+/// One scene per (name, split), in order of first appearance; frames in no split are left out.
+fn group_scenes(names: &[String], split: &[Option<Split>]) -> Vec<Scene> {
+    let mut order: Vec<(String, Split)> = Vec::new();
+    let mut frames: BTreeMap<(String, Split), Vec<usize>> = BTreeMap::new();
+    for (i, (name, split)) in names.iter().zip(split).enumerate() {
+        let Some(split) = *split else { continue };
+        let key = (name.clone(), split);
+        frames
+            .entry(key.clone())
+            .or_insert_with(|| {
+                order.push(key);
+                Vec::new()
+            })
+            .push(i);
+    }
+    order
+        .into_iter()
+        .map(|key| Scene {
+            frames: frames.remove(&key).unwrap_or_default(),
+            name: key.0,
+            split: key.1,
+        })
+        .collect()
+}
+
+/// A source file as the manifest records it: name, hash and size.
+fn source_file(p: &Path, sha256: String) -> Result<SourceFile, DatasetError> {
+    Ok(SourceFile {
+        name: file_name(p),
+        sha256,
+        bytes: std::fs::metadata(p)
+            .map_err(|e| DatasetError::io(p, e))?
+            .len(),
+    })
 }
 
 #[cfg(test)]

@@ -343,3 +343,69 @@ pub fn synthetic_frame(
     }
     (rgb, depth)
 }
+
+/// The synthetic NYU labeled set of `depthgen import bench`: 640 x 480 frames, 3 a scene, 80 %
+/// train, compressed like MATLAB's unless told otherwise; `synthetic.json` beside the files
+/// records what they were written with, so a kept folder holding the same set is reused.
+#[derive(Debug, Clone)]
+pub struct SyntheticLabeledSet {
+    pub mat: std::path::PathBuf,
+    pub splits: std::path::PathBuf,
+    marker: std::path::PathBuf,
+    frames: usize,
+    deflate: bool,
+}
+
+impl SyntheticLabeledSet {
+    /// The set of `frames` frames in `dir` (nothing is written yet).
+    pub fn in_folder(dir: &Path, frames: usize, deflate: bool) -> Self {
+        Self {
+            mat: dir.join("nyu_depth_v2_labeled.mat"),
+            splits: dir.join("splits.mat"),
+            marker: dir.join("synthetic.json"),
+            frames,
+            deflate,
+        }
+    }
+
+    fn written_with(&self) -> String {
+        serde_json::json!({
+            "frames": self.frames,
+            "size": [640, 480],
+            "source_deflate": self.deflate,
+            "generator": env!("CARGO_PKG_VERSION"),
+        })
+        .to_string()
+    }
+
+    /// Writes the files unless the folder already holds this set; with `keep`, records them for
+    /// the next run. Returns whether the existing files were reused.
+    pub fn write(&self, keep: bool) -> Result<bool, DatasetError> {
+        let written_with = self.written_with();
+        let reusable = std::fs::read_to_string(&self.marker).is_ok_and(|s| s == written_with)
+            && self.mat.is_file()
+            && self.splits.is_file();
+        if reusable {
+            return Ok(true);
+        }
+        // A marker from an earlier run must not outlive the files it describes.
+        if self.marker.exists() {
+            std::fs::remove_file(&self.marker).map_err(|e| DatasetError::io(&self.marker, e))?;
+        }
+        let n = self.frames;
+        let scenes: Vec<String> = (0..n).map(|i| format!("scene_{:04}", i / 3)).collect();
+        write_labeled_mat_with(&self.mat, (640, 480), &scenes, self.deflate, |i| {
+            let (rgb, depth) = synthetic_frame(640, 480, i, false);
+            let (_, raw) = synthetic_frame(640, 480, i, true);
+            (rgb, depth, raw)
+        })?;
+        let (train, test): (Vec<f64>, Vec<f64>) = (1..=n)
+            .map(|i| i as f64)
+            .partition(|&i| ((i as usize - 1) / 3) % 5 != 4);
+        write_v5_mat(&self.splits, &[("trainNdxs", &train), ("testNdxs", &test)])?;
+        if keep {
+            crate::fsio::write_atomic(&self.marker, written_with.as_bytes())?;
+        }
+        Ok(false)
+    }
+}

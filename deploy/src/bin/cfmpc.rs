@@ -72,106 +72,23 @@ fn run(args: &Args) -> Result<(), String> {
         let _ = writeln!(std::io::stdout(), "{text}");
         return Ok(());
     }
-    let mut x0 = State::zeros();
-    x0[6] = 1.0;
-    // The controller checks the config first: state_timeout_s is then finite and > 0.
-    let mut controller = Controller::new(cfg, &x0).map_err(|e| format!("config: {e}"))?;
-    let state_timeout = Duration::from_secs_f64(controller.config().state_timeout_s);
-    let socket =
-        UdpSocket::bind(args.listen).map_err(|e| format!("--listen {}: {e}", args.listen))?;
-    let local = socket.local_addr().map_err(|e| e.to_string())?;
-    socket
-        .set_read_timeout(Some(state_timeout))
-        .map_err(|e| e.to_string())?;
-    {
-        let mut out = std::io::stdout();
-        let _ = writeln!(out, "cfmpc listening on {local}");
-        let _ = out.flush();
-    }
-    let probe_reply = serde_json::json!({
-        "protocol": protocol::VERSION,
-        "cfmpc": env!("CARGO_PKG_VERSION"),
-        "config": controller.config(),
-    })
-    .to_string();
+    let mut service = Service::open(args, cfg)?;
     let mut buf = vec![0u8; 65536];
-    let mut out = Vec::with_capacity(512);
-    let mut peer = args.reply_to;
-    let mut solve_us: Vec<f32> = Vec::new();
-    let mut bad = 0u64;
     let mut last_rx = Instant::now();
-    // When, and the seq and stamp of the latest state (stale hovers echo them).
-    let mut last_state: Option<(Instant, u32, u64)> = None;
-    let mut last_stale_sent = Instant::now();
     loop {
-        match socket.recv_from(&mut buf) {
+        match service.socket.recv_from(&mut buf) {
             Ok((n, from)) => {
                 last_rx = Instant::now();
-                match protocol::decode(&buf[..n]) {
-                    Ok((h, Message::State(s))) => {
-                        if args.reply_to.is_none() {
-                            peer = Some(from);
-                        }
-                        let cmd = controller.on_state(h.stamp_ns, &s);
-                        if cmd.status & protocol::status::SOLVED != 0 {
-                            solve_us.push(cmd.solve_us);
-                        }
-                        protocol::encode(h.seq, h.stamp_ns, &Message::Command(cmd), &mut out);
-                        if let Some(to) = peer {
-                            let _ = socket.send_to(&out, to);
-                        }
-                        last_state = Some((Instant::now(), h.seq, h.stamp_ns));
-                    }
-                    Ok((h, Message::Grid(g))) => {
-                        if let Err(e) = controller.on_grid(h.stamp_ns, &g) {
-                            bad += 1;
-                            eprintln_quiet(&format!("cfmpc: grid {} from {from}: {e}", h.seq));
-                        }
-                    }
-                    Ok((h, Message::Mission(m))) => controller.set_mission(h.stamp_ns, m),
-                    Ok((h, Message::Trajectory(t))) => controller.set_trajectory(h.stamp_ns, t),
-                    Ok((h, Message::Probe)) => {
-                        protocol::encode(
-                            h.seq,
-                            h.stamp_ns,
-                            &Message::ProbeReply(probe_reply.clone()),
-                            &mut out,
-                        );
-                        let _ = socket.send_to(&out, from);
-                    }
-                    Ok((h, other)) => {
-                        bad += 1;
-                        eprintln_quiet(&format!(
-                            "cfmpc: ignoring {:?} {} from {from}",
-                            other.kind(),
-                            h.seq
-                        ));
-                    }
-                    Err(e) => {
-                        bad += 1;
-                        if bad <= 10 {
-                            eprintln_quiet(&format!("cfmpc: datagram from {from}: {e}"));
-                        }
-                    }
-                }
+                service.handle(&buf[..n], from);
             }
             Err(e)
                 if matches!(
                     e.kind(),
                     std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
                 ) => {}
-            Err(e) => return Err(format!("receiving on {local}: {e}")),
+            Err(e) => return Err(format!("receiving on {}: {e}", service.local)),
         }
-        // Stale state: hover commands at the timeout's rate until states come back.
-        if let (Some((at, seq, stamp)), Some(to)) = (last_state, peer)
-            && at.elapsed() > state_timeout
-            && last_stale_sent.elapsed() > state_timeout
-        {
-            let cmd = controller.stale_state_command();
-            protocol::encode(seq, stamp, &Message::Command(cmd), &mut out);
-            let _ = socket.send_to(&out, to);
-            last_stale_sent = Instant::now();
-        }
+        service.hover_if_stale();
         if let Some(idle) = args.exit_when_idle
             && last_rx.elapsed().as_secs_f64() > idle
         {
@@ -179,10 +96,134 @@ fn run(args: &Args) -> Result<(), String> {
         }
     }
     eprintln_quiet(&format!(
-        "cfmpc: {}; {bad} datagrams refused",
-        summary(&mut solve_us)
+        "cfmpc: {}; {} datagrams refused",
+        summary(&mut service.solve_us),
+        service.refused
     ));
     Ok(())
+}
+
+/// The controller behind its socket: who to answer, what was refused, how long solves took.
+struct Service {
+    socket: UdpSocket,
+    local: SocketAddr,
+    controller: Controller,
+    state_timeout: Duration,
+    /// `--reply-to`, fixed; otherwise the sender of the latest state.
+    reply_to: Option<SocketAddr>,
+    peer: Option<SocketAddr>,
+    probe_reply: String,
+    out: Vec<u8>,
+    solve_us: Vec<f32>,
+    refused: u64,
+    /// When, and the seq and stamp of the latest state (stale hovers echo them).
+    last_state: Option<(Instant, u32, u64)>,
+    last_stale_sent: Instant,
+}
+
+impl Service {
+    /// The controller from `cfg` and the socket on `--listen` (its address printed on stdout).
+    fn open(args: &Args, cfg: ControllerConfig) -> Result<Self, String> {
+        let mut x0 = State::zeros();
+        x0[6] = 1.0;
+        // The controller checks the config first: state_timeout_s is then finite and > 0.
+        let controller = Controller::new(cfg, &x0).map_err(|e| format!("config: {e}"))?;
+        let state_timeout = Duration::from_secs_f64(controller.config().state_timeout_s);
+        let socket =
+            UdpSocket::bind(args.listen).map_err(|e| format!("--listen {}: {e}", args.listen))?;
+        let local = socket.local_addr().map_err(|e| e.to_string())?;
+        socket
+            .set_read_timeout(Some(state_timeout))
+            .map_err(|e| e.to_string())?;
+        {
+            let mut out = std::io::stdout();
+            let _ = writeln!(out, "cfmpc listening on {local}");
+            let _ = out.flush();
+        }
+        let probe_reply = serde_json::json!({
+            "protocol": protocol::VERSION,
+            "cfmpc": env!("CARGO_PKG_VERSION"),
+            "config": controller.config(),
+        })
+        .to_string();
+        Ok(Self {
+            socket,
+            local,
+            controller,
+            state_timeout,
+            reply_to: args.reply_to,
+            peer: args.reply_to,
+            probe_reply,
+            out: Vec::with_capacity(512),
+            solve_us: Vec::new(),
+            refused: 0,
+            last_state: None,
+            last_stale_sent: Instant::now(),
+        })
+    }
+
+    /// One datagram from `from`: checked, then answered or applied; refusals counted.
+    fn handle(&mut self, datagram: &[u8], from: SocketAddr) {
+        match protocol::decode(datagram) {
+            Ok((h, Message::State(s))) => self.on_state(h, &s, from),
+            Ok((h, Message::Grid(g))) => {
+                if let Err(e) = self.controller.on_grid(h.stamp_ns, &g) {
+                    self.refused += 1;
+                    eprintln_quiet(&format!("cfmpc: grid {} from {from}: {e}", h.seq));
+                }
+            }
+            Ok((h, Message::Mission(m))) => self.controller.set_mission(h.stamp_ns, m),
+            Ok((h, Message::Trajectory(t))) => self.controller.set_trajectory(h.stamp_ns, t),
+            Ok((h, Message::Probe)) => {
+                let reply = Message::ProbeReply(self.probe_reply.clone());
+                protocol::encode(h.seq, h.stamp_ns, &reply, &mut self.out);
+                let _ = self.socket.send_to(&self.out, from);
+            }
+            Ok((h, other)) => {
+                self.refused += 1;
+                eprintln_quiet(&format!(
+                    "cfmpc: ignoring {:?} {} from {from}",
+                    other.kind(),
+                    h.seq
+                ));
+            }
+            Err(e) => {
+                self.refused += 1;
+                if self.refused <= 10 {
+                    eprintln_quiet(&format!("cfmpc: datagram from {from}: {e}"));
+                }
+            }
+        }
+    }
+
+    /// A state estimate: one SQP-RTI step, its command back to the peer.
+    fn on_state(&mut self, h: protocol::Header, s: &protocol::StateMsg, from: SocketAddr) {
+        if self.reply_to.is_none() {
+            self.peer = Some(from);
+        }
+        let cmd = self.controller.on_state(h.stamp_ns, s);
+        if cmd.status & protocol::status::SOLVED != 0 {
+            self.solve_us.push(cmd.solve_us);
+        }
+        protocol::encode(h.seq, h.stamp_ns, &Message::Command(cmd), &mut self.out);
+        if let Some(to) = self.peer {
+            let _ = self.socket.send_to(&self.out, to);
+        }
+        self.last_state = Some((Instant::now(), h.seq, h.stamp_ns));
+    }
+
+    /// Stale state: hover commands at the timeout's rate until states come back.
+    fn hover_if_stale(&mut self) {
+        if let (Some((at, seq, stamp)), Some(to)) = (self.last_state, self.peer)
+            && at.elapsed() > self.state_timeout
+            && self.last_stale_sent.elapsed() > self.state_timeout
+        {
+            let cmd = self.controller.stale_state_command();
+            protocol::encode(seq, stamp, &Message::Command(cmd), &mut self.out);
+            let _ = self.socket.send_to(&self.out, to);
+            self.last_stale_sent = Instant::now();
+        }
+    }
 }
 
 /// Writes a line to stderr, ignoring a closed stream.

@@ -43,7 +43,7 @@ pub struct CameraPatch {
 }
 
 /// Where the camera sits on the body: the optical frame's origin in the body frame. Its axes are
-/// fixed: optical x = -body y, y = -body z, z = body x (a forward camera, DESIGN.md conventions).
+/// fixed: optical x = -body y, y = -body z, z = body x (a forward camera, ARCHITECTURE.md "Conventions").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraMount {

@@ -18,7 +18,7 @@ use crate::{CollisionModel, QuadrotorParams};
 use model::{Input, InputJacobian, NU, NX, State, StateJacobian, rk4_with_jacobians};
 use qp::{DenseQp, QpError};
 
-/// The OCP: horizon, weights and bounds (DESIGN.md "Deployment"; anchors/nmpc/model.py).
+/// The OCP: horizon, weights and bounds (ARCHITECTURE.md "Deployment"; anchors/nmpc/model.py).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NmpcConfig {
@@ -244,7 +244,8 @@ impl Nmpc {
         }
     }
 
-    /// Checks ranges before any buffer is sized from the config.
+    /// Checks ranges before any buffer is sized from the config: horizon, quadrotor, weights
+    /// and bounds, then the collision term.
     pub fn validate(cfg: &NmpcConfig) -> Result<(), NmpcError> {
         let bad = |what: String| Err(NmpcError::Config(what));
         if !(1..=200).contains(&cfg.horizon) {
@@ -253,38 +254,7 @@ impl Nmpc {
         if !(cfg.dt_s > 0.0 && cfg.dt_s <= 1.0) {
             return bad(format!("dt_s = {}: expected (0, 1]", cfg.dt_s));
         }
-        let q = &cfg.quadrotor;
-        let positive = [
-            q.mass_kg,
-            q.arm_m,
-            q.kf,
-            q.ktau,
-            q.rotor_krpm_max,
-            q.inertia[0],
-            q.inertia[1],
-            q.inertia[2],
-        ];
-        if !positive.iter().all(|v| *v > 0.0 && v.is_finite())
-            || !(0.0..=1.0).contains(&q.motor_tau_s)
-        {
-            return bad(format!(
-                "quadrotor {q:?}: mass, arm, kf, ktau, rotor_krpm_max and inertia must be finite and > 0, motor_tau_s in [0, 1] s"
-            ));
-        }
-        let hover = q.hover_krpm();
-        if !(hover.is_finite() && hover > 0.0) {
-            return bad(format!(
-                "quadrotor: hover needs {hover} krpm (mass_kg {} and kf {} out of any physical range)",
-                q.mass_kg, q.kf
-            ));
-        }
-        if q.hover_krpm() >= q.rotor_krpm_max {
-            return bad(format!(
-                "quadrotor: hover needs {:.2} krpm, above rotor_krpm_max {}",
-                q.hover_krpm(),
-                q.rotor_krpm_max
-            ));
-        }
+        validate_quadrotor(&cfg.quadrotor)?;
         let weights = cfg
             .q_position
             .iter()
@@ -314,42 +284,7 @@ impl Nmpc {
                 cfg.qp_max_iterations
             ));
         }
-        if let Err(e) = cfg.collision.model.validate() {
-            return bad(format!("collision.model.{e}"));
-        }
-        let c = &cfg.collision;
-        if !(c.weight >= 0.0 && c.weight.is_finite()) {
-            return bad(format!("collision.weight = {}: expected >= 0", c.weight));
-        }
-        let sm = &c.smoothing;
-        if ![sm.depth_m, sm.corridor_m, sm.speed_mps]
-            .iter()
-            .all(|v| v.is_finite() && *v > 0.0)
-        {
-            return bad(format!(
-                "collision.smoothing = {sm:?}: every scale must be > 0"
-            ));
-        }
-        if c.max_patches > 1 << 20 {
-            return bad(format!(
-                "collision.max_patches = {}: expected <= 2^20",
-                c.max_patches
-            ));
-        }
-        if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode
-            && !((0.0..=1.0).contains(&bound)
-                && l2.is_finite()
-                && l2 >= 0.0
-                && l1.is_finite()
-                && l1 >= 0.0)
-        {
-            {
-                return bad(format!(
-                    "collision.mode soft_constraint bound {bound}, l2 {l2}, l1 {l1}: expected bound in [0, 1], weights >= 0"
-                ));
-            }
-        }
-        Ok(())
+        validate_collision(&cfg.collision)
     }
 
     /// Replaces the obstacles (fixed in the world) the collision term sees; no allocation.
@@ -636,4 +571,80 @@ impl Nmpc {
             self.xs[k] += dx;
         }
     }
+}
+
+/// Mass, arm, rotor coefficients and inertia finite and > 0, the motor lag in [0, 1] s, and a
+/// hover speed below the rotors' maximum.
+fn validate_quadrotor(q: &QuadrotorParams) -> Result<(), NmpcError> {
+    let bad = |what: String| Err(NmpcError::Config(what));
+    let positive = [
+        q.mass_kg,
+        q.arm_m,
+        q.kf,
+        q.ktau,
+        q.rotor_krpm_max,
+        q.inertia[0],
+        q.inertia[1],
+        q.inertia[2],
+    ];
+    if !positive.iter().all(|v| *v > 0.0 && v.is_finite()) || !(0.0..=1.0).contains(&q.motor_tau_s)
+    {
+        return bad(format!(
+            "quadrotor {q:?}: mass, arm, kf, ktau, rotor_krpm_max and inertia must be finite and > 0, motor_tau_s in [0, 1] s"
+        ));
+    }
+    let hover = q.hover_krpm();
+    if !(hover.is_finite() && hover > 0.0) {
+        return bad(format!(
+            "quadrotor: hover needs {hover} krpm (mass_kg {} and kf {} out of any physical range)",
+            q.mass_kg, q.kf
+        ));
+    }
+    if q.hover_krpm() >= q.rotor_krpm_max {
+        return bad(format!(
+            "quadrotor: hover needs {:.2} krpm, above rotor_krpm_max {}",
+            q.hover_krpm(),
+            q.rotor_krpm_max
+        ));
+    }
+    Ok(())
+}
+
+/// The collision model, a weight >= 0, positive smoothing scales, a bounded patch count and a
+/// soft constraint's bound and weights.
+fn validate_collision(c: &CollisionCost) -> Result<(), NmpcError> {
+    let bad = |what: String| Err(NmpcError::Config(what));
+    if let Err(e) = c.model.validate() {
+        return bad(format!("collision.model.{e}"));
+    }
+    if !(c.weight >= 0.0 && c.weight.is_finite()) {
+        return bad(format!("collision.weight = {}: expected >= 0", c.weight));
+    }
+    let sm = &c.smoothing;
+    if ![sm.depth_m, sm.corridor_m, sm.speed_mps]
+        .iter()
+        .all(|v| v.is_finite() && *v > 0.0)
+    {
+        return bad(format!(
+            "collision.smoothing = {sm:?}: every scale must be > 0"
+        ));
+    }
+    if c.max_patches > 1 << 20 {
+        return bad(format!(
+            "collision.max_patches = {}: expected <= 2^20",
+            c.max_patches
+        ));
+    }
+    if let CollisionMode::SoftConstraint { bound, l2, l1 } = c.mode
+        && !((0.0..=1.0).contains(&bound)
+            && l2.is_finite()
+            && l2 >= 0.0
+            && l1.is_finite()
+            && l1 >= 0.0)
+    {
+        return bad(format!(
+            "collision.mode soft_constraint bound {bound}, l2 {l2}, l1 {l1}: expected bound in [0, 1], weights >= 0"
+        ));
+    }
+    Ok(())
 }

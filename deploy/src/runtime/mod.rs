@@ -130,6 +130,20 @@ pub enum Reference {
     },
 }
 
+/// The NMPC's state vector (p, v, q, w) of a state message.
+fn state_vector(s: &StateMsg) -> State {
+    let mut x = State::zeros();
+    for i in 0..3 {
+        x[i] = s.p[i];
+        x[3 + i] = s.v[i];
+        x[10 + i] = s.w[i];
+    }
+    for i in 0..4 {
+        x[6 + i] = s.q[i];
+    }
+    x
+}
+
 /// Position and velocity of a straight-line mission `t` s after its start: hold at the start
 /// for `hold_s`, then `speed_mps` along the line, then hold at the goal.
 pub fn line_reference(m: &MissionMsg, t: f64) -> ([f64; 3], [f64; 3]) {
@@ -416,44 +430,13 @@ impl Controller {
     /// The command for the state estimate stamped `stamp_ns`: one SQP-RTI step toward the
     /// mission, or hover with the reason in the status bits.
     pub fn on_state(&mut self, stamp_ns: u64, s: &StateMsg) -> CommandMsg {
-        let mut flags = 0;
-        match self.last_grid_ns {
-            None => flags |= status::NO_PERCEPTION,
-            Some(g) => {
-                let age = stamp_ns.saturating_sub(g) as f64 * 1e-9;
-                if age > self.cfg.perception_timeout_s {
-                    flags |= status::PERCEPTION_STALE;
-                    if !self.stale_cleared {
-                        // Never fails: an empty set fits any capacity.
-                        let _ = self.nmpc.set_obstacles(&[]);
-                        self.stale_cleared = true;
-                    }
-                }
-            }
-        }
-        let mut x = State::zeros();
-        for i in 0..3 {
-            x[i] = s.p[i];
-            x[3 + i] = s.v[i];
-            x[10 + i] = s.w[i];
-        }
-        for i in 0..4 {
-            x[6 + i] = s.q[i];
-        }
-        let hover = self.cfg.nmpc.quadrotor.hover_krpm();
-        let hover_cmd = |flags| CommandMsg {
-            rotor_krpm: [hover; 4],
-            status: flags,
-            qp_iterations: 0,
-            solve_us: 0.0,
-            collision_probability: 0.0,
-            obstacles: 0,
-        };
+        let flags = self.perception_flags(stamp_ns);
+        let x = state_vector(s);
         if !x.iter().all(|v| v.is_finite()) {
-            return hover_cmd(flags | status::INVALID_STATE | status::HOVER_FALLBACK);
+            return self.hover_command(flags | status::INVALID_STATE | status::HOVER_FALLBACK);
         }
         let Some(reference) = &self.reference else {
-            return hover_cmd(flags | status::NO_REFERENCE);
+            return self.hover_command(flags | status::NO_REFERENCE);
         };
         let line_t = match reference {
             Reference::Line { start_ns, mission } => {
@@ -469,9 +452,45 @@ impl Controller {
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
             node[6] = 1.0;
         }
+        self.solve(&x, flags)
+    }
+
+    /// NO_PERCEPTION before the first grid; PERCEPTION_STALE (obstacles dropped once) when the
+    /// latest grid is older than the perception timeout.
+    fn perception_flags(&mut self, stamp_ns: u64) -> u32 {
+        let Some(g) = self.last_grid_ns else {
+            return status::NO_PERCEPTION;
+        };
+        let age = stamp_ns.saturating_sub(g) as f64 * 1e-9;
+        if age <= self.cfg.perception_timeout_s {
+            return 0;
+        }
+        if !self.stale_cleared {
+            // Never fails: an empty set fits any capacity.
+            let _ = self.nmpc.set_obstacles(&[]);
+            self.stale_cleared = true;
+        }
+        status::PERCEPTION_STALE
+    }
+
+    /// Hover at the model's hover speed with `flags`.
+    fn hover_command(&self, flags: u32) -> CommandMsg {
+        CommandMsg {
+            rotor_krpm: [self.cfg.nmpc.quadrotor.hover_krpm(); 4],
+            status: flags,
+            qp_iterations: 0,
+            solve_us: 0.0,
+            collision_probability: 0.0,
+            obstacles: 0,
+        }
+    }
+
+    /// One SQP-RTI step from `x` toward the filled reference; on NaN or a QP failure, hover and
+    /// restart the solver from the measured state (the obstacles stay).
+    fn solve(&mut self, x: &State, flags: u32) -> CommandMsg {
         let t0 = Instant::now();
         self.stepped = true;
-        let result = self.nmpc.step(&x, &self.x_ref, &self.u_ref);
+        let result = self.nmpc.step(x, &self.x_ref, &self.u_ref);
         let solve_us = t0.elapsed().as_secs_f64() * 1e6;
         let max = self.cfg.nmpc.quadrotor.rotor_krpm_max;
         match result {
@@ -489,15 +508,13 @@ impl Controller {
                 obstacles: self.nmpc.obstacles().len() as u32,
             },
             Err(_) => {
-                // NaN or QP failure: hover, and start the next step from the measured state
-                // (the obstacles stay).
-                self.nmpc = Nmpc::new(self.cfg.nmpc.clone(), &x);
+                self.nmpc = Nmpc::new(self.cfg.nmpc.clone(), x);
                 if !self.stale_cleared {
                     let _ = self.nmpc.set_obstacles(&self.obstacles);
                 }
                 CommandMsg {
                     solve_us: solve_us as f32,
-                    ..hover_cmd(flags | status::HOVER_FALLBACK)
+                    ..self.hover_command(flags | status::HOVER_FALLBACK)
                 }
             }
         }

@@ -294,137 +294,30 @@ fn finite(kind: Kind, what: &str, values: &[f64]) -> Result<(), ProtocolError> {
     }
 }
 
-/// Decodes one datagram.
+/// Decodes one datagram: the header, then the body of its kind, each checked before use.
 pub fn decode(bytes: &[u8]) -> Result<(Header, Message), ProtocolError> {
     let n = bytes.len();
     if n < HEADER_BYTES {
         return Err(ProtocolError::Short(n));
     }
     let mut r = Reader { bytes, at: 0 };
-    let magic: [u8; 4] = r.take();
-    if magic != MAGIC {
-        return Err(ProtocolError::Magic(magic));
-    }
-    let version = r.u16();
-    if version != VERSION {
-        return Err(ProtocolError::Version(version));
-    }
-    let raw_kind = r.u16();
-    let kind = Kind::from_u16(raw_kind).ok_or(ProtocolError::Kind(raw_kind))?;
-    let seq = r.u32();
-    let _reserved = r.u32();
-    let stamp_ns = u64::from_le_bytes(r.take());
-    let header = Header {
-        kind,
-        seq,
-        stamp_ns,
-    };
+    let header = decode_header(&mut r)?;
+    let kind = header.kind;
     let body = n - HEADER_BYTES;
     let message = match kind {
         Kind::State => {
             exact(kind, body, 13 * 8)?;
-            let s = StateMsg {
+            // A non-finite state is passed on: the controller answers it with a flagged hover.
+            Message::State(StateMsg {
                 p: r.f64s(),
                 v: r.f64s(),
                 q: r.f64s(),
                 w: r.f64s(),
-            };
-            // A non-finite state is passed on: the controller answers it with a flagged hover.
-            Message::State(s)
-        }
-        Kind::Grid => {
-            if body < 7 * 8 + 8 {
-                return Err(ProtocolError::Length {
-                    kind,
-                    got: body,
-                    expected: 7 * 8 + 8,
-                });
-            }
-            let camera_in_world = r.f64s();
-            let world_from_camera = r.f64s();
-            let rows = r.u16();
-            let cols = r.u16();
-            let _pad = r.u32();
-            let cells = usize::from(rows) * usize::from(cols);
-            if cells == 0 || cells > MAX_GRID_CELLS {
-                return Err(ProtocolError::Invalid {
-                    kind,
-                    what: format!("grid of {rows} x {cols} cells (1..={MAX_GRID_CELLS})"),
-                });
-            }
-            exact(kind, body, 7 * 8 + 8 + 4 * cells)?;
-            finite(kind, "camera pose", &camera_in_world)?;
-            finite(kind, "camera attitude", &world_from_camera)?;
-            let depth_m: Vec<f32> = (0..cells).map(|_| r.f32()).collect();
-            if let Some(bad) = depth_m.iter().position(|d| !d.is_finite() || *d <= 0.0) {
-                return Err(ProtocolError::Invalid {
-                    kind,
-                    what: format!("cell {bad} depth {} (must be finite and > 0)", depth_m[bad]),
-                });
-            }
-            Message::Grid(GridMsg {
-                camera_in_world,
-                world_from_camera,
-                rows,
-                cols,
-                depth_m,
             })
         }
-        Kind::Mission => {
-            exact(kind, body, 8 * 8)?;
-            let m = MissionMsg {
-                start: r.f64s(),
-                goal: r.f64s(),
-                speed_mps: r.f64(),
-                hold_s: r.f64(),
-            };
-            finite(kind, "mission", &[m.start, m.goal].concat())?;
-            if !(m.speed_mps.is_finite()
-                && m.speed_mps >= 0.0
-                && m.hold_s.is_finite()
-                && m.hold_s >= 0.0)
-            {
-                return Err(ProtocolError::Invalid {
-                    kind,
-                    what: "speed and hold time must be finite and >= 0".into(),
-                });
-            }
-            Message::Mission(m)
-        }
-        Kind::Trajectory => {
-            if body < 16 {
-                return Err(ProtocolError::Length {
-                    kind,
-                    got: body,
-                    expected: 16,
-                });
-            }
-            let count = r.u32() as usize;
-            let _pad = r.u32();
-            let dt_s = r.f64();
-            if count == 0 || count > MAX_TRAJECTORY_POINTS {
-                return Err(ProtocolError::Invalid {
-                    kind,
-                    what: format!("{count} points (1..={MAX_TRAJECTORY_POINTS})"),
-                });
-            }
-            exact(kind, body, 16 + count * 48)?;
-            if !(dt_s.is_finite() && dt_s > 0.0) {
-                return Err(ProtocolError::Invalid {
-                    kind,
-                    what: format!("dt {dt_s} s (must be > 0)"),
-                });
-            }
-            let points: Vec<([f64; 3], [f64; 3])> =
-                (0..count).map(|_| (r.f64s(), r.f64s())).collect();
-            let flat: Vec<f64> = points
-                .iter()
-                .flat_map(|(p, v)| p.iter().chain(v))
-                .copied()
-                .collect();
-            finite(kind, "trajectory", &flat)?;
-            Message::Trajectory(TrajectoryMsg { dt_s, points })
-        }
+        Kind::Grid => Message::Grid(decode_grid(&mut r, body)?),
+        Kind::Mission => Message::Mission(decode_mission(&mut r, body)?),
+        Kind::Trajectory => Message::Trajectory(decode_trajectory(&mut r, body)?),
         Kind::Command => {
             exact(kind, body, 4 * 8 + 6 * 4)?;
             Message::Command(CommandMsg {
@@ -450,4 +343,124 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), ProtocolError> {
         }
     };
     Ok((header, message))
+}
+
+/// Magic, version, kind, sequence number and stamp (the caller has checked the length).
+fn decode_header(r: &mut Reader<'_>) -> Result<Header, ProtocolError> {
+    let magic: [u8; 4] = r.take();
+    if magic != MAGIC {
+        return Err(ProtocolError::Magic(magic));
+    }
+    let version = r.u16();
+    if version != VERSION {
+        return Err(ProtocolError::Version(version));
+    }
+    let raw_kind = r.u16();
+    let kind = Kind::from_u16(raw_kind).ok_or(ProtocolError::Kind(raw_kind))?;
+    let seq = r.u32();
+    let _reserved = r.u32();
+    let stamp_ns = u64::from_le_bytes(r.take());
+    Ok(Header {
+        kind,
+        seq,
+        stamp_ns,
+    })
+}
+
+/// A GRID body of `body` bytes: the camera pose, the size (1..=MAX_GRID_CELLS cells), then the
+/// depths, each finite and > 0.
+fn decode_grid(r: &mut Reader<'_>, body: usize) -> Result<GridMsg, ProtocolError> {
+    let kind = Kind::Grid;
+    if body < 7 * 8 + 8 {
+        return Err(ProtocolError::Length {
+            kind,
+            got: body,
+            expected: 7 * 8 + 8,
+        });
+    }
+    let camera_in_world = r.f64s();
+    let world_from_camera = r.f64s();
+    let rows = r.u16();
+    let cols = r.u16();
+    let _pad = r.u32();
+    let cells = usize::from(rows) * usize::from(cols);
+    if cells == 0 || cells > MAX_GRID_CELLS {
+        return Err(ProtocolError::Invalid {
+            kind,
+            what: format!("grid of {rows} x {cols} cells (1..={MAX_GRID_CELLS})"),
+        });
+    }
+    exact(kind, body, 7 * 8 + 8 + 4 * cells)?;
+    finite(kind, "camera pose", &camera_in_world)?;
+    finite(kind, "camera attitude", &world_from_camera)?;
+    let depth_m: Vec<f32> = (0..cells).map(|_| r.f32()).collect();
+    if let Some(bad) = depth_m.iter().position(|d| !d.is_finite() || *d <= 0.0) {
+        return Err(ProtocolError::Invalid {
+            kind,
+            what: format!("cell {bad} depth {} (must be finite and > 0)", depth_m[bad]),
+        });
+    }
+    Ok(GridMsg {
+        camera_in_world,
+        world_from_camera,
+        rows,
+        cols,
+        depth_m,
+    })
+}
+
+/// A MISSION body: finite start and goal, speed and hold time finite and >= 0.
+fn decode_mission(r: &mut Reader<'_>, body: usize) -> Result<MissionMsg, ProtocolError> {
+    let kind = Kind::Mission;
+    exact(kind, body, 8 * 8)?;
+    let m = MissionMsg {
+        start: r.f64s(),
+        goal: r.f64s(),
+        speed_mps: r.f64(),
+        hold_s: r.f64(),
+    };
+    finite(kind, "mission", &[m.start, m.goal].concat())?;
+    if !(m.speed_mps.is_finite() && m.speed_mps >= 0.0 && m.hold_s.is_finite() && m.hold_s >= 0.0) {
+        return Err(ProtocolError::Invalid {
+            kind,
+            what: "speed and hold time must be finite and >= 0".into(),
+        });
+    }
+    Ok(m)
+}
+
+/// A TRAJECTORY body: 1..=MAX_TRAJECTORY_POINTS finite (p, v) points at a step dt > 0.
+fn decode_trajectory(r: &mut Reader<'_>, body: usize) -> Result<TrajectoryMsg, ProtocolError> {
+    let kind = Kind::Trajectory;
+    if body < 16 {
+        return Err(ProtocolError::Length {
+            kind,
+            got: body,
+            expected: 16,
+        });
+    }
+    let count = r.u32() as usize;
+    let _pad = r.u32();
+    let dt_s = r.f64();
+    if count == 0 || count > MAX_TRAJECTORY_POINTS {
+        return Err(ProtocolError::Invalid {
+            kind,
+            what: format!("{count} points (1..={MAX_TRAJECTORY_POINTS})"),
+        });
+    }
+    exact(kind, body, 16 + count * 48)?;
+    if !(dt_s.is_finite() && dt_s > 0.0) {
+        return Err(ProtocolError::Invalid {
+            kind,
+            what: format!("dt {dt_s} s (must be > 0)"),
+        });
+    }
+    let points: Vec<([f64; 3], [f64; 3])> = (0..count).map(|_| (r.f64s(), r.f64s())).collect();
+    let flat: Vec<f64> = points
+        .iter()
+        .flat_map(|(p, v)| p.iter().chain(v))
+        .copied()
+        .collect();
+    finite(kind, "trajectory", &flat)?;
+    Ok(TrajectoryMsg { dt_s, points })
 }

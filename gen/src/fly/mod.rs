@@ -1,0 +1,583 @@
+//! Closed-loop flights (`depthgen fly`): MuJoCo plant on its 2 ms step with the motor lag, the
+//! collision-aware NMPC at 100 Hz on the true state, the camera rendered offscreen at its rate,
+//! perception -> obstacle patches stamped with the frame's camera pose -> NMPC after a latency.
+//! Each flight ends in success (goal reached, no contact), collision (any contact; which geom)
+//! or timeout (no progress for 5 s, or the time limit).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::smooth::CameraMount;
+use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::GenError;
+use crate::config::CameraConfig;
+use crate::sequence::mix_seed;
+use crate::world::{Family, ForestConfig, SceneOptions, World};
+
+mod link;
+mod pictures;
+mod pilot;
+mod record;
+pub mod report;
+mod sensing;
+mod writer;
+
+use crate::drone;
+use crate::plant::{Plant, PlantSetup};
+pub use link::ControllerChoice;
+use mujoco_rs::prelude::MjModel;
+use pilot::Pilot;
+use record::{FlightLog, Judge, Verdict};
+pub use report::wilson_interval;
+use sensing::Sensing;
+use writer::FlightWriter;
+
+/// What the NMPC sees of the world.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PerceptionMode {
+    /// No collision term: the tracking-only baseline.
+    None,
+    /// The 4 x 7 grid of the rendered exact depth, through the label code.
+    Oracle,
+    /// The full rendered depth, min-pooled into `depth_block_px` blocks: the upper bound.
+    Depth,
+    /// A trained model (run folder), through a [`Perception`] the caller supplies.
+    Run(String),
+}
+
+impl PerceptionMode {
+    /// The name used in tables and file names.
+    pub fn name(&self) -> String {
+        match self {
+            PerceptionMode::None => "none".into(),
+            PerceptionMode::Oracle => "oracle".into(),
+            PerceptionMode::Depth => "depth".into(),
+            PerceptionMode::Run(dir) => format!("run:{dir}"),
+        }
+    }
+}
+
+impl std::str::FromStr for PerceptionMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "none" => Ok(Self::None),
+            "oracle" => Ok(Self::Oracle),
+            "depth" => Ok(Self::Depth),
+            _ => match s.strip_prefix("run:") {
+                Some(dir) if !dir.is_empty() => Ok(Self::Run(dir.to_string())),
+                _ => Err(format!(
+                    "unknown perception '{s}' (expected none, oracle, depth or run:DIR)"
+                )),
+            },
+        }
+    }
+}
+
+/// Everything that defines a set of flights (recorded in every output).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlyConfig {
+    pub family: Family,
+    pub forest: ForestConfig,
+    /// Cruise speed of the reference, m/s (0.5..=5).
+    pub speed_mps: f64,
+    /// Distance from start to goal along x, m (0: the world's length minus 3.5 m).
+    pub goal_distance_m: f64,
+    /// Flight altitude, m.
+    pub altitude_m: f64,
+    /// Goal reached within this distance, m.
+    pub goal_radius_m: f64,
+    /// Time limit beyond the reference's arrival, s.
+    pub extra_time_s: f64,
+    /// Timeout when the distance to the goal has not shrunk by 0.1 m for this long, s.
+    pub stall_s: f64,
+    /// The render camera (its rate is the perception rate; default 30 Hz, 136 x 240).
+    pub camera: CameraConfig,
+    /// Perception latency: a frame's obstacles reach the NMPC this long after it, s.
+    pub latency_s: f64,
+    /// Obstacles of past frames that have left the camera's view are kept this long (and within
+    /// `memory_range_m` of the drone), s; 0 = the latest frame only (the thesis).
+    pub memory_s: f64,
+    pub memory_range_m: f64,
+    /// Reference governor: the line reference stays at most this many seconds (of the mission
+    /// speed) ahead of the drone; 0 = off, the thesis' reference that runs on regardless.
+    pub reference_lead_s: f64,
+    /// Block size of the `depth` mode's min-pooling, px.
+    pub depth_block_px: u32,
+    /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
+    pub state_noise: [f64; 2],
+    pub physics_dt_s: f64,
+    pub control_hz: f64,
+    pub nmpc: NmpcConfig,
+}
+
+impl Default for FlyConfig {
+    fn default() -> Self {
+        Self {
+            family: Family::Forest,
+            // The benchmark's spacing (README "fly"): at 3 m the oracle flies 98% of the
+            // evaluation worlds, at 2.5 m 76%, at 2 m (the generator's default) 10%.
+            forest: ForestConfig {
+                spacing_m: 3.0,
+                ..ForestConfig::default()
+            },
+            speed_mps: 2.0,
+            goal_distance_m: 0.0,
+            altitude_m: 1.5,
+            goal_radius_m: 1.0,
+            extra_time_s: 15.0,
+            stall_s: 5.0,
+            camera: CameraConfig {
+                width: 240,
+                height: 136,
+                fovy_deg: 60.0,
+                rate_hz: 30.0,
+                position_m: [0.12, 0.0, 0.0],
+            },
+            latency_s: 1.0 / 30.0,
+            memory_s: 0.5,
+            memory_range_m: 3.0,
+            reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
+            depth_block_px: 12,
+            state_noise: [0.0, 0.0],
+            physics_dt_s: 0.002,
+            control_hz: 100.0,
+            nmpc: NmpcConfig::default(),
+        }
+    }
+}
+
+/// `Ok` when `ok`, else the refusal naming the fly setting `key`, its value and what it expects.
+fn require(
+    ok: bool,
+    key: &str,
+    value: impl std::fmt::Display,
+    expected: &str,
+) -> Result<(), GenError> {
+    match ok {
+        true => Ok(()),
+        false => Err(GenError::Plan(format!(
+            "invalid fly setting {key} = {value}: expected {expected}"
+        ))),
+    }
+}
+
+impl FlyConfig {
+    /// Range checks before any work; errors name the key.
+    pub fn validate(&self) -> Result<(), GenError> {
+        self.validate_world()?;
+        self.validate_camera()?;
+        self.validate_loop()?;
+        Nmpc::validate(&self.nmpc).map_err(|e| GenError::Plan(e.to_string()))
+    }
+
+    /// The mission and the forest: speed, spacing, size, altitude, time limits.
+    fn validate_world(&self) -> Result<(), GenError> {
+        let forest = &self.forest;
+        let (speed, spacing) = (self.speed_mps, forest.spacing_m);
+        require((0.5..=5.0).contains(&speed), "speed", speed, "0.5..=5 m/s")?;
+        let spacing_ok = (1.5..=3.0).contains(&spacing) || self.family != Family::Forest;
+        require(spacing_ok, "spacing", spacing, "1.5..=3 m")?;
+        let (length, width) = (forest.length_m, forest.width_m);
+        require(
+            (10.0..=200.0).contains(&length),
+            "forest.length_m",
+            length,
+            "10..=200 m",
+        )?;
+        require(
+            (3.0..=50.0).contains(&width),
+            "forest.width_m",
+            width,
+            "3..=50 m",
+        )?;
+        let altitude = self.altitude_m;
+        require(
+            (0.5..=3.0).contains(&altitude),
+            "altitude_m",
+            altitude,
+            "0.5..=3 m",
+        )?;
+        let times = [self.extra_time_s, self.stall_s, self.goal_radius_m];
+        require(
+            times.iter().all(|v| (0.1..=600.0).contains(v))
+                && (0.0..=1000.0).contains(&self.goal_distance_m),
+            "extra_time_s / stall_s / goal_radius_m / goal_distance_m",
+            format!("{times:?} / {}", self.goal_distance_m),
+            "0.1..=600 each, goal distance 0..=1000 m",
+        )
+    }
+
+    /// The render camera: rate, size, field of view and mount.
+    fn validate_camera(&self) -> Result<(), GenError> {
+        let c = &self.camera;
+        require(
+            (1.0..=120.0).contains(&c.rate_hz),
+            "camera rate",
+            c.rate_hz,
+            "1..=120 Hz",
+        )?;
+        require(
+            (16..=1920).contains(&c.width) && (16..=1080).contains(&c.height),
+            "camera size",
+            format!("{}x{}", c.width, c.height),
+            "16..=1920 x 16..=1080",
+        )?;
+        require(
+            (10.0..=120.0).contains(&c.fovy_deg) && c.position_m.iter().all(|v| v.abs() <= 1.0),
+            "camera",
+            format!("fovy {} deg, position {:?}", c.fovy_deg, c.position_m),
+            "fovy 10..=120 deg, position within 1 m of the body",
+        )
+    }
+
+    /// The loop: latency, memory, reference lead, depth pooling, state noise, physics and
+    /// control rates.
+    fn validate_loop(&self) -> Result<(), GenError> {
+        require(
+            (0.0..=1.0).contains(&self.latency_s),
+            "latency",
+            self.latency_s,
+            "0..=1 s",
+        )?;
+        require(
+            (0.0..=10.0).contains(&self.memory_s) && (0.0..=20.0).contains(&self.memory_range_m),
+            "memory_s / memory_range_m",
+            format!("{} / {}", self.memory_s, self.memory_range_m),
+            "0..=10 s and 0..=20 m",
+        )?;
+        let lead = self.reference_lead_s;
+        require(
+            (0.0..=60.0).contains(&lead),
+            "reference_lead_s",
+            lead,
+            "0..=60 s (0 = off)",
+        )?;
+        let block = self.depth_block_px;
+        require((1..=64).contains(&block), "depth_block_px", block, "1..=64")?;
+        let noise = self.state_noise;
+        let noise_ok = noise.iter().all(|s| (0.0..=1.0).contains(s));
+        require(noise_ok, "state_noise", format!("{noise:?}"), "0..=1 each")?;
+        let dt = self.physics_dt_s;
+        require(dt > 0.0 && dt <= 0.01, "physics_dt_s", dt, "(0, 0.01] s")?;
+        let control_steps = 1.0 / (self.control_hz * dt);
+        require(
+            control_steps >= 1.0 && (control_steps - control_steps.round()).abs() < 1e-9,
+            "control_hz",
+            self.control_hz,
+            "a rate whose period is a whole number of physics steps",
+        )
+    }
+}
+
+impl FlyConfig {
+    /// This config with one tunable setting set (`depthgen fly --sweep`): `qc` (Q_c), `corridor`
+    /// and `depth` (the smoothing scales, m), `lead` (reference lead, s); None for another key.
+    pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
+        let mut c = self.clone();
+        match key {
+            "qc" => c.nmpc.collision.weight = value,
+            "corridor" => c.nmpc.collision.smoothing.corridor_m = value,
+            "depth" => c.nmpc.collision.smoothing.depth_m = value,
+            "lead" => c.reference_lead_s = value,
+            _ => return None,
+        }
+        Some(c)
+    }
+}
+
+/// A perception model the caller supplies (the `run:DIR` mode): one rendered frame in, the
+/// coarse grid (row-major 4 x 7, m) of that frame out. Frames arrive in time order.
+pub trait Perception {
+    fn grid(&mut self, rgb: &[u8], width: u32, height: u32) -> Result<[f32; 28], String>;
+}
+
+/// How a flight ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    Success,
+    Collision,
+    Timeout,
+}
+
+/// One flight's result (deterministic: no wall-clock figures).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlightResult {
+    pub world: u32,
+    pub world_seed: u64,
+    pub perception: String,
+    pub outcome: Outcome,
+    /// The geom touched, for collisions.
+    pub contact_geom: Option<String>,
+    pub time_s: f64,
+    pub path_length_m: f64,
+    pub mean_speed_mps: f64,
+    pub max_speed_mps: f64,
+    /// Smallest distance from the body centre to any surface (world geometry), m; contact
+    /// happens below about the drone's radius, 0.3 m.
+    pub min_clearance_m: f64,
+    pub mean_c: f64,
+    pub max_c: f64,
+    /// Frames whose oracle grid put an obstacle in the corridor nearer than the exact depth
+    /// (grid-based distance short of the exact one), and by how much on average, m.
+    pub grid_short_frames: u32,
+    pub grid_frames: u32,
+    pub grid_short_mean_m: f64,
+}
+
+/// Wall-clock figures of one flight (kept apart: they differ between runs).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FlightTiming {
+    /// NMPC solve time per control step, µs.
+    pub solve_us: Vec<f64>,
+    /// State sent to command received (the solve plus, for cfmpc, the UDP round trip), µs.
+    pub link_us: Vec<f64>,
+    pub wall_s: f64,
+    pub sim_s: f64,
+}
+
+/// The world of flight `index` for `seed`.
+pub fn flight_world(cfg: &FlyConfig, seed: u64, index: u32) -> World {
+    let world_seed = mix_seed(seed, 0xF1 << 32 | u64::from(index));
+    match cfg.family {
+        Family::Forest => World::forest(world_seed, &cfg.forest, 1.0),
+        family => World::generate(world_seed, family, &crate::config::WorldConfig::default()),
+    }
+}
+
+/// Start and goal: along x through the world's middle (y moved to free space).
+fn start_and_goal(cfg: &FlyConfig, world: &World) -> ([f64; 3], [f64; 3]) {
+    let [lx, ly, _] = world.size;
+    let z = cfg.altitude_m;
+    let x0 = 1.5f64.min(lx / 4.0);
+    let free_y = |x: f64| {
+        (0..40)
+            .map(|i| {
+                let k = f64::from(i);
+                ly / 2.0
+                    + if i % 2 == 0 {
+                        k / 2.0
+                    } else {
+                        -(k + 1.0) / 2.0
+                    } * 0.25
+            })
+            .find(|&y| y > 0.5 && y < ly - 0.5 && world.sdf([x, y, z]) > 0.8)
+            .unwrap_or(ly / 2.0)
+    };
+    let length = if cfg.goal_distance_m > 0.0 {
+        cfg.goal_distance_m
+    } else {
+        lx - x0 - 2.0
+    };
+    let x1 = (x0 + length).min(lx - 1.0);
+    ([x0, free_y(x0), z], [x1, free_y(x1), z])
+}
+
+/// Output files of one flight (None: nothing written).
+#[derive(Debug, Clone, Copy)]
+pub struct FlightOutputs<'a> {
+    pub mcap: Option<&'a Path>,
+    pub png: Option<&'a Path>,
+}
+
+/// Flies one world in closed loop: each physics step runs the stages in order (plant half-step,
+/// contact and outcome, perception, deliveries, control, actuation), as MuJoCo's own
+/// `mj_step1` / controls / `mj_step2` split.
+#[allow(clippy::too_many_arguments)]
+pub fn fly_one(
+    cfg: &FlyConfig,
+    seed: u64,
+    index: u32,
+    mode: &PerceptionMode,
+    perception: Option<&mut dyn Perception>,
+    outputs: FlightOutputs<'_>,
+    metadata: &BTreeMap<String, String>,
+    controller: &ControllerChoice,
+) -> Result<(FlightResult, FlightTiming), GenError> {
+    let wall = Instant::now();
+    let world = flight_world(cfg, seed, index);
+    let (start, goal) = start_and_goal(cfg, &world);
+    let model = scene_model(cfg, &world)?;
+    let mut plant = flight_plant(&model, cfg, mode, start)?;
+    let camera = PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg);
+    // The NMPC sees from where the render camera is.
+    let mount = CameraMount {
+        position_in_body_m: cfg.camera.position_m,
+    };
+    let mut sensing = Sensing::new(cfg, mode, perception, camera, mount)?;
+    let mut pilot = Pilot::new(
+        cfg,
+        flight_nmpc(cfg, mode, mount),
+        camera,
+        (start, goal),
+        (seed, index),
+        controller,
+    )?;
+    let mut writer = outputs.mcap.map(FlightWriter::create).transpose()?;
+    let mut log = FlightLog::new(start);
+    let mut judge = Judge::new(cfg, start, goal);
+    let dt_ns = (cfg.physics_dt_s * 1e9).round() as u64;
+    let mut step = 0u64;
+    let (outcome, contact_geom) = loop {
+        let time_ns = step * dt_ns;
+        plant.begin_step();
+        if let Some(geom) = plant.contact() {
+            break (Outcome::Collision, geom);
+        }
+        let state = plant.body();
+        log.clearance(world.sdf(state.p.into()));
+        if let Some(outcome) = judge.judge(state.p.into(), time_ns as f64 * 1e-9) {
+            break (outcome, None);
+        }
+        sensing.sense(step, time_ns, &mut plant, &state, writer.as_mut())?;
+        sensing.deliver_due(step, pilot.link())?;
+        if pilot.is_due(step) {
+            let cmd = pilot.control((step, time_ns), &state, &mut log, writer.as_mut())?;
+            plant.command(cmd.rotor_krpm);
+        }
+        plant.end_step();
+        step += 1;
+    };
+    let time_s = (step * dt_ns) as f64 * 1e-9;
+    let verdict = Verdict {
+        world: index,
+        world_seed: world.seed,
+        perception: mode.name(),
+        outcome,
+        contact_geom,
+        time_s,
+    };
+    let result = log.result(verdict, sensing.check);
+    if let Some(w) = writer {
+        w.finish(with_result(metadata, &result))?;
+    }
+    if let Some(png) = outputs.png {
+        pictures::save_pictures(png, &world, (&start, &goal), &log.path, &result)?;
+    }
+    let mut timing = pilot.timing;
+    timing.wall_s = wall.elapsed().as_secs_f64();
+    timing.sim_s = time_s;
+    Ok((result, timing))
+}
+
+/// The drone level at `start`, with a renderer when the mode uses the camera.
+fn flight_plant<'m>(
+    model: &'m MjModel,
+    cfg: &FlyConfig,
+    mode: &PerceptionMode,
+    start: [f64; 3],
+) -> Result<Plant<'m>, GenError> {
+    let setup = PlantSetup {
+        start_p: start,
+        start_q: [1.0, 0.0, 0.0, 0.0],
+        physics_dt_s: cfg.physics_dt_s,
+        render: Sensing::renders(mode).then_some((cfg.camera.width, cfg.camera.height)),
+    };
+    Plant::new(model, &cfg.nmpc.quadrotor, setup)
+}
+
+/// The flight's MCAP metadata: the run's, with the flight's result.
+fn with_result(
+    metadata: &BTreeMap<String, String>,
+    result: &FlightResult,
+) -> BTreeMap<String, String> {
+    let mut meta = metadata.clone();
+    meta.insert(
+        "result".into(),
+        serde_json::to_string(result).unwrap_or_default(),
+    );
+    meta
+}
+
+/// The flight scene (world + drone + camera) as a MuJoCo model.
+fn scene_model(cfg: &FlyConfig, world: &World) -> Result<MjModel, GenError> {
+    let (body, top) = drone::drone_mjcf(&cfg.nmpc.quadrotor, &cfg.camera);
+    let xml = world.scene_mjcf(&SceneOptions {
+        timestep_s: cfg.physics_dt_s,
+        offwidth: cfg.camera.width,
+        offheight: cfg.camera.height,
+        worldbody_extra: body,
+        top_level_extra: top,
+    });
+    MjModel::from_xml_string(&xml)
+        .map_err(|e| GenError::Mujoco(format!("loading the flight scene: {e}")))
+}
+
+/// The flight's NMPC: seeing from the render camera's mount; no collision term without
+/// perception.
+fn flight_nmpc(cfg: &FlyConfig, mode: &PerceptionMode, mount: CameraMount) -> NmpcConfig {
+    let mut nmpc = cfg.nmpc.clone();
+    nmpc.collision.mount = mount;
+    if *mode == PerceptionMode::None {
+        nmpc.collision.weight = 0.0;
+    }
+    nmpc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::Shape;
+
+    #[test]
+    fn wilson_by_hand() {
+        // 8 of 10: (0.4902, 0.9433) (Wilson 1927, z = 1.96).
+        let (lo, hi) = wilson_interval(8, 10);
+        assert!(
+            (lo - 0.4902).abs() < 1e-3 && (hi - 0.9433).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = wilson_interval(0, 50);
+        assert!(lo.abs() < 1e-12);
+        assert!((hi - 0.0713).abs() < 1e-3, "{hi}");
+    }
+
+    #[test]
+    fn forest_keeps_spacing_and_clear_ends() {
+        let cfg = ForestConfig::default();
+        let w = World::forest(3, &cfg, 1.0);
+        let trees: Vec<_> = w
+            .obstacles
+            .iter()
+            .filter(|o| o.name.starts_with("pole") || o.name.starts_with("box"))
+            .map(|o| match o.shape {
+                Shape::Cylinder { center, .. } => center,
+                Shape::Box { center, .. } => [center[0], center[1]],
+            })
+            .collect();
+        assert!(trees.len() > 20, "{} obstacles", trees.len());
+        for (i, a) in trees.iter().enumerate() {
+            assert!(a[0] >= cfg.clear_start_m && a[0] <= cfg.length_m - cfg.clear_end_m);
+            for b in &trees[i + 1..] {
+                assert!((a[0] - b[0]).hypot(a[1] - b[1]) >= cfg.spacing_m - 1e-12);
+            }
+        }
+        assert_eq!(w, World::forest(3, &cfg, 1.0));
+    }
+
+    #[test]
+    fn perception_modes_parse() {
+        assert_eq!(
+            "oracle".parse::<PerceptionMode>(),
+            Ok(PerceptionMode::Oracle)
+        );
+        assert_eq!(
+            "run:runs/a".parse::<PerceptionMode>(),
+            Ok(PerceptionMode::Run("runs/a".into()))
+        );
+        assert!("run:".parse::<PerceptionMode>().is_err());
+        assert!(
+            "lidar"
+                .parse::<PerceptionMode>()
+                .unwrap_err()
+                .contains("expected")
+        );
+    }
+}

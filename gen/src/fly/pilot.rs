@@ -1,0 +1,169 @@
+//! The control stage at the control rate: the (noisy) state to the controller, its rotor command
+//! back, the mission clock replayed for the pictures and the flight's MCAP.
+
+use std::time::Instant;
+
+use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::nmpc::NmpcConfig;
+use depthgen_deploy::nmpc::model::State;
+use depthgen_deploy::runtime::protocol::{CommandMsg, MissionMsg, StateMsg};
+use depthgen_deploy::runtime::{ControllerConfig, ReferenceGovernor, line_reference};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::link::ControlLink;
+use super::record::FlightLog;
+use super::writer::FlightWriter;
+use super::{ControllerChoice, FlightTiming, FlyConfig};
+use crate::GenError;
+use crate::controller::BodyState;
+use crate::sequence::{mix_seed, steps_per};
+
+/// The controller link with the mission it flies and what the loop measures of it.
+pub(super) struct Pilot {
+    link: ControlLink,
+    mission: MissionMsg,
+    /// The controller's mission clock, replayed here for the pictures (same states, same clock).
+    governor: ReferenceGovernor,
+    nmpc_dt_s: f64,
+    control_every: u64,
+    state_noise: [f64; 2],
+    rng: ChaCha8Rng,
+    x_ref: Vec<State>,
+    pub(super) timing: FlightTiming,
+}
+
+impl Pilot {
+    /// Opens the controller (in process or cfmpc) and sends it the mission.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn new(
+        cfg: &FlyConfig,
+        nmpc: NmpcConfig,
+        camera: PinholeCamera,
+        (start, goal): ([f64; 3], [f64; 3]),
+        (seed, index): (u64, u32),
+        choice: &ControllerChoice,
+    ) -> Result<Self, GenError> {
+        let mut x = State::zeros();
+        x.fixed_rows_mut::<3>(0).copy_from_slice(&start);
+        x[6] = 1.0;
+        let dt_s = cfg.physics_dt_s;
+        // Memory in whole physics steps.
+        let keep_steps = (cfg.memory_s / dt_s).round() as u64;
+        let horizon = nmpc.horizon;
+        let nmpc_dt_s = nmpc.dt_s;
+        let controller = ControllerConfig {
+            nmpc,
+            camera,
+            memory_s: keep_steps as f64 * dt_s,
+            memory_range_m: cfg.memory_range_m,
+            perception_timeout_s: 0.25,
+            state_timeout_s: 1.0,
+            reference_lead_s: cfg.reference_lead_s,
+        };
+        let mut link = ControlLink::open(choice, controller, &x)?;
+        let mission = MissionMsg {
+            start,
+            goal,
+            speed_mps: cfg.speed_mps,
+            hold_s: 0.5,
+        };
+        link.mission(0, mission)?;
+        Ok(Self {
+            link,
+            mission,
+            governor: ReferenceGovernor::new(cfg.reference_lead_s),
+            nmpc_dt_s,
+            control_every: steps_per(cfg.control_hz, dt_s),
+            state_noise: cfg.state_noise,
+            rng: ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::from(index) ^ 0x5eed)),
+            x_ref: vec![State::zeros(); horizon + 1],
+            timing: FlightTiming::default(),
+        })
+    }
+
+    /// The link the perception stage delivers obstacles through.
+    pub(super) fn link(&mut self) -> &mut ControlLink {
+        &mut self.link
+    }
+
+    /// Whether `step` is a control step.
+    pub(super) fn is_due(&self, step: u64) -> bool {
+        step.is_multiple_of(self.control_every)
+    }
+
+    /// One control step: the measured state out, the command back, logged and recorded.
+    pub(super) fn control(
+        &mut self,
+        (step, time_ns): (u64, u64),
+        state: &BodyState,
+        log: &mut FlightLog,
+        writer: Option<&mut FlightWriter>,
+    ) -> Result<CommandMsg, GenError> {
+        let measured = self.measure(state);
+        let t0 = Instant::now();
+        let cmd = self.link.state(time_ns, &measured)?;
+        self.timing.solve_us.push(f64::from(cmd.solve_us));
+        self.timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
+        let mission_t = self.governor.advance(&self.mission, 0, time_ns, measured.p);
+        let reference = line_reference(&self.mission, mission_t);
+        let sample_path = step.is_multiple_of(self.control_every * 2);
+        log.control_step(
+            time_ns,
+            state,
+            reference.0,
+            f64::from(cmd.collision_probability),
+            sample_path,
+        );
+        if let Some(w) = writer {
+            self.fill_reference(mission_t);
+            let q = state.world_from_body.quaternion();
+            w.write_control(
+                time_ns,
+                state,
+                [q.w, q.i, q.j, q.k],
+                reference,
+                (self.link.nmpc(), &cmd),
+                &self.x_ref,
+                log.min_clearance_m,
+            )?;
+        }
+        Ok(cmd)
+    }
+
+    /// The state the controller sees: the true one plus the configured Gaussian noise.
+    fn measure(&mut self, state: &BodyState) -> StateMsg {
+        let q = state.world_from_body.quaternion();
+        let [sp, sv] = self.state_noise;
+        let mut p = [0.0; 3];
+        let mut v = [0.0; 3];
+        for i in 0..3 {
+            p[i] = state.p[i] + if sp > 0.0 { sp * self.noise() } else { 0.0 };
+            v[i] = state.v[i] + if sv > 0.0 { sv * self.noise() } else { 0.0 };
+        }
+        StateMsg {
+            p,
+            v,
+            q: [q.w, q.i, q.j, q.k],
+            w: state.w.into(),
+        }
+    }
+
+    /// Box-Muller: a standard normal draw, deterministic per flight.
+    fn noise(&mut self) -> f64 {
+        let u1: f64 = 1.0 - self.rng.random::<f64>();
+        let u2: f64 = self.rng.random();
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+
+    /// The line reference at the NMPC's nodes from mission time `mission_t`.
+    fn fill_reference(&mut self, mission_t: f64) {
+        for (j, node) in self.x_ref.iter_mut().enumerate() {
+            let (rp, rv) = line_reference(&self.mission, mission_t + j as f64 * self.nmpc_dt_s);
+            *node = State::zeros();
+            node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
+            node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
+            node[6] = 1.0;
+        }
+    }
+}

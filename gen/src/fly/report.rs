@@ -1,0 +1,368 @@
+//! The report of a set of flights: per-mode rates with Wilson intervals, means, the summary
+//! table and chart, solve-time percentiles; written into the output folder.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use depthgen_datasets::fsio::write_atomic;
+use depthgen_plot as plot;
+
+use super::{FlightResult, FlightTiming, FlyConfig, Outcome, PerceptionMode};
+use crate::GenError;
+
+/// Wilson score interval (95%) of k successes in n trials.
+pub fn wilson_interval(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_963_984_540_054f64;
+    let (k, n) = (k as f64, n as f64);
+    let p = k / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * ((p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt()) / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// Per-mode counts, rates with Wilson intervals and means (a `summary.json` entry).
+pub fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value {
+    let n = flights.len();
+    let count = |o: Outcome| flights.iter().filter(|f| f.outcome == o).count();
+    let rate = |k: usize| {
+        let (lo, hi) = wilson_interval(k, n);
+        serde_json::json!({ "count": k, "rate": k as f64 / n.max(1) as f64, "wilson95": [lo, hi] })
+    };
+    let mean = |f: &dyn Fn(&FlightResult) -> f64| {
+        flights.iter().map(|r| f(r)).sum::<f64>() / n.max(1) as f64
+    };
+    let short: u32 = flights.iter().map(|f| f.grid_short_frames).sum();
+    let frames: u32 = flights.iter().map(|f| f.grid_frames).sum();
+    let short_m = flights
+        .iter()
+        .map(|f| f.grid_short_mean_m * f64::from(f.grid_short_frames))
+        .sum::<f64>()
+        / f64::from(short.max(1));
+    serde_json::json!({
+        "perception": mode,
+        "flights": n,
+        "success": rate(count(Outcome::Success)),
+        "collision": rate(count(Outcome::Collision)),
+        "timeout": rate(count(Outcome::Timeout)),
+        "mean_time_s": mean(&|f| f.time_s),
+        "mean_path_length_m": mean(&|f| f.path_length_m),
+        "mean_speed_mps": mean(&|f| f.mean_speed_mps),
+        "max_speed_mps": flights.iter().map(|f| f.max_speed_mps).fold(0.0, f64::max),
+        "mean_min_clearance_m": mean(&|f| f.min_clearance_m),
+        "mean_c": mean(&|f| f.mean_c),
+        "max_c": flights.iter().map(|f| f.max_c).fold(0.0, f64::max),
+        "oracle_grid_short_of_exact": { "frames": short, "of": frames, "mean_shortfall_m": short_m },
+    })
+}
+
+/// `summary.png`: success, collision and timeout rates per mode with their 95% Wilson intervals.
+fn save_rates_chart(
+    path: &Path,
+    summaries: &[serde_json::Value],
+    worlds: u32,
+) -> Result<(), GenError> {
+    let outcomes = [
+        ("success", plot::GREEN),
+        ("collision", plot::RED),
+        ("timeout", plot::ORANGE),
+    ];
+    let values = summaries
+        .iter()
+        .map(|s| {
+            outcomes
+                .iter()
+                .map(|(o, _)| {
+                    let r = &s[*o];
+                    let interval = |i: usize| r["wilson95"][i].as_f64().unwrap_or(f64::NAN);
+                    (
+                        r["rate"].as_f64().unwrap_or(f64::NAN),
+                        interval(0),
+                        interval(1),
+                    )
+                })
+                .collect()
+        })
+        .collect();
+    let chart = plot::RateChart {
+        title: format!("outcomes per perception mode, {worlds} worlds each (95% Wilson intervals)"),
+        y_label: "flights".into(),
+        categories: summaries
+            .iter()
+            .map(|s| s["perception"].as_str().unwrap_or("?").to_string())
+            .collect(),
+        groups: outcomes
+            .iter()
+            .map(|(o, c)| ((*o).to_string(), *c))
+            .collect(),
+        values,
+    };
+    let layout = plot::Layout {
+        panel_width: (260 + 160 * summaries.len() as u32).min(1600),
+        panel_height: 380,
+        columns: 1,
+    };
+    plot::save_png(path, &[plot::Panel::Rates(chart)], &layout)?;
+    Ok(())
+}
+
+/// The `p`-th percentile of sorted values, nearest rank (0 when empty).
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let rank = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
+    sorted[rank.min(sorted.len() - 1)]
+}
+
+/// `summary.md`: the settings in the title, one table row per mode.
+fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::Value]) -> String {
+    let mut s = format!(
+        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}, reference lead {} s\n\n",
+        worlds,
+        cfg.family.name(),
+        cfg.forest.spacing_m,
+        cfg.speed_mps,
+        seed,
+        cfg.nmpc.collision.weight,
+        cfg.reference_lead_s
+    );
+    s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
+    for m in modes {
+        let cell = |k: &str| {
+            let r = &m[k];
+            format!(
+                "{} ({:.0}%, {:.0}-{:.0}%)",
+                r["count"],
+                r["rate"].as_f64().unwrap_or(0.0) * 100.0,
+                r["wilson95"][0].as_f64().unwrap_or(0.0) * 100.0,
+                r["wilson95"][1].as_f64().unwrap_or(0.0) * 100.0
+            )
+        };
+        let g = &m["oracle_grid_short_of_exact"];
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {}/{} frames, {:.2} m |\n",
+            m["perception"].as_str().unwrap_or(""),
+            cell("success"),
+            cell("collision"),
+            cell("timeout"),
+            m["mean_time_s"].as_f64().unwrap_or(0.0),
+            m["mean_speed_mps"].as_f64().unwrap_or(0.0),
+            m["mean_min_clearance_m"].as_f64().unwrap_or(0.0),
+            m["max_c"].as_f64().unwrap_or(0.0),
+            g["frames"],
+            g["of"],
+            g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
+        ));
+    }
+    s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
+    s
+}
+
+/// `timing.json`: solve and state-to-command percentiles and simulated s per wall s, per mode.
+fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
+    let mut per_mode: BTreeMap<String, (Vec<f64>, Vec<f64>, f64, f64)> = BTreeMap::new();
+    for (r, t) in flights {
+        let e = per_mode.entry(r.perception.clone()).or_default();
+        e.0.extend_from_slice(&t.solve_us);
+        e.1.extend_from_slice(&t.link_us);
+        e.2 += t.sim_s;
+        e.3 += t.wall_s;
+    }
+    let modes: Vec<_> = per_mode
+        .into_iter()
+        .map(|(mode, (mut solve, mut link, sim, wall))| {
+            solve.sort_by(f64::total_cmp);
+            link.sort_by(f64::total_cmp);
+            serde_json::json!({
+                "perception": mode,
+                "solve_us_median": percentile(&solve, 50.0),
+                "solve_us_p99": percentile(&solve, 99.0),
+                "state_to_command_us_median": percentile(&link, 50.0),
+                "state_to_command_us_p99": percentile(&link, 99.0),
+                "control_steps": solve.len(),
+                "sim_s_per_wall_s": sim / wall.max(1e-9),
+            })
+        })
+        .collect();
+    serde_json::json!({ "modes": modes })
+}
+
+/// What a report tells the terminal: the summary table and the timing line.
+#[derive(Debug, Clone)]
+pub struct Report {
+    pub summary_md: String,
+    pub timing: serde_json::Value,
+}
+
+fn json_text(value: &serde_json::Value, pretty: bool) -> Result<String, GenError> {
+    let text = match pretty {
+        true => serde_json::to_string_pretty(value),
+        false => serde_json::to_string(value),
+    };
+    text.map_err(|e| GenError::Encode(e.to_string()))
+}
+
+/// Per-mode summaries of `flights`, in the order of `modes`.
+pub fn mode_summaries(
+    modes: &[PerceptionMode],
+    flights: &[(FlightResult, FlightTiming)],
+) -> Vec<serde_json::Value> {
+    modes
+        .iter()
+        .map(|m| {
+            let name = m.name();
+            let of: Vec<&FlightResult> = flights
+                .iter()
+                .map(|(r, _)| r)
+                .filter(|r| r.perception == name)
+                .collect();
+            mode_summary(&name, &of)
+        })
+        .collect()
+}
+
+/// Writes `summary.json`, `summary.md`, `summary.png`, `flights.json` and `timing.json` into
+/// `out` for the flights of `modes` on `worlds` worlds of `seed`.
+pub fn write_report(
+    out: &Path,
+    cfg: &FlyConfig,
+    (seed, worlds): (u64, u32),
+    modes: &[PerceptionMode],
+    flights: &[(FlightResult, FlightTiming)],
+) -> Result<Report, GenError> {
+    let summaries = mode_summaries(modes, flights);
+    let summary = serde_json::json!({
+        "seed": seed,
+        "worlds": worlds,
+        "config": cfg,
+        "versions": { "depthgen": env!("CARGO_PKG_VERSION"), "mujoco": crate::dataset::MUJOCO_VERSION },
+        "modes": summaries,
+    });
+    write_atomic(
+        &out.join("summary.json"),
+        json_text(&summary, true)?.as_bytes(),
+    )?;
+    let md = summary_md(cfg, (seed, worlds), &summaries);
+    write_atomic(&out.join("summary.md"), md.as_bytes())?;
+    save_rates_chart(&out.join("summary.png"), &summaries, worlds)?;
+    let mut lines = String::new();
+    for (r, _) in flights {
+        lines.push_str(&serde_json::to_string(r).map_err(|e| GenError::Encode(e.to_string()))?);
+        lines.push('\n');
+    }
+    write_atomic(&out.join("flights.json"), lines.as_bytes())?;
+    let timing = timing_json(flights);
+    write_atomic(
+        &out.join("timing.json"),
+        json_text(&timing, true)?.as_bytes(),
+    )?;
+    Ok(Report {
+        summary_md: md,
+        timing,
+    })
+}
+
+/// The metadata every flight's MCAP carries: config, seed and versions.
+pub fn flight_metadata(cfg: &FlyConfig, seed: u64) -> Result<BTreeMap<String, String>, GenError> {
+    let mut metadata = BTreeMap::new();
+    let config = serde_json::to_string(cfg).map_err(|e| GenError::Encode(e.to_string()))?;
+    metadata.insert("config".into(), config);
+    metadata.insert("seed".into(), seed.to_string());
+    metadata.insert("depthgen".into(), env!("CARGO_PKG_VERSION").into());
+    metadata.insert("mujoco".into(), crate::dataset::MUJOCO_VERSION.into());
+    Ok(metadata)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flight(world: u32, outcome: Outcome, time_s: f64) -> FlightResult {
+        FlightResult {
+            world,
+            world_seed: u64::from(world),
+            perception: "oracle".into(),
+            outcome,
+            contact_geom: None,
+            time_s,
+            path_length_m: 10.0,
+            mean_speed_mps: 2.0,
+            max_speed_mps: f64::from(world),
+            min_clearance_m: 0.5,
+            mean_c: 0.1,
+            max_c: 0.3,
+            grid_short_frames: world,
+            grid_frames: 10,
+            grid_short_mean_m: 0.2,
+        }
+    }
+
+    #[test]
+    fn mode_summary_counts_rates_and_means_by_hand() {
+        let flights = [
+            flight(1, Outcome::Success, 6.0),
+            flight(2, Outcome::Success, 8.0),
+            flight(3, Outcome::Collision, 1.0),
+            flight(4, Outcome::Timeout, 9.0),
+        ];
+        let refs: Vec<&FlightResult> = flights.iter().collect();
+        let s = mode_summary("oracle", &refs);
+        assert_eq!(s["flights"], 4);
+        assert_eq!(s["success"]["count"], 2);
+        assert_eq!(s["success"]["rate"], 0.5);
+        let (lo, hi) = wilson_interval(2, 4);
+        assert_eq!(s["success"]["wilson95"][0], lo);
+        assert_eq!(s["success"]["wilson95"][1], hi);
+        assert_eq!(s["collision"]["count"], 1);
+        assert_eq!(s["timeout"]["count"], 1);
+        assert_eq!(s["mean_time_s"], 6.0);
+        assert_eq!(s["max_speed_mps"], 4.0);
+        let short = &s["oracle_grid_short_of_exact"];
+        assert_eq!(
+            (short["frames"].as_u64(), short["of"].as_u64()),
+            (Some(10), Some(40))
+        );
+        assert!((short["mean_shortfall_m"].as_f64().unwrap() - 0.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn percentiles_by_nearest_rank() {
+        let v: Vec<f64> = (0..101).map(f64::from).collect();
+        assert_eq!(percentile(&v, 50.0), 50.0);
+        assert_eq!(percentile(&v, 99.0), 99.0);
+        assert_eq!(percentile(&[], 50.0), 0.0);
+        assert_eq!(percentile(&[3.0], 99.0), 3.0);
+    }
+
+    #[test]
+    fn the_report_names_every_mode_and_keeps_flights_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let modes = [PerceptionMode::Oracle, PerceptionMode::None];
+        let mut none = flight(0, Outcome::Collision, 2.0);
+        none.perception = "none".into();
+        let flights = vec![
+            (flight(0, Outcome::Success, 5.0), FlightTiming::default()),
+            (none, FlightTiming::default()),
+        ];
+        let report =
+            write_report(dir.path(), &FlyConfig::default(), (7, 1), &modes, &flights).unwrap();
+        assert!(report.summary_md.contains("| oracle | 1 (100%"));
+        assert!(report.summary_md.contains("| none | 0 (0%"));
+        let lines = std::fs::read_to_string(dir.path().join("flights.json")).unwrap();
+        assert_eq!(lines.lines().count(), 2);
+        assert!(
+            lines
+                .lines()
+                .nth(1)
+                .unwrap()
+                .contains("\"perception\":\"none\"")
+        );
+        for f in ["summary.json", "summary.md", "summary.png", "timing.json"] {
+            assert!(dir.path().join(f).exists(), "{f}");
+        }
+    }
+}
