@@ -11,6 +11,9 @@ use crate::PinholeCamera;
 /// NMPC's collision residual, thesis ch. 4.2.3).
 pub mod smooth;
 
+/// Missed obstacles and phantoms of a predicted grid against the true one, by distance band.
+pub mod risk;
+
 /// Rows and columns of the coarse depth grid (thesis: 4 x 7).
 pub const GRID_ROWS: usize = 4;
 pub const GRID_COLS: usize = 7;

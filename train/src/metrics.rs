@@ -2,10 +2,11 @@
 //! mean / max, AbsRel, RMSE, delta < 1.25, the corridor distance d read off the grid, and errors
 //! per distance band.
 
+use depthgen_deploy::collision::risk::{GridRisk, RiskSummary};
 use serde::{Deserialize, Serialize};
 
 /// Distance bands of the per-band errors, m (target cell depth in [lo, hi)).
-pub const BANDS_M: [(f32, f32); 4] = [(0.0, 1.0), (1.0, 2.0), (2.0, 5.0), (5.0, 10.0001)];
+pub use depthgen_deploy::collision::risk::BANDS_M;
 
 /// Error of one distance band.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -37,6 +38,9 @@ pub struct GridMetrics {
     /// The standard monocular-depth metrics over the measured cells (BTS's protocol on a grid).
     #[serde(default)]
     pub depth: DepthMetrics,
+    /// Missed obstacles and phantoms over the corridor box's cells: what decides a flight.
+    #[serde(default)]
+    pub risk: RiskSummary,
 }
 
 /// Valid target depths of the standard metrics, m: (1e-3, 10], as BTS evaluates NYU.
@@ -80,34 +84,10 @@ pub struct MetricsAccumulator {
     std_sq: f64,
     std_log10: f64,
     std_delta: [u64; 3],
+    risk: GridRisk,
 }
 
-/// Cells of a `rows x cols` grid over a `width x height` image that the box [u0, v0, u1, v1]
-/// overlaps (the grid's cell bounds as in `deploy::collision::coarse_grid`).
-pub fn cells_in_box(
-    box_px: [f64; 4],
-    (rows, cols): (usize, usize),
-    (width, height): (u32, u32),
-) -> Vec<usize> {
-    let (w, h) = (f64::from(width), f64::from(height));
-    let mut out = Vec::new();
-    for r in 0..rows {
-        let (y0, y1) = (
-            (r as f64 * h / rows as f64).floor(),
-            ((r + 1) as f64 * h / rows as f64).floor(),
-        );
-        for c in 0..cols {
-            let (x0, x1) = (
-                (c as f64 * w / cols as f64).floor(),
-                ((c + 1) as f64 * w / cols as f64).floor(),
-            );
-            if box_px[0] < x1 && box_px[2] > x0 && box_px[1] < y1 && box_px[3] > y0 {
-                out.push(r * cols + c);
-            }
-        }
-    }
-    out
-}
+pub use depthgen_deploy::collision::risk::cells_in_box;
 
 /// d read off a grid: the minimum over `cells`, `max_m` when there are none.
 pub fn d_from_grid(grid: &[f32], cells: &[usize], max_m: f32) -> f32 {
@@ -134,6 +114,7 @@ impl MetricsAccumulator {
             std_sq: 0.0,
             std_log10: 0.0,
             std_delta: [0; 3],
+            risk: GridRisk::default(),
         }
     }
 
@@ -203,6 +184,7 @@ impl MetricsAccumulator {
         self.max_e += (pmax - tmax).abs();
         let d_pred = d_from_grid(pred, box_cells, 10.0);
         self.d_e += f64::from((d_pred - d_m).abs());
+        self.risk.add(pred, target, box_cells);
     }
 
     pub fn finish(&self) -> GridMetrics {
@@ -244,6 +226,7 @@ impl MetricsAccumulator {
                     delta3: self.std_delta[2] as f64 / n,
                 }
             },
+            risk: self.risk.summary(),
         }
     }
 }

@@ -263,7 +263,45 @@ pub fn eval_table(name: &str, split: &str, ev: &Evaluation, nyu: bool) -> String
             bm.lo_m, bm.hi_m, bm.mae_m, bb.mae_m, bm.cells
         );
     }
+    s.push_str(&risk_table(ev));
     s.push_str(&depth_metrics_table(ev, nyu));
+    s
+}
+
+/// Missed obstacles and phantoms in the corridor cells, model against the constant mean.
+fn risk_table(ev: &Evaluation) -> String {
+    use std::fmt::Write as _;
+    let (m, b) = (&ev.metrics.risk, &ev.baseline.risk);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "corridor cells ({}): missed obstacle (pred > truth by > max(0.5 m, 50%)), phantom (the mirror)",
+        m.corridor_cells
+    );
+    for (label, a, c) in [
+        ("missed rate", m.missed_rate, b.missed_rate),
+        ("phantom rate", m.phantom_rate, b.phantom_rate),
+    ] {
+        let _ = writeln!(s, "  {label:<16} {a:>10.4} {c:>12.4}");
+    }
+    for (bm, bb) in m.missed_by_true_depth.iter().zip(&b.missed_by_true_depth) {
+        let _ = writeln!(
+            s,
+            "  missed, true {:>4.1}-{:<4.1} m {:>7.4} {:>12.4}  ({} cells)",
+            bm.lo_m, bm.hi_m, bm.rate, bb.rate, bm.cells
+        );
+    }
+    for (bm, bb) in m
+        .phantom_by_predicted_depth
+        .iter()
+        .zip(&b.phantom_by_predicted_depth)
+    {
+        let _ = writeln!(
+            s,
+            "  phantom, pred {:>4.1}-{:<4.1} m {:>6.4} {:>12.4}  ({} cells)",
+            bm.lo_m, bm.hi_m, bm.rate, bb.rate, bm.cells
+        );
+    }
     s
 }
 

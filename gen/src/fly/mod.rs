@@ -9,6 +9,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::risk::GridRisk;
 use depthgen_deploy::collision::smooth::CameraMount;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use serde::{Deserialize, Serialize};
@@ -330,6 +331,10 @@ pub struct FlightResult {
     pub grid_short_frames: u32,
     pub grid_frames: u32,
     pub grid_short_mean_m: f64,
+    /// `run:` modes: the model's grid against the oracle grid of the same frames, in the
+    /// corridor cells (missed obstacles by true depth, phantoms by predicted depth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learned_grid: Option<GridRisk>,
 }
 
 /// Wall-clock figures of one flight (kept apart: they differ between runs).
@@ -454,7 +459,7 @@ pub fn fly_one(
         contact_geom,
         time_s,
     };
-    let result = log.result(verdict, sensing.check);
+    let result = log.result(verdict, sensing.check, sensing.risk);
     if let Some(w) = writer {
         w.finish(with_result(metadata, &result))?;
     }

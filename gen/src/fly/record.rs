@@ -4,6 +4,7 @@ use super::pictures::PathSample;
 use super::sensing::GridCheck;
 use super::{FlightResult, FlyConfig, Outcome};
 use crate::controller::BodyState;
+use depthgen_deploy::collision::risk::GridRisk;
 
 /// Running figures of one flight, at the physics step (clearance) and control rate (the rest).
 #[derive(Debug)]
@@ -70,7 +71,12 @@ impl FlightLog {
     }
 
     /// The flight's result from its figures.
-    pub(super) fn result(&self, verdict: Verdict, grid: GridCheck) -> FlightResult {
+    pub(super) fn result(
+        &self,
+        verdict: Verdict,
+        grid: GridCheck,
+        learned_grid: Option<GridRisk>,
+    ) -> FlightResult {
         let mean = |sum: f64, n: u64| if n > 0 { sum / n as f64 } else { 0.0 };
         FlightResult {
             world: verdict.world,
@@ -88,6 +94,7 @@ impl FlightLog {
             grid_short_frames: grid.short_frames,
             grid_frames: grid.frames,
             grid_short_mean_m: grid.short_mean_m(),
+            learned_grid,
         }
     }
 }
@@ -212,7 +219,7 @@ mod tests {
             short_frames: 2,
             short_sum_m: 0.5,
         };
-        let r = log.result(verdict, grid);
+        let r = log.result(verdict, grid, None);
         assert_eq!(r.path_length_m, 7.0);
         assert_eq!(r.mean_speed_mps, 2.0);
         assert_eq!(r.max_speed_mps, 3.0);

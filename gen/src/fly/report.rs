@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use depthgen_datasets::fsio::write_atomic;
+use depthgen_deploy::collision::risk::GridRisk;
 use depthgen_plot as plot;
 
 use super::{FlightResult, FlightTiming, FlyConfig, Outcome, PerceptionMode};
@@ -42,7 +43,7 @@ pub fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value 
         .map(|f| f.grid_short_mean_m * f64::from(f.grid_short_frames))
         .sum::<f64>()
         / f64::from(short.max(1));
-    serde_json::json!({
+    let mut summary = serde_json::json!({
         "perception": mode,
         "flights": n,
         "success": rate(count(Outcome::Success)),
@@ -56,7 +57,21 @@ pub fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value 
         "mean_c": mean(&|f| f.mean_c),
         "max_c": flights.iter().map(|f| f.max_c).fold(0.0, f64::max),
         "oracle_grid_short_of_exact": { "frames": short, "of": frames, "mean_shortfall_m": short_m },
-    })
+    });
+    if let Some(risk) = learned_grid_risk(flights) {
+        summary["learned_grid_vs_oracle"] = serde_json::json!(risk.summary());
+    }
+    summary
+}
+
+/// The model's missed obstacles and phantoms over all flights of a `run:` mode; `None` for the
+/// modes without a model.
+fn learned_grid_risk(flights: &[&FlightResult]) -> Option<GridRisk> {
+    let mut total: Option<GridRisk> = None;
+    for risk in flights.iter().filter_map(|f| f.learned_grid.as_ref()) {
+        total.get_or_insert_with(GridRisk::default).merge(risk);
+    }
+    total
 }
 
 /// `summary.png`: success, collision and timeout rates per mode with their 95% Wilson intervals.
@@ -158,7 +173,43 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
             g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
         ));
     }
+    s.push_str(&learned_grid_md(modes));
     s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
+    s
+}
+
+/// The `run:` modes' grid errors in the corridor cells (nothing when no mode has a model).
+fn learned_grid_md(modes: &[serde_json::Value]) -> String {
+    let mut s = String::new();
+    for m in modes {
+        let r = &m["learned_grid_vs_oracle"];
+        if r.is_null() {
+            continue;
+        }
+        if s.is_empty() {
+            s.push_str("\n| learned grid vs oracle | corridor cells | missed | missed, true 0-1 / 1-2 / 2-5 / 5-10 m | phantom | phantom, predicted 0-1 / 1-2 / 2-5 / 5-10 m |\n|---|---|---|---|---|---|\n");
+        }
+        let pct = |v: &serde_json::Value| format!("{:.1}%", v.as_f64().unwrap_or(0.0) * 100.0);
+        let bands = |k: &str| {
+            let list = r[k].as_array().map(Vec::as_slice).unwrap_or(&[]);
+            list.iter()
+                .map(|b| pct(&b["rate"]))
+                .collect::<Vec<_>>()
+                .join(" / ")
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            m["perception"].as_str().unwrap_or(""),
+            r["corridor_cells"],
+            pct(&r["missed_rate"]),
+            bands("missed_by_true_depth"),
+            pct(&r["phantom_rate"]),
+            bands("phantom_by_predicted_depth"),
+        ));
+    }
+    if !s.is_empty() {
+        s.push_str("\nMissed: a corridor cell predicted beyond its oracle depth by more than max(0.5 m, 50%); phantom: the mirror image (predicted short of it by as much).\n");
+    }
     s
 }
 
@@ -298,6 +349,7 @@ mod tests {
             grid_short_frames: world,
             grid_frames: 10,
             grid_short_mean_m: 0.2,
+            learned_grid: None,
         }
     }
 
@@ -327,6 +379,37 @@ mod tests {
             (Some(10), Some(40))
         );
         assert!((short["mean_shortfall_m"].as_f64().unwrap() - 0.2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_run_mode_sums_its_flights_grid_errors_and_other_modes_have_none() {
+        let mut risk = GridRisk::default();
+        // One near cell predicted far (a miss), one far cell predicted near (a phantom).
+        risk.add(&[3.0, 1.0], &[0.5, 8.0], &[0, 1]);
+        let mut flights = [
+            flight(1, Outcome::Success, 6.0),
+            flight(2, Outcome::Collision, 1.0),
+        ];
+        for f in &mut flights {
+            f.perception = "run:m".into();
+            f.learned_grid = Some(risk);
+        }
+        let refs: Vec<&FlightResult> = flights.iter().collect();
+        let s = mode_summary("run:m", &refs);
+        let r = &s["learned_grid_vs_oracle"];
+        assert_eq!(r["corridor_cells"], 4);
+        assert_eq!(r["missed_rate"], 0.5);
+        assert_eq!(r["missed_by_true_depth"][0]["events"], 2);
+        assert_eq!(r["phantom_by_predicted_depth"][1]["rate"], 1.0);
+        let md = learned_grid_md(&[s]);
+        assert!(
+            md.contains("| run:m | 4 | 50.0% | 100.0% / 0.0% / 0.0% / 0.0% | 50.0% |"),
+            "{md}"
+        );
+        let oracle = [flight(1, Outcome::Success, 6.0)];
+        let s = mode_summary("oracle", &oracle.iter().collect::<Vec<_>>());
+        assert!(s.get("learned_grid_vs_oracle").is_none());
+        assert!(learned_grid_md(&[s]).is_empty());
     }
 
     #[test]

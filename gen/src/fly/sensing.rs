@@ -4,6 +4,7 @@
 use std::collections::VecDeque;
 
 use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::risk::{GridRisk, cells_in_box};
 use depthgen_deploy::collision::smooth::{CameraMount, CameraPatch, camera_pose, patches_in_world};
 use depthgen_deploy::collision::{CollisionModel, GRID_COLS, GRID_ROWS, camera_pitch};
 use nalgebra::Vector3;
@@ -52,6 +53,8 @@ pub(super) struct Sensing<'p> {
     depth: Vec<f32>,
     camera_patches: Vec<CameraPatch>,
     pub(super) check: GridCheck,
+    /// The model's grid against the oracle grid of the same frame (`run:` modes only).
+    pub(super) risk: Option<GridRisk>,
 }
 
 impl<'p> Sensing<'p> {
@@ -84,6 +87,7 @@ impl<'p> Sensing<'p> {
             depth: Vec::new(),
             camera_patches: Vec::new(),
             check: GridCheck::default(),
+            risk: matches!(mode, PerceptionMode::Run(_)).then(GridRisk::default),
         })
     }
 
@@ -117,6 +121,9 @@ impl<'p> Sensing<'p> {
         let q = state.world_from_body.quaternion();
         let (pc, qc) = camera_pose(state.p.into(), [q.w, q.i, q.j, q.k], &self.mount);
         let obstacles = self.obstacles(&grid, pc, qc)?;
+        if let FrameObstacles::Grid(predicted) = &obstacles {
+            self.count_risk(predicted, &grid, exact_d, pitch);
+        }
         if let Some(w) = writer {
             w.write_grid(time_ns, &grid, exact_d)?;
         }
@@ -148,6 +155,18 @@ impl<'p> Sensing<'p> {
             self.check.short_frames += 1;
             self.check.short_sum_m += exact_d - grid_d;
         }
+    }
+
+    /// Missed obstacles and phantoms of the model's grid in the corridor box's cells at the
+    /// exact corridor distance (the cells `eval` counts), against the oracle grid.
+    fn count_risk(&mut self, predicted: &[f32], oracle: &[f32], exact_d: f64, pitch: f64) {
+        let Some(risk) = self.risk.as_mut() else {
+            return;
+        };
+        let box_px = self.model_c.corridor_box(&self.camera, exact_d, pitch);
+        let size = (self.camera.width, self.camera.height);
+        let corridor = cells_in_box(box_px, (GRID_ROWS, GRID_COLS), size);
+        risk.add(predicted, oracle, &corridor);
     }
 
     /// What the frame tells the controller, in this mode.
