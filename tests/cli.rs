@@ -1185,8 +1185,10 @@ fn fly_names_bad_arguments() {
     let o_str = out.to_str().unwrap();
     let bad_config = dir.path().join("bad.json");
     std::fs::write(&bad_config, r#"{"sped_mps": 2.0}"#).unwrap();
-    let cases: [(&[&str], &str); 8] = [
+    let cases: [(&[&str], &str); 10] = [
         (&["--speed", "9"], "speed"),
+        (&["--grid-quantile", "1.5"], "grid_quantile"),
+        (&["--sweep", "quantile=0.2,0"], "grid_quantile"),
         (&["--reference-lead=-1"], "reference_lead_s"),
         (&["--sweep", "lead=0.5,nan"], "lead"),
         (&["--spacing", "0.5"], "spacing"),

@@ -14,6 +14,9 @@ pub mod smooth;
 /// Missed obstacles and phantoms of a predicted grid against the true one, by distance band.
 pub mod risk;
 
+/// A grid read off the bin distribution: the expectation or a lower quantile.
+pub mod readout;
+
 /// Rows and columns of the coarse depth grid (thesis: 4 x 7).
 pub const GRID_ROWS: usize = 4;
 pub const GRID_COLS: usize = 7;

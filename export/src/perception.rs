@@ -12,7 +12,9 @@ use depthgen_train::preprocess::preprocess;
 
 use crate::ExportError;
 use crate::bundle::{BundleManifest, read_manifest};
-use crate::decoder::GRID_OUTPUT;
+use depthgen_deploy::collision::readout::GridReadout;
+
+use crate::decoder::{GRID_OUTPUT, PROBABILITIES_OUTPUT};
 use crate::run::OnnxModel;
 
 /// Loaded graphs and the ring.
@@ -22,6 +24,7 @@ pub struct BundlePerception {
     encoder: Option<OnnxModel>,
     decoder: OnnxModel,
     ring: VecDeque<Vec<f32>>,
+    readout: GridReadout,
 }
 
 impl BundlePerception {
@@ -45,7 +48,15 @@ impl BundlePerception {
             encoder,
             decoder,
             ring: VecDeque::new(),
+            readout: GridReadout::Expectation,
         })
+    }
+
+    /// How the grid is read off the decoder: its `grid` output (the expectation) or a quantile
+    /// of its `probabilities` output over the manifest's bins.
+    pub fn with_readout(mut self, readout: GridReadout) -> Self {
+        self.readout = readout;
+        self
     }
 
     pub fn manifest(&self) -> &BundleManifest {
@@ -118,11 +129,24 @@ impl BundlePerception {
             .map(|b| b.shape.clone())
             .unwrap_or_default();
         let outputs = self.decoder.run(&[(&shape, &x)])?;
-        info.outputs
-            .iter()
-            .position(|b| b.name == GRID_OUTPUT)
-            .and_then(|i| outputs.into_iter().nth(i))
-            .map(|(_, v)| v)
-            .ok_or_else(|| ExportError::Tract("decoder.onnx has no grid output".into()))
+        let output = |name: &str| {
+            info.outputs
+                .iter()
+                .position(|b| b.name == name)
+                .and_then(|i| outputs.get(i))
+                .map(|(_, v)| v)
+                .ok_or_else(|| ExportError::Tract(format!("decoder.onnx has no {name} output")))
+        };
+        match self.readout {
+            GridReadout::Expectation => Ok(output(GRID_OUTPUT)?.clone()),
+            GridReadout::Quantile(_) => {
+                let probabilities = output(PROBABILITIES_OUTPUT)?;
+                let cells = output(GRID_OUTPUT)?.len();
+                let mut grid = vec![0.0f32; cells];
+                self.readout
+                    .read(probabilities, &self.manifest.bins_m, &mut grid);
+                Ok(grid)
+            }
+        }
     }
 }

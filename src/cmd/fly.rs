@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use anyhow::{Context as _, bail};
 use clap::Args;
 use depthgen_datasets::fsio::write_atomic;
+use depthgen_deploy::collision::readout::GridReadout;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
 use depthgen_export::perception::BundlePerception;
 use depthgen_gen::fly::{
@@ -61,6 +62,10 @@ pub struct FlyArgs {
     /// Perception latency, s (default one camera period).
     #[arg(long)]
     latency: Option<f64>,
+    /// run: modes: each cell's depth as this lower quantile of the model's bin distribution,
+    /// 0 < Q < 1 (default: the expectation, as trained).
+    #[arg(long, value_name = "Q")]
+    grid_quantile: Option<f64>,
     /// Camera (perception) rate, Hz.
     #[arg(long)]
     camera_rate: Option<f64>,
@@ -127,12 +132,15 @@ enum RunAdapter {
 }
 
 impl RunAdapter {
-    /// A run folder holds `config.json`, a bundle `manifest.json` and its graphs.
-    fn load(dir: &Path) -> anyhow::Result<Self> {
+    /// A run folder holds `config.json`, a bundle `manifest.json` and its graphs; `readout` says
+    /// how the grid is read off the bin distribution.
+    fn load(dir: &Path, readout: GridReadout) -> anyhow::Result<Self> {
         if dir.join("config.json").exists() {
-            Ok(Self::Run(Box::new(RunPerception::load(dir)?)))
+            let run = RunPerception::load(dir)?.with_readout(readout);
+            Ok(Self::Run(Box::new(run)))
         } else if dir.join("manifest.json").exists() {
-            Ok(Self::Bundle(Box::new(BundlePerception::load(dir)?)))
+            let bundle = BundlePerception::load(dir)?.with_readout(readout);
+            Ok(Self::Bundle(Box::new(bundle)))
         } else {
             bail!(
                 "{}: neither a run folder (config.json) nor a bundle (manifest.json)",
@@ -187,6 +195,9 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if let Some(l) = args.reference_lead {
         cfg.reference_lead_s = l;
+    }
+    if args.grid_quantile.is_some() {
+        cfg.grid_quantile = args.grid_quantile;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     if !(1..=100_000).contains(&args.worlds) {
@@ -275,7 +286,7 @@ impl FlightJob<'_> {
     fn fly(&self, mode: &PerceptionMode, w: u32) -> anyhow::Result<(FlightResult, FlightTiming)> {
         let mut adapter = match mode {
             PerceptionMode::Run(dir) => Some(
-                RunAdapter::load(Path::new(dir))
+                RunAdapter::load(Path::new(dir), self.cfg.grid_readout())
                     .with_context(|| format!("--perception run:{dir}"))?,
             ),
             _ => None,
@@ -391,7 +402,9 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .iter()
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
-                format!("--sweep: unknown key '{key}' (expected qc, corridor, depth or lead)")
+                format!(
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead or quantile)"
+                )
             })?;
             c.validate()
                 .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;

@@ -9,6 +9,9 @@ use std::path::Path;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::data::{MEAN, STD, resize_area_chw};
+use burn::tensor::activation::softmax;
+use depthgen_deploy::collision::readout::GridReadout;
+
 use crate::model::{DepthModel, EncoderKind, SCRATCH_STRIDE, bins_tensor};
 use crate::trainer::{RunConfig, TrainError, load_run};
 
@@ -21,6 +24,7 @@ pub struct RunPerception {
     device: Device,
     /// Prepared frames, newest last; holds (history - 1) * stride + 1 of them.
     ring: VecDeque<Vec<f32>>,
+    readout: GridReadout,
 }
 
 impl RunPerception {
@@ -41,7 +45,14 @@ impl RunPerception {
             bins,
             device,
             ring: VecDeque::new(),
+            readout: GridReadout::Expectation,
         })
+    }
+
+    /// How the grid is read off the bin softmax: the expectation (as trained) or a quantile.
+    pub fn with_readout(mut self, readout: GridReadout) -> Self {
+        self.readout = readout;
+        self
     }
 
     /// The run's config.
@@ -84,10 +95,32 @@ impl RunPerception {
         }
         let input =
             Tensor::<4>::from_data(TensorData::new(x, [1, history * 3, oh, ow]), &self.device);
-        let grid = self.model.forward(input, &self.bins);
-        grid.into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| TrainError::Config(format!("reading the predicted grid: {e:?}")))
+        let read = |t: Tensor<4>| {
+            t.into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| TrainError::Config(format!("reading the predicted grid: {e:?}")))
+        };
+        match self.readout {
+            GridReadout::Expectation => {
+                let grid = self.model.forward(input, &self.bins);
+                read(grid.unsqueeze_dim(0))
+            }
+            GridReadout::Quantile(_) => {
+                let logits = self.model.logits(input);
+                let [_, k, rows, cols] = logits.dims();
+                let probabilities = read(softmax(logits, 1))?;
+                if k != self.run.bins_m.len() {
+                    return Err(TrainError::Config(format!(
+                        "the model predicts {k} bins, the run's config lists {}",
+                        self.run.bins_m.len()
+                    )));
+                }
+                let mut grid = vec![0.0f32; rows * cols];
+                self.readout
+                    .read(&probabilities, &self.run.bins_m, &mut grid);
+                Ok(grid)
+            }
+        }
     }
 }
 

@@ -9,6 +9,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::readout::GridReadout;
 use depthgen_deploy::collision::risk::GridRisk;
 use depthgen_deploy::collision::smooth::CameraMount;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
@@ -113,9 +114,21 @@ pub struct FlyConfig {
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
     pub state_noise: [f64; 2],
+    /// `run:` modes: read each cell's depth as this lower quantile of the model's bin
+    /// distribution (0 < q < 1) instead of its expectation (absent = the expectation, as
+    /// trained): a cell with some probability of being near stays near.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grid_quantile: Option<f64>,
     pub physics_dt_s: f64,
     pub control_hz: f64,
     pub nmpc: NmpcConfig,
+}
+
+impl FlyConfig {
+    /// How `run:` modes read their grid off the model (validated with the config).
+    pub fn grid_readout(&self) -> GridReadout {
+        GridReadout::from_quantile(self.grid_quantile).unwrap_or_default()
+    }
 }
 
 impl Default for FlyConfig {
@@ -147,6 +160,7 @@ impl Default for FlyConfig {
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
+            grid_quantile: None,
             physics_dt_s: 0.002,
             control_hz: 100.0,
             nmpc: NmpcConfig::default(),
@@ -265,6 +279,14 @@ impl FlyConfig {
         let noise = self.state_noise;
         let noise_ok = noise.iter().all(|s| (0.0..=1.0).contains(s));
         require(noise_ok, "state_noise", format!("{noise:?}"), "0..=1 each")?;
+        let quantile = self.grid_quantile;
+        let quantile_ok = GridReadout::from_quantile(quantile).is_ok();
+        require(
+            quantile_ok,
+            "grid_quantile",
+            format!("{quantile:?}"),
+            "0 < q < 1",
+        )?;
         let dt = self.physics_dt_s;
         require(dt > 0.0 && dt <= 0.01, "physics_dt_s", dt, "(0, 0.01] s")?;
         let control_steps = 1.0 / (self.control_hz * dt);
@@ -287,6 +309,7 @@ impl FlyConfig {
             "corridor" => c.nmpc.collision.smoothing.corridor_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,
             "lead" => c.reference_lead_s = value,
+            "quantile" => c.grid_quantile = Some(value),
             _ => return None,
         }
         Some(c)
