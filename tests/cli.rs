@@ -759,7 +759,21 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(flights.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["modes"][0]["flights"], 1);
+    let risk = &summary["modes"][0]["learned_grid_vs_oracle"];
+    assert!(risk["corridor_cells"].as_u64().unwrap() > 0, "{risk}");
+    assert_eq!(risk["missed_by_true_depth"].as_array().unwrap().len(), 4);
     assert!(flights.join("run-scratch/flight-00000.png").exists());
+    // The same model read as a lower quantile of its bins: another grid, the setting recorded.
+    let quantile = dir.path().join("flights-q");
+    let o = fly_one_world(&quantile, &cfg, &perception, &["--grid-quantile", "0.2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ne!(
+        std::fs::read(flights.join("flights.json")).unwrap(),
+        std::fs::read(quantile.join("flights.json")).unwrap()
+    );
+    let q_summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(quantile.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(q_summary["config"]["grid_quantile"], 0.2);
     // The same flight through a cfmpc process over UDP: the same record, byte for byte.
     let via_cfmpc = dir.path().join("flights-cfmpc");
     let o = fly_one_world(&via_cfmpc, &cfg, &perception, &["--controller", "cfmpc"]);

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use depthgen_datasets::viz::{self, BLACK, Canvas, WHITE};
 use depthgen_datasets::{DatasetError, SequenceReader};
+use depthgen_deploy::collision::risk::BandRate;
 
 use crate::data::{Sample, TrainData};
 use crate::trainer::{Evaluation, RunConfig};
@@ -268,6 +269,18 @@ pub fn eval_table(name: &str, split: &str, ev: &Evaluation, nyu: bool) -> String
     s
 }
 
+/// One table row per distance band: the model's and the constant mean's rate.
+fn band_rate_rows(s: &mut String, label: &str, model: &[BandRate], baseline: &[BandRate]) {
+    use std::fmt::Write as _;
+    for (bm, bb) in model.iter().zip(baseline) {
+        let _ = writeln!(
+            s,
+            "  {label} {:>4.1}-{:<4.1} m {:>7.4} {:>12.4}  ({} cells)",
+            bm.lo_m, bm.hi_m, bm.rate, bb.rate, bm.cells
+        );
+    }
+}
+
 /// Missed obstacles and phantoms in the corridor cells, model against the constant mean.
 fn risk_table(ev: &Evaluation) -> String {
     use std::fmt::Write as _;
@@ -284,24 +297,18 @@ fn risk_table(ev: &Evaluation) -> String {
     ] {
         let _ = writeln!(s, "  {label:<16} {a:>10.4} {c:>12.4}");
     }
-    for (bm, bb) in m.missed_by_true_depth.iter().zip(&b.missed_by_true_depth) {
-        let _ = writeln!(
-            s,
-            "  missed, true {:>4.1}-{:<4.1} m {:>7.4} {:>12.4}  ({} cells)",
-            bm.lo_m, bm.hi_m, bm.rate, bb.rate, bm.cells
-        );
-    }
-    for (bm, bb) in m
-        .phantom_by_predicted_depth
-        .iter()
-        .zip(&b.phantom_by_predicted_depth)
-    {
-        let _ = writeln!(
-            s,
-            "  phantom, pred {:>4.1}-{:<4.1} m {:>6.4} {:>12.4}  ({} cells)",
-            bm.lo_m, bm.hi_m, bm.rate, bb.rate, bm.cells
-        );
-    }
+    band_rate_rows(
+        &mut s,
+        "missed, true",
+        &m.missed_by_true_depth,
+        &b.missed_by_true_depth,
+    );
+    band_rate_rows(
+        &mut s,
+        "phantom, pred",
+        &m.phantom_by_predicted_depth,
+        &b.phantom_by_predicted_depth,
+    );
     s
 }
 
