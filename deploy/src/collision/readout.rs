@@ -51,10 +51,10 @@ impl GridReadout {
 /// spread uniformly in log depth between the geometric midpoints to its neighbours (the end
 /// bins as wide on their outer side as on their inner one): the median of a one-hot
 /// distribution at b_k is b_k, and the quantile is continuous and increasing in q. Probabilities are normalised here; a
-/// distribution with no mass gives NaN.
+/// distribution with no (or infinite) mass gives NaN.
 pub fn bin_quantile(p: &[f64], bins_m: &[f64], q: f64) -> f64 {
     let total: f64 = p.iter().filter(|v| **v > 0.0).sum();
-    if !(total > 0.0) || p.len() != bins_m.len() {
+    if total <= 0.0 || !total.is_finite() || p.len() != bins_m.len() {
         return f64::NAN;
     }
     let log_b: Vec<f64> = bins_m.iter().map(|b| b.ln()).collect();
@@ -101,9 +101,7 @@ mod tests {
         for k in 0..8 {
             let mut p = vec![0.0; 8];
             p[k] = 1.0;
-            for q in [0.5] {
-                assert!(close(bin_quantile(&p, &bins, q), bins[k]), "bin {k}");
-            }
+            assert!(close(bin_quantile(&p, &bins, 0.5), bins[k]), "bin {k}");
         }
     }
 
