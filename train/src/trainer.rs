@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::activation::log_softmax;
+use burn::tensor::activation::{log_softmax, relu};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use depthgen_datasets::{Split, fsio};
 use rand::SeedableRng;
@@ -37,7 +37,18 @@ pub enum LossKind {
     WeightedL1,
     /// Cross-entropy on the target's nearest bin plus L1.
     CeL1,
+    /// Safety-weighted L1: an over-estimate (the missed obstacle) costs [`SAFE_OVER_WEIGHT`]
+    /// times an under-estimate, and cells nearer than [`SAFE_NEAR_M`] count
+    /// [`SAFE_NEAR_WEIGHT`] times (see [`safe_l1`]).
+    SafeL1,
 }
+
+/// `safe-l1`: the cost of predicting a depth beyond the truth, per metre, relative to short of it.
+pub const SAFE_OVER_WEIGHT: f32 = 4.0;
+/// `safe-l1`: the weight of a cell whose true depth is below [`SAFE_NEAR_M`].
+pub const SAFE_NEAR_WEIGHT: f32 = 2.0;
+/// `safe-l1`: what counts as near, m.
+pub const SAFE_NEAR_M: f32 = 3.0;
 
 impl std::str::FromStr for LossKind {
     type Err = String;
@@ -46,8 +57,9 @@ impl std::str::FromStr for LossKind {
             "l1" => Ok(Self::L1),
             "weighted-l1" => Ok(Self::WeightedL1),
             "ce-l1" => Ok(Self::CeL1),
+            "safe-l1" => Ok(Self::SafeL1),
             other => Err(format!(
-                "unknown loss {other:?}: expected l1, weighted-l1 or ce-l1"
+                "unknown loss {other:?}: expected l1, weighted-l1, ce-l1 or safe-l1"
             )),
         }
     }
@@ -396,8 +408,32 @@ fn batch_loss(
             let _ = k;
             abs.mean() + ce
         }
+        LossKind::SafeL1 => safe_l1(pred.clone(), target, device),
     };
     (loss, pred)
+}
+
+/// The safety-weighted L1 over a (B, rows, cols) grid: the mean of
+/// w_near(t) (k relu(p - t) + relu(t - p)), k = [`SAFE_OVER_WEIGHT`], w_near(t) =
+/// [`SAFE_NEAR_WEIGHT`] for t < [`SAFE_NEAR_M`], else 1. Piecewise linear in p; its gradient is
+/// w_near k above the truth and -w_near below it.
+pub fn safe_l1(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<1> {
+    let dims = pred.dims();
+    let t = Tensor::<3>::from_data(TensorData::new(target.to_vec(), dims), device);
+    let near: Vec<f32> = target
+        .iter()
+        .map(|&v| {
+            if v < SAFE_NEAR_M {
+                SAFE_NEAR_WEIGHT
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let near = Tensor::<3>::from_data(TensorData::new(near, dims), device);
+    let over = relu(pred.clone() - t.clone()).mul_scalar(SAFE_OVER_WEIGHT);
+    let under = relu(t - pred);
+    ((over + under) * near).mean()
 }
 
 fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -399,3 +399,37 @@ fn empty_batches_pass_through() {
         [0, 2, 3, 3]
     );
 }
+
+/// The safety-weighted L1's gradient (burn's autodiff) against central differences of the loss
+/// itself, on cells above and below the truth, near and far.
+#[test]
+fn safe_l1_gradient_matches_central_differences() {
+    use depthgen_train::trainer::{SAFE_NEAR_WEIGHT, SAFE_OVER_WEIGHT, safe_l1};
+    let device = Device::flex().autodiff();
+    // Targets near (< 3 m) and far; predictions above and below them, never at a kink.
+    let target = [0.8f32, 2.5, 4.0, 7.0, 1.2, 6.0];
+    let pred0 = [1.3f32, 2.0, 5.5, 6.1, 0.7, 6.4];
+    let dims = [1, 2, 3];
+    let loss_at = |p: &[f32]| {
+        let p = Tensor::<3>::from_data(TensorData::new(p.to_vec(), dims), &device);
+        values(safe_l1(p, &target, &device))[0]
+    };
+    let p = Tensor::<3>::from_data(TensorData::new(pred0.to_vec(), dims), &device).require_grad();
+    let grads = safe_l1(p.clone(), &target, &device).backward();
+    let grad = values(p.grad(&grads).unwrap());
+    let h = 1e-2f32;
+    let numeric: Vec<f32> = (0..pred0.len())
+        .map(|i| {
+            let (mut up, mut down) = (pred0, pred0);
+            up[i] += h;
+            down[i] -= h;
+            (loss_at(&up) - loss_at(&down)) / (2.0 * h)
+        })
+        .collect();
+    assert_close(&grad, &numeric, 1e-3, "safe-l1 gradient");
+    // Hand-derived: cell 0 is near and above its truth: k w_near / n.
+    let n = pred0.len() as f32;
+    assert!((grad[0] - SAFE_OVER_WEIGHT * SAFE_NEAR_WEIGHT / n).abs() < 1e-6);
+    // Cell 3 is far and below: -1 / n.
+    assert!((grad[3] + 1.0 / n).abs() < 1e-6);
+}
