@@ -389,3 +389,57 @@ fn cfmpc_sends_flagged_hover_when_states_stop() {
     );
     assert_eq!(stale.rotor_krpm, [cfg.nmpc.quadrotor.hover_krpm(); 4]);
 }
+
+#[test]
+fn controller_config_refuses_each_key_out_of_range_by_name() {
+    let x = hover_at([0.0, 0.0, 1.5]);
+    let bad: [(&str, fn(&mut ControllerConfig)); 8] = [
+        ("state_timeout_s", |c| c.state_timeout_s = 1e300),
+        ("state_timeout_s", |c| c.state_timeout_s = 1e-300),
+        ("perception_timeout_s", |c| {
+            c.perception_timeout_s = f64::NAN
+        }),
+        ("memory_range_m", |c| c.memory_range_m = -1.0),
+        ("camera width x height", |c| c.camera.width = u32::MAX),
+        ("camera width x height", |c| c.camera.height = 0),
+        ("camera fx, fy", |c| c.camera.fx = 1e-300),
+        ("camera cx, cy", |c| c.camera.cy = f64::INFINITY),
+    ];
+    for (key, spoil) in bad {
+        let mut cfg = ControllerConfig::default();
+        spoil(&mut cfg);
+        let err = Controller::new(cfg, &x).err().map(|e| e.to_string());
+        assert!(
+            err.as_deref().is_some_and(|e| e.contains(key)),
+            "{key}: {err:?}"
+        );
+    }
+    assert!(Controller::new(ControllerConfig::default(), &x).is_ok());
+}
+
+#[test]
+fn cfmpc_refuses_a_nan_idle_time_naming_the_flag() {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args(["--exit-when-idle", "NaN"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--exit-when-idle"));
+}
+
+#[test]
+fn cfmpc_refuses_a_config_that_is_not_an_object() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("cfmpc.json");
+    std::fs::write(&path, "[]").unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args(["--config", path.to_str().unwrap(), "--print-config"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("cfmpc.json") && err.contains("JSON object"),
+        "{err}"
+    );
+}

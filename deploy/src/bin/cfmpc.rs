@@ -31,8 +31,8 @@ struct Args {
     /// Send commands here [default: the sender of the latest state].
     #[arg(long)]
     reply_to: Option<SocketAddr>,
-    /// Exit after this many seconds without a datagram, printing the timing summary.
-    #[arg(long)]
+    /// Exit after this many seconds without a datagram, printing the timing summary (0..=86400).
+    #[arg(long, value_parser = idle_seconds)]
     exit_when_idle: Option<f64>,
     /// Print the effective config as JSON and exit.
     #[arg(long)]
@@ -45,8 +45,14 @@ fn load_config(args: &Args) -> Result<ControllerConfig, String> {
     };
     let text =
         std::fs::read_to_string(path).map_err(|e| format!("--config {}: {e}", path.display()))?;
-    serde_json::from_str(&text)
-        .map_err(|e| format!("--config {}: not a cfmpc config: {e}", path.display()))
+    let not_config = |e: String| format!("--config {}: not a cfmpc config: {e}", path.display());
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| not_config(e.to_string()))?;
+    // serde reads a struct from an array too: `[]` would be every default, silently.
+    if !value.is_object() {
+        return Err(not_config("expected a JSON object of settings".into()));
+    }
+    serde_json::from_value(value).map_err(|e| not_config(e.to_string()))
 }
 
 /// Median, 99th percentile and maximum of solve times (µs).
@@ -119,6 +125,18 @@ struct Service {
     /// When, and the seq and stamp of the latest state (stale hovers echo them).
     last_state: Option<(Instant, u32, u64)>,
     last_stale_sent: Instant,
+}
+
+/// `--exit-when-idle`: a finite number of seconds in 0..=86400.
+fn idle_seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .parse()
+        .map_err(|_| format!("'{s}' is not a number of seconds"))?;
+    if (0.0..=86_400.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v}: expected 0..=86400 s"))
+    }
 }
 
 impl Service {

@@ -273,37 +273,83 @@ pub enum ControllerError {
     Input(String),
 }
 
+/// Largest camera side the controller accepts, px.
+pub const MAX_CAMERA_SIDE_PX: u32 = 8192;
+
+/// `Ok` when `ok`, else the refusal naming the config key, its value and the accepted range.
+fn require(
+    ok: bool,
+    key: &str,
+    value: impl std::fmt::Debug,
+    expected: &str,
+) -> Result<(), ControllerError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ControllerError::Input(format!(
+            "{key} = {value:?}: expected {expected}"
+        )))
+    }
+}
+
+/// The controller's own settings (the NMPC checks its own): each key in its documented range.
+fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerError> {
+    let within = |v: f64, lo: f64, hi: f64| v >= lo && v <= hi;
+    let lead = cfg.reference_lead_s;
+    require(
+        within(lead, 0.0, 60.0),
+        "reference_lead_s",
+        lead,
+        "0..=60 s (0 = off)",
+    )?;
+    require(
+        within(cfg.memory_s, 0.0, 60.0),
+        "memory_s",
+        cfg.memory_s,
+        "0..=60 s",
+    )?;
+    let range = cfg.memory_range_m;
+    require(
+        within(range, 0.0, 100.0),
+        "memory_range_m",
+        range,
+        "0..=100 m",
+    )?;
+    let perception = cfg.perception_timeout_s;
+    let perception_ok = within(perception, 0.0, 60.0);
+    require(
+        perception_ok,
+        "perception_timeout_s",
+        perception,
+        "0..=60 s",
+    )?;
+    let state = cfg.state_timeout_s;
+    require(
+        within(state, 1e-3, 60.0),
+        "state_timeout_s",
+        state,
+        "0.001..=60 s",
+    )?;
+    let c = &cfg.camera;
+    let side_ok = |v: u32| (1..=MAX_CAMERA_SIDE_PX).contains(&v);
+    let size = (c.width, c.height);
+    require(
+        side_ok(c.width) && side_ok(c.height),
+        "camera width x height",
+        size,
+        "1..=8192 px each",
+    )?;
+    let focal_ok = within(c.fx, 1.0, 1e6) && within(c.fy, 1.0, 1e6);
+    require(focal_ok, "camera fx, fy", (c.fx, c.fy), "1..=1e6 px")?;
+    let centre_ok = c.cx.is_finite() && c.cy.is_finite();
+    require(centre_ok, "camera cx, cy", (c.cx, c.cy), "finite px")
+}
+
 impl Controller {
     /// A controller whose solver starts at hover at `x0`.
     pub fn new(cfg: ControllerConfig, x0: &State) -> Result<Self, ControllerError> {
         Nmpc::validate(&cfg.nmpc)?;
-        let positive = |v: f64| v.is_finite() && v >= 0.0;
-        if !(positive(cfg.reference_lead_s) && cfg.reference_lead_s <= 60.0) {
-            return Err(ControllerError::Input(format!(
-                "reference_lead_s = {}: expected 0..=60 s (0 = off)",
-                cfg.reference_lead_s
-            )));
-        }
-        if !(positive(cfg.memory_s)
-            && positive(cfg.memory_range_m)
-            && positive(cfg.perception_timeout_s)
-            && cfg.state_timeout_s.is_finite()
-            && cfg.state_timeout_s > 0.0)
-        {
-            return Err(ControllerError::Input(
-                "memory_s, memory_range_m, perception_timeout_s must be >= 0 and state_timeout_s > 0".into(),
-            ));
-        }
-        if cfg.camera.width == 0
-            || cfg.camera.height == 0
-            || !cfg.camera.fx.is_finite()
-            || cfg.camera.fx <= 0.0
-        {
-            return Err(ControllerError::Input(format!(
-                "camera {:?}: needs a positive size and focal length",
-                cfg.camera
-            )));
-        }
+        validate_controller_config(&cfg)?;
         let nmpc = Nmpc::new(cfg.nmpc.clone(), x0);
         let n = cfg.nmpc.horizon;
         let u_ref = nmpc.hover_command();
