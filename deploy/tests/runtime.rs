@@ -390,14 +390,17 @@ fn cfmpc_sends_flagged_hover_when_states_stop() {
     assert_eq!(stale.rotor_krpm, [cfg.nmpc.quadrotor.hover_krpm(); 4]);
 }
 
+/// A config key's name and a change that puts it out of range.
+type Spoil = (&'static str, fn(&mut ControllerConfig));
+
 #[test]
 fn controller_config_refuses_each_key_out_of_range_by_name() {
     let x = hover_at([0.0, 0.0, 1.5]);
-    let bad: [(&str, fn(&mut ControllerConfig)); 8] = [
+    let bad: [Spoil; 8] = [
         ("state_timeout_s", |c| c.state_timeout_s = 1e300),
         ("state_timeout_s", |c| c.state_timeout_s = 1e-300),
         ("perception_timeout_s", |c| {
-            c.perception_timeout_s = f64::NAN
+            c.perception_timeout_s = f64::NAN;
         }),
         ("memory_range_m", |c| c.memory_range_m = -1.0),
         ("camera width x height", |c| c.camera.width = u32::MAX),
