@@ -1199,7 +1199,7 @@ fn fly_names_bad_arguments() {
     let o_str = out.to_str().unwrap();
     let bad_config = dir.path().join("bad.json");
     std::fs::write(&bad_config, r#"{"sped_mps": 2.0}"#).unwrap();
-    let cases: [(&[&str], &str); 10] = [
+    let cases: [(&[&str], &str); 11] = [
         (&["--speed", "9"], "speed"),
         (&["--grid-quantile", "1.5"], "grid_quantile"),
         (&["--sweep", "quantile=0.2,0"], "grid_quantile"),
@@ -1216,6 +1216,7 @@ fn fly_names_bad_arguments() {
         ),
         (&["--config", bad_config.to_str().unwrap()], "sped_mps"),
         (&["--sweep", "qc=1,abc"], "abc"),
+        (&["--sweep", "corridor=1e308"], "smoothing"),
     ];
     for (extra, needle) in cases {
         let mut args = vec!["fly", "--out", o_str, "--worlds", "1", "--quiet"];

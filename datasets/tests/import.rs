@@ -635,3 +635,23 @@ fn an_interrupted_import_resumes_and_other_settings_are_refused() {
         );
     }
 }
+
+#[test]
+fn two_images_of_one_name_are_refused_naming_both() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("capture");
+    std::fs::create_dir_all(root.join("rgb")).unwrap();
+    std::fs::create_dir_all(root.join("depth")).unwrap();
+    let units = vec![1000u16; W * H];
+    write_rgb_image(&root.join("rgb/a.png"), (W, H), &rgb_of(0, W, H)).unwrap();
+    std::fs::copy(root.join("rgb/a.png"), root.join("rgb/a.jpg")).unwrap();
+    write_depth_png(&root.join("depth/a.png"), (W, H), &units).unwrap();
+    let e = match FolderSource::open(&root, Layout::Rgbd, None, Some(rgbd_options())) {
+        Err(e) => e.to_string(),
+        Ok(source) => import(&source, &no_val(), &dir.path().join("out"), false, &quiet)
+            .unwrap_err()
+            .to_string(),
+    };
+    assert!(e.contains("a.png") && e.contains("a.jpg"), "{e}");
+    assert!(!dir.path().join("out/manifest.json").exists());
+}

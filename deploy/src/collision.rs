@@ -153,6 +153,10 @@ impl CollisionModel {
         let (half_w, half_h) = (self.width_m / 2.0, self.height_m / 2.0);
         let tan_p = pitch.tan();
         let width = camera.width as usize;
+        if width == 0 {
+            // A 0-wide image has no pixel in the corridor (and no rows to walk).
+            return self.max_depth_m;
+        }
         let mut best = f64::INFINITY;
         for (row, line) in depth.chunks_exact(width).enumerate() {
             let b = (row as f64 + 0.5 - camera.cy) / camera.fy - tan_p;
@@ -266,6 +270,20 @@ mod tests {
     /// Depth of a fronto-parallel wall at `z` seen by `cam`.
     fn wall(cam: &PinholeCamera, z: f32) -> Vec<f32> {
         vec![z; (cam.width * cam.height) as usize]
+    }
+
+    #[test]
+    fn an_empty_image_sees_nothing_and_does_not_panic() {
+        let model = CollisionModel::default();
+        let empty = PinholeCamera {
+            width: 0,
+            height: 0,
+            ..camera()
+        };
+        assert_eq!(model.min_distance(&[], &empty, 0.0), model.max_depth_m);
+        let mut grid = [0.0f32; GRID_ROWS * GRID_COLS];
+        model.coarse_grid(&[], 0, &mut grid);
+        assert!(grid.iter().all(|&g| f64::from(g) == model.max_depth_m));
     }
 
     #[test]

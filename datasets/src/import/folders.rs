@@ -202,12 +202,31 @@ fn is_image(p: &Path) -> bool {
     })
 }
 
+/// Refuses two images of one name (`a.png` beside `a.jpg`): which frame is meant is unknown.
+fn one_image_per_stem(images: &[PathBuf]) -> Result<(), DatasetError> {
+    let mut seen: std::collections::HashMap<String, &PathBuf> = std::collections::HashMap::new();
+    for b in images {
+        if let Some(a) = seen.insert(stem(b), b) {
+            return Err(err(
+                a,
+                format!(
+                    "{} is the same frame by name: keep one of the two",
+                    b.display()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The generic frames of a scene folder with `rgb/` and `depth/`, paired by file stem.
 fn rgbd_frames(scene: &Path) -> Result<Vec<FrameFiles>, DatasetError> {
     let (_, rgb) = list(&scene.join("rgb"))?;
     let (_, depth) = list(&scene.join("depth"))?;
     let rgb: Vec<PathBuf> = rgb.into_iter().filter(|p| is_image(p)).collect();
     let depth: Vec<PathBuf> = depth.into_iter().filter(|p| is_image(p)).collect();
+    one_image_per_stem(&rgb)?;
+    one_image_per_stem(&depth)?;
     let mut out = Vec::new();
     for r in &rgb {
         let s = stem(r);

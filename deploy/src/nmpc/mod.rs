@@ -610,6 +610,9 @@ fn validate_quadrotor(q: &QuadrotorParams) -> Result<(), NmpcError> {
     Ok(())
 }
 
+/// Largest smoothing scale of the collision term (m for depth and corridor, m/s for speed).
+pub const MAX_SMOOTHING: f64 = 10.0;
+
 /// The collision model, a weight >= 0, positive smoothing scales, a bounded patch count and a
 /// soft constraint's bound and weights.
 fn validate_collision(c: &CollisionCost) -> Result<(), NmpcError> {
@@ -621,12 +624,14 @@ fn validate_collision(c: &CollisionCost) -> Result<(), NmpcError> {
         return bad(format!("collision.weight = {}: expected >= 0", c.weight));
     }
     let sm = &c.smoothing;
+    // The scales soften metres of depth and corridor and m/s of speed: beyond 10 the collision
+    // term has no shape left (a 1e308 m corridor overflows the sigmoid's argument).
     if ![sm.depth_m, sm.corridor_m, sm.speed_mps]
         .iter()
-        .all(|v| v.is_finite() && *v > 0.0)
+        .all(|v| *v > 0.0 && *v <= MAX_SMOOTHING)
     {
         return bad(format!(
-            "collision.smoothing = {sm:?}: every scale must be > 0"
+            "collision.smoothing = {sm:?}: every scale must be in (0, {MAX_SMOOTHING}]"
         ));
     }
     if c.max_patches > 1 << 20 {
