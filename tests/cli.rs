@@ -907,6 +907,24 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     for (g, e) in got.iter().zip(expected) {
         assert!((g.as_f64().unwrap() - e.as_f64().unwrap()).abs() < 1e-5);
     }
+    // A frame of another size than the bundle's camera is refused, not resized.
+    let other = dir.join("frames-other");
+    std::fs::create_dir_all(&other).unwrap();
+    let small = other.join("small.png");
+    depthgen_datasets::import::testdata::write_rgb_image(&small, (50, 50), &[90u8; 50 * 50 * 3])
+        .unwrap();
+    let r = run(&[
+        "bundle",
+        "run",
+        bundle.to_str().unwrap(),
+        "--frames",
+        other.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        !r.status.success() && err.contains("small.png") && err.contains("50x50"),
+        "{err}"
+    );
 
     // One changed byte in the decoder is named.
     let tampered = dir.join("tampered");

@@ -125,6 +125,15 @@ fn run_bundle(bundle: &Path, frames: &Path) -> anyhow::Result<()> {
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let (w, h, rgb) = decode_png_rgb(&bytes)
             .with_context(|| format!("{}: not an RGB PNG", path.display()))?;
+        let camera = &perception.manifest().camera;
+        if (w, h) != (camera.width, camera.height) {
+            bail!(
+                "{}: a {w}x{h} frame, the bundle's camera is {}x{} (frames are not resized)",
+                path.display(),
+                camera.width,
+                camera.height
+            );
+        }
         let grid = perception
             .grid(&rgb, w as usize, h as usize)
             .with_context(|| format!("{}", path.display()))?;
