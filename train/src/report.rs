@@ -255,7 +255,7 @@ pub fn eval_table(name: &str, split: &str, ev: &Evaluation, nyu: bool) -> String
         ("delta<1.25", m.delta1, b.delta1),
         ("d error, m", m.d_error_m, b.d_error_m),
     ] {
-        let _ = writeln!(s, "  {label:<16} {a:>10.4} {c:>12.4}");
+        metric_row(&mut s, label, a, c);
     }
     for (bm, bb) in m.bands.iter().zip(&b.bands) {
         let _ = writeln!(
@@ -267,6 +267,12 @@ pub fn eval_table(name: &str, split: &str, ev: &Evaluation, nyu: bool) -> String
     s.push_str(&risk_table(ev));
     s.push_str(&depth_metrics_table(ev, nyu));
     s
+}
+
+/// One table row: a metric of the model and of the constant mean.
+fn metric_row(s: &mut String, label: &str, model: f64, baseline: f64) {
+    use std::fmt::Write as _;
+    let _ = writeln!(s, "  {label:<16} {model:>10.4} {baseline:>12.4}");
 }
 
 /// One table row per distance band: the model's and the constant mean's rate.
@@ -295,7 +301,7 @@ fn risk_table(ev: &Evaluation) -> String {
         ("missed rate", m.missed_rate, b.missed_rate),
         ("phantom rate", m.phantom_rate, b.phantom_rate),
     ] {
-        let _ = writeln!(s, "  {label:<16} {a:>10.4} {c:>12.4}");
+        metric_row(&mut s, label, a, c);
     }
     band_rate_rows(
         &mut s,

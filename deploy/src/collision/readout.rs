@@ -51,10 +51,14 @@ impl GridReadout {
 /// spread uniformly in log depth between the geometric midpoints to its neighbours (the end
 /// bins as wide on their outer side as on their inner one): the median of a one-hot
 /// distribution at b_k is b_k, and the quantile is continuous and increasing in q. Probabilities are normalised here; a
-/// distribution with no (or infinite) mass gives NaN.
+/// distribution with no (or infinite) mass, or bins that are not positive and increasing,
+/// gives NaN (the collision model reads NaN as nothing seen).
 pub fn bin_quantile(p: &[f64], bins_m: &[f64], q: f64) -> f64 {
     let total: f64 = p.iter().filter(|v| **v > 0.0).sum();
-    if total <= 0.0 || !total.is_finite() || p.len() != bins_m.len() {
+    // Bins come from a run's config or a bundle's manifest: positive, finite, increasing.
+    let bins_ok =
+        bins_m.iter().all(|b| b.is_finite() && *b > 0.0) && bins_m.windows(2).all(|w| w[0] < w[1]);
+    if total <= 0.0 || !total.is_finite() || p.len() != bins_m.len() || !bins_ok {
         return f64::NAN;
     }
     let log_b: Vec<f64> = bins_m.iter().map(|b| b.ln()).collect();
@@ -123,6 +127,9 @@ mod tests {
         let p = [1.0, -0.5, 1.0];
         assert!(close(bin_quantile(&p, &bins, 0.5), 2.0));
         assert!(bin_quantile(&[0.0, 0.0, 0.0], &bins, 0.5).is_nan());
+        // Bins that are not positive and increasing give NaN, not a made-up depth.
+        assert!(bin_quantile(&[0.5, 0.5], &[0.0, 1.0], 0.5).is_nan());
+        assert!(bin_quantile(&[0.5, 0.5], &[2.0, 1.0], 0.5).is_nan());
     }
 
     #[test]

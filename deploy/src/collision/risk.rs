@@ -148,11 +148,6 @@ impl GridRisk {
         self.phantom.merge(&other.phantom);
     }
 
-    /// Whether any cell was counted.
-    pub fn is_empty(&self) -> bool {
-        self.missed.cells.iter().sum::<u64>() == 0
-    }
-
     /// The summary entry: overall and per-band rates of both errors.
     pub fn summary(&self) -> RiskSummary {
         RiskSummary {
