@@ -1286,3 +1286,149 @@ fn train_bench_measures_the_chosen_decoders_only() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("depthwise"));
 }
+
+#[test]
+fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let d = data.to_str().unwrap();
+    // The generated set at the flights' camera (64 x 36, 60 degrees), so the two train together.
+    let gen_args = tiny(d, &["--sequences", "3", "--frames", "8"]);
+    let gen_args: Vec<&str> = gen_args
+        .into_iter()
+        .map(|a| match a {
+            "64" => "36",
+            "96" => "64",
+            other => other,
+        })
+        .collect();
+    assert!(run(&gen_args).status.success());
+    let run0 = dir.path().join("run0");
+    let train = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--data",
+            d,
+            "--out",
+            out.to_str().unwrap(),
+            "--encoder",
+            "scratch",
+            "--scratch-features",
+            "4x6",
+            "--history",
+            "2",
+            "--batch",
+            "4",
+            "--epochs",
+            "1",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let o = train(&run0, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // The model's own flights on tuning worlds, recorded; the same bytes whatever --threads.
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let perception = format!("run:{}", run0.display());
+    let record = |name: &str, threads: &str, seed: &str| {
+        let rec = dir.path().join(name);
+        let o = run(&[
+            "fly",
+            "--out",
+            dir.path().join(format!("f-{name}")).to_str().unwrap(),
+            "--worlds",
+            "2",
+            "--seed",
+            seed,
+            "--config",
+            cfg.to_str().unwrap(),
+            "--compare",
+            &format!("none,{perception}"),
+            "--record",
+            rec.to_str().unwrap(),
+            "--threads",
+            threads,
+            "--no-mcap",
+            "--quiet",
+        ]);
+        (rec, o)
+    };
+    let (rec, o) = record("rec", "2", "1000000");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (rec_b, o) = record("rec-b", "1", "1000000");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(sequence_files(&rec), sequence_files(&rec_b));
+    assert_eq!(
+        std::fs::read(rec.join("manifest.json")).unwrap(),
+        std::fs::read(rec_b.join("manifest.json")).unwrap()
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(rec.join("manifest.json")).unwrap()).unwrap();
+    // `none` has no camera: two sequences, the model's flights, numbered 0 and 1.
+    let sequences = manifest["sequences"].as_array().unwrap();
+    assert_eq!(sequences.len(), 2, "{manifest}");
+    assert_eq!(manifest["config"]["recorded_by"], "depthgen fly --record");
+    assert_eq!(manifest["config"]["perception"][0], perception);
+    assert_eq!(manifest["seed"], 1_000_000);
+    let flights = std::fs::read_to_string(dir.path().join("f-rec/flights.json")).unwrap();
+    let learned: Vec<serde_json::Value> = flights
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|f: &serde_json::Value| f["perception"] != "none")
+        .collect();
+    for (s, f) in sequences.iter().zip(&learned) {
+        assert_eq!(s["world_seed"], f["world_seed"]);
+        assert_eq!(s["ended_by_contact"], f["outcome"] == "collision");
+    }
+    // Evaluation worlds are never recorded.
+    let (_, o) = record("rec-eval", "1", "0");
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("tuning worlds"));
+
+    // Read like a generated dataset.
+    let o = run(&["stats", rec.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let insp = dir.path().join("inspect");
+    let o = run(&[
+        "inspect",
+        rec.to_str().unwrap(),
+        "--out",
+        insp.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // A DAgger round: generated + recorded, from the model's weights.
+    let run1 = dir.path().join("run1");
+    let o = train(
+        &run1,
+        &[
+            "--data",
+            rec.to_str().unwrap(),
+            "--init",
+            run0.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run1.join("config.json")).unwrap()).unwrap();
+    assert_eq!(rc["extra_data"][0]["config_hash"], manifest["config_hash"]);
+    assert_eq!(rc["init"]["run"], run0.display().to_string());
+    assert_ne!(
+        std::fs::read(run0.join("weights.safetensors")).unwrap(),
+        std::fs::read(run1.join("weights.safetensors")).unwrap()
+    );
+    // A model of another shape cannot be the start.
+    let o = train(
+        &dir.path().join("run2"),
+        &["--bins", "4", "--init", run0.to_str().unwrap()],
+    );
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--init"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

@@ -58,6 +58,8 @@ fn run_config(shape: ModelShape) -> RunConfig {
         data_dir: "unused".into(),
         data_seed: 0,
         data_config_hash: String::new(),
+        extra_data: Vec::new(),
+        init: None,
         parameters: 0,
         versions: BTreeMap::new(),
         baseline: shape.encoder == EncoderKind::Scratch,

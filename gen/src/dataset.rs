@@ -93,7 +93,8 @@ pub fn camera_of(cfg: &GenConfig) -> PinholeCamera {
     PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg)
 }
 
-fn versions() -> BTreeMap<String, String> {
+/// The versions recorded in every dataset artefact.
+pub(crate) fn versions() -> BTreeMap<String, String> {
     BTreeMap::from([
         (
             "depthgen".to_string(),

@@ -4,13 +4,14 @@
 
 use std::path::{Path, PathBuf};
 
-use depthgen_datasets::manifest::Histogram;
+use depthgen_datasets::manifest::{Histogram, SequenceRecord};
 use depthgen_datasets::viz::{self, Canvas, Rgb};
 use depthgen_datasets::{Frame, Manifest};
 use depthgen_plot::{self as plot, BarChart, Layout, MapChart, Marker, MarkerShape, Panel, Series};
 
 use crate::GenError;
 use crate::config::GenConfig;
+use crate::fly::FlyConfig;
 use crate::world::{Family, Shape, World};
 
 /// What to draw.
@@ -29,17 +30,7 @@ const FAR_M: f64 = 10.0;
 /// Writes the pictures of `dir` into `out`; returns their paths.
 pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<PathBuf>, GenError> {
     let manifest = Manifest::read(&dir.join("manifest.json"))?;
-    // Imported real data has no simulated world to map (and no generator config).
-    let simulated = manifest.sequences.iter().any(|s| s.record.import.is_none());
-    let cfg: Option<GenConfig> = if simulated {
-        Some(
-            serde_json::from_value(manifest.config.clone()).map_err(|e| {
-                GenError::Plan(format!("{}: config in the manifest: {e}", dir.display()))
-            })?,
-        )
-    } else {
-        None
-    };
+    let worlds = Worlds::of(&manifest, dir)?;
     let known: Vec<u32> = manifest.sequences.iter().map(|s| s.record.index).collect();
     if let Some(unknown) = opts.sequences.iter().find(|i| !known.contains(i)) {
         return Err(GenError::Plan(format!(
@@ -86,11 +77,9 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
             frame_panel(&frame, index).save(&path)?;
             written.push(path);
         }
-        let Some(cfg) = cfg.as_ref().filter(|_| entry.record.import.is_none()) else {
+        let Some(world) = worlds.world(&entry.record)? else {
             continue;
         };
-        let family: Family = entry.record.family.parse().map_err(GenError::Plan)?;
-        let world = World::generate(entry.record.world_seed, family, &cfg.world);
         let path_xy: Vec<([f64; 3], f64)> = reader
             .states()?
             .into_iter()
@@ -102,6 +91,52 @@ pub fn inspect(dir: &Path, out: &Path, opts: &InspectOptions) -> Result<Vec<Path
         written.push(map);
     }
     Ok(written)
+}
+
+/// Where a dataset's worlds come from, to draw its maps.
+enum Worlds {
+    /// `depthgen gen`: the generator's world settings.
+    Generated(Box<GenConfig>),
+    /// `depthgen fly --record`: the flights' worlds.
+    Recorded(Box<FlyConfig>),
+    /// Imported real data: no simulated world.
+    None,
+}
+
+impl Worlds {
+    /// From the manifest's config: a recording names itself (`recorded_by`), imported data has
+    /// only imported sequences, anything else must be a generator config.
+    fn of(manifest: &Manifest, dir: &Path) -> Result<Self, GenError> {
+        let bad = |e: serde_json::Error| {
+            GenError::Plan(format!("{}: config in the manifest: {e}", dir.display()))
+        };
+        if manifest.sequences.iter().all(|s| s.record.import.is_some()) {
+            return Ok(Self::None);
+        }
+        if manifest.config.get("recorded_by").is_some() {
+            let fly = manifest.config.get("fly").cloned().unwrap_or_default();
+            return Ok(Self::Recorded(Box::new(
+                serde_json::from_value(fly).map_err(bad)?,
+            )));
+        }
+        let cfg = serde_json::from_value(manifest.config.clone()).map_err(bad)?;
+        Ok(Self::Generated(Box::new(cfg)))
+    }
+
+    /// The world of one sequence (None for imported data).
+    fn world(&self, record: &SequenceRecord) -> Result<Option<World>, GenError> {
+        if record.import.is_some() {
+            return Ok(None);
+        }
+        let family: Family = record.family.parse().map_err(GenError::Plan)?;
+        Ok(match self {
+            Self::Generated(cfg) => Some(World::generate(record.world_seed, family, &cfg.world)),
+            Self::Recorded(fly) if fly.family == family => {
+                Some(crate::fly::world_of_seed(fly, record.world_seed))
+            }
+            Self::Recorded(_) | Self::None => None,
+        })
+    }
 }
 
 fn box_colour(c: f64) -> Rgb {

@@ -131,6 +131,15 @@ impl<'m> Plant<'m> {
         self.rotor_krpm.map(|u| self.kf * u * u)
     }
 
+    /// The command just given with what the rotors do now (the dataset's `/drone/motors`).
+    pub(crate) fn motors(&self, command_krpm: [f64; 4]) -> depthgen_datasets::Motors {
+        depthgen_datasets::Motors {
+            command_krpm,
+            rotor_krpm: self.rotor_krpm(),
+            thrust_n: self.thrust_n(),
+        }
+    }
+
     /// The IMU after `end_step`: accelerometer (m/s^2) and gyro (rad/s), body frame.
     pub(crate) fn imu(&self) -> ([f64; 3], [f64; 3]) {
         let s = self.data.sensordata();

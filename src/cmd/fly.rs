@@ -9,6 +9,7 @@ use depthgen_datasets::fsio::write_atomic;
 use depthgen_deploy::collision::readout::GridReadout;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
 use depthgen_export::perception::BundlePerception;
+use depthgen_gen::fly::recording::{RecordTarget, RecordingIdentity, write_recorded_manifest};
 use depthgen_gen::fly::{
     ControllerChoice, FlightOutputs, FlightResult, FlightTiming, FlyConfig, Perception,
     PerceptionMode, fly_one, report,
@@ -81,6 +82,11 @@ pub struct FlyArgs {
     /// No MCAP per flight (PNG and summaries only).
     #[arg(long)]
     no_mcap: bool,
+    /// Also write every flight that has a camera as a sequence of a dataset in DIR (RGB, exact
+    /// depth, labels, state; `DIR/manifest.json`), for training on the model's own flights
+    /// (DAgger). Tuning worlds only: --seed 1000000 or above.
+    #[arg(long, value_name = "DIR", conflicts_with = "sweep")]
+    record: Option<PathBuf>,
     /// No progress bar and no summary on stdout (the files are written all the same).
     #[arg(long)]
     quiet: bool,
@@ -232,6 +238,7 @@ fn fly_all(
         no_mcap: args.no_mcap,
         controller: controller_choice(args, modes)?,
         metadata: report::flight_metadata(cfg, seed)?,
+        record: recording(cfg, args, modes)?,
     };
     std::thread::scope(|scope| {
         for _ in 0..args.threads.min(jobs.len()) {
@@ -266,9 +273,74 @@ fn fly_all(
     let all = results
         .into_inner()
         .map_err(|_| anyhow::anyhow!("a flight thread panicked"))?;
+    if let Some(rec) = &job.record {
+        write_recorded_manifest(&rec.dir, &rec.identity, &rec.files(modes, args.worlds))
+            .with_context(|| format!("--record {}", rec.dir.display()))?;
+    }
     all.into_iter()
         .map(|r| r.context("a flight did not finish"))
         .collect()
+}
+
+/// `--record DIR`: where flights become dataset sequences, and what the set is made with.
+struct Recording {
+    dir: PathBuf,
+    identity: RecordingIdentity,
+    hash: String,
+}
+
+impl Recording {
+    /// The sequence index and file of flight (`mode`, world `w`); None without a camera.
+    fn target(&self, mode: &PerceptionMode, w: u32) -> Option<(u32, PathBuf)> {
+        let index = self.identity.index(mode, w)?;
+        Some((
+            index,
+            self.dir.join(depthgen_datasets::sequence_file_name(index)),
+        ))
+    }
+
+    /// The sequence files the flights wrote, in index order.
+    fn files(&self, modes: &[PerceptionMode], worlds: u32) -> Vec<PathBuf> {
+        modes
+            .iter()
+            .flat_map(|m| (0..worlds).filter_map(move |w| self.target(m, w)))
+            .map(|(_, path)| path)
+            .filter(|p| p.is_file())
+            .collect()
+    }
+}
+
+/// The `--record` folder, checked: created, and not holding a recording of other settings.
+fn recording(
+    cfg: &FlyConfig,
+    args: &FlyArgs,
+    modes: &[PerceptionMode],
+) -> anyhow::Result<Option<Recording>> {
+    let Some(dir) = &args.record else {
+        return Ok(None);
+    };
+    let identity = RecordingIdentity::new(cfg, args.seed, args.worlds, modes)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let hash = identity.hash();
+    let manifest = dir.join("manifest.json");
+    if manifest.exists() {
+        let old = depthgen_datasets::Manifest::read(&manifest)
+            .with_context(|| format!("--record {}: reading its manifest", dir.display()))?;
+        if old.config_hash != hash {
+            bail!(
+                "--record {}: holds a dataset made with other settings ({}); choose a new folder",
+                dir.display(),
+                depthgen_datasets::manifest::json_differences(&old.config, &identity.config(), 4)
+                    .join(", ")
+            );
+        }
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating --record {}", dir.display()))?;
+    Ok(Some(Recording {
+        dir: dir.clone(),
+        identity,
+        hash,
+    }))
 }
 
 /// What every flight of a run shares: settings, output folder, controller, MCAP metadata.
@@ -279,6 +351,7 @@ struct FlightJob<'a> {
     no_mcap: bool,
     controller: ControllerChoice,
     metadata: BTreeMap<String, String>,
+    record: Option<Recording>,
 }
 
 impl FlightJob<'_> {
@@ -301,9 +374,22 @@ impl FlightJob<'_> {
             .map(|d| d.join(format!("flight-{w:05}.mcap")));
         let png = dir.as_ref().map(|d| d.join(format!("flight-{w:05}.png")));
         let perception = adapter.as_mut().map(|a| a as &mut dyn Perception);
+        let record_target = self
+            .record
+            .as_ref()
+            .and_then(|r| Some((r, r.target(mode, w)?)));
+        let record = record_target
+            .as_ref()
+            .map(|(r, (index, path))| RecordTarget {
+                path,
+                index: *index,
+                identity: &r.identity,
+                hash: &r.hash,
+            });
         let outputs = FlightOutputs {
             mcap: mcap.as_deref(),
             png: png.as_deref(),
+            record,
         };
         fly_one(
             self.cfg,

@@ -19,9 +19,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// Settings shared by `train` and `ablate`.
 #[derive(Debug, Args)]
 pub struct TrainFlags {
-    /// Dataset folder (manifest.json, seq-*.mcap, features/).
+    /// Dataset folder (manifest.json, seq-*.mcap, features/); repeat to train on several at
+    /// once (e.g. the generated set and recorded flights from `fly --record`), which must share
+    /// camera, label model and input shape.
     #[arg(long, required_unless_present = "bench")]
-    data: Option<PathBuf>,
+    data: Vec<PathBuf>,
     /// Measure training samples/s, decode time per grid and parameters of every decoder on
     /// random 384 x 19 x 34 features (history 4, batch 16); one JSON line per decoder.
     #[arg(long)]
@@ -165,6 +167,10 @@ pub struct TrainArgs {
     /// Continue the run in --out from its last finished epoch.
     #[arg(long)]
     resume: bool,
+    /// Start from the weights of this run folder (fine-tuning, e.g. a DAgger round on flights
+    /// recorded with `fly --record`); same encoder, decoder, history and bins.
+    #[arg(long, value_name = "RUN")]
+    init: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -213,7 +219,16 @@ pub struct AblateArgs {
     vary: Vec<Vary>,
 }
 
-fn load_data(cfg: &TrainConfig, dir: &Path, quiet: bool) -> anyhow::Result<TrainData> {
+/// Every `--data` folder, loaded and joined (the first one names the run's data).
+fn load_data(cfg: &TrainConfig, dirs: &[PathBuf], quiet: bool) -> anyhow::Result<TrainData> {
+    let datasets = dirs
+        .iter()
+        .map(|dir| Ok((dir.clone(), load_dataset(cfg, dir, quiet)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(data::join(datasets)?)
+}
+
+fn load_dataset(cfg: &TrainConfig, dir: &Path, quiet: bool) -> anyhow::Result<TrainData> {
     let source = trainer::data_source(cfg, dir)?;
     let bar = if quiet {
         ProgressBar::hidden()
@@ -272,8 +287,10 @@ fn on_progress(bar: &ProgressBar, label: &str, p: Progress) {
 }
 
 impl TrainFlags {
-    fn data_dir(&self) -> anyhow::Result<&Path> {
-        self.data.as_deref().context("--data DIR is required")
+    /// The first `--data` folder (the run's `data_dir`) and all of them.
+    fn data_dirs(&self) -> anyhow::Result<(&Path, &[PathBuf])> {
+        let first = self.data.first().context("--data DIR is required")?;
+        Ok((first, &self.data))
     }
 }
 
@@ -282,10 +299,10 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     if args.flags.bench {
         return bench(&cfg, args.flags.gpu, &args.flags.bench_decoders);
     }
-    let data_dir = args.flags.data_dir()?;
+    let (data_dir, data_dirs) = args.flags.data_dirs()?;
     let out = args.out.as_deref().context("--out DIR is required")?;
     trainer::validate(&cfg)?;
-    let data = load_data(&cfg, data_dir, args.flags.quiet)?;
+    let data = load_data(&cfg, data_dirs, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let started = Instant::now();
     let tag = if cfg.encoder == EncoderKind::Scratch {
@@ -302,6 +319,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
             resume: args.resume,
             stop_after_epochs: None,
             gpu: args.flags.gpu,
+            init: args.init.clone(),
         },
         &mut |p| on_progress(&bar, tag, p),
     )
@@ -329,7 +347,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     let device = burn::tensor::Device::flex();
     let (rc, model) = trainer::load_run(&args.run, &device)
         .with_context(|| format!("loading run {}", args.run.display()))?;
-    let data = load_data(&rc.config, &args.data, args.quiet)?;
+    let data = load_dataset(&rc.config, &args.data, args.quiet)?;
     let (samples, ev) = trainer::evaluate(&rc, &model, &data, args.split)
         .with_context(|| format!("evaluating {}", args.run.display()))?;
     let split = format!("{:?}", args.split).to_lowercase();
@@ -379,10 +397,10 @@ pub fn ablate(args: &AblateArgs) -> anyhow::Result<()> {
     if args.flags.gpu {
         bail!("--device: ablate trains on the CPU");
     }
-    let data_dir = args.flags.data_dir()?;
+    let (data_dir, data_dirs) = args.flags.data_dirs()?;
     trainer::validate(&cfg)?;
     ablate::check_grid(&args.vary).map_err(anyhow::Error::msg)?;
-    let data = load_data(&cfg, data_dir, args.flags.quiet)?;
+    let data = load_data(&cfg, data_dirs, args.flags.quiet)?;
     let bar = epoch_bar(args.flags.quiet);
     let rows = ablate::ablate(
         &cfg,

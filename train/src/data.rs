@@ -100,6 +100,57 @@ pub struct TrainData {
     /// Channels, rows, cols of one frame's input.
     pub frame_shape: (usize, usize, usize),
     pub grid: (usize, usize),
+    /// Datasets joined after the first ([`join`]), e.g. recorded flights (`fly --record`).
+    pub extra_data: Vec<DataIdentity>,
+}
+
+/// Which dataset a run also trained on: its folder, generator seed and config hash.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataIdentity {
+    pub dir: String,
+    pub seed: u64,
+    pub config_hash: String,
+}
+
+/// Several loaded datasets as one (their sequences in the order given): they must agree on the
+/// camera, the label model, the grid and the input shape, or the targets would mean different
+/// things. The first one's identity stays the run's `data_*`; the others are `extra_data`.
+pub fn join(mut datasets: Vec<(PathBuf, TrainData)>) -> Result<TrainData, DataError> {
+    if datasets.is_empty() {
+        return Err(invalid(Path::new("--data"), "no dataset given"));
+    }
+    let (_, mut joined) = datasets.remove(0);
+    for (dir, data) in datasets {
+        let manifest = dir.join("manifest.json");
+        let differs = |what: &str| {
+            invalid(
+                &manifest,
+                format!(
+                    "{what} differs from the first --data's: datasets trained together must share it"
+                ),
+            )
+        };
+        if data.camera != joined.camera {
+            return Err(differs("the camera"));
+        }
+        if data.collision_model != joined.collision_model {
+            return Err(differs("the label model (collision_model)"));
+        }
+        if data.grid != joined.grid {
+            return Err(differs("the grid size"));
+        }
+        if data.frame_shape != joined.frame_shape {
+            return Err(differs("the input shape"));
+        }
+        joined.extra_data.push(DataIdentity {
+            dir: dir.display().to_string(),
+            seed: data.data_seed,
+            config_hash: data.data_config_hash,
+        });
+        joined.sequences.extend(data.sequences);
+    }
+    Ok(joined)
 }
 
 /// True when `dir` holds a finished cache file: a folder left by a run that failed before its
@@ -240,6 +291,7 @@ pub fn load(
         sequences,
         frame_shape,
         grid: grid.unwrap_or((4, 7)),
+        extra_data: Vec::new(),
     })
 }
 
@@ -534,5 +586,6 @@ pub fn synthetic(
         sequences: seqs,
         frame_shape: (c, hw.0, hw.1),
         grid: (4, 7),
+        extra_data: Vec::new(),
     }
 }

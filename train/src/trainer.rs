@@ -177,6 +177,9 @@ pub struct TrainOptions {
     pub gpu: bool,
     /// Stop after this many epochs of this call (tests interrupt a run with it).
     pub stop_after_epochs: Option<usize>,
+    /// Start from this run's weights instead of the seeded ones (fine-tuning, e.g. a DAgger
+    /// round on recorded flights); its model shape and bins must equal this run's.
+    pub init: Option<PathBuf>,
 }
 
 /// The result of a training call.
@@ -583,10 +586,24 @@ pub struct RunConfig {
     /// The dataset's generator seed and config hash: a run is tied to the data it saw.
     pub data_seed: u64,
     pub data_config_hash: String,
+    /// Datasets trained on beside `data_dir` (`train --data A --data B`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extra_data: Vec<data::DataIdentity>,
+    /// The run whose weights this one started from (`train --init RUN`, fine-tuning).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<InitFrom>,
     pub parameters: usize,
     pub versions: BTreeMap<String, String>,
     /// The baseline is named in every output.
     pub baseline: bool,
+}
+
+/// The weights a fine-tuned run started from: the run folder and its weights' SHA-256.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitFrom {
+    pub run: String,
+    pub weights_sha256: String,
 }
 
 /// Loads a run's model (eval mode) from `weights.safetensors`.
@@ -653,7 +670,15 @@ pub fn train(
         .map_err(|e| run_error(run_dir, format!("creating run folder: {e}")))?;
     let model = DepthModel::seeded(&ad, &shape, cfg.seed);
     let parameters = optim::trainable_count(&model);
-    let run_config = new_run_config(cfg, (data_dir, data), shape, &bins_m, parameters);
+    let mut run_config = new_run_config(cfg, (data_dir, data), shape, &bins_m, parameters);
+    let model = match &opts.init {
+        Some(init) => {
+            let (model, from) = init_from_run(model, init, &run_config)?;
+            run_config.init = Some(from);
+            model
+        }
+        None => model,
+    };
     let (mut model, mut adamw, mut history, start_epoch) =
         fresh_or_resumed(cfg, run_dir, opts.resume, &run_config, model, &device)?;
     fsio::write_atomic(
@@ -703,6 +728,39 @@ pub fn train(
     })
 }
 
+/// `model` with the weights of the run in `init`, whose shape and bins must equal `run`'s.
+fn init_from_run(
+    model: DepthModel,
+    init: &Path,
+    run: &RunConfig,
+) -> Result<(DepthModel, InitFrom), TrainError> {
+    let cfg_path = init.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path)
+        .map_err(|e| run_error(&cfg_path, format!("--init: reading the run config: {e}")))?;
+    let old: RunConfig = serde_json::from_str(&text)
+        .map_err(|e| run_error(&cfg_path, format!("--init: not a run config: {e}")))?;
+    if old.shape != run.shape || old.bins_m != run.bins_m {
+        let as_json = |c: &RunConfig| serde_json::json!({"shape": c.shape, "bins_m": c.bins_m});
+        let differences =
+            depthgen_datasets::manifest::json_differences(&as_json(&old), &as_json(run), 8);
+        return Err(run_error(
+            &cfg_path,
+            format!(
+                "--init: that run's model differs from this one ({}); fine-tune with the same encoder, decoder, history and bins",
+                differences.join(", ")
+            ),
+        ));
+    }
+    let weights = init.join("weights.safetensors");
+    let (tensors, _) = read_safetensors(&weights)?;
+    let model = optim::load_named(model, &tensors).map_err(|e| run_error(&weights, e))?;
+    let from = InitFrom {
+        run: init.display().to_string(),
+        weights_sha256: fsio::sha256_file(&weights)?,
+    };
+    Ok((model, from))
+}
+
 /// The run's `config.json`: settings, model shape, bins, the dataset it trains on, versions.
 fn new_run_config(
     cfg: &TrainConfig,
@@ -718,6 +776,8 @@ fn new_run_config(
         data_dir: data_dir.display().to_string(),
         data_seed: data.data_seed,
         data_config_hash: data.data_config_hash.clone(),
+        extra_data: data.extra_data.clone(),
+        init: None,
         parameters,
         versions: versions(),
         baseline: cfg.encoder == EncoderKind::Scratch,
@@ -797,10 +857,23 @@ fn check_same_settings(config_path: &Path, run_config: &RunConfig) -> Result<(),
         .map_err(|e| run_error(config_path, format!("reading: {e}")))?;
     let old: RunConfig = serde_json::from_str(&text)
         .map_err(|e| run_error(config_path, format!("not a run config: {e}")))?;
-    if old.config == run_config.config && old.shape == run_config.shape {
+    fn same(c: &RunConfig) -> (&TrainConfig, &ModelShape, Option<&String>, Vec<&str>) {
+        let extra = c
+            .extra_data
+            .iter()
+            .map(|d| d.config_hash.as_str())
+            .collect();
+        (
+            &c.config,
+            &c.shape,
+            c.init.as_ref().map(|i| &i.weights_sha256),
+            extra,
+        )
+    }
+    if same(&old) == same(run_config) {
         return Ok(());
     }
-    let as_json = |c: &RunConfig| serde_json::json!({"config": c.config, "shape": c.shape});
+    let as_json = |c: &RunConfig| serde_json::json!({"config": c.config, "shape": c.shape, "init": c.init, "extra_data": c.extra_data});
     let differences =
         depthgen_datasets::manifest::json_differences(&as_json(&old), &as_json(run_config), 8)
             .join(", ");

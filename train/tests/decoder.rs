@@ -303,6 +303,7 @@ fn resume_after_interruption_gives_the_same_weights() {
         resume: false,
         gpu: false,
         stop_after_epochs: Some(1),
+        init: None,
     };
     trainer::train(
         &cfg,
@@ -327,6 +328,7 @@ fn resume_after_interruption_gives_the_same_weights() {
         resume: true,
         gpu: false,
         stop_after_epochs: None,
+        init: None,
     };
     let report = trainer::train(
         &cfg,
@@ -385,6 +387,7 @@ fn gpu_epoch_matches_the_cpu_epoch() {
             resume: stop.is_none(),
             gpu,
             stop_after_epochs: stop,
+            init: None,
         };
         trainer::train(&cfg, Path::new("synthetic"), &d, dir, &opts, &mut |_| {}).unwrap()
     };

@@ -24,16 +24,20 @@ mod link;
 mod pictures;
 mod pilot;
 mod record;
+pub mod recording;
 pub mod report;
 mod sensing;
 mod writer;
 
+use crate::controller::BodyState;
 use crate::drone;
 use crate::plant::{Plant, PlantSetup};
+use depthgen_datasets::Imu;
 pub use link::ControllerChoice;
 use mujoco_rs::prelude::MjModel;
 use pilot::Pilot;
 use record::{FlightLog, Judge, Verdict};
+use recording::{FlightRecorder, FrameState};
 pub use report::wilson_interval;
 use sensing::Sensing;
 use writer::FlightWriter;
@@ -371,9 +375,18 @@ pub struct FlightTiming {
     pub sim_s: f64,
 }
 
+/// The world seed of flight `index` for `seed` (a hash: neighbouring seeds share no world).
+pub fn flight_world_seed(seed: u64, index: u32) -> u64 {
+    mix_seed(seed, 0xF1 << 32 | u64::from(index))
+}
+
 /// The world of flight `index` for `seed`.
 pub fn flight_world(cfg: &FlyConfig, seed: u64, index: u32) -> World {
-    let world_seed = mix_seed(seed, 0xF1 << 32 | u64::from(index));
+    world_of_seed(cfg, flight_world_seed(seed, index))
+}
+
+/// The flight world of `world_seed` (a recorded flight's map is redrawn from it).
+pub fn world_of_seed(cfg: &FlyConfig, world_seed: u64) -> World {
     match cfg.family {
         Family::Forest => World::forest(world_seed, &cfg.forest, 1.0),
         family => World::generate(world_seed, family, &crate::config::WorldConfig::default()),
@@ -413,6 +426,8 @@ fn start_and_goal(cfg: &FlyConfig, world: &World) -> ([f64; 3], [f64; 3]) {
 pub struct FlightOutputs<'a> {
     pub mcap: Option<&'a Path>,
     pub png: Option<&'a Path>,
+    /// `fly --record`: the flight as a dataset sequence (flights with a camera only).
+    pub record: Option<recording::RecordTarget<'a>>,
 }
 
 /// Flies one world in closed loop: each physics step runs the stages in order (plant half-step,
@@ -432,7 +447,9 @@ pub fn fly_one(
     let wall = Instant::now();
     let world = flight_world(cfg, seed, index);
     let (start, goal) = start_and_goal(cfg, &world);
-    let model = scene_model(cfg, &world)?;
+    let scene_xml = scene_xml(cfg, &world);
+    let model = MjModel::from_xml_string(&scene_xml)
+        .map_err(|e| GenError::Mujoco(format!("loading the flight scene: {e}")))?;
     let mut plant = flight_plant(&model, cfg, mode, start)?;
     let camera = PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg);
     // The NMPC sees from where the render camera is.
@@ -449,6 +466,12 @@ pub fn fly_one(
         controller,
     )?;
     let mut writer = outputs.mcap.map(FlightWriter::create).transpose()?;
+    let mut recorder = match outputs.record {
+        Some(target) if Sensing::renders(mode) => {
+            Some(FlightRecorder::create(target, cfg, camera)?)
+        }
+        _ => None,
+    };
     let mut log = FlightLog::new(start);
     let mut judge = Judge::new(cfg, start, goal);
     let dt_ns = (cfg.physics_dt_s * 1e9).round() as u64;
@@ -464,13 +487,24 @@ pub fn fly_one(
         if let Some(outcome) = judge.judge(state.p.into(), time_ns as f64 * 1e-9) {
             break (outcome, None);
         }
-        sensing.sense(step, time_ns, &mut plant, &state, writer.as_mut())?;
+        let sensed = sensing.sense(step, time_ns, &mut plant, &state, writer.as_mut())?;
+        if let (true, Some(r)) = (sensed, recorder.as_mut()) {
+            record_frame(r, &sensing, &pilot, &world, (time_ns, &state))?;
+        }
         sensing.deliver_due(step, pilot.link())?;
-        if pilot.is_due(step) {
+        let control_step = pilot.is_due(step);
+        if control_step {
             let cmd = pilot.control((step, time_ns), &state, &mut log, writer.as_mut())?;
             plant.command(cmd.rotor_krpm);
+            if let Some(r) = recorder.as_mut() {
+                r.motors(time_ns, &plant.motors(cmd.rotor_krpm))?;
+            }
         }
         plant.end_step();
+        if let (true, Some(r)) = (control_step, recorder.as_mut()) {
+            let (accel, gyro) = plant.imu();
+            r.imu(time_ns, &Imu { accel, gyro })?;
+        }
         step += 1;
     };
     let time_s = (step * dt_ns) as f64 * 1e-9;
@@ -485,6 +519,9 @@ pub fn fly_one(
     let result = log.result(verdict, sensing.check, sensing.risk);
     if let Some(w) = writer {
         w.finish(with_result(metadata, &result))?;
+    }
+    if let Some(r) = recorder {
+        r.finish(&result, scene_xml)?;
     }
     if let Some(png) = outputs.png {
         pictures::save_pictures(png, &world, (&start, &goal), &log.path, &result)?;
@@ -524,18 +561,35 @@ fn with_result(
     meta
 }
 
-/// The flight scene (world + drone + camera) as a MuJoCo model.
-fn scene_model(cfg: &FlyConfig, world: &World) -> Result<MjModel, GenError> {
+/// The flight scene (world + drone + camera) as MJCF.
+fn scene_xml(cfg: &FlyConfig, world: &World) -> String {
     let (body, top) = drone::drone_mjcf(&cfg.nmpc.quadrotor, &cfg.camera);
-    let xml = world.scene_mjcf(&SceneOptions {
+    world.scene_mjcf(&SceneOptions {
         timestep_s: cfg.physics_dt_s,
         offwidth: cfg.camera.width,
         offheight: cfg.camera.height,
         worldbody_extra: body,
         top_level_extra: top,
-    });
-    MjModel::from_xml_string(&xml)
-        .map_err(|e| GenError::Mujoco(format!("loading the flight scene: {e}")))
+    })
+}
+
+/// The recording stage at a camera frame: the frame sensing just rendered, the state, the
+/// reference the pilot flies to and the camera's clearance.
+fn record_frame(
+    recorder: &mut FlightRecorder<'_>,
+    sensing: &Sensing<'_>,
+    pilot: &Pilot,
+    world: &World,
+    (time_ns, state): (u64, &BodyState),
+) -> Result<(), GenError> {
+    let (rgb, depth) = sensing.frame();
+    let at = FrameState {
+        time_ns,
+        body: state,
+        reference: pilot.reference(),
+        camera_clearance_m: world.sdf(recorder.camera_in_world(state)),
+    };
+    recorder.frame(&at, rgb, depth)
 }
 
 /// The flight's NMPC: seeing from the render camera's mount; no collision term without
@@ -588,6 +642,45 @@ mod tests {
             }
         }
         assert_eq!(w, World::forest(3, &cfg, 1.0));
+    }
+
+    #[test]
+    fn tuning_worlds_never_fly_an_evaluation_world() {
+        // Evaluation: seed 0 (the README's table), also seeds 1..9 a user might pick; tuning and
+        // recording: TUNING_SEED_MIN (the sweep's seed + 1000000) and the rounds above it.
+        let evaluation: std::collections::HashSet<u64> = (0..10u64)
+            .flat_map(|seed| (0..2000).map(move |i| flight_world_seed(seed, i)))
+            .collect();
+        assert_eq!(evaluation.len(), 20_000, "evaluation worlds repeat a seed");
+        let min = recording::TUNING_SEED_MIN;
+        for seed in [min, min + 1, 2 * min, 3 * min] {
+            for i in 0..2000 {
+                let w = flight_world_seed(seed, i);
+                assert!(
+                    !evaluation.contains(&w),
+                    "tuning seed {seed} world {i} is an evaluation world"
+                );
+            }
+        }
+        let cfg = FlyConfig::default();
+        let refused = recording::RecordingIdentity::new(&cfg, 0, 5, &[PerceptionMode::Oracle]);
+        assert!(refused.unwrap_err().to_string().contains("tuning worlds"));
+        let id = recording::RecordingIdentity::new(
+            &cfg,
+            recording::TUNING_SEED_MIN,
+            5,
+            &[
+                PerceptionMode::None,
+                PerceptionMode::Oracle,
+                PerceptionMode::Depth,
+            ],
+        )
+        .unwrap();
+        // `none` renders nothing: the recorded modes are the others, numbered from 0.
+        assert_eq!(id.total_sequences(), 10);
+        assert_eq!(id.index(&PerceptionMode::None, 1), None);
+        assert_eq!(id.index(&PerceptionMode::Oracle, 1), Some(1));
+        assert_eq!(id.index(&PerceptionMode::Depth, 4), Some(9));
     }
 
     #[test]

@@ -30,6 +30,8 @@ pub(super) struct Pilot {
     state_noise: [f64; 2],
     rng: ChaCha8Rng,
     x_ref: Vec<State>,
+    /// The line reference (position, velocity) of the last control step.
+    reference: ([f64; 3], [f64; 3]),
     pub(super) timing: FlightTiming,
 }
 
@@ -78,6 +80,7 @@ impl Pilot {
             state_noise: cfg.state_noise,
             rng: ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::from(index) ^ 0x5eed)),
             x_ref: vec![State::zeros(); horizon + 1],
+            reference: (start, [0.0; 3]),
             timing: FlightTiming::default(),
         })
     }
@@ -85,6 +88,11 @@ impl Pilot {
     /// The link the perception stage delivers obstacles through.
     pub(super) fn link(&mut self) -> &mut ControlLink {
         &mut self.link
+    }
+
+    /// The line reference (position, velocity) of the last control step.
+    pub(super) fn reference(&self) -> ([f64; 3], [f64; 3]) {
+        self.reference
     }
 
     /// Whether `step` is a control step.
@@ -107,6 +115,7 @@ impl Pilot {
         self.timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
         let mission_t = self.governor.advance(&self.mission, 0, time_ns, measured.p);
         let reference = line_reference(&self.mission, mission_t);
+        self.reference = reference;
         let sample_path = step.is_multiple_of(self.control_every * 2);
         log.control_step(
             time_ns,

@@ -96,7 +96,13 @@ impl<'p> Sensing<'p> {
         *mode != PerceptionMode::None
     }
 
-    /// On a camera step: render, check the oracle grid, record it, queue the frame's obstacles.
+    /// The frame rendered last (RGB, depth), for the recording stage.
+    pub(super) fn frame(&self) -> (&[u8], &[f32]) {
+        (&self.rgb, &self.depth)
+    }
+
+    /// On a camera step: render, check the oracle grid, record it, queue the frame's obstacles;
+    /// true when a frame was taken.
     pub(super) fn sense(
         &mut self,
         step: u64,
@@ -104,11 +110,11 @@ impl<'p> Sensing<'p> {
         plant: &mut Plant<'_>,
         state: &BodyState,
         writer: Option<&mut FlightWriter>,
-    ) -> Result<(), GenError> {
+    ) -> Result<bool, GenError> {
         if !Self::renders(&self.mode)
             || step != frame_step(self.next_frame, self.rate_hz, self.dt_s)
         {
-            return Ok(());
+            return Ok(false);
         }
         plant.render(&mut self.rgb, &mut self.depth)?;
         let forward = state.world_from_body * Vector3::x();
@@ -135,7 +141,7 @@ impl<'p> Sensing<'p> {
             obstacles,
         });
         self.next_frame += 1;
-        Ok(())
+        Ok(true)
     }
 
     /// How far the oracle grid's corridor distance falls short of the exact one.
