@@ -140,7 +140,8 @@ pub struct SequenceWriter {
     mcap: Option<mcap::Writer<McapSink>>,
     path: PathBuf,
     tmp_path: PathBuf,
-    channels: Channels,
+    /// The dataset's standard channels (None for a bare writer: its caller adds its own).
+    channels: Option<Channels>,
     depth_storage: DepthStorage,
     sequence: u32,
     buf: Vec<u8>,
@@ -186,8 +187,18 @@ fn mcap_err(path: &Path, e: mcap::McapError) -> DatasetError {
 }
 
 impl SequenceWriter {
-    /// Starts `path` (written as `path.tmp` until finished).
+    /// Starts `path` (written as `path.tmp` until finished) with the dataset's channels.
     pub fn create(path: &Path, options: &WriterOptions) -> Result<Self, DatasetError> {
+        Self::open(path, options, true)
+    }
+
+    /// Starts `path` with no channel: the caller adds those it writes (a flight's MCAP, where
+    /// Foxglove should list only topics that carry messages).
+    pub fn create_bare(path: &Path, options: &WriterOptions) -> Result<Self, DatasetError> {
+        Self::open(path, options, false)
+    }
+
+    fn open(path: &Path, options: &WriterOptions, standard: bool) -> Result<Self, DatasetError> {
         let tmp_path = temp_path(path);
         options
             .validate()
@@ -219,7 +230,10 @@ impl SequenceWriter {
                 file,
             )))
             .map_err(|e| mcap_err(&tmp_path, e))?;
-        let channels = add_channels(&mut mcap).map_err(|e| mcap_err(&tmp_path, e))?;
+        let channels = standard
+            .then(|| add_channels(&mut mcap))
+            .transpose()
+            .map_err(|e| mcap_err(&tmp_path, e))?;
         Ok(Self {
             mcap: Some(mcap),
             path: path.to_path_buf(),
@@ -237,8 +251,16 @@ impl SequenceWriter {
         self.frames
     }
 
+    /// The standard channels; an error on a bare writer.
+    fn standard(&self) -> Result<Channels, DatasetError> {
+        self.channels.ok_or_else(|| {
+            DatasetError::invalid(&self.tmp_path, "a bare writer has no dataset channels")
+        })
+    }
+
     /// Writes image, depth, calibration, transforms and state at one camera frame.
     pub fn write_camera_frame(&mut self, frame: &CameraFrame<'_>) -> Result<(), DatasetError> {
+        let channels = self.standard()?;
         let stamp = Some(timestamp(frame.time_ns));
         let cam = frame.camera;
         self.write_image(frame.time_ns, frame.png)?;
@@ -267,7 +289,7 @@ impl SequenceWriter {
         match self.depth_storage {
             DepthStorage::Coded => {
                 self.write_proto_with_payload(
-                    self.channels.depth_exact,
+                    channels.depth_exact,
                     frame.time_ns,
                     &raw_image(depth_codec::ENCODING, 4),
                     RAW_IMAGE_DATA_TAG,
@@ -275,7 +297,7 @@ impl SequenceWriter {
                     |out| depth_codec::encode_into(depth, w, h, out),
                 )?;
                 self.write_proto_with_payload(
-                    self.channels.depth,
+                    channels.depth,
                     frame.time_ns,
                     &raw_image("16UC1", 2),
                     RAW_IMAGE_DATA_TAG,
@@ -285,7 +307,7 @@ impl SequenceWriter {
             }
             DepthStorage::Raw32 => {
                 self.write_proto_with_payload(
-                    self.channels.depth,
+                    channels.depth,
                     frame.time_ns,
                     &raw_image("32FC1", 4),
                     RAW_IMAGE_DATA_TAG,
@@ -300,20 +322,8 @@ impl SequenceWriter {
             }
         }
 
-        let calibration = CameraCalibration {
-            timestamp: stamp,
-            frame_id: frames::CAMERA.into(),
-            width: cam.width,
-            height: cam.height,
-            distortion_model: "plumb_bob".into(),
-            d: vec![0.0; 5],
-            k: cam.k().to_vec(),
-            r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: vec![
-                cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-            ],
-        };
-        self.write_proto(self.channels.calibration, frame.time_ns, &calibration)?;
+        let calibration = camera_calibration(stamp, cam);
+        self.write_proto(channels.calibration, frame.time_ns, &calibration)?;
 
         let tf = FrameTransforms {
             transforms: vec![
@@ -321,28 +331,30 @@ impl SequenceWriter {
                 frame_transform(stamp, frames::BODY, frames::CAMERA, frame.body_from_camera),
             ],
         };
-        self.write_proto(self.channels.tf, frame.time_ns, &tf)?;
-        self.write_json(self.channels.state, frame.time_ns, frame.state)?;
-        self.write_json(self.channels.labels, frame.time_ns, frame.labels)?;
+        self.write_proto(channels.tf, frame.time_ns, &tf)?;
+        self.write_json(channels.state, frame.time_ns, frame.state)?;
+        self.write_json(channels.labels, frame.time_ns, frame.labels)?;
         let annotations = collision_annotations(stamp, cam, frame.labels);
-        self.write_proto(self.channels.collision_box, frame.time_ns, &annotations)?;
+        self.write_proto(channels.collision_box, frame.time_ns, &annotations)?;
         self.frames += 1;
         Ok(())
     }
 
     /// Writes one IMU sample.
     pub fn write_imu(&mut self, time_ns: u64, imu: &Imu) -> Result<(), DatasetError> {
-        self.write_json(self.channels.imu, time_ns, imu)
+        let imu_channel = self.standard()?.imu;
+        self.write_json(imu_channel, time_ns, imu)
     }
 
     /// Writes one motor sample.
     pub fn write_motors(&mut self, time_ns: u64, motors: &Motors) -> Result<(), DatasetError> {
-        self.write_json(self.channels.motors, time_ns, motors)
+        let motors_channel = self.standard()?.motors;
+        self.write_json(motors_channel, time_ns, motors)
     }
 
     /// The channel of one of the standard topics (for copying messages through unchanged).
     pub fn channel_for_topic(&self, topic: &str) -> Option<u16> {
-        let c = &self.channels;
+        let c = self.channels.as_ref()?;
         Some(match topic {
             topics::IMAGE => c.image,
             topics::DEPTH => c.depth,
@@ -372,19 +384,32 @@ impl SequenceWriter {
 
     /// Writes a PNG-encoded RGB image onto `/camera/image` (used when re-encoding a frame).
     pub fn write_image(&mut self, time_ns: u64, png: &[u8]) -> Result<(), DatasetError> {
+        let channel = self.standard()?.image;
+        self.write_compressed_image(channel, time_ns, png, "png")
+    }
+
+    /// Writes an encoded image (`format` "png" or "jpeg") as a Foxglove `CompressedImage` of
+    /// the camera frame onto `channel`.
+    pub fn write_compressed_image(
+        &mut self,
+        channel: u16,
+        time_ns: u64,
+        data: &[u8],
+        format: &str,
+    ) -> Result<(), DatasetError> {
         let image = CompressedImage {
             timestamp: Some(timestamp(time_ns)),
             frame_id: frames::CAMERA.into(),
             data: Default::default(),
-            format: "png".into(),
+            format: format.into(),
         };
         self.write_proto_with_payload(
-            self.channels.image,
+            channel,
             time_ns,
             &image,
             COMPRESSED_IMAGE_DATA_TAG,
-            png.len(),
-            |out| out.copy_from_slice(png),
+            data.len(),
+            |out| out.copy_from_slice(data),
         )
     }
 
@@ -677,12 +702,31 @@ fn put_varint(buf: &mut Vec<u8>, mut value: u64) {
     buf.push(value as u8);
 }
 
-fn timestamp(time_ns: u64) -> Timestamp {
+/// A pinhole camera's Foxglove calibration (no distortion) in the camera's optical frame.
+pub fn camera_calibration(stamp: Option<Timestamp>, cam: &PinholeCamera) -> CameraCalibration {
+    CameraCalibration {
+        timestamp: stamp,
+        frame_id: frames::CAMERA.into(),
+        width: cam.width,
+        height: cam.height,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: cam.k().to_vec(),
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![
+            cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+    }
+}
+
+/// A simulation time stamp as Foxglove's.
+pub fn timestamp(time_ns: u64) -> Timestamp {
     let sec = u32::try_from(time_ns / 1_000_000_000).unwrap_or(u32::MAX);
     Timestamp::new(sec, (time_ns % 1_000_000_000) as u32)
 }
 
-fn frame_transform(
+/// `parent_from_child` as a Foxglove frame transform.
+pub fn frame_transform(
     stamp: Option<Timestamp>,
     parent: &str,
     child: &str,

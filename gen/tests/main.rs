@@ -3,6 +3,7 @@
 
 mod depth;
 mod labels;
+mod replay;
 mod runs;
 
 use depthgen_deploy::PinholeCamera;

@@ -41,6 +41,7 @@ use recording::{FlightRecorder, FrameState};
 pub use report::wilson_interval;
 use sensing::Sensing;
 use writer::FlightWriter;
+pub use writer::flight_topics;
 
 /// What the NMPC sees of the world.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -465,7 +466,10 @@ pub fn fly_one(
         (seed, index),
         controller,
     )?;
-    let mut writer = outputs.mcap.map(FlightWriter::create).transpose()?;
+    let mut writer = outputs
+        .mcap
+        .map(|path| FlightWriter::create(path, &world, (start, goal), body_from_camera(cfg)))
+        .transpose()?;
     let mut recorder = match outputs.record {
         Some(target) if Sensing::renders(mode) => {
             Some(FlightRecorder::create(target, cfg, camera)?)
@@ -571,6 +575,16 @@ fn scene_xml(cfg: &FlyConfig, world: &World) -> String {
         worldbody_extra: body,
         top_level_extra: top,
     })
+}
+
+/// Where the render camera sits on the body (its optical frame: x right, y down, z ahead).
+fn body_from_camera(cfg: &FlyConfig) -> depthgen_datasets::writer::Transform {
+    let rotation = drone::body_from_camera_rotation();
+    let q = rotation.quaternion();
+    depthgen_datasets::writer::Transform {
+        translation: cfg.camera.position_m,
+        rotation: [q.w, q.i, q.j, q.k],
+    }
 }
 
 /// The recording stage at a camera frame: the frame sensing just rendered, the state, the

@@ -22,7 +22,6 @@ use sha2::{Digest, Sha256};
 use super::{FlightResult, FlyConfig, Outcome, PerceptionMode};
 use crate::GenError;
 use crate::controller::BodyState;
-use crate::drone;
 
 /// Seeds below this fly the evaluation worlds (`fly --seed 0`, the README's table); recorded
 /// flights train models, so they must fly tuning worlds (this and above).
@@ -133,18 +132,13 @@ impl<'a> FlightRecorder<'a> {
         camera: PinholeCamera,
     ) -> Result<Self, GenError> {
         let writer = SequenceWriter::create(target.path, &WriterOptions::default())?;
-        let bfc = drone::body_from_camera_rotation();
-        let bfc = bfc.quaternion();
         Ok(Self {
             target,
             writer,
             camera,
             labels_model: cfg.nmpc.collision.model,
             camera_offset: Vector3::from(cfg.camera.position_m),
-            body_from_camera: Transform {
-                translation: cfg.camera.position_m,
-                rotation: [bfc.w, bfc.i, bfc.j, bfc.k],
-            },
+            body_from_camera: super::body_from_camera(cfg),
             stats: SequenceStats::new(),
             png: Vec::with_capacity(1 << 20),
             frames: 0,

@@ -10,7 +10,7 @@ use depthgen_deploy::collision::{CollisionModel, GRID_COLS, GRID_ROWS, camera_pi
 use nalgebra::Vector3;
 
 use super::link::{ControlLink, Delivery, FrameObstacles};
-use super::writer::FlightWriter;
+use super::writer::{FlightWriter, FrameView};
 use super::{FlyConfig, Perception, PerceptionMode};
 use crate::GenError;
 use crate::controller::BodyState;
@@ -127,11 +127,22 @@ impl<'p> Sensing<'p> {
         let q = state.world_from_body.quaternion();
         let (pc, qc) = camera_pose(state.p.into(), [q.w, q.i, q.j, q.k], &self.mount);
         let obstacles = self.obstacles(&grid, pc, qc)?;
-        if let FrameObstacles::Grid(predicted) = &obstacles {
+        let predicted = match (&self.mode, &obstacles) {
+            (PerceptionMode::Run(_), FrameObstacles::Grid(p)) => Some(p.as_slice()),
+            _ => None,
+        };
+        if let Some(predicted) = predicted {
             self.count_risk(predicted, &grid, exact_d, pitch);
         }
         if let Some(w) = writer {
-            w.write_grid(time_ns, &grid, exact_d)?;
+            let view = FrameView {
+                rgb: &self.rgb,
+                camera: &self.camera,
+                oracle: &grid,
+                predicted,
+                d_exact_m: exact_d,
+            };
+            w.write_frame(time_ns, &view)?;
         }
         self.pending.push_back(Delivery {
             due_step: step + self.latency_steps,
