@@ -1432,3 +1432,117 @@ fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// A recipe of seconds: 3 short flights of data, one DAgger round over one world.
+const TINY_RECIPE: &str = r#"
+[data]
+sequences = 3
+duration_s = 0.25
+width = 64
+height = 36
+family = "forest"
+
+[train]
+encoder = "scratch"
+scratch_features = "4x6"
+epochs = 1
+max_train_samples = 12
+batch = 4
+loss = "l1"
+lr = 3e-3
+
+[rounds]
+count = 1
+worlds = 1
+epochs = 1
+spacing_m = 3.0
+speed_mps = 2.0
+
+[tuning]
+worlds = 1
+"#;
+
+#[test]
+fn a_recipe_killed_midway_resumes_to_the_same_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("tiny.toml");
+    std::fs::write(&file, TINY_RECIPE).unwrap();
+    // Each recipe in its own folder, with the same relative --out: runs record their paths.
+    let recipe = |cwd: &Path, extra: &[&str]| {
+        std::fs::create_dir_all(cwd).unwrap();
+        let mut a = vec![
+            "recipe",
+            file.to_str().unwrap(),
+            "--out",
+            "out",
+            "--threads",
+            "2",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = depthgen().current_dir(cwd).args(&a).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    // Stopped after gen, train r0, its tuning flights and round 1's recorded flights.
+    recipe(&a, &["--stop-after", "4"]);
+    let a = a.join("out");
+    assert!(a.join("rounds/1/data/manifest.json").exists());
+    assert!(!a.join("run").exists());
+    recipe(a.parent().unwrap(), &[]);
+    recipe(&b, &[]);
+    let b = b.join("out");
+    for file in [
+        "run/weights.safetensors",
+        "bundle/manifest.json",
+        "bundle/decoder.onnx",
+        "rounds/1/data/manifest.json",
+    ] {
+        assert!(
+            std::fs::read(a.join(file)).unwrap() == std::fs::read(b.join(file)).unwrap(),
+            "{file} differs between the resumed and the uninterrupted recipe"
+        );
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("report.json")).unwrap()).unwrap();
+    let rounds = report["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 2, "{report}");
+    assert_eq!(rounds[0]["seed"], 1_000_000);
+    assert!(rounds[1]["perception"].as_str().unwrap().ends_with("/run"));
+    assert!(report["eval_test"]["mae_m"].as_f64().unwrap() > 0.0);
+    let run_cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("run/config.json")).unwrap()).unwrap();
+    assert!(
+        run_cfg["init"]["run"]
+            .as_str()
+            .unwrap()
+            .ends_with("runs/r0")
+    );
+    assert!(
+        std::fs::read_to_string(a.join("report.md"))
+            .unwrap()
+            .contains("| round |")
+    );
+
+    // Unknown keys and bad values name the key.
+    std::fs::write(
+        &file,
+        TINY_RECIPE.replace("[tuning]", "[tuning]\nwrlds = 3"),
+    )
+    .unwrap();
+    let o = run(&[
+        "recipe",
+        file.to_str().unwrap(),
+        "--out",
+        dir.path().join("c").to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("wrlds"));
+    std::fs::write(&file, TINY_RECIPE.replace("count = 1", "count = 1000")).unwrap();
+    let o = run(&[
+        "recipe",
+        file.to_str().unwrap(),
+        "--out",
+        dir.path().join("c").to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("rounds.count"));
+}

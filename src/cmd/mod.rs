@@ -47,6 +47,7 @@ mod import;
 mod inspect;
 mod merge;
 mod nmpc;
+mod recipe;
 mod stats;
 mod train;
 mod world;
@@ -93,6 +94,9 @@ enum Command {
     Bundle(export::BundleArgs),
     /// Print a dataset's label distributions (d, speed, c) and per-sequence ranges.
     Stats(stats::StatsArgs),
+    /// The learned-perception recipe in one resumable command: gen, train, DAgger rounds on
+    /// tuning worlds (fly --record + fine-tune), eval, export.
+    Recipe(recipe::RecipeArgs),
     /// Every speed figure in one run (generation, training, encoder, import), JSON with anchors.
     Bench(bench::BenchArgs),
 }
@@ -117,6 +121,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Export(args) => export::export(&args),
         Command::Bundle(args) => export::bundle(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Recipe(args) => recipe::run(&args),
     }
 }
 

@@ -1,0 +1,706 @@
+//! `depthgen recipe FILE --out DIR`: the whole learned-perception recipe of issue #32 as one
+//! resumable command: gen -> (features) -> train -> rounds of (fly the model on tuning worlds
+//! with `--record`, fine-tune on everything recorded so far) -> eval -> export. Each step is a
+//! depthgen subcommand run in this process; a finished step leaves `DIR/steps/NAME.json`, so a
+//! killed recipe resumes at the step it was in (training with `--resume`), and ends with the
+//! same weights as an uninterrupted one.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context as _, bail};
+use clap::{Args, Parser as _};
+use depthgen_datasets::fsio::write_atomic;
+use serde::{Deserialize, Serialize};
+
+/// Runs a recipe (TOML, every key documented in `recipes/`) into one folder.
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Examples:\n  depthgen recipe recipes/forest-scratch.toml --out recipes-out/scratch --threads 2\n  depthgen recipe recipes/forest-dav2s.toml --out recipes-out/dav2s --encoder-weights model.safetensors\n\nOutputs: DIR/data (generated set), DIR/rounds/K/{flights,data,tuning} (recorded flights of round K),\nDIR/runs/rK (each round's model), DIR/run (the final model), DIR/bundle (its export),\nDIR/report.md and DIR/report.json (each round's tuning-world success, eval metrics, step times)."
+)]
+pub struct RecipeArgs {
+    /// The recipe (TOML; unknown keys are errors).
+    file: PathBuf,
+    /// Output folder; rerun the same command to resume.
+    #[arg(long)]
+    out: PathBuf,
+    /// Moves every world of the recipe (generated data, recorded and tuning worlds); < 1000000.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Threads for generation and flights (the result does not depend on it).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Depth-Anything-S weights (safetensors) for recipes with `encoder = "cached"`.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    /// No progress bars from the steps.
+    #[arg(long)]
+    quiet: bool,
+    /// Stop after this many steps of this call (tests interrupt a recipe with it).
+    #[arg(long, hide = true)]
+    stop_after: Option<usize>,
+}
+
+/// A recipe file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recipe {
+    pub data: DataStep,
+    pub train: TrainStep,
+    #[serde(default)]
+    pub features: Option<FeaturesStep>,
+    pub rounds: Rounds,
+    pub tuning: Tuning,
+}
+
+/// `[data]`: the generated training set (`depthgen gen`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataStep {
+    pub sequences: u32,
+    pub duration_s: f64,
+    pub width: u32,
+    pub height: u32,
+    pub family: String,
+}
+
+/// `[train]`: the first model and, with `rounds.epochs`, every fine-tune (`depthgen train`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainStep {
+    /// `scratch` (trained end to end on RGB) or `cached` (Depth-Anything features).
+    pub encoder: String,
+    #[serde(default)]
+    pub scratch_features: Option<String>,
+    pub epochs: u32,
+    #[serde(default)]
+    pub max_train_samples: Option<u32>,
+    pub batch: u32,
+    pub loss: String,
+    pub lr: f64,
+    /// `cpu`, or `gpu` for a binary built with `--features wgpu`.
+    #[serde(default = "cpu")]
+    pub device: String,
+}
+
+fn cpu() -> String {
+    "cpu".into()
+}
+
+/// `[features]`: the encoder cache for `encoder = "cached"` (`depthgen features`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeaturesStep {
+    /// Encoder input HxW (multiples of 14).
+    pub input: String,
+}
+
+/// `[rounds]`: DAgger rounds on tuning worlds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Rounds {
+    pub count: u32,
+    /// Tuning worlds flown and recorded per round.
+    pub worlds: u32,
+    /// Fine-tune epochs per round.
+    pub epochs: u32,
+    pub spacing_m: f64,
+    pub speed_mps: f64,
+}
+
+/// `[tuning]`: the tuning worlds every round's model flies for the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tuning {
+    pub worlds: u32,
+}
+
+impl Recipe {
+    /// Reads and range-checks a recipe; errors name the file and the key.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading recipe {}", path.display()))?;
+        let recipe: Recipe =
+            toml::from_str(&text).with_context(|| format!("recipe {}", path.display()))?;
+        recipe
+            .validate()
+            .with_context(|| format!("recipe {}", path.display()))?;
+        Ok(recipe)
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        let check = |ok: bool, key: &str, expected: &str| -> anyhow::Result<()> {
+            if ok {
+                Ok(())
+            } else {
+                bail!("{key}: expected {expected}")
+            }
+        };
+        let (d, t, r) = (&self.data, &self.train, &self.rounds);
+        check(
+            (1..=10_000).contains(&d.sequences),
+            "data.sequences",
+            "1..=10000",
+        )?;
+        check(
+            d.duration_s > 0.0 && d.duration_s <= 600.0,
+            "data.duration_s",
+            "(0, 600] s",
+        )?;
+        check(
+            ["scratch", "cached"].contains(&t.encoder.as_str()),
+            "train.encoder",
+            "scratch or cached",
+        )?;
+        check(
+            t.encoder != "cached" || self.features.is_some(),
+            "features",
+            "a [features] section for encoder = \"cached\"",
+        )?;
+        check((1..=1000).contains(&t.epochs), "train.epochs", "1..=1000")?;
+        check((0..=100).contains(&r.count), "rounds.count", "0..=100")?;
+        check(
+            (1..=10_000).contains(&r.worlds),
+            "rounds.worlds",
+            "1..=10000",
+        )?;
+        check((1..=1000).contains(&r.epochs), "rounds.epochs", "1..=1000")?;
+        check(
+            (1..=10_000).contains(&self.tuning.worlds),
+            "tuning.worlds",
+            "1..=10000",
+        )
+    }
+}
+
+/// One step: a depthgen command line, and the file that proves it finished.
+#[derive(Debug, Clone)]
+struct Step {
+    name: String,
+    argv: Vec<String>,
+    output: PathBuf,
+    /// A training step resumes its run folder when a checkpoint is there.
+    run_dir: Option<PathBuf>,
+}
+
+/// What a finished step leaves in `DIR/steps/`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StepRecord {
+    name: String,
+    argv: Vec<String>,
+    seconds: f64,
+}
+
+/// The recipe's worlds for `seed`: round k records on `(k + 1) * 1000000 + seed`, the tuning
+/// flights on `1000000 + seed`; the evaluation worlds (seed 0 ..) are never flown.
+fn round_seed(seed: u64, round: u32) -> u64 {
+    depthgen_gen::fly::recording::TUNING_SEED_MIN * (u64::from(round) + 1) + seed
+}
+
+fn tuning_seed(seed: u64) -> u64 {
+    depthgen_gen::fly::recording::TUNING_SEED_MIN + seed
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// Every step of `recipe` into `out`, in order.
+fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
+    let out = &args.out;
+    let data = out.join("data");
+    let mut steps = vec![gen_step(recipe, args, &data)];
+    steps.extend(features_step(recipe, args, &data, "features-data")?);
+    let mut datasets = vec![data.clone()];
+    let mut model = run_dir(out, recipe, 0);
+    steps.push(train_step(
+        recipe,
+        args,
+        &datasets,
+        &model,
+        None,
+        recipe.train.epochs,
+    ));
+    for k in 1..=recipe.rounds.count {
+        let round = out.join("rounds").join(k.to_string());
+        let recorded = round.join("data");
+        let perception = flown_model(recipe, args, &model, &round, &mut steps)?;
+        steps.push(tuning_step(
+            recipe,
+            args,
+            &perception,
+            &round.join("tuning"),
+            k,
+        ));
+        steps.push(record_step(recipe, args, &perception, &round, &recorded, k));
+        steps.extend(features_step(
+            recipe,
+            args,
+            &recorded,
+            &format!("features-round-{k}"),
+        )?);
+        datasets.push(recorded);
+        let next = run_dir(out, recipe, k);
+        steps.push(train_step(
+            recipe,
+            args,
+            &datasets,
+            &next,
+            Some(&model),
+            recipe.rounds.epochs,
+        ));
+        model = next;
+    }
+    let last = out.join("rounds").join("final");
+    let perception = flown_model(recipe, args, &model, &last, &mut steps)?;
+    steps.push(tuning_step(
+        recipe,
+        args,
+        &perception,
+        &last.join("tuning"),
+        recipe.rounds.count + 1,
+    ));
+    steps.push(eval_step(&model, &data));
+    steps.push(export_step(args, &model, &out.join("bundle"), "export"));
+    Ok(steps)
+}
+
+/// The model folder of round `k`: `runs/rK`, the last one `DIR/run`.
+fn run_dir(out: &Path, recipe: &Recipe, k: u32) -> PathBuf {
+    if k == recipe.rounds.count {
+        out.join("run")
+    } else {
+        out.join("runs").join(format!("r{k}"))
+    }
+}
+
+fn gen_step(recipe: &Recipe, args: &RecipeArgs, data: &Path) -> Step {
+    let d = &recipe.data;
+    let argv = [
+        "gen",
+        "--out",
+        &s(data),
+        "--sequences",
+        &d.sequences.to_string(),
+        "--duration",
+        &d.duration_s.to_string(),
+        "--width",
+        &d.width.to_string(),
+        "--height",
+        &d.height.to_string(),
+        "--family",
+        &d.family,
+        "--seed",
+        &args.seed.to_string(),
+        "--threads",
+        &args.threads.to_string(),
+    ];
+    Step {
+        name: "gen".into(),
+        argv: argv.iter().map(|a| a.to_string()).collect(),
+        output: data.join("manifest.json"),
+        run_dir: None,
+    }
+}
+
+/// `features` for a cached-encoder recipe (nothing for scratch).
+fn features_step(
+    recipe: &Recipe,
+    args: &RecipeArgs,
+    data: &Path,
+    name: &str,
+) -> anyhow::Result<Option<Step>> {
+    let Some(f) = recipe
+        .features
+        .as_ref()
+        .filter(|_| recipe.train.encoder == "cached")
+    else {
+        return Ok(None);
+    };
+    let weights = args
+        .encoder_weights
+        .as_ref()
+        .context("this recipe trains on Depth-Anything features: give --encoder-weights")?;
+    let argv = vec![
+        "features".into(),
+        s(data),
+        "--encoder-weights".into(),
+        s(weights),
+        "--input".into(),
+        f.input.clone(),
+    ];
+    Ok(Some(Step {
+        name: name.into(),
+        argv,
+        output: data.join("features"),
+        run_dir: None,
+    }))
+}
+
+fn train_step(
+    recipe: &Recipe,
+    _args: &RecipeArgs,
+    datasets: &[PathBuf],
+    run: &Path,
+    init: Option<&Path>,
+    epochs: u32,
+) -> Step {
+    let t = &recipe.train;
+    let mut argv: Vec<String> = vec!["train".into()];
+    for d in datasets {
+        argv.extend(["--data".into(), s(d)]);
+    }
+    argv.extend([
+        "--out".into(),
+        s(run),
+        "--encoder".into(),
+        t.encoder.clone(),
+    ]);
+    if let Some(hw) = &t.scratch_features {
+        argv.extend(["--scratch-features".into(), hw.clone()]);
+    }
+    argv.extend([
+        "--epochs".into(),
+        epochs.to_string(),
+        "--batch".into(),
+        t.batch.to_string(),
+        "--loss".into(),
+        t.loss.clone(),
+        "--lr".into(),
+        t.lr.to_string(),
+        "--device".into(),
+        t.device.clone(),
+    ]);
+    if let Some(n) = t.max_train_samples {
+        argv.extend(["--max-train-samples".into(), n.to_string()]);
+    }
+    if let Some(init) = init {
+        argv.extend(["--init".into(), s(init)]);
+    }
+    Step {
+        name: format!(
+            "train-{}",
+            run.file_name()
+                .map_or("run".into(), |n| n.to_string_lossy().into_owned())
+        ),
+        argv,
+        output: run.join("weights.safetensors"),
+        run_dir: Some(run.to_path_buf()),
+    }
+}
+
+/// What flies a model: its run folder (scratch), or its bundle (cached: tract runs the
+/// Depth-Anything encoder), exported by a step added here.
+fn flown_model(
+    recipe: &Recipe,
+    args: &RecipeArgs,
+    model: &Path,
+    round: &Path,
+    steps: &mut Vec<Step>,
+) -> anyhow::Result<String> {
+    if recipe.train.encoder == "scratch" {
+        return Ok(format!("run:{}", s(model)));
+    }
+    let bundle = round.join("bundle");
+    let name = format!(
+        "export-{}",
+        round
+            .file_name()
+            .map_or("round".into(), |n| n.to_string_lossy().into_owned())
+    );
+    steps.push(export_step(args, model, &bundle, &name));
+    Ok(format!("run:{}", s(&bundle)))
+}
+
+/// The flights' settings: the camera of the generated data (recorded frames train beside it).
+fn fly_config(recipe: &Recipe) -> serde_json::Value {
+    let mut cfg = depthgen_gen::fly::FlyConfig::default();
+    cfg.camera.width = recipe.data.width;
+    cfg.camera.height = recipe.data.height;
+    serde_json::to_value(cfg).expect("the fly config serialises")
+}
+
+fn fly_argv(
+    recipe: &Recipe,
+    args: &RecipeArgs,
+    perception: &str,
+    out: &Path,
+    seed: u64,
+    worlds: u32,
+) -> Vec<String> {
+    let r = &recipe.rounds;
+    let config = s(&args.out.join("fly.json"));
+    [
+        "fly",
+        "--out",
+        &s(out),
+        "--config",
+        &config,
+        "--worlds",
+        &worlds.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--spacing",
+        &r.spacing_m.to_string(),
+        "--speed",
+        &r.speed_mps.to_string(),
+        "--perception",
+        perception,
+        "--threads",
+        &args.threads.to_string(),
+        "--no-mcap",
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect()
+}
+
+/// The model of round `k - 1` on the tuning worlds, for the report.
+fn tuning_step(recipe: &Recipe, args: &RecipeArgs, perception: &str, out: &Path, k: u32) -> Step {
+    Step {
+        name: format!("tuning-{}", k - 1),
+        argv: fly_argv(
+            recipe,
+            args,
+            perception,
+            out,
+            tuning_seed(args.seed),
+            recipe.tuning.worlds,
+        ),
+        output: out.join("summary.json"),
+        run_dir: None,
+    }
+}
+
+/// Round `k`'s flights of the current model on its own tuning worlds, recorded.
+fn record_step(
+    recipe: &Recipe,
+    args: &RecipeArgs,
+    perception: &str,
+    round: &Path,
+    recorded: &Path,
+    k: u32,
+) -> Step {
+    let mut argv = fly_argv(
+        recipe,
+        args,
+        perception,
+        &round.join("flights"),
+        round_seed(args.seed, k),
+        recipe.rounds.worlds,
+    );
+    argv.extend(["--record".into(), s(recorded)]);
+    Step {
+        name: format!("record-round-{k}"),
+        argv,
+        output: recorded.join("manifest.json"),
+        run_dir: None,
+    }
+}
+
+fn eval_step(run: &Path, data: &Path) -> Step {
+    Step {
+        name: "eval".into(),
+        argv: [
+            "eval",
+            "--run",
+            &s(run),
+            "--data",
+            &s(data),
+            "--split",
+            "test",
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect(),
+        output: run.join("eval-test.json"),
+        run_dir: None,
+    }
+}
+
+fn export_step(args: &RecipeArgs, run: &Path, bundle: &Path, name: &str) -> Step {
+    let mut argv: Vec<String> = vec![
+        "export".into(),
+        "--run".into(),
+        s(run),
+        "--out".into(),
+        s(bundle),
+    ];
+    if let Some(w) = &args.encoder_weights {
+        argv.extend(["--encoder-weights".into(), s(w)]);
+    }
+    Step {
+        name: name.into(),
+        argv,
+        output: bundle.join("manifest.json"),
+        run_dir: None,
+    }
+}
+
+/// Runs one step in this process unless `DIR/steps/NAME.json` says it finished.
+fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRecord> {
+    let record_path = steps_dir.join(format!("{}.json", step.name));
+    if let Ok(bytes) = std::fs::read(&record_path)
+        && let Ok(record) = serde_json::from_slice::<StepRecord>(&bytes)
+        && record.argv == step.argv
+        && step.output.exists()
+    {
+        return Ok(record);
+    }
+    let mut argv = vec!["depthgen".to_string()];
+    argv.extend(step.argv.iter().cloned());
+    if step
+        .run_dir
+        .as_ref()
+        .is_some_and(|d| d.join("checkpoint.safetensors").exists())
+    {
+        argv.push("--resume".into());
+    }
+    // `export` has no progress to hide.
+    if quiet && step.argv[0] != "export" {
+        argv.push("--quiet".into());
+    }
+    let started = Instant::now();
+    let cli = super::Cli::try_parse_from(&argv)
+        .with_context(|| format!("step {}: {}", step.name, argv.join(" ")))?;
+    super::run(cli).with_context(|| format!("step {} ({})", step.name, argv.join(" ")))?;
+    if !step.output.exists() {
+        bail!(
+            "step {}: finished without {}",
+            step.name,
+            step.output.display()
+        );
+    }
+    let record = StepRecord {
+        name: step.name.clone(),
+        argv: step.argv.clone(),
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    write_atomic(&record_path, &serde_json::to_vec_pretty(&record)?)?;
+    Ok(record)
+}
+
+pub fn run(args: &RecipeArgs) -> anyhow::Result<()> {
+    let recipe = Recipe::read(&args.file)?;
+    if args.seed >= depthgen_gen::fly::recording::TUNING_SEED_MIN {
+        bail!(
+            "--seed {}: expected below 1000000 (the recipe's tuning worlds are 1000000 + seed and up)",
+            args.seed
+        );
+    }
+    let steps = plan(&recipe, args)?;
+    let steps_dir = args.out.join("steps");
+    std::fs::create_dir_all(&steps_dir)
+        .with_context(|| format!("creating {}", steps_dir.display()))?;
+    write_atomic(
+        &args.out.join("fly.json"),
+        &serde_json::to_vec_pretty(&fly_config(&recipe))?,
+    )?;
+    let mut done = Vec::new();
+    for (i, step) in steps.iter().enumerate() {
+        if args.stop_after.is_some_and(|n| i >= n) {
+            return Ok(());
+        }
+        if !args.quiet {
+            eprintln!("[{}/{}] {}", i + 1, steps.len(), step.name);
+        }
+        done.push(run_step(step, &steps_dir, args.quiet)?);
+    }
+    let report = report(&recipe, args, &steps, &done)?;
+    write_atomic(
+        &args.out.join("report.json"),
+        &serde_json::to_vec_pretty(&report)?,
+    )?;
+    let md = report_md(&report);
+    write_atomic(&args.out.join("report.md"), md.as_bytes())?;
+    if !args.quiet {
+        outln!("{md}");
+    }
+    Ok(())
+}
+
+/// `report.json`: the recipe, each round's tuning-world results, eval metrics, step times.
+fn report(
+    recipe: &Recipe,
+    args: &RecipeArgs,
+    steps: &[Step],
+    done: &[StepRecord],
+) -> anyhow::Result<serde_json::Value> {
+    let read = |p: &Path| -> anyhow::Result<serde_json::Value> {
+        let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+        Ok(serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))?)
+    };
+    let mut rounds = Vec::new();
+    for step in steps.iter().filter(|s| s.name.starts_with("tuning-")) {
+        let summary = read(&step.output)?;
+        let mode = &summary["modes"][0];
+        rounds.push(serde_json::json!({
+            "round": step.name.trim_start_matches("tuning-").parse::<u32>().unwrap_or(0),
+            "perception": mode["perception"],
+            "success": mode["success"],
+            "collision": mode["collision"],
+            "timeout": mode["timeout"],
+            "missed_rate": mode["learned_grid_vs_oracle"]["missed_rate"],
+            "phantom_rate": mode["learned_grid_vs_oracle"]["phantom_rate"],
+            "worlds": summary["worlds"],
+            "seed": summary["seed"],
+        }));
+    }
+    let eval = steps
+        .iter()
+        .find(|s| s.name == "eval")
+        .map(|s| read(&s.output))
+        .transpose()?;
+    Ok(serde_json::json!({
+        "recipe": recipe,
+        "seed": args.seed,
+        "tuning_seed": tuning_seed(args.seed),
+        "rounds": rounds,
+        "eval_test": eval.map(|e| serde_json::json!({
+            "mae_m": e["metrics"]["mae_m"],
+            "constant_mean_mae_m": e["constant_mean_baseline"]["mae_m"],
+            "risk": e["metrics"]["risk"],
+        })),
+        "steps": done,
+        "versions": {"depthgen": env!("CARGO_PKG_VERSION")},
+    }))
+}
+
+fn report_md(report: &serde_json::Value) -> String {
+    let mut md = format!(
+        "# depthgen recipe (seed {}; tuning worlds seed {})\n\n| round | success | collision | timeout | missed | phantom |\n|---|---|---|---|---|---|\n",
+        report["seed"], report["tuning_seed"]
+    );
+    let pct = |v: &serde_json::Value| {
+        v.as_f64()
+            .map_or("-".into(), |x| format!("{:.1}%", 100.0 * x))
+    };
+    let count = |v: &serde_json::Value| format!("{} ({})", v["count"], pct(&v["rate"]));
+    for r in report["rounds"].as_array().into_iter().flatten() {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            r["round"],
+            count(&r["success"]),
+            count(&r["collision"]),
+            count(&r["timeout"]),
+            pct(&r["missed_rate"]),
+            pct(&r["phantom_rate"])
+        ));
+    }
+    if let Some(e) = report["eval_test"].as_object() {
+        md.push_str(&format!(
+            "\nTest split: MAE {:.3} m (constant mean {:.3} m).\n",
+            e["mae_m"].as_f64().unwrap_or(f64::NAN),
+            e["constant_mean_mae_m"].as_f64().unwrap_or(f64::NAN)
+        ));
+    }
+    md.push_str("\n| step | seconds |\n|---|---|\n");
+    for s in report["steps"].as_array().into_iter().flatten() {
+        md.push_str(&format!(
+            "| {} | {:.1} |\n",
+            s["name"].as_str().unwrap_or("?"),
+            s["seconds"].as_f64().unwrap_or(0.0)
+        ));
+    }
+    md
+}
