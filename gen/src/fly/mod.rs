@@ -458,6 +458,9 @@ pub fn fly_one(
         position_in_body_m: cfg.camera.position_m,
     };
     let mut sensing = Sensing::new(cfg, mode, perception, camera, mount)?;
+    if outputs.png.is_some() {
+        sensing = sensing.keep_snapshots();
+    }
     let mut pilot = Pilot::new(
         cfg,
         flight_nmpc(cfg, mode, mount),
@@ -529,6 +532,8 @@ pub fn fly_one(
     }
     if let Some(png) = outputs.png {
         pictures::save_pictures(png, &world, (&start, &goal), &log.path, &result)?;
+        let size = (camera.width as usize, camera.height as usize);
+        pictures::save_grid_picture(png, &sensing.grid_picture_frames(), size, &result)?;
     }
     let mut timing = pilot.timing;
     timing.wall_s = wall.elapsed().as_secs_f64();

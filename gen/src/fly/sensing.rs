@@ -10,6 +10,7 @@ use depthgen_deploy::collision::{CollisionModel, GRID_COLS, GRID_ROWS, camera_pi
 use nalgebra::Vector3;
 
 use super::link::{ControlLink, Delivery, FrameObstacles};
+use super::pictures::{GRID_PICTURE_FRAMES, GridSnapshot};
 use super::writer::{FlightWriter, FrameView};
 use super::{FlyConfig, Perception, PerceptionMode};
 use crate::GenError;
@@ -55,7 +56,12 @@ pub(super) struct Sensing<'p> {
     pub(super) check: GridCheck,
     /// The model's grid against the oracle grid of the same frame (`run:` modes only).
     pub(super) risk: Option<GridRisk>,
+    /// The last frames of a `run:` flight with both grids, for its grid picture (None: off).
+    snapshots: Option<VecDeque<GridSnapshot>>,
 }
+
+/// Frames a `run:` flight keeps for its grid picture (0.5 s at 30 Hz).
+const SNAPSHOT_FRAMES: usize = 16;
 
 impl<'p> Sensing<'p> {
     /// The schedule of `mode`; `run:DIR` needs the caller's model.
@@ -88,7 +94,45 @@ impl<'p> Sensing<'p> {
             camera_patches: Vec::new(),
             check: GridCheck::default(),
             risk: matches!(mode, PerceptionMode::Run(_)).then(GridRisk::default),
+            snapshots: None,
         })
+    }
+
+    /// Keeps the last frames with both grids (`run:` modes), for [`Sensing::grid_picture_frames`].
+    pub(super) fn keep_snapshots(mut self) -> Self {
+        if matches!(self.mode, PerceptionMode::Run(_)) {
+            self.snapshots = Some(VecDeque::with_capacity(SNAPSHOT_FRAMES));
+        }
+        self
+    }
+
+    /// Up to [`GRID_PICTURE_FRAMES`] of the kept frames, evenly spaced, ending at the last one.
+    pub(super) fn grid_picture_frames(&self) -> Vec<GridSnapshot> {
+        let Some(kept) = &self.snapshots else {
+            return Vec::new();
+        };
+        let n = kept.len();
+        let step = (SNAPSHOT_FRAMES / GRID_PICTURE_FRAMES).max(1);
+        let mut picked: Vec<GridSnapshot> = (0..GRID_PICTURE_FRAMES)
+            .filter_map(|i| n.checked_sub(1 + i * step).map(|k| kept[k].clone()))
+            .collect();
+        picked.reverse();
+        picked
+    }
+
+    fn snapshot(&mut self, time_ns: u64, oracle: &[f32], predicted: &[f32]) {
+        let Some(kept) = self.snapshots.as_mut() else {
+            return;
+        };
+        if kept.len() == SNAPSHOT_FRAMES {
+            kept.pop_front();
+        }
+        kept.push_back(GridSnapshot {
+            time_s: time_ns as f64 * 1e-9,
+            rgb: self.rgb.clone(),
+            oracle: oracle.to_vec(),
+            predicted: predicted.to_vec(),
+        });
     }
 
     /// Whether this mode renders the camera at all.
@@ -133,6 +177,7 @@ impl<'p> Sensing<'p> {
         };
         if let Some(predicted) = predicted {
             self.count_risk(predicted, &grid, exact_d, pitch);
+            self.snapshot(time_ns, &grid, predicted);
         }
         if let Some(w) = writer {
             let view = FrameView {
