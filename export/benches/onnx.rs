@@ -111,6 +111,8 @@ fn bench(c: &mut Criterion) {
         data_dir: String::new(),
         data_seed: 0,
         data_config_hash: String::new(),
+        extra_data: Vec::new(),
+        init: None,
         parameters: 0,
         versions: Default::default(),
         baseline: false,

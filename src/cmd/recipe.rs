@@ -224,7 +224,7 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
     for k in 1..=recipe.rounds.count {
         let round = out.join("rounds").join(k.to_string());
         let recorded = round.join("data");
-        let perception = flown_model(recipe, args, &model, &round, &mut steps)?;
+        let perception = flown_model(recipe, args, &model, &round, &mut steps);
         steps.push(tuning_step(
             recipe,
             args,
@@ -252,7 +252,7 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
         model = next;
     }
     let last = out.join("rounds").join("final");
-    let perception = flown_model(recipe, args, &model, &last, &mut steps)?;
+    let perception = flown_model(recipe, args, &model, &last, &mut steps);
     steps.push(tuning_step(
         recipe,
         args,
@@ -297,7 +297,7 @@ fn gen_step(recipe: &Recipe, args: &RecipeArgs, data: &Path) -> Step {
     ];
     Step {
         name: "gen".into(),
-        argv: argv.iter().map(|a| a.to_string()).collect(),
+        argv: argv.iter().map(ToString::to_string).collect(),
         output: data.join("manifest.json"),
         run_dir: None,
     }
@@ -397,9 +397,9 @@ fn flown_model(
     model: &Path,
     round: &Path,
     steps: &mut Vec<Step>,
-) -> anyhow::Result<String> {
+) -> String {
     if recipe.train.encoder == "scratch" {
-        return Ok(format!("run:{}", s(model)));
+        return format!("run:{}", s(model));
     }
     let bundle = round.join("bundle");
     let name = format!(
@@ -409,7 +409,7 @@ fn flown_model(
             .map_or("round".into(), |n| n.to_string_lossy().into_owned())
     );
     steps.push(export_step(args, model, &bundle, &name));
-    Ok(format!("run:{}", s(&bundle)))
+    format!("run:{}", s(&bundle))
 }
 
 /// The flights' settings: the camera of the generated data (recorded frames train beside it).
@@ -451,7 +451,7 @@ fn fly_argv(
         "--no-mcap",
     ]
     .iter()
-    .map(|a| a.to_string())
+    .map(ToString::to_string)
     .collect()
 }
 
@@ -511,7 +511,7 @@ fn eval_step(run: &Path, data: &Path) -> Step {
             "test",
         ]
         .iter()
-        .map(|a| a.to_string())
+        .map(ToString::to_string)
         .collect(),
         output: run.join("eval-test.json"),
         run_dir: None,
@@ -628,7 +628,7 @@ fn report(
 ) -> anyhow::Result<serde_json::Value> {
     let read = |p: &Path| -> anyhow::Result<serde_json::Value> {
         let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-        Ok(serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))?)
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", p.display()))
     };
     let mut rounds = Vec::new();
     for step in steps.iter().filter(|s| s.name.starts_with("tuning-")) {

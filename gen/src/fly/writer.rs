@@ -196,7 +196,7 @@ impl FlightWriter {
         if let Some(nmpc) = nmpc {
             let xs = nmpc.predicted_states();
             let plan = self.json_channel(ft::PLAN, "depthgen.NmpcPlan", PLAN_SCHEMA)?;
-            self.write_path(plan, ft::PLAN_LINE, time_ns, &xs, c)?;
+            self.write_path(plan, ft::PLAN_LINE, time_ns, xs, c)?;
         }
         let reference = self.json_channel(ft::REFERENCE, "depthgen.NmpcPlan", PLAN_SCHEMA)?;
         self.write_path(reference, ft::REFERENCE_LINE, time_ns, x_ref, &[])?;
