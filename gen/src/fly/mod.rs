@@ -372,6 +372,9 @@ pub struct FlightTiming {
     pub solve_us: Vec<f64>,
     /// State sent to command received (the solve plus, for cfmpc, the UDP round trip), µs.
     pub link_us: Vec<f64>,
+    /// `run:` modes: the model's time per camera frame (image in, grid out), µs.
+    #[serde(default)]
+    pub perception_us: Vec<f64>,
     pub wall_s: f64,
     pub sim_s: f64,
 }
@@ -536,6 +539,7 @@ pub fn fly_one(
         pictures::save_grid_picture(png, &sensing.grid_picture_frames(), size, &result)?;
     }
     let mut timing = pilot.timing;
+    timing.perception_us = std::mem::take(&mut sensing.perception_us);
     timing.wall_s = wall.elapsed().as_secs_f64();
     timing.sim_s = time_s;
     Ok((result, timing))

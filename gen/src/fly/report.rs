@@ -215,28 +215,43 @@ fn learned_grid_md(modes: &[serde_json::Value]) -> String {
 
 /// `timing.json`: solve and state-to-command percentiles and simulated s per wall s, per mode.
 fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
-    let mut per_mode: BTreeMap<String, (Vec<f64>, Vec<f64>, f64, f64)> = BTreeMap::new();
+    #[derive(Default)]
+    struct Times {
+        solve: Vec<f64>,
+        link: Vec<f64>,
+        perception: Vec<f64>,
+        sim_s: f64,
+        wall_s: f64,
+    }
+    let mut per_mode: BTreeMap<String, Times> = BTreeMap::new();
     for (r, t) in flights {
         let e = per_mode.entry(r.perception.clone()).or_default();
-        e.0.extend_from_slice(&t.solve_us);
-        e.1.extend_from_slice(&t.link_us);
-        e.2 += t.sim_s;
-        e.3 += t.wall_s;
+        e.solve.extend_from_slice(&t.solve_us);
+        e.link.extend_from_slice(&t.link_us);
+        e.perception.extend_from_slice(&t.perception_us);
+        e.sim_s += t.sim_s;
+        e.wall_s += t.wall_s;
     }
     let modes: Vec<_> = per_mode
         .into_iter()
-        .map(|(mode, (mut solve, mut link, sim, wall))| {
-            solve.sort_by(f64::total_cmp);
-            link.sort_by(f64::total_cmp);
-            serde_json::json!({
+        .map(|(mode, mut t)| {
+            for v in [&mut t.solve, &mut t.link, &mut t.perception] {
+                v.sort_by(f64::total_cmp);
+            }
+            let mut line = serde_json::json!({
                 "perception": mode,
-                "solve_us_median": percentile(&solve, 50.0),
-                "solve_us_p99": percentile(&solve, 99.0),
-                "state_to_command_us_median": percentile(&link, 50.0),
-                "state_to_command_us_p99": percentile(&link, 99.0),
-                "control_steps": solve.len(),
-                "sim_s_per_wall_s": sim / wall.max(1e-9),
-            })
+                "solve_us_median": percentile(&t.solve, 50.0),
+                "solve_us_p99": percentile(&t.solve, 99.0),
+                "state_to_command_us_median": percentile(&t.link, 50.0),
+                "state_to_command_us_p99": percentile(&t.link, 99.0),
+                "control_steps": t.solve.len(),
+                "sim_s_per_wall_s": t.sim_s / t.wall_s.max(1e-9),
+            });
+            if !t.perception.is_empty() {
+                line["model_ms_per_frame_median"] = (percentile(&t.perception, 50.0) / 1e3).into();
+                line["model_ms_per_frame_p99"] = (percentile(&t.perception, 99.0) / 1e3).into();
+            }
+            line
         })
         .collect();
     serde_json::json!({ "modes": modes })

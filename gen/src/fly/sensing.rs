@@ -58,6 +58,8 @@ pub(super) struct Sensing<'p> {
     pub(super) risk: Option<GridRisk>,
     /// The last frames of a `run:` flight with both grids, for its grid picture (None: off).
     snapshots: Option<VecDeque<GridSnapshot>>,
+    /// `run:` modes: the model's wall time per frame, µs (timing only, never in the results).
+    pub(super) perception_us: Vec<f64>,
 }
 
 /// Frames a `run:` flight keeps for its grid picture (0.5 s at 30 Hz).
@@ -95,6 +97,7 @@ impl<'p> Sensing<'p> {
             check: GridCheck::default(),
             risk: matches!(mode, PerceptionMode::Run(_)).then(GridRisk::default),
             snapshots: None,
+            perception_us: Vec::new(),
         })
     }
 
@@ -258,12 +261,11 @@ impl<'p> Sensing<'p> {
                     GenError::Plan("perception run:DIR needs a model (the CLI loads it)".into())
                 })?;
                 let (w, h) = (self.camera.width, self.camera.height);
-                FrameObstacles::Grid(
-                    model
-                        .grid(&self.rgb, w, h)
-                        .map_err(GenError::Plan)?
-                        .to_vec(),
-                )
+                let started = std::time::Instant::now();
+                let grid = model.grid(&self.rgb, w, h).map_err(GenError::Plan)?;
+                self.perception_us
+                    .push(started.elapsed().as_secs_f64() * 1e6);
+                FrameObstacles::Grid(grid.to_vec())
             }
             PerceptionMode::None => FrameObstacles::Patches(Vec::new()),
         })
