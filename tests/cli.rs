@@ -1293,15 +1293,20 @@ fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
     let data = dir.path().join("d");
     let d = data.to_str().unwrap();
     // The generated set at the flights' camera (64 x 36, 60 degrees), so the two train together.
-    let gen_args = tiny(d, &["--sequences", "3", "--frames", "8"]);
-    let gen_args: Vec<&str> = gen_args
-        .into_iter()
-        .map(|a| match a {
-            "64" => "36",
-            "96" => "64",
-            other => other,
-        })
-        .collect();
+    let gen_args = [
+        "gen",
+        "--out",
+        d,
+        "--height",
+        "36",
+        "--width",
+        "64",
+        "--sequences",
+        "3",
+        "--frames",
+        "8",
+        "--quiet",
+    ];
     assert!(run(&gen_args).status.success());
     let run0 = dir.path().join("run0");
     let train = |out: &Path, extra: &[&str]| {
