@@ -883,7 +883,17 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
         "{script}"
     );
     assert!(script.contains("--precisionConstraints=obey") && script.contains("--fp16"));
+    // Nothing from the bundle runs unless asked.
     let v = run(&["bundle", "verify", bundle.to_str().unwrap()]);
+    let out = String::from_utf8_lossy(&v.stdout);
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    assert!(out.contains("not run: pass --probe-cfmpc"), "{out}");
+    let v = run(&[
+        "bundle",
+        "verify",
+        bundle.to_str().unwrap(),
+        "--probe-cfmpc",
+    ]);
     let out = String::from_utf8_lossy(&v.stdout);
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
     assert!(out.contains("answered a probe"), "{out}");
@@ -970,6 +980,7 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     assert!(!scratch_bundle.join("encoder.onnx").exists());
     let v = run(&["bundle", "verify", scratch_bundle.to_str().unwrap()]);
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    hostile_bundles_are_refused(dir, &scratch_bundle);
     let o = run(&[
         "export",
         "--run",
@@ -1105,6 +1116,90 @@ fn encoder_weights_resolve_a_model_id_through_the_hf_cache() {
     );
     let o = encode("no/such/thing", &dir.path().join("y.safetensors"));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no such file"));
+}
+
+/// A copy of `bundle` in `dir/name`, changed by `change`, through `bundle verify` (+ `extra`).
+fn verify_changed(
+    dir: &Path,
+    bundle: &Path,
+    name: &str,
+    extra: &[&str],
+    change: impl FnOnce(&Path),
+) -> Output {
+    let copy = dir.join(name);
+    for entry in walk(bundle) {
+        let target = copy.join(entry.strip_prefix(bundle).unwrap());
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::fs::copy(&entry, &target).unwrap();
+    }
+    change(&copy);
+    let mut args = vec!["bundle", "verify", copy.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// Rewrites the manifest's size and hash of `file` to match what is on disk now: a tampered file
+/// whose listing was edited with it.
+fn relist(bundle: &Path, file: &str) {
+    let path = bundle.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    let on_disk = bundle.join(file);
+    m["files"][file]["sha256"] = depthgen_datasets::fsio::sha256_file(&on_disk)
+        .unwrap()
+        .into();
+    m["files"][file]["bytes"] = std::fs::metadata(&on_disk).unwrap().len().into();
+    std::fs::write(&path, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+}
+
+/// A bundle is a closed set of plain files; its cfmpc runs only with --probe-cfmpc, and a
+/// cfmpc that never answers is killed.
+fn hostile_bundles_are_refused(dir: &Path, bundle: &Path) {
+    let refused = |o: &Output, what: &str| {
+        let msg = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && msg.contains(what),
+            "expected {what:?}: {msg}"
+        );
+    };
+    let o = verify_changed(dir, bundle, "extra", &[], |b| {
+        std::fs::write(b.join("run-me.sh"), "echo hi").unwrap();
+    });
+    refused(&o, "run-me.sh");
+    let o = verify_changed(dir, bundle, "link", &[], |b| {
+        std::fs::remove_file(b.join("perception.py")).unwrap();
+        std::os::unix::fs::symlink("/etc/hostname", b.join("perception.py")).unwrap();
+    });
+    refused(&o, "symbolic link");
+    let o = verify_changed(dir, bundle, "fifo", &[], |b| {
+        std::fs::remove_file(b.join("cfmpc.json")).unwrap();
+        let made = std::process::Command::new("mkfifo")
+            .arg(b.join("cfmpc.json"))
+            .status();
+        assert!(made.unwrap().success());
+    });
+    refused(&o, "special file");
+    // A cfmpc swapped for a script (its listing edited to match): not run by a plain verify;
+    // with --probe-cfmpc it runs, prints nothing and is killed after the timeout.
+    let binary = format!("cfmpc-{}-unknown-linux-gnu", std::env::consts::ARCH);
+    let marker = dir.join("script-ran");
+    let script = format!("#!/bin/sh\ntouch {}\nexec sleep 600\n", marker.display());
+    let swap = |b: &Path| {
+        std::fs::write(b.join(&binary), &script).unwrap();
+        relist(b, &binary);
+    };
+    let o = verify_changed(dir, bundle, "script", &[], swap);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        !marker.exists(),
+        "a plain verify ran a program from the bundle"
+    );
+    let started = std::time::Instant::now();
+    let o = verify_changed(dir, bundle, "script-probed", &["--probe-cfmpc"], swap);
+    refused(&o, "killed");
+    assert!(
+        started.elapsed().as_secs() < 60,
+        "the probe was not cut off"
+    );
 }
 
 /// A short forest hall and a small camera: flights of a few simulated seconds.

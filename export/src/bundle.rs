@@ -868,7 +868,7 @@ fn probe_cfmpc(dir: &Path, file: &str, target: &str, config: &str) -> Result<Str
         launcher.as_deref(),
         &binary,
         &dir.join(config),
-        std::time::Duration::from_secs(20),
+        PROBE_TIMEOUT,
     )
     .map_err(|e| file_error(&binary, e.to_string()))?;
     let reply = client
@@ -941,10 +941,24 @@ fn bundle_path(dir: &Path, name: &str) -> Result<PathBuf, ExportError> {
     }
 }
 
-/// Checks a bundle: every file's size and hash, then both graphs run in tract on the test case
-/// and give the recorded outputs. The first mismatch is an error naming the file.
-pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
+/// What `bundle verify` may do beyond reading.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct VerifyOptions {
+    /// Start each cfmpc build the host can run and ask it for its versions (a program from the
+    /// bundle runs: only when the user asks, killed after a hard timeout).
+    pub probe_cfmpc: bool,
+}
+
+/// Hard limit on a cfmpc probe: no address line, or no reply, within this long kills it.
+const PROBE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Checks a bundle: a closed set of plain files (every file listed, nothing else, no links or
+/// special files), every file's size and hash, then both graphs run in tract on the test case
+/// and give the recorded outputs. The first mismatch is an error naming the file. Nothing from
+/// the bundle runs unless `options.probe_cfmpc`.
+pub fn verify_bundle(dir: &Path, options: VerifyOptions) -> Result<VerifyReport, ExportError> {
     let manifest = read_manifest(dir)?;
+    check_closed_set(dir, &manifest)?;
     let files = HashedFiles::read(dir, &manifest)?;
     let feature_error = match &manifest.encoder {
         Some(enc) => Some(verify_encoder(&files, enc, &manifest.test)?),
@@ -955,7 +969,11 @@ pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
     for (target, file) in &manifest.cfmpc.binaries {
         files.get(file)?;
         files.get(&manifest.cfmpc.config)?;
-        let said = probe_cfmpc(dir, file, target, &manifest.cfmpc.config)?;
+        let said = if options.probe_cfmpc {
+            probe_cfmpc(dir, file, target, &manifest.cfmpc.config)?
+        } else {
+            "not run: pass --probe-cfmpc to start it (a program from the bundle)".to_string()
+        };
         cfmpc.push((target.clone(), said));
     }
     Ok(VerifyReport {
@@ -964,6 +982,80 @@ pub fn verify_bundle(dir: &Path) -> Result<VerifyReport, ExportError> {
         feature_error,
         cfmpc,
     })
+}
+
+/// The bundle is exactly the manifest and the files it lists: every entry below `dir` is a plain
+/// file or folder (a symlink, FIFO, socket or device is refused without being opened), every
+/// plain file is listed, and every listed file is a plain file.
+fn check_closed_set(dir: &Path, manifest: &BundleManifest) -> Result<(), ExportError> {
+    let mut found = std::collections::BTreeSet::new();
+    walk_plain_files(dir, "", &mut found)?;
+    found.remove("manifest.json");
+    for name in &found {
+        if !manifest.files.contains_key(name) {
+            return Err(file_error(
+                &dir.join(name),
+                "not listed in the manifest: a bundle holds only the files it lists (remove it, or export again)",
+            ));
+        }
+    }
+    for name in manifest.files.keys() {
+        if !found.contains(name) {
+            return Err(file_error(
+                &dir.join(name),
+                "listed in the manifest but not a plain file in the bundle",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Plain files below `dir/prefix` as bundle-relative names; anything else but a folder is an
+/// error naming it. Folders nest at most 8 deep.
+fn walk_plain_files(
+    dir: &Path,
+    prefix: &str,
+    found: &mut std::collections::BTreeSet<String>,
+) -> Result<(), ExportError> {
+    let here = dir.join(prefix);
+    if prefix.matches('/').count() > 8 {
+        return Err(file_error(&here, "folders nest too deep for a bundle"));
+    }
+    let entries = std::fs::read_dir(&here).map_err(|e| file_error(&here, e.to_string()))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| file_error(&here, e.to_string()))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else {
+            return Err(file_error(&entry.path(), "a file name that is not UTF-8"));
+        };
+        let rel = if prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{prefix}/{name}")
+        };
+        // symlink_metadata: a link is judged as a link, never followed.
+        let kind = entry
+            .path()
+            .symlink_metadata()
+            .map_err(|e| file_error(&entry.path(), e.to_string()))?
+            .file_type();
+        if kind.is_dir() {
+            walk_plain_files(dir, &rel, found)?;
+        } else if kind.is_file() {
+            found.insert(rel);
+        } else {
+            let what = if kind.is_symlink() {
+                "a symbolic link"
+            } else {
+                "a special file (FIFO, socket or device)"
+            };
+            return Err(file_error(
+                &entry.path(),
+                format!("{what}: a bundle holds plain files only"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Every file the manifest lists, read and checked against its size and SHA-256.
@@ -977,7 +1069,7 @@ impl<'a> HashedFiles<'a> {
         let mut contents: BTreeMap<String, Vec<u8>> = BTreeMap::new();
         for (name, entry) in &manifest.files {
             let path = bundle_path(dir, name)?;
-            let bytes = std::fs::read(&path).map_err(|e| file_error(&path, e.to_string()))?;
+            let bytes = read_at_most(&path, entry.bytes)?;
             if bytes.len() as u64 != entry.bytes {
                 return Err(file_error(
                     &path,
@@ -1022,6 +1114,18 @@ impl<'a> HashedFiles<'a> {
             .unwrap_or(usize::MAX);
         from_le_bytes(&self.dir.join(name), self.get(name)?, count)
     }
+}
+
+/// The file at `path`, read up to one byte beyond the `declared` size (so a larger file shows as
+/// a size mismatch without being read whole).
+fn read_at_most(path: &Path, declared: u64) -> Result<Vec<u8>, ExportError> {
+    use std::io::Read as _;
+    let file = std::fs::File::open(path).map_err(|e| file_error(path, e.to_string()))?;
+    let mut bytes = Vec::new();
+    file.take(declared.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| file_error(path, e.to_string()))?;
+    Ok(bytes)
 }
 
 /// The first input's (or output's) shape of a graph.

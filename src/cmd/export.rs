@@ -6,7 +6,7 @@ use depthgen_datasets::Manifest;
 use depthgen_datasets::image::decode_png_rgb;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_export::bundle::{
-    EncoderInputChoice, EncoderSource, ExportRequest, verify_bundle, write_bundle,
+    EncoderInputChoice, EncoderSource, ExportRequest, VerifyOptions, verify_bundle, write_bundle,
 };
 use depthgen_train::EncoderConfig;
 
@@ -89,6 +89,10 @@ enum BundleCommand {
     Verify {
         /// The bundle folder.
         bundle: PathBuf,
+        /// Also start each cfmpc build this machine can run (qemu-aarch64 for the Jetson's) and
+        /// ask it for its versions: a program from the bundle runs, killed after 10 s.
+        #[arg(long)]
+        probe_cfmpc: bool,
     },
     /// Run the bundle's graphs in tract on a folder of frames (PNG, sorted by name) with the
     /// ring of the last H frames; one JSON line per frame: {"frame", "grid"} (m, row-major).
@@ -326,8 +330,14 @@ fn build_engines(dir: &Path) -> anyhow::Result<()> {
 
 pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
     match &args.command {
-        BundleCommand::Verify { bundle } => {
-            let report = verify_bundle(bundle)?;
+        BundleCommand::Verify {
+            bundle,
+            probe_cfmpc,
+        } => {
+            let options = VerifyOptions {
+                probe_cfmpc: *probe_cfmpc,
+            };
+            let report = verify_bundle(bundle, options)?;
             outln!(
                 "{}: {} files match their hashes; decoder grid within {:.1e} m{} of the recorded test case",
                 bundle.display(),

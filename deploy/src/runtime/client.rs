@@ -105,8 +105,15 @@ impl CfmpcClient {
             .stdout
             .take()
             .ok_or_else(|| ClientError::Other("cfmpc has no stdout".into()))?;
-        let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line)?;
+        let Some(line) = first_line_within(stdout, timeout) else {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(ClientError::Other(format!(
+                "{} printed no address line within {:.1} s: killed",
+                binary.display(),
+                timeout.as_secs_f64()
+            )));
+        };
         let addr = line
             .trim()
             .strip_prefix("cfmpc listening on ")
@@ -173,6 +180,19 @@ impl CfmpcClient {
             }
         }
     }
+}
+
+/// The first line (at most 4 KiB) a child prints on `stdout` within `timeout`, read on a helper
+/// thread so a process that never prints cannot hang the caller (None then; the caller kills it,
+/// which ends the thread's read).
+fn first_line_within(stdout: std::process::ChildStdout, timeout: Duration) -> Option<String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        let read = BufReader::new(std::io::Read::take(stdout, 4096)).read_line(&mut line);
+        let _ = tx.send(read.map(|_| line));
+    });
+    rx.recv_timeout(timeout).ok()?.ok()
 }
 
 impl Drop for CfmpcClient {
