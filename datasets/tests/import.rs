@@ -518,6 +518,69 @@ fn fast_depth_h5_frames_import_with_their_folder_split() {
         .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+    std::fs::remove_file(&broken).unwrap();
+
+    // Silent casts are refused by name: float RGB in 0..1, integer millimetre depth.
+    let odd = root.join("train/kitchen_0001/00003.h5");
+    let write_odd = |rgb_float: bool| {
+        let f = hdf5::File::create(&odd).unwrap();
+        if rgb_float {
+            let planes = vec![0.5f32; 3 * W * H];
+            let d = f
+                .new_dataset::<f32>()
+                .shape([3, H, W])
+                .create("rgb")
+                .unwrap();
+            d.write_raw(&planes).unwrap();
+            let depth = f
+                .new_dataset::<f32>()
+                .shape([H, W])
+                .create("depth")
+                .unwrap();
+            depth.write_raw(&vec![2.0f32; W * H]).unwrap();
+        } else {
+            let d = f
+                .new_dataset::<u8>()
+                .shape([3, H, W])
+                .create("rgb")
+                .unwrap();
+            d.write_raw(&vec![90u8; 3 * W * H]).unwrap();
+            let depth = f
+                .new_dataset::<i16>()
+                .shape([H, W])
+                .create("depth")
+                .unwrap();
+            depth.write_raw(&vec![2000i16; W * H]).unwrap();
+        }
+    };
+    for (rgb_float, what) in [(true, "`rgb`"), (false, "`depth`")] {
+        write_odd(rgb_float);
+        let source = FolderSource::open(&root, Layout::FastDepth, None, None).unwrap();
+        let e = import(&source, &no_val(), &dir.path().join("odd"), false, &quiet)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("00003.h5") && e.contains(what), "{e}");
+    }
+    // A frame declaring 60000 x 60000 pixels (chunked, nothing stored) is refused before any
+    // allocation of that size.
+    {
+        let f = hdf5::File::create(&odd).unwrap();
+        f.new_dataset::<u8>()
+            .chunk([1, 64, 64])
+            .shape([3, 60_000, 60_000])
+            .create("rgb")
+            .unwrap();
+        f.new_dataset::<f32>()
+            .chunk([64, 64])
+            .shape([60_000, 60_000])
+            .create("depth")
+            .unwrap();
+    }
+    let source = FolderSource::open(&root, Layout::FastDepth, None, None).unwrap();
+    let e = import(&source, &no_val(), &dir.path().join("huge"), false, &quiet)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("00003.h5") && e.contains("60000 x 60000"), "{e}");
 }
 
 fn rgbd_options() -> RgbdOptions {

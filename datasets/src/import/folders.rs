@@ -436,6 +436,8 @@ impl FolderSource {
                 ),
             ));
         }
+        super::check_frame_size(path, "`rgb`", (w, h))?;
+        check_fast_depth_types(path, &rgb, &depth)?;
         let planes = rgb
             .read::<u8, Ix3>()
             .map_err(|e| err(path, format!("`rgb`: expected uint8 pixels: {e}")))?;
@@ -501,4 +503,30 @@ impl FrameSource for FolderSource {
     fn identity(&self) -> serde_json::Value {
         serde_json::json!({ "layout": self.layout, "rgbd": self.rgbd })
     }
+}
+
+/// fast-depth's documented types: `rgb` uint8 (0..255), `depth` float metres. Anything else
+/// (float RGB in 0..1, 16-bit RGB, integer millimetres) would be converted silently into wrong
+/// data, so it is refused by name.
+fn check_fast_depth_types(
+    path: &Path,
+    rgb: &hdf5::Dataset,
+    depth: &hdf5::Dataset,
+) -> Result<(), DatasetError> {
+    use hdf5::types::{IntSize, TypeDescriptor};
+    let rgb_type = rgb.dtype().and_then(|t| t.to_descriptor()).ok();
+    if rgb_type != Some(TypeDescriptor::Unsigned(IntSize::U1)) {
+        return Err(err(
+            path,
+            format!("`rgb` holds {rgb_type:?}: expected uint8 pixels (0..255)"),
+        ));
+    }
+    let depth_type = depth.dtype().and_then(|t| t.to_descriptor()).ok();
+    if !matches!(depth_type, Some(TypeDescriptor::Float(_))) {
+        return Err(err(
+            path,
+            format!("`depth` holds {depth_type:?}: expected floating-point metres"),
+        ));
+    }
+    Ok(())
 }

@@ -908,3 +908,23 @@ mod tests {
         assert!((s.v[2] - 2.0 * pitch.sin()).abs() < 1e-12);
     }
 }
+
+/// A frame size read from a file's header: 1 to [`crate::image::MAX_IMAGE_PIXELS`] pixels, checked
+/// before anything of that size is allocated.
+pub(crate) fn check_frame_size(
+    path: &Path,
+    what: &str,
+    (w, h): (usize, usize),
+) -> Result<(), DatasetError> {
+    let pixels = (w as u64).saturating_mul(h as u64);
+    if pixels == 0 || pixels > crate::image::MAX_IMAGE_PIXELS {
+        return Err(DatasetError::invalid(
+            path,
+            format!(
+                "{what}: {w} x {h} frames, expected 1 to {} pixels",
+                crate::image::MAX_IMAGE_PIXELS
+            ),
+        ));
+    }
+    Ok(())
+}

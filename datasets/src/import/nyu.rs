@@ -488,6 +488,7 @@ fn check_layout(
             ),
         ));
     };
+    super::check_frame_size(mat, "`images`", (width, height))?;
     let is_u8 = images
         .dtype()
         .and_then(|t| t.to_descriptor())
