@@ -805,6 +805,26 @@ fn remove_extra_sequences(out: &Path, total: u32) -> Result<(), DatasetError> {
     Ok(())
 }
 
+/// A frame size read from a file's header: 1 to [`crate::image::MAX_IMAGE_PIXELS`] pixels, checked
+/// before anything of that size is allocated.
+pub(crate) fn check_frame_size(
+    path: &Path,
+    what: &str,
+    (w, h): (usize, usize),
+) -> Result<(), DatasetError> {
+    let pixels = (w as u64).saturating_mul(h as u64);
+    if pixels == 0 || pixels > crate::image::MAX_IMAGE_PIXELS {
+        return Err(DatasetError::invalid(
+            path,
+            format!(
+                "{what}: {w} x {h} frames, expected 1 to {} pixels",
+                crate::image::MAX_IMAGE_PIXELS
+            ),
+        ));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -907,24 +927,4 @@ mod tests {
         assert!((fwd[2].atan2(fwd[0]) - pitch).abs() < 1e-12);
         assert!((s.v[2] - 2.0 * pitch.sin()).abs() < 1e-12);
     }
-}
-
-/// A frame size read from a file's header: 1 to [`crate::image::MAX_IMAGE_PIXELS`] pixels, checked
-/// before anything of that size is allocated.
-pub(crate) fn check_frame_size(
-    path: &Path,
-    what: &str,
-    (w, h): (usize, usize),
-) -> Result<(), DatasetError> {
-    let pixels = (w as u64).saturating_mul(h as u64);
-    if pixels == 0 || pixels > crate::image::MAX_IMAGE_PIXELS {
-        return Err(DatasetError::invalid(
-            path,
-            format!(
-                "{what}: {w} x {h} frames, expected 1 to {} pixels",
-                crate::image::MAX_IMAGE_PIXELS
-            ),
-        ));
-    }
-    Ok(())
 }
