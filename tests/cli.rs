@@ -1646,3 +1646,55 @@ fn a_recipe_killed_midway_resumes_to_the_same_model() {
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("rounds.count"));
 }
+
+#[test]
+fn the_depth_anything_recipe_runs_end_to_end_on_the_reduced_vit() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("dav2s.toml");
+    let cached = TINY_RECIPE
+        .replace(
+            "encoder = \"scratch\"\nscratch_features = \"4x6\"\n",
+            "encoder = \"cached\"\n",
+        )
+        .replace(
+            "[rounds]",
+            "[features]\ninput = \"28x42\"\nheads = 2\n\n[rounds]",
+        );
+    assert!(cached.contains("encoder = \"cached\"") && cached.contains("heads = 2"));
+    std::fs::write(&file, &cached).unwrap();
+    let out = dir.path().join("out");
+    let recipe = |extra: &[&str]| {
+        let mut a = vec![
+            "recipe",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--threads",
+            "2",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    // The features need the weights.
+    let o = recipe(&[]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--encoder-weights"));
+    let o = recipe(&["--encoder-weights", REDUCED_ENCODER]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Every dataset got its cache, every round flew its model's bundle (tract runs the encoder).
+    for d in ["data", "rounds/1/data"] {
+        assert!(out.join(d).join("features").is_dir(), "{d}");
+    }
+    for b in ["rounds/1/bundle", "rounds/final/bundle", "bundle"] {
+        assert!(out.join(b).join("encoder.onnx").exists(), "{b}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["rounds"].as_array().unwrap().len(), 2);
+    assert!(
+        report["rounds"][1]["perception"]
+            .as_str()
+            .unwrap()
+            .ends_with("final/bundle")
+    );
+}

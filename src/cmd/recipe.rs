@@ -93,6 +93,9 @@ fn cpu() -> String {
 pub struct FeaturesStep {
     /// Encoder input HxW (multiples of 14).
     pub input: String,
+    /// Attention heads, for weights other than the standard ViT-S (6); optional.
+    #[serde(default)]
+    pub heads: Option<u32>,
 }
 
 /// `[rounds]`: DAgger rounds on tuning worlds.
@@ -261,7 +264,13 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
         recipe.rounds.count + 1,
     ));
     steps.push(eval_step(&model, &data));
-    steps.push(export_step(args, &model, &out.join("bundle"), "export"));
+    steps.push(export_step(
+        recipe,
+        args,
+        &model,
+        &out.join("bundle"),
+        "export",
+    ));
     Ok(steps)
 }
 
@@ -321,7 +330,7 @@ fn features_step(
         .encoder_weights
         .as_ref()
         .context("this recipe trains on Depth-Anything features: give --encoder-weights")?;
-    let argv = vec![
+    let mut argv = vec![
         "features".into(),
         s(data),
         "--encoder-weights".into(),
@@ -329,6 +338,9 @@ fn features_step(
         "--input".into(),
         f.input.clone(),
     ];
+    if let Some(heads) = f.heads {
+        argv.extend(["--heads".into(), heads.to_string()]);
+    }
     Ok(Some(Step {
         name: name.into(),
         argv,
@@ -408,7 +420,7 @@ fn flown_model(
             .file_name()
             .map_or("round".into(), |n| n.to_string_lossy().into_owned())
     );
-    steps.push(export_step(args, model, &bundle, &name));
+    steps.push(export_step(recipe, args, model, &bundle, &name));
     format!("run:{}", s(&bundle))
 }
 
@@ -518,7 +530,7 @@ fn eval_step(run: &Path, data: &Path) -> Step {
     }
 }
 
-fn export_step(args: &RecipeArgs, run: &Path, bundle: &Path, name: &str) -> Step {
+fn export_step(recipe: &Recipe, args: &RecipeArgs, run: &Path, bundle: &Path, name: &str) -> Step {
     let mut argv: Vec<String> = vec![
         "export".into(),
         "--run".into(),
@@ -526,8 +538,13 @@ fn export_step(args: &RecipeArgs, run: &Path, bundle: &Path, name: &str) -> Step
         "--out".into(),
         s(bundle),
     ];
-    if let Some(w) = &args.encoder_weights {
+    if let Some(w) = &args.encoder_weights
+        && recipe.train.encoder == "cached"
+    {
         argv.extend(["--encoder-weights".into(), s(w)]);
+        if let Some(heads) = recipe.features.as_ref().and_then(|f| f.heads) {
+            argv.extend(["--heads".into(), heads.to_string()]);
+        }
     }
     Step {
         name: name.into(),
