@@ -981,6 +981,7 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     let v = run(&["bundle", "verify", scratch_bundle.to_str().unwrap()]);
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
     hostile_bundles_are_refused(dir, &scratch_bundle);
+    signed_bundles_verify_with_their_key_only(dir, scratch_run);
     let o = run(&[
         "export",
         "--run",
@@ -1200,6 +1201,104 @@ fn hostile_bundles_are_refused(dir: &Path, bundle: &Path) {
         started.elapsed().as_secs() < 60,
         "the probe was not cut off"
     );
+}
+
+/// `bundle keygen`, `export --sign`, `bundle verify --key`: the right key passes, another key,
+/// a manifest edited with its hashes, or no signature fails; the reference minisign (C, from
+/// Debian) verifies the signature too.
+fn signed_bundles_verify_with_their_key_only(dir: &Path, run_dir: &Path) {
+    let keys = dir.join("keys");
+    let o = run(&["bundle", "keygen", "--out", keys.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["bundle", "keygen", "--out", keys.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("never replaced"));
+    use std::os::unix::fs::PermissionsExt as _;
+    let mode = std::fs::metadata(keys.join("depthgen.key"))
+        .unwrap()
+        .permissions()
+        .mode();
+    assert_eq!(mode & 0o777, 0o600, "the secret key is the owner's only");
+    let signed = dir.join("bundle-signed");
+    let key = keys.join("depthgen.key");
+    let o = run(&[
+        "export",
+        "--run",
+        run_dir.to_str().unwrap(),
+        "--out",
+        signed.to_str().unwrap(),
+        "--sign",
+        key.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let public = keys.join("depthgen.pub");
+    let verify = |bundle: &Path, key: &Path| {
+        run(&[
+            "bundle",
+            "verify",
+            bundle.to_str().unwrap(),
+            "--key",
+            key.to_str().unwrap(),
+        ])
+    };
+    let o = verify(&signed, &public);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("signature: valid"));
+    let reference = std::process::Command::new("minisign")
+        .args(["-Vm", "manifest.json", "-p"])
+        .arg(&public)
+        .current_dir(&signed)
+        .output()
+        .expect("minisign (Debian package, installed by scripts/bootstrap.sh)");
+    assert!(
+        reference.status.success(),
+        "{}",
+        String::from_utf8_lossy(&reference.stderr)
+    );
+    // Another key.
+    let other = dir.join("keys-other");
+    assert!(
+        run(&["bundle", "keygen", "--out", other.to_str().unwrap()])
+            .status
+            .success()
+    );
+    let o = verify(&signed, &other.join("depthgen.pub"));
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("does not verify"));
+    // A file changed and its listing edited with it: the hashes agree, the signature does not.
+    let o = verify_changed(
+        dir,
+        &signed,
+        "signed-edited",
+        &["--key", public.to_str().unwrap()],
+        |b| {
+            std::fs::write(b.join("perception.py"), "print('not the bundle')\n").unwrap();
+            relist(b, "perception.py");
+        },
+    );
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("does not verify"));
+    // An unsigned bundle when a key is asked for.
+    let o = verify_changed(
+        dir,
+        &signed,
+        "signed-stripped",
+        &["--key", public.to_str().unwrap()],
+        |b| {
+            std::fs::remove_file(b.join("manifest.json.minisig")).unwrap();
+        },
+    );
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not signed"));
+    // A secret key that is not one: refused before any bundle is written.
+    let bad = dir.join("bundle-bad-key");
+    let o = run(&[
+        "export",
+        "--run",
+        run_dir.to_str().unwrap(),
+        "--out",
+        bad.to_str().unwrap(),
+        "--sign",
+        public.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--sign"));
+    assert!(!bad.join("manifest.json").exists());
 }
 
 /// A short forest hall and a small camera: flights of a few simulated seconds.

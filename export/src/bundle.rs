@@ -991,6 +991,7 @@ fn check_closed_set(dir: &Path, manifest: &BundleManifest) -> Result<(), ExportE
     let mut found = std::collections::BTreeSet::new();
     walk_plain_files(dir, "", &mut found)?;
     found.remove("manifest.json");
+    found.remove(crate::signing::SIGNATURE_FILE);
     for name in &found {
         if !manifest.files.contains_key(name) {
             return Err(file_error(

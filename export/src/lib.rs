@@ -14,6 +14,8 @@ pub mod graph;
 pub mod perception;
 /// Running ONNX files in tract.
 pub mod run;
+/// Signed bundles (minisign-compatible Ed25519).
+pub mod signing;
 
 /// Errors of export, naming what is wrong.
 #[derive(Debug, thiserror::Error)]

@@ -71,6 +71,10 @@ pub struct ExportArgs {
     /// scripts/vendor_cfmpc.py) to include, so it builds offline on the Jetson.
     #[arg(long)]
     cfmpc_source: Option<PathBuf>,
+    /// Sign the bundle's manifest with this secret key (from `depthgen bundle keygen`; minisign
+    /// format), into manifest.json.minisig: `bundle verify --key` on the drone checks it.
+    #[arg(long, value_name = "KEY")]
+    sign: Option<PathBuf>,
 }
 
 /// Deployment bundles.
@@ -93,6 +97,19 @@ enum BundleCommand {
         /// ask it for its versions: a program from the bundle runs, killed after 10 s.
         #[arg(long)]
         probe_cfmpc: bool,
+        /// The public key (from `bundle keygen`) the bundle must be signed with.
+        #[arg(long, value_name = "PUB")]
+        key: Option<PathBuf>,
+    },
+    /// Make a key pair for signed bundles: DIR/depthgen.key (secret, mode 0600: keep it on the
+    /// workstation) and DIR/depthgen.pub (copy it to the drone).
+    #[command(
+        after_help = "Example:\n  depthgen bundle keygen --out ~/.depthgen\n  depthgen export --run runs/r3 --out bundle --sign ~/.depthgen/depthgen.key\n  depthgen bundle verify bundle --key depthgen.pub"
+    )]
+    Keygen {
+        /// Folder for the two key files (existing keys are never replaced).
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Run the bundle's graphs in tract on a folder of frames (PNG, sorted by name) with the
     /// ring of the last H frames; one JSON line per frame: {"frame", "grid"} (m, row-major).
@@ -223,8 +240,15 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
         cfmpc: cfmpc_builds(args)?,
         cfmpc_source: args.cfmpc_source.clone(),
     };
+    if let Some(key) = &args.sign {
+        depthgen_export::signing::check_secret_key(key)?;
+    }
     let report = write_bundle(&req, &args.out)?;
     out!("{}", report.summary());
+    if let Some(key) = &args.sign {
+        let signature = depthgen_export::signing::sign_bundle(&report.dir, key)?;
+        outln!("signed: {}", signature.display());
+    }
     if args.engine {
         build_engines(&report.dir)?;
     }
@@ -328,16 +352,43 @@ fn build_engines(dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What `bundle verify` prints of the signature.
+fn signature_line(check: &depthgen_export::signing::SignatureCheck) -> String {
+    use depthgen_export::signing::SignatureCheck;
+    match check {
+        SignatureCheck::Valid { key_id } => format!("signature: valid (key {key_id})"),
+        SignatureCheck::Unchecked => {
+            "signature: present, not checked (pass --key depthgen.pub)".to_string()
+        }
+        SignatureCheck::Unsigned => {
+            "signature: none (unsigned bundle; export with --sign to sign it)".to_string()
+        }
+    }
+}
+
 pub fn bundle(args: &BundleArgs) -> anyhow::Result<()> {
     match &args.command {
+        BundleCommand::Keygen { out } => {
+            let (secret, public) = depthgen_export::signing::keygen(out)?;
+            outln!(
+                "secret key {} (keep it private), public key {}",
+                secret.display(),
+                public.display()
+            );
+            Ok(())
+        }
         BundleCommand::Verify {
             bundle,
             probe_cfmpc,
+            key,
         } => {
             let options = VerifyOptions {
                 probe_cfmpc: *probe_cfmpc,
             };
+            // The signature first: a bundle from someone else is not worth running graphs on.
+            let signature = depthgen_export::signing::check_signature(bundle, key.as_deref())?;
             let report = verify_bundle(bundle, options)?;
+            outln!("{}", signature_line(&signature));
             outln!(
                 "{}: {} files match their hashes; decoder grid within {:.1e} m{} of the recorded test case",
                 bundle.display(),
