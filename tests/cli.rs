@@ -1218,17 +1218,19 @@ fn signed_bundles_verify_with_their_key_only(dir: &Path, run_dir: &Path) {
         .permissions()
         .mode();
     assert_eq!(mode & 0o777, 0o600, "the secret key is the owner's only");
+    let export_signed = |out: &Path, key: &Path| {
+        run(&[
+            "export",
+            "--run",
+            run_dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--sign",
+            key.to_str().unwrap(),
+        ])
+    };
     let signed = dir.join("bundle-signed");
-    let key = keys.join("depthgen.key");
-    let o = run(&[
-        "export",
-        "--run",
-        run_dir.to_str().unwrap(),
-        "--out",
-        signed.to_str().unwrap(),
-        "--sign",
-        key.to_str().unwrap(),
-    ]);
+    let o = export_signed(&signed, &keys.join("depthgen.key"));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let public = keys.join("depthgen.pub");
     let verify = |bundle: &Path, key: &Path| {
@@ -1288,15 +1290,7 @@ fn signed_bundles_verify_with_their_key_only(dir: &Path, run_dir: &Path) {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not signed"));
     // A secret key that is not one: refused before any bundle is written.
     let bad = dir.join("bundle-bad-key");
-    let o = run(&[
-        "export",
-        "--run",
-        run_dir.to_str().unwrap(),
-        "--out",
-        bad.to_str().unwrap(),
-        "--sign",
-        public.to_str().unwrap(),
-    ]);
+    let o = export_signed(&bad, &public);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--sign"));
     assert!(!bad.join("manifest.json").exists());
 }
