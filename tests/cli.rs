@@ -1179,6 +1179,31 @@ fn hostile_bundles_are_refused(dir: &Path, bundle: &Path) {
         assert!(made.unwrap().success());
     });
     refused(&o, "special file");
+    // The manifest's numbers are range-checked and its graph facts re-derived from the graphs.
+    let edit_manifest = |b: &Path, edit: &dyn Fn(&mut serde_json::Value)| {
+        let path = b.join("manifest.json");
+        let mut m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        edit(&mut m);
+        std::fs::write(&path, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    };
+    let o = verify_changed(dir, bundle, "fx", &[], |b| {
+        edit_manifest(b, &|m| m["camera"]["fx"] = (-1.0).into());
+    });
+    refused(&o, "fx, fy > 0");
+    let o = verify_changed(dir, bundle, "ops", &[], |b| {
+        edit_manifest(b, &|m| {
+            m["decoder"]["op_types"]
+                .as_array_mut()
+                .unwrap()
+                .push("Abs".into());
+        });
+    });
+    refused(&o, "operator types");
+    let o = verify_changed(dir, bundle, "fma", &[], |b| {
+        edit_manifest(b, &|m| m["decoder"]["fma"] = 7.into());
+    });
+    refused(&o, "multiply-accumulates");
     // A cfmpc swapped for a script (its listing edited to match): not run by a plain verify;
     // with --probe-cfmpc it runs, prints nothing and is killed after the timeout.
     let binary = format!("cfmpc-{}-unknown-linux-gnu", std::env::consts::ARCH);

@@ -920,7 +920,42 @@ pub fn read_manifest(dir: &Path) -> Result<BundleManifest, ExportError> {
     {
         bundle_path(dir, name)?;
     }
+    check_manifest_numbers(&manifest).map_err(bundle_error)?;
     Ok(manifest)
+}
+
+/// The manifest's numbers the drone's perception trusts: the camera (a positive size of at most
+/// 8192 px a side, finite intrinsics with fx, fy > 0), the grid (4 x 7), history and stride
+/// (1..=64), the bins (positive, finite, increasing).
+fn check_manifest_numbers(m: &BundleManifest) -> Result<(), String> {
+    let c = &m.camera;
+    let camera_ok = (1..=8192).contains(&c.width)
+        && (1..=8192).contains(&c.height)
+        && [c.fx, c.fy].iter().all(|v| v.is_finite() && *v > 0.0)
+        && [c.cx, c.cy].iter().all(|v| v.is_finite());
+    if !camera_ok {
+        return Err(format!(
+            "camera {c:?}: expected 1..=8192 px a side and finite intrinsics with fx, fy > 0"
+        ));
+    }
+    if m.grid != (4, 7) {
+        return Err(format!("grid {:?}: expected (4, 7)", m.grid));
+    }
+    for (key, v) in [("history", m.history), ("stride", m.stride)] {
+        if !(1..=64).contains(&v) {
+            return Err(format!("{key} {v}: expected 1..=64"));
+        }
+    }
+    let bins_ok = !m.bins_m.is_empty()
+        && m.bins_m.iter().all(|b| b.is_finite() && *b > 0.0)
+        && m.bins_m.windows(2).all(|w| w[0] < w[1]);
+    if !bins_ok {
+        return Err(format!(
+            "bins_m {:?}: expected positive, finite, increasing",
+            m.bins_m
+        ));
+    }
+    Ok(())
 }
 
 /// A bundle-relative path from the manifest: plain names below the bundle, nothing else.
@@ -964,6 +999,9 @@ pub fn verify_bundle(dir: &Path, options: VerifyOptions) -> Result<VerifyReport,
         Some(enc) => Some(verify_encoder(&files, enc, &manifest.test)?),
         None => None,
     };
+    for info in manifest.encoder.iter().chain([&manifest.decoder]) {
+        check_graph_facts(&dir.join(&info.file), files.get(&info.file)?, info)?;
+    }
     let grid_error_m = verify_decoder(&files, &manifest.decoder, &manifest.test)?;
     let mut cfmpc = Vec::new();
     for (target, file) in &manifest.cfmpc.binaries {
@@ -1127,6 +1165,74 @@ fn read_at_most(path: &Path, declared: u64) -> Result<Vec<u8>, ExportError> {
         .read_to_end(&mut bytes)
         .map_err(|e| file_error(path, e.to_string()))?;
     Ok(bytes)
+}
+
+/// What the manifest says of a graph, re-derived from its bytes: its operator types (inside
+/// TensorRT 8.5's set), opset, input names, that its first input is used by a node (a graph of
+/// constants holding the recorded outputs is not a model), and its multiply-accumulates.
+fn check_graph_facts(path: &Path, bytes: &[u8], info: &GraphInfo) -> Result<(), ExportError> {
+    use prost::Message as _;
+    let model = tract_onnx::pb::ModelProto::decode(bytes)
+        .map_err(|e| file_error(path, format!("not an ONNX model: {e}")))?;
+    let graph = model
+        .graph
+        .as_ref()
+        .ok_or_else(|| file_error(path, "an ONNX model without a graph"))?;
+    let ops: std::collections::BTreeSet<String> =
+        graph.node.iter().map(|n| n.op_type.clone()).collect();
+    let listed: std::collections::BTreeSet<String> = info.op_types.iter().cloned().collect();
+    if ops != listed {
+        return Err(file_error(
+            path,
+            format!("operator types {ops:?}, the manifest lists {listed:?}"),
+        ));
+    }
+    let bad = unsupported_ops(&ops);
+    if !bad.is_empty() {
+        return Err(file_error(
+            path,
+            format!("operators outside TensorRT 8.5's set: {bad:?}"),
+        ));
+    }
+    let opset = model
+        .opset_import
+        .iter()
+        .map(|o| o.version)
+        .max()
+        .unwrap_or(0);
+    if opset != info.opset {
+        return Err(file_error(
+            path,
+            format!("opset {opset}, the manifest says {}", info.opset),
+        ));
+    }
+    let inputs: Vec<&str> = graph.input.iter().map(|i| i.name.as_str()).collect();
+    let listed_inputs: Vec<&str> = info.inputs.iter().map(|b| b.name.as_str()).collect();
+    if inputs != listed_inputs {
+        return Err(file_error(
+            path,
+            format!("inputs {inputs:?}, the manifest lists {listed_inputs:?}"),
+        ));
+    }
+    let first = inputs.first().copied().unwrap_or_default();
+    if !graph
+        .node
+        .iter()
+        .any(|n| n.input.iter().any(|i| i == first))
+    {
+        return Err(file_error(
+            path,
+            format!("no node reads the input {first:?}: not a model of its input"),
+        ));
+    }
+    let fma = fma_count(bytes, &path.display().to_string())?;
+    if fma != info.fma {
+        return Err(file_error(
+            path,
+            format!("{fma} multiply-accumulates, the manifest says {}", info.fma),
+        ));
+    }
+    Ok(())
 }
 
 /// The first input's (or output's) shape of a graph.
