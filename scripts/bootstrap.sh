@@ -11,7 +11,8 @@ log() { echo "[bootstrap] $*" >&2; }
 
 # --- Debian packages --------------------------------------------------------------------------
 # Mesa's software EGL (llvmpipe) for machines without a GPU; on a GPU machine NVIDIA's EGL vendor
-# library is picked by libglvnd instead. Build tools for the crates that compile C (zstd, lz4).
+# library is picked by libglvnd instead. Build tools for the crates that compile C (zstd, lz4);
+# the reference minisign (C) checks that signed bundles verify outside depthgen too.
 PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libhdf5-dev pkg-config gcc g++ make python3 python3-pip minisign)
 missing=()
 for p in "${PACKAGES[@]}"; do
