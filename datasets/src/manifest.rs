@@ -548,18 +548,12 @@ impl Manifest {
             ));
         }
         let c = &self.camera;
-        let camera_ok = c.width > 0
-            && c.height > 0
-            && [c.fx, c.fy].iter().all(|v| v.is_finite() && *v > 0.0)
-            && [c.cx, c.cy].iter().all(|v| v.is_finite());
-        if !camera_ok {
+        if !c.has_valid_intrinsics() {
             return Err(format!(
                 "camera {c:?}: expected a positive size and finite intrinsics with fx, fy > 0"
             ));
         }
-        let bins_ok = !self.bins_m.is_empty()
-            && self.bins_m.iter().all(|b| b.is_finite() && *b > 0.0)
-            && self.bins_m.windows(2).all(|w| w[0] < w[1]);
+        let bins_ok = depthgen_deploy::collision::bins_are_valid(&self.bins_m);
         if !bins_ok {
             return Err(format!(
                 "bins_m {:?}: expected finite, positive, increasing depths",

@@ -13,6 +13,15 @@ pub struct PinholeCamera {
 }
 
 impl PinholeCamera {
+    /// A positive size and finite intrinsics with fx, fy > 0: what every reader of a camera from
+    /// a file (dataset or bundle manifest) requires before projecting with it.
+    pub fn has_valid_intrinsics(&self) -> bool {
+        self.width > 0
+            && self.height > 0
+            && [self.fx, self.fy].iter().all(|v| v.is_finite() && *v > 0.0)
+            && [self.cx, self.cy].iter().all(|v| v.is_finite())
+    }
+
     /// Intrinsics of an ideal camera: fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (ARCHITECTURE.md "Conventions").
     pub fn from_fovy(width: u32, height: u32, fovy_deg: f64) -> Self {
         let fy = f64::from(height) / 2.0 / (fovy_deg.to_radians() / 2.0).tan();

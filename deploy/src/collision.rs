@@ -17,6 +17,13 @@ pub mod risk;
 /// A grid read off the bin distribution: the expectation or a lower quantile.
 pub mod readout;
 
+/// Depth bins as every reader of them requires: at least one, positive, finite, increasing.
+pub fn bins_are_valid(bins_m: &[f64]) -> bool {
+    !bins_m.is_empty()
+        && bins_m.iter().all(|b| b.is_finite() && *b > 0.0)
+        && bins_m.windows(2).all(|w| w[0] < w[1])
+}
+
 /// Rows and columns of the coarse depth grid (thesis: 4 x 7).
 pub const GRID_ROWS: usize = 4;
 pub const GRID_COLS: usize = 7;

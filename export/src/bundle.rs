@@ -929,10 +929,7 @@ pub fn read_manifest(dir: &Path) -> Result<BundleManifest, ExportError> {
 /// (1..=64), the bins (positive, finite, increasing).
 fn check_manifest_numbers(m: &BundleManifest) -> Result<(), String> {
     let c = &m.camera;
-    let camera_ok = (1..=8192).contains(&c.width)
-        && (1..=8192).contains(&c.height)
-        && [c.fx, c.fy].iter().all(|v| v.is_finite() && *v > 0.0)
-        && [c.cx, c.cy].iter().all(|v| v.is_finite());
+    let camera_ok = c.has_valid_intrinsics() && c.width <= 8192 && c.height <= 8192;
     if !camera_ok {
         return Err(format!(
             "camera {c:?}: expected 1..=8192 px a side and finite intrinsics with fx, fy > 0"
@@ -946,10 +943,7 @@ fn check_manifest_numbers(m: &BundleManifest) -> Result<(), String> {
             return Err(format!("{key} {v}: expected 1..=64"));
         }
     }
-    let bins_ok = !m.bins_m.is_empty()
-        && m.bins_m.iter().all(|b| b.is_finite() && *b > 0.0)
-        && m.bins_m.windows(2).all(|w| w[0] < w[1]);
-    if !bins_ok {
+    if !depthgen_deploy::collision::bins_are_valid(&m.bins_m) {
         return Err(format!(
             "bins_m {:?}: expected positive, finite, increasing",
             m.bins_m

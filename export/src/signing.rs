@@ -145,7 +145,8 @@ pub fn check_signature(bundle: &Path, key: Option<&Path>) -> Result<SignatureChe
             "--key given but the bundle is not signed (export it with --sign)",
         ));
     }
-    let pk = PublicKeyBox::from_string(&read_small(key, "--key")?)
+    let pk_text = read_small(key, "--key")?;
+    let pk = PublicKeyBox::from_string(&pk_text)
         .and_then(PublicKeyBox::into_public_key)
         .map_err(|e| {
             error(
@@ -167,14 +168,12 @@ pub fn check_signature(bundle: &Path, key: Option<&Path>) -> Result<SignatureChe
             ),
         )
     })?;
-    Ok(SignatureCheck::Valid {
-        key_id: pk
-            .to_box()
-            .map(|b| b.to_string())
-            .unwrap_or_default()
-            .lines()
-            .nth(1)
-            .unwrap_or("")
-            .to_string(),
-    })
+    // The public key box's second line is the key itself (base64), as `minisign -p` prints it.
+    let key_id = pk_text
+        .lines()
+        .nth(1)
+        .unwrap_or_default()
+        .trim()
+        .to_string();
+    Ok(SignatureCheck::Valid { key_id })
 }

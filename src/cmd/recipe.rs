@@ -218,7 +218,6 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
     let mut model = run_dir(out, recipe, 0);
     steps.push(train_step(
         recipe,
-        args,
         &datasets,
         &model,
         None,
@@ -246,7 +245,6 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
         let next = run_dir(out, recipe, k);
         steps.push(train_step(
             recipe,
-            args,
             &datasets,
             &next,
             Some(&model),
@@ -351,7 +349,6 @@ fn features_step(
 
 fn train_step(
     recipe: &Recipe,
-    _args: &RecipeArgs,
     datasets: &[PathBuf],
     run: &Path,
     init: Option<&Path>,

@@ -56,8 +56,7 @@ impl GridReadout {
 pub fn bin_quantile(p: &[f64], bins_m: &[f64], q: f64) -> f64 {
     let total: f64 = p.iter().filter(|v| **v > 0.0).sum();
     // Bins come from a run's config or a bundle's manifest: positive, finite, increasing.
-    let bins_ok =
-        bins_m.iter().all(|b| b.is_finite() && *b > 0.0) && bins_m.windows(2).all(|w| w[0] < w[1]);
+    let bins_ok = crate::collision::bins_are_valid(bins_m);
     if total <= 0.0 || !total.is_finite() || p.len() != bins_m.len() || !bins_ok {
         return f64::NAN;
     }

@@ -476,12 +476,7 @@ pub fn fly_one(
         .mcap
         .map(|path| FlightWriter::create(path, &world, (start, goal), body_from_camera(cfg)))
         .transpose()?;
-    let mut recorder = match outputs.record {
-        Some(target) if Sensing::renders(mode) => {
-            Some(FlightRecorder::create(target, cfg, camera)?)
-        }
-        _ => None,
-    };
+    let mut recorder = open_recorder(outputs.record, cfg, mode, camera)?;
     let mut log = FlightLog::new(start);
     let mut judge = Judge::new(cfg, start, goal);
     let dt_ns = (cfg.physics_dt_s * 1e9).round() as u64;
@@ -534,15 +529,42 @@ pub fn fly_one(
         r.finish(&result, scene_xml)?;
     }
     if let Some(png) = outputs.png {
-        pictures::save_pictures(png, &world, (&start, &goal), &log.path, &result)?;
-        let size = (camera.width as usize, camera.height as usize);
-        pictures::save_grid_picture(png, &sensing.grid_picture_frames(), size, &result)?;
+        let picture = (&world, (&start, &goal), log.path.as_slice());
+        save_flight_pictures(png, picture, &sensing, camera, &result)?;
     }
     let mut timing = pilot.timing;
     timing.perception_us = std::mem::take(&mut sensing.perception_us);
     timing.wall_s = wall.elapsed().as_secs_f64();
     timing.sim_s = time_s;
     Ok((result, timing))
+}
+
+/// The dataset recorder of `--record` (flights with a camera only).
+fn open_recorder<'a>(
+    target: Option<recording::RecordTarget<'a>>,
+    cfg: &FlyConfig,
+    mode: &PerceptionMode,
+    camera: PinholeCamera,
+) -> Result<Option<FlightRecorder<'a>>, GenError> {
+    match target {
+        Some(target) if Sensing::renders(mode) => {
+            Ok(Some(FlightRecorder::create(target, cfg, camera)?))
+        }
+        _ => Ok(None),
+    }
+}
+
+/// The flight's top-down, axes and (`run:` modes) grid pictures beside `png`.
+fn save_flight_pictures(
+    png: &Path,
+    (world, ends, path): (&World, (&[f64; 3], &[f64; 3]), &[pictures::PathSample]),
+    sensing: &Sensing<'_>,
+    camera: PinholeCamera,
+    result: &FlightResult,
+) -> Result<(), GenError> {
+    pictures::save_pictures(png, world, ends, path, result)?;
+    let size = (camera.width as usize, camera.height as usize);
+    pictures::save_grid_picture(png, &sensing.grid_picture_frames(), size, result)
 }
 
 /// The drone level at `start`, with a renderer when the mode uses the camera.
