@@ -33,6 +33,8 @@ serde = {{ version = "1", features = ["derive"] }}
 serde_json = {{ version = "1", features = ["float_roundtrip"] }}
 thiserror = "2"
 clap = {{ version = "4.5", features = ["derive"] }}
+rustdds = {{ version = "0.15", default-features = false }}
+byteorder = "1.5"
 
 [[bin]]
 name = "cfmpc"

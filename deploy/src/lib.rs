@@ -8,6 +8,8 @@ pub mod camera;
 pub mod collision;
 /// Tracking NMPC equivalent to acados SQP-RTI (thesis ch. 4).
 pub mod nmpc;
+/// PX4 over uXRCE-DDS: px4_msgs, frames, motor model, offboard policy, DDS participant.
+pub mod px4;
 /// Physical constants of the 1.3 kg quadrotor and its rotor mixer (thesis eq. 4.2-4.3).
 pub mod quadrotor;
 /// The deployment runtime: controller with fallbacks and the cfmpc UDP protocol.

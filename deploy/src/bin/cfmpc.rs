@@ -10,15 +10,20 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use depthgen_deploy::nmpc::model::State;
+use depthgen_deploy::px4::Release;
+use depthgen_deploy::px4::bridge::CommandMode;
 use depthgen_deploy::runtime::protocol::{self, Message};
 use depthgen_deploy::runtime::{Controller, ControllerConfig};
+
+#[path = "cfmpc/px4.rs"]
+mod px4_mode;
 
 /// The collision-aware NMPC at the control rate, over UDP.
 #[derive(Debug, Parser)]
 #[command(
     name = "cfmpc",
     version,
-    after_help = "Example:\n  cfmpc --config bundle/cfmpc.json --listen 0.0.0.0:47800"
+    after_help = "Examples:\n  cfmpc --config bundle/cfmpc.json --listen 0.0.0.0:47800\n  ROS_DOMAIN_ID=0 cfmpc --config bundle/cfmpc.json --px4 1.16 --px4-command thrust-torque   # PX4 over uXRCE-DDS\n\nPX4: README \"Flying a PX4 drone\" (parameters, topics, frames, safety)."
 )]
 struct Args {
     /// Controller config (JSON: nmpc, camera, memory, timeouts; `cfmpc.json` of a bundle)
@@ -37,6 +42,69 @@ struct Args {
     /// Print the effective config as JSON and exit.
     #[arg(long)]
     print_config: bool,
+    /// Fly a PX4 autopilot over uXRCE-DDS, speaking the topics of this PX4 release (1.15, 1.16,
+    /// 1.17): odometry in, heartbeat and setpoints out; UDP still takes grids and missions.
+    #[arg(long, value_name = "RELEASE")]
+    px4: Option<Release>,
+    /// PX4's `UXRCE_DDS_NS` (the topics' namespace; empty: none).
+    #[arg(long, default_value = "", requires = "px4")]
+    px4_namespace: String,
+    /// What the NMPC's first input becomes: thrust-torque, motors or rates.
+    #[arg(long, default_value = "thrust-torque", requires = "px4")]
+    px4_command: CommandMode,
+    /// Send the arm command once odometry has streamed `px4.engage_after_s` (never otherwise).
+    #[arg(long, requires = "px4")]
+    arm: bool,
+    /// Send the switch to offboard mode once odometry has streamed `px4.engage_after_s`.
+    #[arg(long, requires = "px4")]
+    engage: bool,
+    /// A line mission from the first odometry position to X,Y,Z (z-up world, m).
+    #[arg(long, value_name = "X,Y,Z", value_parser = point, requires = "px4")]
+    mission_to: Option<Point>,
+    /// The mission's speed, m/s (0.1..=20).
+    #[arg(long, default_value_t = 1.0, value_parser = mission_speed, requires = "mission_to")]
+    mission_speed: f64,
+    /// Hold at the start this long before the mission flies, s (0..=600).
+    #[arg(long, default_value_t = 2.0, value_parser = mission_hold, requires = "mission_to")]
+    mission_hold: f64,
+}
+
+/// A point in the world, m (clap needs a named type for a parsed array).
+#[derive(Debug, Clone, Copy)]
+struct Point([f64; 3]);
+
+/// `--mission-to`: three finite coordinates within 10 km.
+fn point(s: &str) -> Result<Point, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("'{s}': expected X,Y,Z in metres"))?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite() && c.abs() <= 10_000.0) => {
+            Ok(Point([*x, *y, *z]))
+        }
+        _ => Err(format!(
+            "'{s}': expected three finite coordinates X,Y,Z within 10 km"
+        )),
+    }
+}
+
+fn bounded(s: &str, lo: f64, hi: f64, unit: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("'{s}' is not a number"))?;
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v}: expected {lo}..={hi} {unit}"))
+    }
+}
+
+fn mission_speed(s: &str) -> Result<f64, String> {
+    bounded(s, 0.1, 20.0, "m/s")
+}
+
+fn mission_hold(s: &str) -> Result<f64, String> {
+    bounded(s, 0.0, 600.0, "s")
 }
 
 fn load_config(args: &Args) -> Result<ControllerConfig, String> {
@@ -79,6 +147,20 @@ fn run(args: &Args) -> Result<(), String> {
         return Ok(());
     }
     let mut service = Service::open(args, cfg)?;
+    if let Some(release) = args.px4 {
+        let px4 = px4_mode::Px4Args {
+            release,
+            namespace: args.px4_namespace.clone(),
+            command: args.px4_command,
+            arm: args.arm,
+            engage: args.engage,
+            mission_to: args.mission_to.map(|p| p.0),
+            mission_speed_mps: args.mission_speed,
+            mission_hold_s: args.mission_hold,
+            exit_when_idle: args.exit_when_idle,
+        };
+        return px4_mode::run(&px4, service.controller, service.socket);
+    }
     let mut buf = vec![0u8; 65536];
     let mut last_rx = Instant::now();
     loop {

@@ -41,6 +41,10 @@ pub struct ControllerConfig {
     /// drone along the line, in seconds of the mission speed (0 = off: the reference runs on
     /// whatever the drone does, the thesis' setting). See [`ReferenceGovernor`].
     pub reference_lead_s: f64,
+    /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
+    /// [`crate::px4::bridge::Px4Config`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub px4: Option<crate::px4::bridge::Px4Config>,
 }
 
 impl Default for ControllerConfig {
@@ -53,6 +57,7 @@ impl Default for ControllerConfig {
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
+            px4: None,
         }
     }
 }
@@ -330,6 +335,9 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         state,
         "0.001..=60 s",
     )?;
+    if let Some(px4) = &cfg.px4 {
+        px4.validate().map_err(ControllerError::Input)?;
+    }
     let c = &cfg.camera;
     let side_ok = |v: u32| (1..=MAX_CAMERA_SIDE_PX).contains(&v);
     let size = (c.width, c.height);

@@ -1,0 +1,213 @@
+//! `cfmpc --px4 RELEASE`: the controller flying a PX4 autopilot over uXRCE-DDS. Odometry from
+//! `/fmu/out/vehicle_odometry` drives one SQP-RTI step per sample; the command goes out in the
+//! chosen form with the offboard heartbeat; grids, missions and trajectories still arrive over
+//! the UDP protocol (the perception sends GRID messages as before).
+
+use std::net::UdpSocket;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use depthgen_deploy::px4::bridge::{Bridge, CommandMode, Odometry};
+use depthgen_deploy::px4::dds::{self, CompanionLink};
+use depthgen_deploy::px4::{Release, Topic};
+use depthgen_deploy::runtime::Controller;
+use depthgen_deploy::runtime::protocol::{self, Message, MissionMsg};
+
+use super::eprintln_quiet;
+
+/// The PX4 flags of cfmpc.
+#[derive(Debug, Clone)]
+pub struct Px4Args {
+    pub release: Release,
+    pub namespace: String,
+    pub command: CommandMode,
+    pub arm: bool,
+    pub engage: bool,
+    /// A line mission from the first odometry position to this goal (z-up world, m).
+    pub mission_to: Option<[f64; 3]>,
+    pub mission_speed_mps: f64,
+    pub mission_hold_s: f64,
+    pub exit_when_idle: Option<f64>,
+}
+
+/// The companion computer's clock in µs (ROS time: with `UXRCE_DDS_SYNCT`, PX4's stamps are
+/// converted to it by the uXRCE-DDS client).
+fn ros_time_us() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
+
+/// Log a line, at most `limit` times per kind.
+struct Log {
+    lines: std::collections::HashMap<&'static str, u64>,
+}
+
+impl Log {
+    fn line(&mut self, kind: &'static str, limit: u64, text: &str) {
+        let n = self.lines.entry(kind).or_insert(0);
+        *n += 1;
+        if *n <= limit {
+            eprintln_quiet(&format!("cfmpc px4: {text}"));
+        } else if *n == limit + 1 {
+            eprintln_quiet(&format!("cfmpc px4: further '{kind}' events only counted"));
+        }
+    }
+}
+
+/// Runs the PX4 loop until idle (`--exit-when-idle`) or killed.
+pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Result<(), String> {
+    let domain = dds::domain_from_env().map_err(|e| e.to_string())?;
+    let px4_cfg = controller.config().px4.clone().unwrap_or_default();
+    let quad = controller.config().nmpc.quadrotor.clone();
+    let mut bridge = Bridge::new(args.command, px4_cfg, quad, args.engage, args.arm)
+        .map_err(|e| format!("config: {e}"))?;
+    let mut link = CompanionLink::open(domain, args.release, &args.namespace, args.command)
+        .map_err(|e| e.to_string())?;
+    announce(args, domain);
+    socket
+        .set_read_timeout(Some(Duration::from_millis(1)))
+        .map_err(|e| e.to_string())?;
+    let start = Instant::now();
+    let mut last_activity = Instant::now();
+    let mut buf = vec![0u8; 65536];
+    let mut log = Log {
+        lines: Default::default(),
+    };
+    let mut mission_pending = args.mission_to;
+    let mut solve_us = Vec::new();
+    loop {
+        let now_s = start.elapsed().as_secs_f64();
+        // Stage 1: what PX4 said.
+        for s in link.status() {
+            bridge.on_status(s);
+        }
+        let mut newest: Option<Odometry> = None;
+        for o in link.odometry() {
+            last_activity = Instant::now();
+            match bridge.on_odometry(&o, now_s) {
+                Ok(odo) => newest = Some(odo),
+                Err(e) => log.line("odometry", 10, &e),
+            }
+        }
+        // Stage 2: one control step on the newest state.
+        if let Some(odo) = newest {
+            if let Some(goal) = mission_pending.take() {
+                let mission = MissionMsg {
+                    start: odo.state.p,
+                    goal,
+                    speed_mps: args.mission_speed_mps,
+                    hold_s: args.mission_hold_s,
+                };
+                controller.set_mission(odo.stamp_ns, mission);
+                log.line(
+                    "mission",
+                    1,
+                    &format!(
+                        "mission from {:?} to {goal:?} at {} m/s",
+                        odo.state.p, args.mission_speed_mps
+                    ),
+                );
+            }
+            let cmd = controller.on_state(odo.stamp_ns, &odo.state);
+            if cmd.status & protocol::status::SOLVED != 0 {
+                solve_us.push(cmd.solve_us);
+            }
+            if cmd.status & protocol::status::HOVER_FALLBACK != 0 {
+                log.line(
+                    "hover",
+                    10,
+                    &format!("hover fallback (status bits {:#x})", cmd.status),
+                );
+            }
+            let next_rates = controller
+                .nmpc()
+                .predicted_states()
+                .get(1)
+                .map(|x| [x[10], x[11], x[12]]);
+            if let Some(sp) = bridge.setpoint(&cmd, next_rates, ros_time_us(), odo.stamp_ns / 1000)
+                && let Err(e) = link.setpoint(sp)
+            {
+                log.line("write", 10, &e.to_string());
+            }
+        }
+        // Stage 3: heartbeat, staleness, the commands asked for.
+        if let Some(text) = bridge.check_stale(now_s) {
+            log.line("stale", 100, &text);
+        }
+        if let Some(hb) = bridge.heartbeat_due(now_s, ros_time_us())
+            && let Err(e) = link.heartbeat(hb)
+        {
+            log.line("write", 10, &e.to_string());
+        }
+        for c in bridge.vehicle_commands_due(now_s, ros_time_us()) {
+            log.line(
+                "command",
+                100,
+                &format!(
+                    "vehicle_command {} (param1 {}, param2 {}) to system {}",
+                    c.command, c.param1, c.param2, c.target_system
+                ),
+            );
+            if let Err(e) = link.vehicle_command(c) {
+                log.line("write", 10, &e.to_string());
+            }
+        }
+        // Stage 4: grids, missions, trajectories over UDP.
+        if let Ok((n, from)) = socket.recv_from(&mut buf) {
+            last_activity = Instant::now();
+            handle_datagram(&mut controller, &buf[..n], &mut log, &from.to_string());
+        }
+        if let Some(idle) = args.exit_when_idle
+            && last_activity.elapsed().as_secs_f64() > idle
+        {
+            break;
+        }
+    }
+    bridge.counters.odometry_refused += link.refused;
+    let counters = serde_json::to_string(&bridge.counters).map_err(|e| e.to_string())?;
+    eprintln_quiet(&format!(
+        "cfmpc px4: {}; events {counters}",
+        super::summary(&mut solve_us)
+    ));
+    Ok(())
+}
+
+fn announce(args: &Px4Args, domain: u16) {
+    use std::io::Write as _;
+    let names: Vec<String> = Topic::ALL
+        .iter()
+        .map(|t| t.dds_name(args.release, &args.namespace))
+        .collect();
+    let mut out = std::io::stdout();
+    let _ = writeln!(
+        out,
+        "cfmpc px4 {} on ROS_DOMAIN_ID {domain}, command {}, topics {}",
+        args.release,
+        args.command.name(),
+        names.join(" ")
+    );
+    let _ = out.flush();
+}
+
+/// A UDP datagram in PX4 mode: grids, missions, trajectories; states come from PX4 only.
+fn handle_datagram(controller: &mut Controller, datagram: &[u8], log: &mut Log, from: &str) {
+    match protocol::decode(datagram) {
+        Ok((h, Message::Grid(g))) => {
+            if let Err(e) = controller.on_grid(h.stamp_ns, &g) {
+                log.line("grid", 10, &format!("grid {} from {from}: {e}", h.seq));
+            }
+        }
+        Ok((h, Message::Mission(m))) => controller.set_mission(h.stamp_ns, m),
+        Ok((h, Message::Trajectory(t))) => controller.set_trajectory(h.stamp_ns, t),
+        Ok((h, other)) => log.line(
+            "datagram",
+            10,
+            &format!(
+                "ignoring {:?} {} from {from} (states come from PX4)",
+                other.kind(),
+                h.seq
+            ),
+        ),
+        Err(e) => log.line("datagram", 10, &format!("datagram from {from}: {e}")),
+    }
+}

@@ -1,0 +1,302 @@
+#!/usr/bin/env python3
+"""A fake PX4 on an independent DDS implementation (Cyclone DDS, PyPI `cyclonedds`): publishes
+the odometry of a vehicle over uXRCE-DDS topic and type names, records what cfmpc publishes,
+and prints it as JSON for the Rust test to judge.
+
+Scenario: `--seconds` of odometry at `--rate` Hz of a vehicle hovering level at 1.5 m, facing
+north (NED q = identity), optionally moving north at `--north-speed` m/s; then silence for
+`--silence` s (cfmpc must stop its heartbeat and setpoints). Times are relative to the first
+odometry sample, measured on this process' clock.
+
+Usage: fake_px4.py --release 1.16 [--namespace NS] [--seconds 2] [--silence 1.5]
+"""
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+
+import cyclonedds.idl.types as t
+from cyclonedds.core import Qos, Policy
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
+
+
+def json_value(v):
+    """Lists as lists, NaN as null (JSON has no NaN)."""
+    if isinstance(v, (list, tuple)):
+        return [json_value(x) for x in v]
+    if isinstance(v, float) and v != v:
+        return None
+    return v
+
+
+def px4(name):
+    return "px4_msgs::msg::dds_::%s_" % name
+
+
+@dataclass
+class VehicleOdometry(IdlStruct, typename=px4("VehicleOdometry")):
+    timestamp: t.uint64
+    timestamp_sample: t.uint64
+    pose_frame: t.uint8
+    position: t.array[t.float32, 3]
+    q: t.array[t.float32, 4]
+    velocity_frame: t.uint8
+    velocity: t.array[t.float32, 3]
+    angular_velocity: t.array[t.float32, 3]
+    position_variance: t.array[t.float32, 3]
+    orientation_variance: t.array[t.float32, 3]
+    velocity_variance: t.array[t.float32, 3]
+    reset_counter: t.uint8
+    quality: t.int8
+
+
+@dataclass
+class OffboardControlMode(IdlStruct, typename=px4("OffboardControlMode")):
+    timestamp: t.uint64
+    position: bool
+    velocity: bool
+    acceleration: bool
+    attitude: bool
+    body_rate: bool
+    thrust_and_torque: bool
+    direct_actuator: bool
+
+
+@dataclass
+class VehicleThrustSetpoint(IdlStruct, typename=px4("VehicleThrustSetpoint")):
+    timestamp: t.uint64
+    timestamp_sample: t.uint64
+    xyz: t.array[t.float32, 3]
+
+
+@dataclass
+class VehicleTorqueSetpoint(IdlStruct, typename=px4("VehicleTorqueSetpoint")):
+    timestamp: t.uint64
+    timestamp_sample: t.uint64
+    xyz: t.array[t.float32, 3]
+
+
+@dataclass
+class ActuatorMotors(IdlStruct, typename=px4("ActuatorMotors")):
+    timestamp: t.uint64
+    timestamp_sample: t.uint64
+    reversible_flags: t.uint16
+    control: t.array[t.float32, 12]
+
+
+@dataclass
+class VehicleRatesSetpoint(IdlStruct, typename=px4("VehicleRatesSetpoint")):
+    timestamp: t.uint64
+    roll: t.float32
+    pitch: t.float32
+    yaw: t.float32
+    thrust_body: t.array[t.float32, 3]
+    reset_integral: bool
+
+
+@dataclass
+class VehicleCommand(IdlStruct, typename=px4("VehicleCommand")):
+    timestamp: t.uint64
+    param1: t.float32
+    param2: t.float32
+    param3: t.float32
+    param4: t.float32
+    param5: t.float64
+    param6: t.float64
+    param7: t.float32
+    command: t.uint32
+    target_system: t.uint8
+    target_component: t.uint8
+    source_system: t.uint8
+    source_component: t.uint16
+    confirmation: t.uint8
+    from_external: bool
+
+
+# VehicleStatus: 1.15 has the two avoidance flags, 1.16 and 1.17 (message version 1) do not.
+@dataclass
+class VehicleStatusV15(IdlStruct, typename=px4("VehicleStatus")):
+    timestamp: t.uint64
+    armed_time: t.uint64
+    takeoff_time: t.uint64
+    arming_state: t.uint8
+    latest_arming_reason: t.uint8
+    latest_disarming_reason: t.uint8
+    nav_state_timestamp: t.uint64
+    nav_state_user_intention: t.uint8
+    nav_state: t.uint8
+    executor_in_charge: t.uint8
+    valid_nav_states_mask: t.uint32
+    can_set_nav_states_mask: t.uint32
+    failure_detector_status: t.uint16
+    hil_state: t.uint8
+    vehicle_type: t.uint8
+    failsafe: bool
+    failsafe_and_user_took_over: bool
+    failsafe_defer_state: t.uint8
+    gcs_connection_lost: bool
+    gcs_connection_lost_counter: t.uint8
+    high_latency_data_link_lost: bool
+    is_vtol: bool
+    is_vtol_tailsitter: bool
+    in_transition_mode: bool
+    in_transition_to_fw: bool
+    system_type: t.uint8
+    system_id: t.uint8
+    component_id: t.uint8
+    safety_button_available: bool
+    safety_off: bool
+    power_input_valid: bool
+    usb_connected: bool
+    open_drone_id_system_present: bool
+    open_drone_id_system_healthy: bool
+    parachute_system_present: bool
+    parachute_system_healthy: bool
+    avoidance_system_required: bool
+    avoidance_system_valid: bool
+    rc_calibration_in_progress: bool
+    calibration_enabled: bool
+    pre_flight_checks_pass: bool
+
+
+@dataclass
+class VehicleStatusV16(IdlStruct, typename=px4("VehicleStatus")):
+    timestamp: t.uint64
+    armed_time: t.uint64
+    takeoff_time: t.uint64
+    arming_state: t.uint8
+    latest_arming_reason: t.uint8
+    latest_disarming_reason: t.uint8
+    nav_state_timestamp: t.uint64
+    nav_state_user_intention: t.uint8
+    nav_state: t.uint8
+    executor_in_charge: t.uint8
+    valid_nav_states_mask: t.uint32
+    can_set_nav_states_mask: t.uint32
+    failure_detector_status: t.uint16
+    hil_state: t.uint8
+    vehicle_type: t.uint8
+    failsafe: bool
+    failsafe_and_user_took_over: bool
+    failsafe_defer_state: t.uint8
+    gcs_connection_lost: bool
+    gcs_connection_lost_counter: t.uint8
+    high_latency_data_link_lost: bool
+    is_vtol: bool
+    is_vtol_tailsitter: bool
+    in_transition_mode: bool
+    in_transition_to_fw: bool
+    system_type: t.uint8
+    system_id: t.uint8
+    component_id: t.uint8
+    safety_button_available: bool
+    safety_off: bool
+    power_input_valid: bool
+    usb_connected: bool
+    open_drone_id_system_present: bool
+    open_drone_id_system_healthy: bool
+    parachute_system_present: bool
+    parachute_system_healthy: bool
+    rc_calibration_in_progress: bool
+    calibration_enabled: bool
+    pre_flight_checks_pass: bool
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--release", required=True)
+    ap.add_argument("--namespace", default="")
+    ap.add_argument("--domain", type=int, default=0)
+    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--rate", type=float, default=100.0)
+    ap.add_argument("--north-speed", type=float, default=0.0)
+    ap.add_argument("--silence", type=float, default=1.5)
+    ap.add_argument("--wait-for-cfmpc", type=float, default=20.0)
+    ap.add_argument("--status", action="store_true",
+                    help="publish vehicle_status at 10 Hz; arm and enter offboard on cfmpc's commands")
+    a = ap.parse_args()
+    ns = "/" + a.namespace.strip("/") if a.namespace.strip("/") else ""
+    dp = DomainParticipant(a.domain)
+    # PX4's writers: best effort. Its readers here ask for reliable delivery, the strictest
+    # request a PX4 build could make: cfmpc's writers must offer it.
+    best_effort = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(5))
+    reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.Durability.Volatile,
+                   Policy.History.KeepLast(1000))
+    odom_w = DataWriter(dp, Topic(dp, "rt%s/fmu/out/vehicle_odometry" % ns, VehicleOdometry), qos=best_effort)
+    inbound = {
+        "offboard_control_mode": OffboardControlMode,
+        "vehicle_thrust_setpoint": VehicleThrustSetpoint,
+        "vehicle_torque_setpoint": VehicleTorqueSetpoint,
+        "actuator_motors": ActuatorMotors,
+        "vehicle_rates_setpoint": VehicleRatesSetpoint,
+        "vehicle_command": VehicleCommand,
+    }
+    readers = {name: DataReader(dp, Topic(dp, "rt%s/fmu/in/%s" % (ns, name), cls), qos=reliable)
+               for name, cls in inbound.items()}
+    received = {name: [] for name in inbound}
+    status_cls = VehicleStatusV15 if a.release == "1.15" else VehicleStatusV16
+    status_topic = "rt%s/fmu/out/vehicle_status%s" % (ns, "" if a.release == "1.15" else "_v1")
+    status_w = DataWriter(dp, Topic(dp, status_topic, status_cls), qos=best_effort) if a.status else None
+    fields = [f for f in status_cls.__dataclass_fields__]
+    t0 = None
+
+    def poll():
+        now = time.monotonic() - (t0 or time.monotonic())
+        for name, r in readers.items():
+            for s in r.take(N=1000):
+                if not hasattr(s, "timestamp"):
+                    continue
+                d = {k: json_value(v) for k, v in s.__dict__.items() if k != "sample_info"}
+                d["t"] = now
+                received[name].append(d)
+
+    # cfmpc's heartbeat starts at start-up: wait for it (discovery done both ways).
+    deadline = time.monotonic() + a.wait_for_cfmpc
+    while not received["offboard_control_mode"] and time.monotonic() < deadline:
+        poll()
+        time.sleep(0.01)
+    heartbeat_before_odometry = len(received["offboard_control_mode"])
+    for v in received.values():
+        v.clear()
+    t0 = time.monotonic()
+    period = 1.0 / a.rate
+    k = 0
+    status_k = 0
+    while True:
+        now = time.monotonic() - t0
+        if now >= a.seconds:
+            break
+        if now >= k * period:
+            sample_us = int(time.time() * 1e6)
+            odom_w.write(VehicleOdometry(
+                timestamp=sample_us, timestamp_sample=sample_us, pose_frame=1,
+                position=[a.north_speed * now, 0.0, -1.5], q=[1.0, 0.0, 0.0, 0.0], velocity_frame=1,
+                velocity=[a.north_speed, 0.0, 0.0], angular_velocity=[0.0, 0.0, 0.0],
+                position_variance=[0.0] * 3, orientation_variance=[0.0] * 3, velocity_variance=[0.0] * 3,
+                reset_counter=0, quality=100))
+            k += 1
+        poll()
+        if status_w is not None and now >= status_k * 0.1:
+            cmds = [c["command"] for c in received["vehicle_command"]]
+            values = {f: (False if status_cls.__dataclass_fields__[f].type is bool else 0) for f in fields}
+            values.update(timestamp=int(time.time() * 1e6), system_id=1, component_id=1,
+                          arming_state=2 if 400 in cmds else 1, nav_state=14 if 176 in cmds else 4)
+            status_w.write(status_cls(**values))
+            status_k += 1
+        time.sleep(0.001)
+    end = time.monotonic() + a.silence
+    while time.monotonic() < end:
+        poll()
+        time.sleep(0.005)
+    json.dump({"odometry_sent": k, "odometry_seconds": a.seconds,
+               "heartbeat_before_odometry": heartbeat_before_odometry, "received": received}, sys.stdout)
+
+
+if __name__ == "__main__":
+    main()
