@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh machine: Debian packages for offscreen EGL rendering and the
-# MuJoCo 3.17.0 shared library from its PyPI wheel, unpacked into .deps/mujoco/lib.
+# MuJoCo 3.17.0 shared library from its PyPI wheel, unpacked into .deps/mujoco/lib, and the
+# Python peers of the PX4 tests (Cyclone DDS, rosbags) in .deps/py.
 # Safe to run any number of times; it only downloads or installs what is missing.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -13,7 +14,8 @@ log() { echo "[bootstrap] $*" >&2; }
 # Mesa's software EGL (llvmpipe) for machines without a GPU; on a GPU machine NVIDIA's EGL vendor
 # library is picked by libglvnd instead. Build tools for the crates that compile C (zstd, lz4);
 # the reference minisign (C) checks that signed bundles verify outside depthgen too.
-PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libhdf5-dev pkg-config gcc g++ make python3 python3-pip minisign)
+# python3-venv holds the independent peers of the PX4 tests (below).
+PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libhdf5-dev pkg-config gcc g++ make python3 python3-pip python3-venv minisign)
 missing=()
 for p in "${PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -25,6 +27,7 @@ if [ "${#missing[@]}" -gt 0 ]; then
     case "$p" in
       python3) command -v python3 >/dev/null || filtered+=("$p") ;;
       python3-pip) python3 -m pip --version >/dev/null 2>&1 || filtered+=("$p") ;;
+      python3-venv) python3 -m venv --help >/dev/null 2>&1 || filtered+=("$p") ;;
       gcc|g++|make) command -v "$p" >/dev/null || filtered+=("$p") ;;
       *) filtered+=("$p") ;;
     esac
@@ -59,6 +62,20 @@ os.replace(part, os.path.join(lib_dir, f"libmujoco.so.{version}"))
 PY
   ln -sfn "libmujoco.so.$MUJOCO_VERSION" "$LIB_DIR/libmujoco.so"
   log "MuJoCo $MUJOCO_VERSION in $LIB_DIR"
+fi
+
+# --- Independent peers of the PX4 tests, in .deps/py ----------------------------------------------
+# Cyclone DDS (its C library comes in the wheel) plays PX4 against cfmpc over loopback; rosbags
+# serializes px4_msgs from .msg text for the golden CDR. Pinned; reinstalled when the pins change.
+PY_DIR="$ROOT/.deps/py"
+PY_PEERS="cyclonedds==11.0.1 rosbags==0.11.9"
+if [ "$(cat "$PY_DIR/.peers" 2>/dev/null)" != "$PY_PEERS" ]; then
+  log "installing $PY_PEERS into $PY_DIR"
+  rm -rf "$PY_DIR"
+  python3 -m venv "$PY_DIR"
+  # shellcheck disable=SC2086
+  "$PY_DIR/bin/pip" install --quiet $PY_PEERS
+  echo "$PY_PEERS" > "$PY_DIR/.peers"
 fi
 
 # --- Rust toolchain pieces -------------------------------------------------------------------------

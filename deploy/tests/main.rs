@@ -1,5 +1,6 @@
 //! Integration tests of depthgen-deploy: NMPC equivalence with acados and its robustness; the
-//! cfmpc runtime and protocol.
+//! cfmpc runtime and protocol; PX4 over uXRCE-DDS against rosbags and Cyclone DDS.
 
 mod nmpc;
+mod px4;
 mod runtime;

@@ -1,0 +1,660 @@
+//! PX4 over uXRCE-DDS: message bytes against rosbags (golden CDR from `.msg` text), topic names
+//! per release, hand-derived frame conversions and motor-model normalisation, the offboard
+//! policy on a test clock, and cfmpc against a fake PX4 on Cyclone DDS (an independent DDS).
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+
+use depthgen_deploy::QuadrotorParams;
+use depthgen_deploy::px4::bridge::{Bridge, CommandMode, Px4Config, Setpoint};
+use depthgen_deploy::px4::frames::{self, attitude_to_enu_flu, attitude_to_ned_frd};
+use depthgen_deploy::px4::motors::{Allocation, MotorModel};
+use depthgen_deploy::px4::msgs::{self, *};
+use depthgen_deploy::px4::{Release, Topic};
+use depthgen_deploy::runtime::protocol::{CommandMsg, StateMsg, status};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+/// The test venv's Python (scripts/bootstrap.sh installs cyclonedds and rosbags there).
+fn peer_python() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.deps/py/bin/python");
+    assert!(
+        p.exists(),
+        "{} is missing: run `make test` (scripts/bootstrap.sh installs the Python peers)",
+        p.display()
+    );
+    p
+}
+
+fn script(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/px4")
+        .join(name)
+}
+
+fn close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol
+}
+
+fn assert_q(a: [f64; 4], b: [f64; 4]) {
+    // q and -q are one rotation.
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    assert!(close(dot.abs(), 1.0, 1e-9), "{a:?} != {b:?}");
+}
+
+// --- golden CDR ------------------------------------------------------------------------------------
+
+fn check_golden<T: Serialize + DeserializeOwned + PartialEq + std::fmt::Debug>(
+    release: &str,
+    name: &str,
+    golden: &serde_json::Value,
+) {
+    let entry = &golden[release][name];
+    let fields: T = serde_json::from_value(entry["fields"].clone())
+        .unwrap_or_else(|e| panic!("{release} {name}: fields do not fit the struct: {e}"));
+    let hex = entry["cdr"].as_str().expect("cdr hex");
+    let bytes: Vec<u8> = (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).expect("hex"))
+        .collect();
+    let ours = msgs::to_cdr(&fields);
+    assert_eq!(
+        ours, bytes,
+        "{release} {name}: our CDR differs from rosbags'"
+    );
+    let back: T = msgs::from_cdr(&bytes).unwrap_or_else(|e| panic!("{release} {name}: {e}"));
+    assert_eq!(
+        back, fields,
+        "{release} {name}: rosbags' bytes read back differently"
+    );
+}
+
+#[test]
+fn every_message_is_byte_identical_to_rosbags_for_every_release() {
+    let out = Command::new(peer_python())
+        .arg(script("golden_cdr.py"))
+        .output()
+        .expect("python");
+    assert!(
+        out.status.success(),
+        "golden_cdr.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let golden: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    for r in Release::ALL {
+        let r = r.name();
+        check_golden::<VehicleOdometry>(r, "VehicleOdometry", &golden);
+        check_golden::<OffboardControlMode>(r, "OffboardControlMode", &golden);
+        check_golden::<VehicleAxisSetpoint>(r, "VehicleThrustSetpoint", &golden);
+        check_golden::<VehicleAxisSetpoint>(r, "VehicleTorqueSetpoint", &golden);
+        check_golden::<ActuatorMotors>(r, "ActuatorMotors", &golden);
+        check_golden::<VehicleRatesSetpoint>(r, "VehicleRatesSetpoint", &golden);
+        check_golden::<VehicleCommand>(r, "VehicleCommand", &golden);
+        if r == "1.15" {
+            check_golden::<VehicleStatusV15>(r, "VehicleStatus", &golden);
+        } else {
+            check_golden::<VehicleStatusV16>(r, "VehicleStatus", &golden);
+        }
+    }
+    // Malformed samples are errors, not panics or partial messages.
+    assert!(msgs::from_cdr::<VehicleOdometry>(&[0, 1, 0, 0, 1, 2]).is_err());
+    assert!(
+        msgs::from_cdr::<VehicleOdometry>(&[0, 0, 0, 0]).is_err(),
+        "big-endian header refused"
+    );
+    assert!(msgs::from_cdr::<VehicleOdometry>(&[0, 1]).is_err());
+}
+
+// --- topics -----------------------------------------------------------------------------------------
+
+#[test]
+fn topic_and_type_names_follow_px4_and_ros2_conventions() {
+    assert_eq!(
+        Topic::VehicleOdometry.dds_name(Release::V1_15, ""),
+        "rt/fmu/out/vehicle_odometry"
+    );
+    assert_eq!(
+        Topic::VehicleStatus.dds_name(Release::V1_15, ""),
+        "rt/fmu/out/vehicle_status"
+    );
+    assert_eq!(
+        Topic::VehicleStatus.dds_name(Release::V1_16, ""),
+        "rt/fmu/out/vehicle_status_v1"
+    );
+    assert_eq!(
+        Topic::VehicleStatus.dds_name(Release::V1_17, "/drone1/"),
+        "rt/drone1/fmu/out/vehicle_status_v1"
+    );
+    assert_eq!(
+        Topic::OffboardControlMode.ros_name(Release::V1_16, "drone1"),
+        "/drone1/fmu/in/offboard_control_mode"
+    );
+    assert_eq!(
+        Topic::VehicleCommand.dds_name(Release::V1_17, ""),
+        "rt/fmu/in/vehicle_command"
+    );
+    assert_eq!(
+        Topic::ActuatorMotors.dds_name(Release::V1_16, ""),
+        "rt/fmu/in/actuator_motors"
+    );
+    assert_eq!(
+        Topic::VehicleThrustSetpoint.dds_type(),
+        "px4_msgs::msg::dds_::VehicleThrustSetpoint_"
+    );
+    assert!("1.14".parse::<Release>().is_err());
+    assert!(depthgen_deploy::px4::check_namespace("drone_1/a").is_ok());
+    for bad in ["1drone", "a b", "a//b", "dr-one"] {
+        assert!(depthgen_deploy::px4::check_namespace(bad).is_err(), "{bad}");
+    }
+}
+
+// --- frames -----------------------------------------------------------------------------------------
+
+fn odometry(q: [f32; 4], velocity_frame: u8, v: [f32; 3]) -> VehicleOdometry {
+    VehicleOdometry {
+        timestamp_sample: 1,
+        pose_frame: VehicleOdometry::POSE_FRAME_NED,
+        position: [1.0, 2.0, -3.0],
+        q,
+        velocity_frame,
+        velocity: v,
+        angular_velocity: [0.1, 0.2, 0.3],
+        ..VehicleOdometry::default()
+    }
+}
+
+#[test]
+fn odometry_becomes_the_hand_derived_z_up_flu_state() {
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    // Level, nose north (NED identity): in ENU the body x points along +y, a yaw of +90 deg.
+    let s =
+        frames::state_from_odometry(&odometry([1.0, 0.0, 0.0, 0.0], 1, [3.0, 4.0, -5.0])).unwrap();
+    assert_eq!(
+        s.p,
+        [2.0, 1.0, 3.0],
+        "NED (1, 2, -3) is 1 m north, 2 m east, 3 m up"
+    );
+    assert_eq!(s.v, [4.0, 3.0, 5.0]);
+    assert_q(s.q, [h, 0.0, 0.0, h]);
+    assert!(
+        s.w.iter()
+            .zip([0.1, -0.2, -0.3])
+            .all(|(a, b)| close(*a, b, 1e-7)),
+        "{:?}",
+        s.w
+    );
+    // Nose east (yaw +90 deg about down): the ENU identity.
+    let east = [h as f32, 0.0, 0.0, h as f32];
+    let s = frames::state_from_odometry(&odometry(east, 1, [0.0; 3])).unwrap();
+    assert_q(s.q, [1.0, 0.0, 0.0, 0.0]);
+    // Nose north and 10 deg up (pitch +10 about FRD y): body x = (0, cos 10, sin 10) in ENU.
+    let p = 10f64.to_radians() / 2.0;
+    let s = frames::state_from_odometry(&odometry(
+        [p.cos() as f32, 0.0, p.sin() as f32, 0.0],
+        1,
+        [0.0; 3],
+    ))
+    .unwrap();
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        s.q[0], s.q[1], s.q[2], s.q[3],
+    ));
+    let nose = q * nalgebra::Vector3::x();
+    let want = [0.0, 10f64.to_radians().cos(), 10f64.to_radians().sin()];
+    assert!((0..3).all(|i| close(nose[i], want[i], 1e-6)), "{nose:?}");
+    // Body-frame velocity: nose north, 1 m/s to the right (FRD y) is 1 m/s east.
+    let s =
+        frames::state_from_odometry(&odometry([1.0, 0.0, 0.0, 0.0], 3, [0.0, 1.0, 0.0])).unwrap();
+    assert!(
+        (0..3).all(|i| close(s.v[i], [1.0, 0.0, 0.0][i], 1e-6)),
+        "{:?}",
+        s.v
+    );
+}
+
+#[test]
+fn frame_maps_round_trip_and_bad_odometry_is_refused() {
+    let q = [0.3f64, -0.5, 0.7, 0.2];
+    let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+    let q = q.map(|c| c / n);
+    assert_q(attitude_to_ned_frd(attitude_to_enu_flu(q)), q);
+    let s = StateMsg {
+        p: [1.0, -2.0, 3.0],
+        v: [0.5, 0.25, -1.0],
+        q,
+        w: [0.1, -0.2, 0.3],
+    };
+    let back = frames::state_from_odometry(&frames::odometry_from_state(&s, 5)).unwrap();
+    for i in 0..3 {
+        assert!(
+            close(back.p[i], s.p[i], 1e-6)
+                && close(back.v[i], s.v[i], 1e-6)
+                && close(back.w[i], s.w[i], 1e-6)
+        );
+    }
+    assert_q(back.q, s.q);
+    let good = odometry([1.0, 0.0, 0.0, 0.0], 1, [0.0; 3]);
+    for (what, o) in [
+        (
+            "NaN",
+            VehicleOdometry {
+                position: [f32::NAN, 0.0, 0.0],
+                ..good
+            },
+        ),
+        (
+            "pose frame",
+            VehicleOdometry {
+                pose_frame: 0,
+                ..good
+            },
+        ),
+        (
+            "velocity frame",
+            VehicleOdometry {
+                velocity_frame: 9,
+                ..good
+            },
+        ),
+        (
+            "quaternion",
+            VehicleOdometry {
+                q: [2.0, 0.0, 0.0, 0.0],
+                ..good
+            },
+        ),
+    ] {
+        assert!(frames::state_from_odometry(&o).is_err(), "{what} accepted");
+    }
+}
+
+// --- motor model --------------------------------------------------------------------------------
+
+#[test]
+fn normalised_setpoints_are_the_hand_derived_px4_allocator_inputs() {
+    let quad = QuadrotorParams::default();
+    let (l, ct, km) = (quad.arm_m, quad.rotor_thrust_max(), quad.ktau / quad.kf);
+    let a = Allocation::new(&MotorModel::quad_x(&quad)).unwrap();
+    let weight = quad.mass_kg * depthgen_deploy::quadrotor::GRAVITY;
+    // Thrust: PX4's scale is mean |M_z| = 1 / (4 CT): hover = -m g / (4 CT) (= -0.5 here: full
+    // thrust is twice the weight).
+    let hover = a.normalise(weight, [0.0; 3]);
+    assert!(close(
+        f64::from(hover.thrust[2]),
+        -weight / (4.0 * ct),
+        1e-6
+    ));
+    assert!(close(f64::from(hover.thrust[2]), -0.5, 1e-6));
+    // Roll: the roll column of M is (-1, 1, 1, -1) / (4 CT l); its scale sqrt(|M_0|^2 / 2) =
+    // 1 / (2 sqrt 2 CT l); FLU and FRD share x.
+    let tau = 0.1;
+    let roll = a.normalise(weight, [tau, 0.0, 0.0]);
+    assert!(
+        close(
+            f64::from(roll.torque[0]),
+            tau / (2.0 * 2f64.sqrt() * ct * l),
+            1e-6
+        ),
+        "{roll:?}"
+    );
+    // Pitch about FLU y is minus pitch about FRD y.
+    let pitch = a.normalise(weight, [0.0, tau, 0.0]);
+    assert!(close(
+        f64::from(pitch.torque[1]),
+        -tau / (2.0 * 2f64.sqrt() * ct * l),
+        1e-6
+    ));
+    // Yaw: column (1, 1, -1, -1) / (4 KM CT), scale = its max.
+    let yaw = a.normalise(weight, [0.0, 0.0, 0.01]);
+    assert!(
+        close(f64::from(yaw.torque[2]), -0.01 / (4.0 * km * ct), 1e-6),
+        "{yaw:?}"
+    );
+    // Motors: hover is 0.5 each; a yaw torque up (FLU, counter-clockwise from above) speeds
+    // the clockwise rotors 3 and 4 of PX4's quad X.
+    assert!(
+        a.motor_commands(weight, [0.0; 3])
+            .iter()
+            .all(|u| close(f64::from(*u), 0.5, 1e-6))
+    );
+    let u = a.motor_commands(weight, [0.0, 0.0, 0.01]);
+    assert!(
+        u[2] > 0.5 && u[3] > 0.5 && u[0] < 0.5 && u[1] < 0.5,
+        "{u:?}"
+    );
+    // The NMPC's own hover rotor speeds give the same wrench.
+    let (t, torque) =
+        depthgen_deploy::px4::motors::wrench_from_rotor_krpm(&quad, [quad.hover_krpm(); 4]);
+    assert!(close(t, weight, 1e-9) && torque.iter().all(|v| v.abs() < 1e-12));
+    let flat = MotorModel {
+        rotors: vec![MotorModel::quad_x(&quad).rotors[0]; 4],
+    };
+    assert!(
+        Allocation::new(&flat).is_err(),
+        "four rotors in one place cannot roll"
+    );
+}
+
+// --- offboard policy ----------------------------------------------------------------------------
+
+fn hover_cmd(q: &QuadrotorParams, bits: u32) -> CommandMsg {
+    CommandMsg {
+        rotor_krpm: [q.hover_krpm(); 4],
+        status: bits,
+        qp_iterations: 0,
+        solve_us: 0.0,
+        collision_probability: 0.0,
+        obstacles: 0,
+    }
+}
+
+#[test]
+fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
+    let quad = QuadrotorParams::default();
+    let cfg = Px4Config::default();
+    let mut b = Bridge::new(
+        CommandMode::ThrustTorque,
+        cfg.clone(),
+        quad.clone(),
+        false,
+        false,
+    )
+    .unwrap();
+    // Before odometry: heartbeat at 20 Hz, no setpoint.
+    let beats = (0..1000)
+        .filter(|k| b.heartbeat_due(f64::from(*k) * 1e-3, 0).is_some())
+        .count();
+    assert_eq!(beats, 20);
+    assert!(b.setpoint(&hover_cmd(&quad, 0), None, 0, 0).is_none());
+    let o = |k: u64| VehicleOdometry {
+        timestamp_sample: k,
+        ..odometry([1.0, 0.0, 0.0, 0.0], 1, [0.0; 3])
+    };
+    // Odometry for 2 s at 100 Hz: setpoints equal the motor model's hover; no vehicle command
+    // without --engage / --arm.
+    for k in 0..200u64 {
+        let now = 1.0 + k as f64 * 0.01;
+        b.on_odometry(&o(k + 1), now).unwrap();
+        match b.setpoint(&hover_cmd(&quad, 0), None, 0, 0) {
+            Some(Setpoint::ThrustTorque { thrust, torque }) => {
+                assert!(close(
+                    f64::from(thrust.xyz[2]),
+                    f64::from(b.hover_thrust()),
+                    1e-6
+                ));
+                assert!(torque.xyz.iter().all(|v| v.abs() < 1e-6));
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(b.vehicle_commands_due(now, 0).is_empty());
+        assert!(b.check_stale(now).is_none());
+    }
+    assert!(
+        b.on_odometry(&o(5), 3.0).is_err(),
+        "an older sample is refused"
+    );
+    // Silence: stale after the timeout, heartbeat and setpoints stop, counted once.
+    assert!(b.check_stale(3.0 + cfg.odometry_timeout_s).is_some());
+    assert!(b.check_stale(3.5).is_none());
+    assert!(
+        b.heartbeat_due(3.5, 0).is_none() && b.setpoint(&hover_cmd(&quad, 0), None, 0, 0).is_none()
+    );
+    assert_eq!(b.counters.stale_stops, 1);
+    // Back: streaming again; a hover fallback is counted.
+    b.on_odometry(&o(1000), 4.0).unwrap();
+    assert!(
+        b.setpoint(&hover_cmd(&quad, status::HOVER_FALLBACK), None, 0, 0)
+            .is_some()
+    );
+    assert_eq!(b.counters.hover_fallbacks, 1);
+    assert!(b.heartbeat_due(4.0, 0).is_some());
+
+    // --engage --arm: after engage_after_s of streaming, once a second until the status shows it.
+    let mut b = Bridge::new(CommandMode::Motors, cfg.clone(), quad.clone(), true, true).unwrap();
+    b.on_odometry(&o(1), 0.0).unwrap();
+    assert!(b.vehicle_commands_due(0.5, 0).is_empty());
+    let sent = b.vehicle_commands_due(cfg.engage_after_s, 0);
+    let kinds: Vec<u32> = sent.iter().map(|c| c.command).collect();
+    assert_eq!(
+        kinds,
+        [
+            VehicleCommand::DO_SET_MODE,
+            VehicleCommand::COMPONENT_ARM_DISARM
+        ]
+    );
+    assert_eq!(
+        sent[0].param2,
+        VehicleCommand::PX4_CUSTOM_MAIN_MODE_OFFBOARD
+    );
+    assert!(
+        b.vehicle_commands_due(cfg.engage_after_s + 0.5, 0)
+            .is_empty(),
+        "not twice a second"
+    );
+    b.on_status(VehicleStatusView {
+        arming_state: VehicleStatusView::ARMING_STATE_ARMED,
+        nav_state: VehicleStatusView::NAVIGATION_STATE_OFFBOARD,
+        system_id: 1,
+        ..VehicleStatusView::default()
+    });
+    b.on_odometry(&o(2), 3.0).unwrap();
+    assert!(
+        b.vehicle_commands_due(3.0, 0).is_empty(),
+        "done: nothing more is sent"
+    );
+    assert!(
+        matches!(b.heartbeat_due(3.0, 0), Some(h) if h.direct_actuator && !h.thrust_and_torque)
+    );
+}
+
+// --- cfmpc against a fake PX4 on Cyclone DDS -----------------------------------------------------
+
+/// What the fake PX4 saw: per topic, samples with their arrival time `t` (s from the first
+/// odometry).
+struct Seen {
+    heartbeat_before_odometry: u64,
+    received: serde_json::Value,
+}
+
+impl Seen {
+    fn times(&self, topic: &str) -> Vec<f64> {
+        self.received[topic]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["t"].as_f64().unwrap())
+            .collect()
+    }
+    fn samples(&self, topic: &str) -> &Vec<serde_json::Value> {
+        self.received[topic].as_array().unwrap()
+    }
+}
+
+/// cfmpc with `cfmpc_args` and the fake PX4 with `fake_args` on a domain of their own; odometry
+/// for `seconds`, then `silence`.
+fn fly_fake_px4(cfmpc_args: &[&str], fake_args: &[&str], seconds: f64, silence: f64) -> Seen {
+    // A domain per flight: tests run in parallel and must not hear each other.
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let domain = (100 + (std::process::id() * 7 + k) % 130).to_string();
+    let mut cfmpc = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args(["--listen", "127.0.0.1:0", "--exit-when-idle", "3"])
+        .args(cfmpc_args)
+        .env("ROS_DOMAIN_ID", &domain)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cfmpc");
+    let out = Command::new(peer_python())
+        .arg(script("fake_px4.py"))
+        .args([
+            "--domain",
+            &domain,
+            "--seconds",
+            &seconds.to_string(),
+            "--silence",
+            &silence.to_string(),
+        ])
+        .args(fake_args)
+        .output()
+        .expect("fake_px4.py");
+    let _ = cfmpc.kill();
+    let log = cfmpc
+        .wait_with_output()
+        .map(|o| String::from_utf8_lossy(&o.stderr).into_owned())
+        .unwrap_or_default();
+    assert!(
+        out.status.success(),
+        "fake_px4.py: {}\ncfmpc: {log}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("fake_px4 json");
+    Seen {
+        heartbeat_before_odometry: v["heartbeat_before_odometry"].as_u64().unwrap(),
+        received: v["received"].clone(),
+    }
+}
+
+fn rate_hz(times: &[f64], from: f64, to: f64) -> f64 {
+    times.iter().filter(|t| **t >= from && **t < to).count() as f64 / (to - from)
+}
+
+#[test]
+fn cfmpc_hovers_a_fake_px4_on_cyclone_and_stops_when_odometry_stops() {
+    let seen = fly_fake_px4(&["--px4", "1.16"], &["--release", "1.16"], 2.0, 1.0);
+    assert!(
+        seen.heartbeat_before_odometry >= 1,
+        "heartbeat from start-up"
+    );
+    let beats = seen.times("offboard_control_mode");
+    let hz = rate_hz(&beats, 0.25, 1.75);
+    assert!(hz >= 10.0, "heartbeat at {hz} Hz");
+    let hb = &seen.samples("offboard_control_mode")[0];
+    assert_eq!(hb["thrust_and_torque"], true);
+    assert_eq!(hb["direct_actuator"], false);
+    // A hovering vehicle without a mission: the motor model's hover thrust, no torque.
+    let thrust = seen.samples("vehicle_thrust_setpoint");
+    assert!(
+        thrust.len() >= 100,
+        "{} thrust setpoints for 200 odometry samples",
+        thrust.len()
+    );
+    for s in thrust {
+        let z = s["xyz"][2].as_f64().unwrap();
+        assert!(close(z, -0.5, 1e-5), "hover thrust {z}");
+    }
+    assert!(seen.samples("vehicle_torque_setpoint").iter().all(|s| {
+        s["xyz"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|v| v.as_f64().unwrap().abs() < 1e-6)
+    }));
+    assert!(
+        seen.samples("vehicle_command").is_empty(),
+        "no arming or mode switch without --arm/--engage"
+    );
+    assert!(
+        seen.samples("actuator_motors").is_empty()
+            && seen.samples("vehicle_rates_setpoint").is_empty()
+    );
+    // Odometry stops at 2 s: the heartbeat and the setpoints stop within the timeout (0.1 s)
+    // plus delivery.
+    let last_beat = beats.iter().copied().fold(0.0, f64::max);
+    let last_thrust = seen
+        .times("vehicle_thrust_setpoint")
+        .into_iter()
+        .fold(0.0, f64::max);
+    assert!(
+        last_beat < 2.3 && last_thrust < 2.1,
+        "still streaming at {last_beat} / {last_thrust} s"
+    );
+}
+
+#[test]
+fn cfmpc_flies_a_moving_fake_px4_toward_the_mission_in_every_command_mode() {
+    // Nose north at 1.5 m, mission 5 m north (ENU +y): the NMPC pitches the nose down (negative
+    // FRD pitch torque / rate) and, its reference facing +x (east), yaws right (positive FRD z).
+    let mission = ["--mission-to", "0,5,1.5", "--mission-hold", "0"];
+    fn with<'a>(mode: &'a str, release: &'a str, mission: [&'a str; 4]) -> Vec<&'a str> {
+        let mut a = vec!["--px4", release, "--px4-command", mode];
+        a.extend(mission);
+        a
+    }
+    let seen = fly_fake_px4(
+        &with("thrust-torque", "1.17", mission),
+        &["--release", "1.17", "--north-speed", "0.2"],
+        1.0,
+        0.5,
+    );
+    let torque = seen.samples("vehicle_torque_setpoint");
+    assert!(torque.len() >= 50);
+    let mean = |i: usize| {
+        torque
+            .iter()
+            .map(|s| s["xyz"][i].as_f64().unwrap())
+            .sum::<f64>()
+            / torque.len() as f64
+    };
+    assert!(
+        mean(1) < -0.01,
+        "pitch torque {} should tip the nose north",
+        mean(1)
+    );
+    assert!(
+        mean(2) > 0.01,
+        "yaw torque {} should turn toward east",
+        mean(2)
+    );
+
+    let seen = fly_fake_px4(
+        &with("rates", "1.16", mission),
+        &["--release", "1.16"],
+        1.0,
+        0.5,
+    );
+    let rates = seen.samples("vehicle_rates_setpoint");
+    assert!(rates.len() >= 50);
+    let pitch = rates
+        .iter()
+        .map(|s| s["pitch"].as_f64().unwrap())
+        .sum::<f64>()
+        / rates.len() as f64;
+    assert!(pitch < 0.0, "pitch rate {pitch}");
+    assert!(
+        rates
+            .iter()
+            .all(|s| s["thrust_body"][2].as_f64().unwrap() < -0.1)
+    );
+    assert_eq!(seen.samples("offboard_control_mode")[0]["body_rate"], true);
+
+    // 1.15, a namespace, motors, --engage --arm against a status that follows the commands.
+    let mut a = with("motors", "1.15", mission);
+    a.extend(["--px4-namespace", "drone1", "--engage", "--arm"]);
+    let seen = fly_fake_px4(
+        &a,
+        &["--release", "1.15", "--namespace", "drone1", "--status"],
+        2.5,
+        0.5,
+    );
+    let motors = seen.samples("actuator_motors");
+    assert!(motors.len() >= 100);
+    for s in motors {
+        let c = s["control"].as_array().unwrap();
+        assert!(
+            c[..4]
+                .iter()
+                .all(|u| (0.0..=1.0).contains(&u.as_f64().unwrap()))
+        );
+        assert!(c[4..].iter().all(serde_json::Value::is_null), "unused motors are NaN");
+    }
+    let commands: Vec<u64> = seen
+        .samples("vehicle_command")
+        .iter()
+        .map(|c| c["command"].as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        commands,
+        [176, 400],
+        "mode switch and arm once each (the status confirmed them)"
+    );
+}
