@@ -1816,3 +1816,108 @@ fn the_depth_anything_recipe_runs_end_to_end_on_the_reduced_vit() {
             .ends_with("final/bundle")
     );
 }
+
+/// Outcome, time, path length and clearance of every flight of a `fly` output.
+fn flight_figures(dir: &Path) -> Vec<(String, f64, f64, f64)> {
+    std::fs::read_to_string(dir.join("flights.json"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let f: serde_json::Value = serde_json::from_str(l).unwrap();
+            let num = |k: &str| f[k].as_f64().unwrap();
+            (
+                f["outcome"].as_str().unwrap().to_string(),
+                num("time_s"),
+                num("path_length_m"),
+                num("min_clearance_m"),
+            )
+        })
+        .collect()
+}
+
+/// `fly --controller px4`: the simulator plays PX4 over DDS (odometry out in NED, setpoints
+/// applied through the motor model) to a `cfmpc --px4` process per flight. Float32 odometry on
+/// the wire and the set-up exchange keep it from being bit-identical; outcomes are the same and
+/// the flights agree within 0.2 s, 2% of the path and 5 cm of clearance.
+#[test]
+fn fly_through_px4_over_dds_agrees_with_the_in_process_controller() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let fly = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--worlds",
+            "2",
+            "--config",
+        ];
+        args.extend([
+            cfg.to_str().unwrap(),
+            "--perception",
+            "oracle",
+            "--no-mcap",
+            "--quiet",
+        ]);
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        flight_figures(&out)
+    };
+    let local = fly("local", &[]);
+    for (name, command, release) in [
+        ("tt", "thrust-torque", "1.16"),
+        ("motors", "motors", "1.15"),
+    ] {
+        let px4 = fly(
+            name,
+            &[
+                "--controller",
+                "px4",
+                "--px4-command",
+                command,
+                "--px4-release",
+                release,
+            ],
+        );
+        assert_eq!(px4.len(), local.len());
+        for (a, b) in local.iter().zip(&px4) {
+            assert_eq!(a.0, b.0, "{command}: outcome");
+            assert!(
+                (a.1 - b.1).abs() <= 0.2,
+                "{command}: time {} vs {}",
+                a.1,
+                b.1
+            );
+            assert!(
+                (a.2 - b.2).abs() <= 0.02 * a.2,
+                "{command}: path {} vs {}",
+                a.2,
+                b.2
+            );
+            assert!(
+                (a.3 - b.3).abs() <= 0.05,
+                "{command}: clearance {} vs {}",
+                a.3,
+                b.3
+            );
+        }
+    }
+    let o = run(&[
+        "fly",
+        "--out",
+        dir.path().join("r").to_str().unwrap(),
+        "--controller",
+        "px4",
+        "--px4-command",
+        "rates",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("rate controller"));
+}

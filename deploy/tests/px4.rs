@@ -645,7 +645,10 @@ fn cfmpc_flies_a_moving_fake_px4_toward_the_mission_in_every_command_mode() {
                 .iter()
                 .all(|u| (0.0..=1.0).contains(&u.as_f64().unwrap()))
         );
-        assert!(c[4..].iter().all(serde_json::Value::is_null), "unused motors are NaN");
+        assert!(
+            c[4..].iter().all(serde_json::Value::is_null),
+            "unused motors are NaN"
+        );
     }
     let commands: Vec<u64> = seen
         .samples("vehicle_command")

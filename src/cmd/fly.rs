@@ -90,19 +90,27 @@ pub struct FlyArgs {
     /// No progress bar and no summary on stdout (the files are written all the same).
     #[arg(long)]
     quiet: bool,
-    /// Who closes the loop: the deployment controller in this process, or a `cfmpc` process
-    /// per flight over the UDP protocol on loopback (grids only: not with --perception depth).
+    /// Who closes the loop: the deployment controller in this process, a `cfmpc` process per
+    /// flight over the UDP protocol on loopback, or a `cfmpc --px4` process per flight with this
+    /// simulator playing PX4 over DDS (grids only: not with --perception depth).
     #[arg(long, value_enum, default_value_t = ControllerArg::InProcess)]
     controller: ControllerArg,
-    /// The cfmpc binary for --controller cfmpc [default: `cfmpc` beside this executable].
+    /// The cfmpc binary for --controller cfmpc/px4 [default: `cfmpc` beside this executable].
     #[arg(long)]
     cfmpc: Option<PathBuf>,
+    /// --controller px4: the PX4 release whose topics cfmpc and the simulated PX4 speak.
+    #[arg(long, default_value = "1.16")]
+    px4_release: depthgen_deploy::px4::Release,
+    /// --controller px4: what cfmpc sends (thrust-torque or motors; rates needs PX4's rate loop).
+    #[arg(long, default_value = "thrust-torque")]
+    px4_command: depthgen_deploy::px4::bridge::CommandMode,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum ControllerArg {
     InProcess,
     Cfmpc,
+    Px4,
 }
 
 /// The controller of every flight; a cfmpc binary must exist before the first flight.
@@ -110,9 +118,21 @@ fn controller_choice(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result
     if args.controller == ControllerArg::InProcess {
         return Ok(ControllerChoice::InProcess);
     }
+    let name = if args.controller == ControllerArg::Px4 {
+        "px4"
+    } else {
+        "cfmpc"
+    };
     if modes.contains(&PerceptionMode::Depth) {
         bail!(
-            "--controller cfmpc takes grids over the protocol: --perception depth runs in process only"
+            "--controller {name} takes grids over the protocol: --perception depth runs in process only"
+        );
+    }
+    if args.controller == ControllerArg::Px4
+        && args.px4_command == depthgen_deploy::px4::bridge::CommandMode::Rates
+    {
+        bail!(
+            "--px4-command rates: the simulator has no PX4 rate controller; use thrust-torque or motors"
         );
     }
     let binary = match &args.cfmpc {
@@ -123,9 +143,16 @@ fn controller_choice(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result
     };
     if !binary.is_file() {
         bail!(
-            "--controller cfmpc: {} not found (build it with `cargo build -p depthgen-deploy --bin cfmpc`, or give --cfmpc PATH)",
+            "--controller {name}: {} not found (build it with `cargo build -p depthgen-deploy --bin cfmpc`, or give --cfmpc PATH)",
             binary.display()
         );
+    }
+    if args.controller == ControllerArg::Px4 {
+        return Ok(ControllerChoice::Px4 {
+            binary,
+            release: args.px4_release,
+            command: args.px4_command,
+        });
     }
     Ok(ControllerChoice::Cfmpc { binary })
 }

@@ -4,6 +4,7 @@
 //! reads them, the offboard policy (heartbeat, stale odometry, arming only when asked) and the
 //! DDS participant that carries it all (RustDDS, ROS 2 wire conventions).
 
+pub mod autopilot;
 pub mod bridge;
 pub mod dds;
 pub mod frames;

@@ -182,6 +182,37 @@ impl Allocation {
         u.iter().map(|v| v.clamp(0.0, 1.0) as f32).collect()
     }
 
+    /// The wrench (collective thrust N along body up, torques N m about FLU) that PX4's
+    /// allocator realises for normalised setpoints: the inverse of [`Allocation::normalise`].
+    pub fn wrench_of_normalised(&self, thrust: [f32; 3], torque: [f32; 3]) -> (f64, [f64; 3]) {
+        let b: [f64; 6] = std::array::from_fn(|k| {
+            let c = if k < 3 { torque[k] } else { thrust[k - 3] };
+            f64::from(c) / self.scale[k]
+        });
+        (-b[5], super::frames::frd_to_flu([b[0], b[1], b[2]]))
+    }
+
+    /// The wrench per-motor commands (PX4's order; NaN = stopped) produce: B u.
+    pub fn wrench_of_motors(
+        &self,
+        effectiveness: &DMatrix<f64>,
+        control: &[f32],
+    ) -> (f64, [f64; 3]) {
+        let n = self.motors().min(control.len());
+        let mut b = [0.0; 6];
+        for (i, u) in control.iter().take(n).enumerate() {
+            let u = if u.is_finite() {
+                f64::from(*u).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            for (k, bk) in b.iter_mut().enumerate() {
+                *bk += effectiveness[(k, i)] * u;
+            }
+        }
+        (-b[5], super::frames::frd_to_flu([b[0], b[1], b[2]]))
+    }
+
     /// Number of motors.
     pub fn motors(&self) -> usize {
         self.mix.nrows()

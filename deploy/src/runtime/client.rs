@@ -80,6 +80,17 @@ impl CfmpcClient {
         config: &Path,
         timeout: Duration,
     ) -> Result<Self, ClientError> {
+        Self::spawn_with(launcher, binary, config, &[], timeout)
+    }
+
+    /// [`CfmpcClient::spawn_via`] with more arguments for cfmpc (e.g. `--px4 1.16`).
+    pub fn spawn_with(
+        launcher: Option<&Path>,
+        binary: &Path,
+        config: &Path,
+        extra_args: &[String],
+        timeout: Duration,
+    ) -> Result<Self, ClientError> {
         let mut command = match launcher {
             Some(l) => {
                 let mut c = Command::new(l);
@@ -97,6 +108,7 @@ impl CfmpcClient {
                 "--config",
             ])
             .arg(config)
+            .args(extra_args)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
