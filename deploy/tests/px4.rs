@@ -661,3 +661,104 @@ fn cfmpc_flies_a_moving_fake_px4_toward_the_mission_in_every_command_mode() {
         "mode switch and arm once each (the status confirmed them)"
     );
 }
+
+// --- perception.py's ROS 2 side ---------------------------------------------------------------
+
+/// The camera pose (position, world_from_camera optical) cfmpc's own conversion gives for an
+/// odometry sample and a camera mount.
+fn camera_pose_from_rust(o: &VehicleOdometry, mount: [f64; 3]) -> [f64; 7] {
+    let s = frames::state_from_odometry(o).unwrap();
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        s.q[0], s.q[1], s.q[2], s.q[3],
+    ));
+    let c = nalgebra::Vector3::from(s.p) + q * nalgebra::Vector3::from(mount);
+    let body_from_optical =
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.5, -0.5, 0.5, -0.5));
+    let wc = q * body_from_optical;
+    [c[0], c[1], c[2], wc.w, wc.i, wc.j, wc.k]
+}
+
+#[test]
+fn perception_reads_ros2_images_and_px4_odometry_and_publishes_the_grid() {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let domain = (20 + (std::process::id() * 3 + k) % 70).to_string();
+    let perception = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../export/src/perception.py");
+    let out = Command::new(peer_python())
+        .arg(script("perception_ros2.py"))
+        .arg(&perception)
+        .env("ROS_DOMAIN_ID", &domain)
+        .output()
+        .expect("python");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "perception_ros2.py: {stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    // Poses: at a sample, cfmpc's conversion with the mount; halfway, the hand-derived
+    // interpolation (NED x 1.0 -> 1.1, yaw 0 -> 10 deg: ENU (2, 1.05, 3), yaw 85 deg); none
+    // before the first sample or 200 ms after the last.
+    assert_eq!(v["odometry_samples"], 2);
+    let pose = |key: &str| -> Vec<f64> {
+        v[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let first = VehicleOdometry {
+        pose_frame: 1,
+        position: [1.0, 2.0, -3.0],
+        q: [1.0, 0.0, 0.0, 0.0],
+        velocity_frame: 1,
+        ..VehicleOdometry::default()
+    };
+    let want = camera_pose_from_rust(&first, [0.12, 0.0, 0.0]);
+    let got = pose("camera_at_first");
+    for i in 0..3 {
+        assert!(close(got[i], want[i], 1e-6), "{got:?} vs {want:?}");
+    }
+    assert_q(
+        [got[3], got[4], got[5], got[6]],
+        [want[3], want[4], want[5], want[6]],
+    );
+    let mid = pose("camera_at_middle");
+    let yaw = 85f64.to_radians();
+    let hand = [2.0 + 0.12 * yaw.cos(), 1.05 + 0.12 * yaw.sin(), 3.0];
+    assert!(
+        (0..3).all(|i| close(mid[i], hand[i], 1e-5)),
+        "{mid:?} vs {hand:?}"
+    );
+    assert!(v["camera_before"].is_null() && v["camera_long_after"].is_null());
+    // Frames: rgb8, bgr8 with padded rows, rgba8, mono8 decode to the published pixels.
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 4, "{frames:?}");
+    let rgb = &v["expected_rgb"];
+    for f in &frames[..3] {
+        assert_eq!(&f["rgb"], rgb, "{}", f["encoding"]);
+    }
+    let mono = &frames[3]["rgb"];
+    assert_eq!(mono[1][2], serde_json::json!([15, 15, 15]), "mono8 is grey");
+    assert_eq!(
+        frames[1]["stamp_ns"].as_u64().unwrap() - frames[0]["stamp_ns"].as_u64().unwrap(),
+        33_000_000
+    );
+    // Malformed frames: refused with the reason, nothing decoded.
+    assert_eq!(v["after_refused"], 0);
+    assert!(
+        stderr.contains("encoding 'yuv422'") && stderr.contains("step 9 / 5 bytes"),
+        "{stderr}"
+    );
+    // The grid topic: a 7 x 4 32FC1 image of the grid, stamped with the frame.
+    let g = &v["grid_image"];
+    assert_eq!(
+        (
+            g["width"].as_u64(),
+            g["height"].as_u64(),
+            g["step"].as_u64()
+        ),
+        (Some(7), Some(4), Some(28))
+    );
+    assert_eq!(g["encoding"], "32FC1");
+    assert_eq!(g["stamp"], serde_json::json!([1_700_000_000u64, 123]));
+    assert_eq!(g["values"], v["grid_sent"]);
+}

@@ -7,14 +7,19 @@ memory through pycuda: `pip3 install pycuda`), or onnxruntime on the ONNX files 
 any machine). Frames from a folder of PNGs (sorted by name; no extra package needed) or a camera
 (`--camera 0` or a GStreamer pipeline, through JetPack's OpenCV).
 
-The camera pose of each frame must come from the state estimate: `--poses FILE` gives one line
-per frame, `name px py pz qw qx qy qz` (camera position in the world, world_from_camera in the
-optical frame); without it every grid carries `--static-pose` (default: at the origin, looking
-along world x with z up).
+The camera pose of each frame must come from the state estimate: `--px4-odometry` takes it from
+PX4's odometry over DDS at the frame's time (Cyclone DDS: `pip3 install cyclonedds`) with the
+bundle's camera mount; `--poses FILE` gives one line per frame, `name px py pz qw qx qy qz`
+(camera position in the world, world_from_camera in the optical frame); without either every
+grid carries `--static-pose` (default: at the origin, looking along world x with z up). Frames
+may also come from a ROS 2 sensor_msgs/Image topic (`--ros-image`), and `--grid-topic` publishes
+each grid as a 7x4 32FC1 image for Foxglove or rqt.
 
 Examples:
     python3 perception.py --runtime tensorrt --camera 0 --cfmpc 127.0.0.1:47800
     python3 perception.py --runtime onnxruntime --frames frames/ --print > grids.jsonl
+    python3 perception.py --runtime tensorrt --ros-image /camera/image_raw --px4-odometry \
+        --cfmpc 127.0.0.1:47800 --grid-topic /depthgen/grid    # with cfmpc --px4
 """
 import argparse
 import json
@@ -216,11 +221,283 @@ class Perception:
         return out["grid"].reshape(-1)
 
 
+# ---------------------------------------------------------------- ROS 2 over DDS (PX4 flights)
+# Cyclone DDS (`pip3 install cyclonedds`) speaks ROS 2's wire conventions without a ROS
+# installation: topic "rt" + name, type "<pkg>::msg::dds_::<Msg>_", plain CDR.
+def ros2_types():
+    """The ROS 2 message types perception.py reads and writes, as Cyclone IDL structs."""
+    from dataclasses import dataclass
+
+    import cyclonedds.idl.types as t
+    from cyclonedds.idl import IdlStruct
+
+    @dataclass
+    class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+        sec: t.int32
+        nanosec: t.uint32
+
+    @dataclass
+    class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+        stamp: Time
+        frame_id: str
+
+    @dataclass
+    class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
+        header: Header
+        height: t.uint32
+        width: t.uint32
+        encoding: str
+        is_bigendian: t.uint8
+        step: t.uint32
+        data: t.sequence[t.uint8]
+
+    @dataclass
+    class VehicleOdometry(IdlStruct, typename="px4_msgs::msg::dds_::VehicleOdometry_"):
+        timestamp: t.uint64
+        timestamp_sample: t.uint64
+        pose_frame: t.uint8
+        position: t.array[t.float32, 3]
+        q: t.array[t.float32, 4]
+        velocity_frame: t.uint8
+        velocity: t.array[t.float32, 3]
+        angular_velocity: t.array[t.float32, 3]
+        position_variance: t.array[t.float32, 3]
+        orientation_variance: t.array[t.float32, 3]
+        velocity_variance: t.array[t.float32, 3]
+        reset_counter: t.uint8
+        quality: t.int8
+
+    return {"Time": Time, "Header": Header, "Image": Image, "VehicleOdometry": VehicleOdometry}
+
+
+def ros_topic(name):
+    """A ROS 2 topic name as its DDS topic name."""
+    if not name.startswith("/") or "//" in name or name.endswith("/"):
+        raise SystemExit("perception.py: topic %r: expected an absolute ROS 2 name like /camera/image_raw" % name)
+    return "rt" + name
+
+
+IMAGE_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
+MAX_IMAGE_PIXELS = 32 * 1024 * 1024
+
+
+def image_rgb(msg):
+    """An RGB (H, W, 3) uint8 array from a sensor_msgs/Image, checked before use; None (with the
+    reason) for what cannot be a camera frame."""
+    channels = IMAGE_CHANNELS.get(msg.encoding)
+    if channels is None:
+        return None, "encoding %r (expected one of %s)" % (msg.encoding, ", ".join(IMAGE_CHANNELS))
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h == 0 or w == 0 or h * w > MAX_IMAGE_PIXELS:
+        return None, "size %dx%d (expected 1..%d pixels)" % (w, h, MAX_IMAGE_PIXELS)
+    if step < w * channels or len(msg.data) < step * h:
+        return None, "step %d / %d bytes for %dx%d %s" % (step, len(msg.data), w, h, msg.encoding)
+    rows = np.frombuffer(bytes(msg.data[: step * h]), dtype=np.uint8).reshape(h, step)
+    px = rows[:, : w * channels].reshape(h, w, channels)
+    if channels == 1:
+        return np.repeat(px, 3, axis=2), None
+    rgb = px[:, :, :3]
+    return (rgb[:, :, ::-1] if msg.encoding.startswith("bgr") else rgb).copy(), None
+
+
+class Ros2:
+    """One DDS participant on ROS_DOMAIN_ID for every topic perception.py uses."""
+
+    def __init__(self):
+        from cyclonedds.domain import DomainParticipant
+
+        domain = os.environ.get("ROS_DOMAIN_ID", "").strip() or "0"
+        if not domain.isdigit() or int(domain) > 232:
+            raise SystemExit("perception.py: ROS_DOMAIN_ID %r: expected 0..232" % domain)
+        self.participant = DomainParticipant(int(domain))
+        self.types = ros2_types()
+
+    def reader(self, name, cls, depth):
+        from cyclonedds.core import Policy, Qos
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+
+        qos = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(depth))
+        return DataReader(self.participant, Topic(self.participant, ros_topic(name), cls), qos=qos)
+
+    def writer(self, name, cls):
+        from cyclonedds.core import Policy, Qos
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.topic import Topic
+
+        qos = Qos(Policy.Reliability.Reliable(0), Policy.Durability.Volatile, Policy.History.KeepLast(1))
+        return DataWriter(self.participant, Topic(self.participant, ros_topic(name), cls), qos=qos)
+
+
+def ros2_frames(ros, topic, idle_s=None):
+    """Frames of a sensor_msgs/Image topic: (name, rgb, stamp_ns from the header). Frames that
+    cannot be decoded are skipped with a message; ends after `idle_s` without a frame. The
+    reader exists from this call on (not from the first frame asked for)."""
+    reader = ros.reader(topic, ros.types["Image"], 2)
+
+    def frames():
+        last, seq = time.monotonic(), 0
+        while True:
+            samples = reader.take(N=4)
+            if not samples:
+                if idle_s is not None and time.monotonic() - last > idle_s:
+                    return
+                time.sleep(0.002)
+                continue
+            last = time.monotonic()
+            # Every frame is checked (a refusal says why); only the newest good one runs: the
+            # perception must not fall behind the camera.
+            newest = None
+            for msg in samples:
+                rgb, why = image_rgb(msg)
+                if rgb is None:
+                    sys.stderr.write("perception.py: %s: frame refused: %s\n" % (topic, why))
+                else:
+                    newest = (msg, rgb)
+            if newest is None:
+                continue
+            msg, rgb = newest
+            stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            yield "%s-%06d" % (topic.strip("/").replace("/", "_"), seq), rgb, stamp_ns
+            seq += 1
+
+    return frames()
+
+
+# The camera's optical frame (x right, y down, z forward) in the FLU body: world_from_camera of
+# a level drone facing world x.
+BODY_FROM_OPTICAL = (0.5, -0.5, 0.5, -0.5)
+
+
+def q_mul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def q_rotate(q, v):
+    w, x, y, z = q
+    p = q_mul(q_mul(q, (0.0, v[0], v[1], v[2])), (w, -x, -y, -z))
+    return p[1:]
+
+
+def q_slerp(a, b, t):
+    dot = sum(x * y for x, y in zip(a, b))
+    if dot < 0:
+        b, dot = tuple(-c for c in b), -dot
+    if dot > 0.9995:
+        q = tuple(x + t * (y - x) for x, y in zip(a, b))
+    else:
+        th = np.arccos(dot)
+        sa, sb = np.sin((1 - t) * th) / np.sin(th), np.sin(t * th) / np.sin(th)
+        q = tuple(sa * x + sb * y for x, y in zip(a, b))
+    n = sum(c * c for c in q) ** 0.5
+    return tuple(c / n for c in q)
+
+
+# NED -> ENU world and FRD -> FLU body as cfmpc (deploy/src/px4/frames.rs): q_enu_flu =
+# q_enu_ned q_ned_frd q_frd_flu.
+ENU_FROM_NED = (0.0, 2 ** -0.5, 2 ** -0.5, 0.0)
+FRD_FROM_FLU = (0.0, 1.0, 0.0, 0.0)
+
+
+def odometry_pose(o):
+    """(sample time ns, position ENU, world_from_body ENU/FLU) of a VehicleOdometry, or None when
+    it is not a usable NED/FRD pose."""
+    if o.pose_frame not in (1, 2):
+        return None
+    p, q = [float(v) for v in o.position], [float(v) for v in o.q]
+    if not all(np.isfinite(p + q)):
+        return None
+    n = sum(c * c for c in q) ** 0.5
+    if abs(n - 1.0) > 1e-2:
+        return None
+    q_enu = q_mul(q_mul(ENU_FROM_NED, tuple(c / n for c in q)), FRD_FROM_FLU)
+    if q_enu[0] < 0:
+        q_enu = tuple(-c for c in q_enu)
+    return int(o.timestamp_sample) * 1000, (p[1], p[0], -p[2]), q_enu
+
+
+class OdometryPoses:
+    """Camera poses from PX4's odometry: the body pose at a frame's capture time (interpolated
+    between the samples around it) composed with the camera mount of the bundle."""
+
+    def __init__(self, ros, namespace, mount_m, keep_s=2.0):
+        ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+        self.reader = ros.reader(ns + "/fmu/out/vehicle_odometry", ros.types["VehicleOdometry"], 50)
+        self.mount = [float(v) for v in mount_m]
+        self.samples, self.keep_ns = [], int(keep_s * 1e9)
+
+    def poll(self):
+        for o in self.reader.take(N=256):
+            pose = odometry_pose(o)
+            if pose is not None and (not self.samples or pose[0] > self.samples[-1][0]):
+                self.samples.append(pose)
+        if self.samples:
+            newest = self.samples[-1][0]
+            self.samples = [s for s in self.samples if newest - s[0] <= self.keep_ns]
+
+    def body_at(self, stamp_ns, max_extrapolation_ns=50_000_000):
+        """Body position and attitude at `stamp_ns`; None when no sample brackets it or the newest
+        is more than 50 ms older than the frame."""
+        self.poll()
+        s = self.samples
+        if not s or stamp_ns < s[0][0] or stamp_ns - s[-1][0] > max_extrapolation_ns:
+            return None
+        if stamp_ns >= s[-1][0]:
+            return s[-1][1], s[-1][2]
+        for a, b in zip(s, s[1:]):
+            if a[0] <= stamp_ns <= b[0]:
+                t = (stamp_ns - a[0]) / max(1, b[0] - a[0])
+                p = tuple(x + t * (y - x) for x, y in zip(a[1], b[1]))
+                return p, q_slerp(a[2], b[2], t)
+        return None
+
+    def camera_at(self, stamp_ns):
+        """[px, py, pz, qw, qx, qy, qz] of the camera (world, world_from_camera optical)."""
+        body = self.body_at(stamp_ns)
+        if body is None:
+            return None
+        p, q = body
+        c = q_rotate(q, self.mount)
+        return [p[0] + c[0], p[1] + c[1], p[2] + c[2]] + list(q_mul(q, BODY_FROM_OPTICAL))
+
+
+class GridPublisher:
+    """The grid as a sensor_msgs/Image (32FC1, cols x rows, metres) stamped with its frame: Foxglove's
+    Image panel and rqt_image_view show it."""
+
+    def __init__(self, ros, topic, frame_id="camera_optical"):
+        self.types = ros.types
+        self.writer = ros.writer(topic, ros.types["Image"])
+        self.frame_id = frame_id
+
+    def publish(self, stamp_ns, grid, rows, cols):
+        ty = self.types
+        data = struct.pack("<%df" % (rows * cols), *grid)
+        header = ty["Header"](stamp=ty["Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000),
+                              frame_id=self.frame_id)
+        self.writer.write(ty["Image"](header=header, height=rows, width=cols, encoding="32FC1", is_bigendian=0,
+                                      step=4 * cols, data=list(data)))
+
+
 # ---------------------------------------------------------------- protocol
 def grid_datagram(seq, stamp_ns, pose, grid, rows, cols):
     head = b"CFMP" + struct.pack("<HHIIQ", 1, 2, seq, 0, stamp_ns)
     body = struct.pack("<7d", *pose) + struct.pack("<HHI", rows, cols, 0)
     return head + body + struct.pack("<%df" % len(grid), *grid)
+
+
+def camera_mount(m):
+    """The camera's position in the body (FLU, m) from the bundle's NMPC config."""
+    try:
+        mount = m["nmpc"]["collision"]["mount"]["position_in_body_m"]
+    except (KeyError, TypeError):
+        raise SystemExit("perception.py: manifest.json has no nmpc.collision.mount.position_in_body_m")
+    if len(mount) != 3 or not all(isinstance(v, (int, float)) and abs(v) < 10 for v in mount):
+        raise SystemExit("perception.py: nmpc.collision.mount.position_in_body_m: expected 3 numbers in metres")
+    return mount
 
 
 def main():
@@ -230,12 +507,25 @@ def main():
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--frames", help="folder of PNG frames")
     src.add_argument("--camera", help="camera index or GStreamer pipeline (OpenCV)")
+    src.add_argument("--ros-image", metavar="TOPIC",
+                     help="a ROS 2 sensor_msgs/Image topic (rgb8, bgr8, rgba8, bgra8, mono8) over DDS")
     p.add_argument("--cfmpc", help="HOST:PORT of cfmpc to send GRID messages to")
     p.add_argument("--print", action="store_true", help="print one JSON line per frame")
     p.add_argument("--poses", help="per-frame camera poses: name px py pz qw qx qy qz")
+    p.add_argument("--px4-odometry", action="store_true",
+                   help="camera poses from PX4's /fmu/out/vehicle_odometry at each frame's time and the bundle's camera mount")
+    p.add_argument("--px4-namespace", default="", help="PX4's UXRCE_DDS_NS")
+    p.add_argument("--grid-topic", metavar="TOPIC",
+                   help="also publish each grid as a ROS 2 sensor_msgs/Image (32FC1, 7x4, m), e.g. /depthgen/grid")
+    p.add_argument("--clock", choices=["monotonic", "system"],
+                   help="stamp of camera/folder frames; system = ROS time, which cfmpc --px4 runs on "
+                        "[default: system with --px4-odometry, else monotonic]")
+    p.add_argument("--idle-exit", type=float, help="--ros-image: stop after this many seconds without a frame")
     p.add_argument("--static-pose", default="0,0,0,0.5,-0.5,0.5,-0.5",
                    help="px,py,pz,qw,qx,qy,qz when no --poses (default: origin, optical z along world x)")
     args = p.parse_args()
+    if args.poses and args.px4_odometry:
+        raise SystemExit("perception.py: --poses and --px4-odometry both give camera poses: choose one")
     perception = Perception(args.bundle, args.runtime)
     poses = {}
     if args.poses:
@@ -245,24 +535,42 @@ def main():
                 if len(parts) == 8:
                     poses[parts[0]] = [float(v) for v in parts[1:]]
     static = [float(v) for v in args.static_pose.split(",")]
+    ros = Ros2() if (args.ros_image or args.px4_odometry or args.grid_topic) else None
+    odometry = OdometryPoses(ros, args.px4_namespace, camera_mount(perception.m)) if args.px4_odometry else None
+    grid_topic = GridPublisher(ros, args.grid_topic) if args.grid_topic else None
+    clock = args.clock or ("system" if args.px4_odometry else "monotonic")
+    now_ns = time.time_ns if clock == "system" else time.monotonic_ns
     sock, addr = None, None
     if args.cfmpc:
         host, port = args.cfmpc.rsplit(":", 1)
         addr = (host, int(port))
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rows, cols = perception.m["grid"]
-    frames = folder_frames(args.frames) if args.frames else camera_frames(args.camera)
-    for seq, (name, rgb) in enumerate(frames, start=1):
-        stamp = time.monotonic_ns()
+    if args.ros_image:
+        frames = ros2_frames(ros, args.ros_image, args.idle_exit)
+    else:
+        source = folder_frames(args.frames) if args.frames else camera_frames(args.camera)
+        frames = ((name, rgb, now_ns()) for name, rgb in source)
+    no_pose = 0
+    for seq, (name, rgb, stamp) in enumerate(frames, start=1):
         t0 = time.perf_counter()
-        grid = perception.grid(rgb)
+        grid = [float(g) for g in perception.grid(rgb)]
         ms = (time.perf_counter() - t0) * 1e3
-        if sock is not None:
+        if odometry is not None:
+            pose = odometry.camera_at(stamp)
+        else:
             pose = poses.get(name, static)
-            sock.sendto(grid_datagram(seq, stamp, pose, [float(g) for g in grid], rows, cols), addr)
+        if pose is None:
+            no_pose += 1
+            if no_pose <= 10:
+                sys.stderr.write("perception.py: %s: no odometry around its time: grid not sent\n" % name)
+        elif sock is not None:
+            sock.sendto(grid_datagram(seq, stamp, pose, grid, rows, cols), addr)
+        if grid_topic is not None:
+            grid_topic.publish(stamp, grid, rows, cols)
         if args.print:
             try:
-                print(json.dumps({"frame": name, "grid": [float(g) for g in grid], "ms": round(ms, 3)}))
+                print(json.dumps({"frame": name, "grid": grid, "ms": round(ms, 3), "stamp_ns": stamp, "pose": pose}))
             except BrokenPipeError:
                 return
     sys.stdout.flush()
