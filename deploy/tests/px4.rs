@@ -762,3 +762,61 @@ fn perception_reads_ros2_images_and_px4_odometry_and_publishes_the_grid() {
     assert_eq!(g["stamp"], serde_json::json!([1_700_000_000u64, 123]));
     assert_eq!(g["values"], v["grid_sent"]);
 }
+
+// --- the reference heading ---------------------------------------------------------------------
+
+/// Yaw torque (N m, about world up) of the first command for a drone hovering nose north with a
+/// mission 5 m north, under `yaw`.
+fn first_yaw_torque(yaw: depthgen_deploy::runtime::ReferenceYaw) -> f64 {
+    use depthgen_deploy::runtime::protocol::MissionMsg;
+    use depthgen_deploy::runtime::{Controller, ControllerConfig};
+    let cfg = ControllerConfig {
+        reference_yaw: yaw,
+        ..ControllerConfig::default()
+    };
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    let mut x0 = depthgen_deploy::nmpc::model::State::zeros();
+    x0[2] = 1.5;
+    x0[6] = h;
+    x0[9] = h;
+    let mut c = Controller::new(cfg.clone(), &x0).unwrap();
+    c.set_mission(
+        0,
+        MissionMsg {
+            start: [0.0, 0.0, 1.5],
+            goal: [0.0, 5.0, 1.5],
+            speed_mps: 1.0,
+            hold_s: 0.0,
+        },
+    );
+    let s = StateMsg {
+        p: [0.0, 0.0, 1.5],
+        v: [0.0; 3],
+        q: [h, 0.0, 0.0, h],
+        w: [0.0; 3],
+    };
+    let cmd = c.on_state(1_000_000, &s);
+    assert!(cmd.status & status::SOLVED != 0);
+    depthgen_deploy::px4::motors::wrench_from_rotor_krpm(&cfg.nmpc.quadrotor, cmd.rotor_krpm).1[2]
+}
+
+#[test]
+fn a_mission_heading_keeps_the_camera_on_the_flight_direction() {
+    use depthgen_deploy::runtime::ReferenceYaw;
+    // World-x reference (the thesis'): a nose-north drone turns right, toward east.
+    let world_x = first_yaw_torque(ReferenceYaw::WorldX);
+    assert!(world_x < -1e-4, "yaw torque {world_x}");
+    // Facing the mission: no turn.
+    let mission = first_yaw_torque(ReferenceYaw::Mission);
+    assert!(
+        mission.abs() < 1e-3 * world_x.abs(),
+        "yaw torque {mission} vs {world_x}"
+    );
+    // A westward mission is yaw 180 deg, whichever sign the measured quaternion has.
+    let q = ReferenceYaw::Mission.attitude([0.0; 3], [-5.0, 0.0, 0.0]);
+    assert_q(q, [0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(
+        ReferenceYaw::WorldX.attitude([0.0; 3], [-5.0, 0.0, 0.0]),
+        [1.0, 0.0, 0.0, 0.0]
+    );
+}

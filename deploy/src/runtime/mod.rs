@@ -41,6 +41,11 @@ pub struct ControllerConfig {
     /// drone along the line, in seconds of the mission speed (0 = off: the reference runs on
     /// whatever the drone does, the thesis' setting). See [`ReferenceGovernor`].
     pub reference_lead_s: f64,
+    /// The heading of the reference attitude: `world-x` (level, body x along world x: the
+    /// thesis' reference, what `fly` uses) or `mission` (level, facing along a line mission, so
+    /// the camera looks where the drone flies; trajectories keep world x).
+    #[serde(skip_serializing_if = "ReferenceYaw::is_world_x")]
+    pub reference_yaw: ReferenceYaw,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -57,6 +62,7 @@ impl Default for ControllerConfig {
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
+            reference_yaw: ReferenceYaw::WorldX,
             px4: None,
         }
     }
@@ -64,6 +70,31 @@ impl Default for ControllerConfig {
 
 /// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
 pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.5;
+
+/// Where the reference attitude faces (see [`ControllerConfig::reference_yaw`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReferenceYaw {
+    #[default]
+    WorldX,
+    Mission,
+}
+
+impl ReferenceYaw {
+    fn is_world_x(&self) -> bool {
+        *self == ReferenceYaw::WorldX
+    }
+
+    /// The reference attitude (w, x, y, z) for a line from `start` to `goal`: a yaw about world z.
+    pub fn attitude(self, start: [f64; 3], goal: [f64; 3]) -> [f64; 4] {
+        let (dx, dy) = (goal[0] - start[0], goal[1] - start[1]);
+        if self == ReferenceYaw::WorldX || dx.hypot(dy) < 1e-6 {
+            return [1.0, 0.0, 0.0, 0.0];
+        }
+        let half = 0.5 * dy.atan2(dx);
+        [half.cos(), 0.0, 0.0, half.sin()]
+    }
+}
 
 /// The mission clock of a line reference, held back while the drone is held back: it advances
 /// with time but never past the point where the reference would be more than `lead_s` x speed
@@ -499,12 +530,27 @@ impl Controller {
             Reference::Points { .. } => 0.0,
         };
         let dt = self.cfg.nmpc.dt_s;
+        let attitude = match reference {
+            Reference::Line { mission, .. } => {
+                self.cfg.reference_yaw.attitude(mission.start, mission.goal)
+            }
+            Reference::Points { .. } => [1.0, 0.0, 0.0, 0.0],
+        };
+        // q and -q are one attitude; the cost compares components, so take the measured sign
+        // nearer the reference (a heading past 180 deg from it would otherwise look far away).
+        let mut x = x;
+        let dot: f64 = (0..4).map(|i| x[6 + i] * attitude[i]).sum();
+        if dot < 0.0 {
+            for i in 6..10 {
+                x[i] = -x[i];
+            }
+        }
         for (j, node) in self.x_ref.iter_mut().enumerate() {
             let (rp, rv) = reference.at(stamp_ns, line_t, j as f64 * dt);
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
-            node[6] = 1.0;
+            node.fixed_rows_mut::<4>(6).copy_from_slice(&attitude);
         }
         self.solve(&x, flags)
     }

@@ -62,6 +62,7 @@ impl Pilot {
             perception_timeout_s: 0.25,
             state_timeout_s: 1.0,
             reference_lead_s: cfg.reference_lead_s,
+            reference_yaw: depthgen_deploy::runtime::ReferenceYaw::WorldX,
             px4: None,
         };
         let mut link = ControlLink::open(choice, controller, &x)?;
