@@ -96,6 +96,7 @@ fn every_message_is_byte_identical_to_rosbags_for_every_release() {
             check_golden::<VehicleStatusV16>(r, "VehicleStatus", &golden);
         }
     }
+    check_golden::<PoseStamped>("ros2", "PoseStamped", &golden);
     // Malformed samples are errors, not panics or partial messages.
     assert!(msgs::from_cdr::<VehicleOdometry>(&[0, 1, 0, 0, 1, 2]).is_err());
     assert!(
@@ -819,4 +820,30 @@ fn a_mission_heading_keeps_the_camera_on_the_flight_direction() {
         ReferenceYaw::WorldX.attitude([0.0; 3], [-5.0, 0.0, 0.0]),
         [1.0, 0.0, 0.0, 0.0]
     );
+}
+
+#[test]
+fn a_goal_on_a_ros2_topic_starts_a_mission() {
+    // Hover until the goal (0, 5) ENU arrives at 0.2 s, then tip the nose north.
+    let seen = fly_fake_px4(
+        &["--px4", "1.16", "--mission-topic", "/goal_pose"],
+        &["--release", "1.16", "--goal", "0,5"],
+        1.2,
+        0.3,
+    );
+    let torque = seen.samples("vehicle_torque_setpoint");
+    let pitch_between = |a: f64, b: f64| {
+        let v: Vec<f64> = torque
+            .iter()
+            .filter(|s| (a..b).contains(&s["t"].as_f64().unwrap()))
+            .map(|s| s["xyz"][1].as_f64().unwrap())
+            .collect();
+        assert!(!v.is_empty(), "no torque setpoints in {a}..{b} s");
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    assert!(
+        pitch_between(0.0, 0.15).abs() < 1e-6,
+        "hover before the goal"
+    );
+    assert!(pitch_between(0.4, 1.2) < -0.01, "nose down toward the goal");
 }

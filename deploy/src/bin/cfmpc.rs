@@ -61,8 +61,12 @@ struct Args {
     /// A line mission from the first odometry position to X,Y,Z (z-up world, m).
     #[arg(long, value_name = "X,Y,Z", value_parser = point, requires = "px4")]
     mission_to: Option<Point>,
+    /// Missions from goals on this ROS 2 topic (`geometry_msgs/PoseStamped`, e.g. rviz2's and
+    /// Foxglove's `/goal_pose`): from the drone's position to the goal's x, y at its altitude.
+    #[arg(long, value_name = "TOPIC", requires = "px4")]
+    mission_topic: Option<String>,
     /// The mission's speed, m/s (0.1..=20).
-    #[arg(long, default_value_t = 1.0, value_parser = mission_speed, requires = "mission_to")]
+    #[arg(long, default_value_t = 1.0, value_parser = mission_speed)]
     mission_speed: f64,
     /// Hold at the start this long before the mission flies, s (0..=600).
     #[arg(long, default_value_t = 2.0, value_parser = mission_hold, requires = "mission_to")]
@@ -157,6 +161,7 @@ fn run(args: &Args) -> Result<(), String> {
             mission_to: args.mission_to.map(|p| p.0),
             mission_speed_mps: args.mission_speed,
             mission_hold_s: args.mission_hold,
+            mission_topic: args.mission_topic.clone(),
             exit_when_idle: args.exit_when_idle,
         };
         return px4_mode::run(&px4, service.controller, service.socket);

@@ -174,6 +174,46 @@ enum StatusReader {
     V16(Reader<VehicleStatusV16>),
 }
 
+/// A ROS 2 topic outside PX4's set, its DDS name from a ROS 2 name (`/goal_pose` ->
+/// `rt/goal_pose`).
+pub fn ros_topic_dds_name(ros_name: &str) -> Result<String, String> {
+    let ok = ros_name.starts_with('/')
+        && ros_name.len() > 1
+        && !ros_name.ends_with('/')
+        && ros_name[1..].split('/').all(|t| {
+            !t.is_empty()
+                && !t.starts_with(|c: char| c.is_ascii_digit())
+                && t.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+        });
+    if ok {
+        Ok(format!("rt{ros_name}"))
+    } else {
+        Err(format!(
+            "topic '{ros_name}': expected an absolute ROS 2 name like /goal_pose"
+        ))
+    }
+}
+
+/// A reader of `geometry_msgs/PoseStamped` goals on a ROS 2 topic.
+pub struct GoalReader {
+    reader: Reader<super::msgs::PoseStamped>,
+    pub refused: u64,
+}
+
+impl GoalReader {
+    pub fn poll(&mut self) -> Vec<super::msgs::PoseStamped> {
+        drain(&mut self.reader, &mut self.refused)
+    }
+}
+
+impl std::fmt::Debug for GoalReader {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GoalReader")
+            .field("refused", &self.refused)
+            .finish_non_exhaustive()
+    }
+}
+
 /// cfmpc's end of the link.
 pub struct CompanionLink {
     node: Node,
@@ -291,6 +331,39 @@ impl CompanionLink {
 
     pub fn vehicle_command(&self, c: VehicleCommand) -> Result<(), DdsError> {
         write(&self.command, &self.node.name(Topic::VehicleCommand), c)
+    }
+
+    /// Goals (`geometry_msgs/PoseStamped`) on the ROS 2 topic `ros_name`, read best effort
+    /// (which matches reliable and best-effort goal tools alike).
+    pub fn goal_reader(&self, ros_name: &str) -> Result<GoalReader, DdsError> {
+        let name = ros_topic_dds_name(ros_name).map_err(|message| DdsError::Topic {
+            topic: ros_name.into(),
+            message,
+        })?;
+        let qos = sensor_qos();
+        let err = |e: String| DdsError::Topic {
+            topic: name.clone(),
+            message: e,
+        };
+        let topic = self
+            .node
+            .participant
+            .create_topic(
+                name.clone(),
+                "geometry_msgs::msg::dds_::PoseStamped_".into(),
+                &qos,
+                TopicKind::NoKey,
+            )
+            .map_err(|e| err(format!("{e:?}")))?;
+        let sub = self
+            .node
+            .participant
+            .create_subscriber(&qos)
+            .map_err(|e| err(format!("{e:?}")))?;
+        let reader = sub
+            .create_datareader_no_key_cdr(&topic, Some(qos))
+            .map_err(|e| err(format!("{e:?}")))?;
+        Ok(GoalReader { reader, refused: 0 })
     }
 }
 

@@ -208,6 +208,45 @@ class VehicleStatusV16(IdlStruct, typename=px4("VehicleStatus")):
     pre_flight_checks_pass: bool
 
 
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: t.int32
+    nanosec: t.uint32
+
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+    x: t.float64
+    y: t.float64
+    z: t.float64
+
+
+@dataclass
+class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+    x: t.float64
+    y: t.float64
+    z: t.float64
+    w: t.float64
+
+
+@dataclass
+class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
+    position: Point
+    orientation: Quaternion
+
+
+@dataclass
+class PoseStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_"):
+    header: Header
+    pose: Pose
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--release", required=True)
@@ -218,6 +257,7 @@ def main():
     ap.add_argument("--north-speed", type=float, default=0.0)
     ap.add_argument("--silence", type=float, default=1.5)
     ap.add_argument("--wait-for-cfmpc", type=float, default=20.0)
+    ap.add_argument("--goal", help="X,Y: publish one geometry_msgs/PoseStamped on /goal_pose (reliable) at 0.2 s")
     ap.add_argument("--status", action="store_true",
                     help="publish vehicle_status at 10 Hz; arm and enter offboard on cfmpc's commands")
     a = ap.parse_args()
@@ -244,6 +284,7 @@ def main():
     status_topic = "rt%s/fmu/out/vehicle_status%s" % (ns, "" if a.release == "1.15" else "_v1")
     status_w = DataWriter(dp, Topic(dp, status_topic, status_cls), qos=best_effort) if a.status else None
     fields = [f for f in status_cls.__dataclass_fields__]
+    goal_w = DataWriter(dp, Topic(dp, "rt/goal_pose", PoseStamped), qos=reliable) if a.goal else None
     t0 = None
 
     def poll():
@@ -268,6 +309,7 @@ def main():
     period = 1.0 / a.rate
     k = 0
     status_k = 0
+    goal_k = 0
     while True:
         now = time.monotonic() - t0
         if now >= a.seconds:
@@ -282,6 +324,12 @@ def main():
                 reset_counter=0, quality=100))
             k += 1
         poll()
+        if goal_w is not None and goal_k == 0 and now >= 0.2:
+            gx, gy = (float(v) for v in a.goal.split(","))
+            goal_w.write(PoseStamped(header=Header(stamp=Time(sec=0, nanosec=0), frame_id="map"),
+                                     pose=Pose(position=Point(x=gx, y=gy, z=0.0),
+                                               orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
+            goal_k += 1
         if status_w is not None and now >= status_k * 0.1:
             cmds = [c["command"] for c in received["vehicle_command"]]
             values = {f: (False if status_cls.__dataclass_fields__[f].type is bool else 0) for f in fields}

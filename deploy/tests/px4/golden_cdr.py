@@ -192,6 +192,19 @@ def main():
             msg = store.types[typename](**kwargs)
             cdr = bytes(store.serialize_cdr(msg, typename))
             out[release][name] = {"fields": {f: v for f, (_, v) in fields.items()}, "cdr": cdr.hex()}
+    # The goal cfmpc --mission-topic reads: ROS 2's own geometry_msgs/PoseStamped.
+    ros = get_typestore(Stores.ROS2_HUMBLE)
+    T = ros.types
+    goal = T["geometry_msgs/msg/PoseStamped"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=-7, nanosec=123456789),
+                                        frame_id="map"),
+        pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=1.5, y=-2.25, z=3.0),
+                                         orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.5, w=0.75)))
+    out["ros2"] = {"PoseStamped": {
+        "fields": {"header": {"stamp": {"sec": -7, "nanosec": 123456789}, "frame_id": "map"},
+                   "pose": {"position": {"x": 1.5, "y": -2.25, "z": 3.0},
+                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.5, "w": 0.75}}},
+        "cdr": bytes(ros.serialize_cdr(goal, "geometry_msgs/msg/PoseStamped")).hex()}}
     json.dump(out, sys.stdout, indent=1)
 
 

@@ -26,7 +26,27 @@ pub struct Px4Args {
     pub mission_to: Option<[f64; 3]>,
     pub mission_speed_mps: f64,
     pub mission_hold_s: f64,
+    /// A ROS 2 topic of `geometry_msgs/PoseStamped` goals: each starts a line mission from the
+    /// drone's position to the goal's x, y at the drone's altitude.
+    pub mission_topic: Option<String>,
     pub exit_when_idle: Option<f64>,
+}
+
+/// A goal pose as a mission goal: x, y of the pose at the drone's altitude `z`; refused when
+/// not finite or beyond 10 km.
+fn goal_point(goal: &depthgen_deploy::px4::msgs::PoseStamped, z: f64) -> Result<[f64; 3], String> {
+    let p = goal.pose.position;
+    if [p.x, p.y]
+        .iter()
+        .all(|v| v.is_finite() && v.abs() <= 10_000.0)
+    {
+        Ok([p.x, p.y, z])
+    } else {
+        Err(format!(
+            "goal ({}, {}) refused: expected finite x, y within 10 km",
+            p.x, p.y
+        ))
+    }
 }
 
 /// The companion computer's clock in µs (ROS time: with `UXRCE_DDS_SYNCT`, PX4's stamps are
@@ -63,6 +83,13 @@ pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Res
         .map_err(|e| format!("config: {e}"))?;
     let mut link = CompanionLink::open(domain, args.release, &args.namespace, args.command)
         .map_err(|e| e.to_string())?;
+    let mut goals = match &args.mission_topic {
+        Some(t) => Some(
+            link.goal_reader(t)
+                .map_err(|e| format!("--mission-topic: {e}"))?,
+        ),
+        None => None,
+    };
     announce(args, domain);
     socket
         .set_read_timeout(Some(Duration::from_millis(1)))
@@ -75,6 +102,7 @@ pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Res
     };
     let mut mission_pending = args.mission_to;
     let mut solve_us = Vec::new();
+    let mut latest: Option<Odometry> = None;
     loop {
         let now_s = start.elapsed().as_secs_f64();
         // Stage 1: what PX4 said.
@@ -89,7 +117,34 @@ pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Res
                 Err(e) => log.line("odometry", 10, &e),
             }
         }
-        // Stage 2: one control step on the newest state.
+        // Stage 2: a goal from the topic, then one control step on the newest state.
+        if let (Some(reader), Some(odo)) = (goals.as_mut(), newest.or(latest)) {
+            for goal in reader.poll() {
+                match goal_point(&goal, odo.state.p[2]) {
+                    Ok(g) => {
+                        let mission = MissionMsg {
+                            start: odo.state.p,
+                            goal: g,
+                            speed_mps: args.mission_speed_mps,
+                            hold_s: 0.0,
+                        };
+                        controller.set_mission(odo.stamp_ns, mission);
+                        log.line(
+                            "mission",
+                            100,
+                            &format!(
+                                "goal from the topic: mission from {:?} to {g:?}",
+                                odo.state.p
+                            ),
+                        );
+                    }
+                    Err(e) => log.line("goal", 10, &e),
+                }
+            }
+        }
+        if newest.is_some() {
+            latest = newest;
+        }
         if let Some(odo) = newest {
             if let Some(goal) = mission_pending.take() {
                 let mission = MissionMsg {
