@@ -847,3 +847,75 @@ fn a_goal_on_a_ros2_topic_starts_a_mission() {
     );
     assert!(pitch_between(0.4, 1.2) < -0.01, "nose down toward the goal");
 }
+
+#[test]
+fn bad_px4_settings_are_refused_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    for (cfg, want) in [
+        (
+            r#"{"px4": {"heartbeat_hz": 5}}"#,
+            "px4.heartbeat_hz = 5: expected 10..=1000",
+        ),
+        (
+            r#"{"px4": {"odometry_timeout_s": -1}}"#,
+            "px4.odometry_timeout_s",
+        ),
+        (
+            r#"{"px4": {"motors": {"rotors": []}}}"#,
+            "px4.motors.rotors: 0 rotors, expected 4..=12",
+        ),
+        (r#"{"px4": {"heartbeat": 20}}"#, "unknown field `heartbeat`"),
+        (r#"{"reference_yaw": "north"}"#, "unknown variant `north`"),
+    ] {
+        let path = dir.path().join("c.json");
+        std::fs::write(&path, cfg).unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+            .args(["--print-config", "--config"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        // --print-config parses but does not validate: run the PX4 mode's start-up instead.
+        let o2 = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+            .args([
+                "--listen",
+                "127.0.0.1:0",
+                "--px4",
+                "1.16",
+                "--exit-when-idle",
+                "0",
+                "--config",
+            ])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let err2 = String::from_utf8_lossy(&o2.stderr);
+        assert!(
+            (!o.status.success() && err.contains(want))
+                || (!o2.status.success() && err2.contains(want)),
+            "{cfg}: {err} / {err2}"
+        );
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args(["--px4", "1.14"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a supported PX4 release"));
+    let o = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args(["--arm"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success(), "--arm without --px4");
+    let o = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args([
+            "--listen",
+            "127.0.0.1:0",
+            "--px4",
+            "1.16",
+            "--px4-namespace",
+            "1bad",
+        ])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a ROS 2 name token"));
+}
