@@ -425,29 +425,9 @@ impl AutopilotLink {
     pub fn publish_status(&self, v: VehicleStatusView) -> Result<(), DdsError> {
         let topic = self.node.name(Topic::VehicleStatus);
         if let Some(w) = &self.status16 {
-            let s = VehicleStatusV16 {
-                timestamp: v.timestamp,
-                arming_state: v.arming_state,
-                nav_state: v.nav_state,
-                failsafe: v.failsafe,
-                system_id: v.system_id,
-                component_id: v.component_id,
-                pre_flight_checks_pass: v.pre_flight_checks_pass,
-                ..VehicleStatusV16::default()
-            };
-            write(w, &topic, s)
+            write(w, &topic, VehicleStatusV16::from(v))
         } else if let Some(w) = &self.status15 {
-            let s = VehicleStatusV15 {
-                timestamp: v.timestamp,
-                arming_state: v.arming_state,
-                nav_state: v.nav_state,
-                failsafe: v.failsafe,
-                system_id: v.system_id,
-                component_id: v.component_id,
-                pre_flight_checks_pass: v.pre_flight_checks_pass,
-                ..VehicleStatusV15::default()
-            };
-            write(w, &topic, s)
+            write(w, &topic, VehicleStatusV15::from(v))
         } else {
             Ok(())
         }

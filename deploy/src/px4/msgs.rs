@@ -169,6 +169,28 @@ macro_rules! status_view {
 status_view!(VehicleStatusV15);
 status_view!(VehicleStatusV16);
 
+macro_rules! status_from_view {
+    ($t:ty) => {
+        impl From<VehicleStatusView> for $t {
+            /// A status with the view's fields, the others zero (what a simulated PX4 sends).
+            fn from(v: VehicleStatusView) -> Self {
+                Self {
+                    timestamp: v.timestamp,
+                    arming_state: v.arming_state,
+                    nav_state: v.nav_state,
+                    failsafe: v.failsafe,
+                    system_id: v.system_id,
+                    component_id: v.component_id,
+                    pre_flight_checks_pass: v.pre_flight_checks_pass,
+                    ..Self::default()
+                }
+            }
+        }
+    };
+}
+status_from_view!(VehicleStatusV15);
+status_from_view!(VehicleStatusV16);
+
 /// `px4_msgs/msg/OffboardControlMode`: the offboard heartbeat and which setpoint PX4 follows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct OffboardControlMode {

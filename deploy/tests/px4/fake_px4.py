@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+import types
 from dataclasses import dataclass
 
 import cyclonedds.idl.types as t
@@ -120,92 +121,38 @@ class VehicleCommand(IdlStruct, typename=px4("VehicleCommand")):
 
 
 # VehicleStatus: 1.15 has the two avoidance flags, 1.16 and 1.17 (message version 1) do not.
-@dataclass
-class VehicleStatusV15(IdlStruct, typename=px4("VehicleStatus")):
-    timestamp: t.uint64
-    armed_time: t.uint64
-    takeoff_time: t.uint64
-    arming_state: t.uint8
-    latest_arming_reason: t.uint8
-    latest_disarming_reason: t.uint8
-    nav_state_timestamp: t.uint64
-    nav_state_user_intention: t.uint8
-    nav_state: t.uint8
-    executor_in_charge: t.uint8
-    valid_nav_states_mask: t.uint32
-    can_set_nav_states_mask: t.uint32
-    failure_detector_status: t.uint16
-    hil_state: t.uint8
-    vehicle_type: t.uint8
-    failsafe: bool
-    failsafe_and_user_took_over: bool
-    failsafe_defer_state: t.uint8
-    gcs_connection_lost: bool
-    gcs_connection_lost_counter: t.uint8
-    high_latency_data_link_lost: bool
-    is_vtol: bool
-    is_vtol_tailsitter: bool
-    in_transition_mode: bool
-    in_transition_to_fw: bool
-    system_type: t.uint8
-    system_id: t.uint8
-    component_id: t.uint8
-    safety_button_available: bool
-    safety_off: bool
-    power_input_valid: bool
-    usb_connected: bool
-    open_drone_id_system_present: bool
-    open_drone_id_system_healthy: bool
-    parachute_system_present: bool
-    parachute_system_healthy: bool
-    avoidance_system_required: bool
-    avoidance_system_valid: bool
-    rc_calibration_in_progress: bool
-    calibration_enabled: bool
-    pre_flight_checks_pass: bool
+STATUS_FIELDS = """timestamp uint64, armed_time uint64, takeoff_time uint64, arming_state uint8,
+latest_arming_reason uint8, latest_disarming_reason uint8, nav_state_timestamp uint64,
+nav_state_user_intention uint8, nav_state uint8, executor_in_charge uint8, valid_nav_states_mask uint32,
+can_set_nav_states_mask uint32, failure_detector_status uint16, hil_state uint8, vehicle_type uint8,
+failsafe bool, failsafe_and_user_took_over bool, failsafe_defer_state uint8, gcs_connection_lost bool,
+gcs_connection_lost_counter uint8, high_latency_data_link_lost bool, is_vtol bool, is_vtol_tailsitter bool,
+in_transition_mode bool, in_transition_to_fw bool, system_type uint8, system_id uint8, component_id uint8,
+safety_button_available bool, safety_off bool, power_input_valid bool, usb_connected bool,
+open_drone_id_system_present bool, open_drone_id_system_healthy bool, parachute_system_present bool,
+parachute_system_healthy bool, AVOIDANCE, rc_calibration_in_progress bool, calibration_enabled bool,
+pre_flight_checks_pass bool"""
 
 
-@dataclass
-class VehicleStatusV16(IdlStruct, typename=px4("VehicleStatus")):
-    timestamp: t.uint64
-    armed_time: t.uint64
-    takeoff_time: t.uint64
-    arming_state: t.uint8
-    latest_arming_reason: t.uint8
-    latest_disarming_reason: t.uint8
-    nav_state_timestamp: t.uint64
-    nav_state_user_intention: t.uint8
-    nav_state: t.uint8
-    executor_in_charge: t.uint8
-    valid_nav_states_mask: t.uint32
-    can_set_nav_states_mask: t.uint32
-    failure_detector_status: t.uint16
-    hil_state: t.uint8
-    vehicle_type: t.uint8
-    failsafe: bool
-    failsafe_and_user_took_over: bool
-    failsafe_defer_state: t.uint8
-    gcs_connection_lost: bool
-    gcs_connection_lost_counter: t.uint8
-    high_latency_data_link_lost: bool
-    is_vtol: bool
-    is_vtol_tailsitter: bool
-    in_transition_mode: bool
-    in_transition_to_fw: bool
-    system_type: t.uint8
-    system_id: t.uint8
-    component_id: t.uint8
-    safety_button_available: bool
-    safety_off: bool
-    power_input_valid: bool
-    usb_connected: bool
-    open_drone_id_system_present: bool
-    open_drone_id_system_healthy: bool
-    parachute_system_present: bool
-    parachute_system_healthy: bool
-    rc_calibration_in_progress: bool
-    calibration_enabled: bool
-    pre_flight_checks_pass: bool
+def status_class(name, avoidance):
+    """The VehicleStatus IDL struct of one layout, from STATUS_FIELDS."""
+    annotations = {}
+    for item in STATUS_FIELDS.replace("\n", " ").split(","):
+        item = item.strip()
+        if item == "AVOIDANCE":
+            if avoidance:
+                annotations["avoidance_system_required"] = bool
+                annotations["avoidance_system_valid"] = bool
+            continue
+        field, kind = item.split()
+        annotations[field] = bool if kind == "bool" else getattr(t, kind)
+    cls = types.new_class(name, (IdlStruct,), {"typename": px4("VehicleStatus")},
+                          lambda ns: ns.update(__annotations__=annotations))
+    return dataclass(cls)
+
+
+VehicleStatusV15 = status_class("VehicleStatusV15", True)
+VehicleStatusV16 = status_class("VehicleStatusV16", False)
 
 
 @dataclass
