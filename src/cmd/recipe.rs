@@ -109,6 +109,22 @@ pub struct Rounds {
     pub epochs: u32,
     pub spacing_m: f64,
     pub speed_mps: f64,
+    /// Windows per epoch of the fine-tunes (optional: `train.max_train_samples`).
+    #[serde(default)]
+    pub max_train_samples: Option<u32>,
+    /// Denser flights recorded beside each round's from `from_round` on (optional).
+    #[serde(default)]
+    pub dense: Option<Dense>,
+}
+
+/// `[rounds.dense]`: extra recorded flights at a denser spacing, on their own tuning worlds
+/// (round k: `(k + 1) * 1000000 + 500000 + seed`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Dense {
+    pub spacing_m: f64,
+    pub worlds: u32,
+    pub from_round: u32,
 }
 
 /// `[tuning]`: the tuning worlds every round's model flies for the report.
@@ -168,6 +184,26 @@ impl Recipe {
             "1..=10000",
         )?;
         check((1..=1000).contains(&r.epochs), "rounds.epochs", "1..=1000")?;
+        if let Some(n) = r.max_train_samples {
+            check(
+                (1..=10_000_000).contains(&n),
+                "rounds.max_train_samples",
+                "1..=10000000",
+            )?;
+        }
+        if let Some(dense) = &r.dense {
+            check(
+                dense.spacing_m.is_finite() && (1.0..=20.0).contains(&dense.spacing_m),
+                "rounds.dense.spacing_m",
+                "1..=20 m",
+            )?;
+            check(
+                (1..=10_000).contains(&dense.worlds),
+                "rounds.dense.worlds",
+                "1..=10000",
+            )?;
+            check(dense.from_round >= 1, "rounds.dense.from_round", ">= 1")?;
+        }
         check(
             (1..=10_000).contains(&self.tuning.worlds),
             "tuning.worlds",
@@ -198,6 +234,11 @@ struct StepRecord {
 /// flights on `1000000 + seed`; the evaluation worlds (seed 0 ..) are never flown.
 fn round_seed(seed: u64, round: u32) -> u64 {
     depthgen_gen::fly::recording::TUNING_SEED_MIN * (u64::from(round) + 1) + seed
+}
+
+/// Round k's denser recorded flights: half-way between round k's and round k + 1's seeds.
+fn dense_seed(seed: u64, round: u32) -> u64 {
+    round_seed(seed, round) + depthgen_gen::fly::recording::TUNING_SEED_MIN / 2
 }
 
 fn tuning_seed(seed: u64) -> u64 {
@@ -242,14 +283,32 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
             &format!("features-round-{k}"),
         )?);
         datasets.push(recorded);
+        if let Some(dense) = recipe.rounds.dense.as_ref().filter(|d| k >= d.from_round) {
+            let recorded = round.join("dense-data");
+            steps.push(dense_record_step(
+                recipe,
+                args,
+                &perception,
+                &round,
+                &recorded,
+                k,
+                dense,
+            ));
+            steps.extend(features_step(
+                recipe,
+                args,
+                &recorded,
+                &format!("features-dense-{k}"),
+            )?);
+            datasets.push(recorded);
+        }
         let next = run_dir(out, recipe, k);
-        steps.push(train_step(
-            recipe,
-            &datasets,
-            &next,
-            Some(&model),
-            recipe.rounds.epochs,
-        ));
+        let mut fine_tune =
+            train_step(recipe, &datasets, &next, Some(&model), recipe.rounds.epochs);
+        if let Some(n) = recipe.rounds.max_train_samples {
+            set_flag(&mut fine_tune.argv, "--max-train-samples", &n.to_string());
+        }
+        steps.push(fine_tune);
         model = next;
     }
     let last = out.join("rounds").join("final");
@@ -507,6 +566,42 @@ fn record_step(
     }
 }
 
+/// Round `k`'s denser flights of the current model, recorded (`[rounds.dense]`).
+fn dense_record_step(
+    recipe: &Recipe,
+    args: &RecipeArgs,
+    perception: &str,
+    round: &Path,
+    recorded: &Path,
+    k: u32,
+    dense: &Dense,
+) -> Step {
+    let mut argv = fly_argv(
+        recipe,
+        args,
+        perception,
+        &round.join("dense-flights"),
+        dense_seed(args.seed, k),
+        dense.worlds,
+    );
+    set_flag(&mut argv, "--spacing", &dense.spacing_m.to_string());
+    argv.extend(["--record".into(), s(recorded)]);
+    Step {
+        name: format!("record-dense-{k}"),
+        argv,
+        output: recorded.join("manifest.json"),
+        run_dir: None,
+    }
+}
+
+/// Sets `flag`'s value in `argv` (replacing it where present, appending otherwise).
+fn set_flag(argv: &mut Vec<String>, flag: &str, value: &str) {
+    match argv.iter().position(|a| a == flag) {
+        Some(i) if i + 1 < argv.len() => argv[i + 1] = value.to_string(),
+        _ => argv.extend([flag.to_string(), value.to_string()]),
+    }
+}
+
 fn eval_step(run: &Path, data: &Path) -> Step {
     Step {
         name: "eval".into(),
@@ -717,4 +812,99 @@ fn report_md(report: &serde_json::Value) -> String {
         ));
     }
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn recipe_with(rounds_extra: &str) -> Recipe {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/recipes/forest-scratch.toml"
+        ))
+        .unwrap()
+        .replace("count = 3 ", "count = 2 ")
+        .replace("[tuning]", &format!("{rounds_extra}\n[tuning]"));
+        let r: Recipe = toml::from_str(&text).unwrap();
+        r.validate().unwrap();
+        r
+    }
+
+    fn args(seed: u64) -> RecipeArgs {
+        RecipeArgs {
+            file: "r.toml".into(),
+            out: "out".into(),
+            seed,
+            threads: 1,
+            encoder_weights: None,
+            quiet: true,
+            stop_after: None,
+        }
+    }
+
+    fn value<'a>(argv: &'a [String], flag: &str) -> &'a str {
+        let i = argv.iter().position(|a| a == flag).unwrap();
+        &argv[i + 1]
+    }
+
+    #[test]
+    fn dense_rounds_record_beside_the_round_on_their_own_worlds() {
+        let plain = plan(&recipe_with(""), &args(7)).unwrap();
+        assert!(plain.iter().all(|s| !s.name.starts_with("record-dense")));
+        let dense = "[rounds.dense]\nspacing_m = 2.5\nworlds = 5\nfrom_round = 2\n";
+        let recipe = recipe_with(
+            &dense.replace("[rounds.dense]", "max_train_samples = 2500\n[rounds.dense]"),
+        );
+        let steps = plan(&recipe, &args(7)).unwrap();
+        let names: Vec<&str> = steps.iter().map(|s| s.name.as_str()).collect();
+        assert!(
+            !names.contains(&"record-dense-1") && names.contains(&"record-dense-2"),
+            "{names:?}"
+        );
+        let d = steps.iter().find(|s| s.name == "record-dense-2").unwrap();
+        assert_eq!(value(&d.argv, "--spacing"), "2.5");
+        assert_eq!(value(&d.argv, "--worlds"), "5");
+        // Round 2 records on 3000007; its dense flights on 3500007, neither a round's nor the
+        // tuning worlds' (1000007).
+        assert_eq!(value(&d.argv, "--seed"), "3500007");
+        let seeds: Vec<&str> = steps
+            .iter()
+            .filter(|s| s.argv[0] == "fly")
+            .map(|s| value(&s.argv, "--seed"))
+            .collect();
+        assert_eq!(
+            seeds.iter().filter(|s| **s == "3500007").count(),
+            1,
+            "{seeds:?}"
+        );
+        // The last fine-tune trains on the dense flights too, with the rounds' window count.
+        let last = steps.iter().rfind(|s| s.argv[0] == "train").unwrap();
+        assert!(
+            last.argv.iter().any(|a| a.ends_with("rounds/2/dense-data")),
+            "{:?}",
+            last.argv
+        );
+        assert_eq!(value(&last.argv, "--max-train-samples"), "2500");
+        let first = steps.iter().find(|s| s.argv[0] == "train").unwrap();
+        assert_eq!(
+            value(&first.argv, "--max-train-samples"),
+            "1500",
+            "round 0 keeps train's"
+        );
+        let bad = "[rounds.dense]\nspacing_m = 0.5\nworlds = 5\nfrom_round = 1\n";
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/recipes/forest-scratch.toml"
+        ))
+        .unwrap()
+        .replace("[tuning]", &format!("{bad}\n[tuning]"));
+        let r: Recipe = toml::from_str(&text).unwrap();
+        assert!(
+            r.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("rounds.dense.spacing_m")
+        );
+    }
 }
