@@ -818,16 +818,18 @@ fn report_md(report: &serde_json::Value) -> String {
 mod tests {
     use super::*;
 
-    fn recipe_with(rounds_extra: &str) -> Recipe {
+    /// The shipped scratch recipe with two rounds and the given dense flights and window count.
+    fn recipe_with(dense: Option<Dense>, max_train_samples: Option<u32>) -> Recipe {
         let text = std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/recipes/forest-scratch.toml"
         ))
-        .unwrap()
-        .replace("count = 3 ", "count = 2 ")
-        .replace("[tuning]", &format!("{rounds_extra}\n[tuning]"));
-        let r: Recipe = toml::from_str(&text).unwrap();
+        .unwrap();
+        let mut r: Recipe = toml::from_str(&text).unwrap();
         r.validate().unwrap();
+        r.rounds.count = 2;
+        r.rounds.dense = dense;
+        r.rounds.max_train_samples = max_train_samples;
         r
     }
 
@@ -850,12 +852,14 @@ mod tests {
 
     #[test]
     fn dense_rounds_record_beside_the_round_on_their_own_worlds() {
-        let plain = plan(&recipe_with(""), &args(7)).unwrap();
+        let plain = plan(&recipe_with(None, None), &args(7)).unwrap();
         assert!(plain.iter().all(|s| !s.name.starts_with("record-dense")));
-        let dense = "[rounds.dense]\nspacing_m = 2.5\nworlds = 5\nfrom_round = 2\n";
-        let recipe = recipe_with(
-            &dense.replace("[rounds.dense]", "max_train_samples = 2500\n[rounds.dense]"),
-        );
+        let dense = Dense {
+            spacing_m: 2.5,
+            worlds: 5,
+            from_round: 2,
+        };
+        let recipe = recipe_with(Some(dense), Some(2500));
         let steps = plan(&recipe, &args(7)).unwrap();
         let names: Vec<&str> = steps.iter().map(|s| s.name.as_str()).collect();
         assert!(
@@ -892,13 +896,12 @@ mod tests {
             "1500",
             "round 0 keeps train's"
         );
-        let bad = "[rounds.dense]\nspacing_m = 0.5\nworlds = 5\nfrom_round = 1\n";
         let text = std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/recipes/forest-scratch.toml"
         ))
         .unwrap()
-        .replace("[tuning]", &format!("{bad}\n[tuning]"));
+        .replace("spacing_m = 2.5 ", "spacing_m = 0.5 ");
         let r: Recipe = toml::from_str(&text).unwrap();
         assert!(
             r.validate()
