@@ -1921,3 +1921,80 @@ fn fly_through_px4_over_dds_agrees_with_the_in_process_controller() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("rate controller"));
 }
+
+/// `fly --curve`: every mode at each spacing, each point a complete fly output, the curve files
+/// from them; a rerun reuses the finished points; a mismatched point folder is named.
+#[test]
+fn fly_curve_flies_every_point_and_charts_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let out = dir.path().join("curve");
+    let args = [
+        "fly",
+        "--out",
+        out.to_str().unwrap(),
+        "--worlds",
+        "2",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--compare",
+        "oracle,none",
+        "--curve",
+        "spacing=2.5,3",
+        "--no-mcap",
+        "--quiet",
+    ];
+    let o = run(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let curve: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("curve.json")).unwrap()).unwrap();
+    assert_eq!(curve["curve"], "spacing");
+    let points = curve["points"].as_array().unwrap();
+    assert_eq!(points.len(), 2);
+    for (p, v) in points.iter().zip([2.5, 3.0]) {
+        assert_eq!(p["value"], v);
+        let modes = p["modes"].as_array().unwrap();
+        assert_eq!(modes.len(), 2);
+        assert_eq!(modes[0]["perception"], "oracle");
+        let n = |o: &str| modes[1][o]["count"].as_u64().unwrap();
+        assert_eq!(n("success") + n("collision") + n("timeout"), 2);
+        // Each point is the flight run a plain `fly --spacing v` makes.
+        let summary: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(out.join(format!("spacing-{v}/summary.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["config"]["forest"]["spacing_m"], v);
+        assert_eq!(&summary["modes"], &p["modes"]);
+    }
+    let png = std::fs::read(out.join("curve.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(
+        std::fs::read_to_string(out.join("curve.md"))
+            .unwrap()
+            .contains("| 2.5 | oracle |")
+    );
+    // A rerun reuses both points: same bytes.
+    let before = std::fs::read(out.join("curve.json")).unwrap();
+    let o = run(&args);
+    assert!(o.status.success());
+    assert_eq!(std::fs::read(out.join("curve.json")).unwrap(), before);
+    // Other modes against those folders: refused, naming the folder.
+    let mut other = args.to_vec();
+    other[8] = "oracle";
+    let o = run(&other);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("spacing-2.5"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = run(&[
+        "fly",
+        "--out",
+        out.to_str().unwrap(),
+        "--curve",
+        "height=1,2",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected spacing or speed"));
+}

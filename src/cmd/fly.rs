@@ -21,7 +21,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// Closed-loop flights through cluttered worlds with the collision-aware NMPC.
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n  depthgen fly --out flights/r1 --seed 2000000 --worlds 24 --perception run:runs/scratch --record data/r1   # DAgger data\n\nOutputs: summary.md / summary.json / summary.png (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove replay: /world scene, /tf, /camera/image with the oracle and model grids\n(/perception/grid/oracle, /perception/grid/model), /nmpc/plan/line coloured by c, /nmpc/reference/line,\n/drone/state, /nmpc/collision) and <mode>/flight-NNNNN.png (top-down, thesis fig. 4.1: reference dashed red, path coloured by c) and
+    after_help = "Examples:\n  depthgen fly --out flights/f1 --worlds 50 --compare oracle,none --threads 2\n  depthgen fly --out flights/f1 --worlds 50 --perception depth --spacing 2.5 --speed 3\n  depthgen fly --out flights/s1 --perception run:runs/scratch --worlds 20\n  depthgen fly --out flights/tune --sweep qc=1,1e3,1e4,1e5 --worlds 10   # on the tuning seeds\n  depthgen fly --out curves/spacing --worlds 50 --compare oracle,none --curve spacing=1.5,2,2.5,3   # curve.png\n  depthgen fly --out flights/r1 --seed 2000000 --worlds 24 --perception run:runs/scratch --record data/r1   # DAgger data\n\nOutputs: summary.md / summary.json / summary.png (rates with 95% Wilson intervals per mode), flights.json\n(one line per flight), timing.json (solve times, simulated s per wall s: differ between runs),\n<mode>/flight-NNNNN.mcap (Foxglove replay: /world scene, /tf, /camera/image with the oracle and model grids\n(/perception/grid/oracle, /perception/grid/model), /nmpc/plan/line coloured by c, /nmpc/reference/line,\n/drone/state, /nmpc/collision) and <mode>/flight-NNNNN.png (top-down, thesis fig. 4.1: reference dashed red, path coloured by c) and
 <mode>/flight-NNNNN-axes.png (fig. 4.4: x, y, z against the reference and c over time)."
 )]
 pub struct FlyArgs {
@@ -79,6 +79,11 @@ pub struct FlyArgs {
     /// Tune: fly the tuning worlds (seed + 1000000) for each value, e.g. qc=1,1e3,1e4.
     #[arg(long)]
     sweep: Option<String>,
+    /// A curve on the given worlds: every mode at each value of `spacing` (m) or `speed` (m/s),
+    /// e.g. spacing=1.5,2,2.5,3; each point in OUT/<key>-<value>/ (a rerun skips finished
+    /// points), then OUT/curve.{json,md,png}.
+    #[arg(long, value_name = "KEY=V1,V2,...", conflicts_with_all = ["sweep", "record"])]
+    curve: Option<String>,
     /// No MCAP per flight (PNG and summaries only).
     #[arg(long)]
     no_mcap: bool,
@@ -470,6 +475,9 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
     if let Some(sweep) = &args.sweep {
         return run_sweep(&cfg, args, sweep);
     }
+    if let Some(curve) = &args.curve {
+        return run_curve(&cfg, args, curve);
+    }
     let modes = args
         .compare
         .clone()
@@ -485,6 +493,79 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
         let mut stdout = std::io::stdout().lock();
         let _ = writeln!(stdout, "{}", report.summary_md);
         let _ = writeln!(stdout, "{}", serde_json::to_string(&report.timing)?);
+    }
+    Ok(())
+}
+
+/// `--curve spacing=a,b,c` / `speed=a,b,c`: every mode at each value on `--seed`'s worlds,
+/// each point a complete fly output (resumable by point), then the curve files.
+fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()> {
+    let (key, values) = curve
+        .split_once('=')
+        .context("--curve: expected KEY=V1,V2,... e.g. spacing=1.5,2,2.5,3")?;
+    let unit = match key {
+        "spacing" => "m",
+        "speed" => "m/s",
+        _ => bail!("--curve: unknown key '{key}' (expected spacing or speed)"),
+    };
+    let mut configs = Vec::new();
+    for v in values.split(',') {
+        let value: f64 = v
+            .trim()
+            .parse()
+            .map_err(|_| anyhow::anyhow!("--curve {key}: '{v}' is not a number"))?;
+        let mut c = cfg.clone();
+        if key == "spacing" {
+            c.forest.spacing_m = value;
+        } else {
+            c.speed_mps = value;
+        }
+        c.validate()
+            .map_err(|e| anyhow::anyhow!("--curve {key}={value}: {e}"))?;
+        configs.push((value, c));
+    }
+    let modes = args
+        .compare
+        .clone()
+        .unwrap_or_else(|| vec![args.perception.clone()]);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating --out {}", args.out.display()))?;
+    let mut points = Vec::new();
+    for (value, c) in &configs {
+        let dir = args.out.join(format!("{key}-{value}"));
+        let summary = dir.join("summary.json");
+        if !summary.exists() {
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
+            bar.set_message(format!("{key} {value}"));
+            let flights = fly_all(c, args, args.seed, &modes, Some(&dir), &bar)?;
+            bar.finish_and_clear();
+            report::write_report(&dir, c, (args.seed, args.worlds), &modes, &flights)?;
+        }
+        let s: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(&summary).with_context(|| format!("reading {}", summary.display()))?,
+        )
+        .with_context(|| format!("{}: not a fly summary", summary.display()))?;
+        let found = s["modes"].as_array().cloned().unwrap_or_default();
+        let same = found.len() == modes.len()
+            && found.iter().zip(&modes).all(|(f, m)| {
+                f["perception"].as_str() == Some(m.name().as_str())
+                    && f["flights"].as_u64() == Some(u64::from(args.worlds))
+            });
+        if !same {
+            bail!(
+                "{}: another run's point (other modes or world count): remove the folder or repeat that command",
+                summary.display()
+            );
+        }
+        points.push(report::CurvePoint {
+            value: *value,
+            modes: found,
+        });
+    }
+    let md = report::write_curve(&args.out, (key, unit), (args.seed, args.worlds), &points)?;
+    if !args.quiet {
+        outln!("{md}");
     }
     Ok(())
 }

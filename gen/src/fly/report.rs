@@ -464,3 +464,146 @@ mod tests {
         }
     }
 }
+
+/// One point of a curve: the swept setting's value and each mode's summary there.
+#[derive(Debug, Clone)]
+pub struct CurvePoint {
+    pub value: f64,
+    pub modes: Vec<serde_json::Value>,
+}
+
+const CURVE_COLOURS: [plot::Rgb; 6] = [
+    plot::BLUE,
+    plot::GREEN,
+    plot::RED,
+    plot::ORANGE,
+    plot::PURPLE,
+    plot::GREY,
+];
+
+/// `curve.json`, `curve.md` and `curve.png` of a `fly --curve` run: success, collision and timeout
+/// per mode against the swept setting (`key`, in `unit`), with 95% Wilson intervals (dashed in
+/// the chart). Returns the markdown table.
+pub fn write_curve(
+    out: &Path,
+    (key, unit): (&str, &str),
+    (seed, worlds): (u64, u32),
+    points: &[CurvePoint],
+) -> Result<String, GenError> {
+    let json = serde_json::json!({
+        "curve": key,
+        "unit": unit,
+        "seed": seed,
+        "worlds": worlds,
+        "points": points.iter().map(|p| serde_json::json!({"value": p.value, "modes": p.modes})).collect::<Vec<_>>(),
+    });
+    let text = serde_json::to_string_pretty(&json).map_err(|e| GenError::Plan(e.to_string()))?;
+    write_atomic(&out.join("curve.json"), text.as_bytes())?;
+    let md = curve_markdown((key, unit), (seed, worlds), points);
+    write_atomic(&out.join("curve.md"), md.as_bytes())?;
+    save_curve_chart(&out.join("curve.png"), (key, unit), worlds, points)?;
+    Ok(md)
+}
+
+fn rate_cell(s: &serde_json::Value, outcome: &str) -> String {
+    let r = &s[outcome];
+    let pct = |v: &serde_json::Value| {
+        v.as_f64()
+            .map_or("?".into(), |x| format!("{:.0}", 100.0 * x))
+    };
+    format!(
+        "{} ({}%, {}-{}%)",
+        r["count"],
+        pct(&r["rate"]),
+        pct(&r["wilson95"][0]),
+        pct(&r["wilson95"][1])
+    )
+}
+
+fn curve_markdown(
+    (key, unit): (&str, &str),
+    (seed, worlds): (u64, u32),
+    points: &[CurvePoint],
+) -> String {
+    let mut md = format!(
+        "# depthgen fly --curve {key}: {worlds} worlds per point, seed {seed}\n\n| {key} ({unit}) | perception | success | collision | timeout |\n|---|---|---|---|---|\n"
+    );
+    for p in points {
+        for s in &p.modes {
+            md.push_str(&format!(
+                "| {} | {} | {} | {} | {} |\n",
+                p.value,
+                s["perception"].as_str().unwrap_or("?"),
+                rate_cell(s, "success"),
+                rate_cell(s, "collision"),
+                rate_cell(s, "timeout"),
+            ));
+        }
+    }
+    md.push_str("\nRates: count (rate, 95% Wilson interval).\n");
+    md
+}
+
+/// Success rate per mode against the setting: a solid line per mode, its Wilson interval dashed.
+fn save_curve_chart(
+    path: &Path,
+    (key, unit): (&str, &str),
+    worlds: u32,
+    points: &[CurvePoint],
+) -> Result<(), GenError> {
+    let names: Vec<String> = points
+        .first()
+        .map(|p| {
+            p.modes
+                .iter()
+                .map(|s| s["perception"].as_str().unwrap_or("?").to_string())
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut series = Vec::new();
+    for (m, name) in names.iter().enumerate() {
+        let colour = CURVE_COLOURS[m % CURVE_COLOURS.len()];
+        let at = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| -> Vec<(f64, f64)> {
+            points
+                .iter()
+                .map(|p| {
+                    (
+                        p.value,
+                        p.modes
+                            .get(m)
+                            .and_then(|s| f(&s["success"]))
+                            .unwrap_or(f64::NAN),
+                    )
+                })
+                .collect()
+        };
+        series.push(plot::Series::line(
+            name.clone(),
+            colour,
+            at(&|r| r["rate"].as_f64()),
+        ));
+        series.push(plot::Series::dashed(
+            format!("{name} 95%"),
+            colour,
+            at(&|r| r["wilson95"][0].as_f64()),
+        ));
+        series.push(plot::Series::dashed(
+            String::new(),
+            colour,
+            at(&|r| r["wilson95"][1].as_f64()),
+        ));
+    }
+    let chart = plot::LineChart::new(
+        format!("success against {key}, {worlds} worlds per point (95% Wilson intervals dashed)"),
+        format!("{key} ({unit})"),
+        "success rate",
+        series,
+    );
+    let layout = plot::Layout {
+        panel_width: 720,
+        panel_height: 420,
+        columns: 1,
+    };
+    plot::save_png(path, &[plot::Panel::Line(chart)], &layout)?;
+    Ok(())
+}
