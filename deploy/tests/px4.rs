@@ -521,7 +521,13 @@ fn rate_hz(times: &[f64], from: f64, to: f64) -> f64 {
 
 #[test]
 fn cfmpc_hovers_a_fake_px4_on_cyclone_and_stops_when_odometry_stops() {
-    let seen = fly_fake_px4(&["--px4", "1.16"], &["--release", "1.16"], 2.0, 1.0);
+    // Nose east (the reference heading): holding the first position is an equilibrium.
+    let seen = fly_fake_px4(
+        &["--px4", "1.16"],
+        &["--release", "1.16", "--yaw-deg", "90"],
+        2.0,
+        1.0,
+    );
     assert!(
         seen.heartbeat_before_odometry >= 1,
         "heartbeat from start-up"
@@ -532,7 +538,8 @@ fn cfmpc_hovers_a_fake_px4_on_cyclone_and_stops_when_odometry_stops() {
     let hb = &seen.samples("offboard_control_mode")[0];
     assert_eq!(hb["thrust_and_torque"], true);
     assert_eq!(hb["direct_actuator"], false);
-    // A hovering vehicle without a mission: the motor model's hover thrust, no torque.
+    // A hovering vehicle without a mission: held in closed loop at its position, which for a
+    // vehicle at rest is the motor model's hover thrust and no torque.
     let thrust = seen.samples("vehicle_thrust_setpoint");
     assert!(
         thrust.len() >= 50,
@@ -541,14 +548,14 @@ fn cfmpc_hovers_a_fake_px4_on_cyclone_and_stops_when_odometry_stops() {
     );
     for s in thrust {
         let z = s["xyz"][2].as_f64().unwrap();
-        assert!(close(z, -0.5, 1e-5), "hover thrust {z}");
+        assert!(close(z, -0.5, 1e-3), "hover thrust {z}");
     }
     assert!(seen.samples("vehicle_torque_setpoint").iter().all(|s| {
         s["xyz"]
             .as_array()
             .unwrap()
             .iter()
-            .all(|v| v.as_f64().unwrap().abs() < 1e-6)
+            .all(|v| v.as_f64().unwrap().abs() < 1e-3)
     }));
     assert!(
         seen.samples("vehicle_command").is_empty(),
@@ -824,7 +831,7 @@ fn a_mission_heading_keeps_the_camera_on_the_flight_direction() {
 
 #[test]
 fn a_goal_on_a_ros2_topic_starts_a_mission() {
-    // Hover until the goal (0, 5) ENU arrives at 0.2 s, then tip the nose north.
+    // Hold until the goal (0, 5) ENU arrives at 0.2 s, then tip the nose north.
     let seen = fly_fake_px4(
         &["--px4", "1.16", "--mission-topic", "/goal_pose"],
         &["--release", "1.16", "--goal", "0,5"],
@@ -842,8 +849,8 @@ fn a_goal_on_a_ros2_topic_starts_a_mission() {
         v.iter().sum::<f64>() / v.len() as f64
     };
     assert!(
-        pitch_between(0.0, 0.15).abs() < 1e-6,
-        "hover before the goal"
+        pitch_between(0.0, 0.15).abs() < 5e-3,
+        "holding before the goal: no pitch"
     );
     assert!(pitch_between(0.4, 1.2) < -0.01, "nose down toward the goal");
 }

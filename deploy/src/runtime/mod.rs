@@ -432,6 +432,11 @@ impl Controller {
         let _ = self.nmpc.set_obstacles(&self.obstacles);
     }
 
+    /// Whether a mission or trajectory has been set (otherwise states get the hover command).
+    pub fn has_reference(&self) -> bool {
+        self.reference.is_some()
+    }
+
     /// Starts a straight-line mission at `stamp_ns`.
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
         self.first_guess_at(mission.start);

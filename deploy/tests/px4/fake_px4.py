@@ -12,6 +12,7 @@ Usage: fake_px4.py --release 1.16 [--namespace NS] [--seconds 2] [--silence 1.5]
 """
 import argparse
 import json
+import math
 import sys
 import time
 import types
@@ -202,6 +203,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--north-speed", type=float, default=0.0)
+    ap.add_argument("--yaw-deg", type=float, default=0.0, help="heading (NED yaw: 0 north, 90 east)")
     ap.add_argument("--silence", type=float, default=1.5)
     ap.add_argument("--wait-for-cfmpc", type=float, default=20.0)
     ap.add_argument("--goal", help="X,Y: publish one geometry_msgs/PoseStamped on /goal_pose (reliable) at 0.2 s")
@@ -253,6 +255,8 @@ def main():
     for v in received.values():
         v.clear()
     t0 = time.monotonic()
+    half = math.radians(a.yaw_deg) / 2.0
+    q = [math.cos(half), 0.0, 0.0, math.sin(half)]
     period = 1.0 / a.rate
     k = 0
     status_k = 0
@@ -265,7 +269,7 @@ def main():
             sample_us = int(time.time() * 1e6)
             odom_w.write(VehicleOdometry(
                 timestamp=sample_us, timestamp_sample=sample_us, pose_frame=1,
-                position=[a.north_speed * now, 0.0, -1.5], q=[1.0, 0.0, 0.0, 0.0], velocity_frame=1,
+                position=[a.north_speed * now, 0.0, -1.5], q=q, velocity_frame=1,
                 velocity=[a.north_speed, 0.0, 0.0], angular_velocity=[0.0, 0.0, 0.0],
                 position_variance=[0.0] * 3, orientation_variance=[0.0] * 3, velocity_variance=[0.0] * 3,
                 reset_counter=0, quality=100))

@@ -162,6 +162,25 @@ pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Res
                         odo.state.p, args.mission_speed_mps
                     ),
                 );
+            } else if !controller.has_reference() {
+                // No mission yet: hold the first position in closed loop. Without a reference
+                // the controller answers with the open-loop hover command, which in the
+                // thrust-torque and motors modes leaves a real drone without attitude control.
+                let hold = MissionMsg {
+                    start: odo.state.p,
+                    goal: odo.state.p,
+                    speed_mps: args.mission_speed_mps,
+                    hold_s: 0.0,
+                };
+                controller.set_mission(odo.stamp_ns, hold);
+                log.line(
+                    "hold",
+                    1,
+                    &format!(
+                        "no mission yet: holding {:?} (facing world +x)",
+                        odo.state.p
+                    ),
+                );
             }
             let cmd = controller.on_state(odo.stamp_ns, &odo.state);
             if cmd.status & protocol::status::SOLVED != 0 {
