@@ -7,7 +7,7 @@ use std::net::UdpSocket;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use depthgen_deploy::px4::bridge::{Bridge, CommandMode, Odometry};
-use depthgen_deploy::px4::dds::{self, CompanionLink};
+use depthgen_deploy::px4::dds::{self, CompanionLink, GoalReader};
 use depthgen_deploy::px4::{Release, Topic};
 use depthgen_deploy::runtime::Controller;
 use depthgen_deploy::runtime::protocol::{self, Message, MissionMsg};
@@ -74,16 +74,29 @@ impl Log {
     }
 }
 
+/// The PX4 loop's state: the controller, the offboard policy, the DDS link and what it logs.
+struct Px4Loop<'a> {
+    args: &'a Px4Args,
+    controller: Controller,
+    bridge: Bridge,
+    link: CompanionLink,
+    goals: Option<GoalReader>,
+    log: Log,
+    mission_pending: Option<[f64; 3]>,
+    latest: Option<Odometry>,
+    solve_us: Vec<f32>,
+}
+
 /// Runs the PX4 loop until idle (`--exit-when-idle`) or killed.
-pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Result<(), String> {
+pub fn run(args: &Px4Args, controller: Controller, socket: UdpSocket) -> Result<(), String> {
     let domain = dds::domain_from_env().map_err(|e| e.to_string())?;
     let px4_cfg = controller.config().px4.clone().unwrap_or_default();
     let quad = controller.config().nmpc.quadrotor.clone();
-    let mut bridge = Bridge::new(args.command, px4_cfg, quad, args.engage, args.arm)
+    let bridge = Bridge::new(args.command, px4_cfg, quad, args.engage, args.arm)
         .map_err(|e| format!("config: {e}"))?;
-    let mut link = CompanionLink::open(domain, args.release, &args.namespace, args.command)
+    let link = CompanionLink::open(domain, args.release, &args.namespace, args.command)
         .map_err(|e| e.to_string())?;
-    let mut goals = match &args.mission_topic {
+    let goals = match &args.mission_topic {
         Some(t) => Some(
             link.goal_reader(t)
                 .map_err(|e| format!("--mission-topic: {e}"))?,
@@ -94,142 +107,43 @@ pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Res
     socket
         .set_read_timeout(Some(Duration::from_millis(1)))
         .map_err(|e| e.to_string())?;
+    let mut state = Px4Loop {
+        args,
+        controller,
+        bridge,
+        link,
+        goals,
+        log: Log {
+            lines: Default::default(),
+        },
+        mission_pending: args.mission_to,
+        latest: None,
+        solve_us: Vec::new(),
+    };
     let start = Instant::now();
     let mut last_activity = Instant::now();
     let mut buf = vec![0u8; 65536];
-    let mut log = Log {
-        lines: Default::default(),
-    };
-    let mut mission_pending = args.mission_to;
-    let mut solve_us = Vec::new();
-    let mut latest: Option<Odometry> = None;
     loop {
         let now_s = start.elapsed().as_secs_f64();
-        // Stage 1: what PX4 said.
-        for s in link.status() {
-            bridge.on_status(s);
-        }
-        let mut newest: Option<Odometry> = None;
-        for o in link.odometry() {
+        let (newest, received) = state.read_px4(now_s);
+        if received {
             last_activity = Instant::now();
-            match bridge.on_odometry(&o, now_s) {
-                Ok(odo) => newest = Some(odo),
-                Err(e) => log.line("odometry", 10, &e),
-            }
         }
-        // Stage 2: a goal from the topic, then one control step on the newest state.
-        if let (Some(reader), Some(odo)) = (goals.as_mut(), newest.or(latest)) {
-            for goal in reader.poll() {
-                match goal_point(&goal, odo.state.p[2]) {
-                    Ok(g) => {
-                        let mission = MissionMsg {
-                            start: odo.state.p,
-                            goal: g,
-                            speed_mps: args.mission_speed_mps,
-                            hold_s: 0.0,
-                        };
-                        controller.set_mission(odo.stamp_ns, mission);
-                        log.line(
-                            "mission",
-                            100,
-                            &format!(
-                                "goal from the topic: mission from {:?} to {g:?}",
-                                odo.state.p
-                            ),
-                        );
-                    }
-                    Err(e) => log.line("goal", 10, &e),
-                }
-            }
-        }
-        if newest.is_some() {
-            latest = newest;
-        }
+        state.take_goals(newest);
         if let Some(odo) = newest {
-            if let Some(goal) = mission_pending.take() {
-                let mission = MissionMsg {
-                    start: odo.state.p,
-                    goal,
-                    speed_mps: args.mission_speed_mps,
-                    hold_s: args.mission_hold_s,
-                };
-                controller.set_mission(odo.stamp_ns, mission);
-                log.line(
-                    "mission",
-                    1,
-                    &format!(
-                        "mission from {:?} to {goal:?} at {} m/s",
-                        odo.state.p, args.mission_speed_mps
-                    ),
-                );
-            } else if !controller.has_reference() {
-                // No mission yet: hold the first position in closed loop. Without a reference
-                // the controller answers with the open-loop hover command, which in the
-                // thrust-torque and motors modes leaves a real drone without attitude control.
-                let hold = MissionMsg {
-                    start: odo.state.p,
-                    goal: odo.state.p,
-                    speed_mps: args.mission_speed_mps,
-                    hold_s: 0.0,
-                };
-                controller.set_mission(odo.stamp_ns, hold);
-                log.line(
-                    "hold",
-                    1,
-                    &format!(
-                        "no mission yet: holding {:?} (facing world +x)",
-                        odo.state.p
-                    ),
-                );
-            }
-            let cmd = controller.on_state(odo.stamp_ns, &odo.state);
-            if cmd.status & protocol::status::SOLVED != 0 {
-                solve_us.push(cmd.solve_us);
-            }
-            if cmd.status & protocol::status::HOVER_FALLBACK != 0 {
-                log.line(
-                    "hover",
-                    10,
-                    &format!("hover fallback (status bits {:#x})", cmd.status),
-                );
-            }
-            let next_rates = controller
-                .nmpc()
-                .predicted_states()
-                .get(1)
-                .map(|x| [x[10], x[11], x[12]]);
-            if let Some(sp) = bridge.setpoint(&cmd, next_rates, ros_time_us(), odo.stamp_ns / 1000)
-                && let Err(e) = link.setpoint(sp)
-            {
-                log.line("write", 10, &e.to_string());
-            }
+            state.latest = Some(odo);
+            state.control_step(&odo);
         }
-        // Stage 3: heartbeat, staleness, the commands asked for.
-        if let Some(text) = bridge.check_stale(now_s) {
-            log.line("stale", 100, &text);
-        }
-        if let Some(hb) = bridge.heartbeat_due(now_s, ros_time_us())
-            && let Err(e) = link.heartbeat(hb)
-        {
-            log.line("write", 10, &e.to_string());
-        }
-        for c in bridge.vehicle_commands_due(now_s, ros_time_us()) {
-            log.line(
-                "command",
-                100,
-                &format!(
-                    "vehicle_command {} (param1 {}, param2 {}) to system {}",
-                    c.command, c.param1, c.param2, c.target_system
-                ),
-            );
-            if let Err(e) = link.vehicle_command(c) {
-                log.line("write", 10, &e.to_string());
-            }
-        }
-        // Stage 4: grids, missions, trajectories over UDP.
+        state.keep_offboard(now_s);
+        // Grids, missions, trajectories over UDP.
         if let Ok((n, from)) = socket.recv_from(&mut buf) {
             last_activity = Instant::now();
-            handle_datagram(&mut controller, &buf[..n], &mut log, &from.to_string());
+            handle_datagram(
+                &mut state.controller,
+                &buf[..n],
+                &mut state.log,
+                &from.to_string(),
+            );
         }
         if let Some(idle) = args.exit_when_idle
             && last_activity.elapsed().as_secs_f64() > idle
@@ -237,13 +151,143 @@ pub fn run(args: &Px4Args, mut controller: Controller, socket: UdpSocket) -> Res
             break;
         }
     }
-    bridge.counters.odometry_refused += link.refused;
-    let counters = serde_json::to_string(&bridge.counters).map_err(|e| e.to_string())?;
-    eprintln_quiet(&format!(
-        "cfmpc px4: {}; events {counters}",
-        super::summary(&mut solve_us)
-    ));
-    Ok(())
+    state.finish()
+}
+
+impl Px4Loop<'_> {
+    /// Stage 1: PX4's status and odometry; the newest accepted odometry sample, and whether any
+    /// odometry came at all.
+    fn read_px4(&mut self, now_s: f64) -> (Option<Odometry>, bool) {
+        for s in self.link.status() {
+            self.bridge.on_status(s);
+        }
+        let mut newest = None;
+        let samples = self.link.odometry();
+        let received = !samples.is_empty();
+        for o in samples {
+            match self.bridge.on_odometry(&o, now_s) {
+                Ok(odo) => newest = Some(odo),
+                Err(e) => self.log.line("odometry", 10, &e),
+            }
+        }
+        (newest, received)
+    }
+
+    /// Stage 2: goals from `--mission-topic`, each a line mission from the drone's position.
+    fn take_goals(&mut self, newest: Option<Odometry>) {
+        let (Some(reader), Some(odo)) = (self.goals.as_mut(), newest.or(self.latest)) else {
+            return;
+        };
+        for goal in reader.poll() {
+            match goal_point(&goal, odo.state.p[2]) {
+                Ok(g) => {
+                    let mission = MissionMsg {
+                        start: odo.state.p,
+                        goal: g,
+                        speed_mps: self.args.mission_speed_mps,
+                        hold_s: 0.0,
+                    };
+                    self.controller.set_mission(odo.stamp_ns, mission);
+                    let text = format!(
+                        "goal from the topic: mission from {:?} to {g:?}",
+                        odo.state.p
+                    );
+                    self.log.line("mission", 100, &text);
+                }
+                Err(e) => self.log.line("goal", 10, &e),
+            }
+        }
+    }
+
+    /// `--mission-to` at the first odometry; otherwise, without any reference, a hold of the
+    /// first position in closed loop. (Without a reference the controller answers with the
+    /// open-loop hover command, which in the thrust-torque and motors modes leaves a real drone
+    /// without attitude control.)
+    fn ensure_reference(&mut self, odo: &Odometry) {
+        let p = odo.state.p;
+        let (goal, hold_s, text) = if let Some(goal) = self.mission_pending.take() {
+            let text = format!(
+                "mission from {p:?} to {goal:?} at {} m/s",
+                self.args.mission_speed_mps
+            );
+            (goal, self.args.mission_hold_s, text)
+        } else if !self.controller.has_reference() {
+            (
+                p,
+                0.0,
+                format!("no mission yet: holding {p:?} (facing world +x)"),
+            )
+        } else {
+            return;
+        };
+        let mission = MissionMsg {
+            start: p,
+            goal,
+            speed_mps: self.args.mission_speed_mps,
+            hold_s,
+        };
+        self.controller.set_mission(odo.stamp_ns, mission);
+        self.log.line("mission", 1, &text);
+    }
+
+    /// Stage 3: one SQP-RTI step on the newest state, its command to PX4.
+    fn control_step(&mut self, odo: &Odometry) {
+        self.ensure_reference(odo);
+        let cmd = self.controller.on_state(odo.stamp_ns, &odo.state);
+        if cmd.status & protocol::status::SOLVED != 0 {
+            self.solve_us.push(cmd.solve_us);
+        }
+        if cmd.status & protocol::status::HOVER_FALLBACK != 0 {
+            let text = format!("hover fallback (status bits {:#x})", cmd.status);
+            self.log.line("hover", 10, &text);
+        }
+        let next_rates = self
+            .controller
+            .nmpc()
+            .predicted_states()
+            .get(1)
+            .map(|x| [x[10], x[11], x[12]]);
+        if let Some(sp) = self
+            .bridge
+            .setpoint(&cmd, next_rates, ros_time_us(), odo.stamp_ns / 1000)
+            && let Err(e) = self.link.setpoint(sp)
+        {
+            self.log.line("write", 10, &e.to_string());
+        }
+    }
+
+    /// Stage 4: staleness, the heartbeat, the vehicle commands asked for.
+    fn keep_offboard(&mut self, now_s: f64) {
+        if let Some(text) = self.bridge.check_stale(now_s) {
+            self.log.line("stale", 100, &text);
+        }
+        if let Some(hb) = self.bridge.heartbeat_due(now_s, ros_time_us())
+            && let Err(e) = self.link.heartbeat(hb)
+        {
+            self.log.line("write", 10, &e.to_string());
+        }
+        for c in self.bridge.vehicle_commands_due(now_s, ros_time_us()) {
+            let text = format!(
+                "vehicle_command {} (param1 {}, param2 {}) to system {}",
+                c.command, c.param1, c.param2, c.target_system
+            );
+            self.log.line("command", 100, &text);
+            if let Err(e) = self.link.vehicle_command(c) {
+                self.log.line("write", 10, &e.to_string());
+            }
+        }
+    }
+
+    /// The timing summary and the event counters, on stderr.
+    fn finish(mut self) -> Result<(), String> {
+        self.bridge.counters.odometry_refused += self.link.refused;
+        let counters = serde_json::to_string(&self.bridge.counters).map_err(|e| e.to_string())?;
+        eprintln_quiet(&format!(
+            "cfmpc px4: {}; events {counters}",
+            super::summary(&mut self.solve_us)
+        ));
+        Ok(())
+    }
 }
 
 fn announce(args: &Px4Args, domain: u16) {
