@@ -478,16 +478,8 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
     if let Some(curve) = &args.curve {
         return run_curve(&cfg, args, curve);
     }
-    let modes = args
-        .compare
-        .clone()
-        .unwrap_or_else(|| vec![args.perception.clone()]);
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating --out {}", args.out.display()))?;
-    let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
-    let flights = fly_all(&cfg, args, args.seed, &modes, Some(&args.out), &bar)?;
-    bar.finish_and_clear();
-    let report = report::write_report(&args.out, &cfg, (args.seed, args.worlds), &modes, &flights)?;
+    let modes = flown_modes(args);
+    let report = fly_into(&args.out, &cfg, args, &modes, "")?;
     if !args.quiet {
         use std::io::Write as _;
         let mut stdout = std::io::stdout().lock();
@@ -495,6 +487,36 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
         let _ = writeln!(stdout, "{}", serde_json::to_string(&report.timing)?);
     }
     Ok(())
+}
+
+/// The modes a command flies: `--compare`, or `--perception` alone.
+fn flown_modes(args: &FlyArgs) -> Vec<PerceptionMode> {
+    args.compare
+        .clone()
+        .unwrap_or_else(|| vec![args.perception.clone()])
+}
+
+/// Every mode of `modes` on `--seed`'s worlds with `cfg`, into `dir` with its report
+/// (`label` on the progress bar).
+fn fly_into(
+    dir: &Path,
+    cfg: &FlyConfig,
+    args: &FlyArgs,
+    modes: &[PerceptionMode],
+    label: &str,
+) -> anyhow::Result<report::Report> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
+    bar.set_message(label.to_string());
+    let flights = fly_all(cfg, args, args.seed, modes, Some(dir), &bar)?;
+    bar.finish_and_clear();
+    Ok(report::write_report(
+        dir,
+        cfg,
+        (args.seed, args.worlds),
+        modes,
+        &flights,
+    )?)
 }
 
 /// `--curve spacing=a,b,c` / `speed=a,b,c`: every mode at each value on `--seed`'s worlds,
@@ -524,10 +546,7 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
             .map_err(|e| anyhow::anyhow!("--curve {key}={value}: {e}"))?;
         configs.push((value, c));
     }
-    let modes = args
-        .compare
-        .clone()
-        .unwrap_or_else(|| vec![args.perception.clone()]);
+    let modes = flown_modes(args);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
     let mut points = Vec::new();
@@ -535,12 +554,7 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
         let dir = args.out.join(format!("{key}-{value}"));
         let summary = dir.join("summary.json");
         if !summary.exists() {
-            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
-            bar.set_message(format!("{key} {value}"));
-            let flights = fly_all(c, args, args.seed, &modes, Some(&dir), &bar)?;
-            bar.finish_and_clear();
-            report::write_report(&dir, c, (args.seed, args.worlds), &modes, &flights)?;
+            fly_into(&dir, c, args, &modes, &format!("{key} {value}"))?;
         }
         let s: serde_json::Value = serde_json::from_slice(
             &std::fs::read(&summary).with_context(|| format!("reading {}", summary.display()))?,

@@ -275,7 +275,8 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
             &round.join("tuning"),
             k,
         ));
-        steps.push(record_step(recipe, args, &perception, &round, &recorded, k));
+        let rec = Recording::round(recipe, args, &round, k);
+        steps.push(record_step(recipe, args, &perception, &rec, &recorded));
         steps.extend(features_step(
             recipe,
             args,
@@ -285,15 +286,8 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
         datasets.push(recorded);
         if let Some(dense) = recipe.rounds.dense.as_ref().filter(|d| k >= d.from_round) {
             let recorded = round.join("dense-data");
-            steps.push(dense_record_step(
-                recipe,
-                args,
-                &perception,
-                &round,
-                &recorded,
-                k,
-                dense,
-            ));
+            let rec = Recording::dense(args, &round, k, dense);
+            steps.push(record_step(recipe, args, &perception, &rec, &recorded));
             steps.extend(features_step(
                 recipe,
                 args,
@@ -540,54 +534,55 @@ fn tuning_step(recipe: &Recipe, args: &RecipeArgs, perception: &str, out: &Path,
     }
 }
 
-/// Round `k`'s flights of the current model on its own tuning worlds, recorded.
+/// One set of recorded flights of a round: its step name, flights folder, worlds and spacing.
+struct Recording {
+    name: String,
+    flights: PathBuf,
+    seed: u64,
+    worlds: u32,
+    /// Another spacing than `rounds.spacing_m` (the dense flights).
+    spacing_m: Option<f64>,
+}
+
+impl Recording {
+    /// Round `k`'s flights on its own tuning worlds.
+    fn round(recipe: &Recipe, args: &RecipeArgs, round: &Path, k: u32) -> Self {
+        Self {
+            name: format!("record-round-{k}"),
+            flights: round.join("flights"),
+            seed: round_seed(args.seed, k),
+            worlds: recipe.rounds.worlds,
+            spacing_m: None,
+        }
+    }
+
+    /// Round `k`'s denser flights (`[rounds.dense]`).
+    fn dense(args: &RecipeArgs, round: &Path, k: u32, dense: &Dense) -> Self {
+        Self {
+            name: format!("record-dense-{k}"),
+            flights: round.join("dense-flights"),
+            seed: dense_seed(args.seed, k),
+            worlds: dense.worlds,
+            spacing_m: Some(dense.spacing_m),
+        }
+    }
+}
+
+/// The current model's flights of `rec`, recorded into `recorded`.
 fn record_step(
     recipe: &Recipe,
     args: &RecipeArgs,
     perception: &str,
-    round: &Path,
+    rec: &Recording,
     recorded: &Path,
-    k: u32,
 ) -> Step {
-    let mut argv = fly_argv(
-        recipe,
-        args,
-        perception,
-        &round.join("flights"),
-        round_seed(args.seed, k),
-        recipe.rounds.worlds,
-    );
-    argv.extend(["--record".into(), s(recorded)]);
-    Step {
-        name: format!("record-round-{k}"),
-        argv,
-        output: recorded.join("manifest.json"),
-        run_dir: None,
+    let mut argv = fly_argv(recipe, args, perception, &rec.flights, rec.seed, rec.worlds);
+    if let Some(spacing) = rec.spacing_m {
+        set_flag(&mut argv, "--spacing", &spacing.to_string());
     }
-}
-
-/// Round `k`'s denser flights of the current model, recorded (`[rounds.dense]`).
-fn dense_record_step(
-    recipe: &Recipe,
-    args: &RecipeArgs,
-    perception: &str,
-    round: &Path,
-    recorded: &Path,
-    k: u32,
-    dense: &Dense,
-) -> Step {
-    let mut argv = fly_argv(
-        recipe,
-        args,
-        perception,
-        &round.join("dense-flights"),
-        dense_seed(args.seed, k),
-        dense.worlds,
-    );
-    set_flag(&mut argv, "--spacing", &dense.spacing_m.to_string());
     argv.extend(["--record".into(), s(recorded)]);
     Step {
-        name: format!("record-dense-{k}"),
+        name: rec.name.clone(),
         argv,
         output: recorded.join("manifest.json"),
         run_dir: None,
