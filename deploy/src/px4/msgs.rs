@@ -34,95 +34,65 @@ impl VehicleOdometry {
     pub const VELOCITY_FRAME_BODY_FRD: u8 = 3;
 }
 
-/// `px4_msgs/msg/VehicleStatus` of PX4 1.15 (with the two avoidance flags).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct VehicleStatusV15 {
-    pub timestamp: u64,
-    pub armed_time: u64,
-    pub takeoff_time: u64,
-    pub arming_state: u8,
-    pub latest_arming_reason: u8,
-    pub latest_disarming_reason: u8,
-    pub nav_state_timestamp: u64,
-    pub nav_state_user_intention: u8,
-    pub nav_state: u8,
-    pub executor_in_charge: u8,
-    pub valid_nav_states_mask: u32,
-    pub can_set_nav_states_mask: u32,
-    pub failure_detector_status: u16,
-    pub hil_state: u8,
-    pub vehicle_type: u8,
-    pub failsafe: bool,
-    pub failsafe_and_user_took_over: bool,
-    pub failsafe_defer_state: u8,
-    pub gcs_connection_lost: bool,
-    pub gcs_connection_lost_counter: u8,
-    pub high_latency_data_link_lost: bool,
-    pub is_vtol: bool,
-    pub is_vtol_tailsitter: bool,
-    pub in_transition_mode: bool,
-    pub in_transition_to_fw: bool,
-    pub system_type: u8,
-    pub system_id: u8,
-    pub component_id: u8,
-    pub safety_button_available: bool,
-    pub safety_off: bool,
-    pub power_input_valid: bool,
-    pub usb_connected: bool,
-    pub open_drone_id_system_present: bool,
-    pub open_drone_id_system_healthy: bool,
-    pub parachute_system_present: bool,
-    pub parachute_system_healthy: bool,
-    pub avoidance_system_required: bool,
-    pub avoidance_system_valid: bool,
-    pub rc_calibration_in_progress: bool,
-    pub calibration_enabled: bool,
-    pub pre_flight_checks_pass: bool,
+/// `px4_msgs/msg/VehicleStatus` in one release's layout: the fields in `.msg` order, with the
+/// release's extra flags between `parachute_system_healthy` and `rc_calibration_in_progress`.
+macro_rules! vehicle_status {
+    ($(#[$doc:meta])* $name:ident { $($extra:ident),* }) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+        pub struct $name {
+            pub timestamp: u64,
+            pub armed_time: u64,
+            pub takeoff_time: u64,
+            pub arming_state: u8,
+            pub latest_arming_reason: u8,
+            pub latest_disarming_reason: u8,
+            pub nav_state_timestamp: u64,
+            pub nav_state_user_intention: u8,
+            pub nav_state: u8,
+            pub executor_in_charge: u8,
+            pub valid_nav_states_mask: u32,
+            pub can_set_nav_states_mask: u32,
+            pub failure_detector_status: u16,
+            pub hil_state: u8,
+            pub vehicle_type: u8,
+            pub failsafe: bool,
+            pub failsafe_and_user_took_over: bool,
+            pub failsafe_defer_state: u8,
+            pub gcs_connection_lost: bool,
+            pub gcs_connection_lost_counter: u8,
+            pub high_latency_data_link_lost: bool,
+            pub is_vtol: bool,
+            pub is_vtol_tailsitter: bool,
+            pub in_transition_mode: bool,
+            pub in_transition_to_fw: bool,
+            pub system_type: u8,
+            pub system_id: u8,
+            pub component_id: u8,
+            pub safety_button_available: bool,
+            pub safety_off: bool,
+            pub power_input_valid: bool,
+            pub usb_connected: bool,
+            pub open_drone_id_system_present: bool,
+            pub open_drone_id_system_healthy: bool,
+            pub parachute_system_present: bool,
+            pub parachute_system_healthy: bool,
+            $(pub $extra: bool,)*
+            pub rc_calibration_in_progress: bool,
+            pub calibration_enabled: bool,
+            pub pre_flight_checks_pass: bool,
+        }
+    };
 }
 
-/// `px4_msgs/msg/VehicleStatus` of PX4 1.16 and 1.17 (message version 1).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct VehicleStatusV16 {
-    pub timestamp: u64,
-    pub armed_time: u64,
-    pub takeoff_time: u64,
-    pub arming_state: u8,
-    pub latest_arming_reason: u8,
-    pub latest_disarming_reason: u8,
-    pub nav_state_timestamp: u64,
-    pub nav_state_user_intention: u8,
-    pub nav_state: u8,
-    pub executor_in_charge: u8,
-    pub valid_nav_states_mask: u32,
-    pub can_set_nav_states_mask: u32,
-    pub failure_detector_status: u16,
-    pub hil_state: u8,
-    pub vehicle_type: u8,
-    pub failsafe: bool,
-    pub failsafe_and_user_took_over: bool,
-    pub failsafe_defer_state: u8,
-    pub gcs_connection_lost: bool,
-    pub gcs_connection_lost_counter: u8,
-    pub high_latency_data_link_lost: bool,
-    pub is_vtol: bool,
-    pub is_vtol_tailsitter: bool,
-    pub in_transition_mode: bool,
-    pub in_transition_to_fw: bool,
-    pub system_type: u8,
-    pub system_id: u8,
-    pub component_id: u8,
-    pub safety_button_available: bool,
-    pub safety_off: bool,
-    pub power_input_valid: bool,
-    pub usb_connected: bool,
-    pub open_drone_id_system_present: bool,
-    pub open_drone_id_system_healthy: bool,
-    pub parachute_system_present: bool,
-    pub parachute_system_healthy: bool,
-    pub rc_calibration_in_progress: bool,
-    pub calibration_enabled: bool,
-    pub pre_flight_checks_pass: bool,
-}
+vehicle_status!(
+    /// `px4_msgs/msg/VehicleStatus` of PX4 1.15 (with the two avoidance flags).
+    VehicleStatusV15 { avoidance_system_required, avoidance_system_valid }
+);
+vehicle_status!(
+    /// `px4_msgs/msg/VehicleStatus` of PX4 1.16 and 1.17 (message version 1).
+    VehicleStatusV16 {}
+);
 
 /// What cfmpc reads of a `VehicleStatus`, the same for every release.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
