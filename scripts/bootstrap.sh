@@ -27,7 +27,7 @@ if [ "${#missing[@]}" -gt 0 ]; then
     case "$p" in
       python3) command -v python3 >/dev/null || filtered+=("$p") ;;
       python3-pip) python3 -m pip --version >/dev/null 2>&1 || filtered+=("$p") ;;
-      python3-venv) python3 -m venv --help >/dev/null 2>&1 || filtered+=("$p") ;;
+      python3-venv) python3 -c "import ensurepip, venv" >/dev/null 2>&1 || filtered+=("$p") ;;
       gcc|g++|make) command -v "$p" >/dev/null || filtered+=("$p") ;;
       *) filtered+=("$p") ;;
     esac
