@@ -77,7 +77,7 @@ fn encoder_bench() -> anyhow::Result<()> {
     let threads = rayon::current_num_threads();
     let gflop_per_image = vits14_flops(h, w) / 1e9;
     let gflops = gflop_per_image * BATCH as f64 / batch_s;
-    let peak = depthgen_train::peak::fma_peak_gflops(threads, 3);
+    let peak = depthgen_train::peak::fma_peak(threads, 3);
     outln!(
         "{}",
         serde_json::json!({
@@ -86,7 +86,9 @@ fn encoder_bench() -> anyhow::Result<()> {
             "batch": BATCH, "ms_per_batch": batch_s * 1e3,
             "images_per_s": BATCH as f64 / batch_s,
             "gflop_per_image": gflop_per_image, "gflops_per_s": gflops,
-            "fma_peak_gflops_per_s": peak, "of_fma_peak": peak.map(|p| gflops / p),
+            "fma_peak_gflops_per_s": peak.map(|p| p.gflops),
+            "fma_peak_isa": peak.map(|p| p.isa.name()),
+            "of_fma_peak": peak.map(|p| gflops / p.gflops),
             "anchor": format!("benches/anchors/run.sh ort {h}x{w} {BATCH}"),
             "anchor_pytorch": format!("benches/anchors/run.sh encoder {h}x{w} {BATCH}"),
             "target": "1.2x the onnxruntime anchor's images_per_s",

@@ -57,19 +57,18 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-/// The FMA peak on one thread and on all of rayon's.
+/// The FMA peak of each vector width the CPU has, on one thread and on all of rayon's.
 fn fma_peak(c: &mut Criterion) {
-    if !depthgen_train::peak::available() {
-        return;
-    }
+    use depthgen_train::peak::FmaIsa;
     let mut group = c.benchmark_group("machine/fma_peak");
     group.sample_size(10);
-    for threads in [1, rayon::current_num_threads()] {
-        let flops = depthgen_train::peak::FLOPS_PER_RUN * threads as u64;
-        group.throughput(Throughput::Elements(flops));
-        group.bench_function(format!("threads{threads}"), |b| {
-            b.iter(|| depthgen_train::peak::fma_runs(threads));
-        });
+    for isa in FmaIsa::available() {
+        for threads in [1, rayon::current_num_threads()] {
+            group.throughput(Throughput::Elements(isa.flops_per_run() * threads as u64));
+            group.bench_function(format!("{}-lanes/threads{threads}", isa.lanes()), |b| {
+                b.iter(|| depthgen_train::peak::fma_runs(isa, threads));
+            });
+        }
     }
     group.finish();
 }
