@@ -1251,13 +1251,49 @@ fn verify_encoder(
     let out = model.run(&[(&in_shape, &input)])?;
     let features = out.into_iter().next().map(|(_, v)| v).unwrap_or_default();
     let e = max_abs_diff(&features, &recorded);
+    let path = files.dir.join(&enc.file);
     if e.is_nan() || e > FEATURE_TOLERANCE {
         return Err(file_error(
-            &files.dir.join(&enc.file),
+            &path,
             format!("features differ from the recorded ones by {e}"),
         ));
     }
+    reads_its_input(&model, (&in_shape, &input), 0, &features, &path)?;
     Ok(e)
+}
+
+/// Smallest change of a graph's output between the test input and the same values reversed
+/// (every axis at once) that counts as reading the input. A trained network's outputs move by
+/// orders of magnitude more; a graph of constants, or one that multiplies its input by zero,
+/// moves by exactly nothing.
+const INPUT_RESPONSE_MIN: f32 = 1e-5;
+
+/// Refuses a graph whose output `output` (`seen` on the test input) does not change when the
+/// test input is reversed: it ignores its input, whatever its ops and parameters say.
+fn reads_its_input(
+    model: &OnnxModel,
+    (shape, input): (&[usize], &[f32]),
+    output: usize,
+    seen: &[f32],
+    path: &Path,
+) -> Result<(), ExportError> {
+    let reversed: Vec<f32> = input.iter().rev().copied().collect();
+    let outputs = model.run(&[(shape, &reversed)])?;
+    let other = outputs
+        .get(output)
+        .map(|(_, v)| v.as_slice())
+        .unwrap_or_default();
+    let change = max_abs_diff(seen, other);
+    if change.is_nan() || change < INPUT_RESPONSE_MIN {
+        return Err(file_error(
+            path,
+            format!(
+                "output {output} does not change with the input ({change} between the test \
+                 input and the same values reversed): a graph that ignores its input"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The decoder graph in tract on the test input against the recorded grid.
@@ -1278,11 +1314,57 @@ fn verify_decoder(
         .map(|(_, v)| v.clone())
         .ok_or_else(|| files.bundle_error("decoder.onnx has no grid output".into()))?;
     let grid_error_m = max_abs_diff(&grid, &test.expected_grid);
+    let path = files.dir.join(&dec.file);
     if grid_error_m.is_nan() || grid_error_m > GRID_TOLERANCE_M {
         return Err(file_error(
-            &files.dir.join(&dec.file),
+            &path,
             format!("grid differs from the recorded one by {grid_error_m} m"),
         ));
     }
+    let grid_at = dec
+        .outputs
+        .iter()
+        .position(|b| b.name == crate::decoder::GRID_OUTPUT)
+        .unwrap_or_default();
+    reads_its_input(&model, (&in_shape, &input), grid_at, &grid, &path)?;
     Ok(grid_error_m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::{Elem, GraphBuilder};
+
+    /// y = x * scale + offset over a [1, 2, 3] input, as an ONNX graph in tract.
+    fn affine_graph(scale: f32) -> OnnxModel {
+        let mut g = GraphBuilder::new("affine");
+        let x = g.input("x", Elem::F32, &[1, 2, 3]);
+        let s = g.scalar("scale", scale).unwrap();
+        let offset = g
+            .constant("offset", &[1, 2, 3], &[0.5, 1.0, 2.0, 3.0, 4.0, 5.0], true)
+            .unwrap();
+        let scaled = g.op("Mul", "scaled", &[&x, &s], &[]);
+        let y = g.op("Add", "y", &[&scaled, &offset], &[]);
+        g.output(&y, Elem::F32, &[1, 2, 3]);
+        OnnxModel::load(&g.finish("test").bytes, "graph.onnx").unwrap()
+    }
+
+    #[test]
+    fn a_graph_that_multiplies_its_input_by_zero_is_refused() {
+        let input = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6];
+        let shape = [1, 2, 3];
+        for (scale, reads) in [(0.0, false), (1e-3, true), (1.0, true)] {
+            let model = affine_graph(scale);
+            let seen = model.run(&[(&shape, &input)]).unwrap().remove(0).1;
+            let got = reads_its_input(&model, (&shape, &input), 0, &seen, Path::new("d.onnx"));
+            assert_eq!(got.is_ok(), reads, "scale {scale}: {got:?}");
+            if let Err(e) = got {
+                let msg = e.to_string();
+                assert!(
+                    msg.contains("d.onnx") && msg.contains("ignores its input"),
+                    "{msg}"
+                );
+            }
+        }
+    }
 }

@@ -12,7 +12,56 @@ pub type Output = (Vec<usize>, Vec<f32>);
 #[derive(Debug)]
 pub struct OnnxModel {
     plan: Arc<TypedRunnableModel>,
-    inputs: usize,
+    /// The file the graph came from, for errors.
+    what: String,
+    inputs: Vec<Binding>,
+}
+
+/// A graph input: its name and its declared shape (`None`: a symbolic dimension).
+#[derive(Debug, Clone, PartialEq)]
+struct Binding {
+    name: String,
+    shape: Vec<Option<usize>>,
+}
+
+impl Binding {
+    fn accepts(&self, shape: &[usize]) -> bool {
+        self.shape.len() == shape.len()
+            && self
+                .shape
+                .iter()
+                .zip(shape)
+                .all(|(want, got)| want.is_none_or(|w| w == *got))
+    }
+
+    fn declared(&self) -> String {
+        let dims: Vec<String> = self
+            .shape
+            .iter()
+            .map(|d| d.map_or("?".to_owned(), |d| d.to_string()))
+            .collect();
+        format!("[{}]", dims.join(", "))
+    }
+}
+
+/// The inputs of an optimised model, in binding order.
+fn bindings(model: &TypedModel) -> Result<Vec<Binding>, TractError> {
+    model
+        .input_outlets()?
+        .iter()
+        .map(|outlet| {
+            let fact = model.outlet_fact(*outlet)?;
+            let shape = fact
+                .shape
+                .iter()
+                .map(|d| d.to_i64().ok().and_then(|d| usize::try_from(d).ok()))
+                .collect();
+            Ok(Binding {
+                name: model.node(outlet.node).name.clone(),
+                shape,
+            })
+        })
+        .collect()
 }
 
 fn tract_error(context: &str) -> impl Fn(TractError) -> ExportError + '_ {
@@ -25,42 +74,79 @@ impl OnnxModel {
         let model = tract_onnx::onnx()
             .model_for_read(&mut &bytes[..])
             .map_err(tract_error(what))?;
-        let inputs = model.inputs.len();
         let plan = model
             .into_optimized()
             .and_then(IntoRunnable::into_runnable)
             .map_err(tract_error(what))?;
-        Ok(Self { plan, inputs })
+        let inputs = bindings(plan.model()).map_err(tract_error(what))?;
+        Ok(Self {
+            plan,
+            what: what.to_owned(),
+            inputs,
+        })
     }
 
     /// Runs the model on f32 inputs (shape, values) in binding order; returns every output as
-    /// (shape, values).
+    /// (shape, values). An input of another shape than the graph declares is refused naming
+    /// the file, the binding and both shapes.
     pub fn run(&self, inputs: &[(&[usize], &[f32])]) -> Result<Vec<Output>, ExportError> {
-        if inputs.len() != self.inputs {
-            return Err(ExportError::Tract(format!(
-                "{} inputs given, the model has {}",
-                inputs.len(),
-                self.inputs
-            )));
-        }
+        self.check_inputs(inputs)?;
         let tensors: TVec<TValue> = inputs
             .iter()
             .map(|(shape, values)| {
                 tract_ndarray::ArrayD::from_shape_vec(shape.to_vec(), values.to_vec())
                     .map(|a| Tensor::from(a).into_tvalue())
-                    .map_err(|e| ExportError::Tract(format!("input of shape {shape:?}: {e}")))
+                    .map_err(|e| {
+                        ExportError::Tract(format!("{}: input of shape {shape:?}: {e}", self.what))
+                    })
             })
             .collect::<Result<_, _>>()?;
-        let outputs = self.plan.run(tensors).map_err(tract_error("run"))?;
+        let outputs = self
+            .plan
+            .run(tensors)
+            .map_err(|e| ExportError::Tract(format!("{}: running the graph: {e:#}", self.what)))?;
         outputs
             .iter()
             .map(|t| {
-                let view = t
-                    .to_plain_array_view::<f32>()
-                    .map_err(tract_error("output"))?;
+                let view = t.to_plain_array_view::<f32>().map_err(|e| {
+                    ExportError::Tract(format!("{}: output is not f32: {e:#}", self.what))
+                })?;
                 Ok((view.shape().to_vec(), view.iter().copied().collect()))
             })
             .collect()
+    }
+
+    /// The declared input shapes, e.g. `input [1, 136, 240, 3]`, for messages.
+    pub fn describe_inputs(&self) -> String {
+        let each: Vec<String> = self
+            .inputs
+            .iter()
+            .map(|b| format!("'{}' {}", b.name, b.declared()))
+            .collect();
+        each.join(", ")
+    }
+
+    fn check_inputs(&self, inputs: &[(&[usize], &[f32])]) -> Result<(), ExportError> {
+        if inputs.len() != self.inputs.len() {
+            return Err(ExportError::Tract(format!(
+                "{}: {} inputs given, the graph has {} ({})",
+                self.what,
+                inputs.len(),
+                self.inputs.len(),
+                self.describe_inputs()
+            )));
+        }
+        for (i, ((shape, _), binding)) in inputs.iter().zip(&self.inputs).enumerate() {
+            if !binding.accepts(shape) {
+                return Err(ExportError::Tract(format!(
+                    "{}: input '{}' (binding {i}) is {shape:?}, the graph declares {}",
+                    self.what,
+                    binding.name,
+                    binding.declared()
+                )));
+            }
+        }
+        Ok(())
     }
 }
 

@@ -182,6 +182,43 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
     }
 }
 
+#[test]
+fn an_input_of_another_shape_is_refused_naming_the_graph_and_the_binding() {
+    let shape = ModelShape {
+        decoder: DecoderKind::Depthwise,
+        encoder: EncoderKind::Scratch,
+        history: 2,
+        feature_channels: SCRATCH_CHANNELS,
+        feature_hw: (5, 9),
+        bins: 8,
+        grid: (4, 7),
+    };
+    let (_, tensors) = trained_like(&shape, 3);
+    let graph = decoder_graph(&run_config(shape), &tensors).unwrap();
+    let onnx = OnnxModel::load(&graph.bytes, "decoder.onnx").unwrap();
+    let binding = graph.inputs[0].name.clone();
+    // A camera of another size (what a bundle for another camera meets): 48 x 80 for 40 x 72.
+    let other = [2, 3, 48, 80];
+    let x = random_input(other.iter().product(), 1);
+    let e = onnx.run(&[(&other, &x)]).unwrap_err().to_string();
+    for needle in [
+        "decoder.onnx",
+        binding.as_str(),
+        "[2, 3, 48, 80]",
+        "[2, 3, 40, 72]",
+    ] {
+        assert!(e.contains(needle), "{needle} missing from: {e}");
+    }
+    assert!(!e.contains("Clashing"), "{e}");
+    // A wrong count of inputs names the graph's bindings too.
+    let e = onnx.run(&[]).unwrap_err().to_string();
+    assert!(e.contains("decoder.onnx") && e.contains(&binding), "{e}");
+    // The declared shape still runs.
+    let fine = [2, 3, 40, 72];
+    let x = random_input(fine.iter().product(), 2);
+    assert_eq!(onnx.run(&[(&fine, &x)]).unwrap().len(), 2);
+}
+
 fn reduced_encoder() -> Encoder {
     let cfg = EncoderConfig {
         version: Version::V2,
