@@ -273,3 +273,90 @@ fn the_bench_command_prints_the_import_figures() {
     let third: serde_json::Value = serde_json::from_str(ok(&other).trim()).unwrap();
     assert_eq!(third["synthetic_reused"], false);
 }
+
+/// Raw depth with holes is counted per frame in the record (hand-made shares: a quarter of the
+/// columns at 0, half the rows negative); a frame with no valid pixel at all (NaN everywhere,
+/// as a `rawDepths` of the wrong sign or units reads) is refused naming it, and nothing is left.
+#[test]
+fn missing_depth_is_counted_per_frame_and_a_frame_without_any_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames: Vec<(Vec<u8>, Vec<f32>)> =
+        (0..4).map(|i| synthetic_frame(W, H, i, false)).collect();
+    assert!(
+        frames
+            .iter()
+            .all(|f| f.1.iter().all(|d| d.is_finite() && *d > 0.0))
+    );
+    let mut raw: Vec<Vec<f32>> = frames.iter().map(|f| f.1.clone()).collect();
+    for r in 0..H {
+        raw[0][r * W..r * W + W / 4].fill(0.0);
+    }
+    raw[2][..(H / 2) * W].fill(-1.0);
+    raw[3].fill(f32::NAN);
+    let set = |raw: Vec<Vec<f32>>| LabeledFrames {
+        width: W,
+        height: H,
+        rgb: frames.iter().map(|f| f.0.clone()).collect(),
+        depths: frames.iter().map(|f| f.1.clone()).collect(),
+        raw_depths: raw,
+        scenes: ["room_0000", "room_0000", "room_0001", "room_0001"]
+            .map(String::from)
+            .to_vec(),
+    };
+    let mat = dir.path().join("nyu_depth_v2_labeled.mat");
+    let splits = dir.path().join("splits.mat");
+    write_v5_mat(
+        &splits,
+        &[("trainNdxs", &[1.0, 2.0]), ("testNdxs", &[3.0, 4.0])],
+    )
+    .unwrap();
+    let out = dir.path().join("o");
+    let args = [
+        "import",
+        "nyu-labeled",
+        mat.to_str().unwrap(),
+        "--splits",
+        splits.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+
+    write_labeled_mat(&mat, &set(raw.clone()), true).unwrap();
+    let o = run(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    let pixels = format!("none of its {} pixels has depth", W * H);
+    assert!(
+        err.contains("nyu_depth_v2_labeled.mat#4") && err.contains(&pixels),
+        "{err}"
+    );
+    assert!(!out.join("manifest.json").exists());
+
+    raw[3] = frames[3].1.clone();
+    write_labeled_mat(&mat, &set(raw), true).unwrap();
+    let stdout = ok(&args);
+    assert!(
+        stdout.contains("depth missing in 18.8% of the pixels (worst scene: room_0001, 25.0%"),
+        "{stdout}"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let shares: Vec<(String, Vec<f64>)> = manifest["sequences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            let import = &s["record"]["import"];
+            let shares = import["missing_depth"].as_array().unwrap();
+            let shares = shares.iter().map(|v| v.as_f64().unwrap()).collect();
+            (import["scene"].as_str().unwrap().to_owned(), shares)
+        })
+        .collect();
+    assert_eq!(
+        shares,
+        [
+            ("room_0000".to_owned(), vec![0.25, 0.0]),
+            ("room_0001".to_owned(), vec![0.5, 0.0])
+        ]
+    );
+}

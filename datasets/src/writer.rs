@@ -182,8 +182,14 @@ impl Write for HashedFile {
     }
 }
 
+/// An MCAP writer's error on `path`: the OS error itself where there is one (a full disk reads
+/// "No space left on device", not the mcap crate's "I/O error from writing, or reading a
+/// compression stream").
 fn mcap_err(path: &Path, e: mcap::McapError) -> DatasetError {
-    DatasetError::invalid(path, format!("writing MCAP: {e}"))
+    match e {
+        mcap::McapError::Io(io) => DatasetError::io(path, io),
+        e => DatasetError::invalid(path, format!("writing MCAP: {e}")),
+    }
 }
 
 impl SequenceWriter {
@@ -881,6 +887,19 @@ fn collision_annotations(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_full_disk_is_named_with_the_file() {
+        let full = std::io::Error::from_raw_os_error(28);
+        let e = super::mcap_err(Path::new("out/seq-00003.mcap"), mcap::McapError::Io(full));
+        let msg = e.to_string();
+        assert!(msg.starts_with("out/seq-00003.mcap: "), "{msg}");
+        assert!(
+            msg.to_lowercase().contains("no space left on device"),
+            "{msg}"
+        );
+        assert!(!msg.contains("compression stream"), "{msg}");
+    }
+
     use super::*;
     use prost::Message;
 

@@ -335,8 +335,39 @@ fn run_import(source: &dyn FrameSource, common: &CommonArgs) -> anyhow::Result<(
             started.elapsed().as_secs_f64(),
             common.out.join("manifest.json").display()
         );
+        if let Some(line) = missing_depth_line(m) {
+            outln!("{line}");
+        }
     }
     Ok(())
+}
+
+/// "depth missing in 12.3% of the pixels (worst scene: kitchen_0001, 31.0%)", from the records.
+fn missing_depth_line(m: &depthgen_datasets::Manifest) -> Option<String> {
+    let scenes: Vec<(&str, f64, usize)> = m
+        .sequences
+        .iter()
+        .filter_map(|s| s.record.import.as_ref())
+        .map(|i| {
+            (
+                i.scene.as_str(),
+                i.missing_depth_mean(),
+                i.missing_depth.len(),
+            )
+        })
+        .collect();
+    let frames: usize = scenes.iter().map(|s| s.2).sum();
+    if frames == 0 {
+        return None;
+    }
+    let mean = scenes.iter().map(|s| s.1 * s.2 as f64).sum::<f64>() / frames as f64;
+    let worst = scenes.iter().max_by(|a, b| a.1.total_cmp(&b.1))?;
+    Some(format!(
+        "depth missing in {:.1}% of the pixels (worst scene: {}, {:.1}%; per frame in each record's import.missing_depth)",
+        mean * 100.0,
+        worst.0,
+        worst.1 * 100.0
+    ))
 }
 
 pub fn run(args: &ImportArgs) -> anyhow::Result<()> {

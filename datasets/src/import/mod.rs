@@ -185,6 +185,39 @@ pub struct ImportRecord {
     pub frames: Vec<String>,
     /// The files the frames were read from, with their SHA-256.
     pub sources: Vec<SourceFile>,
+    /// The share of pixels without depth (NaN, <= 0 or no return) per frame, in frame order
+    /// (absent in sets imported before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub missing_depth: Vec<f32>,
+}
+
+impl ImportRecord {
+    /// The mean share of pixels without depth over the scene's frames (0 when unrecorded).
+    pub fn missing_depth_mean(&self) -> f64 {
+        if self.missing_depth.is_empty() {
+            return 0.0;
+        }
+        let sum: f64 = self.missing_depth.iter().map(|&s| f64::from(s)).sum();
+        sum / self.missing_depth.len() as f64
+    }
+}
+
+/// The share of `depth`'s pixels without depth (+inf after [`sensor_depth`]); a frame with no
+/// pixel of depth is refused naming it, since it holds no label at all (a variable of the
+/// wrong units or sign reads this way: `rawDepths` of negatives, NaN everywhere).
+fn missing_depth_share(depth: &[f32], frame: &str) -> Result<f32, DatasetError> {
+    let missing = depth.iter().filter(|d| !d.is_finite()).count();
+    if missing == depth.len() {
+        return Err(DatasetError::invalid(
+            PathBuf::from(frame),
+            format!(
+                "none of its {} pixels has depth (all NaN, <= 0 or no return): expected metric \
+                 depth, > 0 m where the sensor saw something",
+                depth.len()
+            ),
+        ));
+    }
+    Ok(missing as f32 / depth.len() as f32)
 }
 
 /// One frame as read from its source: interleaved 8-bit RGB and metric depth (+inf = missing),
@@ -460,15 +493,22 @@ fn write_scene(
     let mut stats = SequenceStats::new();
     let mut sources = source.shared_sources();
     let mut names = Vec::with_capacity(scene.frames.len());
+    let mut missing_depth = Vec::with_capacity(scene.frames.len());
     let mut png = Vec::new();
     for (k, &frame) in scene.frames.iter().enumerate() {
         let out = (&mut writer, &mut stats, &mut png);
-        let (name, files) = frames_of.write_frame(k, frame, out, times)?;
+        let (name, files, missing) = frames_of.write_frame(k, frame, out, times)?;
         names.push(name);
         sources.extend(files);
+        missing_depth.push(missing);
         (job.progress)(1);
     }
-    let record = scene_record(job, scene, index, stats, (names, sources));
+    let frames = SceneFrameRecords {
+        names,
+        sources,
+        missing_depth,
+    };
+    let record = scene_record(job, scene, index, stats, frames);
     let metadata = sequence_metadata(job, &record);
     let t = Instant::now();
     let unsynced = writer.finish_unsynced(SEQUENCE_METADATA, metadata)?;
@@ -488,7 +528,7 @@ impl SceneFrames<'_> {
         frame: usize,
         (writer, stats, png): (&mut SequenceWriter, &mut SequenceStats, &mut Vec<u8>),
         times: &mut StageTimes,
-    ) -> Result<(String, Vec<SourceFile>), DatasetError> {
+    ) -> Result<(String, Vec<SourceFile>, f32), DatasetError> {
         use std::time::Instant;
         let (source, settings, camera) = (self.source, self.settings, &self.camera);
         let t0 = Instant::now();
@@ -508,6 +548,7 @@ impl SceneFrames<'_> {
             ));
         }
         let f = raw.cropped(self.crop);
+        let missing = missing_depth_share(&f.depth, &name)?;
         let t1 = Instant::now();
         let (pitch, speed) = (settings.pitch_deg.to_radians(), settings.forward_speed_mps);
         let model = &settings.collision_model;
@@ -540,7 +581,7 @@ impl SceneFrames<'_> {
         times.label_s += (t2 - t1).as_secs_f64();
         times.png_s += (t3 - t2).as_secs_f64();
         times.write_s += t3.elapsed().as_secs_f64();
-        Ok((name, files))
+        Ok((name, files, missing))
     }
 }
 
@@ -560,13 +601,21 @@ fn add_frame_stats(
     stats.add_labels(labels.d_m, labels.c);
 }
 
-/// The sequence record of an imported scene: its frames by name and the files they came from.
+/// What a scene's frames leave for its record, in frame order.
+struct SceneFrameRecords {
+    names: Vec<String>,
+    sources: Vec<SourceFile>,
+    missing_depth: Vec<f32>,
+}
+
+/// The sequence record of an imported scene: its frames by name, the files they came from and
+/// their share of missing depth.
 fn scene_record(
     job: &Job<'_>,
     scene: &Scene,
     index: u32,
     stats: SequenceStats,
-    (names, sources): (Vec<String>, Vec<SourceFile>),
+    frames_of: SceneFrameRecords,
 ) -> SequenceRecord {
     let frames = scene.frames.len() as u32;
     SequenceRecord {
@@ -585,8 +634,9 @@ fn scene_record(
             format: job.source.format().to_string(),
             scene: scene.name.clone(),
             split: scene.split,
-            frames: names,
-            sources,
+            frames: frames_of.names,
+            sources: frames_of.sources,
+            missing_depth: frames_of.missing_depth,
         }),
     }
 }
