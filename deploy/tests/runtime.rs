@@ -446,3 +446,92 @@ fn cfmpc_refuses_a_config_that_is_not_an_object() {
         "{err}"
     );
 }
+
+/// `velocity` yaw on hand-made velocities: along the mission's heading when slow, toward the
+/// horizontal velocity when fast (faded in between), never more than 60 deg off the line.
+#[test]
+fn velocity_yaw_turns_toward_the_motion_within_sixty_degrees() {
+    use depthgen_deploy::runtime::ReferenceYaw;
+    let yaw_of = |q: [f64; 4]| {
+        assert!(q[1] == 0.0 && q[2] == 0.0, "level: {q:?}");
+        assert!(((q[0] * q[0] + q[3] * q[3]) - 1.0).abs() < 1e-12);
+        (2.0 * q[3].atan2(q[0])).to_degrees()
+    };
+    let along_x = ([0.0, 0.0, 1.5], [20.0, 0.0, 1.5]);
+    let along_y = ([0.0, 0.0, 1.5], [0.0, 20.0, 1.5]);
+    let cases = [
+        (along_x, [2.0, 0.0, 0.0], 0.0),
+        (along_x, [2.0, 2.0, -1.0], 45.0), // the vertical part does not count
+        (along_x, [0.0, 2.0, 0.0], 60.0),  // clamped
+        (along_x, [-2.0, -0.1, 0.0], -60.0), // backwards: clamped on its side
+        (
+            along_x,
+            [0.3, 0.3, 0.0],
+            45.0 * (0.3f64.hypot(0.3) - 0.4) / 0.4,
+        ), // barely faded in
+        (along_x, [0.0, 0.6, 0.0], 30.0),  // halfway between 0.4 and 0.8 m/s: half of 60
+        (along_x, [0.0, 0.2, 0.0], 0.0),   // hovering: the mission's heading
+        (along_y, [2.0, 0.0, 0.0], 30.0),  // 90 deg mission, 60 deg turn toward +x
+        (along_y, [0.0, f64::NAN, 0.0], 90.0), // a bad velocity turns nothing
+    ];
+    for ((start, goal), v, want) in cases {
+        let got = yaw_of(ReferenceYaw::Velocity.attitude_toward(start, goal, v));
+        assert!(
+            (got - want).abs() < 1e-9,
+            "{v:?}: {got} deg, expected {want}"
+        );
+    }
+    // The other headings ignore the velocity.
+    for v in [[0.0, 3.0, 0.0], [1.0, -1.0, 0.0]] {
+        assert_eq!(
+            yaw_of(ReferenceYaw::WorldX.attitude_toward(along_y.0, along_y.1, v)),
+            0.0
+        );
+        let mission = yaw_of(ReferenceYaw::Mission.attitude_toward(along_y.0, along_y.1, v));
+        assert!((mission - 90.0).abs() < 1e-9);
+    }
+}
+
+/// The lateral slack on hand-made positions: no shift within the slack of the line, beyond it
+/// the reference follows the drone to `slack` of it, on either side, for a line in any direction.
+#[test]
+fn lateral_slack_keeps_the_reference_within_the_slack_of_the_drone() {
+    use depthgen_deploy::runtime::lateral_slack_offset;
+    let mission = |goal: [f64; 3]| MissionMsg {
+        start: [1.0, 5.0, 1.5],
+        goal,
+        speed_mps: 2.0,
+        hold_s: 0.5,
+    };
+    let along_x = mission([21.0, 5.0, 1.5]);
+    let close = |a: [f64; 3], b: [f64; 3]| (0..3).all(|i| (a[i] - b[i]).abs() < 1e-12);
+    let cases = [
+        ([4.0, 5.3, 1.5], [0.0; 3]),          // within 0.5 m: on the line
+        ([4.0, 6.25, 1.0], [0.0, 0.75, 0.0]), // 1.25 m left: 0.75 m, never vertical
+        ([4.0, 3.0, 2.0], [0.0, -1.5, 0.0]),  // 2 m right
+        ([-3.0, 5.5, 1.5], [0.0; 3]),         // behind the start, on the slack's edge
+    ];
+    for (p, want) in cases {
+        let got = lateral_slack_offset(&along_x, p, 0.5);
+        assert!(close(got, want), "{p:?}: {got:?}, expected {want:?}");
+    }
+    // A diagonal line: the shift is perpendicular to it.
+    let diagonal = mission([11.0, 15.0, 1.5]);
+    let got = lateral_slack_offset(&diagonal, [1.0, 7.0, 1.5], 0.5);
+    let (off, n) = (2.0 / 2f64.sqrt(), [-(0.5f64.sqrt()), 0.5f64.sqrt()]);
+    let want = [(off - 0.5) * n[0], (off - 0.5) * n[1], 0.0];
+    assert!(close(got, want), "{got:?} vs {want:?}");
+    // Off (0), a vertical line or a non-finite position: nothing moves.
+    assert_eq!(
+        lateral_slack_offset(&along_x, [4.0, 9.0, 1.5], 0.0),
+        [0.0; 3]
+    );
+    assert_eq!(
+        lateral_slack_offset(&mission([1.0, 5.0, 5.0]), [4.0, 9.0, 1.5], 0.5),
+        [0.0; 3]
+    );
+    assert_eq!(
+        lateral_slack_offset(&along_x, [f64::NAN, 9.0, 1.5], 0.5),
+        [0.0; 3]
+    );
+}

@@ -8,6 +8,7 @@ use clap::Args;
 use depthgen_datasets::fsio::write_atomic;
 use depthgen_deploy::collision::readout::GridReadout;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
+use depthgen_deploy::runtime::ReferenceYaw;
 use depthgen_export::perception::BundlePerception;
 use depthgen_gen::fly::recording::{RecordTarget, RecordingIdentity, write_recorded_manifest};
 use depthgen_gen::fly::{
@@ -60,6 +61,10 @@ pub struct FlyArgs {
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
     #[arg(long)]
     reference_lead: Option<f64>,
+    /// Where the reference attitude faces: world-x (the thesis', default) or velocity (toward
+    /// the drone's horizontal velocity, at most 60 deg off the line: it looks where it swerves).
+    #[arg(long, value_parser = parse_reference_yaw)]
+    reference_yaw: Option<ReferenceYaw>,
     /// Perception latency, s (default one camera period).
     #[arg(long)]
     latency: Option<f64>,
@@ -233,6 +238,9 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if let Some(l) = args.reference_lead {
         cfg.reference_lead_s = l;
+    }
+    if let Some(yaw) = args.reference_yaw {
+        cfg.reference_yaw = yaw;
     }
     if args.grid_quantile.is_some() {
         cfg.grid_quantile = args.grid_quantile;
@@ -611,7 +619,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead or quantile)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead, slack or quantile)"
                 )
             })?;
             c.validate()
@@ -658,4 +666,10 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         );
     }
     Ok(())
+}
+
+/// `--reference-yaw world-x|mission|velocity`.
+fn parse_reference_yaw(s: &str) -> Result<ReferenceYaw, String> {
+    serde_json::from_value(serde_json::Value::String(s.to_owned()))
+        .map_err(|_| format!("'{s}': expected world-x, mission or velocity"))
 }

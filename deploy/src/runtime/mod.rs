@@ -42,10 +42,17 @@ pub struct ControllerConfig {
     /// whatever the drone does, the thesis' setting). See [`ReferenceGovernor`].
     pub reference_lead_s: f64,
     /// The heading of the reference attitude: `world-x` (level, body x along world x: the
-    /// thesis' reference, what `fly` uses) or `mission` (level, facing along a line mission, so
-    /// the camera looks where the drone flies; trajectories keep world x).
+    /// thesis' reference, what `fly` uses by default), `mission` (level, facing along a line
+    /// mission; trajectories keep world x) or `velocity` (level, facing along the drone's
+    /// horizontal velocity, at most [`VELOCITY_YAW_MAX_RAD`] off the mission's heading: the
+    /// camera looks where the drone is going while it swerves).
     #[serde(skip_serializing_if = "ReferenceYaw::is_world_x")]
     pub reference_yaw: ReferenceYaw,
+    /// Lateral slack of line missions: a drone pushed off the line keeps a reference at most
+    /// this far nearer the line than itself, so the pull back is bounded (0 = off, the thesis'
+    /// reference on the line). See [`lateral_slack_offset`].
+    #[serde(skip_serializing_if = "is_zero")]
+    pub reference_lateral_slack_m: f64,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -63,9 +70,31 @@ impl Default for ControllerConfig {
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
+            reference_lateral_slack_m: 0.0,
             px4: None,
         }
     }
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// The shift of a line reference toward a drone at `p` that is off the line, horizontal and
+/// perpendicular to the line: the drone's lateral offset less `slack_m`, zero within `slack_m`
+/// of the line. The reference then stays at most `slack_m` to the line's side of the drone, so
+/// a drone that swerved round one obstacle drifts back instead of being yanked across the next
+/// (0 or a line without horizontal extent: no shift).
+pub fn lateral_slack_offset(m: &MissionMsg, p: [f64; 3], slack_m: f64) -> [f64; 3] {
+    let (dx, dy) = (m.goal[0] - m.start[0], m.goal[1] - m.start[1]);
+    let len = dx.hypot(dy);
+    if slack_m <= 0.0 || len < 1e-9 || !p.iter().all(|v| v.is_finite()) {
+        return [0.0; 3];
+    }
+    let left = [-dy / len, dx / len];
+    let offset = (p[0] - m.start[0]) * left[0] + (p[1] - m.start[1]) * left[1];
+    let shift = offset.signum() * (offset.abs() - slack_m).max(0.0);
+    [shift * left[0], shift * left[1], 0.0]
 }
 
 /// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
@@ -78,22 +107,67 @@ pub enum ReferenceYaw {
     #[default]
     WorldX,
     Mission,
+    Velocity,
 }
 
+/// `velocity` yaw: the largest turn away from the mission's heading (60 deg: the goal stays
+/// inside the camera's horizontal view of 91 deg at the default camera only while turned less).
+pub const VELOCITY_YAW_MAX_RAD: f64 = std::f64::consts::FRAC_PI_3;
+
+/// `velocity` yaw: below this horizontal speed the reference faces the mission's heading, and it
+/// turns in fully from twice this speed on, m/s (a hovering drone's velocity has no direction).
+pub const VELOCITY_YAW_MIN_MPS: f64 = 0.4;
+
 impl ReferenceYaw {
-    fn is_world_x(&self) -> bool {
+    pub fn is_world_x(&self) -> bool {
         *self == ReferenceYaw::WorldX
     }
 
-    /// The reference attitude (w, x, y, z) for a line from `start` to `goal`: a yaw about world z.
+    /// The reference attitude (w, x, y, z) for a line from `start` to `goal`: a yaw about world
+    /// z. `velocity` without a velocity (see [`Self::attitude_toward`]) faces the mission.
     pub fn attitude(self, start: [f64; 3], goal: [f64; 3]) -> [f64; 4] {
-        let (dx, dy) = (goal[0] - start[0], goal[1] - start[1]);
-        if self == ReferenceYaw::WorldX || dx.hypot(dy) < 1e-6 {
-            return [1.0, 0.0, 0.0, 0.0];
-        }
-        let half = 0.5 * dy.atan2(dx);
+        self.attitude_toward(start, goal, [0.0; 3])
+    }
+
+    /// The reference attitude for a line from `start` to `goal` while the drone moves at
+    /// `velocity` (world, m/s): only `velocity` yaw looks at it.
+    pub fn attitude_toward(self, start: [f64; 3], goal: [f64; 3], velocity: [f64; 3]) -> [f64; 4] {
+        let yaw = match self {
+            ReferenceYaw::WorldX => 0.0,
+            ReferenceYaw::Mission => mission_heading(start, goal),
+            ReferenceYaw::Velocity => {
+                let heading = mission_heading(start, goal);
+                heading + velocity_turn(heading, velocity)
+            }
+        };
+        let half = 0.5 * yaw;
         [half.cos(), 0.0, 0.0, half.sin()]
     }
+}
+
+/// The heading of the line from `start` to `goal` (0 for a vertical or empty line), rad.
+fn mission_heading(start: [f64; 3], goal: [f64; 3]) -> f64 {
+    let (dx, dy) = (goal[0] - start[0], goal[1] - start[1]);
+    if dx.hypot(dy) < 1e-6 {
+        0.0
+    } else {
+        dy.atan2(dx)
+    }
+}
+
+/// The turn from `heading` toward the horizontal `velocity`: its angle off the heading, clamped
+/// to [`VELOCITY_YAW_MAX_RAD`] and faded in between [`VELOCITY_YAW_MIN_MPS`] and twice that.
+fn velocity_turn(heading: f64, velocity: [f64; 3]) -> f64 {
+    let speed = velocity[0].hypot(velocity[1]);
+    if !speed.is_finite() || speed <= VELOCITY_YAW_MIN_MPS {
+        return 0.0;
+    }
+    let off = velocity[1].atan2(velocity[0]) - heading;
+    // Wrapped into (-pi, pi].
+    let off = off
+        - std::f64::consts::TAU * ((off + std::f64::consts::PI) / std::f64::consts::TAU).floor();
+    let fade = ((speed - VELOCITY_YAW_MIN_MPS) / VELOCITY_YAW_MIN_MPS).min(1.0);
+    fade * off.clamp(-VELOCITY_YAW_MAX_RAD, VELOCITY_YAW_MAX_RAD)
 }
 
 /// The mission clock of a line reference, held back while the drone is held back: it advances
@@ -338,6 +412,13 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         lead,
         "0..=60 s (0 = off)",
     )?;
+    let slack = cfg.reference_lateral_slack_m;
+    require(
+        within(slack, 0.0, 100.0),
+        "reference_lateral_slack_m",
+        slack,
+        "0..=100 m (0 = off)",
+    )?;
     require(
         within(cfg.memory_s, 0.0, 60.0),
         "memory_s",
@@ -537,7 +618,9 @@ impl Controller {
         let dt = self.cfg.nmpc.dt_s;
         let attitude = match reference {
             Reference::Line { mission, .. } => {
-                self.cfg.reference_yaw.attitude(mission.start, mission.goal)
+                self.cfg
+                    .reference_yaw
+                    .attitude_toward(mission.start, mission.goal, s.v)
             }
             Reference::Points { .. } => [1.0, 0.0, 0.0, 0.0],
         };
@@ -550,8 +633,15 @@ impl Controller {
                 x[i] = -x[i];
             }
         }
+        let shift = match reference {
+            Reference::Line { mission, .. } => {
+                lateral_slack_offset(mission, s.p, self.cfg.reference_lateral_slack_m)
+            }
+            Reference::Points { .. } => [0.0; 3],
+        };
         for (j, node) in self.x_ref.iter_mut().enumerate() {
             let (rp, rv) = reference.at(stamp_ns, line_t, j as f64 * dt);
+            let rp: [f64; 3] = std::array::from_fn(|i| rp[i] + shift[i]);
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);

@@ -13,6 +13,7 @@ use depthgen_deploy::collision::readout::GridReadout;
 use depthgen_deploy::collision::risk::GridRisk;
 use depthgen_deploy::collision::smooth::CameraMount;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
+use depthgen_deploy::runtime::ReferenceYaw;
 use serde::{Deserialize, Serialize};
 
 use crate::GenError;
@@ -115,6 +116,14 @@ pub struct FlyConfig {
     /// Reference governor: the line reference stays at most this many seconds (of the mission
     /// speed) ahead of the drone; 0 = off, the thesis' reference that runs on regardless.
     pub reference_lead_s: f64,
+    /// The heading the reference attitude asks for: `world-x` (the thesis', the default) or
+    /// `velocity` (toward the drone's horizontal velocity: the camera looks where it swerves to).
+    #[serde(skip_serializing_if = "ReferenceYaw::is_world_x")]
+    pub reference_yaw: ReferenceYaw,
+    /// Lateral slack of the line reference, m: the reference stays at most this far nearer the
+    /// line than the drone (0 = off, the thesis' reference on the line).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub reference_lateral_slack_m: f64,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -163,6 +172,8 @@ impl Default for FlyConfig {
             memory_s: 0.5,
             memory_range_m: 3.0,
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
+            reference_yaw: ReferenceYaw::WorldX,
+            reference_lateral_slack_m: 0.0,
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             grid_quantile: None,
@@ -171,6 +182,10 @@ impl Default for FlyConfig {
             nmpc: NmpcConfig::default(),
         }
     }
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// `Ok` when `ok`, else the refusal naming the fly setting `key`, its value and what it expects.
@@ -272,6 +287,13 @@ impl FlyConfig {
             format!("{} / {}", self.memory_s, self.memory_range_m),
             "0..=10 s and 0..=20 m",
         )?;
+        let slack = self.reference_lateral_slack_m;
+        require(
+            (0.0..=10.0).contains(&slack),
+            "reference_lateral_slack_m",
+            slack,
+            "0..=10 m (0 = off)",
+        )?;
         let lead = self.reference_lead_s;
         require(
             (0.0..=60.0).contains(&lead),
@@ -306,7 +328,8 @@ impl FlyConfig {
 
 impl FlyConfig {
     /// This config with one tunable setting set (`depthgen fly --sweep`): `qc` (Q_c), `corridor`
-    /// and `depth` (the smoothing scales, m), `lead` (reference lead, s); None for another key.
+    /// and `depth` (the smoothing scales, m), `lead` (reference lead, s), `slack` (lateral slack,
+    /// m), `quantile`; None for another key.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -314,6 +337,7 @@ impl FlyConfig {
             "corridor" => c.nmpc.collision.smoothing.corridor_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,
             "lead" => c.reference_lead_s = value,
+            "slack" => c.reference_lateral_slack_m = value,
             "quantile" => c.grid_quantile = Some(value),
             _ => return None,
         }

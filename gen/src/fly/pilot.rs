@@ -7,7 +7,9 @@ use depthgen_deploy::PinholeCamera;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::runtime::protocol::{CommandMsg, MissionMsg, StateMsg};
-use depthgen_deploy::runtime::{ControllerConfig, ReferenceGovernor, line_reference};
+use depthgen_deploy::runtime::{
+    ControllerConfig, ReferenceGovernor, lateral_slack_offset, line_reference,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -25,6 +27,8 @@ pub(super) struct Pilot {
     mission: MissionMsg,
     /// The controller's mission clock, replayed here for the pictures (same states, same clock).
     governor: ReferenceGovernor,
+    /// The controller's lateral slack, replayed with the clock.
+    lateral_slack_m: f64,
     nmpc_dt_s: f64,
     control_every: u64,
     state_noise: [f64; 2],
@@ -62,7 +66,8 @@ impl Pilot {
             perception_timeout_s: 0.25,
             state_timeout_s: 1.0,
             reference_lead_s: cfg.reference_lead_s,
-            reference_yaw: depthgen_deploy::runtime::ReferenceYaw::WorldX,
+            reference_yaw: cfg.reference_yaw,
+            reference_lateral_slack_m: cfg.reference_lateral_slack_m,
             px4: None,
         };
         let mut link = ControlLink::open(choice, controller, &x)?;
@@ -77,6 +82,7 @@ impl Pilot {
             link,
             mission,
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
+            lateral_slack_m: cfg.reference_lateral_slack_m,
             nmpc_dt_s,
             control_every: steps_per(cfg.control_hz, dt_s),
             state_noise: cfg.state_noise,
@@ -116,7 +122,9 @@ impl Pilot {
         self.timing.solve_us.push(f64::from(cmd.solve_us));
         self.timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
         let mission_t = self.governor.advance(&self.mission, 0, time_ns, measured.p);
-        let reference = line_reference(&self.mission, mission_t);
+        let shift = lateral_slack_offset(&self.mission, measured.p, self.lateral_slack_m);
+        let (rp, rv) = line_reference(&self.mission, mission_t);
+        let reference = (std::array::from_fn(|i| rp[i] + shift[i]), rv);
         self.reference = reference;
         let sample_path = step.is_multiple_of(self.control_every * 2);
         log.control_step(
@@ -127,7 +135,7 @@ impl Pilot {
             sample_path,
         );
         if let Some(w) = writer {
-            self.fill_reference(mission_t);
+            self.fill_reference(mission_t, shift);
             let q = state.world_from_body.quaternion();
             w.write_control(
                 time_ns,
@@ -167,10 +175,12 @@ impl Pilot {
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 
-    /// The line reference at the NMPC's nodes from mission time `mission_t`.
-    fn fill_reference(&mut self, mission_t: f64) {
+    /// The line reference at the NMPC's nodes from mission time `mission_t`, moved by the
+    /// lateral slack's `shift`.
+    fn fill_reference(&mut self, mission_t: f64, shift: [f64; 3]) {
         for (j, node) in self.x_ref.iter_mut().enumerate() {
             let (rp, rv) = line_reference(&self.mission, mission_t + j as f64 * self.nmpc_dt_s);
+            let rp: [f64; 3] = std::array::from_fn(|i| rp[i] + shift[i]);
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);

@@ -145,6 +145,15 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
         cfg.nmpc.collision.weight,
         cfg.reference_lead_s
     );
+    if !cfg.reference_yaw.is_world_x() {
+        // Before the blank line that ends the title.
+        s.truncate(s.len() - 2);
+        let yaw = serde_json::to_value(cfg.reference_yaw).unwrap_or_default();
+        s.push_str(&format!(
+            ", reference yaw {}\n\n",
+            yaw.as_str().unwrap_or("?")
+        ));
+    }
     s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
     for m in modes {
         let cell = |k: &str| {
