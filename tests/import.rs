@@ -346,7 +346,7 @@ fn missing_depth_is_counted_per_frame_and_a_frame_without_any_is_refused() {
         .unwrap()
         .iter()
         .map(|s| {
-            let import = &s["record"]["import"];
+            let import = &s["import"];
             let shares = import["missing_depth"].as_array().unwrap();
             let shares = shares.iter().map(|v| v.as_f64().unwrap()).collect();
             (import["scene"].as_str().unwrap().to_owned(), shares)
