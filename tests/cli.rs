@@ -1430,8 +1430,12 @@ fn fly_names_bad_arguments() {
     let o_str = out.to_str().unwrap();
     let bad_config = dir.path().join("bad.json");
     std::fs::write(&bad_config, r#"{"sped_mps": 2.0}"#).unwrap();
-    let cases: [(&[&str], &str); 11] = [
+    let cases: [(&[&str], &str); 15] = [
         (&["--speed", "9"], "speed"),
+        (&["--reference-slack", "-1"], "reference_lateral_slack_m"),
+        (&["--sweep", "slack=0.25,11"], "reference_lateral_slack_m"),
+        (&["--memory", "nan"], "memory_s"),
+        (&["--reference-yaw", "north"], "expected world-x, mission or velocity"),
         (&["--grid-quantile", "1.5"], "grid_quantile"),
         (&["--sweep", "quantile=0.2,0"], "grid_quantile"),
         (&["--reference-lead=-1"], "reference_lead_s"),

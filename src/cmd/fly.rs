@@ -65,6 +65,14 @@ pub struct FlyArgs {
     /// the drone's horizontal velocity, at most 60 deg off the line: it looks where it swerves).
     #[arg(long, value_parser = parse_reference_yaw)]
     reference_yaw: Option<ReferenceYaw>,
+    /// Lateral slack of the line reference, m: it stays at most this far nearer the line than a
+    /// drone pushed off it (0 = off, the default; 0.25 with --memory 0 for dense forests).
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    reference_slack: Option<f64>,
+    /// Obstacle memory, s: patches of past frames kept where the newest cannot see them
+    /// (default 0.5; 0 = the latest frame only, the thesis').
+    #[arg(long, value_name = "S", allow_negative_numbers = true)]
+    memory: Option<f64>,
     /// Perception latency, s (default one camera period).
     #[arg(long)]
     latency: Option<f64>,
@@ -241,6 +249,12 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if let Some(yaw) = args.reference_yaw {
         cfg.reference_yaw = yaw;
+    }
+    if let Some(slack) = args.reference_slack {
+        cfg.reference_lateral_slack_m = slack;
+    }
+    if let Some(memory) = args.memory {
+        cfg.memory_s = memory;
     }
     if args.grid_quantile.is_some() {
         cfg.grid_quantile = args.grid_quantile;
