@@ -1435,7 +1435,10 @@ fn fly_names_bad_arguments() {
         (&["--reference-slack", "-1"], "reference_lateral_slack_m"),
         (&["--sweep", "slack=0.25,11"], "reference_lateral_slack_m"),
         (&["--memory", "nan"], "memory_s"),
-        (&["--reference-yaw", "north"], "expected world-x, mission or velocity"),
+        (
+            &["--reference-yaw", "north"],
+            "expected world-x, mission or velocity",
+        ),
         (&["--grid-quantile", "1.5"], "grid_quantile"),
         (&["--sweep", "quantile=0.2,0"], "grid_quantile"),
         (&["--reference-lead=-1"], "reference_lead_s"),
