@@ -1306,12 +1306,12 @@ fn verify_decoder(
     let input = files.values(&test.decoder_input, &in_shape)?;
     let model = OnnxModel::load(files.get(&dec.file)?, &dec.file)?;
     let outputs = model.run(&[(&in_shape, &input)])?;
-    let grid = dec
+    let grid_at = dec
         .outputs
         .iter()
-        .position(|b| b.name == crate::decoder::GRID_OUTPUT)
-        .and_then(|i| outputs.get(i))
-        .map(|(_, v)| v.clone())
+        .position(|b| b.name == crate::decoder::GRID_OUTPUT);
+    let (grid_at, grid) = grid_at
+        .and_then(|i| Some((i, outputs.get(i)?.1.clone())))
         .ok_or_else(|| files.bundle_error("decoder.onnx has no grid output".into()))?;
     let grid_error_m = max_abs_diff(&grid, &test.expected_grid);
     let path = files.dir.join(&dec.file);
@@ -1321,11 +1321,6 @@ fn verify_decoder(
             format!("grid differs from the recorded one by {grid_error_m} m"),
         ));
     }
-    let grid_at = dec
-        .outputs
-        .iter()
-        .position(|b| b.name == crate::decoder::GRID_OUTPUT)
-        .unwrap_or_default();
     reads_its_input(&model, (&in_shape, &input), grid_at, &grid, &path)?;
     Ok(grid_error_m)
 }

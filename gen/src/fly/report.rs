@@ -136,7 +136,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 /// `summary.md`: the settings in the title, one table row per mode.
 fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::Value]) -> String {
     let mut s = format!(
-        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}, reference lead {} s\n\n",
+        "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}, reference lead {} s",
         worlds,
         cfg.family.name(),
         cfg.forest.spacing_m,
@@ -146,14 +146,16 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
         cfg.reference_lead_s
     );
     if !cfg.reference_yaw.is_world_x() {
-        // Before the blank line that ends the title.
-        s.truncate(s.len() - 2);
         let yaw = serde_json::to_value(cfg.reference_yaw).unwrap_or_default();
+        s.push_str(&format!(", reference yaw {}", yaw.as_str().unwrap_or("?")));
+    }
+    if cfg.reference_lateral_slack_m > 0.0 {
         s.push_str(&format!(
-            ", reference yaw {}\n\n",
-            yaw.as_str().unwrap_or("?")
+            ", lateral slack {} m",
+            cfg.reference_lateral_slack_m
         ));
     }
+    s.push_str("\n\n");
     s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
     for m in modes {
         let cell = |k: &str| {
