@@ -390,6 +390,50 @@ fn cfmpc_sends_flagged_hover_when_states_stop() {
     assert_eq!(stale.rotor_krpm, [cfg.nmpc.quadrotor.hover_krpm(); 4]);
 }
 
+/// Whether process `pid` is gone (or a zombie waiting for a reaper that never comes).
+fn process_is_gone(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
+    }
+}
+
+#[test]
+fn a_spawned_cfmpc_that_never_answers_is_killed_with_what_it_forked() {
+    let dir = tempfile::tempdir().unwrap();
+    let pid_file = dir.path().join("grandchild.pid");
+    let script = dir.path().join("cfmpc");
+    std::fs::write(
+        &script,
+        format!(
+            "#!/bin/sh\nsleep 600 &\necho $! > {}.tmp\nmv {0}.tmp {0}\nexec sleep 600\n",
+            pid_file.display()
+        ),
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt as _;
+    std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let config = dir.path().join("cfmpc.json");
+    std::fs::write(&config, "{}").unwrap();
+    let err = CfmpcClient::spawn(&script, &config, Duration::from_millis(500)).unwrap_err();
+    assert!(err.to_string().contains("killed"), "{err}");
+    let pid: u32 = std::fs::read_to_string(&pid_file)
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while !process_is_gone(pid) && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        process_is_gone(pid),
+        "the forked sleep {pid} outlived cfmpc"
+    );
+}
+
 /// A config key's name and a change that puts it out of range.
 type Spoil = (&'static str, fn(&mut ControllerConfig));
 

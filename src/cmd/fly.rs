@@ -54,8 +54,9 @@ pub struct FlyArgs {
     /// Collision weight Q_c (default: the tuned one).
     #[arg(long, conflicts_with = "thesis")]
     qc: Option<f64>,
-    /// The thesis' setting, Q_c = 1.
-    #[arg(long)]
+    /// The thesis' controller: Q_c = 1 and the reference on the line (no lateral slack; with
+    /// --reference-lead 0 also the thesis' free-running reference clock).
+    #[arg(long, conflicts_with = "reference_slack")]
     thesis: bool,
     /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
@@ -66,11 +67,11 @@ pub struct FlyArgs {
     #[arg(long, value_parser = parse_reference_yaw)]
     reference_yaw: Option<ReferenceYaw>,
     /// Lateral slack of the line reference, m: it stays at most this far nearer the line than a
-    /// drone pushed off it (0 = off, the default; 0.25 with --memory 0 for dense forests).
+    /// drone pushed off it (0 = off, the thesis' line; default 0.25).
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     reference_slack: Option<f64>,
     /// Obstacle memory, s: patches of past frames kept where the newest cannot see them
-    /// (default 0.5; 0 = the latest frame only, the thesis').
+    /// (default 0: the latest frame only, the thesis').
     #[arg(long, value_name = "S", allow_negative_numbers = true)]
     memory: Option<f64>,
     /// Perception latency, s (default one camera period).
@@ -243,6 +244,7 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if args.thesis {
         cfg.nmpc.collision.weight = THESIS_COLLISION_WEIGHT;
+        cfg.reference_lateral_slack_m = 0.0;
     }
     if let Some(l) = args.reference_lead {
         cfg.reference_lead_s = l;

@@ -112,6 +112,10 @@ pub struct Rounds {
     /// Windows per epoch of the fine-tunes (optional: `train.max_train_samples`).
     #[serde(default)]
     pub max_train_samples: Option<u32>,
+    /// Windows per epoch of the last round's fine-tune, the one that makes `DIR/run` (optional:
+    /// `max_train_samples`): the last round has the most data to learn from.
+    #[serde(default)]
+    pub final_max_train_samples: Option<u32>,
     /// Denser flights recorded beside each round's from `from_round` on (optional).
     #[serde(default)]
     pub dense: Option<Dense>,
@@ -184,12 +188,13 @@ impl Recipe {
             "1..=10000",
         )?;
         check((1..=1000).contains(&r.epochs), "rounds.epochs", "1..=1000")?;
-        if let Some(n) = r.max_train_samples {
-            check(
-                (1..=10_000_000).contains(&n),
-                "rounds.max_train_samples",
-                "1..=10000000",
-            )?;
+        for (n, key) in [
+            (r.max_train_samples, "rounds.max_train_samples"),
+            (r.final_max_train_samples, "rounds.final_max_train_samples"),
+        ] {
+            if let Some(n) = n {
+                check((1..=10_000_000).contains(&n), key, "1..=10000000")?;
+            }
         }
         if let Some(dense) = &r.dense {
             check(
@@ -299,7 +304,11 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
         let next = run_dir(out, recipe, k);
         let mut fine_tune =
             train_step(recipe, &datasets, &next, Some(&model), recipe.rounds.epochs);
-        if let Some(n) = recipe.rounds.max_train_samples {
+        let windows = match k == recipe.rounds.count {
+            true => recipe.rounds.final_max_train_samples,
+            false => None,
+        };
+        if let Some(n) = windows.or(recipe.rounds.max_train_samples) {
             set_flag(&mut fine_tune.argv, "--max-train-samples", &n.to_string());
         }
         steps.push(fine_tune);
@@ -904,5 +913,21 @@ mod tests {
                 .to_string()
                 .contains("rounds.dense.spacing_m")
         );
+    }
+
+    #[test]
+    fn the_final_window_count_applies_to_the_last_fine_tune_only() {
+        let mut recipe = recipe_with(None, Some(1200));
+        recipe.rounds.final_max_train_samples = Some(2500);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        let windows: Vec<&str> = steps
+            .iter()
+            .filter(|s| s.argv[0] == "train")
+            .map(|s| value(&s.argv, "--max-train-samples"))
+            .collect();
+        assert_eq!(windows, ["1500", "1200", "2500"]);
+        recipe.rounds.final_max_train_samples = Some(0);
+        let err = recipe.validate().unwrap_err().to_string();
+        assert!(err.contains("rounds.final_max_train_samples"), "{err}");
     }
 }

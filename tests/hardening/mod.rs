@@ -4,6 +4,7 @@
 mod checksums;
 mod errors;
 mod fuzz;
+mod importers;
 mod numbers;
 mod panics;
 mod paths;

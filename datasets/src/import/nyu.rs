@@ -422,6 +422,10 @@ fn transpose_columns<T: Copy, U: Copy>(
 /// Opens an HDF5 file read-only without HDF5's file lock: reading needs none, locks fail on
 /// some network filesystems, and a lock held through a descriptor a child process inherited
 /// would make the file unreadable to everyone else while that child runs.
+/// The most frames a labeled file may declare (NYU Depth v2's has 1449): the scene list and the
+/// split are allocated per frame, and unwritten HDF5 chunks let a tiny file declare billions.
+pub const MAX_FRAMES: usize = 100_000;
+
 pub fn open_unlocked(path: &Path) -> hdf5::Result<File> {
     File::with_options()
         .with_fapl(|p| p.file_locking(false))
@@ -489,6 +493,12 @@ fn check_layout(
         ));
     };
     super::check_frame_size(mat, "`images`", (width, height))?;
+    if count == 0 || count > MAX_FRAMES {
+        return Err(err(
+            mat,
+            format!("`images` declares {count} frames, expected 1 to {MAX_FRAMES}"),
+        ));
+    }
     let is_u8 = images
         .dtype()
         .and_then(|t| t.to_descriptor())

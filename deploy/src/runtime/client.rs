@@ -99,6 +99,9 @@ impl CfmpcClient {
             }
             None => Command::new(binary),
         };
+        // Its own process group, so that killing it kills whatever it forked too.
+        #[cfg(unix)]
+        std::os::unix::process::CommandExt::process_group(&mut command, 0);
         let mut child = command
             .args([
                 "--listen",
@@ -118,8 +121,7 @@ impl CfmpcClient {
             .take()
             .ok_or_else(|| ClientError::Other("cfmpc has no stdout".into()))?;
         let Some(line) = first_line_within(stdout, timeout) else {
-            let _ = child.kill();
-            let _ = child.wait();
+            kill_group(&mut child);
             return Err(ClientError::Other(format!(
                 "{} printed no address line within {:.1} s: killed",
                 binary.display(),
@@ -131,8 +133,7 @@ impl CfmpcClient {
             .strip_prefix("cfmpc listening on ")
             .and_then(|a| a.parse::<SocketAddr>().ok());
         let Some(addr) = addr else {
-            let _ = child.kill();
-            let _ = child.wait();
+            kill_group(&mut child);
             return Err(ClientError::Other(format!(
                 "{} did not report its address (printed {line:?})",
                 binary.display()
@@ -207,11 +208,22 @@ fn first_line_within(stdout: std::process::ChildStdout, timeout: Duration) -> Op
     rx.recv_timeout(timeout).ok()?.ok()
 }
 
+/// Kills a child started in its own process group together with everything in that group
+/// (what it forked), then reaps it.
+fn kill_group(child: &mut Child) {
+    #[cfg(unix)]
+    if let Ok(pid) = i32::try_from(child.id()) {
+        use nix::sys::signal::{Signal, killpg};
+        let _ = killpg(nix::unistd::Pid::from_raw(pid), Signal::SIGKILL);
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
 impl Drop for CfmpcClient {
     fn drop(&mut self) {
         if let Some(mut child) = self.child.take() {
-            let _ = child.kill();
-            let _ = child.wait();
+            kill_group(&mut child);
         }
     }
 }

@@ -51,7 +51,6 @@ pub struct ControllerConfig {
     /// Lateral slack of line missions: a drone pushed off the line keeps a reference at most
     /// this far nearer the line than itself, so the pull back is bounded (0 = off, the thesis'
     /// reference on the line). See [`lateral_slack_offset`].
-    #[serde(skip_serializing_if = "is_zero")]
     pub reference_lateral_slack_m: f64,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
@@ -64,20 +63,16 @@ impl Default for ControllerConfig {
         Self {
             nmpc: NmpcConfig::default(),
             camera: PinholeCamera::from_fovy(240, 136, 60.0),
-            memory_s: 0.5,
+            memory_s: DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
-            reference_lateral_slack_m: 0.0,
+            reference_lateral_slack_m: DEFAULT_REFERENCE_LATERAL_SLACK_M,
             px4: None,
         }
     }
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 /// The shift of a line reference toward a drone at `p` that is off the line, horizontal and
@@ -99,6 +94,15 @@ pub fn lateral_slack_offset(m: &MissionMsg, p: [f64; 3], slack_m: f64) -> [f64; 
 
 /// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
 pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.5;
+
+/// The default obstacle memory, s: none (the latest frame's patches only). Chosen by `depthgen
+/// fly --sweep` on the 2.5 m tuning worlds (0.5 s: 17 of 24, 0: 20, 0 with the lateral slack:
+/// 23); remembered patches hold a drone that has swerved off a gap it has already passed.
+pub const DEFAULT_MEMORY_S: f64 = 0.0;
+
+/// The default lateral slack of line references, m (see [`lateral_slack_offset`]). Chosen with
+/// [`DEFAULT_MEMORY_S`] on the 2.5 m tuning worlds (0: 20 of 24, 0.25: 23, 0.5: 22).
+pub const DEFAULT_REFERENCE_LATERAL_SLACK_M: f64 = 0.25;
 
 /// Where the reference attitude faces (see [`ControllerConfig::reference_yaw`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

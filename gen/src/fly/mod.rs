@@ -110,7 +110,8 @@ pub struct FlyConfig {
     /// Perception latency: a frame's obstacles reach the NMPC this long after it, s.
     pub latency_s: f64,
     /// Obstacles of past frames that have left the camera's view are kept this long (and within
-    /// `memory_range_m` of the drone), s; 0 = the latest frame only (the thesis).
+    /// `memory_range_m` of the drone), s; 0 = the latest frame only (the thesis', and the
+    /// default: remembered patches hold the drone off gaps it has already passed).
     pub memory_s: f64,
     pub memory_range_m: f64,
     /// Reference governor: the line reference stays at most this many seconds (of the mission
@@ -121,8 +122,7 @@ pub struct FlyConfig {
     #[serde(skip_serializing_if = "ReferenceYaw::is_world_x")]
     pub reference_yaw: ReferenceYaw,
     /// Lateral slack of the line reference, m: the reference stays at most this far nearer the
-    /// line than the drone (0 = off, the thesis' reference on the line).
-    #[serde(skip_serializing_if = "is_zero")]
+    /// line than the drone (0 = off, the thesis' reference on the line; default 0.25).
     pub reference_lateral_slack_m: f64,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
@@ -169,11 +169,11 @@ impl Default for FlyConfig {
                 position_m: [0.12, 0.0, 0.0],
             },
             latency_s: 1.0 / 30.0,
-            memory_s: 0.5,
+            memory_s: depthgen_deploy::runtime::DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
-            reference_lateral_slack_m: 0.0,
+            reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             grid_quantile: None,
@@ -182,10 +182,6 @@ impl Default for FlyConfig {
             nmpc: NmpcConfig::default(),
         }
     }
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 /// `Ok` when `ok`, else the refusal naming the fly setting `key`, its value and what it expects.
