@@ -1204,6 +1204,8 @@ fn hostile_bundles_are_refused(dir: &Path, bundle: &Path) {
         edit_manifest(b, &|m| m["decoder"]["fma"] = 7.into());
     });
     refused(&o, "multiply-accumulates");
+    // The same on random edits: a listing edited never verifies, a flipped byte names its file.
+    crate::hardening::fuzz::mutated_bundles_fail_or_keep_their_listing(dir, bundle, 24);
     // A cfmpc swapped for a script (its listing edited to match): not run by a plain verify;
     // with --probe-cfmpc it runs, prints nothing and is killed after the timeout.
     let binary = format!("cfmpc-{}-unknown-linux-gnu", std::env::consts::ARCH);

@@ -129,3 +129,46 @@ fn a_dataset_that_is_fine_reads_back() {
         );
     }
 }
+
+/// A full disk (a 1 MiB tmpfs mounted in a user namespace) stops `gen` with the OS's words and
+/// the file it was writing, and leaves no temporary file behind. A machine without
+/// unprivileged user namespaces says so and skips.
+#[test]
+fn a_full_disk_names_the_file_and_leaves_no_temporary_file() {
+    use std::process::Command;
+    let namespaces = Command::new("unshare").args(["-rm", "true"]).output();
+    if !namespaces.is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: no unprivileged user namespaces here (unshare -rm)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let small = dir.path().join("small");
+    std::fs::create_dir(&small).unwrap();
+    let out = small.join("out");
+    let script = format!(
+        "mount -t tmpfs -o size=1m none '{small}' || exit 97\n\
+         '{bin}' gen --out '{out}' --height 64 --width 96 --quiet --sequences 2 --frames 150\n\
+         echo \"exit=$?\"\nls -A '{out}'\n",
+        small = small.display(),
+        bin = env!("CARGO_BIN_EXE_depthgen"),
+        out = out.display(),
+    );
+    let o = Command::new("unshare")
+        .args(["-rm", "sh", "-c", &script])
+        .output()
+        .unwrap();
+    if o.status.code() == Some(97) {
+        eprintln!("skipped: no tmpfs mount in a user namespace here");
+        return;
+    }
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert!(stdout.contains("exit=1"), "{stdout}\n{stderr}");
+    assert!(stderr.contains("No space left on device"), "{stderr}");
+    assert!(stderr.contains(&out.display().to_string()), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let left: Vec<&str> = stdout.lines().filter(|l| l.ends_with(".tmp")).collect();
+    assert!(left.is_empty(), "temporary files left: {left:?}\n{stdout}");
+}

@@ -316,6 +316,86 @@ fn scenario_fixture() -> Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
+/// Copies the files below `from` to `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    for entry in std::fs::read_dir(from).unwrap().flatten() {
+        let target = to.join(entry.file_name());
+        if entry.path().is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::create_dir_all(to).unwrap();
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
+/// `bundle verify` on a copy of a real bundle with its manifest edited (hostile values, keys
+/// removed) or one byte of a listed file flipped: an edited listing never verifies, a flipped
+/// byte is refused naming its file, and nothing panics. The CLI's bundle test calls it with the
+/// bundle it exports.
+pub(crate) fn mutated_bundles_fail_or_keep_their_listing(dir: &Path, bundle: &Path, cases: u32) {
+    use depthgen_export::bundle::{VerifyOptions, verify_bundle};
+    let work = dir.join("fuzz-bundle");
+    copy_tree(bundle, &work);
+    let manifest_path = work.join("manifest.json");
+    let original = std::fs::read(&manifest_path).unwrap();
+    let base: Value = serde_json::from_slice(&original).unwrap();
+    let listed: Vec<String> = base["files"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(_, f)| f["bytes"].as_u64().is_some_and(|n| n > 0))
+        .map(|(name, _)| name.clone())
+        .collect();
+    let options = || VerifyOptions { probe_cfmpc: false };
+    let config = ProptestConfig {
+        cases,
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    };
+    let cases = (
+        edits(),
+        any::<prop::sample::Index>(),
+        any::<prop::sample::Index>(),
+        1u8..=255,
+    );
+    let mut runner = proptest::test_runner::TestRunner::new(config);
+    let outcome = runner.run(&cases, |(e, file, at, xor)| {
+        let edited = mutate(&base, &e);
+        std::fs::write(&manifest_path, serde_json::to_vec_pretty(&edited).unwrap()).unwrap();
+        let verdict = verify_bundle(&work, options());
+        std::fs::write(&manifest_path, &original).unwrap();
+        if verdict.is_ok() {
+            prop_assert_eq!(
+                &edited["files"],
+                &base["files"],
+                "an edited listing verified"
+            );
+        }
+        let name = file.get(&listed);
+        let path = work.join(name);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let i = at.index(bytes.len());
+        bytes[i] ^= xor;
+        std::fs::write(&path, &bytes).unwrap();
+        let verdict = verify_bundle(&work, options());
+        bytes[i] ^= xor;
+        std::fs::write(&path, &bytes).unwrap();
+        match verdict {
+            Ok(_) => prop_assert!(false, "{} with byte {} flipped verified", name, i),
+            Err(e) => prop_assert!(e.to_string().contains(name.as_str()), "{}", e),
+        }
+        Ok(())
+    });
+    if let Err(failure) = outcome {
+        panic!("{failure}");
+    }
+    assert!(
+        verify_bundle(&work, options()).is_ok(),
+        "the copy was restored"
+    );
+}
+
 macro_rules! harness {
     ($cases:expr, $($attr:meta)?) => {
         proptest! {

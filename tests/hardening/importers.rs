@@ -1,6 +1,6 @@
 //! Property harness over the importers: a fast-depth `.h5` and a NYU labeled `.mat` whose
-//! datasets are removed or replaced by ones of another type or shape (huge declared sizes in
-//! unwritten chunks included), and a `splits.mat` of hostile indices. Each open and frame read
+//! datasets are removed, replaced by ones of another type or shape (huge declared sizes in
+//! unwritten chunks included) or given attributes, and a `splits.mat` of hostile indices. Each open and frame read
 //! must give a named error or a frame of the declared size, never a panic or an allocation from
 //! a declared size. 32 cases per importer in the default suite; `fuzz_long` runs 1024.
 
@@ -33,11 +33,13 @@ struct Replacement {
     unwritten: bool,
 }
 
-/// One edit of a dataset named `0`-th, `1`-st, ... of the importer's list.
+/// One edit of a dataset named `0`-th, `1`-st, ... of the importer's list: removed, replaced,
+/// or given an attribute (MATLAB's own names among others).
 #[derive(Debug, Clone)]
 enum DatasetEdit {
     Remove(usize),
     Replace(usize, Replacement),
+    Attribute(usize, &'static str, Replacement),
 }
 
 fn dtype() -> impl Strategy<Value = Dtype> {
@@ -73,6 +75,15 @@ fn dataset_edits() -> impl Strategy<Value = Vec<DatasetEdit>> {
             4 => (any::<usize>(), dtype(), shape()).prop_map(|(i, dtype, (shape, unwritten))| {
                 DatasetEdit::Replace(i, Replacement { dtype, shape, unwritten })
             }),
+            1 => (
+                any::<usize>(),
+                prop::sample::select(&["MATLAB_class", "MATLAB_int_decode", "H5PATH", "units"][..]),
+                dtype(),
+                prop::collection::vec(0usize..4, 0..3),
+            )
+                .prop_map(|(i, name, dtype, shape)| {
+                    DatasetEdit::Attribute(i, name, Replacement { dtype, shape, unwritten: false })
+                }),
         ],
         0..3,
     )
@@ -107,6 +118,28 @@ fn write_replacement(file: &hdf5::File, name: &str, r: &Replacement) -> hdf5::Re
     Ok(())
 }
 
+/// Writes `r` as attribute `name` of the dataset `ds`.
+fn write_attribute(ds: &hdf5::Dataset, name: &str, r: &Replacement) -> hdf5::Result<()> {
+    let n: usize = r.shape.iter().product();
+    macro_rules! create {
+        ($t:ty) => {{
+            let attr = ds.new_attr::<$t>().shape(r.shape.clone()).create(name)?;
+            if n > 0 {
+                let values: Vec<$t> = (0..n).map(|i| (i % 100) as $t).collect();
+                attr.write_raw(&values)?;
+            }
+        }};
+    }
+    match r.dtype {
+        Dtype::U8 => create!(u8),
+        Dtype::U16 => create!(u16),
+        Dtype::I16 => create!(i16),
+        Dtype::F32 => create!(f32),
+        Dtype::F64 => create!(f64),
+    }
+    Ok(())
+}
+
 /// Applies `edits` to the datasets `names` of the HDF5 file at `path`; false when HDF5 itself
 /// refuses to write the edit (a shape it cannot hold), so the case is skipped.
 fn edit_h5(path: &Path, names: &[&str], edits: &[DatasetEdit]) -> bool {
@@ -120,6 +153,18 @@ fn edit_h5(path: &Path, names: &[&str], edits: &[DatasetEdit]) -> bool {
         let (i, replacement) = match edit {
             DatasetEdit::Remove(i) => (*i, None),
             DatasetEdit::Replace(i, r) => (*i, Some(r)),
+            DatasetEdit::Attribute(i, attr, r) => {
+                let Ok(ds) = file.dataset(names[i % names.len()]) else {
+                    return false;
+                };
+                if ds.attr(attr).is_ok() && ds.delete_attr(attr).is_err() {
+                    return false;
+                }
+                if write_attribute(&ds, attr, r).is_err() {
+                    return false;
+                }
+                continue;
+            }
         };
         let name = names[i % names.len()];
         if file.link_exists(name) && file.unlink(name).is_err() {

@@ -3,7 +3,7 @@
 
 mod checksums;
 mod errors;
-mod fuzz;
+pub(crate) mod fuzz;
 mod importers;
 mod numbers;
 mod panics;

@@ -474,7 +474,7 @@ pub fn fly_one(
     let scene_xml = scene_xml(cfg, &world);
     let model = MjModel::from_xml_string(&scene_xml)
         .map_err(|e| GenError::Mujoco(format!("loading the flight scene: {e}")))?;
-    let mut plant = flight_plant(&model, cfg, mode, start)?;
+    let plant = flight_plant(&model, cfg, mode, start)?;
     let camera = PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg);
     // The NMPC sees from where the render camera is.
     let mount = CameraMount {
@@ -484,7 +484,7 @@ pub fn fly_one(
     if outputs.png.is_some() {
         sensing = sensing.keep_snapshots();
     }
-    let mut pilot = Pilot::new(
+    let pilot = Pilot::new(
         cfg,
         flight_nmpc(cfg, mode, mount),
         camera,
@@ -492,43 +492,26 @@ pub fn fly_one(
         (seed, index),
         controller,
     )?;
-    let mut writer = outputs
+    let writer = outputs
         .mcap
         .map(|path| FlightWriter::create(path, &world, (start, goal), body_from_camera(cfg)))
         .transpose()?;
-    let mut recorder = open_recorder(outputs.record, cfg, mode, camera)?;
-    let mut log = FlightLog::new(start);
-    let mut judge = Judge::new(cfg, start, goal);
+    let recorder = open_recorder(outputs.record, cfg, mode, camera)?;
+    let mut flight = Flight {
+        world: &world,
+        plant,
+        sensing,
+        pilot,
+        writer,
+        recorder,
+        log: FlightLog::new(start),
+        judge: Judge::new(cfg, start, goal),
+    };
     let dt_ns = (cfg.physics_dt_s * 1e9).round() as u64;
     let mut step = 0u64;
     let (outcome, contact_geom) = loop {
-        let time_ns = step * dt_ns;
-        plant.begin_step();
-        if let Some(geom) = plant.contact() {
-            break (Outcome::Collision, geom);
-        }
-        let state = plant.body();
-        log.clearance(world.sdf(state.p.into()));
-        if let Some(outcome) = judge.judge(state.p.into(), time_ns as f64 * 1e-9) {
-            break (outcome, None);
-        }
-        let sensed = sensing.sense(step, time_ns, &mut plant, &state, writer.as_mut())?;
-        if let (true, Some(r)) = (sensed, recorder.as_mut()) {
-            record_frame(r, &sensing, &pilot, &world, (time_ns, &state))?;
-        }
-        sensing.deliver_due(step, pilot.link())?;
-        let control_step = pilot.is_due(step);
-        if control_step {
-            let cmd = pilot.control((step, time_ns), &state, &mut log, writer.as_mut())?;
-            plant.command(cmd.rotor_krpm);
-            if let Some(r) = recorder.as_mut() {
-                r.motors(time_ns, &plant.motors(cmd.rotor_krpm))?;
-            }
-        }
-        plant.end_step();
-        if let (true, Some(r)) = (control_step, recorder.as_mut()) {
-            let (accel, gyro) = plant.imu();
-            r.imu(time_ns, &Imu { accel, gyro })?;
+        if let Some(end) = flight.step(step, step * dt_ns)? {
+            break end;
         }
         step += 1;
     };
@@ -541,6 +524,14 @@ pub fn fly_one(
         contact_geom,
         time_s,
     };
+    let Flight {
+        mut sensing,
+        pilot,
+        writer,
+        recorder,
+        log,
+        ..
+    } = flight;
     let result = log.result(verdict, sensing.check, sensing.risk);
     if let Some(w) = writer {
         w.finish(with_result(metadata, &result))?;
@@ -557,6 +548,77 @@ pub fn fly_one(
     timing.wall_s = wall.elapsed().as_secs_f64();
     timing.sim_s = time_s;
     Ok((result, timing))
+}
+
+/// Everything a flight's step loop drives (built by [`fly_one`], taken apart at the end).
+struct Flight<'w, 'm, 'p, 'r> {
+    world: &'w World,
+    plant: Plant<'m>,
+    sensing: Sensing<'p>,
+    pilot: Pilot,
+    writer: Option<FlightWriter>,
+    recorder: Option<FlightRecorder<'r>>,
+    log: FlightLog,
+    judge: Judge,
+}
+
+impl Flight<'_, '_, '_, '_> {
+    /// One physics step: the contact and outcome checks, then the camera, control and IMU
+    /// stages; the outcome (and the geom touched) once the flight has ended.
+    fn step(
+        &mut self,
+        step: u64,
+        time_ns: u64,
+    ) -> Result<Option<(Outcome, Option<String>)>, GenError> {
+        self.plant.begin_step();
+        if let Some(geom) = self.plant.contact() {
+            return Ok(Some((Outcome::Collision, geom)));
+        }
+        let state = self.plant.body();
+        self.log.clearance(self.world.sdf(state.p.into()));
+        if let Some(outcome) = self.judge.judge(state.p.into(), time_ns as f64 * 1e-9) {
+            return Ok(Some((outcome, None)));
+        }
+        self.camera_stage(step, time_ns, &state)?;
+        let control_step = self.pilot.is_due(step);
+        if control_step {
+            self.control_stage(step, time_ns, &state)?;
+        }
+        self.plant.end_step();
+        if let (true, Some(r)) = (control_step, self.recorder.as_mut()) {
+            let (accel, gyro) = self.plant.imu();
+            r.imu(time_ns, &Imu { accel, gyro })?;
+        }
+        Ok(None)
+    }
+
+    /// A camera frame when one is due (rendered, recorded), and the perception deliveries.
+    fn camera_stage(&mut self, step: u64, time_ns: u64, state: &BodyState) -> Result<(), GenError> {
+        let sensed =
+            self.sensing
+                .sense(step, time_ns, &mut self.plant, state, self.writer.as_mut())?;
+        if let (true, Some(r)) = (sensed, self.recorder.as_mut()) {
+            record_frame(r, &self.sensing, &self.pilot, self.world, (time_ns, state))?;
+        }
+        self.sensing.deliver_due(step, self.pilot.link())
+    }
+
+    /// The NMPC's command on the rotors (and in the recording).
+    fn control_stage(
+        &mut self,
+        step: u64,
+        time_ns: u64,
+        state: &BodyState,
+    ) -> Result<(), GenError> {
+        let cmd =
+            self.pilot
+                .control((step, time_ns), state, &mut self.log, self.writer.as_mut())?;
+        self.plant.command(cmd.rotor_krpm);
+        if let Some(r) = self.recorder.as_mut() {
+            r.motors(time_ns, &self.plant.motors(cmd.rotor_krpm))?;
+        }
+        Ok(())
+    }
 }
 
 /// The dataset recorder of `--record` (flights with a camera only).

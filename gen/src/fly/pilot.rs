@@ -8,7 +8,7 @@ use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::runtime::protocol::{CommandMsg, MissionMsg, StateMsg};
 use depthgen_deploy::runtime::{
-    ControllerConfig, ReferenceGovernor, lateral_slack_offset, line_reference,
+    ControllerConfig, ReferenceGovernor, ReferenceYaw, lateral_slack_offset, line_reference,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,6 +29,8 @@ pub(super) struct Pilot {
     governor: ReferenceGovernor,
     /// The controller's lateral slack, replayed with the clock.
     lateral_slack_m: f64,
+    /// The controller's reference heading, replayed for the MCAP's reference attitude.
+    reference_yaw: ReferenceYaw,
     nmpc_dt_s: f64,
     control_every: u64,
     state_noise: [f64; 2],
@@ -83,6 +85,7 @@ impl Pilot {
             mission,
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
             lateral_slack_m: cfg.reference_lateral_slack_m,
+            reference_yaw: cfg.reference_yaw,
             nmpc_dt_s,
             control_every: steps_per(cfg.control_hz, dt_s),
             state_noise: cfg.state_noise,
@@ -135,7 +138,12 @@ impl Pilot {
             sample_path,
         );
         if let Some(w) = writer {
-            self.fill_reference(mission_t, shift);
+            let attitude = self.reference_yaw.attitude_toward(
+                self.mission.start,
+                self.mission.goal,
+                measured.v,
+            );
+            self.fill_reference(mission_t, shift, attitude);
             let q = state.world_from_body.quaternion();
             w.write_control(
                 time_ns,
@@ -176,15 +184,15 @@ impl Pilot {
     }
 
     /// The line reference at the NMPC's nodes from mission time `mission_t`, moved by the
-    /// lateral slack's `shift`.
-    fn fill_reference(&mut self, mission_t: f64, shift: [f64; 3]) {
+    /// lateral slack's `shift`, facing `attitude` (as the controller builds it).
+    fn fill_reference(&mut self, mission_t: f64, shift: [f64; 3], attitude: [f64; 4]) {
         for (j, node) in self.x_ref.iter_mut().enumerate() {
             let (rp, rv) = line_reference(&self.mission, mission_t + j as f64 * self.nmpc_dt_s);
             let rp: [f64; 3] = std::array::from_fn(|i| rp[i] + shift[i]);
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);
-            node[6] = 1.0;
+            node.fixed_rows_mut::<4>(6).copy_from_slice(&attitude);
         }
     }
 }
