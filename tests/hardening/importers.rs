@@ -89,54 +89,67 @@ fn dataset_edits() -> impl Strategy<Value = Vec<DatasetEdit>> {
     )
 }
 
+/// Runs `$body` with the type `$t` standing for `$dtype`'s element type.
+macro_rules! with_dtype {
+    ($dtype:expr, $t:ident => $body:expr) => {
+        match $dtype {
+            Dtype::U8 => {
+                type $t = u8;
+                $body
+            }
+            Dtype::U16 => {
+                type $t = u16;
+                $body
+            }
+            Dtype::I16 => {
+                type $t = i16;
+                $body
+            }
+            Dtype::F32 => {
+                type $t = f32;
+                $body
+            }
+            Dtype::F64 => {
+                type $t = f64;
+                $body
+            }
+        }
+    };
+}
+
+/// `n` values 0, 1, ..., 99, 0, ... of `T`.
+fn ramp<T: From<u8>>(n: usize) -> Vec<T> {
+    (0..n).map(|i| T::from((i % 100) as u8)).collect()
+}
+
 /// Writes `r` as dataset `name` of `file` (filled with a ramp unless unwritten).
 fn write_replacement(file: &hdf5::File, name: &str, r: &Replacement) -> hdf5::Result<()> {
     let n: usize = r.shape.iter().product();
-    macro_rules! create {
-        ($t:ty) => {{
-            let builder = file.new_dataset::<$t>();
-            let ds = match r.unwritten {
-                true => {
-                    let chunk: Vec<usize> = r.shape.iter().map(|&d| d.clamp(1, 4)).collect();
-                    builder.chunk(chunk).shape(r.shape.clone()).create(name)?
-                }
-                false => builder.shape(r.shape.clone()).create(name)?,
-            };
-            if !r.unwritten && n > 0 {
-                let values: Vec<$t> = (0..n).map(|i| (i % 100) as $t).collect();
-                ds.write_raw(&values)?;
+    with_dtype!(r.dtype, T => {
+        let builder = file.new_dataset::<T>();
+        let ds = match r.unwritten {
+            true => {
+                let chunk: Vec<usize> = r.shape.iter().map(|&d| d.clamp(1, 4)).collect();
+                builder.chunk(chunk).shape(r.shape.clone()).create(name)?
             }
-        }};
-    }
-    match r.dtype {
-        Dtype::U8 => create!(u8),
-        Dtype::U16 => create!(u16),
-        Dtype::I16 => create!(i16),
-        Dtype::F32 => create!(f32),
-        Dtype::F64 => create!(f64),
-    }
+            false => builder.shape(r.shape.clone()).create(name)?,
+        };
+        if !r.unwritten && n > 0 {
+            ds.write_raw(&ramp::<T>(n))?;
+        }
+    });
     Ok(())
 }
 
 /// Writes `r` as attribute `name` of the dataset `ds`.
 fn write_attribute(ds: &hdf5::Dataset, name: &str, r: &Replacement) -> hdf5::Result<()> {
     let n: usize = r.shape.iter().product();
-    macro_rules! create {
-        ($t:ty) => {{
-            let attr = ds.new_attr::<$t>().shape(r.shape.clone()).create(name)?;
-            if n > 0 {
-                let values: Vec<$t> = (0..n).map(|i| (i % 100) as $t).collect();
-                attr.write_raw(&values)?;
-            }
-        }};
-    }
-    match r.dtype {
-        Dtype::U8 => create!(u8),
-        Dtype::U16 => create!(u16),
-        Dtype::I16 => create!(i16),
-        Dtype::F32 => create!(f32),
-        Dtype::F64 => create!(f64),
-    }
+    with_dtype!(r.dtype, T => {
+        let attr = ds.new_attr::<T>().shape(r.shape.clone()).create(name)?;
+        if n > 0 {
+            attr.write_raw(&ramp::<T>(n))?;
+        }
+    });
     Ok(())
 }
 
