@@ -149,8 +149,8 @@ impl Default for FlyConfig {
     fn default() -> Self {
         Self {
             family: Family::Forest,
-            // The benchmark's spacing (README "fly"): at 3 m the oracle flies 98% of the
-            // evaluation worlds, at 2.5 m 76%, at 2 m (the generator's default) 10%.
+            // The benchmark's spacing (README "fly"): at 3 m the oracle flies 100% of the
+            // evaluation worlds, at 2.5 m 92%, at 2 m (the generator's default) 16%.
             forest: ForestConfig {
                 spacing_m: 3.0,
                 ..ForestConfig::default()
