@@ -185,3 +185,59 @@ fn a_flight_without_a_camera_declares_no_camera_topic() {
         assert!(topics.contains_key(topic), "{topic} is declared but empty");
     }
 }
+
+/// `/drone/state` carries the reference heading the controller flew to: 0 for the thesis'
+/// world-x reference, and with `reference_yaw = velocity` the velocity's heading off the line
+/// (clamped to 60 deg) whenever the drone moves faster than the fade-in's 0.8 m/s.
+#[test]
+fn the_replayed_reference_heading_is_the_controllers() {
+    use depthgen_deploy::runtime::ReferenceYaw;
+    let headings = |yaw: ReferenceYaw| -> Vec<(f64, [f64; 3])> {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("flight.mcap");
+        let mut cfg = tiny_fly();
+        cfg.reference_yaw = yaw;
+        let outputs = FlightOutputs {
+            mcap: Some(&path),
+            png: None,
+            record: None,
+        };
+        let mode = PerceptionMode::Oracle;
+        fly_one(
+            &cfg,
+            0,
+            2,
+            &mode,
+            None,
+            outputs,
+            &BTreeMap::new(),
+            &ControllerChoice::InProcess,
+        )
+        .unwrap();
+        let (topics, _) = read_topics(&std::fs::read(&path).unwrap());
+        topics["/drone/state"]
+            .iter()
+            .map(|m| {
+                let s: serde_json::Value = serde_json::from_slice(m).unwrap();
+                let v: Vec<f64> = serde_json::from_value(s["v"].clone()).unwrap();
+                (s["yaw_ref"].as_f64().unwrap(), [v[0], v[1], v[2]])
+            })
+            .collect()
+    };
+    assert!(
+        headings(ReferenceYaw::WorldX)
+            .iter()
+            .all(|(yaw, _)| *yaw == 0.0)
+    );
+    let limit = 60f64.to_radians();
+    let mut turned = 0;
+    for (yaw, v) in headings(ReferenceYaw::Velocity) {
+        assert!(yaw.abs() <= limit + 1e-9, "{yaw}");
+        if v[0].hypot(v[1]) > 0.8 {
+            let expected = v[1].atan2(v[0]).clamp(-limit, limit);
+            assert!((yaw - expected).abs() < 1e-9, "{yaw} for {v:?}");
+            turned += usize::from(yaw.abs() > 0.01);
+        }
+    }
+    assert!(turned > 0, "the flight never turned off the line");
+}

@@ -714,6 +714,7 @@ fn record_frame(
         time_ns,
         body: state,
         reference: pilot.reference(),
+        reference_yaw_rad: pilot.reference_yaw_rad(),
         camera_clearance_m: world.sdf(recorder.camera_in_world(state)),
     };
     recorder.frame(&at, rgb, depth)

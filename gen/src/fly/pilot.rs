@@ -38,6 +38,8 @@ pub(super) struct Pilot {
     x_ref: Vec<State>,
     /// The line reference (position, velocity) of the last control step.
     reference: ([f64; 3], [f64; 3]),
+    /// The reference heading of the last control step, rad.
+    reference_yaw_rad: f64,
     pub(super) timing: FlightTiming,
 }
 
@@ -92,6 +94,7 @@ impl Pilot {
             rng: ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::from(index) ^ 0x5eed)),
             x_ref: vec![State::zeros(); horizon + 1],
             reference: (start, [0.0; 3]),
+            reference_yaw_rad: 0.0,
             timing: FlightTiming::default(),
         })
     }
@@ -104,6 +107,11 @@ impl Pilot {
     /// The line reference (position, velocity) of the last control step.
     pub(super) fn reference(&self) -> ([f64; 3], [f64; 3]) {
         self.reference
+    }
+
+    /// The reference heading of the last control step (about world z from world x), rad.
+    pub(super) fn reference_yaw_rad(&self) -> f64 {
+        self.reference_yaw_rad
     }
 
     /// Whether `step` is a control step.
@@ -137,12 +145,11 @@ impl Pilot {
             f64::from(cmd.collision_probability),
             sample_path,
         );
+        let attitude =
+            self.reference_yaw
+                .attitude_toward(self.mission.start, self.mission.goal, measured.v);
+        self.reference_yaw_rad = yaw_of(attitude);
         if let Some(w) = writer {
-            let attitude = self.reference_yaw.attitude_toward(
-                self.mission.start,
-                self.mission.goal,
-                measured.v,
-            );
             self.fill_reference(mission_t, shift, attitude);
             let q = state.world_from_body.quaternion();
             w.write_control(
@@ -195,4 +202,9 @@ impl Pilot {
             node.fixed_rows_mut::<4>(6).copy_from_slice(&attitude);
         }
     }
+}
+
+/// The heading of a level attitude quaternion (w, x, y, z) about world z, rad.
+pub(super) fn yaw_of(q: [f64; 4]) -> f64 {
+    2.0 * q[3].atan2(q[0])
 }

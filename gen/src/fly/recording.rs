@@ -120,6 +120,8 @@ pub(super) struct FrameState<'s> {
     pub(super) time_ns: u64,
     pub(super) body: &'s BodyState,
     pub(super) reference: ([f64; 3], [f64; 3]),
+    /// The reference heading, rad.
+    pub(super) reference_yaw_rad: f64,
     /// Distance from the camera to the nearest surface, m.
     pub(super) camera_clearance_m: f64,
 }
@@ -182,7 +184,7 @@ impl<'a> FlightRecorder<'a> {
             w: body.w.into(),
             p_ref: at.reference.0,
             v_ref: at.reference.1,
-            yaw_ref: 0.0,
+            yaw_ref: at.reference_yaw_rad,
             camera_clearance_m: at.camera_clearance_m,
             segment: 0,
         };

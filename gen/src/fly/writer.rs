@@ -191,7 +191,11 @@ impl FlightWriter {
         x_ref: &[State],
         min_clearance: f64,
     ) -> Result<(), GenError> {
-        self.write_state(time_ns, state, q, (p_ref, v_ref), min_clearance)?;
+        // The reference's heading is its first node's attitude (level: a turn about z).
+        let yaw_ref = x_ref
+            .first()
+            .map_or(0.0, |x| super::pilot::yaw_of([x[6], x[7], x[8], x[9]]));
+        self.write_state(time_ns, state, q, (p_ref, v_ref, yaw_ref), min_clearance)?;
         let c = nmpc.map_or(&[][..], Nmpc::collision_probabilities);
         if let Some(nmpc) = nmpc {
             let xs = nmpc.predicted_states();
@@ -217,7 +221,7 @@ impl FlightWriter {
         time_ns: u64,
         state: &BodyState,
         q: [f64; 4],
-        (p_ref, v_ref): ([f64; 3], [f64; 3]),
+        (p_ref, v_ref, yaw_ref): ([f64; 3], [f64; 3], f64),
         min_clearance: f64,
     ) -> Result<(), GenError> {
         let drone_state = DroneState {
@@ -227,7 +231,7 @@ impl FlightWriter {
             w: state.w.into(),
             p_ref,
             v_ref,
-            yaw_ref: 0.0,
+            yaw_ref,
             camera_clearance_m: min_clearance,
             segment: 0,
         };
