@@ -1210,7 +1210,12 @@ fn hostile_bundles_are_refused(dir: &Path, bundle: &Path) {
     // with --probe-cfmpc it runs, prints nothing and is killed after the timeout.
     let binary = format!("cfmpc-{}-unknown-linux-gnu", std::env::consts::ARCH);
     let marker = dir.join("script-ran");
-    let script = format!("#!/bin/sh\ntouch {}\nexec sleep 600\n", marker.display());
+    let forked = dir.join("script-forked.pid");
+    let script = format!(
+        "#!/bin/sh\ntouch {}\nsleep 600 &\necho $! > {}\nexec sleep 600\n",
+        marker.display(),
+        forked.display()
+    );
     let swap = |b: &Path| {
         std::fs::write(b.join(&binary), &script).unwrap();
         relist(b, &binary);
@@ -1228,6 +1233,17 @@ fn hostile_bundles_are_refused(dir: &Path, bundle: &Path) {
         started.elapsed().as_secs() < 60,
         "the probe was not cut off"
     );
+    // What the script forked went with it (its process group was killed).
+    let pid = std::fs::read_to_string(&forked).unwrap();
+    let gone = || {
+        std::fs::read_to_string(format!("/proc/{}/stat", pid.trim()))
+            .map_or(true, |stat| stat.contains(") Z"))
+    };
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !gone() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(gone(), "the probed script's child {pid} outlived it");
 }
 
 /// `bundle keygen`, `export --sign`, `bundle verify --key`: the right key passes, another key,
