@@ -34,9 +34,29 @@ fn keep_freed_pages() {
     }
 }
 
+/// Mesa's software renderer (llvmpipe, where there is no GPU; NVIDIA's EGL ignores this) draws
+/// on the calling thread unless the user set `LP_NUM_THREADS`. Flights render on their own
+/// threads already; llvmpipe's render threads beside them oversubscribe the cores and stretch
+/// the NMPC's in-loop solve-time tail (two flights at once on two cores: p99 2.7-3.5 ms with
+/// them, 0.8-1.2 ms in three runs of four without). Images are the same bytes either way.
+fn render_on_the_calling_thread() {
+    if std::env::var_os("LP_NUM_THREADS").is_some() {
+        return;
+    }
+    #[allow(unsafe_code)]
+    // SAFETY: called in `main` before any thread is started (argument parsing starts none), so
+    // no other thread reads or writes the environment meanwhile.
+    unsafe {
+        std::env::set_var("LP_NUM_THREADS", "0");
+    }
+}
+
 fn main() -> std::process::ExitCode {
     keep_freed_pages();
     let cli = cmd::Cli::parse();
+    if cli.flies() {
+        render_on_the_calling_thread();
+    }
     match cmd::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         // A closed stdout (`depthgen stats DIR | head -1`) ends quietly with the status a Unix

@@ -102,6 +102,14 @@ enum Command {
 }
 
 /// Runs the parsed command line.
+impl Cli {
+    /// Whether the command flies closed-loop flights (`fly`, and `recipe`'s fly steps), which
+    /// render on their own threads.
+    pub fn flies(&self) -> bool {
+        matches!(self.command, Command::Fly(_) | Command::Recipe(_))
+    }
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Gen(args) => generate::run(args),
