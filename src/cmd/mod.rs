@@ -101,7 +101,6 @@ enum Command {
     Bench(bench::BenchArgs),
 }
 
-/// Runs the parsed command line.
 impl Cli {
     /// Whether the command flies closed-loop flights (`fly`, and `recipe`'s fly steps), which
     /// render on their own threads.
@@ -110,6 +109,7 @@ impl Cli {
     }
 }
 
+/// Runs the parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Gen(args) => generate::run(args),

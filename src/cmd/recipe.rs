@@ -304,11 +304,11 @@ fn plan(recipe: &Recipe, args: &RecipeArgs) -> anyhow::Result<Vec<Step>> {
         let next = run_dir(out, recipe, k);
         let mut fine_tune =
             train_step(recipe, &datasets, &next, Some(&model), recipe.rounds.epochs);
-        let windows = match k == recipe.rounds.count {
-            true => recipe.rounds.final_max_train_samples,
-            false => None,
-        };
-        if let Some(n) = windows.or(recipe.rounds.max_train_samples) {
+        let last = recipe
+            .rounds
+            .final_max_train_samples
+            .filter(|_| k == recipe.rounds.count);
+        if let Some(n) = last.or(recipe.rounds.max_train_samples) {
             set_flag(&mut fine_tune.argv, "--max-train-samples", &n.to_string());
         }
         steps.push(fine_tune);

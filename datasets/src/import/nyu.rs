@@ -419,13 +419,13 @@ fn transpose_columns<T: Copy, U: Copy>(
     }
 }
 
-/// Opens an HDF5 file read-only without HDF5's file lock: reading needs none, locks fail on
-/// some network filesystems, and a lock held through a descriptor a child process inherited
-/// would make the file unreadable to everyone else while that child runs.
 /// The most frames a labeled file may declare (NYU Depth v2's has 1449): the scene list and the
 /// split are allocated per frame, and unwritten HDF5 chunks let a tiny file declare billions.
 pub const MAX_FRAMES: usize = 100_000;
 
+/// Opens an HDF5 file read-only without HDF5's file lock: reading needs none, locks fail on
+/// some network filesystems, and a lock held through a descriptor a child process inherited
+/// would make the file unreadable to everyone else while that child runs.
 pub fn open_unlocked(path: &Path) -> hdf5::Result<File> {
     File::with_options()
         .with_fapl(|p| p.file_locking(false))

@@ -508,14 +508,7 @@ pub fn fly_one(
         judge: Judge::new(cfg, start, goal),
     };
     let dt_ns = (cfg.physics_dt_s * 1e9).round() as u64;
-    let mut step = 0u64;
-    let (outcome, contact_geom) = loop {
-        if let Some(end) = flight.step(step, step * dt_ns)? {
-            break end;
-        }
-        step += 1;
-    };
-    let time_s = (step * dt_ns) as f64 * 1e-9;
+    let (outcome, contact_geom, time_s) = flight.run(dt_ns)?;
     let verdict = Verdict {
         world: index,
         world_seed: world.seed,
@@ -524,30 +517,26 @@ pub fn fly_one(
         contact_geom,
         time_s,
     };
-    let Flight {
-        mut sensing,
-        pilot,
-        writer,
-        recorder,
-        log,
-        ..
-    } = flight;
-    let result = log.result(verdict, sensing.check, sensing.risk);
-    if let Some(w) = writer {
-        w.finish(with_result(metadata, &result))?;
-    }
-    if let Some(r) = recorder {
-        r.finish(&result, scene_xml)?;
-    }
-    if let Some(png) = outputs.png {
-        let picture = (&world, (&start, &goal), log.path.as_slice());
-        save_flight_pictures(png, picture, &sensing, camera, &result)?;
-    }
-    let mut timing = pilot.timing;
-    timing.perception_us = std::mem::take(&mut sensing.perception_us);
+    let closing = FlightClosing {
+        metadata,
+        scene_xml,
+        png: outputs.png,
+        ends: (start, goal),
+        camera,
+    };
+    let (result, mut timing) = flight.finish(verdict, closing)?;
     timing.wall_s = wall.elapsed().as_secs_f64();
     timing.sim_s = time_s;
     Ok((result, timing))
+}
+
+/// What closing a flight's outputs needs beside the flight itself.
+struct FlightClosing<'a> {
+    metadata: &'a BTreeMap<String, String>,
+    scene_xml: String,
+    png: Option<&'a Path>,
+    ends: ([f64; 3], [f64; 3]),
+    camera: PinholeCamera,
 }
 
 /// Everything a flight's step loop drives (built by [`fly_one`], taken apart at the end).
@@ -563,6 +552,42 @@ struct Flight<'w, 'm, 'p, 'r> {
 }
 
 impl Flight<'_, '_, '_, '_> {
+    /// Steps until the flight ends: the outcome, the geom touched and the simulated time, s.
+    fn run(&mut self, dt_ns: u64) -> Result<(Outcome, Option<String>, f64), GenError> {
+        let mut step = 0u64;
+        loop {
+            if let Some((outcome, geom)) = self.step(step, step * dt_ns)? {
+                return Ok((outcome, geom, (step * dt_ns) as f64 * 1e-9));
+            }
+            step += 1;
+        }
+    }
+
+    /// The flight's result, and its outputs closed: the MCAP with the result in its metadata,
+    /// the recorded sequence, the pictures; the timings the pilot and perception measured.
+    fn finish(
+        self,
+        verdict: Verdict,
+        closing: FlightClosing<'_>,
+    ) -> Result<(FlightResult, FlightTiming), GenError> {
+        let mut sensing = self.sensing;
+        let result = self.log.result(verdict, sensing.check, sensing.risk);
+        if let Some(w) = self.writer {
+            w.finish(with_result(closing.metadata, &result))?;
+        }
+        if let Some(r) = self.recorder {
+            r.finish(&result, closing.scene_xml)?;
+        }
+        if let Some(png) = closing.png {
+            let (start, goal) = &closing.ends;
+            let picture = (self.world, (start, goal), self.log.path.as_slice());
+            save_flight_pictures(png, picture, &sensing, closing.camera, &result)?;
+        }
+        let mut timing = self.pilot.timing;
+        timing.perception_us = std::mem::take(&mut sensing.perception_us);
+        Ok((result, timing))
+    }
+
     /// One physics step: the contact and outcome checks, then the camera, control and IMU
     /// stages; the outcome (and the geom touched) once the flight has ended.
     fn step(
