@@ -14,9 +14,10 @@ demo: bootstrap
 	@echo "         Image panel on /camera/image, Plot on /drone/state.v[0], /labels.d_m; 3D panel on /tf."
 	@echo "World:   ./target/release/depthgen world --seed 0 --with-drone --out out/world.xml"
 
-## Run the whole test suite.
+## Run the whole test suite. No incremental caches: a clean build's test binaries already take
+## several GB, and the caches would double the workspace crates' share for no gain on one run.
 test: bootstrap
-	cargo test --workspace
+	CARGO_INCREMENTAL=0 cargo test --workspace
 
 ## cfmpc for the Jetson (aarch64, glibc 2.31), checked under qemu; RUN=<run> also writes a bundle.
 bundle: bootstrap
