@@ -17,6 +17,9 @@ pub mod risk;
 /// A grid read off the bin distribution: the expectation or a lower quantile.
 pub mod readout;
 
+/// The residual that keeps the direction of motion inside the camera's view.
+pub mod view;
+
 /// Depth bins as every reader of them requires: at least one, positive, finite, increasing.
 pub fn bins_are_valid(bins_m: &[f64]) -> bool {
     !bins_m.is_empty()

@@ -306,3 +306,50 @@ fn invalid_configs_are_named_before_any_work() {
         "collision.smoothing",
     );
 }
+
+/// A reference that steps 3 m sideways (pure world y) while an obstacle is set far ahead, so
+/// both obstacle terms are active but c stays near 0: the tracking NMPC slides sideways,
+/// outside any forward camera's view; the view term keeps the velocity within its cone by
+/// moving forward while it moves across, and without obstacles it changes nothing.
+#[test]
+fn the_view_term_keeps_a_sideways_move_inside_the_cone() {
+    let json = r#"{"name": "side", "steps": 500, "plant_dt": 0.01,
+        "x0": {"p": [0, 0, 1.5], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]},
+        "reference": {"kind": "waypoints", "t": [0, 2], "p": [[0, 0, 1.5], [0, 3, 1.5]]},
+        "obstacles": [{"kind": "patch", "p": [40.0, 0.0, 1.5], "half_x_m": 0.3, "half_y_m": 0.3}]}"#;
+    let scenario = Scenario::from_json(json, "side.json").unwrap();
+    // The worst excess of the lateral speed over tan(alpha) times the forward speed.
+    let excess = |rows: &[depthgen_deploy::nmpc::scenario::Row], tan_alpha: f64| {
+        rows.iter()
+            .map(|r| r.x[4].abs() - tan_alpha * r.x[3])
+            .fold(f64::MIN, f64::max)
+    };
+    let mut off = NmpcConfig::default();
+    off.view.weight = 0.0;
+    let on = NmpcConfig::default();
+    assert!(on.view.weight > 0.0, "the view term is on by default");
+    let tan_alpha = on.view.half_angle_deg.to_radians().tan();
+    let free = excess(&run(&off, &scenario).unwrap(), tan_alpha);
+    let rows = run(&on, &scenario).unwrap();
+    let kept = excess(&rows, tan_alpha);
+    eprintln!("lateral speed beyond the cone: {free:.3} m/s without the view term, {kept:.3} with");
+    assert!(free > 1.0, "the tracking NMPC slides sideways: {free}");
+    assert!(
+        kept < 0.5 * free,
+        "with the view term: {kept} against {free}"
+    );
+    let last = rows.last().unwrap();
+    assert!(last.x.iter().all(|v| v.is_finite()));
+    eprintln!(
+        "after 5 s: y = {:.3} m (the reference 3 m across after 2 s)",
+        last.x[1]
+    );
+    // Slower across (it must move forward to move across), but two thirds of the way in 5 s.
+    assert!(last.x[1] > 2.0, "still gets across: y = {}", last.x[1]);
+    // Without obstacles the view term is inactive: the same trajectory to the bit.
+    let mut bare = scenario.clone();
+    bare.obstacles.clear();
+    let a = run(&off, &bare).unwrap();
+    let b = run(&on, &bare).unwrap();
+    assert!(a.iter().zip(&b).all(|(a, b)| a.x == b.x && a.u == b.u));
+}

@@ -54,7 +54,7 @@ pub struct FlyArgs {
     /// Collision weight Q_c (default: the tuned one).
     #[arg(long, conflicts_with = "thesis")]
     qc: Option<f64>,
-    /// The thesis' controller: Q_c = 1 and the reference on the line (no lateral slack; with
+    /// The thesis' controller: Q_c = 1, no view term and the reference on the line (no lateral slack; with
     /// --reference-lead 0 also the thesis' free-running reference clock).
     #[arg(long, conflicts_with = "reference_slack")]
     thesis: bool,
@@ -244,6 +244,7 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if args.thesis {
         cfg.nmpc.collision.weight = THESIS_COLLISION_WEIGHT;
+        cfg.nmpc.view.weight = 0.0;
         cfg.reference_lateral_slack_m = 0.0;
     }
     if let Some(l) = args.reference_lead {
@@ -635,7 +636,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead, slack or quantile)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead, slack, quantile, ttc0, qv or view_angle)"
                 )
             })?;
             c.validate()

@@ -172,7 +172,8 @@ fn tan_pitch(f: &[f64; 3]) -> f64 {
     f[2] / f[0].hypot(f[1]).max(1e-12)
 }
 
-fn sigmoid(x: f64) -> f64 {
+/// 1 / (1 + e^-x), stable for either sign.
+pub(crate) fn sigmoid(x: f64) -> f64 {
     if x >= 0.0 {
         1.0 / (1.0 + (-x).exp())
     } else {
@@ -182,7 +183,7 @@ fn sigmoid(x: f64) -> f64 {
 }
 
 /// log(1 + e^x), stable.
-fn softplus(x: f64) -> f64 {
+pub(crate) fn softplus(x: f64) -> f64 {
     x.max(0.0) + (-x.abs()).exp().ln_1p()
 }
 

@@ -14,6 +14,7 @@ pub mod scenario;
 use serde::{Deserialize, Serialize};
 
 use crate::collision::smooth::{CameraMount, Pose, Smoothing, WorldPatch};
+use crate::collision::view::ViewCost;
 use crate::{CollisionModel, QuadrotorParams};
 use model::{Input, InputJacobian, NU, NX, State, StateJacobian, rk4_with_jacobians};
 use qp::{DenseQp, QpError};
@@ -40,6 +41,9 @@ pub struct NmpcConfig {
     pub quadrotor: QuadrotorParams,
     /// The collision residual (thesis eq. 4.1, 4.4); inactive while no obstacles are set.
     pub collision: CollisionCost,
+    /// The view residual: motion kept inside the camera's view (not in the thesis); inactive
+    /// while no obstacles are set.
+    pub view: ViewCost,
 }
 
 /// How c_i enters the OCP.
@@ -101,6 +105,11 @@ impl Default for CollisionCost {
 /// The default Q_c, chosen by `depthgen fly --sweep` on the tuning worlds (README "fly").
 pub const TUNED_COLLISION_WEIGHT: f64 = 1e4;
 
+/// The default Q_v of the view residual, chosen by `depthgen fly --sweep qv=...` on 24 tuning
+/// worlds at 2 m spacing (0: 6 successes, 1e2: 9, 1e3: 12, 3e3: 15, 1e4: 13, 3e4: 9) and at
+/// 2.5 m (0: 23, 3e2: 23, 1e3: 24, 3e3: 19): the most successes over both (README "fly").
+pub const TUNED_VIEW_WEIGHT: f64 = 1e3;
+
 impl Default for NmpcConfig {
     fn default() -> Self {
         Self {
@@ -119,6 +128,10 @@ impl Default for NmpcConfig {
             qp_max_iterations: 1000,
             quadrotor: QuadrotorParams::default(),
             collision: CollisionCost::default(),
+            view: ViewCost {
+                weight: TUNED_VIEW_WEIGHT,
+                ..ViewCost::default()
+            },
         }
     }
 }
@@ -166,11 +179,17 @@ pub struct StepInfo {
     pub active_constraints: usize,
 }
 
-/// (diag(d) + w j j') * m: a stage Hessian (diagonal tracking part plus the Gauss-Newton
-/// rank-one collision part) times a sensitivity block.
-fn hess_times(d: &State, w: f64, j: &State, m: &InputJacobian) -> InputJacobian {
-    let jm = j.transpose() * m;
-    InputJacobian::from_fn(|r, c| d[r] * m[(r, c)] + w * j[r] * jm[c])
+/// (diag(d) + sum w j j') * m: a stage Hessian (diagonal tracking part plus the Gauss-Newton
+/// rank-one parts of the collision and view residuals) times a sensitivity block.
+fn hess_times(d: &State, terms: [(f64, &State); 2], m: &InputJacobian) -> InputJacobian {
+    let mut out = InputJacobian::from_fn(|r, c| d[r] * m[(r, c)]);
+    for (w, j) in terms {
+        if w != 0.0 {
+            let jm = j.transpose() * m;
+            out += InputJacobian::from_fn(|r, c| w * j[r] * jm[c]);
+        }
+    }
+    out
 }
 
 fn soft_weight(mode: &CollisionMode) -> f64 {
@@ -211,6 +230,10 @@ pub struct Nmpc {
     collision_g: Vec<f64>,
     /// Log-weights of the patches (capacity `collision.max_patches`).
     collision_scratch: Vec<f64>,
+    /// Per node: the view residual's gradient, Hessian weight and gradient coefficient.
+    view_j: Vec<State>,
+    view_w: Vec<f64>,
+    view_g: Vec<f64>,
 }
 
 impl Nmpc {
@@ -240,6 +263,9 @@ impl Nmpc {
             collision_w: vec![0.0; n + 1],
             collision_g: vec![0.0; n + 1],
             collision_scratch: vec![0.0; cfg.collision.max_patches],
+            view_j: vec![State::zeros(); n + 1],
+            view_w: vec![0.0; n + 1],
+            view_g: vec![0.0; n + 1],
             cfg,
         }
     }
@@ -284,7 +310,10 @@ impl Nmpc {
                 cfg.qp_max_iterations
             ));
         }
-        validate_collision(&cfg.collision)
+        validate_collision(&cfg.collision)?;
+        cfg.view.check().or_else(|(field, value, expected)| {
+            bad(format!("view.{field} = {value}: expected {expected}"))
+        })
     }
 
     /// Replaces the obstacles (fixed in the world) the collision term sees; no allocation.
@@ -364,6 +393,7 @@ impl Nmpc {
         }
         self.linearise(x0);
         self.linearise_collision();
+        self.linearise_view();
         self.condense(x_ref, u_ref);
         let info = self.qp.solve()?;
         self.update();
@@ -452,6 +482,38 @@ impl Nmpc {
         }
     }
 
+    /// The view residual r_i, its velocity gradient and Gauss-Newton weights at nodes 1..=N
+    /// (stage-scaled by dt as the collision term); zero while off or without obstacles.
+    fn linearise_view(&mut self) {
+        let view = self.cfg.view;
+        let active = !self.patches.is_empty() && view.weight > 0.0;
+        let dt = self.cfg.dt_s;
+        for k in 0..=self.cfg.horizon {
+            self.view_w[k] = 0.0;
+            self.view_g[k] = 0.0;
+            if !active || k == 0 {
+                continue;
+            }
+            let x = &self.xs[k];
+            let g = view.residual(&[x[6], x[7], x[8], x[9]], &[x[3], x[4], x[5]]);
+            let j = &mut self.view_j[k];
+            j.fill(0.0);
+            for i in 0..3 {
+                j[3 + i] = g.dr_dv[i];
+            }
+            self.view_w[k] = 2.0 * view.weight * dt;
+            self.view_g[k] = 2.0 * view.weight * dt * g.r;
+        }
+    }
+
+    /// The rank-one Gauss-Newton terms of node k: (weight, gradient) of c_k and of r_k.
+    fn rank_one_terms(&self, k: usize) -> [(f64, &State); 2] {
+        [
+            (self.collision_w[k], &self.collision_j[k]),
+            (self.view_w[k], &self.view_j[k]),
+        ]
+    }
+
     /// Stage Hessian diagonal (acados: W = 2Q times dt, plus LM times dt; terminal unscaled).
     fn stage_weight(&self, k: usize) -> (f64, f64) {
         let scale = if k == self.cfg.horizon {
@@ -478,11 +540,18 @@ impl Nmpc {
                 self.grad[k][i] = self.hess[k][i] * self.free[k][i]
                     + 2.0 * self.q_state[i] * scale * (self.xs[k][i] - x_ref[k][i]);
             }
-            let (w, gc) = (self.collision_w[k], self.collision_g[k]);
-            if w != 0.0 || gc != 0.0 {
-                let j = self.collision_j[k];
-                let jf = j.dot(&self.free[k]);
-                self.grad[k] += j * (w * jf + gc);
+            for (w, gc, j) in [
+                (
+                    self.collision_w[k],
+                    self.collision_g[k],
+                    self.collision_j[k],
+                ),
+                (self.view_w[k], self.view_g[k], self.view_j[k]),
+            ] {
+                if w != 0.0 || gc != 0.0 {
+                    let jf = j.dot(&self.free[k]);
+                    self.grad[k] += j * (w * jf + gc);
+                }
             }
         }
         self.qp.g.fill(0.0);
@@ -499,8 +568,7 @@ impl Nmpc {
         for j in 0..n {
             let mut lam = hess_times(
                 &self.hess[n],
-                self.collision_w[n],
-                &self.collision_j[n],
+                self.rank_one_terms(n),
                 &self.gamma[n * n + j],
             );
             for i in (j..n).rev() {
@@ -514,8 +582,7 @@ impl Nmpc {
                 if i > j {
                     lam = hess_times(
                         &self.hess[i],
-                        self.collision_w[i],
-                        &self.collision_j[i],
+                        self.rank_one_terms(i),
                         &self.gamma[i * n + j],
                     ) + self.a[i].transpose() * lam;
                 }

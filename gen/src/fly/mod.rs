@@ -325,7 +325,8 @@ impl FlyConfig {
 impl FlyConfig {
     /// This config with one tunable setting set (`depthgen fly --sweep`): `qc` (Q_c), `corridor`
     /// and `depth` (the smoothing scales, m), `lead` (reference lead, s), `slack` (lateral slack,
-    /// m), `quantile`; None for another key.
+    /// m), `quantile`, `ttc0` (the NMPC's TTC0 of eq. 4.4, s), `qv` (Q_v of the view term) and
+    /// `view_angle` (its half angle, deg); None for another key.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -334,6 +335,9 @@ impl FlyConfig {
             "depth" => c.nmpc.collision.smoothing.depth_m = value,
             "lead" => c.reference_lead_s = value,
             "slack" => c.reference_lateral_slack_m = value,
+            "ttc0" => c.nmpc.collision.model.ttc0_s = value,
+            "qv" => c.nmpc.view.weight = value,
+            "view_angle" => c.nmpc.view.half_angle_deg = value,
             "quantile" => c.grid_quantile = Some(value),
             _ => return None,
         }
@@ -853,5 +857,17 @@ mod tests {
                 .unwrap_err()
                 .contains("expected")
         );
+    }
+
+    #[test]
+    fn sweep_keys_set_the_view_term_and_out_of_range_values_are_named() {
+        let cfg = FlyConfig::default();
+        let tuned = cfg.with_tuned("qv", 3e3).unwrap();
+        assert_eq!(tuned.nmpc.view.weight, 3e3);
+        let angle = cfg.with_tuned("view_angle", 25.0).unwrap();
+        assert_eq!(angle.nmpc.view.half_angle_deg, 25.0);
+        assert!(cfg.with_tuned("view", 1.0).is_none());
+        let err = cfg.with_tuned("view_angle", 90.0).unwrap().validate();
+        assert!(err.unwrap_err().to_string().contains("view.half_angle_deg"));
     }
 }

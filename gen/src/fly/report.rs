@@ -158,6 +158,13 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
     if cfg.memory_s > 0.0 {
         s.push_str(&format!(", obstacle memory {} s", cfg.memory_s));
     }
+    let view = &cfg.nmpc.view;
+    if view.weight > 0.0 {
+        s.push_str(&format!(
+            ", view Q_v {} within {} deg",
+            view.weight, view.half_angle_deg
+        ));
+    }
     s.push_str("\n\n");
     s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
     for m in modes {
