@@ -598,7 +598,14 @@ impl Nmpc {
                 self.qp.ub[j * NU + c] = self.cfg.quadrotor.rotor_krpm_max - u;
             }
         }
-        // Rate limits on nodes 1..=N: row (k, idx) of x_k = x + free + sum_j gamma du_j.
+        self.condense_state_bounds();
+    }
+
+    /// The velocity and rate bounds of nodes 1..=N as QP rows in the input increments: row
+    /// (k, idx) of x_k = x + free + sum_j gamma du_j.
+    fn condense_state_bounds(&mut self) {
+        let n = self.cfg.horizon;
+        let nv = n * NU;
         self.qp.c.fill(0.0);
         for k in 1..=n {
             for (r, &idx) in BOUNDED.iter().enumerate() {
