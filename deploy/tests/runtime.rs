@@ -7,6 +7,7 @@ use std::time::Duration;
 use depthgen_deploy::collision::smooth::camera_pose;
 use depthgen_deploy::nmpc::model::{Input, State, rk4};
 use depthgen_deploy::runtime::client::CfmpcClient;
+use depthgen_deploy::runtime::escape::EscapeConfig;
 use depthgen_deploy::runtime::protocol::{
     self, CommandMsg, GridMsg, Message, MissionMsg, ProtocolError, StateMsg, TrajectoryMsg, status,
 };
@@ -261,11 +262,11 @@ fn the_controller_falls_back_to_hover_and_flags_why() {
 /// `tolerance_krpm` 0: bit for bit (the same build); a cross build may differ in the last bits
 /// of libm's exp and log (glibc picks FMA variants on x86_64).
 fn closed_loop_through_cfmpc_equals_in_process(
+    cfg: ControllerConfig,
     launcher: Option<&std::path::Path>,
     binary: &std::path::Path,
     tolerance_krpm: f64,
 ) -> f64 {
-    let cfg = ControllerConfig::default();
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("cfmpc.json");
     std::fs::write(&config, serde_json::to_string(&cfg).unwrap()).unwrap();
@@ -340,6 +341,19 @@ fn closed_loop_through_cfmpc_equals_in_process(
 #[test]
 fn cfmpc_over_udp_on_loopback_equals_the_in_process_controller() {
     let worst = closed_loop_through_cfmpc_equals_in_process(
+        ControllerConfig::default(),
+        None,
+        std::path::Path::new(env!("CARGO_BIN_EXE_cfmpc")),
+        0.0,
+    );
+    assert_eq!(worst, 0.0);
+    // With the escape direction on (a wall filling the view: it steers to the freest heading).
+    let escape = ControllerConfig {
+        escape: EscapeConfig::tuned(),
+        ..ControllerConfig::default()
+    };
+    let worst = closed_loop_through_cfmpc_equals_in_process(
+        escape,
         None,
         std::path::Path::new(env!("CARGO_BIN_EXE_cfmpc")),
         0.0,
@@ -356,6 +370,7 @@ fn cross_built_cfmpc_equals_the_host_controller() {
         std::env::var_os("CFMPC_CROSS_BIN").expect("CFMPC_CROSS_BIN: the cross-built cfmpc");
     let launcher = std::env::var_os("CFMPC_CROSS_LAUNCHER");
     let worst = closed_loop_through_cfmpc_equals_in_process(
+        ControllerConfig::default(),
         launcher.as_deref().map(std::path::Path::new),
         std::path::Path::new(&binary),
         1e-6,
@@ -440,7 +455,8 @@ type Spoil = (&'static str, fn(&mut ControllerConfig));
 #[test]
 fn controller_config_refuses_each_key_out_of_range_by_name() {
     let x = hover_at([0.0, 0.0, 1.5]);
-    let bad: [Spoil; 8] = [
+    let bad: [Spoil; 9] = [
+        ("escape.open_m", |c| c.escape.open_m = -1.0),
         ("state_timeout_s", |c| c.state_timeout_s = 1e300),
         ("state_timeout_s", |c| c.state_timeout_s = 1e-300),
         ("perception_timeout_s", |c| {
@@ -578,4 +594,44 @@ fn lateral_slack_keeps_the_reference_within_the_slack_of_the_drone() {
         lateral_slack_offset(&along_x, [f64::NAN, 9.0, 1.5], 0.5),
         [0.0; 3]
     );
+}
+
+/// The y the NMPC plans to reach at the horizon's end for a drone hovering at the start of a
+/// mission along x, in front of a wall 2 m ahead whose two right-hand columns are open.
+fn planned_y_before_a_wall_open_on_the_right(escape: EscapeConfig) -> f64 {
+    let cfg = ControllerConfig {
+        escape,
+        ..ControllerConfig::default()
+    };
+    let start = [0.0, 0.0, 1.5];
+    let x = hover_at(start);
+    let mut c = Controller::new(cfg.clone(), &x).unwrap();
+    let mission = MissionMsg {
+        start,
+        goal: [20.0, 0.0, 1.5],
+        speed_mps: 2.0,
+        hold_s: 0.0,
+    };
+    c.set_mission(0, mission);
+    let mut grid = wall_grid(&cfg, &x, 2.0);
+    for (i, d) in grid.depth_m.iter_mut().enumerate() {
+        if matches!(i % 7, 4 | 5) {
+            *d = 10.0;
+        }
+    }
+    c.on_grid(0, &grid).unwrap();
+    for step in 0..20u64 {
+        c.on_state(step * 10_000_000, &state_msg(&x));
+    }
+    c.nmpc().predicted_states().last().unwrap()[1]
+}
+
+#[test]
+fn the_escape_direction_steers_the_plan_into_the_open_side() {
+    let with = planned_y_before_a_wall_open_on_the_right(EscapeConfig::tuned());
+    let without = planned_y_before_a_wall_open_on_the_right(EscapeConfig::default());
+    // Right is -y. The target lies 2 m along a heading 16.5-20 deg right (escape.rs tests), so
+    // the plan ends right of where the collision term alone takes it.
+    assert!(with < without - 0.2, "with {with} m, without {without} m");
+    assert!(with < -0.3, "with {with} m");
 }

@@ -54,9 +54,10 @@ pub struct FlyArgs {
     /// Collision weight Q_c (default: the tuned one).
     #[arg(long, conflicts_with = "thesis")]
     qc: Option<f64>,
-    /// The thesis' controller: Q_c = 1, no view term and the reference on the line (no lateral slack; with
-    /// --reference-lead 0 also the thesis' free-running reference clock).
-    #[arg(long, conflicts_with = "reference_slack")]
+    /// The thesis' controller: Q_c = 1, no view term and the reference on the line (no lateral
+    /// slack, no escape direction; with --reference-lead 0 also the thesis' free-running
+    /// reference clock).
+    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim"])]
     thesis: bool,
     /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
@@ -70,6 +71,11 @@ pub struct FlyArgs {
     /// drone pushed off it (0 = off, the thesis' line; default 0.25).
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     reference_slack: Option<f64>,
+    /// Escape direction: where the newest frame closes the way, the reference steers toward
+    /// the point this far along the nearest gap's heading, m (default 0 = off; 2 is the
+    /// setting tried).
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    escape_aim: Option<f64>,
     /// Obstacle memory, s: patches of past frames kept where the newest cannot see them
     /// (default 0: the latest frame only, the thesis').
     #[arg(long, value_name = "S", allow_negative_numbers = true)]
@@ -246,6 +252,7 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
         cfg.nmpc.collision.weight = THESIS_COLLISION_WEIGHT;
         cfg.nmpc.view.weight = 0.0;
         cfg.reference_lateral_slack_m = 0.0;
+        cfg.escape.aim_m = 0.0;
     }
     if let Some(l) = args.reference_lead {
         cfg.reference_lead_s = l;
@@ -255,6 +262,9 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if let Some(slack) = args.reference_slack {
         cfg.reference_lateral_slack_m = slack;
+    }
+    if let Some(aim) = args.escape_aim {
+        cfg.escape.aim_m = aim;
     }
     if let Some(memory) = args.memory {
         cfg.memory_s = memory;
@@ -636,7 +646,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead, slack, quantile, ttc0, qv or view_angle)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, lead, slack, quantile, ttc0, qv, view_angle, escape_aim, escape_open, escape_gap or escape_angle)"
                 )
             })?;
             c.validate()

@@ -7,6 +7,8 @@
 
 /// A UDP client of cfmpc (spawns the process for `fly --controller cfmpc`).
 pub mod client;
+/// The escape direction: the line reference moved through a gap where the way closes.
+pub mod escape;
 /// The versioned UDP protocol (deploy/PROTOCOL.md).
 pub mod protocol;
 
@@ -20,6 +22,7 @@ use crate::collision::smooth::{CameraPatch, WorldPatch, patches_in_world};
 use crate::collision::{GRID_COLS, GRID_ROWS};
 use crate::nmpc::model::{Input, State};
 use crate::nmpc::{Nmpc, NmpcConfig, NmpcError};
+use escape::{Escape, EscapeConfig};
 use protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg, TrajectoryMsg, status};
 
 /// Everything the controller is configured with (`cfmpc.json` in a bundle).
@@ -52,6 +55,9 @@ pub struct ControllerConfig {
     /// this far nearer the line than itself, so the pull back is bounded (0 = off, the thesis'
     /// reference on the line). See [`lateral_slack_offset`].
     pub reference_lateral_slack_m: f64,
+    /// The escape direction of line missions (not in the thesis; off by default): where the
+    /// newest frame closes the way, the reference steers toward a gap. See [`escape`].
+    pub escape: EscapeConfig,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -70,6 +76,7 @@ impl Default for ControllerConfig {
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: DEFAULT_REFERENCE_LATERAL_SLACK_M,
+            escape: EscapeConfig::default(),
             px4: None,
         }
     }
@@ -370,6 +377,7 @@ pub struct Controller {
     reference: Option<Reference>,
     governor: ReferenceGovernor,
     memory: ObstacleMemory,
+    escape: Escape,
     obstacles: Vec<WorldPatch>,
     cells: Vec<CameraPatch>,
     last_grid_ns: Option<u64>,
@@ -451,6 +459,11 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         state,
         "0.001..=60 s",
     )?;
+    if let Err((field, value, expected)) = cfg.escape.check() {
+        return Err(ControllerError::Input(format!(
+            "escape.{field} = {value}: expected {expected}"
+        )));
+    }
     if let Some(px4) = &cfg.px4 {
         px4.validate().map_err(ControllerError::Input)?;
     }
@@ -485,6 +498,7 @@ impl Controller {
             reference: None,
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
             memory: ObstacleMemory::default(),
+            escape: Escape::default(),
             obstacles: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
             last_grid_ns: None,
@@ -526,6 +540,7 @@ impl Controller {
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
         self.first_guess_at(mission.start);
         self.governor = ReferenceGovernor::new(self.cfg.reference_lead_s);
+        self.escape.reset();
         self.reference = Some(Reference::Line {
             start_ns: stamp_ns,
             mission,
@@ -583,6 +598,16 @@ impl Controller {
         world_from_camera: [f64; 4],
         patches: Vec<WorldPatch>,
     ) -> Result<(), ControllerError> {
+        if let Some(Reference::Line { mission, .. }) = &self.reference {
+            self.escape.on_frame(
+                &self.cfg.escape,
+                &self.cfg.nmpc.collision.model,
+                &patches,
+                (camera_in_world, world_from_camera),
+                mission,
+                self.cfg.reference_lateral_slack_m,
+            );
+        }
         let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
         let keep_ns = (self.cfg.memory_s * 1e9).round() as u64;
         self.memory.deliver(
@@ -637,15 +662,23 @@ impl Controller {
                 x[i] = -x[i];
             }
         }
-        let shift = match reference {
-            Reference::Line { mission, .. } => {
-                lateral_slack_offset(mission, s.p, self.cfg.reference_lateral_slack_m)
-            }
-            Reference::Points { .. } => [0.0; 3],
+        let (shift, escape) = match reference {
+            Reference::Line { mission, .. } => (
+                lateral_slack_offset(mission, s.p, self.cfg.reference_lateral_slack_m),
+                Some((&self.escape, (mission.speed_mps, self.cfg.reference_lead_s))),
+            ),
+            Reference::Points { .. } => ([0.0; 3], None),
         };
         for (j, node) in self.x_ref.iter_mut().enumerate() {
-            let (rp, rv) = reference.at(stamp_ns, line_t, j as f64 * dt);
-            let rp: [f64; 3] = std::array::from_fn(|i| rp[i] + shift[i]);
+            let t = j as f64 * dt;
+            let line = || {
+                let (rp, rv) = reference.at(stamp_ns, line_t, t);
+                (std::array::from_fn(|i| rp[i] + shift[i]), rv)
+            };
+            let (rp, rv) = match escape {
+                Some((escape, speed_lead)) => escape.reference(s.p, speed_lead, t, line),
+                None => line(),
+            };
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);

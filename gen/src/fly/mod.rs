@@ -14,6 +14,7 @@ use depthgen_deploy::collision::risk::GridRisk;
 use depthgen_deploy::collision::smooth::CameraMount;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use depthgen_deploy::runtime::ReferenceYaw;
+use depthgen_deploy::runtime::escape::EscapeConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::GenError;
@@ -124,6 +125,10 @@ pub struct FlyConfig {
     /// Lateral slack of the line reference, m: the reference stays at most this far nearer the
     /// line than the drone (0 = off, the thesis' reference on the line; default 0.25).
     pub reference_lateral_slack_m: f64,
+    /// The escape direction (not in the thesis): where the newest frame closes the way along
+    /// the reference, it steers toward the nearest gap (`aim_m` 0 = off, the default: it
+    /// lowered the 2 m tuning worlds' success, README "What limits the system").
+    pub escape: EscapeConfig,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -174,6 +179,7 @@ impl Default for FlyConfig {
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
+            escape: EscapeConfig::default(),
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             grid_quantile: None,
@@ -297,6 +303,9 @@ impl FlyConfig {
             lead,
             "0..=60 s (0 = off)",
         )?;
+        if let Err((field, value, expected)) = self.escape.check() {
+            require(false, &format!("escape.{field}"), value, expected)?;
+        }
         let block = self.depth_block_px;
         require((1..=64).contains(&block), "depth_block_px", block, "1..=64")?;
         let noise = self.state_noise;
@@ -338,6 +347,10 @@ impl FlyConfig {
             "ttc0" => c.nmpc.collision.model.ttc0_s = value,
             "qv" => c.nmpc.view.weight = value,
             "view_angle" => c.nmpc.view.half_angle_deg = value,
+            "escape_aim" => c.escape.aim_m = value,
+            "escape_open" => c.escape.open_m = value,
+            "escape_gap" => c.escape.min_gap_deg = value,
+            "escape_angle" => c.escape.max_angle_deg = value,
             "quantile" => c.grid_quantile = Some(value),
             _ => return None,
         }
@@ -629,7 +642,8 @@ impl Flight<'_, '_, '_, '_> {
         if let (true, Some(r)) = (sensed, self.recorder.as_mut()) {
             record_frame(r, &self.sensing, &self.pilot, self.world, (time_ns, state))?;
         }
-        self.sensing.deliver_due(step, self.pilot.link())
+        let pilot = &mut self.pilot;
+        self.sensing.deliver_due(step, |d| pilot.deliver(d))
     }
 
     /// The NMPC's command on the rotors (and in the recording).
@@ -869,5 +883,14 @@ mod tests {
         assert!(cfg.with_tuned("view", 1.0).is_none());
         let err = cfg.with_tuned("view_angle", 90.0).unwrap().validate();
         assert!(err.unwrap_err().to_string().contains("view.half_angle_deg"));
+        // The escape direction: off by default, on through its aim; its keys are range-checked.
+        assert!(!cfg.escape.is_on());
+        let on = cfg.with_tuned("escape_aim", 2.0).unwrap();
+        assert!(on.escape.is_on() && on.validate().is_ok());
+        let fan = on.with_tuned("escape_angle", 15.0).unwrap();
+        assert_eq!(fan.escape.max_angle_deg, 15.0);
+        let err = on.with_tuned("escape_open", 0.0).unwrap().validate();
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("escape.open_m"), "{err}");
     }
 }

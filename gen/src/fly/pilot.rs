@@ -4,8 +4,11 @@
 use std::time::Instant;
 
 use depthgen_deploy::PinholeCamera;
+use depthgen_deploy::collision::CollisionModel;
+use depthgen_deploy::collision::smooth::patches_in_world;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::model::State;
+use depthgen_deploy::runtime::escape::{Escape, EscapeConfig};
 use depthgen_deploy::runtime::protocol::{CommandMsg, MissionMsg, StateMsg};
 use depthgen_deploy::runtime::{
     ControllerConfig, ReferenceGovernor, ReferenceYaw, lateral_slack_offset, line_reference,
@@ -13,7 +16,7 @@ use depthgen_deploy::runtime::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::link::ControlLink;
+use super::link::{ControlLink, Delivery, FrameObstacles};
 use super::record::FlightLog;
 use super::writer::FlightWriter;
 use super::{ControllerChoice, FlightTiming, FlyConfig};
@@ -29,6 +32,14 @@ pub(super) struct Pilot {
     governor: ReferenceGovernor,
     /// The controller's lateral slack, replayed with the clock.
     lateral_slack_m: f64,
+    /// The controller's reference lead, s (the escape's reference starts this far ahead).
+    governor_lead_s: f64,
+    /// The controller's escape direction, replayed on the frames it is delivered.
+    escape: Escape,
+    escape_cfg: EscapeConfig,
+    /// The collision model and camera the controller makes a grid's patches with.
+    model: CollisionModel,
+    camera: PinholeCamera,
     /// The controller's reference heading, replayed for the MCAP's reference attitude.
     reference_yaw: ReferenceYaw,
     nmpc_dt_s: f64,
@@ -72,8 +83,10 @@ impl Pilot {
             reference_lead_s: cfg.reference_lead_s,
             reference_yaw: cfg.reference_yaw,
             reference_lateral_slack_m: cfg.reference_lateral_slack_m,
+            escape: cfg.escape,
             px4: None,
         };
+        let model = controller.nmpc.collision.model;
         let mut link = ControlLink::open(choice, controller, &x)?;
         let mission = MissionMsg {
             start,
@@ -87,6 +100,11 @@ impl Pilot {
             mission,
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
             lateral_slack_m: cfg.reference_lateral_slack_m,
+            governor_lead_s: cfg.reference_lead_s,
+            escape: Escape::default(),
+            escape_cfg: cfg.escape,
+            model,
+            camera,
             reference_yaw: cfg.reference_yaw,
             nmpc_dt_s,
             control_every: steps_per(cfg.control_hz, dt_s),
@@ -99,9 +117,29 @@ impl Pilot {
         })
     }
 
-    /// The link the perception stage delivers obstacles through.
-    pub(super) fn link(&mut self) -> &mut ControlLink {
-        &mut self.link
+    /// Delivers a frame's obstacles to the controller, and replays its escape decision.
+    pub(super) fn deliver(&mut self, d: Delivery) -> Result<(), GenError> {
+        if self.escape_cfg.is_on() {
+            let mut world = Vec::new();
+            let patches = match &d.obstacles {
+                FrameObstacles::Grid(depth_m) => {
+                    let mut cells = Vec::new();
+                    self.model.grid_patches(depth_m, &self.camera, &mut cells);
+                    patches_in_world(&cells, d.camera_in_world, d.world_from_camera, &mut world);
+                    &world
+                }
+                FrameObstacles::Patches(p) => p,
+            };
+            self.escape.on_frame(
+                &self.escape_cfg,
+                &self.model,
+                patches,
+                (d.camera_in_world, d.world_from_camera),
+                &self.mission,
+                self.lateral_slack_m,
+            );
+        }
+        self.link.deliver(d)
     }
 
     /// The line reference (position, velocity) of the last control step.
@@ -134,8 +172,7 @@ impl Pilot {
         self.timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
         let mission_t = self.governor.advance(&self.mission, 0, time_ns, measured.p);
         let shift = lateral_slack_offset(&self.mission, measured.p, self.lateral_slack_m);
-        let (rp, rv) = line_reference(&self.mission, mission_t);
-        let reference = (std::array::from_fn(|i| rp[i] + shift[i]), rv);
+        let reference = self.reference_at(measured.p, mission_t, shift, 0.0);
         self.reference = reference;
         let sample_path = step.is_multiple_of(self.control_every * 2);
         log.control_step(
@@ -150,7 +187,7 @@ impl Pilot {
                 .attitude_toward(self.mission.start, self.mission.goal, measured.v);
         self.reference_yaw_rad = yaw_of(attitude);
         if let Some(w) = writer {
-            self.fill_reference(mission_t, shift, attitude);
+            self.fill_reference(measured.p, mission_t, shift, attitude);
             let q = state.world_from_body.quaternion();
             w.write_control(
                 time_ns,
@@ -190,12 +227,29 @@ impl Pilot {
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 
-    /// The line reference at the NMPC's nodes from mission time `mission_t`, moved by the
-    /// lateral slack's `shift`, facing `attitude` (as the controller builds it).
-    fn fill_reference(&mut self, mission_t: f64, shift: [f64; 3], attitude: [f64; 4]) {
-        for (j, node) in self.x_ref.iter_mut().enumerate() {
-            let (rp, rv) = line_reference(&self.mission, mission_t + j as f64 * self.nmpc_dt_s);
-            let rp: [f64; 3] = std::array::from_fn(|i| rp[i] + shift[i]);
+    /// The reference `t` s ahead for a drone at `p` (as the controller builds it): the line
+    /// at mission time `mission_t` + `t` moved by the lateral slack's `shift`, or toward the
+    /// held escape target.
+    fn reference_at(
+        &self,
+        p: [f64; 3],
+        mission_t: f64,
+        shift: [f64; 3],
+        t: f64,
+    ) -> ([f64; 3], [f64; 3]) {
+        let speed_lead = (self.mission.speed_mps, self.governor_lead_s);
+        self.escape.reference(p, speed_lead, t, || {
+            let (rp, rv) = line_reference(&self.mission, mission_t + t);
+            (std::array::from_fn(|i| rp[i] + shift[i]), rv)
+        })
+    }
+
+    /// The reference at the NMPC's nodes for a drone at `p` (see [`Self::reference_at`]),
+    /// facing `attitude`.
+    fn fill_reference(&mut self, p: [f64; 3], mission_t: f64, shift: [f64; 3], attitude: [f64; 4]) {
+        for j in 0..self.x_ref.len() {
+            let (rp, rv) = self.reference_at(p, mission_t, shift, j as f64 * self.nmpc_dt_s);
+            let node = &mut self.x_ref[j];
             *node = State::zeros();
             node.fixed_rows_mut::<3>(0).copy_from_slice(&rp);
             node.fixed_rows_mut::<3>(3).copy_from_slice(&rv);

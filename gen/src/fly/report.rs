@@ -165,6 +165,13 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
             view.weight, view.half_angle_deg
         ));
     }
+    let escape = &cfg.escape;
+    if escape.is_on() {
+        s.push_str(&format!(
+            ", escape aim {} m when under {} m free",
+            escape.aim_m, escape.open_m
+        ));
+    }
     s.push_str("\n\n");
     s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
     for m in modes {

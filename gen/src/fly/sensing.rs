@@ -9,7 +9,7 @@ use depthgen_deploy::collision::smooth::{CameraMount, CameraPatch, camera_pose, 
 use depthgen_deploy::collision::{CollisionModel, GRID_COLS, GRID_ROWS, camera_pitch};
 use nalgebra::Vector3;
 
-use super::link::{ControlLink, Delivery, FrameObstacles};
+use super::link::{Delivery, FrameObstacles};
 use super::pictures::{GRID_PICTURE_FRAMES, GridSnapshot};
 use super::writer::{FlightWriter, FrameView};
 use super::{FlyConfig, Perception, PerceptionMode};
@@ -275,14 +275,14 @@ impl<'p> Sensing<'p> {
     pub(super) fn deliver_due(
         &mut self,
         step: u64,
-        link: &mut ControlLink,
+        mut deliver: impl FnMut(Delivery) -> Result<(), GenError>,
     ) -> Result<(), GenError> {
         while let Some(d) = self.pending.pop_front() {
             if d.due_step > step {
                 self.pending.push_front(d);
                 break;
             }
-            link.deliver(d)?;
+            deliver(d)?;
         }
         Ok(())
     }
