@@ -477,7 +477,7 @@ mod tests {
         let g = escape.target().expect("an escape");
         let heading = g[1].atan2(g[0]).to_degrees();
         assert!(
-            heading >= -20.0 && heading < -16.5,
+            (-20.0..-16.5).contains(&heading),
             "{g:?}: heading {heading} deg"
         );
         assert!(
