@@ -349,7 +349,7 @@ fn cfmpc_over_udp_on_loopback_equals_the_in_process_controller() {
     assert_eq!(worst, 0.0);
     // With the escape direction on (a wall filling the view: it steers to the freest heading).
     let escape = ControllerConfig {
-        escape: EscapeConfig::tuned(),
+        escape: EscapeConfig::on(),
         ..ControllerConfig::default()
     };
     let worst = closed_loop_through_cfmpc_equals_in_process(
@@ -628,7 +628,7 @@ fn planned_y_before_a_wall_open_on_the_right(escape: EscapeConfig) -> f64 {
 
 #[test]
 fn the_escape_direction_steers_the_plan_into_the_open_side() {
-    let with = planned_y_before_a_wall_open_on_the_right(EscapeConfig::tuned());
+    let with = planned_y_before_a_wall_open_on_the_right(EscapeConfig::on());
     let without = planned_y_before_a_wall_open_on_the_right(EscapeConfig::default());
     // Right is -y. The target lies 2 m along a heading 16.5-20 deg right (escape.rs tests), so
     // the plan ends right of where the collision term alone takes it.

@@ -273,72 +273,18 @@ impl CollisionModel {
         scratch: &mut [f64],
     ) -> ProbabilityGradient {
         let patches = &patches[..patches.len().min(scratch.len())];
-        let (tau, s, nu) = (smoothing.depth_m, smoothing.corridor_m, smoothing.speed_mps);
-        let (half_w, half_h) = (self.width_m / 2.0, self.height_m / 2.0);
         let r = rotation(&pose.q);
         let f = [r[0][0], r[1][0], r[2][0]];
-        let tp = tan_pitch(&f);
-        // The soft-min d = dmax - tau lse, lse = log(1 + sum_j exp(t_j)) over the patches'
-        // log-weights t_j = (dmax - Z_j) / tau + log m_j, m_j the soft corridor membership (a
-        // product of sigmoids of the signed margins over s), and the "nothing seen" term t = 0.
-        // A patch outside by delta weighs as if it were (tau / s) delta further away.
-        let margins = |p: &[f64; 3], patch: &WorldPatch| -> [f64; 5] {
-            let [x, y, z] = *p;
-            let e = y - z * tp;
-            let (ax, ay) = (half_w + patch.half_x_m, half_h + patch.half_y_m);
-            [
-                (ax - x) / s,
-                (ax + x) / s,
-                (ay - e) / s,
-                (ay + e) / s,
-                z / s,
-            ]
+        let soft = SoftMin {
+            tau: smoothing.depth_m,
+            s: smoothing.corridor_m,
+            half: [self.width_m / 2.0, self.height_m / 2.0],
+            tp: tan_pitch(&f),
+            max_depth_m: self.max_depth_m,
         };
-        // log sigmoid(x) = -softplus(-x)
-        let log_weight = |p: &[f64; 3], patch: &WorldPatch| -> f64 {
-            let m: f64 = margins(p, patch).iter().map(|&x| softplus(-x)).sum();
-            (self.max_depth_m - p[2]) / tau - m
-        };
-        let mut t_max = 0.0f64;
-        for (patch, t) in patches.iter().zip(scratch.iter_mut()) {
-            let p = in_camera(&r, pose, mount, &patch.centre_in_world);
-            *t = log_weight(&p, patch);
-            t_max = t_max.max(*t);
-        }
-        let mut sum = (-t_max).exp();
-        for &t in &scratch[..patches.len()] {
-            sum += (t - t_max).exp();
-        }
-        let lse = t_max + sum.ln();
-        // Pass 2: gradients of lse with respect to each patch's body-frame offset b_j, summed
-        // (for p) and as sum_j u_j g_j^T (for q), plus d lse / d tan(pitch).
-        let mut g_sum = [0.0f64; 3];
-        let mut outer = [[0.0f64; 3]; 3];
-        let mut dlse_dtp = 0.0;
-        for (patch, &t) in patches.iter().zip(scratch.iter()) {
-            if t - lse < -40.0 {
-                continue;
-            }
-            let omega = (t - lse).exp();
-            let p = in_camera(&r, pose, mount, &patch.centre_in_world);
-            let x = margins(&p, patch);
-            // d log sigmoid(x_k) / d margin_k = sigmoid(-x_k) / s; margins: w - X, w + X,
-            // h - e, h + e, Z with e = Y - Z tan(pitch).
-            let k: [f64; 5] = std::array::from_fn(|i| sigmoid(-x[i]) / s);
-            let dt_dx = omega * (-k[0] + k[1]);
-            let dt_de = omega * (-k[2] + k[3]);
-            let dt_dz = omega * (-1.0 / tau + k[4]) - dt_de * tp;
-            dlse_dtp += -dt_de * p[2];
-            // Camera (X, Y, Z) = (-b_y, -b_z, b_x).
-            let g = [dt_dz, -dt_dx, -dt_de];
-            let u: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pose.p[i]);
-            for i in 0..3 {
-                g_sum[i] += g[i];
-                for k in 0..3 {
-                    outer[i][k] += u[i] * g[k];
-                }
-            }
-        }
+        let lse = soft.log_sum_exp(patches, (&r, pose, mount), scratch);
+        let tau = soft.tau;
+        let nu = smoothing.speed_mps;
         // d = dmin + tau softplus((dmax - tau lse - dmin) / tau)
         let d_raw = self.max_depth_m - tau * lse;
         let clip_arg = (d_raw - self.min_depth_m) / tau;
@@ -361,38 +307,179 @@ impl CollisionModel {
         if c <= 0.0 || c >= 1.0 || !ttc.is_finite() {
             return out;
         }
+        let g = soft.lse_gradient(patches, (&r, pose, mount), scratch, lse);
         let dc_dttc = -c * (1.0 - c) / self.s;
         let dc_dlse = dc_dttc / v_pos * dd_dlse;
         let dc_dvfwd = -dc_dttc * d / (v_pos * v_pos) * sigmoid(v_fwd / nu);
         // lse depends on p through b_j = R^T (P_j - p) - t: d/dp = -R g_sum.
-        // tan(pitch) = f_z / h, h = |f_xy|.
         let h = f[0].hypot(f[1]).max(1e-12);
         let heading = [f[0] / h, f[1] / h, 0.0];
         for i in 0..3 {
-            let rg = r[i][0] * g_sum[0] + r[i][1] * g_sum[1] + r[i][2] * g_sum[2];
+            let rg = r[i][0] * g.sum[0] + r[i][1] * g.sum[1] + r[i][2] * g.sum[2];
             out.dc_dp[i] = -dc_dlse * rg;
             out.dc_dv[i] = dc_dvfwd * heading[i];
         }
-        let dtp_df = [
-            -f[2] * f[0] / (h * h * h),
-            -f[2] * f[1] / (h * h * h),
-            1.0 / h,
-        ];
-        for (m, dr) in rotation_derivatives(&pose.q).iter().enumerate() {
-            // d lse / dq_m = <dR/dq_m, sum_j u_j g_j^T> + d lse / d tp * d tp / d f . dR/dq_m e_x
-            let mut frob = 0.0;
-            for i in 0..3 {
-                for k in 0..3 {
-                    frob += dr[i][k] * outer[i][k];
-                }
-            }
-            let df = [dr[0][0], dr[1][0], dr[2][0]];
-            let dtp = dtp_df[0] * df[0] + dtp_df[1] * df[1] + dtp_df[2] * df[2];
-            let dvfwd = dvfwd_df[0] * df[0] + dvfwd_df[1] * df[1];
-            out.dc_dq[m] = dc_dlse * (frob + dlse_dtp * dtp) + dc_dvfwd * dvfwd;
-        }
+        out.dc_dq = attitude_gradient(&pose.q, &f, &g, (dc_dlse, dc_dvfwd), &dvfwd_df);
         out
     }
+}
+
+/// The soft-min over patch depths of the smooth c: d = dmax - tau lse, lse = log(1 + sum_j
+/// exp(t_j)) over the patches' log-weights t_j = (dmax - Z_j) / tau + log m_j, m_j the soft
+/// corridor membership (a product of sigmoids of the signed margins over s), and the "nothing
+/// seen" term t = 0. A patch outside by delta weighs as if it were (tau / s) delta further away.
+struct SoftMin {
+    tau: f64,
+    s: f64,
+    /// The corridor's half width and half height, m.
+    half: [f64; 2],
+    /// tan(pitch) of the predicted heading.
+    tp: f64,
+    max_depth_m: f64,
+}
+
+/// The gradients of lse with respect to each patch's body-frame offset b_j, summed (for p) and
+/// as sum_j u_j g_j^T (for q), and d lse / d tan(pitch).
+struct LseGradient {
+    sum: [f64; 3],
+    outer: Mat3,
+    dtp: f64,
+}
+
+/// The predicted camera: R(q), the pose and the camera's mount.
+type PredictedCamera<'a> = (&'a Mat3, &'a Pose, &'a CameraMount);
+
+impl SoftMin {
+    /// The signed corridor margins over s of a patch centred at camera point `p`: w - X,
+    /// w + X, h - e, h + e, Z with e = Y - Z tan(pitch) and w, h grown by the patch's extents.
+    fn margins(&self, p: &[f64; 3], patch: &WorldPatch) -> [f64; 5] {
+        let [x, y, z] = *p;
+        let e = y - z * self.tp;
+        let (ax, ay) = (self.half[0] + patch.half_x_m, self.half[1] + patch.half_y_m);
+        let s = self.s;
+        [
+            (ax - x) / s,
+            (ax + x) / s,
+            (ay - e) / s,
+            (ay + e) / s,
+            z / s,
+        ]
+    }
+
+    /// t_j; log sigmoid(x) = -softplus(-x).
+    fn log_weight(&self, p: &[f64; 3], patch: &WorldPatch) -> f64 {
+        let m: f64 = self.margins(p, patch).iter().map(|&x| softplus(-x)).sum();
+        (self.max_depth_m - p[2]) / self.tau - m
+    }
+
+    /// Pass 1: every patch's t_j into `scratch`, and lse.
+    fn log_sum_exp(
+        &self,
+        patches: &[WorldPatch],
+        (r, pose, mount): PredictedCamera,
+        scratch: &mut [f64],
+    ) -> f64 {
+        let mut t_max = 0.0f64;
+        for (patch, t) in patches.iter().zip(scratch.iter_mut()) {
+            let p = in_camera(r, pose, mount, &patch.centre_in_world);
+            *t = self.log_weight(&p, patch);
+            t_max = t_max.max(*t);
+        }
+        let mut sum = (-t_max).exp();
+        for &t in &scratch[..patches.len()] {
+            sum += (t - t_max).exp();
+        }
+        t_max + sum.ln()
+    }
+
+    /// Pass 2 over the patches whose weight exp(t_j - lse) exceeds e^-40.
+    fn lse_gradient(
+        &self,
+        patches: &[WorldPatch],
+        (r, pose, mount): PredictedCamera,
+        scratch: &[f64],
+        lse: f64,
+    ) -> LseGradient {
+        let mut g_sum = [0.0f64; 3];
+        let mut outer = [[0.0f64; 3]; 3];
+        let mut dlse_dtp = 0.0;
+        for (patch, &t) in patches.iter().zip(scratch.iter()) {
+            if t - lse < -40.0 {
+                continue;
+            }
+            let omega = (t - lse).exp();
+            let p = in_camera(r, pose, mount, &patch.centre_in_world);
+            let x = self.margins(&p, patch);
+            // d log sigmoid(x_k) / d margin_k = sigmoid(-x_k) / s.
+            let k: [f64; 5] = std::array::from_fn(|i| sigmoid(-x[i]) / self.s);
+            let dt_dx = omega * (-k[0] + k[1]);
+            let dt_de = omega * (-k[2] + k[3]);
+            let dt_dz = omega * (-1.0 / self.tau + k[4]) - dt_de * self.tp;
+            dlse_dtp += -dt_de * p[2];
+            // Camera (X, Y, Z) = (-b_y, -b_z, b_x).
+            let g = [dt_dz, -dt_dx, -dt_de];
+            let u: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - pose.p[i]);
+            for i in 0..3 {
+                g_sum[i] += g[i];
+                for k in 0..3 {
+                    outer[i][k] += u[i] * g[k];
+                }
+            }
+        }
+        LseGradient {
+            sum: g_sum,
+            outer,
+            dtp: dlse_dtp,
+        }
+    }
+}
+
+/// dc/dq: d lse / dq_m = <dR/dq_m, sum_j u_j g_j^T> + d lse / d tp * d tp / d f . dR/dq_m e_x,
+/// with tan(pitch) = f_z / h, h = |f_xy|, and v_fwd's dependence on the heading f.
+fn attitude_gradient(
+    q: &[f64; 4],
+    f: &[f64; 3],
+    g: &LseGradient,
+    (dc_dlse, dc_dvfwd): (f64, f64),
+    dvfwd_df: &[f64; 3],
+) -> [f64; 4] {
+    let h = f[0].hypot(f[1]).max(1e-12);
+    let dtp_df = [
+        -f[2] * f[0] / (h * h * h),
+        -f[2] * f[1] / (h * h * h),
+        1.0 / h,
+    ];
+    let mut dc_dq = [0.0; 4];
+    for (m, dr) in rotation_derivatives(q).iter().enumerate() {
+        let mut frob = 0.0;
+        for i in 0..3 {
+            for k in 0..3 {
+                frob += dr[i][k] * g.outer[i][k];
+            }
+        }
+        let df = [dr[0][0], dr[1][0], dr[2][0]];
+        let dtp = dtp_df[0] * df[0] + dtp_df[1] * df[1] + dtp_df[2] * df[2];
+        let dvfwd = dvfwd_df[0] * df[0] + dvfwd_df[1] * df[1];
+        dc_dq[m] = dc_dlse * (frob + g.dtp * dtp) + dc_dvfwd * dvfwd;
+    }
+    dc_dq
+}
+
+/// A grid's patches in the world: [`CollisionModel::grid_patches`] seen by `camera` at
+/// `camera_in_world` with attitude `world_from_camera`, through [`patches_in_world`]; `cells`
+/// is the caller's buffer for the camera patches.
+pub fn grid_patches_in_world(
+    model: &CollisionModel,
+    grid: &[f32],
+    camera: &PinholeCamera,
+    (camera_in_world, world_from_camera): ([f64; 3], [f64; 4]),
+    cells: &mut Vec<CameraPatch>,
+) -> Vec<WorldPatch> {
+    cells.clear();
+    model.grid_patches(grid, camera, cells);
+    let mut world = Vec::with_capacity(cells.len());
+    patches_in_world(cells, camera_in_world, world_from_camera, &mut world);
+    world
 }
 
 /// Moves camera patches seen from `world_from_camera` (translation, rotation (w, x, y, z)) into

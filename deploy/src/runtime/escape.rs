@@ -41,7 +41,7 @@ pub struct EscapeConfig {
 
 impl Default for EscapeConfig {
     /// Off (`aim_m` 0): on the 2 m tuning worlds every setting tried flew fewer worlds than
-    /// without it (README "What limits the system"). The other values are `tuned`'s.
+    /// without it (README "What limits the system"). The other values are [`EscapeConfig::on`]'s.
     fn default() -> Self {
         Self {
             aim_m: 0.0,
@@ -54,13 +54,13 @@ impl Default for EscapeConfig {
 }
 
 /// The aim distance `fly --escape-aim` was tried with first, m.
-pub const TUNED_ESCAPE_AIM_M: f64 = 2.0;
+pub const ESCAPE_AIM_M: f64 = 2.0;
 
 impl EscapeConfig {
     /// On, with the aim and fan the tuning worlds did best with (still below off).
-    pub fn tuned() -> Self {
+    pub fn on() -> Self {
         Self {
-            aim_m: TUNED_ESCAPE_AIM_M,
+            aim_m: ESCAPE_AIM_M,
             ..Self::default()
         }
     }
@@ -362,7 +362,7 @@ impl Escape {
 mod tests {
     use super::*;
     use crate::PinholeCamera;
-    use crate::collision::smooth::{CameraMount, camera_pose, patches_in_world};
+    use crate::collision::smooth::{CameraMount, camera_pose, grid_patches_in_world};
     use crate::collision::{GRID_COLS, GRID_ROWS};
 
     const LEVEL: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
@@ -394,10 +394,8 @@ mod tests {
                 position_in_body_m: [0.0; 3],
             },
         );
-        let mut cells = Vec::new();
-        CollisionModel::default().grid_patches(grid, &camera, &mut cells);
-        let mut world = Vec::new();
-        patches_in_world(&cells, pose.0, pose.1, &mut world);
+        let model = CollisionModel::default();
+        let world = grid_patches_in_world(&model, grid, &camera, pose, &mut Vec::new());
         (pose, world)
     }
 
@@ -466,7 +464,7 @@ mod tests {
 
     #[test]
     fn a_wall_with_a_gap_on_the_right_steers_right_and_an_open_way_releases_it() {
-        let cfg = EscapeConfig::tuned();
+        let cfg = EscapeConfig::on();
         let model = CollisionModel::default();
         // Columns 4 and 5 look 8.3 to 36 deg right of the axis (x / z from 1 / 7 to 5 / 7 of
         // tan(45.5 deg)); column 3's patch ends 0.29 m right at 2 m, so a 0.6 m corridor clears
@@ -547,15 +545,15 @@ mod tests {
             0.25,
         );
         assert_eq!(escape.target(), None);
-        assert_eq!(EscapeConfig::tuned().check(), Ok(()));
+        assert_eq!(EscapeConfig::on().check(), Ok(()));
         let bad = EscapeConfig {
             step_deg: 40.0,
-            ..EscapeConfig::tuned()
+            ..EscapeConfig::on()
         };
         assert_eq!(bad.check().map_err(|e| e.0), Err("step_deg"));
         let nan = EscapeConfig {
             aim_m: f64::NAN,
-            ..EscapeConfig::tuned()
+            ..EscapeConfig::on()
         };
         assert_eq!(nan.check().map_err(|e| e.0), Err("aim_m"));
     }

@@ -7,7 +7,7 @@
 
 /// A UDP client of cfmpc (spawns the process for `fly --controller cfmpc`).
 pub mod client;
-/// The escape direction: the line reference moved through a gap where the way closes.
+/// The escape direction: the reference steered toward a gap where the way closes.
 pub mod escape;
 /// The versioned UDP protocol (deploy/PROTOCOL.md).
 pub mod protocol;
@@ -18,7 +18,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::PinholeCamera;
-use crate::collision::smooth::{CameraPatch, WorldPatch, patches_in_world};
+use crate::collision::smooth::{CameraPatch, WorldPatch, grid_patches_in_world};
 use crate::collision::{GRID_COLS, GRID_ROWS};
 use crate::nmpc::model::{Input, State};
 use crate::nmpc::{Nmpc, NmpcConfig, NmpcError};
@@ -569,18 +569,12 @@ impl Controller {
                 grid.rows, grid.cols
             )));
         }
-        self.cells.clear();
-        self.cfg.nmpc.collision.model.grid_patches(
+        let world = grid_patches_in_world(
+            &self.cfg.nmpc.collision.model,
             &grid.depth_m,
             &self.cfg.camera,
+            (grid.camera_in_world, grid.world_from_camera),
             &mut self.cells,
-        );
-        let mut world = Vec::with_capacity(self.cells.len());
-        patches_in_world(
-            &self.cells,
-            grid.camera_in_world,
-            grid.world_from_camera,
-            &mut world,
         );
         self.on_patches(
             frame_ns,

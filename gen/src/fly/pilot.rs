@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use depthgen_deploy::PinholeCamera;
 use depthgen_deploy::collision::CollisionModel;
-use depthgen_deploy::collision::smooth::patches_in_world;
+use depthgen_deploy::collision::smooth::grid_patches_in_world;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::runtime::escape::{Escape, EscapeConfig};
@@ -120,13 +120,14 @@ impl Pilot {
     /// Delivers a frame's obstacles to the controller, and replays its escape decision.
     pub(super) fn deliver(&mut self, d: Delivery) -> Result<(), GenError> {
         if self.escape_cfg.is_on() {
-            let mut world = Vec::new();
+            let pose = (d.camera_in_world, d.world_from_camera);
+            let grid_world;
             let patches = match &d.obstacles {
                 FrameObstacles::Grid(depth_m) => {
                     let mut cells = Vec::new();
-                    self.model.grid_patches(depth_m, &self.camera, &mut cells);
-                    patches_in_world(&cells, d.camera_in_world, d.world_from_camera, &mut world);
-                    &world
+                    grid_world =
+                        grid_patches_in_world(&self.model, depth_m, &self.camera, pose, &mut cells);
+                    &grid_world
                 }
                 FrameObstacles::Patches(p) => p,
             };
@@ -134,7 +135,7 @@ impl Pilot {
                 &self.escape_cfg,
                 &self.model,
                 patches,
-                (d.camera_in_world, d.world_from_camera),
+                pose,
                 &self.mission,
                 self.lateral_slack_m,
             );
