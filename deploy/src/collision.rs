@@ -20,6 +20,9 @@ pub mod readout;
 /// The residual that keeps the direction of motion inside the camera's view.
 pub mod view;
 
+/// The residual that keeps the drone's centre a distance from every patch.
+pub mod clearance;
+
 /// Depth bins as every reader of them requires: at least one, positive, finite, increasing.
 pub fn bins_are_valid(bins_m: &[f64]) -> bool {
     !bins_m.is_empty()

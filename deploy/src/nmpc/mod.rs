@@ -13,6 +13,7 @@ pub mod scenario;
 
 use serde::{Deserialize, Serialize};
 
+use crate::collision::clearance::ClearanceCost;
 use crate::collision::smooth::{CameraMount, Pose, Smoothing, WorldPatch};
 use crate::collision::view::ViewCost;
 use crate::{CollisionModel, QuadrotorParams};
@@ -44,6 +45,9 @@ pub struct NmpcConfig {
     /// The view residual: motion kept inside the camera's view (not in the thesis); inactive
     /// while no obstacles are set.
     pub view: ViewCost,
+    /// The clearance residual: a distance kept from every patch (not in the thesis); off by
+    /// default.
+    pub clearance: ClearanceCost,
 }
 
 /// How c_i enters the OCP.
@@ -132,6 +136,7 @@ impl Default for NmpcConfig {
                 weight: TUNED_VIEW_WEIGHT,
                 ..ViewCost::default()
             },
+            clearance: ClearanceCost::default(),
         }
     }
 }
@@ -180,8 +185,8 @@ pub struct StepInfo {
 }
 
 /// (diag(d) + sum w j j') * m: a stage Hessian (diagonal tracking part plus the Gauss-Newton
-/// rank-one parts of the collision and view residuals) times a sensitivity block.
-fn hess_times(d: &State, terms: [(f64, &State); 2], m: &InputJacobian) -> InputJacobian {
+/// rank-one parts of the collision, view and clearance residuals) times a sensitivity block.
+fn hess_times(d: &State, terms: [(f64, &State); 3], m: &InputJacobian) -> InputJacobian {
     let mut out = InputJacobian::from_fn(|r, c| d[r] * m[(r, c)]);
     for (w, j) in terms {
         if w != 0.0 {
@@ -190,6 +195,28 @@ fn hess_times(d: &State, terms: [(f64, &State); 2], m: &InputJacobian) -> InputJ
         }
     }
     out
+}
+
+/// Patches the buffer of `capacity` can take, every coordinate and extent finite.
+fn check_patches(patches: &[WorldPatch], capacity: usize) -> Result<(), NmpcError> {
+    if patches.len() > capacity {
+        return Err(NmpcError::TooManyPatches {
+            got: patches.len(),
+            capacity,
+        });
+    }
+    let finite = patches.iter().all(|p| {
+        p.centre_in_world.iter().all(|v| v.is_finite())
+            && p.half_x_m.is_finite()
+            && p.half_y_m.is_finite()
+    });
+    if finite {
+        Ok(())
+    } else {
+        Err(NmpcError::NonFinite {
+            what: "obstacle patch",
+        })
+    }
 }
 
 fn soft_weight(mode: &CollisionMode) -> f64 {
@@ -222,6 +249,9 @@ pub struct Nmpc {
     q_state: [f64; NX],
     /// Obstacles fixed in the world (capacity `collision.max_patches`).
     patches: Vec<WorldPatch>,
+    /// The clearance term's obstacles: `patches`, or what [`Nmpc::set_clearance_obstacles`]
+    /// set after them (same capacity).
+    clearance_patches: Vec<WorldPatch>,
     /// Per node: c_i, its gradient J_i (w.r.t. the state), the Gauss-Newton Hessian weight and
     /// the gradient coefficient of the collision terms.
     collision_c: Vec<f64>,
@@ -234,6 +264,10 @@ pub struct Nmpc {
     view_j: Vec<State>,
     view_w: Vec<f64>,
     view_g: Vec<f64>,
+    /// Per node: the clearance residual's gradient, Hessian weight and gradient coefficient.
+    clearance_j: Vec<State>,
+    clearance_w: Vec<f64>,
+    clearance_g: Vec<f64>,
 }
 
 impl Nmpc {
@@ -258,6 +292,7 @@ impl Nmpc {
             },
             q_state,
             patches: Vec::with_capacity(cfg.collision.max_patches),
+            clearance_patches: Vec::with_capacity(cfg.collision.max_patches),
             collision_c: vec![0.0; n + 1],
             collision_j: vec![State::zeros(); n + 1],
             collision_w: vec![0.0; n + 1],
@@ -266,6 +301,9 @@ impl Nmpc {
             view_j: vec![State::zeros(); n + 1],
             view_w: vec![0.0; n + 1],
             view_g: vec![0.0; n + 1],
+            clearance_j: vec![State::zeros(); n + 1],
+            clearance_w: vec![0.0; n + 1],
+            clearance_g: vec![0.0; n + 1],
             cfg,
         }
     }
@@ -313,29 +351,29 @@ impl Nmpc {
         validate_collision(&cfg.collision)?;
         cfg.view.check().or_else(|(field, value, expected)| {
             bad(format!("view.{field} = {value}: expected {expected}"))
+        })?;
+        cfg.clearance.check().or_else(|(field, value, expected)| {
+            bad(format!("clearance.{field} = {value}: expected {expected}"))
         })
     }
 
-    /// Replaces the obstacles (fixed in the world) the collision term sees; no allocation.
+    /// Replaces the obstacles (fixed in the world) the collision term sees, and the clearance
+    /// term's too; no allocation.
     pub fn set_obstacles(&mut self, patches: &[WorldPatch]) -> Result<(), NmpcError> {
-        if patches.len() > self.patches.capacity() {
-            return Err(NmpcError::TooManyPatches {
-                got: patches.len(),
-                capacity: self.patches.capacity(),
-            });
-        }
-        let finite = patches.iter().all(|p| {
-            p.centre_in_world.iter().all(|v| v.is_finite())
-                && p.half_x_m.is_finite()
-                && p.half_y_m.is_finite()
-        });
-        if !finite {
-            return Err(NmpcError::NonFinite {
-                what: "obstacle patch",
-            });
-        }
+        check_patches(patches, self.patches.capacity())?;
         self.patches.clear();
         self.patches.extend_from_slice(patches);
+        self.clearance_patches.clear();
+        self.clearance_patches.extend_from_slice(patches);
+        Ok(())
+    }
+
+    /// Replaces the clearance term's obstacles only (after [`Self::set_obstacles`]: a longer
+    /// memory for the distance than for c); no allocation.
+    pub fn set_clearance_obstacles(&mut self, patches: &[WorldPatch]) -> Result<(), NmpcError> {
+        check_patches(patches, self.clearance_patches.capacity())?;
+        self.clearance_patches.clear();
+        self.clearance_patches.extend_from_slice(patches);
         Ok(())
     }
 
@@ -394,6 +432,7 @@ impl Nmpc {
         self.linearise(x0);
         self.linearise_collision();
         self.linearise_view();
+        self.linearise_clearance();
         self.condense(x_ref, u_ref);
         let info = self.qp.solve()?;
         self.update();
@@ -506,11 +545,44 @@ impl Nmpc {
         }
     }
 
-    /// The rank-one Gauss-Newton terms of node k: (weight, gradient) of c_k and of r_k.
-    fn rank_one_terms(&self, k: usize) -> [(f64, &State); 2] {
+    /// The clearance residual, its position gradient and Gauss-Newton weights at nodes 1..=N
+    /// (stage-scaled by dt); zero while off or without obstacles.
+    fn linearise_clearance(&mut self) {
+        let clearance = self.cfg.clearance;
+        let active = !self.clearance_patches.is_empty() && clearance.weight > 0.0;
+        let dt = self.cfg.dt_s;
+        for k in 0..=self.cfg.horizon {
+            self.clearance_w[k] = 0.0;
+            self.clearance_g[k] = 0.0;
+            if !active || k == 0 {
+                continue;
+            }
+            let x = &self.xs[k];
+            let g = clearance.residual(
+                &self.clearance_patches,
+                &[x[0], x[1], x[2]],
+                &[x[6], x[7], x[8], x[9]],
+            );
+            if g.r <= 0.0 {
+                continue;
+            }
+            let j = &mut self.clearance_j[k];
+            j.fill(0.0);
+            for i in 0..3 {
+                j[i] = g.dr_dp[i];
+            }
+            self.clearance_w[k] = 2.0 * clearance.weight * dt;
+            self.clearance_g[k] = 2.0 * clearance.weight * dt * g.r;
+        }
+    }
+
+    /// The rank-one Gauss-Newton terms of node k: (weight, gradient) of c_k, of the view
+    /// residual and of the clearance residual.
+    fn rank_one_terms(&self, k: usize) -> [(f64, &State); 3] {
         [
             (self.collision_w[k], &self.collision_j[k]),
             (self.view_w[k], &self.view_j[k]),
+            (self.clearance_w[k], &self.clearance_j[k]),
         ]
     }
 
@@ -547,6 +619,11 @@ impl Nmpc {
                     self.collision_j[k],
                 ),
                 (self.view_w[k], self.view_g[k], self.view_j[k]),
+                (
+                    self.clearance_w[k],
+                    self.clearance_g[k],
+                    self.clearance_j[k],
+                ),
             ] {
                 if w != 0.0 || gc != 0.0 {
                     let jf = j.dot(&self.free[k]);

@@ -36,6 +36,10 @@ pub struct ControllerConfig {
     pub memory_s: f64,
     /// ... and only within this range of the camera, m.
     pub memory_range_m: f64,
+    /// The clearance term's memory (`nmpc.clearance`), s: obstacles of frames up to this old
+    /// that the newest frame cannot see (within `memory_range_m`) stay for the distance term
+    /// only, not for c; 0 = the same obstacles as c.
+    pub clearance_memory_s: f64,
     /// A grid older than this (state stamp minus grid stamp) no longer counts, s.
     pub perception_timeout_s: f64,
     /// Without a state for this long, cfmpc sends hover commands, s.
@@ -71,6 +75,7 @@ impl Default for ControllerConfig {
             camera: PinholeCamera::from_fovy(240, 136, 60.0),
             memory_s: DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
+            clearance_memory_s: 0.0,
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
@@ -377,6 +382,9 @@ pub struct Controller {
     reference: Option<Reference>,
     governor: ReferenceGovernor,
     memory: ObstacleMemory,
+    clearance_memory: ObstacleMemory,
+    /// The clearance term's obstacles (with `clearance_memory_s` > 0).
+    clearance_obstacles: Vec<WorldPatch>,
     escape: Escape,
     obstacles: Vec<WorldPatch>,
     cells: Vec<CameraPatch>,
@@ -436,6 +444,12 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         "memory_s",
         cfg.memory_s,
         "0..=60 s",
+    )?;
+    require(
+        within(cfg.clearance_memory_s, 0.0, 60.0),
+        "clearance_memory_s",
+        cfg.clearance_memory_s,
+        "0..=60 s (0 = c's obstacles)",
     )?;
     let range = cfg.memory_range_m;
     require(
@@ -498,6 +512,8 @@ impl Controller {
             reference: None,
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
             memory: ObstacleMemory::default(),
+            clearance_memory: ObstacleMemory::default(),
+            clearance_obstacles: Vec::with_capacity(capacity),
             escape: Escape::default(),
             obstacles: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
@@ -603,6 +619,21 @@ impl Controller {
             );
         }
         let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
+        let clearance_keep_ns = (self.cfg.clearance_memory_s * 1e9).round() as u64;
+        if clearance_keep_ns > 0 {
+            self.clearance_memory.deliver(
+                frame_ns,
+                camera_in_world,
+                world_from_camera,
+                tan_half_fovx,
+                clearance_keep_ns,
+                self.cfg.memory_range_m,
+                patches.clone(),
+                &mut self.clearance_obstacles,
+            );
+            let capacity = self.cfg.nmpc.collision.max_patches;
+            self.clearance_obstacles.truncate(capacity);
+        }
         let keep_ns = (self.cfg.memory_s * 1e9).round() as u64;
         self.memory.deliver(
             frame_ns,
@@ -616,6 +647,10 @@ impl Controller {
         );
         self.obstacles.truncate(self.cfg.nmpc.collision.max_patches);
         self.nmpc.set_obstacles(&self.obstacles)?;
+        if clearance_keep_ns > 0 {
+            self.nmpc
+                .set_clearance_obstacles(&self.clearance_obstacles)?;
+        }
         self.last_grid_ns = Some(frame_ns);
         self.stale_cleared = false;
         Ok(())

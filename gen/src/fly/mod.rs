@@ -115,6 +115,9 @@ pub struct FlyConfig {
     /// default: remembered patches hold the drone off gaps it has already passed).
     pub memory_s: f64,
     pub memory_range_m: f64,
+    /// The clearance term's memory (`nmpc.clearance`), s: patches that left the view stay for
+    /// the distance term only; 0 = the same obstacles as c (the default).
+    pub clearance_memory_s: f64,
     /// Reference governor: the line reference stays at most this many seconds (of the mission
     /// speed) ahead of the drone; 0 = off, the thesis' reference that runs on regardless.
     pub reference_lead_s: f64,
@@ -176,6 +179,7 @@ impl Default for FlyConfig {
             latency_s: 1.0 / 30.0,
             memory_s: depthgen_deploy::runtime::DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
+            clearance_memory_s: 0.0,
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
@@ -289,6 +293,12 @@ impl FlyConfig {
             format!("{} / {}", self.memory_s, self.memory_range_m),
             "0..=10 s and 0..=20 m",
         )?;
+        require(
+            (0.0..=10.0).contains(&self.clearance_memory_s),
+            "clearance_memory_s",
+            self.clearance_memory_s,
+            "0..=10 s",
+        )?;
         let slack = self.reference_lateral_slack_m;
         require(
             (0.0..=10.0).contains(&slack),
@@ -333,7 +343,7 @@ impl FlyConfig {
 
 impl FlyConfig {
     /// This config with one tunable setting set (`depthgen fly --sweep`): `qc` (Q_c), `corridor`
-    /// and `depth` (the smoothing scales, m), `lead` (reference lead, s), `slack` (lateral slack,
+    /// and `depth` (the smoothing scales, m), `width` and `height` (the NMPC's corridor, m), `lead` (reference lead, s), `slack` (lateral slack,
     /// m), `quantile`, `ttc0` (the NMPC's TTC0 of eq. 4.4, s), `qv` (Q_v of the view term) and
     /// `view_angle` (its half angle, deg); None for another key.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
@@ -341,6 +351,12 @@ impl FlyConfig {
         match key {
             "qc" => c.nmpc.collision.weight = value,
             "corridor" => c.nmpc.collision.smoothing.corridor_m = value,
+            "width" => c.nmpc.collision.model.width_m = value,
+            "height" => c.nmpc.collision.model.height_m = value,
+            "qd" => c.nmpc.clearance.weight = value,
+            "clearance" => c.nmpc.clearance.radius_m = value,
+            "thickness" => c.nmpc.clearance.thickness_m = value,
+            "clearance_memory" => c.clearance_memory_s = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,
             "lead" => c.reference_lead_s = value,
             "slack" => c.reference_lateral_slack_m = value,

@@ -1,0 +1,284 @@
+//! Keeping a distance from every obstacle patch, whatever the speed. c (thesis eq. 4.4) comes
+//! from the time to collision along the heading: it is bounded by 0.5 while the TTC is
+//! positive, it fades as the drone slows, and it cannot see a pole beside the drone. The
+//! clearance residual (not in the thesis) is a distance penalty on the predicted positions,
+//!
+//!   r = sum_j s softplus((R - dist_j) / s),
+//!
+//! with dist_j the distance from the drone's centre to patch j taken as a box: the patch's
+//! rectangle (its half extents across and up) extruded `thickness_m` behind its face (an
+//! obstacle seen from the front goes on behind its near face; how far no frame says). The box's
+//! axes follow the predicted heading on the ground plane, as the corridor's do. r is zero
+//! (to 1e-13) beyond R + 30 s and grows like R - dist inside the radius, without bound in the
+//! squared cost near contact. Written by hand: a box distance and a softplus, no crate needed.
+
+use serde::{Deserialize, Serialize};
+
+use super::smooth::{WorldPatch, sigmoid, softplus};
+use super::view::horizontal_heading;
+
+/// Weight and shape of the clearance residual (`nmpc.clearance` in the config).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClearanceCost {
+    /// Q_d on r^2 (stage-scaled by dt like the other stage costs); 0 = off, the default.
+    pub weight: f64,
+    /// R: the distance from the drone's centre below which r rises, m.
+    pub radius_m: f64,
+    /// s: the softplus width, m.
+    pub softness_m: f64,
+    /// How far behind its face a patch's box reaches, m.
+    pub thickness_m: f64,
+    /// Differentiate r through the height too (off: as the collision term, the NMPC keeps its
+    /// distance in the horizontal plane; r still counts at the predicted height).
+    pub vertical_gradient: bool,
+}
+
+impl Default for ClearanceCost {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            radius_m: 0.5,
+            softness_m: 0.05,
+            thickness_m: 0.3,
+            vertical_gradient: false,
+        }
+    }
+}
+
+/// r and its gradient with respect to the position.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ClearanceResidual {
+    pub r: f64,
+    pub dr_dp: [f64; 3],
+    /// The smallest patch distance, m (infinite without patches).
+    pub min_distance_m: f64,
+}
+
+/// Beyond this many softness widths outside the radius a patch adds nothing (softplus(-30) is
+/// 1e-13).
+const CUTOFF: f64 = 30.0;
+
+/// The distance from the origin to a box along one axis: its gap to [lo, hi] and d gap / d x
+/// for the box's centre coordinate x (the box moves with x).
+fn axis_gap(lo: f64, hi: f64) -> (f64, f64) {
+    if lo > 0.0 {
+        (lo, 1.0)
+    } else if hi < 0.0 {
+        (-hi, -1.0)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
+impl ClearanceCost {
+    /// The distance from the drone at `p` with heading `h` (unit, on the ground plane) to a
+    /// patch's box, and d dist / d p.
+    pub fn distance(&self, patch: &WorldPatch, p: &[f64; 3], h: [f64; 2]) -> (f64, [f64; 3]) {
+        let u: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - p[i]);
+        // Camera-like axes of the heading: x right, y down, z forward.
+        let x = h[1] * u[0] - h[0] * u[1];
+        let y = -u[2];
+        let z = h[0] * u[0] + h[1] * u[1];
+        let (gx, sx) = axis_gap(x - patch.half_x_m, x + patch.half_x_m);
+        let (gy, sy) = axis_gap(y - patch.half_y_m, y + patch.half_y_m);
+        let (gz, sz) = axis_gap(z, z + self.thickness_m);
+        let dist = (gx * gx + gy * gy + gz * gz).sqrt();
+        if dist <= 0.0 {
+            return (0.0, [0.0; 3]);
+        }
+        // d dist / d (x, y, z), then d (x, y, z) / d u, and d u / d p = -I.
+        let (ax, ay, az) = (gx * sx / dist, gy * sy / dist, gz * sz / dist);
+        let du = [ax * h[1] + az * h[0], -ax * h[0] + az * h[1], -ay];
+        (dist, du.map(|d| -d))
+    }
+
+    /// r at position `p` with attitude `q` (w, x, y, z) against `patches`, and dr/dp.
+    pub fn residual(
+        &self,
+        patches: &[WorldPatch],
+        p: &[f64; 3],
+        q: &[f64; 4],
+    ) -> ClearanceResidual {
+        let h = horizontal_heading(q);
+        let s = self.softness_m;
+        let mut out = ClearanceResidual {
+            min_distance_m: f64::INFINITY,
+            ..ClearanceResidual::default()
+        };
+        for patch in patches {
+            let (dist, ddist) = self.distance(patch, p, h);
+            out.min_distance_m = out.min_distance_m.min(dist);
+            let x = (self.radius_m - dist) / s;
+            if x < -CUTOFF {
+                continue;
+            }
+            out.r += s * softplus(x);
+            let w = sigmoid(x);
+            for i in 0..3 {
+                out.dr_dp[i] -= w * ddist[i];
+            }
+        }
+        if !self.vertical_gradient {
+            out.dr_dp[2] = 0.0;
+        }
+        out
+    }
+
+    /// Every setting in range: Err((field, value, what was expected)).
+    pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
+        let w = self.weight;
+        if !(w.is_finite() && (0.0..=1e12).contains(&w)) {
+            return Err(("weight", w, "finite, in [0, 1e12]"));
+        }
+        let r = self.radius_m;
+        if !(r > 0.0 && r <= 10.0) {
+            return Err(("radius_m", r, "in (0, 10] m"));
+        }
+        let s = self.softness_m;
+        if !(s > 0.0 && s <= 1.0) {
+            return Err(("softness_m", s, "in (0, 1] m"));
+        }
+        let t = self.thickness_m;
+        if !(t >= 0.0 && t <= 10.0) {
+            return Err(("thickness_m", t, "in [0, 10] m"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LEVEL: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
+
+    fn yawed(yaw: f64) -> [f64; 4] {
+        [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]
+    }
+
+    fn patch(c: [f64; 3], hx: f64, hy: f64) -> WorldPatch {
+        WorldPatch {
+            centre_in_world: c,
+            half_x_m: hx,
+            half_y_m: hy,
+        }
+    }
+
+    #[test]
+    fn the_distance_is_that_of_the_extruded_box() {
+        let cost = ClearanceCost::default();
+        let h = [1.0, 0.0];
+        // A 0.4 m wide, 1 m tall patch 2 m ahead (world x), 0.3 m deep behind its face.
+        let wall = patch([2.0, 0.0, 1.0], 0.2, 0.5);
+        let at = |p: [f64; 3]| cost.distance(&wall, &p, h).0;
+        // Head-on: the face, 2 m.
+        assert!((at([0.0, 0.0, 1.0]) - 2.0).abs() < 1e-12);
+        // Beside the box, level with its middle depth: the side, 1 m - 0.2 m (world y is left,
+        // camera x right).
+        assert!((at([2.15, 1.0, 1.0]) - 0.8).abs() < 1e-12);
+        // Behind it: the back face at 2.3 m.
+        assert!((at([3.0, 0.0, 1.0]) - 0.7).abs() < 1e-12);
+        // Off a corner: above the top and beside: (0.5, 0.3) -> 0.5831.
+        let corner = at([2.1, 0.5, 2.0]);
+        assert!((corner - 0.3f64.hypot(0.5)).abs() < 1e-12, "{corner}");
+        // Inside: 0.
+        assert_eq!(at([2.1, 0.0, 1.0]), 0.0);
+        // The box turns with the heading: yawed 90 deg left, world y is forward, so the same
+        // patch is 0.3 m deep along world y and 0.2 m wide along world x.
+        let yaw = horizontal_heading(&yawed(std::f64::consts::FRAC_PI_2));
+        let left = cost.distance(&wall, &[2.0, -1.0, 1.0], yaw).0;
+        assert!((left - 1.0).abs() < 1e-9, "{left}");
+        let side = cost.distance(&wall, &[1.0, 0.1, 1.0], yaw).0;
+        assert!((side - 0.8).abs() < 1e-9, "{side}");
+    }
+
+    #[test]
+    fn the_gradient_matches_central_differences() {
+        let cost = ClearanceCost {
+            vertical_gradient: true,
+            ..ClearanceCost::default()
+        };
+        let patches = [
+            patch([1.0, 0.3, 1.2], 0.3, 0.4),
+            patch([1.4, -0.5, 0.8], 0.2, 0.2),
+            patch([0.6, 0.0, 2.0], 0.5, 0.1),
+        ];
+        for (p, yaw) in [
+            ([0.4, 0.1, 1.0], 0.0),
+            ([0.2, -0.2, 1.1], 0.4),
+            ([0.9, 0.6, 1.5], -0.3),
+            ([1.1, -0.1, 0.9], 1.2),
+        ] {
+            let q = yawed(yaw);
+            let g = cost.residual(&patches, &p, &q);
+            assert!(g.r > 1e-3, "not near any patch: {}", g.r);
+            for i in 0..3 {
+                let e = 1e-6;
+                let mut hi = p;
+                let mut lo = p;
+                hi[i] += e;
+                lo[i] -= e;
+                let fd = (cost.residual(&patches, &hi, &q).r - cost.residual(&patches, &lo, &q).r)
+                    / (2.0 * e);
+                assert!(
+                    (fd - g.dr_dp[i]).abs() < 1e-6,
+                    "{p:?} {i}: {fd} vs {}",
+                    g.dr_dp[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn zero_far_away_and_rising_near_without_a_height_gradient() {
+        let cost = ClearanceCost::default();
+        let pole = [patch([3.0, 0.0, 1.0], 0.2, 1.0)];
+        let far = cost.residual(&pole, &[0.0, 0.0, 1.0], &LEVEL);
+        assert!(far.r < 1e-12 && far.dr_dp == [0.0; 3]);
+        assert!((far.min_distance_m - 3.0).abs() < 1e-12);
+        // 0.3 m from the face, inside R = 0.5: r ~ R - dist = 0.2, pushed back along -x.
+        let near = cost.residual(&pole, &[2.7, 0.0, 1.0], &LEVEL);
+        assert!((near.r - 0.2).abs() < 1e-3, "{}", near.r);
+        assert!((near.dr_dp[0] - sigmoid(4.0)).abs() < 1e-9 && near.dr_dp[1].abs() < 1e-12);
+        // Level with the box's top corner: the height gradient is dropped.
+        let above = cost.residual(&pole, &[2.7, 0.0, 2.2], &LEVEL);
+        assert!(above.r > 0.0 && above.dr_dp[2] == 0.0);
+        // Two poles either side of a gap sum: the middle of the gap has zero lateral gradient.
+        let gap = [
+            patch([1.0, 0.6, 1.0], 0.2, 1.0),
+            patch([1.0, -0.6, 1.0], 0.2, 1.0),
+        ];
+        let mid = cost.residual(&gap, &[1.1, 0.0, 1.0], &LEVEL);
+        assert!(mid.r > 0.0 && mid.dr_dp[1].abs() < 1e-12);
+        let off = cost.residual(&gap, &[1.1, 0.1, 1.0], &LEVEL);
+        assert!(
+            off.dr_dp[1] > 0.0,
+            "pushed back to the middle: {:?}",
+            off.dr_dp
+        );
+    }
+
+    #[test]
+    fn refuses_out_of_range_settings_by_name() {
+        assert!(ClearanceCost::default().check().is_ok());
+        let bad = |c: ClearanceCost| c.check().unwrap_err().0;
+        let d = ClearanceCost::default();
+        assert_eq!(bad(ClearanceCost { weight: -1.0, ..d }), "weight");
+        assert_eq!(bad(ClearanceCost { radius_m: 0.0, ..d }), "radius_m");
+        assert_eq!(
+            bad(ClearanceCost {
+                softness_m: f64::NAN,
+                ..d
+            }),
+            "softness_m"
+        );
+        assert_eq!(
+            bad(ClearanceCost {
+                thickness_m: -0.1,
+                ..d
+            }),
+            "thickness_m"
+        );
+    }
+}
