@@ -353,3 +353,67 @@ fn the_view_term_keeps_a_sideways_move_inside_the_cone() {
     let b = run(&on, &bare).unwrap();
     assert!(a.iter().zip(&b).all(|(a, b)| a.x == b.x && a.u == b.u));
 }
+
+/// A line that passes 0.25 m from the side of a pole's patch (c off, so only the clearance
+/// term sees it): the tracking NMPC grazes it, the clearance term moves the drone's centre
+/// more than 0.1 m further off and still reaches the end; with the pole more than
+/// R + 30 s away the term adds nothing, to the bit.
+#[test]
+fn the_clearance_term_keeps_the_drone_off_a_pole_beside_the_line() {
+    use depthgen_deploy::collision::clearance::ClearanceCost;
+    use depthgen_deploy::collision::smooth::WorldPatch;
+    use depthgen_deploy::collision::view::horizontal_heading;
+    let json = r#"{"name": "pass", "steps": 400, "plant_dt": 0.01,
+        "x0": {"p": [0, 0, 1.5], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]},
+        "reference": {"kind": "waypoints", "t": [0, 3], "p": [[0, 0, 1.5], [6, 0, 1.5]]},
+        "obstacles": [{"kind": "patch", "p": [3.0, 0.45, 1.5], "half_x_m": 0.2, "half_y_m": 1.0}]}"#;
+    let scenario = Scenario::from_json(json, "pass.json").unwrap();
+    let pole = WorldPatch {
+        centre_in_world: [3.0, 0.45, 1.5],
+        half_x_m: 0.2,
+        half_y_m: 1.0,
+    };
+    let mut off = NmpcConfig::default();
+    off.collision.weight = 0.0;
+    off.view.weight = 0.0;
+    let mut on = off.clone();
+    on.clearance.weight = 1e3;
+    let nearest = |cfg: &NmpcConfig, rows: &[depthgen_deploy::nmpc::scenario::Row]| {
+        rows.iter()
+            .map(|r| {
+                let h = horizontal_heading(&[r.x[6], r.x[7], r.x[8], r.x[9]]);
+                cfg.clearance
+                    .distance(&pole, &[r.x[0], r.x[1], r.x[2]], h)
+                    .0
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let grazing = nearest(&on, &run(&off, &scenario).unwrap());
+    let rows = run(&on, &scenario).unwrap();
+    let kept = nearest(&on, &rows);
+    eprintln!("nearest the pole's box: {grazing:.3} m tracking only, {kept:.3} m with clearance");
+    assert!(
+        grazing < 0.3,
+        "the line passes 0.25 m from the box: {grazing}"
+    );
+    // Against the line's pull (Q_p = 200 on y) Q_d = 1e3 holds about 0.12 m inside R.
+    assert!(
+        kept > grazing + 0.1,
+        "the clearance term keeps its distance: {kept} against {grazing}"
+    );
+    let last = rows.last().unwrap();
+    assert!(
+        (last.x[0] - 6.0).abs() < 0.3 && last.x[1].abs() < 0.2,
+        "still reaches the end of the line: {:?}",
+        &last.x.as_slice()[..3]
+    );
+    // Far away (the box 2.8 m off the line, beyond R + 30 s = 2 m): the same trajectory.
+    let far_json = r#"{"name": "far", "steps": 400, "plant_dt": 0.01,
+        "x0": {"p": [0, 0, 1.5], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]},
+        "reference": {"kind": "waypoints", "t": [0, 3], "p": [[0, 0, 1.5], [6, 0, 1.5]]},
+        "obstacles": [{"kind": "patch", "p": [3.0, 3.0, 1.5], "half_x_m": 0.2, "half_y_m": 1.0}]}"#;
+    let far = Scenario::from_json(far_json, "far.json").unwrap();
+    let a = run(&off, &far).unwrap();
+    let b = run(&on, &far).unwrap();
+    assert!(a.iter().zip(&b).all(|(a, b)| a.x == b.x && a.u == b.u));
+}

@@ -455,8 +455,10 @@ type Spoil = (&'static str, fn(&mut ControllerConfig));
 #[test]
 fn controller_config_refuses_each_key_out_of_range_by_name() {
     let x = hover_at([0.0, 0.0, 1.5]);
-    let bad: [Spoil; 9] = [
+    let bad: [Spoil; 11] = [
         ("escape.open_m", |c| c.escape.open_m = -1.0),
+        ("clearance_memory_s", |c| c.clearance_memory_s = -1.0),
+        ("clearance.radius_m", |c| c.nmpc.clearance.radius_m = 0.0),
         ("state_timeout_s", |c| c.state_timeout_s = 1e300),
         ("state_timeout_s", |c| c.state_timeout_s = 1e-300),
         ("perception_timeout_s", |c| {
@@ -634,4 +636,41 @@ fn the_escape_direction_steers_the_plan_into_the_open_side() {
     // the plan ends right of where the collision term alone takes it.
     assert!(with < without - 0.2, "with {with} m, without {without} m");
     assert!(with < -0.3, "with {with} m");
+}
+
+/// The clearance memory keeps a patch that has left the camera's view for the distance term
+/// only: c sees the newest frame's patches, the clearance term those plus the one now behind
+/// the camera; past `clearance_memory_s` it is gone from both, and with the memory off both
+/// terms see the same patches.
+#[test]
+fn the_clearance_memory_keeps_what_left_the_view_for_the_distance_term_only() {
+    use depthgen_deploy::collision::smooth::WorldPatch;
+    let pole = |x: f64| WorldPatch {
+        centre_in_world: [x, 0.0, 1.5],
+        half_x_m: 0.2,
+        half_y_m: 1.0,
+    };
+    let mut cfg = ControllerConfig::default();
+    cfg.clearance_memory_s = 0.5;
+    cfg.nmpc.clearance.weight = 1e3;
+    let mount = cfg.nmpc.collision.mount;
+    let frame = |c: &mut Controller, ns: u64, body_x: f64, seen: WorldPatch| {
+        let (pc, qc) = camera_pose([body_x, 0.0, 1.5], [1.0, 0.0, 0.0, 0.0], &mount);
+        c.on_patches(ns, pc, qc, vec![seen]).unwrap();
+    };
+    let mut c = Controller::new(cfg.clone(), &hover_at([0.0, 0.0, 1.5])).unwrap();
+    frame(&mut c, 0, 0.0, pole(2.0));
+    // 0.3 s later the drone is past the first pole (1 m behind the camera), a second ahead.
+    frame(&mut c, 300_000_000, 3.0, pole(5.0));
+    assert_eq!(c.nmpc().obstacles(), &[pole(5.0)]);
+    assert_eq!(c.nmpc().clearance_obstacles(), &[pole(5.0), pole(2.0)]);
+    // 0.6 s after the first frame it is forgotten.
+    frame(&mut c, 600_000_000, 3.2, pole(5.0));
+    assert_eq!(c.nmpc().clearance_obstacles(), &[pole(5.0)]);
+    // Memory off: the clearance term sees c's patches.
+    cfg.clearance_memory_s = 0.0;
+    let mut c = Controller::new(cfg, &hover_at([0.0, 0.0, 1.5])).unwrap();
+    frame(&mut c, 0, 0.0, pole(2.0));
+    frame(&mut c, 300_000_000, 3.0, pole(5.0));
+    assert_eq!(c.nmpc().clearance_obstacles(), c.nmpc().obstacles());
 }

@@ -206,13 +206,13 @@ mod tests {
         ];
         for (p, yaw) in [
             ([0.4, 0.1, 1.0], 0.0),
-            ([0.2, -0.2, 1.1], 0.4),
+            ([1.0, -0.3, 0.9], 0.4),
             ([0.9, 0.6, 1.5], -0.3),
             ([1.1, -0.1, 0.9], 1.2),
         ] {
             let q = yawed(yaw);
             let g = cost.residual(&patches, &p, &q);
-            assert!(g.r > 1e-3, "not near any patch: {}", g.r);
+            assert!(g.r > 1e-3, "not near any patch at {p:?}: {}", g.r);
             for i in 0..3 {
                 let e = 1e-6;
                 let mut hi = p;

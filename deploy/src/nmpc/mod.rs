@@ -382,6 +382,11 @@ impl Nmpc {
         &self.patches
     }
 
+    /// The clearance term's obstacles in use.
+    pub fn clearance_obstacles(&self) -> &[WorldPatch] {
+        &self.clearance_patches
+    }
+
     /// Smooth c_i of the current iterate's nodes 0..=N (as linearised in the last step).
     pub fn collision_probabilities(&self) -> &[f64] {
         &self.collision_c
