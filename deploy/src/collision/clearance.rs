@@ -32,6 +32,10 @@ pub struct ClearanceCost {
     /// Differentiate r through the height too (off: as the collision term, the NMPC keeps its
     /// distance in the horizontal plane; r still counts at the predicted height).
     pub vertical_gradient: bool,
+    /// Differentiate r along the heading too. Off: the term only steers (a patch just passed
+    /// would push the drone forward, one ahead would brake it, which is c's job); r still counts
+    /// wherever the patch lies.
+    pub heading_gradient: bool,
 }
 
 impl Default for ClearanceCost {
@@ -42,6 +46,7 @@ impl Default for ClearanceCost {
             softness_m: 0.05,
             thickness_m: 0.3,
             vertical_gradient: false,
+            heading_gradient: false,
         }
     }
 }
@@ -118,6 +123,11 @@ impl ClearanceCost {
             for i in 0..3 {
                 out.dr_dp[i] -= w * ddist[i];
             }
+        }
+        if !self.heading_gradient {
+            let along = out.dr_dp[0] * h[0] + out.dr_dp[1] * h[1];
+            out.dr_dp[0] -= along * h[0];
+            out.dr_dp[1] -= along * h[1];
         }
         if !self.vertical_gradient {
             out.dr_dp[2] = 0.0;
@@ -197,6 +207,7 @@ mod tests {
     fn the_gradient_matches_central_differences() {
         let cost = ClearanceCost {
             vertical_gradient: true,
+            heading_gradient: true,
             ..ClearanceCost::default()
         };
         let patches = [
@@ -237,10 +248,18 @@ mod tests {
         let far = cost.residual(&pole, &[0.0, 0.0, 1.0], &LEVEL);
         assert!(far.r < 1e-12 && far.dr_dp == [0.0; 3]);
         assert!((far.min_distance_m - 3.0).abs() < 1e-12);
-        // 0.3 m from the face, inside R = 0.5: r ~ R - dist = 0.2, pushed back along -x.
+        // 0.3 m from the face, inside R = 0.5: r ~ R - dist = 0.2, pushed back along -x (with
+        // the heading gradient).
         let near = cost.residual(&pole, &[2.7, 0.0, 1.0], &LEVEL);
         assert!((near.r - 0.2).abs() < 1e-3, "{}", near.r);
-        assert!((near.dr_dp[0] - sigmoid(4.0)).abs() < 1e-9 && near.dr_dp[1].abs() < 1e-12);
+        let along = ClearanceCost {
+            heading_gradient: true,
+            ..cost
+        };
+        let pushed = along.residual(&pole, &[2.7, 0.0, 1.0], &LEVEL);
+        assert!((pushed.dr_dp[0] - sigmoid(4.0)).abs() < 1e-9 && pushed.dr_dp[1].abs() < 1e-12);
+        // By default only the part across the heading is kept: nothing to steer head-on.
+        assert_eq!(near.dr_dp, [0.0; 3]);
         // Level with the box's top corner: the height gradient is dropped.
         let above = cost.residual(&pole, &[2.7, 0.0, 2.2], &LEVEL);
         assert!(above.r > 0.0 && above.dr_dp[2] == 0.0);
@@ -257,6 +276,11 @@ mod tests {
             "pushed back to the middle: {:?}",
             off.dr_dp
         );
+        // Across a yawed heading the kept gradient is orthogonal to it.
+        let q = yawed(0.3);
+        let h = horizontal_heading(&q);
+        let g = cost.residual(&gap, &[1.1, 0.1, 1.0], &q).dr_dp;
+        assert!((g[0] * h[0] + g[1] * h[1]).abs() < 1e-12 && g[0].hypot(g[1]) > 0.0);
     }
 
     #[test]

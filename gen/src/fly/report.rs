@@ -165,6 +165,13 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
             view.weight, view.half_angle_deg
         ));
     }
+    let clearance = &cfg.nmpc.clearance;
+    if clearance.weight > 0.0 {
+        s.push_str(&format!(
+            ", clearance Q_d {} within {} m (memory {} s)",
+            clearance.weight, clearance.radius_m, cfg.clearance_memory_s
+        ));
+    }
     let escape = &cfg.escape;
     if escape.is_on() {
         s.push_str(&format!(
