@@ -376,8 +376,10 @@ fn the_clearance_term_keeps_the_drone_off_a_pole_beside_the_line() {
     let mut off = NmpcConfig::default();
     off.collision.weight = 0.0;
     off.view.weight = 0.0;
+    off.clearance.weight = 0.0;
     let mut on = off.clone();
     on.clearance.weight = 1e3;
+    on.clearance.radius_m = 0.5;
     let nearest = |cfg: &NmpcConfig, rows: &[depthgen_deploy::nmpc::scenario::Row]| {
         rows.iter()
             .map(|r| {

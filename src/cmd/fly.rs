@@ -54,10 +54,18 @@ pub struct FlyArgs {
     /// Collision weight Q_c (default: the tuned one).
     #[arg(long, conflicts_with = "thesis")]
     qc: Option<f64>,
-    /// The thesis' controller: Q_c = 1, no view term and the reference on the line (no lateral
-    /// slack, no escape direction; with --reference-lead 0 also the thesis' free-running
-    /// reference clock).
-    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim"])]
+    /// Clearance weight Q_d: the distance kept from every patch (0 = off; default: the tuned
+    /// one).
+    #[arg(long, value_name = "W", allow_negative_numbers = true)]
+    qd: Option<f64>,
+    /// The clearance term's obstacle memory, s: patches that left the view stay for the
+    /// distance term only (0 = c's patches; default 0.5).
+    #[arg(long, value_name = "S", allow_negative_numbers = true)]
+    clearance_memory: Option<f64>,
+    /// The thesis' controller: Q_c = 1, no view or clearance term and the reference on the line
+    /// (no lateral slack, no escape direction; with --reference-lead 0 also the thesis'
+    /// free-running reference clock).
+    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory"])]
     thesis: bool,
     /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
@@ -251,8 +259,16 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     if args.thesis {
         cfg.nmpc.collision.weight = THESIS_COLLISION_WEIGHT;
         cfg.nmpc.view.weight = 0.0;
+        cfg.nmpc.clearance.weight = 0.0;
+        cfg.clearance_memory_s = 0.0;
         cfg.reference_lateral_slack_m = 0.0;
         cfg.escape.aim_m = 0.0;
+    }
+    if let Some(qd) = args.qd {
+        cfg.nmpc.clearance.weight = qd;
+    }
+    if let Some(memory) = args.clearance_memory {
+        cfg.clearance_memory_s = memory;
     }
     if let Some(l) = args.reference_lead {
         cfg.reference_lead_s = l;

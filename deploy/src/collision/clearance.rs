@@ -21,7 +21,8 @@ use super::view::horizontal_heading;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ClearanceCost {
-    /// Q_d on r^2 (stage-scaled by dt like the other stage costs); 0 = off, the default.
+    /// Q_d on r^2 (stage-scaled by dt like the other stage costs); 0 = off. Active only while
+    /// obstacles are set.
     pub weight: f64,
     /// R: the distance from the drone's centre below which r rises, m.
     pub radius_m: f64,
@@ -39,10 +40,12 @@ pub struct ClearanceCost {
 }
 
 impl Default for ClearanceCost {
+    /// Off (the thesis' cost); the NMPC's default sets the tuned weight
+    /// ([`crate::nmpc::TUNED_CLEARANCE_WEIGHT`]). R = 0.4 m: the drone's 0.3 m plus 0.1 m.
     fn default() -> Self {
         Self {
             weight: 0.0,
-            radius_m: 0.5,
+            radius_m: 0.4,
             softness_m: 0.05,
             thickness_m: 0.3,
             vertical_gradient: false,
@@ -167,6 +170,14 @@ mod tests {
         [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]
     }
 
+    /// R = 0.5 m, the radius the hand values below are derived with.
+    fn half_metre() -> ClearanceCost {
+        ClearanceCost {
+            radius_m: 0.5,
+            ..ClearanceCost::default()
+        }
+    }
+
     fn patch(c: [f64; 3], hx: f64, hy: f64) -> WorldPatch {
         WorldPatch {
             centre_in_world: c,
@@ -208,7 +219,7 @@ mod tests {
         let cost = ClearanceCost {
             vertical_gradient: true,
             heading_gradient: true,
-            ..ClearanceCost::default()
+            ..half_metre()
         };
         let patches = [
             patch([1.0, 0.3, 1.2], 0.3, 0.4),
@@ -243,7 +254,7 @@ mod tests {
 
     #[test]
     fn zero_far_away_and_rising_near_without_a_height_gradient() {
-        let cost = ClearanceCost::default();
+        let cost = half_metre();
         let pole = [patch([3.0, 0.0, 1.0], 0.2, 1.0)];
         let far = cost.residual(&pole, &[0.0, 0.0, 1.0], &LEVEL);
         assert!(far.r < 1e-12 && far.dr_dp == [0.0; 3]);

@@ -45,8 +45,8 @@ pub struct NmpcConfig {
     /// The view residual: motion kept inside the camera's view (not in the thesis); inactive
     /// while no obstacles are set.
     pub view: ViewCost,
-    /// The clearance residual: a distance kept from every patch (not in the thesis); off by
-    /// default.
+    /// The clearance residual: a distance kept from every patch (not in the thesis); inactive
+    /// while no obstacles are set.
     pub clearance: ClearanceCost,
 }
 
@@ -114,6 +114,11 @@ pub const TUNED_COLLISION_WEIGHT: f64 = 1e4;
 /// 2.5 m (0: 23, 3e2: 23, 1e3: 24, 3e3: 19): the most successes over both (README "fly").
 pub const TUNED_VIEW_WEIGHT: f64 = 1e3;
 
+/// The default Q_d of the clearance residual, chosen by `depthgen fly --sweep qd=...` on 24
+/// tuning worlds at 2 m spacing with 0.5 s of clearance memory (0: 12 successes, 3e2: 20,
+/// 1e3: 21, 3e3: 18, 1e4: 15; README "fly").
+pub const TUNED_CLEARANCE_WEIGHT: f64 = 1e3;
+
 impl Default for NmpcConfig {
     fn default() -> Self {
         Self {
@@ -136,7 +141,10 @@ impl Default for NmpcConfig {
                 weight: TUNED_VIEW_WEIGHT,
                 ..ViewCost::default()
             },
-            clearance: ClearanceCost::default(),
+            clearance: ClearanceCost {
+                weight: TUNED_CLEARANCE_WEIGHT,
+                ..ClearanceCost::default()
+            },
         }
     }
 }

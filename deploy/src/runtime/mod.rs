@@ -75,7 +75,7 @@ impl Default for ControllerConfig {
             camera: PinholeCamera::from_fovy(240, 136, 60.0),
             memory_s: DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
-            clearance_memory_s: 0.0,
+            clearance_memory_s: DEFAULT_CLEARANCE_MEMORY_S,
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
@@ -106,6 +106,11 @@ pub fn lateral_slack_offset(m: &MissionMsg, p: [f64; 3], slack_m: f64) -> [f64; 
 
 /// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
 pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.5;
+
+/// The default clearance memory, s, chosen by `depthgen fly --sweep clearance_memory=...` on 24
+/// tuning worlds at 2 m (Q_d 1e3; 0: 14 successes, 0.5: 21, 1: 21, 2: 4): 0.5 s at 2 m/s keeps
+/// the poles just passed (a metre behind) without the far patches of older frames.
+pub const DEFAULT_CLEARANCE_MEMORY_S: f64 = 0.5;
 
 /// The default obstacle memory, s: none (the latest frame's patches only). Chosen by `depthgen
 /// fly --sweep` on the 2.5 m tuning worlds (0.5 s: 17 of 24, 0: 20, 0 with the lateral slack:

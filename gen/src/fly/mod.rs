@@ -116,7 +116,7 @@ pub struct FlyConfig {
     pub memory_s: f64,
     pub memory_range_m: f64,
     /// The clearance term's memory (`nmpc.clearance`), s: patches that left the view stay for
-    /// the distance term only; 0 = the same obstacles as c (the default).
+    /// the distance term only; 0 = the same obstacles as c (default 0.5).
     pub clearance_memory_s: f64,
     /// Reference governor: the line reference stays at most this many seconds (of the mission
     /// speed) ahead of the drone; 0 = off, the thesis' reference that runs on regardless.
@@ -179,7 +179,7 @@ impl Default for FlyConfig {
             latency_s: 1.0 / 30.0,
             memory_s: depthgen_deploy::runtime::DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
-            clearance_memory_s: 0.0,
+            clearance_memory_s: depthgen_deploy::runtime::DEFAULT_CLEARANCE_MEMORY_S,
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
