@@ -360,7 +360,6 @@ fn the_view_term_keeps_a_sideways_move_inside_the_cone() {
 /// R + 30 s away the term adds nothing, to the bit.
 #[test]
 fn the_clearance_term_keeps_the_drone_off_a_pole_beside_the_line() {
-    use depthgen_deploy::collision::clearance::ClearanceCost;
     use depthgen_deploy::collision::smooth::WorldPatch;
     use depthgen_deploy::collision::view::horizontal_heading;
     let json = r#"{"name": "pass", "steps": 400, "plant_dt": 0.01,

@@ -650,8 +650,10 @@ fn the_clearance_memory_keeps_what_left_the_view_for_the_distance_term_only() {
         half_x_m: 0.2,
         half_y_m: 1.0,
     };
-    let mut cfg = ControllerConfig::default();
-    cfg.clearance_memory_s = 0.5;
+    let mut cfg = ControllerConfig {
+        clearance_memory_s: 0.5,
+        ..ControllerConfig::default()
+    };
     cfg.nmpc.clearance.weight = 1e3;
     let mount = cfg.nmpc.collision.mount;
     let frame = |c: &mut Controller, ns: u64, body_x: f64, seen: WorldPatch| {

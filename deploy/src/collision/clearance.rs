@@ -153,7 +153,7 @@ impl ClearanceCost {
             return Err(("softness_m", s, "in (0, 1] m"));
         }
         let t = self.thickness_m;
-        if !(t >= 0.0 && t <= 10.0) {
+        if !(0.0..=10.0).contains(&t) {
             return Err(("thickness_m", t, "in [0, 10] m"));
         }
         Ok(())

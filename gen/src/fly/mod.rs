@@ -890,7 +890,7 @@ mod tests {
     }
 
     #[test]
-    fn sweep_keys_set_the_view_term_and_out_of_range_values_are_named() {
+    fn sweep_keys_set_the_view_clearance_and_escape_terms_and_out_of_range_values_are_named() {
         let cfg = FlyConfig::default();
         let tuned = cfg.with_tuned("qv", 3e3).unwrap();
         assert_eq!(tuned.nmpc.view.weight, 3e3);
@@ -899,6 +899,26 @@ mod tests {
         assert!(cfg.with_tuned("view", 1.0).is_none());
         let err = cfg.with_tuned("view_angle", 90.0).unwrap().validate();
         assert!(err.unwrap_err().to_string().contains("view.half_angle_deg"));
+        // The clearance term and its memory, the NMPC's corridor.
+        assert!(cfg.nmpc.clearance.weight > 0.0 && cfg.clearance_memory_s > 0.0);
+        let c = cfg.with_tuned("qd", 0.0).unwrap();
+        assert_eq!(c.nmpc.clearance.weight, 0.0);
+        let c = cfg.with_tuned("clearance", 0.5).unwrap();
+        assert_eq!(c.nmpc.clearance.radius_m, 0.5);
+        let c = cfg.with_tuned("thickness", 0.0).unwrap();
+        assert_eq!(c.nmpc.clearance.thickness_m, 0.0);
+        let c = cfg.with_tuned("clearance_memory", 1.0).unwrap();
+        assert_eq!(c.clearance_memory_s, 1.0);
+        let c = cfg.with_tuned("width", 0.8).unwrap();
+        assert_eq!(c.nmpc.collision.model.width_m, 0.8);
+        let c = cfg.with_tuned("height", 0.4).unwrap();
+        assert_eq!(c.nmpc.collision.model.height_m, 0.4);
+        let err = cfg.with_tuned("clearance", -1.0).unwrap().validate();
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("clearance.radius_m"), "{err}");
+        let err = cfg.with_tuned("clearance_memory", 11.0).unwrap().validate();
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("clearance_memory_s"), "{err}");
         // The escape direction: off by default, on through its aim; its keys are range-checked.
         assert!(!cfg.escape.is_on());
         let on = cfg.with_tuned("escape_aim", 2.0).unwrap();
