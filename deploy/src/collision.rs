@@ -23,6 +23,45 @@ pub mod view;
 /// The residual that keeps the drone's centre a distance from every patch.
 pub mod clearance;
 
+/// A residual's setting out of range: (field, value, what was expected).
+pub type SettingError = (&'static str, f64, &'static str);
+
+/// Ok when `ok`, else the setting's [`SettingError`].
+pub(crate) fn require_setting(
+    field: &'static str,
+    value: f64,
+    ok: bool,
+    expected: &'static str,
+) -> Result<(), SettingError> {
+    if ok {
+        Ok(())
+    } else {
+        Err((field, value, expected))
+    }
+}
+
+/// A residual's weight: finite, in [0, 1e12].
+pub(crate) fn check_weight(w: f64) -> Result<(), SettingError> {
+    require_setting(
+        "weight",
+        w,
+        w.is_finite() && (0.0..=1e12).contains(&w),
+        "finite, in [0, 1e12]",
+    )
+}
+
+/// Poses the residuals' tests share.
+#[cfg(test)]
+pub(crate) mod test_poses {
+    /// Level, facing world x.
+    pub const LEVEL: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
+
+    /// Level, yawed by `yaw` rad (w, x, y, z).
+    pub fn yawed(yaw: f64) -> [f64; 4] {
+        [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]
+    }
+}
+
 /// Depth bins as every reader of them requires: at least one, positive, finite, increasing.
 pub fn bins_are_valid(bins_m: &[f64]) -> bool {
     !bins_m.is_empty()

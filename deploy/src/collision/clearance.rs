@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::smooth::{WorldPatch, sigmoid, softplus};
 use super::view::horizontal_heading;
+use super::{SettingError, check_weight, require_setting};
 
 /// Weight and shape of the clearance residual (`nmpc.clearance` in the config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -139,36 +140,21 @@ impl ClearanceCost {
     }
 
     /// Every setting in range: Err((field, value, what was expected)).
-    pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
-        let w = self.weight;
-        if !(w.is_finite() && (0.0..=1e12).contains(&w)) {
-            return Err(("weight", w, "finite, in [0, 1e12]"));
-        }
+    pub fn check(&self) -> Result<(), SettingError> {
+        check_weight(self.weight)?;
         let r = self.radius_m;
-        if !(r > 0.0 && r <= 10.0) {
-            return Err(("radius_m", r, "in (0, 10] m"));
-        }
+        require_setting("radius_m", r, r > 0.0 && r <= 10.0, "in (0, 10] m")?;
         let s = self.softness_m;
-        if !(s > 0.0 && s <= 1.0) {
-            return Err(("softness_m", s, "in (0, 1] m"));
-        }
+        require_setting("softness_m", s, s > 0.0 && s <= 1.0, "in (0, 1] m")?;
         let t = self.thickness_m;
-        if !(0.0..=10.0).contains(&t) {
-            return Err(("thickness_m", t, "in [0, 10] m"));
-        }
-        Ok(())
+        require_setting("thickness_m", t, (0.0..=10.0).contains(&t), "in [0, 10] m")
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    const LEVEL: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
-
-    fn yawed(yaw: f64) -> [f64; 4] {
-        [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]
-    }
+    use crate::collision::test_poses::{LEVEL, yawed};
 
     /// R = 0.5 m, the radius the hand values below are derived with.
     fn half_metre() -> ClearanceCost {

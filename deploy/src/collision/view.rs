@@ -14,6 +14,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::smooth::{sigmoid, softplus};
+use super::{SettingError, check_weight, require_setting};
 
 /// Weight and shape of the view residual (`nmpc.view` in the config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -92,32 +93,19 @@ impl ViewCost {
 
     /// The ranges every reader relies on: weight finite >= 0, alpha in (0, 89] deg, s in
     /// (0, 10] m/s. Returns the first bad field's name, value and what was expected.
-    pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
-        let w = self.weight;
-        if !(w.is_finite() && (0.0..=1e12).contains(&w)) {
-            return Err(("weight", w, "finite, in [0, 1e12]"));
-        }
+    pub fn check(&self) -> Result<(), SettingError> {
+        check_weight(self.weight)?;
         let a = self.half_angle_deg;
-        if !(a > 0.0 && a <= 89.0) {
-            return Err(("half_angle_deg", a, "in (0, 89] deg"));
-        }
+        require_setting("half_angle_deg", a, a > 0.0 && a <= 89.0, "in (0, 89] deg")?;
         let s = self.softness_mps;
-        if !(s > 0.0 && s <= 10.0) {
-            return Err(("softness_mps", s, "in (0, 10] m/s"));
-        }
-        Ok(())
+        require_setting("softness_mps", s, s > 0.0 && s <= 10.0, "in (0, 10] m/s")
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    const LEVEL: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
-
-    fn yawed(yaw: f64) -> [f64; 4] {
-        [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]
-    }
+    use crate::collision::test_poses::{LEVEL, yawed};
 
     #[test]
     fn flat_inside_the_cone_and_rising_outside() {
