@@ -362,11 +362,17 @@ fn the_view_term_keeps_a_sideways_move_inside_the_cone() {
 fn the_clearance_term_keeps_the_drone_off_a_pole_beside_the_line() {
     use depthgen_deploy::collision::smooth::WorldPatch;
     use depthgen_deploy::collision::view::horizontal_heading;
-    let json = r#"{"name": "pass", "steps": 400, "plant_dt": 0.01,
-        "x0": {"p": [0, 0, 1.5], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]},
-        "reference": {"kind": "waypoints", "t": [0, 3], "p": [[0, 0, 1.5], [6, 0, 1.5]]},
-        "obstacles": [{"kind": "patch", "p": [3.0, 0.45, 1.5], "half_x_m": 0.2, "half_y_m": 1.0}]}"#;
-    let scenario = Scenario::from_json(json, "pass.json").unwrap();
+    // The line along world x at 2 m/s, a 0.4 m wide pole's patch `y` m to its left.
+    let pass = |y: f64| {
+        let json = format!(
+            r#"{{"name": "pass", "steps": 400, "plant_dt": 0.01,
+            "x0": {{"p": [0, 0, 1.5], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]}},
+            "reference": {{"kind": "waypoints", "t": [0, 3], "p": [[0, 0, 1.5], [6, 0, 1.5]]}},
+            "obstacles": [{{"kind": "patch", "p": [3.0, {y}, 1.5], "half_x_m": 0.2, "half_y_m": 1.0}}]}}"#
+        );
+        Scenario::from_json(&json, "pass.json").unwrap()
+    };
+    let scenario = pass(0.45);
     let pole = WorldPatch {
         centre_in_world: [3.0, 0.45, 1.5],
         half_x_m: 0.2,
@@ -409,11 +415,7 @@ fn the_clearance_term_keeps_the_drone_off_a_pole_beside_the_line() {
         &last.x.as_slice()[..3]
     );
     // Far away (the box 2.8 m off the line, beyond R + 30 s = 2 m): the same trajectory.
-    let far_json = r#"{"name": "far", "steps": 400, "plant_dt": 0.01,
-        "x0": {"p": [0, 0, 1.5], "v": [0, 0, 0], "q": [1, 0, 0, 0], "w": [0, 0, 0]},
-        "reference": {"kind": "waypoints", "t": [0, 3], "p": [[0, 0, 1.5], [6, 0, 1.5]]},
-        "obstacles": [{"kind": "patch", "p": [3.0, 3.0, 1.5], "half_x_m": 0.2, "half_y_m": 1.0}]}"#;
-    let far = Scenario::from_json(far_json, "far.json").unwrap();
+    let far = pass(3.0);
     let a = run(&off, &far).unwrap();
     let b = run(&on, &far).unwrap();
     assert!(a.iter().zip(&b).all(|(a, b)| a.x == b.x && a.u == b.u));
