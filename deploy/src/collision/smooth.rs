@@ -257,13 +257,14 @@ impl CollisionModel {
         mount: &CameraMount,
         pose: &Pose,
     ) -> ProbabilityGradient {
-        let mut scratch = vec![0.0; patches.len()];
+        let mut scratch = vec![0.0; patches.len() * SCRATCH_PER_PATCH];
         self.smooth_pose_probability_in(smoothing, patches, mount, pose, &mut scratch)
     }
 
-    /// [`Self::smooth_pose_probability`] with a caller's buffer for the patches' log-weights
-    /// (`scratch.len() >= patches.len()`; patches beyond it are ignored). One pass computes the
-    /// log-weights; the gradient pass visits only patches whose soft-min weight exceeds e^-40.
+    /// [`Self::smooth_pose_probability`] with a caller's buffer of [`SCRATCH_PER_PATCH`] values
+    /// per patch (`scratch.len() >= SCRATCH_PER_PATCH * patches.len()`; patches beyond it are
+    /// ignored). One pass computes the log-weights and keeps what the gradient needs; the
+    /// gradient pass visits only patches whose soft-min weight exceeds e^-40.
     pub fn smooth_pose_probability_in(
         &self,
         smoothing: &Smoothing,
@@ -272,7 +273,7 @@ impl CollisionModel {
         pose: &Pose,
         scratch: &mut [f64],
     ) -> ProbabilityGradient {
-        let patches = &patches[..patches.len().min(scratch.len())];
+        let patches = &patches[..patches.len().min(scratch.len() / SCRATCH_PER_PATCH)];
         let r = rotation(&pose.q);
         let f = [r[0][0], r[1][0], r[2][0]];
         let soft = SoftMin {
@@ -307,7 +308,7 @@ impl CollisionModel {
         if c <= 0.0 || c >= 1.0 || !ttc.is_finite() {
             return out;
         }
-        let g = soft.lse_gradient(patches, (&r, pose, mount), scratch, lse);
+        let g = soft.lse_gradient(patches, pose, scratch, lse);
         let dc_dttc = -c * (1.0 - c) / self.s;
         let dc_dlse = dc_dttc / v_pos * dd_dlse;
         let dc_dvfwd = -dc_dttc * d / (v_pos * v_pos) * sigmoid(v_fwd / nu);
@@ -323,6 +324,11 @@ impl CollisionModel {
         out
     }
 }
+
+/// Values per patch in the smooth c's scratch buffer: the log-weight t_j, the five margins'
+/// sigmoid(-x_k) (their exponentials shared with pass 1's softplus) and the patch centre in the
+/// predicted camera, so the gradient pass recomputes neither.
+pub const SCRATCH_PER_PATCH: usize = 9;
 
 /// The soft-min over patch depths of the smooth c: d = dmax - tau lse, lse = log(1 + sum_j
 /// exp(t_j)) over the patches' log-weights t_j = (dmax - Z_j) / tau + log m_j, m_j the soft
@@ -366,9 +372,21 @@ impl SoftMin {
         ]
     }
 
-    /// t_j; log sigmoid(x) = -softplus(-x).
-    fn log_weight(&self, p: &[f64; 3], patch: &WorldPatch) -> f64 {
-        let m: f64 = self.margins(p, patch).iter().map(|&x| softplus(-x)).sum();
+    /// t_j (log sigmoid(x) = -softplus(-x)), and sigmoid(-x_k) of each margin into `sig`:
+    /// both from one exp(-|x_k|), the same bits as [`softplus`] and [`sigmoid`] give.
+    fn log_weight(&self, p: &[f64; 3], patch: &WorldPatch, sig: &mut [f64]) -> f64 {
+        let x = self.margins(p, patch);
+        let mut sp = [0.0; 5];
+        for k in 0..5 {
+            let e = (-x[k].abs()).exp();
+            sp[k] = (-x[k]).max(0.0) + e.ln_1p();
+            sig[k] = if x[k] <= 0.0 {
+                1.0 / (1.0 + e)
+            } else {
+                e / (1.0 + e)
+            };
+        }
+        let m: f64 = sp.iter().sum();
         (self.max_depth_m - p[2]) / self.tau - m
     }
 
@@ -380,14 +398,19 @@ impl SoftMin {
         scratch: &mut [f64],
     ) -> f64 {
         let mut t_max = 0.0f64;
-        for (patch, t) in patches.iter().zip(scratch.iter_mut()) {
+        for (patch, cache) in patches
+            .iter()
+            .zip(scratch.chunks_exact_mut(SCRATCH_PER_PATCH))
+        {
             let p = in_camera(r, pose, mount, &patch.centre_in_world);
-            *t = self.log_weight(&p, patch);
-            t_max = t_max.max(*t);
+            let t = self.log_weight(&p, patch, &mut cache[1..6]);
+            cache[0] = t;
+            cache[6..9].copy_from_slice(&p);
+            t_max = t_max.max(t);
         }
         let mut sum = (-t_max).exp();
-        for &t in &scratch[..patches.len()] {
-            sum += (t - t_max).exp();
+        for cache in scratch.chunks_exact(SCRATCH_PER_PATCH).take(patches.len()) {
+            sum += (cache[0] - t_max).exp();
         }
         t_max + sum.ln()
     }
@@ -396,22 +419,22 @@ impl SoftMin {
     fn lse_gradient(
         &self,
         patches: &[WorldPatch],
-        (r, pose, mount): PredictedCamera,
+        pose: &Pose,
         scratch: &[f64],
         lse: f64,
     ) -> LseGradient {
         let mut g_sum = [0.0f64; 3];
         let mut outer = [[0.0f64; 3]; 3];
         let mut dlse_dtp = 0.0;
-        for (patch, &t) in patches.iter().zip(scratch.iter()) {
+        for (patch, cache) in patches.iter().zip(scratch.chunks_exact(SCRATCH_PER_PATCH)) {
+            let t = cache[0];
             if t - lse < -40.0 {
                 continue;
             }
             let omega = (t - lse).exp();
-            let p = in_camera(r, pose, mount, &patch.centre_in_world);
-            let x = self.margins(&p, patch);
+            let p = [cache[6], cache[7], cache[8]];
             // d log sigmoid(x_k) / d margin_k = sigmoid(-x_k) / s.
-            let k: [f64; 5] = std::array::from_fn(|i| sigmoid(-x[i]) / self.s);
+            let k: [f64; 5] = std::array::from_fn(|i| cache[1 + i] / self.s);
             let dt_dx = omega * (-k[0] + k[1]);
             let dt_de = omega * (-k[2] + k[3]);
             let dt_dz = omega * (-1.0 / self.tau + k[4]) - dt_de * self.tp;

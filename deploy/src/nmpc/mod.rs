@@ -14,7 +14,7 @@ pub mod scenario;
 use serde::{Deserialize, Serialize};
 
 use crate::collision::clearance::ClearanceCost;
-use crate::collision::smooth::{CameraMount, Pose, Smoothing, WorldPatch};
+use crate::collision::smooth::{CameraMount, Pose, SCRATCH_PER_PATCH, Smoothing, WorldPatch};
 use crate::collision::view::ViewCost;
 use crate::{CollisionModel, QuadrotorParams};
 use model::{Input, InputJacobian, NU, NX, State, StateJacobian, rk4_with_jacobians};
@@ -266,7 +266,7 @@ pub struct Nmpc {
     collision_j: Vec<State>,
     collision_w: Vec<f64>,
     collision_g: Vec<f64>,
-    /// Log-weights of the patches (capacity `collision.max_patches`).
+    /// The smooth c's per-patch values ([`SCRATCH_PER_PATCH`] per patch, `collision.max_patches`).
     collision_scratch: Vec<f64>,
     /// Per node: the view residual's gradient, Hessian weight and gradient coefficient.
     view_j: Vec<State>,
@@ -305,7 +305,7 @@ impl Nmpc {
             collision_j: vec![State::zeros(); n + 1],
             collision_w: vec![0.0; n + 1],
             collision_g: vec![0.0; n + 1],
-            collision_scratch: vec![0.0; cfg.collision.max_patches],
+            collision_scratch: vec![0.0; cfg.collision.max_patches * SCRATCH_PER_PATCH],
             view_j: vec![State::zeros(); n + 1],
             view_w: vec![0.0; n + 1],
             view_g: vec![0.0; n + 1],
