@@ -623,36 +623,41 @@ impl Controller {
                 self.cfg.reference_lateral_slack_m,
             );
         }
+        // Each memory takes the frame and writes what it holds, capped at the NMPC's buffer.
         let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
-        let clearance_keep_ns = (self.cfg.clearance_memory_s * 1e9).round() as u64;
-        if clearance_keep_ns > 0 {
-            self.clearance_memory.deliver(
+        let (range_m, capacity) = (self.cfg.memory_range_m, self.cfg.nmpc.collision.max_patches);
+        let remember = |memory: &mut ObstacleMemory, keep_s: f64, patches, out: &mut Vec<_>| {
+            let keep_ns = (keep_s * 1e9).round() as u64;
+            memory.deliver(
                 frame_ns,
                 camera_in_world,
                 world_from_camera,
                 tan_half_fovx,
-                clearance_keep_ns,
-                self.cfg.memory_range_m,
-                patches.clone(),
-                &mut self.clearance_obstacles,
+                keep_ns,
+                range_m,
+                patches,
+                out,
             );
-            let capacity = self.cfg.nmpc.collision.max_patches;
-            self.clearance_obstacles.truncate(capacity);
+            out.truncate(capacity);
+        };
+        let clearance_memory_s = self.cfg.clearance_memory_s;
+        if clearance_memory_s > 0.0 {
+            let out = &mut self.clearance_obstacles;
+            remember(
+                &mut self.clearance_memory,
+                clearance_memory_s,
+                patches.clone(),
+                out,
+            );
         }
-        let keep_ns = (self.cfg.memory_s * 1e9).round() as u64;
-        self.memory.deliver(
-            frame_ns,
-            camera_in_world,
-            world_from_camera,
-            tan_half_fovx,
-            keep_ns,
-            self.cfg.memory_range_m,
+        remember(
+            &mut self.memory,
+            self.cfg.memory_s,
             patches,
             &mut self.obstacles,
         );
-        self.obstacles.truncate(self.cfg.nmpc.collision.max_patches);
         self.nmpc.set_obstacles(&self.obstacles)?;
-        if clearance_keep_ns > 0 {
+        if clearance_memory_s > 0.0 {
             self.nmpc
                 .set_clearance_obstacles(&self.clearance_obstacles)?;
         }
