@@ -29,9 +29,12 @@ criterion_main!(benches, steps);
 
 /// One warm-started control step at 2 m/s toward 28 grid-cell patches (a 4 x 7 grid of a wall
 /// 3 m ahead seen by the 240 x 136 fly camera) beside the same step with no obstacles
-/// (tracking only), in one run: the ratio of the two is the collision term's cost.
+/// (tracking only), in one run: the ratio of the two is the collision term's cost; the same
+/// with a full clearance memory, raw and merged, and the merge itself.
 fn nmpc_collision_step(c: &mut Criterion) {
     use depthgen_deploy::PinholeCamera;
+    use depthgen_deploy::collision::clearance::ClearanceBox;
+    use depthgen_deploy::collision::merge::merge_boxes;
     use depthgen_deploy::collision::smooth::{CameraMount, camera_pose, patches_in_world};
     use depthgen_deploy::nmpc::Nmpc;
     use depthgen_deploy::nmpc::model::State;
@@ -59,20 +62,53 @@ fn nmpc_collision_step(c: &mut Criterion) {
     };
     let mut x_ref = vec![State::zeros(); cfg.horizon + 1];
     reference_nodes(&reference, 0.0, cfg.dt_s, &mut x_ref);
+    // A full clearance memory (0.5 s at 30 Hz): the wall's 28 patches from 15 frames, each
+    // seen 0.07 m further along, raw and merged per 0.2 m voxel.
+    let remembered: Vec<ClearanceBox> = (1..=15)
+        .flat_map(|f| {
+            patches.iter().map(move |p| {
+                let mut p = *p;
+                p.centre_in_world[0] += 0.07 * f64::from(f);
+                ClearanceBox::from(p)
+            })
+        })
+        .collect();
+    let fresh: Vec<ClearanceBox> = patches.iter().map(|&p| p.into()).collect();
+    let mut raw = fresh.clone();
+    raw.extend_from_slice(&remembered);
+    let mut merged = fresh;
+    merge_boxes(&remembered, 0.2, &mut merged);
     let mut group = c.benchmark_group("nmpc_step");
     group.throughput(Throughput::Elements(1));
-    for (name, obstacles) in [
-        ("tracking_only", &[][..]),
-        ("collision_28_cells", &patches[..]),
+    for (name, obstacles, clearance) in [
+        ("tracking_only", &[][..], None),
+        ("collision_28_cells", &patches[..], None),
+        ("collision_28_cells_memory_raw", &patches[..], Some(&raw)),
+        (
+            "collision_28_cells_memory_merged",
+            &patches[..],
+            Some(&merged),
+        ),
     ] {
         let mut nmpc = Nmpc::new(cfg.clone(), &x);
         nmpc.set_obstacles(obstacles).expect("fits the buffer");
+        if let Some(boxes) = clearance {
+            nmpc.set_clearance_obstacles(boxes)
+                .expect("fits the buffer");
+        }
         let u_ref = nmpc.hover_command();
         group.bench_function(name, |b| {
             b.iter(|| nmpc.step(&x, &x_ref, &u_ref).expect("solves"));
         });
     }
     group.finish();
+    let mut out = Vec::with_capacity(remembered.len());
+    c.bench_function("merge_boxes_420", |b| {
+        b.iter(|| {
+            out.clear();
+            merge_boxes(&remembered, 0.2, &mut out);
+        });
+    });
 }
 
 criterion_group!(steps, nmpc_collision_step);

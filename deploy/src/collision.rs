@@ -23,6 +23,9 @@ pub mod view;
 /// The residual that keeps the drone's centre a distance from every patch.
 pub mod clearance;
 
+/// Merging remembered clearance boxes per voxel, conservatively for every heading.
+pub mod merge;
+
 /// A residual's setting out of range: (field, value, what was expected).
 pub type SettingError = (&'static str, f64, &'static str);
 

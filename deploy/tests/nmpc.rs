@@ -390,7 +390,7 @@ fn the_clearance_term_keeps_the_drone_off_a_pole_beside_the_line() {
             .map(|r| {
                 let h = horizontal_heading(&[r.x[6], r.x[7], r.x[8], r.x[9]]);
                 cfg.clearance
-                    .distance(&pole, &[r.x[0], r.x[1], r.x[2]], h)
+                    .distance(&pole.into(), &[r.x[0], r.x[1], r.x[2]], h)
                     .0
             })
             .fold(f64::INFINITY, f64::min)

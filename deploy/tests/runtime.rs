@@ -4,6 +4,7 @@
 
 use std::time::Duration;
 
+use depthgen_deploy::collision::clearance::ClearanceBox;
 use depthgen_deploy::collision::smooth::camera_pose;
 use depthgen_deploy::nmpc::model::{Input, State, rk4};
 use depthgen_deploy::runtime::client::CfmpcClient;
@@ -455,9 +456,11 @@ type Spoil = (&'static str, fn(&mut ControllerConfig));
 #[test]
 fn controller_config_refuses_each_key_out_of_range_by_name() {
     let x = hover_at([0.0, 0.0, 1.5]);
-    let bad: [Spoil; 11] = [
+    let bad: [Spoil; 13] = [
         ("escape.open_m", |c| c.escape.open_m = -1.0),
         ("clearance_memory_s", |c| c.clearance_memory_s = -1.0),
+        ("clearance_merge_m", |c| c.clearance_merge_m = f64::NAN),
+        ("clearance_merge_m", |c| c.clearance_merge_m = 2.5),
         ("clearance.radius_m", |c| c.nmpc.clearance.radius_m = 0.0),
         ("state_timeout_s", |c| c.state_timeout_s = 1e300),
         ("state_timeout_s", |c| c.state_timeout_s = 1e-300),
@@ -665,14 +668,76 @@ fn the_clearance_memory_keeps_what_left_the_view_for_the_distance_term_only() {
     // 0.3 s later the drone is past the first pole (1 m behind the camera), a second ahead.
     frame(&mut c, 300_000_000, 3.0, pole(5.0));
     assert_eq!(c.nmpc().obstacles(), &[pole(5.0)]);
-    assert_eq!(c.nmpc().clearance_obstacles(), &[pole(5.0), pole(2.0)]);
+    assert_eq!(
+        c.nmpc().clearance_obstacles(),
+        &[pole(5.0).into(), pole(2.0).into()]
+    );
     // 0.6 s after the first frame it is forgotten.
     frame(&mut c, 600_000_000, 3.2, pole(5.0));
-    assert_eq!(c.nmpc().clearance_obstacles(), &[pole(5.0)]);
+    assert_eq!(c.nmpc().clearance_obstacles(), &[pole(5.0).into()]);
     // Memory off: the clearance term sees c's patches.
     cfg.clearance_memory_s = 0.0;
     let mut c = Controller::new(cfg, &hover_at([0.0, 0.0, 1.5])).unwrap();
     frame(&mut c, 0, 0.0, pole(2.0));
     frame(&mut c, 300_000_000, 3.0, pole(5.0));
-    assert_eq!(c.nmpc().clearance_obstacles(), c.nmpc().obstacles());
+    let boxes: Vec<ClearanceBox> = c.nmpc().obstacles().iter().map(|&p| p.into()).collect();
+    assert_eq!(c.nmpc().clearance_obstacles(), &boxes[..]);
+}
+
+/// Ten frames that saw the same pole a little apart leave ten copies in the clearance memory;
+/// merged per 0.5 m voxel they are one box, the newest frame's patch untouched, and that box is
+/// nowhere farther from the drone than the nearest copy (at any heading).
+#[test]
+fn the_clearance_memory_merges_the_copies_of_a_pole_into_one_box_that_is_never_farther() {
+    use depthgen_deploy::collision::clearance::ClearanceCost;
+    use depthgen_deploy::collision::smooth::WorldPatch;
+    let pole = |x: f64, y: f64| WorldPatch {
+        centre_in_world: [x, y, 1.5],
+        half_x_m: 0.15,
+        half_y_m: 1.0,
+    };
+    let mount = ControllerConfig::default().nmpc.collision.mount;
+    let fly_past = |merge_m: f64| {
+        let mut cfg = ControllerConfig {
+            clearance_memory_s: 0.5,
+            clearance_merge_m: merge_m,
+            ..ControllerConfig::default()
+        };
+        cfg.nmpc.clearance.weight = 1e3;
+        let mut c = Controller::new(cfg, &hover_at([0.0, 0.0, 1.5])).unwrap();
+        for i in 0..10u32 {
+            let (pc, qc) = camera_pose([0.0, 0.0, 1.5], [1.0, 0.0, 0.0, 0.0], &mount);
+            let seen = pole(2.1 + 0.02 * f64::from(i), 0.1 + 0.01 * f64::from(i));
+            c.on_patches(u64::from(i) * 33_000_000, pc, qc, vec![seen])
+                .unwrap();
+        }
+        // Past the pole: it is behind the camera, a new one ahead.
+        let (pc, qc) = camera_pose([3.0, 0.0, 1.5], [1.0, 0.0, 0.0, 0.0], &mount);
+        c.on_patches(400_000_000, pc, qc, vec![pole(5.0, 0.0)])
+            .unwrap();
+        c.nmpc().clearance_obstacles().to_vec()
+    };
+    let raw = fly_past(0.0);
+    let merged = fly_past(0.5);
+    assert_eq!(raw.len(), 11);
+    assert_eq!(merged.len(), 2);
+    assert_eq!(merged[0], pole(5.0, 0.0).into());
+    let cost = ClearanceCost::default();
+    for p in [
+        [3.0, 0.0, 1.5],
+        [2.2, 0.6, 1.5],
+        [1.5, -0.2, 2.0],
+        [2.3, 0.2, 1.5],
+    ] {
+        for yaw in [0.0f64, 0.7, 1.6, -2.4] {
+            let h = [yaw.cos(), yaw.sin()];
+            let nearest = |boxes: &[ClearanceBox]| {
+                boxes[1..]
+                    .iter()
+                    .map(|b| cost.distance(b, &p, h).0)
+                    .fold(f64::INFINITY, f64::min)
+            };
+            assert!(nearest(&merged) <= nearest(&raw) + 1e-12, "{p:?} {yaw}");
+        }
+    }
 }

@@ -62,10 +62,14 @@ pub struct FlyArgs {
     /// distance term only (0 = c's patches; default 0.5).
     #[arg(long, value_name = "S", allow_negative_numbers = true)]
     clearance_memory: Option<f64>,
+    /// The clearance memory's remembered patches merged per voxel of this side, m: fewer boxes,
+    /// never more clearance than the raw patches (0 = unmerged).
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    clearance_merge: Option<f64>,
     /// The thesis' controller: Q_c = 1, no view or clearance term and the reference on the line
     /// (no lateral slack, no escape direction; with --reference-lead 0 also the thesis'
     /// free-running reference clock).
-    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory"])]
+    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory", "clearance_merge"])]
     thesis: bool,
     /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
@@ -269,6 +273,9 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if let Some(memory) = args.clearance_memory {
         cfg.clearance_memory_s = memory;
+    }
+    if let Some(voxel) = args.clearance_merge {
+        cfg.clearance_merge_m = voxel;
     }
     if let Some(l) = args.reference_lead {
         cfg.reference_lead_s = l;
@@ -662,7 +669,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, clearance_memory, lead, slack, quantile, ttc0, qv, view_angle, escape_aim, escape_open, escape_gap or escape_angle)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, escape_aim, escape_open, escape_gap or escape_angle)"
                 )
             })?;
             c.validate()

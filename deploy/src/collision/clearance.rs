@@ -55,6 +55,27 @@ impl Default for ClearanceCost {
     }
 }
 
+/// An obstacle of the clearance term: a patch's box, reaching `reach_m` further along the
+/// heading at both ends (in front of its face and beyond its thickness). A frame's own patches
+/// reach 0; a merged memory's box ([`super::merge::merge_boxes`]) reaches as far as its members
+/// lie from its centre on the ground plane, so it holds each of their boxes at every heading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClearanceBox {
+    pub patch: WorldPatch,
+    /// How far the box reaches beyond the patch's own box along the heading, m (>= 0).
+    pub reach_m: f64,
+}
+
+impl From<WorldPatch> for ClearanceBox {
+    /// The patch's own box (reach 0).
+    fn from(patch: WorldPatch) -> Self {
+        Self {
+            patch,
+            reach_m: 0.0,
+        }
+    }
+}
+
 /// r and its gradient with respect to the position.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ClearanceResidual {
@@ -81,9 +102,10 @@ fn axis_gap(lo: f64, hi: f64) -> (f64, f64) {
 }
 
 impl ClearanceCost {
-    /// The distance from the drone at `p` with heading `h` (unit, on the ground plane) to a
-    /// patch's box, and d dist / d p.
-    pub fn distance(&self, patch: &WorldPatch, p: &[f64; 3], h: [f64; 2]) -> (f64, [f64; 3]) {
+    /// The distance from the drone at `p` with heading `h` (unit, on the ground plane) to an
+    /// obstacle's box, and d dist / d p.
+    pub fn distance(&self, obstacle: &ClearanceBox, p: &[f64; 3], h: [f64; 2]) -> (f64, [f64; 3]) {
+        let (patch, reach) = (&obstacle.patch, obstacle.reach_m);
         let u: [f64; 3] = std::array::from_fn(|i| patch.centre_in_world[i] - p[i]);
         // Camera-like axes of the heading: x right, y down, z forward.
         let x = h[1] * u[0] - h[0] * u[1];
@@ -91,7 +113,7 @@ impl ClearanceCost {
         let z = h[0] * u[0] + h[1] * u[1];
         let (gx, sx) = axis_gap(x - patch.half_x_m, x + patch.half_x_m);
         let (gy, sy) = axis_gap(y - patch.half_y_m, y + patch.half_y_m);
-        let (gz, sz) = axis_gap(z, z + self.thickness_m);
+        let (gz, sz) = axis_gap(z - reach, z + self.thickness_m + reach);
         let dist = (gx * gx + gy * gy + gz * gz).sqrt();
         if dist <= 0.0 {
             return (0.0, [0.0; 3]);
@@ -102,10 +124,10 @@ impl ClearanceCost {
         (dist, du.map(|d| -d))
     }
 
-    /// r at position `p` with attitude `q` (w, x, y, z) against `patches`, and dr/dp.
+    /// r at position `p` with attitude `q` (w, x, y, z) against `obstacles`, and dr/dp.
     pub fn residual(
         &self,
-        patches: &[WorldPatch],
+        obstacles: &[ClearanceBox],
         p: &[f64; 3],
         q: &[f64; 4],
     ) -> ClearanceResidual {
@@ -115,8 +137,8 @@ impl ClearanceCost {
             min_distance_m: f64::INFINITY,
             ..ClearanceResidual::default()
         };
-        for patch in patches {
-            let (dist, ddist) = self.distance(patch, p, h);
+        for obstacle in obstacles {
+            let (dist, ddist) = self.distance(obstacle, p, h);
             out.min_distance_m = out.min_distance_m.min(dist);
             let x = (self.radius_m - dist) / s;
             if x < -CUTOFF {
@@ -137,6 +159,29 @@ impl ClearanceCost {
             out.dr_dp[2] = 0.0;
         }
         out
+    }
+
+    /// Appends to `out` the obstacles that can add to r somewhere in the region `lo..=hi`
+    /// (world axes, e.g. a horizon's predicted positions): a box lies within
+    /// sqrt(hx^2 + hy^2 + (thickness + reach)^2) of its centre, so one whose centre is farther
+    /// than that plus R + 30 s (and a micrometre) from the region adds exactly nothing at any
+    /// heading. r and its gradient over `out` are those over `obstacles` to the bit.
+    pub fn near_boxes(
+        &self,
+        obstacles: &[ClearanceBox],
+        (lo, hi): ([f64; 3], [f64; 3]),
+        out: &mut Vec<ClearanceBox>,
+    ) {
+        let reach = self.radius_m + CUTOFF * self.softness_m + 1e-6;
+        out.extend(obstacles.iter().filter(|b| {
+            let c = &b.patch.centre_in_world;
+            let gap: [f64; 3] = std::array::from_fn(|i| (lo[i] - c[i]).max(c[i] - hi[i]).max(0.0));
+            let along = self.thickness_m + b.reach_m;
+            let size = (b.patch.half_x_m.powi(2) + b.patch.half_y_m.powi(2) + along * along).sqrt();
+            let gap = (gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]).sqrt();
+            // A non-finite box (NaN compares unordered) stays for the NMPC's check.
+            (gap - size).partial_cmp(&reach) != Some(std::cmp::Ordering::Greater)
+        }));
     }
 
     /// Every setting in range: Err((field, value, what was expected)).
@@ -164,12 +209,13 @@ mod tests {
         }
     }
 
-    fn patch(c: [f64; 3], hx: f64, hy: f64) -> WorldPatch {
+    fn patch(c: [f64; 3], hx: f64, hy: f64) -> ClearanceBox {
         WorldPatch {
             centre_in_world: c,
             half_x_m: hx,
             half_y_m: hy,
         }
+        .into()
     }
 
     #[test]
@@ -198,6 +244,16 @@ mod tests {
         assert!((left - 1.0).abs() < 1e-9, "{left}");
         let side = cost.distance(&wall, &[1.0, 0.1, 1.0], yaw).0;
         assert!((side - 0.8).abs() < 1e-9, "{side}");
+        // A merged box reaching 0.2 m further along the heading at both ends: its face at
+        // 1.8 m, its back at 2.5 m, its side as before.
+        let merged = ClearanceBox {
+            reach_m: 0.2,
+            ..wall
+        };
+        let at = |p: [f64; 3]| cost.distance(&merged, &p, h).0;
+        assert!((at([0.0, 0.0, 1.0]) - 1.8).abs() < 1e-12);
+        assert!((at([3.0, 0.0, 1.0]) - 0.5).abs() < 1e-12);
+        assert!((at([2.15, 1.0, 1.0]) - 0.8).abs() < 1e-12);
     }
 
     #[test]
@@ -278,6 +334,47 @@ mod tests {
         let h = horizontal_heading(&q);
         let g = cost.residual(&gap, &[1.1, 0.1, 1.0], &q).dr_dp;
         assert!((g[0] * h[0] + g[1] * h[1]).abs() < 1e-12 && g[0].hypot(g[1]) > 0.0);
+    }
+
+    #[test]
+    fn the_near_boxes_give_the_same_bits_and_drop_only_the_far_ones() {
+        let cost = ClearanceCost::default();
+        let boxes: Vec<ClearanceBox> = (0..60)
+            .map(|i| {
+                let f = f64::from(i);
+                ClearanceBox {
+                    reach_m: 0.05 * (f % 3.0),
+                    ..patch(
+                        [0.3 * f - 6.0, (0.7 * f).sin() * 3.0, 1.0 + 0.02 * f],
+                        0.3,
+                        0.6,
+                    )
+                }
+            })
+            .collect();
+        let region = ([0.0, -0.5, 0.8], [3.0, 0.5, 1.6]);
+        let mut near = Vec::new();
+        cost.near_boxes(&boxes, region, &mut near);
+        assert!(
+            near.len() < boxes.len() / 2 && !near.is_empty(),
+            "{}",
+            near.len()
+        );
+        for i in 0..50 {
+            let t = f64::from(i) / 49.0;
+            let p = [3.0 * t, 0.5 - t, 0.8 + 0.8 * (1.0 - t)];
+            for yaw in [0.0, 0.9, -2.0] {
+                let q = yawed(yaw);
+                let (all, few) = (cost.residual(&boxes, &p, &q), cost.residual(&near, &p, &q));
+                assert_eq!((all.r, all.dr_dp), (few.r, few.dr_dp), "{p:?} {yaw}");
+            }
+        }
+        // A box right beside the region stays, one far off goes.
+        let beside = patch([3.5, 0.0, 1.0], 0.1, 0.1);
+        let far = patch([8.0, 0.0, 1.0], 0.1, 0.1);
+        near.clear();
+        cost.near_boxes(&[beside, far], region, &mut near);
+        assert_eq!(near, [beside]);
     }
 
     #[test]

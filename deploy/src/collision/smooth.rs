@@ -283,7 +283,7 @@ impl CollisionModel {
             tp: tan_pitch(&f),
             max_depth_m: self.max_depth_m,
         };
-        let lse = soft.log_sum_exp(patches, (&r, pose, mount), scratch);
+        let (lse, weight_sum) = soft.log_sum_exp(patches, (&r, pose, mount), scratch);
         let tau = soft.tau;
         let nu = smoothing.speed_mps;
         // d = dmin + tau softplus((dmax - tau lse - dmin) / tau)
@@ -308,7 +308,7 @@ impl CollisionModel {
         if c <= 0.0 || c >= 1.0 || !ttc.is_finite() {
             return out;
         }
-        let g = soft.lse_gradient(patches, pose, scratch, lse);
+        let g = soft.lse_gradient(patches, pose, scratch, weight_sum);
         let dc_dttc = -c * (1.0 - c) / self.s;
         let dc_dlse = dc_dttc / v_pos * dd_dlse;
         let dc_dvfwd = -dc_dttc * d / (v_pos * v_pos) * sigmoid(v_fwd / nu);
@@ -325,10 +325,15 @@ impl CollisionModel {
     }
 }
 
-/// Values per patch in the smooth c's scratch buffer: the log-weight t_j, the five margins'
-/// sigmoid(-x_k) (their exponentials shared with pass 1's softplus) and the patch centre in the
-/// predicted camera, so the gradient pass recomputes neither.
-pub const SCRATCH_PER_PATCH: usize = 9;
+/// Values per patch in the smooth c's scratch buffer: the soft-min weight exp(t_j - u_max)
+/// (`SoftMin::log_sum_exp`), the five margins' sigmoid(-x_k) (their exponentials shared with
+/// the softplus), the patch centre in the predicted camera and prod_k (1 + e_k), so the
+/// gradient pass recomputes none of them.
+pub const SCRATCH_PER_PATCH: usize = 10;
+
+/// e^-40: a patch whose soft-min weight is below this share of the sum adds nothing the
+/// gradient can feel.
+const NEGLIGIBLE_WEIGHT: f64 = 4.248354255291589e-18;
 
 /// The soft-min over patch depths of the smooth c: d = dmax - tau lse, lse = log(1 + sum_j
 /// exp(t_j)) over the patches' log-weights t_j = (dmax - Z_j) / tau + log m_j, m_j the soft
@@ -372,66 +377,77 @@ impl SoftMin {
         ]
     }
 
-    /// t_j (log sigmoid(x) = -softplus(-x)), and sigmoid(-x_k) of each margin into `sig`:
-    /// both from one exp(-|x_k|), the same bits as [`softplus`] and [`sigmoid`] give.
-    fn log_weight(&self, p: &[f64; 3], patch: &WorldPatch, sig: &mut [f64]) -> f64 {
+    /// The log-weight t_j = u_j - ln P_j as its two parts, and sigmoid(-x_k) of each margin
+    /// into `sig`, all from one exp(-|x_k|) = e_k per margin: log sigmoid(x) = -softplus(-x),
+    /// and the five softplus sum to sum_k max(-x_k, 0) + ln P_j with P_j = prod_k (1 + e_k) in
+    /// [1, 32]. u_j = (dmax - Z_j) / tau - sum_k max(-x_k, 0) bounds t_j from above by at most
+    /// ln 32.
+    fn log_weight(&self, p: &[f64; 3], patch: &WorldPatch, sig: &mut [f64]) -> (f64, f64) {
         let x = self.margins(p, patch);
-        let mut sp = [0.0; 5];
+        let (mut hinge, mut product) = (0.0, 1.0);
         for k in 0..5 {
             let e = (-x[k].abs()).exp();
-            sp[k] = (-x[k]).max(0.0) + e.ln_1p();
+            hinge += (-x[k]).max(0.0);
+            product *= 1.0 + e;
             sig[k] = if x[k] <= 0.0 {
                 1.0 / (1.0 + e)
             } else {
                 e / (1.0 + e)
             };
         }
-        let m: f64 = sp.iter().sum();
-        (self.max_depth_m - p[2]) / self.tau - m
+        ((self.max_depth_m - p[2]) / self.tau - hinge, product)
     }
 
-    /// Pass 1: every patch's t_j into `scratch`, and lse.
+    /// Pass 1: lse, the weights' sum exp(lse - u_max), and every patch's weight exp(t_j -
+    /// u_max) into `scratch`, u_max = max(0, u_j): exp(t_j - u_max) = exp(u_j - u_max) / P_j,
+    /// so lse = u_max + ln(exp(-u_max) + sum_j exp(t_j - u_max)) takes one exponential per patch
+    /// and one logarithm in all (the sum is at least 1/32: no underflow).
     fn log_sum_exp(
         &self,
         patches: &[WorldPatch],
         (r, pose, mount): PredictedCamera,
         scratch: &mut [f64],
-    ) -> f64 {
-        let mut t_max = 0.0f64;
+    ) -> (f64, f64) {
+        let mut u_max = 0.0f64;
         for (patch, cache) in patches
             .iter()
             .zip(scratch.chunks_exact_mut(SCRATCH_PER_PATCH))
         {
             let p = in_camera(r, pose, mount, &patch.centre_in_world);
-            let t = self.log_weight(&p, patch, &mut cache[1..6]);
-            cache[0] = t;
+            let (u, product) = self.log_weight(&p, patch, &mut cache[1..6]);
+            cache[0] = u;
             cache[6..9].copy_from_slice(&p);
-            t_max = t_max.max(t);
+            cache[9] = product;
+            u_max = u_max.max(u);
         }
-        let mut sum = (-t_max).exp();
-        for cache in scratch.chunks_exact(SCRATCH_PER_PATCH).take(patches.len()) {
-            sum += (cache[0] - t_max).exp();
+        let mut sum = (-u_max).exp();
+        for cache in scratch
+            .chunks_exact_mut(SCRATCH_PER_PATCH)
+            .take(patches.len())
+        {
+            cache[0] = (cache[0] - u_max).exp() / cache[9];
+            sum += cache[0];
         }
-        t_max + sum.ln()
+        (u_max + sum.ln(), sum)
     }
 
-    /// Pass 2 over the patches whose weight exp(t_j - lse) exceeds e^-40.
+    /// Pass 2 over the patches whose weight exp(t_j - lse) exceeds e^-40 (pass 1's weights
+    /// over their sum `weight_sum`).
     fn lse_gradient(
         &self,
         patches: &[WorldPatch],
         pose: &Pose,
         scratch: &[f64],
-        lse: f64,
+        weight_sum: f64,
     ) -> LseGradient {
         let mut g_sum = [0.0f64; 3];
         let mut outer = [[0.0f64; 3]; 3];
         let mut dlse_dtp = 0.0;
         for (patch, cache) in patches.iter().zip(scratch.chunks_exact(SCRATCH_PER_PATCH)) {
-            let t = cache[0];
-            if t - lse < -40.0 {
+            let omega = cache[0] / weight_sum;
+            if omega < NEGLIGIBLE_WEIGHT {
                 continue;
             }
-            let omega = (t - lse).exp();
             let p = [cache[6], cache[7], cache[8]];
             // d log sigmoid(x_k) / d margin_k = sigmoid(-x_k) / s.
             let k: [f64; 5] = std::array::from_fn(|i| cache[1 + i] / self.s);
@@ -635,6 +651,11 @@ mod tests {
     }
 
     #[test]
+    fn the_negligible_weight_is_e_to_the_minus_40() {
+        assert_eq!(NEGLIGIBLE_WEIGHT, (-40.0f64).exp());
+    }
+
+    #[test]
     fn wall_ahead_by_hand() {
         // A point 4.12 m ahead of the body = 4 m ahead of the camera, flying at 2 m/s:
         // TTC 2 s, c = 1 - 1 / (1 + 10^-2).
@@ -759,6 +780,29 @@ mod tests {
             // |c'| <= 0.58 / s per second of TTC; TTC moves by ~ scale log(n) / v.
             prop_assert!(errors[2] < 2e-3, "errors {errors:?}, exact {exact}");
             prop_assert!(errors[2] <= errors[0] + 1e-9, "errors {errors:?}");
+        }
+
+        /// The log-weight's two parts give what the five softplus give, and the five sigmoids
+        /// are exactly [`sigmoid`]'s.
+        #[test]
+        fn log_weight_equals_the_sum_of_softplus(
+            p in (-3.0..3.0f64, -3.0..3.0f64, -1.0..12.0f64),
+            half in (0.0..0.6f64, 0.0..0.6f64),
+            (tau, s, tp) in (0.05..1.0f64, 0.01..0.5f64, -0.5..0.5f64),
+        ) {
+            let soft = SoftMin { tau, s, half: [0.4, 0.3], tp, max_depth_m: 10.0 };
+            let patch = WorldPatch { centre_in_world: [0.0; 3], half_x_m: half.0, half_y_m: half.1 };
+            let p = [p.0, p.1, p.2];
+            let mut sig = [0.0; 5];
+            let (u, product) = soft.log_weight(&p, &patch, &mut sig);
+            prop_assert!((1.0..=32.0).contains(&product));
+            let t = u - product.ln();
+            let x = soft.margins(&p, &patch);
+            let by_softplus = (10.0 - p[2]) / tau - x.iter().map(|&x| softplus(-x)).sum::<f64>();
+            prop_assert!((t - by_softplus).abs() <= 1e-12 * (1.0 + by_softplus.abs()), "{t} vs {by_softplus}");
+            for k in 0..5 {
+                prop_assert_eq!(sig[k], sigmoid(-x[k]));
+            }
         }
 
         #[test]

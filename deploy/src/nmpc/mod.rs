@@ -13,7 +13,7 @@ pub mod scenario;
 
 use serde::{Deserialize, Serialize};
 
-use crate::collision::clearance::ClearanceCost;
+use crate::collision::clearance::{ClearanceBox, ClearanceCost};
 use crate::collision::smooth::{CameraMount, Pose, SCRATCH_PER_PATCH, Smoothing, WorldPatch};
 use crate::collision::view::ViewCost;
 use crate::{CollisionModel, QuadrotorParams};
@@ -194,12 +194,25 @@ pub struct StepInfo {
 
 /// (diag(d) + sum w j j') * m: a stage Hessian (diagonal tracking part plus the Gauss-Newton
 /// rank-one parts of the collision, view and clearance residuals) times a sensitivity block.
+/// The gradients are sparse (the clearance term's has two entries, the view term's three), so
+/// only their non-zero rows are visited.
 fn hess_times(d: &State, terms: [(f64, &State); 3], m: &InputJacobian) -> InputJacobian {
     let mut out = InputJacobian::from_fn(|r, c| d[r] * m[(r, c)]);
     for (w, j) in terms {
-        if w != 0.0 {
-            let jm = j.transpose() * m;
-            out += InputJacobian::from_fn(|r, c| w * j[r] * jm[c]);
+        if w == 0.0 {
+            continue;
+        }
+        let mut jm = [0.0; NU];
+        for r in (0..NX).filter(|&r| j[r] != 0.0) {
+            for (c, v) in jm.iter_mut().enumerate() {
+                *v += j[r] * m[(r, c)];
+            }
+        }
+        for r in (0..NX).filter(|&r| j[r] != 0.0) {
+            let wj = w * j[r];
+            for (c, v) in jm.iter().enumerate() {
+                out[(r, c)] += wj * v;
+            }
         }
     }
     out
@@ -225,6 +238,26 @@ fn check_patches(patches: &[WorldPatch], capacity: usize) -> Result<(), NmpcErro
             what: "obstacle patch",
         })
     }
+}
+
+/// Boxes the buffer of `capacity` can take: their patches as [`check_patches`], every reach
+/// finite and >= 0.
+fn check_boxes(boxes: &[ClearanceBox], capacity: usize) -> Result<(), NmpcError> {
+    if boxes.len() > capacity {
+        return Err(NmpcError::TooManyPatches {
+            got: boxes.len(),
+            capacity,
+        });
+    }
+    for b in boxes {
+        check_patches(std::slice::from_ref(&b.patch), 1)?;
+        if !(b.reach_m.is_finite() && b.reach_m >= 0.0) {
+            return Err(NmpcError::NonFinite {
+                what: "or negative clearance box reach",
+            });
+        }
+    }
+    Ok(())
 }
 
 fn soft_weight(mode: &CollisionMode) -> f64 {
@@ -257,9 +290,9 @@ pub struct Nmpc {
     q_state: [f64; NX],
     /// Obstacles fixed in the world (capacity `collision.max_patches`).
     patches: Vec<WorldPatch>,
-    /// The clearance term's obstacles: `patches`, or what [`Nmpc::set_clearance_obstacles`]
-    /// set after them (same capacity).
-    clearance_patches: Vec<WorldPatch>,
+    /// The clearance term's obstacles: `patches`' boxes, or what
+    /// [`Nmpc::set_clearance_obstacles`] set after them (same capacity).
+    clearance_patches: Vec<ClearanceBox>,
     /// Per node: c_i, its gradient J_i (w.r.t. the state), the Gauss-Newton Hessian weight and
     /// the gradient coefficient of the collision terms.
     collision_c: Vec<f64>,
@@ -274,6 +307,8 @@ pub struct Nmpc {
     view_g: Vec<f64>,
     /// Per node: the clearance residual's gradient, Hessian weight and gradient coefficient.
     clearance_j: Vec<State>,
+    /// The clearance obstacles near enough to the iterate's positions to count this step.
+    clearance_near: Vec<ClearanceBox>,
     clearance_w: Vec<f64>,
     clearance_g: Vec<f64>,
 }
@@ -310,6 +345,7 @@ impl Nmpc {
             view_w: vec![0.0; n + 1],
             view_g: vec![0.0; n + 1],
             clearance_j: vec![State::zeros(); n + 1],
+            clearance_near: Vec::with_capacity(cfg.collision.max_patches),
             clearance_w: vec![0.0; n + 1],
             clearance_g: vec![0.0; n + 1],
             cfg,
@@ -372,16 +408,18 @@ impl Nmpc {
         self.patches.clear();
         self.patches.extend_from_slice(patches);
         self.clearance_patches.clear();
-        self.clearance_patches.extend_from_slice(patches);
+        self.clearance_patches
+            .extend(patches.iter().map(|&p| ClearanceBox::from(p)));
         Ok(())
     }
 
-    /// Replaces the clearance term's obstacles only (after [`Self::set_obstacles`]: a longer
-    /// memory for the distance than for c); no allocation.
-    pub fn set_clearance_obstacles(&mut self, patches: &[WorldPatch]) -> Result<(), NmpcError> {
-        check_patches(patches, self.clearance_patches.capacity())?;
+    /// Replaces the clearance term's obstacles only (after [`Self::set_obstacles`]: a longer,
+    /// merged memory for the distance than for c); no allocation.
+    pub fn set_clearance_obstacles(&mut self, boxes: &[ClearanceBox]) -> Result<(), NmpcError> {
+        let capacity = self.clearance_patches.capacity();
+        check_boxes(boxes, capacity)?;
         self.clearance_patches.clear();
-        self.clearance_patches.extend_from_slice(patches);
+        self.clearance_patches.extend_from_slice(boxes);
         Ok(())
     }
 
@@ -391,7 +429,7 @@ impl Nmpc {
     }
 
     /// The clearance term's obstacles in use.
-    pub fn clearance_obstacles(&self) -> &[WorldPatch] {
+    pub fn clearance_obstacles(&self) -> &[ClearanceBox] {
         &self.clearance_patches
     }
 
@@ -558,11 +596,29 @@ impl Nmpc {
         }
     }
 
+    /// The clearance obstacles that can count at some node 1..=N of the iterate (the others
+    /// add exactly nothing: [`ClearanceCost::near_boxes`]).
+    fn select_near_clearance(&mut self) {
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for x in &self.xs[1..] {
+            for i in 0..3 {
+                lo[i] = lo[i].min(x[i]);
+                hi[i] = hi[i].max(x[i]);
+            }
+        }
+        self.clearance_near.clear();
+        let cost = &self.cfg.clearance;
+        cost.near_boxes(&self.clearance_patches, (lo, hi), &mut self.clearance_near);
+    }
+
     /// The clearance residual, its position gradient and Gauss-Newton weights at nodes 1..=N
     /// (stage-scaled by dt); zero while off or without obstacles.
     fn linearise_clearance(&mut self) {
         let clearance = self.cfg.clearance;
         let active = !self.clearance_patches.is_empty() && clearance.weight > 0.0;
+        if active {
+            self.select_near_clearance();
+        }
         let dt = self.cfg.dt_s;
         for k in 0..=self.cfg.horizon {
             self.clearance_w[k] = 0.0;
@@ -572,7 +628,7 @@ impl Nmpc {
             }
             let x = &self.xs[k];
             let g = clearance.residual(
-                &self.clearance_patches,
+                &self.clearance_near,
                 &[x[0], x[1], x[2]],
                 &[x[6], x[7], x[8], x[9]],
             );

@@ -18,6 +18,8 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::PinholeCamera;
+use crate::collision::clearance::ClearanceBox;
+use crate::collision::merge::merge_boxes;
 use crate::collision::smooth::{CameraPatch, WorldPatch, grid_patches_in_world};
 use crate::collision::{GRID_COLS, GRID_ROWS};
 use crate::nmpc::model::{Input, State};
@@ -40,6 +42,11 @@ pub struct ControllerConfig {
     /// that the newest frame cannot see (within `memory_range_m`) stay for the distance term
     /// only, not for c; 0 = the same obstacles as c.
     pub clearance_memory_s: f64,
+    /// The clearance memory's remembered patches merged per voxel of this side, m: one box per
+    /// voxel that holds its members' boxes at every heading, so the distance term sees fewer
+    /// boxes and never more clearance ([`crate::collision::merge`]); 0 = unmerged. The newest
+    /// frame's patches are never merged.
+    pub clearance_merge_m: f64,
     /// A grid older than this (state stamp minus grid stamp) no longer counts, s.
     pub perception_timeout_s: f64,
     /// Without a state for this long, cfmpc sends hover commands, s.
@@ -76,6 +83,7 @@ impl Default for ControllerConfig {
             memory_s: DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
             clearance_memory_s: DEFAULT_CLEARANCE_MEMORY_S,
+            clearance_merge_m: DEFAULT_CLEARANCE_MERGE_M,
             perception_timeout_s: 0.25,
             state_timeout_s: 0.05,
             reference_lead_s: DEFAULT_REFERENCE_LEAD_S,
@@ -111,6 +119,12 @@ pub const DEFAULT_REFERENCE_LEAD_S: f64 = 0.5;
 /// tuning worlds at 2 m (Q_d 1e3; 0: 14 successes, 0.5: 21, 1: 21, 2: 4): 0.5 s at 2 m/s keeps
 /// the poles just passed (a metre behind) without the far patches of older frames.
 pub const DEFAULT_CLEARANCE_MEMORY_S: f64 = 0.5;
+
+/// The default voxel of the clearance memory's merge, m (see
+/// [`ControllerConfig::clearance_merge_m`]), chosen by `depthgen fly --sweep merge=...` on the
+/// 24 tuning worlds at 2 m (0: 21, 0.1: 22, 0.2: 23, 0.3: 23): the merged boxes are a little
+/// larger than the raw ones, and fewer.
+pub const DEFAULT_CLEARANCE_MERGE_M: f64 = 0.2;
 
 /// The default obstacle memory, s: none (the latest frame's patches only). Chosen by `depthgen
 /// fly --sweep` on the 2.5 m tuning worlds (0.5 s: 17 of 24, 0: 20, 0 with the lateral slack:
@@ -377,6 +391,16 @@ impl ObstacleMemory {
     }
 }
 
+/// The clearance term's boxes from what its memory holds (`held`: the newest frame's `fresh`
+/// patches first): those as they are, the remembered ones merged per voxel of `voxel_m`.
+fn merge_remembered(held: &[WorldPatch], fresh: usize, voxel_m: f64, out: &mut Vec<ClearanceBox>) {
+    let (newest, remembered) = held.split_at(fresh.min(held.len()));
+    out.clear();
+    out.extend(newest.iter().map(|&p| ClearanceBox::from(p)));
+    let remembered: Vec<ClearanceBox> = remembered.iter().map(|&p| p.into()).collect();
+    merge_boxes(&remembered, voxel_m, out);
+}
+
 /// The controller: NMPC, obstacles, mission and the latest stamps.
 #[derive(Debug)]
 pub struct Controller {
@@ -388,8 +412,12 @@ pub struct Controller {
     governor: ReferenceGovernor,
     memory: ObstacleMemory,
     clearance_memory: ObstacleMemory,
-    /// The clearance term's obstacles (with `clearance_memory_s` > 0).
-    clearance_obstacles: Vec<WorldPatch>,
+    /// What the clearance memory holds (with `clearance_memory_s` > 0): the newest frame's
+    /// patches first, then the remembered ones.
+    clearance_remembered: Vec<WorldPatch>,
+    /// The clearance term's obstacles: the newest frame's patches and the remembered ones
+    /// merged (`clearance_merge_m`).
+    clearance_obstacles: Vec<ClearanceBox>,
     escape: Escape,
     obstacles: Vec<WorldPatch>,
     cells: Vec<CameraPatch>,
@@ -456,6 +484,13 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         cfg.clearance_memory_s,
         "0..=60 s (0 = c's obstacles)",
     )?;
+    let merge = cfg.clearance_merge_m;
+    require(
+        within(merge, 0.0, 2.0),
+        "clearance_merge_m",
+        merge,
+        "0..=2 m (0 = unmerged)",
+    )?;
     let range = cfg.memory_range_m;
     require(
         within(range, 0.0, 100.0),
@@ -518,6 +553,7 @@ impl Controller {
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
             memory: ObstacleMemory::default(),
             clearance_memory: ObstacleMemory::default(),
+            clearance_remembered: Vec::with_capacity(capacity),
             clearance_obstacles: Vec::with_capacity(capacity),
             escape: Escape::default(),
             obstacles: Vec::with_capacity(capacity),
@@ -642,13 +678,21 @@ impl Controller {
         };
         let clearance_memory_s = self.cfg.clearance_memory_s;
         if clearance_memory_s > 0.0 {
-            let out = &mut self.clearance_obstacles;
+            let fresh = patches.len();
+            let held = &mut self.clearance_remembered;
             remember(
                 &mut self.clearance_memory,
                 clearance_memory_s,
                 patches.clone(),
-                out,
+                held,
             );
+            merge_remembered(
+                held,
+                fresh,
+                self.cfg.clearance_merge_m,
+                &mut self.clearance_obstacles,
+            );
+            self.clearance_obstacles.truncate(capacity);
         }
         remember(
             &mut self.memory,

@@ -118,6 +118,9 @@ pub struct FlyConfig {
     /// The clearance term's memory (`nmpc.clearance`), s: patches that left the view stay for
     /// the distance term only; 0 = the same obstacles as c (default 0.5).
     pub clearance_memory_s: f64,
+    /// The clearance memory's remembered patches merged per voxel of this side, m (0 =
+    /// unmerged; never more clearance than the raw patches, `deploy::collision::merge`).
+    pub clearance_merge_m: f64,
     /// Reference governor: the line reference stays at most this many seconds (of the mission
     /// speed) ahead of the drone; 0 = off, the thesis' reference that runs on regardless.
     pub reference_lead_s: f64,
@@ -180,6 +183,7 @@ impl Default for FlyConfig {
             memory_s: depthgen_deploy::runtime::DEFAULT_MEMORY_S,
             memory_range_m: 3.0,
             clearance_memory_s: depthgen_deploy::runtime::DEFAULT_CLEARANCE_MEMORY_S,
+            clearance_merge_m: depthgen_deploy::runtime::DEFAULT_CLEARANCE_MERGE_M,
             reference_lead_s: depthgen_deploy::runtime::DEFAULT_REFERENCE_LEAD_S,
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
@@ -299,6 +303,12 @@ impl FlyConfig {
             self.clearance_memory_s,
             "0..=10 s",
         )?;
+        require(
+            (0.0..=2.0).contains(&self.clearance_merge_m),
+            "clearance_merge_m",
+            self.clearance_merge_m,
+            "0..=2 m (0 = unmerged)",
+        )?;
         let slack = self.reference_lateral_slack_m;
         require(
             (0.0..=10.0).contains(&slack),
@@ -357,6 +367,7 @@ impl FlyConfig {
             "clearance" => c.nmpc.clearance.radius_m = value,
             "thickness" => c.nmpc.clearance.thickness_m = value,
             "clearance_memory" => c.clearance_memory_s = value,
+            "merge" => c.clearance_merge_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,
             "lead" => c.reference_lead_s = value,
             "slack" => c.reference_lateral_slack_m = value,
@@ -909,6 +920,12 @@ mod tests {
         assert_eq!(c.nmpc.clearance.thickness_m, 0.0);
         let c = cfg.with_tuned("clearance_memory", 1.0).unwrap();
         assert_eq!(c.clearance_memory_s, 1.0);
+        assert!(cfg.clearance_merge_m > 0.0);
+        let c = cfg.with_tuned("merge", 0.0).unwrap();
+        assert!(c.clearance_merge_m == 0.0 && c.validate().is_ok());
+        let err = cfg.with_tuned("merge", 3.0).unwrap().validate();
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("clearance_merge_m"), "{err}");
         let c = cfg.with_tuned("width", 0.8).unwrap();
         assert_eq!(c.nmpc.collision.model.width_m, 0.8);
         let c = cfg.with_tuned("height", 0.4).unwrap();

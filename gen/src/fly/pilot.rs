@@ -79,6 +79,7 @@ impl Pilot {
             memory_s: keep_steps as f64 * dt_s,
             memory_range_m: cfg.memory_range_m,
             clearance_memory_s: (cfg.clearance_memory_s / dt_s).round() * dt_s,
+            clearance_merge_m: cfg.clearance_merge_m,
             perception_timeout_s: 0.25,
             state_timeout_s: 1.0,
             reference_lead_s: cfg.reference_lead_s,

@@ -168,9 +168,13 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
     let clearance = &cfg.nmpc.clearance;
     if clearance.weight > 0.0 {
         s.push_str(&format!(
-            ", clearance Q_d {} within {} m (memory {} s)",
+            ", clearance Q_d {} within {} m (memory {} s",
             clearance.weight, clearance.radius_m, cfg.clearance_memory_s
         ));
+        if cfg.clearance_merge_m > 0.0 && cfg.clearance_memory_s > 0.0 {
+            s.push_str(&format!(", merged per {} m", cfg.clearance_merge_m));
+        }
+        s.push(')');
     }
     let escape = &cfg.escape;
     if escape.is_on() {
