@@ -458,61 +458,21 @@ fn require(
 /// The controller's own settings (the NMPC checks its own): each key in its documented range.
 fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerError> {
     let within = |v: f64, lo: f64, hi: f64| v >= lo && v <= hi;
-    let lead = cfg.reference_lead_s;
-    require(
-        within(lead, 0.0, 60.0),
-        "reference_lead_s",
-        lead,
-        "0..=60 s (0 = off)",
-    )?;
-    let slack = cfg.reference_lateral_slack_m;
-    require(
-        within(slack, 0.0, 100.0),
-        "reference_lateral_slack_m",
-        slack,
-        "0..=100 m (0 = off)",
-    )?;
-    require(
-        within(cfg.memory_s, 0.0, 60.0),
-        "memory_s",
-        cfg.memory_s,
-        "0..=60 s",
-    )?;
-    require(
-        within(cfg.clearance_memory_s, 0.0, 60.0),
-        "clearance_memory_s",
-        cfg.clearance_memory_s,
-        "0..=60 s (0 = c's obstacles)",
-    )?;
-    let merge = cfg.clearance_merge_m;
-    require(
-        within(merge, 0.0, 2.0),
-        "clearance_merge_m",
-        merge,
-        "0..=2 m (0 = unmerged)",
-    )?;
-    let range = cfg.memory_range_m;
-    require(
-        within(range, 0.0, 100.0),
-        "memory_range_m",
-        range,
-        "0..=100 m",
-    )?;
-    let perception = cfg.perception_timeout_s;
-    let perception_ok = within(perception, 0.0, 60.0);
-    require(
-        perception_ok,
-        "perception_timeout_s",
-        perception,
-        "0..=60 s",
-    )?;
-    let state = cfg.state_timeout_s;
-    require(
-        within(state, 1e-3, 60.0),
-        "state_timeout_s",
-        state,
-        "0.001..=60 s",
-    )?;
+    // (key, value, lowest, highest, what the message says is expected)
+    #[rustfmt::skip]
+    let ranges = [
+        ("reference_lead_s", cfg.reference_lead_s, 0.0, 60.0, "0..=60 s (0 = off)"),
+        ("reference_lateral_slack_m", cfg.reference_lateral_slack_m, 0.0, 100.0, "0..=100 m (0 = off)"),
+        ("memory_s", cfg.memory_s, 0.0, 60.0, "0..=60 s"),
+        ("clearance_memory_s", cfg.clearance_memory_s, 0.0, 60.0, "0..=60 s (0 = c's obstacles)"),
+        ("clearance_merge_m", cfg.clearance_merge_m, 0.0, 2.0, "0..=2 m (0 = unmerged)"),
+        ("memory_range_m", cfg.memory_range_m, 0.0, 100.0, "0..=100 m"),
+        ("perception_timeout_s", cfg.perception_timeout_s, 0.0, 60.0, "0..=60 s"),
+        ("state_timeout_s", cfg.state_timeout_s, 1e-3, 60.0, "0.001..=60 s"),
+    ];
+    for (key, value, lo, hi, expected) in ranges {
+        require(within(value, lo, hi), key, value, expected)?;
+    }
     if let Err((field, value, expected)) = cfg.escape.check() {
         return Err(ControllerError::Input(format!(
             "escape.{field} = {value}: expected {expected}"
