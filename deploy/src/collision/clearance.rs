@@ -66,6 +66,13 @@ pub struct ClearanceBox {
     pub reach_m: f64,
 }
 
+impl ClearanceBox {
+    /// Every value finite, the patch's and the reach.
+    pub fn is_finite(&self) -> bool {
+        self.patch.is_finite() && self.reach_m.is_finite()
+    }
+}
+
 impl From<WorldPatch> for ClearanceBox {
     /// The patch's own box (reach 0).
     fn from(patch: WorldPatch) -> Self {
@@ -172,7 +179,7 @@ impl ClearanceCost {
         (lo, hi): ([f64; 3], [f64; 3]),
         out: &mut Vec<ClearanceBox>,
     ) {
-        let reach = self.radius_m + CUTOFF * self.softness_m + 1e-6;
+        let cutoff_m = self.radius_m + CUTOFF * self.softness_m + 1e-6;
         out.extend(obstacles.iter().filter(|b| {
             let c = &b.patch.centre_in_world;
             let gap: [f64; 3] = std::array::from_fn(|i| (lo[i] - c[i]).max(c[i] - hi[i]).max(0.0));
@@ -180,7 +187,7 @@ impl ClearanceCost {
             let size = (b.patch.half_x_m.powi(2) + b.patch.half_y_m.powi(2) + along * along).sqrt();
             let gap = (gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]).sqrt();
             // A non-finite box (NaN compares unordered) stays for the NMPC's check.
-            (gap - size).partial_cmp(&reach) != Some(std::cmp::Ordering::Greater)
+            (gap - size).partial_cmp(&cutoff_m) != Some(std::cmp::Ordering::Greater)
         }));
     }
 

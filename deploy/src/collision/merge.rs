@@ -18,14 +18,6 @@ fn voxel_of(centre: &[f64; 3], side_m: f64) -> [i64; 3] {
     centre.map(|v| (v / side_m).floor() as i64)
 }
 
-fn is_finite(b: &ClearanceBox) -> bool {
-    let p = &b.patch;
-    p.centre_in_world.iter().all(|v| v.is_finite())
-        && p.half_x_m.is_finite()
-        && p.half_y_m.is_finite()
-        && b.reach_m.is_finite()
-}
-
 /// Appends to `out` one box per voxel of side `voxel_m` (cubes on the world axes, by the boxes'
 /// centres), each containing its members' boxes at every heading, in voxel order (the same
 /// boxes give the same bytes). `voxel_m` 0 appends `boxes` unmerged; a box with a non-finite
@@ -37,7 +29,7 @@ pub fn merge_boxes(boxes: &[ClearanceBox], voxel_m: f64, out: &mut Vec<Clearance
     }
     let mut keyed: Vec<([i64; 3], usize)> = Vec::with_capacity(boxes.len());
     for (i, b) in boxes.iter().enumerate() {
-        if is_finite(b) {
+        if b.is_finite() {
             keyed.push((voxel_of(&b.patch.centre_in_world, voxel_m), i));
         } else {
             out.push(*b);

@@ -34,6 +34,15 @@ pub struct WorldPatch {
     pub half_y_m: f64,
 }
 
+impl WorldPatch {
+    /// Every value finite (what the NMPC requires before it takes a patch).
+    pub fn is_finite(&self) -> bool {
+        self.centre_in_world.iter().all(|v| v.is_finite())
+            && self.half_x_m.is_finite()
+            && self.half_y_m.is_finite()
+    }
+}
+
 /// A patch in the frame's camera (optical frame): centre and half extents.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CameraPatch {

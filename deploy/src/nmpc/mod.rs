@@ -220,18 +220,8 @@ fn hess_times(d: &State, terms: [(f64, &State); 3], m: &InputJacobian) -> InputJ
 
 /// Patches the buffer of `capacity` can take, every coordinate and extent finite.
 fn check_patches(patches: &[WorldPatch], capacity: usize) -> Result<(), NmpcError> {
-    if patches.len() > capacity {
-        return Err(NmpcError::TooManyPatches {
-            got: patches.len(),
-            capacity,
-        });
-    }
-    let finite = patches.iter().all(|p| {
-        p.centre_in_world.iter().all(|v| v.is_finite())
-            && p.half_x_m.is_finite()
-            && p.half_y_m.is_finite()
-    });
-    if finite {
+    check_capacity(patches.len(), capacity)?;
+    if patches.iter().all(WorldPatch::is_finite) {
         Ok(())
     } else {
         Err(NmpcError::NonFinite {
@@ -240,15 +230,18 @@ fn check_patches(patches: &[WorldPatch], capacity: usize) -> Result<(), NmpcErro
     }
 }
 
+/// At most `capacity` obstacles (the buffers never grow).
+fn check_capacity(got: usize, capacity: usize) -> Result<(), NmpcError> {
+    if got > capacity {
+        return Err(NmpcError::TooManyPatches { got, capacity });
+    }
+    Ok(())
+}
+
 /// Boxes the buffer of `capacity` can take: their patches as [`check_patches`], every reach
 /// finite and >= 0.
 fn check_boxes(boxes: &[ClearanceBox], capacity: usize) -> Result<(), NmpcError> {
-    if boxes.len() > capacity {
-        return Err(NmpcError::TooManyPatches {
-            got: boxes.len(),
-            capacity,
-        });
-    }
+    check_capacity(boxes.len(), capacity)?;
     for b in boxes {
         check_patches(std::slice::from_ref(&b.patch), 1)?;
         if !(b.reach_m.is_finite() && b.reach_m >= 0.0) {

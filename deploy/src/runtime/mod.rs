@@ -392,7 +392,8 @@ impl ObstacleMemory {
 }
 
 /// The clearance term's boxes from what its memory holds (`held`: the newest frame's `fresh`
-/// patches first): those as they are, the remembered ones merged per voxel of `voxel_m`.
+/// patches first): those as they are, the remembered ones merged per voxel of `voxel_m` (never
+/// more boxes than `held`, so `out` fits wherever `held` did).
 fn merge_remembered(held: &[WorldPatch], fresh: usize, voxel_m: f64, out: &mut Vec<ClearanceBox>) {
     let (newest, remembered) = held.split_at(fresh.min(held.len()));
     out.clear();
@@ -652,7 +653,6 @@ impl Controller {
                 self.cfg.clearance_merge_m,
                 &mut self.clearance_obstacles,
             );
-            self.clearance_obstacles.truncate(capacity);
         }
         remember(
             &mut self.memory,

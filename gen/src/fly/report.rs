@@ -135,6 +135,19 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 /// `summary.md`: the settings in the title, one table row per mode.
 fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::Value]) -> String {
+    let mut s = summary_title(cfg, (seed, worlds));
+    s.push_str("\n\n");
+    s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
+    for m in modes {
+        s.push_str(&summary_row(m));
+    }
+    s.push_str(&learned_grid_md(modes));
+    s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
+    s
+}
+
+/// The summary's title: the world set and every setting that is not off.
+fn summary_title(cfg: &FlyConfig, (seed, worlds): (u64, u32)) -> String {
     let mut s = format!(
         "# depthgen fly: {} worlds, family {}, spacing {} m, speed {} m/s, seed {}, Q_c {}, reference lead {} s",
         worlds,
@@ -183,38 +196,26 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
             escape.aim_m, escape.open_m
         ));
     }
-    s.push_str("\n\n");
-    s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
-    for m in modes {
-        let cell = |k: &str| {
-            let r = &m[k];
-            format!(
-                "{} ({:.0}%, {:.0}-{:.0}%)",
-                r["count"],
-                r["rate"].as_f64().unwrap_or(0.0) * 100.0,
-                r["wilson95"][0].as_f64().unwrap_or(0.0) * 100.0,
-                r["wilson95"][1].as_f64().unwrap_or(0.0) * 100.0
-            )
-        };
-        let g = &m["oracle_grid_short_of_exact"];
-        s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {}/{} frames, {:.2} m |\n",
-            m["perception"].as_str().unwrap_or(""),
-            cell("success"),
-            cell("collision"),
-            cell("timeout"),
-            m["mean_time_s"].as_f64().unwrap_or(0.0),
-            m["mean_speed_mps"].as_f64().unwrap_or(0.0),
-            m["mean_min_clearance_m"].as_f64().unwrap_or(0.0),
-            m["max_c"].as_f64().unwrap_or(0.0),
-            g["frames"],
-            g["of"],
-            g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
-        ));
-    }
-    s.push_str(&learned_grid_md(modes));
-    s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
     s
+}
+
+/// One mode's row of the summary table.
+fn summary_row(m: &serde_json::Value) -> String {
+    let g = &m["oracle_grid_short_of_exact"];
+    format!(
+        "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {}/{} frames, {:.2} m |\n",
+        m["perception"].as_str().unwrap_or(""),
+        rate_cell(m, "success"),
+        rate_cell(m, "collision"),
+        rate_cell(m, "timeout"),
+        m["mean_time_s"].as_f64().unwrap_or(0.0),
+        m["mean_speed_mps"].as_f64().unwrap_or(0.0),
+        m["mean_min_clearance_m"].as_f64().unwrap_or(0.0),
+        m["max_c"].as_f64().unwrap_or(0.0),
+        g["frames"],
+        g["of"],
+        g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
+    )
 }
 
 /// The `run:` modes' grid errors in the corridor cells (nothing when no mode has a model).
