@@ -7,6 +7,7 @@ use std::process::{Command, Stdio};
 
 use depthgen_deploy::QuadrotorParams;
 use depthgen_deploy::px4::bridge::{Bridge, CommandMode, Px4Config, Setpoint};
+use depthgen_deploy::px4::claim::{Progress, Request};
 use depthgen_deploy::px4::frames::{self, attitude_to_enu_flu, attitude_to_ned_frd};
 use depthgen_deploy::px4::motors::{Allocation, MotorModel};
 use depthgen_deploy::px4::msgs::{self, *};
@@ -409,7 +410,8 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
     assert_eq!(b.counters.hover_fallbacks, 1);
     assert!(b.heartbeat_due(4.0, 0).is_some());
 
-    // --engage --arm: after engage_after_s of streaming, once a second until the status shows it.
+    // --engage --arm: after engage_after_s of streaming, once a second until the status shows it
+    // (the claim's other cases: `engage_and_arm_act_until_confirmed_and_never_take_the_vehicle_back`).
     let mut b = Bridge::new(CommandMode::Motors, cfg.clone(), quad.clone(), true, true).unwrap();
     b.on_odometry(&o(1), 0.0).unwrap();
     assert!(b.vehicle_commands_due(0.5, 0).is_empty());
@@ -447,6 +449,220 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
     );
 }
 
+fn status_view(arming_state: u8, nav_state: u8, failsafe: bool) -> VehicleStatusView {
+    VehicleStatusView {
+        arming_state,
+        nav_state,
+        failsafe,
+        system_id: 1,
+        ..VehicleStatusView::default()
+    }
+}
+
+const ARMED: u8 = VehicleStatusView::ARMING_STATE_ARMED;
+const DISARMED: u8 = 1;
+const OFFBOARD: u8 = VehicleStatusView::NAVIGATION_STATE_OFFBOARD;
+const POSCTL: u8 = 2;
+const AUTO_LAND: u8 = 18;
+
+/// An `--engage --arm` bridge streaming odometry at 100 Hz over `[from, to)` (sample stamps
+/// continue from `k0`), with `status` (if any) each 0.1 s: the vehicle commands sent, with their
+/// times.
+fn stream(
+    b: &mut Bridge,
+    k0: u64,
+    from: f64,
+    to: f64,
+    status: Option<VehicleStatusView>,
+) -> Vec<(f64, u32)> {
+    let mut sent = Vec::new();
+    let steps = ((to - from) * 100.0).round() as u64;
+    for k in 0..steps {
+        let now = from + k as f64 * 0.01;
+        if let (Some(s), 0) = (status, k % 10) {
+            b.on_status(s);
+        }
+        let o = VehicleOdometry {
+            timestamp_sample: k0 + k + 1,
+            ..odometry([1.0, 0.0, 0.0, 0.0], 1, [0.0; 3])
+        };
+        b.on_odometry(&o, now).unwrap();
+        assert!(b.check_stale(now).is_none());
+        sent.extend(
+            b.vehicle_commands_due(now, 0)
+                .iter()
+                .map(|c| (now, c.command)),
+        );
+    }
+    sent
+}
+
+#[test]
+fn engage_and_arm_act_until_confirmed_and_never_take_the_vehicle_back() {
+    let quad = QuadrotorParams::default();
+    let cfg = Px4Config::default();
+    let bridge = || {
+        Bridge::new(
+            CommandMode::ThrustTorque,
+            cfg.clone(),
+            quad.clone(),
+            true,
+            true,
+        )
+        .unwrap()
+    };
+    let tries = cfg.command_tries as usize;
+
+    // Confirmed, then the pilot switches to Position mode: nothing is sent again, even with the
+    // vehicle out of offboard and odometry fresh for 10 s.
+    let mut b = bridge();
+    let first = stream(&mut b, 0, 0.0, 1.5, None);
+    assert_eq!(first.len(), 2, "{first:?}");
+    b.on_status(status_view(ARMED, OFFBOARD, false));
+    assert_eq!(b.claim().progress(Request::Offboard), Progress::Confirmed);
+    assert_eq!(b.claim().progress(Request::Arm), Progress::Confirmed);
+    assert!(!b.claim().ended());
+    assert!(
+        stream(
+            &mut b,
+            1000,
+            1.5,
+            3.0,
+            Some(status_view(ARMED, OFFBOARD, false))
+        )
+        .is_empty()
+    );
+    let later = stream(
+        &mut b,
+        2000,
+        3.0,
+        13.0,
+        Some(status_view(ARMED, POSCTL, false)),
+    );
+    assert!(
+        later.is_empty(),
+        "the pilot's Position mode overridden: {later:?}"
+    );
+    assert!(b.claim().ended());
+    assert_eq!(b.counters.claim_ended, 1);
+    let notes = b.take_notes().join("\n");
+    assert!(
+        notes.contains("confirmed offboard") && notes.contains("undone"),
+        "{notes}"
+    );
+    // The heartbeat and setpoints go on (PX4 ignores them outside offboard).
+    assert!(b.heartbeat_due(13.5, 0).is_some());
+    assert!(b.setpoint(&hover_cmd(&quad, 0), None, 0, 0).is_some());
+
+    // Confirmed, then the pilot disarms: never re-armed.
+    let mut b = bridge();
+    stream(
+        &mut b,
+        0,
+        0.0,
+        1.5,
+        Some(status_view(DISARMED, POSCTL, false)),
+    );
+    stream(
+        &mut b,
+        1000,
+        1.5,
+        2.0,
+        Some(status_view(ARMED, OFFBOARD, false)),
+    );
+    let later = stream(
+        &mut b,
+        2000,
+        2.0,
+        8.0,
+        Some(status_view(DISARMED, OFFBOARD, false)),
+    );
+    assert!(later.is_empty(), "the pilot's disarm overridden: {later:?}");
+    assert!(b.claim().ended());
+
+    // Confirmed, then an odometry gap: PX4 lands (failsafe). When odometry returns, no command
+    // pulls it out of the failsafe into offboard; the heartbeat resumes.
+    let mut b = bridge();
+    stream(&mut b, 0, 0.0, 1.5, None);
+    b.on_status(status_view(ARMED, OFFBOARD, false));
+    assert!(b.check_stale(1.5 + 2.0 * cfg.odometry_timeout_s).is_some());
+    assert!(
+        b.claim().ended(),
+        "an odometry gap after the commands ends the claim"
+    );
+    let later = stream(
+        &mut b,
+        1000,
+        3.0,
+        10.0,
+        Some(status_view(ARMED, AUTO_LAND, true)),
+    );
+    assert!(later.is_empty(), "pulled out of the failsafe: {later:?}");
+    assert!(b.heartbeat_due(10.0, 0).is_some());
+
+    // The same gap without any vehicle_status: the commands do not resume either.
+    let mut b = bridge();
+    let before = stream(&mut b, 0, 0.0, 2.5, None);
+    assert_eq!(before.len(), 4, "{before:?}");
+    assert!(b.check_stale(2.5 + 2.0 * cfg.odometry_timeout_s).is_some());
+    assert!(stream(&mut b, 1000, 3.0, 10.0, None).is_empty());
+    assert_eq!(b.claim().progress(Request::Offboard), Progress::Withdrawn);
+
+    // No status at all: `command_tries` tries each, one a second, then cfmpc gives up, says so
+    // and sends nothing more.
+    let mut b = bridge();
+    let sent = stream(&mut b, 0, 0.0, 20.0, None);
+    let offboard: Vec<f64> = sent
+        .iter()
+        .filter(|(_, c)| *c == VehicleCommand::DO_SET_MODE)
+        .map(|(t, _)| *t)
+        .collect();
+    assert_eq!(offboard.len(), tries, "{sent:?}");
+    assert_eq!(sent.len(), 2 * tries, "{sent:?}");
+    assert!(
+        offboard.windows(2).all(|w| w[1] - w[0] >= 0.999),
+        "{offboard:?}"
+    );
+    assert_eq!(b.counters.commands_given_up, 1);
+    assert_eq!(b.counters.claim_ended, 1);
+    assert!(
+        b.take_notes()
+            .join("\n")
+            .contains(&format!("after {tries} tries"))
+    );
+
+    // A failsafe before PX4 confirmed anything: the claim ends at once.
+    let mut b = bridge();
+    let sent = stream(
+        &mut b,
+        0,
+        0.0,
+        5.0,
+        Some(status_view(DISARMED, AUTO_LAND, true)),
+    );
+    assert!(sent.is_empty(), "{sent:?}");
+    assert!(b.claim().ended());
+
+    // A gap before any command went out changes nothing: engage_after_s restarts, then the
+    // commands go out.
+    let mut b = bridge();
+    stream(&mut b, 0, 0.0, 0.5, None);
+    assert!(b.check_stale(0.5 + 2.0 * cfg.odometry_timeout_s).is_some());
+    assert!(!b.claim().ended());
+    let sent = stream(&mut b, 1000, 2.0, 3.5, None);
+    assert_eq!(sent.len(), 2, "{sent:?}");
+    assert!(sent[0].0 >= 2.0 + cfg.engage_after_s - 1e-9, "{sent:?}");
+
+    // Only --engage: an armed vehicle in Position mode is switched once, never armed.
+    let mut b = Bridge::new(CommandMode::Rates, cfg.clone(), quad.clone(), true, false).unwrap();
+    let sent = stream(&mut b, 0, 0.0, 1.5, Some(status_view(ARMED, POSCTL, false)));
+    assert_eq!(
+        sent.iter().map(|c| c.1).collect::<Vec<_>>(),
+        [VehicleCommand::DO_SET_MODE]
+    );
+    assert_eq!(b.claim().progress(Request::Arm), Progress::NotAsked);
+}
+
 // --- cfmpc against a fake PX4 on Cyclone DDS -----------------------------------------------------
 
 /// What the fake PX4 saw: per topic, samples with their arrival time `t` (s from the first
@@ -454,6 +670,10 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
 struct Seen {
     heartbeat_before_odometry: u64,
     received: serde_json::Value,
+    /// The fake vehicle's state at the end (`armed`, `nav_state`, `failsafe`).
+    vehicle: serde_json::Value,
+    /// cfmpc's stderr.
+    log: String,
 }
 
 impl Seen {
@@ -512,6 +732,8 @@ fn fly_fake_px4(cfmpc_args: &[&str], fake_args: &[&str], seconds: f64, silence: 
     Seen {
         heartbeat_before_odometry: v["heartbeat_before_odometry"].as_u64().unwrap(),
         received: v["received"].clone(),
+        vehicle: v["vehicle"].clone(),
+        log,
     }
 }
 
@@ -668,6 +890,77 @@ fn cfmpc_flies_a_moving_fake_px4_toward_the_mission_in_every_command_mode() {
         [176, 400],
         "mode switch and arm once each (the status confirmed them)"
     );
+}
+
+/// The vehicle commands a fake PX4 received, with their times.
+fn commands(seen: &Seen) -> Vec<(f64, u64)> {
+    seen.samples("vehicle_command")
+        .iter()
+        .map(|c| (c["t"].as_f64().unwrap(), c["command"].as_u64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn cfmpc_never_takes_the_vehicle_back_from_the_pilot_or_the_failsafe() {
+    let engage = ["--px4", "1.16", "--engage", "--arm"];
+    // The pilot switches to Position mode at 2.5 s, after PX4 confirmed offboard and arming
+    // (~1 s): the fake PX4 follows any command it gets, so a re-engage would show.
+    let seen = fly_fake_px4(
+        &engage,
+        &["--release", "1.16", "--status", "--pilot-at", "2.5"],
+        4.5,
+        0.5,
+    );
+    let sent = commands(&seen);
+    assert_eq!(
+        sent.iter().map(|c| c.1).collect::<Vec<_>>(),
+        [176, 400],
+        "{sent:?}"
+    );
+    assert!(sent.iter().all(|c| c.0 < 2.5), "{sent:?}");
+    assert_eq!(
+        seen.vehicle["nav_state"], 2,
+        "the pilot's Position mode stays"
+    );
+    assert!(seen.log.contains("undone"), "{}", seen.log);
+    let beats = seen.times("offboard_control_mode");
+    assert!(rate_hz(&beats, 3.0, 4.0) >= 10.0, "the heartbeat goes on");
+
+    // An odometry gap at 2 s for 1 s: PX4 lands (failsafe) and cfmpc, when odometry returns,
+    // resumes the heartbeat but never pulls the vehicle back into offboard.
+    let seen = fly_fake_px4(
+        &engage,
+        &["--release", "1.16", "--status", "--odometry-gap", "2,1"],
+        5.0,
+        0.5,
+    );
+    let sent = commands(&seen);
+    assert_eq!(
+        sent.iter().map(|c| c.1).collect::<Vec<_>>(),
+        [176, 400],
+        "{sent:?}"
+    );
+    assert_eq!(seen.vehicle["nav_state"], 18, "{:?}", seen.vehicle);
+    assert_eq!(seen.vehicle["failsafe"], true);
+    let beats = seen.times("offboard_control_mode");
+    assert!(rate_hz(&beats, 2.3, 2.9) == 0.0, "no heartbeat in the gap");
+    assert!(rate_hz(&beats, 3.5, 4.5) >= 10.0, "the heartbeat resumes");
+
+    // The same gap with no vehicle_status at all: one try before the gap, none after.
+    let seen = fly_fake_px4(
+        &engage,
+        &["--release", "1.16", "--odometry-gap", "1.5,1"],
+        4.5,
+        0.5,
+    );
+    let sent = commands(&seen);
+    assert_eq!(
+        sent.iter().map(|c| c.1).collect::<Vec<_>>(),
+        [176, 400],
+        "{sent:?}"
+    );
+    assert!(sent.iter().all(|c| c.0 < 1.6), "{sent:?}");
+    assert!(seen.log.contains("odometry was lost"), "{}", seen.log);
 }
 
 // --- perception.py's ROS 2 side ---------------------------------------------------------------
@@ -870,6 +1163,10 @@ fn bad_px4_settings_are_refused_naming_the_key() {
         (
             r#"{"px4": {"motors": {"rotors": []}}}"#,
             "px4.motors.rotors: 0 rotors, expected 4..=12",
+        ),
+        (
+            r#"{"px4": {"command_tries": 0}}"#,
+            "px4.command_tries = 0: expected 1..=60",
         ),
         (r#"{"px4": {"heartbeat": 20}}"#, "unknown field `heartbeat`"),
         (r#"{"reference_yaw": "north"}"#, "unknown variant `north`"),

@@ -52,10 +52,12 @@ struct Args {
     /// What the NMPC's first input becomes: thrust-torque, motors or rates.
     #[arg(long, default_value = "thrust-torque", requires = "px4")]
     px4_command: CommandMode,
-    /// Send the arm command once odometry has streamed `px4.engage_after_s` (never otherwise).
+    /// Send the arm command once odometry has streamed `px4.engage_after_s`, until PX4 confirms
+    /// it once (never otherwise; never after the pilot or a failsafe took the vehicle).
     #[arg(long, requires = "px4")]
     arm: bool,
-    /// Send the switch to offboard mode once odometry has streamed `px4.engage_after_s`.
+    /// Send the switch to offboard mode once odometry has streamed `px4.engage_after_s`, until
+    /// PX4 confirms it once (never after the pilot or a failsafe took the vehicle).
     #[arg(long, requires = "px4")]
     engage: bool,
     /// A line mission from the first odometry position to X,Y,Z (z-up world, m).

@@ -1,10 +1,12 @@
 //! The offboard policy between the controller and PX4, without transport: odometry in (checked,
 //! converted), the NMPC's command out in the chosen form, the heartbeat while odometry is fresh,
-//! the vehicle commands only when asked, and a count of every event. `cfmpc --px4` drives it
+//! the vehicle commands only when asked and only until PX4 confirms them ([`Claim`]), and a
+//! count of every event. `cfmpc --px4` drives it
 //! from DDS; tests drive it with a clock of their own.
 
 use serde::{Deserialize, Serialize};
 
+use super::claim::{Claim, Progress, Request};
 use super::frames::{self, OdometryError};
 use super::motors::{self, Allocation, MotorModel, MotorModelError};
 use super::msgs::{
@@ -80,6 +82,9 @@ pub struct Px4Config {
     pub heartbeat_hz: f64,
     /// Streaming this long before `--engage` / `--arm` send their commands, s.
     pub engage_after_s: f64,
+    /// Tries of each of `--engage` / `--arm` (one a second) before cfmpc gives up on PX4's
+    /// confirmation and ends its claim.
+    pub command_tries: u32,
 }
 
 impl Default for Px4Config {
@@ -89,6 +94,7 @@ impl Default for Px4Config {
             odometry_timeout_s: 0.1,
             heartbeat_hz: 20.0,
             engage_after_s: 1.0,
+            command_tries: 5,
         }
     }
 }
@@ -105,6 +111,12 @@ impl Px4Config {
         range("odometry_timeout_s", self.odometry_timeout_s, 0.005, 5.0)?;
         range("heartbeat_hz", self.heartbeat_hz, 10.0, 1000.0)?;
         range("engage_after_s", self.engage_after_s, 0.0, 60.0)?;
+        if !(1..=60).contains(&self.command_tries) {
+            return Err(format!(
+                "px4.command_tries = {}: expected 1..=60",
+                self.command_tries
+            ));
+        }
         if let Some(m) = &self.motors {
             m.validate().map_err(|e| e.to_string())?;
         }
@@ -130,6 +142,10 @@ pub struct Counters {
     pub hover_fallbacks: u64,
     pub stale_stops: u64,
     pub vehicle_commands: u64,
+    /// `--engage` / `--arm` given up: PX4 did not confirm them in `command_tries` tries.
+    pub commands_given_up: u64,
+    /// 1 once the claim ended (pilot, failsafe, odometry gap, given up).
+    pub claim_ended: u64,
     pub status_refused: u64,
 }
 
@@ -159,8 +175,7 @@ pub struct Bridge {
     cfg: Px4Config,
     quad: QuadrotorParams,
     allocation: Allocation,
-    engage: bool,
-    arm: bool,
+    claim: Claim,
     pub counters: Counters,
     last_sample_us: Option<u64>,
     /// cfmpc clock (s) of the newest odometry.
@@ -168,7 +183,6 @@ pub struct Bridge {
     streaming_since_s: Option<f64>,
     stale: bool,
     last_heartbeat_s: Option<f64>,
-    last_vehicle_command_s: Option<f64>,
     status: Option<VehicleStatusView>,
 }
 
@@ -181,20 +195,19 @@ impl Bridge {
         arm: bool,
     ) -> Result<Self, MotorModelError> {
         let allocation = Allocation::new(&cfg.motor_model(&quad))?;
+        let claim = Claim::new(engage, arm, cfg.command_tries);
         Ok(Self {
             mode,
             cfg,
             quad,
             allocation,
-            engage,
-            arm,
+            claim,
             counters: Counters::default(),
             last_sample_us: None,
             last_odometry_s: None,
             streaming_since_s: None,
             stale: false,
             last_heartbeat_s: None,
-            last_vehicle_command_s: None,
             status: None,
         })
     }
@@ -233,9 +246,37 @@ impl Bridge {
         })
     }
 
-    /// A `vehicle_status` sample (arming and navigation state, the system id commands target).
+    /// A `vehicle_status` sample (arming and navigation state, the system id commands target):
+    /// confirms `--engage` / `--arm`, or ends the claim (the pilot's mode change or disarm, a
+    /// failsafe).
     pub fn on_status(&mut self, s: VehicleStatusView) {
         self.status = Some(s);
+        self.claim.on_status(&s);
+        self.count_claim();
+    }
+
+    /// The claim of `--engage` / `--arm`.
+    pub fn claim(&self) -> &Claim {
+        &self.claim
+    }
+
+    /// The claim's news since the last call (confirmations, its end), one line each.
+    pub fn take_notes(&mut self) -> Vec<String> {
+        self.claim.take_notes()
+    }
+
+    fn count_claim(&mut self) {
+        self.counters.claim_ended = u64::from(self.claim.ended() && self.claim_was_asked());
+        self.counters.commands_given_up = [Request::Offboard, Request::Arm]
+            .into_iter()
+            .filter(|r| self.claim.progress(*r) == Progress::GaveUp)
+            .count() as u64;
+    }
+
+    fn claim_was_asked(&self) -> bool {
+        [Request::Offboard, Request::Arm]
+            .into_iter()
+            .any(|r| self.claim.progress(r) != Progress::NotAsked)
     }
 
     pub fn status(&self) -> Option<&VehicleStatusView> {
@@ -250,6 +291,8 @@ impl Bridge {
         if age > self.cfg.odometry_timeout_s && !self.stale {
             self.stale = true;
             self.counters.stale_stops += 1;
+            self.claim.on_odometry_lost();
+            self.count_claim();
             return Some(format!(
                 "no odometry for {age:.3} s (> {} s): heartbeat and setpoints stopped, PX4's offboard-loss failsafe takes over",
                 self.cfg.odometry_timeout_s
@@ -346,8 +389,8 @@ impl Bridge {
         })
     }
 
-    /// The vehicle commands due at `now_s`: only with `--engage` / `--arm`, only while
-    /// streaming for `engage_after_s`, once a second until `vehicle_status` shows them done.
+    /// The vehicle commands due at `now_s`: only with `--engage` / `--arm`, only after
+    /// `engage_after_s` of streaming, each once a second until PX4 confirms it once ([`Claim`]).
     pub fn vehicle_commands_due(&mut self, now_s: f64, timestamp_us: u64) -> Vec<VehicleCommand> {
         let Some(since) = self.streaming_since_s else {
             return Vec::new();
@@ -355,11 +398,8 @@ impl Bridge {
         if !self.streaming() || now_s - since < self.cfg.engage_after_s {
             return Vec::new();
         }
-        if self.last_vehicle_command_s.is_some_and(|t| now_s - t < 1.0) {
-            return Vec::new();
-        }
-        let offboard = self.status.is_some_and(|s| s.offboard());
-        let armed = self.status.is_some_and(|s| s.armed());
+        let due = self.claim.due(now_s);
+        self.count_claim();
         let target = self.status.map_or(1, |s| s.system_id.max(1));
         let command = |command, param1, param2| VehicleCommand {
             timestamp: timestamp_us,
@@ -373,21 +413,18 @@ impl Bridge {
             from_external: true,
             ..VehicleCommand::default()
         };
-        let mut out = Vec::new();
-        if self.engage && !offboard {
-            out.push(command(
-                VehicleCommand::DO_SET_MODE,
-                1.0,
-                VehicleCommand::PX4_CUSTOM_MAIN_MODE_OFFBOARD,
-            ));
-        }
-        if self.arm && !armed {
-            out.push(command(VehicleCommand::COMPONENT_ARM_DISARM, 1.0, 0.0));
-        }
-        if !out.is_empty() {
-            self.last_vehicle_command_s = Some(now_s);
-            self.counters.vehicle_commands += out.len() as u64;
-        }
+        let out: Vec<VehicleCommand> = due
+            .into_iter()
+            .map(|r| match r {
+                Request::Offboard => command(
+                    VehicleCommand::DO_SET_MODE,
+                    1.0,
+                    VehicleCommand::PX4_CUSTOM_MAIN_MODE_OFFBOARD,
+                ),
+                Request::Arm => command(VehicleCommand::COMPONENT_ARM_DISARM, 1.0, 0.0),
+            })
+            .collect();
+        self.counters.vehicle_commands += out.len() as u64;
         out
     }
 

@@ -6,6 +6,7 @@
 
 pub mod autopilot;
 pub mod bridge;
+pub mod claim;
 pub mod dds;
 pub mod frames;
 pub mod motors;

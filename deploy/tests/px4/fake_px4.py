@@ -209,6 +209,11 @@ def main():
     ap.add_argument("--goal", help="X,Y: publish one geometry_msgs/PoseStamped on /goal_pose (reliable) at 0.2 s")
     ap.add_argument("--status", action="store_true",
                     help="publish vehicle_status at 10 Hz; arm and enter offboard on cfmpc's commands")
+    ap.add_argument("--pilot-at", type=float,
+                    help="at this time (s from the first odometry) the pilot takes the vehicle (--pilot-action)")
+    ap.add_argument("--pilot-action", choices=["position", "disarm"], default="position")
+    ap.add_argument("--odometry-gap", metavar="START,LENGTH",
+                    help="no odometry for LENGTH s from START; 0.3 s in, PX4's failsafe lands the vehicle")
     a = ap.parse_args()
     ns = "/" + a.namespace.strip("/") if a.namespace.strip("/") else ""
     dp = DomainParticipant(a.domain)
@@ -261,11 +266,22 @@ def main():
     k = 0
     status_k = 0
     goal_k = 0
+    gap = tuple(float(v) for v in a.odometry_gap.split(",")) if a.odometry_gap else None
+    # The vehicle as PX4 would hold it: it follows every command that reaches it, as a real PX4
+    # with a live heartbeat does; the pilot and the failsafe change it too.
+    vehicle = {"armed": False, "nav_state": 4, "failsafe": False}
+    applied = 0
+    pilot_done = False
     while True:
         now = time.monotonic() - t0
         if now >= a.seconds:
             break
-        if now >= k * period:
+        in_gap = gap is not None and gap[0] <= now < gap[0] + gap[1]
+        if in_gap and now >= gap[0] + 0.3:
+            vehicle.update(nav_state=18, failsafe=True)  # AUTO_LAND
+        if in_gap:
+            k = int(now / period) + 1
+        elif now >= k * period:
             sample_us = int(time.time() * 1e6)
             odom_w.write(VehicleOdometry(
                 timestamp=sample_us, timestamp_sample=sample_us, pose_frame=1,
@@ -281,11 +297,23 @@ def main():
                                      pose=Pose(position=Point(x=gx, y=gy, z=0.0),
                                                orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
             goal_k += 1
+        for c in received["vehicle_command"][applied:]:
+            if c["command"] == 176 and c["param2"] == 6.0:
+                vehicle.update(nav_state=14, failsafe=False)
+            elif c["command"] == 400:
+                vehicle["armed"] = c["param1"] == 1.0
+        applied = len(received["vehicle_command"])
+        if a.pilot_at is not None and not pilot_done and now >= a.pilot_at:
+            if a.pilot_action == "position":
+                vehicle["nav_state"] = 2  # POSCTL
+            else:
+                vehicle["armed"] = False
+            pilot_done = True
         if status_w is not None and now >= status_k * 0.1:
-            cmds = [c["command"] for c in received["vehicle_command"]]
             values = {f: (False if status_cls.__dataclass_fields__[f].type is bool else 0) for f in fields}
             values.update(timestamp=int(time.time() * 1e6), system_id=1, component_id=1,
-                          arming_state=2 if 400 in cmds else 1, nav_state=14 if 176 in cmds else 4)
+                          arming_state=2 if vehicle["armed"] else 1, nav_state=vehicle["nav_state"],
+                          failsafe=vehicle["failsafe"])
             status_w.write(status_cls(**values))
             status_k += 1
         time.sleep(0.001)
@@ -293,7 +321,7 @@ def main():
     while time.monotonic() < end:
         poll()
         time.sleep(0.005)
-    json.dump({"odometry_sent": k, "odometry_seconds": a.seconds,
+    json.dump({"vehicle": vehicle, "odometry_sent": k, "odometry_seconds": a.seconds,
                "heartbeat_before_odometry": heartbeat_before_odometry, "received": received}, sys.stdout)
 
 

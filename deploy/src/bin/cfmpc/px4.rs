@@ -256,7 +256,7 @@ impl Px4Loop<'_> {
         }
     }
 
-    /// Stage 4: staleness, the heartbeat, the vehicle commands asked for.
+    /// Stage 4: staleness, the heartbeat, the vehicle commands asked for and the claim's news.
     fn keep_offboard(&mut self, now_s: f64) {
         if let Some(text) = self.bridge.check_stale(now_s) {
             self.log.line("stale", 100, &text);
@@ -275,6 +275,9 @@ impl Px4Loop<'_> {
             if let Err(e) = self.link.vehicle_command(c) {
                 self.log.line("write", 10, &e.to_string());
             }
+        }
+        for note in self.bridge.take_notes() {
+            self.log.line("claim", 100, &note);
         }
     }
 
