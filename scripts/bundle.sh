@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `make bundle`: cfmpc for the Jetson Xavier NX (JetPack 5.1: aarch64, glibc 2.31), checked
 # here under qemu against the host controller; with RUN=<run folder> (and ENCODER=<weights>,
-# HEADS=<n> for cached-encoder runs) also a bundle in ${OUT:-out/bundle} that carries it.
+# HEADS=<n> for cached-encoder runs) also a bundle in ${OUT:-out/bundle} that carries it
+# (DEPTHGEN=<binary> exports with an already built depthgen).
 # Idempotent: installs only what is missing. Opt-in (not part of `make test`): it adds the arm64
 # Debian architecture and about 500 MB of packages.
 #
@@ -59,24 +60,20 @@ CFMPC_CROSS_BIN="$BIN" CFMPC_CROSS_LAUNCHER="$(command -v qemu-aarch64)" \
   cargo test -p depthgen-deploy --test deploy cross_built -- --ignored --nocapture
 
 # --- cfmpc's source, vendored, built offline from the tar as the Jetson would ---------------------
-SRC_DIR="$ROOT/target/cfmpc-src"
-python3 scripts/vendor_cfmpc.py "$SRC_DIR"
-tar --sort=name --mtime=@0 --owner=0 --group=0 --numeric-owner -C "$ROOT/target" -cf "$ROOT/target/cfmpc-src.tar" cfmpc-src
-CHECK_DIR="$(mktemp -d)"
-tar -C "$CHECK_DIR" -xf "$ROOT/target/cfmpc-src.tar"
-(cd "$CHECK_DIR/cfmpc-src" && CARGO_TARGET_DIR="$CHECK_DIR/target" cargo build --release --offline --locked -q)
-"$CHECK_DIR/target/release/cfmpc" --version
-rm -rf "$CHECK_DIR"
-log "cfmpc-src.tar builds offline"
+bash scripts/cfmpc_source.sh "$ROOT/target/cfmpc-src.tar"
 
 # --- the bundle --------------------------------------------------------------------------------
 if [ -n "${RUN:-}" ]; then
-  cargo build --release -p depthgen -p depthgen-deploy --bins
+  # DEPTHGEN=<binary>: an already built depthgen (CI reuses the test build's); else a release build.
+  if [ -z "${DEPTHGEN:-}" ]; then
+    cargo build --release -p depthgen -p depthgen-deploy --bins
+    DEPTHGEN=./target/release/depthgen
+  fi
   args=(export --run "$RUN" --out "${OUT:-out/bundle}" --cfmpc-aarch64 "$BIN" --cfmpc-source "$ROOT/target/cfmpc-src.tar")
   [ -n "${ENCODER:-}" ] && args+=(--encoder-weights "$ENCODER")
   [ -n "${HEADS:-}" ] && args+=(--heads "$HEADS")
-  ./target/release/depthgen "${args[@]}"
-  ./target/release/depthgen bundle verify "${OUT:-out/bundle}"
+  "$DEPTHGEN" "${args[@]}"
+  "$DEPTHGEN" bundle verify "${OUT:-out/bundle}"
 else
   log "cfmpc for the Jetson: $BIN (give RUN=<run folder> to also write a bundle)"
 fi

@@ -136,7 +136,8 @@ pub struct CfmpcInfo {
     pub config: String,
     /// (target triple, file).
     pub binaries: Vec<(String, String)>,
-    /// `cfmpc-src.tar`: `tar xf cfmpc-src.tar && cd cfmpc-src && cargo build --release --offline`.
+    /// `cfmpc-src.tar`: `tar xf cfmpc-src.tar && cd cfmpc-src &&
+    /// cargo build --release --offline --locked`.
     pub source: Option<String>,
     pub protocol_version: u16,
 }
