@@ -12,7 +12,7 @@ use prost::Message as _;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::fsio::{sha256_file, temp_path};
+use crate::fsio::sha256_file;
 use crate::image::{PngLevel, decode_png_rgb, encode_png_rgb};
 use crate::manifest::{AugmentationRecord, SEQUENCE_METADATA, SequenceRecord};
 use crate::messages::topics;
@@ -141,9 +141,7 @@ fn copy_original(src: &Path, out: &Path, entry: &SequenceEntry) -> Result<PathBu
     // anything is copied or augmented from it.
     drop(entry.open_verified(src)?);
     if !(dst_path.exists() && sha256_file(&dst_path)? == entry.sha256) {
-        let tmp = temp_path(&dst_path);
-        std::fs::copy(&src_path, &tmp).map_err(|e| DatasetError::io(&tmp, e))?;
-        std::fs::rename(&tmp, &dst_path).map_err(|e| DatasetError::io(&dst_path, e))?;
+        crate::fsio::copy_atomic(&src_path, &dst_path)?;
     }
     Ok(src_path)
 }

@@ -11,11 +11,51 @@ pub fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(name)
 }
 
-/// Writes `bytes` to `path` atomically: a reader sees the old file or the whole new one.
+/// Creates the temporary file `tmp` afresh: a leftover of an interrupted run (file or link) is
+/// removed first (removing a link does not follow it), then the file is created with
+/// `create_new` (O_EXCL: fails on any existing path, a symlink planted since included), so a
+/// write never goes through a link to a file outside the folder.
+pub fn create_temp(tmp: &Path) -> std::io::Result<File> {
+    match std::fs::symlink_metadata(tmp) {
+        Ok(m) if m.is_dir() => {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::AlreadyExists,
+                "a folder is in the way of the temporary file",
+            ));
+        }
+        Ok(_) => std::fs::remove_file(tmp)?,
+        Err(_) => {}
+    }
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(tmp)
+}
+
+/// Copies `src` to `dst` through a fresh temporary ([`create_temp`]), then renames it into
+/// place (a link at `dst` is replaced, never followed).
+pub fn copy_atomic(src: &Path, dst: &Path) -> Result<(), DatasetError> {
+    let tmp = temp_path(dst);
+    let result = (|| {
+        let mut from = File::open(src)?;
+        let mut file = create_temp(&tmp)?;
+        std::io::copy(&mut from, &mut file)?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, dst)
+    })();
+    result.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        DatasetError::io(dst, e)
+    })
+}
+
+/// Writes `bytes` to `path` atomically: a reader sees the old file or the whole new one; the
+/// temporary is created afresh ([`create_temp`]) and the rename replaces a link at `path`
+/// instead of writing through it.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     let tmp = temp_path(path);
     let result = (|| {
-        let mut file = File::create(&tmp)?;
+        let mut file = create_temp(&tmp)?;
         file.write_all(bytes)?;
         file.sync_all()?;
         std::fs::rename(&tmp, path)

@@ -209,7 +209,8 @@ impl SequenceWriter {
         options
             .validate()
             .map_err(|what| DatasetError::invalid(path, what))?;
-        let file = File::create(&tmp_path).map_err(|e| DatasetError::io(&tmp_path, e))?;
+        let file =
+            crate::fsio::create_temp(&tmp_path).map_err(|e| DatasetError::io(&tmp_path, e))?;
         let file = HashedFile {
             file,
             hasher: ring::digest::Context::new(&ring::digest::SHA256),

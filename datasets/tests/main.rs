@@ -398,3 +398,49 @@ fn background_commits_put_whole_files_in_place_and_report_failures() {
     drop(dropped);
     assert!(!tmp.exists() && !dir.path().join("seq-00077.mcap").exists());
 }
+
+/// A link planted at a temporary name (or at the target) is never written through: the write
+/// lands in the folder, the file the link points at keeps its bytes.
+#[test]
+fn atomic_writes_never_follow_a_planted_link() {
+    use depthgen_datasets::fsio::{copy_atomic, temp_path, write_atomic};
+    use std::os::unix::fs::symlink;
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim.txt");
+    std::fs::write(&victim, b"precious").unwrap();
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+
+    let target = out.join("fly.json");
+    symlink(&victim, temp_path(&target)).unwrap();
+    write_atomic(&target, b"{}").unwrap();
+    assert_eq!(std::fs::read(&victim).unwrap(), b"precious");
+    assert_eq!(std::fs::read(&target).unwrap(), b"{}");
+    assert!(!temp_path(&target).exists() && std::fs::symlink_metadata(temp_path(&target)).is_err());
+
+    // A link at the target itself is replaced, not followed.
+    let linked = out.join("manifest.json");
+    symlink(&victim, &linked).unwrap();
+    write_atomic(&linked, b"new").unwrap();
+    assert!(
+        !std::fs::symlink_metadata(&linked)
+            .unwrap()
+            .file_type()
+            .is_symlink()
+    );
+    assert_eq!(std::fs::read(&victim).unwrap(), b"precious");
+
+    // The copy path (augment, merge) the same way.
+    let copied = out.join("seq-00000.mcap");
+    symlink(&victim, temp_path(&copied)).unwrap();
+    copy_atomic(&target, &copied).unwrap();
+    assert_eq!(std::fs::read(&copied).unwrap(), b"{}");
+    assert_eq!(std::fs::read(&victim).unwrap(), b"precious");
+
+    // A folder in the way of the temporary is an error naming the target, nothing is written.
+    let blocked = out.join("blocked.json");
+    std::fs::create_dir(temp_path(&blocked)).unwrap();
+    let e = write_atomic(&blocked, b"x").unwrap_err().to_string();
+    assert!(e.contains("blocked.json"), "{e}");
+    assert!(!blocked.exists());
+}

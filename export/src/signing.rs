@@ -69,6 +69,10 @@ fn write_private(path: &Path, bytes: &[u8]) -> Result<(), ExportError> {
     use std::io::Write as _;
     use std::os::unix::fs::OpenOptionsExt as _;
     let tmp = fsio::temp_path(path);
+    // A leftover temporary (or a link planted there) goes first; create_new never follows one.
+    if std::fs::symlink_metadata(&tmp).is_ok() {
+        std::fs::remove_file(&tmp).map_err(|e| error(&tmp, e.to_string()))?;
+    }
     let mut file = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)

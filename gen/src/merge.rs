@@ -150,9 +150,7 @@ fn copy_sequences(
         }
         let same = src.canonicalize().ok() == dst.canonicalize().ok();
         if !same {
-            let tmp = depthgen_datasets::fsio::temp_path(&dst);
-            std::fs::copy(&src, &tmp).map_err(|e| GenError::io(&tmp, e))?;
-            std::fs::rename(&tmp, &dst).map_err(|e| GenError::io(&dst, e))?;
+            depthgen_datasets::fsio::copy_atomic(&src, &dst)?;
         }
         merged.sequences.push(entry.clone());
     }

@@ -88,9 +88,23 @@ pub fn save_png(path: &Path, panels: &[Panel], layout: &Layout) -> Result<(), Pl
     let mut tmp_name = path.file_name().unwrap_or_default().to_os_string();
     tmp_name.push(".tmp");
     let tmp = path.with_file_name(tmp_name);
-    std::fs::write(&tmp, &bytes).map_err(io)?;
+    write_new(&tmp, &bytes).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         io(e)
     })
+}
+
+/// `bytes` into a fresh `tmp`: a leftover (file or link) is removed first and the file is
+/// created with `create_new`, which never follows a link planted there.
+fn write_new(tmp: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write as _;
+    if std::fs::symlink_metadata(tmp).is_ok_and(|m| !m.is_dir()) {
+        std::fs::remove_file(tmp)?;
+    }
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(tmp)?;
+    file.write_all(bytes)
 }

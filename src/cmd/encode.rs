@@ -168,10 +168,10 @@ pub fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
         .enumerate()
         .map(|(i, t)| (format!("layer{i}"), t))
         .collect();
-    let tmp = depthgen_datasets::fsio::temp_path(&args.out);
-    candle_core::safetensors::save(&named, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    let bytes = safetensors::serialize(&named, None)
+        .with_context(|| format!("serialising {}", args.out.display()))?;
+    depthgen_datasets::fsio::write_atomic(&args.out, &bytes)
+        .with_context(|| format!("writing {}", args.out.display()))?;
     outln!(
         "wrote {} (4 layers of {}x{}x{})",
         args.out.display(),

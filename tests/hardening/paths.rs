@@ -76,3 +76,34 @@ fn a_shard_manifest_cannot_make_merge_copy_outside_its_output() {
     assert_refused(&o, &["manifest.shard-0-of-1.json", "sequences[0].file"]);
     assert_eq!(files_below(dir.path()), before);
 }
+
+/// Links planted at the temporary names the commands write under (a key pair, a dataset's
+/// manifest and sequence) are not written through: the files outside keep their bytes.
+#[test]
+fn no_command_writes_through_a_link_planted_at_its_temporary_file() {
+    use std::os::unix::fs::symlink;
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim.txt");
+    std::fs::write(&victim, b"precious").unwrap();
+    let keys = dir.path().join("keys");
+    std::fs::create_dir(&keys).unwrap();
+    for name in ["depthgen.pub.tmp", "depthgen.key.tmp"] {
+        symlink(&victim, keys.join(name)).unwrap();
+    }
+    let o = run(&["bundle", "keygen", "--out", keys.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(keys.join("depthgen.pub").is_file() && keys.join("depthgen.key").is_file());
+
+    let data = dir.path().join("d");
+    std::fs::create_dir(&data).unwrap();
+    for name in ["manifest.json.tmp", "seq-00000.mcap.tmp"] {
+        symlink(&victim, data.join(name)).unwrap();
+    }
+    let o = run(&tiny(
+        data.to_str().unwrap(),
+        &["--sequences", "1", "--frames", "4"],
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(data.join("manifest.json").is_file());
+    assert_eq!(std::fs::read(&victim).unwrap(), b"precious");
+}

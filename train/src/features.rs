@@ -244,7 +244,7 @@ fn encode_sequence(
     let mut temporaries = Temporaries {
         paths: vec![tmp.clone()],
     };
-    let file = File::create(&tmp).map_err(io(&tmp))?;
+    let file = depthgen_datasets::fsio::create_temp(&tmp).map_err(io(&tmp))?;
     let mut out = BufWriter::with_capacity(1 << 22, file);
     out.write_all(&head).map_err(io(&tmp))?;
     for t in reader.frame_times_ns() {
@@ -256,7 +256,7 @@ fn encode_sequence(
     for name in names.iter().skip(1) {
         let p = tmp.with_extension(format!("{name}.part"));
         temporaries.paths.push(p.clone());
-        let f = File::create(&p).map_err(io(&p))?;
+        let f = depthgen_datasets::fsio::create_temp(&p).map_err(io(&p))?;
         layer_files.push((p, BufWriter::new(f)));
     }
     encode_batches(
