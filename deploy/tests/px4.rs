@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
 use depthgen_deploy::QuadrotorParams;
-use depthgen_deploy::px4::bridge::{Bridge, CommandMode, Px4Config, Setpoint};
+use depthgen_deploy::px4::bridge::{Bridge, CommandMode, Px4Config, Setpoint, StampClock};
 use depthgen_deploy::px4::claim::{Progress, Request};
 use depthgen_deploy::px4::frames::{self, attitude_to_enu_flu, attitude_to_ned_frd};
 use depthgen_deploy::px4::motors::{Allocation, MotorModel};
@@ -375,7 +375,7 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
     // without --engage / --arm.
     for k in 0..200u64 {
         let now = 1.0 + k as f64 * 0.01;
-        b.on_odometry(&o(k + 1), now).unwrap();
+        b.on_odometry(&o(k + 1), now, k + 1).unwrap();
         match b.setpoint(&hover_cmd(&quad, 0), None, 0, 0) {
             Some(Setpoint::ThrustTorque { thrust, torque }) => {
                 assert!(close(
@@ -391,7 +391,7 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
         assert!(b.check_stale(now).is_none());
     }
     assert!(
-        b.on_odometry(&o(5), 3.0).is_err(),
+        b.on_odometry(&o(5), 3.0, 5).is_err(),
         "an older sample is refused"
     );
     // Silence: stale after the timeout, heartbeat and setpoints stop, counted once.
@@ -402,7 +402,7 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
     );
     assert_eq!(b.counters.stale_stops, 1);
     // Back: streaming again; a hover fallback is counted.
-    b.on_odometry(&o(1000), 4.0).unwrap();
+    b.on_odometry(&o(1000), 4.0, 1000).unwrap();
     assert!(
         b.setpoint(&hover_cmd(&quad, status::HOVER_FALLBACK), None, 0, 0)
             .is_some()
@@ -413,7 +413,7 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
     // --engage --arm: after engage_after_s of streaming, once a second until the status shows it
     // (the claim's other cases: `engage_and_arm_act_until_confirmed_and_never_take_the_vehicle_back`).
     let mut b = Bridge::new(CommandMode::Motors, cfg.clone(), quad.clone(), true, true).unwrap();
-    b.on_odometry(&o(1), 0.0).unwrap();
+    b.on_odometry(&o(1), 0.0, 1).unwrap();
     assert!(b.vehicle_commands_due(0.5, 0).is_empty());
     let sent = b.vehicle_commands_due(cfg.engage_after_s, 0);
     let kinds: Vec<u32> = sent.iter().map(|c| c.command).collect();
@@ -439,7 +439,7 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
         system_id: 1,
         ..VehicleStatusView::default()
     });
-    b.on_odometry(&o(2), 3.0).unwrap();
+    b.on_odometry(&o(2), 3.0, 2).unwrap();
     assert!(
         b.vehicle_commands_due(3.0, 0).is_empty(),
         "done: nothing more is sent"
@@ -447,6 +447,60 @@ fn heartbeat_setpoints_and_commands_follow_the_offboard_policy() {
     assert!(
         matches!(b.heartbeat_due(3.0, 0), Some(h) if h.direct_actuator && !h.thrust_and_torque)
     );
+}
+
+#[test]
+fn odometry_stamps_are_judged_against_the_clock_and_never_freeze_the_order() {
+    let quad = QuadrotorParams::default();
+    let cfg = Px4Config::default();
+    let mut b = Bridge::new(CommandMode::Rates, cfg.clone(), quad.clone(), false, false).unwrap();
+    let at = |stamp_us: u64| VehicleOdometry {
+        timestamp_sample: stamp_us,
+        ..odometry([1.0, 0.0, 0.0, 0.0], 1, [0.0; 3])
+    };
+    // ROS time 1000 s; the samples at 100 Hz.
+    let clock = |k: u64| 1_000_000_000 + k * 10_000;
+    let now = |k: u64| k as f64 * 0.01;
+    b.on_odometry(&at(clock(0)), now(0), clock(0)).unwrap();
+    // Corrupted stamps ahead of the clock: refused, counted, and the next real sample flies.
+    for (k, bad) in [
+        (1, u64::MAX),
+        (2, clock(2) + 1_000_000_000_000_000),
+        (3, clock(3) + 1_000_000_000),
+    ] {
+        let e = b.on_odometry(&at(bad), now(k), clock(k)).unwrap_err();
+        assert!(e.contains("ahead of this computer's clock"), "{e}");
+    }
+    b.on_odometry(&at(clock(4)), now(4), clock(4)).unwrap();
+    assert_eq!(b.counters.odometry_stamp_refused, 3);
+    assert_eq!(b.counters.odometry_out_of_order, 0);
+    // 5 s old, delivered on time: stale by its stamp.
+    let e = b
+        .on_odometry(&at(clock(5) - 5_000_000), now(5), clock(5))
+        .unwrap_err();
+    assert!(e.contains("s old"), "{e}");
+    // Within the window: 30 ms ahead (clock offsets, jitter) and 50 ms old (transport).
+    b.on_odometry(&at(clock(6) + 30_000), now(6), clock(6))
+        .unwrap();
+    b.on_odometry(&at(clock(20) - 50_000), now(20), clock(20))
+        .unwrap();
+    b.on_odometry(&at(clock(21)), now(21), clock(21)).unwrap();
+    assert_eq!(b.counters.odometry, 5);
+
+    // A free-running clock (PX4's boot time, a simulator): not judged against this computer's
+    // clock, but a jump ahead of the time between arrivals is refused all the same.
+    let free = Px4Config {
+        stamp_clock: StampClock::FreeRunning,
+        ..cfg.clone()
+    };
+    let mut b = Bridge::new(CommandMode::Rates, free, quad, false, false).unwrap();
+    b.on_odometry(&at(5_000), 0.0, clock(0)).unwrap();
+    let e = b.on_odometry(&at(u64::MAX), 0.01, clock(1)).unwrap_err();
+    assert!(e.contains("jumps"), "{e}");
+    b.on_odometry(&at(15_000), 0.01, clock(1)).unwrap();
+    // After a 2 s gap a sample 2 s on is in order.
+    b.on_odometry(&at(2_015_000), 2.01, clock(201)).unwrap();
+    assert_eq!(b.counters.odometry, 3);
 }
 
 fn status_view(arming_state: u8, nav_state: u8, failsafe: bool) -> VehicleStatusView {
@@ -486,7 +540,7 @@ fn stream(
             timestamp_sample: k0 + k + 1,
             ..odometry([1.0, 0.0, 0.0, 0.0], 1, [0.0; 3])
         };
-        b.on_odometry(&o, now).unwrap();
+        b.on_odometry(&o, now, o.timestamp_sample).unwrap();
         assert!(b.check_stale(now).is_none());
         sent.extend(
             b.vehicle_commands_due(now, 0)
@@ -890,6 +944,45 @@ fn cfmpc_flies_a_moving_fake_px4_toward_the_mission_in_every_command_mode() {
         [176, 400],
         "mode switch and arm once each (the status confirmed them)"
     );
+}
+
+#[test]
+fn cfmpc_refuses_odometry_stamped_off_its_clock_and_flies_on() {
+    // One sample stamped 2^64-1 us at 0.5 s; from 1.5 s samples stamped 5 s old.
+    let seen = fly_fake_px4(
+        &["--px4", "1.16"],
+        &[
+            "--release",
+            "1.16",
+            "--future-sample-at",
+            "0.5",
+            "--old-from",
+            "1.5",
+            "--yaw-deg",
+            "90",
+        ],
+        2.5,
+        0.5,
+    );
+    let thrust = seen.times("vehicle_thrust_setpoint");
+    assert!(
+        rate_hz(&thrust, 0.7, 1.4) >= 20.0,
+        "frozen after the corrupted stamp: {} Hz",
+        rate_hz(&thrust, 0.7, 1.4)
+    );
+    let last = thrust.iter().copied().fold(0.0, f64::max);
+    assert!(last < 1.9, "old samples flown until {last} s");
+    let beats = seen.times("offboard_control_mode");
+    assert!(
+        rate_hz(&beats, 2.0, 2.5) == 0.0,
+        "heartbeat on stale odometry"
+    );
+    assert!(
+        seen.log.contains("ahead of this computer's clock"),
+        "{}",
+        seen.log
+    );
+    assert!(seen.log.contains("s old"), "{}", seen.log);
 }
 
 /// The vehicle commands a fake PX4 received, with their times.

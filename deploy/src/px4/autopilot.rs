@@ -17,6 +17,10 @@ use crate::runtime::protocol::StateMsg;
 /// flight's first one, µs.
 pub const CLOCK_OFFSET_US: u64 = 1_000_000;
 
+/// The span of the set-up samples' stamps, just below [`CLOCK_OFFSET_US`] (at 50 ms a try,
+/// longer than any set-up timeout).
+const SETUP_STAMPS_US: u64 = 10_000;
+
 /// Why the simulated autopilot cannot go on.
 #[derive(Debug, thiserror::Error)]
 pub enum AutopilotError {
@@ -95,8 +99,10 @@ impl SimulatedAutopilot {
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        // Set-up samples at 1, 2, ... µs until one is answered (both directions matched).
-        let mut k = 1u64;
+        // Set-up samples a microsecond apart just below CLOCK_OFFSET_US until one is answered
+        // (both directions matched): the first flight sample follows the last one closely, as
+        // cfmpc's stamp check wants of a free-running clock.
+        let mut k = CLOCK_OFFSET_US - SETUP_STAMPS_US;
         loop {
             if ap.exchange(hover, k, Duration::from_millis(50)).is_ok() {
                 break;

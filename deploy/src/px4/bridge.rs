@@ -68,6 +68,20 @@ impl std::str::FromStr for CommandMode {
     }
 }
 
+/// The clock PX4's odometry stamps are on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StampClock {
+    /// ROS time, the companion's system clock (PX4's `UXRCE_DDS_SYNCT` = 1, its default): a
+    /// stamp is checked against cfmpc's own clock.
+    RosTime,
+    /// A clock of PX4's own (PX4's boot time without `UXRCE_DDS_SYNCT`, a simulator's time):
+    /// a stamp may run ahead of the previous accepted one by no more than the time between
+    /// their arrivals plus `odometry_timeout_s` (a late sample, then a fresh one) plus
+    /// `stamp_ahead_s`.
+    FreeRunning,
+}
+
 /// The `px4` section of cfmpc's config: the motor model and the offboard timing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -85,6 +99,12 @@ pub struct Px4Config {
     /// Tries of each of `--engage` / `--arm` (one a second) before cfmpc gives up on PX4's
     /// confirmation and ends its claim.
     pub command_tries: u32,
+    /// The clock of the odometry stamps (`timestamp_sample`).
+    pub stamp_clock: StampClock,
+    /// How far a stamp may run ahead of cfmpc's clock (ros-time) or of the previous stamp
+    /// (free-running, see [`StampClock`]), s. A sample further ahead is refused and never
+    /// becomes the reference later samples are ordered by.
+    pub stamp_ahead_s: f64,
 }
 
 impl Default for Px4Config {
@@ -95,6 +115,8 @@ impl Default for Px4Config {
             heartbeat_hz: 20.0,
             engage_after_s: 1.0,
             command_tries: 5,
+            stamp_clock: StampClock::RosTime,
+            stamp_ahead_s: 0.05,
         }
     }
 }
@@ -111,6 +133,7 @@ impl Px4Config {
         range("odometry_timeout_s", self.odometry_timeout_s, 0.005, 5.0)?;
         range("heartbeat_hz", self.heartbeat_hz, 10.0, 1000.0)?;
         range("engage_after_s", self.engage_after_s, 0.0, 60.0)?;
+        range("stamp_ahead_s", self.stamp_ahead_s, 0.001, 5.0)?;
         if !(1..=60).contains(&self.command_tries) {
             return Err(format!(
                 "px4.command_tries = {}: expected 1..=60",
@@ -137,6 +160,8 @@ pub struct Counters {
     pub odometry: u64,
     pub odometry_refused: u64,
     pub odometry_out_of_order: u64,
+    /// Odometry whose stamp is outside the window around cfmpc's clock or jumps ahead.
+    pub odometry_stamp_refused: u64,
     pub setpoints: u64,
     pub heartbeats: u64,
     pub hover_fallbacks: u64,
@@ -178,7 +203,7 @@ pub struct Bridge {
     claim: Claim,
     pub counters: Counters,
     last_sample_us: Option<u64>,
-    /// cfmpc clock (s) of the newest odometry.
+    /// cfmpc clock (s) of the newest odometry (its arrival).
     last_odometry_s: Option<f64>,
     streaming_since_s: Option<f64>,
     stale: bool,
@@ -216,13 +241,23 @@ impl Bridge {
         self.mode
     }
 
-    /// An odometry sample received at `now_s`: the state estimate, or why it is refused
-    /// (unknown frame, non-finite, not a unit quaternion, older than the newest one).
-    pub fn on_odometry(&mut self, o: &VehicleOdometry, now_s: f64) -> Result<Odometry, String> {
+    /// An odometry sample received at `now_s` (cfmpc's monotonic clock) when the system clock
+    /// reads `clock_us` (ROS time): the state estimate, or why it is refused (unknown frame,
+    /// non-finite, not a unit quaternion, a stamp outside the window, older than the newest).
+    pub fn on_odometry(
+        &mut self,
+        o: &VehicleOdometry,
+        now_s: f64,
+        clock_us: u64,
+    ) -> Result<Odometry, String> {
         let state = frames::state_from_odometry(o).map_err(|e: OdometryError| {
             self.counters.odometry_refused += 1;
             format!("odometry refused: {e}")
         })?;
+        if let Err(e) = self.check_stamp(o.timestamp_sample, now_s, clock_us) {
+            self.counters.odometry_stamp_refused += 1;
+            return Err(format!("odometry refused: {e}"));
+        }
         if let Some(last) = self.last_sample_us
             && o.timestamp_sample <= last
         {
@@ -244,6 +279,47 @@ impl Bridge {
             state,
             stamp_ns: o.timestamp_sample.saturating_mul(1000),
         })
+    }
+
+    /// The stamp window: with ros-time, not more than `stamp_ahead_s` ahead of `clock_us` and
+    /// not older than `odometry_timeout_s` (stale by its stamp, not only by its arrival); with
+    /// a free-running clock, no jump ahead of the previous accepted stamp (see [`StampClock`]).
+    fn check_stamp(&self, sample_us: u64, now_s: f64, clock_us: u64) -> Result<(), String> {
+        if self.cfg.stamp_clock == StampClock::RosTime {
+            return self.check_against_clock(sample_us, clock_us);
+        }
+        let ahead_us = self.cfg.stamp_ahead_s * 1e6;
+        if let (Some(last_us), Some(last_s)) = (self.last_sample_us, self.last_odometry_s) {
+            let jump_us = sample_us as f64 - last_us as f64;
+            let allowed_us =
+                ((now_s - last_s).max(0.0) + self.cfg.odometry_timeout_s) * 1e6 + ahead_us;
+            if jump_us > allowed_us {
+                return Err(format!(
+                    "timestamp_sample {sample_us} us jumps {:.3} s past the previous sample, which arrived {:.3} s earlier",
+                    jump_us * 1e-6,
+                    now_s - last_s
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// ros-time: within `stamp_ahead_s` ahead of and `odometry_timeout_s` behind `clock_us`.
+    fn check_against_clock(&self, sample_us: u64, clock_us: u64) -> Result<(), String> {
+        let offset_s = (sample_us as f64 - clock_us as f64) * 1e-6;
+        if offset_s > self.cfg.stamp_ahead_s {
+            return Err(format!(
+                "timestamp_sample {sample_us} us is {offset_s:.3} s ahead of this computer's clock (px4.stamp_ahead_s = {}; PX4 needs UXRCE_DDS_SYNCT, or set px4.stamp_clock = \"free-running\")",
+                self.cfg.stamp_ahead_s
+            ));
+        }
+        if -offset_s > self.cfg.odometry_timeout_s {
+            return Err(format!(
+                "timestamp_sample {sample_us} us is {:.3} s old (px4.odometry_timeout_s = {})",
+                -offset_s, self.cfg.odometry_timeout_s
+            ));
+        }
+        Ok(())
     }
 
     /// A `vehicle_status` sample (arming and navigation state, the system id commands target):

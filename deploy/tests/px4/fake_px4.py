@@ -212,6 +212,10 @@ def main():
     ap.add_argument("--pilot-at", type=float,
                     help="at this time (s from the first odometry) the pilot takes the vehicle (--pilot-action)")
     ap.add_argument("--pilot-action", choices=["position", "disarm"], default="position")
+    ap.add_argument("--future-sample-at", type=float,
+                    help="at this time one odometry sample stamped 2^64-1 us (a corrupted stamp)")
+    ap.add_argument("--old-from", type=float,
+                    help="from this time odometry is delivered on time but stamped 5 s old")
     ap.add_argument("--odometry-gap", metavar="START,LENGTH",
                     help="no odometry for LENGTH s from START; 0.3 s in, PX4's failsafe lands the vehicle")
     a = ap.parse_args()
@@ -272,6 +276,7 @@ def main():
     vehicle = {"armed": False, "nav_state": 4, "failsafe": False}
     applied = 0
     pilot_done = False
+    future_done = False
     while True:
         now = time.monotonic() - t0
         if now >= a.seconds:
@@ -283,6 +288,11 @@ def main():
             k = int(now / period) + 1
         elif now >= k * period:
             sample_us = int(time.time() * 1e6)
+            if a.future_sample_at is not None and not future_done and now >= a.future_sample_at:
+                sample_us = 2**64 - 1
+                future_done = True
+            elif a.old_from is not None and now >= a.old_from:
+                sample_us -= 5_000_000
             odom_w.write(VehicleOdometry(
                 timestamp=sample_us, timestamp_sample=sample_us, pose_frame=1,
                 position=[a.north_speed * now, 0.0, -1.5], q=q, velocity_frame=1,

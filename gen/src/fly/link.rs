@@ -7,7 +7,7 @@ use depthgen_deploy::nmpc::Nmpc;
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::px4::Release;
 use depthgen_deploy::px4::autopilot::{AutopilotSetup, CLOCK_OFFSET_US, SimulatedAutopilot};
-use depthgen_deploy::px4::bridge::{CommandMode, Px4Config};
+use depthgen_deploy::px4::bridge::{CommandMode, Px4Config, StampClock};
 use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::runtime::protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg};
 use depthgen_deploy::runtime::{Controller, ControllerConfig};
@@ -117,8 +117,10 @@ impl ControlLink {
         x0: &State,
     ) -> Result<Self, GenError> {
         let err = |e: String| GenError::Plan(format!("--controller px4: {e}"));
+        // The simulator's clock is its own (stamps in simulated time, lockstep).
         cfg.px4 = Some(Px4Config {
             odometry_timeout_s: 5.0,
+            stamp_clock: StampClock::FreeRunning,
             ..Px4Config::default()
         });
         let quad = cfg.nmpc.quadrotor.clone();

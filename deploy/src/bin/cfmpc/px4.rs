@@ -165,7 +165,7 @@ impl Px4Loop<'_> {
         let samples = self.link.odometry();
         let received = !samples.is_empty();
         for o in samples {
-            match self.bridge.on_odometry(&o, now_s) {
+            match self.bridge.on_odometry(&o, now_s, ros_time_us()) {
                 Ok(odo) => newest = Some(odo),
                 Err(e) => self.log.line("odometry", 10, &e),
             }
