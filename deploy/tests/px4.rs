@@ -1123,6 +1123,29 @@ fn perception_reads_ros2_images_and_px4_odometry_and_publishes_the_grid() {
         "{mid:?} vs {hand:?}"
     );
     assert!(v["camera_before"].is_null() && v["camera_long_after"].is_null());
+    // Hostile odometry refused by reason (a future stamp did not freeze the two real samples);
+    // a resent sample may add "out of order", nothing else.
+    let reasons: Vec<&str> = v["odometry_skips"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(String::as_str)
+        .filter(|k| *k != "odometry: out of order")
+        .collect();
+    assert_eq!(reasons.len(), 4, "{}", v["odometry_skips"]);
+    for reason in [
+        "stamp ahead of the clock",
+        "not finite",
+        "not a unit quaternion",
+        "stamp too old",
+    ] {
+        let n = v["odometry_skips"][format!("odometry: {reason}")].as_u64();
+        assert!(
+            n.is_some_and(|n| n >= 1),
+            "{reason}: {}",
+            v["odometry_skips"]
+        );
+    }
     // Frames: rgb8, bgr8 with padded rows, rgba8, mono8 decode to the published pixels.
     let frames = v["frames"].as_array().unwrap();
     assert_eq!(frames.len(), 4, "{frames:?}");
@@ -1142,6 +1165,26 @@ fn perception_reads_ros2_images_and_px4_odometry_and_publishes_the_grid() {
         stderr.contains("encoding 'yuv422'") && stderr.contains("step 9 / 5 bytes"),
         "{stderr}"
     );
+    let t0_ns = 1_700_000_000_000_000_000u64;
+    assert_eq!(
+        v["after_bad_stamps"],
+        serde_json::json!([t0_ns + 150_000_000, t0_ns + 150_000_001, t0_ns + 150_000_002]),
+        "the good frame after each bad stamp"
+    );
+    let skips = &v["frame_skips"];
+    for reason in [
+        "bad header stamp",
+        "stamp ahead of the clock",
+        "stamp too old",
+        "encoding",
+        "step",
+    ] {
+        assert_eq!(
+            skips[format!("/camera/image_raw frame: {reason}")],
+            1,
+            "{reason}: {skips}"
+        );
+    }
     // The grid topic: a 7 x 4 32FC1 image of the grid, stamped with the frame.
     let g = &v["grid_image"];
     assert_eq!(

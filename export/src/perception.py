@@ -34,6 +34,55 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
+# Stamps are judged against this computer's clock (ROS time: the system clock), as cfmpc --px4
+# judges PX4's (its px4.stamp_ahead_s): further ahead is a corrupted stamp or a wrong clock.
+STAMP_AHEAD_NS = 50_000_000
+# Odometry older than this on arrival cannot place a frame that is still fresh.
+ODOMETRY_MAX_AGE_NS = 500_000_000
+# A frame older than this on arrival would give cfmpc a grid of the past.
+FRAME_MAX_AGE_NS = 1_000_000_000
+
+
+class Skips:
+    """Frames and samples not used, counted by reason; the first ten of a reason are printed as
+    they happen, every count at exit."""
+
+    def __init__(self):
+        self.counts = {}
+
+    def skip(self, what, reason, detail):
+        key = "%s: %s" % (what, reason)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        if self.counts[key] <= 10:
+            sys.stderr.write("perception.py: %s refused: %s\n" % (what, detail))
+
+    def report(self):
+        if self.counts:
+            sys.stderr.write("perception.py: skipped %s\n" % json.dumps(self.counts, sort_keys=True))
+
+
+SKIPS = Skips()
+
+
+def stamp_problem(stamp_ns, now_ns, max_age_ns):
+    """None for a stamp within the window around `now_ns`, else (reason, detail)."""
+    ahead = stamp_ns - now_ns
+    if ahead > STAMP_AHEAD_NS:
+        return "stamp ahead of the clock", "stamped %.3f s ahead of this computer's clock (more than %.3f s)" % (
+            ahead * 1e-9, STAMP_AHEAD_NS * 1e-9)
+    if -ahead > max_age_ns:
+        return "stamp too old", "stamped %.3f s ago (more than %.3f s)" % (-ahead * 1e-9, max_age_ns * 1e-9)
+    return None
+
+
+def header_stamp_ns(stamp):
+    """A builtin_interfaces/Time as ns, or (None, reason, detail) for one no clock can read."""
+    sec, nanosec = int(stamp.sec), int(stamp.nanosec)
+    if sec < 0 or not 0 <= nanosec < 1_000_000_000:
+        return None, "bad header stamp", "header stamp %d s %d ns (expected sec >= 0, 0 <= nanosec < 1e9)" % (
+            sec, nanosec)
+    return sec * 1_000_000_000 + nanosec, None, None
+
 
 # ---------------------------------------------------------------- runtimes (one interface)
 class OnnxRuntime:
@@ -329,10 +378,11 @@ class Ros2:
         return DataWriter(self.participant, Topic(self.participant, ros_topic(name), cls), qos=qos)
 
 
-def ros2_frames(ros, topic, idle_s=None):
+def ros2_frames(ros, topic, idle_s=None, now_ns=time.time_ns):
     """Frames of a sensor_msgs/Image topic: (name, rgb, stamp_ns from the header). Frames that
-    cannot be decoded are skipped with a message; ends after `idle_s` without a frame. The
-    reader exists from this call on (not from the first frame asked for)."""
+    cannot be decoded, or whose header stamp is not a time within the window around `now_ns`
+    (ROS time), are skipped and counted; ends after `idle_s` without a frame. The reader exists
+    from this call on (not from the first frame asked for)."""
     reader = ros.reader(topic, ros.types["Image"], 2)
 
     def frames():
@@ -349,15 +399,19 @@ def ros2_frames(ros, topic, idle_s=None):
             # perception must not fall behind the camera.
             newest = None
             for msg in samples:
-                rgb, why = image_rgb(msg)
-                if rgb is None:
-                    sys.stderr.write("perception.py: %s: frame refused: %s\n" % (topic, why))
+                stamp_ns, reason, detail = header_stamp_ns(msg.header.stamp)
+                problem = (reason, detail) if stamp_ns is None else stamp_problem(
+                    stamp_ns, now_ns(), FRAME_MAX_AGE_NS)
+                rgb, why = image_rgb(msg) if problem is None else (None, None)
+                if problem is not None:
+                    SKIPS.skip("%s frame" % topic, problem[0], problem[1])
+                elif rgb is None:
+                    SKIPS.skip("%s frame" % topic, why.split(" ")[0], why)
                 else:
-                    newest = (msg, rgb)
+                    newest = (stamp_ns, rgb)
             if newest is None:
                 continue
-            msg, rgb = newest
-            stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            stamp_ns, rgb = newest
             yield "%s-%06d" % (topic.strip("/").replace("/", "_"), seq), rgb, stamp_ns
             seq += 1
 
@@ -403,27 +457,28 @@ FRD_FROM_FLU = (0.0, 1.0, 0.0, 0.0)
 
 
 def odometry_pose(o):
-    """(sample time ns, position ENU, world_from_body ENU/FLU) of a VehicleOdometry, or None when
-    it is not a usable NED/FRD pose."""
+    """((sample time ns, position ENU, world_from_body ENU/FLU), None) of a VehicleOdometry, or
+    (None, (reason, detail)) when it is not a usable NED/FRD pose."""
     if o.pose_frame not in (1, 2):
-        return None
+        return None, ("pose_frame", "pose_frame %d (expected 1 NED or 2 FRD)" % o.pose_frame)
     p, q = [float(v) for v in o.position], [float(v) for v in o.q]
     if not all(np.isfinite(p + q)):
-        return None
+        return None, ("not finite", "position %s, q %s: not finite" % (p, q))
     n = sum(c * c for c in q) ** 0.5
     if abs(n - 1.0) > 1e-2:
-        return None
+        return None, ("not a unit quaternion", "|q| = %.4f (expected 1)" % n)
     q_enu = q_mul(q_mul(ENU_FROM_NED, tuple(c / n for c in q)), FRD_FROM_FLU)
     if q_enu[0] < 0:
         q_enu = tuple(-c for c in q_enu)
-    return int(o.timestamp_sample) * 1000, (p[1], p[0], -p[2]), q_enu
+    return (int(o.timestamp_sample) * 1000, (p[1], p[0], -p[2]), q_enu), None
 
 
 class OdometryPoses:
     """Camera poses from PX4's odometry: the body pose at a frame's capture time (interpolated
     between the samples around it) composed with the camera mount of the bundle."""
 
-    def __init__(self, ros, namespace, mount_m, keep_s=2.0):
+    def __init__(self, ros, namespace, mount_m, keep_s=2.0, now_ns=time.time_ns):
+        self.now_ns = now_ns
         ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
         self.reader = ros.reader(ns + "/fmu/out/vehicle_odometry", ros.types["VehicleOdometry"], 50)
         self.mount = [float(v) for v in mount_m]
@@ -431,8 +486,17 @@ class OdometryPoses:
 
     def poll(self):
         for o in self.reader.take(N=256):
-            pose = odometry_pose(o)
-            if pose is not None and (not self.samples or pose[0] > self.samples[-1][0]):
+            pose, problem = odometry_pose(o)
+            if pose is not None:
+                # Judged against the clock before it can become the newest sample: one stamp in
+                # the future would otherwise make every later sample look out of order.
+                problem = stamp_problem(pose[0], self.now_ns(), ODOMETRY_MAX_AGE_NS)
+            if problem is None and self.samples and pose[0] <= self.samples[-1][0]:
+                problem = ("out of order", "timestamp_sample %d us not after the previous %d us" % (
+                    pose[0] // 1000, self.samples[-1][0] // 1000))
+            if problem is not None:
+                SKIPS.skip("odometry", problem[0], problem[1])
+            else:
                 self.samples.append(pose)
         if self.samples:
             newest = self.samples[-1][0]
@@ -551,7 +615,6 @@ def main():
     else:
         source = folder_frames(args.frames) if args.frames else camera_frames(args.camera)
         frames = ((name, rgb, now_ns()) for name, rgb in source)
-    no_pose = 0
     for seq, (name, rgb, stamp) in enumerate(frames, start=1):
         t0 = time.perf_counter()
         grid = [float(g) for g in perception.grid(rgb)]
@@ -561,9 +624,8 @@ def main():
         else:
             pose = poses.get(name, static)
         if pose is None:
-            no_pose += 1
-            if no_pose <= 10:
-                sys.stderr.write("perception.py: %s: no odometry around its time: grid not sent\n" % name)
+            SKIPS.skip("frame", "no odometry around its time",
+                       "%s: no odometry around its time: grid not sent" % name)
         elif sock is not None:
             sock.sendto(grid_datagram(seq, stamp, pose, grid, rows, cols), addr)
         if grid_topic is not None:
@@ -577,4 +639,7 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    finally:
+        SKIPS.report()

@@ -37,13 +37,21 @@ def main():
 
     # Odometry first: the pose reader must hold samples before the frames need them.
     odom_w = DataWriter(peer, Topic(peer, "rt/drone1/fmu/out/vehicle_odometry", ty["VehicleOdometry"]), qos=reliable)
-    poses = per.OdometryPoses(ros, "drone1", [0.12, 0.0, 0.0])
     t0 = 1_700_000_000_000_000  # µs, ROS time
+    # The clock perception.py judges stamps by: fixed 20 ms after the second sample.
+    clock_ns = lambda: (t0 + 30_000) * 1000  # noqa: E731
+    poses = per.OdometryPoses(ros, "drone1", [0.12, 0.0, 0.0], now_ns=clock_ns)
+    # Hostile samples first: one stamped far ahead (it must not become the newest and freeze
+    # the order), a NaN position, |q| = 2, one 5 s old; then the two real ones.
+    hostile = [(2**63, [1.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0]),
+               (t0 - 1, [float("nan"), 2.0, -3.0], [1.0, 0.0, 0.0, 0.0]),
+               (t0 - 1, [1.0, 2.0, -3.0], [2.0, 0.0, 0.0, 0.0]),
+               (t0 - 5_000_000, [1.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0])]
     samples = [(t0, [1.0, 2.0, -3.0], [1.0, 0.0, 0.0, 0.0]),
                (t0 + 10_000, [1.1, 2.0, -3.0], [0.9961947, 0.0, 0.0, 0.0871557])]
     deadline = time.monotonic() + 10
     while len(poses.samples) < 2 and time.monotonic() < deadline:
-        for us, p, q in samples:
+        for us, p, q in hostile + samples:
             odom_w.write(ty["VehicleOdometry"](
                 timestamp=us, timestamp_sample=us, pose_frame=1, position=p, q=q, velocity_frame=1,
                 velocity=[0.0] * 3, angular_velocity=[0.0] * 3, position_variance=[0.0] * 3,
@@ -51,6 +59,7 @@ def main():
         time.sleep(0.05)
         poses.poll()
     out["odometry_samples"] = len(poses.samples)
+    out["odometry_skips"] = {k: v for k, v in per.SKIPS.counts.items() if k.startswith("odometry")}
     out["camera_at_first"] = poses.camera_at(t0 * 1000)
     out["camera_at_middle"] = poses.camera_at(t0 * 1000 + 5_000_000)
     out["camera_before"] = poses.camera_at(t0 * 1000 - 1)
@@ -60,7 +69,7 @@ def main():
     img_w = DataWriter(peer, Topic(peer, "rt/camera/image_raw", ty["Image"]), qos=reliable)
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
     frames = []
-    gen = per.ros2_frames(ros, "/camera/image_raw", idle_s=1.5)
+    gen = per.ros2_frames(ros, "/camera/image_raw", idle_s=1.5, now_ns=lambda: t0 * 1000 + 200_000_000)
 
     def send(encoding, data, step, stamp_ns, width=3, height=2):
         h = ty["Header"](stamp=ty["Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9), frame_id="cam")
@@ -92,6 +101,20 @@ def main():
             frames.append({"name": got[0], "rgb": got[1].tolist(), "stamp_ns": got[2], "encoding": enc})
         if k >= 3:
             break
+    # Good pixels, bad stamps (nanosec 4e9, 10 s ahead of the clock, 5 s old), each followed by a
+    # good frame (the reader keeps two): only the good ones come out.
+    h = ty["Header"](stamp=ty["Time"](sec=t0 // 10**6, nanosec=4_000_000_000), frame_id="cam")
+    bad_stamps = [lambda: img_w.write(ty["Image"](header=h, height=2, width=3, encoding="rgb8", is_bigendian=0,
+                                                  step=9, data=list(rgb.tobytes())))]
+    bad_stamps += [lambda s=s: send("rgb8", rgb.tobytes(), 9, s) for s in (t0 * 1000 + 10 * 10**9,
+                                                                            t0 * 1000 - 5 * 10**9)]
+    after_bad_stamps = []
+    for k, write_bad in enumerate(bad_stamps):
+        write_bad()
+        send("rgb8", rgb.tobytes(), 9, t0 * 1000 + 150_000_000 + k)
+        got = next(gen, None)
+        after_bad_stamps.append(None if got is None else got[2])
+    out["after_bad_stamps"] = after_bad_stamps
     # The refused ones: nothing comes out, the generator ends on idle.
     for enc, data, step, _ in cases[4:]:
         send(enc, data, step, t0 * 1000)
@@ -100,6 +123,7 @@ def main():
     out["frames"] = frames
     out["expected_rgb"] = rgb.tolist()
     out["after_refused"] = len(rest)
+    out["frame_skips"] = {k: v for k, v in per.SKIPS.counts.items() if "frame" in k}
 
     # The grid as an image.
     grid_r = DataReader(peer, Topic(peer, "rt/depthgen/grid", ty["Image"]), qos=reliable)
