@@ -1,4 +1,4 @@
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
@@ -836,6 +836,176 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
     assert!(String::from_utf8_lossy(&tpu.stderr).contains("possible values: cpu, gpu, cuda"));
 }
 
+/// The test venv's Python (scripts/bootstrap.sh installs onnxruntime there).
+fn peer_python() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".deps/py/bin/python");
+    assert!(
+        p.exists(),
+        "{} missing: run scripts/bootstrap.sh",
+        p.display()
+    );
+    p
+}
+
+/// A PNG with any IHDR fields and raw (unfiltered-row) data, for perception.py's battery.
+fn raw_png(ihdr: Option<(u32, u32)>, raw: &[u8]) -> Vec<u8> {
+    fn chunk(out: &mut Vec<u8>, kind: &[u8], body: &[u8]) {
+        out.extend((body.len() as u32).to_be_bytes());
+        out.extend(kind);
+        out.extend(body);
+        out.extend(0u32.to_be_bytes()); // perception.py does not check CRCs
+    }
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    if let Some((w, h)) = ihdr {
+        let mut head = Vec::new();
+        head.extend(w.to_be_bytes());
+        head.extend(h.to_be_bytes());
+        head.extend([8, 2, 0, 0, 0]);
+        chunk(&mut out, b"IHDR", &head);
+    }
+    let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::fast());
+    std::io::Write::write_all(&mut z, raw).unwrap();
+    chunk(&mut out, b"IDAT", &z.finish().unwrap());
+    chunk(&mut out, b"IEND", &[]);
+    out
+}
+
+/// perception.py (the bundle's, onnxruntime) on the hostile inputs of each class: a named
+/// error (argparse's exit 2 or exit 1) for a bad flag, file or bundle; a counted skip for a bad
+/// frame, the good frames still run; never a traceback, and the inflated size is bounded.
+fn perception_py_names_every_bad_input(dir: &Path, bundle: &Path) {
+    let script = bundle.join("perception.py");
+    let perception = |args: &[&str]| {
+        Command::new(peer_python())
+            .arg(&script)
+            .args(["--runtime", "onnxruntime", "--bundle"])
+            .arg(bundle)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let frames = dir.join("py-frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let good = std::fs::read(bundle.join("test/frame.png")).unwrap();
+    std::fs::write(frames.join("a.png"), &good).unwrap();
+    let f = frames.to_str().unwrap();
+    let poses = dir.join("py-poses.txt");
+    std::fs::write(&poses, "a.png 1 2 3\n").unwrap();
+    let garbage = dir.join("py-garbage");
+    std::fs::create_dir_all(&garbage).unwrap();
+    std::fs::write(garbage.join("manifest.json"), "{nope").unwrap();
+    let named = |args: &[&str], want: &str| {
+        let o = perception(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(want) && !err.contains("Traceback"),
+            "{args:?}: {err}"
+        );
+    };
+    named(
+        &["--frames", f, "--cfmpc", "127.0.0.1"],
+        "--cfmpc '127.0.0.1': expected HOST:PORT",
+    );
+    named(
+        &["--frames", f, "--cfmpc", "127.0.0.1:99999"],
+        "port 1..65535",
+    );
+    named(
+        &["--frames", f, "--cfmpc", "no-such-host.invalid:47800"],
+        "cannot resolve",
+    );
+    named(
+        &["--frames", f, "--static-pose", "1,2"],
+        "--static-pose: expected 7",
+    );
+    named(
+        &["--frames", f, "--static-pose", "0,0,0,nan,0,0,0"],
+        "--static-pose",
+    );
+    named(
+        &["--frames", f, "--static-pose", "0,0,0,0,0,0,0"],
+        "norm 0.0000",
+    );
+    named(
+        &["--frames", f, "--poses", poses.to_str().unwrap()],
+        "py-poses.txt:1",
+    );
+    named(&["--frames", f, "--idle-exit", "nan"], "--idle-exit nan");
+    named(&["--frames", f, "--idle-exit", "-1"], "--idle-exit -1");
+    named(
+        &["--frames", f, "--px4-odometry", "--px4-namespace", "a b"],
+        "--px4-namespace 'a b'",
+    );
+    named(&["--ros-image", "/cam era"], "--ros-image '/cam era'");
+    named(
+        &["--frames", f, "--grid-topic", "/a b"],
+        "--grid-topic '/a b'",
+    );
+    named(
+        &["--frames", "/nonexistent/frames"],
+        "--frames /nonexistent/frames",
+    );
+    named(
+        &["--frames", f, "--runtime", "tensorrt"],
+        "--runtime tensorrt needs TensorRT",
+    );
+    let o = Command::new(peer_python())
+        .arg(&script)
+        .args(["--runtime", "onnxruntime", "--frames", f, "--bundle"])
+        .arg(&garbage)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("manifest.json: not JSON"),
+        "{err}"
+    );
+
+    // Frames: each bad one skipped with its reason, the good ones (first and last) run.
+    let bad = dir.join("py-bad-frames");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("00-good.png"), &good).unwrap();
+    std::fs::write(bad.join("01-truncated.png"), &good[..good.len() / 2]).unwrap();
+    std::fs::write(bad.join("02-no-ihdr.png"), raw_png(None, &[0; 64])).unwrap();
+    std::fs::write(
+        bad.join("03-huge.png"),
+        raw_png(Some((50_000, 50_000)), &[0; 64]),
+    )
+    .unwrap();
+    std::fs::write(bad.join("04-zero-wide.png"), raw_png(Some((0, 64)), &[])).unwrap();
+    // 1x1 declared, 256 MiB inflated: refused at the declared 4 bytes.
+    std::fs::write(
+        bad.join("05-bomb.png"),
+        raw_png(Some((1, 1)), &vec![0; 256 << 20]),
+    )
+    .unwrap();
+    std::fs::write(
+        bad.join("06-other-size.png"),
+        raw_png(Some((50, 50)), &vec![0; 50 * 151]),
+    )
+    .unwrap();
+    std::fs::write(bad.join("07-good.png"), &good).unwrap();
+    let o = perception(&["--frames", bad.to_str().unwrap(), "--print"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && !err.contains("Traceback"), "{err}");
+    let ran: Vec<String> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"].to_string())
+        .collect();
+    assert_eq!(ran, ["\"00-good.png\"", "\"07-good.png\""], "{err}");
+    for want in [
+        "\"frame: truncated PNG\": 1",
+        "\"frame: no PNG header\": 1",
+        "\"frame: PNG size\": 2",
+        "\"frame: PNG data\": 1",
+        "\"frame: size\": 1",
+        "inflates beyond its declared 4 bytes",
+        "50x50 frame (the bundle's camera is",
+    ] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+}
+
 /// Bundles of both runs verify; a changed byte, a path out of the bundle, a missing encoder and
 /// an existing output are refused by name.
 fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) {
@@ -980,6 +1150,7 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     assert!(!scratch_bundle.join("encoder.onnx").exists());
     let v = run(&["bundle", "verify", scratch_bundle.to_str().unwrap()]);
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    perception_py_names_every_bad_input(dir, &scratch_bundle);
     hostile_bundles_are_refused(dir, &scratch_bundle);
     signed_bundles_verify_with_their_key_only(dir, scratch_run);
     let o = run(&[

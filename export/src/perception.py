@@ -89,9 +89,16 @@ class OnnxRuntime:
     """Runs an ONNX file with onnxruntime (CPU)."""
 
     def __init__(self, path):
-        import onnxruntime as ort
-
-        self.session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise SystemExit("perception.py: --runtime onnxruntime needs onnxruntime (pip3 install onnxruntime)")
+        if not os.path.isfile(path):
+            raise SystemExit("perception.py: %s: no such file (is --bundle a bundle?)" % path)
+        try:
+            self.session = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise SystemExit("perception.py: %s: onnxruntime cannot load it: %s" % (path, str(e).splitlines()[0]))
 
     def run(self, inputs):
         names = [o.name for o in self.session.get_outputs()]
@@ -102,9 +109,15 @@ class TensorRTRuntime:
     """Runs a serialised TensorRT engine (TensorRT 8.5 bindings API) with pycuda buffers."""
 
     def __init__(self, path):
-        import pycuda.autoinit  # noqa: F401  (creates the CUDA context)
-        import pycuda.driver as cuda
-        import tensorrt as trt
+        try:
+            import pycuda.autoinit  # noqa: F401  (creates the CUDA context)
+            import pycuda.driver as cuda
+            import tensorrt as trt
+        except ImportError as e:
+            raise SystemExit("perception.py: --runtime tensorrt needs TensorRT and pycuda (JetPack's python3-libnvinfer, "
+                             "pip3 install pycuda): %s; elsewhere use --runtime onnxruntime" % e)
+        if not os.path.isfile(path):
+            raise SystemExit("perception.py: %s: no such file (run ./build_engines.sh in the bundle first)" % path)
 
         self.cuda = cuda
         logger = trt.Logger(trt.Logger.WARNING)
@@ -136,31 +149,85 @@ class TensorRTRuntime:
 
 
 # ---------------------------------------------------------------- frames
-def read_png_rgb(path):
-    """8-bit RGB or RGBA PNG (non-interlaced) as an (H, W, 3) uint8 array."""
-    with open(path, "rb") as f:
-        data = f.read()
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise SystemExit("perception.py: %s is not a PNG" % path)
-    pos, idat, width, height, ctype = 8, b"", 0, 0, 0
+class FrameError(Exception):
+    """A frame that cannot be used: skipped and counted, never a traceback."""
+
+    def __init__(self, reason, detail):
+        super().__init__(detail)
+        self.reason, self.detail = reason, detail
+
+
+# Largest PNG side read: the inflated size is bounded by the declared one, and this bounds that.
+MAX_PNG_SIDE = 8192
+
+
+def png_chunks(data, path):
+    """(kind, body) of each chunk, lengths checked against the file."""
+    pos = 8
     while pos < len(data):
+        if pos + 12 > len(data):
+            raise FrameError("truncated PNG", "%s: truncated chunk header at byte %d" % (path, pos))
         (length,) = struct.unpack(">I", data[pos : pos + 4])
-        kind = data[pos + 4 : pos + 8]
-        body = data[pos + 8 : pos + 8 + length]
-        if kind == b"IHDR":
-            width, height, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
-            if depth != 8 or ctype not in (2, 6) or interlace:
-                raise SystemExit("perception.py: %s: only 8-bit RGB/RGBA non-interlaced PNGs" % path)
-        elif kind == b"IDAT":
-            idat += body
+        if pos + 12 + length > len(data):
+            raise FrameError("truncated PNG", "%s: chunk at byte %d declares %d bytes, %d left" % (
+                path, pos, length, len(data) - pos - 12))
+        yield data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + length]
         pos += 12 + length
-    bpp = 3 if ctype == 2 else 4
-    raw = zlib.decompress(idat)
+
+
+def png_header(kind, body, path):
+    """(width, height, bytes per pixel) from the first chunk, which must be a valid IHDR."""
+    if kind != b"IHDR" or len(body) != 13:
+        raise FrameError("no PNG header", "%s: the first chunk is not a 13-byte IHDR" % path)
+    width, height, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
+    if not (1 <= width <= MAX_PNG_SIDE and 1 <= height <= MAX_PNG_SIDE):
+        raise FrameError("PNG size", "%s: %dx%d (expected sides 1..%d)" % (path, width, height, MAX_PNG_SIDE))
+    if depth != 8 or ctype not in (2, 6) or interlace:
+        raise FrameError("PNG format", "%s: only 8-bit RGB/RGBA non-interlaced PNGs" % path)
+    return width, height, 3 if ctype == 2 else 4
+
+
+def inflate_bounded(idat, size, path):
+    """The image data inflated to exactly `size` bytes; more (a zlib bomb) or less is an error."""
+    z = zlib.decompressobj()
+    try:
+        raw = z.decompress(idat, size + 1)
+    except zlib.error as e:
+        raise FrameError("PNG data", "%s: %s" % (path, e))
+    if len(raw) != size:
+        why = "inflates beyond" if len(raw) > size else "inflates to %d bytes, short of" % len(raw)
+        raise FrameError("PNG data", "%s: image data %s its declared %d bytes" % (path, why, size))
+    return raw
+
+
+def read_png_rgb(path):
+    """8-bit RGB or RGBA PNG (non-interlaced) as an (H, W, 3) uint8 array; FrameError for a file
+    that is not one (the declared size bounds what is inflated)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_PNG_SIDE * MAX_PNG_SIDE * 4 + (1 << 20))
+    except OSError as e:
+        raise FrameError("unreadable", "%s: %s" % (path, e.strerror or e))
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise FrameError("not a PNG", "%s is not a PNG" % path)
+    chunks = png_chunks(data, path)
+    first = next(chunks, (b"", b""))
+    width, height, bpp = png_header(first[0], first[1], path)
+    idat = b"".join(body for kind, body in chunks if kind == b"IDAT")
+    stride = width * bpp
+    raw = inflate_bounded(idat, height * (stride + 1), path)
+    return unfilter(raw, width, height, bpp, path)
+
+
+def unfilter(raw, width, height, bpp, path):
+    """PNG's per-row filters undone: (H, W, 3) uint8."""
     stride = width * bpp
     out = np.zeros((height, stride), dtype=np.uint8)
     prev = np.zeros(stride, dtype=np.int32)
     for y in range(height):
         ftype = raw[y * (stride + 1)]
+        if ftype > 4:
+            raise FrameError("PNG data", "%s: row %d has filter type %d (expected 0..4)" % (path, y, ftype))
         line = np.frombuffer(raw, dtype=np.uint8, count=stride, offset=y * (stride + 1) + 1).astype(np.int32)
         if ftype == 0:
             cur = line
@@ -186,15 +253,26 @@ def read_png_rgb(path):
 
 
 def folder_frames(folder):
-    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(".png"))
+    """(name, rgb) of each PNG in `folder`, sorted by name; a PNG that cannot be read is skipped
+    and counted."""
+    try:
+        names = sorted(n for n in os.listdir(folder) if n.lower().endswith(".png"))
+    except OSError as e:
+        raise SystemExit("perception.py: --frames %s: %s" % (folder, e.strerror or e))
     if not names:
-        raise SystemExit("perception.py: no PNG files in %s" % folder)
+        raise SystemExit("perception.py: --frames %s: no PNG files" % folder)
     for n in names:
-        yield n, read_png_rgb(os.path.join(folder, n))
+        try:
+            yield n, read_png_rgb(os.path.join(folder, n))
+        except FrameError as e:
+            SKIPS.skip("frame", e.reason, e.detail)
 
 
 def camera_frames(source):
-    import cv2
+    try:
+        import cv2
+    except ImportError:
+        raise SystemExit("perception.py: --camera needs OpenCV (JetPack's python3-opencv, or pip3 install opencv-python)")
 
     cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
     if not cap.isOpened():
@@ -224,12 +302,54 @@ def area_matrix(n_in, n_out):
     return m
 
 
+def load_manifest(bundle):
+    """The bundle's manifest.json with the keys perception.py reads checked: SystemExit naming
+    the file and the key otherwise."""
+    path = os.path.join(bundle, "manifest.json")
+    try:
+        with open(path, "rb") as f:
+            m = json.loads(f.read(16 << 20))
+    except OSError as e:
+        raise SystemExit("perception.py: %s: %s (is --bundle a bundle folder?)" % (path, e.strerror or e))
+    except ValueError as e:
+        raise SystemExit("perception.py: %s: not JSON: %s" % (path, e))
+
+    def need(cond, key, expected):
+        if not cond:
+            raise SystemExit("perception.py: %s: %s: expected %s" % (path, key, expected))
+
+    need(isinstance(m, dict), "the top level", "an object")
+    for key in ("history", "stride"):
+        need(isinstance(m.get(key), int) and 1 <= m[key] <= 64, key, "an integer 1..64")
+    grid = m.get("grid")
+    need(isinstance(grid, list) and len(grid) == 2 and all(isinstance(v, int) and 1 <= v <= 64 for v in grid),
+         "grid", "[rows, cols]")
+    cam = m.get("camera")
+    need(isinstance(cam, dict) and all(isinstance(cam.get(k), int) and 1 <= cam[k] <= MAX_PNG_SIDE
+                                       for k in ("width", "height")), "camera.width/height", "pixels 1..8192")
+    pre = m.get("preprocessing")
+    need(isinstance(pre, dict) and all(isinstance(pre.get(k), list) and len(pre[k]) == 3 for k in ("mean", "std")),
+         "preprocessing.mean/std", "3 numbers each")
+    for graph in ("decoder", "encoder") if m.get("encoder") else ("decoder",):
+        g = m.get(graph)
+        ok = isinstance(g, dict) and all(
+            isinstance(g.get(k), list) and g[k] and isinstance(g[k][0], dict) and isinstance(g[k][0].get("name"), str)
+            for k in ("inputs", "outputs"))
+        ok = ok and isinstance(g["inputs"][0].get("shape"), list) and all(
+            isinstance(d, int) and 1 <= d <= 1 << 16 for d in g["inputs"][0]["shape"])
+        need(ok, graph + ".inputs/outputs", "[{name, shape}] as export writes them")
+    if not m.get("encoder"):
+        hw = pre.get("input_hw")
+        need(isinstance(hw, list) and len(hw) == 2 and all(isinstance(v, int) and 1 <= v <= MAX_PNG_SIDE for v in hw),
+             "preprocessing.input_hw", "[height, width]")
+    return m
+
+
 class Perception:
     def __init__(self, bundle, runtime):
-        with open(os.path.join(bundle, "manifest.json")) as f:
-            self.m = json.load(f)
+        self.m = load_manifest(bundle)
         m = self.m
-        self.history, self.stride = max(1, m["history"]), max(1, m["stride"])
+        self.history, self.stride = m["history"], m["stride"]
         make = {"onnxruntime": lambda name: OnnxRuntime(os.path.join(bundle, name + ".onnx")),
                 "tensorrt": lambda name: TensorRTRuntime(os.path.join(bundle, name + ".engine"))}[runtime]
         self.encoder = make("encoder") if m.get("encoder") else None
@@ -258,6 +378,12 @@ class Perception:
         return out[m["encoder"]["outputs"][0]["name"]][0]
 
     def grid(self, rgb):
+        """The grid for one frame; FrameError for a frame of another size than the bundle's
+        camera (refused, not resized: the intrinsics describe the camera's own size)."""
+        cam = self.m["camera"]
+        if rgb.shape[:2] != (cam["height"], cam["width"]):
+            raise FrameError("size", "%dx%d frame (the bundle's camera is %dx%d)" % (
+                rgb.shape[1], rgb.shape[0], cam["width"], cam["height"]))
         e = self.entry(rgb)
         span = (self.history - 1) * self.stride + 1
         if not self.ring:
@@ -319,9 +445,18 @@ def ros2_types():
     return {"Time": Time, "Header": Header, "Image": Image, "VehicleOdometry": VehicleOdometry}
 
 
+def ros_name_ok(name):
+    """An absolute ROS 2 name: /-separated tokens of letters, digits and _, none starting with a
+    digit (ROS 2's name rules)."""
+    tokens = name.split("/")
+    return (name.startswith("/") and len(name) <= 255 and len(tokens) > 1 and all(
+        t and (t[0].isalpha() or t[0] == "_") and all(c.isascii() and (c.isalnum() or c == "_") for c in t)
+        for t in tokens[1:]))
+
+
 def ros_topic(name):
     """A ROS 2 topic name as its DDS topic name."""
-    if not name.startswith("/") or "//" in name or name.endswith("/"):
+    if not ros_name_ok(name):
         raise SystemExit("perception.py: topic %r: expected an absolute ROS 2 name like /camera/image_raw" % name)
     return "rt" + name
 
@@ -564,6 +699,75 @@ def camera_mount(m):
     return mount
 
 
+# ---------------------------------------------------------------- arguments, one check each
+def cfmpc_address(text):
+    """HOST:PORT, resolved, as a socket address; ValueError saying what was expected."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError("%r: expected HOST:PORT with a port 1..65535, e.g. 127.0.0.1:47800" % text)
+    try:
+        info = socket.getaddrinfo(host.strip("[]"), int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ValueError("%r: cannot resolve %s (%s)" % (text, host, e))
+    return info[0][4]
+
+
+def unit_pose(values, what):
+    """[px, py, pz, qw, qx, qy, qz] as 7 finite floats with |q| = 1 (within 1e-3, normalised);
+    ValueError naming `what`."""
+    try:
+        v = [float(x) for x in values]
+    except ValueError:
+        raise ValueError("%s: expected 7 numbers px py pz qw qx qy qz" % what)
+    if len(v) != 7 or not all(np.isfinite(v)):
+        raise ValueError("%s: expected 7 finite numbers px py pz qw qx qy qz, got %d" % (what, len(v)))
+    n = sum(c * c for c in v[3:]) ** 0.5
+    if abs(n - 1.0) > 1e-3:
+        raise ValueError("%s: the quaternion has norm %.4f (expected 1)" % (what, n))
+    return v[:3] + [c / n for c in v[3:]]
+
+
+def read_poses(path):
+    """`name px py pz qw qx qy qz` per line (# comments, blank lines skipped); SystemExit naming
+    the file and line of a bad one."""
+    try:
+        with open(path, "rb") as f:
+            text = f.read(64 << 20).decode("utf-8", errors="replace")
+    except OSError as e:
+        raise SystemExit("perception.py: --poses %s: %s" % (path, e.strerror or e))
+    poses = {}
+    for n, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        try:
+            if len(parts) != 8:
+                raise ValueError("expected 8 fields (name px py pz qw qx qy qz), got %d" % len(parts))
+            poses[parts[0]] = unit_pose(parts[1:], "pose")
+        except ValueError as e:
+            raise SystemExit("perception.py: --poses %s:%d: %s" % (path, n, e))
+    return poses
+
+
+def check_args(p, args):
+    """Each flag's value checked before anything starts: argparse's error (exit 2) naming it."""
+    if args.poses and args.px4_odometry:
+        p.error("--poses and --px4-odometry both give camera poses: choose one")
+    if args.idle_exit is not None and not (np.isfinite(args.idle_exit) and 0 < args.idle_exit <= 86400):
+        p.error("--idle-exit %s: expected seconds in (0, 86400]" % args.idle_exit)
+    for flag, topic in (("--ros-image", args.ros_image), ("--grid-topic", args.grid_topic)):
+        if topic is not None and not ros_name_ok(topic):
+            p.error("%s %r: expected an absolute ROS 2 name like /camera/image_raw" % (flag, topic))
+    ns = args.px4_namespace.strip("/")
+    if ns and not ros_name_ok("/" + ns):
+        p.error("--px4-namespace %r: expected a ROS 2 namespace like drone1" % args.px4_namespace)
+    try:
+        args.static_pose = unit_pose(args.static_pose.split(","), "--static-pose")
+        args.cfmpc_addr = cfmpc_address(args.cfmpc) if args.cfmpc else None
+    except ValueError as e:
+        p.error(str(e) if str(e).startswith("--") else "--cfmpc " + str(e))
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bundle", default=HERE)
@@ -588,27 +792,17 @@ def main():
     p.add_argument("--static-pose", default="0,0,0,0.5,-0.5,0.5,-0.5",
                    help="px,py,pz,qw,qx,qy,qz when no --poses (default: origin, optical z along world x)")
     args = p.parse_args()
-    if args.poses and args.px4_odometry:
-        raise SystemExit("perception.py: --poses and --px4-odometry both give camera poses: choose one")
+    check_args(p, args)
+    poses = read_poses(args.poses) if args.poses else {}
+    static = args.static_pose
     perception = Perception(args.bundle, args.runtime)
-    poses = {}
-    if args.poses:
-        with open(args.poses) as f:
-            for line in f:
-                parts = line.split()
-                if len(parts) == 8:
-                    poses[parts[0]] = [float(v) for v in parts[1:]]
-    static = [float(v) for v in args.static_pose.split(",")]
     ros = Ros2() if (args.ros_image or args.px4_odometry or args.grid_topic) else None
     odometry = OdometryPoses(ros, args.px4_namespace, camera_mount(perception.m)) if args.px4_odometry else None
     grid_topic = GridPublisher(ros, args.grid_topic) if args.grid_topic else None
     clock = args.clock or ("system" if args.px4_odometry else "monotonic")
     now_ns = time.time_ns if clock == "system" else time.monotonic_ns
-    sock, addr = None, None
-    if args.cfmpc:
-        host, port = args.cfmpc.rsplit(":", 1)
-        addr = (host, int(port))
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    addr = args.cfmpc_addr
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if addr else None
     rows, cols = perception.m["grid"]
     if args.ros_image:
         frames = ros2_frames(ros, args.ros_image, args.idle_exit)
@@ -617,7 +811,11 @@ def main():
         frames = ((name, rgb, now_ns()) for name, rgb in source)
     for seq, (name, rgb, stamp) in enumerate(frames, start=1):
         t0 = time.perf_counter()
-        grid = [float(g) for g in perception.grid(rgb)]
+        try:
+            grid = [float(g) for g in perception.grid(rgb)]
+        except FrameError as e:
+            SKIPS.skip("frame", e.reason, "%s: %s" % (name, e.detail))
+            continue
         ms = (time.perf_counter() - t0) * 1e3
         if odometry is not None:
             pose = odometry.camera_at(stamp)
@@ -627,7 +825,10 @@ def main():
             SKIPS.skip("frame", "no odometry around its time",
                        "%s: no odometry around its time: grid not sent" % name)
         elif sock is not None:
-            sock.sendto(grid_datagram(seq, stamp, pose, grid, rows, cols), addr)
+            try:
+                sock.sendto(grid_datagram(seq, stamp, pose, grid, rows, cols), addr)
+            except OSError as e:
+                SKIPS.skip("grid", "send failed", "to %s:%d: %s" % (addr[0], addr[1], e.strerror or e))
         if grid_topic is not None:
             grid_topic.publish(stamp, grid, rows, cols)
         if args.print:
@@ -641,5 +842,7 @@ def main():
 if __name__ == "__main__":
     try:
         main()
+    except KeyboardInterrupt:
+        pass
     finally:
         SKIPS.report()
