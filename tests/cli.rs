@@ -1801,6 +1801,45 @@ fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
     let (_, o) = record("rec-eval", "1", "0");
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("tuning worlds"));
+    // A folder holding a file of someone else's, without a manifest: refused, left as it was.
+    let foreign = dir.path().join("rec-foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("seq-00000.mcap"), b"my own recording").unwrap();
+    let (_, o) = record("rec-foreign", "1", "1000000");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("holds seq-00000.mcap, which is not this recording's"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(foreign.join("seq-00000.mcap")).unwrap(),
+        b"my own recording"
+    );
+    // A folder another job holds (gen, a second --record): refused at once.
+    let locked = dir.path().join("rec-locked");
+    std::fs::create_dir_all(&locked).unwrap();
+    let held = depthgen_datasets::fsio::FolderLock::acquire(&locked).unwrap();
+    let (_, o) = record("rec-locked", "1", "1000000");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("another depthgen job"),
+        "{err}"
+    );
+    drop(held);
+    // An interrupted recording (its own sequences, no manifest yet) resumes to the same set.
+    let resumed = dir.path().join("rec-resumed");
+    std::fs::create_dir_all(&resumed).unwrap();
+    for (f, bytes) in sequence_files(&rec) {
+        if f.starts_with("seq-") {
+            std::fs::write(resumed.join(f), bytes).unwrap();
+        }
+    }
+    let (_, o) = record("rec-resumed", "1", "1000000");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read(rec.join("manifest.json")).unwrap(),
+        std::fs::read(resumed.join("manifest.json")).unwrap()
+    );
 
     // Read like a generated dataset.
     let o = run(&["stats", rec.to_str().unwrap()]);

@@ -372,11 +372,13 @@ fn fly_all(
         .collect()
 }
 
-/// `--record DIR`: where flights become dataset sequences, and what the set is made with.
+/// `--record DIR`: where flights become dataset sequences, and what the set is made with; the
+/// folder's lock is held for the whole run.
 struct Recording {
     dir: PathBuf,
     identity: RecordingIdentity,
     hash: String,
+    _lock: depthgen_datasets::fsio::FolderLock,
 }
 
 impl Recording {
@@ -400,7 +402,9 @@ impl Recording {
     }
 }
 
-/// The `--record` folder, checked: created, and not holding a recording of other settings.
+/// The `--record` folder, checked: created and locked (no other depthgen job writes there), and
+/// holding nothing but this recording's own files: its manifest, or (an interrupted run) its
+/// own sequences. A folder of anything else is refused, never written into.
 fn recording(
     cfg: &FlyConfig,
     args: &FlyArgs,
@@ -426,11 +430,43 @@ fn recording(
         }
     }
     std::fs::create_dir_all(dir).with_context(|| format!("creating --record {}", dir.display()))?;
+    let lock = depthgen_datasets::fsio::FolderLock::acquire(dir)
+        .with_context(|| format!("--record {}", dir.display()))?;
+    if !manifest.exists() {
+        only_own_sequences(dir, &hash, identity.total_sequences())?;
+    }
     Ok(Some(Recording {
         dir: dir.clone(),
         identity,
         hash,
+        _lock: lock,
     }))
+}
+
+/// Every file in a `--record` folder without a manifest is the lock, a temporary (replaced) or
+/// a sequence this recording wrote (its settings' hash); anything else is refused by name.
+fn only_own_sequences(dir: &Path, hash: &str, total: u32) -> anyhow::Result<()> {
+    let entries = std::fs::read_dir(dir)
+        .with_context(|| format!("--record {}: reading it", dir.display()))?;
+    for entry in entries {
+        let entry = entry.with_context(|| format!("--record {}: reading it", dir.display()))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name == depthgen_datasets::fsio::LOCK_FILE || name.ends_with(".tmp") {
+            continue;
+        }
+        let own = name.starts_with("seq-")
+            && name.ends_with(".mcap")
+            && entry.file_type().is_ok_and(|t| t.is_file())
+            && depthgen_datasets::SequenceEntry::from_file(&entry.path(), total)
+                .is_ok_and(|e| e.record.config_hash == hash);
+        if !own {
+            bail!(
+                "--record {}: holds {name}, which is not this recording's (no depthgen manifest here): choose an empty or new folder",
+                dir.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// What every flight of a run shares: settings, output folder, controller, MCAP metadata.
