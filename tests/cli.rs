@@ -1977,6 +1977,38 @@ fn a_recipe_killed_midway_resumes_to_the_same_model() {
             .contains("| round |")
     );
 
+    // A finished step whose output changed is run again, not trusted: the truncated final
+    // weights come back as the uninterrupted recipe's.
+    let weights = a.join("run/weights.safetensors");
+    let full = std::fs::read(&weights).unwrap();
+    std::fs::write(&weights, &full[..full.len() / 2]).unwrap();
+    recipe(a.parent().unwrap(), &[]);
+    assert!(
+        std::fs::read(&weights).unwrap() == full,
+        "the truncated weights were trusted"
+    );
+    // A folder that is not a recipe's, or one another job holds: refused, nothing written.
+    let not_recipe = |out: &Path, want: &str| {
+        let o = run(&[
+            "recipe",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{err}");
+        assert!(!out.join("fly.json").exists() && !out.join("data").exists());
+    };
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("notes.txt"), b"mine").unwrap();
+    not_recipe(&foreign, "holds notes.txt and is not a recipe's folder");
+    let locked = dir.path().join("locked");
+    std::fs::create_dir_all(&locked).unwrap();
+    let _held = depthgen_datasets::fsio::FolderLock::acquire(&locked).unwrap();
+    not_recipe(&locked, "another depthgen job");
+
     // Unknown keys and bad values name the key.
     std::fs::write(
         &file,

@@ -138,11 +138,26 @@ pub struct Tuning {
     pub worlds: u32,
 }
 
+/// Largest recipe file read (they are a few KB): `recipe /dev/zero` must not read forever.
+const MAX_RECIPE_BYTES: u64 = 1 << 20;
+
+fn read_bounded(path: &Path) -> anyhow::Result<String> {
+    use std::io::Read as _;
+    let mut text = String::new();
+    std::fs::File::open(path)?
+        .take(MAX_RECIPE_BYTES + 1)
+        .read_to_string(&mut text)?;
+    if text.len() as u64 > MAX_RECIPE_BYTES {
+        bail!("larger than {MAX_RECIPE_BYTES} bytes: not a recipe");
+    }
+    Ok(text)
+}
+
 impl Recipe {
     /// Reads and range-checks a recipe; errors name the file and the key.
     pub fn read(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading recipe {}", path.display()))?;
+        let text =
+            read_bounded(path).with_context(|| format!("reading recipe {}", path.display()))?;
         let recipe: Recipe =
             toml::from_str(&text).with_context(|| format!("recipe {}", path.display()))?;
         recipe
@@ -227,13 +242,19 @@ struct Step {
     run_dir: Option<PathBuf>,
 }
 
-/// What a finished step leaves in `DIR/steps/`.
+/// What a finished step leaves in `DIR/steps/`: with its output's hash, so a rerun skips it
+/// only while the output is the file the step wrote.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct StepRecord {
     name: String,
     argv: Vec<String>,
     seconds: f64,
+    output_sha256: String,
 }
+
+/// `DIR/recipe.json`: marks DIR as a recipe's folder (a rerun resumes in it; any other non-empty
+/// folder is refused) and records what made it.
+const RECIPE_MARK: &str = "recipe.json";
 
 /// The recipe's worlds for `seed`: round k records on `(k + 1) * 1000000 + seed`, the tuning
 /// flights on `1000000 + seed`; the evaluation worlds (seed 0 ..) are never flown.
@@ -656,7 +677,8 @@ fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRe
     if let Ok(bytes) = std::fs::read(&record_path)
         && let Ok(record) = serde_json::from_slice::<StepRecord>(&bytes)
         && record.argv == step.argv
-        && step.output.exists()
+        && depthgen_datasets::fsio::sha256_file(&step.output)
+            .is_ok_and(|h| h == record.output_sha256)
     {
         return Ok(record);
     }
@@ -676,7 +698,7 @@ fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRe
     let started = Instant::now();
     let cli = super::Cli::try_parse_from(&argv)
         .with_context(|| format!("step {}: {}", step.name, argv.join(" ")))?;
-    super::run(cli).with_context(|| format!("step {} ({})", step.name, argv.join(" ")))?;
+    super::run(cli).map_err(|e| step_failed(step, &argv, e))?;
     if !step.output.exists() {
         bail!(
             "step {}: finished without {}",
@@ -688,9 +710,63 @@ fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRe
         name: step.name.clone(),
         argv: step.argv.clone(),
         seconds: started.elapsed().as_secs_f64(),
+        output_sha256: depthgen_datasets::fsio::sha256_file(&step.output)?,
     };
     write_atomic(&record_path, &serde_json::to_vec_pretty(&record)?)?;
     Ok(record)
+}
+
+/// A step's error in the recipe's terms: the step's own message names the step command's flags
+/// (`--resume`, `--force`), which the recipe passes itself or does not have.
+fn step_failed(step: &Step, argv: &[String], e: anyhow::Error) -> anyhow::Error {
+    let folder = step.output.parent().map_or_else(
+        || step.output.display().to_string(),
+        |p| p.display().to_string(),
+    );
+    anyhow::anyhow!(
+        "step {} ({}) stopped: {e:#}\n(in a recipe: the recipe resumes training by itself and has no --force; remove {folder} to redo this step, or run the recipe into a new --out)",
+        step.name,
+        argv.join(" ")
+    )
+}
+
+/// DIR, created and locked for the whole run, and its own: empty, new, or marked by an earlier
+/// run of a recipe ([`RECIPE_MARK`]); the mark is (re)written with this run's recipe and seed.
+fn claim_out(
+    args: &RecipeArgs,
+    recipe: &Recipe,
+) -> anyhow::Result<depthgen_datasets::fsio::FolderLock> {
+    let out = &args.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating --out {}", out.display()))?;
+    let lock = depthgen_datasets::fsio::FolderLock::acquire(out)
+        .with_context(|| format!("--out {}", out.display()))?;
+    let mark = out.join(RECIPE_MARK);
+    let marked = std::fs::read(&mark)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .is_some_and(|v| v["recorded_by"] == "depthgen recipe");
+    if !marked {
+        let foreign = std::fs::read_dir(out)
+            .with_context(|| format!("reading --out {}", out.display()))?
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .find(|n| n != depthgen_datasets::fsio::LOCK_FILE);
+        if let Some(name) = foreign {
+            bail!(
+                "--out {}: holds {name} and is not a recipe's folder (no {RECIPE_MARK}): choose an empty or new folder",
+                out.display()
+            );
+        }
+    }
+    let record = serde_json::json!({
+        "recorded_by": "depthgen recipe",
+        "recipe": args.file.display().to_string(),
+        "recipe_settings": recipe,
+        "seed": args.seed,
+        "version": env!("CARGO_PKG_VERSION"),
+    });
+    write_atomic(&mark, &serde_json::to_vec_pretty(&record)?)?;
+    Ok(lock)
 }
 
 pub fn run(args: &RecipeArgs) -> anyhow::Result<()> {
@@ -702,6 +778,7 @@ pub fn run(args: &RecipeArgs) -> anyhow::Result<()> {
         );
     }
     let steps = plan(&recipe, args)?;
+    let _lock = claim_out(args, &recipe)?;
     let steps_dir = args.out.join("steps");
     std::fs::create_dir_all(&steps_dir)
         .with_context(|| format!("creating {}", steps_dir.display()))?;

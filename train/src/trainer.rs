@@ -720,6 +720,11 @@ pub fn train(
             val_loss,
         });
     }
+    // A finished run resumed: its files are written again from the checkpoint (the same
+    // bytes), so a damaged weights.safetensors is repaired, never left as it is.
+    if start_epoch >= cfg.epochs && start_epoch > 0 {
+        save_checkpoint(run_dir, &run_config, &model, &adamw, start_epoch, &history)?;
+    }
     Ok(TrainReport {
         run_dir: run_dir.to_path_buf(),
         epochs_done: history.len(),
