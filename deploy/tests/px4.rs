@@ -1168,7 +1168,11 @@ fn perception_reads_ros2_images_and_px4_odometry_and_publishes_the_grid() {
     let t0_ns = 1_700_000_000_000_000_000u64;
     assert_eq!(
         v["after_bad_stamps"],
-        serde_json::json!([t0_ns + 150_000_000, t0_ns + 150_000_001, t0_ns + 150_000_002]),
+        serde_json::json!([
+            t0_ns + 150_000_000,
+            t0_ns + 150_000_001,
+            t0_ns + 150_000_002
+        ]),
         "the good frame after each bad stamp"
     );
     let skips = &v["frame_skips"];
@@ -1305,6 +1309,12 @@ fn bad_px4_settings_are_refused_naming_the_key() {
             "px4.command_tries = 0: expected 1..=60",
         ),
         (r#"{"px4": {"heartbeat": 20}}"#, "unknown field `heartbeat`"),
+        (r#"{"px4": []}"#, "px4: expected a JSON object of settings"),
+        (
+            r#"{"nmpc": {"collision": []}}"#,
+            "nmpc.collision: expected a JSON object",
+        ),
+        (r#"{"clearance_merge_m": 1e-19}"#, "clearance_merge_m"),
         (r#"{"reference_yaw": "north"}"#, "unknown variant `north`"),
     ] {
         let path = dir.path().join("c.json");
@@ -1346,6 +1356,12 @@ fn bad_px4_settings_are_refused_naming_the_key() {
         .output()
         .unwrap();
     assert!(!o.status.success(), "--arm without --px4");
+    let o = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
+        .args(["--listen", "127.0.0.1:0", "--mission-speed", "2"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--px4"), "{err}");
     let o = Command::new(env!("CARGO_BIN_EXE_cfmpc"))
         .args([
             "--listen",

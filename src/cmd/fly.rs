@@ -135,12 +135,14 @@ pub struct FlyArgs {
     /// The cfmpc binary for --controller cfmpc/px4 [default: `cfmpc` beside this executable].
     #[arg(long)]
     cfmpc: Option<PathBuf>,
-    /// --controller px4: the PX4 release whose topics cfmpc and the simulated PX4 speak.
-    #[arg(long, default_value = "1.16")]
-    px4_release: depthgen_deploy::px4::Release,
-    /// --controller px4: what cfmpc sends (thrust-torque or motors; rates needs PX4's rate loop).
-    #[arg(long, default_value = "thrust-torque")]
-    px4_command: depthgen_deploy::px4::bridge::CommandMode,
+    /// --controller px4: the PX4 release whose topics cfmpc and the simulated PX4 speak
+    /// [default: 1.16].
+    #[arg(long)]
+    px4_release: Option<depthgen_deploy::px4::Release>,
+    /// --controller px4: what cfmpc sends (thrust-torque or motors; rates needs PX4's rate loop)
+    /// [default: thrust-torque].
+    #[arg(long)]
+    px4_command: Option<depthgen_deploy::px4::bridge::CommandMode>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -165,8 +167,11 @@ fn controller_choice(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result
             "--controller {name} takes grids over the protocol: --perception depth runs in process only"
         );
     }
+    let px4_command = args
+        .px4_command
+        .unwrap_or(depthgen_deploy::px4::bridge::CommandMode::ThrustTorque);
     if args.controller == ControllerArg::Px4
-        && args.px4_command == depthgen_deploy::px4::bridge::CommandMode::Rates
+        && px4_command == depthgen_deploy::px4::bridge::CommandMode::Rates
     {
         bail!(
             "--px4-command rates: the simulator has no PX4 rate controller; use thrust-torque or motors"
@@ -187,8 +192,10 @@ fn controller_choice(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result
     if args.controller == ControllerArg::Px4 {
         return Ok(ControllerChoice::Px4 {
             binary,
-            release: args.px4_release,
-            command: args.px4_command,
+            release: args
+                .px4_release
+                .unwrap_or(depthgen_deploy::px4::Release::V1_16),
+            command: px4_command,
         });
     }
     Ok(ControllerChoice::Cfmpc { binary })
@@ -564,8 +571,40 @@ fn progress(total: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
+/// A setting that only a `run:` mode reads, given without one: refused rather than ignored.
+fn no_effect_without_a_model(args: &FlyArgs, what: &str) -> anyhow::Result<()> {
+    if flown_modes(args)
+        .iter()
+        .any(|m| matches!(m, PerceptionMode::Run(_)))
+    {
+        return Ok(());
+    }
+    bail!(
+        "{what} reads a model's bin distribution: it has no effect without a run: mode (--perception run:DIR or --compare ...,run:DIR)"
+    )
+}
+
+/// Flags of the PX4 controller given with another controller: refused rather than ignored.
+fn px4_flags_need_px4(args: &FlyArgs) -> anyhow::Result<()> {
+    if args.controller != ControllerArg::Px4 {
+        for (flag, given) in [
+            ("--px4-release", args.px4_release.is_some()),
+            ("--px4-command", args.px4_command.is_some()),
+        ] {
+            if given {
+                bail!("{flag} has no effect without --controller px4");
+            }
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
     let cfg = fly_config(args)?;
+    if args.grid_quantile.is_some() {
+        no_effect_without_a_model(args, "--grid-quantile")?;
+    }
+    px4_flags_need_px4(args)?;
     if let Some(sweep) = &args.sweep {
         return run_sweep(&cfg, args, sweep);
     }
@@ -624,12 +663,15 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
         "speed" => "m/s",
         _ => bail!("--curve: unknown key '{key}' (expected spacing or speed)"),
     };
-    let mut configs = Vec::new();
+    let mut configs: Vec<(f64, FlyConfig)> = Vec::new();
     for v in values.split(',') {
         let value: f64 = v
             .trim()
             .parse()
             .map_err(|_| anyhow::anyhow!("--curve {key}: '{v}' is not a number"))?;
+        if configs.iter().any(|(seen, _)| *seen == value) {
+            bail!("--curve {key}: {value} is listed twice");
+        }
         let mut c = cfg.clone();
         if key == "spacing" {
             c.forest.spacing_m = value;
@@ -698,7 +740,17 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .as_ref()
         .and_then(|c| c.first().cloned())
         .unwrap_or_else(|| args.perception.clone());
-    let tuning_seed = args.seed.wrapping_add(1_000_000);
+    // Never wrapped: seed + 1000000 past u64::MAX would land on the evaluation worlds.
+    let tuning_seed = args.seed.checked_add(1_000_000).with_context(|| {
+        format!(
+            "--seed {}: expected at most {} with --sweep (its tuning worlds are seed + 1000000)",
+            args.seed,
+            u64::MAX - 1_000_000
+        )
+    })?;
+    if key == "quantile" {
+        no_effect_without_a_model(args, "--sweep quantile=")?;
+    }
     // Every value is checked before the first flight.
     let configs = values
         .iter()

@@ -135,3 +135,46 @@ fn counts_of_zero_unknown_sequences_and_merged_grids_are_errors() {
     let o = train(&["--epochs", "1", "--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// fly: values that wrap, saturate, overflow or have no effect are refused before any flight,
+/// naming the flag or key.
+#[test]
+fn fly_refuses_values_that_wrap_saturate_or_do_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("f");
+    let o = out.to_str().unwrap();
+    for (extra, want) in [
+        (
+            &["--seed", "18446744073708551616", "--sweep", "qc=1"][..],
+            "--seed 18446744073708551616: expected at most",
+        ),
+        (&["--clearance-merge", "1e-19"][..], "clearance_merge_m"),
+        (&["--sweep", "qc=1e300"][..], "collision.weight = 1e300"),
+        (&["--qc", "1e300"][..], "collision.weight = 1e300"),
+        (
+            &["--grid-quantile", "0.2"][..],
+            "--grid-quantile reads a model's bin distribution",
+        ),
+        (
+            &["--sweep", "quantile=0.2"][..],
+            "--sweep quantile= reads a model's",
+        ),
+        (
+            &["--px4-release", "1.15"][..],
+            "--px4-release has no effect without --controller px4",
+        ),
+        (
+            &["--px4-command", "motors"][..],
+            "--px4-command has no effect",
+        ),
+        (
+            &["--curve", "spacing=2,2"][..],
+            "--curve spacing: 2 is listed twice",
+        ),
+    ] {
+        let mut args = vec!["fly", "--out", o, "--worlds", "1", "--quiet"];
+        args.extend_from_slice(extra);
+        assert_refused(&run(&args), &[want]);
+        assert!(!out.join("flights.json").exists(), "{extra:?} flew");
+    }
+}

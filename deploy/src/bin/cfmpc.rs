@@ -68,7 +68,7 @@ struct Args {
     #[arg(long, value_name = "TOPIC", requires = "px4")]
     mission_topic: Option<String>,
     /// The mission's speed, m/s (0.1..=20).
-    #[arg(long, default_value_t = 1.0, value_parser = mission_speed)]
+    #[arg(long, default_value_t = 1.0, value_parser = mission_speed, requires = "px4")]
     mission_speed: f64,
     /// Hold at the start this long before the mission flies, s (0..=600).
     #[arg(long, default_value_t = 2.0, value_parser = mission_hold, requires = "mission_to")]
@@ -117,16 +117,61 @@ fn load_config(args: &Args) -> Result<ControllerConfig, String> {
     let Some(path) = &args.config else {
         return Ok(ControllerConfig::default());
     };
-    let text =
-        std::fs::read_to_string(path).map_err(|e| format!("--config {}: {e}", path.display()))?;
+    let text = read_bounded(path).map_err(|e| format!("--config {}: {e}", path.display()))?;
     let not_config = |e: String| format!("--config {}: not a cfmpc config: {e}", path.display());
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| not_config(e.to_string()))?;
-    // serde reads a struct from an array too: `[]` would be every default, silently.
-    if !value.is_object() {
-        return Err(not_config("expected a JSON object of settings".into()));
-    }
+    // serde reads a struct from an array too: `[]` (or `"px4": []`) would be every default,
+    // silently. Every section the defaults hold as an object must be one.
+    let defaults = serde_json::to_value(ControllerConfig {
+        px4: Some(Default::default()),
+        ..ControllerConfig::default()
+    })
+    .map_err(|e| not_config(e.to_string()))?;
+    sections_are_objects(&value, &defaults, "").map_err(not_config)?;
     serde_json::from_value(value).map_err(|e| not_config(e.to_string()))
+}
+
+/// A config file, read up to 16 MiB (`--config /dev/zero` must not read forever).
+fn read_bounded(path: &std::path::Path) -> Result<String, String> {
+    use std::io::Read as _;
+    const MAX: u64 = 16 << 20;
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX + 1).read_to_string(&mut text))
+        .map_err(|e| e.to_string())?;
+    if text.len() as u64 > MAX {
+        return Err(format!("larger than {MAX} bytes: not a config"));
+    }
+    Ok(text)
+}
+
+/// `value` is an object wherever `defaults` is one, recursively; the error names the key.
+fn sections_are_objects(
+    value: &serde_json::Value,
+    defaults: &serde_json::Value,
+    path: &str,
+) -> Result<(), String> {
+    let (Some(fields), Some(known)) = (value.as_object(), defaults.as_object()) else {
+        // null: an optional section left out.
+        return if defaults.is_object() && !value.is_object() && !value.is_null() {
+            let key = if path.is_empty() { "the file" } else { path };
+            Err(format!("{key}: expected a JSON object of settings"))
+        } else {
+            Ok(())
+        };
+    };
+    for (key, v) in fields {
+        if let Some(d) = known.get(key) {
+            let sub = if path.is_empty() {
+                key.clone()
+            } else {
+                format!("{path}.{key}")
+            };
+            sections_are_objects(v, d, &sub)?;
+        }
+    }
+    Ok(())
 }
 
 /// Median, 99th percentile and maximum of solve times (µs).

@@ -109,6 +109,9 @@ impl Default for CollisionCost {
 /// The default Q_c, chosen by `depthgen fly --sweep` on the tuning worlds (README "fly").
 pub const TUNED_COLLISION_WEIGHT: f64 = 1e4;
 
+/// Largest collision weight Q_c accepted.
+pub const MAX_COLLISION_WEIGHT: f64 = 1e9;
+
 /// The default Q_v of the view residual, chosen by `depthgen fly --sweep qv=...` on 24 tuning
 /// worlds at 2 m spacing (0: 6 successes, 1e2: 9, 1e3: 12, 3e3: 15, 1e4: 13, 3e4: 9) and at
 /// 2.5 m (0: 23, 3e2: 23, 1e3: 24, 3e3: 19): the most successes over both (README "fly").
@@ -833,8 +836,13 @@ fn validate_collision(c: &CollisionCost) -> Result<(), NmpcError> {
     if let Err(e) = c.model.validate() {
         return bad(format!("collision.model.{e}"));
     }
-    if !(c.weight >= 0.0 && c.weight.is_finite()) {
-        return bad(format!("collision.weight = {}: expected >= 0", c.weight));
+    // Beyond 1e9 (1e5 times the tuned weight) the collision term's Hessian swamps every other
+    // term by more than the QP's precision.
+    if !(0.0..=MAX_COLLISION_WEIGHT).contains(&c.weight) {
+        return bad(format!(
+            "collision.weight = {:e}: expected 0..={MAX_COLLISION_WEIGHT:e}",
+            c.weight
+        ));
     }
     let sm = &c.smoothing;
     // The scales soften metres of depth and corridor and m/s of speed: beyond 10 the collision

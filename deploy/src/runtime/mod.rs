@@ -474,6 +474,14 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
     for (key, value, lo, hi, expected) in ranges {
         require(within(value, lo, hi), key, value, expected)?;
     }
+    // Below 1 cm a patch's voxel index (position / side) nears i64's range and saturates.
+    let merge = cfg.clearance_merge_m;
+    require(
+        merge == 0.0 || merge >= 0.01,
+        "clearance_merge_m",
+        merge,
+        "0 (unmerged) or 0.01..=2 m",
+    )?;
     if let Err((field, value, expected)) = cfg.escape.check() {
         return Err(ControllerError::Input(format!(
             "escape.{field} = {value}: expected {expected}"

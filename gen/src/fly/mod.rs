@@ -303,11 +303,14 @@ impl FlyConfig {
             self.clearance_memory_s,
             "0..=10 s",
         )?;
+        // Below 1 cm the voxel index of a patch (its position / side) nears i64's range and
+        // saturates: distinct patches would collapse into one box.
+        let merge = self.clearance_merge_m;
         require(
-            (0.0..=2.0).contains(&self.clearance_merge_m),
+            merge == 0.0 || (0.01..=2.0).contains(&merge),
             "clearance_merge_m",
-            self.clearance_merge_m,
-            "0..=2 m (0 = unmerged)",
+            merge,
+            "0 (unmerged) or 0.01..=2 m",
         )?;
         let slack = self.reference_lateral_slack_m;
         require(
