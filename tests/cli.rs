@@ -1502,6 +1502,56 @@ fn signed_bundles_verify_with_their_key_only(dir: &Path, run_dir: &Path) {
         },
     );
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("not signed"));
+    // Bytes appended to the signature (a text line, 10 MB of zeros), or a signature that is a
+    // link or a folder: refused by name, never verified from its first bytes.
+    let sig = "manifest.json.minisig";
+    let cases: [(&str, &dyn Fn(&Path), &str); 4] = [
+        (
+            "sig-line",
+            &|b| {
+                let mut t = std::fs::read(b.join(sig)).unwrap();
+                t.extend_from_slice(b"appended line\n");
+                std::fs::write(b.join(sig), t).unwrap();
+            },
+            "expected 4, nothing appended",
+        ),
+        (
+            "sig-zeros",
+            &|b| {
+                let mut t = std::fs::read(b.join(sig)).unwrap();
+                t.resize(t.len() + (10 << 20), 0);
+                std::fs::write(b.join(sig), t).unwrap();
+            },
+            "larger than 4096 bytes",
+        ),
+        (
+            "sig-link",
+            &|b| {
+                std::fs::rename(b.join(sig), b.join("real.minisig")).unwrap();
+                std::os::unix::fs::symlink(b.join("real.minisig"), b.join(sig)).unwrap();
+            },
+            "not a regular file",
+        ),
+        (
+            "sig-folder",
+            &|b| {
+                std::fs::remove_file(b.join(sig)).unwrap();
+                std::fs::create_dir(b.join(sig)).unwrap();
+            },
+            "not a regular file",
+        ),
+    ];
+    for (name, change, want) in cases {
+        let o = verify_changed(
+            dir,
+            &signed,
+            name,
+            &["--key", public.to_str().unwrap()],
+            change,
+        );
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{name}: {err}");
+    }
     // A secret key that is not one: refused before any bundle is written.
     let bad = dir.join("bundle-bad-key");
     let o = export_signed(&bad, &public);

@@ -29,14 +29,48 @@ fn error(path: &Path, message: impl Into<String>) -> ExportError {
     }
 }
 
+/// A key or signature file: a regular file (not a link, FIFO or folder) of at most
+/// [`MAX_KEY_BYTES`]; a longer one is refused, never read in part.
 fn read_small(path: &Path, what: &str) -> Result<String, ExportError> {
     use std::io::Read as _;
+    let meta = path
+        .symlink_metadata()
+        .map_err(|e| error(path, format!("{what}: {e}")))?;
+    if !meta.is_file() {
+        return Err(error(
+            path,
+            format!("{what}: not a regular file (a link, FIFO or folder)"),
+        ));
+    }
     let file = std::fs::File::open(path).map_err(|e| error(path, format!("{what}: {e}")))?;
     let mut text = String::new();
-    file.take(MAX_KEY_BYTES)
+    file.take(MAX_KEY_BYTES + 1)
         .read_to_string(&mut text)
         .map_err(|e| error(path, format!("{what}: not text: {e}")))?;
+    if text.len() as u64 > MAX_KEY_BYTES {
+        return Err(error(
+            path,
+            format!("{what}: larger than {MAX_KEY_BYTES} bytes: not a minisign file"),
+        ));
+    }
     Ok(text)
+}
+
+/// A signature file holds minisign's four lines (untrusted comment, signature, trusted comment,
+/// global signature) and nothing after them: bytes appended to a signature are refused.
+fn exact_signature(text: &str, path: &Path) -> Result<(), ExportError> {
+    let lines: Vec<&str> = text.trim_end_matches('\n').split('\n').collect();
+    if lines.len() == 4 && !text.trim_end_matches('\n').contains('\0') {
+        Ok(())
+    } else {
+        Err(error(
+            path,
+            format!(
+                "not a minisign signature: {} lines (expected 4, nothing appended)",
+                lines.len()
+            ),
+        ))
+    }
 }
 
 /// Writes a new key pair into `dir` (`depthgen.key`, mode 0600, and `depthgen.pub`); refuses to
@@ -135,7 +169,9 @@ pub enum SignatureCheck {
 /// missing or bad signature is an error naming the file.
 pub fn check_signature(bundle: &Path, key: Option<&Path>) -> Result<SignatureCheck, ExportError> {
     let sig_path = bundle.join(SIGNATURE_FILE);
-    let present = sig_path.symlink_metadata().is_ok_and(|m| m.is_file());
+    // Anything at the name counts as present: a link, FIFO or folder there is refused by
+    // read_small, not taken for "unsigned".
+    let present = sig_path.symlink_metadata().is_ok();
     let Some(key) = key else {
         return Ok(if present {
             SignatureCheck::Unchecked
@@ -158,7 +194,9 @@ pub fn check_signature(bundle: &Path, key: Option<&Path>) -> Result<SignatureChe
                 format!("--key: not a depthgen/minisign public key: {e}"),
             )
         })?;
-    let signature = SignatureBox::from_string(&read_small(&sig_path, "signature")?)
+    let sig_text = read_small(&sig_path, "signature")?;
+    exact_signature(&sig_text, &sig_path)?;
+    let signature = SignatureBox::from_string(&sig_text)
         .map_err(|e| error(&sig_path, format!("not a minisign signature: {e}")))?;
     let manifest_path = bundle.join("manifest.json");
     let manifest =
