@@ -1187,6 +1187,28 @@ fn export_and_verify_bundles(dir: &Path, cached_run: &Path, scratch_run: &Path) 
     assert_eq!(f["perception"], perception.as_str());
     let from_run = std::fs::read_to_string(dir.join("flights/flights.json")).unwrap();
     let r: serde_json::Value = serde_json::from_str(from_run.lines().next().unwrap()).unwrap();
+    // A bundle whose decoder changed after export does not fly.
+    let changed = dir.join("bundle-changed");
+    for entry in walk(&scratch_bundle) {
+        let target = changed.join(entry.strip_prefix(&scratch_bundle).unwrap());
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::fs::copy(&entry, &target).unwrap();
+    }
+    let mut decoder = std::fs::read(changed.join("decoder.onnx")).unwrap();
+    let last = decoder.len() - 1;
+    decoder[last] ^= 1;
+    std::fs::write(changed.join("decoder.onnx"), decoder).unwrap();
+    let o = fly_one_world(
+        &dir.join("flights-changed"),
+        &cfg,
+        &format!("run:{}", changed.display()),
+        &[],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("decoder.onnx") && err.contains("file changed"),
+        "{err}"
+    );
     // A cached-encoder run flies too, as a bundle whose encoder takes normalised frames of any
     // camera (the bundle resizes them as the feature cache did).
     let cached_bundle = dir.join("bundle-normalized");

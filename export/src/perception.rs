@@ -31,12 +31,27 @@ impl BundlePerception {
     /// Loads the bundle in `dir` (its manifest and graphs; run `bundle verify` for the hashes).
     pub fn load(dir: &Path) -> Result<Self, ExportError> {
         let manifest = read_manifest(dir)?;
+        // Each graph must be the file the manifest lists (its SHA-256): a bundle changed after
+        // export does not fly.
         let read = |file: &str| {
             let path = dir.join(file);
-            std::fs::read(&path).map_err(|e| ExportError::File {
+            let error = |message: String| ExportError::File {
                 path: path.display().to_string(),
-                message: e.to_string(),
-            })
+                message,
+            };
+            let bytes = std::fs::read(&path).map_err(|e| error(e.to_string()))?;
+            let listed = manifest
+                .files
+                .get(file)
+                .ok_or_else(|| error("not listed in the bundle's manifest.json".into()))?;
+            let sha = depthgen_datasets::fsio::sha256_hex(&bytes);
+            if sha != listed.sha256 {
+                return Err(error(format!(
+                    "sha256 {sha}, the manifest says {} (file changed after export: `depthgen bundle verify` says more)",
+                    listed.sha256
+                )));
+            }
+            Ok(bytes)
         };
         let encoder = match &manifest.encoder {
             Some(e) => Some(OnnxModel::load(&read(&e.file)?, &e.file)?),
