@@ -2248,6 +2248,15 @@ fn fly_through_px4_over_dds_agrees_with_the_in_process_controller() {
             );
         }
     }
+    // PX4 returns only the motor command: c is reported as not carried, never as 0.
+    let summary = std::fs::read_to_string(dir.path().join("tt/summary.md")).unwrap();
+    assert!(
+        summary.contains("n/a (the PX4 link does not carry c)"),
+        "{summary}"
+    );
+    let flights = std::fs::read_to_string(dir.path().join("tt/flights.json")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(flights.lines().next().unwrap()).unwrap();
+    assert!(first["max_c"].is_null(), "{first}");
     let o = run(&[
         "fly",
         "--out",

@@ -241,6 +241,12 @@ impl ControlLink {
         }
     }
 
+    /// Whether the commands carry the controller's collision probability c (PX4 returns only
+    /// the motor command).
+    pub(super) fn carries_c(&self) -> bool {
+        !matches!(self, ControlLink::Px4 { .. })
+    }
+
     /// The solver, where it runs in this process (its plan goes into the flight's MCAP).
     pub(super) fn nmpc(&self) -> Option<&Nmpc> {
         match self {

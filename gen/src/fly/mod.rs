@@ -419,8 +419,10 @@ pub struct FlightResult {
     /// Smallest distance from the body centre to any surface (world geometry), m; contact
     /// happens below about the drone's radius, 0.3 m.
     pub min_clearance_m: f64,
-    pub mean_c: f64,
-    pub max_c: f64,
+    /// The controller's collision probability c over the control steps; `None` where the link
+    /// does not carry it (`--controller px4`: PX4 returns only the motor command).
+    pub mean_c: Option<f64>,
+    pub max_c: Option<f64>,
     /// Frames whose oracle grid put an obstacle in the corridor nearer than the exact depth
     /// (grid-based distance short of the exact one), and by how much on average, m.
     pub grid_short_frames: u32,

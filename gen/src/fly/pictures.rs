@@ -60,7 +60,7 @@ fn top_down(
     result: &FlightResult,
 ) -> MapChart {
     let title = format!(
-        "world {} ({}), {}: {:?} after {:.1} s, path {:.1} m, min clearance {:.2} m, max c {:.2}",
+        "world {} ({}), {}: {:?} after {:.1} s, path {:.1} m, min clearance {:.2} m, max c {}",
         result.world,
         world.family.name(),
         result.perception,
@@ -68,7 +68,9 @@ fn top_down(
         result.time_s,
         result.path_length_m,
         result.min_clearance_m,
-        result.max_c
+        result
+            .max_c
+            .map_or_else(|| "n/a".to_string(), |c| format!("{c:.2}"))
     );
     let mut map = crate::inspect::obstacle_map(world, title);
     map.paths.push(plot::Series::dashed(

@@ -182,7 +182,9 @@ impl Pilot {
             time_ns,
             state,
             reference.0,
-            f64::from(cmd.collision_probability),
+            self.link
+                .carries_c()
+                .then_some(f64::from(cmd.collision_probability)),
             sample_path,
         );
         let attitude =

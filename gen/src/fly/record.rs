@@ -18,6 +18,8 @@ pub(super) struct FlightLog {
     c_sum: f64,
     c_n: u64,
     c_max: f64,
+    /// A control step whose c the link did not carry.
+    c_unknown: bool,
     last_p: [f64; 3],
 }
 
@@ -33,6 +35,7 @@ impl FlightLog {
             c_sum: 0.0,
             c_n: 0,
             c_max: 0.0,
+            c_unknown: false,
             last_p: start,
         }
     }
@@ -42,19 +45,25 @@ impl FlightLog {
         self.min_clearance_m = self.min_clearance_m.min(sdf_m);
     }
 
-    /// One control step's c, speed and path; every other step also a picture sample.
+    /// One control step's c (`None`: the link does not carry it), speed and path; every other
+    /// step also a picture sample.
     pub(super) fn control_step(
         &mut self,
         time_ns: u64,
         state: &BodyState,
         p_ref: [f64; 3],
-        c: f64,
+        c: Option<f64>,
         sample: bool,
     ) {
         let p: [f64; 3] = state.p.into();
-        self.c_sum += c;
-        self.c_n += 1;
-        self.c_max = self.c_max.max(c);
+        match c {
+            Some(c) => {
+                self.c_sum += c;
+                self.c_n += 1;
+                self.c_max = self.c_max.max(c);
+            }
+            None => self.c_unknown = true,
+        }
         let speed = state.v.norm();
         self.max_speed = self.max_speed.max(speed);
         self.speed_sum += speed;
@@ -66,7 +75,13 @@ impl FlightLog {
         self.last_p = p;
         if sample {
             let t = time_ns as f64 * 1e-9;
-            self.path.push(PathSample { t, p, p_ref, c });
+            // Without c (PX4) the path is drawn at c = 0; the title says n/a.
+            self.path.push(PathSample {
+                t,
+                p,
+                p_ref,
+                c: c.unwrap_or(0.0),
+            });
         }
     }
 
@@ -89,8 +104,8 @@ impl FlightLog {
             mean_speed_mps: mean(self.speed_sum, self.speed_n),
             max_speed_mps: self.max_speed,
             min_clearance_m: self.min_clearance_m,
-            mean_c: mean(self.c_sum, self.c_n),
-            max_c: self.c_max,
+            mean_c: (!self.c_unknown).then(|| mean(self.c_sum, self.c_n)),
+            max_c: (!self.c_unknown).then_some(self.c_max),
             grid_short_frames: grid.short_frames,
             grid_frames: grid.frames,
             grid_short_mean_m: grid.short_mean_m(),
@@ -202,10 +217,10 @@ mod tests {
             w: Vector3::zeros(),
         };
         log.clearance(2.0);
-        log.control_step(0, &state(3.0, 1.0), [0.0; 3], 0.2, true);
+        log.control_step(0, &state(3.0, 1.0), [0.0; 3], Some(0.2), true);
         log.clearance(0.5);
-        log.control_step(10_000_000, &state(3.0, 3.0), [0.0; 3], 0.4, false);
-        log.control_step(20_000_000, &state(7.0, 2.0), [0.0; 3], 0.0, true);
+        log.control_step(10_000_000, &state(3.0, 3.0), [0.0; 3], Some(0.4), false);
+        log.control_step(20_000_000, &state(7.0, 2.0), [0.0; 3], Some(0.0), true);
         let verdict = Verdict {
             world: 3,
             world_seed: 9,
@@ -223,8 +238,8 @@ mod tests {
         assert_eq!(r.path_length_m, 7.0);
         assert_eq!(r.mean_speed_mps, 2.0);
         assert_eq!(r.max_speed_mps, 3.0);
-        assert!((r.mean_c - 0.2).abs() < 1e-12);
-        assert_eq!(r.max_c, 0.4);
+        assert!((r.mean_c.unwrap() - 0.2).abs() < 1e-12);
+        assert_eq!(r.max_c, Some(0.4));
         assert_eq!(r.min_clearance_m, 0.5);
         assert_eq!((r.grid_frames, r.grid_short_frames), (4, 2));
         assert_eq!(r.grid_short_mean_m, 0.25);

@@ -54,8 +54,9 @@ pub fn mode_summary(mode: &str, flights: &[&FlightResult]) -> serde_json::Value 
         "mean_speed_mps": mean(&|f| f.mean_speed_mps),
         "max_speed_mps": flights.iter().map(|f| f.max_speed_mps).fold(0.0, f64::max),
         "mean_min_clearance_m": mean(&|f| f.min_clearance_m),
-        "mean_c": mean(&|f| f.mean_c),
-        "max_c": flights.iter().map(|f| f.max_c).fold(0.0, f64::max),
+        // null where a flight's link did not carry c (PX4): never a 0 that looks measured.
+        "mean_c": flights.iter().map(|f| f.mean_c).sum::<Option<f64>>().map(|s| s / n.max(1) as f64),
+        "max_c": flights.iter().map(|f| f.max_c).try_fold(0.0, |m: f64, c| c.map(|c| m.max(c))),
         "oracle_grid_short_of_exact": { "frames": short, "of": frames, "mean_shortfall_m": short_m },
     });
     if let Some(risk) = learned_grid_risk(flights) {
@@ -203,7 +204,7 @@ fn summary_title(cfg: &FlyConfig, (seed, worlds): (u64, u32)) -> String {
 fn summary_row(m: &serde_json::Value) -> String {
     let g = &m["oracle_grid_short_of_exact"];
     format!(
-        "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {}/{} frames, {:.2} m |\n",
+        "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {} | {}/{} frames, {:.2} m |\n",
         m["perception"].as_str().unwrap_or(""),
         rate_cell(m, "success"),
         rate_cell(m, "collision"),
@@ -211,7 +212,10 @@ fn summary_row(m: &serde_json::Value) -> String {
         m["mean_time_s"].as_f64().unwrap_or(0.0),
         m["mean_speed_mps"].as_f64().unwrap_or(0.0),
         m["mean_min_clearance_m"].as_f64().unwrap_or(0.0),
-        m["max_c"].as_f64().unwrap_or(0.0),
+        m["max_c"].as_f64().map_or_else(
+            || "n/a (the PX4 link does not carry c)".to_string(),
+            |c| format!("{c:.2}")
+        ),
         g["frames"],
         g["of"],
         g["mean_shortfall_m"].as_f64().unwrap_or(0.0),
@@ -399,8 +403,8 @@ mod tests {
             mean_speed_mps: 2.0,
             max_speed_mps: f64::from(world),
             min_clearance_m: 0.5,
-            mean_c: 0.1,
-            max_c: 0.3,
+            mean_c: Some(0.1),
+            max_c: Some(0.3),
             grid_short_frames: world,
             grid_frames: 10,
             grid_short_mean_m: 0.2,
