@@ -1527,7 +1527,8 @@ fn signed_bundles_verify_with_their_key_only(dir: &Path, run_dir: &Path) {
     // Bytes appended to the signature (a text line, 10 MB of zeros), or a signature that is a
     // link or a folder: refused by name, never verified from its first bytes.
     let sig = "manifest.json.minisig";
-    let cases: [(&str, &dyn Fn(&Path), &str); 4] = [
+    type Change<'a> = &'a dyn Fn(&Path);
+    let cases: [(&str, Change, &str); 4] = [
         (
             "sig-line",
             &|b| {
@@ -2102,6 +2103,57 @@ fn a_recipe_killed_midway_resumes_to_the_same_model() {
         dir.path().join("c").to_str().unwrap(),
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("rounds.count"));
+    // Values checked by the steps' own commands, all before the first step: nothing written.
+    let c = dir.path().join("c");
+    for (recipe_text, extra, want) in [
+        (
+            TINY_RECIPE.replace("speed_mps = 2.0", "speed_mps = -1.0"),
+            &[][..],
+            "speed",
+        ),
+        (
+            TINY_RECIPE.replace("spacing_m = 3.0", "spacing_m = 1.2"),
+            &[][..],
+            "spacing",
+        ),
+        (
+            TINY_RECIPE.replace("batch = 4", "batch = 4000000000"),
+            &[][..],
+            "--batch: expected 1..=65536",
+        ),
+        (
+            TINY_RECIPE.replace(
+                "speed_mps = 2.0",
+                "speed_mps = 2.0\n[rounds.dense]\nspacing_m = 2.0\nworlds = 1\nfrom_round = 5",
+            ),
+            &[][..],
+            "rounds.dense.from_round",
+        ),
+        (
+            TINY_RECIPE.to_string(),
+            &["--encoder-weights", "w.safetensors"][..],
+            "reads no encoder weights",
+        ),
+        (
+            TINY_RECIPE.to_string(),
+            &["--threads", "0"][..],
+            "--threads 0",
+        ),
+    ] {
+        std::fs::write(&file, &recipe_text).unwrap();
+        let mut args = vec![
+            "recipe",
+            file.to_str().unwrap(),
+            "--out",
+            c.to_str().unwrap(),
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{want}: {err}");
+        assert!(!c.join("data").exists(), "{want}: a step ran");
+    }
 }
 
 #[test]

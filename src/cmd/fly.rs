@@ -599,12 +599,18 @@ fn px4_flags_need_px4(args: &FlyArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
+/// The settings checked as `run` checks them before its first flight, nothing flown.
+pub fn check(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     let cfg = fly_config(args)?;
     if args.grid_quantile.is_some() {
         no_effect_without_a_model(args, "--grid-quantile")?;
     }
     px4_flags_need_px4(args)?;
+    Ok(cfg)
+}
+
+pub fn run(args: &FlyArgs) -> anyhow::Result<()> {
+    let cfg = check(args)?;
     if let Some(sweep) = &args.sweep {
         return run_sweep(&cfg, args, sweep);
     }

@@ -120,6 +120,11 @@ pub(super) fn progress_bar(total: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
+/// The settings checked as `run` checks them, nothing generated.
+pub fn check(args: &GenArgs) -> anyhow::Result<()> {
+    config_from(args).map(|_| ())
+}
+
 pub fn run(args: GenArgs) -> anyhow::Result<()> {
     let cfg = config_from(&args)?;
     if args.bench {

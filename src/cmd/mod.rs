@@ -133,6 +133,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// A command line's settings checked by the command's own validation, without running it: the
+/// recipe checks every step before the first runs (one source of truth for each range).
+pub fn check(cli: &Cli) -> anyhow::Result<()> {
+    match &cli.command {
+        Command::Gen(args) => generate::check(args),
+        Command::Fly(args) => fly::check(args).map(|_| ()),
+        Command::Train(args) => train::check(args),
+        _ => Ok(()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use clap::CommandFactory as _;

@@ -222,7 +222,11 @@ impl Recipe {
                 "rounds.dense.worlds",
                 "1..=10000",
             )?;
-            check(dense.from_round >= 1, "rounds.dense.from_round", ">= 1")?;
+            check(
+                dense.from_round >= 1 && dense.from_round <= r.count,
+                "rounds.dense.from_round",
+                "1..=rounds.count",
+            )?;
         }
         check(
             (1..=10_000).contains(&self.tuning.worlds),
@@ -769,23 +773,78 @@ fn claim_out(
     Ok(lock)
 }
 
+/// Every step's command line parsed and checked by its command's own validation before the
+/// first step runs: a bad value is named with its step, not found after gen and train ran.
+/// `fly_json` is the recipe's fly config, written where the steps expect it only once DIR is
+/// claimed: the check reads a temporary copy (`staged`) instead.
+fn check_steps(steps: &[Step], fly_json: &Path, staged: &Path) -> anyhow::Result<()> {
+    let (real, staged) = (s(fly_json), s(staged));
+    for step in steps {
+        let argv = std::iter::once("depthgen".to_string()).chain(step.argv.iter().map(|a| {
+            if *a == real {
+                staged.clone()
+            } else {
+                a.clone()
+            }
+        }));
+        let cli = super::Cli::try_parse_from(argv)
+            .map_err(|e| anyhow::anyhow!("step {}: {}", step.name, e.to_string().trim_end()))?;
+        super::check(&cli).with_context(|| format!("step {}", step.name))?;
+    }
+    Ok(())
+}
+
+/// `--flag value` pairs whose value starts with '-' joined as `--flag=value`: a negative number
+/// reaches the step's own range check instead of being read as a flag.
+fn join_negative_values(argv: &mut Vec<String>) {
+    let mut out = Vec::with_capacity(argv.len());
+    let mut words = std::mem::take(argv).into_iter().peekable();
+    while let Some(w) = words.next() {
+        match words.peek() {
+            Some(v)
+                if w.starts_with("--")
+                    && !w.contains('=')
+                    && v.starts_with('-')
+                    && v.parse::<f64>().is_ok() =>
+            {
+                let v = words.next().unwrap_or_default();
+                out.push(format!("{w}={v}"));
+            }
+            _ => out.push(w),
+        }
+    }
+    *argv = out;
+}
+
 pub fn run(args: &RecipeArgs) -> anyhow::Result<()> {
     let recipe = Recipe::read(&args.file)?;
+    if !(1..=64).contains(&args.threads) {
+        bail!("--threads {}: expected 1..=64", args.threads);
+    }
+    if recipe.train.encoder == "scratch" && args.encoder_weights.is_some() {
+        bail!(
+            "--encoder-weights: the recipe trains the scratch baseline (train.encoder = \"scratch\"), which reads no encoder weights"
+        );
+    }
     if args.seed >= depthgen_gen::fly::recording::TUNING_SEED_MIN {
         bail!(
             "--seed {}: expected below 1000000 (the recipe's tuning worlds are 1000000 + seed and up)",
             args.seed
         );
     }
-    let steps = plan(&recipe, args)?;
+    let mut steps = plan(&recipe, args)?;
+    for step in &mut steps {
+        join_negative_values(&mut step.argv);
+    }
+    let fly_json = serde_json::to_vec_pretty(&fly_config(&recipe))?;
+    let staged = tempfile::NamedTempFile::new().context("a temporary fly config")?;
+    std::fs::write(staged.path(), &fly_json).context("a temporary fly config")?;
+    check_steps(&steps, &args.out.join("fly.json"), staged.path())?;
     let _lock = claim_out(args, &recipe)?;
     let steps_dir = args.out.join("steps");
     std::fs::create_dir_all(&steps_dir)
         .with_context(|| format!("creating {}", steps_dir.display()))?;
-    write_atomic(
-        &args.out.join("fly.json"),
-        &serde_json::to_vec_pretty(&fly_config(&recipe))?,
-    )?;
+    write_atomic(&args.out.join("fly.json"), &fly_json)?;
     let mut done = Vec::new();
     for (i, step) in steps.iter().enumerate() {
         if args.stop_after.is_some_and(|n| i >= n) {

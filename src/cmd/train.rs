@@ -294,6 +294,11 @@ impl TrainFlags {
     }
 }
 
+/// The settings checked as `train` checks them, nothing trained.
+pub fn check(args: &TrainArgs) -> anyhow::Result<()> {
+    Ok(trainer::validate(&args.flags.config())?)
+}
+
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.flags.config();
     if args.flags.bench {

@@ -239,8 +239,8 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     if cfg.bins < 2 {
         return bad("--bins must be at least 2");
     }
-    if cfg.batch == 0 {
-        return bad("--batch must be at least 1");
+    if !(1..=65_536).contains(&cfg.batch) {
+        return bad("--batch: expected 1..=65536 windows");
     }
     if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
         return bad("--lr must be a positive number");
