@@ -754,9 +754,6 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
             u64::MAX - 1_000_000
         )
     })?;
-    if key == "quantile" {
-        no_effect_without_a_model(args, "--sweep quantile=")?;
-    }
     // Every value is checked before the first flight.
     let configs = values
         .iter()
@@ -771,6 +768,9 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
             Ok(c)
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    if key == "quantile" {
+        no_effect_without_a_model(args, "--sweep quantile=")?;
+    }
     let mut best: Option<(usize, usize, f64)> = None;
     let mut lines = String::new();
     for (&v, c) in values.iter().zip(&configs) {

@@ -681,8 +681,7 @@ fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRe
     if let Ok(bytes) = std::fs::read(&record_path)
         && let Ok(record) = serde_json::from_slice::<StepRecord>(&bytes)
         && record.argv == step.argv
-        && depthgen_datasets::fsio::sha256_file(&step.output)
-            .is_ok_and(|h| h == record.output_sha256)
+        && output_fingerprint(&step.output).is_ok_and(|h| h == record.output_sha256)
     {
         return Ok(record);
     }
@@ -714,10 +713,31 @@ fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRe
         name: step.name.clone(),
         argv: step.argv.clone(),
         seconds: started.elapsed().as_secs_f64(),
-        output_sha256: depthgen_datasets::fsio::sha256_file(&step.output)?,
+        output_sha256: output_fingerprint(&step.output)?,
     };
     write_atomic(&record_path, &serde_json::to_vec_pretty(&record)?)?;
     Ok(record)
+}
+
+/// What a step's output is checked by before the step is skipped: a file's SHA-256; for a
+/// folder (the features cache) the SHA-256 of its listing (names and sizes, sorted), which a
+/// truncated or missing file changes without re-reading gigabytes of features.
+fn output_fingerprint(path: &Path) -> anyhow::Result<String> {
+    if !path.is_dir() {
+        return Ok(depthgen_datasets::fsio::sha256_file(path)?);
+    }
+    let mut listing: Vec<String> = std::fs::read_dir(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .flatten()
+        .map(|e| {
+            let size = e.metadata().map_or(0, |m| m.len());
+            format!("{}\t{size}", e.file_name().to_string_lossy())
+        })
+        .collect();
+    listing.sort();
+    Ok(depthgen_datasets::fsio::sha256_hex(
+        listing.join("\n").as_bytes(),
+    ))
 }
 
 /// A step's error in the recipe's terms: the step's own message names the step command's flags
