@@ -902,53 +902,56 @@ fn perception_py_names_every_bad_input(dir: &Path, bundle: &Path) {
             "{args:?}: {err}"
         );
     };
-    named(
-        &["--frames", f, "--cfmpc", "127.0.0.1"],
-        "--cfmpc '127.0.0.1': expected HOST:PORT",
-    );
-    named(
-        &["--frames", f, "--cfmpc", "127.0.0.1:99999"],
-        "port 1..65535",
-    );
-    named(
-        &["--frames", f, "--cfmpc", "no-such-host.invalid:47800"],
-        "cannot resolve",
-    );
-    named(
-        &["--frames", f, "--static-pose", "1,2"],
-        "--static-pose: expected 7",
-    );
-    named(
-        &["--frames", f, "--static-pose", "0,0,0,nan,0,0,0"],
-        "--static-pose",
-    );
-    named(
-        &["--frames", f, "--static-pose", "0,0,0,0,0,0,0"],
-        "norm 0.0000",
-    );
-    named(
-        &["--frames", f, "--poses", poses.to_str().unwrap()],
-        "py-poses.txt:1",
-    );
-    named(&["--frames", f, "--idle-exit", "nan"], "--idle-exit nan");
-    named(&["--frames", f, "--idle-exit", "-1"], "--idle-exit -1");
-    named(
-        &["--frames", f, "--px4-odometry", "--px4-namespace", "a b"],
-        "--px4-namespace 'a b'",
-    );
-    named(&["--ros-image", "/cam era"], "--ros-image '/cam era'");
-    named(
-        &["--frames", f, "--grid-topic", "/a b"],
-        "--grid-topic '/a b'",
-    );
-    named(
-        &["--frames", "/nonexistent/frames"],
-        "--frames /nonexistent/frames",
-    );
-    named(
-        &["--frames", f, "--runtime", "tensorrt"],
-        "--runtime tensorrt needs TensorRT",
-    );
+    let poses_arg = poses.to_str().unwrap();
+    let cases: [(&[&str], &str); 14] = [
+        (
+            &["--frames", f, "--cfmpc", "127.0.0.1"],
+            "--cfmpc '127.0.0.1': expected HOST:PORT",
+        ),
+        (
+            &["--frames", f, "--cfmpc", "127.0.0.1:99999"],
+            "port 1..65535",
+        ),
+        (
+            &["--frames", f, "--cfmpc", "no-such-host.invalid:47800"],
+            "cannot resolve",
+        ),
+        (
+            &["--frames", f, "--static-pose", "1,2"],
+            "--static-pose: expected 7",
+        ),
+        (
+            &["--frames", f, "--static-pose", "0,0,0,nan,0,0,0"],
+            "--static-pose",
+        ),
+        (
+            &["--frames", f, "--static-pose", "0,0,0,0,0,0,0"],
+            "norm 0.0000",
+        ),
+        (&["--frames", f, "--poses", poses_arg], "py-poses.txt:1"),
+        (&["--frames", f, "--idle-exit", "nan"], "--idle-exit nan"),
+        (&["--frames", f, "--idle-exit", "-1"], "--idle-exit -1"),
+        (
+            &["--frames", f, "--px4-odometry", "--px4-namespace", "a b"],
+            "--px4-namespace 'a b'",
+        ),
+        (&["--ros-image", "/cam era"], "--ros-image '/cam era'"),
+        (
+            &["--frames", f, "--grid-topic", "/a b"],
+            "--grid-topic '/a b'",
+        ),
+        (
+            &["--frames", "/nonexistent/frames"],
+            "--frames /nonexistent/frames",
+        ),
+        (
+            &["--frames", f, "--runtime", "tensorrt"],
+            "--runtime tensorrt needs TensorRT",
+        ),
+    ];
+    for (args, want) in cases {
+        named(args, want);
+    }
     let o = Command::new(peer_python())
         .arg(&script)
         .args(["--runtime", "onnxruntime", "--frames", f, "--bundle"])
