@@ -145,6 +145,9 @@ pub fn check(cli: &Cli) -> anyhow::Result<()> {
 }
 
 #[cfg(test)]
+mod docs_check;
+
+#[cfg(test)]
 mod tests {
     use clap::CommandFactory as _;
 

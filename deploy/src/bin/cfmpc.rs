@@ -23,7 +23,7 @@ mod px4_mode;
 #[command(
     name = "cfmpc",
     version,
-    after_help = "Examples:\n  cfmpc --config bundle/cfmpc.json --listen 0.0.0.0:47800\n  ROS_DOMAIN_ID=0 cfmpc --config bundle/cfmpc.json --px4 1.16 --px4-command thrust-torque   # PX4 over uXRCE-DDS\n\nPX4: README \"Flying a PX4 drone\" (parameters, topics, frames, safety)."
+    after_help = "Examples:\n  cfmpc --config bundle/cfmpc.json --listen 0.0.0.0:47800\n  ROS_DOMAIN_ID=0 cfmpc --config bundle/cfmpc.json --px4 1.16 --px4-command thrust-torque   # PX4 over uXRCE-DDS\n\nPX4: docs/drone.md (parameters, topics, frames, safety)."
 )]
 struct Args {
     /// Controller config (JSON: nmpc, camera, memory, timeouts; `cfmpc.json` of a bundle)

@@ -106,7 +106,7 @@ impl Default for CollisionCost {
     }
 }
 
-/// The default Q_c, chosen by `depthgen fly --sweep` on the tuning worlds (README "fly").
+/// The default Q_c, chosen by `depthgen fly --sweep` on the tuning worlds (docs/tuning-notes.md).
 pub const TUNED_COLLISION_WEIGHT: f64 = 1e4;
 
 /// Largest collision weight Q_c accepted.
@@ -114,12 +114,12 @@ pub const MAX_COLLISION_WEIGHT: f64 = 1e9;
 
 /// The default Q_v of the view residual, chosen by `depthgen fly --sweep qv=...` on 24 tuning
 /// worlds at 2 m spacing (0: 6 successes, 1e2: 9, 1e3: 12, 3e3: 15, 1e4: 13, 3e4: 9) and at
-/// 2.5 m (0: 23, 3e2: 23, 1e3: 24, 3e3: 19): the most successes over both (README "fly").
+/// 2.5 m (0: 23, 3e2: 23, 1e3: 24, 3e3: 19): the most successes over both (docs/tuning-notes.md).
 pub const TUNED_VIEW_WEIGHT: f64 = 1e3;
 
 /// The default Q_d of the clearance residual, chosen by `depthgen fly --sweep qd=...` on 24
 /// tuning worlds at 2 m spacing with 0.5 s of clearance memory (0: 12 successes, 3e2: 20,
-/// 1e3: 21, 3e3: 18, 1e4: 15; README "fly").
+/// 1e3: 21, 3e3: 18, 1e4: 15; docs/tuning-notes.md).
 pub const TUNED_CLEARANCE_WEIGHT: f64 = 1e3;
 
 impl Default for NmpcConfig {

@@ -41,7 +41,7 @@ pub struct EscapeConfig {
 
 impl Default for EscapeConfig {
     /// Off (`aim_m` 0): on the 2 m tuning worlds every setting tried flew fewer worlds than
-    /// without it (README "What limits the system"). The other values are [`EscapeConfig::on`]'s.
+    /// without it (docs/tuning-notes.md, "What limits the system"). The other values are [`EscapeConfig::on`]'s.
     fn default() -> Self {
         Self {
             aim_m: 0.0,

@@ -133,7 +133,7 @@ pub struct FlyConfig {
     pub reference_lateral_slack_m: f64,
     /// The escape direction (not in the thesis): where the newest frame closes the way along
     /// the reference, it steers toward the nearest gap (`aim_m` 0 = off, the default: it
-    /// lowered the 2 m tuning worlds' success, README "What limits the system").
+    /// lowered the 2 m tuning worlds' success, docs/tuning-notes.md, "What limits the system").
     pub escape: EscapeConfig,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
@@ -160,7 +160,7 @@ impl Default for FlyConfig {
     fn default() -> Self {
         Self {
             family: Family::Forest,
-            // The benchmark's spacing (README "fly"): at 3 m the oracle flies 100% of the
+            // The benchmark's spacing (docs/tuning-notes.md): at 3 m the oracle flies 100% of the
             // evaluation worlds, at 2.5 m 92%, at 2 m (the generator's default) 16%.
             forest: ForestConfig {
                 spacing_m: 3.0,
@@ -849,7 +849,7 @@ mod tests {
 
     #[test]
     fn tuning_worlds_never_fly_an_evaluation_world() {
-        // Evaluation: seed 0 (the README's table), also seeds 1..9 a user might pick; tuning and
+        // Evaluation: seed 0 (the docs/results.md), also seeds 1..9 a user might pick; tuning and
         // recording: TUNING_SEED_MIN (the sweep's seed + 1000000) and the rounds above it.
         let evaluation: std::collections::HashSet<u64> = (0..10u64)
             .flat_map(|seed| (0..2000).map(move |i| flight_world_seed(seed, i)))

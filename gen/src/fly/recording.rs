@@ -23,7 +23,7 @@ use super::{FlightResult, FlyConfig, Outcome, PerceptionMode};
 use crate::GenError;
 use crate::controller::BodyState;
 
-/// Seeds below this fly the evaluation worlds (`fly --seed 0`, the README's table); recorded
+/// Seeds below this fly the evaluation worlds (`fly --seed 0`, the docs/results.md); recorded
 /// flights train models, so they must fly tuning worlds (this and above).
 pub const TUNING_SEED_MIN: u64 = 1_000_000;
 
