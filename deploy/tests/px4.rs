@@ -1133,6 +1133,11 @@ fn perception_reads_ros2_images_and_px4_odometry_and_publishes_the_grid() {
         .filter(|k| *k != "odometry: out of order")
         .collect();
     assert_eq!(reasons.len(), 4, "{}", v["odometry_skips"]);
+    assert_eq!(
+        v["replay_first_stamp_us"],
+        1_700_000_000_000_000u64 - 5_000_000,
+        "--replay takes a recording's old stamps"
+    );
     for reason in [
         "stamp ahead of the clock",
         "not finite",

@@ -513,7 +513,7 @@ class Ros2:
         return DataWriter(self.participant, Topic(self.participant, ros_topic(name), cls), qos=qos)
 
 
-def ros2_frames(ros, topic, idle_s=None, now_ns=time.time_ns):
+def ros2_frames(ros, topic, idle_s=None, now_ns=time.time_ns):  # now_ns None: a replay
     """Frames of a sensor_msgs/Image topic: (name, rgb, stamp_ns from the header). Frames that
     cannot be decoded, or whose header stamp is not a time within the window around `now_ns`
     (ROS time), are skipped and counted; ends after `idle_s` without a frame. The reader exists
@@ -535,8 +535,8 @@ def ros2_frames(ros, topic, idle_s=None, now_ns=time.time_ns):
             newest = None
             for msg in samples:
                 stamp_ns, reason, detail = header_stamp_ns(msg.header.stamp)
-                problem = (reason, detail) if stamp_ns is None else stamp_problem(
-                    stamp_ns, now_ns(), FRAME_MAX_AGE_NS)
+                problem = (reason, detail) if stamp_ns is None else (
+                    None if now_ns is None else stamp_problem(stamp_ns, now_ns(), FRAME_MAX_AGE_NS))
                 rgb, why = image_rgb(msg) if problem is None else (None, None)
                 if problem is not None:
                     SKIPS.skip("%s frame" % topic, problem[0], problem[1])
@@ -613,6 +613,7 @@ class OdometryPoses:
     between the samples around it) composed with the camera mount of the bundle."""
 
     def __init__(self, ros, namespace, mount_m, keep_s=2.0, now_ns=time.time_ns):
+        """`now_ns` None: a replay (`--replay`), stamps judged against each other only."""
         self.now_ns = now_ns
         ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
         self.reader = ros.reader(ns + "/fmu/out/vehicle_odometry", ros.types["VehicleOdometry"], 50)
@@ -625,7 +626,8 @@ class OdometryPoses:
             if pose is not None:
                 # Judged against the clock before it can become the newest sample: one stamp in
                 # the future would otherwise make every later sample look out of order.
-                problem = stamp_problem(pose[0], self.now_ns(), ODOMETRY_MAX_AGE_NS)
+                problem = None if self.now_ns is None else stamp_problem(
+                    pose[0], self.now_ns(), ODOMETRY_MAX_AGE_NS)
             if problem is None and self.samples and pose[0] <= self.samples[-1][0]:
                 problem = ("out of order", "timestamp_sample %d us not after the previous %d us" % (
                     pose[0] // 1000, self.samples[-1][0] // 1000))
@@ -788,6 +790,9 @@ def main():
     p.add_argument("--clock", choices=["monotonic", "system"],
                    help="stamp of camera/folder frames; system = ROS time, which cfmpc --px4 runs on "
                         "[default: system with --px4-odometry, else monotonic]")
+    p.add_argument("--replay", action="store_true",
+                   help="frames and odometry come from a recording (ros2 bag play keeps the recorded stamps): "
+                        "stamps are not judged against this computer's clock, only ordered")
     p.add_argument("--idle-exit", type=float, help="--ros-image: stop after this many seconds without a frame")
     p.add_argument("--static-pose", default="0,0,0,0.5,-0.5,0.5,-0.5",
                    help="px,py,pz,qw,qx,qy,qz when no --poses (default: origin, optical z along world x)")
@@ -797,7 +802,9 @@ def main():
     static = args.static_pose
     perception = Perception(args.bundle, args.runtime)
     ros = Ros2() if (args.ros_image or args.px4_odometry or args.grid_topic) else None
-    odometry = OdometryPoses(ros, args.px4_namespace, camera_mount(perception.m)) if args.px4_odometry else None
+    stamp_clock = None if args.replay else time.time_ns
+    odometry = (OdometryPoses(ros, args.px4_namespace, camera_mount(perception.m), now_ns=stamp_clock)
+                if args.px4_odometry else None)
     grid_topic = GridPublisher(ros, args.grid_topic) if args.grid_topic else None
     clock = args.clock or ("system" if args.px4_odometry else "monotonic")
     now_ns = time.time_ns if clock == "system" else time.monotonic_ns
@@ -805,7 +812,7 @@ def main():
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if addr else None
     rows, cols = perception.m["grid"]
     if args.ros_image:
-        frames = ros2_frames(ros, args.ros_image, args.idle_exit)
+        frames = ros2_frames(ros, args.ros_image, args.idle_exit, now_ns=stamp_clock)
     else:
         source = folder_frames(args.frames) if args.frames else camera_frames(args.camera)
         frames = ((name, rgb, now_ns()) for name, rgb in source)

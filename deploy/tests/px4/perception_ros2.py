@@ -59,6 +59,18 @@ def main():
         time.sleep(0.05)
         poses.poll()
     out["odometry_samples"] = len(poses.samples)
+    # A replay (--replay): no clock, the 5 s old sample is as good as any.
+    replay = per.OdometryPoses(ros, "drone1", [0.12, 0.0, 0.0], now_ns=None)
+    deadline = time.monotonic() + 10
+    while not replay.samples and time.monotonic() < deadline:
+        us, p, q = hostile[3]
+        odom_w.write(ty["VehicleOdometry"](
+            timestamp=us, timestamp_sample=us, pose_frame=1, position=p, q=q, velocity_frame=1,
+            velocity=[0.0] * 3, angular_velocity=[0.0] * 3, position_variance=[0.0] * 3,
+            orientation_variance=[0.0] * 3, velocity_variance=[0.0] * 3, reset_counter=0, quality=100))
+        time.sleep(0.05)
+        replay.poll()
+    out["replay_first_stamp_us"] = replay.samples[0][0] // 1000 if replay.samples else None
     out["odometry_skips"] = {k: v for k, v in per.SKIPS.counts.items() if k.startswith("odometry")}
     out["camera_at_first"] = poses.camera_at(t0 * 1000)
     out["camera_at_middle"] = poses.camera_at(t0 * 1000 + 5_000_000)
