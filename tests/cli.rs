@@ -2401,3 +2401,180 @@ fn fly_curve_flies_every_point_and_charts_it() {
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected spacing or speed"));
 }
+
+/// `convert --to rosbag2`: an independent reader (PyPI rosbags) reads every message of every
+/// bag; stamps, encodings, pixels, depth, intrinsics, poses, twists and labels are the dataset's.
+#[test]
+fn convert_writes_rosbag2_bags_that_rosbags_reads_message_by_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let o = run(&tiny(
+        data.to_str().unwrap(),
+        &["--sequences", "2", "--frames", "4"],
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let convert = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "convert",
+            data.to_str().unwrap(),
+            "--to",
+            "rosbag2",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let (mm, metres) = (dir.path().join("bags"), dir.path().join("bags32"));
+    for (out, extra) in [
+        (&mm, &[][..]),
+        (&metres, &["--depth-encoding", "32fc1"][..]),
+    ] {
+        let o = convert(out, extra);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    // The same dataset and options give the same bytes.
+    let again = dir.path().join("bags-again");
+    assert!(convert(&again, &[]).status.success());
+    let bag0 = |root: &Path| std::fs::read(root.join("seq-00000/seq-00000_0.mcap")).unwrap();
+    assert_eq!(bag0(&mm), bag0(&again));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("manifest.json")).unwrap()).unwrap();
+    let camera = &manifest["camera"];
+    for seq in ["seq-00000", "seq-00001"] {
+        let mut reader =
+            depthgen_datasets::SequenceReader::open(&data.join(format!("{seq}.mcap"))).unwrap();
+        let frames: Vec<depthgen_datasets::Frame> = reader.frames().map(Result::unwrap).collect();
+        for (root, encoding) in [(&mm, "16UC1"), (&metres, "32FC1")] {
+            let lines = read_bag(&root.join(seq));
+            check_bag_against_frames(&lines, &frames, camera, encoding);
+        }
+    }
+    // A folder that is not empty is refused, never written into.
+    let o = convert(&mm, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("not empty"), "{err}");
+}
+
+/// The messages of a bag as `tests/scripts/read_rosbag.py` (rosbags) prints them.
+fn read_bag(bag: &Path) -> Vec<serde_json::Value> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/read_rosbag.py");
+    let o = Command::new(peer_python())
+        .arg(script)
+        .arg(bag)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// `v` in the body frame of world_from_body `q` (w, x, y, z): R^T v.
+fn to_body(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let r = [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ];
+    std::array::from_fn(|i| (0..3).map(|k| r[k][i] * v[k]).sum())
+}
+
+fn check_bag_against_frames(
+    lines: &[serde_json::Value],
+    frames: &[depthgen_datasets::Frame],
+    camera: &serde_json::Value,
+    depth_encoding: &str,
+) {
+    let on = |topic: &str| -> Vec<&serde_json::Value> {
+        lines.iter().filter(|l| l["topic"] == topic).collect()
+    };
+    let n = frames.len();
+    for topic in [
+        "/camera/camera/color/image_raw",
+        "/camera/camera/aligned_depth_to_color/image_raw",
+        "/camera/camera/color/camera_info",
+        "/tf",
+        "/odom",
+        "/depthgen/labels",
+    ] {
+        assert_eq!(on(topic).len(), n, "{topic}");
+    }
+    let tf_static = on("/tf_static");
+    assert_eq!(tf_static.len(), 1);
+    assert_eq!(
+        (&tf_static[0]["parent"], &tf_static[0]["child"]),
+        (
+            &serde_json::json!("base_link"),
+            &serde_json::json!("camera_optical")
+        )
+    );
+    let close = |a: &serde_json::Value, b: f64, tol: f64| (a.as_f64().unwrap() - b).abs() <= tol;
+    for (k, f) in frames.iter().enumerate() {
+        let color = on("/camera/camera/color/image_raw")[k];
+        assert_eq!(color["stamp"], f.time_ns);
+        assert_eq!(color["t"], f.time_ns);
+        assert_eq!(
+            (color["encoding"].as_str(), color["step"].as_u64()),
+            (Some("rgb8"), Some(u64::from(f.width) * 3))
+        );
+        assert_eq!(color["sha256"], depthgen_datasets::fsio::sha256_hex(&f.rgb));
+        let depth = on("/camera/camera/aligned_depth_to_color/image_raw")[k];
+        assert_eq!(depth["encoding"], depth_encoding);
+        let values = depth["depth"].as_array().unwrap();
+        assert_eq!(values.len(), f.depth.len());
+        for (v, &d) in values.iter().zip(&f.depth) {
+            match depth_encoding {
+                "16UC1" if d.is_finite() && d <= 65.535 => {
+                    assert!(close(v, f64::from(d) * 1000.0, 0.5), "{v} mm for {d} m");
+                }
+                "16UC1" => assert_eq!(v, 0.0, "no depth is 0"),
+                _ if d.is_finite() => assert_eq!(v.as_f64(), Some(f64::from(d))),
+                _ => assert_eq!(v, "inf"),
+            }
+        }
+        let info = on("/camera/camera/color/camera_info")[k];
+        let k_matrix: Vec<f64> = info["k"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let fx = camera["fx"].as_f64().unwrap();
+        let (fy, cx, cy) = (
+            camera["fy"].as_f64().unwrap(),
+            camera["cx"].as_f64().unwrap(),
+            camera["cy"].as_f64().unwrap(),
+        );
+        assert_eq!(k_matrix, [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]);
+        assert_eq!(info["model"], "plumb_bob");
+        let odom = on("/odom")[k];
+        let s = &f.state;
+        for i in 0..3 {
+            assert!(close(&odom["p"][i], s.p[i], 1e-12));
+            assert!(close(&odom["v_body"][i], to_body(s.q, s.v)[i], 1e-9));
+            assert!(close(&odom["w_body"][i], s.w[i], 1e-12));
+        }
+        for i in 0..4 {
+            assert!(close(&odom["q_wxyz"][i], s.q[i], 1e-12));
+            assert!(close(&on("/tf")[k]["rotation_wxyz"][i], s.q[i], 1e-12));
+        }
+        let labels: depthgen_datasets::Labels =
+            serde_json::from_value(on("/depthgen/labels")[k]["labels"].clone()).unwrap();
+        assert_eq!(labels, f.labels);
+    }
+}

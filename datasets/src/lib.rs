@@ -20,6 +20,8 @@ pub mod manifest;
 pub mod messages;
 /// Random-access reader of one sequence through the MCAP summary and message indexes.
 pub mod reader;
+/// Datasets as rosbag2 bags (`depthgen convert --to rosbag2`).
+pub mod rosbag;
 /// A small RGB canvas with a bitmap font and colour maps, for inspection pictures.
 pub mod viz;
 /// Writer of one sequence: Foxglove schemas, chunked and compressed, renamed when complete.

@@ -39,6 +39,7 @@ impl StdoutClosed {
 
 mod augment;
 mod bench;
+mod convert;
 mod encode;
 mod export;
 mod fly;
@@ -68,6 +69,8 @@ enum Command {
     World(world::WorldArgs),
     /// Import real RGB-D data: NYU Depth V2 (labeled .mat, BTS, fast-depth) and RGB-D folders.
     Import(import::ImportArgs),
+    /// Convert a dataset for ROS 2: rosbag2 bags (MCAP) that `ros2 bag play` replays.
+    Convert(convert::ConvertArgs),
     /// Join shard manifests (from `gen --shard I/N`) into one dataset.
     Merge(merge::MergeArgs),
     /// Draw a dataset: frames with collision box and grid, depth, histograms, world maps.
@@ -115,6 +118,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Gen(args) => generate::run(args),
         Command::World(args) => world::run(&args),
         Command::Merge(args) => merge::run(&args),
+        Command::Convert(args) => convert::run(&args),
         Command::Import(args) => import::run(&args),
         Command::Stats(args) => stats::run(&args),
         Command::Augment(args) => augment::run(&args),
