@@ -4,6 +4,8 @@
 # bundle is also written and verified. Runs after `make test` and reuses its debug depthgen
 # (DEPTHGEN=): the release build of the whole CLI would add a long build for nothing it checks.
 set -euo pipefail
+# The suite's build settings (make test), so its artifacts are reused.
+export CARGO_INCREMENTAL=0
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 log() { echo "[ci-bundle] $*" >&2; }
