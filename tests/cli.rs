@@ -2578,3 +2578,55 @@ fn check_bag_against_frames(
         assert_eq!(labels, f.labels);
     }
 }
+
+/// `gen --shard auto`: the shard from a cluster engine's array variables, the same bytes as the
+/// explicit `--shard I/N`; without an engine, refused naming the variables.
+#[test]
+fn gen_shard_auto_reads_the_cluster_engines_array_index() {
+    const ENGINE_VARS: [&str; 8] = [
+        "SLURM_ARRAY_TASK_ID",
+        "SLURM_ARRAY_TASK_COUNT",
+        "SLURM_ARRAY_TASK_MIN",
+        "SLURM_ARRAY_TASK_MAX",
+        "SLURM_ARRAY_TASK_STEP",
+        "JOB_COMPLETION_INDEX",
+        "AWS_BATCH_JOB_ARRAY_INDEX",
+        "BATCH_TASK_INDEX",
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    let gen_into = |name: &str, shard: &str, env: &[(&str, &str)]| {
+        let out = dir.path().join(name);
+        let mut cmd = depthgen();
+        for v in ENGINE_VARS {
+            cmd.env_remove(v);
+        }
+        let o = cmd
+            .args(tiny(
+                out.to_str().unwrap(),
+                &["--sequences", "3", "--frames", "3", "--shard", shard],
+            ))
+            .envs(env.iter().copied())
+            .output()
+            .unwrap();
+        (out, o)
+    };
+    let (auto, o) = gen_into(
+        "auto",
+        "auto",
+        &[
+            ("SLURM_ARRAY_TASK_ID", "1"),
+            ("SLURM_ARRAY_TASK_COUNT", "2"),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (fixed, o) = gen_into("fixed", "1/2", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(sequence_files(&auto), sequence_files(&fixed));
+    assert!(auto.join("manifest.shard-1-of-2.json").exists());
+    let (_, o) = gen_into("none", "auto", &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("SLURM_ARRAY_TASK_ID"),
+        "{err}"
+    );
+}

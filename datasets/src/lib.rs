@@ -3,6 +3,8 @@
 //! (labels, augmentation, features, training) reads sequences through [`SequenceReader`].
 
 /// Lossless coding of the exact f32 depth (gradient prediction, byte planes).
+/// `--shard auto`: a task's shard from its cluster engine's array index.
+pub mod cluster;
 pub mod depth_codec;
 /// Errors with the file they concern.
 pub mod error;

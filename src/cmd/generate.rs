@@ -12,7 +12,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// Generate simulated flight datasets.
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Examples:\n  depthgen gen --out data/demo\n  depthgen gen --out data/big --sequences 200 --duration 20 --threads 2 --family room,warehouse\n  depthgen gen --out data/big --sequences 200 --shard 3/16   # one job of a Slurm array\n  depthgen gen --bench            # one JSON line per resolution: frames/s and where the time goes"
+    after_help = "Examples:\n  depthgen gen --out data/demo\n  depthgen gen --out data/big --sequences 200 --duration 20 --threads 2 --family room,warehouse\n  depthgen gen --out data/big --sequences 200 --shard 3/16   # one job of a cluster array\n  depthgen gen --out data/s$SLURM_ARRAY_TASK_ID --sequences 200 --shard auto   # in sbatch --array=0-15\n  depthgen gen --bench            # one JSON line per resolution: frames/s and where the time goes"
 )]
 pub struct GenArgs {
     /// Output dataset folder (manifest.json + seq-NNNNN.mcap). Re-running resumes.
@@ -45,9 +45,15 @@ pub struct GenArgs {
     /// Sequences generated in parallel.
     #[arg(long, default_value_t = 1)]
     threads: usize,
-    /// Generate only shard I of N (round robin over sequence indices), e.g. 0/4.
+    /// Generate only shard I of N (round robin over sequence indices), e.g. 0/4; `auto` reads
+    /// I and N from a cluster engine's array (Slurm, Kubernetes Indexed Jobs, AWS / Google
+    /// Cloud Batch).
     #[arg(long, value_parser = parse_shard)]
-    shard: Option<Shard>,
+    shard: Option<ShardArg>,
+    /// --shard auto: the number of tasks, where the engine does not say it (Kubernetes,
+    /// AWS Batch); checked against the engine's where it does.
+    #[arg(long, requires = "shard")]
+    shards: Option<u32>,
     /// Replace what a rerun would otherwise refuse: sequences made with other settings are
     /// regenerated, sequences beyond --sequences removed.
     #[arg(long)]
@@ -60,8 +66,18 @@ pub struct GenArgs {
     bench: bool,
 }
 
-fn parse_shard(s: &str) -> Result<Shard, String> {
-    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 0/4")?;
+/// `--shard I/N`, or `auto` (resolved from the environment when the command runs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ShardArg {
+    Fixed(Shard),
+    Auto,
+}
+
+fn parse_shard(s: &str) -> Result<ShardArg, String> {
+    if s == "auto" {
+        return Ok(ShardArg::Auto);
+    }
+    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 0/4, or auto")?;
     let index: u32 = i
         .parse()
         .map_err(|_| format!("shard index '{i}' is not a number"))?;
@@ -71,7 +87,30 @@ fn parse_shard(s: &str) -> Result<Shard, String> {
     if count == 0 || index >= count {
         return Err(format!("expected I < N and N > 0, got {index}/{count}"));
     }
-    Ok(Shard { index, count })
+    Ok(ShardArg::Fixed(Shard { index, count }))
+}
+
+/// The shard this run generates: `--shard I/N`, or the cluster engine's task for `auto`.
+fn resolve_shard(args: &GenArgs) -> anyhow::Result<Option<Shard>> {
+    match args.shard {
+        None => {
+            if args.shards.is_some() {
+                anyhow::bail!("--shards goes with --shard auto");
+            }
+            Ok(None)
+        }
+        Some(ShardArg::Fixed(s)) => {
+            if args.shards.is_some() {
+                anyhow::bail!("--shards goes with --shard auto, not --shard I/N");
+            }
+            Ok(Some(s))
+        }
+        Some(ShardArg::Auto) => {
+            depthgen_datasets::cluster::shard_from_env(&|k| std::env::var(k).ok(), args.shards)
+                .map(Some)
+                .map_err(anyhow::Error::msg)
+        }
+    }
 }
 
 fn config_from(args: &GenArgs) -> anyhow::Result<GenConfig> {
@@ -131,15 +170,16 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         return bench(&cfg, args.threads);
     }
     let out = args.out.as_deref().context("--out is required")?;
+    let shard = resolve_shard(&args)?;
     let total = u64::from(cfg.frames_per_sequence())
         * (0..cfg.sequences)
-            .filter(|&i| args.shard.is_none_or(|s| s.contains(i)))
+            .filter(|&i| shard.is_none_or(|s| s.contains(i)))
             .count() as u64;
     let bar = progress_bar(total, args.quiet);
     let tick = bar.clone();
     let run = RunOptions {
         threads: args.threads,
-        shard: args.shard,
+        shard,
         force: args.force,
         progress: Arc::new(move |n| tick.inc(n)),
     };
