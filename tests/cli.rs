@@ -2630,3 +2630,103 @@ fn gen_shard_auto_reads_the_cluster_engines_array_index() {
         "{err}"
     );
 }
+
+/// `fly --shard I/N` on three tasks (one through `--shard auto` as a Slurm array task), then
+/// `merge`: every output of one run, byte for byte, but the wall-clock `timing.json`; a missing
+/// shard or a shard of another run is refused.
+#[test]
+fn fly_shards_merge_into_the_outputs_of_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let fly = |name: &str, extra: &[&str], env: &[(&str, &str)]| {
+        let out = dir.path().join(name);
+        let mut a = vec![
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--worlds",
+            "3",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--compare",
+            "oracle,none",
+            "--no-mcap",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = depthgen()
+            .args(&a)
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .envs(env.iter().copied())
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        out
+    };
+    let one = fly("one", &[], &[]);
+    let s0 = fly("s0", &["--shard", "0/3"], &[]);
+    let s1 = fly(
+        "s1",
+        &["--shard", "auto"],
+        &[
+            ("SLURM_ARRAY_TASK_ID", "1"),
+            ("SLURM_ARRAY_TASK_COUNT", "3"),
+        ],
+    );
+    let s2 = fly("s2", &["--shard", "2/3"], &[]);
+    let merged = dir.path().join("merged");
+    let paths = |dirs: &[&Path]| -> Vec<String> {
+        dirs.iter()
+            .map(|d| d.to_str().unwrap().to_string())
+            .collect()
+    };
+    let merge = |inputs: &[&Path], out: &Path| {
+        let mut a = vec!["merge".to_string()];
+        a.extend(paths(inputs));
+        a.extend(["--out".to_string(), out.to_str().unwrap().to_string()]);
+        depthgen().args(&a).output().unwrap()
+    };
+    let o = merge(&[&s0, &s1, &s2], &merged);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let files = |d: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
+            .into_iter()
+            .filter(|p| !p.ends_with("timing.json"))
+            .map(|p| {
+                (
+                    p.strip_prefix(d).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (files(&one), files(&merged));
+    assert_eq!(
+        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        b.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{} differs from one run's", name.display());
+    }
+    // A shard missing, or one of another run: refused by name.
+    let o = merge(&[&s0, &s2], &dir.path().join("partial"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("missing worlds [1]"),
+        "{err}"
+    );
+    let other = fly("other", &["--shard", "1/3", "--seed", "5"], &[]);
+    let o = merge(&[&s0, &other, &s2], &dir.path().join("mixed"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("a shard of another run"),
+        "{err}"
+    );
+}

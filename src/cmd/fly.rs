@@ -124,6 +124,15 @@ pub struct FlyArgs {
     /// (DAgger). Tuning worlds only: --seed 1000000 or above.
     #[arg(long, value_name = "DIR", conflicts_with = "sweep")]
     record: Option<PathBuf>,
+    /// Fly only the worlds I, I + N, ... of every mode (one task of an array), e.g. 0/4, or
+    /// `auto` from the cluster engine's array; `depthgen merge` joins the shards' folders into
+    /// one run's outputs.
+    #[arg(long, value_parser = super::shard::parse_shard, conflicts_with_all = ["sweep", "curve", "record"])]
+    shard: Option<super::shard::ShardArg>,
+    /// --shard auto: the number of tasks where the engine does not say it (Kubernetes, AWS
+    /// Batch).
+    #[arg(long, requires = "shard")]
+    shards: Option<u32>,
     /// No progress bar and no summary on stdout (the files are written all the same).
     #[arg(long)]
     quiet: bool,
@@ -312,6 +321,16 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     Ok(cfg)
 }
 
+/// The (mode, world) pairs this run flies, in (mode, world) order: every world, or the
+/// shard's.
+fn flight_jobs(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result<Vec<(usize, u32)>> {
+    let shard = super::shard::resolve_shard(args.shard, args.shards)?;
+    Ok((0..modes.len())
+        .flat_map(|m| (0..args.worlds).map(move |w| (m, w)))
+        .filter(|&(_, w)| depthgen_gen::fly::shards::flies(shard, w))
+        .collect())
+}
+
 /// Flies every (mode, world) pair on `threads` threads; results in (mode, world) order.
 fn fly_all(
     cfg: &FlyConfig,
@@ -321,9 +340,7 @@ fn fly_all(
     out: Option<&Path>,
     bar: &ProgressBar,
 ) -> anyhow::Result<Vec<(FlightResult, FlightTiming)>> {
-    let jobs: Vec<(usize, u32)> = (0..modes.len())
-        .flat_map(|m| (0..args.worlds).map(move |w| (m, w)))
-        .collect();
+    let jobs = flight_jobs(args, modes)?;
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<(FlightResult, FlightTiming)>>> =
         Mutex::new(vec![None; jobs.len()]);
@@ -645,17 +662,35 @@ fn fly_into(
     label: &str,
 ) -> anyhow::Result<report::Report> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let bar = progress(u64::from(args.worlds) * modes.len() as u64, args.quiet);
+    let jobs = flight_jobs(args, modes)?;
+    let bar = progress(jobs.len() as u64, args.quiet);
     bar.set_message(label.to_string());
     let flights = fly_all(cfg, args, args.seed, modes, Some(dir), &bar)?;
     bar.finish_and_clear();
-    Ok(report::write_report(
-        dir,
-        cfg,
-        (args.seed, args.worlds),
-        modes,
-        &flights,
-    )?)
+    let report = report::write_report(dir, cfg, (args.seed, args.worlds), modes, &flights)?;
+    if let Some(shard) = super::shard::resolve_shard(args.shard, args.shards)? {
+        let record = depthgen_gen::fly::shards::FlightShard {
+            shard,
+            seed: args.seed,
+            worlds: args.worlds,
+            modes: modes.iter().map(PerceptionMode::name).collect(),
+            config: cfg.clone(),
+            flights: jobs
+                .iter()
+                .zip(flights)
+                .map(
+                    |(&(mode, world), (result, timing))| depthgen_gen::fly::shards::ShardFlight {
+                        mode,
+                        world,
+                        result,
+                        timing,
+                    },
+                )
+                .collect(),
+        };
+        depthgen_gen::fly::shards::write_shard(dir, &record)?;
+    }
+    Ok(report)
 }
 
 /// `--curve spacing=a,b,c` / `speed=a,b,c`: every mode at each value on `--seed`'s worlds,

@@ -3,7 +3,6 @@ use std::sync::Arc;
 
 use anyhow::Context as _;
 use clap::Args;
-use depthgen_datasets::manifest::Shard;
 use depthgen_gen::config::GenConfig;
 use depthgen_gen::world::Family;
 use depthgen_gen::{GenReport, RunOptions};
@@ -48,8 +47,8 @@ pub struct GenArgs {
     /// Generate only shard I of N (round robin over sequence indices), e.g. 0/4; `auto` reads
     /// I and N from a cluster engine's array (Slurm, Kubernetes Indexed Jobs, AWS / Google
     /// Cloud Batch).
-    #[arg(long, value_parser = parse_shard)]
-    shard: Option<ShardArg>,
+    #[arg(long, value_parser = super::shard::parse_shard)]
+    shard: Option<super::shard::ShardArg>,
     /// --shard auto: the number of tasks, where the engine does not say it (Kubernetes,
     /// AWS Batch); checked against the engine's where it does.
     #[arg(long, requires = "shard")]
@@ -64,53 +63,6 @@ pub struct GenArgs {
     /// Measure frames/s at 544x960 and 272x480 and print one JSON line each.
     #[arg(long)]
     bench: bool,
-}
-
-/// `--shard I/N`, or `auto` (resolved from the environment when the command runs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum ShardArg {
-    Fixed(Shard),
-    Auto,
-}
-
-fn parse_shard(s: &str) -> Result<ShardArg, String> {
-    if s == "auto" {
-        return Ok(ShardArg::Auto);
-    }
-    let (i, n) = s.split_once('/').ok_or("expected I/N, e.g. 0/4, or auto")?;
-    let index: u32 = i
-        .parse()
-        .map_err(|_| format!("shard index '{i}' is not a number"))?;
-    let count: u32 = n
-        .parse()
-        .map_err(|_| format!("shard count '{n}' is not a number"))?;
-    if count == 0 || index >= count {
-        return Err(format!("expected I < N and N > 0, got {index}/{count}"));
-    }
-    Ok(ShardArg::Fixed(Shard { index, count }))
-}
-
-/// The shard this run generates: `--shard I/N`, or the cluster engine's task for `auto`.
-fn resolve_shard(args: &GenArgs) -> anyhow::Result<Option<Shard>> {
-    match args.shard {
-        None => {
-            if args.shards.is_some() {
-                anyhow::bail!("--shards goes with --shard auto");
-            }
-            Ok(None)
-        }
-        Some(ShardArg::Fixed(s)) => {
-            if args.shards.is_some() {
-                anyhow::bail!("--shards goes with --shard auto, not --shard I/N");
-            }
-            Ok(Some(s))
-        }
-        Some(ShardArg::Auto) => {
-            depthgen_datasets::cluster::shard_from_env(&|k| std::env::var(k).ok(), args.shards)
-                .map(Some)
-                .map_err(anyhow::Error::msg)
-        }
-    }
 }
 
 fn config_from(args: &GenArgs) -> anyhow::Result<GenConfig> {
@@ -170,7 +122,7 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         return bench(&cfg, args.threads);
     }
     let out = args.out.as_deref().context("--out is required")?;
-    let shard = resolve_shard(&args)?;
+    let shard = super::shard::resolve_shard(args.shard, args.shards)?;
     let total = u64::from(cfg.frames_per_sequence())
         * (0..cfg.sequences)
             .filter(|&i| shard.is_none_or(|s| s.contains(i)))

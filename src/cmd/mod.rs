@@ -49,6 +49,7 @@ mod inspect;
 mod merge;
 mod nmpc;
 mod recipe;
+mod shard;
 mod stats;
 mod train;
 mod world;

@@ -29,6 +29,7 @@ mod record;
 pub mod recording;
 pub mod report;
 mod sensing;
+pub mod shards;
 mod writer;
 
 use crate::controller::BodyState;

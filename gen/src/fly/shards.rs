@@ -1,0 +1,186 @@
+//! `fly --shard I/N` and `depthgen merge` of flight shards: each shard flies the worlds
+//! `I, I + N, ...` of every mode into its folder and records its flights in
+//! `flights.shard-I-of-N.json`; the merge checks the shards are of one run, copies their
+//! per-flight files and writes the report of all flights: `summary.*` and `flights.json` equal
+//! one machine's run byte for byte (`timing.json` holds wall-clock figures).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use depthgen_datasets::fsio::write_atomic;
+use depthgen_datasets::manifest::Shard;
+use serde::{Deserialize, Serialize};
+
+use super::report::{self, Report};
+use super::{FlightResult, FlightTiming, FlyConfig, PerceptionMode};
+use crate::GenError;
+
+/// One flight of a shard: its mode (index into the run's modes) and world.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardFlight {
+    pub mode: usize,
+    pub world: u32,
+    pub result: FlightResult,
+    pub timing: FlightTiming,
+}
+
+/// `flights.shard-I-of-N.json`: the run a shard belongs to and its flights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlightShard {
+    pub shard: Shard,
+    pub seed: u64,
+    pub worlds: u32,
+    pub modes: Vec<String>,
+    pub config: FlyConfig,
+    pub flights: Vec<ShardFlight>,
+}
+
+/// The file a shard's flights are recorded in.
+pub fn shard_file_name(shard: Shard) -> String {
+    format!("flights.shard-{}-of-{}.json", shard.index, shard.count)
+}
+
+/// Whether world `w` is flown by `shard` (round robin, as `gen`'s sequences).
+pub fn flies(shard: Option<Shard>, w: u32) -> bool {
+    shard.is_none_or(|s| s.contains(w))
+}
+
+/// Writes the shard record into `out`.
+pub fn write_shard(out: &Path, record: &FlightShard) -> Result<(), GenError> {
+    let text = serde_json::to_vec_pretty(record).map_err(|e| GenError::Encode(e.to_string()))?;
+    write_atomic(&out.join(shard_file_name(record.shard)), &text)?;
+    Ok(())
+}
+
+fn read_shards(inputs: &[PathBuf]) -> Result<Vec<(PathBuf, FlightShard)>, GenError> {
+    let mut shards = Vec::new();
+    for dir in inputs {
+        let entries = std::fs::read_dir(dir).map_err(|e| GenError::io(dir, e))?;
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with("flights.shard-") && name.ends_with(".json")) {
+                continue;
+            }
+            let path = entry.path();
+            let bytes = std::fs::read(&path).map_err(|e| GenError::io(&path, e))?;
+            let shard: FlightShard = serde_json::from_slice(&bytes).map_err(|e| {
+                GenError::Plan(format!("{}: not a flight shard: {e}", path.display()))
+            })?;
+            shards.push((dir.clone(), shard));
+        }
+    }
+    if shards.is_empty() {
+        return Err(GenError::Plan(
+            "merge: no flights.shard-I-of-N.json in the inputs".into(),
+        ));
+    }
+    Ok(shards)
+}
+
+/// The shards are of one run (seed, worlds, modes, config, count) and cover every flight once.
+fn check_one_run(shards: &[(PathBuf, FlightShard)]) -> Result<(), GenError> {
+    let (_, first) = &shards[0];
+    for (dir, s) in shards {
+        if (s.seed, s.worlds, &s.modes, &s.config, s.shard.count)
+            != (
+                first.seed,
+                first.worlds,
+                &first.modes,
+                &first.config,
+                first.shard.count,
+            )
+        {
+            return Err(GenError::Plan(format!(
+                "merge: {} is a shard of another run (seed, worlds, modes, settings or shard count differ from the first input's)",
+                dir.display()
+            )));
+        }
+    }
+    let mut seen: BTreeMap<(usize, u32), &Path> = BTreeMap::new();
+    for (dir, s) in shards {
+        for f in &s.flights {
+            if let Some(other) = seen.insert((f.mode, f.world), dir) {
+                return Err(GenError::Plan(format!(
+                    "merge: world {} of {} flown by {} and {}",
+                    f.world,
+                    s.modes.get(f.mode).map_or("?", String::as_str),
+                    other.display(),
+                    dir.display()
+                )));
+            }
+        }
+    }
+    let wanted = first.modes.len() * first.worlds as usize;
+    if seen.len() != wanted {
+        let missing: Vec<u32> = (0..first.worlds)
+            .filter(|w| !seen.contains_key(&(0, *w)))
+            .take(8)
+            .collect();
+        return Err(GenError::Plan(format!(
+            "merge: {} of {wanted} flights present (missing worlds {missing:?} ...): a shard is missing or did not finish",
+            seen.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Copies every per-flight file (the mode folders) of `from` into `to`.
+fn copy_flight_files(from: &Path, to: &Path) -> Result<(), GenError> {
+    if from == to {
+        return Ok(());
+    }
+    for entry in std::fs::read_dir(from)
+        .map_err(|e| GenError::io(from, e))?
+        .flatten()
+    {
+        let path = entry.path();
+        if !entry.file_type().is_ok_and(|t| t.is_dir()) {
+            continue;
+        }
+        let dest = to.join(entry.file_name());
+        std::fs::create_dir_all(&dest).map_err(|e| GenError::io(&dest, e))?;
+        for file in std::fs::read_dir(&path)
+            .map_err(|e| GenError::io(&path, e))?
+            .flatten()
+        {
+            if file.file_type().is_ok_and(|t| t.is_file()) {
+                depthgen_datasets::fsio::copy_atomic(&file.path(), &dest.join(file.file_name()))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Merges the flight shards found in `inputs` into `out`: the report of every flight, in the
+/// order one run writes them (mode, then world).
+pub fn merge_flight_shards(inputs: &[PathBuf], out: &Path) -> Result<Report, GenError> {
+    let shards = read_shards(inputs)?;
+    check_one_run(&shards)?;
+    std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
+    let mut dirs: Vec<&PathBuf> = shards.iter().map(|(d, _)| d).collect();
+    dirs.dedup();
+    for dir in dirs {
+        copy_flight_files(dir, out)?;
+    }
+    let first = &shards[0].1;
+    let modes: Vec<PerceptionMode> = first
+        .modes
+        .iter()
+        .map(|m| m.parse().map_err(GenError::Plan))
+        .collect::<Result<_, _>>()?;
+    let mut flights: Vec<&ShardFlight> = shards.iter().flat_map(|(_, s)| &s.flights).collect();
+    flights.sort_by_key(|f| (f.mode, f.world));
+    let flights: Vec<(FlightResult, FlightTiming)> = flights
+        .into_iter()
+        .map(|f| (f.result.clone(), f.timing.clone()))
+        .collect();
+    report::write_report(
+        out,
+        &first.config,
+        (first.seed, first.worlds),
+        &modes,
+        &flights,
+    )
+}
