@@ -2730,3 +2730,115 @@ fn fly_shards_merge_into_the_outputs_of_one_run() {
         "{err}"
     );
 }
+
+/// `import rosbag` of a converted dataset gives its frames back: the same pixels, poses and
+/// velocities, depth exactly (32FC1) or to 0.5 mm (16UC1), and the labels `gen` computed, from
+/// the recorded attitude and velocity through the same collision model.
+#[test]
+fn import_rosbag_of_a_converted_dataset_gives_back_its_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let o = run(&tiny(
+        data.to_str().unwrap(),
+        &["--sequences", "2", "--frames", "200"],
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (encoding, depth_tol) in [("32fc1", 0.0f32), ("16uc1", 0.000_501)] {
+        let bags = dir.path().join(format!("bags-{encoding}"));
+        let o = run(&[
+            "convert",
+            data.to_str().unwrap(),
+            "--to",
+            "rosbag2",
+            "--out",
+            bags.to_str().unwrap(),
+            "--depth-encoding",
+            encoding,
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for seq in ["seq-00000", "seq-00001"] {
+            let back = dir.path().join(format!("back-{encoding}-{seq}"));
+            let o = run(&[
+                "import",
+                "rosbag",
+                bags.join(seq).to_str().unwrap(),
+                "--out",
+                back.to_str().unwrap(),
+                "--quiet",
+            ]);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let mut original = SequenceReader::open(&data.join(format!("{seq}.mcap"))).unwrap();
+            let mut imported = SequenceReader::open(&back.join("seq-00000.mcap")).unwrap();
+            assert_eq!(imported.len(), original.len(), "{encoding} {seq}");
+            let mut d_off = 0;
+            let fastest = (0..original.len())
+                .map(|k| original.frame(k).unwrap().labels.forward_speed_mps)
+                .fold(0.0, f64::max);
+            assert!(fastest > 0.3, "the flight should move: {fastest} m/s");
+            for k in 0..original.len() {
+                let (a, b) = (original.frame(k).unwrap(), imported.frame(k).unwrap());
+                assert_eq!(a.rgb, b.rgb);
+                assert_eq!(b.time_ns, a.time_ns - original.frame(0).unwrap().time_ns);
+                for (x, y) in a.depth.iter().zip(&b.depth) {
+                    assert!(
+                        (x.is_infinite() && y.is_infinite()) || (x - y).abs() <= depth_tol,
+                        "{encoding}: depth {x} came back as {y}"
+                    );
+                }
+                for i in 0..3 {
+                    assert!((a.state.p[i] - b.state.p[i]).abs() < 1e-12);
+                    assert!((a.state.v[i] - b.state.v[i]).abs() < 1e-9);
+                }
+                let (la, lb) = (&a.labels, &b.labels);
+                let close = |x: f64, y: f64, tol: f64| (x - y).abs() <= tol;
+                assert!(close(la.pitch_rad, lb.pitch_rad, 1e-9));
+                assert!(close(la.forward_speed_mps, lb.forward_speed_mps, 1e-9));
+                // Exact depth gives the labels back exactly; millimetre depth moves the corridor
+                // box (its size follows d), so d may step by a few mm at a box edge.
+                let d_tol = if depth_tol == 0.0 { 1e-6 } else { 1e-2 };
+                assert!(
+                    close(la.d_m, lb.d_m, d_tol),
+                    "{encoding} d {} vs {}",
+                    la.d_m,
+                    lb.d_m
+                );
+                if !close(la.d_m, lb.d_m, 1e-3) {
+                    d_off += 1;
+                }
+                assert!(close(la.c, lb.c, 1e-2), "{encoding} c {} vs {}", la.c, lb.c);
+                for (x, y) in la.grid_m.iter().zip(&lb.grid_m) {
+                    assert!((x - y).abs() <= 1e-3, "{encoding} grid {x} vs {y}");
+                }
+            }
+            assert!(
+                d_off * 20 <= original.len(),
+                "{encoding} {seq}: d off by more than 1 mm in {d_off} of {} frames",
+                original.len()
+            );
+        }
+    }
+    // A bag without the topics asked for, or a file that is not a bag: refused by name.
+    let bags = dir.path().join("bags-32fc1");
+    let o = run(&[
+        "import",
+        "rosbag",
+        bags.join("seq-00000").to_str().unwrap(),
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+        "--odometry",
+        "/no/such/odom",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--odometry /no/such/odom: no such topic"),
+        "{err}"
+    );
+    let o = run(&[
+        "import",
+        "rosbag",
+        data.join("manifest.json").to_str().unwrap(),
+        "--out",
+        dir.path().join("y").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success() && !String::from_utf8_lossy(&o.stderr).contains("panicked"));
+}

@@ -6,6 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use depthgen_datasets::Split;
 use depthgen_datasets::import::folders::{FolderSource, Layout, RgbdOptions};
 use depthgen_datasets::import::nyu::{NyuDepth, NyuLabeled};
+use depthgen_datasets::import::rosbag::{RosbagOptions, RosbagSource};
 use depthgen_datasets::import::testdata::SyntheticLabeledSet;
 use depthgen_datasets::import::{Crop, FrameSource, ImportSettings, import};
 use depthgen_deploy::CollisionModel;
@@ -42,6 +43,12 @@ enum ImportFormat {
         after_help = "Examples:\n  depthgen import rgbd capture --out data/capture --depth-scale 0.001 --fx 525 --fy 525 --cx 319.5 --cy 239.5\n  depthgen import rgbd capture --out data/capture --intrinsics camera.toml --split test"
     )]
     Rgbd(RgbdArgs),
+    /// A recorded flight: a rosbag2 bag (MCAP storage) with colour, aligned depth, CameraInfo,
+    /// nav_msgs/Odometry and the camera mount on /tf_static; labelled with the real motion.
+    #[command(
+        after_help = "Examples:\n  depthgen import rosbag flight1/ --out data/real1            # realsense-ros topics found by name\n  depthgen import rosbag flight1/ --out data/real1 --odometry /fmu/odom --depth-scale 0.0001\n  depthgen import rosbag run.mcap --out data/zed --color /zed/zed_node/rgb/image_rect_color"
+    )]
+    Rosbag(RosbagArgs),
     /// Benchmark: write a synthetic labeled set of the real one's shape, import it, print JSON.
     #[command(
         after_help = "Examples:\n  depthgen import bench                       # 1449 frames, deflate-compressed like MATLAB's file\n  depthgen import bench --frames 200 --uncompressed --compression lz4"
@@ -135,6 +142,38 @@ struct FolderArgs {
     /// Split of every scene (default: from a `train` / `test` folder in the path, else train).
     #[arg(long, value_enum)]
     split: Option<SplitArg>,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+
+#[derive(Debug, Args)]
+struct RosbagArgs {
+    /// The bag: a folder with metadata.yaml and its .mcap files, or one .mcap.
+    bag: PathBuf,
+    /// The colour sensor_msgs/Image topic [default: realsense-ros 4.x / 3.x, ZED names].
+    #[arg(long)]
+    color: Option<String>,
+    /// The depth sensor_msgs/Image topic, aligned to colour (16UC1 or 32FC1).
+    #[arg(long)]
+    depth: Option<String>,
+    /// The colour camera's sensor_msgs/CameraInfo topic.
+    #[arg(long)]
+    camera_info: Option<String>,
+    /// The nav_msgs/Odometry topic [default: the bag's only one].
+    #[arg(long)]
+    odometry: Option<String>,
+    /// Metres per 16UC1 unit (RealSense 0.001; the D405's 0.0001).
+    #[arg(long, default_value_t = 0.001)]
+    depth_scale: f64,
+    /// Largest stamp difference between a colour frame and its depth frame, ms.
+    #[arg(long, default_value_t = 10.0)]
+    pair_tolerance_ms: f64,
+    /// A gap between colour frames longer than this starts a new sequence, s.
+    #[arg(long, default_value_t = 0.5)]
+    split_gap: f64,
+    /// Use frames whose CameraInfo has non-zero distortion as they are.
+    #[arg(long)]
+    ignore_distortion: bool,
     #[command(flatten)]
     common: CommonArgs,
 }
@@ -400,8 +439,63 @@ pub fn run(args: &ImportArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("opening {}", a.dir.display()))?;
             run_import(&source, &a.common)
         }
+        ImportFormat::Rosbag(a) => import_rosbag(a),
         ImportFormat::Bench(a) => bench(a),
     }
+}
+
+/// `import rosbag`: the bag's frames labelled with the recorded motion (the virtual --speed and
+/// --pitch-deg of still frames do not apply).
+fn import_rosbag(a: &RosbagArgs) -> anyhow::Result<()> {
+    settings_of(&a.common)?;
+    if a.common.speed != 1.0 || a.common.pitch_deg != 0.0 {
+        anyhow::bail!(
+            "--speed / --pitch-deg: a recorded flight is labelled with its own motion (they are for still frames)"
+        );
+    }
+    for (flag, v, ok) in [
+        (
+            "--pair-tolerance-ms",
+            a.pair_tolerance_ms,
+            (0.0..=1000.0).contains(&a.pair_tolerance_ms),
+        ),
+        (
+            "--split-gap",
+            a.split_gap,
+            a.split_gap > 0.0 && a.split_gap <= 3600.0,
+        ),
+    ] {
+        if !ok {
+            anyhow::bail!("{flag} {v}: out of range (tolerance 0..=1000 ms, gap (0, 3600] s)");
+        }
+    }
+    let options = RosbagOptions {
+        color: a.color.clone(),
+        depth: a.depth.clone(),
+        camera_info: a.camera_info.clone(),
+        odometry: a.odometry.clone(),
+        depth_scale: a.depth_scale,
+        pair_tolerance_s: a.pair_tolerance_ms * 1e-3,
+        split_gap_s: a.split_gap,
+        ignore_distortion: a.ignore_distortion,
+        ..RosbagOptions::default()
+    };
+    let source = RosbagSource::open(&a.bag, &options)
+        .with_context(|| format!("opening {}", a.bag.display()))?;
+    if !a.common.quiet && !source.skipped.is_empty() {
+        eprintln!(
+            "colour frames left out: {}",
+            serde_json::to_string(&source.skipped)?
+        );
+    }
+    if source.frame_count() == 0 {
+        anyhow::bail!(
+            "{}: no colour frame has a depth frame and a pose in tolerance ({})",
+            a.bag.display(),
+            serde_json::to_string(&source.skipped)?
+        );
+    }
+    run_import(&source, &a.common)
 }
 
 /// `import bench --frames FRAMES` with every other flag at its default, in a temporary folder.

@@ -399,6 +399,7 @@ impl FolderSource {
             height: rgb.height() as usize,
             rgb: rgb.into_raw(),
             depth,
+            motion: None,
         };
         let sources = vec![
             source_file(relative_name(&self.root, &files.rgb), &rgb_bytes),
@@ -463,6 +464,7 @@ impl FolderSource {
                 .iter()
                 .map(|&v| sensor_depth(v))
                 .collect(),
+            motion: None,
         };
         Ok((
             frame,

@@ -14,6 +14,8 @@ mod chunks;
 pub mod folders;
 /// The NYU Depth V2 labeled set (`nyu_depth_v2_labeled.mat`, HDF5) and `splits.mat` (MATLAB v5).
 pub mod nyu;
+/// Recorded flights: rosbag2 bags (MCAP storage) from a RealSense or ZED and odometry.
+pub mod rosbag;
 /// Writers of small files in every import format (tests, benchmark, samples).
 pub mod testdata;
 
@@ -174,7 +176,7 @@ pub struct SourceFile {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImportRecord {
-    /// `nyu-labeled`, `bts`, `fast-depth` or `rgbd`.
+    /// `nyu-labeled`, `bts`, `fast-depth`, `rgbd` or `rosbag`.
     pub format: String,
     /// The scene (NYU scene name, or the folder relative to the input).
     pub scene: String,
@@ -221,13 +223,71 @@ fn missing_depth_share(depth: &[f32], frame: &str) -> Result<f32, DatasetError> 
 }
 
 /// One frame as read from its source: interleaved 8-bit RGB and metric depth (+inf = missing),
-/// both `width x height`, row-major.
+/// both `width x height`, row-major; with `motion` for a moving camera (a recorded flight),
+/// else a still frame labelled with the settings' virtual motion.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RgbdFrame {
     pub width: usize,
     pub height: usize,
     pub rgb: Vec<u8>,
     pub depth: Vec<f32>,
+    pub motion: Option<FrameMotion>,
+}
+
+/// Where a moving camera was at a frame: the time from its recording's start, the body's pose
+/// and velocity (z-up world, FLU body) and the camera mount.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameMotion {
+    pub time_ns: u64,
+    pub p: [f64; 3],
+    /// world_from_body, (w, x, y, z).
+    pub q: [f64; 4],
+    /// Velocity in the world frame, m/s.
+    pub v: [f64; 3],
+    /// Angular velocity in the body frame, rad/s.
+    pub w: [f64; 3],
+    /// body_from_camera_optical: translation, rotation (w, x, y, z).
+    pub mount: ([f64; 3], [f64; 4]),
+}
+
+/// `q` (w, x, y, z) applied to `v`.
+fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let t = [
+        2.0 * (y * v[2] - z * v[1]),
+        2.0 * (z * v[0] - x * v[2]),
+        2.0 * (x * v[1] - y * v[0]),
+    ];
+    [
+        v[0] + w * t[0] + (y * t[2] - z * t[1]),
+        v[1] + w * t[1] + (z * t[0] - x * t[2]),
+        v[2] + w * t[2] + (x * t[1] - y * t[0]),
+    ]
+}
+
+impl FrameMotion {
+    /// The camera's optical axis in the world, the camera pitch and the speed along the axis:
+    /// what the labels of a moving camera are computed from (as `gen`'s).
+    fn pitch_and_speed(&self) -> (f64, f64) {
+        let forward = rotate(self.q, rotate(self.mount.1, [0.0, 0.0, 1.0]));
+        let pitch = depthgen_deploy::collision::camera_pitch(forward);
+        let speed = forward.iter().zip(&self.v).map(|(f, v)| f * v).sum();
+        (pitch, speed)
+    }
+
+    fn state(&self, clearance_m: f64) -> DroneState {
+        DroneState {
+            p: self.p,
+            v: self.v,
+            q: self.q,
+            w: self.w,
+            p_ref: self.p,
+            v_ref: self.v,
+            yaw_ref: 0.0,
+            camera_clearance_m: clearance_m,
+            segment: 0,
+        }
+    }
 }
 
 impl RgbdFrame {
@@ -248,6 +308,7 @@ impl RgbdFrame {
             height: r1 - r0,
             rgb,
             depth,
+            motion: self.motion,
         }
     }
 }
@@ -550,32 +611,56 @@ impl SceneFrames<'_> {
         let f = raw.cropped(self.crop);
         let missing = missing_depth_share(&f.depth, &name)?;
         let t1 = Instant::now();
-        let (pitch, speed) = (settings.pitch_deg.to_radians(), settings.forward_speed_mps);
+        let (pitch, speed) = match &f.motion {
+            Some(m) => m.pitch_and_speed(),
+            None => (settings.pitch_deg.to_radians(), settings.forward_speed_mps),
+        };
         let model = &settings.collision_model;
         let mut labels = Labels::from_depth(model, camera, &f.depth, pitch, speed);
         labels.grid_valid = Some(measured_cells(&f.depth, f.width));
         let clearance = nearest_point_m(&f.depth, camera, model.max_depth_m);
-        let state = still_state(pitch, speed, clearance);
+        let state = match &f.motion {
+            Some(m) => m.state(clearance),
+            None => still_state(pitch, speed, clearance),
+        };
+        let (time_ns, world_from_body, body_from_camera) = match &f.motion {
+            Some(m) => (
+                m.time_ns,
+                Transform {
+                    translation: m.p,
+                    rotation: m.q,
+                },
+                Transform {
+                    translation: m.mount.0,
+                    rotation: m.mount.1,
+                },
+            ),
+            None => (
+                k as u64 * FRAME_PERIOD_NS,
+                Transform {
+                    translation: [0.0; 3],
+                    rotation: state.q,
+                },
+                Transform {
+                    translation: [0.0; 3],
+                    rotation: BODY_FROM_CAMERA,
+                },
+            ),
+        };
         add_frame_stats(stats, &f.depth, (speed, clearance), &labels);
         let t2 = Instant::now();
         encode_png_rgb(&f.rgb, camera.width, camera.height, settings.png, png)
             .map_err(|e| DatasetError::invalid(self.path, e.to_string()))?;
         let t3 = Instant::now();
         writer.write_camera_frame(&CameraFrame {
-            time_ns: k as u64 * FRAME_PERIOD_NS,
+            time_ns,
             png,
             depth: &f.depth,
             camera,
             state: &state,
             labels: &labels,
-            world_from_body: Transform {
-                translation: [0.0; 3],
-                rotation: state.q,
-            },
-            body_from_camera: Transform {
-                translation: [0.0; 3],
-                rotation: BODY_FROM_CAMERA,
-            },
+            world_from_body,
+            body_from_camera,
         })?;
         times.read_s += (t1 - t0).as_secs_f64();
         times.label_s += (t2 - t1).as_secs_f64();
@@ -931,6 +1016,7 @@ mod tests {
             height: 480,
             rgb: (0..640 * 480 * 3).map(|i| (i % 251) as u8).collect(),
             depth: (0..640 * 480).map(|i| i as f32).collect(),
+            motion: None,
         };
         let e = frame.cropped(Crop::Eigen);
         assert_eq!(e.depth[0], (45 * 640 + 41) as f32);

@@ -282,6 +282,7 @@ impl NyuLabeled {
             height: h,
             rgb,
             depth,
+            motion: None,
         })
     }
 

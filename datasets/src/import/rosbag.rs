@@ -1,0 +1,1050 @@
+//! `depthgen import rosbag BAG --out DIR`: a recorded flight (rosbag2 in MCAP storage: a bag
+//! folder with `metadata.yaml`, or one `.mcap`) as a labelled dataset. Colour and depth
+//! `sensor_msgs/Image`, `CameraInfo`, `nav_msgs/Odometry` and the camera mount from `/tf_static`;
+//! each colour frame is paired with the depth frame nearest in stamp and the pose interpolated at
+//! its stamp, then labelled by the same collision model as `gen` with the camera's real attitude
+//! and velocity. Frames without depth or pose in tolerance are skipped and counted by reason.
+//!
+//! MCAP is read with the `mcap` crate (summary, chunk indexes), CDR with `cdr-encoding`; the
+//! message layouts are written here (`sensor_msgs`, `nav_msgs`, `tf2_msgs`, as the ROS 2
+//! interface definitions give them).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use depthgen_deploy::PinholeCamera;
+use mcap::read::Summary;
+use serde::Deserialize;
+
+use super::{FrameMotion, FrameSource, RgbdFrame, Scene, SourceFile, sensor_depth, source_file};
+use crate::{DatasetError, Split};
+
+/// Which topics to read and how to pair them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RosbagOptions {
+    pub color: Option<String>,
+    pub depth: Option<String>,
+    pub camera_info: Option<String>,
+    pub odometry: Option<String>,
+    /// 16UC1 depth units in metres (RealSense 0.001; D405 0.0001 is 0.01 mm).
+    pub depth_scale: f64,
+    /// Largest stamp difference between a colour frame and its depth frame, s.
+    pub pair_tolerance_s: f64,
+    /// Largest gap between the two odometry samples a frame's pose is interpolated from, s.
+    pub pose_gap_s: f64,
+    /// A gap between colour frames longer than this starts a new sequence, s.
+    pub split_gap_s: f64,
+    /// Accept a distortion model with non-zero coefficients (the frames are used as they are).
+    pub ignore_distortion: bool,
+}
+
+impl Default for RosbagOptions {
+    fn default() -> Self {
+        Self {
+            color: None,
+            depth: None,
+            camera_info: None,
+            odometry: None,
+            depth_scale: 0.001,
+            pair_tolerance_s: 0.010,
+            pose_gap_s: 0.1,
+            split_gap_s: 0.5,
+            ignore_distortion: false,
+        }
+    }
+}
+
+/// Default topics, first found wins: realsense-ros 4.x, 3.x, ZED.
+const COLOR_TOPICS: [&str; 3] = [
+    "/camera/camera/color/image_raw",
+    "/camera/color/image_raw",
+    "/zed/zed_node/rgb/image_rect_color",
+];
+const DEPTH_TOPICS: [&str; 3] = [
+    "/camera/camera/aligned_depth_to_color/image_raw",
+    "/camera/aligned_depth_to_color/image_raw",
+    "/zed/zed_node/depth/depth_registered",
+];
+const INFO_TOPICS: [&str; 3] = [
+    "/camera/camera/color/camera_info",
+    "/camera/color/camera_info",
+    "/zed/zed_node/rgb/camera_info",
+];
+
+#[derive(Debug, Clone, Deserialize)]
+struct Time {
+    sec: i32,
+    nanosec: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+struct Header {
+    stamp: Time,
+    frame_id: String,
+}
+
+#[derive(Debug, Deserialize)]
+struct Image {
+    _header: Header,
+    height: u32,
+    width: u32,
+    encoding: String,
+    is_bigendian: u8,
+    step: u32,
+    #[serde(with = "serde_bytes")]
+    data: Vec<u8>,
+}
+
+#[derive(Debug, Deserialize)]
+struct CameraInfo {
+    header: Header,
+    height: u32,
+    width: u32,
+    distortion_model: String,
+    d: Vec<f64>,
+    k: [f64; 9],
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct Vector3 {
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct Quaternion {
+    x: f64,
+    y: f64,
+    z: f64,
+    w: f64,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct Pose {
+    position: Vector3,
+    orientation: Quaternion,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct Twist {
+    linear: Vector3,
+    angular: Vector3,
+}
+
+/// `float64[36]`, read and dropped (serde's arrays stop at 32).
+#[derive(Debug, Clone, Copy)]
+struct Covariance;
+
+impl<'de> Deserialize<'de> for Covariance {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = Covariance;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("36 float64")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<Covariance, A::Error> {
+                for i in 0..36 {
+                    seq.next_element::<f64>()?
+                        .ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
+                }
+                Ok(Covariance)
+            }
+        }
+        d.deserialize_tuple(36, Visit)
+    }
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct PoseWithCovariance {
+    pose: Pose,
+    _covariance: Covariance,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct TwistWithCovariance {
+    twist: Twist,
+    _covariance: Covariance,
+}
+
+/// `nav_msgs/Odometry`: the pose in `header.frame_id`, the twist in `child_frame_id` (REP 105).
+#[derive(Debug, Deserialize)]
+struct Odometry {
+    header: Header,
+    child_frame_id: String,
+    pose: PoseWithCovariance,
+    twist: TwistWithCovariance,
+}
+
+/// The first bytes of an Image: enough for its stamp.
+#[derive(Debug, Deserialize)]
+struct ImageHead {
+    header: Header,
+}
+
+#[derive(Debug, Deserialize)]
+struct Transform {
+    translation: Vector3,
+    rotation: Quaternion,
+}
+
+#[derive(Debug, Deserialize)]
+struct TransformStamped {
+    header: Header,
+    child_frame_id: String,
+    transform: Transform,
+}
+
+#[derive(Debug, Deserialize)]
+struct TfMessage {
+    transforms: Vec<TransformStamped>,
+}
+
+fn stamp_ns(t: &Time) -> Option<u64> {
+    (t.sec >= 0 && t.nanosec < 1_000_000_000)
+        .then(|| t.sec as u64 * 1_000_000_000 + u64::from(t.nanosec))
+}
+
+/// A serialized ROS 2 message (CDR_LE header, then the body) as `T`.
+fn from_cdr<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, String> {
+    if bytes.len() < 4 || bytes[..2] != [0, 1] {
+        return Err("not little-endian plain CDR".into());
+    }
+    cdr_encoding::from_bytes::<T, byteorder::LittleEndian>(&bytes[4..])
+        .map(|(m, _)| m)
+        .map_err(|e| e.to_string())
+}
+
+fn bag_error(path: &Path, what: impl std::fmt::Display) -> DatasetError {
+    DatasetError::invalid(path, what.to_string())
+}
+
+/// The MCAP files of a bag: a `.mcap` itself, or a bag folder's `metadata.yaml`
+/// `relative_file_paths` (plain names only), or else every `.mcap` in the folder.
+fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
+    if bag.is_file() {
+        return Ok(vec![bag.to_path_buf()]);
+    }
+    let metadata = bag.join("metadata.yaml");
+    let mut names: Vec<String> = Vec::new();
+    if let Ok(text) = std::fs::read_to_string(&metadata) {
+        let mut in_list = false;
+        for line in text.lines() {
+            let t = line.trim();
+            if t.starts_with("relative_file_paths:") {
+                in_list = true;
+            } else if in_list && let Some(name) = t.strip_prefix("- ") {
+                names.push(name.trim().trim_matches(['\'', '"']).to_string());
+            } else if in_list {
+                in_list = false;
+            }
+        }
+    } else {
+        let entries = std::fs::read_dir(bag).map_err(|e| DatasetError::io(bag, e))?;
+        names = entries
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".mcap"))
+            .collect();
+        names.sort();
+    }
+    if names.is_empty() {
+        return Err(bag_error(
+            bag,
+            "no bag files (expected a metadata.yaml or .mcap files)",
+        ));
+    }
+    names
+        .into_iter()
+        .map(|name| {
+            if !crate::fsio::is_plain_file_name(&name) {
+                return Err(bag_error(
+                    &metadata,
+                    format!(
+                        "relative_file_paths names {name:?}: expected a file in the bag folder"
+                    ),
+                ));
+            }
+            if name.ends_with(".db3") {
+                return Err(bag_error(
+                    &bag.join(&name),
+                    "sqlite3 storage is not read yet: `ros2 bag convert` it to MCAP storage",
+                ));
+            }
+            if !name.ends_with(".mcap") {
+                return Err(bag_error(
+                    &bag.join(&name),
+                    "expected an MCAP file (.mcap; a compressed bag: decompress it first)",
+                ));
+            }
+            Ok(bag.join(name))
+        })
+        .collect()
+}
+
+/// One MCAP file of the bag, mapped, with its summary.
+struct BagFile {
+    path: PathBuf,
+    mmap: memmap2::Mmap,
+    summary: Summary,
+}
+
+impl BagFile {
+    fn open(path: &Path) -> Result<Self, DatasetError> {
+        let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
+        // SAFETY: the bag is read only; a file changed while mapped gives wrong bytes, which
+        // every decode below checks, never undefined behaviour in safe code reading a slice.
+        #[allow(unsafe_code)]
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DatasetError::io(path, e))?;
+        let summary = Summary::read(&mmap)
+            .map_err(|e| DatasetError::corrupt(path, e))?
+            .ok_or_else(|| {
+                DatasetError::corrupt(
+                    path,
+                    "no MCAP summary (a bag whose recording was cut: `mcap recover` it)",
+                )
+            })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            mmap,
+            summary,
+        })
+    }
+
+    /// topic -> (channel id, message type).
+    fn channels(&self) -> BTreeMap<String, (u16, String)> {
+        self.summary
+            .channels
+            .values()
+            .map(|c| {
+                let ty = c
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default();
+                (c.topic.clone(), (c.id, ty))
+            })
+            .collect()
+    }
+
+    /// The payload of the message on `channel` at `log_time` in chunk `chunk`.
+    fn message(&self, chunk: usize, channel: u16, log_time: u64) -> Result<Vec<u8>, DatasetError> {
+        let index = &self.summary.chunk_indexes[chunk];
+        for m in self
+            .summary
+            .stream_chunk(&self.mmap, index)
+            .map_err(|e| DatasetError::corrupt(&self.path, e))?
+        {
+            let m = m.map_err(|e| DatasetError::corrupt(&self.path, e))?;
+            if m.channel.id == channel && m.log_time == log_time {
+                return Ok(m.data.into_owned());
+            }
+        }
+        Err(DatasetError::corrupt(
+            &self.path,
+            format!("message of channel {channel} at {log_time} ns not in chunk {chunk}"),
+        ))
+    }
+}
+
+/// Where one image message lives, and its header stamp.
+#[derive(Debug, Clone, Copy)]
+struct ImageRef {
+    file: usize,
+    chunk: usize,
+    channel: u16,
+    log_time: u64,
+    stamp: u64,
+}
+
+/// An odometry sample in the z-up world: pose, world velocity, body rates.
+#[derive(Debug, Clone, Copy)]
+struct OdoSample {
+    stamp: u64,
+    p: [f64; 3],
+    q: [f64; 4],
+    v: [f64; 3],
+    w: [f64; 3],
+}
+
+/// The chosen topic of a kind: the flag's, or the first default present, or the only one of
+/// the type; refused listing the candidates when ambiguous.
+fn choose_topic(
+    kind: &str,
+    flag: Option<&String>,
+    defaults: &[&str],
+    ty: &str,
+    channels: &BTreeMap<String, String>,
+    bag: &Path,
+) -> Result<String, DatasetError> {
+    let of_type: Vec<&String> = channels
+        .iter()
+        .filter(|(_, t)| t.as_str() == ty)
+        .map(|(n, _)| n)
+        .collect();
+    if let Some(t) = flag {
+        return match channels.get(t) {
+            Some(found) if found == ty => Ok(t.clone()),
+            Some(found) => Err(bag_error(
+                bag,
+                format!("--{kind} {t}: a {found} topic, expected {ty}"),
+            )),
+            None => Err(bag_error(
+                bag,
+                format!("--{kind} {t}: no such topic (the {ty} topics: {of_type:?})"),
+            )),
+        };
+    }
+    if let Some(t) = defaults
+        .iter()
+        .find(|t| channels.get(**t).is_some_and(|found| found == ty))
+    {
+        return Ok((*t).to_string());
+    }
+    match of_type.as_slice() {
+        [only] if kind == "odometry" || kind == "camera-info" => Ok((*only).clone()),
+        [] => Err(bag_error(
+            bag,
+            format!("no {ty} topic for the {kind} (give --{kind} TOPIC)"),
+        )),
+        many => Err(bag_error(
+            bag,
+            format!("which {ty} topic is the {kind}? candidates {many:?}: give --{kind} TOPIC"),
+        )),
+    }
+}
+
+fn q_wxyz(q: &Quaternion) -> [f64; 4] {
+    [q.w, q.x, q.y, q.z]
+}
+
+fn q_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
+    [
+        a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+        a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+        a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+        a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
+    ]
+}
+
+fn normalised(q: [f64; 4]) -> Option<[f64; 4]> {
+    let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+    (n.is_finite() && (n - 1.0).abs() < 1e-2).then(|| q.map(|c| c / n))
+}
+
+fn slerp(a: [f64; 4], b: [f64; 4], t: f64) -> [f64; 4] {
+    let mut dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+    let b = if dot < 0.0 {
+        dot = -dot;
+        b.map(|c| -c)
+    } else {
+        b
+    };
+    let q: [f64; 4] = if dot > 0.9995 {
+        std::array::from_fn(|i| a[i] + t * (b[i] - a[i]))
+    } else {
+        let th = dot.acos();
+        let (sa, sb) = (((1.0 - t) * th).sin() / th.sin(), (t * th).sin() / th.sin());
+        std::array::from_fn(|i| sa * a[i] + sb * b[i])
+    };
+    normalised(q).unwrap_or(a)
+}
+
+fn lerp3(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
+    std::array::from_fn(|i| a[i] + t * (b[i] - a[i]))
+}
+
+/// The odometry sample of a message in the z-up world (ROS's ENU / FLU, REP 103), checked.
+fn odo_sample(o: &Odometry) -> Option<OdoSample> {
+    let stamp = stamp_ns(&o.header.stamp)?;
+    let q = normalised(q_wxyz(&o.pose.pose.orientation))?;
+    let (p, lin, ang) = (
+        o.pose.pose.position,
+        o.twist.twist.linear,
+        o.twist.twist.angular,
+    );
+    let p = [p.x, p.y, p.z];
+    let v = super::rotate(q, [lin.x, lin.y, lin.z]);
+    let w = [ang.x, ang.y, ang.z];
+    p.iter()
+        .chain(&v)
+        .chain(&w)
+        .all(|x| x.is_finite())
+        .then_some(OdoSample { stamp, p, q, v, w })
+}
+
+/// The pose at `stamp`, interpolated between the two samples around it (at most `gap_s` apart).
+fn pose_at(odo: &[OdoSample], stamp: u64, gap_s: f64) -> Option<OdoSample> {
+    let i = odo.partition_point(|s| s.stamp <= stamp);
+    let (a, b) = (
+        odo.get(i.checked_sub(1)?)?,
+        odo.get(i).or_else(|| odo.get(i - 1))?,
+    );
+    if a.stamp == stamp {
+        return Some(*a);
+    }
+    if b.stamp <= a.stamp || (b.stamp - a.stamp) as f64 * 1e-9 > gap_s {
+        return None;
+    }
+    let t = (stamp - a.stamp) as f64 / (b.stamp - a.stamp) as f64;
+    Some(OdoSample {
+        stamp,
+        p: lerp3(a.p, b.p, t),
+        q: slerp(a.q, b.q, t),
+        v: lerp3(a.v, b.v, t),
+        w: lerp3(a.w, b.w, t),
+    })
+}
+
+/// The camera mount (body_from_camera) from `/tf_static`: the chain from the odometry's child
+/// frame down to the colour image's frame, composed.
+fn mount_from_tf(
+    tf: &[TransformStamped],
+    body: &str,
+    camera: &str,
+    bag: &Path,
+) -> Result<([f64; 3], [f64; 4]), DatasetError> {
+    let parent_of: BTreeMap<&str, &TransformStamped> =
+        tf.iter().map(|t| (t.child_frame_id.as_str(), t)).collect();
+    let mut chain = Vec::new();
+    let mut frame = camera;
+    while frame != body {
+        let Some(t) = parent_of.get(frame) else {
+            return Err(bag_error(
+                bag,
+                format!(
+                    "/tf_static has no chain from {body:?} (the odometry's child frame) to {camera:?} (the colour image's frame)"
+                ),
+            ));
+        };
+        chain.push(*t);
+        frame = t.header.frame_id.as_str();
+        if chain.len() > 64 {
+            return Err(bag_error(bag, "/tf_static: a loop in the frame tree"));
+        }
+    }
+    // body_from_camera = T(body <- f1) * ... * T(fn <- camera), applied from the body end.
+    let (mut p, mut q) = ([0.0; 3], [1.0, 0.0, 0.0, 0.0]);
+    for t in chain.iter().rev() {
+        let tr = &t.transform.translation;
+        let r = normalised(q_wxyz(&t.transform.rotation)).ok_or_else(|| {
+            bag_error(
+                bag,
+                format!("/tf_static {}: not a unit quaternion", t.child_frame_id),
+            )
+        })?;
+        let step = super::rotate(q, [tr.x, tr.y, tr.z]);
+        p = [p[0] + step[0], p[1] + step[1], p[2] + step[2]];
+        q = q_mul(q, r);
+    }
+    Ok((p, q))
+}
+
+/// A colour frame paired with its depth frame and pose.
+#[derive(Debug, Clone, Copy)]
+struct Paired {
+    color: ImageRef,
+    depth: ImageRef,
+    motion: FrameMotion,
+}
+
+/// A bag as frames: its files, topics, camera, the paired frames and their scenes.
+pub struct RosbagSource {
+    files: Vec<BagFile>,
+    names: Vec<String>,
+    topics: [String; 4],
+    camera: PinholeCamera,
+    frames: Vec<Paired>,
+    scenes: Vec<Scene>,
+    /// Colour frames left out, by reason.
+    pub skipped: BTreeMap<&'static str, u64>,
+    sources: Vec<SourceFile>,
+    options: RosbagOptions,
+}
+
+impl std::fmt::Debug for RosbagSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RosbagSource")
+            .field("files", &self.names)
+            .field("topics", &self.topics)
+            .field("frames", &self.frames.len())
+            .field("skipped", &self.skipped)
+            .finish_non_exhaustive()
+    }
+}
+
+/// What one pass over a bag's chunks collects.
+#[derive(Default)]
+struct Index {
+    colors: Vec<ImageRef>,
+    depths: Vec<ImageRef>,
+    info: Option<CameraInfo>,
+    odo: Vec<OdoSample>,
+    odo_child: Option<String>,
+    color_frame: Option<String>,
+    tf: Vec<TransformStamped>,
+    refused: BTreeMap<&'static str, u64>,
+}
+
+impl RosbagSource {
+    /// Opens the bag at `bag` (folder or `.mcap`), indexes its messages and pairs its frames.
+    pub fn open(bag: &Path, options: &RosbagOptions) -> Result<Self, DatasetError> {
+        if !(options.depth_scale.is_finite()
+            && options.depth_scale > 0.0
+            && options.depth_scale <= 1.0)
+        {
+            return Err(bag_error(
+                bag,
+                format!(
+                    "--depth-scale {}: expected metres per unit in (0, 1]",
+                    options.depth_scale
+                ),
+            ));
+        }
+        let paths = bag_files(bag)?;
+        let files: Vec<BagFile> = paths
+            .iter()
+            .map(|p| BagFile::open(p))
+            .collect::<Result<_, _>>()?;
+        let mut types = BTreeMap::new();
+        for f in &files {
+            types.extend(f.channels().into_iter().map(|(t, (_, ty))| (t, ty)));
+        }
+        let topics = [
+            choose_topic(
+                "color",
+                options.color.as_ref(),
+                &COLOR_TOPICS,
+                "sensor_msgs/msg/Image",
+                &types,
+                bag,
+            )?,
+            choose_topic(
+                "depth",
+                options.depth.as_ref(),
+                &DEPTH_TOPICS,
+                "sensor_msgs/msg/Image",
+                &types,
+                bag,
+            )?,
+            choose_topic(
+                "camera-info",
+                options.camera_info.as_ref(),
+                &INFO_TOPICS,
+                "sensor_msgs/msg/CameraInfo",
+                &types,
+                bag,
+            )?,
+            choose_topic(
+                "odometry",
+                options.odometry.as_ref(),
+                &[],
+                "nav_msgs/msg/Odometry",
+                &types,
+                bag,
+            )?,
+        ];
+        let mut index = Index::default();
+        for (k, f) in files.iter().enumerate() {
+            index_file(k, f, &topics, &mut index)?;
+        }
+        let camera = camera_of(index.info.as_ref(), options, bag)?;
+        index.odo.sort_by_key(|s| s.stamp);
+        index.depths.sort_by_key(|d| d.stamp);
+        index.colors.sort_by_key(|c| c.stamp);
+        let body = index
+            .odo_child
+            .clone()
+            .unwrap_or_else(|| "base_link".into());
+        let camera_frame = index.color_frame.clone().unwrap_or_default();
+        let mount = mount_from_tf(&index.tf, &body, &camera_frame, bag)?;
+        let mut skipped = std::mem::take(&mut index.refused);
+        let frames = pair(&index, mount, options, &mut skipped);
+        let names: Vec<String> = paths.iter().map(|p| crate::fsio::file_name(p)).collect();
+        let scenes = split_scenes(&frames, options.split_gap_s, &bag_name(bag));
+        let mut sources = Vec::new();
+        for (f, name) in files.iter().zip(&names) {
+            sources.push(SourceFile {
+                name: name.clone(),
+                sha256: crate::fsio::sha256_file(&f.path)?,
+                bytes: f.mmap.len() as u64,
+            });
+        }
+        if let Ok(bytes) = std::fs::read(bag.join("metadata.yaml")) {
+            sources.push(source_file("metadata.yaml".into(), &bytes));
+        }
+        let mut frames = frames;
+        // Each frame's time from its recording's start.
+        for scene in &scenes {
+            let t0 = scene.frames.first().map_or(0, |&i| frames[i].color.stamp);
+            for &i in &scene.frames {
+                frames[i].motion.time_ns = frames[i].color.stamp - t0;
+            }
+        }
+        Ok(Self {
+            files,
+            names,
+            topics,
+            camera,
+            frames,
+            scenes,
+            skipped,
+            sources,
+            options: options.clone(),
+        })
+    }
+
+    /// How many colour frames were paired into the dataset.
+    pub fn frame_count(&self) -> usize {
+        self.frames.len()
+    }
+
+    fn image(&self, r: &ImageRef) -> Result<Image, DatasetError> {
+        let f = &self.files[r.file];
+        let bytes = f.message(r.chunk, r.channel, r.log_time)?;
+        from_cdr::<Image>(&bytes)
+            .map_err(|e| bag_error(&f.path, format!("an Image at {} ns: {e}", r.log_time)))
+    }
+}
+
+fn bag_name(bag: &Path) -> String {
+    let name = crate::fsio::file_name(bag);
+    name.trim_end_matches(".mcap").to_string()
+}
+
+/// One pass over a file's chunks: image stamps and locations, camera info, odometry, tf_static.
+fn index_file(
+    k: usize,
+    f: &BagFile,
+    topics: &[String; 4],
+    index: &mut Index,
+) -> Result<(), DatasetError> {
+    let channels = f.channels();
+    let id = |t: &str| channels.get(t).map(|c| c.0);
+    let (color, depth, info, odo) = (
+        id(&topics[0]),
+        id(&topics[1]),
+        id(&topics[2]),
+        id(&topics[3]),
+    );
+    let tf_static = id("/tf_static");
+    for (chunk, ci) in f.summary.chunk_indexes.iter().enumerate() {
+        let messages = f
+            .summary
+            .stream_chunk(&f.mmap, ci)
+            .map_err(|e| DatasetError::corrupt(&f.path, e))?;
+        for m in messages {
+            let m = m.map_err(|e| DatasetError::corrupt(&f.path, e))?;
+            let ch = Some(m.channel.id);
+            if ch == color || ch == depth {
+                let Ok(head) = from_cdr::<ImageHead>(&m.data) else {
+                    *index.refused.entry("image not readable").or_default() += 1;
+                    continue;
+                };
+                let Some(stamp) = stamp_ns(&head.header.stamp) else {
+                    *index.refused.entry("bad header stamp").or_default() += 1;
+                    continue;
+                };
+                let r = ImageRef {
+                    file: k,
+                    chunk,
+                    channel: m.channel.id,
+                    log_time: m.log_time,
+                    stamp,
+                };
+                if ch == color {
+                    index.color_frame.get_or_insert(head.header.frame_id);
+                    index.colors.push(r);
+                } else {
+                    index.depths.push(r);
+                }
+            } else if ch == info && index.info.is_none() {
+                index.info = from_cdr::<CameraInfo>(&m.data).ok();
+            } else if ch == odo {
+                match from_cdr::<Odometry>(&m.data).ok().and_then(|o| {
+                    index
+                        .odo_child
+                        .get_or_insert_with(|| o.child_frame_id.clone());
+                    odo_sample(&o)
+                }) {
+                    Some(s) => index.odo.push(s),
+                    None => *index.refused.entry("odometry not usable").or_default() += 1,
+                }
+            } else if ch == tf_static
+                && let Ok(tf) = from_cdr::<TfMessage>(&m.data)
+            {
+                index.tf.extend(tf.transforms);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The camera of the colour frames, from CameraInfo; a distortion model with non-zero
+/// coefficients is refused unless `ignore_distortion`.
+fn camera_of(
+    info: Option<&CameraInfo>,
+    options: &RosbagOptions,
+    bag: &Path,
+) -> Result<PinholeCamera, DatasetError> {
+    let info =
+        info.ok_or_else(|| bag_error(bag, "no readable CameraInfo on the camera-info topic"))?;
+    let distorted = info.d.iter().any(|c| *c != 0.0);
+    if distorted && !options.ignore_distortion {
+        return Err(bag_error(
+            bag,
+            format!(
+                "CameraInfo: {} distortion {:?}: the frames are not rectified (record the rectified image, or pass --ignore-distortion)",
+                info.distortion_model, info.d
+            ),
+        ));
+    }
+    let camera = PinholeCamera {
+        width: info.width,
+        height: info.height,
+        fx: info.k[0],
+        fy: info.k[4],
+        cx: info.k[2],
+        cy: info.k[5],
+    };
+    let pixels = u64::from(camera.width) * u64::from(camera.height);
+    if !camera.has_valid_intrinsics() || pixels > crate::image::MAX_IMAGE_PIXELS {
+        return Err(bag_error(
+            bag,
+            format!(
+                "CameraInfo of frame {:?}: {}x{}, K {:?}: expected a positive size up to 2^25 pixels and finite fx, fy > 0",
+                info.header.frame_id, camera.width, camera.height, info.k
+            ),
+        ));
+    }
+    Ok(camera)
+}
+
+/// Each colour frame with the depth frame nearest in stamp and the pose at its stamp; the
+/// frames left out counted by reason.
+fn pair(
+    index: &Index,
+    mount: ([f64; 3], [f64; 4]),
+    o: &RosbagOptions,
+    skipped: &mut BTreeMap<&'static str, u64>,
+) -> Vec<Paired> {
+    let tol = (o.pair_tolerance_s * 1e9) as u64;
+    let mut out = Vec::new();
+    for c in &index.colors {
+        let i = index.depths.partition_point(|d| d.stamp < c.stamp);
+        let near = [i.checked_sub(1), Some(i)]
+            .into_iter()
+            .flatten()
+            .filter_map(|j| index.depths.get(j))
+            .min_by_key(|d| d.stamp.abs_diff(c.stamp));
+        let Some(d) = near.filter(|d| d.stamp.abs_diff(c.stamp) <= tol) else {
+            *skipped
+                .entry("no depth frame within the pair tolerance")
+                .or_default() += 1;
+            continue;
+        };
+        let Some(s) = pose_at(&index.odo, c.stamp, o.pose_gap_s) else {
+            *skipped.entry("no odometry around the frame").or_default() += 1;
+            continue;
+        };
+        out.push(Paired {
+            color: *c,
+            depth: *d,
+            motion: FrameMotion {
+                time_ns: 0,
+                p: s.p,
+                q: s.q,
+                v: s.v,
+                w: s.w,
+                mount,
+            },
+        });
+    }
+    out
+}
+
+/// Consecutive frames in one scene; a gap longer than `gap_s` starts the next.
+fn split_scenes(frames: &[Paired], gap_s: f64, name: &str) -> Vec<Scene> {
+    let gap = (gap_s * 1e9) as u64;
+    let mut scenes: Vec<Scene> = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        let new = match scenes.last() {
+            None => true,
+            Some(s) => s
+                .frames
+                .last()
+                .is_none_or(|&j| f.color.stamp - frames[j].color.stamp > gap),
+        };
+        if new {
+            scenes.push(Scene {
+                name: format!("{name}-{:03}", scenes.len()),
+                split: Split::Train,
+                frames: Vec::new(),
+            });
+        }
+        if let Some(s) = scenes.last_mut() {
+            s.frames.push(i);
+        }
+    }
+    scenes
+}
+
+/// Interleaved RGB from a colour Image (rgb8, bgr8, rgba8, bgra8, mono8), checked.
+fn color_rgb(img: &Image) -> Result<Vec<u8>, String> {
+    let ch = match img.encoding.as_str() {
+        "rgb8" | "bgr8" => 3,
+        "rgba8" | "bgra8" => 4,
+        "mono8" => 1,
+        e => {
+            return Err(format!(
+                "colour encoding {e:?}: expected rgb8, bgr8, rgba8, bgra8 or mono8"
+            ));
+        }
+    };
+    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
+    if step < w * ch || img.data.len() < step.saturating_mul(h) {
+        return Err(format!(
+            "step {step} / {} bytes for {w}x{h} {}",
+            img.data.len(),
+            img.encoding
+        ));
+    }
+    let bgr = img.encoding.starts_with("bgr");
+    let mut rgb = Vec::with_capacity(w * h * 3);
+    for row in img.data.chunks(step).take(h) {
+        for px in row[..w * ch].chunks_exact(ch) {
+            match ch {
+                1 => rgb.extend_from_slice(&[px[0]; 3]),
+                _ if bgr => rgb.extend_from_slice(&[px[2], px[1], px[0]]),
+                _ => rgb.extend_from_slice(&px[..3]),
+            }
+        }
+    }
+    Ok(rgb)
+}
+
+/// Metric depth from a depth Image (16UC1 x `scale`, 32FC1 m), 0 / NaN / inf = no depth.
+fn depth_m(img: &Image, scale: f64) -> Result<Vec<f32>, String> {
+    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
+    let bytes = match img.encoding.as_str() {
+        "16UC1" | "mono16" => 2,
+        "32FC1" => 4,
+        e => {
+            return Err(format!(
+                "depth encoding {e:?}: expected 16UC1 (x --depth-scale m) or 32FC1 (m)"
+            ));
+        }
+    };
+    if step < w * bytes || img.data.len() < step.saturating_mul(h) {
+        return Err(format!(
+            "step {step} / {} bytes for {w}x{h} {}",
+            img.data.len(),
+            img.encoding
+        ));
+    }
+    let big = img.is_bigendian != 0;
+    let mut out = Vec::with_capacity(w * h);
+    for row in img.data.chunks(step).take(h) {
+        for px in row[..w * bytes].chunks_exact(bytes) {
+            let v = if bytes == 2 {
+                let raw = if big {
+                    u16::from_be_bytes([px[0], px[1]])
+                } else {
+                    u16::from_le_bytes([px[0], px[1]])
+                };
+                if raw == 0 {
+                    f32::INFINITY
+                } else {
+                    (f64::from(raw) * scale) as f32
+                }
+            } else {
+                let b = [px[0], px[1], px[2], px[3]];
+                if big {
+                    f32::from_be_bytes(b)
+                } else {
+                    f32::from_le_bytes(b)
+                }
+            };
+            out.push(sensor_depth(v));
+        }
+    }
+    Ok(out)
+}
+
+impl FrameSource for RosbagSource {
+    fn format(&self) -> &'static str {
+        "rosbag"
+    }
+
+    fn camera(&self) -> PinholeCamera {
+        self.camera
+    }
+
+    fn croppable(&self) -> bool {
+        false
+    }
+
+    fn scenes(&self) -> &[Scene] {
+        &self.scenes
+    }
+
+    fn read(&self, frame: usize) -> Result<(RgbdFrame, Vec<SourceFile>), DatasetError> {
+        let f = &self.frames[frame];
+        let name = PathBuf::from(self.frame_name(frame));
+        let color = self.image(&f.color)?;
+        let depth = self.image(&f.depth)?;
+        let size = (self.camera.width, self.camera.height);
+        for (what, img) in [("colour", &color), ("depth", &depth)] {
+            if (img.width, img.height) != size {
+                return Err(bag_error(
+                    &name,
+                    format!(
+                        "{what} image {}x{}, the CameraInfo says {}x{} (depth must be aligned to colour)",
+                        img.width, img.height, size.0, size.1
+                    ),
+                ));
+            }
+        }
+        let rgb = color_rgb(&color).map_err(|e| bag_error(&name, e))?;
+        let depth = depth_m(&depth, self.options.depth_scale).map_err(|e| bag_error(&name, e))?;
+        Ok((
+            RgbdFrame {
+                width: size.0 as usize,
+                height: size.1 as usize,
+                rgb,
+                depth,
+                motion: Some(f.motion),
+            },
+            Vec::new(),
+        ))
+    }
+
+    fn frame_name(&self, frame: usize) -> String {
+        let f = &self.frames[frame];
+        format!(
+            "{}#{}@{}",
+            self.names[f.color.file], self.topics[0], f.color.stamp
+        )
+    }
+
+    fn shared_sources(&self) -> Vec<SourceFile> {
+        self.sources.clone()
+    }
+
+    fn identity(&self) -> serde_json::Value {
+        let o = &self.options;
+        serde_json::json!({
+            "topics": {"color": self.topics[0], "depth": self.topics[1], "camera_info": self.topics[2], "odometry": self.topics[3]},
+            "depth_scale": o.depth_scale,
+            "pair_tolerance_s": o.pair_tolerance_s,
+            "pose_gap_s": o.pose_gap_s,
+            "split_gap_s": o.split_gap_s,
+            "ignore_distortion": o.ignore_distortion,
+            "sources": self.sources,
+        })
+    }
+}
