@@ -2841,4 +2841,34 @@ fn import_rosbag_of_a_converted_dataset_gives_back_its_labels() {
         dir.path().join("y").to_str().unwrap(),
     ]);
     assert!(!o.status.success() && !String::from_utf8_lossy(&o.stderr).contains("panicked"));
+    // A truncated bag file and a metadata.yaml naming a file outside the bag: named errors.
+    let hostile = dir.path().join("hostile");
+    std::fs::create_dir_all(&hostile).unwrap();
+    let mcap = std::fs::read(bags.join("seq-00000/seq-00000_0.mcap")).unwrap();
+    std::fs::write(hostile.join("cut.mcap"), &mcap[..mcap.len() / 2]).unwrap();
+    let outside = dir.path().join("outside");
+    std::fs::create_dir_all(&outside).unwrap();
+    std::fs::write(
+        outside.join("metadata.yaml"),
+        "rosbag2_bagfile_information:\n  relative_file_paths:\n  - ../hostile/cut.mcap\n  version: 9\n",
+    )
+    .unwrap();
+    for (bag, want) in [
+        (hostile.join("cut.mcap"), "cut.mcap"),
+        (outside.clone(), "../hostile/cut.mcap"),
+    ] {
+        let o = run(&[
+            "import",
+            "rosbag",
+            bag.to_str().unwrap(),
+            "--out",
+            dir.path().join("z").to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(want) && !err.contains("panicked"),
+            "{err}"
+        );
+    }
+    assert!(!dir.path().join("z").join("manifest.json").exists());
 }

@@ -286,6 +286,27 @@ fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
         .collect()
 }
 
+/// Largest chunk inflated: a chunk declares its inflated size, which must not become an
+/// allocation of any size (a compression bomb).
+const MAX_CHUNK_BYTES: u64 = 1 << 29;
+
+/// `index`, checked against [`MAX_CHUNK_BYTES`] before it is inflated.
+fn bounded_chunk<'a>(
+    path: &Path,
+    index: &'a mcap::records::ChunkIndex,
+) -> Result<&'a mcap::records::ChunkIndex, DatasetError> {
+    if index.uncompressed_size > MAX_CHUNK_BYTES {
+        return Err(DatasetError::corrupt(
+            path,
+            format!(
+                "a chunk declares {} bytes inflated (at most {MAX_CHUNK_BYTES})",
+                index.uncompressed_size
+            ),
+        ));
+    }
+    Ok(index)
+}
+
 /// One MCAP file of the bag, mapped, with its summary.
 struct BagFile {
     path: PathBuf,
@@ -333,7 +354,7 @@ impl BagFile {
 
     /// The payload of the message on `channel` at `log_time` in chunk `chunk`.
     fn message(&self, chunk: usize, channel: u16, log_time: u64) -> Result<Vec<u8>, DatasetError> {
-        let index = &self.summary.chunk_indexes[chunk];
+        let index = bounded_chunk(&self.path, &self.summary.chunk_indexes[chunk])?;
         for m in self
             .summary
             .stream_chunk(&self.mmap, index)
@@ -733,6 +754,7 @@ fn index_file(
     );
     let tf_static = id("/tf_static");
     for (chunk, ci) in f.summary.chunk_indexes.iter().enumerate() {
+        let ci = bounded_chunk(&f.path, ci)?;
         let messages = f
             .summary
             .stream_chunk(&f.mmap, ci)
