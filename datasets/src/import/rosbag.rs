@@ -443,13 +443,17 @@ fn q_wxyz(q: &Quaternion) -> [f64; 4] {
     [q.w, q.x, q.y, q.z]
 }
 
+/// (w, x, y, z) as nalgebra's unit quaternion (the caller checked the norm).
+fn unit(q: [f64; 4]) -> nalgebra::UnitQuaternion<f64> {
+    nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
+fn wxyz(q: nalgebra::UnitQuaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
 fn q_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
-    [
-        a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-        a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-        a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-        a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
-    ]
+    wxyz(unit(a) * unit(b))
 }
 
 fn normalised(q: [f64; 4]) -> Option<[f64; 4]> {
@@ -457,22 +461,13 @@ fn normalised(q: [f64; 4]) -> Option<[f64; 4]> {
     (n.is_finite() && (n - 1.0).abs() < 1e-2).then(|| q.map(|c| c / n))
 }
 
+/// The attitude a fraction `t` of the way from `a` to `b`, along the shorter arc.
 fn slerp(a: [f64; 4], b: [f64; 4], t: f64) -> [f64; 4] {
-    let mut dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
-    let b = if dot < 0.0 {
-        dot = -dot;
-        b.map(|c| -c)
-    } else {
-        b
-    };
-    let q: [f64; 4] = if dot > 0.9995 {
-        std::array::from_fn(|i| a[i] + t * (b[i] - a[i]))
-    } else {
-        let th = dot.acos();
-        let (sa, sb) = (((1.0 - t) * th).sin() / th.sin(), (t * th).sin() / th.sin());
-        std::array::from_fn(|i| sa * a[i] + sb * b[i])
-    };
-    normalised(q).unwrap_or(a)
+    let (qa, mut qb) = (unit(a), unit(b));
+    if qa.coords.dot(&qb.coords) < 0.0 {
+        qb = nalgebra::UnitQuaternion::new_unchecked(-qb.into_inner());
+    }
+    wxyz(qa.try_slerp(&qb, t, 1e-12).unwrap_or(qa))
 }
 
 fn lerp3(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
@@ -1068,5 +1063,101 @@ impl FrameSource for RosbagSource {
             "ignore_distortion": o.ignore_distortion,
             "sources": self.sources,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(stamp: u64, p: [f64; 3], yaw_deg: f64) -> OdoSample {
+        let h = yaw_deg.to_radians() / 2.0;
+        OdoSample {
+            stamp,
+            p,
+            q: [h.cos(), 0.0, 0.0, h.sin()],
+            v: p,
+            w: [0.0; 3],
+        }
+    }
+
+    #[test]
+    fn poses_are_interpolated_between_the_samples_around_a_stamp() {
+        let odo = [
+            sample(0, [0.0; 3], 0.0),
+            sample(100_000_000, [1.0, 2.0, 0.0], 90.0),
+        ];
+        let mid = pose_at(&odo, 50_000_000, 0.1).unwrap();
+        assert_eq!(mid.p, [0.5, 1.0, 0.0]);
+        let h = 45f64.to_radians() / 2.0;
+        for (got, want) in mid.q.iter().zip([h.cos(), 0.0, 0.0, h.sin()]) {
+            assert!((got - want).abs() < 1e-12, "{:?}", mid.q);
+        }
+        // The shorter arc: -q is the same attitude.
+        let flipped = [
+            odo[0],
+            OdoSample {
+                q: odo[1].q.map(|c| -c),
+                ..odo[1]
+            },
+        ];
+        let m2 = pose_at(&flipped, 50_000_000, 0.1).unwrap();
+        assert!((m2.q[0].abs() - h.cos()).abs() < 1e-12 && (m2.q[3].abs() - h.sin()).abs() < 1e-12);
+        // Outside the samples, or between samples further apart than the gap: no pose.
+        assert!(pose_at(&odo, 100_000_001, 0.1).is_none());
+        assert!(pose_at(&odo, 50_000_000, 0.05).is_none());
+        assert_eq!(pose_at(&odo, 0, 0.1).unwrap().p, [0.0; 3]);
+    }
+
+    #[test]
+    fn the_mount_composes_the_tf_static_chain_from_the_body() {
+        let t = |parent: &str, child: &str, xyz: [f64; 3], q: [f64; 4]| TransformStamped {
+            header: Header {
+                stamp: Time { sec: 0, nanosec: 0 },
+                frame_id: parent.into(),
+            },
+            child_frame_id: child.into(),
+            transform: Transform {
+                translation: Vector3 {
+                    x: xyz[0],
+                    y: xyz[1],
+                    z: xyz[2],
+                },
+                rotation: Quaternion {
+                    w: q[0],
+                    x: q[1],
+                    y: q[2],
+                    z: q[3],
+                },
+            },
+        };
+        let s = 0.5f64.sqrt();
+        // base_link -> camera_link 0.1 m ahead, yawed 90 deg; camera_link -> optical 0.02 m to
+        // its left (its y), the optical rotation.
+        let tf = [
+            t(
+                "base_link",
+                "camera_link",
+                [0.1, 0.0, 0.0],
+                [s, 0.0, 0.0, s],
+            ),
+            t(
+                "camera_link",
+                "optical",
+                [0.0, 0.02, 0.0],
+                [0.5, -0.5, 0.5, -0.5],
+            ),
+        ];
+        let (p, q) = mount_from_tf(&tf, "base_link", "optical", Path::new("bag")).unwrap();
+        // camera_link's y is the body's -x after the 90 deg yaw.
+        for (got, want) in p.iter().zip([0.08, 0.0, 0.0]) {
+            assert!((got - want).abs() < 1e-12, "{p:?}");
+        }
+        let want = q_mul([s, 0.0, 0.0, s], [0.5, -0.5, 0.5, -0.5]);
+        for (got, w) in q.iter().zip(want) {
+            assert!((got - w).abs() < 1e-12);
+        }
+        let err = mount_from_tf(&tf, "base_link", "elsewhere", Path::new("bag")).unwrap_err();
+        assert!(err.to_string().contains("no chain"), "{err}");
     }
 }
