@@ -2817,8 +2817,41 @@ fn import_rosbag_of_a_converted_dataset_gives_back_its_labels() {
             );
         }
     }
-    // A bag without the topics asked for, or a file that is not a bag: refused by name.
+    // The same bag in sqlite3 storage, written by rosbags: the same dataset.
     let bags = dir.path().join("bags-32fc1");
+    let sqlite = dir.path().join("bag-sqlite3");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/to_sqlite3.py");
+    let o = Command::new(peer_python())
+        .arg(script)
+        .arg(bags.join("seq-00001"))
+        .arg(&sqlite)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        walk(&sqlite)
+            .iter()
+            .any(|p| p.extension().is_some_and(|e| e == "db3"))
+    );
+    let from_sqlite = dir.path().join("back-sqlite3");
+    let o = run(&[
+        "import",
+        "rosbag",
+        sqlite.to_str().unwrap(),
+        "--out",
+        from_sqlite.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut a =
+        SequenceReader::open(&dir.path().join("back-32fc1-seq-00001/seq-00000.mcap")).unwrap();
+    let mut b = SequenceReader::open(&from_sqlite.join("seq-00000.mcap")).unwrap();
+    assert_eq!(a.len(), b.len());
+    for k in 0..a.len() {
+        let (fa, fb) = (a.frame(k).unwrap(), b.frame(k).unwrap());
+        assert_eq!((fa.rgb, fa.depth, fa.labels), (fb.rgb, fb.depth, fb.labels));
+    }
+    // A bag without the topics asked for, or a file that is not a bag: refused by name.
     let o = run(&[
         "import",
         "rosbag",

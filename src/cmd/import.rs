@@ -43,7 +43,7 @@ enum ImportFormat {
         after_help = "Examples:\n  depthgen import rgbd capture --out data/capture --depth-scale 0.001 --fx 525 --fy 525 --cx 319.5 --cy 239.5\n  depthgen import rgbd capture --out data/capture --intrinsics camera.toml --split test"
     )]
     Rgbd(RgbdArgs),
-    /// A recorded flight: a rosbag2 bag (MCAP storage) with colour, aligned depth, CameraInfo,
+    /// A recorded flight: a rosbag2 bag (MCAP or sqlite3) with colour, aligned depth, CameraInfo,
     /// nav_msgs/Odometry and the camera mount on /tf_static; labelled with the real motion.
     #[command(
         after_help = "Examples:\n  depthgen import rosbag flight1/ --out data/real1            # realsense-ros topics found by name\n  depthgen import rosbag flight1/ --out data/real1 --odometry /fmu/odom --depth-scale 0.0001\n  depthgen import rosbag run.mcap --out data/zed --color /zed/zed_node/rgb/image_rect_color"
@@ -148,7 +148,7 @@ struct FolderArgs {
 
 #[derive(Debug, Args)]
 struct RosbagArgs {
-    /// The bag: a folder with metadata.yaml and its .mcap files, or one .mcap.
+    /// The bag: a folder with metadata.yaml and its .mcap / .db3 files, or one such file.
     bag: PathBuf,
     /// The colour sensor_msgs/Image topic [default: realsense-ros 4.x / 3.x, ZED names].
     #[arg(long)]

@@ -1,11 +1,12 @@
-//! `depthgen import rosbag BAG --out DIR`: a recorded flight (rosbag2 in MCAP storage: a bag
-//! folder with `metadata.yaml`, or one `.mcap`) as a labelled dataset. Colour and depth
+//! `depthgen import rosbag BAG --out DIR`: a recorded flight (rosbag2 in MCAP or sqlite3
+//! storage: a bag folder with `metadata.yaml`, or one `.mcap` / `.db3`) as a labelled dataset. Colour and depth
 //! `sensor_msgs/Image`, `CameraInfo`, `nav_msgs/Odometry` and the camera mount from `/tf_static`;
 //! each colour frame is paired with the depth frame nearest in stamp and the pose interpolated at
 //! its stamp, then labelled by the same collision model as `gen` with the camera's real attitude
 //! and velocity. Frames without depth or pose in tolerance are skipped and counted by reason.
 //!
-//! MCAP is read with the `mcap` crate (summary, chunk indexes), CDR with `cdr-encoding`; the
+//! MCAP is read with the `mcap` crate (summary, chunk indexes), sqlite3 with `rusqlite` (its
+//! bundled SQLite: no system library), CDR with `cdr-encoding`; the
 //! message layouts are written here (`sensor_msgs`, `nav_msgs`, `tf2_msgs`, as the ROS 2
 //! interface definitions give them).
 
@@ -229,6 +230,7 @@ fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     if bag.is_file() {
         return Ok(vec![bag.to_path_buf()]);
     }
+    // (A single .db3 is opened as sqlite3, anything else as MCAP.)
     let metadata = bag.join("metadata.yaml");
     let mut names: Vec<String> = Vec::new();
     if let Ok(text) = std::fs::read_to_string(&metadata) {
@@ -248,14 +250,14 @@ fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
         names = entries
             .flatten()
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.ends_with(".mcap"))
+            .filter(|n| n.ends_with(".mcap") || n.ends_with(".db3"))
             .collect();
         names.sort();
     }
     if names.is_empty() {
         return Err(bag_error(
             bag,
-            "no bag files (expected a metadata.yaml or .mcap files)",
+            "no bag files (expected a metadata.yaml, .mcap or .db3 files)",
         ));
     }
     names
@@ -269,16 +271,10 @@ fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
                     ),
                 ));
             }
-            if name.ends_with(".db3") {
+            if !(name.ends_with(".mcap") || name.ends_with(".db3")) {
                 return Err(bag_error(
                     &bag.join(&name),
-                    "sqlite3 storage is not read yet: `ros2 bag convert` it to MCAP storage",
-                ));
-            }
-            if !name.ends_with(".mcap") {
-                return Err(bag_error(
-                    &bag.join(&name),
-                    "expected an MCAP file (.mcap; a compressed bag: decompress it first)",
+                    "expected an MCAP (.mcap) or sqlite3 (.db3) file (a compressed bag: decompress it first)",
                 ));
             }
             Ok(bag.join(name))
@@ -307,14 +303,165 @@ fn bounded_chunk<'a>(
     Ok(index)
 }
 
+/// Where a message lives: an MCAP chunk, channel and log time, or a sqlite3 row.
+#[derive(Debug, Clone, Copy)]
+enum Locator {
+    Mcap {
+        chunk: usize,
+        channel: u16,
+        log_time: u64,
+    },
+    Sqlite {
+        row: i64,
+    },
+}
+
+/// One file of the bag: MCAP or sqlite3 storage.
+enum BagFile {
+    Mcap(McapFile),
+    Sqlite(SqliteFile),
+}
+
+impl BagFile {
+    fn open(path: &Path) -> Result<Self, DatasetError> {
+        if path.extension().is_some_and(|e| e == "db3") {
+            SqliteFile::open(path).map(Self::Sqlite)
+        } else {
+            McapFile::open(path).map(Self::Mcap)
+        }
+    }
+
+    fn path(&self) -> &Path {
+        match self {
+            Self::Mcap(f) => &f.path,
+            Self::Sqlite(f) => &f.path,
+        }
+    }
+
+    /// topic -> (channel id, message type).
+    fn channels(&self) -> Result<BTreeMap<String, (u16, String)>, DatasetError> {
+        match self {
+            Self::Mcap(f) => Ok(f.channels()),
+            Self::Sqlite(f) => f.channels(),
+        }
+    }
+
+    /// Every message in order: its channel, where it lives, its bytes.
+    fn for_each(&self, each: &mut dyn FnMut(u16, Locator, &[u8])) -> Result<(), DatasetError> {
+        match self {
+            Self::Mcap(f) => f.for_each(each),
+            Self::Sqlite(f) => f.for_each(each),
+        }
+    }
+
+    fn message(&self, at: Locator) -> Result<Vec<u8>, DatasetError> {
+        match (self, at) {
+            (
+                Self::Mcap(f),
+                Locator::Mcap {
+                    chunk,
+                    channel,
+                    log_time,
+                },
+            ) => f.message(chunk, channel, log_time),
+            (Self::Sqlite(f), Locator::Sqlite { row }) => f.message(row),
+            _ => Err(DatasetError::corrupt(
+                self.path(),
+                "a message locator of another storage",
+            )),
+        }
+    }
+}
+
+/// A sqlite3 (`.db3`) bag file: rosbag2's `topics` and `messages` tables, read only.
+struct SqliteFile {
+    path: PathBuf,
+    conn: std::sync::Mutex<rusqlite::Connection>,
+}
+
+impl SqliteFile {
+    fn open(path: &Path) -> Result<Self, DatasetError> {
+        let conn =
+            rusqlite::Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+                .map_err(|e| DatasetError::corrupt(path, format!("sqlite3: {e}")))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            conn: std::sync::Mutex::new(conn),
+        })
+    }
+
+    fn err(&self, e: impl std::fmt::Display) -> DatasetError {
+        DatasetError::corrupt(&self.path, format!("sqlite3: {e}"))
+    }
+
+    fn conn(&self) -> Result<std::sync::MutexGuard<'_, rusqlite::Connection>, DatasetError> {
+        self.conn
+            .lock()
+            .map_err(|_| self.err("a reader thread panicked"))
+    }
+
+    fn channels(&self) -> Result<BTreeMap<String, (u16, String)>, DatasetError> {
+        let conn = self.conn()?;
+        let mut q = conn
+            .prepare("SELECT id, name, type FROM topics")
+            .map_err(|e| self.err(e))?;
+        let rows = q
+            .query_map([], |r| {
+                Ok((
+                    r.get::<_, i64>(0)?,
+                    r.get::<_, String>(1)?,
+                    r.get::<_, String>(2)?,
+                ))
+            })
+            .map_err(|e| self.err(e))?;
+        let mut out = BTreeMap::new();
+        for row in rows {
+            let (id, name, ty) = row.map_err(|e| self.err(e))?;
+            let id = u16::try_from(id)
+                .map_err(|_| self.err(format!("topic id {id}: expected 0..65535")))?;
+            out.insert(name, (id, ty));
+        }
+        Ok(out)
+    }
+
+    fn for_each(&self, each: &mut dyn FnMut(u16, Locator, &[u8])) -> Result<(), DatasetError> {
+        let conn = self.conn()?;
+        let mut q = conn
+            .prepare("SELECT id, topic_id, data FROM messages ORDER BY timestamp, id")
+            .map_err(|e| self.err(e))?;
+        let mut rows = q.query([]).map_err(|e| self.err(e))?;
+        while let Some(r) = rows.next().map_err(|e| self.err(e))? {
+            let row: i64 = r.get(0).map_err(|e| self.err(e))?;
+            let topic: i64 = r.get(1).map_err(|e| self.err(e))?;
+            let data = r
+                .get_ref(2)
+                .map_err(|e| self.err(e))?
+                .as_blob()
+                .map_err(|e| self.err(e))?;
+            if let Ok(topic) = u16::try_from(topic) {
+                each(topic, Locator::Sqlite { row }, data);
+            }
+        }
+        Ok(())
+    }
+
+    fn message(&self, row: i64) -> Result<Vec<u8>, DatasetError> {
+        let conn = self.conn()?;
+        conn.query_row("SELECT data FROM messages WHERE id = ?1", [row], |r| {
+            r.get::<_, Vec<u8>>(0)
+        })
+        .map_err(|e| self.err(e))
+    }
+}
+
 /// One MCAP file of the bag, mapped, with its summary.
-struct BagFile {
+struct McapFile {
     path: PathBuf,
     mmap: memmap2::Mmap,
     summary: Summary,
 }
 
-impl BagFile {
+impl McapFile {
     fn open(path: &Path) -> Result<Self, DatasetError> {
         let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
         // SAFETY: the bag is read only; a file changed while mapped gives wrong bytes, which
@@ -352,6 +499,26 @@ impl BagFile {
             .collect()
     }
 
+    fn for_each(&self, each: &mut dyn FnMut(u16, Locator, &[u8])) -> Result<(), DatasetError> {
+        for (chunk, ci) in self.summary.chunk_indexes.iter().enumerate() {
+            let ci = bounded_chunk(&self.path, ci)?;
+            let messages = self
+                .summary
+                .stream_chunk(&self.mmap, ci)
+                .map_err(|e| DatasetError::corrupt(&self.path, e))?;
+            for m in messages {
+                let m = m.map_err(|e| DatasetError::corrupt(&self.path, e))?;
+                let at = Locator::Mcap {
+                    chunk,
+                    channel: m.channel.id,
+                    log_time: m.log_time,
+                };
+                each(m.channel.id, at, &m.data);
+            }
+        }
+        Ok(())
+    }
+
     /// The payload of the message on `channel` at `log_time` in chunk `chunk`.
     fn message(&self, chunk: usize, channel: u16, log_time: u64) -> Result<Vec<u8>, DatasetError> {
         let index = bounded_chunk(&self.path, &self.summary.chunk_indexes[chunk])?;
@@ -376,9 +543,7 @@ impl BagFile {
 #[derive(Debug, Clone, Copy)]
 struct ImageRef {
     file: usize,
-    chunk: usize,
-    channel: u16,
-    log_time: u64,
+    at: Locator,
     stamp: u64,
 }
 
@@ -628,7 +793,7 @@ impl RosbagSource {
             .collect::<Result<_, _>>()?;
         let mut types = BTreeMap::new();
         for f in &files {
-            types.extend(f.channels().into_iter().map(|(t, (_, ty))| (t, ty)));
+            types.extend(f.channels()?.into_iter().map(|(t, (_, ty))| (t, ty)));
         }
         let topics = [
             choose_topic(
@@ -686,8 +851,10 @@ impl RosbagSource {
         for (f, name) in files.iter().zip(&names) {
             sources.push(SourceFile {
                 name: name.clone(),
-                sha256: crate::fsio::sha256_file(&f.path)?,
-                bytes: f.mmap.len() as u64,
+                sha256: crate::fsio::sha256_file(f.path())?,
+                bytes: std::fs::metadata(f.path())
+                    .map_err(|e| DatasetError::io(f.path(), e))?
+                    .len(),
             });
         }
         if let Ok(bytes) = std::fs::read(bag.join("metadata.yaml")) {
@@ -721,9 +888,9 @@ impl RosbagSource {
 
     fn image(&self, r: &ImageRef) -> Result<Image, DatasetError> {
         let f = &self.files[r.file];
-        let bytes = f.message(r.chunk, r.channel, r.log_time)?;
+        let bytes = f.message(r.at)?;
         from_cdr::<Image>(&bytes)
-            .map_err(|e| bag_error(&f.path, format!("an Image at {} ns: {e}", r.log_time)))
+            .map_err(|e| bag_error(f.path(), format!("the Image stamped {} ns: {e}", r.stamp)))
     }
 }
 
@@ -739,7 +906,7 @@ fn index_file(
     topics: &[String; 4],
     index: &mut Index,
 ) -> Result<(), DatasetError> {
-    let channels = f.channels();
+    let channels = f.channels()?;
     let id = |t: &str| channels.get(t).map(|c| c.0);
     let (color, depth, info, odo) = (
         id(&topics[0]),
@@ -748,57 +915,42 @@ fn index_file(
         id(&topics[3]),
     );
     let tf_static = id("/tf_static");
-    for (chunk, ci) in f.summary.chunk_indexes.iter().enumerate() {
-        let ci = bounded_chunk(&f.path, ci)?;
-        let messages = f
-            .summary
-            .stream_chunk(&f.mmap, ci)
-            .map_err(|e| DatasetError::corrupt(&f.path, e))?;
-        for m in messages {
-            let m = m.map_err(|e| DatasetError::corrupt(&f.path, e))?;
-            let ch = Some(m.channel.id);
-            if ch == color || ch == depth {
-                let Ok(head) = from_cdr::<ImageHead>(&m.data) else {
-                    *index.refused.entry("image not readable").or_default() += 1;
-                    continue;
-                };
-                let Some(stamp) = stamp_ns(&head.header.stamp) else {
-                    *index.refused.entry("bad header stamp").or_default() += 1;
-                    continue;
-                };
-                let r = ImageRef {
-                    file: k,
-                    chunk,
-                    channel: m.channel.id,
-                    log_time: m.log_time,
-                    stamp,
-                };
-                if ch == color {
-                    index.color_frame.get_or_insert(head.header.frame_id);
-                    index.colors.push(r);
-                } else {
-                    index.depths.push(r);
-                }
-            } else if ch == info && index.info.is_none() {
-                index.info = from_cdr::<CameraInfo>(&m.data).ok();
-            } else if ch == odo {
-                match from_cdr::<Odometry>(&m.data).ok().and_then(|o| {
-                    index
-                        .odo_child
-                        .get_or_insert_with(|| o.child_frame_id.clone());
-                    odo_sample(&o)
-                }) {
-                    Some(s) => index.odo.push(s),
-                    None => *index.refused.entry("odometry not usable").or_default() += 1,
-                }
-            } else if ch == tf_static
-                && let Ok(tf) = from_cdr::<TfMessage>(&m.data)
-            {
-                index.tf.extend(tf.transforms);
+    f.for_each(&mut |channel, at, data| {
+        let ch = Some(channel);
+        if ch == color || ch == depth {
+            let Ok(head) = from_cdr::<ImageHead>(data) else {
+                *index.refused.entry("image not readable").or_default() += 1;
+                return;
+            };
+            let Some(stamp) = stamp_ns(&head.header.stamp) else {
+                *index.refused.entry("bad header stamp").or_default() += 1;
+                return;
+            };
+            let r = ImageRef { file: k, at, stamp };
+            if ch == color {
+                index.color_frame.get_or_insert(head.header.frame_id);
+                index.colors.push(r);
+            } else {
+                index.depths.push(r);
             }
+        } else if ch == info && index.info.is_none() {
+            index.info = from_cdr::<CameraInfo>(data).ok();
+        } else if ch == odo {
+            match from_cdr::<Odometry>(data).ok().and_then(|o| {
+                index
+                    .odo_child
+                    .get_or_insert_with(|| o.child_frame_id.clone());
+                odo_sample(&o)
+            }) {
+                Some(s) => index.odo.push(s),
+                None => *index.refused.entry("odometry not usable").or_default() += 1,
+            }
+        } else if ch == tf_static
+            && let Ok(tf) = from_cdr::<TfMessage>(data)
+        {
+            index.tf.extend(tf.transforms);
         }
-    }
-    Ok(())
+    })
 }
 
 /// The camera of the colour frames, from CameraInfo; a distortion model with non-zero
