@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use anyhow::{Context as _, bail};
 use clap::Args;
 use depthgen_datasets::fsio::write_atomic;
+use depthgen_datasets::manifest::Shard;
 use depthgen_deploy::collision::readout::GridReadout;
 use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
 use depthgen_deploy::runtime::ReferenceYaw;
@@ -323,24 +324,22 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
 
 /// The (mode, world) pairs this run flies, in (mode, world) order: every world, or the
 /// shard's.
-fn flight_jobs(args: &FlyArgs, modes: &[PerceptionMode]) -> anyhow::Result<Vec<(usize, u32)>> {
-    let shard = super::shard::resolve_shard(args.shard, args.shards)?;
-    Ok((0..modes.len())
-        .flat_map(|m| (0..args.worlds).map(move |w| (m, w)))
+fn flight_jobs(worlds: u32, modes: usize, shard: Option<Shard>) -> Vec<(usize, u32)> {
+    (0..modes)
+        .flat_map(|m| (0..worlds).map(move |w| (m, w)))
         .filter(|&(_, w)| depthgen_gen::fly::shards::flies(shard, w))
-        .collect())
+        .collect()
 }
 
-/// Flies every (mode, world) pair on `threads` threads; results in (mode, world) order.
+/// Flies the (mode, world) pairs `jobs` on `threads` threads; results in the order of `jobs`.
 fn fly_all(
     cfg: &FlyConfig,
     args: &FlyArgs,
-    seed: u64,
+    (seed, jobs): (u64, &[(usize, u32)]),
     modes: &[PerceptionMode],
     out: Option<&Path>,
     bar: &ProgressBar,
 ) -> anyhow::Result<Vec<(FlightResult, FlightTiming)>> {
-    let jobs = flight_jobs(args, modes)?;
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<(FlightResult, FlightTiming)>>> =
         Mutex::new(vec![None; jobs.len()]);
@@ -662,35 +661,47 @@ fn fly_into(
     label: &str,
 ) -> anyhow::Result<report::Report> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let jobs = flight_jobs(args, modes)?;
+    let shard = super::shard::resolve_shard(args.shard, args.shards)?;
+    let jobs = flight_jobs(args.worlds, modes.len(), shard);
     let bar = progress(jobs.len() as u64, args.quiet);
     bar.set_message(label.to_string());
-    let flights = fly_all(cfg, args, args.seed, modes, Some(dir), &bar)?;
+    let flights = fly_all(cfg, args, (args.seed, &jobs), modes, Some(dir), &bar)?;
     bar.finish_and_clear();
     let report = report::write_report(dir, cfg, (args.seed, args.worlds), modes, &flights)?;
-    if let Some(shard) = super::shard::resolve_shard(args.shard, args.shards)? {
-        let record = depthgen_gen::fly::shards::FlightShard {
-            shard,
-            seed: args.seed,
-            worlds: args.worlds,
-            modes: modes.iter().map(PerceptionMode::name).collect(),
-            config: cfg.clone(),
-            flights: jobs
-                .iter()
-                .zip(flights)
-                .map(
-                    |(&(mode, world), (result, timing))| depthgen_gen::fly::shards::ShardFlight {
-                        mode,
-                        world,
-                        result,
-                        timing,
-                    },
-                )
-                .collect(),
-        };
+    if let Some(shard) = shard {
+        let record = shard_record(shard, cfg, args, modes, &jobs, flights);
         depthgen_gen::fly::shards::write_shard(dir, &record)?;
     }
     Ok(report)
+}
+
+/// What `--shard` leaves beside its outputs for `merge`: the run and its flights.
+fn shard_record(
+    shard: Shard,
+    cfg: &FlyConfig,
+    args: &FlyArgs,
+    modes: &[PerceptionMode],
+    jobs: &[(usize, u32)],
+    flights: Vec<(FlightResult, FlightTiming)>,
+) -> depthgen_gen::fly::shards::FlightShard {
+    use depthgen_gen::fly::shards::{FlightShard, ShardFlight};
+    FlightShard {
+        shard,
+        seed: args.seed,
+        worlds: args.worlds,
+        modes: modes.iter().map(PerceptionMode::name).collect(),
+        config: cfg.clone(),
+        flights: jobs
+            .iter()
+            .zip(flights)
+            .map(|(&(mode, world), (result, timing))| ShardFlight {
+                mode,
+                world,
+                result,
+                timing,
+            })
+            .collect(),
+    }
 }
 
 /// `--curve spacing=a,b,c` / `speed=a,b,c`: every mode at each value on `--seed`'s worlds,
@@ -810,10 +821,11 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
     let mut lines = String::new();
     for (&v, c) in values.iter().zip(&configs) {
         let bar = progress(u64::from(args.worlds), args.quiet);
+        let jobs = flight_jobs(args.worlds, 1, None);
         let flights = fly_all(
             c,
             args,
-            tuning_seed,
+            (tuning_seed, &jobs),
             std::slice::from_ref(&mode),
             None,
             &bar,

@@ -615,30 +615,7 @@ impl SceneFrames<'_> {
             Some(m) => m.state(clearance),
             None => still_state(pitch, speed, clearance),
         };
-        let (time_ns, world_from_body, body_from_camera) = match &f.motion {
-            Some(m) => (
-                m.time_ns,
-                Transform {
-                    translation: m.p,
-                    rotation: m.q,
-                },
-                Transform {
-                    translation: m.mount.0,
-                    rotation: m.mount.1,
-                },
-            ),
-            None => (
-                k as u64 * FRAME_PERIOD_NS,
-                Transform {
-                    translation: [0.0; 3],
-                    rotation: state.q,
-                },
-                Transform {
-                    translation: [0.0; 3],
-                    rotation: BODY_FROM_CAMERA,
-                },
-            ),
-        };
+        let (time_ns, world_from_body, body_from_camera) = frame_pose(f.motion.as_ref(), &state, k);
         add_frame_stats(stats, &f.depth, (speed, clearance), &labels);
         let t2 = Instant::now();
         encode_png_rgb(&f.rgb, camera.width, camera.height, settings.png, png)
@@ -659,6 +636,39 @@ impl SceneFrames<'_> {
         times.png_s += (t3 - t2).as_secs_f64();
         times.write_s += t3.elapsed().as_secs_f64();
         Ok((name, files, missing))
+    }
+}
+
+/// Frame `k`'s time and transforms: the recorded motion's, or a still frame's (at the origin,
+/// one frame period apart, the camera looking along the body's x).
+fn frame_pose(
+    motion: Option<&FrameMotion>,
+    state: &DroneState,
+    k: usize,
+) -> (u64, Transform, Transform) {
+    match motion {
+        Some(m) => (
+            m.time_ns,
+            Transform {
+                translation: m.p,
+                rotation: m.q,
+            },
+            Transform {
+                translation: m.mount.0,
+                rotation: m.mount.1,
+            },
+        ),
+        None => (
+            k as u64 * FRAME_PERIOD_NS,
+            Transform {
+                translation: [0.0; 3],
+                rotation: state.q,
+            },
+            Transform {
+                translation: [0.0; 3],
+                rotation: BODY_FROM_CAMERA,
+            },
+        ),
     }
 }
 

@@ -718,6 +718,18 @@ fn mount_from_tf(
                 format!("/tf_static {}: not a unit quaternion", t.child_frame_id),
             )
         })?;
+        if ![tr.x, tr.y, tr.z]
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 100.0)
+        {
+            return Err(bag_error(
+                bag,
+                format!(
+                    "/tf_static {}: translation not finite or beyond 100 m",
+                    t.child_frame_id
+                ),
+            ));
+        }
         let step = super::rotate(q, [tr.x, tr.y, tr.z]);
         p = [p[0] + step[0], p[1] + step[1], p[2] + step[2]];
         q = q_mul(q, r);
@@ -758,6 +770,81 @@ impl std::fmt::Debug for RosbagSource {
     }
 }
 
+/// The colour, depth, camera-info and odometry topics ([`choose_topic`] each).
+fn choose_topics(
+    options: &RosbagOptions,
+    types: &BTreeMap<String, String>,
+    bag: &Path,
+) -> Result<[String; 4], DatasetError> {
+    const IMAGE: &str = "sensor_msgs/msg/Image";
+    Ok([
+        choose_topic(
+            "color",
+            options.color.as_ref(),
+            &COLOR_TOPICS,
+            IMAGE,
+            types,
+            bag,
+        )?,
+        choose_topic(
+            "depth",
+            options.depth.as_ref(),
+            &DEPTH_TOPICS,
+            IMAGE,
+            types,
+            bag,
+        )?,
+        choose_topic(
+            "camera-info",
+            options.camera_info.as_ref(),
+            &INFO_TOPICS,
+            "sensor_msgs/msg/CameraInfo",
+            types,
+            bag,
+        )?,
+        choose_topic(
+            "odometry",
+            options.odometry.as_ref(),
+            &[],
+            "nav_msgs/msg/Odometry",
+            types,
+            bag,
+        )?,
+    ])
+}
+
+/// The bag's files (and its metadata.yaml) with their SHA-256, for the dataset's records.
+fn hashed_sources(
+    files: &[BagFile],
+    names: &[String],
+    bag: &Path,
+) -> Result<Vec<SourceFile>, DatasetError> {
+    let mut sources = Vec::new();
+    for (f, name) in files.iter().zip(names) {
+        sources.push(SourceFile {
+            name: name.clone(),
+            sha256: crate::fsio::sha256_file(f.path())?,
+            bytes: std::fs::metadata(f.path())
+                .map_err(|e| DatasetError::io(f.path(), e))?
+                .len(),
+        });
+    }
+    if let Ok(bytes) = std::fs::read(bag.join("metadata.yaml")) {
+        sources.push(source_file("metadata.yaml".into(), &bytes));
+    }
+    Ok(sources)
+}
+
+/// Each frame's time from the start of its scene (its recording).
+fn times_from_scene_start(frames: &mut [Paired], scenes: &[Scene]) {
+    for scene in scenes {
+        let t0 = scene.frames.first().map_or(0, |&i| frames[i].color.stamp);
+        for &i in &scene.frames {
+            frames[i].motion.time_ns = frames[i].color.stamp - t0;
+        }
+    }
+}
+
 /// What one pass over a bag's chunks collects.
 #[derive(Default)]
 struct Index {
@@ -795,40 +882,7 @@ impl RosbagSource {
         for f in &files {
             types.extend(f.channels()?.into_iter().map(|(t, (_, ty))| (t, ty)));
         }
-        let topics = [
-            choose_topic(
-                "color",
-                options.color.as_ref(),
-                &COLOR_TOPICS,
-                "sensor_msgs/msg/Image",
-                &types,
-                bag,
-            )?,
-            choose_topic(
-                "depth",
-                options.depth.as_ref(),
-                &DEPTH_TOPICS,
-                "sensor_msgs/msg/Image",
-                &types,
-                bag,
-            )?,
-            choose_topic(
-                "camera-info",
-                options.camera_info.as_ref(),
-                &INFO_TOPICS,
-                "sensor_msgs/msg/CameraInfo",
-                &types,
-                bag,
-            )?,
-            choose_topic(
-                "odometry",
-                options.odometry.as_ref(),
-                &[],
-                "nav_msgs/msg/Odometry",
-                &types,
-                bag,
-            )?,
-        ];
+        let topics = choose_topics(options, &types, bag)?;
         let mut index = Index::default();
         for (k, f) in files.iter().enumerate() {
             index_file(k, f, &topics, &mut index)?;
@@ -847,27 +901,9 @@ impl RosbagSource {
         let frames = pair(&index, mount, options, &mut skipped);
         let names: Vec<String> = paths.iter().map(|p| crate::fsio::file_name(p)).collect();
         let scenes = split_scenes(&frames, options.split_gap_s, &bag_name(bag));
-        let mut sources = Vec::new();
-        for (f, name) in files.iter().zip(&names) {
-            sources.push(SourceFile {
-                name: name.clone(),
-                sha256: crate::fsio::sha256_file(f.path())?,
-                bytes: std::fs::metadata(f.path())
-                    .map_err(|e| DatasetError::io(f.path(), e))?
-                    .len(),
-            });
-        }
-        if let Ok(bytes) = std::fs::read(bag.join("metadata.yaml")) {
-            sources.push(source_file("metadata.yaml".into(), &bytes));
-        }
+        let sources = hashed_sources(&files, &names, bag)?;
         let mut frames = frames;
-        // Each frame's time from its recording's start.
-        for scene in &scenes {
-            let t0 = scene.frames.first().map_or(0, |&i| frames[i].color.stamp);
-            for &i in &scene.frames {
-                frames[i].motion.time_ns = frames[i].color.stamp - t0;
-            }
-        }
+        times_from_scene_start(&mut frames, &scenes);
         Ok(Self {
             files,
             names,
@@ -1311,5 +1347,13 @@ mod tests {
         }
         let err = mount_from_tf(&tf, "base_link", "elsewhere", Path::new("bag")).unwrap_err();
         assert!(err.to_string().contains("no chain"), "{err}");
+        let bad = [t(
+            "base_link",
+            "optical",
+            [f64::NAN, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 0.0],
+        )];
+        let err = mount_from_tf(&bad, "base_link", "optical", Path::new("bag")).unwrap_err();
+        assert!(err.to_string().contains("not finite"), "{err}");
     }
 }
