@@ -67,9 +67,10 @@ fi
 # --- Independent peers of the PX4 tests, in .deps/py ----------------------------------------------
 # Cyclone DDS (its C library comes in the wheel) plays PX4 against cfmpc over loopback; rosbags
 # serializes px4_msgs from .msg text for the golden CDR; onnxruntime runs a bundle's perception.py
-# in the tests. Pinned; reinstalled when the pins change.
+# in the tests; Pillow encodes the JPEG and 16-bit PNG of the bags the import tests write. Pinned;
+# reinstalled when the pins change.
 PY_DIR="$ROOT/.deps/py"
-PY_PEERS="cyclonedds==11.0.1 rosbags==0.11.9 onnxruntime==1.32.0"
+PY_PEERS="cyclonedds==11.0.1 rosbags==0.11.9 onnxruntime==1.32.0 pillow==11.3.0"
 if [ "$(cat "$PY_DIR/.peers" 2>/dev/null)" != "$PY_PEERS" ]; then
   log "installing $PY_PEERS into $PY_DIR"
   rm -rf "$PY_DIR"

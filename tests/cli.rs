@@ -837,7 +837,7 @@ fn train_eval_ablate_run_on_cached_features_and_the_scratch_baseline() {
 }
 
 /// The test venv's Python (scripts/bootstrap.sh installs onnxruntime there).
-fn peer_python() -> PathBuf {
+pub(crate) fn peer_python() -> PathBuf {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".deps/py/bin/python");
     assert!(
         p.exists(),

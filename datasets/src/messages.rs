@@ -129,20 +129,31 @@ impl Labels {
     }
 }
 
-/// Per grid cell (cell bounds as in `CollisionModel::coarse_grid`), whether any of its depth
-/// pixels is finite and positive: a measured cell.
+/// Least share of a cell's pixels with depth for its minimum to be a measurement: below it the
+/// nearest surface may well be among the holes (a depth camera loses returns on near, dark and
+/// shiny surfaces), so the cell is neither near nor far and is left out of losses and metrics.
+pub const MIN_MEASURED_SHARE: f64 = 0.25;
+
+/// Per grid cell (cell bounds as in `CollisionModel::coarse_grid`), whether at least
+/// [`MIN_MEASURED_SHARE`] of its depth pixels are finite and positive: a measured cell.
 pub fn measured_cells(depth: &[f32], width: usize) -> Vec<bool> {
     let height = depth.len().checked_div(width).unwrap_or(0);
     let mut out = vec![false; GRID_ROWS * GRID_COLS];
     for r in 0..GRID_ROWS {
         for c in 0..GRID_COLS {
             let (c0, c1) = (c * width / GRID_COLS, (c + 1) * width / GRID_COLS);
-            out[r * GRID_COLS + c] =
-                (r * height / GRID_ROWS..(r + 1) * height / GRID_ROWS).any(|row| {
+            let rows = r * height / GRID_ROWS..(r + 1) * height / GRID_ROWS;
+            let pixels = rows.len() * (c1 - c0);
+            let measured: usize = rows
+                .map(|row| {
                     depth[row * width + c0..row * width + c1]
                         .iter()
-                        .any(|z| z.is_finite() && *z > 0.0)
-                });
+                        .filter(|z| z.is_finite() && **z > 0.0)
+                        .count()
+                })
+                .sum();
+            out[r * GRID_COLS + c] =
+                pixels > 0 && measured as f64 >= MIN_MEASURED_SHARE * pixels as f64;
         }
     }
     out

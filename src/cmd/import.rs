@@ -46,7 +46,7 @@ enum ImportFormat {
     /// A recorded flight: a rosbag2 bag (MCAP or sqlite3) with colour, aligned depth, CameraInfo,
     /// nav_msgs/Odometry and the camera mount on /tf_static; labelled with the real motion.
     #[command(
-        after_help = "Examples:\n  depthgen import rosbag flight1/ --out data/real1            # realsense-ros topics found by name\n  depthgen import rosbag flight1/ --out data/real1 --odometry /fmu/odom --depth-scale 0.0001\n  depthgen import rosbag run.mcap --out data/zed --color /zed/zed_node/rgb/image_rect_color"
+        after_help = "Examples:\n  depthgen import rosbag flight1/ --out data/real1            # realsense-ros topics found by name\n  depthgen import rosbag flight1/ --out data/real1 --odometry /fmu/out/vehicle_odometry --depth-scale 0.0001\n  depthgen import rosbag run.mcap --out data/zed --color /zed/zed_node/rgb/image_rect_color"
     )]
     Rosbag(RosbagArgs),
     /// Benchmark: write a synthetic labeled set of the real one's shape, import it, print JSON.
@@ -150,18 +150,27 @@ struct FolderArgs {
 struct RosbagArgs {
     /// The bag: a folder with metadata.yaml and its .mcap / .db3 files, or one such file.
     bag: PathBuf,
-    /// The colour sensor_msgs/Image topic [default: realsense-ros 4.x / 3.x, ZED names].
+    /// The colour topic: sensor_msgs/Image or CompressedImage (JPEG / PNG) [default:
+    /// realsense-ros 4.x / 3.x, ZED names, raw before compressed].
     #[arg(long)]
     color: Option<String>,
-    /// The depth sensor_msgs/Image topic, aligned to colour (16UC1 or 32FC1).
+    /// The depth topic, aligned to colour: Image (16UC1, 32FC1) or CompressedImage
+    /// (compressedDepth PNG).
     #[arg(long)]
     depth: Option<String>,
     /// The colour camera's sensor_msgs/CameraInfo topic.
     #[arg(long)]
     camera_info: Option<String>,
-    /// The nav_msgs/Odometry topic [default: the bag's only one].
+    /// The nav_msgs/Odometry or px4_msgs/VehicleOdometry topic [default:
+    /// /fmu/out/vehicle_odometry, else the bag's only one].
     #[arg(long)]
     odometry: Option<String>,
+    /// The tf frame the odometry poses [default: its child_frame_id; base_link for PX4].
+    #[arg(long)]
+    body_frame: Option<String>,
+    /// The camera's optical tf frame [default: the colour images' frame_id].
+    #[arg(long)]
+    camera_frame: Option<String>,
     /// Metres per 16UC1 unit (RealSense 0.001; the D405's 0.0001).
     #[arg(long, default_value_t = 0.001)]
     depth_scale: f64,
@@ -478,10 +487,15 @@ fn import_rosbag(a: &RosbagArgs) -> anyhow::Result<()> {
         pair_tolerance_s: a.pair_tolerance_ms * 1e-3,
         split_gap_s: a.split_gap,
         ignore_distortion: a.ignore_distortion,
+        body_frame: a.body_frame.clone(),
+        camera_frame: a.camera_frame.clone(),
         ..RosbagOptions::default()
     };
     let source = RosbagSource::open(&a.bag, &options)
         .with_context(|| format!("opening {}", a.bag.display()))?;
+    if !a.common.quiet {
+        eprintln!("{}", source.topic_summary());
+    }
     if !a.common.quiet && !source.skipped.is_empty() {
         eprintln!(
             "colour frames left out: {}",

@@ -17,8 +17,11 @@ use depthgen_deploy::PinholeCamera;
 use mcap::read::Summary;
 use serde::Deserialize;
 
-use super::{FrameMotion, FrameSource, RgbdFrame, Scene, SourceFile, sensor_depth, source_file};
+use super::{FrameMotion, FrameSource, RgbdFrame, Scene, SourceFile, source_file};
 use crate::{DatasetError, Split};
+
+mod decode;
+use decode::{CompressedImage, Image, ImageMsg};
 
 /// Which topics to read and how to pair them.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,6 +40,11 @@ pub struct RosbagOptions {
     pub split_gap_s: f64,
     /// Accept a distortion model with non-zero coefficients (the frames are used as they are).
     pub ignore_distortion: bool,
+    /// The frame the odometry poses (the tf chain's start) [default: the Odometry's
+    /// child_frame_id; base_link for PX4's VehicleOdometry].
+    pub body_frame: Option<String>,
+    /// The camera's optical frame (the tf chain's end) [default: the colour image's frame_id].
+    pub camera_frame: Option<String>,
 }
 
 impl Default for RosbagOptions {
@@ -51,26 +59,43 @@ impl Default for RosbagOptions {
             pose_gap_s: 0.1,
             split_gap_s: 0.5,
             ignore_distortion: false,
+            body_frame: None,
+            camera_frame: None,
         }
     }
 }
 
-/// Default topics, first found wins: realsense-ros 4.x, 3.x, ZED.
-const COLOR_TOPICS: [&str; 3] = [
+/// Default topics, first found wins: realsense-ros 4.x, 3.x, ZED; raw before their
+/// image_transport `compressed` / `compressedDepth` republications.
+const COLOR_TOPICS: [&str; 6] = [
     "/camera/camera/color/image_raw",
     "/camera/color/image_raw",
     "/zed/zed_node/rgb/image_rect_color",
+    "/camera/camera/color/image_raw/compressed",
+    "/camera/color/image_raw/compressed",
+    "/zed/zed_node/rgb/image_rect_color/compressed",
 ];
-const DEPTH_TOPICS: [&str; 3] = [
+const DEPTH_TOPICS: [&str; 6] = [
     "/camera/camera/aligned_depth_to_color/image_raw",
     "/camera/aligned_depth_to_color/image_raw",
     "/zed/zed_node/depth/depth_registered",
+    "/camera/camera/aligned_depth_to_color/image_raw/compressedDepth",
+    "/camera/aligned_depth_to_color/image_raw/compressedDepth",
+    "/zed/zed_node/depth/depth_registered/compressedDepth",
 ];
 const INFO_TOPICS: [&str; 3] = [
     "/camera/camera/color/camera_info",
     "/camera/color/camera_info",
     "/zed/zed_node/rgb/camera_info",
 ];
+/// PX4's odometry as the uXRCE-DDS bridge publishes it.
+const ODOMETRY_TOPICS: [&str; 1] = ["/fmu/out/vehicle_odometry"];
+
+const IMAGE: &str = "sensor_msgs/msg/Image";
+const COMPRESSED_IMAGE: &str = "sensor_msgs/msg/CompressedImage";
+const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";
+const ODOMETRY: &str = "nav_msgs/msg/Odometry";
+const PX4_ODOMETRY: &str = "px4_msgs/msg/VehicleOdometry";
 
 #[derive(Debug, Clone, Deserialize)]
 struct Time {
@@ -82,18 +107,6 @@ struct Time {
 struct Header {
     stamp: Time,
     frame_id: String,
-}
-
-#[derive(Debug, Deserialize)]
-struct Image {
-    _header: Header,
-    height: u32,
-    width: u32,
-    encoding: String,
-    is_bigendian: u8,
-    step: u32,
-    #[serde(with = "serde_bytes")]
-    data: Vec<u8>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -316,6 +329,10 @@ enum Locator {
     },
 }
 
+/// What a message walk calls for each message: its channel, where it lives, its log (receive)
+/// time in ns, its bytes.
+type EachMessage<'a> = dyn FnMut(u16, Locator, u64, &[u8]) + 'a;
+
 /// One file of the bag: MCAP or sqlite3 storage.
 enum BagFile {
     Mcap(McapFile),
@@ -346,8 +363,8 @@ impl BagFile {
         }
     }
 
-    /// Every message in order: its channel, where it lives, its bytes.
-    fn for_each(&self, each: &mut dyn FnMut(u16, Locator, &[u8])) -> Result<(), DatasetError> {
+    /// Every message in order: its channel, where it lives, its log (receive) time in ns, its bytes.
+    fn for_each(&self, each: &mut EachMessage<'_>) -> Result<(), DatasetError> {
         match self {
             Self::Mcap(f) => f.for_each(each),
             Self::Sqlite(f) => f.for_each(each),
@@ -424,22 +441,23 @@ impl SqliteFile {
         Ok(out)
     }
 
-    fn for_each(&self, each: &mut dyn FnMut(u16, Locator, &[u8])) -> Result<(), DatasetError> {
+    fn for_each(&self, each: &mut EachMessage<'_>) -> Result<(), DatasetError> {
         let conn = self.conn()?;
         let mut q = conn
-            .prepare("SELECT id, topic_id, data FROM messages ORDER BY timestamp, id")
+            .prepare("SELECT id, topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
             .map_err(|e| self.err(e))?;
         let mut rows = q.query([]).map_err(|e| self.err(e))?;
         while let Some(r) = rows.next().map_err(|e| self.err(e))? {
             let row: i64 = r.get(0).map_err(|e| self.err(e))?;
             let topic: i64 = r.get(1).map_err(|e| self.err(e))?;
+            let log_time: i64 = r.get(2).map_err(|e| self.err(e))?;
             let data = r
-                .get_ref(2)
+                .get_ref(3)
                 .map_err(|e| self.err(e))?
                 .as_blob()
                 .map_err(|e| self.err(e))?;
-            if let Ok(topic) = u16::try_from(topic) {
-                each(topic, Locator::Sqlite { row }, data);
+            if let (Ok(topic), Ok(log_time)) = (u16::try_from(topic), u64::try_from(log_time)) {
+                each(topic, Locator::Sqlite { row }, log_time, data);
             }
         }
         Ok(())
@@ -499,7 +517,7 @@ impl McapFile {
             .collect()
     }
 
-    fn for_each(&self, each: &mut dyn FnMut(u16, Locator, &[u8])) -> Result<(), DatasetError> {
+    fn for_each(&self, each: &mut EachMessage<'_>) -> Result<(), DatasetError> {
         for (chunk, ci) in self.summary.chunk_indexes.iter().enumerate() {
             let ci = bounded_chunk(&self.path, ci)?;
             let messages = self
@@ -513,7 +531,7 @@ impl McapFile {
                     channel: m.channel.id,
                     log_time: m.log_time,
                 };
-                each(m.channel.id, at, &m.data);
+                each(m.channel.id, at, m.log_time, &m.data);
             }
         }
         Ok(())
@@ -545,6 +563,8 @@ struct ImageRef {
     file: usize,
     at: Locator,
     stamp: u64,
+    /// A `sensor_msgs/CompressedImage` (else a raw `Image`).
+    compressed: bool,
 }
 
 /// An odometry sample in the z-up world: pose, world velocity, body rates.
@@ -558,36 +578,38 @@ struct OdoSample {
 }
 
 /// The chosen topic of a kind: the flag's, or the first default present, or the only one of
-/// the type; refused listing the candidates when ambiguous.
+/// the types; refused listing the candidates when ambiguous.
 fn choose_topic(
     kind: &str,
     flag: Option<&String>,
     defaults: &[&str],
-    ty: &str,
+    types: &[&str],
     channels: &BTreeMap<String, String>,
     bag: &Path,
 ) -> Result<String, DatasetError> {
+    let fits = |t: &String| types.contains(&t.as_str());
     let of_type: Vec<&String> = channels
         .iter()
-        .filter(|(_, t)| t.as_str() == ty)
+        .filter(|(_, t)| fits(t))
         .map(|(n, _)| n)
         .collect();
+    let wanted = types.join(" or ");
     if let Some(t) = flag {
         return match channels.get(t) {
-            Some(found) if found == ty => Ok(t.clone()),
+            Some(found) if fits(found) => Ok(t.clone()),
             Some(found) => Err(bag_error(
                 bag,
-                format!("--{kind} {t}: a {found} topic, expected {ty}"),
+                format!("--{kind} {t}: a {found} topic, expected {wanted}"),
             )),
             None => Err(bag_error(
                 bag,
-                format!("--{kind} {t}: no such topic (the {ty} topics: {of_type:?})"),
+                format!("--{kind} {t}: no such topic (the {wanted} topics: {of_type:?})"),
             )),
         };
     }
     if let Some(t) = defaults
         .iter()
-        .find(|t| channels.get(**t).is_some_and(|found| found == ty))
+        .find(|t| channels.get(**t).is_some_and(fits))
     {
         return Ok((*t).to_string());
     }
@@ -595,11 +617,11 @@ fn choose_topic(
         [only] if kind == "odometry" || kind == "camera-info" => Ok((*only).clone()),
         [] => Err(bag_error(
             bag,
-            format!("no {ty} topic for the {kind} (give --{kind} TOPIC)"),
+            format!("no {wanted} topic for the {kind} (give --{kind} TOPIC)"),
         )),
         many => Err(bag_error(
             bag,
-            format!("which {ty} topic is the {kind}? candidates {many:?}: give --{kind} TOPIC"),
+            format!("which {wanted} topic is the {kind}? candidates {many:?}: give --{kind} TOPIC"),
         )),
     }
 }
@@ -750,6 +772,10 @@ pub struct RosbagSource {
     files: Vec<BagFile>,
     names: Vec<String>,
     topics: [String; 4],
+    /// The colour and depth topics' message types.
+    kinds: [String; 2],
+    /// The tf chain's ends: (body, camera optical frame).
+    frames_used: (String, String),
     camera: PinholeCamera,
     frames: Vec<Paired>,
     scenes: Vec<Scene>,
@@ -776,37 +802,38 @@ fn choose_topics(
     types: &BTreeMap<String, String>,
     bag: &Path,
 ) -> Result<[String; 4], DatasetError> {
-    const IMAGE: &str = "sensor_msgs/msg/Image";
+    let images = [IMAGE, COMPRESSED_IMAGE];
+    let o = options;
     Ok([
         choose_topic(
             "color",
-            options.color.as_ref(),
+            o.color.as_ref(),
             &COLOR_TOPICS,
-            IMAGE,
+            &images,
             types,
             bag,
         )?,
         choose_topic(
             "depth",
-            options.depth.as_ref(),
+            o.depth.as_ref(),
             &DEPTH_TOPICS,
-            IMAGE,
+            &images,
             types,
             bag,
         )?,
         choose_topic(
             "camera-info",
-            options.camera_info.as_ref(),
+            o.camera_info.as_ref(),
             &INFO_TOPICS,
-            "sensor_msgs/msg/CameraInfo",
+            &[CAMERA_INFO],
             types,
             bag,
         )?,
         choose_topic(
             "odometry",
-            options.odometry.as_ref(),
-            &[],
-            "nav_msgs/msg/Odometry",
+            o.odometry.as_ref(),
+            &ODOMETRY_TOPICS,
+            &[ODOMETRY, PX4_ODOMETRY],
             types,
             bag,
         )?,
@@ -891,12 +918,18 @@ impl RosbagSource {
         index.odo.sort_by_key(|s| s.stamp);
         index.depths.sort_by_key(|d| d.stamp);
         index.colors.sort_by_key(|c| c.stamp);
-        let body = index
-            .odo_child
+        let body = options
+            .body_frame
             .clone()
+            .or_else(|| index.odo_child.clone())
             .unwrap_or_else(|| "base_link".into());
-        let camera_frame = index.color_frame.clone().unwrap_or_default();
+        let camera_frame = options
+            .camera_frame
+            .clone()
+            .or_else(|| index.color_frame.clone())
+            .unwrap_or_default();
         let mount = mount_from_tf(&index.tf, &body, &camera_frame, bag)?;
+        let kinds = [0, 1].map(|i| types.get(&topics[i]).cloned().unwrap_or_default());
         let mut skipped = std::mem::take(&mut index.refused);
         let frames = pair(&index, mount, options, &mut skipped);
         let names: Vec<String> = paths.iter().map(|p| crate::fsio::file_name(p)).collect();
@@ -908,6 +941,8 @@ impl RosbagSource {
             files,
             names,
             topics,
+            kinds,
+            frames_used: (body, camera_frame),
             camera,
             frames,
             scenes,
@@ -917,16 +952,35 @@ impl RosbagSource {
         })
     }
 
+    /// The topics and frames chosen, one line for the user to check.
+    pub fn topic_summary(&self) -> String {
+        format!(
+            "topics: colour {} ({}), depth {} ({}), camera info {}, odometry {}; mount {} <- {}",
+            self.topics[0],
+            self.kinds[0],
+            self.topics[1],
+            self.kinds[1],
+            self.topics[2],
+            self.topics[3],
+            self.frames_used.0,
+            self.frames_used.1
+        )
+    }
+
     /// How many colour frames were paired into the dataset.
     pub fn frame_count(&self) -> usize {
         self.frames.len()
     }
 
-    fn image(&self, r: &ImageRef) -> Result<Image, DatasetError> {
+    fn image(&self, r: &ImageRef) -> Result<ImageMsg, DatasetError> {
         let f = &self.files[r.file];
         let bytes = f.message(r.at)?;
-        from_cdr::<Image>(&bytes)
-            .map_err(|e| bag_error(f.path(), format!("the Image stamped {} ns: {e}", r.stamp)))
+        let msg = if r.compressed {
+            from_cdr::<CompressedImage>(&bytes).map(ImageMsg::Compressed)
+        } else {
+            from_cdr::<Image>(&bytes).map(ImageMsg::Raw)
+        };
+        msg.map_err(|e| bag_error(f.path(), format!("the image stamped {} ns: {e}", r.stamp)))
     }
 }
 
@@ -944,40 +998,38 @@ fn index_file(
 ) -> Result<(), DatasetError> {
     let channels = f.channels()?;
     let id = |t: &str| channels.get(t).map(|c| c.0);
+    let is = |t: &str, ty: &str| channels.get(t).is_some_and(|c| c.1 == ty);
     let (color, depth, info, odo) = (
         id(&topics[0]),
         id(&topics[1]),
         id(&topics[2]),
         id(&topics[3]),
     );
+    let compressed = [
+        is(&topics[0], COMPRESSED_IMAGE),
+        is(&topics[1], COMPRESSED_IMAGE),
+    ];
+    let px4 = is(&topics[3], PX4_ODOMETRY);
     let tf_static = id("/tf_static");
-    f.for_each(&mut |channel, at, data| {
+    f.for_each(&mut |channel, at, log_time, data| {
         let ch = Some(channel);
         if ch == color || ch == depth {
-            let Ok(head) = from_cdr::<ImageHead>(data) else {
-                *index.refused.entry("image not readable").or_default() += 1;
-                return;
-            };
-            let Some(stamp) = stamp_ns(&head.header.stamp) else {
-                *index.refused.entry("bad header stamp").or_default() += 1;
-                return;
-            };
-            let r = ImageRef { file: k, at, stamp };
-            if ch == color {
-                index.color_frame.get_or_insert(head.header.frame_id);
-                index.colors.push(r);
-            } else {
-                index.depths.push(r);
-            }
+            let slot = usize::from(ch != color);
+            index_image(index, data, k, at, compressed[slot], slot == 0);
         } else if ch == info && index.info.is_none() {
             index.info = from_cdr::<CameraInfo>(data).ok();
         } else if ch == odo {
-            match from_cdr::<Odometry>(data).ok().and_then(|o| {
-                index
-                    .odo_child
-                    .get_or_insert_with(|| o.child_frame_id.clone());
-                odo_sample(&o)
-            }) {
+            let sample = if px4 {
+                px4_sample(data, log_time)
+            } else {
+                from_cdr::<Odometry>(data).ok().and_then(|o| {
+                    index
+                        .odo_child
+                        .get_or_insert_with(|| o.child_frame_id.clone());
+                    odo_sample(&o)
+                })
+            };
+            match sample {
                 Some(s) => index.odo.push(s),
                 None => *index.refused.entry("odometry not usable").or_default() += 1,
             }
@@ -986,6 +1038,53 @@ fn index_file(
         {
             index.tf.extend(tf.transforms);
         }
+    })
+}
+
+/// A colour or depth message's stamp and location in the index (its header read, no pixels).
+fn index_image(
+    index: &mut Index,
+    data: &[u8],
+    file: usize,
+    at: Locator,
+    compressed: bool,
+    color: bool,
+) {
+    let Ok(head) = from_cdr::<ImageHead>(data) else {
+        *index.refused.entry("image not readable").or_default() += 1;
+        return;
+    };
+    let Some(stamp) = stamp_ns(&head.header.stamp) else {
+        *index.refused.entry("bad header stamp").or_default() += 1;
+        return;
+    };
+    let r = ImageRef {
+        file,
+        at,
+        stamp,
+        compressed,
+    };
+    if color {
+        index.color_frame.get_or_insert(head.header.frame_id);
+        index.colors.push(r);
+    } else {
+        index.depths.push(r);
+    }
+}
+
+/// A PX4 `VehicleOdometry` as a z-up sample (the frames code cfmpc flies with), stamped with
+/// its log time: PX4's `timestamp_sample` counts from the autopilot's boot, not the camera's
+/// clock, and the bag's receive time is the one both share.
+fn px4_sample(data: &[u8], log_time: u64) -> Option<OdoSample> {
+    use depthgen_deploy::px4::{frames, msgs};
+    let o = msgs::from_cdr::<msgs::VehicleOdometry>(data).ok()?;
+    let s = frames::state_from_odometry(&o).ok()?;
+    Some(OdoSample {
+        stamp: log_time,
+        p: s.p,
+        q: s.q,
+        v: s.v,
+        w: s.w,
     })
 }
 
@@ -1098,88 +1197,6 @@ fn split_scenes(frames: &[Paired], gap_s: f64, name: &str) -> Vec<Scene> {
     scenes
 }
 
-/// Interleaved RGB from a colour Image (rgb8, bgr8, rgba8, bgra8, mono8), checked.
-fn color_rgb(img: &Image) -> Result<Vec<u8>, String> {
-    let ch = match img.encoding.as_str() {
-        "rgb8" | "bgr8" => 3,
-        "rgba8" | "bgra8" => 4,
-        "mono8" => 1,
-        e => {
-            return Err(format!(
-                "colour encoding {e:?}: expected rgb8, bgr8, rgba8, bgra8 or mono8"
-            ));
-        }
-    };
-    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
-    if step < w * ch || img.data.len() < step.saturating_mul(h) {
-        return Err(format!(
-            "step {step} / {} bytes for {w}x{h} {}",
-            img.data.len(),
-            img.encoding
-        ));
-    }
-    let bgr = img.encoding.starts_with("bgr");
-    let mut rgb = Vec::with_capacity(w * h * 3);
-    for row in img.data.chunks(step).take(h) {
-        for px in row[..w * ch].chunks_exact(ch) {
-            match ch {
-                1 => rgb.extend_from_slice(&[px[0]; 3]),
-                _ if bgr => rgb.extend_from_slice(&[px[2], px[1], px[0]]),
-                _ => rgb.extend_from_slice(&px[..3]),
-            }
-        }
-    }
-    Ok(rgb)
-}
-
-/// Metric depth from a depth Image (16UC1 x `scale`, 32FC1 m), 0 / NaN / inf = no depth.
-fn depth_m(img: &Image, scale: f64) -> Result<Vec<f32>, String> {
-    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
-    let bytes = match img.encoding.as_str() {
-        "16UC1" | "mono16" => 2,
-        "32FC1" => 4,
-        e => {
-            return Err(format!(
-                "depth encoding {e:?}: expected 16UC1 (x --depth-scale m) or 32FC1 (m)"
-            ));
-        }
-    };
-    if step < w * bytes || img.data.len() < step.saturating_mul(h) {
-        return Err(format!(
-            "step {step} / {} bytes for {w}x{h} {}",
-            img.data.len(),
-            img.encoding
-        ));
-    }
-    let big = img.is_bigendian != 0;
-    let mut out = Vec::with_capacity(w * h);
-    for row in img.data.chunks(step).take(h) {
-        for px in row[..w * bytes].chunks_exact(bytes) {
-            let v = if bytes == 2 {
-                let raw = if big {
-                    u16::from_be_bytes([px[0], px[1]])
-                } else {
-                    u16::from_le_bytes([px[0], px[1]])
-                };
-                if raw == 0 {
-                    f32::INFINITY
-                } else {
-                    (f64::from(raw) * scale) as f32
-                }
-            } else {
-                let b = [px[0], px[1], px[2], px[3]];
-                if big {
-                    f32::from_be_bytes(b)
-                } else {
-                    f32::from_le_bytes(b)
-                }
-            };
-            out.push(sensor_depth(v));
-        }
-    }
-    Ok(out)
-}
-
 impl FrameSource for RosbagSource {
     fn format(&self) -> &'static str {
         "rosbag"
@@ -1200,22 +1217,13 @@ impl FrameSource for RosbagSource {
     fn read(&self, frame: usize) -> Result<(RgbdFrame, Vec<SourceFile>), DatasetError> {
         let f = &self.frames[frame];
         let name = PathBuf::from(self.frame_name(frame));
-        let color = self.image(&f.color)?;
-        let depth = self.image(&f.depth)?;
         let size = (self.camera.width, self.camera.height);
-        for (what, img) in [("colour", &color), ("depth", &depth)] {
-            if (img.width, img.height) != size {
-                return Err(bag_error(
-                    &name,
-                    format!(
-                        "{what} image {}x{}, the CameraInfo says {}x{} (depth must be aligned to colour)",
-                        img.width, img.height, size.0, size.1
-                    ),
-                ));
-            }
-        }
-        let rgb = color_rgb(&color).map_err(|e| bag_error(&name, e))?;
-        let depth = depth_m(&depth, self.options.depth_scale).map_err(|e| bag_error(&name, e))?;
+        let color = self.image(&f.color)?;
+        let rgb = decode::color_rgb(&color, size)
+            .map_err(|e| bag_error(&name, format!("{}: {e}", self.topics[0])))?;
+        let depth = self.image(&f.depth)?;
+        let depth = decode::depth_m(&depth, self.options.depth_scale, size)
+            .map_err(|e| bag_error(&name, format!("{}: {e}", self.topics[1])))?;
         Ok((
             RgbdFrame {
                 width: size.0 as usize,
@@ -1249,6 +1257,7 @@ impl FrameSource for RosbagSource {
             "pose_gap_s": o.pose_gap_s,
             "split_gap_s": o.split_gap_s,
             "ignore_distortion": o.ignore_distortion,
+            "mount_frames": {"body": self.frames_used.0, "camera": self.frames_used.1},
             "sources": self.sources,
         })
     }

@@ -1,0 +1,145 @@
+//! `depthgen import rosbag` on bags it did not write: recordings as a RealSense + PX4 rig makes
+//! them, written by PyPI rosbags and Pillow (`tests/scripts/sensor_bag.py`), and hostile bags.
+
+use std::path::Path;
+use std::process::Command;
+
+use depthgen_datasets::SequenceReader;
+
+use crate::cli::{peer_python, run, tiny};
+
+const GRID_COLS: usize = 7;
+
+/// The grid cells sensor_bag.py punches holes in (row, col), and how.
+const FULL_HOLE: usize = 0; // cell (0, 0): every pixel
+const MOSTLY_HOLE: usize = 3 * GRID_COLS + 6; // cell (3, 6): nine pixels in ten
+const SPARSE_HOLE: usize = GRID_COLS + 3; // cell (1, 3): one pixel in seven
+
+fn ok(o: &std::process::Output) {
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A recording written by rosbags from a depthgen flight (`variant`: storage, colour, depth,
+/// odometry as sensor_bag.py takes them), imported.
+fn import_sensor_bag(dir: &Path, src: &Path, variant: [&str; 4]) -> std::path::PathBuf {
+    let [storage, color, depth, odometry] = variant;
+    let name = variant.join("-");
+    let bag = dir.join(format!("bag-{name}"));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/sensor_bag.py");
+    let o = Command::new(peer_python())
+        .arg(script)
+        .args([src, &bag])
+        .args(["--storage", storage, "--color", color, "--depth", depth])
+        .args(["--odometry", odometry])
+        .output()
+        .unwrap();
+    ok(&o);
+    let out = dir.join(format!("back-{name}"));
+    let o = run(&[
+        "import",
+        "rosbag",
+        bag.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    ok(&o);
+    out
+}
+
+/// Bags as a drone records them, written by an independent writer and codecs (bgr8 or JPEG
+/// colour, 16UC1 or compressedDepth PNG depth with holes, nav_msgs or PX4 odometry, MCAP or
+/// sqlite3): the import gives gen's own labels on every cell with enough depth, marks the
+/// holed cells unmeasured, and recovers the poses through PX4's NED / FRD frames.
+#[test]
+fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    ok(&run(&tiny(
+        data.to_str().unwrap(),
+        &["--sequences", "1", "--frames", "150"],
+    )));
+    let bags = dir.path().join("bags");
+    ok(&run(&[
+        "convert",
+        data.to_str().unwrap(),
+        "--to",
+        "rosbag2",
+        "--out",
+        bags.to_str().unwrap(),
+        "--depth-encoding",
+        "32fc1",
+    ]));
+    let src = bags.join("seq-00000");
+    for variant in [
+        ["mcap", "bgr8", "16uc1", "nav"],
+        ["sqlite3", "jpeg", "png", "px4"],
+    ] {
+        let back = import_sensor_bag(dir.path(), &src, variant);
+        let mut original = SequenceReader::open(&data.join("seq-00000.mcap")).unwrap();
+        let mut imported = SequenceReader::open(&back.join("seq-00000.mcap")).unwrap();
+        assert_eq!(imported.len(), original.len(), "{variant:?}");
+        let px4 = variant[3] == "px4";
+        let (mut rgb_err, mut pixels) = (0u64, 0u64);
+        for k in 0..original.len() {
+            let (a, b) = (original.frame(k).unwrap(), imported.frame(k).unwrap());
+            rgb_err += a
+                .rgb
+                .iter()
+                .zip(&b.rgb)
+                .map(|(x, y)| u64::from(x.abs_diff(*y)))
+                .sum::<u64>();
+            pixels += a.rgb.len() as u64;
+            if variant[1] == "bgr8" {
+                assert_eq!(a.rgb, b.rgb, "bgr8 is lossless");
+            }
+            // PX4 carries float32: position to ~1e-5 m at these ranges, attitude to ~1e-7 rad.
+            let (p_tol, v_tol, angle_tol) = if px4 {
+                (1e-4, 1e-4, 1e-5)
+            } else {
+                (1e-12, 1e-9, 1e-9)
+            };
+            for i in 0..3 {
+                assert!((a.state.p[i] - b.state.p[i]).abs() < p_tol, "{variant:?} p");
+                assert!((a.state.v[i] - b.state.v[i]).abs() < v_tol, "{variant:?} v");
+            }
+            let (la, lb) = (&a.labels, &b.labels);
+            assert!(
+                (la.pitch_rad - lb.pitch_rad).abs() < angle_tol,
+                "{variant:?} pitch"
+            );
+            let valid = lb
+                .grid_valid
+                .clone()
+                .expect("an import marks measured cells");
+            assert!(
+                !valid[FULL_HOLE] && !valid[MOSTLY_HOLE],
+                "{variant:?} {valid:?}"
+            );
+            for (cell, (x, y)) in la.grid_m.iter().zip(&lb.grid_m).enumerate() {
+                if cell == FULL_HOLE || cell == MOSTLY_HOLE {
+                    continue;
+                }
+                assert!(valid[cell], "{variant:?} cell {cell} has depth: {valid:?}");
+                if cell == SPARSE_HOLE {
+                    // The minimum of a subset: never nearer than the whole cell's.
+                    assert!(*y >= x - 1e-3, "{variant:?} sparse cell {x} -> {y}");
+                } else {
+                    assert!((x - y).abs() <= 1e-3, "{variant:?} cell {cell}: {x} vs {y}");
+                }
+            }
+        }
+        let mean_err = rgb_err as f64 / pixels as f64;
+        let bound = if variant[1] == "jpeg" { 4.0 } else { 0.0 };
+        assert!(
+            mean_err <= bound,
+            "{variant:?}: colour off by {mean_err} a channel"
+        );
+        let manifest = std::fs::read_to_string(back.join("manifest.json")).unwrap();
+        assert!(manifest.contains("\"rosbag\""), "{manifest}");
+    }
+}
