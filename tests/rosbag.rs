@@ -143,3 +143,51 @@ fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() 
         assert!(manifest.contains("\"rosbag\""), "{manifest}");
     }
 }
+
+/// A hostile bag through the CLI: a clear error naming the file, exit status 1, and nothing
+/// written (no --out folder, nothing beside the bag).
+#[test]
+fn a_cut_bag_is_refused_by_name_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    ok(&run(&tiny(
+        data.to_str().unwrap(),
+        &["--sequences", "1", "--frames", "20"],
+    )));
+    let bags = dir.path().join("bags");
+    ok(&run(&[
+        "convert",
+        data.to_str().unwrap(),
+        "--to",
+        "rosbag2",
+        "--out",
+        bags.to_str().unwrap(),
+    ]));
+    let bag = bags.join("seq-00000");
+    let file = bag.join("seq-00000_0.mcap");
+    let bytes = std::fs::read(&file).unwrap();
+    std::fs::write(&file, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let before: Vec<_> = std::fs::read_dir(&bag)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    let out = dir.path().join("out");
+    let o = run(&[
+        "import",
+        "rosbag",
+        bag.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("seq-00000_0.mcap"), "{stderr}");
+    assert!(!out.exists());
+    let after: Vec<_> = std::fs::read_dir(&bag)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert_eq!(before, after);
+}

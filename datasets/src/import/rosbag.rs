@@ -972,7 +972,8 @@ impl RosbagSource {
         self.frames.len()
     }
 
-    fn image(&self, r: &ImageRef) -> Result<ImageMsg, DatasetError> {
+    /// The image message at `r` on `topic`, deserialized (not yet decoded).
+    fn image(&self, r: &ImageRef, topic: &str) -> Result<ImageMsg, DatasetError> {
         let f = &self.files[r.file];
         let bytes = f.message(r.at)?;
         let msg = if r.compressed {
@@ -980,7 +981,12 @@ impl RosbagSource {
         } else {
             from_cdr::<Image>(&bytes).map(ImageMsg::Raw)
         };
-        msg.map_err(|e| bag_error(f.path(), format!("the image stamped {} ns: {e}", r.stamp)))
+        msg.map_err(|e| {
+            bag_error(
+                f.path(),
+                format!("{topic}: the message stamped {} ns: {e}", r.stamp),
+            )
+        })
     }
 }
 
@@ -1218,10 +1224,10 @@ impl FrameSource for RosbagSource {
         let f = &self.frames[frame];
         let name = PathBuf::from(self.frame_name(frame));
         let size = (self.camera.width, self.camera.height);
-        let color = self.image(&f.color)?;
+        let color = self.image(&f.color, &self.topics[0])?;
         let rgb = decode::color_rgb(&color, size)
             .map_err(|e| bag_error(&name, format!("{}: {e}", self.topics[0])))?;
-        let depth = self.image(&f.depth)?;
+        let depth = self.image(&f.depth, &self.topics[1])?;
         let depth = decode::depth_m(&depth, self.options.depth_scale, size)
             .map_err(|e| bag_error(&name, format!("{}: {e}", self.topics[1])))?;
         Ok((
@@ -1262,6 +1268,9 @@ impl FrameSource for RosbagSource {
         })
     }
 }
+
+#[cfg(test)]
+mod hostile_tests;
 
 #[cfg(test)]
 mod tests {
