@@ -191,3 +191,55 @@ fn a_cut_bag_is_refused_by_name_and_nothing_is_written() {
         .collect();
     assert_eq!(before, after);
 }
+
+/// `depthgen bench --only rosbag`: the import of the 10 s, 30 Hz, 640x480 sample recording
+/// against real time, and the sample kept for the rosbags anchor reads back with the rosbags
+/// anchor script itself.
+#[test]
+fn the_rosbag_bench_times_the_sample_recording_and_keeps_it_for_the_anchor() {
+    let dir = tempfile::tempdir().unwrap();
+    let keep = dir.path().join("rb");
+    let o = run(&[
+        "bench",
+        "--only",
+        "rosbag",
+        "--rosbag-keep",
+        keep.to_str().unwrap(),
+    ]);
+    ok(&o);
+    let v: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).expect("one JSON line");
+    assert_eq!(v["bench"], "import_rosbag");
+    assert_eq!(
+        (v["frames"].as_u64(), v["recording_s"].as_f64()),
+        (Some(300), Some(10.0))
+    );
+    let x = v["x_real_time"].as_f64().unwrap();
+    assert!(
+        (x * v["import_s"].as_f64().unwrap() - 10.0).abs() < 1e-6,
+        "{v}"
+    );
+    let bag = keep.join("recording_0.mcap");
+    assert!(
+        v["anchor"]
+            .as_str()
+            .unwrap()
+            .ends_with(bag.to_str().unwrap()),
+        "{v}"
+    );
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/anchors/rosbags_read_bench.py");
+    let o = Command::new(peer_python())
+        .arg(script)
+        .arg(&bag)
+        .output()
+        .unwrap();
+    ok(&o);
+    let a: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // 300 colour, 300 depth, 300 camera infos, 1001 odometry samples, the mount.
+    assert_eq!(
+        (a["images"].as_u64(), a["messages"].as_u64()),
+        (Some(600), Some(1901)),
+        "{a}"
+    );
+}

@@ -5,6 +5,7 @@
 #   benches/anchors/run.sh decoder [VARIANT]  PyTorch training of the decoder (depthwise, vanilla or pool)
 #   benches/anchors/run.sh encoder [HxW B] transformers' ViT-S/14 (PyTorch) on the CPU
 #   benches/anchors/run.sh ort [HxW B]     the same model through onnxruntime
+#   benches/anchors/run.sh rosbag BAG      PyPI rosbags reading and deserializing every message of BAG
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
@@ -65,8 +66,13 @@ PY
     need onnxruntime transformers onnx onnxruntime
     "$venv/bin/python" "$here/ort_encoder_bench.py" "${1:-266x476}" "${2:-4}" "$threads"
     ;;
+  rosbag)
+    need rosbags rosbags==0.11.9 numpy
+    [ -n "${1:-}" ] || { echo "usage: run.sh rosbag BAG (depthgen bench --only rosbag --rosbag-keep DIR writes one)" >&2; exit 2; }
+    "$venv/bin/python" "$here/rosbags_read_bench.py" "$1"
+    ;;
   *)
-    sed -n '2,8p' "$0" >&2
+    sed -n '2,9p' "$0" >&2
     exit 2
     ;;
 esac

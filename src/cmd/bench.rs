@@ -8,7 +8,7 @@ use depthgen_train::{Compute, Encoder, EncoderConfig, Ops};
 
 #[derive(Debug, Args)]
 #[command(
-    after_help = "Examples:\n  depthgen bench                      # everything, about 6 minutes on 2 cores\n  depthgen bench --only encoder,import --import-frames 300\n\nEach line names its anchor: run it on the same machine for the ratio, e.g.\n  benches/anchors/run.sh ort 266x476 4"
+    after_help = "Examples:\n  depthgen bench                      # everything, about 6 minutes on 2 cores\n  depthgen bench --only encoder,import --import-frames 300\n  depthgen bench --only rosbag --rosbag-keep /tmp/rb && benches/anchors/run.sh rosbag /tmp/rb/recording_0.mcap\n\nEach line names its anchor: run it on the same machine for the ratio, e.g.\n  benches/anchors/run.sh ort 266x476 4"
 )]
 pub struct BenchArgs {
     /// Which benchmarks to run (comma-separated; default all).
@@ -17,6 +17,9 @@ pub struct BenchArgs {
     /// Frames of the synthetic NYU labeled set the import benchmark writes and imports.
     #[arg(long, default_value_t = 1449, value_parser = clap::value_parser!(u32).range(1..))]
     import_frames: u32,
+    /// Keep (and reuse) the rosbag benchmark's sample recording in this folder, for its anchor.
+    #[arg(long)]
+    rosbag_keep: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -29,6 +32,8 @@ enum Which {
     Encoder,
     /// NYU labeled-set import of a synthetic file of the real one's shape (`import bench`).
     Import,
+    /// `import rosbag` of a 10 s, 30 Hz, 640x480 RealSense recording, against real time.
+    Rosbag,
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
@@ -46,6 +51,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     }
     if wanted(Which::Import) {
         super::import::bench_synthetic(args.import_frames)?;
+    }
+    if wanted(Which::Rosbag) {
+        if let Some(dir) = &args.rosbag_keep {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("--rosbag-keep {}", dir.display()))?;
+        }
+        super::import::bench_rosbag(args.rosbag_keep.as_deref())?;
     }
     Ok(())
 }

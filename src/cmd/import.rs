@@ -524,6 +524,55 @@ pub(super) fn bench_synthetic(frames: u32) -> anyhow::Result<()> {
     bench(&BenchArgs::from_arg_matches(&matches)?)
 }
 
+/// `import rosbag` of a synthetic 30 Hz 640 x 480 RealSense recording (10 s, [`SampleRecording`]'s
+/// default), timed against the recording's length; one JSON line. The bag is kept in `keep` (and
+/// reused from there) for the rosbags anchor to read the same file.
+pub(super) fn bench_rosbag(keep: Option<&Path>) -> anyhow::Result<()> {
+    use clap::FromArgMatches as _;
+    use depthgen_datasets::import::rosbag::sample::SampleRecording;
+    let temp = tempfile::tempdir().context("creating a temporary folder")?;
+    let dir = keep.unwrap_or(temp.path());
+    let recording = SampleRecording::default();
+    let bag = dir.join("recording_0.mcap");
+    let started = Instant::now();
+    if !bag.exists() {
+        recording
+            .write(dir)
+            .with_context(|| format!("writing the sample recording in {}", dir.display()))?;
+    }
+    let write_s = started.elapsed().as_secs_f64();
+    let out = temp.path().join("imported");
+    let bag_arg = bag.to_string_lossy().into_owned();
+    let out_arg = out.to_string_lossy().into_owned();
+    let matches = RosbagArgs::augment_args(clap::Command::new("rosbag"))
+        .try_get_matches_from(["rosbag", &bag_arg, "--out", &out_arg, "--quiet"])?;
+    let args = RosbagArgs::from_arg_matches(&matches)?;
+    let started = Instant::now();
+    let cpu_before = super::bench::process_cpu_s();
+    import_rosbag(&args)?;
+    let import_s = started.elapsed().as_secs_f64();
+    let cpu_s = super::bench::process_cpu_s_since(cpu_before);
+    let duration_s = recording.duration_s();
+    let line = serde_json::json!({
+        "bench": "import_rosbag",
+        "frames": recording.frames,
+        "size": [recording.width, recording.height],
+        "fps": recording.fps,
+        "storage": "mcap (uncompressed chunks, rosbag2's default)",
+        "bag_bytes": std::fs::metadata(&bag).map(|m| m.len()).unwrap_or(0),
+        "threads": rayon::current_num_threads(),
+        "write_sample_s": write_s,
+        "recording_s": duration_s,
+        "import_s": import_s,
+        "x_real_time": duration_s / import_s,
+        "cores_busy": cpu_s.map(|s| s / import_s),
+        "target_x_real_time": 3.0,
+        "anchor": format!("benches/anchors/run.sh rosbag {}", if keep.is_some() { bag_arg.as_str() } else { "BAG (keep it with --rosbag-keep DIR)" }),
+    });
+    outln!("{line}");
+    Ok(())
+}
+
 /// Writes a synthetic labeled set (640 x 480, compressed like MATLAB's, 3 frames a scene,
 /// 80 % train), imports it and prints one JSON line with the import rate.
 fn bench(args: &BenchArgs) -> anyhow::Result<()> {

@@ -21,6 +21,7 @@ use super::{FrameMotion, FrameSource, RgbdFrame, Scene, SourceFile, source_file}
 use crate::{DatasetError, Split};
 
 mod decode;
+pub mod sample;
 use decode::{CompressedImage, Image, ImageMsg};
 
 /// Which topics to read and how to pair them.
