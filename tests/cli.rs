@@ -1863,6 +1863,23 @@ fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
     assert_eq!(manifest["config"]["recorded_by"], "depthgen fly --record");
     assert_eq!(manifest["config"]["perception"][0], perception);
     assert_eq!(manifest["seed"], 1_000_000);
+    // A recorded flight converts for ROS 2 like any dataset: every camera frame, its IMU, the
+    // latched mount.
+    let bags = dir.path().join("rec-bags");
+    let o = run(&[
+        "convert",
+        rec.to_str().unwrap(),
+        "--to",
+        "rosbag2",
+        "--out",
+        bags.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut flight = SequenceReader::open(&rec.join("seq-00000.mcap")).unwrap();
+    let frames: Vec<depthgen_datasets::Frame> = flight.frames().map(Result::unwrap).collect();
+    let lines = read_bag(&bags.join("seq-00000"));
+    check_bag_against_frames(&lines, &frames, &manifest["camera"], "16UC1");
+    check_bag_imu_and_qos(&lines, &flight.imu().unwrap());
     let flights = std::fs::read_to_string(dir.path().join("f-rec/flights.json")).unwrap();
     let learned: Vec<serde_json::Value> = flights
         .lines()
@@ -2445,9 +2462,15 @@ fn convert_writes_rosbag2_bags_that_rosbags_reads_message_by_message() {
         let mut reader =
             depthgen_datasets::SequenceReader::open(&data.join(format!("{seq}.mcap"))).unwrap();
         let frames: Vec<depthgen_datasets::Frame> = reader.frames().map(Result::unwrap).collect();
+        let imu = reader.imu().unwrap();
+        assert!(
+            imu.len() > frames.len(),
+            "the IMU runs faster than the camera"
+        );
         for (root, encoding) in [(&mm, "16UC1"), (&metres, "32FC1")] {
             let lines = read_bag(&root.join(seq));
             check_bag_against_frames(&lines, &frames, camera, encoding);
+            check_bag_imu_and_qos(&lines, &imu);
         }
     }
     // A folder that is not empty is refused, never written into.
@@ -2469,6 +2492,39 @@ fn read_bag(bag: &Path) -> Vec<serde_json::Value> {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
+}
+
+/// The bag's `/imu/data_raw` is the dataset's IMU sample for sample (base_link, no orientation),
+/// and `/tf_static` alone is latched (transient local), so `ros2 bag play` hands the mount to
+/// nodes started after it.
+fn check_bag_imu_and_qos(lines: &[serde_json::Value], imu: &[(u64, depthgen_datasets::Imu)]) {
+    let bag_imu: Vec<&serde_json::Value> = lines
+        .iter()
+        .filter(|l| l["topic"] == "/imu/data_raw")
+        .collect();
+    assert_eq!(bag_imu.len(), imu.len());
+    for (m, (t, s)) in bag_imu.iter().zip(imu) {
+        assert_eq!((&m["t"], &m["stamp"]), (&(*t).into(), &(*t).into()));
+        assert_eq!(
+            (
+                m["frame_id"].as_str(),
+                m["orientation_covariance0"].as_f64()
+            ),
+            (Some("base_link"), Some(-1.0))
+        );
+        for i in 0..3 {
+            assert_eq!(m["accel"][i].as_f64(), Some(s.accel[i]));
+            assert_eq!(m["gyro"][i].as_f64(), Some(s.gyro[i]));
+        }
+    }
+    for l in lines {
+        let want = if l["topic"] == "/tf_static" {
+            serde_json::json!(["transient_local"])
+        } else {
+            serde_json::json!([])
+        };
+        assert_eq!(l["durability"], want, "{}", l["topic"]);
+    }
 }
 
 /// `v` in the body frame of world_from_body `q` (w, x, y, z): R^T v.

@@ -326,6 +326,11 @@ impl SequenceReader {
             .collect()
     }
 
+    /// Whether the sequence has a channel on `topic` (IMU and motors are absent from imports).
+    pub fn has_topic(&self, topic: &str) -> bool {
+        self.channel_ids.contains_key(topic)
+    }
+
     /// All IMU samples.
     pub fn imu(&self) -> Result<Vec<(u64, Imu)>, DatasetError> {
         self.json_messages(topics::IMU)

@@ -44,6 +44,10 @@ def fields(topic, m):
         return {"stamp": stamp(m.header), "parent": m.header.frame_id, "child": m.child_frame_id,
                 "p": [p.x, p.y, p.z], "q_wxyz": [q.w, q.x, q.y, q.z], "v_body": [v.x, v.y, v.z],
                 "w_body": [w.x, w.y, w.z]}
+    if topic == "/imu/data_raw":
+        a, w = m.linear_acceleration, m.angular_velocity
+        return {"stamp": stamp(m.header), "frame_id": m.header.frame_id, "accel": [a.x, a.y, a.z],
+                "gyro": [w.x, w.y, w.z], "orientation_covariance0": float(m.orientation_covariance[0])}
     if topic == "/depthgen/labels":
         return {"labels": json.loads(m.data)}
     return {}
@@ -54,7 +58,9 @@ def main():
     with Reader(Path(sys.argv[1])) as reader:
         for conn, t, raw in reader.messages():
             m = typestore.deserialize_cdr(raw, conn.msgtype)
-            print(json.dumps({"topic": conn.topic, "t": t, "type": conn.msgtype, **fields(conn.topic, m)}))
+            qos = [q.durability.name.lower() for q in conn.ext.offered_qos_profiles]
+            print(json.dumps({"topic": conn.topic, "t": t, "type": conn.msgtype, "durability": qos,
+                              **fields(conn.topic, m)}))
 
 
 if __name__ == "__main__":

@@ -35,6 +35,37 @@ pub mod topics {
     pub const TF_STATIC: &str = "/tf_static";
     pub const ODOMETRY: &str = "/odom";
     pub const LABELS: &str = "/depthgen/labels";
+    /// The drone's IMU in base_link (specific force and body rates, no orientation): raw data.
+    pub const IMU: &str = "/imu/data_raw";
+}
+
+/// rosbag2's QoS profile of a latched topic (`/tf_static`: keep last 1, reliable,
+/// transient local), in metadata.yaml version 9's words, so `ros2 bag play` republishes it
+/// latched and a node started later still gets the mount. Lines, unindented.
+const LATCHED_QOS: [&str; 14] = [
+    "- history: keep_last",
+    "  depth: 1",
+    "  reliability: reliable",
+    "  durability: transient_local",
+    "  deadline:",
+    "    sec: 9223372036",
+    "    nsec: 854775807",
+    "  lifespan:",
+    "    sec: 9223372036",
+    "    nsec: 854775807",
+    "  liveliness: automatic",
+    "  liveliness_lease_duration:",
+    "    sec: 9223372036",
+    "    nsec: 854775807",
+];
+
+/// The QoS profiles of `topic` as rosbag2 stores them (YAML; empty: the player's defaults).
+fn offered_qos(topic: &str) -> Option<String> {
+    (topic == topics::TF_STATIC).then(|| {
+        let mut lines = LATCHED_QOS.to_vec();
+        lines.push("  avoid_ros_namespace_conventions: false");
+        lines.join("\n")
+    })
 }
 
 /// How depth is published.
@@ -125,7 +156,6 @@ fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<BagChannels,
     for (name, text) in msgs::schemas() {
         schema_ids.insert(name, mcap.add_schema(name, "ros2msg", text.as_bytes())?);
     }
-    let qos = BTreeMap::from([("offered_qos_profiles".to_string(), "[]".to_string())]);
     let mut channels = BagChannels {
         ids: BTreeMap::new(),
         counts: BTreeMap::new(),
@@ -139,7 +169,10 @@ fn add_channels(mcap: &mut mcap::Writer<BufWriter<File>>) -> Result<BagChannels,
         (topics::DEPTH, msgs::IMAGE),
         (topics::ODOMETRY, msgs::ODOMETRY),
         (topics::LABELS, msgs::STRING),
+        (topics::IMU, msgs::IMU),
     ] {
+        let profiles = offered_qos(topic).unwrap_or_else(|| "[]".into());
+        let qos = BTreeMap::from([("offered_qos_profiles".to_string(), profiles)]);
         let id = mcap.add_channel(schema_ids[ty], topic, "cdr", &qos)?;
         channels.ids.insert(topic, id);
         channels.counts.insert(topic, 0);
@@ -174,9 +207,18 @@ fn write_bag(
         sequence: 0,
         path: &path,
     };
+    let imu = if reader.has_topic(dataset_topics::IMU) {
+        reader.imu()?
+    } else {
+        Vec::new()
+    };
+    let mut imu = imu.iter().peekable();
     let (mut first, mut last) = (None, 0u64);
     for index in 0..reader.len() {
         let frame = reader.frame(index)?;
+        while let Some((t, sample)) = imu.next_if(|(t, _)| *t <= frame.time_ns) {
+            bag.write(topics::IMU, *t, &imu_message(*t, sample))?;
+        }
         if first.is_none() {
             bag.write(
                 topics::TF_STATIC,
@@ -187,6 +229,9 @@ fn write_bag(
         write_frame(&mut bag, &frame, &camera, depth)?;
         first.get_or_insert(frame.time_ns);
         last = frame.time_ns;
+    }
+    for (t, sample) in imu {
+        bag.write(topics::IMU, *t, &imu_message(*t, sample))?;
     }
     let total = bag.sequence;
     mcap.finish().map_err(|e| bag_error(&path, e))?;
@@ -335,6 +380,31 @@ fn write_frame(
     bag.write(topics::LABELS, t, &StringMsg { data: labels })
 }
 
+/// A dataset IMU sample as `sensor_msgs/Imu` in base_link, without orientation.
+fn imu_message(time_ns: u64, s: &crate::messages::Imu) -> msgs::Imu {
+    let v = |a: [f64; 3]| Vector3 {
+        x: a[0],
+        y: a[1],
+        z: a[2],
+    };
+    let mut no_orientation = [0.0; 9];
+    no_orientation[0] = -1.0;
+    msgs::Imu {
+        header: header(time_ns, frames::BODY),
+        orientation: Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        },
+        orientation_covariance: no_orientation,
+        angular_velocity: v(s.gyro),
+        angular_velocity_covariance: [0.0; 9],
+        linear_acceleration: v(s.accel),
+        linear_acceleration_covariance: [0.0; 9],
+    }
+}
+
 /// `sensor_msgs/CameraInfo` of an ideal pinhole (plumb_bob with zero distortion).
 fn camera_info(time_ns: u64, c: &PinholeCamera) -> CameraInfo {
     CameraInfo {
@@ -429,8 +499,15 @@ fn metadata_yaml(file: &str, start_ns: u64, duration_ns: u64, channels: &BagChan
     let total: u64 = channels.counts.values().sum();
     let mut topics = String::new();
     for (topic, count) in &channels.counts {
+        let qos = match offered_qos(topic) {
+            Some(yaml) => {
+                let pad = "\n        ";
+                format!("{pad}{}", yaml.replace('\n', pad))
+            }
+            None => " []".into(),
+        };
         topics.push_str(&format!(
-            "  - message_count: {count}\n    topic_metadata:\n      name: {topic}\n      offered_qos_profiles: []\n      serialization_format: cdr\n      type: {}\n      type_description_hash: ''\n",
+            "  - message_count: {count}\n    topic_metadata:\n      name: {topic}\n      offered_qos_profiles:{qos}\n      serialization_format: cdr\n      type: {}\n      type_description_hash: ''\n",
             channels.types[topic]
         ));
     }

@@ -157,6 +157,22 @@ pub struct Odometry {
     pub twist: TwistWithCovariance,
 }
 
+/// `float64[9]`, written as a tuple (serde's arrays do this up to 32; named for the schema).
+pub type Covariance3 = [f64; 9];
+
+/// `sensor_msgs/msg/Imu`: orientation_covariance[0] = -1 says "no orientation estimate"
+/// (the message's own convention), as a raw IMU publishes it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Imu {
+    pub header: Header,
+    pub orientation: Quaternion,
+    pub orientation_covariance: Covariance3,
+    pub angular_velocity: Vector3,
+    pub angular_velocity_covariance: Covariance3,
+    pub linear_acceleration: Vector3,
+    pub linear_acceleration_covariance: Covariance3,
+}
+
 /// `std_msgs/msg/String`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StringMsg {
@@ -267,6 +283,13 @@ pub fn schemas() -> Vec<(&'static str, String)> {
                 ],
             ),
         ),
+        (
+            IMU,
+            schema(
+                "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance\n",
+                &[HEADER, TIME, QUATERNION, VECTOR3],
+            ),
+        ),
         (STRING, "string data\n".to_string()),
     ]
 }
@@ -276,3 +299,4 @@ pub const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";
 pub const TF_MESSAGE: &str = "tf2_msgs/msg/TFMessage";
 pub const ODOMETRY: &str = "nav_msgs/msg/Odometry";
 pub const STRING: &str = "std_msgs/msg/String";
+pub const IMU: &str = "sensor_msgs/msg/Imu";
