@@ -53,7 +53,7 @@ fn import_sensor_bag(dir: &Path, src: &Path, variant: [&str; 4]) -> std::path::P
 
 /// Bags as a drone records them, written by an independent writer and codecs (bgr8 or JPEG
 /// colour, 16UC1 or compressedDepth PNG depth with holes, nav_msgs or PX4 odometry, MCAP or
-/// sqlite3): the import gives gen's own labels on every cell with enough depth, marks the
+/// sqlite3, rosbag2's zstd file compression): the import gives gen's own labels on every cell with enough depth, marks the
 /// holed cells unmeasured, and recovers the poses through PX4's NED / FRD frames.
 #[test]
 fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() {
@@ -78,6 +78,7 @@ fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() 
     for variant in [
         ["mcap", "bgr8", "16uc1", "nav"],
         ["sqlite3", "jpeg", "png", "px4"],
+        ["sqlite3-zstd", "bgr8", "png", "nav"],
     ] {
         let back = import_sensor_bag(dir.path(), &src, variant);
         let mut original = SequenceReader::open(&data.join("seq-00000.mcap")).unwrap();
@@ -141,6 +142,11 @@ fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() 
         );
         let manifest = std::fs::read_to_string(back.join("manifest.json")).unwrap();
         assert!(manifest.contains("\"rosbag\""), "{manifest}");
+        if variant[0].ends_with("-zstd") {
+            // The compressed file is the recorded source; its inflated copy is gone.
+            assert!(manifest.contains(".db3.zstd"), "{manifest}");
+            assert!(!back.join(".rosbag-inflated").exists());
+        }
     }
 }
 

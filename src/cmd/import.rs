@@ -491,7 +491,26 @@ fn import_rosbag(a: &RosbagArgs) -> anyhow::Result<()> {
         camera_frame: a.camera_frame.clone(),
         ..RosbagOptions::default()
     };
-    let source = RosbagSource::open(&a.bag, &options)
+    // rosbag2's zstd file compression inflates under --out, and is removed after.
+    let out_existed = a.common.out.exists();
+    let scratch = a.common.out.join(".rosbag-inflated");
+    let options = RosbagOptions {
+        scratch: Some(scratch.clone()),
+        ..options
+    };
+    let result = open_and_import_rosbag(a, &options);
+    if scratch.exists() {
+        let _ = std::fs::remove_dir_all(&scratch);
+    }
+    if !out_existed && result.is_err() {
+        // Only the scratch folder was made: leave nothing behind.
+        let _ = std::fs::remove_dir(&a.common.out);
+    }
+    result
+}
+
+fn open_and_import_rosbag(a: &RosbagArgs, options: &RosbagOptions) -> anyhow::Result<()> {
+    let source = RosbagSource::open(&a.bag, options)
         .with_context(|| format!("opening {}", a.bag.display()))?;
     if !a.common.quiet {
         eprintln!("{}", source.topic_summary());

@@ -12,7 +12,7 @@ spanning rows r*H//4 .. (r+1)*H//4 and columns c*W//7 .. (c+1)*W//7):
   cell (0, 0): every pixel; cell (3, 6): all but every 10th pixel; cell (1, 3): every 7th pixel.
 Prints one JSON line: the holes and the frames written.
 
-Usage: sensor_bag.py SRC DST --storage mcap|sqlite3 --color bgr8|jpeg --depth 16uc1|png
+Usage: sensor_bag.py SRC DST --storage mcap|sqlite3[-zstd] --color bgr8|jpeg --depth 16uc1|png
                      --odometry nav|px4
 """
 import argparse
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image as PilImage
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 PX4_ODOMETRY = """
@@ -158,16 +158,20 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("src", type=Path)
     ap.add_argument("dst", type=Path)
-    ap.add_argument("--storage", choices=["mcap", "sqlite3"], required=True)
+    ap.add_argument("--storage", choices=["mcap", "sqlite3", "mcap-zstd", "sqlite3-zstd"],
+                    required=True, help="-zstd: rosbag2's file compression (.mcap.zstd, .db3.zstd)")
     ap.add_argument("--color", choices=["bgr8", "jpeg"], required=True)
     ap.add_argument("--depth", choices=["16uc1", "png"], required=True)
     ap.add_argument("--odometry", choices=["nav", "px4"], required=True)
     a = ap.parse_args()
     ts = get_typestore(Stores.ROS2_HUMBLE)
     ts.register(get_types_from_msg(PX4_ODOMETRY, "px4_msgs/msg/VehicleOdometry"))
-    storage = StoragePlugin.MCAP if a.storage == "mcap" else StoragePlugin.SQLITE3
+    storage = StoragePlugin.MCAP if a.storage.startswith("mcap") else StoragePlugin.SQLITE3
     frames = 0
-    with Reader(a.src) as reader, Writer(a.dst, version=9, storage_plugin=storage) as writer:
+    writer = Writer(a.dst, version=9, storage_plugin=storage)
+    if a.storage.endswith("-zstd"):
+        writer.set_compression(CompressionMode.FILE, CompressionFormat.ZSTD)
+    with Reader(a.src) as reader, writer:
         conns = {}
 
         def write(topic, msgtype, msg, t):

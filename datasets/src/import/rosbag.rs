@@ -46,6 +46,8 @@ pub struct RosbagOptions {
     pub body_frame: Option<String>,
     /// The camera's optical frame (the tf chain's end) [default: the colour image's frame_id].
     pub camera_frame: Option<String>,
+    /// Where zstd-compressed bag files (`.zstd`) are inflated (the caller's, under its output).
+    pub scratch: Option<PathBuf>,
 }
 
 impl Default for RosbagOptions {
@@ -62,6 +64,7 @@ impl Default for RosbagOptions {
             ignore_distortion: false,
             body_frame: None,
             camera_frame: None,
+            scratch: None,
         }
     }
 }
@@ -264,7 +267,7 @@ fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
         names = entries
             .flatten()
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.ends_with(".mcap") || n.ends_with(".db3"))
+            .filter(|n| is_bag_file_name(n))
             .collect();
         names.sort();
     }
@@ -285,15 +288,75 @@ fn bag_files(bag: &Path) -> Result<Vec<PathBuf>, DatasetError> {
                     ),
                 ));
             }
-            if !(name.ends_with(".mcap") || name.ends_with(".db3")) {
+            if !is_bag_file_name(&name) {
                 return Err(bag_error(
                     &bag.join(&name),
-                    "expected an MCAP (.mcap) or sqlite3 (.db3) file (a compressed bag: decompress it first)",
+                    "expected an MCAP (.mcap) or sqlite3 (.db3) file, or one of them zstd-compressed by rosbag2 (.zstd)",
                 ));
             }
             Ok(bag.join(name))
         })
         .collect()
+}
+
+/// `.mcap` / `.db3`, or either with rosbag2's file compression (`.zstd`).
+fn is_bag_file_name(name: &str) -> bool {
+    let inner = name.strip_suffix(".zstd").unwrap_or(name);
+    inner.ends_with(".mcap") || inner.ends_with(".db3")
+}
+
+/// A file-compressed bag file inflates to at most this many times its size (and never past
+/// [`MAX_INFLATED_BYTES`]): a camera recording deflates a few times, a zstd bomb thousands.
+const MAX_INFLATE_RATIO: u64 = 256;
+const MAX_INFLATED_BYTES: u64 = 1 << 38;
+
+/// `path` itself, or for a `.zstd` file its inflated copy in `scratch` (streamed, bounded by
+/// [`MAX_INFLATE_RATIO`]; written to a temporary name, then renamed).
+fn inflated(path: &Path, scratch: Option<&Path>) -> Result<PathBuf, DatasetError> {
+    let name = crate::fsio::file_name(path);
+    let Some(inner) = name.strip_suffix(".zstd") else {
+        return Ok(path.to_path_buf());
+    };
+    let scratch = scratch.ok_or_else(|| {
+        bag_error(
+            path,
+            "a zstd-compressed bag file needs a scratch folder to inflate into",
+        )
+    })?;
+    std::fs::create_dir_all(scratch).map_err(|e| DatasetError::io(scratch, e))?;
+    let size = std::fs::metadata(path)
+        .map_err(|e| DatasetError::io(path, e))?
+        .len();
+    let limit = size
+        .saturating_mul(MAX_INFLATE_RATIO)
+        .clamp(1 << 30, MAX_INFLATED_BYTES);
+    inflate_within(path, &scratch.join(inner), limit)
+}
+
+/// Streams the zstd file `path` into `out` (temporary name, then renamed), refusing it past
+/// `limit` bytes.
+fn inflate_within(path: &Path, out: &Path, limit: u64) -> Result<PathBuf, DatasetError> {
+    let tmp = crate::fsio::temp_path(out);
+    let result = (|| {
+        let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
+        let decoder = zstd::Decoder::new(file).map_err(|e| DatasetError::corrupt(path, e))?;
+        let mut sink = crate::fsio::create_temp(&tmp).map_err(|e| DatasetError::io(&tmp, e))?;
+        let copied = std::io::copy(&mut std::io::Read::take(decoder, limit + 1), &mut sink)
+            .map_err(|e| DatasetError::corrupt(path, format!("zstd: {e}")))?;
+        if copied > limit {
+            return Err(DatasetError::corrupt(
+                path,
+                format!(
+                    "inflates past {limit} bytes (at most {MAX_INFLATE_RATIO} x its size): a zstd bomb?"
+                ),
+            ));
+        }
+        std::fs::rename(&tmp, out).map_err(|e| DatasetError::io(out, e))
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map(|()| out.to_path_buf())
 }
 
 /// Largest chunk inflated: a chunk declares its inflated size, which must not become an
@@ -843,17 +906,17 @@ fn choose_topics(
 
 /// The bag's files (and its metadata.yaml) with their SHA-256, for the dataset's records.
 fn hashed_sources(
-    files: &[BagFile],
+    paths: &[PathBuf],
     names: &[String],
     bag: &Path,
 ) -> Result<Vec<SourceFile>, DatasetError> {
     let mut sources = Vec::new();
-    for (f, name) in files.iter().zip(names) {
+    for (path, name) in paths.iter().zip(names) {
         sources.push(SourceFile {
             name: name.clone(),
-            sha256: crate::fsio::sha256_file(f.path())?,
-            bytes: std::fs::metadata(f.path())
-                .map_err(|e| DatasetError::io(f.path(), e))?
+            sha256: crate::fsio::sha256_file(path)?,
+            bytes: std::fs::metadata(path)
+                .map_err(|e| DatasetError::io(path, e))?
                 .len(),
         });
     }
@@ -904,7 +967,7 @@ impl RosbagSource {
         let paths = bag_files(bag)?;
         let files: Vec<BagFile> = paths
             .iter()
-            .map(|p| BagFile::open(p))
+            .map(|p| BagFile::open(&inflated(p, options.scratch.as_deref())?))
             .collect::<Result<_, _>>()?;
         let mut types = BTreeMap::new();
         for f in &files {
@@ -935,7 +998,7 @@ impl RosbagSource {
         let frames = pair(&index, mount, options, &mut skipped);
         let names: Vec<String> = paths.iter().map(|p| crate::fsio::file_name(p)).collect();
         let scenes = split_scenes(&frames, options.split_gap_s, &bag_name(bag));
-        let sources = hashed_sources(&files, &names, bag)?;
+        let sources = hashed_sources(&paths, &names, bag)?;
         let mut frames = frames;
         times_from_scene_start(&mut frames, &scenes);
         Ok(Self {

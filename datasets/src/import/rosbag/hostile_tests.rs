@@ -253,6 +253,35 @@ fn a_chunk_declaring_more_than_the_bound_is_refused_before_it_is_inflated() {
 }
 
 #[test]
+fn a_file_compressed_bag_that_inflates_past_its_bound_is_refused_and_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let bomb = dir.path().join("bomb.mcap.zstd");
+    let zeros = vec![0u8; 16 << 20];
+    std::fs::write(&bomb, zstd::bulk::compress(&zeros, 19).unwrap()).unwrap();
+    assert!(std::fs::metadata(&bomb).unwrap().len() < 4096);
+    let out = dir.path().join("scratch/bomb.mcap");
+    std::fs::create_dir(dir.path().join("scratch")).unwrap();
+    let err = super::inflate_within(&bomb, &out, 1 << 20)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("bomb.mcap.zstd") && err.contains("zstd bomb"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path().join("scratch"))
+            .unwrap()
+            .count(),
+        0
+    );
+    // Within the bound it inflates byte for byte; without a scratch folder it is refused.
+    let back = super::inflate_within(&bomb, &out, 32 << 20).unwrap();
+    assert_eq!(std::fs::read(back).unwrap(), zeros);
+    let err = super::inflated(&bomb, None).unwrap_err().to_string();
+    assert!(err.contains("scratch folder"), "{err}");
+}
+
+#[test]
 fn truncated_files_and_foreign_files_are_named() {
     let dir = tempfile::tempdir().unwrap();
     let path = Bag::good().write(&dir.path().join("cut.mcap"), 1 << 20);
