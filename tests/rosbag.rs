@@ -249,3 +249,103 @@ fn the_rosbag_bench_times_the_sample_recording_and_keeps_it_for_the_anchor() {
         "{a}"
     );
 }
+
+/// A RealSense recording (640 x 480, 55 degrees across) resampled to a generated dataset's
+/// narrower camera (`--camera-like`): the generated camera and label model, the grid at the
+/// hand-derived depths of the sample's wall and pillar, and the two train together
+/// (`train --data SIM --data REAL --init`) and evaluate on the real set.
+#[test]
+fn a_recording_resampled_to_a_generated_camera_fine_tunes_beside_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    std::fs::write(p("cam.toml"), "[camera]\nfovy_deg = 36.0\n").unwrap();
+    ok(&run(&tiny(
+        &p("sim"),
+        &[
+            "--sequences",
+            "2",
+            "--frames",
+            "12",
+            "--config",
+            &p("cam.toml"),
+        ],
+    )));
+    ok(&run(&[
+        "bench",
+        "--only",
+        "rosbag",
+        "--rosbag-keep",
+        &p("rb"),
+    ]));
+    let bag = p("rb/recording_0.mcap");
+    ok(&run(&[
+        "import",
+        "rosbag",
+        &bag,
+        "--out",
+        &p("real"),
+        "--camera-like",
+        &p("sim"),
+        "--quiet",
+    ]));
+    let manifest = |name: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.path().join(name).join("manifest.json")).unwrap())
+            .unwrap()
+    };
+    let (sim, real) = (manifest("sim"), manifest("real"));
+    assert_eq!(real["camera"], sim["camera"]);
+    assert_eq!(real["collision_model"], sim["collision_model"]);
+    // Frame 60 (2 s at 30 Hz, 2 m/s): the wall at 12 - 4 = 8 m, z growing 1 mm a source row, the
+    // pillar (source columns 353..415 -> target columns 53..63: grid columns 3 and 4) at 4 m.
+    // Target row 0 starts at source row 42 ((0 - 32) / 98.49 * 608 + 240 = 42.45, first centre
+    // at 42.5).
+    let mut reader = SequenceReader::open(&dir.path().join("real/seq-00000.mcap")).unwrap();
+    let f = reader.frame(60).unwrap();
+    let grid = &f.labels.grid_m;
+    for row in 0..4 {
+        for col in [3, 4] {
+            assert!((grid[row * GRID_COLS + col] - 4.0).abs() < 1e-3, "{grid:?}");
+        }
+    }
+    assert!((grid[0] - 8.042).abs() < 1e-3, "{grid:?}");
+    assert!((f.labels.forward_speed_mps - 2.0).abs() < 1e-6);
+    let train = |data: &[&str], out: &str, extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--out",
+            out,
+            "--encoder",
+            "scratch",
+            "--scratch-features",
+            "4x6",
+        ];
+        for d in data {
+            a.extend(["--data", d]);
+        }
+        a.extend(["--history", "2", "--batch", "4", "--epochs", "1", "--quiet"]);
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let (sim_dir, real_dir, run0, run1) = (p("sim"), p("real"), p("run0"), p("run1"));
+    ok(&train(&[&sim_dir], &run0, &[]));
+    ok(&train(&[&sim_dir, &real_dir], &run1, &["--init", &run0]));
+    let o = run(&[
+        "eval", "--run", &run1, "--data", &real_dir, "--split", "train", "--quiet",
+    ]);
+    ok(&o);
+    // Without --camera-like the real camera differs, and mixing is refused by name.
+    ok(&run(&[
+        "import",
+        "rosbag",
+        &bag,
+        "--out",
+        &p("real-raw"),
+        "--quiet",
+    ]));
+    let o = train(&[&sim_dir, &p("real-raw")], &p("run2"), &[]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("the camera differs"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

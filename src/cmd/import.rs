@@ -116,6 +116,11 @@ struct CommonArgs {
     /// coding to pay).
     #[arg(long, value_enum, default_value_t = DepthStorageArg::Raw32)]
     depth_storage: DepthStorageArg,
+    /// Resample every frame to this dataset's camera and label with its collision model, so the
+    /// import trains beside it (`train --data DATASET --data OUT`); its field of view must lie
+    /// within the source's.
+    #[arg(long, value_name = "DATASET")]
+    camera_like: Option<PathBuf>,
     /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
@@ -298,10 +303,20 @@ fn split_of(arg: Option<SplitArg>) -> Option<Split> {
 }
 
 fn settings_of(common: &CommonArgs) -> anyhow::Result<ImportSettings> {
+    let like = match &common.camera_like {
+        Some(dir) => {
+            let path = dir.join("manifest.json");
+            let m = depthgen_datasets::Manifest::read(&path)
+                .with_context(|| format!("--camera-like {}", dir.display()))?;
+            Some((m.camera, m.collision_model))
+        }
+        None => None,
+    };
     let settings = ImportSettings {
         forward_speed_mps: common.speed,
         pitch_deg: common.pitch_deg,
-        collision_model: CollisionModel::default(),
+        collision_model: like.map_or_else(CollisionModel::default, |l| l.1),
+        resample_to: like.map(|l| l.0),
         val_fraction: common.val_fraction,
         seed: common.seed,
         crop: match common.crop {

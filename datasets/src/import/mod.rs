@@ -15,6 +15,7 @@ pub mod folders;
 /// The NYU Depth V2 labeled set (`nyu_depth_v2_labeled.mat`, HDF5) and `splits.mat` (MATLAB v5).
 pub mod nyu;
 /// Recorded flights: rosbag2 bags (MCAP storage) from a RealSense or ZED and odometry.
+pub mod resample;
 pub mod rosbag;
 /// Writers of small files in every import format (tests, benchmark, samples).
 pub mod testdata;
@@ -109,6 +110,10 @@ pub struct ImportSettings {
     pub png: PngLevel,
     /// MCAP layout.
     pub writer: WriterOptions,
+    /// Resample every frame (after the crop) to this camera: the same optical centre and axes,
+    /// another size and focal length (a generated dataset's, so the two train together).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resample_to: Option<PinholeCamera>,
 }
 
 impl Default for ImportSettings {
@@ -120,6 +125,7 @@ impl Default for ImportSettings {
             val_fraction: 0.1,
             seed: 0,
             crop: Crop::None,
+            resample_to: None,
             png: PngLevel::Fast,
             // Sensor depth is noisy per pixel: the gradient coding makes it larger, not smaller
             // (1.44 vs 1.15 MB a 640 x 480 frame in `import bench`), so imports keep plain 32FC1.
@@ -539,7 +545,7 @@ fn write_scene(
         settings,
         crop,
         source_camera,
-        camera: crop.camera(&source_camera),
+        camera: output_camera(crop, &source_camera, settings),
         path,
     };
     let mut writer = SequenceWriter::create(path, &settings.writer)?;
@@ -600,7 +606,10 @@ impl SceneFrames<'_> {
                 ),
             ));
         }
-        let f = raw.cropped(self.crop);
+        let mut f = raw.cropped(self.crop);
+        if let Some(target) = &settings.resample_to {
+            f = resample::resample(&f, &self.crop.camera(&self.source_camera), target);
+        }
         let missing = missing_depth_share(&f.depth, &name)?;
         let t1 = Instant::now();
         let (pitch, speed) = match &f.motion {
@@ -805,6 +814,7 @@ pub fn import(
             "--crop applies to NYU's 640 x 480 frames only (nyu-labeled, bts, fast-depth)",
         ));
     }
+    check_resample(source, settings, out)?;
     let mut scenes = source.scenes().to_vec();
     if scenes.is_empty() || scenes.iter().all(|s| s.frames.is_empty()) {
         return Err(DatasetError::invalid(out, "the source holds no frames"));
@@ -911,7 +921,7 @@ fn import_manifest(
         seed: settings.seed,
         config,
         config_hash,
-        camera: crop.camera(&source.camera()),
+        camera: output_camera(crop, &source.camera(), settings),
         collision_model: model,
         bins_m: depth_bins(8, model.min_depth_m, model.max_depth_m),
         shard: None::<Shard>,
@@ -921,6 +931,52 @@ fn import_manifest(
         stats: SequenceStats::new(),
         augmentation: None,
     }
+}
+
+/// A camera to resample to must be valid and see only what the source sees.
+fn check_resample(
+    source: &dyn FrameSource,
+    settings: &ImportSettings,
+    out: &Path,
+) -> Result<(), DatasetError> {
+    let Some(target) = &settings.resample_to else {
+        return Ok(());
+    };
+    let crop = if source.croppable() {
+        settings.crop
+    } else {
+        Crop::None
+    };
+    let from = crop.camera(&source.camera());
+    let pixels = u64::from(target.width) * u64::from(target.height);
+    if !target.has_valid_intrinsics() || pixels > crate::image::MAX_IMAGE_PIXELS {
+        return Err(DatasetError::invalid(
+            out,
+            format!("the camera to resample to ({target:?}) is not a valid pinhole camera"),
+        ));
+    }
+    if !resample::covers(&from, target) {
+        return Err(DatasetError::invalid(
+            out,
+            format!(
+                "the camera to resample to sees past the source's field of view (source {}x{} fx {:.1}, fy {:.1}; target {}x{} fx {:.1}, fy {:.1}): generate the dataset with a narrower field of view",
+                from.width,
+                from.height,
+                from.fx,
+                from.fy,
+                target.width,
+                target.height,
+                target.fx,
+                target.fy
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The camera of the written frames: the source's after the crop, or the one resampled to.
+fn output_camera(crop: Crop, source: &PinholeCamera, settings: &ImportSettings) -> PinholeCamera {
+    settings.resample_to.unwrap_or_else(|| crop.camera(source))
 }
 
 /// Deletes `seq-NNNNN.mcap` files with an index >= `total` and stale temporaries.
