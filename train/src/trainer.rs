@@ -267,18 +267,31 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     Ok(())
 }
 
-/// Per-cell mean of the training targets: the constant-mean baseline.
+/// Per-cell mean of the measured training targets: the constant-mean baseline (a cell never
+/// measured takes the mean of all its targets).
 pub fn constant_baseline(data: &TrainData, samples: &[Sample]) -> Vec<f32> {
     let cells = data.grid.0 * data.grid.1;
-    let mut sum = vec![0.0f64; cells];
+    let (mut sum, mut all) = (vec![0.0f64; cells], vec![0.0f64; cells]);
+    let mut n = vec![0u64; cells];
     for s in samples {
-        let g = &data.sequences[s.sequence].grids[s.frame * cells..][..cells];
-        for (a, &v) in sum.iter_mut().zip(g) {
-            *a += f64::from(v);
+        let seq = &data.sequences[s.sequence];
+        let g = &seq.grids[s.frame * cells..][..cells];
+        let measured = &seq.measured[s.frame * cells..][..cells];
+        for c in 0..cells {
+            all[c] += f64::from(g[c]);
+            if measured[c] {
+                sum[c] += f64::from(g[c]);
+                n[c] += 1;
+            }
         }
     }
-    let n = samples.len().max(1) as f64;
-    sum.iter().map(|&s| (s / n) as f32).collect()
+    let total = samples.len().max(1) as f64;
+    (0..cells)
+        .map(|c| match n[c] {
+            0 => (all[c] / total) as f32,
+            k => (sum[c] / k as f64) as f32,
+        })
+        .collect()
 }
 
 /// Inverse-frequency weights of the distance bands over the training targets (mean weight 1).
@@ -286,7 +299,13 @@ pub fn band_weights(data: &TrainData, samples: &[Sample]) -> [f32; 4] {
     let cells = data.grid.0 * data.grid.1;
     let mut counts = [0u64; 4];
     for s in samples {
-        for &t in &data.sequences[s.sequence].grids[s.frame * cells..][..cells] {
+        let seq = &data.sequences[s.sequence];
+        let measured = &seq.measured[s.frame * cells..][..cells];
+        for (&t, _) in seq.grids[s.frame * cells..][..cells]
+            .iter()
+            .zip(measured)
+            .filter(|(_, m)| **m)
+        {
             counts[band_of(t)] += 1;
         }
     }
@@ -358,7 +377,8 @@ pub fn train_step(
 ) -> Result<(DepthModel, f64), TrainError> {
     let (x, y) = data::assemble(data, batch, cfg.history, cfg.stride);
     let input = input_tensor(data, x, batch.len(), cfg.history, device);
-    let (loss, _) = batch_loss(&model, input, &y, li, device);
+    let mask = loss_mask(data, batch, device);
+    let (loss, _) = batch_loss(&model, input, &y, mask.as_ref(), li, device);
     let loss_value = f64::from(loss.clone().into_scalar::<f32>());
     if !loss_value.is_finite() {
         return Err(TrainError::Config(format!(
@@ -377,11 +397,42 @@ pub fn train_step(
     Ok((adamw.step(model, &mut grads, lr, scale), loss_value))
 }
 
-/// The batch loss and the predicted grid.
+/// The cells of a batch the loss counts (1) and leaves out (0: not measured, an import's
+/// `grid_valid`), with their count; `None` when every cell counts (every generated frame), so
+/// those losses stay a plain mean, bit for bit.
+fn loss_mask(data: &TrainData, batch: &[Sample], device: &Device) -> Option<(Tensor<3>, f32)> {
+    let (rows, cols) = data.grid;
+    let cells = rows * cols;
+    let mut mask = Vec::with_capacity(batch.len() * cells);
+    for s in batch {
+        let seq = &data.sequences[s.sequence];
+        mask.extend(
+            seq.measured[s.frame * cells..][..cells]
+                .iter()
+                .map(|&m| f32::from(u8::from(m))),
+        );
+    }
+    let counted = mask.iter().sum::<f32>();
+    (counted < mask.len() as f32).then(|| {
+        let m = Tensor::<3>::from_data(TensorData::new(mask, [batch.len(), rows, cols]), device);
+        (m, counted.max(1.0))
+    })
+}
+
+/// The mean of per-cell losses over the counted cells ([`loss_mask`]).
+fn masked_mean(per_cell: Tensor<3>, mask: Option<&(Tensor<3>, f32)>) -> Tensor<1> {
+    match mask {
+        None => per_cell.mean(),
+        Some((m, counted)) => (per_cell * m.clone()).sum().div_scalar(*counted),
+    }
+}
+
+/// The batch loss over the measured cells and the predicted grid.
 fn batch_loss(
     model: &DepthModel,
     input: Tensor<4>,
     target: &[f32],
+    mask: Option<&(Tensor<3>, f32)>,
     li: &LossInputs<'_>,
     device: &Device,
 ) -> (Tensor<1>, Tensor<3>) {
@@ -391,14 +442,14 @@ fn batch_loss(
     let t = Tensor::<3>::from_data(TensorData::new(target.to_vec(), [b, rows, cols]), device);
     let abs = (pred.clone() - t).abs();
     let loss = match li.kind {
-        LossKind::L1 => abs.mean(),
+        LossKind::L1 => masked_mean(abs, mask),
         LossKind::WeightedL1 => {
             let w: Vec<f32> = target
                 .iter()
                 .map(|&v| li.band_weights[band_of(v)])
                 .collect();
             let w = Tensor::<3>::from_data(TensorData::new(w, [b, rows, cols]), device);
-            (abs * w).mean()
+            masked_mean(abs * w, mask)
         }
         LossKind::CeL1 => {
             let idx: Vec<i64> = target
@@ -407,11 +458,11 @@ fn batch_loss(
                 .collect();
             let idx = Tensor::<4, Int>::from_data(TensorData::new(idx, [b, 1, rows, cols]), device);
             let logp = log_softmax(logits, 1);
-            let ce = logp.gather(1, idx).neg().mean();
+            let ce: Tensor<3> = logp.gather(1, idx).neg().reshape([b, rows, cols]);
             let _ = k;
-            abs.mean() + ce
+            masked_mean(abs, mask) + masked_mean(ce, mask)
         }
-        LossKind::SafeL1 => safe_l1(pred.clone(), target, device),
+        LossKind::SafeL1 => masked_mean(safe_l1_per_cell(pred.clone(), target, device), mask),
     };
     (loss, pred)
 }
@@ -421,6 +472,11 @@ fn batch_loss(
 /// [`SAFE_NEAR_WEIGHT`] for t < [`SAFE_NEAR_M`], else 1. Piecewise linear in p; its gradient is
 /// w_near k above the truth and -w_near below it.
 pub fn safe_l1(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<1> {
+    safe_l1_per_cell(pred, target, device).mean()
+}
+
+/// [`safe_l1`] per cell, before the mean.
+fn safe_l1_per_cell(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<3> {
     let dims = pred.dims();
     let t = Tensor::<3>::from_data(TensorData::new(target.to_vec(), dims), device);
     let near: Vec<f32> = target
@@ -436,7 +492,7 @@ pub fn safe_l1(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<1> {
     let near = Tensor::<3>::from_data(TensorData::new(near, dims), device);
     let over = relu(pred.clone() - t.clone()).mul_scalar(SAFE_OVER_WEIGHT);
     let under = relu(t - pred);
-    ((over + under) * near).mean()
+    (over + under) * near
 }
 
 fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -475,7 +531,8 @@ fn evaluate_samples(
     for chunk in samples.chunks(cfg.batch.max(1)) {
         let (x, y) = data::assemble(data, chunk, cfg.history, cfg.stride);
         let input = input_tensor(data, x, chunk.len(), cfg.history, device);
-        let (loss, pred) = batch_loss(model, input, &y, li, device);
+        let mask = loss_mask(data, chunk, device);
+        let (loss, pred) = batch_loss(model, input, &y, mask.as_ref(), li, device);
         loss_sum += f64::from(loss.into_scalar::<f32>()) * chunk.len() as f64;
         let pred = tensor_values(pred);
         for (i, s) in chunk.iter().enumerate() {

@@ -430,3 +430,67 @@ fn gpu_epoch_matches_the_cpu_epoch() {
     let rel_l2 = (d2 / n2).sqrt();
     assert!(rel_l2 < 1e-3, "weights differ by {rel_l2} in relative L2");
 }
+
+/// Cells an import marks unmeasured (`grid_valid` false) are left out of the training loss,
+/// the baseline and the band weights: their targets can be anything and the trained weights
+/// are the same to the bit, for every loss; counted as measured, the same garbage changes them.
+#[test]
+fn unmeasured_cells_do_not_train() {
+    let weights_after = |data: &TrainData, loss: LossKind| {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = TrainConfig {
+            epochs: 1,
+            loss,
+            ..tiny_config()
+        };
+        trainer::train(
+            &cfg,
+            Path::new("synthetic"),
+            data,
+            dir.path(),
+            &TrainOptions::default(),
+            &mut |_| {},
+        )
+        .unwrap();
+        let (_, model) = trainer::load_run(dir.path(), &Device::flex()).unwrap();
+        optim::named_tensors(&model)
+    };
+    let clean = {
+        let mut d = synthetic(2, 8, 4, (19, 34), 5);
+        for seq in &mut d.sequences {
+            // Every third cell unmeasured (a hole pattern across rows and columns).
+            for (i, m) in seq.measured.iter_mut().enumerate() {
+                *m = i % 3 != 0;
+            }
+        }
+        d
+    };
+    let mut garbage = clean.clone();
+    for seq in &mut garbage.sequences {
+        for (i, g) in seq.grids.iter_mut().enumerate() {
+            if i % 3 == 0 {
+                *g = 0.01 + (i % 7) as f32 * 1.3;
+            }
+        }
+    }
+    for loss in [
+        LossKind::L1,
+        LossKind::WeightedL1,
+        LossKind::CeL1,
+        LossKind::SafeL1,
+    ] {
+        assert_eq!(
+            weights_after(&clean, loss),
+            weights_after(&garbage, loss),
+            "{loss:?}"
+        );
+    }
+    let mut counted = garbage.clone();
+    for seq in &mut counted.sequences {
+        seq.measured.iter_mut().for_each(|m| *m = true);
+    }
+    assert_ne!(
+        weights_after(&garbage, LossKind::L1),
+        weights_after(&counted, LossKind::L1)
+    );
+}
