@@ -14,8 +14,10 @@ log() { echo "[bootstrap] $*" >&2; }
 # Mesa's software EGL (llvmpipe) for machines without a GPU; on a GPU machine NVIDIA's EGL vendor
 # library is picked by libglvnd instead. Build tools for the crates that compile C (zstd, lz4);
 # the reference minisign (C) checks that signed bundles verify outside depthgen too.
-# python3-venv holds the independent peers of the PX4 tests (below).
-PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libhdf5-dev pkg-config gcc g++ make python3 python3-pip python3-venv minisign)
+# python3-venv holds the independent peers of the PX4 tests (below). Slurm (slurmctld, slurmd,
+# munge, the client) runs the one-node cluster `depthgen slurm` is tested on (started by hand by
+# scripts/slurm_cluster.sh, never as a service).
+PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libhdf5-dev pkg-config gcc g++ make python3 python3-pip python3-venv minisign slurmctld slurmd munge slurm-client)
 missing=()
 for p in "${PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -1586,7 +1586,7 @@ fn signed_bundles_verify_with_their_key_only(dir: &Path, run_dir: &Path) {
 }
 
 /// A short forest hall and a small camera: flights of a few simulated seconds.
-const TINY_FLY: &str = r#"{"forest": {"length_m": 12.0, "width_m": 6.0, "clear_start_m": 3.0},
+pub(crate) const TINY_FLY: &str = r#"{"forest": {"length_m": 12.0, "width_m": 6.0, "clear_start_m": 3.0},
   "camera": {"width": 64, "height": 36, "fovy_deg": 60.0, "rate_hz": 15.0, "position_m": [0.12, 0.0, 0.0]},
   "latency_s": 0.0667, "extra_time_s": 4.0}"#;
 
@@ -1620,7 +1620,7 @@ fn fly_outputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
     files
 }
 
-fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+pub(crate) fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();

@@ -4,3 +4,4 @@ mod cli;
 mod hardening;
 mod import;
 mod rosbag;
+mod slurm;

@@ -50,6 +50,7 @@ mod merge;
 mod nmpc;
 mod recipe;
 mod shard;
+mod slurm;
 mod stats;
 mod train;
 mod world;
@@ -103,6 +104,8 @@ enum Command {
     Recipe(recipe::RecipeArgs),
     /// Every speed figure in one run (generation, training, encoder, import), JSON with anchors.
     Bench(bench::BenchArgs),
+    /// Run gen or fly as a Slurm job array (one task per shard) and its merge job.
+    Slurm(slurm::SlurmArgs),
 }
 
 impl Cli {
@@ -135,6 +138,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bundle(args) => export::bundle(&args),
         Command::Bench(args) => bench::run(&args),
         Command::Recipe(args) => recipe::run(&args),
+        Command::Slurm(args) => slurm::run(&args),
     }
 }
 

@@ -1,0 +1,144 @@
+//! `depthgen slurm [OPTIONS] gen|fly ARGS...`: the command as a Slurm job array (one task per
+//! shard) and its merge job, submitted with the cluster's own sbatch.
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::{Args, Parser as _};
+use depthgen_slurm::{ArrayJob, JobKind, SbatchOptions};
+
+#[derive(Debug, Args)]
+#[command(
+    after_help = "Examples:\n  depthgen slurm --tasks 16 --max-running 8 --partition cpu --time 2:00:00 gen --out data/big --sequences 400\n  depthgen slurm --tasks 10 --wait fly --out flights/eval --worlds 1000 --compare oracle,none\n  depthgen slurm --tasks 16 gen --out data/big --sequences 400     # again: submits only the tasks that did not finish\n\nThe job folder OUT.slurm/ beside OUT holds the scripts, the shards, logs/task-I.out and the done\nmarkers; the merge job (afterany) names any task that did not finish, then runs depthgen merge."
+)]
+pub struct SlurmArgs {
+    /// Array tasks: shards of the job (gen: sequences round robin; fly: worlds round robin).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    tasks: u32,
+    /// At most this many tasks at once (sbatch --array=...%K).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    max_running: Option<u32>,
+    /// sbatch --partition.
+    #[arg(long)]
+    partition: Option<String>,
+    /// sbatch --time, per task (30, 2:00:00, 1-00:00:00).
+    #[arg(long)]
+    time: Option<String>,
+    /// sbatch --gres (gpu:1).
+    #[arg(long)]
+    gres: Option<String>,
+    /// sbatch --account.
+    #[arg(long)]
+    account: Option<String>,
+    /// sbatch --cpus-per-task (also the task's --threads where the command takes it: pass it).
+    #[arg(long)]
+    cpus_per_task: Option<u32>,
+    /// Another sbatch option for the tasks, verbatim (repeatable): --sbatch-arg=--mem=8G.
+    #[arg(long, allow_hyphen_values = true)]
+    sbatch_arg: Vec<String>,
+    /// Wait for the merge job and exit with its result (else print the job ids and return).
+    #[arg(long)]
+    wait: bool,
+    /// The job: `gen ARGS...` or `fly ARGS...` with its --out (no --shard: each task gets one).
+    #[arg(
+        required = true,
+        trailing_var_arg = true,
+        allow_hyphen_values = true,
+        value_name = "gen|fly ARGS"
+    )]
+    command: Vec<String>,
+}
+
+/// The command's `--out` value and its arguments without it.
+fn split_out(args: &[String]) -> anyhow::Result<(PathBuf, Vec<String>)> {
+    let (mut out, mut rest) = (None, Vec::new());
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        if a == "--out" {
+            out = Some(it.next().context("--out needs a value")?.clone());
+        } else if let Some(v) = a.strip_prefix("--out=") {
+            out = Some(v.to_string());
+        } else {
+            rest.push(a.clone());
+        }
+    }
+    let out = out.context("the job needs its --out (where the merged result goes)")?;
+    Ok((PathBuf::from(out), rest))
+}
+
+/// The job from the trailing command, checked by depthgen's own parser before anything is
+/// submitted.
+fn array_job(a: &SlurmArgs) -> anyhow::Result<ArrayJob> {
+    let kind = match a.command[0].as_str() {
+        "gen" => JobKind::Gen,
+        "fly" => JobKind::Fly,
+        other => anyhow::bail!("depthgen slurm runs gen or fly, not {other:?}"),
+    };
+    let args = &a.command[1..];
+    for flag in ["--shard", "--shards"] {
+        if args
+            .iter()
+            .any(|x| x == flag || x.starts_with(&format!("{flag}=")))
+        {
+            anyhow::bail!("{flag}: depthgen slurm gives every task its own shard (set --tasks)");
+        }
+    }
+    if kind == JobKind::Fly {
+        for flag in ["--sweep", "--curve", "--record"] {
+            if args
+                .iter()
+                .any(|x| x == flag || x.starts_with(&format!("{flag}=")))
+            {
+                anyhow::bail!("{flag}: fly shards do not merge sweeps, curves or recordings yet");
+            }
+        }
+    }
+    let mut full = vec!["depthgen".to_string()];
+    full.extend(a.command.iter().cloned());
+    super::Cli::try_parse_from(&full).map_err(|e| anyhow::anyhow!("the job's arguments: {e}"))?;
+    let (out, args) = split_out(args)?;
+    let out = std::path::absolute(&out).with_context(|| format!("--out {}", out.display()))?;
+    let program = std::env::current_exe().context("finding the depthgen binary")?;
+    Ok(ArrayJob {
+        kind,
+        program,
+        args,
+        out,
+        tasks: a.tasks,
+    })
+}
+
+pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
+    let job = array_job(a)?;
+    let options = SbatchOptions {
+        partition: a.partition.clone(),
+        time: a.time.clone(),
+        gres: a.gres.clone(),
+        account: a.account.clone(),
+        cpus_per_task: a.cpus_per_task,
+        max_running: a.max_running,
+        extra: a.sbatch_arg.clone(),
+    };
+    let folder = depthgen_slurm::prepare(&job)?;
+    let submission = depthgen_slurm::submit(&folder, &options).context("submitting to Slurm")?;
+    let line = serde_json::json!({
+        "job_folder": folder.root,
+        "array_job": submission.array,
+        "tasks": submission.tasks,
+        "merge_job": submission.merge,
+        "logs": folder.root.join("logs"),
+    });
+    outln!("{line}");
+    if submission.array.is_none() && submission.merge.is_none() {
+        eprintln!(
+            "every task and the merge finished before: {}",
+            job.out.display()
+        );
+        return Ok(());
+    }
+    if a.wait {
+        depthgen_slurm::wait(&folder, &submission, std::time::Duration::from_millis(500))?;
+        eprintln!("merged into {}", job.out.display());
+    }
+    Ok(())
+}
