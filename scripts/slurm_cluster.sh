@@ -59,7 +59,6 @@ SelectType=select/cons_tres
 SelectTypeParameters=CR_CPU
 MpiDefault=none
 ReturnToService=2
-SchedulerParameters=defer_batch
 MinJobAge=600
 KillWait=5
 NodeName=$host CPUs=$cpus State=UNKNOWN
