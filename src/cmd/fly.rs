@@ -806,7 +806,7 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, escape_aim, escape_open, escape_gap or escape_angle)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap or escape_angle)"
                 )
             })?;
             c.validate()

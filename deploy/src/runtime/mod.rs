@@ -11,6 +11,7 @@ pub mod client;
 pub mod escape;
 /// The versioned UDP protocol (deploy/PROTOCOL.md).
 pub mod protocol;
+pub mod speed;
 
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -26,6 +27,7 @@ use crate::nmpc::model::{Input, State};
 use crate::nmpc::{Nmpc, NmpcConfig, NmpcError};
 use escape::{Escape, EscapeConfig};
 use protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg, TrajectoryMsg, status};
+use speed::{SpeedGovernor, SpeedGovernorConfig};
 
 /// Everything the controller is configured with (`cfmpc.json` in a bundle).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,6 +71,10 @@ pub struct ControllerConfig {
     /// The escape direction of line missions (not in the thesis; off by default): where the
     /// newest frame closes the way, the reference steers toward a gap. See [`escape`].
     pub escape: EscapeConfig,
+    /// The speed governor of line missions (not in the thesis; off by default): the reference
+    /// slows while an obstacle stands in the corridor ahead. See [`speed`].
+    #[serde(skip_serializing_if = "SpeedGovernorConfig::is_off")]
+    pub speed_governor: SpeedGovernorConfig,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -90,6 +96,7 @@ impl Default for ControllerConfig {
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: DEFAULT_REFERENCE_LATERAL_SLACK_M,
             escape: EscapeConfig::default(),
+            speed_governor: SpeedGovernorConfig::default(),
             px4: None,
         }
     }
@@ -239,21 +246,39 @@ impl ReferenceGovernor {
         stamp_ns: u64,
         p: [f64; 3],
     ) -> f64 {
+        self.advance_at_rate(mission, start_ns, stamp_ns, p, 1.0)
+    }
+
+    /// [`advance`](Self::advance) with the mission clock running at `rate` (the speed
+    /// governor's scale, [`speed::SpeedGovernor`]; 1 = real time).
+    pub fn advance_at_rate(
+        &mut self,
+        mission: &MissionMsg,
+        start_ns: u64,
+        stamp_ns: u64,
+        p: [f64; 3],
+        rate: f64,
+    ) -> f64 {
         let since = stamp_ns.saturating_sub(start_ns) as f64 * 1e-9;
         // Off, or a mission that never moves (speed 0): nothing to wait for.
-        if self.lead_s <= 0.0 || mission.speed_mps <= 0.0 {
+        let governed = rate < 1.0 || self.clock.is_some_and(|(_, t)| t < since);
+        if (self.lead_s <= 0.0 && !governed) || mission.speed_mps <= 0.0 {
             return since;
         }
         let t = match self.clock {
             None => since,
             Some((last_ns, last_t)) => {
-                let dt = stamp_ns.saturating_sub(last_ns) as f64 * 1e-9;
+                let dt = stamp_ns.saturating_sub(last_ns) as f64 * 1e-9 * rate;
                 let d: [f64; 3] = std::array::from_fn(|i| mission.goal[i] - mission.start[i]);
                 let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
                 let along = (0..3)
                     .map(|i| (p[i] - mission.start[i]) * d[i] / len)
                     .sum::<f64>();
-                let cap = mission.hold_s + along.max(0.0) / mission.speed_mps + self.lead_s;
+                let cap = if self.lead_s > 0.0 {
+                    mission.hold_s + along.max(0.0) / mission.speed_mps + self.lead_s
+                } else {
+                    f64::INFINITY
+                };
                 (last_t + dt).min(cap).max(last_t)
             }
         };
@@ -411,6 +436,7 @@ pub struct Controller {
     u_ref: Input,
     reference: Option<Reference>,
     governor: ReferenceGovernor,
+    speed: SpeedGovernor,
     memory: ObstacleMemory,
     clearance_memory: ObstacleMemory,
     /// What the clearance memory holds (with `clearance_memory_s` > 0): the newest frame's
@@ -470,6 +496,10 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         ("memory_range_m", cfg.memory_range_m, 0.0, 100.0, "0..=100 m"),
         ("perception_timeout_s", cfg.perception_timeout_s, 0.0, 60.0, "0..=60 s"),
         ("state_timeout_s", cfg.state_timeout_s, 1e-3, 60.0, "0.001..=60 s"),
+        ("speed_governor.headway_s", cfg.speed_governor.headway_s, 0.0, 10.0, "0..=10 s (0 = off)"),
+        ("speed_governor.min_speed_mps", cfg.speed_governor.min_speed_mps, 0.1, 100.0, "0.1..=100 m/s"),
+        ("speed_governor.corridor_half_m", cfg.speed_governor.corridor_half_m, 0.0, 5.0, "0..=5 m"),
+        ("speed_governor.rise_per_s", cfg.speed_governor.rise_per_s, 0.01, 100.0, "0.01..=100 per s"),
     ];
     for (key, value, lo, hi, expected) in ranges {
         require(within(value, lo, hi), key, value, expected)?;
@@ -520,6 +550,7 @@ impl Controller {
             u_ref,
             reference: None,
             governor: ReferenceGovernor::new(cfg.reference_lead_s),
+            speed: SpeedGovernor::default(),
             memory: ObstacleMemory::default(),
             clearance_memory: ObstacleMemory::default(),
             clearance_remembered: Vec::with_capacity(capacity),
@@ -566,6 +597,7 @@ impl Controller {
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
         self.first_guess_at(mission.start);
         self.governor = ReferenceGovernor::new(self.cfg.reference_lead_s);
+        self.speed = SpeedGovernor::default();
         self.escape.reset();
         self.reference = Some(Reference::Line {
             start_ns: stamp_ns,
@@ -619,6 +651,8 @@ impl Controller {
         patches: Vec<WorldPatch>,
     ) -> Result<(), ControllerError> {
         if let Some(Reference::Line { mission, .. }) = &self.reference {
+            self.speed
+                .on_frame(&self.cfg.speed_governor, &patches, camera_in_world, mission);
             self.escape.on_frame(
                 &self.cfg.escape,
                 &self.cfg.nmpc.collision.model,
@@ -689,10 +723,14 @@ impl Controller {
         let Some(reference) = &self.reference else {
             return self.hover_command(flags | status::NO_REFERENCE);
         };
+        let rate = match reference {
+            Reference::Line { .. } => self.speed.scale_at(&self.cfg.speed_governor, stamp_ns),
+            Reference::Points { .. } => 1.0,
+        };
         let line_t = match reference {
-            Reference::Line { start_ns, mission } => {
-                self.governor.advance(mission, *start_ns, stamp_ns, s.p)
-            }
+            Reference::Line { start_ns, mission } => self
+                .governor
+                .advance_at_rate(mission, *start_ns, stamp_ns, s.p, rate),
             Reference::Points { .. } => 0.0,
         };
         let dt = self.cfg.nmpc.dt_s;
@@ -723,8 +761,11 @@ impl Controller {
         for (j, node) in self.x_ref.iter_mut().enumerate() {
             let t = j as f64 * dt;
             let line = || {
-                let (rp, rv) = reference.at(stamp_ns, line_t, t);
-                (std::array::from_fn(|i| rp[i] + shift[i]), rv)
+                let (rp, rv) = reference.at(stamp_ns, line_t, t * rate);
+                (
+                    std::array::from_fn(|i| rp[i] + shift[i]),
+                    rv.map(|v| v * rate),
+                )
             };
             let (rp, rv) = match escape {
                 Some((escape, speed_lead)) => escape.reference(s.p, speed_lead, t, line),

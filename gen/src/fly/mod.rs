@@ -15,6 +15,7 @@ use depthgen_deploy::collision::smooth::CameraMount;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use depthgen_deploy::runtime::ReferenceYaw;
 use depthgen_deploy::runtime::escape::EscapeConfig;
+use depthgen_deploy::runtime::speed::SpeedGovernorConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::GenError;
@@ -136,6 +137,10 @@ pub struct FlyConfig {
     /// the reference, it steers toward the nearest gap (`aim_m` 0 = off, the default: it
     /// lowered the 2 m tuning worlds' success, docs/tuning-notes.md, "What limits the system").
     pub escape: EscapeConfig,
+    /// The speed governor (not in the thesis; `headway_s` 0 = off): the reference slows while
+    /// an obstacle stands in the corridor ahead (`deploy::runtime::speed`).
+    #[serde(skip_serializing_if = "SpeedGovernorConfig::is_off")]
+    pub speed_governor: SpeedGovernorConfig,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -189,6 +194,7 @@ impl Default for FlyConfig {
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
             escape: EscapeConfig::default(),
+            speed_governor: SpeedGovernorConfig::default(),
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             grid_quantile: None,
@@ -378,6 +384,10 @@ impl FlyConfig {
             "ttc0" => c.nmpc.collision.model.ttc0_s = value,
             "qv" => c.nmpc.view.weight = value,
             "view_angle" => c.nmpc.view.half_angle_deg = value,
+            "headway" => c.speed_governor.headway_s = value,
+            "min_speed" => c.speed_governor.min_speed_mps = value,
+            "governor_corridor" => c.speed_governor.corridor_half_m = value,
+            "governor_rise" => c.speed_governor.rise_per_s = value,
             "escape_aim" => c.escape.aim_m = value,
             "escape_open" => c.escape.open_m = value,
             "escape_gap" => c.escape.min_gap_deg = value,

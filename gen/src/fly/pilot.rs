@@ -86,6 +86,7 @@ impl Pilot {
             reference_yaw: cfg.reference_yaw,
             reference_lateral_slack_m: cfg.reference_lateral_slack_m,
             escape: cfg.escape,
+            speed_governor: cfg.speed_governor,
             px4: None,
         };
         let model = controller.nmpc.collision.model;

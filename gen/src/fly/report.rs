@@ -172,6 +172,13 @@ fn summary_title(cfg: &FlyConfig, (seed, worlds): (u64, u32)) -> String {
     if cfg.memory_s > 0.0 {
         s.push_str(&format!(", obstacle memory {} s", cfg.memory_s));
     }
+    let g = &cfg.speed_governor;
+    if !g.is_off() {
+        s.push_str(&format!(
+            ", speed governor: headway {} s, down to {} m/s within {} m of the path",
+            g.headway_s, g.min_speed_mps, g.corridor_half_m
+        ));
+    }
     let view = &cfg.nmpc.view;
     if view.weight > 0.0 {
         s.push_str(&format!(
