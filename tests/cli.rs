@@ -1980,7 +1980,7 @@ fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
 }
 
 /// A recipe of seconds: 3 short flights of data, one DAgger round over one world.
-const TINY_RECIPE: &str = r#"
+pub(crate) const TINY_RECIPE: &str = r#"
 [data]
 sequences = 3
 duration_s = 0.25

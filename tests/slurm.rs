@@ -218,6 +218,80 @@ fn gen_and_fly_arrays_on_a_real_slurm_cluster_equal_one_run() {
     assert_same_files(&dir.path().join("one"), &dir.path().join("failing"));
 
     scancel_mid_write_then_resubmit(&cluster, dir.path());
+    recipe_as_a_chain_of_jobs(&cluster, dir.path());
+}
+
+/// The tiny recipe through Slurm (a job per step, chained afterok) ends with the weights and
+/// bundle of the same recipe run locally; a step that fails cancels the rest, is named with its
+/// log, and the same command afterwards resubmits from it.
+fn recipe_as_a_chain_of_jobs(cluster: &Cluster, dir: &Path) {
+    let file = dir.join("tiny.toml");
+    std::fs::write(&file, crate::cli::TINY_RECIPE).unwrap();
+    let recipe = [
+        "recipe",
+        file.to_str().unwrap(),
+        "--out",
+        "out",
+        "--threads",
+        "2",
+        "--quiet",
+    ];
+    // Each in its own folder with the same relative --out: runs record their paths.
+    let (local, on_slurm) = (dir.join("recipe-local"), dir.join("recipe-slurm"));
+    for d in [&local, &on_slurm] {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    ok(&depthgen()
+        .current_dir(&local)
+        .args(recipe)
+        .output()
+        .unwrap());
+    // The first step run here already (the chain submits the rest), then the rounds cannot be
+    // written (a file where their folder goes): the first flying step fails.
+    let mut first = recipe.to_vec();
+    first.extend(["--step", "gen"]);
+    ok(&depthgen()
+        .current_dir(&on_slurm)
+        .args(&first)
+        .output()
+        .unwrap());
+    std::fs::write(on_slurm.join("out/rounds"), "in the way").unwrap();
+    let mut slurm = vec!["slurm", "--wait"];
+    slurm.extend(recipe);
+    let run_slurm = || {
+        depthgen()
+            .current_dir(&on_slurm)
+            .args(&slurm)
+            .env("SLURM_CONF", cluster.conf())
+            .output()
+            .unwrap()
+    };
+    let o = run_slurm();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(String::from_utf8_lossy(&o.stdout).contains("\"skipped\":[\"gen\"]"));
+    assert!(
+        err.contains("step tuning-0 did not finish") && err.contains("out.slurm/logs/tuning-0.out"),
+        "{err}"
+    );
+    assert!(!on_slurm.join("out/run").exists());
+    std::fs::remove_file(on_slurm.join("out/rounds")).unwrap();
+    let resubmitted = ok(&run_slurm());
+    assert!(
+        resubmitted.contains("\"skipped\":[\"gen\",\"train-r0\"]"),
+        "{resubmitted}"
+    );
+    for f in [
+        "run/weights.safetensors",
+        "bundle/manifest.json",
+        "bundle/decoder.onnx",
+    ] {
+        assert!(
+            std::fs::read(local.join("out").join(f)).unwrap()
+                == std::fs::read(on_slurm.join("out").join(f)).unwrap(),
+            "{f} differs between the local and the Slurm recipe"
+        );
+    }
 }
 
 /// A task cancelled while it writes (`scancel`): the merge names it, the shard holds only

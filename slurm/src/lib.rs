@@ -10,6 +10,7 @@ use std::process::Command;
 
 use serde::{Deserialize, Serialize};
 
+pub mod chain;
 mod script;
 
 pub use script::{array_spec, sh_quote};
@@ -306,6 +307,35 @@ fn run(program: &str, args: &[String]) -> Result<String, SlurmError> {
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
+/// Waits until the jobs `ids` have left the queue (`squeue`, every `poll`).
+pub fn wait_for_jobs(ids: &[String], poll: std::time::Duration) -> Result<(), SlurmError> {
+    if ids.is_empty() {
+        return Ok(());
+    }
+    let list = ids.join(",");
+    loop {
+        let queued = run(
+            "squeue",
+            &[
+                "-h".into(),
+                "-o".into(),
+                "%i".into(),
+                "-j".into(),
+                list.clone(),
+            ],
+        );
+        match queued {
+            Ok(text) if text.trim().is_empty() => return Ok(()),
+            // squeue refuses ids that have left the queue altogether ("Invalid job id").
+            Err(SlurmError::Command { stderr, .. }) if stderr.contains("Invalid job id") => {
+                return Ok(());
+            }
+            Ok(_) => std::thread::sleep(poll),
+            Err(e) => return Err(e),
+        }
+    }
+}
+
 /// Waits until the submission's jobs have left the queue (`squeue`, every `poll`), then says
 /// whether the merge finished: an error with the merge log's end when it did not.
 pub fn wait(
@@ -313,35 +343,12 @@ pub fn wait(
     submission: &Submission,
     poll: std::time::Duration,
 ) -> Result<(), SlurmError> {
-    let ids: Vec<&str> = [&submission.array, &submission.merge]
+    let ids: Vec<String> = [&submission.array, &submission.merge]
         .into_iter()
         .flatten()
-        .map(String::as_str)
+        .cloned()
         .collect();
-    if !ids.is_empty() {
-        let list = ids.join(",");
-        loop {
-            let queued = run(
-                "squeue",
-                &[
-                    "-h".into(),
-                    "-o".into(),
-                    "%i".into(),
-                    "-j".into(),
-                    list.clone(),
-                ],
-            );
-            match queued {
-                Ok(text) if text.trim().is_empty() => break,
-                // squeue refuses ids that have left the queue altogether ("Invalid job id").
-                Err(SlurmError::Command { stderr, .. }) if stderr.contains("Invalid job id") => {
-                    break;
-                }
-                Ok(_) => std::thread::sleep(poll),
-                Err(e) => return Err(e),
-            }
-        }
-    }
+    wait_for_jobs(&ids, poll)?;
     if folder.merged() {
         return Ok(());
     }

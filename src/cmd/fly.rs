@@ -68,10 +68,14 @@ pub struct FlyArgs {
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     clearance_merge: Option<f64>,
     /// The thesis' controller: Q_c = 1, no view or clearance term and the reference on the line
-    /// (no lateral slack, no escape direction; with --reference-lead 0 also the thesis'
-    /// free-running reference clock).
-    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory", "clearance_merge"])]
+    /// at constant speed (no lateral slack, no escape direction, no speed governor; with
+    /// --reference-lead 0 also the thesis' free-running reference clock).
+    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory", "clearance_merge", "speed_governor"])]
     thesis: bool,
+    /// Speed governor headway, s: above 2 m/s the reference slows while an obstacle in the
+    /// corridor ahead is nearer than this at --speed (0 = off) [default: 0.75].
+    #[arg(long, value_name = "S")]
+    speed_governor: Option<f64>,
     /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].
     #[arg(long)]
@@ -284,6 +288,10 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
         cfg.clearance_memory_s = 0.0;
         cfg.reference_lateral_slack_m = 0.0;
         cfg.escape.aim_m = 0.0;
+        cfg.speed_governor.headway_s = 0.0;
+    }
+    if let Some(h) = args.speed_governor {
+        cfg.speed_governor.headway_s = h;
     }
     if let Some(qd) = args.qd {
         cfg.nmpc.clearance.weight = qd;

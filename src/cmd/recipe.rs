@@ -39,6 +39,54 @@ pub struct RecipeArgs {
     /// Stop after this many steps of this call (tests interrupt a recipe with it).
     #[arg(long, hide = true)]
     stop_after: Option<usize>,
+    /// Run the steps up to and including this one (by its name in DIR/steps/; finished ones are
+    /// skipped), then stop: what `depthgen slurm recipe` submits as one job per step.
+    #[arg(long, value_name = "NAME")]
+    step: Option<String>,
+}
+
+impl RecipeArgs {
+    /// The output folder.
+    pub fn out(&self) -> &Path {
+        &self.out
+    }
+}
+
+/// A step of a recipe run as the Slurm executor sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StepStatus {
+    pub name: String,
+    /// The depthgen command the step runs (gen, train, fly, eval, export, ...).
+    pub command: String,
+    /// Finished: its record is there and its output is the file it wrote.
+    pub done: bool,
+}
+
+/// Every step of the recipe `args` runs, in order, with whether it has finished.
+pub fn step_status(args: &RecipeArgs) -> anyhow::Result<Vec<StepStatus>> {
+    let recipe = Recipe::read(&args.file)?;
+    let mut steps = plan(&recipe, args)?;
+    let steps_dir = args.out.join("steps");
+    Ok(steps
+        .iter_mut()
+        .map(|step| {
+            join_negative_values(&mut step.argv);
+            StepStatus {
+                name: step.name.clone(),
+                command: step.argv[0].clone(),
+                done: step_done(step, &steps_dir).is_some(),
+            }
+        })
+        .collect())
+}
+
+/// The record of `step` when it finished and its output is still what it wrote.
+fn step_done(step: &Step, steps_dir: &Path) -> Option<StepRecord> {
+    let bytes = std::fs::read(steps_dir.join(format!("{}.json", step.name))).ok()?;
+    let record = serde_json::from_slice::<StepRecord>(&bytes).ok()?;
+    (record.argv == step.argv
+        && output_fingerprint(&step.output).is_ok_and(|h| h == record.output_sha256))
+    .then_some(record)
 }
 
 /// A recipe file.
@@ -678,11 +726,7 @@ fn export_step(recipe: &Recipe, args: &RecipeArgs, run: &Path, bundle: &Path, na
 /// Runs one step in this process unless `DIR/steps/NAME.json` says it finished.
 fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRecord> {
     let record_path = steps_dir.join(format!("{}.json", step.name));
-    if let Ok(bytes) = std::fs::read(&record_path)
-        && let Ok(record) = serde_json::from_slice::<StepRecord>(&bytes)
-        && record.argv == step.argv
-        && output_fingerprint(&step.output).is_ok_and(|h| h == record.output_sha256)
-    {
+    if let Some(record) = step_done(step, steps_dir) {
         return Ok(record);
     }
     let mut argv = vec!["depthgen".to_string()];
@@ -865,9 +909,19 @@ pub fn run(args: &RecipeArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&steps_dir)
         .with_context(|| format!("creating {}", steps_dir.display()))?;
     write_atomic(&args.out.join("fly.json"), &fly_json)?;
+    let until = match &args.step {
+        Some(name) => match steps.iter().position(|s| &s.name == name) {
+            Some(i) => Some(i + 1),
+            None => {
+                let names: Vec<&str> = steps.iter().map(|s| s.name.as_str()).collect();
+                bail!("--step {name}: not a step of this recipe (its steps: {names:?})");
+            }
+        },
+        None => args.stop_after,
+    };
     let mut done = Vec::new();
     for (i, step) in steps.iter().enumerate() {
-        if args.stop_after.is_some_and(|n| i >= n) {
+        if until.is_some_and(|n| i >= n) {
             return Ok(());
         }
         if !args.quiet {
@@ -1002,6 +1056,7 @@ mod tests {
             encoder_weights: None,
             quiet: true,
             stop_after: None,
+            step: None,
         }
     }
 

@@ -12,9 +12,10 @@ use depthgen_slurm::{ArrayJob, JobKind, SbatchOptions};
     after_help = "Examples:\n  depthgen slurm --tasks 16 --max-running 8 --partition cpu --time 2:00:00 gen --out data/big --sequences 400\n  depthgen slurm --tasks 10 --wait fly --out flights/eval --worlds 1000 --compare oracle,none\n  depthgen slurm --tasks 16 gen --out data/big --sequences 400     # again: submits only the tasks that did not finish\n\nThe job folder OUT.slurm/ beside OUT holds the scripts, the shards, logs/task-I.out and the done\nmarkers; the merge job (afterany) names any task that did not finish, then runs depthgen merge."
 )]
 pub struct SlurmArgs {
-    /// Array tasks: shards of the job (gen: sequences round robin; fly: worlds round robin).
+    /// Array tasks: shards of the job (gen: sequences round robin; fly: worlds round robin);
+    /// not for a recipe, whose steps run one job each.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
-    tasks: u32,
+    tasks: Option<u32>,
     /// At most this many tasks at once (sbatch --array=...%K).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     max_running: Option<u32>,
@@ -36,6 +37,12 @@ pub struct SlurmArgs {
     /// Another sbatch option for the tasks, verbatim (repeatable): --sbatch-arg=--mem=8G.
     #[arg(long, allow_hyphen_values = true)]
     sbatch_arg: Vec<String>,
+    /// A recipe's training steps on this partition instead (a GPU partition).
+    #[arg(long)]
+    train_partition: Option<String>,
+    /// A recipe's training steps with this --gres (gpu:1).
+    #[arg(long)]
+    train_gres: Option<String>,
     /// Wait for the merge job and exit with its result (else print the job ids and return).
     #[arg(long)]
     wait: bool,
@@ -72,8 +79,11 @@ fn array_job(a: &SlurmArgs) -> anyhow::Result<ArrayJob> {
     let kind = match a.command[0].as_str() {
         "gen" => JobKind::Gen,
         "fly" => JobKind::Fly,
-        other => anyhow::bail!("depthgen slurm runs gen or fly, not {other:?}"),
+        other => anyhow::bail!("depthgen slurm runs gen, fly or recipe, not {other:?}"),
     };
+    let tasks = a
+        .tasks
+        .context("--tasks N: how many array tasks (shards) the job runs as")?;
     let args = &a.command[1..];
     for flag in ["--shard", "--shards"] {
         if args
@@ -104,13 +114,12 @@ fn array_job(a: &SlurmArgs) -> anyhow::Result<ArrayJob> {
         program,
         args,
         out,
-        tasks: a.tasks,
+        tasks,
     })
 }
 
-pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
-    let job = array_job(a)?;
-    let options = SbatchOptions {
+fn sbatch_options(a: &SlurmArgs) -> SbatchOptions {
+    SbatchOptions {
         partition: a.partition.clone(),
         time: a.time.clone(),
         gres: a.gres.clone(),
@@ -118,7 +127,15 @@ pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
         cpus_per_task: a.cpus_per_task,
         max_running: a.max_running,
         extra: a.sbatch_arg.clone(),
-    };
+    }
+}
+
+pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
+    if a.command[0] == "recipe" {
+        return run_recipe(a);
+    }
+    let job = array_job(a)?;
+    let options = sbatch_options(a);
     let folder = depthgen_slurm::prepare(&job)?;
     let submission = depthgen_slurm::submit(&folder, &options).context("submitting to Slurm")?;
     let line = serde_json::json!({
@@ -141,4 +158,102 @@ pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
         eprintln!("merged into {}", job.out.display());
     }
     Ok(())
+}
+
+/// `depthgen slurm recipe FILE --out DIR ...`: every unfinished step of the recipe as one job
+/// (`depthgen recipe ... --step NAME`), chained afterok (training on `--train-partition` /
+/// `--train-gres` when given), then the report job (`depthgen recipe ...`, every step done).
+fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
+    use depthgen_slurm::chain::{ChainFolder, ChainStep};
+    if a.tasks.is_some() {
+        anyhow::bail!(
+            "--tasks: a recipe runs each step as its own job (its flights are not sharded yet)"
+        );
+    }
+    let mut full = vec!["depthgen".to_string()];
+    full.extend(a.command.iter().cloned());
+    let cli = super::Cli::try_parse_from(&full)
+        .map_err(|e| anyhow::anyhow!("the recipe's arguments: {e}"))?;
+    let super::Command::Recipe(args) = &cli.command else {
+        anyhow::bail!("depthgen slurm recipe: expected `recipe FILE --out DIR ...`");
+    };
+    if a.command
+        .iter()
+        .any(|x| x == "--step" || x.starts_with("--step="))
+    {
+        anyhow::bail!("--step: depthgen slurm submits every step itself");
+    }
+    let statuses = super::recipe::step_status(args)?;
+    let program = std::env::current_exe().context("finding the depthgen binary")?;
+    let out = std::path::absolute(args.out()).context("the recipe's --out")?;
+    let mut root = out.as_os_str().to_os_string();
+    root.push(".slurm");
+    let folder = ChainFolder { root: root.into() };
+    let _ = std::fs::remove_file(folder.done_marker("report"));
+    let options = sbatch_options(a);
+    let train = SbatchOptions {
+        partition: a
+            .train_partition
+            .clone()
+            .or_else(|| options.partition.clone()),
+        gres: a.train_gres.clone().or_else(|| options.gres.clone()),
+        ..options.clone()
+    };
+    let command = |extra: &[&str]| -> Vec<String> {
+        let mut c = vec![program.display().to_string()];
+        c.extend(a.command.iter().cloned());
+        c.extend(extra.iter().map(|s| s.to_string()));
+        c
+    };
+    let mut steps: Vec<ChainStep> = statuses
+        .iter()
+        .filter(|s| !s.done)
+        .map(|s| ChainStep {
+            name: s.name.clone(),
+            command: command(&["--step", &s.name]),
+            options: if s.command == "train" {
+                train.clone()
+            } else {
+                options.clone()
+            },
+        })
+        .collect();
+    steps.push(ChainStep {
+        name: "report".into(),
+        command: command(&[]),
+        options: options.clone(),
+    });
+    let ids = depthgen_slurm::chain::submit_chain(&folder, &steps, None)
+        .context("submitting to Slurm")?;
+    let jobs: Vec<serde_json::Value> = steps
+        .iter()
+        .zip(&ids)
+        .map(|(s, id)| serde_json::json!({"step": s.name, "job": id}))
+        .collect();
+    let line = serde_json::json!({
+        "job_folder": folder.root,
+        "jobs": jobs,
+        "skipped": statuses.iter().filter(|s| s.done).map(|s| s.name.clone()).collect::<Vec<_>>(),
+    });
+    outln!("{line}");
+    if !a.wait {
+        return Ok(());
+    }
+    depthgen_slurm::wait_for_jobs(&ids, std::time::Duration::from_millis(500))?;
+    if folder.done_marker("report").exists() {
+        eprintln!(
+            "the recipe finished: {}",
+            args.out().join("report.md").display()
+        );
+        return Ok(());
+    }
+    let statuses = super::recipe::step_status(args)?;
+    let failed = statuses
+        .iter()
+        .find(|s| !s.done)
+        .map_or("report", |s| s.name.as_str());
+    anyhow::bail!(
+        "step {failed} did not finish (the steps after it were cancelled): see its log {}; the same command resubmits from there",
+        folder.log(failed).display()
+    )
 }

@@ -71,9 +71,8 @@ pub struct ControllerConfig {
     /// The escape direction of line missions (not in the thesis; off by default): where the
     /// newest frame closes the way, the reference steers toward a gap. See [`escape`].
     pub escape: EscapeConfig,
-    /// The speed governor of line missions (not in the thesis; off by default): the reference
-    /// slows while an obstacle stands in the corridor ahead. See [`speed`].
-    #[serde(skip_serializing_if = "SpeedGovernorConfig::is_off")]
+    /// The speed governor of line missions (not in the thesis; `headway_s` 0 = off): above 2
+    /// m/s the reference slows while an obstacle stands in the corridor ahead. See [`speed`].
     pub speed_governor: SpeedGovernorConfig,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).

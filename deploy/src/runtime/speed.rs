@@ -1,4 +1,5 @@
-//! The speed governor of line missions (not in the thesis; off by default): the reference slows
+//! The speed governor of line missions (not in the thesis; on by default, inert at or below its
+//! floor of 2 m/s): the reference slows
 //! down when an obstacle stands in the corridor ahead, as a pilot eases off in a dense stretch,
 //! so the NMPC's 1 s horizon and the drone's thrust have room to swerve. The newest frame's
 //! patches give the distance to the nearest one in the corridor along the mission; the speed
@@ -31,10 +32,15 @@ pub struct SpeedGovernorConfig {
     pub rise_per_s: f64,
 }
 
+/// The default headway, chosen by `depthgen fly --sweep headway=0,0.5,0.75,1` on 24 tuning
+/// worlds at 3 m spacing (oracle; min speed 2 m/s): at 4 m/s 10, 18, 24, 23 successes, at 5 m/s
+/// 4, 13, 23, 23, at 3 m/s 24, 24, 24, 23; inert at or below 2 m/s.
+pub const DEFAULT_HEADWAY_S: f64 = 0.75;
+
 impl Default for SpeedGovernorConfig {
     fn default() -> Self {
         Self {
-            headway_s: 0.0,
+            headway_s: DEFAULT_HEADWAY_S,
             min_speed_mps: 2.0,
             corridor_half_m: 0.5,
             rise_per_s: 0.5,
@@ -195,7 +201,10 @@ mod tests {
         g.on_frame(&cfg, &[], [1.0, 0.0, 1.5], &m);
         assert!((g.scale_at(&cfg, 120_000_000) - 0.30).abs() < 1e-12);
         // Off: always 1; a mission no faster than the floor is never slowed.
-        let off = SpeedGovernorConfig::default();
+        let off = SpeedGovernorConfig {
+            headway_s: 0.0,
+            ..SpeedGovernorConfig::default()
+        };
         assert_eq!(SpeedGovernor::default().scale_at(&off, 5), 1.0);
         let slow = MissionMsg {
             speed_mps: 1.0,

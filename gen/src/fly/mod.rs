@@ -137,9 +137,8 @@ pub struct FlyConfig {
     /// the reference, it steers toward the nearest gap (`aim_m` 0 = off, the default: it
     /// lowered the 2 m tuning worlds' success, docs/tuning-notes.md, "What limits the system").
     pub escape: EscapeConfig,
-    /// The speed governor (not in the thesis; `headway_s` 0 = off): the reference slows while
-    /// an obstacle stands in the corridor ahead (`deploy::runtime::speed`).
-    #[serde(skip_serializing_if = "SpeedGovernorConfig::is_off")]
+    /// The speed governor (not in the thesis; `headway_s` 0 = off): above its floor (2 m/s) the
+    /// reference slows while an obstacle stands in the corridor ahead (`deploy::runtime::speed`).
     pub speed_governor: SpeedGovernorConfig,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,

@@ -1,0 +1,132 @@
+//! A chain of single jobs, each after the one before (`--dependency=afterok`, dependents
+//! cancelled when one fails: `--kill-on-invalid-dep=yes`): the recipe's steps on Slurm. Each
+//! job leaves its done marker `ROOT/done/NAME` only when its command succeeded.
+
+use std::path::{Path, PathBuf};
+
+use super::{SbatchOptions, SlurmError, sbatch, script::sh_quote};
+
+/// One job of a chain: its name (a plain name: the log and marker are named after it), the
+/// command line and its scheduler settings.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChainStep {
+    pub name: String,
+    pub command: Vec<String>,
+    pub options: SbatchOptions,
+}
+
+/// Where a chain keeps its logs and markers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChainFolder {
+    pub root: PathBuf,
+}
+
+impl ChainFolder {
+    pub fn log(&self, name: &str) -> PathBuf {
+        self.root.join("logs").join(format!("{name}.out"))
+    }
+    pub fn done_marker(&self, name: &str) -> PathBuf {
+        self.root.join("done").join(name)
+    }
+}
+
+fn plain(name: &str) -> bool {
+    !name.is_empty()
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        && !name.starts_with('.')
+}
+
+/// The job's shell command: the step's command, then its marker by a rename.
+fn wrapped(folder: &ChainFolder, step: &ChainStep) -> String {
+    let command: Vec<String> = step.command.iter().map(|a| sh_quote(a)).collect();
+    let marker = folder.done_marker(&step.name).display().to_string();
+    let tmp = format!("{marker}.tmp");
+    format!(
+        "set -e; {}; : > {}; mv {} {}",
+        command.join(" "),
+        sh_quote(&tmp),
+        sh_quote(&tmp),
+        sh_quote(&marker)
+    )
+}
+
+/// Submits `steps` in order, each after the one before (the first after `after`, when given);
+/// the job ids in order.
+pub fn submit_chain(
+    folder: &ChainFolder,
+    steps: &[ChainStep],
+    after: Option<&str>,
+) -> Result<Vec<String>, SlurmError> {
+    for dir in ["logs", "done"] {
+        let d = folder.root.join(dir);
+        std::fs::create_dir_all(&d).map_err(|e| super::io(&d, e))?;
+    }
+    let mut ids: Vec<String> = Vec::with_capacity(steps.len());
+    let cwd = std::env::current_dir().map_err(|e| super::io(Path::new("."), e))?;
+    for step in steps {
+        if !plain(&step.name) {
+            return Err(SlurmError::Invalid(format!(
+                "step name {:?}: expected letters, digits, - _ .",
+                step.name
+            )));
+        }
+        let mut args = vec![
+            "--parsable".to_string(),
+            format!("--job-name=depthgen-{}", step.name),
+            format!("--output={}", folder.log(&step.name).display()),
+            format!("--chdir={}", cwd.display()),
+            "--kill-on-invalid-dep=yes".to_string(),
+        ];
+        if let Some(prev) = ids.last().map(String::as_str).or(after) {
+            args.push(format!("--dependency=afterok:{prev}"));
+        }
+        args.extend(step.options.args()?);
+        args.push(format!("--wrap={}", wrapped(folder, step)));
+        ids.push(sbatch(&args)?);
+    }
+    Ok(ids)
+}
+
+/// The first of `names` without its done marker.
+pub fn first_unfinished<'a>(folder: &ChainFolder, names: &'a [String]) -> Option<&'a str> {
+    names
+        .iter()
+        .find(|n| !folder.done_marker(n).exists())
+        .map(String::as_str)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_step_runs_its_command_then_leaves_its_marker() {
+        let dir = tempfile::tempdir().unwrap();
+        let folder = ChainFolder {
+            root: dir.path().to_path_buf(),
+        };
+        std::fs::create_dir_all(dir.path().join("done")).unwrap();
+        let step = |cmd: &[&str]| ChainStep {
+            name: "s1".into(),
+            command: cmd.iter().map(|s| s.to_string()).collect(),
+            options: SbatchOptions::default(),
+        };
+        let run = |s: &ChainStep| {
+            std::process::Command::new("bash")
+                .arg("-c")
+                .arg(wrapped(&folder, s))
+                .status()
+                .unwrap()
+        };
+        assert!(!run(&step(&["false"])).success());
+        assert!(
+            !folder.done_marker("s1").exists(),
+            "a failed command leaves no marker"
+        );
+        assert!(run(&step(&["printf", "%s", "it's"])).success());
+        assert!(folder.done_marker("s1").exists());
+        assert!(!plain("../x") && !plain(".hidden") && plain("train-r0"));
+    }
+}
