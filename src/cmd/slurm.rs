@@ -202,7 +202,7 @@ fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
     let command = |extra: &[&str]| -> Vec<String> {
         let mut c = vec![program.display().to_string()];
         c.extend(a.command.iter().cloned());
-        c.extend(extra.iter().map(|s| s.to_string()));
+        c.extend(extra.iter().map(ToString::to_string));
         c
     };
     let mut steps: Vec<ChainStep> = statuses
