@@ -110,7 +110,7 @@ mod tests {
         std::fs::create_dir_all(dir.path().join("done")).unwrap();
         let step = |cmd: &[&str]| ChainStep {
             name: "s1".into(),
-            command: cmd.iter().map(|s| s.to_string()).collect(),
+            command: cmd.iter().map(ToString::to_string).collect(),
             options: SbatchOptions::default(),
         };
         let run = |s: &ChainStep| {
