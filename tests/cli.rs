@@ -1651,6 +1651,9 @@ fn fly_runs_every_mode_with_the_same_bytes_whatever_the_thread_count() {
             "oracle,depth,none",
             "--threads",
             threads,
+            // Above the speed governor's 2 m/s floor: its slowed reference is thread-free too.
+            "--speed",
+            "4",
             "--quiet",
         ]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -1695,8 +1698,9 @@ fn fly_names_bad_arguments() {
     let o_str = out.to_str().unwrap();
     let bad_config = dir.path().join("bad.json");
     std::fs::write(&bad_config, r#"{"sped_mps": 2.0}"#).unwrap();
-    let cases: [(&[&str], &str); 15] = [
+    let cases: [(&[&str], &str); 16] = [
         (&["--speed", "9"], "speed"),
+        (&["--speed-governor", "-1"], "speed_governor.headway_s"),
         (&["--reference-slack", "-1"], "reference_lateral_slack_m"),
         (&["--sweep", "slack=0.25,11"], "reference_lateral_slack_m"),
         (&["--memory", "nan"], "memory_s"),

@@ -74,7 +74,7 @@ pub struct FlyArgs {
     thesis: bool,
     /// Speed governor headway, s: above 2 m/s the reference slows while an obstacle in the
     /// corridor ahead is nearer than this at --speed (0 = off) [default: 0.75].
-    #[arg(long, value_name = "S")]
+    #[arg(long, value_name = "S", allow_negative_numbers = true)]
     speed_governor: Option<f64>,
     /// Reference governor: the line reference stays at most this many seconds (of --speed) ahead
     /// of the drone along the line; 0 = off, the thesis' free-running clock [default: 0.5].

@@ -495,10 +495,6 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         ("memory_range_m", cfg.memory_range_m, 0.0, 100.0, "0..=100 m"),
         ("perception_timeout_s", cfg.perception_timeout_s, 0.0, 60.0, "0..=60 s"),
         ("state_timeout_s", cfg.state_timeout_s, 1e-3, 60.0, "0.001..=60 s"),
-        ("speed_governor.headway_s", cfg.speed_governor.headway_s, 0.0, 10.0, "0..=10 s (0 = off)"),
-        ("speed_governor.min_speed_mps", cfg.speed_governor.min_speed_mps, 0.1, 100.0, "0.1..=100 m/s"),
-        ("speed_governor.corridor_half_m", cfg.speed_governor.corridor_half_m, 0.0, 5.0, "0..=5 m"),
-        ("speed_governor.rise_per_s", cfg.speed_governor.rise_per_s, 0.01, 100.0, "0.01..=100 per s"),
     ];
     for (key, value, lo, hi, expected) in ranges {
         require(within(value, lo, hi), key, value, expected)?;
@@ -514,6 +510,11 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
     if let Err((field, value, expected)) = cfg.escape.check() {
         return Err(ControllerError::Input(format!(
             "escape.{field} = {value}: expected {expected}"
+        )));
+    }
+    if let Err((field, value, expected)) = cfg.speed_governor.check() {
+        return Err(ControllerError::Input(format!(
+            "speed_governor.{field} = {value}: expected {expected}"
         )));
     }
     if let Some(px4) = &cfg.px4 {

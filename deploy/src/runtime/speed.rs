@@ -52,6 +52,24 @@ impl SpeedGovernorConfig {
     pub fn is_off(&self) -> bool {
         self.headway_s <= 0.0
     }
+
+    /// Every setting in its range, else the first that is not: (field, value, expected).
+    pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
+        let within = |v: f64, lo: f64, hi: f64| v >= lo && v <= hi;
+        #[rustfmt::skip]
+        let ranges = [
+            ("headway_s", self.headway_s, 0.0, 10.0, "0..=10 s (0 = off)"),
+            ("min_speed_mps", self.min_speed_mps, 0.1, 100.0, "0.1..=100 m/s"),
+            ("corridor_half_m", self.corridor_half_m, 0.0, 5.0, "0..=5 m"),
+            ("rise_per_s", self.rise_per_s, 0.01, 100.0, "0.01..=100 per s"),
+        ];
+        for (field, value, lo, hi, expected) in ranges {
+            if !within(value, lo, hi) {
+                return Err((field, value, expected));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The governor's state: the target scale of the newest frame and the scale applied.

@@ -335,6 +335,9 @@ impl FlyConfig {
         if let Err((field, value, expected)) = self.escape.check() {
             require(false, &format!("escape.{field}"), value, expected)?;
         }
+        if let Err((field, value, expected)) = self.speed_governor.check() {
+            require(false, &format!("speed_governor.{field}"), value, expected)?;
+        }
         let block = self.depth_block_px;
         require((1..=64).contains(&block), "depth_block_px", block, "1..=64")?;
         let noise = self.state_noise;
