@@ -458,7 +458,24 @@ pub struct FlightTiming {
     #[serde(default)]
     pub perception_us: Vec<f64>,
     pub wall_s: f64,
+    /// CPU time of the flight's own thread over the flight, s (Linux; 0 elsewhere): beside
+    /// `wall_s` it shows how much of the wall clock the machine gave the flight (steal time and
+    /// other tenants show as a ratio below 1).
+    #[serde(default)]
+    pub cpu_s: f64,
     pub sim_s: f64,
+}
+
+/// CPU seconds the calling thread has used (utime + stime of `/proc/thread-self/stat`, in
+/// Linux's 100 Hz ticks); `None` where the file is not there.
+pub fn thread_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: count after it.
+    let (_, rest) = stat.rsplit_once(')')?;
+    let mut fields = rest.split_whitespace().skip(11);
+    let utime: u64 = fields.next()?.parse().ok()?;
+    let stime: u64 = fields.next()?.parse().ok()?;
+    Some((utime + stime) as f64 / 100.0)
 }
 
 /// The world seed of flight `index` for `seed` (a hash: neighbouring seeds share no world).
@@ -531,6 +548,7 @@ pub fn fly_one(
     controller: &ControllerChoice,
 ) -> Result<(FlightResult, FlightTiming), GenError> {
     let wall = Instant::now();
+    let cpu_before = thread_cpu_s();
     let world = flight_world(cfg, seed, index);
     let (start, goal) = start_and_goal(cfg, &world);
     let scene_xml = scene_xml(cfg, &world);
@@ -588,6 +606,9 @@ pub fn fly_one(
     };
     let (result, mut timing) = flight.finish(verdict, closing)?;
     timing.wall_s = wall.elapsed().as_secs_f64();
+    timing.cpu_s = thread_cpu_s()
+        .zip(cpu_before)
+        .map_or(0.0, |(after, before)| after - before);
     timing.sim_s = time_s;
     Ok((result, timing))
 }
@@ -822,6 +843,23 @@ fn flight_nmpc(cfg: &FlyConfig, mode: &PerceptionMode, mount: CameraMount) -> Nm
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_thread_cpu_clock_counts_work_and_not_sleep() {
+        let Some(t0) = thread_cpu_s() else {
+            return; // not Linux
+        };
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        let t1 = thread_cpu_s().unwrap();
+        assert!(t1 - t0 < 0.05, "sleeping used {} s of CPU", t1 - t0);
+        let start = std::time::Instant::now();
+        let mut x = 0u64;
+        while start.elapsed().as_secs_f64() < 0.3 {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+        let t2 = thread_cpu_s().unwrap();
+        assert!(t2 - t1 > 0.05 && t2 - t1 < 0.5, "0.3 s of spinning used {} s", t2 - t1);
+    }
     use crate::world::Shape;
 
     #[test]

@@ -264,7 +264,8 @@ fn learned_grid_md(modes: &[serde_json::Value]) -> String {
     s
 }
 
-/// `timing.json`: solve and state-to-command percentiles and simulated s per wall s, per mode.
+/// `timing.json`: solve and state-to-command percentiles, simulated s per wall s, and the flight
+/// threads' CPU time beside their wall clock, per mode.
 fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
     #[derive(Default)]
     struct Times {
@@ -273,6 +274,7 @@ fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
         perception: Vec<f64>,
         sim_s: f64,
         wall_s: f64,
+        cpu_s: f64,
     }
     let mut per_mode: BTreeMap<String, Times> = BTreeMap::new();
     for (r, t) in flights {
@@ -282,6 +284,7 @@ fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
         e.perception.extend_from_slice(&t.perception_us);
         e.sim_s += t.sim_s;
         e.wall_s += t.wall_s;
+        e.cpu_s += t.cpu_s;
     }
     let modes: Vec<_> = per_mode
         .into_iter()
@@ -297,6 +300,9 @@ fn timing_json(flights: &[(FlightResult, FlightTiming)]) -> serde_json::Value {
                 "state_to_command_us_p99": percentile(&t.link, 99.0),
                 "control_steps": t.solve.len(),
                 "sim_s_per_wall_s": t.sim_s / t.wall_s.max(1e-9),
+                "flight_wall_s": t.wall_s,
+                // Below 1: the flights' threads waited for a core (other tenants, steal time).
+                "flight_cpu_s_per_wall_s": t.cpu_s / t.wall_s.max(1e-9),
             });
             if !t.perception.is_empty() {
                 line["model_ms_per_frame_median"] = (percentile(&t.perception, 50.0) / 1e3).into();
