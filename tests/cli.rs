@@ -2965,3 +2965,81 @@ fn import_rosbag_of_a_converted_dataset_gives_back_its_labels() {
     }
     assert!(!dir.path().join("z").join("manifest.json").exists());
 }
+
+/// `fly --curve ... --shard I/N`: each shard flies every point on its worlds; `merge` of the
+/// shards writes the points and the curve files one run writes, byte for byte (`timing.json`
+/// aside).
+#[test]
+fn curve_shards_merge_into_the_curve_of_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let curve = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut a = vec![
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--worlds",
+            "3",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--compare",
+            "oracle,none",
+            "--curve",
+            "speed=2,3",
+            "--no-mcap",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = run(&a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let one = curve("one", &[]);
+    let s0 = curve("s0", &["--shard", "0/2"]);
+    let s1 = curve("s1", &["--shard", "1/2"]);
+    let merged = dir.path().join("merged");
+    let o = run(&[
+        "merge",
+        s0.to_str().unwrap(),
+        s1.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let files = |d: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
+            .into_iter()
+            .filter(|p| !p.ends_with("timing.json"))
+            .map(|p| {
+                (
+                    p.strip_prefix(d).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (files(&one), files(&merged));
+    assert_eq!(
+        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        b.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{} differs from one run's", name.display());
+    }
+    // One shard alone is refused, naming what is missing.
+    let o = run(&[
+        "merge",
+        s0.to_str().unwrap(),
+        "--out",
+        dir.path().join("half").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("missing worlds [1]"),
+        "{err}"
+    );
+}

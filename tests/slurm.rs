@@ -197,6 +197,16 @@ fn gen_and_fly_arrays_on_a_real_slurm_cluster_equal_one_run() {
     let job = fly(&p("fly-all"));
     ok(&cluster.depthgen(&slurm_args("3", &["--wait"], &job)));
     assert_same_files(&dir.path().join("fly-one"), &dir.path().join("fly-all"));
+    // A curve as a 2-task array: every point and the curve files of one run.
+    let curve = |out: &str| -> Vec<String> {
+        let mut a = fly(out);
+        a.extend(["--curve".to_string(), "speed=2,3".to_string()]);
+        a
+    };
+    ok(&depthgen().args(curve(&p("curve-one"))).output().unwrap());
+    let job = curve(&p("curve-all"));
+    ok(&cluster.depthgen(&slurm_args("2", &["--wait"], &job)));
+    assert_same_files(&dir.path().join("curve-one"), &dir.path().join("curve-all"));
 
     // A task that fails (its shard folder is a file): the merge fails naming it and its log;
     // the same command afterwards runs only that task and gives one run's bytes.

@@ -132,7 +132,7 @@ pub struct FlyArgs {
     /// Fly only the worlds I, I + N, ... of every mode (one task of an array), e.g. 0/4, or
     /// `auto` from the cluster engine's array; `depthgen merge` joins the shards' folders into
     /// one run's outputs.
-    #[arg(long, value_parser = super::shard::parse_shard, conflicts_with_all = ["sweep", "curve", "record"])]
+    #[arg(long, value_parser = super::shard::parse_shard, conflicts_with_all = ["sweep", "record"])]
     shard: Option<super::shard::ShardArg>,
     /// --shard auto: the number of tasks where the engine does not say it (Kubernetes, AWS
     /// Batch).
@@ -712,6 +712,42 @@ fn shard_record(
     }
 }
 
+/// A shard of a curve: every point flown on the shard's worlds (each point folder holds its flight
+/// shard; a point whose shard record is there is kept), then the curve's shard record; `merge`
+/// of the shards writes the points and the curve files one run writes.
+fn curve_shard(
+    args: &FlyArgs,
+    (key, unit): (&str, &str),
+    configs: &[(f64, FlyConfig)],
+    modes: &[PerceptionMode],
+    shard: depthgen_datasets::manifest::Shard,
+) -> anyhow::Result<()> {
+    use depthgen_gen::fly::shards::{CurveShard, shard_file_name, write_curve_shard};
+    for (value, c) in configs {
+        let dir = args.out.join(CurveShard::point_dir(key, *value));
+        if !dir.join(shard_file_name(shard)).exists() {
+            fly_into(&dir, c, args, modes, &format!("{key} {value}"))?;
+        }
+    }
+    let record = CurveShard {
+        shard,
+        key: key.to_string(),
+        unit: unit.to_string(),
+        values: configs.iter().map(|(v, _)| *v).collect(),
+        seed: args.seed,
+        worlds: args.worlds,
+    };
+    write_curve_shard(&args.out, &record)?;
+    if !args.quiet {
+        outln!(
+            "curve shard {}/{} written: merge every shard's --out to get the curve",
+            shard.index,
+            shard.count
+        );
+    }
+    Ok(())
+}
+
 /// `--curve spacing=a,b,c` / `speed=a,b,c`: every mode at each value on `--seed`'s worlds,
 /// each point a complete fly output (resumable by point), then the curve files.
 fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()> {
@@ -745,6 +781,9 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
     let modes = flown_modes(args);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
+    if let Some(shard) = super::shard::resolve_shard(args.shard, args.shards)? {
+        return curve_shard(args, (key, unit), &configs, &modes, shard);
+    }
     let mut points = Vec::new();
     for (value, c) in &configs {
         let dir = args.out.join(format!("{key}-{value}"));

@@ -10,7 +10,8 @@ use clap::Args;
 )]
 pub struct MergeArgs {
     /// Folders holding `manifest.shard-I-of-N.json` and their sequences, or `fly --shard`
-    /// outputs (`flights.shard-I-of-N.json`).
+    /// outputs (`flights.shard-I-of-N.json`; with `--curve`, `curve.shard-I-of-N.json` and a
+    /// flight shard in each point's folder).
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Output folder: a new folder, or the input itself when one folder holds every shard.
@@ -29,6 +30,15 @@ fn holds_flight_shards(dir: &std::path::Path) -> bool {
 }
 
 pub fn run(args: &MergeArgs) -> anyhow::Result<()> {
+    if args
+        .inputs
+        .iter()
+        .any(|d| depthgen_gen::fly::shards::holds_curve_shard(d))
+    {
+        let md = depthgen_gen::fly::shards::merge_curve_shards(&args.inputs, &args.out)?;
+        outln!("{md}");
+        return Ok(());
+    }
     if args.inputs.iter().any(|d| holds_flight_shards(d)) {
         depthgen_gen::fly::shards::merge_flight_shards(&args.inputs, &args.out)?;
         outln!(

@@ -94,12 +94,12 @@ fn array_job(a: &SlurmArgs) -> anyhow::Result<ArrayJob> {
         }
     }
     if kind == JobKind::Fly {
-        for flag in ["--sweep", "--curve", "--record"] {
+        for flag in ["--sweep", "--record"] {
             if args
                 .iter()
                 .any(|x| x == flag || x.starts_with(&format!("{flag}=")))
             {
-                anyhow::bail!("{flag}: fly shards do not merge sweeps, curves or recordings yet");
+                anyhow::bail!("{flag}: fly shards do not merge sweeps or recordings yet");
             }
         }
     }

@@ -858,7 +858,11 @@ mod tests {
             x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
         }
         let t2 = thread_cpu_s().unwrap();
-        assert!(t2 - t1 > 0.05 && t2 - t1 < 0.5, "0.3 s of spinning used {} s", t2 - t1);
+        assert!(
+            t2 - t1 > 0.05 && t2 - t1 < 0.5,
+            "0.3 s of spinning used {} s",
+            t2 - t1
+        );
     }
     use crate::world::Shape;
 

@@ -184,3 +184,118 @@ pub fn merge_flight_shards(inputs: &[PathBuf], out: &Path) -> Result<Report, Gen
         &flights,
     )
 }
+
+/// `curve.shard-I-of-N.json`: a `fly --curve` shard (every point of the curve flown on the
+/// shard's worlds, each point folder holding its flight shard).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurveShard {
+    pub shard: Shard,
+    /// The curve's key (`spacing`, `speed`), its unit and its values, in order.
+    pub key: String,
+    pub unit: String,
+    pub values: Vec<f64>,
+    pub seed: u64,
+    pub worlds: u32,
+}
+
+impl CurveShard {
+    /// The file the curve shard is recorded in.
+    pub fn file_name(&self) -> String {
+        format!(
+            "curve.shard-{}-of-{}.json",
+            self.shard.index, self.shard.count
+        )
+    }
+
+    /// The folder of the point with value `value` (as `fly --curve` names it).
+    pub fn point_dir(key: &str, value: f64) -> String {
+        format!("{key}-{value}")
+    }
+}
+
+/// Writes the curve shard record into `out`.
+pub fn write_curve_shard(out: &Path, record: &CurveShard) -> Result<(), GenError> {
+    let text = serde_json::to_vec_pretty(record).map_err(|e| GenError::Encode(e.to_string()))?;
+    write_atomic(&out.join(record.file_name()), &text)?;
+    Ok(())
+}
+
+/// Whether `dir` holds a `fly --curve --shard` record.
+pub fn holds_curve_shard(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|entries| {
+        entries.flatten().any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with("curve.shard-") && name.ends_with(".json")
+        })
+    })
+}
+
+fn read_curve_shards(inputs: &[PathBuf]) -> Result<Vec<CurveShard>, GenError> {
+    let mut shards = Vec::new();
+    for dir in inputs {
+        let entries = std::fs::read_dir(dir).map_err(|e| GenError::io(dir, e))?;
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with("curve.shard-") && name.ends_with(".json")) {
+                continue;
+            }
+            let path = entry.path();
+            let bytes = std::fs::read(&path).map_err(|e| GenError::io(&path, e))?;
+            let shard: CurveShard = serde_json::from_slice(&bytes).map_err(|e| {
+                GenError::Plan(format!("{}: not a curve shard: {e}", path.display()))
+            })?;
+            shards.push(shard);
+        }
+    }
+    let Some(first) = shards.first() else {
+        return Err(GenError::Plan(
+            "merge: no curve.shard-I-of-N.json in the inputs".into(),
+        ));
+    };
+    let same = |s: &CurveShard| {
+        (&s.key, &s.unit, &s.values, s.seed, s.worlds, s.shard.count)
+            == (
+                &first.key,
+                &first.unit,
+                &first.values,
+                first.seed,
+                first.worlds,
+                first.shard.count,
+            )
+    };
+    if let Some(other) = shards.iter().find(|s| !same(s)) {
+        return Err(GenError::Plan(format!(
+            "merge: curve shard {} of {} is of another curve (key, values, seed, worlds or shard count differ)",
+            other.shard.index, other.shard.count
+        )));
+    }
+    Ok(shards)
+}
+
+/// Merges `fly --curve --shard` outputs: each point's flight shards into `out/KEY-VALUE` (as
+/// [`merge_flight_shards`]), then the curve files; returns the curve's markdown.
+pub fn merge_curve_shards(inputs: &[PathBuf], out: &Path) -> Result<String, GenError> {
+    let shards = read_curve_shards(inputs)?;
+    let first = shards[0].clone();
+    std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
+    let mut points = Vec::with_capacity(first.values.len());
+    for &value in &first.values {
+        let name = CurveShard::point_dir(&first.key, value);
+        let point_inputs: Vec<PathBuf> = inputs.iter().map(|i| i.join(&name)).collect();
+        let point = out.join(&name);
+        merge_flight_shards(&point_inputs, &point)?;
+        let path = point.join("summary.json");
+        let bytes = std::fs::read(&path).map_err(|e| GenError::io(&path, e))?;
+        let summary: serde_json::Value = serde_json::from_slice(&bytes)
+            .map_err(|e| GenError::Plan(format!("{}: {e}", path.display())))?;
+        let modes = summary["modes"].as_array().cloned().unwrap_or_default();
+        points.push(report::CurvePoint { value, modes });
+    }
+    report::write_curve(
+        out,
+        (&first.key, &first.unit),
+        (first.seed, first.worlds),
+        &points,
+    )
+}
