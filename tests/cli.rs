@@ -3043,3 +3043,79 @@ fn curve_shards_merge_into_the_curve_of_one_run() {
         "{err}"
     );
 }
+
+/// `fly --record DIR --shard I/N`: each shard records its flights (the sequences' global
+/// numbers) under a shard manifest; `merge` of the record shards is the dataset one run records,
+/// byte for byte, beside the merged flights.
+#[test]
+fn recorded_flight_shards_merge_into_one_runs_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let fly = |name: &str, extra: &[&str]| {
+        let (out, rec) = (
+            dir.path().join(name),
+            dir.path().join(format!("{name}-rec")),
+        );
+        let mut a = vec![
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--record",
+            rec.to_str().unwrap(),
+            "--worlds",
+            "3",
+            "--seed",
+            "1000000",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--compare",
+            "oracle,none",
+            "--no-mcap",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = run(&a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        rec
+    };
+    let one = fly("one", &[]);
+    let r0 = fly("s0", &["--shard", "0/2"]);
+    let r1 = fly("s1", &["--shard", "1/2"]);
+    assert!(r0.join("manifest.shard-0-of-2.json").exists() && !r0.join("manifest.json").exists());
+    let merged = dir.path().join("merged-rec");
+    let o = run(&[
+        "merge",
+        r0.to_str().unwrap(),
+        r1.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let files = |d: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
+            .into_iter()
+            .filter(|p| !p.ends_with(depthgen_datasets::fsio::LOCK_FILE))
+            .map(|p| {
+                (
+                    p.strip_prefix(d).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (files(&one), files(&merged));
+    assert_eq!(
+        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        b.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(
+            x == y,
+            "{} differs from one run's recording",
+            name.display()
+        );
+    }
+}

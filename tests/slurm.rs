@@ -207,6 +207,23 @@ fn gen_and_fly_arrays_on_a_real_slurm_cluster_equal_one_run() {
     let job = curve(&p("curve-all"));
     ok(&cluster.depthgen(&slurm_args("2", &["--wait"], &job)));
     assert_same_files(&dir.path().join("curve-one"), &dir.path().join("curve-all"));
+    // Recorded flights (tuning worlds) as a 2-task array: the recording of one run too.
+    let recorded = |out: &str, rec: &str| -> Vec<String> {
+        let mut a = fly(out);
+        a.extend(["--record", rec, "--seed", "1000000"].map(String::from));
+        a
+    };
+    ok(&depthgen()
+        .args(recorded(&p("rec-fly-one"), &p("rec-one")))
+        .output()
+        .unwrap());
+    let job = recorded(&p("rec-fly-all"), &p("rec-all"));
+    ok(&cluster.depthgen(&slurm_args("2", &["--wait"], &job)));
+    assert_same_files(
+        &dir.path().join("rec-fly-one"),
+        &dir.path().join("rec-fly-all"),
+    );
+    assert_same_files(&dir.path().join("rec-one"), &dir.path().join("rec-all"));
 
     // A task that fails (its shard folder is a file): the merge fails naming it and its log;
     // the same command afterwards runs only that task and gives one run's bytes.

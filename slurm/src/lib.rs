@@ -74,6 +74,10 @@ pub struct ArrayJob {
     pub args: Vec<String>,
     /// Where the merged result goes.
     pub out: PathBuf,
+    /// `fly --record DIR`: where the merged recording goes (each task records into its own
+    /// folder, `OUT.slurm/record-I`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<PathBuf>,
     pub tasks: u32,
 }
 
@@ -139,6 +143,9 @@ impl JobFolder {
     }
     pub fn shard(&self, task: u32) -> PathBuf {
         self.root.join(format!("shard-{task}"))
+    }
+    pub fn record_shard(&self, task: u32) -> PathBuf {
+        self.root.join(format!("record-{task}"))
     }
     pub fn task_log(&self, task: u32) -> PathBuf {
         self.root.join("logs").join(format!("task-{task}.out"))

@@ -42,7 +42,10 @@ pub fn array_spec(tasks: &[u32], max_running: Option<u32>) -> String {
 /// its done marker (written only when the command succeeded, by a rename).
 pub(super) fn task_script(f: &JobFolder) -> String {
     let job = &f.job;
-    let args: Vec<String> = job.args.iter().map(|a| sh_quote(a)).collect();
+    let mut args: Vec<String> = job.args.iter().map(|a| sh_quote(a)).collect();
+    if job.record.is_some() {
+        args.push("--record \"$root/record-$task\"".into());
+    }
     format!(
         "#!/bin/bash\n\
          # depthgen slurm: one task of `depthgen {kind}` as a {n}-task array (written by depthgen).\n\
@@ -66,6 +69,18 @@ pub(super) fn task_script(f: &JobFolder) -> String {
 pub(super) fn merge_script(f: &JobFolder) -> String {
     let job = &f.job;
     let shards: Vec<String> = (0..job.tasks).map(|t| q(&f.shard(t))).collect();
+    let record = match &job.record {
+        Some(dir) => {
+            let shards: Vec<String> = (0..job.tasks).map(|t| q(&f.record_shard(t))).collect();
+            format!(
+                "{} merge {} --out {}\n",
+                q(&job.program),
+                shards.join(" "),
+                q(dir)
+            )
+        }
+        None => String::new(),
+    };
     format!(
         "#!/bin/bash\n\
          # depthgen slurm: the merge of `depthgen {kind}`'s {n} tasks (written by depthgen).\n\
@@ -85,6 +100,7 @@ pub(super) fn merge_script(f: &JobFolder) -> String {
          fi\n\
          set -e\n\
          {program} merge {shards} --out \"$out\"\n\
+         {record}\
          : > \"$root/done/merge.tmp\"\n\
          mv \"$root/done/merge.tmp\" \"$root/done/merge\"\n\
          echo \"depthgen slurm: merged {n} tasks into $out\"\n",
@@ -132,6 +148,7 @@ mod tests {
                 program: PathBuf::from("/opt/depthgen"),
                 args: vec!["--sequences".into(), "40".into()],
                 out: PathBuf::from("/data/d 1"),
+                record: None,
                 tasks: 4,
             },
         };

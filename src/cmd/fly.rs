@@ -119,7 +119,7 @@ pub struct FlyArgs {
     /// A curve on the given worlds: every mode at each value of `spacing` (m) or `speed` (m/s),
     /// e.g. spacing=1.5,2,2.5,3; each point in OUT/<key>-<value>/ (a rerun skips finished
     /// points), then OUT/curve.{json,md,png}.
-    #[arg(long, value_name = "KEY=V1,V2,...", conflicts_with_all = ["sweep", "record"])]
+    #[arg(long, value_name = "KEY=V1,V2,...", conflicts_with = "sweep")]
     curve: Option<String>,
     /// No MCAP per flight (PNG and summaries only).
     #[arg(long)]
@@ -132,7 +132,7 @@ pub struct FlyArgs {
     /// Fly only the worlds I, I + N, ... of every mode (one task of an array), e.g. 0/4, or
     /// `auto` from the cluster engine's array; `depthgen merge` joins the shards' folders into
     /// one run's outputs.
-    #[arg(long, value_parser = super::shard::parse_shard, conflicts_with_all = ["sweep", "record"])]
+    #[arg(long, value_parser = super::shard::parse_shard, conflicts_with = "sweep")]
     shard: Option<super::shard::ShardArg>,
     /// --shard auto: the number of tasks where the engine does not say it (Kubernetes, AWS
     /// Batch).
@@ -395,8 +395,14 @@ fn fly_all(
         .into_inner()
         .map_err(|_| anyhow::anyhow!("a flight thread panicked"))?;
     if let Some(rec) = &job.record {
-        write_recorded_manifest(&rec.dir, &rec.identity, &rec.files(modes, args.worlds))
-            .with_context(|| format!("--record {}", rec.dir.display()))?;
+        let shard = super::shard::resolve_shard(args.shard, args.shards)?;
+        write_recorded_manifest(
+            &rec.dir,
+            &rec.identity,
+            &rec.files(modes, args.worlds),
+            shard,
+        )
+        .with_context(|| format!("--record {}", rec.dir.display()))?;
     }
     all.into_iter()
         .map(|r| r.context("a flight did not finish"))
@@ -447,7 +453,8 @@ fn recording(
     let identity = RecordingIdentity::new(cfg, args.seed, args.worlds, modes)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let hash = identity.hash();
-    let manifest = dir.join("manifest.json");
+    let shard = super::shard::resolve_shard(args.shard, args.shards)?;
+    let manifest = dir.join(depthgen_gen::fly::recording::recorded_manifest_name(shard));
     if manifest.exists() {
         let old = depthgen_datasets::Manifest::read(&manifest)
             .with_context(|| format!("--record {}: reading its manifest", dir.display()))?;

@@ -56,21 +56,25 @@ pub struct SlurmArgs {
     command: Vec<String>,
 }
 
-/// The command's `--out` value and its arguments without it.
-fn split_out(args: &[String]) -> anyhow::Result<(PathBuf, Vec<String>)> {
-    let (mut out, mut rest) = (None, Vec::new());
+/// The value of `flag` (`--out X` or `--out=X`) in the command and its arguments without it.
+fn split_flag(args: &[String], flag: &str) -> anyhow::Result<(Option<PathBuf>, Vec<String>)> {
+    let (mut value, mut rest) = (None, Vec::new());
     let mut it = args.iter();
+    let prefix = format!("{flag}=");
     while let Some(a) = it.next() {
-        if a == "--out" {
-            out = Some(it.next().context("--out needs a value")?.clone());
-        } else if let Some(v) = a.strip_prefix("--out=") {
-            out = Some(v.to_string());
+        if a == flag {
+            value = Some(
+                it.next()
+                    .with_context(|| format!("{flag} needs a value"))?
+                    .clone(),
+            );
+        } else if let Some(v) = a.strip_prefix(&prefix) {
+            value = Some(v.to_string());
         } else {
             rest.push(a.clone());
         }
     }
-    let out = out.context("the job needs its --out (where the merged result goes)")?;
-    Ok((PathBuf::from(out), rest))
+    Ok((value.map(PathBuf::from), rest))
 }
 
 /// The job from the trailing command, checked by depthgen's own parser before anything is
@@ -93,27 +97,30 @@ fn array_job(a: &SlurmArgs) -> anyhow::Result<ArrayJob> {
             anyhow::bail!("{flag}: depthgen slurm gives every task its own shard (set --tasks)");
         }
     }
-    if kind == JobKind::Fly {
-        for flag in ["--sweep", "--record"] {
-            if args
-                .iter()
-                .any(|x| x == flag || x.starts_with(&format!("{flag}=")))
-            {
-                anyhow::bail!("{flag}: fly shards do not merge sweeps or recordings yet");
-            }
-        }
+    if kind == JobKind::Fly
+        && args
+            .iter()
+            .any(|x| x == "--sweep" || x.starts_with("--sweep="))
+    {
+        anyhow::bail!("--sweep: fly shards do not merge sweeps yet");
     }
     let mut full = vec!["depthgen".to_string()];
     full.extend(a.command.iter().cloned());
     super::Cli::try_parse_from(&full).map_err(|e| anyhow::anyhow!("the job's arguments: {e}"))?;
-    let (out, args) = split_out(args)?;
+    let (out, args) = split_flag(args, "--out")?;
+    let out = out.context("the job needs its --out (where the merged result goes)")?;
     let out = std::path::absolute(&out).with_context(|| format!("--out {}", out.display()))?;
+    let (record, args) = split_flag(&args, "--record")?;
+    let record = record
+        .map(|r| std::path::absolute(&r).with_context(|| format!("--record {}", r.display())))
+        .transpose()?;
     let program = std::env::current_exe().context("finding the depthgen binary")?;
     Ok(ArrayJob {
         kind,
         program,
         args,
         out,
+        record,
         tasks,
     })
 }

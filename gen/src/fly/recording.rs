@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use depthgen_datasets::image::{PngLevel, encode_png_rgb};
-use depthgen_datasets::manifest::{SEQUENCE_METADATA, SequenceRecord, SequenceStats};
+use depthgen_datasets::manifest::{SEQUENCE_METADATA, SequenceRecord, SequenceStats, Shard};
 use depthgen_datasets::writer::{CameraFrame, Transform};
 use depthgen_datasets::{
     DroneState, Imu, Labels, Manifest, Motors, SequenceEntry, SequenceWriter, WriterOptions,
@@ -269,12 +269,23 @@ fn to_json(value: &impl Serialize) -> String {
     serde_json::to_string(value).expect("plain data serialises")
 }
 
+/// The manifest file of a recording: `manifest.json`, or a shard's `manifest.shard-I-of-N.json`
+/// (which `depthgen merge` joins like `gen`'s shards).
+pub fn recorded_manifest_name(shard: Option<Shard>) -> String {
+    match shard {
+        None => "manifest.json".into(),
+        Some(s) => format!("manifest.shard-{}-of-{}.json", s.index, s.count),
+    }
+}
+
 /// `DIR/manifest.json` of the recorded flights in `files` (sequence files in `dir`, read back
-/// and hashed): the dataset the trainer, `stats`, `inspect` and `features` read.
+/// and hashed): the dataset the trainer, `stats`, `inspect` and `features` read; for a shard of
+/// the flights, its shard manifest.
 pub fn write_recorded_manifest(
     dir: &Path,
     identity: &RecordingIdentity,
     files: &[PathBuf],
+    shard: Option<Shard>,
 ) -> Result<Manifest, GenError> {
     let model = identity.fly.nmpc.collision.model;
     let camera = &identity.fly.camera;
@@ -287,7 +298,7 @@ pub fn write_recorded_manifest(
         camera: PinholeCamera::from_fovy(camera.width, camera.height, camera.fovy_deg),
         collision_model: model,
         bins_m: depth_bins(8, model.min_depth_m, model.max_depth_m),
-        shard: None,
+        shard,
         total_sequences: identity.total_sequences(),
         sequences: Vec::with_capacity(files.len()),
         splits: Default::default(),
@@ -306,6 +317,6 @@ pub fn write_recorded_manifest(
         )));
     }
     manifest.finalize();
-    manifest.write(&dir.join("manifest.json"))?;
+    manifest.write(&dir.join(recorded_manifest_name(shard)))?;
     Ok(manifest)
 }
