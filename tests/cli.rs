@@ -3119,3 +3119,67 @@ fn recorded_flight_shards_merge_into_one_runs_recording() {
         );
     }
 }
+
+/// `fly --sweep ... --shard I/N`: each shard flies every value on its tuning worlds; `merge` of
+/// the shards writes the `sweep.jsonl` one run writes and prints the same best value.
+#[test]
+fn sweep_shards_merge_into_the_sweep_of_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let sweep = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut a = vec![
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--worlds",
+            "3",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--perception",
+            "oracle",
+            "--sweep",
+            "qc=1,1e4",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = run(&a);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (out, String::from_utf8_lossy(&o.stdout).into_owned())
+    };
+    let (one, printed) = sweep("one", &[]);
+    let (s0, _) = sweep("s0", &["--shard", "0/2"]);
+    let (s1, _) = sweep("s1", &["--shard", "1/2"]);
+    let merged = dir.path().join("merged");
+    let o = run(&[
+        "merge",
+        s0.to_str().unwrap(),
+        s1.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read(one.join("sweep.jsonl")).unwrap(),
+        std::fs::read(merged.join("sweep.jsonl")).unwrap()
+    );
+    let best = |text: &str| {
+        text.lines()
+            .find(|l| l.starts_with("{\"best\""))
+            .map(str::to_string)
+    };
+    assert_eq!(best(&printed), best(&String::from_utf8_lossy(&o.stdout)));
+    assert!(best(&printed).is_some());
+    let o = run(&[
+        "merge",
+        s1.to_str().unwrap(),
+        "--out",
+        dir.path().join("half").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("missing worlds [0, 2]"),
+        "{err}"
+    );
+}

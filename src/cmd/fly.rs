@@ -12,6 +12,7 @@ use depthgen_deploy::nmpc::THESIS_COLLISION_WEIGHT;
 use depthgen_deploy::runtime::ReferenceYaw;
 use depthgen_export::perception::BundlePerception;
 use depthgen_gen::fly::recording::{RecordTarget, RecordingIdentity, write_recorded_manifest};
+use depthgen_gen::fly::shards;
 use depthgen_gen::fly::{
     ControllerChoice, FlightOutputs, FlightResult, FlightTiming, FlyConfig, Perception,
     PerceptionMode, fly_one, report,
@@ -132,7 +133,7 @@ pub struct FlyArgs {
     /// Fly only the worlds I, I + N, ... of every mode (one task of an array), e.g. 0/4, or
     /// `auto` from the cluster engine's array; `depthgen merge` joins the shards' folders into
     /// one run's outputs.
-    #[arg(long, value_parser = super::shard::parse_shard, conflicts_with = "sweep")]
+    #[arg(long, value_parser = super::shard::parse_shard)]
     shard: Option<super::shard::ShardArg>,
     /// --shard auto: the number of tasks where the engine does not say it (Kubernetes, AWS
     /// Batch).
@@ -871,11 +872,13 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
     if key == "quantile" {
         no_effect_without_a_model(args, "--sweep quantile=")?;
     }
+    let shard = super::shard::resolve_shard(args.shard, args.shards)?;
+    let jobs = flight_jobs(args.worlds, 1, shard);
     let mut best: Option<(usize, usize, f64)> = None;
     let mut lines = String::new();
+    let mut by_value = Vec::with_capacity(values.len());
     for (&v, c) in values.iter().zip(&configs) {
-        let bar = progress(u64::from(args.worlds), args.quiet);
-        let jobs = flight_jobs(args.worlds, 1, None);
+        let bar = progress(jobs.len() as u64, args.quiet);
         let flights = fly_all(
             c,
             args,
@@ -885,24 +888,35 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
             &bar,
         )?;
         bar.finish_and_clear();
-        let results: Vec<&FlightResult> = flights.iter().map(|(r, _)| r).collect();
-        let s = report::mode_summary(&mode.name(), &results);
-        let succ = s["success"]["count"].as_u64().unwrap_or(0) as usize;
-        let coll = s["collision"]["count"].as_u64().unwrap_or(0) as usize;
-        let line = serde_json::json!({ "sweep": key, "value": v, "tuning_seed": tuning_seed, "summary": s });
-        lines.push_str(&serde_json::to_string(&line)?);
-        lines.push('\n');
-        outln!("{}", serde_json::to_string(&line)?);
-        let better = match best {
-            None => true,
-            Some((bs, bc, _)) => succ > bs || (succ == bs && coll < bc),
-        };
-        if better {
-            best = Some((succ, coll, v));
+        let results: Vec<FlightResult> = flights.into_iter().map(|(r, _)| r).collect();
+        if shard.is_none() {
+            let refs: Vec<&FlightResult> = results.iter().collect();
+            let (line, succ, coll) = shards::sweep_line(key, v, tuning_seed, &mode.name(), &refs);
+            lines.push_str(&serde_json::to_string(&line)?);
+            lines.push('\n');
+            outln!("{}", serde_json::to_string(&line)?);
+            if best.is_none_or(|(bs, bc, _)| succ > bs || (succ == bs && coll < bc)) {
+                best = Some((succ, coll, v));
+            }
         }
+        by_value.push(jobs.iter().map(|&(_, w)| w).zip(results).collect());
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
+    if let Some(shard) = shard {
+        let record = shards::SweepShard {
+            shard,
+            key: key.to_string(),
+            values,
+            tuning_seed,
+            worlds: args.worlds,
+            mode: mode.name(),
+            config: configs[0].clone(),
+            flights: by_value,
+        };
+        shards::write_sweep_shard(&args.out, &record)?;
+        return Ok(());
+    }
     write_atomic(&args.out.join("sweep.jsonl"), lines.as_bytes())?;
     if let Some((s, c, v)) = best {
         outln!(

@@ -33,6 +33,16 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<()> {
     if args
         .inputs
         .iter()
+        .any(|d| depthgen_gen::fly::shards::holds_sweep_shard(d))
+    {
+        let (lines, best) = depthgen_gen::fly::shards::merge_sweep_shards(&args.inputs, &args.out)?;
+        out!("{lines}");
+        outln!("{best}");
+        return Ok(());
+    }
+    if args
+        .inputs
+        .iter()
         .any(|d| depthgen_gen::fly::shards::holds_curve_shard(d))
     {
         let md = depthgen_gen::fly::shards::merge_curve_shards(&args.inputs, &args.out)?;

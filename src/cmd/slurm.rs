@@ -97,13 +97,6 @@ fn array_job(a: &SlurmArgs) -> anyhow::Result<ArrayJob> {
             anyhow::bail!("{flag}: depthgen slurm gives every task its own shard (set --tasks)");
         }
     }
-    if kind == JobKind::Fly
-        && args
-            .iter()
-            .any(|x| x == "--sweep" || x.starts_with("--sweep="))
-    {
-        anyhow::bail!("--sweep: fly shards do not merge sweeps yet");
-    }
     let mut full = vec!["depthgen".to_string()];
     full.extend(a.command.iter().cloned());
     super::Cli::try_parse_from(&full).map_err(|e| anyhow::anyhow!("the job's arguments: {e}"))?;

@@ -299,3 +299,149 @@ pub fn merge_curve_shards(inputs: &[PathBuf], out: &Path) -> Result<String, GenE
         &points,
     )
 }
+
+/// `sweep.shard-I-of-N.json`: a `fly --sweep` shard (every value flown on the shard's tuning
+/// worlds) with its flights by value.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepShard {
+    pub shard: Shard,
+    pub key: String,
+    pub values: Vec<f64>,
+    pub tuning_seed: u64,
+    pub worlds: u32,
+    pub mode: String,
+    /// The swept config of the first value (the others differ in the key only).
+    pub config: FlyConfig,
+    /// Per value (in order), the shard's flights: (world, result).
+    pub flights: Vec<Vec<(u32, FlightResult)>>,
+}
+
+impl SweepShard {
+    pub fn file_name(&self) -> String {
+        format!(
+            "sweep.shard-{}-of-{}.json",
+            self.shard.index, self.shard.count
+        )
+    }
+}
+
+/// Writes the sweep shard record into `out`.
+pub fn write_sweep_shard(out: &Path, record: &SweepShard) -> Result<(), GenError> {
+    let text = serde_json::to_vec_pretty(record).map_err(|e| GenError::Encode(e.to_string()))?;
+    write_atomic(&out.join(record.file_name()), &text)?;
+    Ok(())
+}
+
+/// Whether `dir` holds a `fly --sweep --shard` record.
+pub fn holds_sweep_shard(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|entries| {
+        entries.flatten().any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with("sweep.shard-") && name.ends_with(".json")
+        })
+    })
+}
+
+/// One value's line of `sweep.jsonl` (as `fly --sweep` prints it) from its flights in world
+/// order, with its success and collision counts.
+pub fn sweep_line(
+    key: &str,
+    value: f64,
+    tuning_seed: u64,
+    mode: &str,
+    results: &[&FlightResult],
+) -> (serde_json::Value, usize, usize) {
+    let s = report::mode_summary(mode, results);
+    let succ = s["success"]["count"].as_u64().unwrap_or(0) as usize;
+    let coll = s["collision"]["count"].as_u64().unwrap_or(0) as usize;
+    let line = serde_json::json!({ "sweep": key, "value": value, "tuning_seed": tuning_seed, "summary": s });
+    (line, succ, coll)
+}
+
+fn read_sweep_shards(inputs: &[PathBuf]) -> Result<Vec<SweepShard>, GenError> {
+    let mut shards = Vec::new();
+    for dir in inputs {
+        let entries = std::fs::read_dir(dir).map_err(|e| GenError::io(dir, e))?;
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with("sweep.shard-") && name.ends_with(".json")) {
+                continue;
+            }
+            let path = entry.path();
+            let bytes = std::fs::read(&path).map_err(|e| GenError::io(&path, e))?;
+            shards.push(serde_json::from_slice::<SweepShard>(&bytes).map_err(|e| {
+                GenError::Plan(format!("{}: not a sweep shard: {e}", path.display()))
+            })?);
+        }
+    }
+    if shards.is_empty() {
+        return Err(GenError::Plan(
+            "merge: no sweep.shard-I-of-N.json in the inputs".into(),
+        ));
+    }
+    Ok(shards)
+}
+
+/// Merges `fly --sweep --shard` records into `out/sweep.jsonl`, equal to one run's; returns its
+/// lines and the best value's line.
+pub fn merge_sweep_shards(inputs: &[PathBuf], out: &Path) -> Result<(String, String), GenError> {
+    let shards = read_sweep_shards(inputs)?;
+    let first = &shards[0];
+    fn key_of(s: &SweepShard) -> (&String, &Vec<f64>, u64, u32, &String, &FlyConfig, u32) {
+        (
+            &s.key,
+            &s.values,
+            s.tuning_seed,
+            s.worlds,
+            &s.mode,
+            &s.config,
+            s.shard.count,
+        )
+    }
+    if let Some(other) = shards.iter().find(|s| key_of(s) != key_of(first)) {
+        return Err(GenError::Plan(format!(
+            "merge: sweep shard {} of {} is of another sweep (key, values, worlds, mode, settings or count differ)",
+            other.shard.index, other.shard.count
+        )));
+    }
+    let mut lines = String::new();
+    let mut best: Option<(usize, usize, f64)> = None;
+    for (k, &value) in first.values.iter().enumerate() {
+        let mut flights: Vec<&(u32, FlightResult)> = shards
+            .iter()
+            .flat_map(|s| s.flights.get(k).into_iter().flatten())
+            .collect();
+        flights.sort_by_key(|(w, _)| *w);
+        let worlds: Vec<u32> = flights.iter().map(|(w, _)| *w).collect();
+        if worlds != (0..first.worlds).collect::<Vec<_>>() {
+            let missing: Vec<u32> = (0..first.worlds)
+                .filter(|w| !worlds.contains(w))
+                .take(8)
+                .collect();
+            return Err(GenError::Plan(format!(
+                "merge: the sweep's {}={value} has {} of {} flights (missing worlds {missing:?}): a shard is missing, twice, or did not finish",
+                first.key,
+                worlds.len(),
+                first.worlds
+            )));
+        }
+        let results: Vec<&FlightResult> = flights.iter().map(|(_, r)| r).collect();
+        let (line, succ, coll) =
+            sweep_line(&first.key, value, first.tuning_seed, &first.mode, &results);
+        lines.push_str(&serde_json::to_string(&line).map_err(|e| GenError::Encode(e.to_string()))?);
+        lines.push('\n');
+        if best.is_none_or(|(bs, bc, _)| succ > bs || (succ == bs && coll < bc)) {
+            best = Some((succ, coll, value));
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
+    write_atomic(&out.join("sweep.jsonl"), lines.as_bytes())?;
+    let best = best.map_or_else(String::new, |(s, c, v)| {
+        format!(
+            "{{\"best\":{{\"{}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}",
+            first.key, first.worlds
+        )
+    });
+    Ok((lines, best))
+}
