@@ -248,8 +248,8 @@ fn gen_and_fly_arrays_on_a_real_slurm_cluster_equal_one_run() {
     recipe_as_a_chain_of_jobs(&cluster, dir.path());
 }
 
-/// The tiny recipe through Slurm (a job per step, chained afterok) ends with the weights and
-/// bundle of the same recipe run locally; a step that fails cancels the rest, is named with its
+/// The tiny recipe through Slurm (a job per step, chained afterok; its flying steps as arrays and
+/// merges) ends with the weights and bundle of the same recipe run locally; a step that fails cancels the rest, is named with its
 /// log, and the same command afterwards resubmits from it.
 fn recipe_as_a_chain_of_jobs(cluster: &Cluster, dir: &Path) {
     let file = dir.join("tiny.toml");
@@ -283,7 +283,8 @@ fn recipe_as_a_chain_of_jobs(cluster: &Cluster, dir: &Path) {
         .output()
         .unwrap());
     std::fs::write(on_slurm.join("out/rounds"), "in the way").unwrap();
-    let mut slurm = vec!["slurm", "--wait"];
+    // The flying steps (tuning, the recorded round) as 2-task arrays.
+    let mut slurm = vec!["slurm", "--wait", "--tasks", "2"];
     slurm.extend(recipe);
     let run_slurm = || {
         depthgen()

@@ -13,6 +13,12 @@ pub struct ChainStep {
     pub name: String,
     pub command: Vec<String>,
     pub options: SbatchOptions,
+    /// An array step: `--array` spec, and `command` is one bash line run as each task (it may
+    /// use `$SLURM_ARRAY_TASK_ID`; logs `NAME-I.out`, no done marker: the next step waits for
+    /// every task to succeed).
+    pub array: Option<String>,
+    /// Commands run after `command` in the same job (each must succeed).
+    pub then: Vec<Vec<String>>,
 }
 
 /// Where a chain keeps its logs and markers.
@@ -38,14 +44,22 @@ fn plain(name: &str) -> bool {
         && !name.starts_with('.')
 }
 
-/// The job's shell command: the step's command, then its marker by a rename.
+/// The job's shell command: the step's command, then its marker by a rename (an array step's
+/// line as it is).
 fn wrapped(folder: &ChainFolder, step: &ChainStep) -> String {
-    let command: Vec<String> = step.command.iter().map(|a| sh_quote(a)).collect();
+    if step.array.is_some() {
+        return format!("set -e; {}", step.command.join(" "));
+    }
+    let quoted = |c: &[String]| c.iter().map(|a| sh_quote(a)).collect::<Vec<_>>().join(" ");
+    let commands: Vec<String> = std::iter::once(&step.command)
+        .chain(&step.then)
+        .map(|c| quoted(c))
+        .collect();
     let marker = folder.done_marker(&step.name).display().to_string();
     let tmp = format!("{marker}.tmp");
     format!(
         "set -e; {}; : > {}; mv {} {}",
-        command.join(" "),
+        commands.join("; "),
         sh_quote(&tmp),
         sh_quote(&tmp),
         sh_quote(&marker)
@@ -72,15 +86,25 @@ pub fn submit_chain(
                 step.name
             )));
         }
+        let log = match &step.array {
+            Some(_) => folder
+                .root
+                .join("logs")
+                .join(format!("{}-%a.out", step.name)),
+            None => folder.log(&step.name),
+        };
         let mut args = vec![
             "--parsable".to_string(),
             format!("--job-name=depthgen-{}", step.name),
-            format!("--output={}", folder.log(&step.name).display()),
+            format!("--output={}", log.display()),
             format!("--chdir={}", cwd.display()),
             "--kill-on-invalid-dep=yes".to_string(),
         ];
         if let Some(prev) = ids.last().map(String::as_str).or(after) {
             args.push(format!("--dependency=afterok:{prev}"));
+        }
+        if let Some(spec) = &step.array {
+            args.push(format!("--array={spec}"));
         }
         args.extend(step.options.args()?);
         args.push(format!("--wrap={}", wrapped(folder, step)));
@@ -112,6 +136,8 @@ mod tests {
             name: "s1".into(),
             command: cmd.iter().map(ToString::to_string).collect(),
             options: SbatchOptions::default(),
+            array: None,
+            then: Vec::new(),
         };
         let run = |s: &ChainStep| {
             std::process::Command::new("bash")

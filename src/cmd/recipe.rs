@@ -43,6 +43,10 @@ pub struct RecipeArgs {
     /// skipped), then stop: what `depthgen slurm recipe` submits as one job per step.
     #[arg(long, value_name = "NAME")]
     step: Option<String>,
+    /// Record step NAME as finished from the output already in place (what `depthgen slurm
+    /// recipe --tasks N` does after merging a flying step's array), without running it.
+    #[arg(long, value_name = "NAME", hide = true, conflicts_with = "step")]
+    adopt_step: Option<String>,
 }
 
 impl RecipeArgs {
@@ -58,6 +62,8 @@ pub struct StepStatus {
     pub name: String,
     /// The depthgen command the step runs (gen, train, fly, eval, export, ...).
     pub command: String,
+    /// Its arguments, the command first (as the recipe runs it, before `--quiet`).
+    pub argv: Vec<String>,
     /// Finished: its record is there and its output is the file it wrote.
     pub done: bool,
 }
@@ -74,6 +80,7 @@ pub fn step_status(args: &RecipeArgs) -> anyhow::Result<Vec<StepStatus>> {
             StepStatus {
                 name: step.name.clone(),
                 command: step.argv[0].clone(),
+                argv: step.argv.clone(),
                 done: step_done(step, &steps_dir).is_some(),
             }
         })
@@ -763,6 +770,27 @@ fn run_step(step: &Step, steps_dir: &Path, quiet: bool) -> anyhow::Result<StepRe
     Ok(record)
 }
 
+/// Records `step` as finished from its output, made elsewhere (a merged Slurm array): the
+/// record a run of the step would leave, so later runs skip it while the output stays.
+fn adopt_step(step: &Step, steps_dir: &Path) -> anyhow::Result<()> {
+    if !step.output.exists() {
+        bail!(
+            "--adopt-step {}: {} is not there",
+            step.name,
+            step.output.display()
+        );
+    }
+    let record = StepRecord {
+        name: step.name.clone(),
+        argv: step.argv.clone(),
+        seconds: 0.0,
+        output_sha256: output_fingerprint(&step.output)?,
+    };
+    let path = steps_dir.join(format!("{}.json", step.name));
+    write_atomic(&path, &serde_json::to_vec_pretty(&record)?)?;
+    Ok(())
+}
+
 /// What a step's output is checked by before the step is skipped: a file's SHA-256; for a
 /// folder (the features cache) the SHA-256 of its listing (names and sizes, sorted), which a
 /// truncated or missing file changes without re-reading gigabytes of features.
@@ -909,6 +937,12 @@ pub fn run(args: &RecipeArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&steps_dir)
         .with_context(|| format!("creating {}", steps_dir.display()))?;
     write_atomic(&args.out.join("fly.json"), &fly_json)?;
+    if let Some(name) = &args.adopt_step {
+        let Some(step) = steps.iter().find(|s| &s.name == name) else {
+            bail!("--adopt-step {name}: not a step of this recipe");
+        };
+        return adopt_step(step, &steps_dir);
+    }
     let until = match &args.step {
         Some(name) => match steps.iter().position(|s| &s.name == name) {
             Some(i) => Some(i + 1),
@@ -1057,6 +1091,7 @@ mod tests {
             quiet: true,
             stop_after: None,
             step: None,
+            adopt_step: None,
         }
     }
 

@@ -13,7 +13,7 @@ use depthgen_slurm::{ArrayJob, JobKind, SbatchOptions};
 )]
 pub struct SlurmArgs {
     /// Array tasks: shards of the job (gen: sequences round robin; fly: worlds round robin);
-    /// not for a recipe, whose steps run one job each.
+    /// with a recipe, each flying step (tuning and recorded rounds) as an array of N tasks.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     tasks: Option<u32>,
     /// At most this many tasks at once (sbatch --array=...%K).
@@ -165,11 +165,6 @@ pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
 /// `--train-gres` when given), then the report job (`depthgen recipe ...`, every step done).
 fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
     use depthgen_slurm::chain::{ChainFolder, ChainStep};
-    if a.tasks.is_some() {
-        anyhow::bail!(
-            "--tasks: a recipe runs each step as its own job (its flights are not sharded yet)"
-        );
-    }
     let mut full = vec!["depthgen".to_string()];
     full.extend(a.command.iter().cloned());
     let cli = super::Cli::try_parse_from(&full)
@@ -205,10 +200,22 @@ fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
         c.extend(extra.iter().map(ToString::to_string));
         c
     };
-    let mut steps: Vec<ChainStep> = statuses
-        .iter()
-        .filter(|s| !s.done)
-        .map(|s| ChainStep {
+    let mut steps: Vec<ChainStep> = Vec::new();
+    for s in statuses.iter().filter(|s| !s.done) {
+        if let (Some(tasks), "fly") = (a.tasks, s.command.as_str()) {
+            let adopt = command(&["--adopt-step", &s.name]);
+            steps.extend(flying_step_as_array(
+                s,
+                tasks,
+                a.max_running,
+                &folder.root,
+                &program,
+                adopt,
+                &options,
+            )?);
+            continue;
+        }
+        steps.push(ChainStep {
             name: s.name.clone(),
             command: command(&["--step", &s.name]),
             options: if s.command == "train" {
@@ -216,12 +223,16 @@ fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
             } else {
                 options.clone()
             },
-        })
-        .collect();
+            array: None,
+            then: Vec::new(),
+        });
+    }
     steps.push(ChainStep {
         name: "report".into(),
         command: command(&[]),
         options: options.clone(),
+        array: None,
+        then: Vec::new(),
     });
     let ids = depthgen_slurm::chain::submit_chain(&folder, &steps, None)
         .context("submitting to Slurm")?;
@@ -252,8 +263,84 @@ fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
         .iter()
         .find(|s| !s.done)
         .map_or("report", |s| s.name.as_str());
+    // An array step's tasks log apart: point at them when the merge never ran.
+    let task_log = folder
+        .root
+        .join("logs")
+        .join(format!("{failed}-tasks-0.out"));
+    let log = if task_log.exists() && !folder.log(failed).exists() {
+        format!(
+            "its task logs {}",
+            folder
+                .root
+                .join("logs")
+                .join(format!("{failed}-tasks-I.out"))
+                .display()
+        )
+    } else {
+        format!("its log {}", folder.log(failed).display())
+    };
     anyhow::bail!(
-        "step {failed} did not finish (the steps after it were cancelled): see its log {}; the same command resubmits from there",
-        folder.log(failed).display()
+        "step {failed} did not finish (the steps after it were cancelled): see {log}; the same command resubmits from there"
     )
+}
+
+/// A recipe's flying step as an array of `tasks` shards (`fly ... --shard I/N` into
+/// `ROOT/NAME/shard-I`, recording into `ROOT/NAME/record-I`), then a job that merges the flights
+/// (and the recording) into the step's own `--out` (`--record`) and records the step as
+/// finished (`recipe ... --adopt-step NAME`), so the recipe goes on as after a local run.
+fn flying_step_as_array(
+    step: &super::recipe::StepStatus,
+    tasks: u32,
+    max_running: Option<u32>,
+    root: &std::path::Path,
+    program: &std::path::Path,
+    adopt: Vec<String>,
+    options: &SbatchOptions,
+) -> anyhow::Result<Vec<depthgen_slurm::chain::ChainStep>> {
+    use depthgen_slurm::sh_quote;
+    let (out, rest) = split_flag(&step.argv[1..], "--out")?;
+    let out = out.with_context(|| format!("step {}: a fly step without --out", step.name))?;
+    let (record, rest) = split_flag(&rest, "--record")?;
+    let dir = root.join(&step.name);
+    let q = |p: &std::path::Path| sh_quote(&p.display().to_string());
+    let mut line = vec![q(program), "fly".to_string()];
+    line.extend(rest.iter().map(|a| sh_quote(a)));
+    line.push(format!("--out {}/shard-\"$SLURM_ARRAY_TASK_ID\"", q(&dir)));
+    if record.is_some() {
+        line.push(format!(
+            "--record {}/record-\"$SLURM_ARRAY_TASK_ID\"",
+            q(&dir)
+        ));
+    }
+    line.push(format!("--shard \"$SLURM_ARRAY_TASK_ID/{tasks}\" --quiet"));
+    let all: Vec<u32> = (0..tasks).collect();
+    let p = program.display().to_string();
+    let merge = |kind: &str, to: &std::path::Path| -> Vec<String> {
+        let mut c = vec![p.clone(), "merge".to_string()];
+        c.extend((0..tasks).map(|t| dir.join(format!("{kind}-{t}")).display().to_string()));
+        c.extend(["--out".to_string(), to.display().to_string()]);
+        c
+    };
+    let mut then = Vec::new();
+    if let Some(rec) = &record {
+        then.push(merge("record", rec));
+    }
+    then.push(adopt);
+    Ok(vec![
+        depthgen_slurm::chain::ChainStep {
+            name: format!("{}-tasks", step.name),
+            command: vec![line.join(" ")],
+            options: options.clone(),
+            array: Some(depthgen_slurm::array_spec(&all, max_running)),
+            then: Vec::new(),
+        },
+        depthgen_slurm::chain::ChainStep {
+            name: step.name.clone(),
+            command: merge("shard", &out),
+            options: options.clone(),
+            array: None,
+            then,
+        },
+    ])
 }

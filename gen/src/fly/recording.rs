@@ -310,7 +310,8 @@ pub fn write_recorded_manifest(
             .sequences
             .push(SequenceEntry::from_file(path, identity.total_sequences())?);
     }
-    if manifest.sequences.is_empty() {
+    // A shard may hold no camera flight (more tasks than worlds): its merge has the others'.
+    if manifest.sequences.is_empty() && shard.is_none() {
         return Err(GenError::Plan(format!(
             "--record {}: no flight took a camera frame (perception none renders none)",
             dir.display()
