@@ -162,78 +162,18 @@ pub fn run(a: &SlurmArgs) -> anyhow::Result<()> {
 
 /// `depthgen slurm recipe FILE --out DIR ...`: every unfinished step of the recipe as one job
 /// (`depthgen recipe ... --step NAME`), chained afterok (training on `--train-partition` /
-/// `--train-gres` when given), then the report job (`depthgen recipe ...`, every step done).
+/// `--train-gres` when given; with `--tasks`, flying steps as arrays), then the report job.
 fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
-    use depthgen_slurm::chain::{ChainFolder, ChainStep};
-    let mut full = vec!["depthgen".to_string()];
-    full.extend(a.command.iter().cloned());
-    let cli = super::Cli::try_parse_from(&full)
-        .map_err(|e| anyhow::anyhow!("the recipe's arguments: {e}"))?;
-    let super::Command::Recipe(args) = &cli.command else {
-        anyhow::bail!("depthgen slurm recipe: expected `recipe FILE --out DIR ...`");
-    };
-    if a.command
-        .iter()
-        .any(|x| x == "--step" || x.starts_with("--step="))
-    {
-        anyhow::bail!("--step: depthgen slurm submits every step itself");
-    }
-    let statuses = super::recipe::step_status(args)?;
+    use depthgen_slurm::chain::ChainFolder;
+    let args = recipe_args(a)?;
+    let statuses = super::recipe::step_status(&args)?;
     let program = std::env::current_exe().context("finding the depthgen binary")?;
     let out = std::path::absolute(args.out()).context("the recipe's --out")?;
     let mut root = out.as_os_str().to_os_string();
     root.push(".slurm");
     let folder = ChainFolder { root: root.into() };
     let _ = std::fs::remove_file(folder.done_marker("report"));
-    let options = sbatch_options(a);
-    let train = SbatchOptions {
-        partition: a
-            .train_partition
-            .clone()
-            .or_else(|| options.partition.clone()),
-        gres: a.train_gres.clone().or_else(|| options.gres.clone()),
-        ..options.clone()
-    };
-    let command = |extra: &[&str]| -> Vec<String> {
-        let mut c = vec![program.display().to_string()];
-        c.extend(a.command.iter().cloned());
-        c.extend(extra.iter().map(ToString::to_string));
-        c
-    };
-    let mut steps: Vec<ChainStep> = Vec::new();
-    for s in statuses.iter().filter(|s| !s.done) {
-        if let (Some(tasks), "fly") = (a.tasks, s.command.as_str()) {
-            let adopt = command(&["--adopt-step", &s.name]);
-            steps.extend(flying_step_as_array(
-                s,
-                tasks,
-                a.max_running,
-                &folder.root,
-                &program,
-                adopt,
-                &options,
-            )?);
-            continue;
-        }
-        steps.push(ChainStep {
-            name: s.name.clone(),
-            command: command(&["--step", &s.name]),
-            options: if s.command == "train" {
-                train.clone()
-            } else {
-                options.clone()
-            },
-            array: None,
-            then: Vec::new(),
-        });
-    }
-    steps.push(ChainStep {
-        name: "report".into(),
-        command: command(&[]),
-        options: options.clone(),
-        array: None,
-        then: Vec::new(),
-    });
+    let steps = recipe_chain(a, &statuses, &folder.root, &program)?;
     let ids = depthgen_slurm::chain::submit_chain(&folder, &steps, None)
         .context("submitting to Slurm")?;
     let jobs: Vec<serde_json::Value> = steps
@@ -258,29 +198,103 @@ fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let statuses = super::recipe::step_status(args)?;
-    let failed = statuses
+    Err(recipe_failure(&folder, &args))
+}
+
+/// The trailing `recipe FILE --out DIR ...`, parsed by depthgen's own parser (no `--step`: each
+/// job gets its own).
+fn recipe_args(a: &SlurmArgs) -> anyhow::Result<super::recipe::RecipeArgs> {
+    if a.command
         .iter()
-        .find(|s| !s.done)
-        .map_or("report", |s| s.name.as_str());
-    // An array step's tasks log apart: point at them when the merge never ran.
-    let task_log = folder
-        .root
-        .join("logs")
-        .join(format!("{failed}-tasks-0.out"));
-    let log = if task_log.exists() && !folder.log(failed).exists() {
+        .any(|x| x == "--step" || x.starts_with("--step="))
+    {
+        anyhow::bail!("--step: depthgen slurm submits every step itself");
+    }
+    let mut full = vec!["depthgen".to_string()];
+    full.extend(a.command.iter().cloned());
+    let cli = super::Cli::try_parse_from(&full)
+        .map_err(|e| anyhow::anyhow!("the recipe's arguments: {e}"))?;
+    match cli.command {
+        super::Command::Recipe(args) => Ok(args),
+        _ => anyhow::bail!("depthgen slurm recipe: expected `recipe FILE --out DIR ...`"),
+    }
+}
+
+/// The jobs of the unfinished steps, in order, then the report job.
+fn recipe_chain(
+    a: &SlurmArgs,
+    statuses: &[super::recipe::StepStatus],
+    root: &std::path::Path,
+    program: &std::path::Path,
+) -> anyhow::Result<Vec<depthgen_slurm::chain::ChainStep>> {
+    use depthgen_slurm::chain::ChainStep;
+    let options = sbatch_options(a);
+    let train = SbatchOptions {
+        partition: a
+            .train_partition
+            .clone()
+            .or_else(|| options.partition.clone()),
+        gres: a.train_gres.clone().or_else(|| options.gres.clone()),
+        ..options.clone()
+    };
+    let command = |extra: &[&str]| -> Vec<String> {
+        let mut c = vec![program.display().to_string()];
+        c.extend(a.command.iter().cloned());
+        c.extend(extra.iter().map(ToString::to_string));
+        c
+    };
+    let job = |name: &str, command: Vec<String>, options: &SbatchOptions| ChainStep {
+        name: name.to_string(),
+        command,
+        options: options.clone(),
+        array: None,
+        then: Vec::new(),
+    };
+    let mut steps: Vec<ChainStep> = Vec::new();
+    for s in statuses.iter().filter(|s| !s.done) {
+        if let (Some(tasks), "fly") = (a.tasks, s.command.as_str()) {
+            let adopt = command(&["--adopt-step", &s.name]);
+            let array = (tasks, a.max_running);
+            steps.extend(flying_step_as_array(
+                s, array, root, program, adopt, &options,
+            )?);
+            continue;
+        }
+        let opts = if s.command == "train" {
+            &train
+        } else {
+            &options
+        };
+        steps.push(job(&s.name, command(&["--step", &s.name]), opts));
+    }
+    steps.push(job("report", command(&[]), &options));
+    Ok(steps)
+}
+
+/// Why a waited-for recipe did not finish: its first unfinished step and that step's log (an
+/// array step's task logs when its merge never ran).
+fn recipe_failure(
+    folder: &depthgen_slurm::chain::ChainFolder,
+    args: &super::recipe::RecipeArgs,
+) -> anyhow::Error {
+    let failed = match super::recipe::step_status(args) {
+        Ok(statuses) => statuses
+            .iter()
+            .find(|s| !s.done)
+            .map_or("report".to_string(), |s| s.name.clone()),
+        Err(e) => return e,
+    };
+    let logs = folder.root.join("logs");
+    let task_log = logs.join(format!("{failed}-tasks-0.out"));
+    let log = if task_log.exists() && !folder.log(&failed).exists() {
         format!(
             "its task logs {}",
-            folder
-                .root
-                .join("logs")
-                .join(format!("{failed}-tasks-I.out"))
-                .display()
+            logs.join(format!("{failed}-tasks-I.out")).display()
         )
     } else {
-        format!("its log {}", folder.log(failed).display())
+        format!("its log {}", folder.log(&failed).display())
     };
-    anyhow::bail!(
+    anyhow::anyhow!(
         "step {failed} did not finish (the steps after it were cancelled): see {log}; the same command resubmits from there"
     )
 }
@@ -291,8 +305,7 @@ fn run_recipe(a: &SlurmArgs) -> anyhow::Result<()> {
 /// finished (`recipe ... --adopt-step NAME`), so the recipe goes on as after a local run.
 fn flying_step_as_array(
     step: &super::recipe::StepStatus,
-    tasks: u32,
-    max_running: Option<u32>,
+    (tasks, max_running): (u32, Option<u32>),
     root: &std::path::Path,
     program: &std::path::Path,
     adopt: Vec<String>,

@@ -50,24 +50,27 @@ fn v3(x: f64, y: f64, z: f64) -> m::Vector3 {
     m::Vector3 { x, y, z }
 }
 
-impl SampleRecording {
-    /// Recording length, s.
-    pub fn duration_s(&self) -> f64 {
-        self.frames as f64 / self.fps
+/// The sample's MCAP writer: its channels and the running sequence number.
+struct SampleWriter<'p> {
+    w: mcap::Writer<BufWriter<std::fs::File>>,
+    channels: BTreeMap<&'static str, u16>,
+    sequence: u32,
+    path: &'p Path,
+}
+
+impl<'p> SampleWriter<'p> {
+    fn err(path: &Path, e: impl std::fmt::Display) -> DatasetError {
+        DatasetError::invalid(path, e.to_string())
     }
 
-    /// Writes the bag folder `dir` (`metadata.yaml` is not needed: one `.mcap`); its file.
-    pub fn write(&self, dir: &Path) -> Result<PathBuf, DatasetError> {
-        std::fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
-        let path = dir.join("recording_0.mcap");
-        let err = |e: mcap::McapError| DatasetError::invalid(&path, e.to_string());
-        let tmp = crate::fsio::temp_path(&path);
-        let file = crate::fsio::create_temp(&tmp).map_err(|e| DatasetError::io(&tmp, e))?;
+    /// The writer (ros2 profile, uncompressed chunks as rosbag2 writes by default) with the
+    /// sample's five channels and their ros2msg schemas.
+    fn create(file: BufWriter<std::fs::File>, path: &'p Path) -> Result<Self, DatasetError> {
         let mut w = mcap::WriteOptions::new()
             .profile("ros2")
             .compression(None)
-            .create(BufWriter::with_capacity(1 << 20, file))
-            .map_err(err)?;
+            .create(file)
+            .map_err(|e| Self::err(path, e))?;
         let schemas: BTreeMap<&str, String> = m::schemas().into_iter().collect();
         let mut channels = BTreeMap::new();
         for (topic, ty) in [
@@ -79,66 +82,86 @@ impl SampleRecording {
         ] {
             let schema = w
                 .add_schema(ty, "ros2msg", schemas[ty].as_bytes())
-                .map_err(err)?;
+                .map_err(|e| Self::err(path, e))?;
             let id = w
                 .add_channel(schema, topic, "cdr", &BTreeMap::new())
-                .map_err(err)?;
+                .map_err(|e| Self::err(path, e))?;
             channels.insert(topic, id);
         }
-        let mut sequence = 0u32;
-        let mut put = |w: &mut mcap::Writer<_>, topic: &str, ns: u64, data: Vec<u8>| {
-            let header = mcap::records::MessageHeader {
-                channel_id: channels[topic],
-                sequence,
-                log_time: ns,
-                publish_time: ns,
-            };
-            sequence += 1;
-            w.write_to_known_channel(&header, &data).map_err(err)
+        Ok(Self {
+            w,
+            channels,
+            sequence: 0,
+            path,
+        })
+    }
+
+    /// `msg` as CDR on `topic`, logged and published at `ns`.
+    fn put(
+        &mut self,
+        topic: &str,
+        ns: u64,
+        msg: &impl serde::Serialize,
+    ) -> Result<(), DatasetError> {
+        let data = m::to_cdr(msg).map_err(|e| Self::err(self.path, e))?;
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channels[topic],
+            sequence: self.sequence,
+            log_time: ns,
+            publish_time: ns,
         };
-        let cdr = |msg: Result<Vec<u8>, String>| msg.map_err(|e| DatasetError::invalid(&path, e));
+        self.sequence += 1;
+        self.w
+            .write_to_known_channel(&header, &data)
+            .map_err(|e| Self::err(self.path, e))
+    }
+
+    fn finish(mut self) -> Result<(), DatasetError> {
+        self.w.finish().map_err(|e| Self::err(self.path, e))?;
+        Ok(())
+    }
+}
+
+impl SampleRecording {
+    /// Recording length, s.
+    pub fn duration_s(&self) -> f64 {
+        self.frames as f64 / self.fps
+    }
+
+    /// Writes the bag folder `dir` (`metadata.yaml` is not needed: one `.mcap`); its file.
+    pub fn write(&self, dir: &Path) -> Result<PathBuf, DatasetError> {
+        std::fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
+        let path = dir.join("recording_0.mcap");
+        let tmp = crate::fsio::temp_path(&path);
+        let file = crate::fsio::create_temp(&tmp).map_err(|e| DatasetError::io(&tmp, e))?;
+        let mut out = SampleWriter::create(BufWriter::with_capacity(1 << 20, file), &path)?;
+        self.write_messages(&mut out)?;
+        out.finish()?;
+        std::fs::rename(&tmp, &path).map_err(|e| DatasetError::io(&path, e))?;
+        Ok(path)
+    }
+
+    /// The mount, then odometry at 100 Hz interleaved in time with the camera at `fps`.
+    fn write_messages(&self, out: &mut SampleWriter<'_>) -> Result<(), DatasetError> {
         let t0 = 1_700_000_000_000_000_000u64;
-        put(&mut w, TF_STATIC, t0, cdr(m::to_cdr(&self.mount(t0)))?)?;
+        out.put(TF_STATIC, t0, &self.mount(t0))?;
         let frame_ns = (1e9 / self.fps) as u64;
         let odom_ns = 10_000_000u64;
         let end = t0 + self.frames as u64 * frame_ns;
         let (mut next_frame, mut next_odom) = (t0, t0);
         while next_frame < end || next_odom <= end {
             if next_odom <= next_frame || next_frame >= end {
-                put(
-                    &mut w,
-                    ODOM,
-                    next_odom,
-                    cdr(m::to_cdr(&self.odometry(next_odom - t0, next_odom)))?,
-                )?;
+                out.put(ODOM, next_odom, &self.odometry(next_odom - t0, next_odom))?;
                 next_odom += odom_ns;
             } else {
                 let k = ((next_frame - t0) / frame_ns) as usize;
-                put(
-                    &mut w,
-                    INFO,
-                    next_frame,
-                    cdr(m::to_cdr(&self.camera_info(next_frame)))?,
-                )?;
-                put(
-                    &mut w,
-                    COLOR,
-                    next_frame,
-                    cdr(m::to_cdr(&self.color(k, next_frame)))?,
-                )?;
-                put(
-                    &mut w,
-                    DEPTH,
-                    next_frame,
-                    cdr(m::to_cdr(&self.depth(k, next_frame)))?,
-                )?;
+                out.put(INFO, next_frame, &self.camera_info(next_frame))?;
+                out.put(COLOR, next_frame, &self.color(k, next_frame))?;
+                out.put(DEPTH, next_frame, &self.depth(k, next_frame))?;
                 next_frame += frame_ns;
             }
         }
-        w.finish().map_err(err)?;
-        drop(w);
-        std::fs::rename(&tmp, &path).map_err(|e| DatasetError::io(&path, e))?;
-        Ok(path)
+        Ok(())
     }
 
     /// A D435's mount: camera_optical at 10 cm ahead of base_link, z forward, x right, y down.
