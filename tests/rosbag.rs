@@ -51,30 +51,41 @@ fn import_sensor_bag(dir: &Path, src: &Path, variant: [&str; 4]) -> std::path::P
     out
 }
 
-/// Bags as a drone records them, written by an independent writer and codecs (bgr8 or JPEG
-/// colour, 16UC1 or compressedDepth PNG depth with holes, nav_msgs or PX4 odometry, MCAP or
-/// sqlite3, rosbag2's zstd file compression): the import gives gen's own labels on every cell with enough depth, marks the
-/// holed cells unmeasured, and recovers the poses through PX4's NED / FRD frames.
-#[test]
-fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("d");
+/// A generated one-sequence dataset of `frames` frames in `dir/d`, converted to a rosbag2 bag
+/// (`extra`: convert's flags); the dataset and the bag folder.
+fn converted_flight(
+    dir: &Path,
+    frames: &str,
+    extra: &[&str],
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let data = dir.join("d");
     ok(&run(&tiny(
         data.to_str().unwrap(),
-        &["--sequences", "1", "--frames", "150"],
+        &["--sequences", "1", "--frames", frames],
     )));
-    let bags = dir.path().join("bags");
-    ok(&run(&[
+    let bags = dir.join("bags");
+    let mut convert = vec![
         "convert",
         data.to_str().unwrap(),
         "--to",
         "rosbag2",
         "--out",
         bags.to_str().unwrap(),
-        "--depth-encoding",
-        "32fc1",
-    ]));
-    let src = bags.join("seq-00000");
+    ];
+    convert.extend_from_slice(extra);
+    ok(&run(&convert));
+    (data, bags.join("seq-00000"))
+}
+
+/// Bags as a drone records them, written by an independent writer and codecs (bgr8 or JPEG
+/// colour, 16UC1 or compressedDepth PNG depth with holes, nav_msgs or PX4 odometry, MCAP or
+/// sqlite3, rosbag2's zstd file compression): the import gives gen's own labels on every cell
+/// with enough depth, marks the holed cells unmeasured, and recovers the poses through PX4's
+/// NED / FRD frames.
+#[test]
+fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, src) = converted_flight(dir.path(), "150", &["--depth-encoding", "32fc1"]);
     for variant in [
         ["mcap", "bgr8", "16uc1", "nav"],
         ["sqlite3", "jpeg", "png", "px4"],
@@ -155,21 +166,7 @@ fn recordings_written_by_rosbags_import_to_gens_labels_on_every_measured_cell() 
 #[test]
 fn a_cut_bag_is_refused_by_name_and_nothing_is_written() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("d");
-    ok(&run(&tiny(
-        data.to_str().unwrap(),
-        &["--sequences", "1", "--frames", "20"],
-    )));
-    let bags = dir.path().join("bags");
-    ok(&run(&[
-        "convert",
-        data.to_str().unwrap(),
-        "--to",
-        "rosbag2",
-        "--out",
-        bags.to_str().unwrap(),
-    ]));
-    let bag = bags.join("seq-00000");
+    let (_, bag) = converted_flight(dir.path(), "20", &[]);
     let file = bag.join("seq-00000_0.mcap");
     let bytes = std::fs::read(&file).unwrap();
     std::fs::write(&file, &bytes[..bytes.len() * 2 / 3]).unwrap();

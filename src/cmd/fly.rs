@@ -831,17 +831,7 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
 /// worlds), with the first mode of --compare / --perception; prints one JSON line per value and
 /// the best (most successes, then fewest collisions, then the smaller weight).
 fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()> {
-    let (key, values) = sweep
-        .split_once('=')
-        .context("--sweep: expected KEY=V1,V2,... e.g. qc=1,1e3,1e4")?;
-    let values: Vec<f64> = values
-        .split(',')
-        .map(|v| {
-            v.trim()
-                .parse::<f64>()
-                .map_err(|_| anyhow::anyhow!("--sweep {key}: '{v}' is not a number"))
-        })
-        .collect::<anyhow::Result<_>>()?;
+    let (key, values, configs) = sweep_configs(cfg, args, sweep)?;
     let mode = args
         .compare
         .as_ref()
@@ -855,49 +845,20 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
             u64::MAX - 1_000_000
         )
     })?;
-    // Every value is checked before the first flight.
-    let configs = values
-        .iter()
-        .map(|&v| {
-            let c = cfg.with_tuned(key, v).with_context(|| {
-                format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap or escape_angle)"
-                )
-            })?;
-            c.validate()
-                .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
-            Ok(c)
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    if key == "quantile" {
-        no_effect_without_a_model(args, "--sweep quantile=")?;
-    }
     let shard = super::shard::resolve_shard(args.shard, args.shards)?;
     let jobs = flight_jobs(args.worlds, 1, shard);
-    let mut best: Option<(usize, usize, f64)> = None;
-    let mut lines = String::new();
+    let mut tally = shards::SweepTally::default();
     let mut by_value = Vec::with_capacity(values.len());
     for (&v, c) in values.iter().zip(&configs) {
         let bar = progress(jobs.len() as u64, args.quiet);
-        let flights = fly_all(
-            c,
-            args,
-            (tuning_seed, &jobs),
-            std::slice::from_ref(&mode),
-            None,
-            &bar,
-        )?;
+        let modes = std::slice::from_ref(&mode);
+        let flights = fly_all(c, args, (tuning_seed, &jobs), modes, None, &bar)?;
         bar.finish_and_clear();
         let results: Vec<FlightResult> = flights.into_iter().map(|(r, _)| r).collect();
         if shard.is_none() {
             let refs: Vec<&FlightResult> = results.iter().collect();
-            let (line, succ, coll) = shards::sweep_line(key, v, tuning_seed, &mode.name(), &refs);
-            lines.push_str(&serde_json::to_string(&line)?);
-            lines.push('\n');
-            outln!("{}", serde_json::to_string(&line)?);
-            if best.is_none_or(|(bs, bc, _)| succ > bs || (succ == bs && coll < bc)) {
-                best = Some((succ, coll, v));
-            }
+            let line = tally.add((key, v), tuning_seed, &mode.name(), &refs)?;
+            outln!("{line}");
         }
         by_value.push(jobs.iter().map(|&(_, w)| w).zip(results).collect());
     }
@@ -917,14 +878,49 @@ fn run_sweep(cfg: &FlyConfig, args: &FlyArgs, sweep: &str) -> anyhow::Result<()>
         shards::write_sweep_shard(&args.out, &record)?;
         return Ok(());
     }
-    write_atomic(&args.out.join("sweep.jsonl"), lines.as_bytes())?;
-    if let Some((s, c, v)) = best {
-        outln!(
-            "{{\"best\":{{\"{key}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}",
-            args.worlds
-        );
+    write_atomic(&args.out.join("sweep.jsonl"), tally.lines.as_bytes())?;
+    let best = tally.best_line(key, args.worlds);
+    if !best.is_empty() {
+        outln!("{best}");
     }
     Ok(())
+}
+
+/// `--sweep KEY=V1,V2,...`: the key, its values and each value's config, every one checked
+/// before the first flight.
+fn sweep_configs<'s>(
+    cfg: &FlyConfig,
+    args: &FlyArgs,
+    sweep: &'s str,
+) -> anyhow::Result<(&'s str, Vec<f64>, Vec<FlyConfig>)> {
+    let (key, values) = sweep
+        .split_once('=')
+        .context("--sweep: expected KEY=V1,V2,... e.g. qc=1,1e3,1e4")?;
+    let values: Vec<f64> = values
+        .split(',')
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .map_err(|_| anyhow::anyhow!("--sweep {key}: '{v}' is not a number"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let configs = values
+        .iter()
+        .map(|&v| {
+            let c = cfg.with_tuned(key, v).with_context(|| {
+                format!(
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap or escape_angle)"
+                )
+            })?;
+            c.validate()
+                .map_err(|e| anyhow::anyhow!("--sweep {key}={v}: {e}"))?;
+            Ok(c)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if key == "quantile" {
+        no_effect_without_a_model(args, "--sweep quantile=")?;
+    }
+    Ok((key, values, configs))
 }
 
 /// `--reference-yaw world-x|mission|velocity`.

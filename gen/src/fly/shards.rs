@@ -359,6 +359,46 @@ pub fn sweep_line(
     (line, succ, coll)
 }
 
+/// A sweep's `sweep.jsonl` lines and its best value (most successes, then fewest collisions,
+/// the first on a tie), as values are added in order: one run and a merge of shards alike.
+#[derive(Debug, Default)]
+pub struct SweepTally {
+    pub lines: String,
+    best: Option<(usize, usize, f64)>,
+}
+
+impl SweepTally {
+    /// Adds `value`'s flights (world order); its line.
+    pub fn add(
+        &mut self,
+        (key, value): (&str, f64),
+        tuning_seed: u64,
+        mode: &str,
+        results: &[&FlightResult],
+    ) -> Result<String, GenError> {
+        let (line, succ, coll) = sweep_line(key, value, tuning_seed, mode, results);
+        let line = serde_json::to_string(&line).map_err(|e| GenError::Encode(e.to_string()))?;
+        self.lines.push_str(&line);
+        self.lines.push('\n');
+        if self
+            .best
+            .is_none_or(|(bs, bc, _)| succ > bs || (succ == bs && coll < bc))
+        {
+            self.best = Some((succ, coll, value));
+        }
+        Ok(line)
+    }
+
+    /// `{"best":{KEY:V,"success":S,"collision":C,"of":WORLDS}}`, empty before any value.
+    pub fn best_line(&self, key: &str, worlds: u32) -> String {
+        self.best.map_or_else(String::new, |(s, c, v)| {
+            format!(
+                "{{\"best\":{{\"{key}\":{v},\"success\":{s},\"collision\":{c},\"of\":{worlds}}}}}"
+            )
+        })
+    }
+}
+
 fn read_sweep_shards(inputs: &[PathBuf]) -> Result<Vec<SweepShard>, GenError> {
     let mut shards = Vec::new();
     for dir in inputs {
@@ -405,8 +445,7 @@ pub fn merge_sweep_shards(inputs: &[PathBuf], out: &Path) -> Result<(String, Str
             other.shard.index, other.shard.count
         )));
     }
-    let mut lines = String::new();
-    let mut best: Option<(usize, usize, f64)> = None;
+    let mut tally = SweepTally::default();
     for (k, &value) in first.values.iter().enumerate() {
         let mut flights: Vec<&(u32, FlightResult)> = shards
             .iter()
@@ -427,21 +466,15 @@ pub fn merge_sweep_shards(inputs: &[PathBuf], out: &Path) -> Result<(String, Str
             )));
         }
         let results: Vec<&FlightResult> = flights.iter().map(|(_, r)| r).collect();
-        let (line, succ, coll) =
-            sweep_line(&first.key, value, first.tuning_seed, &first.mode, &results);
-        lines.push_str(&serde_json::to_string(&line).map_err(|e| GenError::Encode(e.to_string()))?);
-        lines.push('\n');
-        if best.is_none_or(|(bs, bc, _)| succ > bs || (succ == bs && coll < bc)) {
-            best = Some((succ, coll, value));
-        }
+        tally.add(
+            (&first.key, value),
+            first.tuning_seed,
+            &first.mode,
+            &results,
+        )?;
     }
     std::fs::create_dir_all(out).map_err(|e| GenError::io(out, e))?;
-    write_atomic(&out.join("sweep.jsonl"), lines.as_bytes())?;
-    let best = best.map_or_else(String::new, |(s, c, v)| {
-        format!(
-            "{{\"best\":{{\"{}\":{v},\"success\":{s},\"collision\":{c},\"of\":{}}}}}",
-            first.key, first.worlds
-        )
-    });
-    Ok((lines, best))
+    write_atomic(&out.join("sweep.jsonl"), tally.lines.as_bytes())?;
+    let best = tally.best_line(&first.key, first.worlds);
+    Ok((tally.lines, best))
 }
