@@ -38,6 +38,12 @@ pub struct ClearanceCost {
     /// would push the drone forward, one ahead would brake it, which is c's job); r still counts
     /// wherever the patch lies.
     pub heading_gradient: bool,
+    /// Keep the along-heading part where it brakes (r rises as the drone moves forward: a patch
+    /// ahead), drop it where it would push the drone on (a patch just passed). Without it a
+    /// drone flying at a face has no gradient from r at all (the face's middle is straight
+    /// ahead, nothing to steer by) and only c, below 0.5 while TTC > 0, slows it.
+    #[serde(default)]
+    pub brake_gradient: bool,
 }
 
 impl Default for ClearanceCost {
@@ -51,6 +57,7 @@ impl Default for ClearanceCost {
             thickness_m: 0.3,
             vertical_gradient: false,
             heading_gradient: false,
+            brake_gradient: false,
         }
     }
 }
@@ -157,8 +164,9 @@ impl ClearanceCost {
                 out.dr_dp[i] -= w * ddist[i];
             }
         }
-        if !self.heading_gradient {
-            let along = out.dr_dp[0] * h[0] + out.dr_dp[1] * h[1];
+        let along = out.dr_dp[0] * h[0] + out.dr_dp[1] * h[1];
+        let brakes = self.brake_gradient && along > 0.0;
+        if !self.heading_gradient && !brakes {
             out.dr_dp[0] -= along * h[0];
             out.dr_dp[1] -= along * h[1];
         }
@@ -341,6 +349,46 @@ mod tests {
         let h = horizontal_heading(&q);
         let g = cost.residual(&gap, &[1.1, 0.1, 1.0], &q).dr_dp;
         assert!((g[0] * h[0] + g[1] * h[1]).abs() < 1e-12 && g[0].hypot(g[1]) > 0.0);
+    }
+
+    #[test]
+    fn the_brake_gradient_brakes_for_a_face_ahead_and_never_pushes_on() {
+        let cost = ClearanceCost {
+            brake_gradient: true,
+            ..half_metre()
+        };
+        // 0.3 m in front of a pole's face, head-on: r rises moving forward, so the full
+        // gradient is kept (sigmoid(4) along +x, as with the heading gradient on) and matches
+        // central differences.
+        let pole = [patch([3.0, 0.0, 1.0], 0.2, 1.0)];
+        let p = [2.7, 0.05, 1.0];
+        let ahead = cost.residual(&pole, &p, &LEVEL);
+        assert!(ahead.dr_dp[0] > 0.9 * sigmoid(4.0), "{:?}", ahead.dr_dp);
+        for i in 0..2 {
+            let e = 1e-6;
+            let (mut hi, mut lo) = (p, p);
+            hi[i] += e;
+            lo[i] -= e;
+            let fd = (cost.residual(&pole, &hi, &LEVEL).r - cost.residual(&pole, &lo, &LEVEL).r)
+                / (2.0 * e);
+            assert!(
+                (fd - ahead.dr_dp[i]).abs() < 1e-6,
+                "{i}: {fd} {:?}",
+                ahead.dr_dp
+            );
+        }
+        // 0.2 m past its back (thickness 0.3 m: the back at 3.3 m), beside the line: r falls
+        // moving forward, so the along-heading part is dropped (no push on) and only the
+        // sideways part is left.
+        let passed = cost.residual(&pole, &[3.5, 0.3, 1.0], &LEVEL);
+        assert!(
+            passed.r > 0.0 && passed.dr_dp[0] == 0.0,
+            "{:?}",
+            passed.dr_dp
+        );
+        assert!(passed.dr_dp[1] < 0.0, "{:?}", passed.dr_dp);
+        let plain = half_metre().residual(&pole, &[3.5, 0.3, 1.0], &LEVEL);
+        assert_eq!(passed.dr_dp, plain.dr_dp);
     }
 
     #[test]

@@ -146,6 +146,7 @@ impl Default for NmpcConfig {
             },
             clearance: ClearanceCost {
                 weight: TUNED_CLEARANCE_WEIGHT,
+                brake_gradient: true,
                 ..ClearanceCost::default()
             },
         }

@@ -367,7 +367,9 @@ impl FlyConfig {
     /// This config with one tunable setting set (`depthgen fly --sweep`): `qc` (Q_c), `corridor`
     /// and `depth` (the smoothing scales, m), `width` and `height` (the NMPC's corridor, m), `lead` (reference lead, s), `slack` (lateral slack,
     /// m), `quantile`, `ttc0` (the NMPC's TTC0 of eq. 4.4, s), `qv` (Q_v of the view term) and
-    /// `view_angle` (its half angle, deg); None for another key.
+    /// `view_angle` (its half angle, deg), the clearance term's `qd`, `clearance` (R, m),
+    /// `thickness` (m) and `brake` (0 / 1: its braking gradient), `qvel` (Q of the velocity,
+    /// every axis), the memories, the speed governor's and the escape's keys; None for another.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -378,6 +380,8 @@ impl FlyConfig {
             "qd" => c.nmpc.clearance.weight = value,
             "clearance" => c.nmpc.clearance.radius_m = value,
             "thickness" => c.nmpc.clearance.thickness_m = value,
+            "brake" => c.nmpc.clearance.brake_gradient = value != 0.0,
+            "qvel" => c.nmpc.q_velocity = [value; 3],
             "clearance_memory" => c.clearance_memory_s = value,
             "merge" => c.clearance_merge_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,
