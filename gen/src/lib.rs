@@ -15,6 +15,8 @@ pub mod fly;
 pub mod inspect;
 /// Joining shard manifests into one dataset.
 pub mod merge;
+/// Whether a world can be flown at all: a grid search at flight altitude.
+pub mod passage;
 /// The simulated plant: MuJoCo stepped in halves, rotors with their lag, contacts, camera.
 mod plant;
 /// Offscreen RGB + depth rendering of the drone camera.

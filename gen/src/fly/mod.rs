@@ -528,6 +528,43 @@ fn start_and_goal(cfg: &FlyConfig, world: &World) -> ([f64; 3], [f64; 3]) {
     ([x0, free_y(x0), z], [x1, free_y(x1), z])
 }
 
+/// How many of the flown worlds (each world seed once) any controller could pass: a path at
+/// the flight altitude from the start to the goal keeping the drone's radius from every
+/// surface ([`crate::passage::has_passage`]). `None` outside the forest family, where obstacles
+/// do not all span the altitude and the plane's search is no bound.
+pub fn passable_worlds(cfg: &FlyConfig, world_seeds: &[u64]) -> Option<PassableWorlds> {
+    if cfg.family != Family::Forest {
+        return None;
+    }
+    let mut seeds = world_seeds.to_vec();
+    seeds.sort_unstable();
+    seeds.dedup();
+    let passable = seeds
+        .iter()
+        .filter(|&&seed| {
+            let world = world_of_seed(cfg, seed);
+            let ends = start_and_goal(cfg, &world);
+            let found =
+                crate::passage::has_passage(&world, ends, drone::DRONE_RADIUS_M, cfg.goal_radius_m);
+            found == Some(true)
+        })
+        .count();
+    Some(PassableWorlds {
+        passable,
+        of: seeds.len(),
+        clearance_m: drone::DRONE_RADIUS_M,
+    })
+}
+
+/// The ceiling of a world set's success rate: `passable` of `of` worlds have a path keeping
+/// `clearance_m` from every surface.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PassableWorlds {
+    pub passable: usize,
+    pub of: usize,
+    pub clearance_m: f64,
+}
+
 /// Output files of one flight (None: nothing written).
 #[derive(Debug, Clone, Copy)]
 pub struct FlightOutputs<'a> {

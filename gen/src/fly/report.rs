@@ -8,7 +8,7 @@ use depthgen_datasets::fsio::write_atomic;
 use depthgen_deploy::collision::risk::GridRisk;
 use depthgen_plot as plot;
 
-use super::{FlightResult, FlightTiming, FlyConfig, Outcome, PerceptionMode};
+use super::{FlightResult, FlightTiming, FlyConfig, Outcome, PassableWorlds, PerceptionMode};
 use crate::GenError;
 
 /// Wilson score interval (95%) of k successes in n trials.
@@ -135,7 +135,12 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 /// `summary.md`: the settings in the title, one table row per mode.
-fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::Value]) -> String {
+fn summary_md(
+    cfg: &FlyConfig,
+    (seed, worlds): (u64, u32),
+    modes: &[serde_json::Value],
+    passable: Option<PassableWorlds>,
+) -> String {
     let mut s = summary_title(cfg, (seed, worlds));
     s.push_str("\n\n");
     s.push_str("| perception | success | collision | timeout | mean time s | mean speed m/s | mean min clearance m | max c | grid short of exact |\n|---|---|---|---|---|---|---|---|---|\n");
@@ -143,6 +148,12 @@ fn summary_md(cfg: &FlyConfig, (seed, worlds): (u64, u32), modes: &[serde_json::
         s.push_str(&summary_row(m));
     }
     s.push_str(&learned_grid_md(modes));
+    if let Some(p) = passable {
+        s.push_str(&format!(
+            "\nPassable: {} of {} worlds have a path at flight altitude keeping {} m (the drone's radius) from every surface: the ceiling of any controller's success.\n",
+            p.passable, p.of, p.clearance_m
+        ));
+    }
     s.push_str("\nRates: count (rate, 95% Wilson interval). Clearance: body centre to the nearest surface (contact below ~0.3 m). Grid short of exact: camera frames where the oracle grid's corridor distance was more than 5 cm below the exact one.\n");
     s
 }
@@ -358,9 +369,12 @@ pub fn write_report(
     flights: &[(FlightResult, FlightTiming)],
 ) -> Result<Report, GenError> {
     let summaries = mode_summaries(modes, flights);
+    let world_seeds: Vec<u64> = flights.iter().map(|(r, _)| r.world_seed).collect();
+    let passable = super::passable_worlds(cfg, &world_seeds);
     let summary = serde_json::json!({
         "seed": seed,
         "worlds": worlds,
+        "passable": passable,
         "config": cfg,
         "versions": { "depthgen": env!("CARGO_PKG_VERSION"), "mujoco": crate::dataset::MUJOCO_VERSION },
         "modes": summaries,
@@ -369,7 +383,7 @@ pub fn write_report(
         &out.join("summary.json"),
         json_text(&summary, true)?.as_bytes(),
     )?;
-    let md = summary_md(cfg, (seed, worlds), &summaries);
+    let md = summary_md(cfg, (seed, worlds), &summaries, passable);
     write_atomic(&out.join("summary.md"), md.as_bytes())?;
     save_rates_chart(&out.join("summary.png"), &summaries, worlds)?;
     let mut lines = String::new();
