@@ -2390,6 +2390,10 @@ fn fly_curve_flies_every_point_and_charts_it() {
         .unwrap();
         assert_eq!(summary["config"]["forest"]["spacing_m"], v);
         assert_eq!(&summary["modes"], &p["modes"]);
+        // Each point's ceiling: its forest worlds searched once, whatever the modes.
+        assert_eq!(p["passable"]["of"], 2);
+        assert!(p["passable"]["passable"].as_u64().unwrap() <= 2);
+        assert_eq!(&summary["passable"], &p["passable"]);
     }
     let png = std::fs::read(out.join("curve.png")).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
@@ -2397,6 +2401,11 @@ fn fly_curve_flies_every_point_and_charts_it() {
         std::fs::read_to_string(out.join("curve.md"))
             .unwrap()
             .contains("| 2.5 | oracle |")
+    );
+    assert!(
+        std::fs::read_to_string(out.join("curve.md"))
+            .unwrap()
+            .contains("| 2.5 | passable (any controller's ceiling) |")
     );
     // A rerun reuses both points: same bytes.
     let before = std::fs::read(out.join("curve.json")).unwrap();

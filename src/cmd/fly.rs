@@ -815,10 +815,7 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
                 summary.display()
             );
         }
-        points.push(report::CurvePoint {
-            value: *value,
-            modes: found,
-        });
+        points.push(report::CurvePoint::from_summary(*value, &s));
     }
     let md = report::write_curve(&args.out, (key, unit), (args.seed, args.worlds), &points)?;
     if !args.quiet {

@@ -41,7 +41,9 @@ pub struct ClearanceCost {
     /// Keep the along-heading part where it brakes (r rises as the drone moves forward: a patch
     /// ahead), drop it where it would push the drone on (a patch just passed). Without it a
     /// drone flying at a face has no gradient from r at all (the face's middle is straight
-    /// ahead, nothing to steer by) and only c, below 0.5 while TTC > 0, slows it.
+    /// ahead, nothing to steer by) and only c, below 0.5 while TTC > 0, slows it. Off by
+    /// default: with it a drone brought to a stop square in front of a face stays there (nothing
+    /// steers it round; docs/tuning-notes.md).
     #[serde(default)]
     pub brake_gradient: bool,
 }

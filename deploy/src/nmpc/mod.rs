@@ -146,7 +146,6 @@ impl Default for NmpcConfig {
             },
             clearance: ClearanceCost {
                 weight: TUNED_CLEARANCE_WEIGHT,
-                brake_gradient: true,
                 ..ClearanceCost::default()
             },
         }

@@ -206,6 +206,9 @@ fn summary_title(cfg: &FlyConfig, (seed, worlds): (u64, u32)) -> String {
         if cfg.clearance_merge_m > 0.0 && cfg.clearance_memory_s > 0.0 {
             s.push_str(&format!(", merged per {} m", cfg.clearance_merge_m));
         }
+        if clearance.brake_gradient && !clearance.heading_gradient {
+            s.push_str(", braking");
+        }
         s.push(')');
     }
     let escape = &cfg.escape;
@@ -536,11 +539,24 @@ mod tests {
     }
 }
 
-/// One point of a curve: the swept setting's value and each mode's summary there.
+/// One point of a curve: the swept setting's value, each mode's summary there and how many of
+/// its worlds can be passed at all.
 #[derive(Debug, Clone)]
 pub struct CurvePoint {
     pub value: f64,
     pub modes: Vec<serde_json::Value>,
+    pub passable: Option<PassableWorlds>,
+}
+
+impl CurvePoint {
+    /// The point of `value` from its folder's `summary.json` (as [`write_report`] writes it).
+    pub fn from_summary(value: f64, summary: &serde_json::Value) -> Self {
+        Self {
+            value,
+            modes: summary["modes"].as_array().cloned().unwrap_or_default(),
+            passable: serde_json::from_value(summary["passable"].clone()).ok(),
+        }
+    }
 }
 
 const CURVE_COLOURS: [plot::Rgb; 6] = [
@@ -566,7 +582,7 @@ pub fn write_curve(
         "unit": unit,
         "seed": seed,
         "worlds": worlds,
-        "points": points.iter().map(|p| serde_json::json!({"value": p.value, "modes": p.modes})).collect::<Vec<_>>(),
+        "points": points.iter().map(|p| serde_json::json!({"value": p.value, "passable": p.passable, "modes": p.modes})).collect::<Vec<_>>(),
     });
     let text = serde_json::to_string_pretty(&json).map_err(|e| GenError::Plan(e.to_string()))?;
     write_atomic(&out.join("curve.json"), text.as_bytes())?;
@@ -600,6 +616,12 @@ fn curve_markdown(
         "# depthgen fly --curve {key}: {worlds} worlds per point, seed {seed}\n\n| {key} ({unit}) | perception | success | collision | timeout |\n|---|---|---|---|---|\n"
     );
     for p in points {
+        if let Some(w) = p.passable {
+            md.push_str(&format!(
+                "| {} | passable (any controller's ceiling) | {} of {} | | |\n",
+                p.value, w.passable, w.of
+            ));
+        }
         for s in &p.modes {
             md.push_str(&format!(
                 "| {} | {} | {} | {} | {} |\n",
@@ -662,6 +684,20 @@ fn save_curve_chart(
             String::new(),
             colour,
             at(&|r| r["wilson95"][1].as_f64()),
+        ));
+    }
+    let passable: Vec<(f64, f64)> = points
+        .iter()
+        .filter_map(|p| {
+            p.passable
+                .map(|w| (p.value, w.passable as f64 / w.of.max(1) as f64))
+        })
+        .collect();
+    if !passable.is_empty() {
+        series.push(plot::Series::dashed(
+            "passable worlds",
+            plot::GREY,
+            passable,
         ));
     }
     let chart = plot::LineChart::new(

@@ -289,8 +289,7 @@ pub fn merge_curve_shards(inputs: &[PathBuf], out: &Path) -> Result<String, GenE
         let bytes = std::fs::read(&path).map_err(|e| GenError::io(&path, e))?;
         let summary: serde_json::Value = serde_json::from_slice(&bytes)
             .map_err(|e| GenError::Plan(format!("{}: {e}", path.display())))?;
-        let modes = summary["modes"].as_array().cloned().unwrap_or_default();
-        points.push(report::CurvePoint { value, modes });
+        points.push(report::CurvePoint::from_summary(value, &summary));
     }
     report::write_curve(
         out,
