@@ -569,6 +569,12 @@ impl Controller {
         &self.cfg
     }
 
+    /// The reference the last control step tracked, one state per NMPC node (position,
+    /// velocity and attitude set; the rest zero).
+    pub fn reference_nodes(&self) -> &[State] {
+        &self.x_ref
+    }
+
     /// The solver (predictions, obstacles, collision probabilities of the last step).
     pub fn nmpc(&self) -> &Nmpc {
         &self.nmpc

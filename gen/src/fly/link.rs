@@ -247,12 +247,17 @@ impl ControlLink {
         !matches!(self, ControlLink::Px4 { .. })
     }
 
-    /// The solver, where it runs in this process (its plan goes into the flight's MCAP).
-    pub(super) fn nmpc(&self) -> Option<&Nmpc> {
+    /// The controller, where it runs in this process.
+    pub(super) fn controller(&self) -> Option<&Controller> {
         match self {
-            ControlLink::Local(c) => Some(c.nmpc()),
+            ControlLink::Local(c) => Some(c.as_ref()),
             ControlLink::Remote { .. } | ControlLink::Px4 { .. } => None,
         }
+    }
+
+    /// The solver, where it runs in this process (its plan goes into the flight's MCAP).
+    pub(super) fn nmpc(&self) -> Option<&Nmpc> {
+        self.controller().map(Controller::nmpc)
     }
 }
 

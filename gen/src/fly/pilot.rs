@@ -10,6 +10,7 @@ use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::runtime::escape::{Escape, EscapeConfig};
 use depthgen_deploy::runtime::protocol::{CommandMsg, MissionMsg, StateMsg};
+use depthgen_deploy::runtime::speed::{SpeedGovernor, SpeedGovernorConfig};
 use depthgen_deploy::runtime::{
     ControllerConfig, ReferenceGovernor, ReferenceYaw, lateral_slack_offset, line_reference,
 };
@@ -37,6 +38,11 @@ pub(super) struct Pilot {
     /// The controller's escape direction, replayed on the frames it is delivered.
     escape: Escape,
     escape_cfg: EscapeConfig,
+    /// The controller's speed governor, replayed on the same frames and states, and the rate
+    /// it gave the last control step.
+    speed: SpeedGovernor,
+    speed_cfg: SpeedGovernorConfig,
+    speed_rate: f64,
     /// The collision model and camera the controller makes a grid's patches with.
     model: CollisionModel,
     camera: PinholeCamera,
@@ -106,6 +112,9 @@ impl Pilot {
             governor_lead_s: cfg.reference_lead_s,
             escape: Escape::default(),
             escape_cfg: cfg.escape,
+            speed: SpeedGovernor::default(),
+            speed_cfg: cfg.speed_governor,
+            speed_rate: 1.0,
             model,
             camera,
             reference_yaw: cfg.reference_yaw,
@@ -120,9 +129,10 @@ impl Pilot {
         })
     }
 
-    /// Delivers a frame's obstacles to the controller, and replays its escape decision.
+    /// Delivers a frame's obstacles to the controller, and replays its escape decision and its
+    /// speed governor's target.
     pub(super) fn deliver(&mut self, d: Delivery) -> Result<(), GenError> {
-        if self.escape_cfg.is_on() {
+        if self.escape_cfg.is_on() || !self.speed_cfg.is_off() {
             let pose = (d.camera_in_world, d.world_from_camera);
             let grid_world;
             let patches = match &d.obstacles {
@@ -134,14 +144,18 @@ impl Pilot {
                 }
                 FrameObstacles::Patches(p) => p,
             };
-            self.escape.on_frame(
-                &self.escape_cfg,
-                &self.model,
-                patches,
-                pose,
-                &self.mission,
-                self.lateral_slack_m,
-            );
+            if self.escape_cfg.is_on() {
+                self.escape.on_frame(
+                    &self.escape_cfg,
+                    &self.model,
+                    patches,
+                    pose,
+                    &self.mission,
+                    self.lateral_slack_m,
+                );
+            }
+            self.speed
+                .on_frame(&self.speed_cfg, patches, d.camera_in_world, &self.mission);
         }
         self.link.deliver(d)
     }
@@ -174,7 +188,10 @@ impl Pilot {
         let cmd = self.link.state(time_ns, &measured)?;
         self.timing.solve_us.push(f64::from(cmd.solve_us));
         self.timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
-        let mission_t = self.governor.advance(&self.mission, 0, time_ns, measured.p);
+        self.speed_rate = self.speed.scale_at(&self.speed_cfg, time_ns);
+        let mission_t =
+            self.governor
+                .advance_at_rate(&self.mission, 0, time_ns, measured.p, self.speed_rate);
         let shift = lateral_slack_offset(&self.mission, measured.p, self.lateral_slack_m);
         let reference = self.reference_at(measured.p, mission_t, shift, 0.0);
         self.reference = reference;
@@ -244,9 +261,13 @@ impl Pilot {
         t: f64,
     ) -> ([f64; 3], [f64; 3]) {
         let speed_lead = (self.mission.speed_mps, self.governor_lead_s);
+        let rate = self.speed_rate;
         self.escape.reference(p, speed_lead, t, || {
-            let (rp, rv) = line_reference(&self.mission, mission_t + t);
-            (std::array::from_fn(|i| rp[i] + shift[i]), rv)
+            let (rp, rv) = line_reference(&self.mission, mission_t + t * rate);
+            (
+                std::array::from_fn(|i| rp[i] + shift[i]),
+                rv.map(|v| v * rate),
+            )
         })
     }
 
@@ -267,4 +288,72 @@ impl Pilot {
 /// The heading of a level attitude quaternion (w, x, y, z) about world z, rad.
 pub(super) fn yaw_of(q: [f64; 4]) -> f64 {
     2.0 * q[3].atan2(q[0])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fly::FlyConfig;
+    use crate::fly::link::{Delivery, FrameObstacles};
+
+    /// The pictures' and the MCAP's reference is the one the controller tracks, also while the
+    /// speed governor slows a 4 m/s mission for a wall of obstacles 2 m ahead.
+    #[test]
+    fn the_replayed_reference_is_the_controllers_under_the_speed_governor() {
+        let cfg = FlyConfig {
+            speed_mps: 4.0,
+            ..FlyConfig::default()
+        };
+        let camera =
+            PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg);
+        let (start, goal) = ([1.5, 5.0, 1.5], [25.0, 5.0, 1.5]);
+        let mut pilot = Pilot::new(
+            &cfg,
+            NmpcConfig::default(),
+            camera,
+            (start, goal),
+            (0, 0),
+            &ControllerChoice::InProcess,
+        )
+        .unwrap();
+        // Camera at the start looking along world x (optical: x right = world -y, y down =
+        // world -z, z forward = world x).
+        let world_from_camera = [0.5, -0.5, 0.5, -0.5];
+        pilot
+            .deliver(Delivery {
+                due_step: 0,
+                frame_ns: 0,
+                camera_in_world: start,
+                world_from_camera,
+                obstacles: FrameObstacles::Grid(vec![2.0; 28]),
+            })
+            .unwrap();
+        let mut log = FlightLog::new(start);
+        let state = BodyState {
+            p: nalgebra::Vector3::from(start),
+            v: nalgebra::Vector3::zeros(),
+            world_from_body: nalgebra::UnitQuaternion::identity(),
+            w: nalgebra::Vector3::zeros(),
+        };
+        let mut slowed = false;
+        for k in 1..=150u64 {
+            let time_ns = k * 10_000_000;
+            pilot.control((k, time_ns), &state, &mut log, None).unwrap();
+            let ours = pilot.reference();
+            let controller = pilot.link.controller().unwrap();
+            let node = &controller.reference_nodes()[0];
+            for i in 0..3 {
+                assert!(
+                    (ours.0[i] - node[i]).abs() < 1e-9,
+                    "step {k}: {ours:?} vs {node}"
+                );
+                assert!(
+                    (ours.1[i] - node[3 + i]).abs() < 1e-9,
+                    "step {k}: {ours:?} vs {node}"
+                );
+            }
+            slowed |= pilot.speed_rate < 0.99;
+        }
+        assert!(slowed, "the governor never acted");
+    }
 }
