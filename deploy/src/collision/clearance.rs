@@ -219,6 +219,21 @@ mod tests {
     use crate::collision::test_poses::{LEVEL, yawed};
 
     /// R = 0.5 m, the radius the hand values below are derived with.
+    /// dr / dp_i by central differences (step 1e-6 m).
+    fn central_difference(
+        cost: &ClearanceCost,
+        boxes: &[ClearanceBox],
+        p: [f64; 3],
+        q: &[f64; 4],
+        i: usize,
+    ) -> f64 {
+        let e = 1e-6;
+        let (mut hi, mut lo) = (p, p);
+        hi[i] += e;
+        lo[i] -= e;
+        (cost.residual(boxes, &hi, q).r - cost.residual(boxes, &lo, q).r) / (2.0 * e)
+    }
+
     fn half_metre() -> ClearanceCost {
         ClearanceCost {
             radius_m: 0.5,
@@ -295,13 +310,7 @@ mod tests {
             let g = cost.residual(&patches, &p, &q);
             assert!(g.r > 1e-3, "not near any patch at {p:?}: {}", g.r);
             for i in 0..3 {
-                let e = 1e-6;
-                let mut hi = p;
-                let mut lo = p;
-                hi[i] += e;
-                lo[i] -= e;
-                let fd = (cost.residual(&patches, &hi, &q).r - cost.residual(&patches, &lo, &q).r)
-                    / (2.0 * e);
+                let fd = central_difference(&cost, &patches, p, &q, i);
                 assert!(
                     (fd - g.dr_dp[i]).abs() < 1e-6,
                     "{p:?} {i}: {fd} vs {}",
@@ -367,12 +376,7 @@ mod tests {
         let ahead = cost.residual(&pole, &p, &LEVEL);
         assert!(ahead.dr_dp[0] > 0.9 * sigmoid(4.0), "{:?}", ahead.dr_dp);
         for i in 0..2 {
-            let e = 1e-6;
-            let (mut hi, mut lo) = (p, p);
-            hi[i] += e;
-            lo[i] -= e;
-            let fd = (cost.residual(&pole, &hi, &LEVEL).r - cost.residual(&pole, &lo, &LEVEL).r)
-                / (2.0 * e);
+            let fd = central_difference(&cost, &pole, p, &LEVEL, i);
             assert!(
                 (fd - ahead.dr_dp[i]).abs() < 1e-6,
                 "{i}: {fd} {:?}",
