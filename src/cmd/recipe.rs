@@ -130,6 +130,9 @@ pub struct TrainStep {
     pub epochs: u32,
     #[serde(default)]
     pub max_train_samples: Option<u32>,
+    /// The share of each subset drawn from near windows (`train --near-share`; optional).
+    #[serde(default)]
+    pub near_share: Option<f64>,
     pub batch: u32,
     pub loss: String,
     pub lr: f64,
@@ -251,6 +254,11 @@ impl Recipe {
             "a [features] section for encoder = \"cached\"",
         )?;
         check((1..=1000).contains(&t.epochs), "train.epochs", "1..=1000")?;
+        check(
+            t.near_share.is_none_or(|f| (0.0..=1.0).contains(&f)),
+            "train.near_share",
+            "0..=1",
+        )?;
         check((0..=100).contains(&r.count), "rounds.count", "0..=100")?;
         check(
             (1..=10_000).contains(&r.worlds),
@@ -524,6 +532,9 @@ fn train_step(
     ]);
     if let Some(n) = t.max_train_samples {
         argv.extend(["--max-train-samples".into(), n.to_string()]);
+    }
+    if let Some(share) = t.near_share {
+        argv.extend(["--near-share".into(), share.to_string()]);
     }
     if let Some(init) = init {
         argv.extend(["--init".into(), s(init)]);
@@ -1175,5 +1186,27 @@ mod tests {
         recipe.rounds.final_max_train_samples = Some(0);
         let err = recipe.validate().unwrap_err().to_string();
         assert!(err.contains("rounds.final_max_train_samples"), "{err}");
+    }
+
+    #[test]
+    fn the_near_share_reaches_every_training_step_and_is_range_checked() {
+        let mut recipe = recipe_with(None, None);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        assert!(
+            steps
+                .iter()
+                .all(|s| !s.argv.contains(&"--near-share".to_string()))
+        );
+        recipe.train.near_share = Some(0.3);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        let shares: Vec<&str> = steps
+            .iter()
+            .filter(|s| s.argv[0] == "train")
+            .map(|s| value(&s.argv, "--near-share"))
+            .collect();
+        assert_eq!(shares, ["0.3", "0.3", "0.3"]);
+        recipe.train.near_share = Some(1.5);
+        let err = recipe.validate().unwrap_err().to_string();
+        assert!(err.contains("train.near_share"), "{err}");
     }
 }

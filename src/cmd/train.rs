@@ -88,6 +88,13 @@ pub struct TrainFlags {
     /// Train on a fixed, seeded subset of this many windows per epoch.
     #[arg(long)]
     max_train_samples: Option<usize>,
+    /// The share of that subset drawn from near windows (corridor distance under --near-m):
+    /// training weighted toward the obstacles a missed cell crashes into.
+    #[arg(long, value_name = "SHARE")]
+    near_share: Option<f64>,
+    /// The corridor distance under which a window is near (--near-share), m.
+    #[arg(long, default_value_t = depthgen_train::trainer::DEFAULT_NEAR_M, value_name = "M")]
+    near_m: f64,
     /// `cpu` (burn Flex), or `gpu` / `cuda` (the first GPU through burn's wgpu backend, Vulkan on
     /// NVIDIA; a binary built with `--features wgpu`).
     #[arg(long = "device", default_value = "cpu", value_name = "DEVICE", value_parser = clap::builder::PossibleValuesParser::new(["cpu", "gpu", "cuda"]).try_map(|s: String| parse_gpu(&s)), action = clap::ArgAction::Set)]
@@ -150,6 +157,8 @@ impl TrainFlags {
             epochs: self.epochs,
             seed: self.seed,
             max_train_samples: self.max_train_samples,
+            near_share: self.near_share,
+            near_m: self.near_m,
         }
     }
 }

@@ -89,6 +89,22 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Use at most this many training samples per epoch (a fixed, seeded subset); None: all.
     pub max_train_samples: Option<usize>,
+    /// The share of that subset drawn from windows whose target frame's corridor distance is
+    /// under `near_m` (as many as there are); None: a uniform draw. The recipe's own flights
+    /// hold few near frames (4-7% under 1 m against the generator's 29%), and the near
+    /// obstacle is the one a missed cell crashes into.
+    #[serde(default)]
+    pub near_share: Option<f64>,
+    /// The corridor distance under which a window counts as near, m.
+    #[serde(default = "default_near_m")]
+    pub near_m: f64,
+}
+
+/// The default `near_m`: the "within 1 m" band of missed cells.
+pub const DEFAULT_NEAR_M: f64 = 1.0;
+
+fn default_near_m() -> f64 {
+    DEFAULT_NEAR_M
 }
 
 impl Default for TrainConfig {
@@ -111,6 +127,8 @@ impl Default for TrainConfig {
             epochs: 10,
             seed: 0,
             max_train_samples: None,
+            near_share: None,
+            near_m: DEFAULT_NEAR_M,
         }
     }
 }
@@ -253,6 +271,17 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     }
     if cfg.max_train_samples == Some(0) {
         return bad("--max-train-samples must be at least 1 (leave it out to use every window)");
+    }
+    if let Some(share) = cfg.near_share {
+        if !(0.0..=1.0).contains(&share) {
+            return bad("--near-share must be in 0..=1");
+        }
+        if cfg.max_train_samples.is_none() {
+            return bad("--near-share needs --max-train-samples (the subset it shapes)");
+        }
+    }
+    if !(cfg.near_m > 0.0 && cfg.near_m <= 100.0) {
+        return bad("--near-m must be in (0, 100] m");
     }
     if !(cfg.adamw.weight_decay >= 0.0 && cfg.adamw.weight_decay.is_finite()) {
         return bad("--weight-decay must be a finite number >= 0");
@@ -861,10 +890,37 @@ fn training_samples(cfg: &TrainConfig, data: &TrainData) -> Result<Vec<Sample>, 
         let mut rng =
             rand_chacha::ChaCha8Rng::seed_from_u64(depthgen_datasets::mix_seed(cfg.seed, 0x5a3b));
         train_samples.shuffle(&mut rng);
-        train_samples.truncate(max);
+        train_samples = match cfg.near_share {
+            Some(share) => near_first_subset(train_samples, max, share, |s| {
+                data.sequences[s.sequence]
+                    .d_m
+                    .get(s.frame)
+                    .is_some_and(|&d| d < cfg.near_m as f32)
+            }),
+            None => train_samples.into_iter().take(max).collect(),
+        };
         train_samples.sort_by_key(|s| (s.sequence, s.frame));
     }
     Ok(train_samples)
+}
+
+/// `max` of the shuffled `samples`: round(`share` x `max`) of those `is_near` (all of them when
+/// fewer), the rest from the others (topped up with near ones when those run short), each part
+/// in the shuffled order.
+fn near_first_subset(
+    samples: Vec<Sample>,
+    max: usize,
+    share: f64,
+    is_near: impl Fn(&Sample) -> bool,
+) -> Vec<Sample> {
+    let (near, far): (Vec<Sample>, Vec<Sample>) = samples.into_iter().partition(|s| is_near(s));
+    let near_wanted = ((share * max as f64).round() as usize).min(near.len());
+    let far_taken = (max - near_wanted).min(far.len());
+    let near_taken = (max - far_taken).min(near.len());
+    near.into_iter()
+        .take(near_taken)
+        .chain(far.into_iter().take(far_taken))
+        .collect()
 }
 
 /// The fresh state (`model`, a new optimiser, epoch 0), or with `resume` the run's checkpoint,
@@ -1149,4 +1205,55 @@ pub fn evaluate(
     }
     let ev = evaluate_samples(model, data, &samples, cfg, &li, &baseline, &device);
     Ok((samples, ev))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Samples 0..n of one sequence; frame f is near when f % 10 < near_per_ten.
+    fn subset(n: usize, near_per_ten: usize, max: usize, share: f64) -> (usize, Vec<Sample>) {
+        let samples: Vec<Sample> = (0..n).map(|frame| Sample { sequence: 0, frame }).collect();
+        let is_near = |s: &Sample| s.frame % 10 < near_per_ten;
+        let picked = near_first_subset(samples, max, share, is_near);
+        (picked.iter().filter(|s| is_near(s)).count(), picked)
+    }
+
+    fn distinct(picked: &[Sample]) -> bool {
+        let frames: std::collections::BTreeSet<usize> = picked.iter().map(|s| s.frame).collect();
+        frames.len() == picked.len()
+    }
+
+    #[test]
+    fn the_near_share_sets_how_many_near_windows_the_subset_holds() {
+        // 1000 windows, 10% near: a uniform draw of 200 would hold ~20 near ones.
+        let (near, picked) = subset(1000, 1, 200, 0.3);
+        assert_eq!((picked.len(), near), (200, 60));
+        assert!(distinct(&picked));
+        // Fewer near windows than the share asks: all of them, the rest far.
+        let (near, picked) = subset(1000, 1, 500, 0.5);
+        assert_eq!((picked.len(), near), (500, 100));
+        // Too few far windows: topped up with near ones, still max in all and no repeats.
+        let (near, picked) = subset(100, 9, 50, 0.0);
+        assert_eq!((picked.len(), near), (50, 40));
+        assert!(distinct(&picked));
+        // Share 1: near only while they last.
+        let (near, picked) = subset(1000, 5, 300, 1.0);
+        assert_eq!((picked.len(), near), (300, 300));
+    }
+
+    #[test]
+    fn a_near_share_without_a_subset_or_out_of_range_is_refused_by_name() {
+        let with = |share: Option<f64>, max: Option<usize>, near_m: f64| TrainConfig {
+            near_share: share,
+            max_train_samples: max,
+            near_m,
+            ..TrainConfig::default()
+        };
+        let message = |cfg: &TrainConfig| validate(cfg).err().map(|e| e.to_string());
+        assert!(validate(&with(Some(0.3), Some(100), 1.0)).is_ok());
+        assert!(message(&with(Some(0.3), None, 1.0)).is_some_and(|m| m.contains("--near-share")));
+        assert!(message(&with(Some(1.5), Some(100), 1.0)).is_some_and(|m| m.contains("0..=1")));
+        assert!(message(&with(None, None, 0.0)).is_some_and(|m| m.contains("--near-m")));
+    }
 }

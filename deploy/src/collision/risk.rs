@@ -122,23 +122,45 @@ pub struct BandRate {
     pub rate: f64,
 }
 
+/// View-fill classes of a near miss: the share of a frame's cells truly nearer than
+/// [`BANDS_M`]'s first band, (lo, hi]; for the 4 x 7 grid 1-2, 3-7, 8-14 and 15-28 cells.
+pub const FILL_SHARES: [(f64, f64); 4] = [(0.0, 0.1), (0.1, 0.25), (0.25, 0.5), (0.5, 1.0)];
+
+/// The view-fill class of a grid whose `near` of `cells` cells are near (`None` without any).
+fn fill_class(near: usize, cells: usize) -> Option<usize> {
+    let share = near as f64 / cells.max(1) as f64;
+    FILL_SHARES
+        .iter()
+        .position(|&(lo, hi)| share > lo && share <= hi + 1e-12)
+}
+
 /// Missed obstacles (banded by true depth) and phantoms (banded by predicted depth) over the
-/// corridor cells of a set of predicted grids.
+/// corridor cells of a set of predicted grids, and the near misses by how much of the view the
+/// near obstacle fills (a thin pole or a face filling the frame).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct GridRisk {
     pub missed: BandCounts,
     pub phantom: BandCounts,
+    /// Corridor cells truly in the first band and their misses, by [`FILL_SHARES`] class.
+    #[serde(default)]
+    pub near_missed_by_fill: BandCounts,
 }
 
 impl GridRisk {
     /// Counts the `corridor` cells of one predicted grid against its true grid (m).
     pub fn add(&mut self, predicted: &[f32], truth: &[f32], corridor: &[usize]) {
+        let is_near = |t: f32| band_of(t) == Some(0);
+        let fill = fill_class(truth.iter().filter(|&&t| is_near(t)).count(), truth.len());
         for &i in corridor {
             let (Some(&p), Some(&t)) = (predicted.get(i), truth.get(i)) else {
                 continue;
             };
             self.missed.add(t, is_missed(p, t));
             self.phantom.add(p, is_phantom(p, t));
+            if let (true, Some(class)) = (is_near(t), fill) {
+                self.near_missed_by_fill.cells[class] += 1;
+                self.near_missed_by_fill.events[class] += u64::from(is_missed(p, t));
+            }
         }
     }
 
@@ -146,6 +168,7 @@ impl GridRisk {
     pub fn merge(&mut self, other: &Self) {
         self.missed.merge(&other.missed);
         self.phantom.merge(&other.phantom);
+        self.near_missed_by_fill.merge(&other.near_missed_by_fill);
     }
 
     /// The summary entry: overall and per-band rates of both errors.
@@ -156,8 +179,33 @@ impl GridRisk {
             phantom_rate: self.phantom.rate(),
             missed_by_true_depth: self.missed.bands(),
             phantom_by_predicted_depth: self.phantom.bands(),
+            near_missed_by_view_fill: FILL_SHARES
+                .iter()
+                .enumerate()
+                .map(|(k, &(lo, hi))| FillRate {
+                    near_share_above: lo,
+                    near_share_to: hi,
+                    cells: self.near_missed_by_fill.cells[k],
+                    events: self.near_missed_by_fill.events[k],
+                    rate: ratio(
+                        self.near_missed_by_fill.events[k],
+                        self.near_missed_by_fill.cells[k],
+                    ),
+                })
+                .collect(),
         }
     }
+}
+
+/// One view-fill class's near misses: corridor cells truly under 1 m in frames where more
+/// than `near_share_above` and at most `near_share_to` of all cells are under 1 m.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FillRate {
+    pub near_share_above: f64,
+    pub near_share_to: f64,
+    pub cells: u64,
+    pub events: u64,
+    pub rate: f64,
 }
 
 /// [`GridRisk`] as rates, for reports (`eval-*.json`, `fly`'s `summary.json`).
@@ -168,6 +216,9 @@ pub struct RiskSummary {
     pub phantom_rate: f64,
     pub missed_by_true_depth: Vec<BandRate>,
     pub phantom_by_predicted_depth: Vec<BandRate>,
+    /// The near misses (true 0-1 m) by how much of the view is that near ([`FILL_SHARES`]).
+    #[serde(default)]
+    pub near_missed_by_view_fill: Vec<FillRate>,
 }
 
 #[cfg(test)]
@@ -205,6 +256,37 @@ mod tests {
         twice.merge(&risk);
         assert_eq!(twice.summary().missed_rate, s.missed_rate);
         assert_eq!(twice.missed.cells, [2, 0, 2, 2]);
+    }
+
+    #[test]
+    fn near_misses_are_classed_by_how_much_of_the_view_is_near() {
+        // A 4 x 7 grid: one near cell (a thin pole, 1 of 28: class 0), missed.
+        let mut truth = [8.0f32; 28];
+        truth[3] = 0.6;
+        let mut predicted = truth;
+        predicted[3] = 3.0;
+        let mut risk = GridRisk::default();
+        risk.add(&predicted, &truth, &[3, 10]);
+        assert_eq!(risk.near_missed_by_fill.cells, [1, 0, 0, 0]);
+        assert_eq!(risk.near_missed_by_fill.events, [1, 0, 0, 0]);
+        // 16 of 28 near (a face filling the view, class 3): two corridor cells, one missed.
+        let mut face = [8.0f32; 28];
+        face[..16].fill(0.5);
+        let mut read = face;
+        read[0] = 2.5;
+        risk.add(&read, &face, &[0, 1, 20]);
+        assert_eq!(risk.near_missed_by_fill.cells, [1, 0, 0, 2]);
+        assert_eq!(risk.near_missed_by_fill.events, [1, 0, 0, 1]);
+        // 7 of 28 (0.25, the top of class 1) and 8 of 28 (class 2) sit either side of a bound.
+        let mut seven = [8.0f32; 28];
+        seven[..7].fill(0.9);
+        risk.add(&seven, &seven, &[0]);
+        let mut eight = [8.0f32; 28];
+        eight[..8].fill(0.9);
+        risk.add(&eight, &eight, &[0]);
+        assert_eq!(risk.near_missed_by_fill.cells, [1, 1, 1, 2]);
+        let fill = risk.summary().near_missed_by_view_fill;
+        assert_eq!((fill[0].rate, fill[3].rate, fill[1].rate), (1.0, 0.5, 0.0));
     }
 
     #[test]

@@ -369,7 +369,7 @@ impl FlyConfig {
     /// m), `quantile`, `ttc0` (the NMPC's TTC0 of eq. 4.4, s), `qv` (Q_v of the view term) and
     /// `view_angle` (its half angle, deg), the clearance term's `qd`, `clearance` (R, m),
     /// `thickness` (m) and `brake` (0 / 1: its braking gradient), `qvel` (Q of the velocity,
-    /// every axis), the memories, the speed governor's and the escape's keys; None for another.
+    /// every axis), `vmax` (the NMPC's per-axis speed bound, m/s), the memories, the speed governor's and the escape's keys; None for another.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -382,6 +382,7 @@ impl FlyConfig {
             "thickness" => c.nmpc.clearance.thickness_m = value,
             "brake" => c.nmpc.clearance.brake_gradient = value != 0.0,
             "qvel" => c.nmpc.q_velocity = [value; 3],
+            "vmax" => c.nmpc.v_max_mps = value,
             "clearance_memory" => c.clearance_memory_s = value,
             "merge" => c.clearance_merge_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,

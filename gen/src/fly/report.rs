@@ -252,7 +252,7 @@ fn learned_grid_md(modes: &[serde_json::Value]) -> String {
             continue;
         }
         if s.is_empty() {
-            s.push_str("\n| learned grid vs oracle | corridor cells | missed | missed, true 0-1 / 1-2 / 2-5 / 5-10 m | phantom | phantom, predicted 0-1 / 1-2 / 2-5 / 5-10 m |\n|---|---|---|---|---|---|\n");
+            s.push_str("\n| learned grid vs oracle | corridor cells | missed | missed, true 0-1 / 1-2 / 2-5 / 5-10 m | missed 0-1 m, view near <= 10 / 25 / 50 / 100% | phantom | phantom, predicted 0-1 / 1-2 / 2-5 / 5-10 m |\n|---|---|---|---|---|---|---|\n");
         }
         let pct = |v: &serde_json::Value| format!("{:.1}%", v.as_f64().unwrap_or(0.0) * 100.0);
         let bands = |k: &str| {
@@ -263,17 +263,18 @@ fn learned_grid_md(modes: &[serde_json::Value]) -> String {
                 .join(" / ")
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
             m["perception"].as_str().unwrap_or(""),
             r["corridor_cells"],
             pct(&r["missed_rate"]),
             bands("missed_by_true_depth"),
+            bands("near_missed_by_view_fill"),
             pct(&r["phantom_rate"]),
             bands("phantom_by_predicted_depth"),
         ));
     }
     if !s.is_empty() {
-        s.push_str("\nMissed: a corridor cell predicted beyond its oracle depth by more than max(0.5 m, 50%); phantom: the mirror image (predicted short of it by as much).\n");
+        s.push_str("\nMissed: a corridor cell predicted beyond its oracle depth by more than max(0.5 m, 50%); phantom: the mirror image (predicted short of it by as much). View near: the share of the frame's cells truly under 1 m (a thin pole up to 10%, a face filling the view above 50%).\n");
     }
     s
 }
@@ -490,9 +491,11 @@ mod tests {
         assert_eq!(r["missed_rate"], 0.5);
         assert_eq!(r["missed_by_true_depth"][0]["events"], 2);
         assert_eq!(r["phantom_by_predicted_depth"][1]["rate"], 1.0);
+        // Half the (2-cell) view is near: the third view-fill class holds the near miss.
+        assert_eq!(r["near_missed_by_view_fill"][2]["events"], 2);
         let md = learned_grid_md(&[s]);
         assert!(
-            md.contains("| run:m | 4 | 50.0% | 100.0% / 0.0% / 0.0% / 0.0% | 50.0% |"),
+            md.contains("| run:m | 4 | 50.0% | 100.0% / 0.0% / 0.0% / 0.0% | 0.0% / 0.0% / 100.0% / 0.0% | 50.0% |"),
             "{md}"
         );
         let oracle = [flight(1, Outcome::Success, 6.0)];
