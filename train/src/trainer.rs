@@ -788,24 +788,12 @@ pub fn train(
         steps_per_epoch,
         total_steps: steps_per_epoch * cfg.epochs as u64,
     };
-    for (epochs_this_call, epoch) in (start_epoch..cfg.epochs).enumerate() {
-        if opts
-            .stop_after_epochs
-            .is_some_and(|n| epochs_this_call >= n)
-        {
-            break;
-        }
-        let line;
-        (model, line) = run_epoch(&ctx, model, &mut adamw, epoch, progress)?;
-        let (train_loss, val_loss) = (line.train_loss, line.val_loss);
-        history.push(line);
-        save_checkpoint(run_dir, &run_config, &model, &adamw, epoch + 1, &history)?;
-        progress(Progress::EpochDone {
-            epoch,
-            train_loss,
-            val_loss,
-        });
-    }
+    let saved = SavedRun {
+        run_dir,
+        run_config: &run_config,
+    };
+    let epochs = (start_epoch, &mut history);
+    model = train_epochs(&ctx, model, &mut adamw, epochs, &saved, opts, progress)?;
     // A finished run resumed: its files are written again from the checkpoint (the same
     // bytes), so a damaged weights.safetensors is repaired, never left as it is.
     if start_epoch >= cfg.epochs && start_epoch > 0 {
@@ -817,6 +805,51 @@ pub fn train(
         history,
         parameters,
     })
+}
+
+/// Where a run's checkpoints go and the config they record.
+struct SavedRun<'a> {
+    run_dir: &'a Path,
+    run_config: &'a RunConfig,
+}
+
+/// The epochs from `start_epoch` to the config's count (or `opts.stop_after_epochs` of them),
+/// each checkpointed and appended to `history`.
+fn train_epochs(
+    ctx: &EpochContext<'_>,
+    mut model: DepthModel,
+    adamw: &mut AdamW,
+    (start_epoch, history): (usize, &mut Vec<EpochMetrics>),
+    saved: &SavedRun<'_>,
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<DepthModel, TrainError> {
+    for (epochs_this_call, epoch) in (start_epoch..ctx.cfg.epochs).enumerate() {
+        if opts
+            .stop_after_epochs
+            .is_some_and(|n| epochs_this_call >= n)
+        {
+            break;
+        }
+        let line;
+        (model, line) = run_epoch(ctx, model, adamw, epoch, progress)?;
+        let (train_loss, val_loss) = (line.train_loss, line.val_loss);
+        history.push(line);
+        save_checkpoint(
+            saved.run_dir,
+            saved.run_config,
+            &model,
+            adamw,
+            epoch + 1,
+            history,
+        )?;
+        progress(Progress::EpochDone {
+            epoch,
+            train_loss,
+            val_loss,
+        });
+    }
+    Ok(model)
 }
 
 /// `model` with the weights of the run in `init`, whose shape and bins must equal `run`'s.

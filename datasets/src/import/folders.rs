@@ -258,6 +258,48 @@ fn rgbd_frames(scene: &Path) -> Result<Vec<FrameFiles>, DatasetError> {
     Ok(out)
 }
 
+/// Every folder under `root` with frames of `layout`, as scenes (in walk order) over one list of
+/// frames; `split` overrides the split every scene gets.
+fn scenes_of(
+    root: &Path,
+    layout: Layout,
+    split: Option<Split>,
+) -> Result<(Vec<FrameFiles>, Vec<Scene>), DatasetError> {
+    let mut frames = Vec::new();
+    let mut scenes = Vec::new();
+    for (dir, files) in walk(root)? {
+        let found = match layout {
+            Layout::Bts => bts_frames(&files)?,
+            Layout::FastDepth => files
+                .iter()
+                .filter(|f| f.extension().is_some_and(|e| e == "h5"))
+                .map(|f| FrameFiles {
+                    rgb: f.clone(),
+                    depth: None,
+                })
+                .collect(),
+            Layout::Rgbd if dir.join("rgb").is_dir() || dir.join("depth").is_dir() => {
+                rgbd_frames(&dir)?
+            }
+            Layout::Rgbd => Vec::new(),
+        };
+        if found.is_empty() {
+            continue;
+        }
+        let rel = dir.strip_prefix(root).unwrap_or(&dir).to_path_buf();
+        let start = frames.len();
+        frames.extend(found);
+        scenes.push(Scene {
+            name: relative_name(root, &dir),
+            split: split
+                .or_else(|| split_of_path(layout, &rel))
+                .unwrap_or(Split::Train),
+            frames: (start..frames.len()).collect(),
+        });
+    }
+    Ok((frames, scenes))
+}
+
 impl FolderSource {
     /// Opens `root` in `layout`; `split` overrides the split every scene gets; `rgbd` holds the
     /// generic layout's scale and intrinsics (required for it, ignored otherwise).
@@ -279,38 +321,7 @@ impl FolderSource {
             })?
             .validate(root)?;
         }
-        let mut frames = Vec::new();
-        let mut scenes = Vec::new();
-        for (dir, files) in walk(root)? {
-            let found = match layout {
-                Layout::Bts => bts_frames(&files)?,
-                Layout::FastDepth => files
-                    .iter()
-                    .filter(|f| f.extension().is_some_and(|e| e == "h5"))
-                    .map(|f| FrameFiles {
-                        rgb: f.clone(),
-                        depth: None,
-                    })
-                    .collect(),
-                Layout::Rgbd if dir.join("rgb").is_dir() || dir.join("depth").is_dir() => {
-                    rgbd_frames(&dir)?
-                }
-                Layout::Rgbd => Vec::new(),
-            };
-            if found.is_empty() {
-                continue;
-            }
-            let rel = dir.strip_prefix(root).unwrap_or(&dir).to_path_buf();
-            let start = frames.len();
-            frames.extend(found);
-            scenes.push(Scene {
-                name: relative_name(root, &dir),
-                split: split
-                    .or_else(|| split_of_path(layout, &rel))
-                    .unwrap_or(Split::Train),
-                frames: (start..frames.len()).collect(),
-            });
-        }
+        let (frames, scenes) = scenes_of(root, layout, split)?;
         if frames.is_empty() {
             let expected = match layout {
                 Layout::Bts => "rgb_NNNNN.jpg with sync_depth_NNNNN.png",
