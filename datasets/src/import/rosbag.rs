@@ -18,6 +18,7 @@ use mcap::read::Summary;
 use serde::Deserialize;
 
 use super::{FrameMotion, FrameSource, RgbdFrame, Scene, SourceFile, source_file};
+use crate::rosbag::msgs::{Header, Odometry, Quaternion, TfMessage, Time, TransformStamped};
 use crate::{DatasetError, Split};
 
 mod decode;
@@ -101,18 +102,8 @@ const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";
 const ODOMETRY: &str = "nav_msgs/msg/Odometry";
 const PX4_ODOMETRY: &str = "px4_msgs/msg/VehicleOdometry";
 
-#[derive(Debug, Clone, Deserialize)]
-struct Time {
-    sec: i32,
-    nanosec: u32,
-}
-
-#[derive(Debug, Clone, Deserialize)]
-struct Header {
-    stamp: Time,
-    frame_id: String,
-}
-
+/// The prefix of `sensor_msgs/msg/CameraInfo` the import reads (CDR is read field by field, so
+/// the rest of the message is left unread).
 #[derive(Debug, Deserialize)]
 struct CameraInfo {
     header: Header,
@@ -123,103 +114,10 @@ struct CameraInfo {
     k: [f64; 9],
 }
 
-#[derive(Debug, Clone, Copy, Deserialize)]
-struct Vector3 {
-    x: f64,
-    y: f64,
-    z: f64,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize)]
-struct Quaternion {
-    x: f64,
-    y: f64,
-    z: f64,
-    w: f64,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize)]
-struct Pose {
-    position: Vector3,
-    orientation: Quaternion,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize)]
-struct Twist {
-    linear: Vector3,
-    angular: Vector3,
-}
-
-/// `float64[36]`, read and dropped (serde's arrays stop at 32).
-#[derive(Debug, Clone, Copy)]
-struct Covariance;
-
-impl<'de> Deserialize<'de> for Covariance {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        struct Visit;
-        impl<'de> serde::de::Visitor<'de> for Visit {
-            type Value = Covariance;
-            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str("36 float64")
-            }
-            fn visit_seq<A: serde::de::SeqAccess<'de>>(
-                self,
-                mut seq: A,
-            ) -> Result<Covariance, A::Error> {
-                for i in 0..36 {
-                    seq.next_element::<f64>()?
-                        .ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
-                }
-                Ok(Covariance)
-            }
-        }
-        d.deserialize_tuple(36, Visit)
-    }
-}
-
-#[derive(Debug, Clone, Copy, Deserialize)]
-struct PoseWithCovariance {
-    pose: Pose,
-    _covariance: Covariance,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize)]
-struct TwistWithCovariance {
-    twist: Twist,
-    _covariance: Covariance,
-}
-
-/// `nav_msgs/Odometry`: the pose in `header.frame_id`, the twist in `child_frame_id` (REP 105).
-#[derive(Debug, Deserialize)]
-struct Odometry {
-    header: Header,
-    child_frame_id: String,
-    pose: PoseWithCovariance,
-    twist: TwistWithCovariance,
-}
-
 /// The first bytes of an Image: enough for its stamp.
 #[derive(Debug, Deserialize)]
 struct ImageHead {
     header: Header,
-}
-
-#[derive(Debug, Deserialize)]
-struct Transform {
-    translation: Vector3,
-    rotation: Quaternion,
-}
-
-#[derive(Debug, Deserialize)]
-struct TransformStamped {
-    header: Header,
-    child_frame_id: String,
-    transform: Transform,
-}
-
-#[derive(Debug, Deserialize)]
-struct TfMessage {
-    transforms: Vec<TransformStamped>,
 }
 
 fn stamp_ns(t: &Time) -> Option<u64> {
@@ -1339,6 +1237,7 @@ mod hostile_tests;
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rosbag::msgs::{Transform, Vector3};
 
     fn sample(stamp: u64, p: [f64; 3], yaw_deg: f64) -> OdoSample {
         let h = yaw_deg.to_radians() / 2.0;

@@ -1,12 +1,13 @@
 //! The ROS 2 messages a converted bag holds, with their `ros2msg` schema texts (the field lists
 //! of the ROS 2 interface definitions, as rosbag2 stores them in MCAP): serde structs in field
-//! order, serialized as plain CDR by the `cdr-encoding` crate (the RustDDS project's CDR).
+//! order, serialized as plain CDR by the `cdr-encoding` crate (the RustDDS project's CDR), and
+//! read back by the bag importer.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde::ser::SerializeTuple as _;
 
 /// `builtin_interfaces/msg/Time`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct Time {
     pub sec: i32,
     pub nanosec: u32,
@@ -23,14 +24,14 @@ impl Time {
 }
 
 /// `std_msgs/msg/Header`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Header {
     pub stamp: Time,
     pub frame_id: String,
 }
 
 /// `sensor_msgs/msg/Image`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Image {
     pub header: Header,
     pub height: u32,
@@ -69,7 +70,7 @@ pub struct CameraInfo {
 }
 
 /// `geometry_msgs/msg/Vector3` (also `Point`: the same layout).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Vector3 {
     pub x: f64,
     pub y: f64,
@@ -77,7 +78,7 @@ pub struct Vector3 {
 }
 
 /// `geometry_msgs/msg/Quaternion`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Quaternion {
     pub x: f64,
     pub y: f64,
@@ -86,14 +87,14 @@ pub struct Quaternion {
 }
 
 /// `geometry_msgs/msg/Transform`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Transform {
     pub translation: Vector3,
     pub rotation: Quaternion,
 }
 
 /// `geometry_msgs/msg/TransformStamped`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TransformStamped {
     pub header: Header,
     pub child_frame_id: String,
@@ -101,7 +102,7 @@ pub struct TransformStamped {
 }
 
 /// `tf2_msgs/msg/TFMessage`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TfMessage {
     pub transforms: Vec<TransformStamped>,
 }
@@ -109,6 +110,31 @@ pub struct TfMessage {
 /// `float64[36]`: serde's arrays stop at 32, so the covariance is written as a tuple of 36.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Covariance(pub [f64; 36]);
+
+impl<'de> Deserialize<'de> for Covariance {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = Covariance;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("36 float64")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<Covariance, A::Error> {
+                let mut values = [0.0; 36];
+                for (i, v) in values.iter_mut().enumerate() {
+                    *v = seq
+                        .next_element::<f64>()?
+                        .ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
+                }
+                Ok(Covariance(values))
+            }
+        }
+        d.deserialize_tuple(36, Visit)
+    }
+}
 
 impl Serialize for Covariance {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
@@ -121,35 +147,35 @@ impl Serialize for Covariance {
 }
 
 /// `geometry_msgs/msg/Pose` (position as `Point`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
     pub position: Vector3,
     pub orientation: Quaternion,
 }
 
 /// `geometry_msgs/msg/PoseWithCovariance`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PoseWithCovariance {
     pub pose: Pose,
     pub covariance: Covariance,
 }
 
 /// `geometry_msgs/msg/Twist`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Twist {
     pub linear: Vector3,
     pub angular: Vector3,
 }
 
 /// `geometry_msgs/msg/TwistWithCovariance`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TwistWithCovariance {
     pub twist: Twist,
     pub covariance: Covariance,
 }
 
 /// `nav_msgs/msg/Odometry`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Odometry {
     pub header: Header,
     pub child_frame_id: String,

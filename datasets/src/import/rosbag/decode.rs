@@ -6,21 +6,9 @@
 
 use serde::Deserialize;
 
-use super::Header;
 use crate::import::sensor_depth;
-
-/// `sensor_msgs/msg/Image`.
-#[derive(Debug, Deserialize)]
-pub(super) struct Image {
-    _header: Header,
-    pub height: u32,
-    pub width: u32,
-    pub encoding: String,
-    pub is_bigendian: u8,
-    pub step: u32,
-    #[serde(with = "serde_bytes")]
-    pub data: Vec<u8>,
-}
+use crate::rosbag::msgs::Header;
+pub(super) use crate::rosbag::msgs::Image;
 
 /// `sensor_msgs/msg/CompressedImage`.
 #[derive(Debug, Deserialize)]
