@@ -456,8 +456,10 @@ type Spoil = (&'static str, fn(&mut ControllerConfig));
 #[test]
 fn controller_config_refuses_each_key_out_of_range_by_name() {
     let x = hover_at([0.0, 0.0, 1.5]);
-    let bad: [Spoil; 13] = [
+    let bad: [Spoil; 15] = [
         ("escape.open_m", |c| c.escape.open_m = -1.0),
+        ("speed_bound_ratio", |c| c.speed_bound_ratio = -0.5),
+        ("speed_bound_ratio", |c| c.speed_bound_ratio = f64::NAN),
         ("clearance_memory_s", |c| c.clearance_memory_s = -1.0),
         ("clearance_merge_m", |c| c.clearance_merge_m = f64::NAN),
         ("clearance_merge_m", |c| c.clearance_merge_m = 2.5),
@@ -599,6 +601,51 @@ fn lateral_slack_keeps_the_reference_within_the_slack_of_the_drone() {
         lateral_slack_offset(&along_x, [f64::NAN, 9.0, 1.5], 0.5),
         [0.0; 3]
     );
+}
+
+/// The largest speed along any axis the NMPC plans for a drone held at the start of a 2 m/s
+/// mission along x while its (ungoverned) reference runs 4 m ahead, with `speed_bound_ratio`.
+fn planned_top_speed_behind_the_reference(ratio: f64) -> f64 {
+    let cfg = ControllerConfig {
+        reference_lead_s: 0.0,
+        speed_bound_ratio: ratio,
+        ..ControllerConfig::default()
+    };
+    let start = [0.0, 0.0, 1.5];
+    let x = hover_at(start);
+    let mut c = Controller::new(cfg, &x).unwrap();
+    c.set_mission(
+        0,
+        MissionMsg {
+            start,
+            goal: [30.0, 0.0, 1.5],
+            speed_mps: 2.0,
+            hold_s: 0.0,
+        },
+    );
+    // Nothing within the camera's 10 m: no collision term to slow it.
+    let open = wall_grid(&ControllerConfig::default(), &x, 20.0);
+    let mut top: f64 = 0.0;
+    for step in 0..200u64 {
+        if step % 3 == 0 {
+            c.on_grid(step * 10_000_000, &open).unwrap();
+        }
+        c.on_state(step * 10_000_000, &state_msg(&x));
+        for node in c.nmpc().predicted_states() {
+            top = (3..6).map(|i| node[i].abs()).fold(top, f64::max);
+        }
+    }
+    top
+}
+
+#[test]
+fn the_speed_bound_keeps_a_drone_behind_its_reference_near_the_mission_speed() {
+    let unbounded = planned_top_speed_behind_the_reference(0.0);
+    let bounded = planned_top_speed_behind_the_reference(1.25);
+    // 4 m behind at 2 m/s: the tracking cost alone plans a catch-up sprint well past 2.5 m/s.
+    assert!(unbounded > 3.0, "unbounded {unbounded} m/s");
+    assert!(bounded <= 2.5 + 1e-6, "bounded {bounded} m/s");
+    assert!(bounded > 2.0, "bounded {bounded} m/s: it still catches up");
 }
 
 /// The y the NMPC plans to reach at the horizon's end for a drone hovering at the start of a

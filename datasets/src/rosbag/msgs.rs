@@ -3,8 +3,8 @@
 //! order, serialized as plain CDR by the `cdr-encoding` crate (the RustDDS project's CDR), and
 //! read back by the bag importer.
 
-use serde::{Deserialize, Serialize};
 use serde::ser::SerializeTuple as _;
+use serde::{Deserialize, Serialize};
 
 /// `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]

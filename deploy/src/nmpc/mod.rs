@@ -419,6 +419,19 @@ impl Nmpc {
         Ok(())
     }
 
+    /// Sets the per-axis speed bound of nodes 1..=N (`v_max_mps`), m/s: a line mission's
+    /// bound ([`crate::runtime::ControllerConfig::speed_bound_ratio`]); a value that is not
+    /// finite and positive is refused and the bound stays.
+    pub fn set_v_max(&mut self, v_max_mps: f64) -> Result<(), NmpcError> {
+        if !(v_max_mps.is_finite() && v_max_mps > 0.0) {
+            return Err(NmpcError::Config(format!(
+                "v_max_mps = {v_max_mps}: expected finite and > 0"
+            )));
+        }
+        self.cfg.v_max_mps = v_max_mps;
+        Ok(())
+    }
+
     /// The obstacles in use.
     pub fn obstacles(&self) -> &[WorldPatch] {
         &self.patches

@@ -74,6 +74,11 @@ pub struct ControllerConfig {
     /// The speed governor of line missions (not in the thesis; `headway_s` 0 = off): above 2
     /// m/s the reference slows while an obstacle stands in the corridor ahead. See [`speed`].
     pub speed_governor: SpeedGovernorConfig,
+    /// The NMPC's per-axis speed bound during a line mission, as a multiple of the mission's
+    /// speed (not in the thesis; 0 = off: `nmpc.v_max_mps` throughout). Catching up with the
+    /// reference after a swerve, the drone sprints at twice the mission's speed into the next
+    /// obstacle; the bound keeps it near the speed it was sent at. See [`mission_v_max`].
+    pub speed_bound_ratio: f64,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -96,6 +101,7 @@ impl Default for ControllerConfig {
             reference_lateral_slack_m: DEFAULT_REFERENCE_LATERAL_SLACK_M,
             escape: EscapeConfig::default(),
             speed_governor: SpeedGovernorConfig::default(),
+            speed_bound_ratio: DEFAULT_SPEED_BOUND_RATIO,
             px4: None,
         }
     }
@@ -116,6 +122,24 @@ pub fn lateral_slack_offset(m: &MissionMsg, p: [f64; 3], slack_m: f64) -> [f64; 
     let offset = (p[0] - m.start[0]) * left[0] + (p[1] - m.start[1]) * left[1];
     let shift = offset.signum() * (offset.abs() - slack_m).max(0.0);
     [shift * left[0], shift * left[1], 0.0]
+}
+
+/// The default speed bound of line missions, a multiple of the mission speed (see
+/// [`ControllerConfig::speed_bound_ratio`]).
+pub const DEFAULT_SPEED_BOUND_RATIO: f64 = 0.0;
+
+/// The lowest speed bound a line mission gets, m/s (a hovering mission still moves).
+pub const MIN_MISSION_V_MAX_MPS: f64 = 1.0;
+
+/// The NMPC's speed bound for `mission`: `ratio` x its speed, at least
+/// [`MIN_MISSION_V_MAX_MPS`], at most `v_max_mps` (the configured bound; also with `ratio` 0).
+pub fn mission_v_max(mission: &MissionMsg, ratio: f64, v_max_mps: f64) -> f64 {
+    if ratio <= 0.0 || !mission.speed_mps.is_finite() {
+        return v_max_mps;
+    }
+    (ratio * mission.speed_mps)
+        .max(MIN_MISSION_V_MAX_MPS)
+        .min(v_max_mps)
 }
 
 /// The default reference lead, chosen by `depthgen fly --sweep lead=...` on the tuning worlds.
@@ -495,6 +519,7 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         ("memory_range_m", cfg.memory_range_m, 0.0, 100.0, "0..=100 m"),
         ("perception_timeout_s", cfg.perception_timeout_s, 0.0, 60.0, "0..=60 s"),
         ("state_timeout_s", cfg.state_timeout_s, 1e-3, 60.0, "0.001..=60 s"),
+        ("speed_bound_ratio", cfg.speed_bound_ratio, 0.0, 100.0, "0..=100 (0 = off)"),
     ];
     for (key, value, lo, hi, expected) in ranges {
         require(within(value, lo, hi), key, value, expected)?;
@@ -602,6 +627,13 @@ impl Controller {
     /// Starts a straight-line mission at `stamp_ns`.
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
         self.first_guess_at(mission.start);
+        let v_max = mission_v_max(
+            &mission,
+            self.cfg.speed_bound_ratio,
+            self.cfg.nmpc.v_max_mps,
+        );
+        // Never fails: mission_v_max is finite and at least the validated v_max or 1 m/s.
+        let _ = self.nmpc.set_v_max(v_max);
         self.governor = ReferenceGovernor::new(self.cfg.reference_lead_s);
         self.speed = SpeedGovernor::default();
         self.escape.reset();
@@ -618,6 +650,8 @@ impl Controller {
             return;
         };
         self.first_guess_at(*p);
+        // A trajectory's speeds are its own: the configured bound (never fails, validated).
+        let _ = self.nmpc.set_v_max(self.cfg.nmpc.v_max_mps);
         self.reference = Some(Reference::Points {
             start_ns: stamp_ns,
             trajectory,

@@ -140,6 +140,9 @@ pub struct FlyConfig {
     /// The speed governor (not in the thesis; `headway_s` 0 = off): above its floor (2 m/s) the
     /// reference slows while an obstacle stands in the corridor ahead (`deploy::runtime::speed`).
     pub speed_governor: SpeedGovernorConfig,
+    /// The NMPC's per-axis speed bound as a multiple of the mission speed (not in the thesis;
+    /// 0 = off, `nmpc.v_max_mps`; `deploy::runtime::ControllerConfig::speed_bound_ratio`).
+    pub speed_bound_ratio: f64,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -194,6 +197,7 @@ impl Default for FlyConfig {
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
             escape: EscapeConfig::default(),
             speed_governor: SpeedGovernorConfig::default(),
+            speed_bound_ratio: depthgen_deploy::runtime::DEFAULT_SPEED_BOUND_RATIO,
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             grid_quantile: None,
@@ -338,6 +342,13 @@ impl FlyConfig {
         if let Err((field, value, expected)) = self.speed_governor.check() {
             require(false, &format!("speed_governor.{field}"), value, expected)?;
         }
+        let bound = self.speed_bound_ratio;
+        require(
+            (0.0..=100.0).contains(&bound),
+            "speed_bound_ratio",
+            bound,
+            "0..=100 (0 = off)",
+        )?;
         let block = self.depth_block_px;
         require((1..=64).contains(&block), "depth_block_px", block, "1..=64")?;
         let noise = self.state_noise;
@@ -369,7 +380,8 @@ impl FlyConfig {
     /// m), `quantile`, `ttc0` (the NMPC's TTC0 of eq. 4.4, s), `qv` (Q_v of the view term) and
     /// `view_angle` (its half angle, deg), the clearance term's `qd`, `clearance` (R, m),
     /// `thickness` (m) and `brake` (0 / 1: its braking gradient), `qvel` (Q of the velocity,
-    /// every axis), `vmax` (the NMPC's per-axis speed bound, m/s), the memories, the speed governor's and the escape's keys; None for another.
+    /// every axis), `vmax` (the NMPC's per-axis speed bound, m/s), `speed_bound` (that bound as a multiple of
+    /// the mission speed), the memories, the speed governor's and the escape's keys; None for another.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -383,6 +395,7 @@ impl FlyConfig {
             "brake" => c.nmpc.clearance.brake_gradient = value != 0.0,
             "qvel" => c.nmpc.q_velocity = [value; 3],
             "vmax" => c.nmpc.v_max_mps = value,
+            "speed_bound" => c.speed_bound_ratio = value,
             "clearance_memory" => c.clearance_memory_s = value,
             "merge" => c.clearance_merge_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,

@@ -93,6 +93,7 @@ impl Pilot {
             reference_lateral_slack_m: cfg.reference_lateral_slack_m,
             escape: cfg.escape,
             speed_governor: cfg.speed_governor,
+            speed_bound_ratio: cfg.speed_bound_ratio,
             px4: None,
         };
         let model = controller.nmpc.collision.model;

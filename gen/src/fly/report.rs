@@ -190,6 +190,12 @@ fn summary_title(cfg: &FlyConfig, (seed, worlds): (u64, u32)) -> String {
             g.headway_s, g.min_speed_mps, g.corridor_half_m
         ));
     }
+    if cfg.speed_bound_ratio > 0.0 {
+        s.push_str(&format!(
+            ", speed bound {} x the mission speed",
+            cfg.speed_bound_ratio
+        ));
+    }
     let view = &cfg.nmpc.view;
     if view.weight > 0.0 {
         s.push_str(&format!(
