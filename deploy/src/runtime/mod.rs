@@ -475,6 +475,8 @@ pub struct Controller {
     stale_cleared: bool,
     /// Whether the solver has stepped (before that, a mission moves its first guess).
     stepped: bool,
+    /// The NMPC's speed bound for the reference now followed, m/s ([`mission_v_max`]).
+    v_max_mps: f64,
 }
 
 /// Errors of the controller's inputs.
@@ -586,6 +588,7 @@ impl Controller {
             last_grid_ns: None,
             stale_cleared: false,
             stepped: false,
+            v_max_mps: cfg.nmpc.v_max_mps,
             cfg,
         })
     }
@@ -605,6 +608,21 @@ impl Controller {
         &self.nmpc
     }
 
+    /// The NMPC's config with the reference's speed bound ([`mission_v_max`]): a solver
+    /// restarted after a failed step keeps the mission's bound.
+    fn nmpc_config(&self) -> NmpcConfig {
+        let mut cfg = self.cfg.nmpc.clone();
+        cfg.v_max_mps = self.v_max_mps;
+        cfg
+    }
+
+    /// Sets the speed bound of the reference now followed (never fails: `v_max_mps` is
+    /// finite and at least the validated bound or 1 m/s).
+    fn bound_speed(&mut self, v_max_mps: f64) {
+        self.v_max_mps = v_max_mps;
+        let _ = self.nmpc.set_v_max(v_max_mps);
+    }
+
     /// Before the first step, the solver's first guess becomes hover at `p` (as the drone
     /// waits at a mission's start), so every controller given the same messages agrees.
     fn first_guess_at(&mut self, p: [f64; 3]) {
@@ -614,7 +632,7 @@ impl Controller {
         let mut x0 = State::zeros();
         x0.fixed_rows_mut::<3>(0).copy_from_slice(&p);
         x0[6] = 1.0;
-        self.nmpc = Nmpc::new(self.cfg.nmpc.clone(), &x0);
+        self.nmpc = Nmpc::new(self.nmpc_config(), &x0);
         // The obstacles fitted the same capacity before.
         let _ = self.nmpc.set_obstacles(&self.obstacles);
     }
@@ -627,13 +645,11 @@ impl Controller {
     /// Starts a straight-line mission at `stamp_ns`.
     pub fn set_mission(&mut self, stamp_ns: u64, mission: MissionMsg) {
         self.first_guess_at(mission.start);
-        let v_max = mission_v_max(
+        self.bound_speed(mission_v_max(
             &mission,
             self.cfg.speed_bound_ratio,
             self.cfg.nmpc.v_max_mps,
-        );
-        // Never fails: mission_v_max is finite and at least the validated v_max or 1 m/s.
-        let _ = self.nmpc.set_v_max(v_max);
+        ));
         self.governor = ReferenceGovernor::new(self.cfg.reference_lead_s);
         self.speed = SpeedGovernor::default();
         self.escape.reset();
@@ -650,8 +666,8 @@ impl Controller {
             return;
         };
         self.first_guess_at(*p);
-        // A trajectory's speeds are its own: the configured bound (never fails, validated).
-        let _ = self.nmpc.set_v_max(self.cfg.nmpc.v_max_mps);
+        // A trajectory's speeds are its own: the configured bound.
+        self.bound_speed(self.cfg.nmpc.v_max_mps);
         self.reference = Some(Reference::Points {
             start_ns: stamp_ns,
             trajectory,
@@ -872,7 +888,7 @@ impl Controller {
                 obstacles: self.nmpc.obstacles().len() as u32,
             },
             Err(_) => {
-                self.nmpc = Nmpc::new(self.cfg.nmpc.clone(), x);
+                self.nmpc = Nmpc::new(self.nmpc_config(), x);
                 if !self.stale_cleared {
                     let _ = self.nmpc.set_obstacles(&self.obstacles);
                 }
