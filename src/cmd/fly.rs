@@ -69,7 +69,7 @@ pub struct FlyArgs {
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     clearance_merge: Option<f64>,
     /// The thesis' controller: Q_c = 1, no view or clearance term and the reference on the line
-    /// at constant speed (no lateral slack, no escape direction, no speed governor; with
+    /// at constant speed (no lateral slack, no escape direction, no speed governor or bound; with
     /// --reference-lead 0 also the thesis' free-running reference clock).
     #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory", "clearance_merge", "speed_governor"])]
     thesis: bool,
@@ -290,6 +290,7 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
         cfg.reference_lateral_slack_m = 0.0;
         cfg.escape.aim_m = 0.0;
         cfg.speed_governor.headway_s = 0.0;
+        cfg.speed_bound_ratio = 0.0;
     }
     if let Some(h) = args.speed_governor {
         cfg.speed_governor.headway_s = h;

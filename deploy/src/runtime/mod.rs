@@ -125,8 +125,11 @@ pub fn lateral_slack_offset(m: &MissionMsg, p: [f64; 3], slack_m: f64) -> [f64; 
 }
 
 /// The default speed bound of line missions, a multiple of the mission speed (see
-/// [`ControllerConfig::speed_bound_ratio`]).
-pub const DEFAULT_SPEED_BOUND_RATIO: f64 = 0.0;
+/// [`ControllerConfig::speed_bound_ratio`]), chosen by `depthgen fly --sweep vmax=...` on the
+/// tuning worlds (48 per point, oracle; unbounded in brackets): 2 m spacing 44 and 43 of 48 on
+/// two seeds (43, 38), 2.5 and 3 m 48 (48), 4 m/s 47 (47), 5 m/s 45 (44); 1.125 / 1.5 x at 2 m
+/// 41 / 42.
+pub const DEFAULT_SPEED_BOUND_RATIO: f64 = 1.25;
 
 /// The lowest speed bound a line mission gets, m/s (a hovering mission still moves).
 pub const MIN_MISSION_V_MAX_MPS: f64 = 1.0;
