@@ -9,6 +9,7 @@ use depthgen_deploy::collision::smooth::camera_pose;
 use depthgen_deploy::nmpc::model::{Input, State, rk4};
 use depthgen_deploy::runtime::client::CfmpcClient;
 use depthgen_deploy::runtime::escape::EscapeConfig;
+use depthgen_deploy::runtime::planner::PlannerConfig;
 use depthgen_deploy::runtime::protocol::{
     self, CommandMsg, GridMsg, Message, MissionMsg, ProtocolError, StateMsg, TrajectoryMsg, status,
 };
@@ -360,6 +361,69 @@ fn cfmpc_over_udp_on_loopback_equals_the_in_process_controller() {
         0.0,
     );
     assert_eq!(worst, 0.0);
+    // With the gap planner on (its map and path built in the cfmpc process from the grids).
+    let planner = ControllerConfig {
+        planner: PlannerConfig::on(),
+        ..ControllerConfig::default()
+    };
+    let worst = closed_loop_through_cfmpc_equals_in_process(
+        planner,
+        None,
+        std::path::Path::new(env!("CARGO_BIN_EXE_cfmpc")),
+        0.0,
+    );
+    assert_eq!(worst, 0.0);
+}
+
+/// A wall 3 m ahead across the view but for its two left columns (world +y): the planner's
+/// path and the reference nodes head into the gap, where the line reference runs at the wall.
+#[test]
+fn the_planner_leads_the_reference_into_the_gap_of_a_wall() {
+    let cfg = ControllerConfig {
+        planner: PlannerConfig::on(),
+        ..ControllerConfig::default()
+    };
+    let x = hover_at([0.0, 0.0, 1.5]);
+    let mut controller = Controller::new(cfg.clone(), &x).unwrap();
+    let mission = MissionMsg {
+        start: [0.0, 0.0, 1.5],
+        goal: [30.0, 0.0, 1.5],
+        speed_mps: 2.0,
+        hold_s: 0.0,
+    };
+    controller.set_mission(0, mission);
+    let mut grid = wall_grid(&cfg, &x, 3.0);
+    for row in 0..4 {
+        grid.depth_m[row * 7] = 10.0;
+        grid.depth_m[row * 7 + 1] = 10.0;
+    }
+    controller.on_grid(0, &grid).unwrap();
+    let path = controller.planner().path().to_vec();
+    assert!(path.len() >= 2, "{path:?}");
+    // Through the wall's plane: left of its edge (the two free columns of a 90 deg view start
+    // tan(45 deg) x 3 x 3 / 7 = 1.29 m left of the line) by the clearance.
+    let w = path
+        .windows(2)
+        .find(|w| w[0][0] <= 3.0 && w[1][0] > 3.0)
+        .expect("crosses x = 3");
+    let y = w[0][1] + (3.0 - w[0][0]) / (w[1][0] - w[0][0]) * (w[1][1] - w[0][1]);
+    let edge = 3.0 * (f64::from(cfg.camera.width) / 2.0 / cfg.camera.fx) * 3.0 / 7.0;
+    assert!(
+        y > edge + PlannerConfig::on().clearance_m - 0.15,
+        "y {y} against the edge {edge}"
+    );
+    let _ = controller.on_state(1_000_000, &state_msg(&x));
+    let last = controller.reference_nodes().last().unwrap();
+    assert!(
+        last[1] > 0.5,
+        "the last node heads left into the gap: {last:?}"
+    );
+    // The same wall without the planner: the line reference stays on the line.
+    let mut line = Controller::new(ControllerConfig::default(), &x).unwrap();
+    line.set_mission(0, mission);
+    line.on_grid(0, &grid).unwrap();
+    let _ = line.on_state(1_000_000, &state_msg(&x));
+    assert!(line.reference_nodes().last().unwrap()[1].abs() < 1e-9);
 }
 
 /// The cross-built cfmpc (`make bundle`: CFMPC_CROSS_BIN, run through CFMPC_CROSS_LAUNCHER, e.g.

@@ -71,7 +71,7 @@ pub struct FlyArgs {
     /// The thesis' controller: Q_c = 1, no view or clearance term and the reference on the line
     /// at constant speed (no lateral slack, no escape direction, no speed governor or bound; with
     /// --reference-lead 0 also the thesis' free-running reference clock).
-    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "qd", "clearance_memory", "clearance_merge", "speed_governor"])]
+    #[arg(long, conflicts_with_all = ["reference_slack", "escape_aim", "planner", "qd", "clearance_memory", "clearance_merge", "speed_governor"])]
     thesis: bool,
     /// Speed governor headway, s: above 2 m/s the reference slows while an obstacle in the
     /// corridor ahead is nearer than this at --speed (0 = off) [default: 0.75].
@@ -94,6 +94,10 @@ pub struct FlyArgs {
     /// setting tried).
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     escape_aim: Option<f64>,
+    /// Gap planner: the reference follows a path planned this far ahead through a map of the
+    /// frames' obstacles, m (default 0 = off; 6 is the setting tried). Replaces the escape.
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    planner: Option<f64>,
     /// Obstacle memory, s: patches of past frames kept where the newest cannot see them
     /// (default 0: the latest frame only, the thesis').
     #[arg(long, value_name = "S", allow_negative_numbers = true)]
@@ -289,6 +293,7 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
         cfg.clearance_memory_s = 0.0;
         cfg.reference_lateral_slack_m = 0.0;
         cfg.escape.aim_m = 0.0;
+        cfg.planner.horizon_m = 0.0;
         cfg.speed_governor.headway_s = 0.0;
         cfg.speed_bound_ratio = 0.0;
     }
@@ -315,6 +320,9 @@ fn fly_config(args: &FlyArgs) -> anyhow::Result<FlyConfig> {
     }
     if let Some(aim) = args.escape_aim {
         cfg.escape.aim_m = aim;
+    }
+    if let Some(horizon) = args.planner {
+        cfg.planner.horizon_m = horizon;
     }
     if let Some(memory) = args.memory {
         cfg.memory_s = memory;
@@ -907,7 +915,7 @@ fn sweep_configs<'s>(
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, brake, qvel, vmax, speed_bound, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap or escape_angle)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, brake, qvel, vmax, speed_bound, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap, escape_angle, planner, planner_clearance, planner_soft, planner_proximity, planner_lateral, planner_unknown, planner_switch, planner_corridor, planner_depth or planner_hard)"
                 )
             })?;
             c.validate()

@@ -125,6 +125,7 @@ fn load_config(args: &Args) -> Result<ControllerConfig, String> {
     // silently. Every section the defaults hold as an object must be one.
     let defaults = serde_json::to_value(ControllerConfig {
         px4: Some(Default::default()),
+        planner: depthgen_deploy::runtime::planner::PlannerConfig::on(),
         ..ControllerConfig::default()
     })
     .map_err(|e| not_config(e.to_string()))?;

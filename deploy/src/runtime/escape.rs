@@ -154,7 +154,7 @@ pub fn free_distance(
 
 /// The camera's horizontal heading and the horizontal unit x axis (right) of a camera
 /// attitude (w, x, y, z) whose optical z looks forward; None when it looks straight up or down.
-fn camera_axes(world_from_camera: [f64; 4]) -> Option<(f64, [f64; 2])> {
+pub(crate) fn camera_axes(world_from_camera: [f64; 4]) -> Option<(f64, [f64; 2])> {
     let [w, x, y, z] = world_from_camera;
     // Columns 2 (optical z) and 0 (optical x) of the rotation matrix, horizontal parts.
     let forward = [2.0 * (x * z + w * y), 2.0 * (y * z - w * x)];
@@ -167,7 +167,7 @@ fn camera_axes(world_from_camera: [f64; 4]) -> Option<(f64, [f64; 2])> {
 }
 
 /// The mission line's horizontal unit direction and its left normal; None without extent.
-fn line_axes(m: &MissionMsg) -> Option<([f64; 2], [f64; 2])> {
+pub(crate) fn line_axes(m: &MissionMsg) -> Option<([f64; 2], [f64; 2])> {
     let (dx, dy) = (m.goal[0] - m.start[0], m.goal[1] - m.start[1]);
     let len = dx.hypot(dy);
     (len > 1e-9 && len.is_finite()).then(|| ([dx / len, dy / len], [-dy / len, dx / len]))

@@ -9,6 +9,8 @@
 pub mod client;
 /// The escape direction: the reference steered toward a gap where the way closes.
 pub mod escape;
+/// The gap planner: the reference follows a path through a map of what the frames showed.
+pub mod planner;
 /// The versioned UDP protocol (deploy/PROTOCOL.md).
 pub mod protocol;
 pub mod speed;
@@ -26,6 +28,7 @@ use crate::collision::{GRID_COLS, GRID_ROWS};
 use crate::nmpc::model::{Input, State};
 use crate::nmpc::{Nmpc, NmpcConfig, NmpcError};
 use escape::{Escape, EscapeConfig};
+use planner::{Planner, PlannerConfig};
 use protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg, TrajectoryMsg, status};
 use speed::{SpeedGovernor, SpeedGovernorConfig};
 
@@ -71,6 +74,11 @@ pub struct ControllerConfig {
     /// The escape direction of line missions (not in the thesis; off by default): where the
     /// newest frame closes the way, the reference steers toward a gap. See [`escape`].
     pub escape: EscapeConfig,
+    /// The gap planner of line missions (not in the thesis; off by default): the reference
+    /// follows a path planned through a map of the frames' obstacles. See [`planner`]; when on,
+    /// it replaces the escape direction.
+    #[serde(skip_serializing_if = "PlannerConfig::is_off")]
+    pub planner: PlannerConfig,
     /// The speed governor of line missions (not in the thesis; `headway_s` 0 = off): above 2
     /// m/s the reference slows while an obstacle stands in the corridor ahead. See [`speed`].
     pub speed_governor: SpeedGovernorConfig,
@@ -100,6 +108,7 @@ impl Default for ControllerConfig {
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: DEFAULT_REFERENCE_LATERAL_SLACK_M,
             escape: EscapeConfig::default(),
+            planner: PlannerConfig::default(),
             speed_governor: SpeedGovernorConfig::default(),
             speed_bound_ratio: DEFAULT_SPEED_BOUND_RATIO,
             px4: None,
@@ -472,6 +481,7 @@ pub struct Controller {
     /// merged (`clearance_merge_m`).
     clearance_obstacles: Vec<ClearanceBox>,
     escape: Escape,
+    planner: Planner,
     obstacles: Vec<WorldPatch>,
     cells: Vec<CameraPatch>,
     last_grid_ns: Option<u64>,
@@ -542,6 +552,11 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
             "escape.{field} = {value}: expected {expected}"
         )));
     }
+    if let Err((field, value, expected)) = cfg.planner.check() {
+        return Err(ControllerError::Input(format!(
+            "planner.{field} = {value}: expected {expected}"
+        )));
+    }
     if let Err((field, value, expected)) = cfg.speed_governor.check() {
         return Err(ControllerError::Input(format!(
             "speed_governor.{field} = {value}: expected {expected}"
@@ -586,6 +601,7 @@ impl Controller {
             clearance_remembered: Vec::with_capacity(capacity),
             clearance_obstacles: Vec::with_capacity(capacity),
             escape: Escape::default(),
+            planner: Planner::default(),
             obstacles: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
             last_grid_ns: None,
@@ -613,6 +629,11 @@ impl Controller {
 
     /// The NMPC's config with the reference's speed bound ([`mission_v_max`]): a solver
     /// restarted after a failed step keeps the mission's bound.
+    /// The gap planner's map and path (empty while the planner is off).
+    pub fn planner(&self) -> &Planner {
+        &self.planner
+    }
+
     fn nmpc_config(&self) -> NmpcConfig {
         let mut cfg = self.cfg.nmpc.clone();
         cfg.v_max_mps = self.v_max_mps;
@@ -656,6 +677,7 @@ impl Controller {
         self.governor = ReferenceGovernor::new(self.cfg.reference_lead_s);
         self.speed = SpeedGovernor::default();
         self.escape.reset();
+        self.planner.reset();
         self.reference = Some(Reference::Line {
             start_ns: stamp_ns,
             mission,
@@ -719,6 +741,15 @@ impl Controller {
                 (camera_in_world, world_from_camera),
                 mission,
                 self.cfg.reference_lateral_slack_m,
+            );
+            let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
+            self.planner.on_frame(
+                &self.cfg.planner,
+                &self.cfg.nmpc.collision.model,
+                &patches,
+                (camera_in_world, world_from_camera),
+                tan_half_fovx,
+                mission,
             );
         }
         // Each memory takes the frame and writes what it holds, capped at the NMPC's buffer.
@@ -810,10 +841,10 @@ impl Controller {
                 x[i] = -x[i];
             }
         }
-        let (shift, escape) = match reference {
+        let (shift, speed_lead) = match reference {
             Reference::Line { mission, .. } => (
                 lateral_slack_offset(mission, s.p, self.cfg.reference_lateral_slack_m),
-                Some((&self.escape, (mission.speed_mps, self.cfg.reference_lead_s))),
+                Some((mission.speed_mps, self.cfg.reference_lead_s)),
             ),
             Reference::Points { .. } => ([0.0; 3], None),
         };
@@ -826,8 +857,11 @@ impl Controller {
                     rv.map(|v| v * rate),
                 )
             };
-            let (rp, rv) = match escape {
-                Some((escape, speed_lead)) => escape.reference(s.p, speed_lead, t, line),
+            let (rp, rv) = match speed_lead {
+                Some((speed, lead)) if !self.planner.path().is_empty() => {
+                    self.planner.reference(s.p, (speed * rate, lead), t, line)
+                }
+                Some(speed_lead) => self.escape.reference(s.p, speed_lead, t, line),
                 None => line(),
             };
             *node = State::zeros();

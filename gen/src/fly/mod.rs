@@ -15,6 +15,7 @@ use depthgen_deploy::collision::smooth::CameraMount;
 use depthgen_deploy::nmpc::{Nmpc, NmpcConfig};
 use depthgen_deploy::runtime::ReferenceYaw;
 use depthgen_deploy::runtime::escape::EscapeConfig;
+use depthgen_deploy::runtime::planner::PlannerConfig;
 use depthgen_deploy::runtime::speed::SpeedGovernorConfig;
 use serde::{Deserialize, Serialize};
 
@@ -137,6 +138,10 @@ pub struct FlyConfig {
     /// the reference, it steers toward the nearest gap (`aim_m` 0 = off, the default: it
     /// lowered the 2 m tuning worlds' success, docs/tuning-notes.md, "What limits the system").
     pub escape: EscapeConfig,
+    /// The gap planner (not in the thesis; `horizon_m` 0 = off, the default): the reference
+    /// follows a path planned through a map of the frames' obstacles (`deploy::runtime::planner`).
+    #[serde(default, skip_serializing_if = "PlannerConfig::is_off")]
+    pub planner: PlannerConfig,
     /// The speed governor (not in the thesis; `headway_s` 0 = off): above its floor (2 m/s) the
     /// reference slows while an obstacle stands in the corridor ahead (`deploy::runtime::speed`).
     pub speed_governor: SpeedGovernorConfig,
@@ -196,6 +201,7 @@ impl Default for FlyConfig {
             reference_yaw: ReferenceYaw::WorldX,
             reference_lateral_slack_m: depthgen_deploy::runtime::DEFAULT_REFERENCE_LATERAL_SLACK_M,
             escape: EscapeConfig::default(),
+            planner: PlannerConfig::default(),
             speed_governor: SpeedGovernorConfig::default(),
             speed_bound_ratio: depthgen_deploy::runtime::DEFAULT_SPEED_BOUND_RATIO,
             depth_block_px: 12,
@@ -339,6 +345,9 @@ impl FlyConfig {
         if let Err((field, value, expected)) = self.escape.check() {
             require(false, &format!("escape.{field}"), value, expected)?;
         }
+        if let Err((field, value, expected)) = self.planner.check() {
+            require(false, &format!("planner.{field}"), value, expected)?;
+        }
         if let Err((field, value, expected)) = self.speed_governor.check() {
             require(false, &format!("speed_governor.{field}"), value, expected)?;
         }
@@ -381,7 +390,9 @@ impl FlyConfig {
     /// `view_angle` (its half angle, deg), the clearance term's `qd`, `clearance` (R, m),
     /// `thickness` (m) and `brake` (0 / 1: its braking gradient), `qvel` (Q of the velocity,
     /// every axis), `vmax` (the NMPC's per-axis speed bound, m/s), `speed_bound` (that bound as a multiple of
-    /// the mission speed), the memories, the speed governor's and the escape's keys; None for another.
+    /// the mission speed), the memories, the speed governor's, the escape's and the planner's
+    /// (`planner`: its horizon, m, 0 = off; `planner_clearance`, `planner_soft`,
+    /// `planner_proximity`, `planner_lateral`, `planner_unknown`, `planner_switch`, `planner_corridor`, `planner_depth`, `planner_hard`) keys; None for another.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -412,6 +423,16 @@ impl FlyConfig {
             "escape_open" => c.escape.open_m = value,
             "escape_gap" => c.escape.min_gap_deg = value,
             "escape_angle" => c.escape.max_angle_deg = value,
+            "planner" => c.planner.horizon_m = value,
+            "planner_clearance" => c.planner.clearance_m = value,
+            "planner_soft" => c.planner.soft_m = value,
+            "planner_proximity" => c.planner.proximity_weight = value,
+            "planner_lateral" => c.planner.lateral_weight = value,
+            "planner_unknown" => c.planner.unknown_weight = value,
+            "planner_switch" => c.planner.switch_weight = value,
+            "planner_corridor" => c.planner.corridor_half_m = value,
+            "planner_depth" => c.planner.depth_m = value,
+            "planner_hard" => c.planner.hard_m = value,
             "quantile" => c.grid_quantile = Some(value),
             _ => return None,
         }
@@ -1060,5 +1081,16 @@ mod tests {
         let err = on.with_tuned("escape_open", 0.0).unwrap().validate();
         let err = err.unwrap_err().to_string();
         assert!(err.contains("escape.open_m"), "{err}");
+        // The gap planner: off by default (and then absent from the config's JSON), on
+        // through its horizon; its keys are range-checked by name.
+        assert!(!cfg.planner.is_on());
+        assert!(!serde_json::to_string(&cfg).unwrap().contains("planner"));
+        let on = cfg.with_tuned("planner", 6.0).unwrap();
+        assert!(on.planner.is_on() && on.validate().is_ok());
+        let soft = on.with_tuned("planner_soft", 0.1).unwrap().validate();
+        let soft = soft.unwrap_err().to_string();
+        assert!(soft.contains("planner.soft_m"), "{soft}");
+        let far = on.with_tuned("planner", 9.0).unwrap().validate();
+        assert!(far.unwrap_err().to_string().contains("planner.horizon_m"));
     }
 }

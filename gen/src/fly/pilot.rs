@@ -9,6 +9,7 @@ use depthgen_deploy::collision::smooth::grid_patches_in_world;
 use depthgen_deploy::nmpc::NmpcConfig;
 use depthgen_deploy::nmpc::model::State;
 use depthgen_deploy::runtime::escape::{Escape, EscapeConfig};
+use depthgen_deploy::runtime::planner::{Planner, PlannerConfig};
 use depthgen_deploy::runtime::protocol::{CommandMsg, MissionMsg, StateMsg};
 use depthgen_deploy::runtime::speed::{SpeedGovernor, SpeedGovernorConfig};
 use depthgen_deploy::runtime::{
@@ -38,6 +39,9 @@ pub(super) struct Pilot {
     /// The controller's escape direction, replayed on the frames it is delivered.
     escape: Escape,
     escape_cfg: EscapeConfig,
+    /// The controller's gap planner, replayed on the same frames.
+    planner: Planner,
+    planner_cfg: PlannerConfig,
     /// The controller's speed governor, replayed on the same frames and states, and the rate
     /// it gave the last control step.
     speed: SpeedGovernor,
@@ -92,6 +96,7 @@ impl Pilot {
             reference_yaw: cfg.reference_yaw,
             reference_lateral_slack_m: cfg.reference_lateral_slack_m,
             escape: cfg.escape,
+            planner: cfg.planner,
             speed_governor: cfg.speed_governor,
             speed_bound_ratio: cfg.speed_bound_ratio,
             px4: None,
@@ -113,6 +118,8 @@ impl Pilot {
             governor_lead_s: cfg.reference_lead_s,
             escape: Escape::default(),
             escape_cfg: cfg.escape,
+            planner: Planner::default(),
+            planner_cfg: cfg.planner,
             speed: SpeedGovernor::default(),
             speed_cfg: cfg.speed_governor,
             speed_rate: 1.0,
@@ -133,7 +140,7 @@ impl Pilot {
     /// Delivers a frame's obstacles to the controller, and replays its escape decision and its
     /// speed governor's target.
     pub(super) fn deliver(&mut self, d: Delivery) -> Result<(), GenError> {
-        if self.escape_cfg.is_on() || !self.speed_cfg.is_off() {
+        if self.escape_cfg.is_on() || self.planner_cfg.is_on() || !self.speed_cfg.is_off() {
             let pose = (d.camera_in_world, d.world_from_camera);
             let grid_world;
             let patches = match &d.obstacles {
@@ -153,6 +160,17 @@ impl Pilot {
                     pose,
                     &self.mission,
                     self.lateral_slack_m,
+                );
+            }
+            if self.planner_cfg.is_on() {
+                let tan_half_fovx = f64::from(self.camera.width) / 2.0 / self.camera.fx;
+                self.planner.on_frame(
+                    &self.planner_cfg,
+                    &self.model,
+                    patches,
+                    pose,
+                    tan_half_fovx,
+                    &self.mission,
                 );
             }
             self.speed
@@ -263,13 +281,18 @@ impl Pilot {
     ) -> ([f64; 3], [f64; 3]) {
         let speed_lead = (self.mission.speed_mps, self.governor_lead_s);
         let rate = self.speed_rate;
-        self.escape.reference(p, speed_lead, t, || {
+        let line = || {
             let (rp, rv) = line_reference(&self.mission, mission_t + t * rate);
             (
                 std::array::from_fn(|i| rp[i] + shift[i]),
                 rv.map(|v| v * rate),
             )
-        })
+        };
+        if !self.planner.path().is_empty() {
+            let governed = (speed_lead.0 * rate, speed_lead.1);
+            return self.planner.reference(p, governed, t, line);
+        }
+        self.escape.reference(p, speed_lead, t, line)
     }
 
     /// The reference at the NMPC's nodes for a drone at `p` (see [`Self::reference_at`]),
@@ -305,11 +328,37 @@ mod tests {
             speed_mps: 4.0,
             ..FlyConfig::default()
         };
+        let (slowed, _) = replayed_reference_is_the_controllers(&cfg, vec![2.0; 28]);
+        assert!(slowed, "the governor never acted");
+    }
+
+    /// With the gap planner on, before a wall 3 m ahead open in its two left columns (world
+    /// +y): the replayed reference is still the controller's, and it leaves the line.
+    #[test]
+    fn the_replayed_reference_is_the_controllers_with_the_planner() {
+        let cfg = FlyConfig {
+            planner: depthgen_deploy::runtime::planner::PlannerConfig::on(),
+            ..FlyConfig::default()
+        };
+        let grid = (0..28)
+            .map(|i| if i % 7 < 2 { 10.0 } else { 3.0 })
+            .collect();
+        let (_, max_y_off) = replayed_reference_is_the_controllers(&cfg, grid);
+        assert!(
+            max_y_off > 0.3,
+            "the reference followed the path left: {max_y_off} m"
+        );
+    }
+
+    /// Flies 150 control steps of a drone held at the start before `grid` and checks the
+    /// replayed reference against the controller's first node: whether the governor slowed it
+    /// and the reference's largest move toward world +y off the line.
+    fn replayed_reference_is_the_controllers(cfg: &FlyConfig, grid: Vec<f32>) -> (bool, f64) {
         let camera =
             PinholeCamera::from_fovy(cfg.camera.width, cfg.camera.height, cfg.camera.fovy_deg);
         let (start, goal) = ([1.5, 5.0, 1.5], [25.0, 5.0, 1.5]);
         let mut pilot = Pilot::new(
-            &cfg,
+            cfg,
             NmpcConfig::default(),
             camera,
             (start, goal),
@@ -326,7 +375,7 @@ mod tests {
                 frame_ns: 0,
                 camera_in_world: start,
                 world_from_camera,
-                obstacles: FrameObstacles::Grid(vec![2.0; 28]),
+                obstacles: FrameObstacles::Grid(grid),
             })
             .unwrap();
         let mut log = FlightLog::new(start);
@@ -336,7 +385,7 @@ mod tests {
             world_from_body: nalgebra::UnitQuaternion::identity(),
             w: nalgebra::Vector3::zeros(),
         };
-        let mut slowed = false;
+        let (mut slowed, mut max_y_off) = (false, 0.0_f64);
         for k in 1..=150u64 {
             let time_ns = k * 10_000_000;
             pilot.control((k, time_ns), &state, &mut log, None).unwrap();
@@ -354,7 +403,8 @@ mod tests {
                 );
             }
             slowed |= pilot.speed_rate < 0.99;
+            max_y_off = max_y_off.max(ours.0[1] - start[1]);
         }
-        assert!(slowed, "the governor never acted");
+        (slowed, max_y_off)
     }
 }
