@@ -1,20 +1,24 @@
-//! The gap planner (not in the thesis): a line mission's reference follows a path planned
-//! through a top-down occupancy map of what the frames have shown, instead of the straight
-//! line, so the drone threads a sequence of gaps rather than swerving round one obstacle at a
-//! time (docs/tuning-notes.md: in 1.5 m forests the reactive loop swerves round the pole ahead
-//! into the next).
+//! The gap planner (not in the thesis; off by default): a line mission's reference follows a
+//! path planned through a top-down occupancy map of what the frames have shown, instead of the
+//! straight line, so the drone could thread a sequence of gaps rather than swerve round one
+//! obstacle at a time. On the tuning worlds it flew fewer than the line reference at every
+//! density (docs/tuning-notes.md, "The gap planner"): kept as the map and search a state-space
+//! planner can build on.
 //!
 //! Every frame ([`Planner::on_frame`]):
-//! 1. **Map.** The patches that overlap the drone's corridor height are horizontal segments;
-//!    rays across the camera's horizontal view mark the cells up to the nearest segment free
-//!    and the segments occupied (log-odds, so a wide far patch that a nearer frame sees past is
-//!    cleared). Cells that left the view keep what was last seen: a box beside the drone stays.
-//! 2. **Plan.** A* on the map from the drone to the line `horizon_m` ahead of it: a step costs
-//!    its length times 1, plus `proximity_weight` rising quadratically from `soft_m` to
-//!    `clearance_m` off the nearest occupied cell, plus `lateral_weight` per metre off the
-//!    line, plus `unknown_weight` in cells no frame has seen; cells within `clearance_m` of an
-//!    occupied one cost [`BLOCKED`] times more (passable, so a drone already too near an
-//!    obstacle still gets a way out).
+//! 1. **Map.** The patches that overlap the drone's corridor height are horizontal segments,
+//!    occupied with `depth_m` behind them; rays across the camera's horizontal view mark the
+//!    cells up to the nearest segment free (log-odds, so a wide far patch that a nearer frame
+//!    sees past is cleared). Cells that left the view keep what was last seen: a box beside the
+//!    drone stays.
+//! 2. **Plan.** A* on the map from the drone to the line `horizon_m` ahead of it, at most
+//!    `corridor_half_m` off the line: a step costs its length times 1, plus `proximity_weight`
+//!    rising quadratically from `soft_m` to `clearance_m` off the nearest occupied cell, plus
+//!    `lateral_weight` per metre off the line, `unknown_weight` in cells no frame has seen and
+//!    `switch_weight` more than [`KEEP_M`] off the previous frame's path; cells within
+//!    `clearance_m` of an occupied one cost [`BLOCKED`] times more within `hard_m` of the drone
+//!    and [`FAR_BLOCKED`] beyond (passable, so a drone already too near an obstacle still gets a
+//!    way out, and a far wide patch does not wall off the gap behind it).
 //! 3. **Reference.** The path, shortened where a straight segment keeps the clearance, is
 //!    followed from the drone's nearest point on it at the mission speed from `lead` s of
 //!    travel ahead ([`Planner::reference`]).
