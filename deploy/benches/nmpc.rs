@@ -25,7 +25,7 @@ fn nmpc(c: &mut Criterion) {
 }
 
 criterion_group!(benches, nmpc);
-criterion_main!(benches, steps);
+criterion_main!(benches, steps, planner);
 
 /// One warm-started control step at 2 m/s toward 28 grid-cell patches (a 4 x 7 grid of a wall
 /// 3 m ahead seen by the 240 x 136 fly camera) beside the same step with no obstacles
@@ -112,3 +112,43 @@ fn nmpc_collision_step(c: &mut Criterion) {
 }
 
 criterion_group!(steps, nmpc_collision_step);
+
+/// One frame of the gap planner (`fly --planner`: the map update and A* on its 160 x 160 cells)
+/// before a 4 x 7 grid of a wall 3 m ahead with its two left columns open, the map kept from
+/// frame to frame as in flight; it must stay well inside a camera frame (33 ms at 30 Hz).
+fn planner_frame(c: &mut Criterion) {
+    use depthgen_deploy::PinholeCamera;
+    use depthgen_deploy::collision::CollisionModel;
+    use depthgen_deploy::collision::smooth::{CameraMount, camera_pose, grid_patches_in_world};
+    use depthgen_deploy::runtime::planner::{Planner, PlannerConfig};
+    use depthgen_deploy::runtime::protocol::MissionMsg;
+
+    let camera = PinholeCamera::from_fovy(240, 136, 60.0);
+    let model = CollisionModel::default();
+    let grid: Vec<f32> = (0..28)
+        .map(|i| if i % 7 < 2 { 10.0 } else { 3.0 })
+        .collect();
+    let pose = camera_pose(
+        [0.0, 0.0, 1.5],
+        [1.0, 0.0, 0.0, 0.0],
+        &CameraMount::default(),
+    );
+    let patches = grid_patches_in_world(&model, &grid, &camera, pose, &mut Vec::new());
+    let mission = MissionMsg {
+        start: [0.0, 0.0, 1.5],
+        goal: [30.0, 0.0, 1.5],
+        speed_mps: 2.0,
+        hold_s: 0.5,
+    };
+    let cfg = PlannerConfig::on();
+    let tan_half_fovx = f64::from(camera.width) / 2.0 / camera.fx;
+    let mut planner = Planner::default();
+    c.bench_function("planner_frame_wall_with_gap", |b| {
+        b.iter(|| {
+            planner.on_frame(&cfg, &model, &patches, pose, tan_half_fovx, &mission);
+            planner.path().len()
+        });
+    });
+}
+
+criterion_group!(planner, planner_frame);
