@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::collision::CollisionModel;
 use crate::collision::smooth::WorldPatch;
-use crate::runtime::lateral_slack_offset;
 use crate::runtime::protocol::MissionMsg;
+use crate::runtime::{first_out_of_range, lateral_slack_offset, within};
 
 /// Settings of the escape direction (`escape` in the controller config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -72,7 +72,6 @@ impl EscapeConfig {
 
     /// Each setting in range: `Err((field, value, expected))` for the first that is not.
     pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
-        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
         let checks = [
             (
                 "aim_m",
@@ -105,10 +104,7 @@ impl EscapeConfig {
                 "0..=2 x max_angle_deg",
             ),
         ];
-        match checks.into_iter().find(|c| !c.2) {
-            Some((field, value, _, expected)) => Err((field, value, expected)),
-            None => Ok(()),
-        }
+        first_out_of_range(checks)
     }
 
     /// The fan's headings about `camera_heading` (rad), from right to left.

@@ -116,6 +116,25 @@ impl Default for ControllerConfig {
     }
 }
 
+/// A settings check: (field, value, whether it is in range, the expected range).
+pub(crate) type RangeCheck = (&'static str, f64, bool, &'static str);
+
+/// The first setting out of range as `Err((field, value, expected))`, shared by the reference
+/// options' `check`s.
+pub(crate) fn first_out_of_range(
+    checks: impl IntoIterator<Item = RangeCheck>,
+) -> Result<(), (&'static str, f64, &'static str)> {
+    match checks.into_iter().find(|c| !c.2) {
+        Some((field, value, _, expected)) => Err((field, value, expected)),
+        None => Ok(()),
+    }
+}
+
+/// Whether `v` is finite and within `lo..=hi`.
+pub(crate) fn within(v: f64, lo: f64, hi: f64) -> bool {
+    v.is_finite() && v >= lo && v <= hi
+}
+
 /// The shift of a line reference toward a drone at `p` that is off the line, horizontal and
 /// perpendicular to the line: the drone's lateral offset less `slack_m`, zero within `slack_m`
 /// of the line. The reference then stays at most `slack_m` to the line's side of the drone, so
@@ -731,6 +750,7 @@ impl Controller {
         world_from_camera: [f64; 4],
         patches: Vec<WorldPatch>,
     ) -> Result<(), ControllerError> {
+        let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
         if let Some(Reference::Line { mission, .. }) = &self.reference {
             self.speed
                 .on_frame(&self.cfg.speed_governor, &patches, camera_in_world, mission);
@@ -742,7 +762,6 @@ impl Controller {
                 mission,
                 self.cfg.reference_lateral_slack_m,
             );
-            let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
             self.planner.on_frame(
                 &self.cfg.planner,
                 &self.cfg.nmpc.collision.model,
@@ -753,7 +772,6 @@ impl Controller {
             );
         }
         // Each memory takes the frame and writes what it holds, capped at the NMPC's buffer.
-        let tan_half_fovx = f64::from(self.cfg.camera.width) / 2.0 / self.cfg.camera.fx;
         let (range_m, capacity) = (self.cfg.memory_range_m, self.cfg.nmpc.collision.max_patches);
         let remember = |memory: &mut ObstacleMemory, keep_s: f64, patches, out: &mut Vec<_>| {
             let keep_ns = (keep_s * 1e9).round() as u64;

@@ -32,6 +32,7 @@ use crate::collision::CollisionModel;
 use crate::collision::smooth::WorldPatch;
 use crate::runtime::escape::{camera_axes, line_axes};
 use crate::runtime::protocol::MissionMsg;
+use crate::runtime::{first_out_of_range, within};
 
 /// Settings of the gap planner (`planner` in the controller config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -127,7 +128,6 @@ impl PlannerConfig {
     /// Each setting in range: `Err((field, value, expected))` for the first that is not. The
     /// window holds at most 400 x 400 cells (the map's size is bounded by its settings).
     pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
-        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
         let checks = [
             (
                 "cell_m",
@@ -202,10 +202,7 @@ impl PlannerConfig {
                 "0..=1000",
             ),
         ];
-        match checks.into_iter().find(|c| !c.2) {
-            Some((field, value, _, expected)) => Err((field, value, expected)),
-            None => Ok(()),
-        }
+        first_out_of_range(checks)
     }
 }
 

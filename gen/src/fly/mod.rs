@@ -300,6 +300,26 @@ impl FlyConfig {
 
     /// The loop: latency, memory, reference lead, depth pooling, state noise, physics and
     /// control rates.
+    /// The line reference's options: the escape, the planner, the speed governor and bound.
+    fn validate_reference_options(&self) -> Result<(), GenError> {
+        if let Err((field, value, expected)) = self.escape.check() {
+            require(false, &format!("escape.{field}"), value, expected)?;
+        }
+        if let Err((field, value, expected)) = self.planner.check() {
+            require(false, &format!("planner.{field}"), value, expected)?;
+        }
+        if let Err((field, value, expected)) = self.speed_governor.check() {
+            require(false, &format!("speed_governor.{field}"), value, expected)?;
+        }
+        let bound = self.speed_bound_ratio;
+        require(
+            (0.0..=100.0).contains(&bound),
+            "speed_bound_ratio",
+            bound,
+            "0..=100 (0 = off)",
+        )
+    }
+
     fn validate_loop(&self) -> Result<(), GenError> {
         require(
             (0.0..=1.0).contains(&self.latency_s),
@@ -342,22 +362,7 @@ impl FlyConfig {
             lead,
             "0..=60 s (0 = off)",
         )?;
-        if let Err((field, value, expected)) = self.escape.check() {
-            require(false, &format!("escape.{field}"), value, expected)?;
-        }
-        if let Err((field, value, expected)) = self.planner.check() {
-            require(false, &format!("planner.{field}"), value, expected)?;
-        }
-        if let Err((field, value, expected)) = self.speed_governor.check() {
-            require(false, &format!("speed_governor.{field}"), value, expected)?;
-        }
-        let bound = self.speed_bound_ratio;
-        require(
-            (0.0..=100.0).contains(&bound),
-            "speed_bound_ratio",
-            bound,
-            "0..=100 (0 = off)",
-        )?;
+        self.validate_reference_options()?;
         let block = self.depth_block_px;
         require((1..=64).contains(&block), "depth_block_px", block, "1..=64")?;
         let noise = self.state_noise;
