@@ -145,7 +145,31 @@ fn planner_frame(c: &mut Criterion) {
     let mut planner = Planner::default();
     c.bench_function("planner_frame_wall_with_gap", |b| {
         b.iter(|| {
-            planner.on_frame(&cfg, &model, &patches, pose, tan_half_fovx, &mission);
+            planner.on_frame(
+                &cfg,
+                &model,
+                &patches,
+                pose,
+                tan_half_fovx,
+                [2.0, 0.0, 0.0],
+                &mission,
+            );
+            planner.path().len()
+        });
+    });
+    let arcs = PlannerConfig { arcs: true, ..cfg };
+    let mut planner = Planner::default();
+    c.bench_function("planner_frame_arcs_wall_with_gap", |b| {
+        b.iter(|| {
+            planner.on_frame(
+                &arcs,
+                &model,
+                &patches,
+                pose,
+                tan_half_fovx,
+                [2.0, 0.0, 0.0],
+                &mission,
+            );
             planner.path().len()
         });
     });

@@ -373,6 +373,21 @@ fn cfmpc_over_udp_on_loopback_equals_the_in_process_controller() {
         0.0,
     );
     assert_eq!(worst, 0.0);
+    // And with its arcs (which start along the last state's velocity).
+    let arcs = ControllerConfig {
+        planner: PlannerConfig {
+            arcs: true,
+            ..PlannerConfig::on()
+        },
+        ..ControllerConfig::default()
+    };
+    let worst = closed_loop_through_cfmpc_equals_in_process(
+        arcs,
+        None,
+        std::path::Path::new(env!("CARGO_BIN_EXE_cfmpc")),
+        0.0,
+    );
+    assert_eq!(worst, 0.0);
 }
 
 /// A wall 3 m ahead across the view but for its two left columns (world +y): the planner's

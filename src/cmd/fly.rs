@@ -915,7 +915,7 @@ fn sweep_configs<'s>(
         .map(|&v| {
             let c = cfg.with_tuned(key, v).with_context(|| {
                 format!(
-                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, brake, qvel, vmax, speed_bound, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap, escape_angle, planner, planner_clearance, planner_soft, planner_proximity, planner_lateral, planner_unknown, planner_switch, planner_corridor, planner_depth or planner_hard)"
+                    "--sweep: unknown key '{key}' (expected qc, corridor, depth, width, height, qd, clearance, thickness, brake, qvel, vmax, speed_bound, clearance_memory, merge, lead, slack, quantile, ttc0, qv, view_angle, headway, min_speed, governor_corridor, governor_rise, escape_aim, escape_open, escape_gap, escape_angle, planner, planner_clearance, planner_soft, planner_proximity, planner_lateral, planner_unknown, planner_switch, planner_corridor, planner_depth, planner_hard, planner_arcs, planner_accel, planner_slow or planner_turn)"
                 )
             })?;
             c.validate()

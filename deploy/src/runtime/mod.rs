@@ -501,6 +501,8 @@ pub struct Controller {
     clearance_obstacles: Vec<ClearanceBox>,
     escape: Escape,
     planner: Planner,
+    /// The velocity of the last valid state, m/s (the planner's arcs start along it).
+    velocity: [f64; 3],
     obstacles: Vec<WorldPatch>,
     cells: Vec<CameraPatch>,
     last_grid_ns: Option<u64>,
@@ -621,6 +623,7 @@ impl Controller {
             clearance_obstacles: Vec::with_capacity(capacity),
             escape: Escape::default(),
             planner: Planner::default(),
+            velocity: [0.0; 3],
             obstacles: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(GRID_ROWS * GRID_COLS),
             last_grid_ns: None,
@@ -768,6 +771,7 @@ impl Controller {
                 &patches,
                 (camera_in_world, world_from_camera),
                 tan_half_fovx,
+                self.velocity,
                 mission,
             );
         }
@@ -828,6 +832,7 @@ impl Controller {
         if !x.iter().all(|v| v.is_finite()) {
             return self.hover_command(flags | status::INVALID_STATE | status::HOVER_FALLBACK);
         }
+        self.velocity = s.v;
         let Some(reference) = &self.reference else {
             return self.hover_command(flags | status::NO_REFERENCE);
         };

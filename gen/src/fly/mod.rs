@@ -397,7 +397,8 @@ impl FlyConfig {
     /// every axis), `vmax` (the NMPC's per-axis speed bound, m/s), `speed_bound` (that bound as a multiple of
     /// the mission speed), the memories, the speed governor's, the escape's and the planner's
     /// (`planner`: its horizon, m, 0 = off; `planner_clearance`, `planner_soft`,
-    /// `planner_proximity`, `planner_lateral`, `planner_unknown`, `planner_switch`, `planner_corridor`, `planner_depth`, `planner_hard`) keys; None for another.
+    /// `planner_proximity`, `planner_lateral`, `planner_unknown`, `planner_switch`, `planner_corridor`, `planner_depth`, `planner_hard`; `planner_arcs` 0 / 1 for the arcs, with
+    /// `planner_accel`, `planner_slow` and `planner_turn`) keys; None for another.
     pub fn with_tuned(&self, key: &str, value: f64) -> Option<FlyConfig> {
         let mut c = self.clone();
         match key {
@@ -438,6 +439,10 @@ impl FlyConfig {
             "planner_corridor" => c.planner.corridor_half_m = value,
             "planner_depth" => c.planner.depth_m = value,
             "planner_hard" => c.planner.hard_m = value,
+            "planner_arcs" => c.planner.arcs = value != 0.0,
+            "planner_accel" => c.planner.lateral_accel_mps2 = value,
+            "planner_slow" => c.planner.slow_weight = value,
+            "planner_turn" => c.planner.turn_weight = value,
             "quantile" => c.grid_quantile = Some(value),
             _ => return None,
         }
@@ -1097,5 +1102,16 @@ mod tests {
         assert!(soft.contains("planner.soft_m"), "{soft}");
         let far = on.with_tuned("planner", 9.0).unwrap().validate();
         assert!(far.unwrap_err().to_string().contains("planner.horizon_m"));
+        // Its arcs: on through `planner_arcs`, their weights and bound checked by name.
+        let arcs = on.with_tuned("planner_arcs", 1.0).unwrap();
+        assert!(arcs.planner.arcs && arcs.validate().is_ok());
+        for (key, field) in [
+            ("planner_turn", "planner.turn_weight"),
+            ("planner_slow", "planner.slow_weight"),
+            ("planner_accel", "planner.lateral_accel_mps2"),
+        ] {
+            let bad = arcs.with_tuned(key, -1.0).unwrap().validate();
+            assert!(bad.unwrap_err().to_string().contains(field), "{key}");
+        }
     }
 }

@@ -55,6 +55,8 @@ pub(super) struct Pilot {
     nmpc_dt_s: f64,
     control_every: u64,
     state_noise: [f64; 2],
+    /// The velocity of the last measured state (the planner's arcs start along it).
+    velocity: [f64; 3],
     rng: ChaCha8Rng,
     x_ref: Vec<State>,
     /// The line reference (position, velocity) of the last control step.
@@ -129,6 +131,7 @@ impl Pilot {
             nmpc_dt_s,
             control_every: steps_per(cfg.control_hz, dt_s),
             state_noise: cfg.state_noise,
+            velocity: [0.0; 3],
             rng: ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::from(index) ^ 0x5eed)),
             x_ref: vec![State::zeros(); horizon + 1],
             reference: (start, [0.0; 3]),
@@ -170,6 +173,7 @@ impl Pilot {
                     patches,
                     pose,
                     tan_half_fovx,
+                    self.velocity,
                     &self.mission,
                 );
             }
@@ -205,6 +209,7 @@ impl Pilot {
         let measured = self.measure(state);
         let t0 = Instant::now();
         let cmd = self.link.state(time_ns, &measured)?;
+        self.velocity = measured.v;
         self.timing.solve_us.push(f64::from(cmd.solve_us));
         self.timing.link_us.push(t0.elapsed().as_secs_f64() * 1e6);
         self.speed_rate = self.speed.scale_at(&self.speed_cfg, time_ns);
@@ -348,6 +353,23 @@ mod tests {
             max_y_off > 0.3,
             "the reference followed the path left: {max_y_off} m"
         );
+    }
+
+    /// The same with the planner's arcs (their start follows the replayed states' velocity).
+    #[test]
+    fn the_replayed_reference_is_the_controllers_with_the_planners_arcs() {
+        let cfg = FlyConfig {
+            planner: depthgen_deploy::runtime::planner::PlannerConfig {
+                arcs: true,
+                ..depthgen_deploy::runtime::planner::PlannerConfig::on()
+            },
+            ..FlyConfig::default()
+        };
+        let grid = (0..28)
+            .map(|i| if i % 7 < 2 { 10.0 } else { 3.0 })
+            .collect();
+        let (_, max_y_off) = replayed_reference_is_the_controllers(&cfg, grid);
+        assert!(max_y_off > 0.3, "the reference bent left: {max_y_off} m");
     }
 
     /// Flies 150 control steps of a drone held at the start before `grid` and checks the

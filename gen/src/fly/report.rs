@@ -224,6 +224,14 @@ fn summary_title(cfg: &FlyConfig, (seed, worlds): (u64, u32)) -> String {
             escape.aim_m, escape.open_m
         ));
     }
+    let planner = &cfg.planner;
+    if planner.is_on() {
+        s.push_str(&format!(
+            ", gap planner {} m ahead ({})",
+            planner.horizon_m,
+            if planner.arcs { "arcs" } else { "A* cell path" }
+        ));
+    }
     s
 }
 

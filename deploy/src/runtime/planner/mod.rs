@@ -23,6 +23,8 @@
 //!    followed from the drone's nearest point on it at the mission speed from `lead` s of
 //!    travel ahead ([`Planner::reference`]).
 
+pub mod arcs;
+
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
@@ -68,6 +70,17 @@ pub struct PlannerConfig {
     /// The extra cost per metre of path more than [`KEEP_M`] off the previous frame's path, so
     /// the plan does not flip between two gaps of nearly the same cost from frame to frame.
     pub switch_weight: f64,
+    /// Plan in the drone's state space ([`arcs`]): the path is the cheapest of a fan of
+    /// two-arc paths of bounded curvature from the drone's position and velocity, scored by
+    /// their own cost plus the map's cost to go from their end; off = the A* cell path.
+    pub arcs: bool,
+    /// The arcs' sideways acceleration bound, m/s^2: a curvature of at most this / v^2.
+    pub lateral_accel_mps2: f64,
+    /// The extra cost of an arc per share of the mission speed its bends give up (1 for a
+    /// standstill).
+    pub slow_weight: f64,
+    /// The extra cost of an arc per rad it turns (see [`arcs`]).
+    pub turn_weight: f64,
 }
 
 /// Cells within this of the previous path cost no `switch_weight`, m.
@@ -97,6 +110,10 @@ impl Default for PlannerConfig {
             depth_m: 0.4,
             corridor_half_m: 2.5,
             hard_m: 2.5,
+            arcs: false,
+            lateral_accel_mps2: 5.0,
+            slow_weight: 2.0,
+            turn_weight: 1.0,
         }
     }
 }
@@ -200,6 +217,24 @@ impl PlannerConfig {
                 self.switch_weight,
                 within(self.switch_weight, 0.0, 1e3),
                 "0..=1000",
+            ),
+            (
+                "lateral_accel_mps2",
+                self.lateral_accel_mps2,
+                within(self.lateral_accel_mps2, 0.5, 30.0),
+                "0.5..=30 m/s^2",
+            ),
+            (
+                "slow_weight",
+                self.slow_weight,
+                within(self.slow_weight, 0.0, 1e3),
+                "0..=1000",
+            ),
+            (
+                "turn_weight",
+                self.turn_weight,
+                within(self.turn_weight, 0.0, 1e3),
+                "0..=1000 per rad",
             ),
         ];
         first_out_of_range(checks)
@@ -698,6 +733,10 @@ fn segment_keeps(
 pub struct Planner {
     map: Option<OccupancyMap>,
     path: Vec<[f64; 2]>,
+    /// The chosen arc path's speed as a fraction of the mission's (None: the mission's).
+    speed_scale: Option<f64>,
+    /// How many of the path's points are the arc's (the rest is the way on; 0 for A*).
+    arc_points: usize,
 }
 
 impl Planner {
@@ -715,11 +754,15 @@ impl Planner {
     pub fn reset(&mut self) {
         self.map = None;
         self.path.clear();
+        self.speed_scale = None;
+        self.arc_points = 0;
     }
 
     /// Maps the frame's `patches` (fixed in the world, seen by a camera at `camera_in_world`
     /// with attitude `world_from_camera` and horizontal half view `atan(tan_half_fovx)`) and
-    /// plans `mission`'s path from the camera (see the module docs).
+    /// plans `mission`'s path from the camera (see the module docs; the arcs start along the
+    /// drone's horizontal `velocity`).
+    #[allow(clippy::too_many_arguments)]
     pub fn on_frame(
         &mut self,
         cfg: &PlannerConfig,
@@ -727,6 +770,7 @@ impl Planner {
         patches: &[WorldPatch],
         (camera_in_world, world_from_camera): ([f64; 3], [f64; 4]),
         tan_half_fovx: f64,
+        velocity: [f64; 3],
         mission: &MissionMsg,
     ) {
         let (Some((heading, patch_x)), Some(line), true) = (
@@ -748,6 +792,18 @@ impl Planner {
         let finish_m = (line.coordinates(o).0 + cfg.horizon_m).min(line.length_m);
         let distances = map.distances();
         let previous = std::mem::take(&mut self.path);
+        self.speed_scale = None;
+        if cfg.arcs {
+            let frame = (&line, &distances[..], o, finish_m);
+            self.plan_arcs(
+                cfg,
+                frame,
+                arc_heading(velocity, heading),
+                previous,
+                mission,
+            );
+            return;
+        }
         self.path = match search(cfg, map, &line, &distances, (o, &previous), finish_m) {
             Some(cells) => shorten(map, &distances, cfg.clearance_m, &cells),
             None => Vec::new(),
@@ -757,9 +813,41 @@ impl Planner {
         }
     }
 
+    /// The arcs' plan ([`arcs`]) from the previous one's arc (`previous`, its first
+    /// `self.arc_points`) or, away from it, from the camera at `o` along `heading` (rad).
+    fn plan_arcs(
+        &mut self,
+        cfg: &PlannerConfig,
+        (line, distances, o, finish_m): (&LineFrame, &[f32], [f64; 2], f64),
+        heading: f64,
+        previous: Vec<[f64; 2]>,
+        mission: &MissionMsg,
+    ) {
+        let Some(map) = self.map.as_ref() else {
+            return;
+        };
+        let to_go = arcs::cost_to_go(cfg, map, line, distances, o, finish_m);
+        let arc = &previous[..self.arc_points.min(previous.len())];
+        let (xy, heading, lead_in) =
+            arcs::committed_start(arc, o, line.along).unwrap_or((o, heading, vec![o]));
+        let start = arcs::ArcStart {
+            xy,
+            heading,
+            mission_speed_mps: mission.speed_mps,
+        };
+        self.arc_points = 0;
+        if let Some(plan) = arcs::choose(cfg, map, line, distances, (start, &previous), &to_go) {
+            self.arc_points = lead_in.len() - 1 + plan.arc_points;
+            self.path = lead_in;
+            self.path.extend(plan.path.into_iter().skip(1));
+            self.speed_scale = Some(plan.scale);
+        }
+    }
+
     /// The reference position and velocity `t` s ahead for a drone at `p`: along the path
     /// from the drone's nearest point on it, `speed_mps` x (`lead_s` + `t`) ahead (stopping at
-    /// its end), at the height of `line` (the line reference); `line` itself without a path.
+    /// its end; an arc path at its own speed), at the height of `line` (the line reference);
+    /// `line` itself without a path.
     pub fn reference(
         &self,
         p: [f64; 3],
@@ -771,6 +859,7 @@ impl Planner {
             return line();
         }
         let z = line().0[2];
+        let speed_mps = speed_mps * self.speed_scale.unwrap_or(1.0);
         let start = nearest_arc_length(&self.path, [p[0], p[1]]);
         let (xy, tangent) = point_at(&self.path, start + speed_mps * (lead_s + t));
         (
@@ -780,6 +869,18 @@ impl Planner {
                 None => [0.0; 3],
             },
         )
+    }
+}
+
+/// The heading the arcs start along: the horizontal velocity's, or the camera's `heading`
+/// (rad) below [`arcs::MIN_HEADING_SPEED_MPS`] or for a drone moving away from where the
+/// camera looks (more than 90 deg off it: the arcs would start into what no frame shows).
+fn arc_heading(velocity: [f64; 3], heading: f64) -> f64 {
+    let along_camera = velocity[0] * heading.cos() + velocity[1] * heading.sin();
+    if velocity[0].hypot(velocity[1]) >= arcs::MIN_HEADING_SPEED_MPS && along_camera > 0.0 {
+        velocity[1].atan2(velocity[0])
+    } else {
+        heading
     }
 }
 
@@ -972,6 +1073,79 @@ mod tests {
     }
 
     #[test]
+    fn the_arcs_bend_toward_the_gap_the_cost_to_go_leads_through_and_keep_the_clearance() {
+        let cfg = PlannerConfig {
+            arcs: true,
+            ..PlannerConfig::on()
+        };
+        let mut map = map_at([0.0, 0.0]);
+        // The wall of the A* test, 3 m ahead: a 1 m gap between y = 0.2 and 1.2.
+        let walls = [([3.0, -3.0], [3.0, 0.2]), ([3.0, 1.2], [3.0, 3.0])];
+        map.integrate(&walls, [0.0, 0.0], FOV, (10.0, 0.4));
+        let line = LineFrame::of(&mission()).unwrap();
+        let distances = map.distances();
+        let to_go = arcs::cost_to_go(&cfg, &map, &line, &distances, [0.0, 0.0], 6.0);
+        let at = |xy: [f64; 2]| to_go[map.index(xy).unwrap()];
+        assert_eq!(at([6.05, 0.0]), 0.0, "the finish");
+        // In front of the gap the way on is the 3.5 m through it (at least its length);
+        // in front of the wall it is longer by the way round.
+        assert!(
+            at([2.5, 0.7]) >= 3.4 && at([2.5, 0.7]) < at([2.5, -1.5]),
+            "{}",
+            at([2.5, 0.7])
+        );
+        let start = arcs::ArcStart {
+            xy: [0.0, 0.0],
+            heading: 0.0,
+            mission_speed_mps: 2.0,
+        };
+        let arcs::ArcPlan { path, scale, .. } =
+            arcs::choose(&cfg, &map, &line, &distances, (start, &[]), &to_go).unwrap();
+        assert!(scale > 0.0 && scale <= 1.0, "{scale}");
+        assert_eq!(path[0], [0.0, 0.0]);
+        // The first 5 cm step turns by half its curvature times its length at most.
+        let first_turn = path[1][1].atan2(path[1][0]);
+        let kappa_max = arcs::MAX_TURN_RAD / arcs::FIRST_M;
+        assert!(
+            first_turn.abs() <= 0.5 * kappa_max * 0.05 + 1e-9,
+            "leaves along the heading"
+        );
+        // The arc and the way on down the cost to go pass the wall inside the gap and reach
+        // the finish.
+        let w = path
+            .windows(2)
+            .find(|w| w[0][0] <= 3.0 && w[1][0] > 3.0)
+            .unwrap();
+        let slop = cfg.cell_m * std::f64::consts::SQRT_2;
+        assert!(w[0][1] > 0.2 + cfg.clearance_m - slop && w[0][1] < 1.2 - cfg.clearance_m + slop);
+        assert!(path[path.len() - 1][0] >= 5.9, "{:?}", path[path.len() - 1]);
+        for p in &path {
+            let near = walls
+                .iter()
+                .map(|&seg| to_segment(*p, seg))
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                near > cfg.clearance_m - slop,
+                "{p:?} is {near} m from the wall"
+            );
+        }
+        // A drone sliding sideways (along +y, a little forward) starts its arcs along its
+        // velocity.
+        let sideways = arc_heading([0.01, 1.0, 0.0], 0.0);
+        assert!((sideways - 1f64.atan2(0.01)).abs() < 1e-12);
+        assert_eq!(
+            arc_heading([0.1, 0.1, 0.0], 0.3),
+            0.3,
+            "too slow: the camera's"
+        );
+        assert_eq!(
+            arc_heading([-1.0, 0.5, 0.0], 0.0),
+            0.0,
+            "backward: the camera's"
+        );
+    }
+
+    #[test]
     fn without_obstacles_the_path_is_the_line_and_the_reference_runs_along_it() {
         let mut planner = Planner::default();
         let camera = ([0.0, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5]);
@@ -984,6 +1158,7 @@ mod tests {
             &[],
             camera,
             1.0,
+            [0.0; 3],
             &mission(),
         );
         let path = planner.path();
