@@ -217,8 +217,11 @@ fn stopping_speed(cfg: &PlannerConfig, free_m: f64) -> f64 {
 /// The state of the drone the arcs start from.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct ArcStart {
+    /// Where the arcs start (world x, y).
     pub xy: [f64; 2],
+    /// Their initial heading about world z from world x, rad.
     pub heading: f64,
+    /// The fastest they are flown, m/s.
     pub mission_speed_mps: f64,
 }
 

@@ -74,7 +74,9 @@ pub struct PlannerConfig {
     /// two-arc paths of bounded curvature from the drone's position and velocity, scored by
     /// their own cost plus the map's cost to go from their end; off = the A* cell path.
     pub arcs: bool,
-    /// The arcs' sideways acceleration bound, m/s^2: a curvature of at most this / v^2.
+    /// The arcs' acceleration bound, m/s^2: an arc bending by kappa is flown at most at
+    /// sqrt(this / kappa), and no faster than it can brake at this before its first blocked
+    /// point.
     pub lateral_accel_mps2: f64,
     /// The extra cost of an arc per share of the mission speed its bends give up (1 for a
     /// standstill).
