@@ -142,37 +142,28 @@ fn planner_frame(c: &mut Criterion) {
     };
     let cfg = PlannerConfig::on();
     let tan_half_fovx = f64::from(camera.width) / 2.0 / camera.fx;
-    let mut planner = Planner::default();
-    c.bench_function("planner_frame_wall_with_gap", |b| {
-        b.iter(|| {
-            planner.on_frame(
-                &cfg,
-                &model,
-                &patches,
-                pose,
-                tan_half_fovx,
-                [2.0, 0.0, 0.0],
-                &mission,
-            );
-            planner.path().len()
-        });
-    });
     let arcs = PlannerConfig { arcs: true, ..cfg };
-    let mut planner = Planner::default();
-    c.bench_function("planner_frame_arcs_wall_with_gap", |b| {
-        b.iter(|| {
-            planner.on_frame(
-                &arcs,
-                &model,
-                &patches,
-                pose,
-                tan_half_fovx,
-                [2.0, 0.0, 0.0],
-                &mission,
-            );
-            planner.path().len()
+    for (name, cfg) in [
+        ("planner_frame_wall_with_gap", cfg),
+        ("planner_frame_arcs_wall_with_gap", arcs),
+    ] {
+        let mut planner = Planner::default();
+        c.bench_function(name, |b| {
+            b.iter(|| {
+                let velocity = [2.0, 0.0, 0.0];
+                planner.on_frame(
+                    &cfg,
+                    &model,
+                    &patches,
+                    pose,
+                    tan_half_fovx,
+                    velocity,
+                    &mission,
+                );
+                planner.path().len()
+            });
         });
-    });
+    }
 }
 
 criterion_group!(planner, planner_frame);

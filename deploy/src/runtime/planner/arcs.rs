@@ -25,7 +25,7 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use super::{
-    CellView, LineFrame, NEIGHBOURS, OccupancyMap, OrdF64, PlannerConfig, cost_per_m, near_path,
+    LineFrame, OccupancyMap, OrdF64, PlannerConfig, cell_view, cost_per_m, near_path,
     nearest_arc_length, point_at,
 };
 
@@ -80,17 +80,10 @@ pub(super) fn cost_to_go(
             continue; // A stale entry.
         }
         let into_here = cost_per_m(cfg, cell_view(map, line, distances, start, k, true));
-        let (i, j) = ((k % side) as i64, (k / side) as i64);
-        for (di, dj) in NEIGHBOURS {
-            let (ni, nj) = (i + di, j + dj);
-            if ni < 0 || nj < 0 || ni >= side as i64 || nj >= side as i64 {
-                continue;
-            }
-            let n = nj as usize * side + ni as usize;
+        for (n, step) in map.neighbours(k) {
             if !inside(map.centre(n)) {
                 continue;
             }
-            let step = map.cell_m * f64::from(di as i32).hypot(f64::from(dj as i32));
             let via = here_g + step * into_here;
             if via < g[n] {
                 g[n] = via;
@@ -99,25 +92,6 @@ pub(super) fn cost_to_go(
         }
     }
     g
-}
-
-/// What the cost of a step into cell `k` depends on.
-fn cell_view(
-    map: &OccupancyMap,
-    line: &LineFrame,
-    distances: &[f32],
-    start: [f64; 2],
-    k: usize,
-    kept: bool,
-) -> CellView {
-    let xy = map.centre(k);
-    CellView {
-        distance_m: f64::from(distances[k]),
-        across_m: line.coordinates(xy).1,
-        seen: map.seen[k],
-        kept,
-        range_m: (xy[0] - start[0]).hypot(xy[1] - start[1]),
-    }
 }
 
 /// The points of a two-arc path from `start` along `heading` (rad): `lengths` m at
@@ -309,15 +283,11 @@ fn descend(map: &OccupancyMap, to_go: &[f64], xy: [f64; 2]) -> Vec<[f64; 2]> {
     let Some(mut k) = map.index(xy) else {
         return Vec::new();
     };
-    let side = map.side as i64;
     let mut way = vec![map.centre(k)];
     for _ in 0..2 * map.side {
-        let (i, j) = ((k as i64 % side), (k as i64 / side));
-        let next = NEIGHBOURS
-            .iter()
-            .map(|&(di, dj)| (i + di, j + dj))
-            .filter(|&(ni, nj)| ni >= 0 && nj >= 0 && ni < side && nj < side)
-            .map(|(ni, nj)| (nj * side + ni) as usize)
+        let next = map
+            .neighbours(k)
+            .map(|(n, _)| n)
             .min_by(|&x, &y| to_go[x].total_cmp(&to_go[y]));
         match next {
             Some(n) if to_go[n] < to_go[k] => {

@@ -34,7 +34,7 @@ use crate::collision::CollisionModel;
 use crate::collision::smooth::WorldPatch;
 use crate::runtime::escape::{camera_axes, line_axes};
 use crate::runtime::protocol::MissionMsg;
-use crate::runtime::{first_out_of_range, within};
+use crate::runtime::{RangeCheck, first_out_of_range, within};
 
 /// Settings of the gap planner (`planner` in the controller config).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -147,7 +147,15 @@ impl PlannerConfig {
     /// Each setting in range: `Err((field, value, expected))` for the first that is not. The
     /// window holds at most 400 x 400 cells (the map's size is bounded by its settings).
     pub fn check(&self) -> Result<(), (&'static str, f64, &'static str)> {
-        let checks = [
+        let map = self.map_checks();
+        let costs = self.cost_checks();
+        let arcs = self.arc_checks();
+        first_out_of_range(map.into_iter().chain(costs).chain(arcs))
+    }
+
+    /// The map's and the horizon's settings.
+    fn map_checks(&self) -> [RangeCheck; 3] {
+        [
             (
                 "cell_m",
                 self.cell_m,
@@ -166,6 +174,12 @@ impl PlannerConfig {
                 within(self.horizon_m, 0.0, self.window_m / 2.0 - 1.0),
                 "0..=window_m / 2 - 1 m (0 = off)",
             ),
+        ]
+    }
+
+    /// The path costs' settings.
+    fn cost_checks(&self) -> [RangeCheck; 9] {
+        [
             (
                 "clearance_m",
                 self.clearance_m,
@@ -220,6 +234,12 @@ impl PlannerConfig {
                 within(self.switch_weight, 0.0, 1e3),
                 "0..=1000",
             ),
+        ]
+    }
+
+    /// The arcs' settings.
+    fn arc_checks(&self) -> [RangeCheck; 3] {
+        [
             (
                 "lateral_accel_mps2",
                 self.lateral_accel_mps2,
@@ -238,8 +258,7 @@ impl PlannerConfig {
                 within(self.turn_weight, 0.0, 1e3),
                 "0..=1000 per rad",
             ),
-        ];
-        first_out_of_range(checks)
+        ]
     }
 }
 
@@ -310,6 +329,22 @@ impl OccupancyMap {
             self.origin[0] + (i as f64 + 0.5) * self.cell_m,
             self.origin[1] + (j as f64 + 0.5) * self.cell_m,
         ]
+    }
+
+    /// The 8-connected neighbours of cell `k` inside the window, with the step to each, m.
+    fn neighbours(&self, k: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let side = self.side as i64;
+        let (i, j) = ((k as i64) % side, (k as i64) / side);
+        NEIGHBOURS.iter().filter_map(move |&(di, dj)| {
+            let (ni, nj) = (i + di, j + dj);
+            let inside = ni >= 0 && nj >= 0 && ni < side && nj < side;
+            let diagonal = if di != 0 && dj != 0 {
+                std::f64::consts::SQRT_2
+            } else {
+                1.0
+            };
+            inside.then(|| ((nj * side + ni) as usize, self.cell_m * diagonal))
+        })
     }
 
     /// Whether the cell holding `xy` is occupied (false outside the window).
@@ -511,6 +546,25 @@ struct CellView {
     range_m: f64,
 }
 
+/// What the cost of a step into cell `k` depends on, for a drone at `start`.
+fn cell_view(
+    map: &OccupancyMap,
+    line: &LineFrame,
+    distances: &[f32],
+    start: [f64; 2],
+    k: usize,
+    kept: bool,
+) -> CellView {
+    let xy = map.centre(k);
+    CellView {
+        distance_m: f64::from(distances[k]),
+        across_m: line.coordinates(xy).1,
+        seen: map.seen[k],
+        kept,
+        range_m: (xy[0] - start[0]).hypot(xy[1] - start[1]),
+    }
+}
+
 /// The step cost per metre into a cell (see the module docs).
 fn cost_per_m(cfg: &PlannerConfig, cell: CellView) -> f64 {
     let CellView {
@@ -569,37 +623,18 @@ fn search(
         if line.coordinates(here).0 >= finish_m - map.cell_m / 2.0 {
             return Some(walk_back(map, &came_from, k));
         }
-        let (i, j) = ((k % side) as i64, (k / side) as i64);
-        for (di, dj) in NEIGHBOURS {
-            let (ni, nj) = (i + di, j + dj);
-            if ni < 0 || nj < 0 || ni >= side as i64 || nj >= side as i64 {
+        for (n, step) in map.neighbours(k) {
+            if line.coordinates(map.centre(n)).1.abs() > cfg.corridor_half_m {
                 continue;
             }
-            let n = nj as usize * side + ni as usize;
-            let xy = map.centre(n);
-            let across_m = line.coordinates(xy).1;
-            if across_m.abs() > cfg.corridor_half_m {
-                continue;
-            }
-            let step = map.cell_m
-                * if di != 0 && dj != 0 {
-                    std::f64::consts::SQRT_2
-                } else {
-                    1.0
-                };
-            let cell = CellView {
-                distance_m: f64::from(distances[n]),
-                across_m,
-                seen: map.seen[n],
-                kept: kept.as_ref().is_none_or(|k| k[n]),
-                range_m: (xy[0] - start[0]).hypot(xy[1] - start[1]),
-            };
+            let is_kept = kept.as_ref().is_none_or(|k| k[n]);
+            let cell = cell_view(map, line, distances, start, n, is_kept);
             let per_m = cost_per_m(cfg, cell);
             let via = g[k] + step * per_m;
             if via < g[n] {
                 g[n] = via;
                 came_from[n] = k as u32;
-                open.push(Reverse((OrdF64(via + remaining(xy)), n)));
+                open.push(Reverse((OrdF64(via + remaining(map.centre(n))), n)));
             }
         }
     }
