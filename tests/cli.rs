@@ -1776,6 +1776,164 @@ fn train_bench_measures_the_chosen_decoders_only() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("depthwise"));
 }
 
+/// The run (history 2, 0.2 s) in flight: at 15 Hz its grid after frames 0..=9 is the model's on
+/// frames 6 and 9, at 60 Hz on frames 0 (the ring's fill) and 9; a 5 Hz camera (stride 1) fed
+/// just those two frames gives the same grid, and another older frame gives another.
+fn run_perception_reaches_back_the_spacing(run_dir: &Path) {
+    use depthgen_train::perception::RunPerception;
+    let frames: Vec<Vec<u8>> = (0..10u32)
+        .map(|f| {
+            (0..64 * 36 * 3u32)
+                .map(|i| ((i.wrapping_mul(2_654_435_761) ^ f.wrapping_mul(40_503)) >> 13) as u8)
+                .collect()
+        })
+        .collect();
+    let grid_after = |hz: f64, order: &[usize]| {
+        let mut p = RunPerception::load(run_dir, hz).unwrap();
+        let mut grid = Vec::new();
+        for &f in order {
+            grid = p.grid(&frames[f], 64, 36).unwrap();
+        }
+        (p.stride(), grid)
+    };
+    let all: Vec<usize> = (0..10).collect();
+    let (stride_15, at_15) = grid_after(15.0, &all);
+    let (stride_60, at_60) = grid_after(60.0, &all);
+    assert_eq!((stride_15, stride_60), (3, 12));
+    let (stride_5, pair) = grid_after(5.0, &[6, 9]);
+    assert_eq!((stride_5, &at_15), (1, &pair));
+    assert_eq!(at_60, grid_after(5.0, &[0, 9]).1);
+    assert_ne!(
+        at_15,
+        grid_after(5.0, &[8, 9]).1,
+        "the older frame must matter"
+    );
+}
+
+#[test]
+fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let d = data.to_str().unwrap();
+    let gen_args = [
+        "gen",
+        "--out",
+        d,
+        "--height",
+        "36",
+        "--width",
+        "64",
+        "--sequences",
+        "3",
+        "--frames",
+        "16",
+        "--quiet",
+    ];
+    assert!(run(&gen_args).status.success());
+    let run_dir = dir.path().join("run");
+    let train = |extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--data",
+            d,
+            "--out",
+            run_dir.to_str().unwrap(),
+            "--encoder",
+            "scratch",
+            "--scratch-features",
+            "4x6",
+            "--history",
+            "2",
+            "--batch",
+            "4",
+            "--epochs",
+            "1",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    for bad in [
+        &["--history-spacing", "0.2", "--stride", "2"][..],
+        &["--history-spacing", "3"],
+        &["--history-spacing", "0"],
+    ] {
+        let o = train(bad);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("--history-spacing"),
+            "{bad:?}: {err}"
+        );
+    }
+    // 0.2 s is 12 frames of the generator's 60 Hz camera: windows end at frames 12..16.
+    let o = train(&["--history-spacing", "0.2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["config"]["history_spacing_s"], 0.2, "{config}");
+    run_perception_reaches_back_the_spacing(&run_dir);
+    // The bundle's stride is the spacing at the drone camera's rate, and the rate is recorded.
+    let export = |name: &str, hz: &str| {
+        let bundle = dir.path().join(name);
+        let o = run(&[
+            "export",
+            "--run",
+            run_dir.to_str().unwrap(),
+            "--camera-hz",
+            hz,
+            "--out",
+            bundle.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(bundle.join("manifest.json")).unwrap()).unwrap();
+        (bundle, m)
+    };
+    let (at_40, m) = export("b40", "40");
+    assert_eq!(
+        (m["stride"].as_u64(), m["camera_hz"].as_f64()),
+        (Some(8), Some(40.0))
+    );
+    // The tiny flights' camera runs at 15 Hz: the 40 Hz bundle is refused by name, a 15 Hz one
+    // (stride 3) flies as the run folder does at that rate.
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let o = fly_one_world(
+        &dir.path().join("f40"),
+        &cfg,
+        &format!("run:{}", at_40.display()),
+        &[],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("camera_hz 40") && err.contains("--camera-hz 15"),
+        "{err}"
+    );
+    let (at_15, m) = export("b15", "15");
+    assert_eq!(m["stride"].as_u64(), Some(3));
+    let flight = |name: &str, model: &Path| {
+        let out = dir.path().join(name);
+        let o = fly_one_world(&out, &cfg, &format!("run:{}", model.display()), &[]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let line = std::fs::read_to_string(out.join("flights.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()
+    };
+    let (from_bundle, from_run) = (flight("f15", &at_15), flight("frun", &run_dir));
+    for key in ["outcome", "grid_frames", "contact_geom"] {
+        assert_eq!(from_bundle[key], from_run[key], "{key}");
+    }
+    for key in ["path_length_m", "max_c", "mean_speed_mps"] {
+        let (a, b) = (
+            from_bundle[key].as_f64().unwrap(),
+            from_run[key].as_f64().unwrap(),
+        );
+        assert!(
+            (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+            "{key}: {a} vs {b}"
+        );
+    }
+}
+
 #[test]
 fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
     let dir = tempfile::tempdir().unwrap();

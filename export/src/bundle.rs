@@ -117,8 +117,13 @@ pub struct BundleManifest {
     pub bins_m: Vec<f64>,
     pub grid: (usize, usize),
     pub history: usize,
-    /// Frames between the ring's entries (the run's training stride).
+    /// Frames between the ring's entries (the run's training stride, or its spacing in seconds
+    /// at `camera_hz`).
     pub stride: usize,
+    /// The camera rate the stride was computed for, Hz (runs trained with a spacing in seconds
+    /// only: frames at another rate would span another time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_hz: Option<f64>,
     pub collision_model: CollisionModel,
     pub nmpc: NmpcConfig,
     pub run: RunConfig,
@@ -179,6 +184,9 @@ pub struct ExportRequest {
     /// The test frame: RGB bytes, width, height.
     pub frame: (Vec<u8>, u32, u32),
     pub camera: PinholeCamera,
+    /// The camera's frame rate, Hz (sets the history stride of a run trained with a spacing in
+    /// seconds).
+    pub camera_hz: f64,
     pub collision_model: CollisionModel,
     pub nmpc: NmpcConfig,
     pub git_revision: String,
@@ -691,7 +699,8 @@ fn bundle_manifest(
         bins_m: run.bins_m.clone(),
         grid: run.shape.grid,
         history: run.shape.history,
-        stride: run.config.stride,
+        stride: run.config.history_window().stride_at(Some(req.camera_hz)),
+        camera_hz: run.config.history_spacing_s.map(|_| req.camera_hz),
         collision_model: req.collision_model,
         nmpc: req.nmpc.clone(),
         run: run.clone(),
@@ -927,7 +936,7 @@ pub fn read_manifest(dir: &Path) -> Result<BundleManifest, ExportError> {
 
 /// The manifest's numbers the drone's perception trusts: the camera (a positive size of at most
 /// 8192 px a side, finite intrinsics with fx, fy > 0), the grid (4 x 7), history and stride
-/// (1..=64), the bins (positive, finite, increasing).
+/// (1..=64), the camera rate ((0, 1000] Hz where recorded), the bins (positive, finite, increasing).
 fn check_manifest_numbers(m: &BundleManifest) -> Result<(), String> {
     let c = &m.camera;
     let camera_ok = c.has_valid_intrinsics() && c.width <= 8192 && c.height <= 8192;
@@ -943,6 +952,12 @@ fn check_manifest_numbers(m: &BundleManifest) -> Result<(), String> {
         if !(1..=64).contains(&v) {
             return Err(format!("{key} {v}: expected 1..=64"));
         }
+    }
+    if m.camera_hz.is_some_and(|r| !(r > 0.0 && r <= 1000.0)) {
+        return Err(format!(
+            "camera_hz {:?}: expected (0, 1000] Hz",
+            m.camera_hz
+        ));
     }
     if !depthgen_deploy::collision::bins_are_valid(&m.bins_m) {
         return Err(format!(

@@ -74,6 +74,23 @@ impl BundlePerception {
         self
     }
 
+    /// Refuses a camera of `camera_hz` where the bundle's history stride was computed for another
+    /// rate (a run trained with a spacing in seconds); frame-stride bundles take any rate.
+    pub fn check_camera_rate(&self, camera_hz: f64) -> Result<(), ExportError> {
+        match self.manifest.camera_hz {
+            Some(rate) if (rate - camera_hz).abs() > 1e-6 * rate.max(1.0) => {
+                Err(ExportError::Bundle {
+                    path: "manifest.json".into(),
+                    message: format!(
+                        "camera_hz {rate}: its history stride is {} frames at that rate; this camera runs at {camera_hz} Hz (export the run again with --camera-hz {camera_hz})",
+                        self.manifest.stride
+                    ),
+                })
+            }
+            _ => Ok(()),
+        }
+    }
+
     pub fn manifest(&self) -> &BundleManifest {
         &self.manifest
     }

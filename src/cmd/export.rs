@@ -53,6 +53,10 @@ pub struct ExportArgs {
     /// The dataset whose camera and collision model the bundle records [default: the run's].
     #[arg(long)]
     dataset: Option<PathBuf>,
+    /// The drone camera's frame rate, Hz: a run trained with `--history-spacing` takes its
+    /// history stride in frames from it (30: the flights' camera).
+    #[arg(long, default_value_t = 30.0)]
+    camera_hz: f64,
     /// The test frame (PNG at the camera size) [default: the middle frame of the dataset's
     /// first test sequence].
     #[arg(long)]
@@ -229,11 +233,15 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
             args.run.display()
         );
     }
+    if !(args.camera_hz > 0.0 && args.camera_hz <= 1000.0) {
+        bail!("--camera-hz {}: expected (0, 1000] Hz", args.camera_hz);
+    }
     let req = ExportRequest {
         run_dir: args.run.clone(),
         encoder,
         frame,
         camera: manifest.camera,
+        camera_hz: args.camera_hz,
         collision_model: manifest.collision_model,
         nmpc: nmpc_config(args)?,
         git_revision: env!("DEPTHGEN_GIT_REVISION").to_string(),

@@ -229,13 +229,14 @@ enum RunAdapter {
 
 impl RunAdapter {
     /// A run folder holds `config.json`, a bundle `manifest.json` and its graphs; `readout` says
-    /// how the grid is read off the bin distribution.
-    fn load(dir: &Path, readout: GridReadout) -> anyhow::Result<Self> {
+    /// how the grid is read off the bin distribution, `camera_hz` how often frames come.
+    fn load(dir: &Path, readout: GridReadout, camera_hz: f64) -> anyhow::Result<Self> {
         if dir.join("config.json").exists() {
-            let run = RunPerception::load(dir)?.with_readout(readout);
+            let run = RunPerception::load(dir, camera_hz)?.with_readout(readout);
             Ok(Self::Run(Box::new(run)))
         } else if dir.join("manifest.json").exists() {
             let bundle = BundlePerception::load(dir)?.with_readout(readout);
+            bundle.check_camera_rate(camera_hz)?;
             Ok(Self::Bundle(Box::new(bundle)))
         } else {
             bail!(
@@ -533,8 +534,12 @@ impl FlightJob<'_> {
     fn fly(&self, mode: &PerceptionMode, w: u32) -> anyhow::Result<(FlightResult, FlightTiming)> {
         let mut adapter = match mode {
             PerceptionMode::Run(dir) => Some(
-                RunAdapter::load(Path::new(dir), self.cfg.grid_readout())
-                    .with_context(|| format!("--perception run:{dir}"))?,
+                RunAdapter::load(
+                    Path::new(dir),
+                    self.cfg.grid_readout(),
+                    self.cfg.camera.rate_hz,
+                )
+                .with_context(|| format!("--perception run:{dir}"))?,
             ),
             _ => None,
         };

@@ -133,6 +133,9 @@ pub struct TrainStep {
     /// The share of each subset drawn from near windows (`train --near-share`; optional).
     #[serde(default)]
     pub near_share: Option<f64>,
+    /// Seconds between the history's frames (`train --history-spacing`; optional: 1 frame).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub history_spacing_s: Option<f64>,
     pub batch: u32,
     pub loss: String,
     pub lr: f64,
@@ -258,6 +261,12 @@ impl Recipe {
             t.near_share.is_none_or(|f| (0.0..=1.0).contains(&f)),
             "train.near_share",
             "0..=1",
+        )?;
+        check(
+            t.history_spacing_s
+                .is_none_or(|v| v > 0.0 && v <= depthgen_train::trainer::MAX_HISTORY_SPACING_S),
+            "train.history_spacing_s",
+            "(0, 2] s",
         )?;
         check((0..=100).contains(&r.count), "rounds.count", "0..=100")?;
         check(
@@ -535,6 +544,9 @@ fn train_step(
     }
     if let Some(share) = t.near_share {
         argv.extend(["--near-share".into(), share.to_string()]);
+    }
+    if let Some(spacing) = t.history_spacing_s {
+        argv.extend(["--history-spacing".into(), spacing.to_string()]);
     }
     if let Some(init) = init {
         argv.extend(["--init".into(), s(init)]);
@@ -1208,5 +1220,29 @@ mod tests {
         recipe.train.near_share = Some(1.5);
         let err = recipe.validate().unwrap_err().to_string();
         assert!(err.contains("train.near_share"), "{err}");
+    }
+
+    #[test]
+    fn the_history_spacing_reaches_every_training_step_and_is_range_checked() {
+        let mut recipe = recipe_with(None, None);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        assert!(
+            steps
+                .iter()
+                .all(|s| !s.argv.contains(&"--history-spacing".to_string()))
+        );
+        recipe.train.history_spacing_s = Some(0.2);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        let spacings: Vec<&str> = steps
+            .iter()
+            .filter(|s| s.argv[0] == "train")
+            .map(|s| value(&s.argv, "--history-spacing"))
+            .collect();
+        assert_eq!(spacings, ["0.2", "0.2", "0.2"]);
+        for bad in [0.0, -0.1, 2.5, f64::NAN] {
+            recipe.train.history_spacing_s = Some(bad);
+            let err = recipe.validate().unwrap_err().to_string();
+            assert!(err.contains("train.history_spacing_s"), "{bad}: {err}");
+        }
     }
 }

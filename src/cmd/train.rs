@@ -51,6 +51,10 @@ pub struct TrainFlags {
     /// Frames between the history's frames.
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Seconds between the history's frames instead of a stride in frames: each sequence's
+    /// stride is this times its frame rate, and so is the flying camera's (at most 2 s).
+    #[arg(long, value_name = "SECONDS", conflicts_with = "stride")]
+    history_spacing: Option<f64>,
     /// Depth bins K of the softmax, exponentially spaced over the label range.
     #[arg(long, default_value_t = 8)]
     bins: usize,
@@ -142,6 +146,7 @@ impl TrainFlags {
             decoder: self.decoder,
             history: self.history,
             stride: self.stride,
+            history_spacing_s: self.history_spacing,
             bins: self.bins,
             loss: self.loss,
             lr: self.lr,
@@ -223,7 +228,7 @@ pub struct AblateArgs {
     /// Folder of the runs and of ablation.md / ablation.csv.
     #[arg(long)]
     out: PathBuf,
-    /// KEY=V1,V2,...: history, stride, bins, lr, decoder, loss, batch, epochs. Repeat for a grid.
+    /// KEY=V1,V2,...: history, stride, spacing (s), bins, lr, decoder, loss, batch, epochs. Repeat for a grid.
     #[arg(long, required = true)]
     vary: Vec<Vary>,
 }
@@ -482,7 +487,7 @@ pub(super) fn bench(base: &TrainConfig, gpu: bool, only: &[DecoderKind]) -> anyh
             decoder,
             ..base.clone()
         };
-        let samples = data::samples(&data, Split::Train, cfg.history, cfg.stride);
+        let samples = data::samples(&data, Split::Train, &cfg.history_window());
         let batch = &samples[..cfg.batch.min(samples.len())];
         let bins_m = trainer::bins_m(&cfg, &data);
         let bins = bins_tensor(&bins_m, &ad);

@@ -25,7 +25,7 @@ fn bench(c: &mut Criterion) {
             batch: 16,
             ..TrainConfig::default()
         };
-        let samples = data::samples(&data, Split::Train, cfg.history, cfg.stride);
+        let samples = data::samples(&data, Split::Train, &cfg.history_window());
         let batch = &samples[..cfg.batch];
         let bins_m = trainer::bins_m(&cfg, &data);
         let bins = bins_tensor(&bins_m, &ad);

@@ -43,6 +43,9 @@ pub fn apply(cfg: &mut TrainConfig, key: &str, value: &str) -> Result<(), String
     match key {
         "history" => cfg.history = value.parse().map_err(|_| bad("an integer"))?,
         "stride" => cfg.stride = value.parse().map_err(|_| bad("an integer"))?,
+        "spacing" => {
+            cfg.history_spacing_s = Some(value.parse().map_err(|_| bad("seconds"))?);
+        }
         "bins" => cfg.bins = value.parse().map_err(|_| bad("an integer"))?,
         "lr" => cfg.lr = value.parse().map_err(|_| bad("a number"))?,
         "decoder" => cfg.decoder = value.parse()?,
@@ -51,7 +54,7 @@ pub fn apply(cfg: &mut TrainConfig, key: &str, value: &str) -> Result<(), String
         "epochs" => cfg.epochs = value.parse().map_err(|_| bad("an integer"))?,
         _ => {
             return Err(format!(
-                "--vary {key}: unknown setting (history, stride, bins, lr, decoder, loss, batch, epochs)"
+                "--vary {key}: unknown setting (history, stride, spacing, bins, lr, decoder, loss, batch, epochs)"
             ));
         }
     }
@@ -64,7 +67,8 @@ pub struct AblationRow {
     pub name: String,
     pub decoder: String,
     pub history: usize,
-    pub stride: usize,
+    /// Frames between the history's frames, or the seconds between them ("0.2 s").
+    pub stride: String,
     pub bins: usize,
     pub lr: f64,
     pub train_loss: f64,
@@ -153,7 +157,10 @@ pub fn ablate(
             name: name.clone(),
             decoder: cfg.decoder.to_string(),
             history: cfg.history,
-            stride: cfg.stride,
+            stride: match cfg.history_spacing_s {
+                Some(spacing) => format!("{spacing} s"),
+                None => cfg.stride.to_string(),
+            },
             bins: cfg.bins,
             lr: cfg.lr,
             train_loss: report.history.last().map_or(f64::NAN, |h| h.train_loss),
@@ -180,7 +187,7 @@ fn write_tables(out: &Path, rows: &[AblationRow]) -> Result<(), TrainError> {
         let cells = [
             r.decoder.clone(),
             r.history.to_string(),
-            r.stride.to_string(),
+            r.stride.clone(),
             r.bins.to_string(),
             format!("{}", r.lr),
             format!("{:.4}", r.train_loss),

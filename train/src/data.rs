@@ -73,9 +73,63 @@ impl SequenceData {
         self.times_ns.len()
     }
 
-    /// The history stride inside this sequence: 0 (the frame repeated) for independent stills.
-    pub fn stride(&self, stride: usize) -> usize {
-        if self.independent_frames { 0 } else { stride }
+    /// The sequence's frame rate, Hz: one over the median interval between its frames (`None`
+    /// for fewer than two frames or timestamps that do not advance).
+    pub fn rate_hz(&self) -> Option<f64> {
+        frame_rate_hz(&self.times_ns)
+    }
+
+    /// The history stride inside this sequence, frames: 0 (the frame repeated) for independent
+    /// stills, else the window's stride at this sequence's frame rate.
+    pub fn stride(&self, window: &HistoryWindow) -> usize {
+        if self.independent_frames {
+            0
+        } else {
+            window.stride_at(self.rate_hz())
+        }
+    }
+}
+
+/// One over the median interval of `times_ns`, Hz (`None` for fewer than two frames or a median
+/// interval of zero).
+pub fn frame_rate_hz(times_ns: &[u64]) -> Option<f64> {
+    let mut intervals: Vec<u64> = times_ns
+        .windows(2)
+        .map(|w| w[1].saturating_sub(w[0]))
+        .collect();
+    if intervals.is_empty() {
+        return None;
+    }
+    let mid = intervals.len() / 2;
+    let (_, median, _) = intervals.select_nth_unstable(mid);
+    (*median > 0).then(|| 1e9 / *median as f64)
+}
+
+/// The frames one sample sees: `frames` of them, oldest first, `stride` frames apart, or
+/// `spacing_s` seconds apart at each sequence's (and the camera's) own rate, so recordings at 30
+/// and 60 Hz give the model the same span of time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HistoryWindow {
+    pub frames: usize,
+    pub stride: usize,
+    pub spacing_s: Option<f64>,
+}
+
+impl HistoryWindow {
+    /// The stride in frames at `rate_hz`: the spacing times the rate, rounded, at least 1 (the
+    /// fixed stride without a spacing or a known rate).
+    pub fn stride_at(&self, rate_hz: Option<f64>) -> usize {
+        match (self.spacing_s, rate_hz) {
+            (Some(spacing), Some(rate)) if (spacing * rate).is_finite() => {
+                ((spacing * rate).round() as usize).max(1)
+            }
+            _ => self.stride,
+        }
+    }
+
+    /// Frames a ring at `rate_hz` holds to serve this window: (frames - 1) * stride + 1.
+    pub fn span_at(&self, rate_hz: Option<f64>) -> usize {
+        (self.frames.max(1) - 1) * self.stride_at(rate_hz).max(1) + 1
     }
 }
 
@@ -467,13 +521,13 @@ pub fn window_ends(frames: usize, history: usize, stride: usize) -> std::ops::Ra
 }
 
 /// The samples of `split`.
-pub fn samples(data: &TrainData, split: Split, history: usize, stride: usize) -> Vec<Sample> {
+pub fn samples(data: &TrainData, split: Split, window: &HistoryWindow) -> Vec<Sample> {
     data.sequences
         .iter()
         .enumerate()
         .filter(|(_, s)| s.split == split)
         .flat_map(|(i, s)| {
-            window_ends(s.frames(), history, s.stride(stride)).map(move |t| Sample {
+            window_ends(s.frames(), window.frames, s.stride(window)).map(move |t| Sample {
                 sequence: i,
                 frame: t,
             })
@@ -495,9 +549,9 @@ pub(crate) const STD: [f32; 3] = [0.229, 0.224, 0.225];
 pub fn assemble(
     data: &TrainData,
     batch: &[Sample],
-    history: usize,
-    stride: usize,
+    window: &HistoryWindow,
 ) -> (Vec<f32>, Vec<f32>) {
+    let history = window.frames;
     let (c, h, w) = data.frame_shape;
     let per_frame = c * h * w;
     let cells = data.grid.0 * data.grid.1;
@@ -505,10 +559,10 @@ pub fn assemble(
     // One sample's window a task: a batch of cached ViT-S features is 64 MB to convert or copy.
     x.par_chunks_mut(history * per_frame.max(1))
         .zip(batch)
-        .for_each(|(window, s)| {
+        .for_each(|(inputs, s)| {
             let seq = &data.sequences[s.sequence];
-            let frames = window_frames(s.frame, history, seq.stride(stride));
-            for (dst, f) in window.chunks_exact_mut(per_frame.max(1)).zip(frames) {
+            let frames = window_frames(s.frame, history, seq.stride(window));
+            for (dst, f) in inputs.chunks_exact_mut(per_frame.max(1)).zip(frames) {
                 let src = f * per_frame;
                 match &seq.inputs {
                     FrameInputs::F16(v) => v[src..src + per_frame].convert_to_f32_slice(dst),

@@ -22,14 +22,18 @@ pub struct RunPerception {
     model: DepthModel,
     bins: Tensor<1>,
     device: Device,
+    /// Frames between the history's entries at the camera's rate.
+    stride: usize,
     /// Prepared frames, newest last; holds (history - 1) * stride + 1 of them.
     ring: VecDeque<Vec<f32>>,
     readout: GridReadout,
 }
 
 impl RunPerception {
-    /// Loads `run_dir` (config.json + weights.safetensors) on the CPU.
-    pub fn load(run_dir: &Path) -> Result<Self, TrainError> {
+    /// Loads `run_dir` (config.json + weights.safetensors) on the CPU for a camera of
+    /// `camera_hz` frames a second (a run trained with a history spacing in seconds takes its
+    /// stride from it).
+    pub fn load(run_dir: &Path, camera_hz: f64) -> Result<Self, TrainError> {
         let device = Device::flex();
         let (run, model) = load_run(run_dir, &device)?;
         if run.shape.encoder != EncoderKind::Scratch {
@@ -39,11 +43,16 @@ impl RunPerception {
             });
         }
         let bins = bins_tensor(&run.bins_m, &device);
+        let stride = run
+            .config
+            .history_window()
+            .stride_at(Some(camera_hz).filter(|r| r.is_finite() && *r > 0.0));
         Ok(Self {
             run,
             model,
             bins,
             device,
+            stride,
             ring: VecDeque::new(),
             readout: GridReadout::Expectation,
         })
@@ -60,8 +69,13 @@ impl RunPerception {
         &self.run
     }
 
+    /// Frames between the history's entries at this camera's rate.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
     /// Adds one RGB frame (row-major interleaved, `width` x `height`) and returns the grid (m,
-    /// row-major) predicted from the last `history` frames at the run's stride (the first frame
+    /// row-major) predicted from the last `history` frames at the run's stride (or spacing) (the first frame
     /// repeated until the ring is full).
     pub fn grid(&mut self, rgb: &[u8], width: u32, height: u32) -> Result<Vec<f32>, TrainError> {
         let (w, h) = (width as usize, height as usize);
@@ -72,10 +86,7 @@ impl RunPerception {
             )));
         }
         let frame = scratch_input(rgb, (h, w), self.run.config.scratch_feature_hw);
-        let (history, stride) = (
-            self.run.config.history.max(1),
-            self.run.config.stride.max(1),
-        );
+        let (history, stride) = (self.run.config.history.max(1), self.stride.max(1));
         let span = (history - 1) * stride + 1;
         if self.ring.is_empty() {
             for _ in 0..span {

@@ -20,7 +20,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use crate::data::{self, Sample, TrainData};
+use crate::data::{self, HistoryWindow, Sample, TrainData};
 use crate::metrics::{BANDS_M, GridMetrics, MetricsAccumulator, cells_in_box};
 use crate::model::{DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth};
 use crate::optim::{self, AdamW, AdamWConfig, NamedTensor, Schedule};
@@ -76,6 +76,11 @@ pub struct TrainConfig {
     pub decoder: DecoderKind,
     pub history: usize,
     pub stride: usize,
+    /// The time between the history's frames, s: each sequence's stride is this times its frame
+    /// rate (generated data at 60 Hz and recorded flights at 30 Hz then span the same time, and
+    /// the flying camera's rate sets the ring's); None: `stride` frames everywhere.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub history_spacing_s: Option<f64>,
     pub bins: usize,
     pub loss: LossKind,
     pub lr: f64,
@@ -116,6 +121,7 @@ impl Default for TrainConfig {
             decoder: DecoderKind::Depthwise,
             history: 4,
             stride: 1,
+            history_spacing_s: None,
             bins: 8,
             loss: LossKind::L1,
             lr: 3e-4,
@@ -239,6 +245,20 @@ pub fn data_source(cfg: &TrainConfig, dir: &Path) -> Result<data::Source, TrainE
     })
 }
 
+/// The longest time between the history's frames, s (a 4-frame window then reaches 6 s back).
+pub const MAX_HISTORY_SPACING_S: f64 = 2.0;
+
+impl TrainConfig {
+    /// The history window the run's samples and its ring in flight use.
+    pub fn history_window(&self) -> HistoryWindow {
+        HistoryWindow {
+            frames: self.history,
+            stride: self.stride,
+            spacing_s: self.history_spacing_s,
+        }
+    }
+}
+
 /// The bins b_k over the label range of the dataset (ARCHITECTURE.md "Model": 0.01 .. 10 m).
 pub fn bins_m(cfg: &TrainConfig, data: &TrainData) -> Vec<f64> {
     let m = &data.collision_model;
@@ -253,6 +273,12 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     }
     if cfg.stride == 0 {
         return bad("--stride must be at least 1");
+    }
+    if cfg
+        .history_spacing_s
+        .is_some_and(|s| !(s > 0.0 && s <= MAX_HISTORY_SPACING_S))
+    {
+        return bad("--history-spacing: expected (0, 2] s between the history's frames");
     }
     if cfg.bins < 2 {
         return bad("--bins must be at least 2");
@@ -404,7 +430,7 @@ pub fn train_step(
     lr: f64,
     device: &Device,
 ) -> Result<(DepthModel, f64), TrainError> {
-    let (x, y) = data::assemble(data, batch, cfg.history, cfg.stride);
+    let (x, y) = data::assemble(data, batch, &cfg.history_window());
     let input = input_tensor(data, x, batch.len(), cfg.history, device);
     let mask = loss_mask(data, batch, device);
     let (loss, _) = batch_loss(&model, input, &y, mask.as_ref(), li, device);
@@ -558,7 +584,7 @@ fn evaluate_samples(
     let mut loss_sum = 0.0;
     let mut predictions = Vec::with_capacity(samples.len() * cells);
     for chunk in samples.chunks(cfg.batch.max(1)) {
-        let (x, y) = data::assemble(data, chunk, cfg.history, cfg.stride);
+        let (x, y) = data::assemble(data, chunk, &cfg.history_window());
         let input = input_tensor(data, x, chunk.len(), cfg.history, device);
         let mask = loss_mask(data, chunk, device);
         let (loss, pred) = batch_loss(model, input, &y, mask.as_ref(), li, device);
@@ -744,7 +770,7 @@ pub fn train(
     let bins = bins_tensor(&bins_m, &ad);
     let bins_eval = bins_tensor(&bins_m, &device);
     let train_samples = training_samples(cfg, data)?;
-    let val_samples = data::samples(data, Split::Val, cfg.history, cfg.stride);
+    let val_samples = data::samples(data, Split::Val, &cfg.history_window());
     let baseline = constant_baseline(data, &train_samples);
     let li = LossInputs {
         kind: cfg.loss,
@@ -910,11 +936,15 @@ fn new_run_config(
 
 /// The training windows, at most `max_train_samples` of them (a seeded subset, in order).
 fn training_samples(cfg: &TrainConfig, data: &TrainData) -> Result<Vec<Sample>, TrainError> {
-    let mut train_samples = data::samples(data, Split::Train, cfg.history, cfg.stride);
+    let mut train_samples = data::samples(data, Split::Train, &cfg.history_window());
     if train_samples.is_empty() {
         return Err(TrainError::Config(format!(
-            "no training windows: the train split has no sequence longer than (history - 1) x stride = {} frames",
-            (cfg.history - 1) * cfg.stride
+            "no training windows: the train split has no sequence longer than its history window ({} frames, {})",
+            cfg.history,
+            match cfg.history_spacing_s {
+                Some(s) => format!("{s} s apart"),
+                None => format!("{} apart", cfg.stride),
+            }
         )));
     }
     if let Some(max) = cfg.max_train_samples
@@ -1221,7 +1251,7 @@ pub fn evaluate(
 ) -> Result<(Vec<Sample>, Evaluation), TrainError> {
     let device = Device::flex();
     let cfg = &rc.config;
-    let train_samples = data::samples(data, Split::Train, cfg.history, cfg.stride);
+    let train_samples = data::samples(data, Split::Train, &cfg.history_window());
     let baseline = constant_baseline(data, &train_samples);
     let bins = bins_tensor(&rc.bins_m, &device);
     let li = LossInputs {
@@ -1230,7 +1260,7 @@ pub fn evaluate(
         bins_m: &rc.bins_m,
         band_weights: band_weights(data, &train_samples),
     };
-    let samples = data::samples(data, split, cfg.history, cfg.stride);
+    let samples = data::samples(data, split, &cfg.history_window());
     if samples.is_empty() {
         return Err(TrainError::Config(format!(
             "the {split:?} split has no windows"

@@ -5,7 +5,7 @@ use std::path::Path;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use depthgen_datasets::Split;
-use depthgen_train::data::{self, FrameInputs, Sample, TrainData};
+use depthgen_train::data::{self, FrameInputs, HistoryWindow, Sample, TrainData};
 use depthgen_train::metrics::{MetricsAccumulator, cells_in_box, d_from_grid};
 use depthgen_train::model::{
     DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth,
@@ -82,7 +82,12 @@ fn windows_never_cross_a_sequence_start() {
         vec![3, 5, 7, 9]
     );
     let d = synthetic(3, 6, 2, (2, 3), 1);
-    let s = data::samples(&d, Split::Train, 3, 2);
+    let window = |frames, stride| HistoryWindow {
+        frames,
+        stride,
+        spacing_s: None,
+    };
+    let s = data::samples(&d, Split::Train, &window(3, 2));
     // Two train sequences of 6 frames, windows end at 4 and 5 in each.
     assert_eq!(
         s,
@@ -106,7 +111,7 @@ fn windows_never_cross_a_sequence_start() {
         ]
     );
     // Batch layout: frames oldest first, stacked on channels; target = grid at t.
-    let (x, y) = data::assemble(&d, &s[1..2], 3, 2);
+    let (x, y) = data::assemble(&d, &s[1..2], &window(3, 2));
     let FrameInputs::F32(v) = &d.sequences[0].inputs else {
         unreachable!()
     };
@@ -116,6 +121,57 @@ fn windows_never_cross_a_sequence_start() {
         assert_eq!(&x[j * pf..(j + 1) * pf], &v[f * pf..(f + 1) * pf]);
     }
     assert_eq!(&y[..], &d.sequences[0].grids[5 * 28..6 * 28]);
+}
+
+#[test]
+fn a_spacing_in_seconds_spans_the_same_time_at_every_frame_rate() {
+    // Sequence 0 at 60 Hz, sequence 1 at 30 Hz (the generator's and the flights' cameras), 13
+    // frames each; a 0.1 s spacing is 6 frames at 60 Hz and 3 at 30 Hz.
+    let mut d = synthetic(3, 13, 2, (2, 3), 5);
+    d.sequences[1].times_ns = (0..13).map(|t| t * 33_333_333).collect();
+    assert!((d.sequences[0].rate_hz().unwrap() - 60.0).abs() < 1e-3);
+    assert!((d.sequences[1].rate_hz().unwrap() - 30.0).abs() < 1e-3);
+    let window = HistoryWindow {
+        frames: 3,
+        stride: 1,
+        spacing_s: Some(0.1),
+    };
+    assert_eq!(d.sequences[0].stride(&window), 6);
+    assert_eq!(d.sequences[1].stride(&window), 3);
+    let s = data::samples(&d, Split::Train, &window);
+    let ends: Vec<(usize, usize)> = s.iter().map(|s| (s.sequence, s.frame)).collect();
+    let expected: Vec<(usize, usize)> = (12..13)
+        .map(|t| (0, t))
+        .chain((6..13).map(|t| (1, t)))
+        .collect();
+    assert_eq!(ends, expected);
+    // The window ending at frame 12 of the 30 Hz sequence holds frames 6, 9 and 12.
+    let last = [Sample {
+        sequence: 1,
+        frame: 12,
+    }];
+    let (x, _) = data::assemble(&d, &last, &window);
+    let FrameInputs::F32(v) = &d.sequences[1].inputs else {
+        unreachable!()
+    };
+    let pf = 2 * 2 * 3;
+    for (j, f) in [6usize, 9, 12].into_iter().enumerate() {
+        assert_eq!(&x[j * pf..(j + 1) * pf], &v[f * pf..(f + 1) * pf]);
+    }
+    // A jittered clock (frames 32 and 34 ms apart, four of each) takes its upper median
+    // interval; a dropped frame (one 66 ms gap) does not move it; one frame has no rate.
+    let jitter: Vec<u64> = (0..9u64)
+        .map(|t| t * 33_000_000 + (t % 2) * 1_000_000)
+        .collect();
+    assert!((data::frame_rate_hz(&jitter).unwrap() - 1e9 / 34e6).abs() < 1e-9);
+    let dropped: Vec<u64> = [0u64, 1, 2, 4, 5, 6]
+        .iter()
+        .map(|t| t * 33_333_333)
+        .collect();
+    assert!((data::frame_rate_hz(&dropped).unwrap() - 30.0).abs() < 1e-3);
+    assert_eq!(data::frame_rate_hz(&[5]), None);
+    assert_eq!(window.stride_at(None), 1);
+    assert_eq!(window.span_at(Some(30.0)), 7);
 }
 
 #[test]
