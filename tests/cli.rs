@@ -1911,6 +1911,26 @@ fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
     );
     let (at_15, m) = export("b15", "15");
     assert_eq!(m["stride"].as_u64(), Some(3));
+    // The Jetson's perception.py checks the recorded rate before it uses the bundle.
+    let mut bad_rate = m.clone();
+    bad_rate["camera_hz"] = serde_json::json!(-15.0);
+    std::fs::write(at_40.join("manifest.json"), bad_rate.to_string()).unwrap();
+    let frames = dir.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    std::fs::copy(at_15.join("test/frame.png"), frames.join("a.png")).unwrap();
+    let o = Command::new(peer_python())
+        .arg(at_15.join("perception.py"))
+        .args(["--runtime", "onnxruntime", "--bundle"])
+        .arg(&at_40)
+        .arg("--frames")
+        .arg(&frames)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("camera_hz") && !err.contains("Traceback"),
+        "{err}"
+    );
     let flight = |name: &str, model: &Path| {
         let out = dir.path().join(name);
         let o = fly_one_world(&out, &cfg, &format!("run:{}", model.display()), &[]);

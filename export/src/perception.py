@@ -268,7 +268,9 @@ def folder_frames(folder):
             SKIPS.skip("frame", e.reason, e.detail)
 
 
-def camera_frames(source):
+def camera_frames(source, camera_hz=None):
+    """Frames of an OpenCV camera; with the bundle's `camera_hz` (a run whose history is a
+    spacing in seconds) the camera is set to that rate and refused at another."""
     try:
         import cv2
     except ImportError:
@@ -277,6 +279,13 @@ def camera_frames(source):
     cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
     if not cap.isOpened():
         raise SystemExit("perception.py: cannot open camera %s" % source)
+    if camera_hz:
+        cap.set(cv2.CAP_PROP_FPS, camera_hz)
+        reported = cap.get(cv2.CAP_PROP_FPS)
+        if reported > 0 and abs(reported - camera_hz) > 0.05 * camera_hz:
+            raise SystemExit("perception.py: camera %s runs at %.1f Hz; the bundle's history stride is for "
+                             "camera_hz %.1f (export the run again with --camera-hz %.1f)"
+                             % (source, reported, camera_hz, reported))
     i = 0
     while True:
         ok, bgr = cap.read()
@@ -321,6 +330,9 @@ def load_manifest(bundle):
     need(isinstance(m, dict), "the top level", "an object")
     for key in ("history", "stride"):
         need(isinstance(m.get(key), int) and 1 <= m[key] <= 64, key, "an integer 1..64")
+    hz = m.get("camera_hz")
+    need(hz is None or (isinstance(hz, (int, float)) and not isinstance(hz, bool) and 0 < hz <= 1000),
+         "camera_hz", "a rate in (0, 1000] Hz")
     grid = m.get("grid")
     need(isinstance(grid, list) and len(grid) == 2 and all(isinstance(v, int) and 1 <= v <= 64 for v in grid),
          "grid", "[rows, cols]")
@@ -814,7 +826,8 @@ def main():
     if args.ros_image:
         frames = ros2_frames(ros, args.ros_image, args.idle_exit, now_ns=stamp_clock)
     else:
-        source = folder_frames(args.frames) if args.frames else camera_frames(args.camera)
+        source = (folder_frames(args.frames) if args.frames
+                  else camera_frames(args.camera, perception.m.get("camera_hz")))
         frames = ((name, rgb, now_ns()) for name, rgb in source)
     for seq, (name, rgb, stamp) in enumerate(frames, start=1):
         t0 = time.perf_counter()
