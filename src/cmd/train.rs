@@ -58,9 +58,9 @@ pub struct TrainFlags {
     /// Depth bins K of the softmax, exponentially spaced over the label range.
     #[arg(long, default_value_t = 8)]
     bins: usize,
-    /// Training loss: L1 on the expected depth, band-weighted L1, cross-entropy + L1, or the
-    /// safety-weighted L1 (over-estimates 4x, true depth < 3 m 2x).
-    #[arg(long, default_value = "l1", value_parser = clap::builder::PossibleValuesParser::new(["l1", "weighted-l1", "ce-l1", "safe-l1"]).try_map(|s: String| s.parse::<LossKind>()))]
+    /// Training loss: L1 on the expected depth, band-weighted L1, cross-entropy + L1, the
+    /// safety-weighted L1 (over-estimates 4x, true depth < 3 m 2x), or L1 on the log depth.
+    #[arg(long, default_value = "l1", value_parser = clap::builder::PossibleValuesParser::new(["l1", "weighted-l1", "ce-l1", "safe-l1", "log-l1"]).try_map(|s: String| s.parse::<LossKind>()))]
     loss: LossKind,
     /// AdamW learning rate.
     #[arg(long, default_value_t = 3e-4)]

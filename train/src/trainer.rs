@@ -41,6 +41,10 @@ pub enum LossKind {
     /// times an under-estimate, and cells nearer than [`SAFE_NEAR_M`] count
     /// [`SAFE_NEAR_WEIGHT`] times (see [`safe_l1`]).
     SafeL1,
+    /// L1 on the log depth, |ln p - ln t|: the relative error, so a near cell read 3x too far
+    /// costs as much as a far one (plain L1 weighs a metre at 8 m as a metre at 0.5 m, and the
+    /// missed-obstacle count is relative).
+    LogL1,
 }
 
 /// `safe-l1`: the cost of predicting a depth beyond the truth, per metre, relative to short of it.
@@ -58,8 +62,9 @@ impl std::str::FromStr for LossKind {
             "weighted-l1" => Ok(Self::WeightedL1),
             "ce-l1" => Ok(Self::CeL1),
             "safe-l1" => Ok(Self::SafeL1),
+            "log-l1" => Ok(Self::LogL1),
             other => Err(format!(
-                "unknown loss {other:?}: expected l1, weighted-l1, ce-l1 or safe-l1"
+                "unknown loss {other:?}: expected l1, weighted-l1, ce-l1, safe-l1 or log-l1"
             )),
         }
     }
@@ -518,6 +523,7 @@ fn batch_loss(
             masked_mean(abs, mask) + masked_mean(ce, mask)
         }
         LossKind::SafeL1 => masked_mean(safe_l1_per_cell(pred.clone(), target, device), mask),
+        LossKind::LogL1 => masked_mean(log_l1_per_cell(pred.clone(), target, device), mask),
     };
     (loss, pred)
 }
@@ -548,6 +554,24 @@ fn safe_l1_per_cell(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<
     let over = relu(pred.clone() - t.clone()).mul_scalar(SAFE_OVER_WEIGHT);
     let under = relu(t - pred);
     (over + under) * near
+}
+
+/// The log-depth L1 over a (B, rows, cols) grid: the mean of |ln p - ln t|. The expected depth p
+/// is a convex combination of positive bins and the labels are clipped to the bins' range, so
+/// both logs are finite.
+pub fn log_l1(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<1> {
+    log_l1_per_cell(pred, target, device).mean()
+}
+
+/// [`log_l1`] per cell, before the mean.
+fn log_l1_per_cell(pred: Tensor<3>, target: &[f32], device: &Device) -> Tensor<3> {
+    let dims = pred.dims();
+    let log_t: Vec<f32> = target
+        .iter()
+        .map(|&v| v.max(f32::MIN_POSITIVE).ln())
+        .collect();
+    let log_t = Tensor::<3>::from_data(TensorData::new(log_t, dims), device);
+    (pred.clamp_min(f32::MIN_POSITIVE).log() - log_t).abs()
 }
 
 fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -433,3 +433,44 @@ fn safe_l1_gradient_matches_central_differences() {
     // Cell 3 is far and below: -1 / n.
     assert!((grad[3] + 1.0 / n).abs() < 1e-6);
 }
+
+/// The log-depth L1's value and gradient (burn's autodiff) against hand-derived values and
+/// central differences: d/dp |ln p - ln t| = sign(p - t) / p, so a near cell's error weighs more.
+#[test]
+fn log_l1_gradient_matches_central_differences() {
+    use depthgen_train::trainer::log_l1;
+    let device = Device::flex().autodiff();
+    let target = [0.5f32, 2.5, 8.0, 1.0];
+    let pred0 = [1.5f32, 2.0, 5.0, 1.0f32.exp()];
+    let dims = [1, 2, 2];
+    let loss_at = |p: &[f32]| {
+        let p = Tensor::<3>::from_data(TensorData::new(p.to_vec(), dims), &device);
+        values(log_l1(p, &target, &device))[0]
+    };
+    let n = pred0.len() as f32;
+    let expected: f32 = target
+        .iter()
+        .zip(&pred0)
+        .map(|(t, p)| (p / t).ln().abs())
+        .sum::<f32>()
+        / n;
+    assert!((loss_at(&pred0) - expected).abs() < 1e-6);
+    let p = Tensor::<3>::from_data(TensorData::new(pred0.to_vec(), dims), &device).require_grad();
+    let grads = log_l1(p.clone(), &target, &device).backward();
+    let grad = values(p.grad(&grads).unwrap());
+    let h = 1e-3f32;
+    let numeric: Vec<f32> = (0..pred0.len())
+        .map(|i| {
+            let (mut up, mut down) = (pred0, pred0);
+            up[i] += h;
+            down[i] -= h;
+            (loss_at(&up) - loss_at(&down)) / (2.0 * h)
+        })
+        .collect();
+    assert_close(&grad, &numeric, 1e-3, "log-l1 gradient");
+    // The near cell read 3x too far (0.5 m as 1.5 m) pulls 1 / (1.5 n); the far one read short
+    // (8 m as 5 m) pushes -1 / (5 n); e m against a 1 m truth: 1 / (e n).
+    assert!((grad[0] - 1.0 / (1.5 * n)).abs() < 1e-6);
+    assert!((grad[2] + 1.0 / (5.0 * n)).abs() < 1e-6);
+    assert!((grad[3] - 1.0 / (1.0f32.exp() * n)).abs() < 1e-6);
+}
