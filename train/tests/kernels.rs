@@ -400,6 +400,18 @@ fn empty_batches_pass_through() {
     );
 }
 
+/// The gradient of `loss_at` at `p0` by central differences of step `h`, one cell at a time.
+fn central_differences(loss_at: &dyn Fn(&[f32]) -> f32, p0: &[f32], h: f32) -> Vec<f32> {
+    (0..p0.len())
+        .map(|i| {
+            let (mut up, mut down) = (p0.to_vec(), p0.to_vec());
+            up[i] += h;
+            down[i] -= h;
+            (loss_at(&up) - loss_at(&down)) / (2.0 * h)
+        })
+        .collect()
+}
+
 /// The safety-weighted L1's gradient (burn's autodiff) against central differences of the loss
 /// itself, on cells above and below the truth, near and far.
 #[test]
@@ -417,15 +429,7 @@ fn safe_l1_gradient_matches_central_differences() {
     let p = Tensor::<3>::from_data(TensorData::new(pred0.to_vec(), dims), &device).require_grad();
     let grads = safe_l1(p.clone(), &target, &device).backward();
     let grad = values(p.grad(&grads).unwrap());
-    let h = 1e-2f32;
-    let numeric: Vec<f32> = (0..pred0.len())
-        .map(|i| {
-            let (mut up, mut down) = (pred0, pred0);
-            up[i] += h;
-            down[i] -= h;
-            (loss_at(&up) - loss_at(&down)) / (2.0 * h)
-        })
-        .collect();
+    let numeric = central_differences(&loss_at, &pred0, 1e-2);
     assert_close(&grad, &numeric, 1e-3, "safe-l1 gradient");
     // Hand-derived: cell 0 is near and above its truth: k w_near / n.
     let n = pred0.len() as f32;
@@ -458,15 +462,7 @@ fn log_l1_gradient_matches_central_differences() {
     let p = Tensor::<3>::from_data(TensorData::new(pred0.to_vec(), dims), &device).require_grad();
     let grads = log_l1(p.clone(), &target, &device).backward();
     let grad = values(p.grad(&grads).unwrap());
-    let h = 1e-3f32;
-    let numeric: Vec<f32> = (0..pred0.len())
-        .map(|i| {
-            let (mut up, mut down) = (pred0, pred0);
-            up[i] += h;
-            down[i] -= h;
-            (loss_at(&up) - loss_at(&down)) / (2.0 * h)
-        })
-        .collect();
+    let numeric = central_differences(&loss_at, &pred0, 1e-3);
     assert_close(&grad, &numeric, 1e-3, "log-l1 gradient");
     // The near cell read 3x too far (0.5 m as 1.5 m) pulls 1 / (1.5 n); the far one read short
     // (8 m as 5 m) pushes -1 / (5 n); e m against a 1 m truth: 1 / (e n).
