@@ -100,6 +100,7 @@ fn bench(c: &mut Criterion) {
         feature_hw: (h, w),
         bins: 8,
         grid: (4, 7),
+        fused_history: false,
     };
     let model = DepthModel::seeded(&BurnDevice::flex(), &shape, 0);
     let run = RunConfig {

@@ -6,8 +6,8 @@
 use std::collections::BTreeMap;
 
 use depthgen_train::model::{
-    BN_EPS, ConvSpec, DecoderLayout, EncoderKind, ModelShape, SCRATCH_CHANNELS, SCRATCH_STRIDE,
-    decoder_layout, scratch_layout,
+    BN_EPS, ConvSpec, DecoderLayout, EncoderKind, ModelShape, SCRATCH_STRIDE, decoder_layout,
+    scratch_layout,
 };
 use depthgen_train::optim::NamedTensor;
 use depthgen_train::trainer::RunConfig;
@@ -171,8 +171,8 @@ pub fn decoder_graph(
         )));
     }
     let mut g = GraphBuilder::new("depthgen_decoder");
-    let (input, per_frame) = decoder_input(&mut g, shape, tensors)?;
-    let cin = history * per_frame;
+    let input = decoder_input(&mut g, shape, tensors)?;
+    let cin = shape.decoder_input_channels();
     let x = g.reshape("stack", &input, &[1, cin as i64, h as i64, w as i64]);
     let layout: DecoderLayout = decoder_layout(shape.decoder, cin);
     let x = decoder_body(&mut g, tensors, &layout, x)?;
@@ -199,25 +199,28 @@ pub fn decoder_graph(
     )))
 }
 
-/// The graph's input: cached features, or frames through the scratch encoder. Returns the
-/// tensor and its channels per frame.
+/// The graph's input: cached features, or frames through the scratch encoder (each frame alone,
+/// or the history stacked on channels first when it is fused).
 fn decoder_input(
     g: &mut GraphBuilder,
     shape: &ModelShape,
     tensors: &BTreeMap<String, NamedTensor>,
-) -> Result<(String, usize), ExportError> {
+) -> Result<String, ExportError> {
     let (history, (h, w)) = (shape.history, shape.feature_hw);
     match shape.encoder {
         EncoderKind::Cached => {
             let c = shape.feature_channels;
-            let x = g.input(FEATURES_INPUT, Elem::F32, &[history, c, h, w]);
-            Ok((x, c))
+            Ok(g.input(FEATURES_INPUT, Elem::F32, &[history, c, h, w]))
         }
         EncoderKind::Scratch => {
             let (ih, iw) = (h * SCRATCH_STRIDE, w * SCRATCH_STRIDE);
             let mut x = g.input(FRAMES_INPUT, Elem::F32, &[history, 3, ih, iw]);
+            let cin = shape.scratch_input_channels();
+            if shape.fused_history {
+                x = g.reshape("frames.fused", &x, &[1, cin as i64, ih as i64, iw as i64]);
+            }
             let mut side = (ih, iw);
-            for (i, spec) in scratch_layout().iter().enumerate() {
+            for (i, spec) in scratch_layout(cin).iter().enumerate() {
                 x = conv_bn(g, tensors, &format!("scratch.0.layers.{i}"), spec, &x)?;
                 side = (spec.out_size(side.0), spec.out_size(side.1));
             }
@@ -227,7 +230,7 @@ fn decoder_input(
                     side.0, side.1
                 )));
             }
-            Ok((x, SCRATCH_CHANNELS))
+            Ok(x)
         }
     }
 }

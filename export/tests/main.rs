@@ -101,18 +101,51 @@ fn random_input(len: usize, seed: u64) -> Vec<f32> {
 fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
     let device = BurnDevice::flex();
     let cases = [
-        (DecoderKind::Depthwise, EncoderKind::Cached, 3, 24, (19, 34)),
-        (DecoderKind::Vanilla, EncoderKind::Cached, 2, 16, (11, 15)),
-        (DecoderKind::Pool, EncoderKind::Cached, 2, 16, (13, 21)),
+        (
+            DecoderKind::Depthwise,
+            EncoderKind::Cached,
+            3,
+            24,
+            (19, 34),
+            false,
+        ),
+        (
+            DecoderKind::Vanilla,
+            EncoderKind::Cached,
+            2,
+            16,
+            (11, 15),
+            false,
+        ),
+        (
+            DecoderKind::Pool,
+            EncoderKind::Cached,
+            2,
+            16,
+            (13, 21),
+            false,
+        ),
         (
             DecoderKind::Depthwise,
             EncoderKind::Scratch,
             2,
             SCRATCH_CHANNELS,
             (5, 9),
+            false,
+        ),
+        // The history fused at the input: the graph takes the same ring of frames.
+        (
+            DecoderKind::Depthwise,
+            EncoderKind::Scratch,
+            3,
+            SCRATCH_CHANNELS,
+            (5, 9),
+            true,
         ),
     ];
-    for (i, (decoder, encoder, history, channels, feature_hw)) in cases.into_iter().enumerate() {
+    for (i, (decoder, encoder, history, channels, feature_hw, fused_history)) in
+        cases.into_iter().enumerate()
+    {
         let shape = ModelShape {
             decoder,
             encoder,
@@ -121,8 +154,18 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             feature_hw,
             bins: 8,
             grid: (4, 7),
+            fused_history,
         };
         let (model, tensors) = trained_like(&shape, 10 + i as u64);
+        if encoder == EncoderKind::Scratch {
+            let first = &tensors["scratch.0.layers.0.weight"].shape;
+            let cin = if fused_history { 3 * history } else { 3 };
+            assert_eq!(
+                first,
+                &[16, cin, 3, 3],
+                "the first convolution sees {cin} channels"
+            );
+        }
         let run = run_config(shape);
         let graph = decoder_graph(&run, &tensors).unwrap();
         let input_shape = graph.inputs[0].shape.clone();
@@ -192,6 +235,7 @@ fn an_input_of_another_shape_is_refused_naming_the_graph_and_the_binding() {
         feature_hw: (5, 9),
         bins: 8,
         grid: (4, 7),
+        fused_history: false,
     };
     let (_, tensors) = trained_like(&shape, 3);
     let graph = decoder_graph(&run_config(shape), &tensors).unwrap();
@@ -328,6 +372,7 @@ fn non_finite_or_misshapen_weights_are_refused_by_name() {
         feature_hw: (5, 9),
         bins: 8,
         grid: (4, 7),
+        fused_history: false,
     };
     let (_, mut tensors) = trained_like(&shape, 3);
     tensors

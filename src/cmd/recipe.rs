@@ -136,6 +136,9 @@ pub struct TrainStep {
     /// Seconds between the history's frames (`train --history-spacing`; optional: 1 frame).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub history_spacing_s: Option<f64>,
+    /// The history's frames encoded together (`train --fuse-history`, scratch only; optional).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fuse_history: bool,
     pub batch: u32,
     pub loss: String,
     pub lr: f64,
@@ -250,6 +253,11 @@ impl Recipe {
             ["scratch", "cached"].contains(&t.encoder.as_str()),
             "train.encoder",
             "scratch or cached",
+        )?;
+        check(
+            !t.fuse_history || t.encoder == "scratch",
+            "train.fuse_history",
+            "encoder = \"scratch\" (cached features come one frame at a time)",
         )?;
         check(
             t.encoder != "cached" || self.features.is_some(),
@@ -547,6 +555,9 @@ fn train_step(
     }
     if let Some(spacing) = t.history_spacing_s {
         argv.extend(["--history-spacing".into(), spacing.to_string()]);
+    }
+    if t.fuse_history {
+        argv.push("--fuse-history".into());
     }
     if let Some(init) = init {
         argv.extend(["--init".into(), s(init)]);
@@ -1244,5 +1255,22 @@ mod tests {
             let err = recipe.validate().unwrap_err().to_string();
             assert!(err.contains("train.history_spacing_s"), "{bad}: {err}");
         }
+    }
+
+    #[test]
+    fn the_fused_history_reaches_every_training_step_with_the_scratch_encoder_only() {
+        let mut recipe = recipe_with(None, None);
+        recipe.train.fuse_history = true;
+        let steps = plan(&recipe, &args(7)).unwrap();
+        let trains: Vec<_> = steps.iter().filter(|s| s.argv[0] == "train").collect();
+        assert_eq!(trains.len(), 3);
+        assert!(
+            trains
+                .iter()
+                .all(|s| s.argv.contains(&"--fuse-history".to_string()))
+        );
+        recipe.train.encoder = "cached".into();
+        let err = recipe.validate().unwrap_err().to_string();
+        assert!(err.contains("train.fuse_history"), "{err}");
     }
 }

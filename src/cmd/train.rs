@@ -55,6 +55,10 @@ pub struct TrainFlags {
     /// stride is this times its frame rate, and so is the flying camera's (at most 2 s).
     #[arg(long, value_name = "SECONDS", conflicts_with = "stride")]
     history_spacing: Option<f64>,
+    /// Scratch encoder: stack the history's frames on the input channels and encode them
+    /// together (the first convolutions see motion), instead of each frame alone.
+    #[arg(long)]
+    fuse_history: bool,
     /// Depth bins K of the softmax, exponentially spaced over the label range.
     #[arg(long, default_value_t = 8)]
     bins: usize,
@@ -147,6 +151,7 @@ impl TrainFlags {
             history: self.history,
             stride: self.stride,
             history_spacing_s: self.history_spacing,
+            fuse_history: self.fuse_history,
             bins: self.bins,
             loss: self.loss,
             lr: self.lr,

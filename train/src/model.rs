@@ -78,6 +78,31 @@ pub struct ModelShape {
     pub bins: usize,
     /// Output grid rows x cols (4 x 7).
     pub grid: (usize, usize),
+    /// Scratch encoder only: the history's frames stacked on the input's channels (3 H) and
+    /// encoded together, so the first convolutions see a face loom between frames at full
+    /// resolution; false: each frame encoded alone, the decoder's stem mixes them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fused_history: bool,
+}
+
+impl ModelShape {
+    /// The scratch encoder's input channels: 3, or 3 H with the history fused.
+    pub fn scratch_input_channels(&self) -> usize {
+        if self.fused_history {
+            3 * self.history
+        } else {
+            3
+        }
+    }
+
+    /// The decoder's input channels: one feature map per frame, or the fused encoder's one map.
+    pub fn decoder_input_channels(&self) -> usize {
+        match (self.encoder, self.fused_history) {
+            (EncoderKind::Scratch, true) => SCRATCH_CHANNELS,
+            (EncoderKind::Scratch, false) => SCRATCH_CHANNELS * self.history,
+            (EncoderKind::Cached, _) => self.feature_channels * self.history,
+        }
+    }
 }
 
 /// Channels the scratch encoder produces per frame.
@@ -209,8 +234,9 @@ pub fn decoder_layout(kind: DecoderKind, cin: usize) -> DecoderLayout {
     }
 }
 
-/// The scratch baseline encoder: three 3x3 stride-2 convolutions, RGB to 64 channels.
-pub fn scratch_layout() -> [ConvSpec; 3] {
+/// The scratch baseline encoder: three 3x3 stride-2 convolutions, `cin` channels (RGB, or the
+/// fused history's 3 H) to 64.
+pub fn scratch_layout(cin: usize) -> [ConvSpec; 3] {
     let conv = |cin, cout| ConvSpec {
         cin,
         cout,
@@ -220,7 +246,7 @@ pub fn scratch_layout() -> [ConvSpec; 3] {
         relu6: true,
         pool: false,
     };
-    [conv(3, 16), conv(16, 32), conv(32, SCRATCH_CHANNELS)]
+    [conv(cin, 16), conv(16, 32), conv(32, SCRATCH_CHANNELS)]
 }
 
 /// Batch-norm epsilon of every ConvBn (burn's default, as PyTorch's).
@@ -472,9 +498,9 @@ pub struct ScratchEncoder {
 }
 
 impl ScratchEncoder {
-    fn new(device: &Device) -> Self {
+    fn new(device: &Device, cin: usize) -> Self {
         Self {
-            layers: scratch_layout()
+            layers: scratch_layout(cin)
                 .iter()
                 .map(|c| {
                     ConvBn::new(
@@ -485,7 +511,8 @@ impl ScratchEncoder {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    /// Features (B, 64, h, w) of the input (B, cin, 8h, 8w).
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let mut x = x;
         for layer in &self.layers {
             x = layer.forward(x);
@@ -500,6 +527,7 @@ pub struct DepthModel {
     pub scratch: Vec<ScratchEncoder>,
     pub decoder: Decoder,
     history: usize,
+    fused_history: bool,
 }
 
 /// burn draws initial weights from one RNG per device, shared by the whole process: two models
@@ -526,20 +554,23 @@ impl DepthModel {
     }
 
     fn build(device: &Device, shape: &ModelShape) -> Self {
-        let (scratch, per_frame) = match shape.encoder {
-            EncoderKind::Cached => (Vec::new(), shape.feature_channels),
-            EncoderKind::Scratch => (vec![ScratchEncoder::new(device)], SCRATCH_CHANNELS),
+        let scratch = match shape.encoder {
+            EncoderKind::Cached => Vec::new(),
+            EncoderKind::Scratch => {
+                vec![ScratchEncoder::new(device, shape.scratch_input_channels())]
+            }
         };
         Self {
             scratch,
             decoder: Decoder::new(
                 device,
                 shape.decoder,
-                per_frame * shape.history,
+                shape.decoder_input_channels(),
                 shape.bins,
                 shape.grid,
             ),
             history: shape.history,
+            fused_history: shape.fused_history && shape.encoder == EncoderKind::Scratch,
         }
     }
 
@@ -548,6 +579,7 @@ impl DepthModel {
     pub fn logits(&self, input: Tensor<4>) -> Tensor<4> {
         let features = match self.scratch.first() {
             None => input,
+            Some(encoder) if self.fused_history => encoder.forward(input),
             Some(encoder) => {
                 let [b, hc, ih, iw] = input.dims();
                 let frames = input.reshape([b * self.history, hc / self.history, ih, iw]);

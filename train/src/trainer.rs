@@ -86,6 +86,10 @@ pub struct TrainConfig {
     /// the flying camera's rate sets the ring's); None: `stride` frames everywhere.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub history_spacing_s: Option<f64>,
+    /// Scratch encoder: the history's frames stacked on the input channels and encoded together
+    /// ([`ModelShape::fused_history`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fuse_history: bool,
     pub bins: usize,
     pub loss: LossKind,
     pub lr: f64,
@@ -127,6 +131,7 @@ impl Default for TrainConfig {
             history: 4,
             stride: 1,
             history_spacing_s: None,
+            fuse_history: false,
             bins: 8,
             loss: LossKind::L1,
             lr: 3e-4,
@@ -235,6 +240,7 @@ pub fn model_shape(cfg: &TrainConfig, data: &TrainData) -> ModelShape {
         feature_hw,
         bins: cfg.bins,
         grid: data.grid,
+        fused_history: cfg.fuse_history,
     }
 }
 
@@ -287,6 +293,11 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
     }
     if cfg.bins < 2 {
         return bad("--bins must be at least 2");
+    }
+    if cfg.fuse_history && cfg.encoder != EncoderKind::Scratch {
+        return bad(
+            "--fuse-history needs --encoder scratch (cached features come one frame at a time)",
+        );
     }
     if !(1..=65_536).contains(&cfg.batch) {
         return bad("--batch: expected 1..=65536 windows");
@@ -1342,5 +1353,64 @@ mod tests {
         assert!(message(&with(Some(0.3), None, 1.0)).is_some_and(|m| m.contains("--near-share")));
         assert!(message(&with(Some(1.5), Some(100), 1.0)).is_some_and(|m| m.contains("0..=1")));
         assert!(message(&with(None, None, 0.0)).is_some_and(|m| m.contains("--near-m")));
+    }
+
+    #[test]
+    fn a_fused_history_needs_the_scratch_encoder_and_widens_its_first_convolution_only() {
+        let fused = |encoder| TrainConfig {
+            encoder,
+            fuse_history: true,
+            ..TrainConfig::default()
+        };
+        let cached = validate(&fused(EncoderKind::Cached))
+            .unwrap_err()
+            .to_string();
+        assert!(cached.contains("--fuse-history"), "{cached}");
+        assert!(validate(&fused(EncoderKind::Scratch)).is_ok());
+        let shape = |fused_history| ModelShape {
+            decoder: DecoderKind::Depthwise,
+            encoder: EncoderKind::Scratch,
+            history: 4,
+            feature_channels: 3,
+            feature_hw: (8, 14),
+            bins: 8,
+            grid: (4, 7),
+            fused_history,
+        };
+        assert_eq!(shape(true).scratch_input_channels(), 12);
+        assert_eq!(shape(true).decoder_input_channels(), 64);
+        assert_eq!(shape(false).scratch_input_channels(), 3);
+        assert_eq!(shape(false).decoder_input_channels(), 256);
+        // The fused model sees every frame: changing only the oldest moves its grid.
+        let device = Device::flex();
+        let model = DepthModel::seeded(&device, &shape(true), 3);
+        let bins = bins_tensor(
+            &depthgen_deploy::collision::depth_bins(8, 0.01, 10.0),
+            &device,
+        );
+        // Textured frames (batch norm in training mode removes a constant plane's offset).
+        let frames = |oldest_seed: u32| {
+            let x: Vec<f32> = (0..12 * 64 * 112u32)
+                .map(|i| {
+                    let seed = if i < 3 * 64 * 112 { oldest_seed } else { 1 };
+                    let h = (i ^ seed.wrapping_mul(0x9e37_79b9)).wrapping_mul(2_654_435_761);
+                    (h >> 16) as f32 / 65_536.0 - 0.5
+                })
+                .collect();
+            Tensor::<4>::from_data(TensorData::new(x, [1, 12, 64, 112]), &device)
+        };
+        assert_eq!(tensor_values(model.forward(frames(1), &bins)).len(), 28);
+        let features = |t| tensor_values(model.scratch[0].forward(t));
+        let (a, b) = (features(frames(1)), features(frames(7)));
+        assert_eq!(a.len(), 64 * 8 * 14);
+        let moved = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            moved > 1e-2,
+            "the oldest frame moves the features by {moved}"
+        );
     }
 }

@@ -235,6 +235,7 @@ fn every_variant_builds_and_outputs_the_grid() {
             feature_hw: (19, 34),
             bins: 8,
             grid: (4, 7),
+            fused_history: false,
         };
         let model = DepthModel::new(&device, &shape).valid();
         let x = Tensor::<4>::zeros([3, 16, 19, 34], &device);
