@@ -3,10 +3,10 @@
 //! until the ring is full, every `stride`-th frame). The same algorithm as the bundle's
 //! `perception.py` on the Jetson; `depthgen bundle run` prints its grids to check that script.
 
-use std::collections::VecDeque;
 use std::path::Path;
 
 use candle_core::Device;
+use depthgen_train::data::HistoryRing;
 use depthgen_train::perception::scratch_input;
 use depthgen_train::preprocess::preprocess;
 
@@ -23,7 +23,7 @@ pub struct BundlePerception {
     manifest: BundleManifest,
     encoder: Option<OnnxModel>,
     decoder: OnnxModel,
-    ring: VecDeque<Vec<f32>>,
+    ring: HistoryRing,
     readout: GridReadout,
 }
 
@@ -58,11 +58,12 @@ impl BundlePerception {
             None => None,
         };
         let decoder = OnnxModel::load(&read(&manifest.decoder.file)?, &manifest.decoder.file)?;
+        let ring = HistoryRing::new(manifest.history, manifest.stride);
         Ok(Self {
             manifest,
             encoder,
             decoder,
-            ring: VecDeque::new(),
+            ring,
             readout: GridReadout::Expectation,
         })
     }
@@ -140,20 +141,7 @@ impl BundlePerception {
             )));
         }
         let entry = self.ring_entry(rgb, width, height)?;
-        let (history, stride) = (self.manifest.history.max(1), self.manifest.stride.max(1));
-        let span = (history - 1) * stride + 1;
-        if self.ring.is_empty() {
-            self.ring.extend(std::iter::repeat_n(entry, span));
-        } else {
-            self.ring.push_back(entry);
-            while self.ring.len() > span {
-                self.ring.pop_front();
-            }
-        }
-        let mut x = Vec::new();
-        for j in 0..history {
-            x.extend_from_slice(&self.ring[j * stride]);
-        }
+        let x = self.ring.push(entry);
         let info = &self.manifest.decoder;
         let shape = info
             .inputs

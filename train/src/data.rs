@@ -126,10 +126,44 @@ impl HistoryWindow {
             _ => self.stride,
         }
     }
+}
 
-    /// Frames a ring at `rate_hz` holds to serve this window: (frames - 1) * stride + 1.
-    pub fn span_at(&self, rate_hz: Option<f64>) -> usize {
-        (self.frames.max(1) - 1) * self.stride_at(rate_hz).max(1) + 1
+/// The flying camera's ring of prepared frames (newest last): enough to serve one history
+/// window, the first frame repeated until it is full. `fly`'s run perception and the bundle's
+/// perception share it, so their windows are the training samples' windows.
+#[derive(Debug, Clone)]
+pub struct HistoryRing {
+    frames: usize,
+    stride: usize,
+    ring: std::collections::VecDeque<Vec<f32>>,
+}
+
+impl HistoryRing {
+    /// A ring for `frames` entries `stride` camera frames apart.
+    pub fn new(frames: usize, stride: usize) -> Self {
+        Self {
+            frames: frames.max(1),
+            stride: stride.max(1),
+            ring: std::collections::VecDeque::new(),
+        }
+    }
+
+    /// Adds the newest prepared frame and returns the window, oldest first, concatenated.
+    pub fn push(&mut self, frame: Vec<f32>) -> Vec<f32> {
+        let span = (self.frames - 1) * self.stride + 1;
+        if self.ring.is_empty() {
+            self.ring.extend(std::iter::repeat_n(frame, span));
+        } else {
+            self.ring.push_back(frame);
+            while self.ring.len() > span {
+                self.ring.pop_front();
+            }
+        }
+        let mut window = Vec::with_capacity(self.frames * self.ring[0].len());
+        for j in 0..self.frames {
+            window.extend_from_slice(&self.ring[j * self.stride]);
+        }
+        window
     }
 }
 

@@ -3,12 +3,11 @@
 //! Scratch-baseline runs read RGB directly; cached-encoder runs fly as an exported bundle
 //! (`depthgen_export::perception::BundlePerception`), which holds the encoder graph.
 
-use std::collections::VecDeque;
 use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::data::{MEAN, STD, resize_area_chw};
+use crate::data::{HistoryRing, MEAN, STD, resize_area_chw};
 use burn::tensor::activation::softmax;
 use depthgen_deploy::collision::readout::GridReadout;
 
@@ -24,8 +23,8 @@ pub struct RunPerception {
     device: Device,
     /// Frames between the history's entries at the camera's rate.
     stride: usize,
-    /// Prepared frames, newest last; holds (history - 1) * stride + 1 of them.
-    ring: VecDeque<Vec<f32>>,
+    /// Prepared frames for the history window.
+    ring: HistoryRing,
     readout: GridReadout,
 }
 
@@ -47,13 +46,14 @@ impl RunPerception {
             .config
             .history_window()
             .stride_at(Some(camera_hz).filter(|r| r.is_finite() && *r > 0.0));
+        let ring = HistoryRing::new(run.config.history, stride);
         Ok(Self {
             run,
             model,
             bins,
             device,
             stride,
-            ring: VecDeque::new(),
+            ring,
             readout: GridReadout::Expectation,
         })
     }
@@ -86,24 +86,10 @@ impl RunPerception {
             )));
         }
         let frame = scratch_input(rgb, (h, w), self.run.config.scratch_feature_hw);
-        let (history, stride) = (self.run.config.history.max(1), self.stride.max(1));
-        let span = (history - 1) * stride + 1;
-        if self.ring.is_empty() {
-            for _ in 0..span {
-                self.ring.push_back(frame.clone());
-            }
-        } else {
-            self.ring.push_back(frame);
-            while self.ring.len() > span {
-                self.ring.pop_front();
-            }
-        }
+        let history = self.run.config.history.max(1);
+        let x = self.ring.push(frame);
         let (fh, fw) = self.run.config.scratch_feature_hw;
         let (oh, ow) = (fh * SCRATCH_STRIDE, fw * SCRATCH_STRIDE);
-        let mut x = Vec::with_capacity(history * 3 * oh * ow);
-        for j in 0..history {
-            x.extend_from_slice(&self.ring[j * stride]);
-        }
         let input =
             Tensor::<4>::from_data(TensorData::new(x, [1, history * 3, oh, ow]), &self.device);
         let read = |t: Tensor<4>| {

@@ -171,7 +171,23 @@ fn a_spacing_in_seconds_spans_the_same_time_at_every_frame_rate() {
     assert!((data::frame_rate_hz(&dropped).unwrap() - 30.0).abs() < 1e-3);
     assert_eq!(data::frame_rate_hz(&[5]), None);
     assert_eq!(window.stride_at(None), 1);
-    assert_eq!(window.span_at(Some(30.0)), 7);
+}
+
+#[test]
+fn the_flying_ring_serves_the_training_window_and_repeats_the_first_frame() {
+    // Three frames two apart: the first frame fills the ring; after frames 0..=5 the window is
+    // frames 1, 3 and 5, oldest first, as `samples` draws them from a sequence.
+    let mut ring = data::HistoryRing::new(3, 2);
+    assert_eq!(ring.push(vec![0.0, 0.5]), [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]);
+    let mut window = Vec::new();
+    for t in 1..=5 {
+        window = ring.push(vec![t as f32, t as f32 + 0.5]);
+    }
+    assert_eq!(window, [1.0, 1.5, 3.0, 3.5, 5.0, 5.5]);
+    // One frame, any stride: the newest only.
+    let mut single = data::HistoryRing::new(1, 4);
+    single.push(vec![1.0]);
+    assert_eq!(single.push(vec![2.0]), [2.0]);
 }
 
 #[test]
