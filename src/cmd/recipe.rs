@@ -1236,6 +1236,7 @@ mod tests {
     #[test]
     fn the_history_spacing_reaches_every_training_step_and_is_range_checked() {
         let mut recipe = recipe_with(None, None);
+        recipe.train.history_spacing_s = None;
         let steps = plan(&recipe, &args(7)).unwrap();
         assert!(
             steps
@@ -1260,6 +1261,13 @@ mod tests {
     #[test]
     fn the_fused_history_reaches_every_training_step_with_the_scratch_encoder_only() {
         let mut recipe = recipe_with(None, None);
+        recipe.train.fuse_history = false;
+        let steps = plan(&recipe, &args(7)).unwrap();
+        assert!(
+            steps
+                .iter()
+                .all(|s| !s.argv.contains(&"--fuse-history".to_string()))
+        );
         recipe.train.fuse_history = true;
         let steps = plan(&recipe, &args(7)).unwrap();
         let trains: Vec<_> = steps.iter().filter(|s| s.argv[0] == "train").collect();
