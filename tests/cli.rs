@@ -1955,6 +1955,101 @@ fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
 }
 
 #[test]
+fn a_fused_history_bundle_gives_the_recorded_grid_in_onnxruntime_and_in_flight() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let d = data.to_str().unwrap();
+    let gen_args = [
+        "gen",
+        "--out",
+        d,
+        "--height",
+        "36",
+        "--width",
+        "64",
+        "--sequences",
+        "3",
+        "--frames",
+        "8",
+        "--quiet",
+    ];
+    assert!(run(&gen_args).status.success());
+    let run_dir = dir.path().join("run");
+    let o = run(&[
+        "train",
+        "--data",
+        d,
+        "--out",
+        run_dir.to_str().unwrap(),
+        "--encoder",
+        "scratch",
+        "--scratch-features",
+        "4x6",
+        "--history",
+        "3",
+        "--batch",
+        "4",
+        "--epochs",
+        "1",
+        "--fuse-history",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["shape"]["fused_history"], true, "{config}");
+    let bundle = dir.path().join("b");
+    let o = run(&[
+        "export",
+        "--run",
+        run_dir.to_str().unwrap(),
+        "--out",
+        bundle.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(bundle.join("manifest.json")).unwrap()).unwrap();
+    // The Jetson's script, through onnxruntime, on the test frame alone (its ring starts full
+    // of it) gives the grid tract recorded at export.
+    let frames = dir.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    std::fs::copy(bundle.join("test/frame.png"), frames.join("a.png")).unwrap();
+    let o = Command::new(peer_python())
+        .arg(bundle.join("perception.py"))
+        .args(["--runtime", "onnxruntime", "--print", "--bundle"])
+        .arg(&bundle)
+        .arg("--frames")
+        .arg(&frames)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (got, expected) = (
+        line["grid"].as_array().unwrap(),
+        manifest["test"]["expected_grid"].as_array().unwrap(),
+    );
+    assert_eq!(got.len(), 28);
+    for (g, e) in got.iter().zip(expected) {
+        let (g, e) = (g.as_f64().unwrap(), e.as_f64().unwrap());
+        assert!((g - e).abs() < 1e-4, "onnxruntime {g} vs tract {e}");
+    }
+    // In flight the bundle (tract) and the run folder (burn) fly the same world alike.
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let flight = |name: &str, model: &Path| {
+        let out = dir.path().join(name);
+        let o = fly_one_world(&out, &cfg, &format!("run:{}", model.display()), &[]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let line = std::fs::read_to_string(out.join("flights.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()
+    };
+    let (from_bundle, from_run) = (flight("fb", &bundle), flight("fr", &run_dir));
+    for key in ["outcome", "grid_frames", "contact_geom"] {
+        assert_eq!(from_bundle[key], from_run[key], "{key}");
+    }
+}
+
+#[test]
 fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d");
