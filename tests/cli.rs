@@ -1608,6 +1608,14 @@ fn fly_one_world(out: &Path, cfg: &Path, perception: &str, extra: &[&str]) -> Ou
     run(&args)
 }
 
+/// One world flown by `run:MODEL` into `out`: its line of flights.json.
+fn fly_one_world_record(out: &Path, cfg: &Path, model: &Path) -> serde_json::Value {
+    let o = fly_one_world(out, cfg, &format!("run:{}", model.display()), &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let line = std::fs::read_to_string(out.join("flights.json")).unwrap();
+    serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()
+}
+
 fn fly_outputs(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut files = Vec::new();
     for entry in walk(dir) {
@@ -1931,13 +1939,8 @@ fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
         !o.status.success() && err.contains("camera_hz") && !err.contains("Traceback"),
         "{err}"
     );
-    let flight = |name: &str, model: &Path| {
-        let out = dir.path().join(name);
-        let o = fly_one_world(&out, &cfg, &format!("run:{}", model.display()), &[]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let line = std::fs::read_to_string(out.join("flights.json")).unwrap();
-        serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()
-    };
+    let flight =
+        |name: &str, model: &Path| fly_one_world_record(&dir.path().join(name), &cfg, model);
     let (from_bundle, from_run) = (flight("f15", &at_15), flight("frun", &run_dir));
     for key in ["outcome", "grid_frames", "contact_geom"] {
         assert_eq!(from_bundle[key], from_run[key], "{key}");
@@ -2036,13 +2039,8 @@ fn a_fused_history_bundle_gives_the_recorded_grid_in_onnxruntime_and_in_flight()
     // In flight the bundle (tract) and the run folder (burn) fly the same world alike.
     let cfg = dir.path().join("fly.json");
     std::fs::write(&cfg, TINY_FLY).unwrap();
-    let flight = |name: &str, model: &Path| {
-        let out = dir.path().join(name);
-        let o = fly_one_world(&out, &cfg, &format!("run:{}", model.display()), &[]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let line = std::fs::read_to_string(out.join("flights.json")).unwrap();
-        serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()
-    };
+    let flight =
+        |name: &str, model: &Path| fly_one_world_record(&dir.path().join(name), &cfg, model);
     let (from_bundle, from_run) = (flight("fb", &bundle), flight("fr", &run_dir));
     for key in ["outcome", "grid_frames", "contact_geom"] {
         assert_eq!(from_bundle[key], from_run[key], "{key}");
