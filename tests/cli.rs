@@ -1608,6 +1608,28 @@ fn fly_one_world(out: &Path, cfg: &Path, perception: &str, extra: &[&str]) -> Ou
     run(&args)
 }
 
+/// A 36 x 64 generated set of three sequences of `frames` frames in `dir/d`.
+fn gen_tiny_forest(dir: &Path, frames: u32) -> PathBuf {
+    let data = dir.join("d");
+    let frames = frames.to_string();
+    let args = [
+        "gen",
+        "--out",
+        data.to_str().unwrap(),
+        "--height",
+        "36",
+        "--width",
+        "64",
+        "--sequences",
+        "3",
+        "--frames",
+        &frames,
+        "--quiet",
+    ];
+    assert!(run(&args).status.success());
+    data
+}
+
 /// One world flown by `run:MODEL` into `out`: its line of flights.json.
 fn fly_one_world_record(out: &Path, cfg: &Path, model: &Path) -> serde_json::Value {
     let o = fly_one_world(out, cfg, &format!("run:{}", model.display()), &[]);
@@ -1821,23 +1843,8 @@ fn run_perception_reaches_back_the_spacing(run_dir: &Path) {
 #[test]
 fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("d");
+    let data = gen_tiny_forest(dir.path(), 16);
     let d = data.to_str().unwrap();
-    let gen_args = [
-        "gen",
-        "--out",
-        d,
-        "--height",
-        "36",
-        "--width",
-        "64",
-        "--sequences",
-        "3",
-        "--frames",
-        "16",
-        "--quiet",
-    ];
-    assert!(run(&gen_args).status.success());
     let run_dir = dir.path().join("run");
     let train = |extra: &[&str]| {
         let mut a = vec![
@@ -1960,23 +1967,8 @@ fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
 #[test]
 fn a_fused_history_bundle_gives_the_recorded_grid_in_onnxruntime_and_in_flight() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("d");
+    let data = gen_tiny_forest(dir.path(), 8);
     let d = data.to_str().unwrap();
-    let gen_args = [
-        "gen",
-        "--out",
-        d,
-        "--height",
-        "36",
-        "--width",
-        "64",
-        "--sequences",
-        "3",
-        "--frames",
-        "8",
-        "--quiet",
-    ];
-    assert!(run(&gen_args).status.success());
     let run_dir = dir.path().join("run");
     let o = run(&[
         "train",
