@@ -1630,6 +1630,29 @@ fn gen_tiny_forest(dir: &Path, frames: u32) -> PathBuf {
     data
 }
 
+/// `depthgen train` of a tiny scratch model (4 x 6 features, batch 4, one epoch) on `data` into
+/// `out`, with `extra` flags.
+fn train_tiny_scratch(data: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut a = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--encoder",
+        "scratch",
+        "--scratch-features",
+        "4x6",
+        "--batch",
+        "4",
+        "--epochs",
+        "1",
+        "--quiet",
+    ];
+    a.extend_from_slice(extra);
+    run(&a)
+}
+
 /// One world flown by `run:MODEL` into `out`: its line of flights.json.
 fn fly_one_world_record(out: &Path, cfg: &Path, model: &Path) -> serde_json::Value {
     let o = fly_one_world(out, cfg, &format!("run:{}", model.display()), &[]);
@@ -1661,6 +1684,39 @@ pub(crate) fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
         }
     }
     out
+}
+
+/// Every file under `d` (but wall-clock `timing.json` and the job lock) with its bytes, by
+/// relative path.
+pub(crate) fn files_with_bytes(d: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
+        .into_iter()
+        .filter(|p| {
+            let lock = depthgen_datasets::fsio::LOCK_FILE;
+            !p.ends_with("timing.json") && !p.ends_with(lock)
+        })
+        .map(|p| {
+            (
+                p.strip_prefix(d).unwrap().to_path_buf(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// `merged` holds the same files with the same bytes as `one` (a run in one piece against its
+/// shards merged), wall-clock timings and locks aside.
+pub(crate) fn assert_same_files(one: &Path, merged: &Path) {
+    let (a, b) = (files_with_bytes(one), files_with_bytes(merged));
+    assert_eq!(
+        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        b.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{} differs from one run's", name.display());
+    }
 }
 
 #[test]
@@ -1844,29 +1900,9 @@ fn run_perception_reaches_back_the_spacing(run_dir: &Path) {
 fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
     let dir = tempfile::tempdir().unwrap();
     let data = gen_tiny_forest(dir.path(), 16);
-    let d = data.to_str().unwrap();
     let run_dir = dir.path().join("run");
     let train = |extra: &[&str]| {
-        let mut a = vec![
-            "train",
-            "--data",
-            d,
-            "--out",
-            run_dir.to_str().unwrap(),
-            "--encoder",
-            "scratch",
-            "--scratch-features",
-            "4x6",
-            "--history",
-            "2",
-            "--batch",
-            "4",
-            "--epochs",
-            "1",
-            "--quiet",
-        ];
-        a.extend_from_slice(extra);
-        run(&a)
+        train_tiny_scratch(&data, &run_dir, &[&["--history", "2"], extra].concat())
     };
     for bad in [
         &["--history-spacing", "0.2", "--stride", "2"][..],
@@ -1968,27 +2004,8 @@ fn a_history_spacing_in_seconds_sets_the_stride_at_every_cameras_rate() {
 fn a_fused_history_bundle_gives_the_recorded_grid_in_onnxruntime_and_in_flight() {
     let dir = tempfile::tempdir().unwrap();
     let data = gen_tiny_forest(dir.path(), 8);
-    let d = data.to_str().unwrap();
     let run_dir = dir.path().join("run");
-    let o = run(&[
-        "train",
-        "--data",
-        d,
-        "--out",
-        run_dir.to_str().unwrap(),
-        "--encoder",
-        "scratch",
-        "--scratch-features",
-        "4x6",
-        "--history",
-        "3",
-        "--batch",
-        "4",
-        "--epochs",
-        "1",
-        "--fuse-history",
-        "--quiet",
-    ]);
+    let o = train_tiny_scratch(&data, &run_dir, &["--history", "3", "--fuse-history"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let config: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run_dir.join("config.json")).unwrap()).unwrap();
@@ -2042,46 +2059,11 @@ fn a_fused_history_bundle_gives_the_recorded_grid_in_onnxruntime_and_in_flight()
 #[test]
 fn recorded_flights_are_a_dataset_that_fine_tunes_a_model() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("d");
-    let d = data.to_str().unwrap();
     // The generated set at the flights' camera (64 x 36, 60 degrees), so the two train together.
-    let gen_args = [
-        "gen",
-        "--out",
-        d,
-        "--height",
-        "36",
-        "--width",
-        "64",
-        "--sequences",
-        "3",
-        "--frames",
-        "8",
-        "--quiet",
-    ];
-    assert!(run(&gen_args).status.success());
+    let data = gen_tiny_forest(dir.path(), 8);
     let run0 = dir.path().join("run0");
     let train = |out: &Path, extra: &[&str]| {
-        let mut a = vec![
-            "train",
-            "--data",
-            d,
-            "--out",
-            out.to_str().unwrap(),
-            "--encoder",
-            "scratch",
-            "--scratch-features",
-            "4x6",
-            "--history",
-            "2",
-            "--batch",
-            "4",
-            "--epochs",
-            "1",
-            "--quiet",
-        ];
-        a.extend_from_slice(extra);
-        run(&a)
+        train_tiny_scratch(&data, out, &[&["--history", "2"], extra].concat())
     };
     let o = train(&run0, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -3025,28 +3007,7 @@ fn fly_shards_merge_into_the_outputs_of_one_run() {
     };
     let o = merge(&[&s0, &s1, &s2], &merged);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let files = |d: &Path| -> Vec<(PathBuf, Vec<u8>)> {
-        let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
-            .into_iter()
-            .filter(|p| !p.ends_with("timing.json"))
-            .map(|p| {
-                (
-                    p.strip_prefix(d).unwrap().to_path_buf(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        v.sort();
-        v
-    };
-    let (a, b) = (files(&one), files(&merged));
-    assert_eq!(
-        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
-        b.iter().map(|f| &f.0).collect::<Vec<_>>()
-    );
-    for ((name, x), (_, y)) in a.iter().zip(&b) {
-        assert!(x == y, "{} differs from one run's", name.display());
-    }
+    assert_same_files(&one, &merged);
     // A shard missing, or one of another run: refused by name.
     let o = merge(&[&s0, &s2], &dir.path().join("partial"));
     let err = String::from_utf8_lossy(&o.stderr);
@@ -3280,28 +3241,7 @@ fn curve_shards_merge_into_the_curve_of_one_run() {
         merged.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let files = |d: &Path| -> Vec<(PathBuf, Vec<u8>)> {
-        let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
-            .into_iter()
-            .filter(|p| !p.ends_with("timing.json"))
-            .map(|p| {
-                (
-                    p.strip_prefix(d).unwrap().to_path_buf(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        v.sort();
-        v
-    };
-    let (a, b) = (files(&one), files(&merged));
-    assert_eq!(
-        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
-        b.iter().map(|f| &f.0).collect::<Vec<_>>()
-    );
-    for ((name, x), (_, y)) in a.iter().zip(&b) {
-        assert!(x == y, "{} differs from one run's", name.display());
-    }
+    assert_same_files(&one, &merged);
     // One shard alone is refused, naming what is missing.
     let o = run(&[
         "merge",
@@ -3314,6 +3254,64 @@ fn curve_shards_merge_into_the_curve_of_one_run() {
         !o.status.success() && err.contains("missing worlds [1]"),
         "{err}"
     );
+}
+
+/// `fly --curve ... --beside OLD/curve.json`: the modes of an earlier curve on the same worlds and
+/// flight config are drawn beside this run's, the curve files one run of every mode writes, byte
+/// for byte; an earlier curve of other worlds or another config is refused by name.
+#[test]
+fn a_curve_beside_an_earlier_one_is_the_curve_of_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fly.json");
+    std::fs::write(&cfg, TINY_FLY).unwrap();
+    let curve = |name: &str, modes: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut a = vec![
+            "fly",
+            "--out",
+            out.to_str().unwrap(),
+            "--worlds",
+            "2",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--compare",
+            modes,
+            "--curve",
+            "speed=2,3",
+            "--no-mcap",
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        let o = run(&a);
+        (out, o)
+    };
+    let ok = |(out, o): (PathBuf, Output)| {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let both = ok(curve("both", "none,oracle", &[]));
+    let earlier = ok(curve("earlier", "oracle", &[])).join("curve.json");
+    let beside = earlier.to_str().unwrap();
+    let later = ok(curve("later", "none", &["--beside", beside]));
+    for f in ["curve.json", "curve.md", "curve.png"] {
+        let (a, b) = (
+            std::fs::read(both.join(f)).unwrap(),
+            std::fs::read(later.join(f)).unwrap(),
+        );
+        assert!(a == b, "{f} differs from one run's");
+    }
+    for (extra, expected) in [
+        (&["--seed", "7"][..], "`seed` is 0, this run's is 7"),
+        (&["--spacing", "2.5"][..], "another flight config"),
+    ] {
+        let (_, o) = curve("refused", "none", &[&["--beside", beside], extra].concat());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("curve.json") && err.contains(expected),
+            "{extra:?}: {err}"
+        );
+        std::fs::remove_dir_all(dir.path().join("refused")).ok();
+    }
 }
 
 /// `fly --record DIR --shard I/N`: each shard records its flights (the sequences' global
@@ -3364,32 +3362,7 @@ fn recorded_flight_shards_merge_into_one_runs_recording() {
         merged.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let files = |d: &Path| -> Vec<(PathBuf, Vec<u8>)> {
-        let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
-            .into_iter()
-            .filter(|p| !p.ends_with(depthgen_datasets::fsio::LOCK_FILE))
-            .map(|p| {
-                (
-                    p.strip_prefix(d).unwrap().to_path_buf(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        v.sort();
-        v
-    };
-    let (a, b) = (files(&one), files(&merged));
-    assert_eq!(
-        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
-        b.iter().map(|f| &f.0).collect::<Vec<_>>()
-    );
-    for ((name, x), (_, y)) in a.iter().zip(&b) {
-        assert!(
-            x == y,
-            "{} differs from one run's recording",
-            name.display()
-        );
-    }
+    assert_same_files(&one, &merged);
 }
 
 /// `fly --sweep ... --shard I/N`: each shard flies every value on its tuning worlds; `merge` of

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use crate::cli::{TINY_FLY, depthgen, walk};
+use crate::cli::{TINY_FLY, assert_same_files, depthgen, walk};
 
 /// A running one-node cluster; stopped (by pid) when dropped.
 struct Cluster {
@@ -91,34 +91,6 @@ fn ok(o: &Output) -> String {
         String::from_utf8_lossy(&o.stderr)
     );
     String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// Every file under `d` (but wall-clock `timing.json` and the job lock) with its bytes, by
-/// relative path.
-fn files(d: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut v: Vec<(PathBuf, Vec<u8>)> = walk(d)
-        .into_iter()
-        .filter(|p| !p.ends_with("timing.json") && !p.ends_with(".depthgen.lock"))
-        .map(|p| {
-            (
-                p.strip_prefix(d).unwrap().to_path_buf(),
-                std::fs::read(&p).unwrap(),
-            )
-        })
-        .collect();
-    v.sort();
-    v
-}
-
-fn assert_same_files(one: &Path, merged: &Path) {
-    let (a, b) = (files(one), files(merged));
-    assert_eq!(
-        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
-        b.iter().map(|f| &f.0).collect::<Vec<_>>()
-    );
-    for ((name, x), (_, y)) in a.iter().zip(&b) {
-        assert!(x == y, "{} differs from one run's", name.display());
-    }
 }
 
 fn gen_args(out: &str, frames: &str) -> Vec<String> {

@@ -126,6 +126,15 @@ pub struct FlyArgs {
     /// points), then OUT/curve.{json,md,png}.
     #[arg(long, value_name = "KEY=V1,V2,...", conflicts_with = "sweep")]
     curve: Option<String>,
+    /// With --curve: draw the modes of an earlier curve of the same worlds and flight config
+    /// (its curve.json) beside this run's, without flying them again.
+    #[arg(
+        long,
+        value_name = "CURVE_JSON",
+        requires = "curve",
+        conflicts_with = "shard"
+    )]
+    beside: Option<PathBuf>,
     /// No MCAP per flight (PNG and summaries only).
     #[arg(long)]
     no_mcap: bool,
@@ -771,7 +780,8 @@ fn curve_shard(
 }
 
 /// `--curve spacing=a,b,c` / `speed=a,b,c`: every mode at each value on `--seed`'s worlds,
-/// each point a complete fly output (resumable by point), then the curve files.
+/// each point a complete fly output (resumable by point), then the curve files, with the modes
+/// of `--beside`'s earlier curve drawn beside this run's.
 fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()> {
     let (key, values) = curve
         .split_once('=')
@@ -781,6 +791,57 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
         "speed" => "m/s",
         _ => bail!("--curve: unknown key '{key}' (expected spacing or speed)"),
     };
+    let configs = curve_configs(cfg, key, values)?;
+    let beside = args
+        .beside
+        .as_ref()
+        .map(|path| check_beside(path, (key, args), &configs))
+        .transpose()?;
+    let modes = flown_modes(args);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating --out {}", args.out.display()))?;
+    if let Some(shard) = super::shard::resolve_shard(args.shard, args.shards)? {
+        return curve_shard(args, (key, unit), &configs, &modes, shard);
+    }
+    let mut points = Vec::new();
+    for (value, c) in &configs {
+        let dir = args.out.join(format!("{key}-{value}"));
+        points.push(curve_point(&dir, *value, c, args, &modes, key)?);
+    }
+    if let (Some(path), Some(beside)) = (&args.beside, &beside) {
+        report::add_beside_modes(&mut points, beside, path, (key, args.seed, args.worlds))
+            .context("--beside")?;
+    }
+    let md = report::write_curve(&args.out, (key, unit), (args.seed, args.worlds), &points)?;
+    if !args.quiet {
+        outln!("{md}");
+    }
+    Ok(())
+}
+
+/// `--beside`'s curve.json, read and checked against this curve's worlds and configs before any
+/// point is flown.
+fn check_beside(
+    path: &Path,
+    (key, args): (&str, &FlyArgs),
+    configs: &[(f64, FlyConfig)],
+) -> anyhow::Result<serde_json::Value> {
+    let beside = report::read_curve(path).context("--beside")?;
+    let configs = configs
+        .iter()
+        .map(|(v, c)| Ok((*v, serde_json::to_value(c)?)))
+        .collect::<Result<Vec<_>, serde_json::Error>>()?;
+    report::check_beside(&beside, path, (key, args.seed, args.worlds), &configs)
+        .context("--beside")?;
+    Ok(beside)
+}
+
+/// The flight config of each value of `--curve KEY=V1,V2,...`, each value checked.
+fn curve_configs(
+    cfg: &FlyConfig,
+    key: &str,
+    values: &str,
+) -> anyhow::Result<Vec<(f64, FlyConfig)>> {
     let mut configs: Vec<(f64, FlyConfig)> = Vec::new();
     for v in values.split(',') {
         let value: f64 = v
@@ -800,42 +861,40 @@ fn run_curve(cfg: &FlyConfig, args: &FlyArgs, curve: &str) -> anyhow::Result<()>
             .map_err(|e| anyhow::anyhow!("--curve {key}={value}: {e}"))?;
         configs.push((value, c));
     }
-    let modes = flown_modes(args);
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating --out {}", args.out.display()))?;
-    if let Some(shard) = super::shard::resolve_shard(args.shard, args.shards)? {
-        return curve_shard(args, (key, unit), &configs, &modes, shard);
+    Ok(configs)
+}
+
+/// One point of a curve: flown into `dir` unless its `summary.json` is there, which must then be
+/// of this run's modes and world count.
+fn curve_point(
+    dir: &Path,
+    value: f64,
+    c: &FlyConfig,
+    args: &FlyArgs,
+    modes: &[PerceptionMode],
+    key: &str,
+) -> anyhow::Result<report::CurvePoint> {
+    let summary = dir.join("summary.json");
+    if !summary.exists() {
+        fly_into(dir, c, args, modes, &format!("{key} {value}"))?;
     }
-    let mut points = Vec::new();
-    for (value, c) in &configs {
-        let dir = args.out.join(format!("{key}-{value}"));
-        let summary = dir.join("summary.json");
-        if !summary.exists() {
-            fly_into(&dir, c, args, &modes, &format!("{key} {value}"))?;
-        }
-        let s: serde_json::Value = serde_json::from_slice(
-            &std::fs::read(&summary).with_context(|| format!("reading {}", summary.display()))?,
-        )
-        .with_context(|| format!("{}: not a fly summary", summary.display()))?;
-        let found = s["modes"].as_array().cloned().unwrap_or_default();
-        let same = found.len() == modes.len()
-            && found.iter().zip(&modes).all(|(f, m)| {
-                f["perception"].as_str() == Some(m.name().as_str())
-                    && f["flights"].as_u64() == Some(u64::from(args.worlds))
-            });
-        if !same {
-            bail!(
-                "{}: another run's point (other modes or world count): remove the folder or repeat that command",
-                summary.display()
-            );
-        }
-        points.push(report::CurvePoint::from_summary(*value, &s));
+    let s: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(&summary).with_context(|| format!("reading {}", summary.display()))?,
+    )
+    .with_context(|| format!("{}: not a fly summary", summary.display()))?;
+    let found = s["modes"].as_array().cloned().unwrap_or_default();
+    let same = found.len() == modes.len()
+        && found.iter().zip(modes).all(|(f, m)| {
+            f["perception"].as_str() == Some(m.name().as_str())
+                && f["flights"].as_u64() == Some(u64::from(args.worlds))
+        });
+    if !same {
+        bail!(
+            "{}: another run's point (other modes or world count): remove the folder or repeat that command",
+            summary.display()
+        );
     }
-    let md = report::write_curve(&args.out, (key, unit), (args.seed, args.worlds), &points)?;
-    if !args.quiet {
-        outln!("{md}");
-    }
-    Ok(())
+    Ok(report::CurvePoint::from_summary(value, &s))
 }
 
 /// `--sweep qc=a,b,c`: each value on the tuning worlds (seed + 1000000, never the evaluation

@@ -231,14 +231,18 @@ impl Recipe {
     }
 
     fn validate(&self) -> anyhow::Result<()> {
-        let check = |ok: bool, key: &str, expected: &str| -> anyhow::Result<()> {
-            if ok {
-                Ok(())
-            } else {
-                bail!("{key}: expected {expected}")
-            }
-        };
-        let (d, t, r) = (&self.data, &self.train, &self.rounds);
+        self.validate_data_and_train()?;
+        self.validate_rounds()?;
+        check(
+            (1..=10_000).contains(&self.tuning.worlds),
+            "tuning.worlds",
+            "1..=10000",
+        )
+    }
+
+    /// `[data]`, `[train]` and whether `[features]` is there when the encoder needs it.
+    fn validate_data_and_train(&self) -> anyhow::Result<()> {
+        let (d, t) = (&self.data, &self.train);
         check(
             (1..=10_000).contains(&d.sequences),
             "data.sequences",
@@ -275,7 +279,12 @@ impl Recipe {
                 .is_none_or(|v| v > 0.0 && v <= depthgen_train::trainer::MAX_HISTORY_SPACING_S),
             "train.history_spacing_s",
             "(0, 2] s",
-        )?;
+        )
+    }
+
+    /// `[rounds]` and its optional `[rounds.dense]`.
+    fn validate_rounds(&self) -> anyhow::Result<()> {
+        let r = &self.rounds;
         check((0..=100).contains(&r.count), "rounds.count", "0..=100")?;
         check(
             (1..=10_000).contains(&r.worlds),
@@ -291,28 +300,33 @@ impl Recipe {
                 check((1..=10_000_000).contains(&n), key, "1..=10000000")?;
             }
         }
-        if let Some(dense) = &r.dense {
-            check(
-                dense.spacing_m.is_finite() && (1.0..=20.0).contains(&dense.spacing_m),
-                "rounds.dense.spacing_m",
-                "1..=20 m",
-            )?;
-            check(
-                (1..=10_000).contains(&dense.worlds),
-                "rounds.dense.worlds",
-                "1..=10000",
-            )?;
-            check(
-                dense.from_round >= 1 && dense.from_round <= r.count,
-                "rounds.dense.from_round",
-                "1..=rounds.count",
-            )?;
-        }
+        let Some(dense) = &r.dense else {
+            return Ok(());
+        };
         check(
-            (1..=10_000).contains(&self.tuning.worlds),
-            "tuning.worlds",
+            dense.spacing_m.is_finite() && (1.0..=20.0).contains(&dense.spacing_m),
+            "rounds.dense.spacing_m",
+            "1..=20 m",
+        )?;
+        check(
+            (1..=10_000).contains(&dense.worlds),
+            "rounds.dense.worlds",
             "1..=10000",
+        )?;
+        check(
+            dense.from_round >= 1 && dense.from_round <= r.count,
+            "rounds.dense.from_round",
+            "1..=rounds.count",
         )
+    }
+}
+
+/// `Ok` when `ok`, else the error "KEY: expected EXPECTED" that names the recipe's key.
+fn check(ok: bool, key: &str, expected: &str) -> anyhow::Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        bail!("{key}: expected {expected}")
     }
 }
 

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use depthgen_datasets::{Manifest, SequenceReader, Split};
+use depthgen_datasets::{Labels, Manifest, SequenceReader, Split};
 use depthgen_deploy::{CollisionModel, PinholeCamera};
 use half::f16;
 use half::slice::HalfFloatSliceExt;
@@ -317,25 +317,7 @@ pub fn load(
                 format!("{} frames but {} labels", times_ns.len(), labels.len()),
             ));
         }
-        let mut grids = Vec::with_capacity(labels.len() * 28);
-        let mut measured = Vec::with_capacity(labels.len() * 28);
-        for (_, l) in &labels {
-            let g = (l.grid_rows as usize, l.grid_cols as usize);
-            if *grid.get_or_insert(g) != g || l.grid_m.len() != g.0 * g.1 {
-                return Err(invalid(&path, "labels with different grid sizes"));
-            }
-            grids.extend_from_slice(&l.grid_m);
-            match &l.grid_valid {
-                Some(v) if v.len() == l.grid_m.len() => measured.extend_from_slice(v),
-                Some(_) => {
-                    return Err(invalid(
-                        &path,
-                        "labels whose grid_valid differs in size from grid_m",
-                    ));
-                }
-                None => measured.extend(std::iter::repeat_n(true, l.grid_m.len())),
-            }
-        }
+        let (grids, measured) = label_grids(&path, &labels, &mut grid)?;
         let (inputs, shape) = match source {
             Source::Features(fdir) => {
                 let file = fdir.join(format!("seq-{:05}.safetensors", entry.record.index));
@@ -383,6 +365,36 @@ pub fn load(
     })
 }
 
+/// One sequence's label grids and their measured masks, frame after frame (a label without
+/// `grid_valid` is measured everywhere). `grid` is the dataset's grid size, set by its first
+/// label: every label of every sequence must have it.
+fn label_grids(
+    path: &Path,
+    labels: &[(u64, Labels)],
+    grid: &mut Option<(usize, usize)>,
+) -> Result<(Vec<f32>, Vec<bool>), DataError> {
+    let mut grids = Vec::with_capacity(labels.len() * 28);
+    let mut measured = Vec::with_capacity(labels.len() * 28);
+    for (_, l) in labels {
+        let g = (l.grid_rows as usize, l.grid_cols as usize);
+        if *grid.get_or_insert(g) != g || l.grid_m.len() != g.0 * g.1 {
+            return Err(invalid(path, "labels with different grid sizes"));
+        }
+        grids.extend_from_slice(&l.grid_m);
+        match &l.grid_valid {
+            Some(v) if v.len() == l.grid_m.len() => measured.extend_from_slice(v),
+            Some(_) => {
+                return Err(invalid(
+                    path,
+                    "labels whose grid_valid differs in size from grid_m",
+                ));
+            }
+            None => measured.extend(std::iter::repeat_n(true, l.grid_m.len())),
+        }
+    }
+    Ok((grids, measured))
+}
+
 fn read_features(
     file: &Path,
     source_sha256: &str,
@@ -394,7 +406,37 @@ fn read_features(
     })?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| invalid(file, format!("not a safetensors file: {e}")))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+    check_feature_source(file, &bytes, &st, source_sha256, times_ns)?;
+    let t = st.tensor("features").map_err(|_| {
+        invalid(
+            file,
+            "no tensor `features` (cache made with --layers last?)",
+        )
+    })?;
+    let &[frames, c, h, w] = t.shape() else {
+        return Err(invalid(
+            file,
+            format!("features shape {:?}, expected (T, C, h, w)", t.shape()),
+        ));
+    };
+    if frames != times_ns.len() {
+        return Err(invalid(file, "feature count differs from the frame count"));
+    }
+    let inputs = decode_features(file, &t)?;
+    check_finite_features(file, &inputs, c * h * w)?;
+    Ok((inputs, (c, h, w)))
+}
+
+/// The cache was made from this version of the sequence (its recorded `source_sha256`) and
+/// holds one feature per frame at the sequence's timestamps.
+fn check_feature_source(
+    file: &Path,
+    bytes: &[u8],
+    st: &safetensors::SafeTensors,
+    source_sha256: &str,
+    times_ns: &[u64],
+) -> Result<(), DataError> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| invalid(file, format!("bad header: {e}")))?;
     let recorded = meta
         .metadata()
@@ -417,56 +459,55 @@ fn read_features(
     if stamps != times_ns {
         return Err(invalid(file, "frame timestamps differ from the sequence's"));
     }
-    let t = st.tensor("features").map_err(|_| {
-        invalid(
-            file,
-            "no tensor `features` (cache made with --layers last?)",
-        )
-    })?;
-    let &[frames, c, h, w] = t.shape() else {
-        return Err(invalid(
-            file,
-            format!("features shape {:?}, expected (T, C, h, w)", t.shape()),
-        ));
-    };
-    if frames != times_ns.len() {
-        return Err(invalid(file, "feature count differs from the frame count"));
-    }
-    let inputs = match t.dtype() {
-        safetensors::Dtype::F16 => FrameInputs::F16(
+    Ok(())
+}
+
+/// The `features` tensor's values, kept in its dtype (F16 or F32).
+fn decode_features(
+    file: &Path,
+    t: &safetensors::tensor::TensorView<'_>,
+) -> Result<FrameInputs, DataError> {
+    match t.dtype() {
+        safetensors::Dtype::F16 => Ok(FrameInputs::F16(
             t.data()
                 .chunks_exact(2)
                 .map(|b| f16::from_le_bytes([b[0], b[1]]))
                 .collect(),
-        ),
-        safetensors::Dtype::F32 => FrameInputs::F32(
+        )),
+        safetensors::Dtype::F32 => Ok(FrameInputs::F32(
             t.data()
                 .chunks_exact(4)
                 .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                 .collect(),
-        ),
-        other => {
-            return Err(invalid(
-                file,
-                format!("features dtype {other:?}, expected F16 or F32"),
-            ));
-        }
-    };
-    let non_finite = match &inputs {
+        )),
+        other => Err(invalid(
+            file,
+            format!("features dtype {other:?}, expected F16 or F32"),
+        )),
+    }
+}
+
+/// Every feature value finite; the error names the first bad value's frame.
+fn check_finite_features(
+    file: &Path,
+    inputs: &FrameInputs,
+    frame_len: usize,
+) -> Result<(), DataError> {
+    let non_finite = match inputs {
         FrameInputs::F16(v) => v.iter().position(|x| !x.is_finite()),
         FrameInputs::F32(v) => v.iter().position(|x| !x.is_finite()),
         FrameInputs::Rgb(_) => None,
     };
-    if let Some(i) = non_finite {
-        return Err(invalid(
+    match non_finite {
+        Some(i) => Err(invalid(
             file,
             format!(
                 "feature value {i} (frame {}) is not finite: rerun `depthgen features` with good weights",
-                i / (c * h * w).max(1)
+                i / frame_len.max(1)
             ),
-        ));
+        )),
+        None => Ok(()),
     }
-    Ok((inputs, (c, h, w)))
 }
 
 fn read_rgb(

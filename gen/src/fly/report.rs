@@ -563,6 +563,9 @@ pub struct CurvePoint {
     pub value: f64,
     pub modes: Vec<serde_json::Value>,
     pub passable: Option<PassableWorlds>,
+    /// The point's flight config (`summary.json`'s), so a later curve drawn beside it can tell
+    /// whether its modes flew the same controller.
+    pub config: serde_json::Value,
 }
 
 impl CurvePoint {
@@ -572,8 +575,112 @@ impl CurvePoint {
             value,
             modes: summary["modes"].as_array().cloned().unwrap_or_default(),
             passable: serde_json::from_value(summary["passable"].clone()).ok(),
+            config: summary["config"].clone(),
         }
     }
+}
+
+/// The largest `curve.json` [`read_curve`] takes (a 50-world curve of a few modes is ~100 kB).
+pub const MAX_CURVE_JSON_BYTES: u64 = 64 << 20;
+
+/// An earlier `fly --curve` run's `curve.json`, size-checked before it is read.
+pub fn read_curve(path: &Path) -> Result<serde_json::Value, GenError> {
+    let len = std::fs::metadata(path)
+        .map_err(|e| GenError::io(path, e))?
+        .len();
+    if len > MAX_CURVE_JSON_BYTES {
+        return Err(GenError::Merge(format!(
+            "{}: {len} bytes, more than a curve.json's {MAX_CURVE_JSON_BYTES}",
+            path.display()
+        )));
+    }
+    let bytes = std::fs::read(path).map_err(|e| GenError::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| {
+        GenError::Merge(format!(
+            "{}: not a curve.json of `fly --curve`: {e}",
+            path.display()
+        ))
+    })
+}
+
+/// Whether an earlier curve (`beside`, the `curve.json` at `path`) can be drawn beside this one:
+/// the same curve (`key`) on the same worlds (`seed`, `worlds`), with a point at every value of
+/// `configs` flown with that value's flight config. Checked before anything is flown.
+pub fn check_beside(
+    beside: &serde_json::Value,
+    path: &Path,
+    (key, seed, worlds): (&str, u64, u32),
+    configs: &[(f64, serde_json::Value)],
+) -> Result<(), GenError> {
+    let fail = |reason: String| GenError::Merge(format!("{}: {reason}", path.display()));
+    let expected = [
+        ("curve", serde_json::json!(key)),
+        ("seed", serde_json::json!(seed)),
+        ("worlds", serde_json::json!(worlds)),
+    ];
+    for (field, want) in expected {
+        if beside[field] != want {
+            return Err(fail(format!(
+                "`{field}` is {}, this run's is {want}",
+                beside[field]
+            )));
+        }
+    }
+    for (value, config) in configs {
+        let their = beside_point(beside, *value)
+            .ok_or_else(|| fail(format!("no point at {key} {value}")))?;
+        if their["config"] != *config {
+            return Err(fail(format!(
+                "its {key} {value} point was flown with another flight config (or records none): fly its modes again"
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn beside_point(beside: &serde_json::Value, value: f64) -> Option<&serde_json::Value> {
+    beside["points"]
+        .as_array()?
+        .iter()
+        .find(|q| q["value"].as_f64() == Some(value))
+}
+
+/// Adds to every point the modes of an earlier curve (`beside`, see [`check_beside`]) that this
+/// run did not fly, so a new model is drawn beside curves flown before without flying them
+/// again; each of its modes must have flown every world. A mode flown in both is this run's.
+pub fn add_beside_modes(
+    points: &mut [CurvePoint],
+    beside: &serde_json::Value,
+    path: &Path,
+    (key, seed, worlds): (&str, u64, u32),
+) -> Result<(), GenError> {
+    let configs: Vec<(f64, serde_json::Value)> =
+        points.iter().map(|p| (p.value, p.config.clone())).collect();
+    check_beside(beside, path, (key, seed, worlds), &configs)?;
+    let fail = |reason: String| GenError::Merge(format!("{}: {reason}", path.display()));
+    for point in points.iter_mut() {
+        let at = format!("{key} {}", point.value);
+        let their =
+            beside_point(beside, point.value).ok_or_else(|| fail(format!("no point at {at}")))?;
+        for mode in their["modes"].as_array().into_iter().flatten() {
+            let name = mode["perception"]
+                .as_str()
+                .ok_or_else(|| fail(format!("a mode at {at} has no `perception` name")))?;
+            if mode["flights"].as_u64() != Some(u64::from(worlds)) {
+                return Err(fail(format!(
+                    "mode {name} at {at} did not fly {worlds} worlds"
+                )));
+            }
+            if !point
+                .modes
+                .iter()
+                .any(|m| m["perception"].as_str() == Some(name))
+            {
+                point.modes.push(mode.clone());
+            }
+        }
+    }
+    Ok(())
 }
 
 const CURVE_COLOURS: [plot::Rgb; 6] = [
@@ -599,7 +706,8 @@ pub fn write_curve(
         "unit": unit,
         "seed": seed,
         "worlds": worlds,
-        "points": points.iter().map(|p| serde_json::json!({"value": p.value, "passable": p.passable, "modes": p.modes})).collect::<Vec<_>>(),
+        "versions": { "depthgen": env!("CARGO_PKG_VERSION"), "mujoco": crate::dataset::MUJOCO_VERSION },
+        "points": points.iter().map(|p| serde_json::json!({"value": p.value, "passable": p.passable, "modes": p.modes, "config": p.config})).collect::<Vec<_>>(),
     });
     let text = serde_json::to_string_pretty(&json).map_err(|e| GenError::Plan(e.to_string()))?;
     write_atomic(&out.join("curve.json"), text.as_bytes())?;
