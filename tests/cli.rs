@@ -3312,6 +3312,24 @@ fn a_curve_beside_an_earlier_one_is_the_curve_of_one_run() {
         );
         std::fs::remove_dir_all(dir.path().join("refused")).ok();
     }
+    // A file that is not a curve: an error naming it, before anything flies; never a panic.
+    let bad = dir.path().join("bad.json");
+    for (text, expected) in [
+        ("{\"curve\": ", "not a curve.json"),
+        ("[1, 2]", "`curve` is null"),
+    ] {
+        std::fs::write(&bad, text).unwrap();
+        let (out, o) = curve("refused", "none", &["--beside", bad.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            o.status.code() == Some(1) && err.contains("bad.json") && err.contains(expected),
+            "{text}: {err}"
+        );
+        assert!(
+            !out.join("speed-2").exists(),
+            "{text}: flew before the check"
+        );
+    }
 }
 
 /// `fly --record DIR --shard I/N`: each shard records its flights (the sequences' global
