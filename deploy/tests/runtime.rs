@@ -867,3 +867,49 @@ fn the_clearance_memory_merges_the_copies_of_a_pole_into_one_box_that_is_never_f
         }
     }
 }
+
+/// The nearest obstacle's distance ahead of the camera after a wall at `first_x` and, 100 ms
+/// later, one at `second_x`, with the grid's rise limit at `rate_mps`.
+fn wall_ahead_after(first_x: f64, second_x: f64, rate_mps: f64) -> f64 {
+    let cfg = ControllerConfig {
+        grid_rise_mps: rate_mps,
+        ..ControllerConfig::default()
+    };
+    let x = hover_at([0.0, 0.0, 1.5]);
+    let mut c = Controller::new(cfg.clone(), &x).unwrap();
+    c.on_grid(1_000_000_000, &wall_grid(&cfg, &x, first_x))
+        .unwrap();
+    let second = wall_grid(&cfg, &x, second_x);
+    c.on_grid(1_100_000_000, &second).unwrap();
+    c.nmpc()
+        .obstacles()
+        .iter()
+        .map(|p| p.centre_in_world[0] - second.camera_in_world[0])
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[test]
+fn the_grid_rise_limit_holds_a_wall_read_far_for_a_frame_and_is_off_by_default() {
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-6;
+    // Off: the far frame is what counts.
+    let off = wall_ahead_after(2.0, 8.0, 0.0);
+    assert!(close(off, wall_ahead_after(8.0, 8.0, 0.0)), "{off}");
+    // 4 m/s: 0.4 m above the near frame's wall after 0.1 s.
+    let limited = wall_ahead_after(2.0, 8.0, 4.0);
+    let held = wall_ahead_after(2.4, 2.4, 0.0);
+    assert!(
+        close(limited, held) && limited < off - 5.0,
+        "{limited} against {held}"
+    );
+    // A nearer frame passes at once.
+    assert!(close(
+        wall_ahead_after(8.0, 2.0, 4.0),
+        wall_ahead_after(2.0, 2.0, 0.0)
+    ));
+    let bad = ControllerConfig {
+        grid_rise_mps: -1.0,
+        ..ControllerConfig::default()
+    };
+    let err = Controller::new(bad, &hover_at([0.0, 0.0, 1.5])).unwrap_err();
+    assert!(err.to_string().contains("grid_rise_mps"), "{err}");
+}

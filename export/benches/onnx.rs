@@ -9,7 +9,7 @@ use depthgen_export::decoder::decoder_graph;
 use depthgen_export::encoder::{EncoderInput, encoder_graph};
 use depthgen_export::graph::ExportedGraph;
 use depthgen_export::run::{OnnxModel, fma_count};
-use depthgen_train::model::{DecoderKind, DepthModel, EncoderKind, ModelShape};
+use depthgen_train::model::{DecoderKind, DepthModel, EncoderKind, ModelShape, SCRATCH_CHANNELS};
 use depthgen_train::optim::named_tensors;
 use depthgen_train::trainer::{RunConfig, TrainConfig};
 use depthgen_train::{EncoderWeights, FusedBlock};
@@ -101,6 +101,7 @@ fn bench(c: &mut Criterion) {
         bins: 8,
         grid: (4, 7),
         fused_history: false,
+        scratch_channels: SCRATCH_CHANNELS,
     };
     let model = DepthModel::seeded(&BurnDevice::flex(), &shape, 0);
     let run = RunConfig {

@@ -7,7 +7,6 @@ use std::collections::BTreeMap;
 
 use depthgen_train::model::{
     BN_EPS, ConvSpec, DecoderLayout, EncoderKind, ModelShape, SCRATCH_STRIDE, decoder_layout,
-    scratch_layout,
 };
 use depthgen_train::optim::NamedTensor;
 use depthgen_train::trainer::RunConfig;
@@ -220,7 +219,7 @@ fn decoder_input(
                 x = g.reshape("frames.fused", &x, &[1, cin as i64, ih as i64, iw as i64]);
             }
             let mut side = (ih, iw);
-            for (i, spec) in scratch_layout(cin).iter().enumerate() {
+            for (i, spec) in shape.scratch_layout().iter().enumerate() {
                 x = conv_bn(g, tensors, &format!("scratch.0.layers.{i}"), spec, &x)?;
                 side = (spec.out_size(side.0), spec.out_size(side.1));
             }

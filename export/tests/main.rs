@@ -108,6 +108,7 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             24,
             (19, 34),
             false,
+            SCRATCH_CHANNELS,
         ),
         (
             DecoderKind::Vanilla,
@@ -116,6 +117,7 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             16,
             (11, 15),
             false,
+            SCRATCH_CHANNELS,
         ),
         (
             DecoderKind::Pool,
@@ -124,6 +126,7 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             16,
             (13, 21),
             false,
+            SCRATCH_CHANNELS,
         ),
         (
             DecoderKind::Depthwise,
@@ -132,6 +135,7 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             SCRATCH_CHANNELS,
             (5, 9),
             false,
+            SCRATCH_CHANNELS,
         ),
         // The history fused at the input: the graph takes the same ring of frames.
         (
@@ -141,9 +145,20 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             SCRATCH_CHANNELS,
             (5, 9),
             true,
+            SCRATCH_CHANNELS,
+        ),
+        // A wider scratch encoder (the capacity lever): every layer scales with its output.
+        (
+            DecoderKind::Depthwise,
+            EncoderKind::Scratch,
+            2,
+            SCRATCH_CHANNELS,
+            (5, 9),
+            true,
+            96,
         ),
     ];
-    for (i, (decoder, encoder, history, channels, feature_hw, fused_history)) in
+    for (i, (decoder, encoder, history, channels, feature_hw, fused_history, scratch_channels)) in
         cases.into_iter().enumerate()
     {
         let shape = ModelShape {
@@ -155,6 +170,7 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             bins: 8,
             grid: (4, 7),
             fused_history,
+            scratch_channels,
         };
         let (model, tensors) = trained_like(&shape, 10 + i as u64);
         if encoder == EncoderKind::Scratch {
@@ -162,9 +178,11 @@ fn decoder_graphs_match_burn_for_every_variant_and_the_scratch_baseline() {
             let cin = if fused_history { 3 * history } else { 3 };
             assert_eq!(
                 first,
-                &[16, cin, 3, 3],
+                &[scratch_channels / 4, cin, 3, 3],
                 "the first convolution sees {cin} channels"
             );
+            let last = &tensors["scratch.0.layers.2.weight"].shape;
+            assert_eq!(last[..2], [scratch_channels, scratch_channels / 2]);
         }
         let run = run_config(shape);
         let graph = decoder_graph(&run, &tensors).unwrap();
@@ -236,6 +254,7 @@ fn an_input_of_another_shape_is_refused_naming_the_graph_and_the_binding() {
         bins: 8,
         grid: (4, 7),
         fused_history: false,
+        scratch_channels: SCRATCH_CHANNELS,
     };
     let (_, tensors) = trained_like(&shape, 3);
     let graph = decoder_graph(&run_config(shape), &tensors).unwrap();
@@ -373,6 +392,7 @@ fn non_finite_or_misshapen_weights_are_refused_by_name() {
         bins: 8,
         grid: (4, 7),
         fused_history: false,
+        scratch_channels: SCRATCH_CHANNELS,
     };
     let (_, mut tensors) = trained_like(&shape, 3);
     tensors

@@ -139,6 +139,9 @@ pub struct TrainStep {
     /// The history's frames encoded together (`train --fuse-history`, scratch only; optional).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fuse_history: bool,
+    /// The scratch encoder's output channels (`train --scratch-channels`; optional: 64).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scratch_channels: Option<u32>,
     pub batch: u32,
     pub loss: String,
     pub lr: f64,
@@ -262,6 +265,13 @@ impl Recipe {
             !t.fuse_history || t.encoder == "scratch",
             "train.fuse_history",
             "encoder = \"scratch\" (cached features come one frame at a time)",
+        )?;
+        check(
+            t.scratch_channels.is_none_or(|c| {
+                t.encoder == "scratch" && (16..=512).contains(&c) && c.is_multiple_of(4)
+            }),
+            "train.scratch_channels",
+            "a multiple of 4 in 16..=512, with encoder = \"scratch\"",
         )?;
         check(
             t.encoder != "cached" || self.features.is_some(),
@@ -572,6 +582,9 @@ fn train_step(
     }
     if t.fuse_history {
         argv.push("--fuse-history".into());
+    }
+    if let Some(c) = t.scratch_channels {
+        argv.extend(["--scratch-channels".into(), c.to_string()]);
     }
     if let Some(init) = init {
         argv.extend(["--init".into(), s(init)]);
@@ -1294,5 +1307,34 @@ mod tests {
         recipe.train.encoder = "cached".into();
         let err = recipe.validate().unwrap_err().to_string();
         assert!(err.contains("train.fuse_history"), "{err}");
+    }
+
+    #[test]
+    fn the_scratch_width_reaches_every_training_step_and_is_range_checked() {
+        let mut recipe = recipe_with(None, None);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        assert!(
+            steps
+                .iter()
+                .all(|s| !s.argv.contains(&"--scratch-channels".to_string()))
+        );
+        recipe.train.scratch_channels = Some(128);
+        let steps = plan(&recipe, &args(7)).unwrap();
+        let widths: Vec<&str> = steps
+            .iter()
+            .filter(|s| s.argv[0] == "train")
+            .map(|s| value(&s.argv, "--scratch-channels"))
+            .collect();
+        assert_eq!(widths, ["128", "128", "128"]);
+        for bad in [0, 10, 130, 1024] {
+            recipe.train.scratch_channels = Some(bad);
+            let err = recipe.validate().unwrap_err().to_string();
+            assert!(err.contains("train.scratch_channels"), "{bad}: {err}");
+        }
+        recipe.train.scratch_channels = Some(128);
+        recipe.train.fuse_history = false;
+        recipe.train.encoder = "cached".into();
+        let err = recipe.validate().unwrap_err().to_string();
+        assert!(err.contains("train.scratch_channels"), "{err}");
     }
 }

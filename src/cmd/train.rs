@@ -59,6 +59,10 @@ pub struct TrainFlags {
     /// together (the first convolutions see motion), instead of each frame alone.
     #[arg(long)]
     fuse_history: bool,
+    /// Scratch encoder: its output channels C; its three convolutions are C/4, C/2 and C wide
+    /// (a multiple of 4 in 16..=512).
+    #[arg(long, default_value_t = depthgen_train::model::SCRATCH_CHANNELS)]
+    scratch_channels: usize,
     /// Depth bins K of the softmax, exponentially spaced over the label range.
     #[arg(long, default_value_t = 8)]
     bins: usize,
@@ -152,6 +156,7 @@ impl TrainFlags {
             stride: self.stride,
             history_spacing_s: self.history_spacing,
             fuse_history: self.fuse_history,
+            scratch_channels: self.scratch_channels,
             bins: self.bins,
             loss: self.loss,
             lr: self.lr,

@@ -83,6 +83,23 @@ pub struct ModelShape {
     /// resolution; false: each frame encoded alone, the decoder's stem mixes them.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fused_history: bool,
+    /// Scratch encoder only: its output channels C (its three convolutions are C/4, C/2 and C
+    /// wide); runs written before the setting existed are the baseline's 64.
+    #[serde(
+        default = "default_scratch_channels",
+        skip_serializing_if = "is_default_scratch_channels"
+    )]
+    pub scratch_channels: usize,
+}
+
+/// The scratch encoder's width for a run or shape written without one.
+pub fn default_scratch_channels() -> usize {
+    SCRATCH_CHANNELS
+}
+
+/// Whether serde may leave the width out (older readers then read the same run).
+pub fn is_default_scratch_channels(c: &usize) -> bool {
+    *c == SCRATCH_CHANNELS
 }
 
 impl ModelShape {
@@ -95,18 +112,62 @@ impl ModelShape {
         }
     }
 
+    /// Every size within what a real model of this family uses, so a run's config.json cannot
+    /// make loading allocate without bound; the error names the field and the range.
+    pub fn check(&self) -> Result<(), String> {
+        let within = |name: &str, v: usize, range: std::ops::RangeInclusive<usize>| {
+            if range.contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("shape.{name} is {v}, expected {range:?}"))
+            }
+        };
+        within("history", self.history, 1..=MAX_SHAPE_HISTORY)?;
+        within("feature_channels", self.feature_channels, 1..=4096)?;
+        within("feature_hw.0", self.feature_hw.0, 1..=MAX_SHAPE_SIDE)?;
+        within("feature_hw.1", self.feature_hw.1, 1..=MAX_SHAPE_SIDE)?;
+        within("bins", self.bins, 2..=MAX_SHAPE_BINS)?;
+        within("grid.0", self.grid.0, 1..=MAX_SHAPE_SIDE)?;
+        within("grid.1", self.grid.1, 1..=MAX_SHAPE_SIDE)?;
+        within(
+            "scratch_channels",
+            self.scratch_channels,
+            SCRATCH_CHANNELS_RANGE,
+        )?;
+        if !self.scratch_channels.is_multiple_of(4) {
+            return Err(format!(
+                "shape.scratch_channels is {}, expected a multiple of 4",
+                self.scratch_channels
+            ));
+        }
+        Ok(())
+    }
+
+    /// The scratch encoder's layers for this shape's input and output channels.
+    pub fn scratch_layout(&self) -> [ConvSpec; 3] {
+        scratch_layout(self.scratch_input_channels(), self.scratch_channels)
+    }
+
     /// The decoder's input channels: one feature map per frame, or the fused encoder's one map.
     pub fn decoder_input_channels(&self) -> usize {
         match (self.encoder, self.fused_history) {
-            (EncoderKind::Scratch, true) => SCRATCH_CHANNELS,
-            (EncoderKind::Scratch, false) => SCRATCH_CHANNELS * self.history,
+            (EncoderKind::Scratch, true) => self.scratch_channels,
+            (EncoderKind::Scratch, false) => self.scratch_channels * self.history,
             (EncoderKind::Cached, _) => self.feature_channels * self.history,
         }
     }
 }
 
-/// Channels the scratch encoder produces per frame.
+/// The most frames of history a loaded shape may declare.
+pub const MAX_SHAPE_HISTORY: usize = 64;
+/// The longest side (feature grid or output grid) a loaded shape may declare.
+pub const MAX_SHAPE_SIDE: usize = 512;
+/// The most depth bins a loaded shape may declare.
+pub const MAX_SHAPE_BINS: usize = 1024;
+/// Channels the scratch encoder produces per frame by default (the baseline's width).
 pub const SCRATCH_CHANNELS: usize = 64;
+/// The widths `--scratch-channels` accepts: a multiple of 4 (the first layer is a quarter of it).
+pub const SCRATCH_CHANNELS_RANGE: std::ops::RangeInclusive<usize> = 16..=512;
 /// The scratch encoder downsamples by 8: its RGB input is 8h x 8w for an h x w feature grid.
 pub const SCRATCH_STRIDE: usize = 8;
 
@@ -235,8 +296,8 @@ pub fn decoder_layout(kind: DecoderKind, cin: usize) -> DecoderLayout {
 }
 
 /// The scratch baseline encoder: three 3x3 stride-2 convolutions, `cin` channels (RGB, or the
-/// fused history's 3 H) to 64.
-pub fn scratch_layout(cin: usize) -> [ConvSpec; 3] {
+/// fused history's 3 H) to `cout / 4`, `cout / 2` and `cout` (64 for the baseline).
+pub fn scratch_layout(cin: usize, cout: usize) -> [ConvSpec; 3] {
     let conv = |cin, cout| ConvSpec {
         cin,
         cout,
@@ -246,7 +307,11 @@ pub fn scratch_layout(cin: usize) -> [ConvSpec; 3] {
         relu6: true,
         pool: false,
     };
-    [conv(cin, 16), conv(16, 32), conv(32, SCRATCH_CHANNELS)]
+    [
+        conv(cin, cout / 4),
+        conv(cout / 4, cout / 2),
+        conv(cout / 2, cout),
+    ]
 }
 
 /// Batch-norm epsilon of every ConvBn (burn's default, as PyTorch's).
@@ -491,16 +556,17 @@ impl Decoder {
 }
 
 /// Baseline encoder trained from scratch: three 3x3 stride-2 convolutions with batch norm and
-/// ReLU6, RGB (8h x 8w) to 64 channels at h x w.
+/// ReLU6, RGB (8h x 8w) to the shape's `scratch_channels` at h x w.
 #[derive(Module, Debug)]
 pub struct ScratchEncoder {
     pub layers: Vec<ConvBn>,
 }
 
 impl ScratchEncoder {
-    fn new(device: &Device, cin: usize) -> Self {
+    fn new(device: &Device, shape: &ModelShape) -> Self {
         Self {
-            layers: scratch_layout(cin)
+            layers: shape
+                .scratch_layout()
                 .iter()
                 .map(|c| {
                     ConvBn::new(
@@ -511,7 +577,7 @@ impl ScratchEncoder {
         }
     }
 
-    /// Features (B, 64, h, w) of the input (B, cin, 8h, 8w).
+    /// Features (B, C, h, w) of the input (B, cin, 8h, 8w).
     pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let mut x = x;
         for layer in &self.layers {
@@ -557,7 +623,7 @@ impl DepthModel {
         let scratch = match shape.encoder {
             EncoderKind::Cached => Vec::new(),
             EncoderKind::Scratch => {
-                vec![ScratchEncoder::new(device, shape.scratch_input_channels())]
+                vec![ScratchEncoder::new(device, shape)]
             }
         };
         Self {

@@ -22,7 +22,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::{self, HistoryWindow, Sample, TrainData};
 use crate::metrics::{BANDS_M, GridMetrics, MetricsAccumulator, cells_in_box};
-use crate::model::{DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth};
+use crate::model::{
+    DecoderKind, DepthModel, EncoderKind, ModelShape, SCRATCH_CHANNELS, SCRATCH_CHANNELS_RANGE,
+    bins_tensor, expected_depth,
+};
 use crate::optim::{self, AdamW, AdamWConfig, NamedTensor, Schedule};
 use crate::safetensors_header::{self, Entry};
 use depthgen_plot::{self as plot, Axis, LineChart, Panel, Series};
@@ -90,6 +93,13 @@ pub struct TrainConfig {
     /// ([`ModelShape::fused_history`]).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fuse_history: bool,
+    /// Scratch encoder: its output channels ([`ModelShape::scratch_channels`]); the capacity
+    /// lever beside the input's resolution.
+    #[serde(
+        default = "crate::model::default_scratch_channels",
+        skip_serializing_if = "crate::model::is_default_scratch_channels"
+    )]
+    pub scratch_channels: usize,
     pub bins: usize,
     pub loss: LossKind,
     pub lr: f64,
@@ -132,6 +142,7 @@ impl Default for TrainConfig {
             stride: 1,
             history_spacing_s: None,
             fuse_history: false,
+            scratch_channels: SCRATCH_CHANNELS,
             bins: 8,
             loss: LossKind::L1,
             lr: 3e-4,
@@ -241,6 +252,7 @@ pub fn model_shape(cfg: &TrainConfig, data: &TrainData) -> ModelShape {
         bins: cfg.bins,
         grid: data.grid,
         fused_history: cfg.fuse_history,
+        scratch_channels: cfg.scratch_channels,
     }
 }
 
@@ -298,6 +310,14 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
         return bad(
             "--fuse-history needs --encoder scratch (cached features come one frame at a time)",
         );
+    }
+    if !SCRATCH_CHANNELS_RANGE.contains(&cfg.scratch_channels)
+        || !cfg.scratch_channels.is_multiple_of(4)
+    {
+        return bad("--scratch-channels: expected a multiple of 4 in 16..=512");
+    }
+    if cfg.scratch_channels != SCRATCH_CHANNELS && cfg.encoder != EncoderKind::Scratch {
+        return bad("--scratch-channels needs --encoder scratch");
     }
     if !(1..=65_536).contains(&cfg.batch) {
         return bad("--batch: expected 1..=65536 windows");
@@ -760,6 +780,7 @@ pub fn load_run(run_dir: &Path, device: &Device) -> Result<(RunConfig, DepthMode
         .map_err(|e| run_error(&cfg_path, format!("reading run config: {e}")))?;
     let rc: RunConfig = serde_json::from_str(&text)
         .map_err(|e| run_error(&cfg_path, format!("not a run config: {e}")))?;
+    rc.shape.check().map_err(|e| run_error(&cfg_path, e))?;
     let weights = run_dir.join("weights.safetensors");
     let (tensors, _) = read_safetensors(&weights)?;
     let model = DepthModel::new(device, &rc.shape);
@@ -1356,6 +1377,63 @@ mod tests {
     }
 
     #[test]
+    fn a_wider_scratch_encoder_widens_every_layer_and_a_loaded_shape_is_bounded() {
+        let wide = |encoder, scratch_channels| TrainConfig {
+            encoder,
+            scratch_channels,
+            ..TrainConfig::default()
+        };
+        let message = |cfg: &TrainConfig| validate(cfg).err().map(|e| e.to_string());
+        assert_eq!(message(&wide(EncoderKind::Scratch, 128)), None);
+        for bad in [0, 12, 66, 516, 1 << 30] {
+            let m = message(&wide(EncoderKind::Scratch, bad));
+            assert!(m.is_some_and(|m| m.contains("--scratch-channels")), "{bad}");
+        }
+        let cached = message(&wide(EncoderKind::Cached, 128));
+        assert!(cached.is_some_and(|m| m.contains("--encoder scratch")));
+        let shape = ModelShape {
+            decoder: DecoderKind::Depthwise,
+            encoder: EncoderKind::Scratch,
+            history: 4,
+            feature_channels: 3,
+            feature_hw: (8, 14),
+            bins: 8,
+            grid: (4, 7),
+            fused_history: true,
+            scratch_channels: 128,
+        };
+        let widths: Vec<(usize, usize)> = shape
+            .scratch_layout()
+            .iter()
+            .map(|c| (c.cin, c.cout))
+            .collect();
+        assert_eq!(widths, [(12, 32), (32, 64), (64, 128)]);
+        assert_eq!(shape.decoder_input_channels(), 128);
+        let unfused = ModelShape {
+            fused_history: false,
+            ..shape
+        };
+        assert_eq!(unfused.decoder_input_channels(), 512);
+        let device = Device::flex();
+        let model = DepthModel::seeded(&device, &shape, 3);
+        let x = Tensor::<4>::zeros([1, 12, 64, 112], &device);
+        assert_eq!(model.scratch[0].forward(x).dims(), [1, 128, 8, 14]);
+        // A shape read from a file is bounded before anything is allocated for it.
+        assert_eq!(shape.check(), Ok(()));
+        let huge = |f: fn(&mut ModelShape)| {
+            let mut s = shape;
+            f(&mut s);
+            s.check().unwrap_err()
+        };
+        assert!(huge(|s| s.scratch_channels = 1 << 30).contains("shape.scratch_channels"));
+        assert!(huge(|s| s.scratch_channels = 66).contains("multiple of 4"));
+        assert!(huge(|s| s.bins = 1 << 40).contains("shape.bins"));
+        assert!(huge(|s| s.history = 0).contains("shape.history"));
+        assert!(huge(|s| s.feature_hw = (8, 1 << 20)).contains("shape.feature_hw.1"));
+        assert!(huge(|s| s.grid = (1 << 20, 7)).contains("shape.grid.0"));
+    }
+
+    #[test]
     fn a_fused_history_needs_the_scratch_encoder_and_widens_its_first_convolution_only() {
         let fused = |encoder| TrainConfig {
             encoder,
@@ -1376,6 +1454,7 @@ mod tests {
             bins: 8,
             grid: (4, 7),
             fused_history,
+            scratch_channels: SCRATCH_CHANNELS,
         };
         assert_eq!(shape(true).scratch_input_channels(), 12);
         assert_eq!(shape(true).decoder_input_channels(), 64);

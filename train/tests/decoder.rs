@@ -8,7 +8,7 @@ use depthgen_datasets::Split;
 use depthgen_train::data::{self, FrameInputs, HistoryWindow, Sample, TrainData};
 use depthgen_train::metrics::{MetricsAccumulator, cells_in_box, d_from_grid};
 use depthgen_train::model::{
-    DecoderKind, DepthModel, EncoderKind, ModelShape, bins_tensor, expected_depth,
+    DecoderKind, DepthModel, EncoderKind, ModelShape, SCRATCH_CHANNELS, bins_tensor, expected_depth,
 };
 use depthgen_train::optim::{self, Schedule, learning_rate};
 use depthgen_train::trainer::{self, LossKind, TrainConfig, TrainOptions, nearest_bin};
@@ -252,6 +252,7 @@ fn every_variant_builds_and_outputs_the_grid() {
             bins: 8,
             grid: (4, 7),
             fused_history: false,
+            scratch_channels: SCRATCH_CHANNELS,
         };
         let model = DepthModel::new(&device, &shape).valid();
         let x = Tensor::<4>::zeros([3, 16, 19, 34], &device);
@@ -309,6 +310,26 @@ fn weights_round_trip_through_safetensors() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("decoder.head.bias"), "{err}");
+    // A config.json declaring a huge shape is refused by name before anything is allocated.
+    let cfg_path = dir.path().join("config.json");
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    for (field, value) in [("scratch_channels", 1u64 << 40), ("bins", 1 << 40)] {
+        let mut hostile = config.clone();
+        hostile["shape"][field] = value.into();
+        std::fs::write(&cfg_path, hostile.to_string()).unwrap();
+        let err = trainer::load_run(dir.path(), &device)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(&format!("shape.{field}")) && err.contains("config.json"),
+            "{err}"
+        );
+    }
+    config["shape"]["history"] = 0.into();
+    std::fs::write(&cfg_path, config.to_string()).unwrap();
+    let err = trainer::load_run(dir.path(), &device).unwrap_err();
+    assert!(err.to_string().contains("shape.history"), "{err}");
 }
 
 #[test]

@@ -9,6 +9,8 @@
 pub mod client;
 /// The escape direction: the reference steered toward a gap where the way closes.
 pub mod escape;
+/// The grid's rise limit: a cell's depth falls at once and rises at a bounded rate.
+pub mod grid_rise;
 /// The gap planner: the reference follows a path through a map of what the frames showed.
 pub mod planner;
 /// The versioned UDP protocol (deploy/PROTOCOL.md).
@@ -28,6 +30,7 @@ use crate::collision::{GRID_COLS, GRID_ROWS};
 use crate::nmpc::model::{Input, State};
 use crate::nmpc::{Nmpc, NmpcConfig, NmpcError};
 use escape::{Escape, EscapeConfig};
+use grid_rise::GridRise;
 use planner::{Planner, PlannerConfig};
 use protocol::{CommandMsg, GridMsg, MissionMsg, StateMsg, TrajectoryMsg, status};
 use speed::{SpeedGovernor, SpeedGovernorConfig};
@@ -87,6 +90,11 @@ pub struct ControllerConfig {
     /// reference after a swerve, the drone sprints at twice the mission's speed into the next
     /// obstacle; the bound keeps it near the speed it was sent at. See [`mission_v_max`].
     pub speed_bound_ratio: f64,
+    /// The grid's rise limit, m/s (not in the thesis; 0 = off): a cell's depth falls at once
+    /// but rises at most this fast from frame to frame, so a near face read far for a few
+    /// frames keeps what the frames before saw. See [`grid_rise`].
+    #[serde(skip_serializing_if = "is_zero")]
+    pub grid_rise_mps: f64,
     /// `cfmpc --px4`: the motor model and the offboard timing (absent: the defaults of
     /// [`crate::px4::bridge::Px4Config`]).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -111,6 +119,7 @@ impl Default for ControllerConfig {
             planner: PlannerConfig::default(),
             speed_governor: SpeedGovernorConfig::default(),
             speed_bound_ratio: DEFAULT_SPEED_BOUND_RATIO,
+            grid_rise_mps: 0.0,
             px4: None,
         }
     }
@@ -128,6 +137,10 @@ pub(crate) fn first_out_of_range(
         Some((field, value, _, expected)) => Err((field, value, expected)),
         None => Ok(()),
     }
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// Whether `v` is finite and within `lo..=hi`.
@@ -511,6 +524,10 @@ pub struct Controller {
     stepped: bool,
     /// The NMPC's speed bound for the reference now followed, m/s ([`mission_v_max`]).
     v_max_mps: f64,
+    /// The grid's rise limit ([`ControllerConfig::grid_rise_mps`]) and the cells it let through.
+    grid_rise: GridRise,
+    /// The grid after the rise limit (the message's own depths while it is off).
+    limited_depth_m: Vec<f32>,
 }
 
 /// Errors of the controller's inputs.
@@ -556,6 +573,7 @@ fn validate_controller_config(cfg: &ControllerConfig) -> Result<(), ControllerEr
         ("perception_timeout_s", cfg.perception_timeout_s, 0.0, 60.0, "0..=60 s"),
         ("state_timeout_s", cfg.state_timeout_s, 1e-3, 60.0, "0.001..=60 s"),
         ("speed_bound_ratio", cfg.speed_bound_ratio, 0.0, 100.0, "0..=100 (0 = off)"),
+        ("grid_rise_mps", cfg.grid_rise_mps, 0.0, 1000.0, "0..=1000 m/s (0 = off)"),
     ];
     for (key, value, lo, hi, expected) in ranges {
         require(within(value, lo, hi), key, value, expected)?;
@@ -630,6 +648,8 @@ impl Controller {
             stale_cleared: false,
             stepped: false,
             v_max_mps: cfg.nmpc.v_max_mps,
+            grid_rise: GridRise::default(),
+            limited_depth_m: Vec::with_capacity(GRID_ROWS * GRID_COLS),
             cfg,
         })
     }
@@ -700,6 +720,7 @@ impl Controller {
         self.speed = SpeedGovernor::default();
         self.escape.reset();
         self.planner.reset();
+        self.grid_rise.reset();
         self.reference = Some(Reference::Line {
             start_ns: stamp_ns,
             mission,
@@ -730,9 +751,17 @@ impl Controller {
                 grid.rows, grid.cols
             )));
         }
+        self.limited_depth_m.clear();
+        self.limited_depth_m.extend_from_slice(&grid.depth_m);
+        self.grid_rise.limit(
+            self.cfg.grid_rise_mps,
+            self.cfg.perception_timeout_s,
+            frame_ns,
+            &mut self.limited_depth_m,
+        );
         let world = grid_patches_in_world(
             &self.cfg.nmpc.collision.model,
-            &grid.depth_m,
+            &self.limited_depth_m,
             &self.cfg.camera,
             (grid.camera_in_world, grid.world_from_camera),
             &mut self.cells,

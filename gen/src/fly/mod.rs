@@ -148,6 +148,10 @@ pub struct FlyConfig {
     /// The NMPC's per-axis speed bound as a multiple of the mission speed (not in the thesis;
     /// 0 = off, `nmpc.v_max_mps`; `deploy::runtime::ControllerConfig::speed_bound_ratio`).
     pub speed_bound_ratio: f64,
+    /// The grid's rise limit, m/s (not in the thesis; 0 = off, the default): a cell's depth
+    /// falls at once and rises at most this fast (`deploy::runtime::grid_rise`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub grid_rise_mps: f64,
     /// Block size of the `depth` mode's min-pooling, px.
     pub depth_block_px: u32,
     /// Gaussian noise on the state the NMPC sees (position m, velocity m/s); 0 = exact.
@@ -160,6 +164,10 @@ pub struct FlyConfig {
     pub physics_dt_s: f64,
     pub control_hz: f64,
     pub nmpc: NmpcConfig,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl FlyConfig {
@@ -204,6 +212,7 @@ impl Default for FlyConfig {
             planner: PlannerConfig::default(),
             speed_governor: SpeedGovernorConfig::default(),
             speed_bound_ratio: depthgen_deploy::runtime::DEFAULT_SPEED_BOUND_RATIO,
+            grid_rise_mps: 0.0,
             depth_block_px: 12,
             state_noise: [0.0, 0.0],
             grid_quantile: None,
@@ -317,6 +326,13 @@ impl FlyConfig {
             "speed_bound_ratio",
             bound,
             "0..=100 (0 = off)",
+        )?;
+        let rise = self.grid_rise_mps;
+        require(
+            (0.0..=1000.0).contains(&rise),
+            "grid_rise_mps",
+            rise,
+            "0..=1000 m/s (0 = off)",
         )
     }
 
@@ -395,7 +411,7 @@ impl FlyConfig {
     /// `view_angle` (its half angle, deg), the clearance term's `qd`, `clearance` (R, m),
     /// `thickness` (m) and `brake` (0 / 1: its braking gradient), `qvel` (Q of the velocity,
     /// every axis), `vmax` (the NMPC's per-axis speed bound, m/s), `speed_bound` (that bound as a multiple of
-    /// the mission speed), the memories, the speed governor's, the escape's and the planner's
+    /// the mission speed), `grid_rise` (the grid's rise limit, m/s), the memories, the speed governor's, the escape's and the planner's
     /// (`planner`: its horizon, m, 0 = off; `planner_clearance`, `planner_soft`,
     /// `planner_proximity`, `planner_lateral`, `planner_unknown`, `planner_switch`, `planner_corridor`, `planner_depth`, `planner_hard`; `planner_arcs` 0 / 1 for the arcs, with
     /// `planner_accel`, `planner_slow` and `planner_turn`) keys; None for another.
@@ -413,6 +429,7 @@ impl FlyConfig {
             "qvel" => c.nmpc.q_velocity = [value; 3],
             "vmax" => c.nmpc.v_max_mps = value,
             "speed_bound" => c.speed_bound_ratio = value,
+            "grid_rise" => c.grid_rise_mps = value,
             "clearance_memory" => c.clearance_memory_s = value,
             "merge" => c.clearance_merge_m = value,
             "depth" => c.nmpc.collision.smoothing.depth_m = value,

@@ -101,6 +101,7 @@ impl Pilot {
             planner: cfg.planner,
             speed_governor: cfg.speed_governor,
             speed_bound_ratio: cfg.speed_bound_ratio,
+            grid_rise_mps: cfg.grid_rise_mps,
             px4: None,
         };
         let model = controller.nmpc.collision.model;
