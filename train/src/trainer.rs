@@ -1376,6 +1376,21 @@ mod tests {
         assert!(message(&with(None, None, 0.0)).is_some_and(|m| m.contains("--near-m")));
     }
 
+    /// A 4-frame scratch model on 64 x 112 frames (an 8 x 14 feature grid).
+    fn scratch_shape(fused_history: bool, scratch_channels: usize) -> ModelShape {
+        ModelShape {
+            decoder: DecoderKind::Depthwise,
+            encoder: EncoderKind::Scratch,
+            history: 4,
+            feature_channels: 3,
+            feature_hw: (8, 14),
+            bins: 8,
+            grid: (4, 7),
+            fused_history,
+            scratch_channels,
+        }
+    }
+
     #[test]
     fn a_wider_scratch_encoder_widens_every_layer_and_a_loaded_shape_is_bounded() {
         let wide = |encoder, scratch_channels| TrainConfig {
@@ -1391,17 +1406,7 @@ mod tests {
         }
         let cached = message(&wide(EncoderKind::Cached, 128));
         assert!(cached.is_some_and(|m| m.contains("--encoder scratch")));
-        let shape = ModelShape {
-            decoder: DecoderKind::Depthwise,
-            encoder: EncoderKind::Scratch,
-            history: 4,
-            feature_channels: 3,
-            feature_hw: (8, 14),
-            bins: 8,
-            grid: (4, 7),
-            fused_history: true,
-            scratch_channels: 128,
-        };
+        let shape = scratch_shape(true, 128);
         let widths: Vec<(usize, usize)> = shape
             .scratch_layout()
             .iter()
@@ -1445,17 +1450,7 @@ mod tests {
             .to_string();
         assert!(cached.contains("--fuse-history"), "{cached}");
         assert!(validate(&fused(EncoderKind::Scratch)).is_ok());
-        let shape = |fused_history| ModelShape {
-            decoder: DecoderKind::Depthwise,
-            encoder: EncoderKind::Scratch,
-            history: 4,
-            feature_channels: 3,
-            feature_hw: (8, 14),
-            bins: 8,
-            grid: (4, 7),
-            fused_history,
-            scratch_channels: SCRATCH_CHANNELS,
-        };
+        let shape = |fused_history| scratch_shape(fused_history, SCRATCH_CHANNELS);
         assert_eq!(shape(true).scratch_input_channels(), 12);
         assert_eq!(shape(true).decoder_input_channels(), 64);
         assert_eq!(shape(false).scratch_input_channels(), 3);
