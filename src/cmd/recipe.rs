@@ -268,7 +268,7 @@ impl Recipe {
         )?;
         check(
             t.scratch_channels.is_none_or(|c| {
-                t.encoder == "scratch" && (16..=512).contains(&c) && c.is_multiple_of(4)
+                t.encoder == "scratch" && depthgen_train::model::scratch_channels_ok(c as usize)
             }),
             "train.scratch_channels",
             "a multiple of 4 in 16..=512, with encoder = \"scratch\"",

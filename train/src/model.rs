@@ -92,6 +92,11 @@ pub struct ModelShape {
     pub scratch_channels: usize,
 }
 
+/// Whether `c` is a scratch width `--scratch-channels` accepts (train and recipe).
+pub fn scratch_channels_ok(c: usize) -> bool {
+    SCRATCH_CHANNELS_RANGE.contains(&c) && c.is_multiple_of(4)
+}
+
 /// The scratch encoder's width for a run or shape written without one.
 pub fn default_scratch_channels() -> usize {
     SCRATCH_CHANNELS

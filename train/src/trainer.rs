@@ -23,8 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::{self, HistoryWindow, Sample, TrainData};
 use crate::metrics::{BANDS_M, GridMetrics, MetricsAccumulator, cells_in_box};
 use crate::model::{
-    DecoderKind, DepthModel, EncoderKind, ModelShape, SCRATCH_CHANNELS, SCRATCH_CHANNELS_RANGE,
-    bins_tensor, expected_depth,
+    DecoderKind, DepthModel, EncoderKind, ModelShape, SCRATCH_CHANNELS, bins_tensor, expected_depth,
 };
 use crate::optim::{self, AdamW, AdamWConfig, NamedTensor, Schedule};
 use crate::safetensors_header::{self, Entry};
@@ -311,9 +310,7 @@ pub fn validate(cfg: &TrainConfig) -> Result<(), TrainError> {
             "--fuse-history needs --encoder scratch (cached features come one frame at a time)",
         );
     }
-    if !SCRATCH_CHANNELS_RANGE.contains(&cfg.scratch_channels)
-        || !cfg.scratch_channels.is_multiple_of(4)
-    {
+    if !crate::model::scratch_channels_ok(cfg.scratch_channels) {
         return bad("--scratch-channels: expected a multiple of 4 in 16..=512");
     }
     if cfg.scratch_channels != SCRATCH_CHANNELS && cfg.encoder != EncoderKind::Scratch {
